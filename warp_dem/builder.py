@@ -1,0 +1,217 @@
+"""ModelBuilder: collect particles, materials and walls on the host, then finalize on a device."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+from .errors import require
+from .materials import Material, mix_particles, mix_wall
+from .model import (NUMPY_TYPES, PAIR_COLUMNS, SCALAR_TYPES, WALL_MESH, WALL_PLANE, Model, WallSpec,
+                    vec3_type)
+
+
+def _vec3(value, name):
+    v = np.asarray(value, dtype=np.float64).reshape(-1)
+    require(v.shape == (3,) and np.all(np.isfinite(v)), name, value, "a finite 3-vector")
+    return v
+
+
+class ModelBuilder:
+    """Collects a scene on the host; :meth:`finalize` creates the device arrays.
+
+    Particles are added to the current world (see :meth:`begin_world`); all positions in m,
+    velocities in m/s, angular velocities in rad/s.
+    """
+
+    def __init__(self):
+        self._positions = []
+        self._velocities = []
+        self._omegas = []
+        self._radii = []
+        self._materials_of = []
+        self._worlds = []
+        self.materials: list[Material] = []
+        self.walls: list[WallSpec] = []
+        self.world = 0
+        self._world_used = False
+
+    @property
+    def particle_count(self) -> int:
+        return int(sum(len(r) for r in self._radii))
+
+    def material_index(self, material: Material) -> int:
+        """Index of ``material`` in the material table, adding it if new."""
+        require(isinstance(material, Material), "material", material, "a warp_dem.Material")
+        for k, m in enumerate(self.materials):
+            if m == material:
+                return k
+        self.materials.append(material)
+        return len(self.materials) - 1
+
+    def begin_world(self) -> int:
+        """Start a new independent world; particles added next belong to it. Returns its index."""
+        if self._world_used:
+            self.world += 1
+        self._world_used = False
+        return self.world
+
+    def add_particle(self, position, radius, material, velocity=(0.0, 0.0, 0.0),
+                     angular_velocity=(0.0, 0.0, 0.0)) -> int:
+        """Add one sphere. Returns its index.
+
+        Args:
+            position: Centre [m], 3-vector.
+            radius: Radius [m], > 0.
+            material: :class:`Material`.
+            velocity: Initial velocity [m/s].
+            angular_velocity: Initial angular velocity [rad/s].
+        """
+        ids = self.add_particles([position], [radius], material, velocities=[velocity],
+                                 angular_velocities=[angular_velocity])
+        return int(ids[0])
+
+    def add_particles(self, positions, radii, material, velocities=None, angular_velocities=None):
+        """Add many spheres of one material. Returns their indices, shape [n].
+
+        Args:
+            positions: Centres [m], shape [n, 3].
+            radii: Radii [m], shape [n] or a scalar, all > 0.
+            material: :class:`Material`.
+            velocities: Initial velocities [m/s], shape [n, 3], or None for rest.
+            angular_velocities: Initial angular velocities [rad/s], shape [n, 3], or None.
+        """
+        pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        n = len(pos)
+        rad = np.broadcast_to(np.asarray(radii, dtype=np.float64), (n,)).copy()
+        require(np.all(np.isfinite(pos)), "positions", "non-finite values", "finite coordinates [m]")
+        bad = ~(np.isfinite(rad) & (rad > 0))
+        require(not bad.any(), "radius", rad[bad][:1].tolist() if bad.any() else None, "> 0 m")
+        vel = np.zeros((n, 3)) if velocities is None else np.asarray(velocities, dtype=np.float64).reshape(n, 3)
+        om = (np.zeros((n, 3)) if angular_velocities is None
+              else np.asarray(angular_velocities, dtype=np.float64).reshape(n, 3))
+        require(np.all(np.isfinite(vel)), "velocity", "non-finite values", "finite [m/s]")
+        require(np.all(np.isfinite(om)), "angular_velocity", "non-finite values", "finite [rad/s]")
+        mat = self.material_index(material)
+        start = self.particle_count
+        self._positions.append(pos)
+        self._velocities.append(vel)
+        self._omegas.append(om)
+        self._radii.append(rad)
+        self._materials_of.append(np.full(n, mat, dtype=np.int32))
+        self._worlds.append(np.full(n, self.world, dtype=np.int32))
+        self._world_used = self._world_used or n > 0
+        return np.arange(start, start + n)
+
+    def add_plane(self, point, normal, material, velocity=(0.0, 0.0, 0.0), cohesive=True, name="") -> int:
+        """Add an infinite plane wall; particles live on the side ``normal`` points to. Returns its index.
+
+        Args:
+            point: A point on the plane [m].
+            normal: Plane normal (normalised here).
+            material: Wall :class:`Material` (friction, rolling friction and restitution of
+                particle-wall contacts come from it).
+            velocity: Prescribed translation velocity [m/s].
+            cohesive: Whether the law's cohesion acts on this wall.
+        """
+        n = _vec3(normal, "normal")
+        length = np.linalg.norm(n)
+        require(length > 0, "normal", normal, "a non-zero 3-vector")
+        self.walls.append(WallSpec(WALL_PLANE, self.material_index(material), _vec3(point, "point"),
+                                   n / length, _vec3(velocity, "velocity"), cohesive=cohesive, name=name))
+        return len(self.walls) - 1
+
+    def add_mesh_wall(self, vertices, triangles, material, velocity=(0.0, 0.0, 0.0), cohesive=True,
+                      name="") -> int:
+        """Add a triangle-mesh wall. Returns its index.
+
+        A particle makes at most one contact with one mesh wall (at the closest point), so build
+        concave shapes (a box) from several mesh walls, one per face.
+
+        Args:
+            vertices: Vertex positions [m], shape [V, 3].
+            triangles: Vertex indices, shape [T, 3].
+            material: Wall :class:`Material`.
+            velocity: Prescribed translation velocity [m/s].
+            cohesive: Whether the law's cohesion acts on this wall.
+        """
+        v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+        t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+        require(len(v) >= 3 and np.all(np.isfinite(v)), "vertices", f"shape {v.shape}", "[V >= 3, 3] finite")
+        require(len(t) >= 1 and t.min() >= 0 and t.max() < len(v), "triangles", f"indices in [{t.min()}, {t.max()}]",
+                f"[0, {len(v) - 1}]")
+        self.walls.append(WallSpec(WALL_MESH, self.material_index(material), np.zeros(3), np.array([0.0, 0, 1]),
+                                   _vec3(velocity, "velocity"), vertices=v, triangles=t.astype(np.int32),
+                                   cohesive=cohesive, name=name))
+        return len(self.walls) - 1
+
+    def finalize(self, device=None, precision="float32") -> Model:
+        """Create the device arrays.
+
+        Args:
+            device: Warp device (e.g. "cpu", "cuda:0"); None uses Warp's default.
+            precision: "float32" (default) or "float64" for every particle array and kernel.
+        """
+        require(precision in SCALAR_TYPES, "precision", precision, "'float32' or 'float64'")
+        require(self.particle_count > 0, "particle_count", 0, ">= 1 particle")
+        device = wp.get_device(device)
+        np_t = NUMPY_TYPES[precision]
+        scalar = SCALAR_TYPES[precision]
+        vec3 = vec3_type(scalar)
+        pos = np.concatenate(self._positions)
+        vel = np.concatenate(self._velocities)
+        om = np.concatenate(self._omegas)
+        rad = np.concatenate(self._radii)
+        mat = np.concatenate(self._materials_of)
+        world = np.concatenate(self._worlds)
+        require(np.all(np.diff(world) >= 0), "world", "interleaved", "particles of a world added together")
+        density = np.array([self.materials[k].density for k in mat])
+        mass = density * (4.0 / 3.0) * math.pi * rad**3
+        inertia = 0.4 * mass * rad**2
+
+        m_count = len(self.materials)
+        w_count = len(self.walls)
+        pair = np.zeros((m_count, m_count, PAIR_COLUMNS))
+        for a in range(m_count):
+            for b in range(m_count):
+                p = mix_particles(self.materials[a], self.materials[b])
+                pair[a, b] = (p.young_modulus, p.shear_modulus, p.beta, p.friction, p.rolling_friction)
+        wall = np.zeros((m_count, max(w_count, 1), PAIR_COLUMNS))
+        for a in range(m_count):
+            for k, spec in enumerate(self.walls):
+                p = mix_wall(self.materials[a], self.materials[spec.material])
+                wall[a, k] = (p.young_modulus, p.shear_modulus, p.beta, p.friction, p.rolling_friction)
+
+        meshes = []
+        mesh_ids = np.zeros(max(w_count, 1), dtype=np.uint64)
+        for k, spec in enumerate(self.walls):
+            if spec.kind == WALL_MESH:
+                mesh = wp.Mesh(points=wp.array(spec.vertices.astype(np.float32), dtype=wp.vec3, device=device),
+                               indices=wp.array(spec.triangles.reshape(-1), dtype=wp.int32, device=device))
+                meshes.append(mesh)
+                mesh_ids[k] = mesh.id
+        w_kind = np.array([s.kind for s in self.walls] or [0], dtype=np.int32)
+        w_point = np.array([s.point for s in self.walls] or [np.zeros(3)])
+        w_normal = np.array([s.normal for s in self.walls] or [np.array([0, 0, 1.0])])
+        w_coh = np.array([int(s.cohesive) for s in self.walls] or [0], dtype=np.int32)
+
+        def arr(x, dtype):
+            return wp.array(x, dtype=dtype, device=device)
+
+        return Model(
+            device=device, precision=precision, particle_count=len(rad), world_count=int(world.max()) + 1,
+            materials=list(self.materials), walls=list(self.walls),
+            initial_positions=pos, initial_velocities=vel, initial_angular_velocities=om,
+            radius_host=rad, mass_host=mass, material_host=mat, world_host=world,
+            particle_radius=arr(rad.astype(np_t), scalar), particle_mass=arr(mass.astype(np_t), scalar),
+            particle_inv_mass=arr((1.0 / mass).astype(np_t), scalar),
+            particle_inv_inertia=arr((1.0 / inertia).astype(np_t), scalar),
+            particle_material=arr(mat, wp.int32), particle_world=arr(world, wp.int32),
+            pair_table=arr(pair.reshape(-1).astype(np_t), scalar),
+            wall_table=arr(wall.reshape(-1).astype(np_t), scalar),
+            wall_kind=arr(w_kind, wp.int32), wall_mesh=arr(mesh_ids, wp.uint64),
+            wall_point=arr(w_point.astype(np_t), vec3), wall_normal=arr(w_normal.astype(np_t), vec3),
+            wall_cohesive=arr(w_coh, wp.int32), meshes=meshes,
+        )

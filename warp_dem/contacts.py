@@ -1,0 +1,87 @@
+"""Persistent contact storage: CSR neighbour lists with per-contact history, and wall slots.
+
+Every pair (i, j) is stored twice, once in each particle's list (sorted by neighbour index),
+so the force kernel gathers without atomics. History arrays exist only for enabled terms:
+the rolling spring only with rolling resistance, bridge flags only with the Easo bridge
+(otherwise they are one-element placeholders the kernels never touch).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+PAIR_ARRAYS = ("neighbor", "spring", "roll", "bridge")
+WALL_ARRAYS = ("wall", "spring", "roll", "bridge")
+
+
+class ContactBuffers:
+    """Device arrays of the contact lists.
+
+    Attributes:
+        capacity: Directed pair contacts the buffers hold (each pair counts twice).
+        wall_slots: Wall contacts per particle.
+        offset, count: CSR start and length per particle, shape [N] int32.
+        neighbor: Neighbour index per contact, shape [capacity] int32.
+        spring: Tangential spring displacement [m], shape [capacity] vec3.
+        roll: Rolling spring torque [N m], shape [capacity] vec3 (rolling only).
+        bridge: Liquid-bridge state (1 alive), shape [capacity] int32 (ELB only).
+        wall_*: The same per wall slot, shape [N * wall_slots].
+    """
+
+    def __init__(self, particle_count, capacity, wall_slots, vec3, *, rolling, bridges, device):
+        self.particle_count = particle_count
+        self.capacity = int(capacity)
+        self.wall_slots = int(wall_slots)
+        self.vec3 = vec3
+        self.rolling = rolling
+        self.bridges = bridges
+        self.device = device
+        n = particle_count
+        self.offset = wp.zeros(n, dtype=wp.int32, device=device)
+        self.count = wp.zeros(n, dtype=wp.int32, device=device)
+        self.scratch_offset = wp.zeros(n, dtype=wp.int32, device=device)
+        self.scratch_count = wp.zeros(n, dtype=wp.int32, device=device)
+        self._allocate_pairs()
+        self._allocate_walls()
+
+    def _history(self, size, dtype, enabled):
+        return wp.zeros(size if enabled else 1, dtype=dtype, device=self.device)
+
+    def _allocate_pairs(self):
+        cap = self.capacity
+        for prefix in ("", "scratch_"):
+            setattr(self, prefix + "neighbor", wp.zeros(cap, dtype=wp.int32, device=self.device))
+            setattr(self, prefix + "spring", wp.zeros(cap, dtype=self.vec3, device=self.device))
+            setattr(self, prefix + "roll", self._history(cap, self.vec3, self.rolling))
+            setattr(self, prefix + "bridge", self._history(cap, wp.int32, self.bridges))
+
+    def _allocate_walls(self):
+        size = self.particle_count * self.wall_slots
+        for prefix in ("", "scratch_"):
+            setattr(self, prefix + "wall_wall", wp.full(size, -1, dtype=wp.int32, device=self.device))
+            setattr(self, prefix + "wall_spring", wp.zeros(size, dtype=self.vec3, device=self.device))
+            setattr(self, prefix + "wall_roll", self._history(size, self.vec3, self.rolling))
+            setattr(self, prefix + "wall_bridge", self._history(size, wp.int32, self.bridges))
+
+    def grow_pairs(self, capacity):
+        """Reallocate pair buffers with a larger capacity; the current list is kept."""
+        old = {name: getattr(self, name) for name in PAIR_ARRAYS}
+        self.capacity = int(capacity)
+        self._allocate_pairs()
+        for name, arr in old.items():
+            if arr.shape[0] > 1:
+                wp.copy(getattr(self, name), arr, count=arr.shape[0])
+
+    def commit_scratch(self):
+        """Make the freshly built scratch lists current (device copies, capturable)."""
+        wp.copy(self.offset, self.scratch_offset)
+        wp.copy(self.count, self.scratch_count)
+        for name in PAIR_ARRAYS + tuple("wall_" + n for n in WALL_ARRAYS):
+            dst = getattr(self, name)
+            if dst.shape[0] > 1 or name in ("neighbor", "spring", "wall_wall", "wall_spring"):
+                wp.copy(dst, getattr(self, "scratch_" + name))
+
+    def arrays(self) -> dict:
+        """The current (non-scratch) arrays by name, for checkpoints and snapshots."""
+        names = ("offset", "count") + PAIR_ARRAYS + tuple("wall_" + n for n in WALL_ARRAYS)
+        return {name: getattr(self, name) for name in names}

@@ -1,0 +1,41 @@
+"""Exceptions raised by warp_dem."""
+
+
+class SimulationUnstable(RuntimeError):
+    """A run became unstable (NaN, runaway energy, particles leaving the scene, deep overlaps).
+
+    Attributes:
+        step: Step index at which the problem was detected.
+        time: Simulated time at detection [s].
+        what: Short name of the failed check (e.g. ``"non_finite"``).
+        index: Particle (or contact) index involved, or -1 if not known.
+        value: The offending value (e.g. the overlap ratio), or NaN.
+        hint: What to change to avoid it.
+        checkpoint: Path of the checkpoint written before raising, or None.
+    """
+
+    def __init__(self, message, *, step=-1, time=float("nan"), what="", index=-1,
+                 value=float("nan"), hint="", checkpoint=None):
+        full = message
+        if hint:
+            full += f" Hint: {hint}"
+        if checkpoint:
+            full += f" (state saved to {checkpoint})"
+        super().__init__(full)
+        self.step = step
+        self.time = time
+        self.what = what
+        self.index = index
+        self.value = value
+        self.hint = hint
+        self.checkpoint = checkpoint
+
+
+class CapacityError(RuntimeError):
+    """A fixed-size contact buffer is too small and growing was disabled."""
+
+
+def require(condition, name, value, valid):
+    """Raise ``ValueError`` naming ``name``, its ``value`` and the ``valid`` range unless ``condition``."""
+    if not condition:
+        raise ValueError(f"{name}={value!r} is out of range; valid: {valid}")

@@ -1,0 +1,123 @@
+"""Cohesion terms (SJKR, Easo bridge) and the interaction range they add to detection.
+
+``make_cohesion`` specialises on the law's structure: with no cohesion every function returns
+zero at compile time, so no cohesion code is generated in the force kernel.
+"""
+
+import functools
+
+import warp as wp
+
+from .terms import make_terms
+
+NO_CAP = 1.0e30
+
+
+@functools.cache
+def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bool):
+    """Build cohesion functions.
+
+    Args:
+        scalar: wp.float32 or wp.float64.
+        kind: "none", "sjkr" or "elb".
+        area: SJKR area rule, "intersection" or "paper".
+        viscous: Add the viscous bridge force (ELB only).
+        capped: Apply the rupture-distance cap (ELB only).
+    """
+    t = make_terms(scalar)
+    zero = scalar(0.0)
+    half = scalar(0.5)
+    one = scalar(1.0)
+    is_sjkr = kind == "sjkr"
+    is_elb = kind == "elb"
+    paper_area = area == "paper"
+
+    @wp.func
+    def cap_distance(cap_factor: scalar, r_sum: scalar) -> scalar:
+        if wp.static(capped):
+            return (cap_factor - one) * r_sum
+        return scalar(NO_CAP)
+
+    @wp.func
+    def pair_bridge_volume(r_a: scalar, r_b: scalar, liquid_a: scalar, liquid_b: scalar) -> scalar:
+        return liquid_a * t.bridge_share(r_a, r_b) + liquid_b * t.bridge_share(r_b, r_a)
+
+    @wp.func
+    def pair_range(r_a: scalar, r_b: scalar, liquid_a: scalar, liquid_b: scalar, theta_a: scalar,
+                   theta_b: scalar, cap_factor: scalar) -> scalar:
+        """Largest surface gap [m] at which the pair still interacts (0 without bridges)."""
+        if wp.static(is_elb):
+            volume = pair_bridge_volume(r_a, r_b, liquid_a, liquid_b)
+            return t.rupture_distance(volume, half * (theta_a + theta_b), cap_distance(cap_factor, r_a + r_b))
+        return zero
+
+    @wp.func
+    def wall_range(r_a: scalar, liquid_a: scalar, theta_a: scalar, theta_w: scalar, cap_factor: scalar) -> scalar:
+        """Largest particle-wall gap [m] at which a bridge acts (0 without bridges)."""
+        if wp.static(is_elb):
+            return t.rupture_distance(half * liquid_a, half * (theta_a + theta_w),
+                                      cap_distance(cap_factor, scalar(2.0) * r_a))
+        return zero
+
+    @wp.func
+    def bridge_update(bridge_old: wp.int32, delta: scalar, rupture: scalar) -> wp.int32:
+        """Bridge state: forms on touch, lives while gap < rupture, then stays broken until a touch."""
+        if delta >= zero:
+            return 1
+        if bridge_old == 1 and -delta < rupture:
+            return 1
+        return 0
+
+    @wp.func
+    def bridge_force(strength: scalar, volume: scalar, theta: scalar, r_1: scalar, r_2: scalar, delta: scalar,
+                     v_n: scalar, r_eff: scalar, viscosity: scalar) -> scalar:
+        f = t.easo_force(strength, volume, theta, r_1, r_2, -delta)
+        if wp.static(viscous):
+            gap = wp.max(-delta, scalar(0.01) * r_eff)
+            f = f - scalar(6.0 * 3.141592653589793) * viscosity * r_eff * r_eff * v_n / gap
+        return f
+
+    @wp.func
+    def pair_attraction(d: scalar, delta: scalar, v_n: scalar, r_a: scalar, r_b: scalar, r_eff: scalar,
+                        liquid_a: scalar, liquid_b: scalar, theta_a: scalar, theta_b: scalar, strength: scalar,
+                        cap_factor: scalar, viscosity: scalar, bridge_old: wp.int32):
+        """Attractive normal force [N] (positive pulls a towards b) and the new bridge state."""
+        if wp.static(is_sjkr):
+            if delta > zero:
+                if wp.static(paper_area):
+                    return scalar(3.141592653589793) * r_eff * delta * strength, 0
+                return t.sphere_intersection_area(d, r_a, r_b) * strength, 0
+            return zero, 0
+        if wp.static(is_elb):
+            volume = pair_bridge_volume(r_a, r_b, liquid_a, liquid_b)
+            theta = half * (theta_a + theta_b)
+            rupture = t.rupture_distance(volume, theta, cap_distance(cap_factor, r_a + r_b))
+            bridge = bridge_update(bridge_old, delta, rupture)
+            if bridge == 1:
+                return bridge_force(strength, volume, theta, wp.min(r_a, r_b), wp.max(r_a, r_b), delta, v_n,
+                                    r_eff, viscosity), bridge
+            return zero, bridge
+        return zero, 0
+
+    @wp.func
+    def wall_attraction(delta: scalar, v_n: scalar, r_a: scalar, liquid_a: scalar, theta_a: scalar,
+                        theta_w: scalar, strength: scalar, cap_factor: scalar, viscosity: scalar,
+                        bridge_old: wp.int32):
+        """Particle-wall version of :func:`pair_attraction` (R_wall = inf)."""
+        if wp.static(is_sjkr):
+            if delta > zero:
+                if wp.static(paper_area):
+                    return scalar(3.141592653589793) * r_a * delta * strength, 0
+                return t.plane_cap_area(delta, r_a) * strength, 0
+            return zero, 0
+        if wp.static(is_elb):
+            volume = half * liquid_a
+            theta = half * (theta_a + theta_w)
+            rupture = t.rupture_distance(volume, theta, cap_distance(cap_factor, scalar(2.0) * r_a))
+            bridge = bridge_update(bridge_old, delta, rupture)
+            if bridge == 1:
+                return bridge_force(strength, volume, theta, r_a, r_a, delta, v_n, r_a, viscosity), bridge
+            return zero, bridge
+        return zero, 0
+
+    return pair_range, wall_range, pair_attraction, wall_attraction

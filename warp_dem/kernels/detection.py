@@ -1,0 +1,233 @@
+"""Neighbour-list construction on a grouped hash grid, with history carried across rebuilds.
+
+A rebuild writes a fresh list into scratch arrays (count -> scan -> fill -> sort), then copies
+each contact's history from the old list by binary search on the neighbour index, so springs
+and bridge states survive. Overflow never loses contacts silently: the needed size is
+recorded in ``status`` and the simulator grows the buffers and repeats the interval.
+"""
+
+import functools
+
+import warp as wp
+
+from ..model import vec3_type
+from .cohesion import make_cohesion
+from .walls import make_wall_geometry
+
+STATUS_PAIR_NEEDED = 0  # contacts needed by the last rebuild (> capacity means overflow)
+STATUS_PAIR_OVERFLOW = 1
+STATUS_WALL_OVERFLOW = 2
+STATUS_REBUILDS = 3
+STATUS_SIZE = 8
+
+
+@functools.cache
+def make_detection_kernels(scalar, law_key: tuple):
+    """Build the detection kernels for a scalar type and a law's kernel key."""
+    rolling, kind, area, viscous, capped, _ = law_key
+    vec3 = vec3_type(scalar)
+    pair_range, wall_range, _pa, _wa = make_cohesion(scalar, kind, area, viscous, capped)
+    wall_distance = make_wall_geometry(scalar)
+    has_bridges = kind == "elb"
+    zero = scalar(0.0)
+
+    @wp.func
+    def within_cutoff(x_in: wp.array(dtype=vec3), particle_radius: wp.array(dtype=scalar),
+                      particle_liquid: wp.array(dtype=scalar), particle_theta: wp.array(dtype=scalar),
+                      i: int, j: int, cap_factor: scalar, skin: scalar) -> bool:
+        a = wp.min(i, j)
+        b = wp.max(i, j)
+        r_a = particle_radius[a]
+        r_b = particle_radius[b]
+        reach = zero
+        if wp.static(has_bridges):
+            reach = pair_range(r_a, r_b, particle_liquid[a], particle_liquid[b], particle_theta[a],
+                               particle_theta[b], cap_factor)
+        return wp.length(x_in[b] - x_in[a]) < r_a + r_b + reach + skin
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def count_neighbors(
+        grid: wp.uint64,
+        x_in: wp.array(dtype=vec3),
+        particle_radius: wp.array(dtype=scalar),
+        particle_world: wp.array(dtype=wp.int32),
+        particle_liquid: wp.array(dtype=scalar),
+        particle_theta: wp.array(dtype=scalar),
+        cap_factor: scalar,
+        skin: scalar,
+        query_radius: scalar,
+        count_out: wp.array(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        query = wp.hash_grid_query(grid, x_in[i], query_radius, particle_world[i])
+        j = int(0)
+        count = int(0)
+        while wp.hash_grid_query_next(query, j):
+            if j != i:
+                if within_cutoff(x_in, particle_radius, particle_liquid, particle_theta, i, j, cap_factor, skin):
+                    count += 1
+        count_out[i] = count
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def fill_neighbors(
+        grid: wp.uint64,
+        x_in: wp.array(dtype=vec3),
+        particle_radius: wp.array(dtype=scalar),
+        particle_world: wp.array(dtype=wp.int32),
+        particle_liquid: wp.array(dtype=scalar),
+        particle_theta: wp.array(dtype=scalar),
+        cap_factor: scalar,
+        skin: scalar,
+        query_radius: scalar,
+        count_in: wp.array(dtype=wp.int32),
+        offset_in: wp.array(dtype=wp.int32),
+        capacity: wp.int32,
+        neighbor_out: wp.array(dtype=wp.int32),
+        status: wp.array(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        start = offset_in[i]
+        end = start + count_in[i]
+        if i == x_in.shape[0] - 1:
+            status[STATUS_PAIR_NEEDED] = end
+            if end > capacity:
+                status[STATUS_PAIR_OVERFLOW] = 1
+        if end > capacity:
+            return
+        query = wp.hash_grid_query(grid, x_in[i], query_radius, particle_world[i])
+        j = int(0)
+        slot = start
+        while wp.hash_grid_query_next(query, j):
+            if j != i:
+                if within_cutoff(x_in, particle_radius, particle_liquid, particle_theta, i, j, cap_factor, skin):
+                    neighbor_out[slot] = j
+                    slot += 1
+        # Insertion sort by neighbour index: a deterministic order, and binary search for history.
+        for s in range(start + 1, end):
+            key = neighbor_out[s]
+            k = s - 1
+            while k >= start and neighbor_out[k] > key:
+                neighbor_out[k + 1] = neighbor_out[k]
+                k -= 1
+            neighbor_out[k + 1] = key
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def carry_pair_history(
+        old_offset: wp.array(dtype=wp.int32),
+        old_count: wp.array(dtype=wp.int32),
+        old_neighbor: wp.array(dtype=wp.int32),
+        old_spring: wp.array(dtype=vec3),
+        old_roll: wp.array(dtype=vec3),
+        old_bridge: wp.array(dtype=wp.int32),
+        new_offset: wp.array(dtype=wp.int32),
+        new_count: wp.array(dtype=wp.int32),
+        new_neighbor: wp.array(dtype=wp.int32),
+        capacity: wp.int32,
+        new_spring: wp.array(dtype=vec3),
+        new_roll: wp.array(dtype=vec3),
+        new_bridge: wp.array(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        start = new_offset[i]
+        end = start + new_count[i]
+        if end > capacity:
+            return
+        lo0 = old_offset[i]
+        hi0 = lo0 + old_count[i]
+        for c in range(start, end):
+            j = new_neighbor[c]
+            lo = lo0
+            hi = hi0
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if old_neighbor[mid] < j:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            spring = vec3(zero, zero, zero)
+            roll = vec3(zero, zero, zero)
+            bridge = int(0)
+            if lo < hi0:
+                if old_neighbor[lo] == j:
+                    spring = old_spring[lo]
+                    if wp.static(rolling):
+                        roll = old_roll[lo]
+                    if wp.static(has_bridges):
+                        bridge = old_bridge[lo]
+            new_spring[c] = spring
+            if wp.static(rolling):
+                new_roll[c] = roll
+            if wp.static(has_bridges):
+                new_bridge[c] = bridge
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def rebuild_wall_slots(
+        x_in: wp.array(dtype=vec3),
+        particle_radius: wp.array(dtype=scalar),
+        particle_liquid: wp.array(dtype=scalar),
+        particle_theta: wp.array(dtype=scalar),
+        wall_count: wp.int32,
+        wall_kind: wp.array(dtype=wp.int32),
+        wall_mesh: wp.array(dtype=wp.uint64),
+        wall_point: wp.array(dtype=vec3),
+        wall_normal: wp.array(dtype=vec3),
+        wall_offset: wp.array(dtype=vec3),
+        wall_cohesive: wp.array(dtype=wp.int32),
+        wall_theta: wp.array(dtype=scalar),
+        cap_factor: scalar,
+        skin: scalar,
+        wall_slots: wp.int32,
+        old_wall: wp.array(dtype=wp.int32),
+        old_spring: wp.array(dtype=vec3),
+        old_roll: wp.array(dtype=vec3),
+        old_bridge: wp.array(dtype=wp.int32),
+        slot_wall: wp.array(dtype=wp.int32),
+        slot_spring: wp.array(dtype=vec3),
+        slot_roll: wp.array(dtype=vec3),
+        slot_bridge: wp.array(dtype=wp.int32),
+        status: wp.array(dtype=wp.int32),
+    ):
+        """Candidate walls within reach + skin, in wall order; history kept for walls kept."""
+        i = wp.tid()
+        x_i = x_in[i]
+        r_i = particle_radius[i]
+        base = i * wall_slots
+        filled = int(0)
+        for w in range(wall_count):
+            reach = zero
+            if wp.static(has_bridges):
+                if wall_cohesive[w] != 0:
+                    reach = wall_range(r_i, particle_liquid[i], particle_theta[i], wall_theta[w], cap_factor)
+            limit = r_i + reach + skin
+            dist, n, found = wall_distance(wall_kind[w], wall_mesh[w], wall_point[w], wall_normal[w], wall_offset[w],
+                                           x_i, limit)
+            if found and dist < limit:
+                if filled >= wall_slots:
+                    status[STATUS_WALL_OVERFLOW] = 1
+                else:
+                    spring = vec3(zero, zero, zero)
+                    roll = vec3(zero, zero, zero)
+                    bridge = int(0)
+                    for k in range(wall_slots):
+                        if old_wall[base + k] == w:
+                            spring = old_spring[base + k]
+                            if wp.static(rolling):
+                                roll = old_roll[base + k]
+                            if wp.static(has_bridges):
+                                bridge = old_bridge[base + k]
+                    slot_wall[base + filled] = w
+                    slot_spring[base + filled] = spring
+                    if wp.static(rolling):
+                        slot_roll[base + filled] = roll
+                    if wp.static(has_bridges):
+                        slot_bridge[base + filled] = bridge
+                    filled += 1
+        for k in range(filled, wall_slots):
+            slot_wall[base + k] = -1
+            slot_spring[base + k] = vec3(zero, zero, zero)
+            if wp.static(rolling):
+                slot_roll[base + k] = vec3(zero, zero, zero)
+            if wp.static(has_bridges):
+                slot_bridge[base + k] = 0
+
+    return count_neighbors, fill_neighbors, carry_pair_history, rebuild_wall_slots

@@ -1,0 +1,242 @@
+"""The fused contact-force kernel: one thread per particle gathers all its contacts.
+
+Each particle loops over its own (sorted) neighbour list and its wall slots, so force sums
+need no atomics and are deterministic. A pair appears in both particles' lists; both copies
+evaluate the contact in the canonical order (a = min(i, j), b = max(i, j)) from identical
+inputs, so their histories stay bitwise equal and Newton's third law holds exactly.
+"""
+
+import functools
+
+import warp as wp
+
+from ..model import PAIR_BETA, PAIR_COLUMNS, PAIR_E, PAIR_G, PAIR_MU, PAIR_MU_R, vec3_type
+from .cohesion import make_cohesion
+from .terms import make_terms
+from .walls import make_wall_geometry
+
+
+@functools.cache
+def make_force_kernel(scalar, law_key: tuple):
+    """Build the force kernel for a scalar type and a :meth:`ContactLaw.kernel_key`."""
+    rolling, kind, area, viscous, capped, friction_includes_cohesion = law_key
+    vec3 = vec3_type(scalar)
+    t = make_terms(scalar)
+    _pair_range, _wall_range, pair_attraction, wall_attraction = make_cohesion(scalar, kind, area, viscous, capped)
+    wall_distance = make_wall_geometry(scalar)
+    has_bridges = kind == "elb"
+    zero = scalar(0.0)
+    zero3 = vec3(zero, zero, zero)
+
+    @wp.func
+    def contact(n: vec3, delta: scalar, v_rel: vec3, w_rel: vec3, r_eff: scalar, m_eff: scalar, e_eff: scalar,
+                g_eff: scalar, beta: scalar, mu: scalar, mu_r: scalar, attraction: scalar, spring_old: vec3,
+                roll_old: vec3, dt: scalar):
+        """Returns (force on a, tangential force on a, rolling torque on a, spring, rolling spring)."""
+        if delta <= zero:
+            return attraction * n, zero3, zero3, zero3, zero3
+        v_n = wp.dot(v_rel, n)
+        f_n = t.normal_force(delta, v_n, r_eff, m_eff, e_eff, beta)
+        f_cap = wp.abs(f_n)
+        if wp.static(friction_includes_cohesion):
+            f_cap = wp.abs(f_n - attraction)
+        f_t, spring, k_t = t.tangential_force(spring_old, n, v_rel - v_n * n, delta, r_eff, m_eff, g_eff, beta,
+                                              mu * f_cap, dt)
+        m_roll = zero3
+        roll = zero3
+        if wp.static(rolling):
+            m_roll, roll = t.rolling_torque(roll_old, n, w_rel, k_t, r_eff, mu_r * r_eff * f_cap, dt)
+        return (attraction - f_n) * n + f_t, f_t, m_roll, spring, roll
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def compute_forces(
+        # Model:
+        particle_radius: wp.array(dtype=scalar),
+        particle_mass: wp.array(dtype=scalar),
+        particle_material: wp.array(dtype=wp.int32),
+        particle_world: wp.array(dtype=wp.int32),
+        particle_liquid: wp.array(dtype=scalar),
+        particle_theta: wp.array(dtype=scalar),
+        pair_table: wp.array(dtype=scalar),
+        material_count: wp.int32,
+        wall_table: wp.array(dtype=scalar),
+        wall_count: wp.int32,
+        wall_kind: wp.array(dtype=wp.int32),
+        wall_mesh: wp.array(dtype=wp.uint64),
+        wall_point: wp.array(dtype=vec3),
+        wall_normal: wp.array(dtype=vec3),
+        wall_cohesive: wp.array(dtype=wp.int32),
+        wall_theta: wp.array(dtype=scalar),
+        world_strength: wp.array(dtype=scalar),
+        cap_factor: scalar,
+        viscosity: scalar,
+        dt: scalar,
+        # State in:
+        x_in: wp.array(dtype=vec3),
+        v_in: wp.array(dtype=vec3),
+        w_in: wp.array(dtype=vec3),
+        wall_offset: wp.array(dtype=vec3),
+        wall_velocity: wp.array(dtype=vec3),
+        # Contacts (history updated in place):
+        contact_offset: wp.array(dtype=wp.int32),
+        contact_count: wp.array(dtype=wp.int32),
+        contact_neighbor: wp.array(dtype=wp.int32),
+        contact_spring: wp.array(dtype=vec3),
+        contact_roll: wp.array(dtype=vec3),
+        contact_bridge: wp.array(dtype=wp.int32),
+        wall_slots: wp.int32,
+        wall_slot_wall: wp.array(dtype=wp.int32),
+        wall_spring: wp.array(dtype=vec3),
+        wall_roll: wp.array(dtype=vec3),
+        wall_bridge: wp.array(dtype=wp.int32),
+        # Out:
+        force_out: wp.array(dtype=vec3),
+        torque_out: wp.array(dtype=vec3),
+        touch_count_out: wp.array(dtype=wp.int32),
+        bridge_count_out: wp.array(dtype=wp.int32),
+        force_sum_out: wp.array(dtype=scalar),
+        bridge_events: wp.array(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        x_i = x_in[i]
+        r_i = particle_radius[i]
+        mat_i = particle_material[i]
+        strength = world_strength[particle_world[i]]
+        liquid_i = zero
+        theta_i = zero
+        if wp.static(has_bridges):
+            liquid_i = particle_liquid[i]
+            theta_i = particle_theta[i]
+        force = zero3
+        torque = zero3
+        touching = int(0)
+        bridged = int(0)
+        force_sum = zero
+
+        start = contact_offset[i]
+        for c in range(start, start + contact_count[i]):
+            j = contact_neighbor[c]
+            a = wp.min(i, j)
+            b = wp.max(i, j)
+            r_a = particle_radius[a]
+            r_b = particle_radius[b]
+            d_vec = x_in[b] - x_in[a]
+            d = wp.length(d_vec)
+            delta = r_a + r_b - d
+            n = d_vec / wp.max(d, scalar(1.0e-30))
+            l_a = r_a - scalar(0.5) * delta
+            l_b = r_b - scalar(0.5) * delta
+            w_a = w_in[a]
+            w_b = w_in[b]
+            v_rel = v_in[a] - v_in[b] + wp.cross(w_a, l_a * n) + wp.cross(w_b, l_b * n)
+            m_a = particle_mass[a]
+            m_b = particle_mass[b]
+            r_eff = r_a * r_b / (r_a + r_b)
+            m_eff = m_a * m_b / (m_a + m_b)
+            row = (particle_material[a] * material_count + particle_material[b]) * PAIR_COLUMNS
+            liquid_a = zero
+            liquid_b = zero
+            theta_a = zero
+            theta_b = zero
+            if wp.static(has_bridges):
+                liquid_a = particle_liquid[a]
+                liquid_b = particle_liquid[b]
+                theta_a = particle_theta[a]
+                theta_b = particle_theta[b]
+            bridge_old = int(0)
+            if wp.static(has_bridges):
+                bridge_old = contact_bridge[c]
+            attraction, bridge = pair_attraction(d, delta, wp.dot(v_rel, n), r_a, r_b, r_eff, liquid_a, liquid_b,
+                                                 theta_a, theta_b, strength, cap_factor, viscosity, bridge_old)
+            spring_old = contact_spring[c]
+            roll_old = zero3
+            if wp.static(rolling):
+                roll_old = contact_roll[c]
+            f_a, f_t, m_roll, spring, roll = contact(
+                n, delta, v_rel, w_a - w_b, r_eff, m_eff, pair_table[row + PAIR_E], pair_table[row + PAIR_G],
+                pair_table[row + PAIR_BETA], pair_table[row + PAIR_MU], pair_table[row + PAIR_MU_R], attraction,
+                spring_old, roll_old, dt)
+            contact_spring[c] = spring
+            if wp.static(rolling):
+                contact_roll[c] = roll
+            if wp.static(has_bridges):
+                contact_bridge[c] = bridge
+                if i == a:
+                    if bridge == 1 and bridge_old == 0:
+                        wp.atomic_add(bridge_events, 0, 1)
+                    if bridge == 0 and bridge_old == 1:
+                        wp.atomic_add(bridge_events, 1, 1)
+                if bridge == 1 and delta < zero:
+                    bridged += 1
+            if i == a:
+                force += f_a
+                torque += wp.cross(l_a * n, f_t) + m_roll
+            else:
+                force -= f_a
+                torque += wp.cross(l_b * n, f_t) - m_roll
+            if delta > zero:
+                touching += 1
+                force_sum += wp.length(f_a)
+
+        # Walls: body b is the wall (R = inf, m = inf, no rotation).
+        v_i = v_in[i]
+        w_i = w_in[i]
+        m_i = particle_mass[i]
+        for k in range(wall_slots):
+            slot = i * wall_slots + k
+            w = wall_slot_wall[slot]
+            if w >= 0:
+                dist, n, found = wall_distance(wall_kind[w], wall_mesh[w], wall_point[w], wall_normal[w],
+                                               wall_offset[w], x_i, scalar(4.0) * r_i)
+                if found:
+                    delta = r_i - dist
+                    l_i = r_i - scalar(0.5) * delta
+                    v_rel = v_i - wall_velocity[w] + wp.cross(w_i, l_i * n)
+                    row = (mat_i * wall_count + w) * PAIR_COLUMNS
+                    attraction = zero
+                    bridge = int(0)
+                    bridge_old = int(0)
+                    if wp.static(kind != "none"):
+                        if wall_cohesive[w] != 0:
+                            theta_w = zero
+                            if wp.static(has_bridges):
+                                bridge_old = wall_bridge[slot]
+                                theta_w = wall_theta[w]
+                            attraction, bridge = wall_attraction(delta, wp.dot(v_rel, n), r_i, liquid_i, theta_i,
+                                                                 theta_w, strength, cap_factor, viscosity,
+                                                                 bridge_old)
+                    spring_old = wall_spring[slot]
+                    roll_old = zero3
+                    if wp.static(rolling):
+                        roll_old = wall_roll[slot]
+                    f_a, f_t, m_roll, spring, roll = contact(
+                        n, delta, v_rel, w_i, r_i, m_i, wall_table[row + PAIR_E], wall_table[row + PAIR_G],
+                        wall_table[row + PAIR_BETA], wall_table[row + PAIR_MU], wall_table[row + PAIR_MU_R],
+                        attraction, spring_old, roll_old, dt)
+                    wall_spring[slot] = spring
+                    if wp.static(rolling):
+                        wall_roll[slot] = roll
+                    if wp.static(has_bridges):
+                        wall_bridge[slot] = bridge
+                        if bridge == 1 and bridge_old == 0:
+                            wp.atomic_add(bridge_events, 0, 1)
+                        if bridge == 0 and bridge_old == 1:
+                            wp.atomic_add(bridge_events, 1, 1)
+                    force += f_a
+                    torque += wp.cross(l_i * n, f_t) + m_roll
+                else:
+                    wall_spring[slot] = zero3
+                    if wp.static(rolling):
+                        wall_roll[slot] = zero3
+                    if wp.static(has_bridges):
+                        if wall_bridge[slot] == 1:
+                            wp.atomic_add(bridge_events, 1, 1)
+                        wall_bridge[slot] = 0
+
+        force_out[i] = force
+        torque_out[i] = torque
+        touch_count_out[i] = touching
+        bridge_count_out[i] = bridged
+        force_sum_out[i] = force_sum
+
+    return compute_forces

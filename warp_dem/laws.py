@@ -1,0 +1,148 @@
+"""Contact-law selection: frozen, hashable descriptions of which sub-models a scene uses.
+
+A law's *structure* (rolling on/off, which cohesion model, area rule, ...) selects the compiled
+kernel; its numeric parameters are passed to the kernel at launch, so a parameter sweep never
+recompiles.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .errors import require
+
+
+@dataclass(frozen=True)
+class SJKR:
+    """Simplified JKR cohesion: F_n = k_n delta - A * CED while delta > 0 (Eq. 7).
+
+    Args:
+        energy_density: Cohesion energy density CED [J/m^3], >= 0.
+        area: Contact-area rule. ``"intersection"`` (default): the exact circle in which two
+            spheres intersect, about 2 pi R* delta; ``"paper"``: a = sqrt(R* delta), A = pi a^2.
+    """
+
+    energy_density: float = 18e5
+    area: str = "intersection"
+
+    def __post_init__(self):
+        require(0.0 <= self.energy_density < math.inf, "energy_density", self.energy_density, "[0, inf) J/m^3")
+        require(self.area in ("intersection", "paper"), "area", self.area, "'intersection' or 'paper'")
+
+    @property
+    def strength(self) -> float:
+        """The value a per-world override replaces (CED [J/m^3])."""
+        return self.energy_density
+
+
+@dataclass(frozen=True)
+class EasoBridge:
+    """Easo liquid bridge (Eqs. 8-13) with per-contact bridge (rupture) state.
+
+    Args:
+        surface_tension: Liquid surface tension ST [N/m], >= 0.
+        contact_angle: Default contact angle theta [rad], in [0, pi/2] (materials may override).
+        liquid_fraction: Default liquid volume per solid volume f [-], in [1e-9, 1].
+        viscous: Add the viscous bridge force 6 pi eta R*^2 v_n / max(D, 0.01 R*) (off by default).
+        viscosity: Liquid dynamic viscosity eta [Pa s], used only when ``viscous``.
+        rupture_cap: s_max: D_rupture <= (s_max - 1)(R_i + R_j); None disables the cap.
+    """
+
+    surface_tension: float = 1.8
+    contact_angle: float = math.radians(40.0)
+    liquid_fraction: float = 0.05
+    viscous: bool = False
+    viscosity: float = 1e-3
+    rupture_cap: float | None = 1.1
+
+    def __post_init__(self):
+        require(0.0 <= self.surface_tension < math.inf, "surface_tension", self.surface_tension, "[0, inf) N/m")
+        require(0.0 <= self.contact_angle <= math.pi / 2, "contact_angle", self.contact_angle, "[0, pi/2] rad")
+        require(1e-9 <= self.liquid_fraction <= 1.0, "liquid_fraction", self.liquid_fraction, "[1e-9, 1]")
+        require(self.viscosity >= 0.0, "viscosity", self.viscosity, ">= 0 Pa s")
+        if self.rupture_cap is not None:
+            require(self.rupture_cap > 1.0, "rupture_cap", self.rupture_cap, "> 1 (or None)")
+
+    @property
+    def strength(self) -> float:
+        """The value a per-world override replaces (ST [N/m])."""
+        return self.surface_tension
+
+
+@dataclass(frozen=True)
+class ContactLaw:
+    """Which contact sub-models act, and how they combine.
+
+    Args:
+        rolling: EPSD2 rolling resistance with history (Eq. 14).
+        cohesion: None, an :class:`SJKR` or an :class:`EasoBridge`.
+        friction_includes_cohesion: If False (default, the convention of the engine the study
+            used), the Coulomb limit mu |F_n| and the rolling limit mu_r R* |F_n| use the Hertz
+            normal force with damping and without cohesion. If True, |F_n| includes the cohesive
+            term, so attraction lowers the friction limit.
+    """
+
+    rolling: bool = True
+    cohesion: SJKR | EasoBridge | None = None
+    friction_includes_cohesion: bool = False
+
+    def __post_init__(self):
+        require(self.cohesion is None or isinstance(self.cohesion, (SJKR, EasoBridge)), "cohesion",
+                self.cohesion, "None, warp_dem.SJKR(...) or warp_dem.EasoBridge(...)")
+
+    @property
+    def cohesion_kind(self) -> str:
+        """'none', 'sjkr' or 'elb'."""
+        if isinstance(self.cohesion, SJKR):
+            return "sjkr"
+        if isinstance(self.cohesion, EasoBridge):
+            return "elb"
+        return "none"
+
+    @property
+    def has_bridges(self) -> bool:
+        """True when contacts carry bridge state and act beyond touch."""
+        return self.cohesion_kind == "elb"
+
+    def kernel_key(self) -> tuple:
+        """The structural part of the law: what the compiled kernel depends on."""
+        c = self.cohesion
+        return (
+            self.rolling,
+            self.cohesion_kind,
+            c.area if isinstance(c, SJKR) else None,
+            bool(c.viscous) if isinstance(c, EasoBridge) else False,
+            (c.rupture_cap is not None) if isinstance(c, EasoBridge) else False,
+            self.friction_includes_cohesion,
+        )
+
+
+def bridge_liquid_share(r_i, r_j):
+    """phi_i = 0.5 (1 - sqrt(1 - R_j^2 / (R_i + R_j)^2)): share of particle i's liquid in one bridge."""
+    return 0.5 * (1.0 - math.sqrt(1.0 - r_j * r_j / (r_i + r_j) ** 2))
+
+
+def bridge_volume(r_i, r_j, liquid_i, liquid_j):
+    """Bridge liquid volume V_LB = V_liq,i phi_i + V_liq,j phi_j [m^3] (radii in m, volumes in m^3)."""
+    return liquid_i * bridge_liquid_share(r_i, r_j) + liquid_j * bridge_liquid_share(r_j, r_i)
+
+
+def rupture_distance(volume, theta, r_i, r_j, rupture_cap):
+    """D_rupture = (1 + 0.5 theta) V_LB^(1/3) (Eq. 9), capped at (s_max - 1)(R_i + R_j) [m]."""
+    d = (1.0 + 0.5 * theta) * volume ** (1.0 / 3.0)
+    if rupture_cap is not None:
+        d = min(d, (rupture_cap - 1.0) * (r_i + r_j))
+    return d
+
+
+def easo_force(surface_tension, volume, theta, r_i, r_j, gap):
+    """Easo bridge force F_L [N] at surface gap D = max(gap, 0) [m] (Eqs. 10-13), NumPy/scalar reference."""
+    r1, r2 = min(r_i, r_j), max(r_i, r_j)
+    v_star = volume / r2**3
+    ln_v = math.log(v_star)
+    a = -1.1 * v_star ** (-0.53)
+    b = (-0.148 * ln_v - 0.96) * theta * theta - 0.0082 * ln_v + 0.48
+    c = 0.0018 * ln_v + 0.078
+    d = max(gap, 0.0)
+    return math.pi * surface_tension * math.sqrt(r1 * r2) * (c + math.exp(a * d / r2 + b))
