@@ -9,8 +9,7 @@ import warp as wp
 
 from .errors import require
 from .materials import Material, mix_particles, mix_wall
-from .model import (NUMPY_TYPES, PAIR_COLUMNS, SCALAR_TYPES, WALL_MESH, WALL_PLANE, Model, WallSpec,
-                    vec3_type)
+from .model import NUMPY_TYPES, PAIR_COLUMNS, SCALAR_TYPES, WALL_MESH, WALL_PLANE, Model, WallSpec, vec3_type
 
 
 def _vec3(value, name):
@@ -176,11 +175,16 @@ class ModelBuilder:
         pair = np.zeros((m_count, m_count, PAIR_COLUMNS))
         for a in range(m_count):
             for b in range(m_count):
+                if math.isinf(self.materials[a].young_modulus) and math.isinf(self.materials[b].young_modulus):
+                    continue  # two rigid (wall) materials never meet in a contact
                 p = mix_particles(self.materials[a], self.materials[b])
                 pair[a, b] = (p.young_modulus, p.shear_modulus, p.beta, p.friction, p.rolling_friction)
         wall = np.zeros((m_count, max(w_count, 1), PAIR_COLUMNS))
         for a in range(m_count):
             for k, spec in enumerate(self.walls):
+                wall_mat = self.materials[spec.material]
+                if math.isinf(self.materials[a].young_modulus) and math.isinf(wall_mat.young_modulus):
+                    continue
                 p = mix_wall(self.materials[a], self.materials[spec.material])
                 wall[a, k] = (p.young_modulus, p.shear_modulus, p.beta, p.friction, p.rolling_friction)
 

@@ -15,8 +15,14 @@ import warp as wp
 
 from .contacts import ContactBuffers
 from .errors import CapacityError, require
-from .kernels.detection import (STATUS_PAIR_NEEDED, STATUS_PAIR_OVERFLOW, STATUS_REBUILDS, STATUS_SIZE,
-                                STATUS_WALL_OVERFLOW, make_detection_kernels)
+from .kernels.detection import (
+    STATUS_PAIR_NEEDED,
+    STATUS_PAIR_OVERFLOW,
+    STATUS_REBUILDS,
+    STATUS_SIZE,
+    STATUS_WALL_OVERFLOW,
+    make_detection_kernels,
+)
 from .kernels.forces import make_force_kernel
 from .kernels.integrate import make_integrators
 from .laws import ContactLaw, EasoBridge, bridge_volume, rupture_distance
