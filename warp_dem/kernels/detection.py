@@ -60,8 +60,8 @@ def make_detection_kernels(scalar, law_key: tuple):
     ):
         i = wp.tid()
         query = wp.hash_grid_query(grid, x_in[i], query_radius, particle_world[i])
-        j = 0
-        count = 0
+        j = int(0)
+        count = int(0)
         while wp.hash_grid_query_next(query, j):
             if j != i:
                 if within_cutoff(x_in, particle_radius, particle_liquid, particle_theta, i, j, cap_factor, skin):
@@ -95,7 +95,7 @@ def make_detection_kernels(scalar, law_key: tuple):
         if end > capacity:
             return
         query = wp.hash_grid_query(grid, x_in[i], query_radius, particle_world[i])
-        j = 0
+        j = int(0)
         slot = start
         while wp.hash_grid_query_next(query, j):
             if j != i:
@@ -146,7 +146,7 @@ def make_detection_kernels(scalar, law_key: tuple):
                     hi = mid
             spring = vec3(zero, zero, zero)
             roll = vec3(zero, zero, zero)
-            bridge = 0
+            bridge = int(0)
             if lo < hi0:
                 if old_neighbor[lo] == j:
                     spring = old_spring[lo]
@@ -192,7 +192,7 @@ def make_detection_kernels(scalar, law_key: tuple):
         x_i = x_in[i]
         r_i = particle_radius[i]
         base = i * wall_slots
-        filled = 0
+        filled = int(0)
         for w in range(wall_count):
             reach = zero
             if wp.static(has_bridges):
@@ -207,7 +207,7 @@ def make_detection_kernels(scalar, law_key: tuple):
                 else:
                     spring = vec3(zero, zero, zero)
                     roll = vec3(zero, zero, zero)
-                    bridge = 0
+                    bridge = int(0)
                     for k in range(wall_slots):
                         if old_wall[base + k] == w:
                             spring = old_spring[base + k]

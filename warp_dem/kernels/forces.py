@@ -109,8 +109,8 @@ def make_force_kernel(scalar, law_key: tuple):
             theta_i = particle_theta[i]
         force = zero3
         torque = zero3
-        touching = 0
-        bridged = 0
+        touching = int(0)
+        bridged = int(0)
         force_sum = zero
 
         start = contact_offset[i]
@@ -143,7 +143,7 @@ def make_force_kernel(scalar, law_key: tuple):
                 liquid_b = particle_liquid[b]
                 theta_a = particle_theta[a]
                 theta_b = particle_theta[b]
-            bridge_old = 0
+            bridge_old = int(0)
             if wp.static(has_bridges):
                 bridge_old = contact_bridge[c]
             attraction, bridge = pair_attraction(d, delta, wp.dot(v_rel, n), r_a, r_b, r_eff, liquid_a, liquid_b,
@@ -194,8 +194,8 @@ def make_force_kernel(scalar, law_key: tuple):
                     v_rel = v_i - wall_velocity[w] + wp.cross(w_i, l_i * n)
                     row = (mat_i * wall_count + w) * PAIR_COLUMNS
                     attraction = zero
-                    bridge = 0
-                    bridge_old = 0
+                    bridge = int(0)
+                    bridge_old = int(0)
                     if wp.static(kind != "none"):
                         if wall_cohesive[w] != 0:
                             theta_w = zero
