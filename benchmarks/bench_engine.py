@@ -1,0 +1,186 @@
+"""Engine throughput: particle-steps/s, time per step and device memory per particle.
+
+Random polydisperse packings settling in a box (plane walls), for each contact law, plus two
+references measured in the same process on the same card: a device-to-device copy (memory
+bandwidth) and Warp's own examples/core/example_dem.py.
+
+    python benchmarks/bench_engine.py --sizes 27000,250000,1000000 --laws hertz,sjkr,elb --steps 400
+
+Prints a table; with --json PATH writes every number.
+"""
+
+import argparse
+import json
+import math
+import sys
+import time
+
+import numpy as np
+import warp as wp
+
+import warp_dem as wd
+
+LAWS = {
+    "hertz": lambda: wd.ContactLaw(rolling=True),
+    "sjkr": lambda: wd.ContactLaw(rolling=True, cohesion=wd.SJKR(energy_density=18e5)),
+    "elb": lambda: wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)),
+}
+
+
+def settling_box(n, device, precision="float32", seed=0, radius=1.0e-3):
+    """n spheres (radii uniform in [0.75, 1] x radius) on a jittered lattice in a walled column."""
+    rng = np.random.default_rng(seed)
+    side = int(math.ceil((n / 2.0) ** (1.0 / 3.0)))  # column twice as tall as wide
+    spacing = 2.02 * radius
+    idx = np.stack(np.meshgrid(np.arange(side), np.arange(side), np.arange(2 * side + 2), indexing="ij"), -1)
+    idx = idx.reshape(-1, 3)[:n]
+    pos = (idx + 0.5) * spacing + rng.uniform(-0.005, 0.005, (n, 3)) * radius
+    radii = rng.uniform(0.75, 1.0, n) * radius
+    mat = wd.Material(density=2750.0, young_modulus=3e8, poisson_ratio=0.3, restitution=0.2, friction=0.5,
+                      rolling_friction=0.2)
+    wall = wd.Material(young_modulus=math.inf, friction=0.35, rolling_friction=0.2, restitution=0.2)
+    b = wd.ModelBuilder()
+    b.add_particles(pos, radii, mat)
+    width = side * spacing
+    b.add_plane((0, 0, 0), (0, 0, 1), wall)
+    b.add_plane((0, 0, 0), (1, 0, 0), wall)
+    b.add_plane((width, 0, 0), (-1, 0, 0), wall)
+    b.add_plane((0, 0, 0), (0, 1, 0), wall)
+    b.add_plane((0, width, 0), (0, -1, 0), wall)
+    return b.finalize(device=device, precision=precision)
+
+
+def time_steps(sim, steps, repeats=3):
+    """Median seconds per step over ``repeats`` timed runs (after a warm-up run)."""
+    sim.step(sim.check_interval)  # warm-up: compile + graph capture
+    wp.synchronize_device(sim.device)
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        sim.step(steps)
+        wp.synchronize_device(sim.device)
+        samples.append((time.perf_counter() - t0) / steps)
+    return float(np.median(samples))
+
+
+def copy_bandwidth(device, nbytes=1 << 30):
+    """Device-to-device copy bandwidth [B/s], counting bytes read plus bytes written."""
+    a = wp.empty(nbytes // 4, dtype=wp.float32, device=device)
+    b = wp.empty_like(a)
+    a.fill_(1.0)
+    for _ in range(3):
+        wp.copy(b, a)
+    wp.synchronize_device(device)
+    samples = []
+    for _ in range(10):
+        t0 = time.perf_counter()
+        wp.copy(b, a)
+        wp.synchronize_device(device)
+        samples.append(time.perf_counter() - t0)
+    return 2.0 * nbytes / float(np.median(samples))
+
+
+def example_dem_rate(device, dims=(30, 30, 30)):
+    """Particle-steps/s of Warp's examples/core/example_dem.py at dims particles (graph replay)."""
+    from warp.examples.core import example_dem
+
+    class Example(example_dem.Example):
+        def particle_grid(self, dim_x, dim_y, dim_z, lower, radius, jitter):
+            return super().particle_grid(*dims, lower, radius, jitter)
+
+    with wp.ScopedDevice(device):
+        ex = Example(stage_path=None)
+        for _ in range(3):
+            ex.step()
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        frames = 10
+        for _ in range(frames):
+            ex.step()
+        wp.synchronize_device(device)
+        dt = (time.perf_counter() - t0) / (frames * ex.sim_substeps)
+    return len(ex.x) / dt, dt, len(ex.x)
+
+
+def bytes_per_step(sim):
+    """Fewest bytes one step must move: every per-particle and per-contact array read once and
+    written once where the step updates it (a lower bound; cache reuse of neighbour data ignored)."""
+    n = sim.model.particle_count
+    s = 8 if sim.model.precision == "float64" else 4
+    v = 3 * s
+    contacts = int(sim.contacts.count.numpy().sum())
+    per_particle = (
+        2 * 3 * v  # x, v, w read+write (kick-drift)
+        + 2 * v  # force, torque read (kick-drift)
+        + 3 * v + 4 * s  # forces: x, v, w, radius, mass, material, world read (neighbour gathers ignored)
+        + 2 * v + 2 * 4 + s  # forces: write force, torque, counts, force sum
+        + 2 * v + 2 * v  # kick: v, w read+write, force, torque read
+    )
+    per_contact = 4 + 2 * v  # neighbour index + tangential spring read+write
+    if sim.law.rolling:
+        per_contact += 2 * v
+    if sim.law.has_bridges:
+        per_contact += 2 * 4
+    return n * per_particle + contacts * per_contact, contacts
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sizes", default="27000,250000,1000000")
+    p.add_argument("--laws", default="hertz,sjkr,elb")
+    p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--device", default=None)
+    p.add_argument("--precision", default="float32")
+    p.add_argument("--check-interval", type=int, default=50)
+    p.add_argument("--no-reference", action="store_true")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    wp.config.quiet = True
+    wp.init()
+    device = wp.get_device(args.device)
+    rows = []
+    ref = {}
+    if device.is_cuda and not args.no_reference:
+        ref["copy_bandwidth_Bps"] = copy_bandwidth(device)
+        rate, dt_step, n_ex = example_dem_rate(device)
+        ref.update(example_dem_particle_steps_per_s=rate, example_dem_us_per_step=dt_step * 1e6,
+                   example_dem_particles=n_ex)
+        print(f"# copy bandwidth {ref['copy_bandwidth_Bps'] / 1e12:.2f} TB/s; Warp example_dem {n_ex} particles: "
+              f"{rate:.3g} particle-steps/s ({dt_step * 1e6:.1f} us/step)", flush=True)
+    for n in [int(s) for s in args.sizes.split(",")]:
+        model = settling_box(n, device, args.precision)
+        for law_name in args.laws.split(","):
+            law = LAWS[law_name]()
+            if device.is_cuda:
+                wp.synchronize_device(device)
+                mem0 = wp.get_mempool_used_mem_current(device) if wp.is_mempool_enabled(device) else 0
+            t0 = time.perf_counter()
+            sim = wd.Simulator(model, law, dt=1e-6, check_interval=args.check_interval)
+            setup = time.perf_counter() - t0
+            sec = time_steps(sim, args.steps)
+            moved, contacts = bytes_per_step(sim)
+            row = dict(particles=n, law=law_name, precision=args.precision, us_per_step=sec * 1e6,
+                       particle_steps_per_s=n / sec, contacts_per_particle=contacts / n,
+                       rebuilds=sim.rebuild_count, bytes_per_step=moved, setup_s=setup,
+                       achieved_Bps=moved / sec)
+            if device.is_cuda:
+                wp.synchronize_device(device)
+                used = wp.get_mempool_used_mem_current(device) - mem0 if wp.is_mempool_enabled(device) else 0
+                row["sim_bytes_per_particle"] = used / n
+                if "copy_bandwidth_Bps" in ref:
+                    row["bandwidth_fraction"] = row["achieved_Bps"] / ref["copy_bandwidth_Bps"]
+            rows.append(row)
+            print(f"{n:>9d} {law_name:>6s} {sec * 1e6:9.1f} us/step {n / sec:10.3g} p-steps/s "
+                  f"{contacts / n:5.1f} nbr/p  rebuilds {sim.rebuild_count:3d}  "
+                  f"{row.get('sim_bytes_per_particle', 0):7.0f} B/p  bw {row.get('bandwidth_fraction', 0):.2f}",
+                  flush=True)
+            del sim
+        del model
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(dict(reference=ref, rows=rows, device=str(device), warp=wp.__version__), f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
