@@ -1,8 +1,11 @@
-"""GPU correctness check: CUDA graphs vs plain launches (bitwise) and CUDA vs CPU (tolerance).
+"""GPU correctness check: CUDA graphs vs plain launches (bitwise), and results saved for a CPU comparison.
 
-    python benchmarks/gpu_check.py
+    python benchmarks/gpu_check.py --out DIR      # on the GPU machine
+    python benchmarks/gpu_check.py --compare DIR  # here, on CPU: same scenes, compared with the saved GPU results
 """
 
+import argparse
+import os
 import sys
 
 import numpy as np
@@ -15,24 +18,43 @@ from benchmarks.bench_engine import LAWS, settling_box
 def run(device, law_name, graphs, n=3000, steps=600):
     model = settling_box(n, device, seed=1)
     sim = wd.Simulator(model, LAWS[law_name](), dt=1e-6, check_interval=50, use_graphs=graphs)
-    sim.step(steps)
-    return sim.positions(), sim.velocities(), sim.rebuild_count
+    try:
+        sim.step(steps)
+        err = ""
+    except wd.SimulationUnstable as e:
+        err = str(e)
+    health = getattr(sim, "health", None)
+    if health is not None:
+        err += f" energy={health.energy()}"
+    return sim.positions(), sim.velocities(), sim.rebuild_count, sim.kinetic_energy(), err
 
 
-def main():
+def main(argv=None):
+    p = argparse.ArgumentParser()
+    p.add_argument("--out", default=None)
+    p.add_argument("--compare", default=None)
+    args = p.parse_args(argv)
     wp.config.quiet = True
     wp.init()
     ok = True
     for law in ("hertz", "sjkr", "elb"):
-        xg, vg, rg = run("cuda:0", law, True)
-        xp, vp, rp = run("cuda:0", law, False)
-        xc, vc, rc = run("cpu", law, False)
+        if args.compare:
+            ref = np.load(os.path.join(args.compare, f"gpu_{law}.npz"))
+            x, v, rb, ke, err = run("cpu", law, False)
+            dv = np.abs(v - ref["v"]).max() / max(np.abs(v).max(), 1e-30)
+            print(f"{law:6s} cpu vs gpu: max|dv|/max|v| {dv:.2e}; KE cpu {ke:.4e} gpu {float(ref['ke']):.4e}; "
+                  f"rebuilds cpu {rb} gpu {int(ref['rebuilds'])}; {err}")
+            ok &= dv < 1e-2
+            continue
+        xg, vg, rg, keg, errg = run("cuda:0", law, True)
+        xp, vp, rp, kep, errp = run("cuda:0", law, False)
         same = np.array_equal(xg, xp) and np.array_equal(vg, vp)
-        scale = np.abs(vc).max()
-        err = np.abs(vg - vc).max() / scale
-        print(f"{law:6s} graphs==plain bitwise: {same}; rebuilds gpu {rg}/{rp} cpu {rc}; "
-              f"max |v_gpu - v_cpu| / max|v| = {err:.2e}; finite {np.isfinite(xg).all()}", flush=True)
-        ok &= same and np.isfinite(xg).all() and err < 1e-2
+        print(f"{law:6s} graphs==plain bitwise: {same}; rebuilds {rg}/{rp}; KE {keg:.4e}/{kep:.4e}; "
+              f"max speed {np.linalg.norm(vg, axis=1).max():.3e} m/s; finite {np.isfinite(xg).all()} {errg} {errp}",
+              flush=True)
+        if args.out:
+            np.savez(os.path.join(args.out, f"gpu_{law}.npz"), x=xg, v=vg, ke=keg, rebuilds=rg)
+        ok &= same and bool(np.isfinite(xg).all()) and not errg
     print("GPU CHECK", "PASS" if ok else "FAIL")
     return 0 if ok else 1
 

@@ -1,0 +1,159 @@
+"""Allocation-free spatial hashing: a cell list built by counting sort, and an exclusive scan.
+
+Warp's HashGrid and array_scan allocate temporary memory, which CUDA forbids inside the
+conditional graph node that runs a rebuild only when the skin is exceeded. These kernels use
+only preallocated buffers. Order inside a cell depends on atomics; the neighbour lists built
+from it are sorted afterwards, so results stay deterministic.
+"""
+
+import functools
+import math
+
+import warp as wp
+
+from ..model import vec3_type
+
+CELL_LIMIT = 1 << 20  # cell coordinates are clamped to +-CELL_LIMIT so far-away particles cannot overflow
+
+
+@wp.func
+def cell_hash(cx: wp.int32, cy: wp.int32, cz: wp.int32, world: wp.int32, mask: wp.int32) -> wp.int32:
+    """Bucket of cell (cx, cy, cz) of a world in a power-of-two table (mask = size - 1)."""
+    h = (wp.uint32(cx) * wp.uint32(73856093)) ^ (wp.uint32(cy) * wp.uint32(19349663))
+    h = h ^ (wp.uint32(cz) * wp.uint32(83492791)) ^ (wp.uint32(world) * wp.uint32(2654435761))
+    return wp.int32(h & wp.uint32(mask))
+
+
+@functools.cache
+def make_cell_kernels(scalar):
+    """Build (assign_cells, scatter_cells) for ``scalar``."""
+    vec3 = vec3_type(scalar)
+
+    @wp.func
+    def cell_coord(value: scalar, inv_cell: scalar) -> wp.int32:
+        c = wp.floor(value * inv_cell)
+        return wp.int32(wp.clamp(c, scalar(-CELL_LIMIT), scalar(CELL_LIMIT)))
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def assign_cells(
+        x_in: wp.array(dtype=vec3),
+        particle_world: wp.array(dtype=wp.int32),
+        inv_cell: scalar,
+        mask: wp.int32,
+        cell_of_out: wp.array(dtype=wp.int32),
+        coord_out: wp.array(dtype=wp.vec3i),
+        bucket_count: wp.array(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        p = x_in[i]
+        c = wp.vec3i(cell_coord(p[0], inv_cell), cell_coord(p[1], inv_cell), cell_coord(p[2], inv_cell))
+        h = cell_hash(c[0], c[1], c[2], particle_world[i], mask)
+        coord_out[i] = c
+        cell_of_out[i] = h
+        wp.atomic_add(bucket_count, h, 1)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def scatter_cells(
+        cell_of: wp.array(dtype=wp.int32),
+        bucket_start: wp.array(dtype=wp.int32),
+        bucket_fill: wp.array(dtype=wp.int32),
+        sorted_out: wp.array(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        h = cell_of[i]
+        sorted_out[bucket_start[h] + wp.atomic_add(bucket_fill, h, 1)] = i
+
+    return assign_cells, scatter_cells
+
+
+@wp.kernel(enable_backward=False)
+def _scan_chunk_sums(values: wp.array(dtype=wp.int32), chunk: int, sums: wp.array(dtype=wp.int32)):
+    c = wp.tid()
+    start = c * chunk
+    end = wp.min(start + chunk, values.shape[0])
+    total = int(0)
+    for k in range(start, end):
+        total += values[k]
+    sums[c] = total
+
+
+@wp.kernel(enable_backward=False)
+def _scan_chunk_offsets(sums: wp.array(dtype=wp.int32), count: int, total_out: wp.array(dtype=wp.int32)):
+    running = int(0)
+    for c in range(count):
+        s = sums[c]
+        sums[c] = running
+        running += s
+    total_out[0] = running
+
+
+@wp.kernel(enable_backward=False)
+def _scan_write(values: wp.array(dtype=wp.int32), chunk: int, sums: wp.array(dtype=wp.int32),
+                out: wp.array(dtype=wp.int32)):
+    c = wp.tid()
+    start = c * chunk
+    end = wp.min(start + chunk, values.shape[0])
+    running = sums[c]
+    for k in range(start, end):
+        v = values[k]
+        out[k] = running
+        running += v
+
+
+class ExclusiveScan:
+    """Exclusive prefix sum of an int32 array of fixed length, with preallocated scratch.
+
+    Three launches: per-chunk sums, one thread scanning the chunk sums, per-chunk writes.
+    ``total`` (shape [1]) receives the sum of all values.
+    """
+
+    def __init__(self, length, device):
+        self.length = int(length)
+        self.chunks = max(1, min(self.length, int(4 * math.sqrt(self.length))))
+        self.chunk = -(-self.length // self.chunks)
+        self.sums = wp.zeros(self.chunks, dtype=wp.int32, device=device)
+        self.total = wp.zeros(1, dtype=wp.int32, device=device)
+        self.device = device
+
+    def __call__(self, values, out):
+        wp.launch(_scan_chunk_sums, self.chunks, inputs=[values, self.chunk, self.sums], device=self.device)
+        wp.launch(_scan_chunk_offsets, 1, inputs=[self.sums, self.chunks, self.total], device=self.device)
+        wp.launch(_scan_write, self.chunks, inputs=[values, self.chunk, self.sums, out], device=self.device)
+
+
+class CellList:
+    """Particles bucketed by hashed cell of edge ``cell_size`` [m], per world.
+
+    Attributes:
+        bucket_start, bucket_count: Start and length of each bucket in ``sorted_index``.
+        sorted_index: Particle indices ordered by bucket, shape [N].
+        coord: Integer cell coordinates of each particle, shape [N] vec3i.
+        mask: Table size - 1 (the size is a power of two >= 2N).
+    """
+
+    def __init__(self, particle_count, cell_size, scalar, device):
+        n = int(particle_count)
+        size = 1 << max(4, math.ceil(math.log2(2 * n)))
+        self.mask = size - 1
+        self.cell_size = float(cell_size)
+        self.scalar = scalar
+        self.device = device
+        self.cell_of = wp.zeros(n, dtype=wp.int32, device=device)
+        self.coord = wp.zeros(n, dtype=wp.vec3i, device=device)
+        self.bucket_count = wp.zeros(size, dtype=wp.int32, device=device)
+        self.bucket_fill = wp.zeros(size, dtype=wp.int32, device=device)
+        self.bucket_start = wp.zeros(size, dtype=wp.int32, device=device)
+        self.sorted_index = wp.zeros(n, dtype=wp.int32, device=device)
+        self._scan = ExclusiveScan(size, device)
+        self._assign, self._scatter = make_cell_kernels(scalar)
+
+    def build(self, x, particle_world):
+        """Bucket the particles at positions ``x`` (device work only, capturable)."""
+        n = x.shape[0]
+        self.bucket_count.zero_()
+        self.bucket_fill.zero_()
+        wp.launch(self._assign, n, inputs=[x, particle_world, self.scalar(1.0 / self.cell_size), self.mask,
+                                           self.cell_of, self.coord, self.bucket_count], device=self.device)
+        self._scan(self.bucket_count, self.bucket_start)
+        wp.launch(self._scatter, n, inputs=[self.cell_of, self.bucket_start, self.bucket_fill, self.sorted_index],
+                  device=self.device)
