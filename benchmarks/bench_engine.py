@@ -28,14 +28,19 @@ LAWS = {
 
 
 def settling_box(n, device, precision="float32", seed=0, radius=1.0e-3):
-    """n spheres (radii uniform in [0.75, 1] x radius) on a jittered lattice in a walled column."""
+    """A dense random polydisperse packing settling in a walled column.
+
+    Spheres on a simple cubic lattice of spacing 2 x radius with radii drawn in [1, 1.004] x radius,
+    so each particle starts touching its 6 lattice neighbours (overlaps below 0.4% of the radius),
+    then compresses under gravity.
+    """
     rng = np.random.default_rng(seed)
     side = int(math.ceil((n / 2.0) ** (1.0 / 3.0)))  # column twice as tall as wide
-    spacing = 2.02 * radius
+    spacing = 2.0 * radius
     idx = np.stack(np.meshgrid(np.arange(side), np.arange(side), np.arange(2 * side + 2), indexing="ij"), -1)
     idx = idx.reshape(-1, 3)[:n]
-    pos = (idx + 0.5) * spacing + rng.uniform(-0.005, 0.005, (n, 3)) * radius
-    radii = rng.uniform(0.75, 1.0, n) * radius
+    pos = (idx + 0.5) * spacing + np.array([0.0, 0.0, 0.004 * radius])
+    radii = rng.uniform(1.0, 1.004, n) * radius
     mat = wd.Material(density=2750.0, young_modulus=3e8, poisson_ratio=0.3, restitution=0.2, friction=0.5,
                       rolling_friction=0.2)
     wall = wd.Material(young_modulus=math.inf, friction=0.35, rolling_friction=0.2, restitution=0.2)
@@ -157,7 +162,11 @@ def main(argv=None):
             t0 = time.perf_counter()
             sim = wd.Simulator(model, law, dt=1e-6, check_interval=args.check_interval)
             setup = time.perf_counter() - t0
-            sec = time_steps(sim, args.steps)
+            try:
+                sec = time_steps(sim, args.steps)
+            except wd.SimulationUnstable as e:
+                print(f"{n:>9d} {law_name:>6s} UNSTABLE: {e}", flush=True)
+                continue
             moved, contacts = bytes_per_step(sim)
             row = dict(particles=n, law=law_name, precision=args.precision, us_per_step=sec * 1e6,
                        particle_steps_per_s=n / sec, contacts_per_particle=contacts / n,

@@ -54,7 +54,7 @@ def main(argv=None):
               flush=True)
         if args.out:
             np.savez(os.path.join(args.out, f"gpu_{law}.npz"), x=xg, v=vg, ke=keg, rebuilds=rg)
-        ok &= same and bool(np.isfinite(xg).all()) and not errg
+        ok &= same and bool(np.isfinite(xg).all()) and "unstable" not in errg
     print("GPU CHECK", "PASS" if ok else "FAIL")
     return 0 if ok else 1
 

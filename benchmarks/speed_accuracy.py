@@ -102,6 +102,22 @@ def _select(variants, only, skip):
     return keep
 
 
+def _stored_variants(d, variants, keys):
+    """Rows already stored under ``d/variants`` with matching keys (results of split invocations)."""
+    rows = {}
+    for v in variants:
+        path = d / "variants" / f"{_slug(v.name)}.json"
+        if path.exists():
+            stored = json.loads(path.read_text())
+            if stored.get("key") == keys[v.name]:
+                rows[v.name] = stored["row"]
+    return rows
+
+
+def _slug(name):
+    return "".join(c if c.isalnum() else "_" for c in name)
+
+
 def _sim_options(args):
     import inspect
 
@@ -178,26 +194,28 @@ def run_drawdown(args, preset, out):
         overrides["particle_count"] = int(args.particles)
     base = wd.scenes.DrawdownConfig(**overrides)
     material = base.particle_material()
-    variants = _select(to.build_variants(level="drawdown"), args.only, args.skip)
+    all_variants = to.build_variants(level="drawdown")
+    variants = _select(all_variants, args.only, args.skip)
     sim_options = _sim_options(args)
     d = out / "drawdown"
     (d / "variants").mkdir(parents=True, exist_ok=True)
     _log(f"drawdown level: {len(variants)} variants, {base.effective_particle_count} particles, law {law_name}, "
          f"{end_time} s after gate opening, T_R = {to.material_rayleigh_time(material, base.diameter_min / 2):.4g} s")
 
+    def payload_of(v):
+        return dict(config=dataclasses.asdict(base), law=wd.scenes.law_to_dict(law), variant=dataclasses.asdict(v),
+                    end_time=end_time, sample_period=p["sample_period"], device=args.device_name,
+                    sim_options=sim_options)
+
+    keys = {v.name: _variant_key(payload_of(v)) for v in all_variants}
     packings = {}
-    rows = []
     for v in variants:
-        payload = dict(config=dataclasses.asdict(base), law=wd.scenes.law_to_dict(law), variant=dataclasses.asdict(v),
-                       end_time=end_time, sample_period=p["sample_period"], device=args.device_name,
-                       sim_options=sim_options)
-        key = _variant_key(payload)
-        slug = "".join(c if c.isalnum() else "_" for c in v.name)
-        path = d / "variants" / f"{slug}.json"
+        payload = payload_of(v)
+        key = keys[v.name]
+        path = d / "variants" / f"{_slug(v.name)}.json"
         if path.exists() and not args.fresh:
             stored = json.loads(path.read_text())
             if stored.get("key") == key:
-                rows.append(stored["row"])
                 _log(f"  {v.name:<14} reused {path}")
                 continue
         cg = v.coarse_graining
@@ -217,7 +235,6 @@ def run_drawdown(args, preset, out):
                    young_scale=v.young_scale, coarse_graining=v.coarse_graining, skin_factor=v.skin_factor,
                    rebuilds=dd.sim.rebuild_count, total_wall_time=time.perf_counter() - t0, **res)
         _write_json(path, dict(key=key, payload=payload, row=row))
-        rows.append(row)
         _log(f"  {v.name:<14} dt {row['dt']:.3e} s  N {row['particles']}  run {row['run_time']:.1f} s "
              f"(wall {row['wall_time']:.1f} s)  "
              f"mass loss {row['mass_loss']:.3f}  SA {row['shear_angle_deg']:.1f}  AoR {row['angle_of_repose_deg']:.1f}"
@@ -225,6 +242,15 @@ def run_drawdown(args, preset, out):
         del dd
         wp.synchronize()
 
+    # Every stored variant of these settings (this invocation's and earlier or parallel ones).
+    stored = _stored_variants(d, all_variants, keys)
+    if "reference" not in stored:
+        _log("the reference run is not stored yet: variants saved; rerun (or run the reference) to tabulate")
+        return list(stored.values())
+    rows = [stored[v.name] for v in all_variants if v.name in stored]
+    missing = [v.name for v in all_variants if v.name not in stored]
+    if missing:
+        _log(f"not run yet (tabulating the others): {', '.join(missing)}")
     ref = rows[0]
     for row in rows:
         row.update(to.drawdown_errors(row, ref))

@@ -9,12 +9,26 @@ overflow (the interval is then repeated with larger buffers) and failed health c
 from __future__ import annotations
 
 import math
+import os
+import warnings
 
 import numpy as np
 import warp as wp
 
+from . import checkpoint as _checkpoint
+from . import timestep as _timestep
 from .contacts import ContactBuffers
-from .errors import CapacityError, require
+from .errors import CapacityError, SimulationUnstable, require
+from .health import (
+    DEFAULT_ENERGY_FACTOR,
+    DEFAULT_INITIAL_OVERLAP_LIMIT,
+    DEFAULT_OVERLAP_LIMIT,
+    FAIL_BOUNDS,
+    STATUS_HEALTH,
+    HealthMonitor,
+    check_initial_overlaps,
+)
+from .kernels.cells import CellList, ExclusiveScan
 from .kernels.detection import (
     STATUS_PAIR_NEEDED,
     STATUS_PAIR_OVERFLOW,
@@ -36,7 +50,8 @@ class Sampler:
     """A device callback run every ``every`` steps inside the stepping loop (no host sync)."""
 
     def __init__(self, callback, every):
-        require(int(every) >= 1, "every", every, ">= 1 step")
+        require(callable(callback), "callback", callback, "a callable (device launches only)")
+        require(_is_real(every) and every >= 1 and every == int(every), "every", every, "an integer >= 1 step")
         self.callback = callback
         self.every = int(every)
         self.flag = None
@@ -58,23 +73,92 @@ class Simulator:
         world_strength: Per-world cohesion strength, shape [world_count]: CED [J/m^3] for SJKR,
             ST [N/m] for ELB. Default: the law's value in every world.
         use_graphs: Capture intervals as CUDA graphs on CUDA devices (default True).
+        health_interval: Steps between device health checks (non-finite state, overlaps,
+            bounds, energy; see :mod:`warp_dem.health`), >= 1; default ``check_interval``;
+            0 disables them. Checks run inside the captured interval, with no host sync; a
+            failure is reported at the end of the interval in which it was detected.
+        overlap_limit: Largest overlap during the run, as a ratio of the smaller radius of the
+            pair (walls: of the particle radius) [-], > 0 (default 0.5).
+        energy_factor: Allowed energy gain without a source, in multiples of the energy budget
+            [-], > 0 (default 2); None disables the energy check (use it when walls do sustained
+            work, e.g. a piston).
+        bounds: ``(lo, hi)`` corners [m] of the box the particle centres must stay in, or None.
+        initial_overlap_limit: Largest overlap of the initial packing, as a ratio of the smaller
+            radius [-], > 0 (default 0.05); deeper overlaps or coincident centres raise
+            ``ValueError`` here, before they explode. None disables the check.
+        failure_checkpoint: Path [str or os.PathLike] of the checkpoint written when a health
+            check fails: the state at the start of the failed interval (the last state known to be
+            healthy), loadable with :meth:`Simulator.load` (for instance with a smaller ``dt``).
+            Keeping it costs one device copy of the state per interval. None: no checkpoint.
+        time_step_check: ``"refuse"`` (default): ``ValueError`` when dt exceeds the stability limit
+            min(T_R, t_c/2) and a warning above min(0.3 T_R, t_c/10) (see
+            :mod:`warp_dem.timestep`); ``"warn"``: warn in both cases; ``"off"``: no check.
+        impact_speed: Relative impact speed [m/s] for the Hertz contact-time criterion, > 0;
+            default: :func:`warp_dem.timestep.estimate_impact_speed` (twice the fastest of the
+            initial speeds plus the free fall over the scene height, the walls, and 1 m/s).
+
+    Attributes:
+        on_failure: Callables ``callback(sim, error)`` run before a :class:`SimulationUnstable`
+            is raised (after the failure checkpoint is written): flush recorders here.
+        monitors: Host callables ``monitor(sim)`` run after every interval.
+        failure_checkpoint: See Args (may be set after construction).
     """
 
     def __init__(self, model: Model, law: ContactLaw, dt: float, gravity=(0.0, 0.0, -9.81), *, skin=None,
-                 check_interval=50, pair_capacity=None, wall_slots=6, world_strength=None, use_graphs=True):
+                 check_interval=50, pair_capacity=None, wall_slots=6, world_strength=None, use_graphs=True,
+                 health_interval=None, overlap_limit=DEFAULT_OVERLAP_LIMIT, energy_factor=DEFAULT_ENERGY_FACTOR,
+                 bounds=None, initial_overlap_limit=DEFAULT_INITIAL_OVERLAP_LIMIT, failure_checkpoint=None,
+                 time_step_check="refuse", impact_speed=None):
         require(isinstance(model, Model), "model", type(model).__name__, "a warp_dem.Model")
         require(isinstance(law, ContactLaw), "law", type(law).__name__, "a warp_dem.ContactLaw")
-        require(isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0, "dt", dt, "> 0 s")
-        g = np.asarray(gravity, dtype=np.float64).reshape(-1)
+        require(_is_real(dt) and math.isfinite(dt) and dt > 0, "dt", dt, "a finite number > 0 s")
+        try:
+            g = np.asarray(gravity, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            g = np.full(1, np.nan)
         require(g.shape == (3,) and np.all(np.isfinite(g)), "gravity", gravity, "a finite 3-vector [m/s^2]")
-        require(int(check_interval) >= 1, "check_interval", check_interval, ">= 1 step")
-        require(int(wall_slots) >= 1, "wall_slots", wall_slots, ">= 1")
+        require(_is_int(check_interval) and check_interval >= 1, "check_interval", check_interval,
+                "an integer >= 1 step")
+        require(_is_int(wall_slots) and wall_slots >= 1, "wall_slots", wall_slots, "an integer >= 1")
+        require(pair_capacity is None or (_is_int(pair_capacity) and pair_capacity >= 1), "pair_capacity",
+                pair_capacity, "None or an integer >= 1")
+        require(skin is None or (_is_real(skin) and math.isfinite(skin) and skin > 0), "skin", skin, "None or > 0 m")
+        require(health_interval is None or (_is_int(health_interval) and health_interval >= 0), "health_interval",
+                health_interval, "None or an integer >= 0 steps (0 disables)")
+        require(_is_real(overlap_limit) and overlap_limit > 0, "overlap_limit", overlap_limit,
+                "> 0 (ratio of the smaller radius)")
+        require(energy_factor is None or (_is_real(energy_factor) and energy_factor > 0), "energy_factor",
+                energy_factor, "None or > 0")
+        require(initial_overlap_limit is None or (_is_real(initial_overlap_limit) and initial_overlap_limit >= 0),
+                "initial_overlap_limit", initial_overlap_limit, "None or >= 0 (ratio of the smaller radius)")
+        require(time_step_check in ("refuse", "warn", "off"), "time_step_check", time_step_check,
+                "'refuse', 'warn' or 'off'")
+        require(impact_speed is None or (_is_real(impact_speed) and math.isfinite(impact_speed) and impact_speed > 0),
+                "impact_speed", impact_speed, "None or a finite number > 0 m/s")
+        bounds = _check_bounds(bounds)
+        require(failure_checkpoint is None or (isinstance(failure_checkpoint, (str, os.PathLike)) and os.path.isdir(
+            os.path.dirname(os.path.abspath(failure_checkpoint)))), "failure_checkpoint", failure_checkpoint,
+            "None or a file path in an existing directory")
         self.model = model
         self.law = law
         self.dt = float(dt)
         self.gravity = g
         self.device = model.device
         self.check_interval = int(check_interval)
+        self.health_interval = self.check_interval if health_interval is None else int(health_interval)
+        self.bounds = bounds
+        self.initial_overlap_limit = initial_overlap_limit
+        self.time_step_check = time_step_check
+        self.impact_speed = None if impact_speed is None else float(impact_speed)
+        self.failure_checkpoint = failure_checkpoint
+        self.on_failure = []  # callback(sim, error) before SimulationUnstable is raised
+        self._registered = {}  # name -> object with state_arrays() (see register_state)
+        self._pending_state = {}  # registered-object state read from a checkpoint, waiting for register_state
+        self.checkpoint_meta = {}  # user metadata of the checkpoint this simulator was loaded from
+        self.checkpoint_extra = {}  # extra arrays of that checkpoint
+        self._good = None  # device copy of the last healthy state (with failure_checkpoint)
+        self._good_step = 0
+        self._check_time_step()
         self.use_graphs = bool(use_graphs) and self.device.is_cuda
         self.step_count = 0
         self.samplers: list[Sampler] = []
@@ -91,7 +175,6 @@ class Simulator:
 
         if skin is None:
             skin = 0.2 * float(np.mean(r))
-        require(math.isfinite(skin) and skin > 0, "skin", skin, "> 0 m")
         self.skin = float(skin)
 
         # Cohesion inputs.
@@ -149,19 +232,33 @@ class Simulator:
         self.step_counter = wp.zeros(1, dtype=wp.int32, device=dev)
         self.contacts = ContactBuffers(n, pair_capacity or 24 * n, wall_slots, vec3, rolling=law.rolling,
                                        bridges=law.has_bridges, device=dev)
-        dims = int(np.clip(round(2.0 * n ** (1.0 / 3.0)), 8, 128))
-        self.grid = wp.HashGrid(dims, dims, dims, device=dev, dtype=scalar)
+        self.cells = CellList(n, self.query_radius, scalar, dev)
+        self.pair_scan = ExclusiveScan(n, dev)
 
         key = law.kernel_key()
         self._force_kernel = make_force_kernel(scalar, key)
-        (self._count_kernel, self._fill_kernel, self._carry_kernel,
-         self._wall_kernel) = make_detection_kernels(scalar, key)
+        self._list_kernel, self._carry_kernel, self._wall_kernel = make_detection_kernels(scalar, key)
         self._kick_drift, self._kick, self._advance_walls, self._count_step = make_integrators(scalar)
         self._last_status = np.zeros(STATUS_SIZE, dtype=np.int32)
 
         self._rebuild()
-        self._compute_forces()
-        self._check_status(first=True)
+        self._check_status(first=True)  # grows the lists before any contact history exists
+        # Forces at t = 0 for the first half kick. dt = 0: evaluating them must not advance the
+        # tangential and rolling springs (s(0) = 0 for every contact), otherwise every initial
+        # contact would carry one extra v_t dt increment.
+        self._compute_forces(dt=0.0)
+
+        # Health: the initial packing is checked here (deep overlaps, coincident centres), then on
+        # device every health_interval steps.
+        self.health = HealthMonitor(self, overlap_limit=overlap_limit, energy_factor=energy_factor, bounds=bounds)
+        ratio, partner, code, sums = self.health.measure()
+        check_initial_overlaps(self, ratio, partner, initial_overlap_limit)
+        outside = np.flatnonzero(code & FAIL_BOUNDS)
+        require(outside.size == 0, "bounds", bounds,
+                f"a box holding every initial particle centre (particle {outside[:1].tolist()} is outside)")
+        self.health.initialise(sums)
+        if self.health_interval > 0:
+            self.add_sampler(self.health.launch, every=self.health_interval)
 
     # ------------------------------------------------------------------ physics steps
     @property
@@ -172,13 +269,16 @@ class Simulator:
     def _rebuild(self):
         m, c = self.model, self.contacts
         n = m.particle_count
-        self.grid.build(self.x, self.query_radius, groups=m.particle_world)
-        common = [self.x, m.particle_radius, m.particle_world, self.particle_liquid, self.particle_theta,
-                  self._scalar(self.cap_factor), self._scalar(self.skin), self._scalar(self.query_radius)]
-        wp.launch(self._count_kernel, n, inputs=[self.grid.id, *common, c.scratch_count], device=self.device)
-        wp.utils.array_scan(c.scratch_count, c.scratch_offset, inclusive=False)
-        wp.launch(self._fill_kernel, n, inputs=[self.grid.id, *common, c.scratch_count, c.scratch_offset,
-                                                c.capacity, c.scratch_neighbor, self.status], device=self.device)
+        cells = self.cells
+        cells.build(self.x, m.particle_world)
+        listing = [cells.coord, cells.bucket_start, cells.bucket_count, cells.sorted_index, cells.mask,
+                   self.x, m.particle_radius, m.particle_world, self.particle_liquid, self.particle_theta,
+                   self._scalar(self.cap_factor), self._scalar(self.skin)]
+        wp.launch(self._list_kernel, n, inputs=[*listing, 0, c.scratch_offset, self.pair_scan.total, c.capacity,
+                                                c.scratch_count, c.scratch_neighbor, self.status], device=self.device)
+        self.pair_scan(c.scratch_count, c.scratch_offset)
+        wp.launch(self._list_kernel, n, inputs=[*listing, 1, c.scratch_offset, self.pair_scan.total, c.capacity,
+                                                c.scratch_count, c.scratch_neighbor, self.status], device=self.device)
         wp.launch(self._carry_kernel, n,
                   inputs=[c.offset, c.count, c.neighbor, c.spring, c.roll, c.bridge,
                           c.scratch_offset, c.scratch_count, c.scratch_neighbor, c.capacity,
@@ -196,13 +296,14 @@ class Simulator:
         self.rebuild_flag.zero_()
         wp.launch(_increment, 1, inputs=[self.status, STATUS_REBUILDS], device=self.device)
 
-    def _compute_forces(self):
+    def _compute_forces(self, dt=None):
+        """Contact forces and torques at the current state; history advances by ``dt`` (default self.dt)."""
         m, c = self.model, self.contacts
         wp.launch(self._force_kernel, m.particle_count, inputs=[
             m.particle_radius, m.particle_mass, m.particle_material, m.particle_world, self.particle_liquid,
             self.particle_theta, m.pair_table, m.material_count, m.wall_table, m.wall_count, m.wall_kind,
             m.wall_mesh, m.wall_point, m.wall_normal, m.wall_cohesive, self.wall_theta, self.world_strength,
-            self._scalar(self.cap_factor), self._scalar(self.viscosity), self._scalar(self.dt),
+            self._scalar(self.cap_factor), self._scalar(self.viscosity), self._scalar(self.dt if dt is None else dt),
             self.x, self.v, self.w, self.wall_offset, self.wall_velocity,
             c.offset, c.count, c.neighbor, c.spring, c.roll, c.bridge,
             c.wall_slots, c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge,
@@ -257,14 +358,23 @@ class Simulator:
         """Advance ``steps`` time steps.
 
         Args:
-            steps: Number of steps, >= 0.
+            steps: Number of steps, an integer >= 0 (an integral float is accepted).
             progress: Optional callable ``progress(sim)`` invoked after every interval.
+
+        Raises:
+            SimulationUnstable: A health check failed (see :mod:`warp_dem.health`). The failure
+                checkpoint is written and the ``on_failure`` callbacks have run; the simulator
+                stays failed (its device state is that at the end of the failed interval, and
+                ``step_count`` counts that interval), so further steps raise again.
         """
-        require(int(steps) >= 0, "steps", steps, ">= 0")
+        require(_is_real(steps) and math.isfinite(steps) and steps >= 0 and steps == int(steps), "steps", steps,
+                "an integer >= 0")
         remaining = int(steps)
         while remaining > 0:
             chunk = min(self.check_interval, remaining)
             snapshot = self._snapshot_if_tight()
+            if self.failure_checkpoint is not None:
+                self._keep_good()
             self._run_interval(chunk)
             if not self._check_status(snapshot=snapshot, chunk=chunk):
                 continue  # repeated with grown buffers
@@ -288,6 +398,8 @@ class Simulator:
             raise CapacityError(f"a particle touches more than wall_slots={self.contacts.wall_slots} walls; "
                                 f"create the Simulator with wall_slots={2 * self.contacts.wall_slots}")
         if not status[STATUS_PAIR_OVERFLOW]:
+            if status[STATUS_HEALTH]:
+                self._fail(status, chunk)
             return True
         needed = int(status[STATUS_PAIR_NEEDED])
         new_capacity = int(needed * 1.5) + 64
@@ -296,11 +408,13 @@ class Simulator:
             self._reset_status_flags()
             self.rebuild_flag.fill_(1)
             self._rebuild()
-            self._compute_forces()
             return self._check_status(first=True)
         if snapshot is None:
-            raise CapacityError(f"contact list overflow: {needed} contacts needed, capacity "
-                                f"{self.contacts.capacity}; pass pair_capacity={new_capacity}")
+            raise CapacityError(f"contact list overflow at step {self.step_count}: {needed} contacts needed, capacity "
+                                f"{self.contacts.capacity} (a jump past 4/3 of the capacity within one interval "
+                                "cannot be repeated with grown buffers); pass "
+                                f"pair_capacity={new_capacity}. A sudden jump usually means particles collapsed "
+                                "onto each other: check dt (sim.time_step_report()) and the initial packing")
         self.contacts.grow_pairs(new_capacity)
         self._graphs.clear()
         self._restore(snapshot)
@@ -321,7 +435,137 @@ class Simulator:
                   "status": self.status, "rebuild_flag": self.rebuild_flag, "step_counter": self.step_counter,
                   "touch_count": self.touch_count, "bridge_count": self.bridge_count, "force_sum": self.force_sum}
         arrays.update({"contact_" + k: v for k, v in self.contacts.arrays().items()})
+        if getattr(self, "health", None) is not None:
+            arrays.update(self.health.arrays())
         return arrays
+
+    # ------------------------------------------------------------------ health, time step, checkpoints
+    def _check_time_step(self):
+        if self.time_step_check == "off":
+            return
+        report = self.time_step_report()
+        if report["status"] == "unstable" and self.time_step_check == "refuse":
+            raise ValueError(f"dt={self.dt!r} s is above the stability limit {report['max_dt']:.3g} s "
+                             f"(min(T_R, t_c/2)): {report['line']}. Use dt <= {report['recommended_dt']:.2g} s, "
+                             "or time_step_check='warn' to run anyway")
+        if report["status"] != "ok":
+            warnings.warn(f"time step: {report['line']}", stacklevel=3)
+
+    def time_step_report(self, impact_speed=None) -> dict:
+        """dt against the Rayleigh time and the Hertz contact duration (see :mod:`warp_dem.timestep`).
+
+        Args:
+            impact_speed: Relative impact speed [m/s], > 0; default the simulator's
+                ``impact_speed`` or its estimate.
+
+        Returns:
+            The dict of :func:`warp_dem.timestep.time_step_report`; ``report["line"]`` prints it.
+        """
+        if impact_speed is None:
+            impact_speed = self.impact_speed
+        if impact_speed is None:
+            wall_v = np.array([w.velocity for w in self.model.walls] or [np.zeros(3)])
+            height = None
+            if self.bounds is not None:
+                g = self.gravity / max(np.linalg.norm(self.gravity), 1e-300)
+                height = float(abs(np.dot(self.bounds[1] - self.bounds[0], g)))
+            impact_speed = _timestep.estimate_impact_speed(
+                self.model, self.gravity, height=height, wall_speed=float(np.linalg.norm(wall_v, axis=1).max()))
+        return _timestep.time_step_report(self.model, self.dt, float(impact_speed))
+
+    def _keep_good(self):
+        """Device copy of the state (and registered objects) at the start of an interval."""
+        arrays = self._checkpoint_arrays()
+        if self._good is None or any(k not in self._good or self._good[k].shape != a.shape for k, a in arrays.items()):
+            self._good = {k: wp.clone(a) for k, a in arrays.items()}
+        else:
+            for k, a in arrays.items():
+                wp.copy(self._good[k], a)
+        self._good_step = self.step_count
+
+    def _checkpoint_arrays(self) -> dict:
+        arrays = dict(self.state_arrays())
+        for name, obj in self._registered.items():
+            for key, arr in obj.state_arrays().items():
+                if isinstance(arr, wp.array):
+                    arrays[f"{name}/{key}"] = arr
+        return arrays
+
+    def _fail(self, status, chunk=0):
+        """Write the failure checkpoint, run on_failure callbacks, raise SimulationUnstable."""
+        self.step_count += chunk  # the device state is at the end of the failed interval
+        info = self.health.failure(status, self.time_step_report())
+        path = None
+        notes = []
+        if self.failure_checkpoint is not None and self._good is not None:
+            try:
+                path = _checkpoint.save(self, self.failure_checkpoint, arrays=self._good, step_count=self._good_step,
+                                        meta={"failure": info["message"], "failed_at_step": info["step"]})
+            except Exception as exc:  # the report of the failure matters more than its checkpoint
+                notes.append(f"writing the failure checkpoint {self.failure_checkpoint} failed: {exc!r}")
+        error = SimulationUnstable(info.pop("message"), checkpoint=path, **info)
+        for callback in self.on_failure:
+            try:
+                callback(self, error)
+            except Exception as exc:
+                notes.append(f"on_failure callback {callback!r} failed: {exc!r}")
+        for note in notes:
+            error.add_note(note)
+        raise error
+
+    def register_state(self, name, obj):
+        """Include ``obj.state_arrays()`` (a dict of device arrays) in checkpoints under ``name``.
+
+        Recorders and other objects whose device buffers must survive a restart register here.
+        If this simulator was loaded from a checkpoint holding state for ``name``, that state is
+        copied into ``obj``'s arrays now (shapes must match). Objects may also define
+        ``host_state() -> dict`` (JSON-serialisable) and ``load_host_state(dict)``.
+        """
+        require(isinstance(name, str) and name and "/" not in name, "name", name, "a non-empty string without '/'")
+        require(callable(getattr(obj, "state_arrays", None)), "obj", type(obj).__name__,
+                "an object with a state_arrays() method")
+        self._registered[name] = obj
+        pending = self._pending_state.pop(name, None)
+        if pending is not None:
+            _checkpoint.restore_object(name, obj, *pending)
+        self._good = None
+
+    def save(self, path, *, extra=None, meta=None) -> str:
+        """Write a checkpoint of the whole run to one ``.npz`` file (atomically: temp file + rename).
+
+        Args:
+            path: File path [str or os.PathLike].
+            extra: Optional dict of extra NumPy arrays to store (read back as ``checkpoint_extra``).
+            meta: Optional JSON-serialisable dict (read back as ``checkpoint_meta``), e.g. the phase
+                of a scene script.
+
+        Returns:
+            The path written.
+        """
+        return _checkpoint.save(self, path, extra=extra, meta=meta)
+
+    @classmethod
+    def load(cls, path, *, device=None, **overrides) -> Simulator:
+        """Rebuild a simulator (model, law, state, history, time) from :meth:`save`'s file.
+
+        Stepping the result gives bitwise the same trajectory as the run that saved it, on the same
+        device. ``overrides`` replace constructor options (e.g. ``dt``, ``failure_checkpoint``,
+        ``check_interval``); changing ``dt`` naturally changes the trajectory.
+
+        Args:
+            path: Checkpoint path.
+            device: Warp device (default Warp's default device).
+        """
+        return _checkpoint.load(path, device=device, **overrides)
+
+    def load_state(self, path):
+        """Restore the evolving state of this simulator from a checkpoint of the same scene.
+
+        Raises:
+            warp_dem.checkpoint.CheckpointError: on a corrupt file or one of another scene (particle
+                count, law, precision, walls or time step differ).
+        """
+        _checkpoint.load_state(self, path)
 
     def _restore(self, snapshot):
         for name, arr in self.state_arrays().items():
@@ -407,6 +651,27 @@ class Simulator:
         w = self.angular_velocities()
         inertia = 0.4 * m * self.model.radius_host**2
         return float(0.5 * np.sum(m * np.sum(v * v, 1)) + 0.5 * np.sum(inertia * np.sum(w * w, 1)))
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def _check_bounds(bounds):
+    """Validate ``bounds=(lo, hi)`` [m]; returns float64 arrays or None."""
+    if bounds is None:
+        return None
+    try:
+        lo, hi = (np.asarray(b, dtype=np.float64).reshape(-1) for b in bounds)
+    except (TypeError, ValueError):
+        lo = hi = np.full(1, np.nan)
+    ok = lo.shape == (3,) and hi.shape == (3,) and np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))
+    require(ok and np.all(lo < hi), "bounds", bounds, "None or (lo, hi): two finite 3-vectors [m] with lo < hi")
+    return lo, hi
 
 
 @wp.kernel

@@ -31,6 +31,8 @@ def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bo
     is_sjkr = kind == "sjkr"
     is_elb = kind == "elb"
     paper_area = area == "paper"
+    pi = scalar(3.141592653589793)
+    six_pi = scalar(6.0 * 3.141592653589793)  # folded in Python: literal arithmetic in a kernel is float32
 
     @wp.func
     def cap_distance(cap_factor: scalar, r_sum: scalar) -> scalar:
@@ -74,7 +76,7 @@ def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bo
         f = t.easo_force(strength, volume, theta, r_1, r_2, -delta)
         if wp.static(viscous):
             gap = wp.max(-delta, scalar(0.01) * r_eff)
-            f = f - scalar(6.0 * 3.141592653589793) * viscosity * r_eff * r_eff * v_n / gap
+            f = f - six_pi * viscosity * r_eff * r_eff * v_n / gap
         return f
 
     @wp.func
@@ -85,7 +87,7 @@ def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bo
         if wp.static(is_sjkr):
             if delta > zero:
                 if wp.static(paper_area):
-                    return scalar(3.141592653589793) * r_eff * delta * strength, 0
+                    return pi * r_eff * delta * strength, 0
                 return t.sphere_intersection_area(d, r_a, r_b) * strength, 0
             return zero, 0
         if wp.static(is_elb):
@@ -107,7 +109,7 @@ def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bo
         if wp.static(is_sjkr):
             if delta > zero:
                 if wp.static(paper_area):
-                    return scalar(3.141592653589793) * r_a * delta * strength, 0
+                    return pi * r_a * delta * strength, 0
                 return t.plane_cap_area(delta, r_a) * strength, 0
             return zero, 0
         if wp.static(is_elb):

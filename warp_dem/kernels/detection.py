@@ -1,4 +1,4 @@
-"""Neighbour-list construction on a grouped hash grid, with history carried across rebuilds.
+"""Neighbour-list construction on a hashed cell list (see cells.py), with history carried across rebuilds.
 
 A rebuild writes a fresh list into scratch arrays (count -> scan -> fill -> sort), then copies
 each contact's history from the old list by binary search on the neighbour index, so springs
@@ -11,6 +11,7 @@ import functools
 import warp as wp
 
 from ..model import vec3_type
+from .cells import cell_hash
 from .cohesion import make_cohesion
 from .walls import make_wall_geometry
 
@@ -45,32 +46,28 @@ def make_detection_kernels(scalar, law_key: tuple):
                                particle_theta[b], cap_factor)
         return wp.length(x_in[b] - x_in[a]) < r_a + r_b + reach + skin
 
-    @wp.kernel(module="unique", enable_backward=False)
-    def count_neighbors(
-        grid: wp.uint64,
-        x_in: wp.array(dtype=vec3),
-        particle_radius: wp.array(dtype=scalar),
-        particle_world: wp.array(dtype=wp.int32),
-        particle_liquid: wp.array(dtype=scalar),
-        particle_theta: wp.array(dtype=scalar),
-        cap_factor: scalar,
-        skin: scalar,
-        query_radius: scalar,
-        count_out: wp.array(dtype=wp.int32),
-    ):
-        i = wp.tid()
-        query = wp.hash_grid_query(grid, x_in[i], query_radius, particle_world[i])
-        j = int(0)
-        count = int(0)
-        while wp.hash_grid_query_next(query, j):
-            if j != i:
-                if within_cutoff(x_in, particle_radius, particle_liquid, particle_theta, i, j, cap_factor, skin):
-                    count += 1
-        count_out[i] = count
+    @wp.func
+    def neighbor_bucket(coord: wp.vec3i, k: int, world: wp.int32, mask: wp.int32) -> wp.int32:
+        """Bucket of the k-th of the 27 cells around ``coord`` (k in [0, 27))."""
+        return cell_hash(coord[0] + k % 3 - 1, coord[1] + (k // 3) % 3 - 1, coord[2] + k // 9 - 1, world, mask)
+
+    @wp.func
+    def repeated_bucket(coord: wp.vec3i, k: int, world: wp.int32, mask: wp.int32, bucket: wp.int32) -> bool:
+        """True if an earlier of the 27 cells hashes to the same bucket (visit each bucket once)."""
+        for k2 in range(k):
+            if neighbor_bucket(coord, k2, world, mask) == bucket:
+                return True
+        return False
 
     @wp.kernel(module="unique", enable_backward=False)
-    def fill_neighbors(
-        grid: wp.uint64,
+    def list_neighbors(
+        # Cells:
+        cell_coord: wp.array(dtype=wp.vec3i),
+        bucket_start: wp.array(dtype=wp.int32),
+        bucket_count: wp.array(dtype=wp.int32),
+        sorted_index: wp.array(dtype=wp.int32),
+        mask: wp.int32,
+        # Model:
         x_in: wp.array(dtype=vec3),
         particle_radius: wp.array(dtype=scalar),
         particle_world: wp.array(dtype=wp.int32),
@@ -78,30 +75,52 @@ def make_detection_kernels(scalar, law_key: tuple):
         particle_theta: wp.array(dtype=scalar),
         cap_factor: scalar,
         skin: scalar,
-        query_radius: scalar,
-        count_in: wp.array(dtype=wp.int32),
+        # Fill pass only (fill == 0: count only):
+        fill: int,
         offset_in: wp.array(dtype=wp.int32),
+        total_in: wp.array(dtype=wp.int32),
         capacity: wp.int32,
+        # Out:
+        count_io: wp.array(dtype=wp.int32),
         neighbor_out: wp.array(dtype=wp.int32),
         status: wp.array(dtype=wp.int32),
     ):
+        """Count (fill = 0) or write and sort (fill = 1) each particle's neighbours within cutoff + skin."""
         i = wp.tid()
-        start = offset_in[i]
-        end = start + count_in[i]
-        if i == x_in.shape[0] - 1:
-            status[STATUS_PAIR_NEEDED] = end
+        start = int(0)
+        end = int(0)
+        if fill != 0:
+            start = offset_in[i]
+            end = start + count_io[i]
+            if i == 0:
+                status[STATUS_PAIR_NEEDED] = total_in[0]
+                if total_in[0] > capacity:
+                    status[STATUS_PAIR_OVERFLOW] = 1
             if end > capacity:
-                status[STATUS_PAIR_OVERFLOW] = 1
-        if end > capacity:
-            return
-        query = wp.hash_grid_query(grid, x_in[i], query_radius, particle_world[i])
-        j = int(0)
+                # This particle's list does not fit: list no contacts for it, so that no kernel reads or
+                # writes past the buffers. The overflow flag makes the simulator grow the buffers and repeat.
+                count_io[i] = 0
+                return
+        coord = cell_coord[i]
+        world = particle_world[i]
         slot = start
-        while wp.hash_grid_query_next(query, j):
-            if j != i:
-                if within_cutoff(x_in, particle_radius, particle_liquid, particle_theta, i, j, cap_factor, skin):
-                    neighbor_out[slot] = j
-                    slot += 1
+        found = int(0)
+        for k in range(27):
+            bucket = neighbor_bucket(coord, k, world, mask)
+            if not repeated_bucket(coord, k, world, mask, bucket):
+                first = bucket_start[bucket]
+                for q in range(first, first + bucket_count[bucket]):
+                    j = sorted_index[q]
+                    if j != i and particle_world[j] == world:
+                        if within_cutoff(x_in, particle_radius, particle_liquid, particle_theta, i, j, cap_factor,
+                                         skin):
+                            if fill != 0:
+                                neighbor_out[slot] = j
+                                slot += 1
+                            found += 1
+        if fill == 0:
+            count_io[i] = found
+            return
         # Insertion sort by neighbour index: a deterministic order, and binary search for history.
         for s in range(start + 1, end):
             key = neighbor_out[s]
@@ -230,4 +249,4 @@ def make_detection_kernels(scalar, law_key: tuple):
             if wp.static(has_bridges):
                 slot_bridge[base + k] = 0
 
-    return count_neighbors, fill_neighbors, carry_pair_history, rebuild_wall_slots
+    return list_neighbors, carry_pair_history, rebuild_wall_slots

@@ -20,7 +20,12 @@ from ..model import vec3_type
 def make_terms(scalar):
     """Build the contact-term functions for ``scalar`` (wp.float32 or wp.float64)."""
     vec3 = vec3_type(scalar)
+    # Constants are folded here in Python (float64): inside a kernel, arithmetic on literals such as
+    # ``scalar(4.0 / 3.0)`` is evaluated in float32 first, which would cap the float64 variant at
+    # float32 accuracy (a 3e-8 relative error in every Hertz force).
     damping_factor = scalar(2.0 * math.sqrt(5.0 / 6.0))
+    four_thirds = scalar(4.0 / 3.0)
+    one_third = scalar(1.0 / 3.0)
     tiny = scalar(1.0e-30)
 
     @wp.func
@@ -35,7 +40,7 @@ def make_terms(scalar):
     @wp.func
     def hertz_normal(delta: scalar, r_eff: scalar, e_eff: scalar) -> scalar:
         """Hertz elastic normal force (4/3) E* sqrt(R* delta) delta [N]."""
-        return scalar(4.0 / 3.0) * e_eff * wp.sqrt(r_eff * delta) * delta
+        return four_thirds * e_eff * wp.sqrt(r_eff * delta) * delta
 
     @wp.func
     def damping_coefficient(stiffness: scalar, m_eff: scalar, beta: scalar) -> scalar:
@@ -101,7 +106,7 @@ def make_terms(scalar):
     @wp.func
     def rupture_distance(volume: scalar, theta: scalar, cap: scalar) -> scalar:
         """(1 + 0.5 theta) V^(1/3) (Eq. 9), limited to ``cap`` [m] (pass a huge cap for none)."""
-        d = (scalar(1.0) + scalar(0.5) * theta) * wp.pow(volume, scalar(1.0 / 3.0))
+        d = (scalar(1.0) + scalar(0.5) * theta) * wp.pow(volume, one_third)
         return wp.min(d, cap)
 
     @wp.func

@@ -17,6 +17,7 @@ def make_wall_geometry(scalar):
     A plane is one-sided: the distance is signed, negative behind the plane.
     """
     vec3 = vec3_type(scalar)
+    bary_eps = scalar(1.0e-6)  # barycentric margin: closer to an edge, use the edge/vertex closest point
 
     @wp.func
     def wall_distance(kind: wp.int32, mesh: wp.uint64, point: vec3, normal: vec3, offset: vec3, x: vec3,
@@ -28,6 +29,18 @@ def make_wall_geometry(scalar):
         q = wp.mesh_query_point_no_sign(mesh, pf, wp.float32(max_dist))
         if not q.result:
             return scalar(0.0), vec3(scalar(0.0), scalar(0.0), scalar(1.0)), False
+        w_bary = scalar(1.0) - scalar(q.u) - scalar(q.v)
+        if scalar(q.u) > bary_eps and scalar(q.v) > bary_eps and w_bary > bary_eps:
+            # Closest point inside the face: project onto the face plane. The barycentric point
+            # from mesh_eval_position carries a float32 error of ~1e-7 of the triangle size
+            # laterally, which tilts the contact normal (a flat mesh would differ from a plane).
+            fn = wp.mesh_eval_face_normal(mesh, q.face)
+            p0 = wp.mesh_get_point(mesh, q.face * 3)
+            normal = vec3(scalar(fn[0]), scalar(fn[1]), scalar(fn[2]))
+            signed = wp.dot(p - vec3(scalar(p0[0]), scalar(p0[1]), scalar(p0[2])), normal)
+            if signed >= scalar(0.0):
+                return signed, -normal, True
+            return -signed, normal, True
         cp = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
         closest = vec3(scalar(cp[0]), scalar(cp[1]), scalar(cp[2]))
         away = p - closest

@@ -1,0 +1,51 @@
+"""Quick drawdown test from Python: build, run, and print the study's four metrics.
+
+Runs the quick preset (the study's box and particle sizes coarse-grained x2.25, ~2,400 particles,
+surface tension scaled to keep the bulk cohesive stress) with the Easo liquid bridge. A few minutes
+on one CPU core; seconds on a GPU. The settled packing is cached, so a second run starts at once.
+
+    python examples/quick_drawdown.py [--device cuda:0] [--surface-tension 1.8]
+"""
+
+import argparse
+
+import numpy as np
+
+import warp_dem as wd
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--surface-tension", type=float, default=1.8, help="ST at the study's scale [N/m]")
+    parser.add_argument("--end-time", type=float, default=2.5, help="longest run after gate opening [s]")
+    args = parser.parse_args()
+
+    config = wd.scenes.DrawdownConfig(coarse_graining=2.25, end_time=args.end_time)
+    law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=args.surface_tension))
+    dd = wd.scenes.build_drawdown(config, law, device=args.device, log=print)
+    sim = dd.sim
+    mass = dd.model.mass_host
+    times, upper_mass = [], []
+
+    def record(d):
+        times.append(d.time)
+        upper_mass.append(float(mass[d.upper.contains(sim.positions())].sum()))
+
+    info = dd.run(on_interval=record)
+    m0 = upper_mass[0]
+    width = config.upper_width
+    bins = max(8, round(width / (2 * dd.model.radius_host.mean())))
+    x = wd.metrics.bin_centres(-width / 2, width / 2, bins)
+    h = wd.metrics.surface_profile(sim, -width / 2, width / 2, bins, dd.upper)
+    slot = (-config.slot_width / 2, config.slot_width / 2)
+    sa = wd.metrics.shear_angle(x, h, slot, 0.0)["chord_deg"]
+    aor = wd.metrics.angle_of_repose(sim.x, dd.model.particle_radius, dd.lower, slot_edges=slot,
+                                     velocities=sim.v, floor_z=-config.lower_drop)["aor_deg"]
+    flow = wd.metrics.flow_time(np.array(times), np.array(upper_mass), m0)
+    print(f"{info.reason} after {info.time:.2f} s ({info.wall_time:.0f} s wall): mass loss "
+          f"{100 * (1 - upper_mass[-1] / m0):.1f}%, SA {sa:.1f} deg, AoR {aor:.1f} deg, flow time {flow:.2f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,271 @@
+"""Checkpoint and restart: bitwise resume (also after SIGKILL), registered recorders, refusal of bad files."""
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import warp_dem as wd
+from warp_dem import checkpoint as ck
+from warp_dem import metrics as M
+
+RIGID = wd.Material(young_modulus=math.inf, friction=0.35, rolling_friction=0.1)
+TESTS = os.path.dirname(os.path.abspath(__file__))
+
+
+def scene(law=None, *, seed=3, device="cpu", **sim_kw):
+    """Two worlds of 48 jittered, moving spheres on a floor, with a sliding mesh gate: every kind of state.
+
+    World strengths differ (per-world cohesion), the gate moves (wall offsets, wall-slot history),
+    particles collide and roll (springs, rolling springs, bridges, list rebuilds).
+    """
+    rng = np.random.default_rng(seed)
+    law = law or wd.ContactLaw(rolling=True, cohesion=wd.SJKR(10e5))
+    b = wd.ModelBuilder()
+    mat = wd.Material(restitution=0.4, friction=0.5, rolling_friction=0.2)
+    g = np.arange(4) * 0.0105 + 0.006
+    sites = np.stack(np.meshgrid(g, g, g[:3], indexing="ij"), -1).reshape(-1, 3) + np.array([0, 0, 0.012])
+    for _ in range(2):
+        b.begin_world()
+        pos = sites + rng.uniform(-2e-4, 2e-4, sites.shape)
+        b.add_particles(pos, rng.uniform(0.0044, 0.005, len(pos)), mat, velocities=rng.normal(0, 0.3, pos.shape))
+    b.add_plane((0, 0, 0), (0, 0, 1), RIGID, name="floor")
+    verts = np.array([[0.0, 0.0, 0.006], [0.05, 0.0, 0.006], [0.05, 0.05, 0.006], [0.0, 0.05, 0.006]])
+    b.add_mesh_wall(verts, [[0, 1, 2], [0, 2, 3]], RIGID, velocity=(0.5, 0.0, 0.0), name="gate")
+    sim_kw.setdefault("check_interval", 40)
+    strength = [law.cohesion.strength, 0.5 * law.cohesion.strength] if law.cohesion is not None else None
+    return wd.Simulator(b.finalize(device), law, 1e-5, world_strength=strength,
+                        bounds=((-0.1, -0.1, -0.05), (0.2, 0.2, 0.2)), **sim_kw)
+
+
+PAIR_BUFFERS = ("contact_neighbor", "contact_spring", "contact_roll", "contact_bridge")
+
+
+def state_of(sim) -> dict:
+    """Every evolving array; pair buffers trimmed to the listed contacts (the tail is scratch left-overs)."""
+    out = {k: v.numpy().copy() for k, v in sim.state_arrays().items()}
+    listed = int(out["contact_count"].sum())
+    for k in PAIR_BUFFERS:
+        if len(out[k]) > 1:  # one-element placeholders of disabled terms stay whole
+            out[k] = out[k][:listed]
+    return out
+
+
+def assert_same_state(a, b):
+    sa, sb = state_of(a), state_of(b)
+    assert set(sa) == set(sb)
+    for k in sa:
+        assert sa[k].shape == sb[k].shape and np.array_equal(sa[k], sb[k]), k
+    assert a.step_count == b.step_count
+
+
+@pytest.mark.parametrize("law", [wd.ContactLaw(rolling=True, cohesion=wd.SJKR(10e5)),
+                                 wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))],
+                         ids=["sjkr", "elb"])
+def test_resume_is_bitwise_identical(tmp_path, law):
+    reference = scene(law)
+    reference.step(1200)
+    run = scene(law)
+    run.step(530)  # not a multiple of check_interval: a partial interval before the save
+    path = run.save(tmp_path / "run.npz", meta={"phase": "settle"}, extra={"note": np.arange(3)})
+    resumed = wd.Simulator.load(path, device="cpu")
+    assert resumed.step_count == 530 and resumed.time == pytest.approx(530e-5)
+    assert resumed.checkpoint_meta == {"phase": "settle"}
+    assert np.array_equal(resumed.checkpoint_extra["note"], np.arange(3))
+    assert_same_state(run, resumed)
+    resumed.step(670)
+    run.step(670)
+    assert run.rebuild_count > 3 and reference.contact_pairs().shape[0] > 20  # history really was exercised
+    assert np.any(reference.contacts.spring.numpy() != 0)
+    if law.has_bridges:
+        assert reference.bridges_formed > 0
+    # np.array_equal, no tolerance: the same device, the same inputs, the same kernels.
+    assert_same_state(reference, resumed)
+    assert_same_state(reference, run)  # saving does not perturb the run
+    assert np.array_equal(reference.wall_offsets(), resumed.wall_offsets())
+
+
+def test_load_state_into_existing_simulator_and_scene_mismatch(tmp_path):
+    run = scene()
+    run.step(200)
+    path = run.save(tmp_path / "a.npz")
+    run.step(300)
+    other = scene()
+    other.load_state(path)
+    other.step(300)
+    assert_same_state(run, other)
+    # A scene with another particle count is refused with the counts.
+    b = wd.ModelBuilder()
+    b.add_particles([(0, 0, 0.1), (0.05, 0, 0.1)], 0.005, wd.Material())
+    small = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(rolling=True, cohesion=wd.SJKR(10e5)), 1e-5)
+    with pytest.raises(wd.CheckpointError, match="96 particles, this simulator has 2"):
+        small.load_state(path)
+    with pytest.raises(wd.CheckpointError, match="law"):
+        scene(wd.ContactLaw(rolling=False)).load_state(path)
+
+
+class Counter:
+    """A minimal registered object: a device array, restored in place."""
+
+    def __init__(self):
+        import warp as wp
+
+        self.data = wp.array(np.arange(4, dtype=np.float32), device="cpu")
+
+    def state_arrays(self):
+        return {"data": self.data}
+
+
+def test_registered_recorder_and_objects_resume_bitwise(tmp_path):
+    def recorder(sim):
+        return M.Recorder(sim, every=20, capacity=4, regions={"low": M.Region((-1, -1, -1), (1, 1, 0.02))})
+
+    reference = scene()
+    rec_ref = recorder(reference)
+    reference.step(800)
+    run = scene()
+    rec = recorder(run)
+    counter = Counter()
+    counter.data.assign(np.array([1, 2, 3, 4], dtype=np.float32))
+    run.register_state("recorder", rec)
+    run.register_state("counter", counter)
+    run.step(400)
+    path = run.save(tmp_path / "r.npz")
+    resumed = wd.Simulator.load(path)
+    rec2 = recorder(resumed)
+    resumed.register_state("recorder", rec2)  # restores the saved rows
+    counter2 = Counter()
+    resumed.register_state("counter", counter2)
+    assert np.array_equal(counter2.data.numpy(), [1, 2, 3, 4])
+    resumed.step(400)
+    a, b = rec_ref.arrays(), rec2.arrays()
+    assert len(a["time"]) == 40
+    for k in a:
+        assert np.array_equal(a[k], b[k], equal_nan=True), k
+
+
+def test_bad_files_are_refused_with_a_clear_message(tmp_path):
+    sim = scene()
+    sim.step(40)
+    path = sim.save(tmp_path / "good.npz")
+    raw = open(path, "rb").read()
+    # Truncated (a crash while copying the file elsewhere, a full disk).
+    (tmp_path / "cut.npz").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(wd.CheckpointError, match="truncated or corrupt"):
+        wd.Simulator.load(tmp_path / "cut.npz")
+    # One flipped byte deep in the array data: the zip CRC or the checksum catches it.
+    flipped = bytearray(raw)
+    flipped[len(raw) // 3] ^= 0xFF
+    (tmp_path / "flip.npz").write_bytes(bytes(flipped))
+    with pytest.raises(wd.CheckpointError, match="corrupt|checksum|manifest"):
+        wd.Simulator.load(tmp_path / "flip.npz")
+    # Another format version, a foreign npz, a missing file.
+    header, arrays = ck.read(path)
+    header["version"] = 99
+    _write(tmp_path / "v99.npz", header, arrays)
+    with pytest.raises(wd.CheckpointError, match="format version 99"):
+        wd.Simulator.load(tmp_path / "v99.npz")
+    np.savez(tmp_path / "foreign.npz", x=np.zeros(3))
+    with pytest.raises(wd.CheckpointError, match="not a warp_dem checkpoint"):
+        wd.Simulator.load(tmp_path / "foreign.npz")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        wd.Simulator.load(tmp_path / "missing.npz")
+    # Arrays consistent with the manifest and checksum but not with the particle count.
+    header, arrays = ck.read(path)
+    arrays["state/x"] = arrays["state/x"][:-1]
+    header["manifest"]["state/x"][1][0] -= 1
+    header["checksum"] = ck._checksum(arrays)
+    _write(tmp_path / "short.npz", header, arrays)
+    with pytest.raises(wd.CheckpointError, match="holds 95 particles, the header says 96"):
+        wd.Simulator.load(tmp_path / "short.npz")
+    with pytest.raises(ValueError, match="overrides"):
+        wd.Simulator.load(path, colour="red")
+    with pytest.raises(ValueError, match="path="):
+        sim.save(tmp_path / "no_such_dir" / "x.npz")
+
+
+def _write(path, header, arrays):
+    import json
+
+    out = dict(arrays)
+    out["__meta__"] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+    np.savez(path, **out)
+
+
+def test_write_is_atomic(tmp_path, monkeypatch):
+    sim = scene()
+    path = sim.save(tmp_path / "c.npz")
+    before = open(path, "rb").read()
+    sim.step(40)
+
+    def crash(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez", crash)
+    with pytest.raises(OSError, match="disk full"):
+        sim.save(path)
+    assert open(path, "rb").read() == before  # the old checkpoint is untouched
+    assert os.listdir(tmp_path) == ["c.npz"]  # no temporary file left behind
+
+
+def test_periodic_checkpoint_monitor(tmp_path):
+    sim = scene()
+    sim.monitors.append(ck.PeriodicCheckpoint(str(tmp_path / "c{step:06d}.npz"), every=100,
+                                              meta=lambda s: {"t": s.time}))
+    sim.step(320)
+    assert sorted(os.listdir(tmp_path)) == ["c000120.npz", "c000200.npz", "c000320.npz"]
+    assert wd.Simulator.load(tmp_path / "c000200.npz").checkpoint_meta["t"] == pytest.approx(200e-5)
+
+
+_CHILD = """
+import sys
+import warp as wp
+wp.config.kernel_cache_dir = sys.argv[2]
+wp.config.quiet = True
+wp.init()
+sys.path.insert(0, sys.argv[3])
+import test_checkpoint as t
+from warp_dem.checkpoint import PeriodicCheckpoint
+sim = t.scene()
+saver = PeriodicCheckpoint(sys.argv[1], every=200)
+sim.monitors.append(saver)
+while sim.step_count < 100000:
+    sim.step(40)
+    if saver.last_step == sim.step_count:
+        print("saved", sim.step_count, flush=True)
+"""
+
+
+def test_killed_run_resumes_bitwise(tmp_path):
+    """A run killed with SIGKILL while it checkpoints every 200 steps resumes to the uninterrupted result."""
+    import warp as wp
+
+    path = tmp_path / "live.npz"
+    script = tmp_path / "child.py"
+    script.write_text(_CHILD)
+    child = subprocess.Popen([sys.executable, str(script), str(path), wp.config.kernel_cache_dir, TESTS],
+                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    deadline = time.time() + 120
+    try:
+        for line in child.stdout:
+            if line.startswith("saved") and int(line.split()[1]) >= 800:
+                break
+            assert time.time() < deadline, "child made no progress"
+        os.kill(child.pid, signal.SIGKILL)  # mid-run: it is stepping (and maybe writing) right now
+    finally:
+        child.kill()
+        child.wait()
+    assert child.returncode == -signal.SIGKILL
+    # A kill during a write can leave only an orphan "live.npz.tmp<pid>"; live.npz is always whole.
+    resumed = wd.Simulator.load(path)
+    total = 2000
+    assert 800 <= resumed.step_count < total
+    resumed.step(total - resumed.step_count)
+    reference = scene()
+    reference.step(total)
+    assert_same_state(reference, resumed)

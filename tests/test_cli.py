@@ -1,0 +1,176 @@
+"""``warp-dem drawdown`` end to end on the CPU (reduced case), and its input errors."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from warp_dem import cli
+from warp_dem.io import plots, results
+
+END_TIME = 0.5
+STUDY_PARTICLES = 6000
+# Quick preset (coarse graining 2.25) with 6000 study particles -> 527 particles; 0.5 s after opening.
+ARGS = ["drawdown", "--preset", "quick", "--particles", str(STUDY_PARTICLES), "--end-time", str(END_TIME),
+        "--device", "cpu", "--seed", "3", "--quiet", "--frame-interval", "0.05"]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("drawdown")
+    cache = tmp_path_factory.mktemp("cache")
+    code = cli.main(ARGS + ["--out", str(out), "--cache-dir", str(cache), "--vtk"])
+    assert code == 0
+    return out
+
+
+def test_metrics_csv_content(run_dir):
+    data = results.read_csv(run_dir / "metrics.csv")
+    for col in ("time", "mass_loss", "volume_loss", "deformation_index", "bulk_density_upper", "n_ca_all",
+                "n_ca_upper", "n_ca_lower", "mean_contact_force_all", "kinetic_energy"):
+        assert col in data, col
+    t = data["time"]
+    assert t[0] == pytest.approx(0.0, abs=1e-9)
+    assert np.all(np.diff(t) > 0)
+    assert t[-1] == pytest.approx(END_TIME, abs=0.011)
+    assert np.allclose(np.diff(t), 0.01, rtol=1e-3)  # one row per 0.01 s
+    ml = data["mass_loss"]
+    assert ml[0] == 0.0 and np.all((ml >= 0) & (ml <= 1))
+    assert np.all(np.diff(ml) >= -1e-12)  # nothing climbs back into the upper box
+    assert ml[-1] > 0.05
+    assert np.all((data["volume_loss"] >= -0.05) & (data["volume_loss"] <= 1))
+    assert np.all((data["deformation_index"] >= 0) & (data["deformation_index"] <= 1))
+    assert data["deformation_index"][-1] > 0.1
+    rho = data["bulk_density_upper"]
+    assert 800 < rho[0] < 2000  # loose wet packing: solid fraction about 0.4-0.6 of 2750 kg/m^3
+    assert np.all(data["n_ca_all"] >= 0) and 2.0 < data["n_ca_upper"][0] < 8.0
+    assert np.all(data["kinetic_energy"] >= 0) and data["kinetic_energy"].max() > 10 * data["kinetic_energy"][0]
+    # Mass is conserved between the two boxes and the stream.
+    assert np.all(data["mass_upper"] + data["mass_lower"] <= data["mass_upper"][0] * (1 + 1e-9))
+
+
+def test_summary_content(run_dir):
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["particle_count"] == round(STUDY_PARTICLES / 2.25**3)
+    assert s["steps"] == math.ceil(END_TIME / s["config"]["time_step"] - 1e-9)
+    assert s["device"] == "cpu" and s["config"]["coarse_graining"] == 2.25
+    csv_final = results.read_csv(run_dir / "metrics.csv")["mass_loss"][-1]
+    assert s["mass_loss"] == pytest.approx(csv_final) and 0.05 < s["mass_loss"] < 1
+    assert 20 < s["shear_angle_deg"] < 90
+    # At 0.5 s the lower box holds the first layer of the heap: the AoR is defined once the heap
+    # is a few diameters tall, and must then be a plausible angle.
+    d_max = s["config"]["diameter_range"][1]
+    assert 0 < s["heap_height_m"] < 0.15
+    if s["heap_height_m"] > 3 * d_max:
+        assert 0 < s["angle_of_repose_deg"] < 80
+    else:
+        assert s["angle_of_repose_deg"] is None or 0 < s["angle_of_repose_deg"] < 80
+    assert s["flow_time_s"] is None or 0 < s["flow_time_s"] <= END_TIME  # None: still flowing at the end
+    assert 0 < s["n_peak"] < 12
+    assert 0.2 < s["porosity_lower"] <= 1.0
+    assert s["wall_time_s"] > 0 and s["stop_reason"] in ("at_rest", "end_time")
+    assert s["law"]["cohesion"] == "elb"
+    assert s["law"]["cohesion_params"]["surface_tension"] == pytest.approx(1.8 * 2.25)  # stress scaling
+
+
+def test_figures_are_images_of_the_expected_size(run_dir):
+    import matplotlib.image as mpimg
+
+    for name, kind in (("losses", "losses"), ("density_contacts", "density_contacts"),
+                       ("contact_distribution", "contact_distribution"), ("side_views", "side_views")):
+        img = mpimg.imread(run_dir / f"{name}.png")
+        w, h = plots.SIZES[kind]
+        assert img.shape[:2] == (h, w), name
+        assert img[..., :3].std() > 0.05, name  # not blank
+
+
+def test_usd_has_every_particle(run_dir):
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(run_dir / "drawdown.usd"))
+    pts = UsdGeom.Points(stage.GetPrimAtPath("/World/Particles"))
+    codes = pts.GetPointsAttr().GetTimeSamples()
+    assert len(codes) >= int(END_TIME / 0.05)
+    n = round(STUDY_PARTICLES / 2.25**3)
+    for c in (codes[0], codes[-1]):
+        assert len(pts.GetPointsAttr().Get(c)) == n
+    assert len(pts.GetWidthsAttr().Get()) == n
+    assert stage.GetPrimAtPath("/World/Walls/gate").IsValid()
+
+
+def test_vtk_series_written(run_dir):
+    pvd = run_dir / "vtk" / "particles.pvd"
+    assert pvd.is_file()
+    from warp_dem.io.vtk import read_pvd
+
+    entries = read_pvd(pvd)
+    assert len(entries) >= int(END_TIME / 0.05)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["drawdown", "--model", "jkr"], "invalid choice"),
+    (["drawdown", "--dt", "0"], "--dt must be > 0"),
+    (["drawdown", "--end-time=-1"], "--end-time must be > 0"),
+    (["drawdown", "--surface-tension", "abc"], "--surface-tension must be a number"),
+    (["drawdown", "--preset", "huge"], "invalid choice"),
+    (["drawdown", "--coarse-graining", "0.5"], "--coarse-graining must be >= 1"),
+    (["drawdown", "--contact-angle", "120"], "--contact-angle must be in [0, 90]"),
+    ([], "required"),
+])
+def test_bad_arguments_exit_with_a_clear_message(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(argv)
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_bad_device_is_reported(tmp_path, capsys):
+    code = cli.main(["drawdown", "--device", "cuda:7", "--out", str(tmp_path), "--quiet"])
+    assert code == 2
+    assert "--device 'cuda:7' is not available" in capsys.readouterr().err
+
+
+def test_inconsistent_geometry_is_reported(tmp_path, capsys):
+    # Coarse graining x10 makes particles larger than the slot allows.
+    code = cli.main(["drawdown", "--coarse-graining", "10", "--out", str(tmp_path), "--device", "cpu", "--quiet"])
+    assert code == 2
+    assert "slot_width" in capsys.readouterr().err
+
+
+def test_resume_continues_the_run_exactly(tmp_path):
+    cache = tmp_path / "cache"
+    base = ["drawdown", "--preset", "quick", "--particles", "3000", "--device", "cpu", "--quiet",
+            "--cache-dir", str(cache), "--checkpoint-interval", "0.05"]
+    split, straight = tmp_path / "split", tmp_path / "straight"
+    assert cli.main(base + ["--end-time", "0.1", "--out", str(split)]) == 0
+    assert (split / "checkpoint.npz").is_file()
+    first = results.read_csv(split / "metrics.csv")
+    assert first["time"][-1] == pytest.approx(0.1, abs=1e-3)
+    assert cli.main(["drawdown", "--resume", str(split), "--end-time", "0.2", "--quiet"]) == 0
+    resumed = results.read_csv(split / "metrics.csv")
+    assert resumed["time"][-1] == pytest.approx(0.2, abs=1e-3)
+    n = len(first["time"])
+    assert np.array_equal(resumed["mass_upper"][:n], first["mass_upper"])
+    assert json.loads((split / "summary.json").read_text())["resumed"] is True
+    assert (split / "drawdown_resume.usd").is_file()
+    # The same run without the break gives the same series.
+    assert cli.main(base + ["--end-time", "0.2", "--out", str(straight)]) == 0
+    whole = results.read_csv(straight / "metrics.csv")
+    for col in ("time", "mass_upper", "kinetic_energy", "n_ca_all"):
+        assert np.allclose(resumed[col], whole[col], rtol=1e-6, atol=1e-12), col
+
+
+def test_resume_without_checkpoint_is_reported(tmp_path, capsys):
+    assert cli.main(["drawdown", "--resume", str(tmp_path), "--quiet"]) == 2
+    assert "no checkpoint.npz" in capsys.readouterr().err
+
+
+def test_progress_bar_text():
+    import io
+
+    stream = io.StringIO()
+    bar = cli.ProgressBar("run", 2.0, stream=stream, min_interval=0.0)
+    bar.draw(0.5, 1000, 2.0)
+    text = stream.getvalue()
+    assert text.startswith("\rrun [") and "0.500/2.000 s" in text and "500 steps/s" in text and "left 6s" in text

@@ -1,0 +1,235 @@
+"""Neighbour lists: brute-force agreement, history across rebuilds, capacity growth, worlds."""
+
+import math
+
+import numpy as np
+import pytest
+import reference as ref
+from simtools import RADIUS, evaluate, material, pair_scene
+
+import warp_dem as wd
+
+NO_GRAVITY = (0.0, 0.0, 0.0)
+
+
+def random_packing(rng, n=200, box=0.06, r_lo=0.002, r_hi=0.006):
+    """Random polydisperse centres (overlaps allowed) in a cube [m]."""
+    return rng.uniform(0, box, (n, 3)), rng.uniform(r_lo, r_hi, n)
+
+
+def brute_force_pairs(x, r, reach):
+    """All pairs (i < j) with centre distance below R_i + R_j + reach_ij, by O(N^2) NumPy."""
+    d = np.linalg.norm(x[:, None] - x[None, :], axis=-1)
+    i, j = np.triu_indices(len(x), 1)
+    keep = d[i, j] < r[i] + r[j] + reach[i, j]
+    return {(int(a), int(b)) for a, b in zip(i[keep], j[keep])}
+
+
+@pytest.mark.parametrize("kind", ["none", "elb"])
+def test_neighbour_list_matches_brute_force(kind):
+    """Every interacting pair is listed, and nothing beyond cutoff + skin is."""
+    rng = np.random.default_rng(21)
+    x, r = random_packing(rng)
+    b = wd.ModelBuilder()
+    b.add_particles(x, r, material())
+    skin = 1e-4  # smaller than the bridge reach (0.4-1.2 mm), so a list without the reach fails
+    f_liq, theta = 0.05, math.radians(40.0)
+    law = wd.ContactLaw(cohesion=wd.EasoBridge(liquid_fraction=f_liq, contact_angle=theta) if kind == "elb" else None)
+    # Random centres overlap deeply: accept them (no steps are taken).
+    sim = wd.Simulator(b.finalize("cpu"), law, dt=1e-7, gravity=NO_GRAVITY, skin=skin, initial_overlap_limit=None,
+                       time_step_check="off")
+    x32 = sim.positions()  # the float32 positions the kernels saw
+    n = len(r)
+    reach = np.zeros((n, n))
+    if kind == "elb":
+        for i in range(n):
+            for j in range(i + 1, n):
+                reach[i, j] = ref.rupture_distance(ref.bridge_volume(r[i], r[j], f_liq, f_liq), theta, r[i] + r[j])
+    listed = {tuple(p) for p in sim.contact_pairs().tolist()}
+    must = brute_force_pairs(x32, r, reach)
+    # float32 distances: pairs within 1e-7 m of a threshold may fall either way; none are here.
+    may = brute_force_pairs(x32, r, reach + skin + 1e-7)
+    assert len(must) > 100  # a dense packing with many contacts
+    assert must <= listed, f"missing pairs: {sorted(must - listed)[:5]}"
+    assert listed <= may, f"pairs beyond cutoff + skin: {sorted(listed - may)[:5]}"
+    # And the list is symmetric: each pair sits in both particles' lists.
+    c = sim.contacts
+    offs, cnt, nb = c.offset.numpy(), c.count.numpy(), c.neighbor.numpy()
+    directed = {(i, int(j)) for i in range(n) for j in nb[offs[i]:offs[i] + cnt[i]]}
+    assert all((j, i) in directed for i, j in directed)
+
+
+def sliding_pair(rebuild_every_step, steps=300):
+    """Two spheres pressed together and sheared (no gravity); optionally rebuilt every step."""
+    mat = material(restitution=0.5, friction=0.5)
+    b = wd.ModelBuilder()
+    b.add_particle((-RADIUS + 1e-6, 0, 0), RADIUS, mat, velocity=(0.01, 0.05, 0.0))
+    b.add_particle((RADIUS - 1e-6, 0, 0), RADIUS, mat, velocity=(-0.01, -0.05, 0.0))
+    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(rolling=True), dt=1e-6, gravity=NO_GRAVITY, skin=0.01)
+    springs = []
+    for _ in range(steps):
+        if rebuild_every_step:
+            sim.rebuild_flag.fill_(1)
+        sim.step(1)
+        springs.append(sim.contacts.spring.numpy()[:2].copy())
+    return sim, np.array(springs)
+
+
+def test_history_survives_rebuild():
+    """Rebuilding the list every step changes nothing: the tangential spring is carried exactly."""
+    sim_a, springs_a = sliding_pair(False)
+    sim_b, springs_b = sliding_pair(True)
+    assert sim_a.rebuild_count == 1  # the large skin: no rebuild after the initial one
+    assert sim_b.rebuild_count > 300
+    assert np.abs(springs_a).max() > 1e-8  # the spring was loaded (a sheared contact)
+    assert np.array_equal(springs_a, springs_b)
+    assert np.array_equal(sim_a.positions(), sim_b.positions())
+    assert np.array_equal(sim_a.angular_velocities(), sim_b.angular_velocities())
+    # The spring value right before and after one forced rebuild, with no step between.
+    before = sim_b.contacts.spring.numpy()[:2].copy()
+    sim_b._rebuild()
+    assert np.array_equal(before, sim_b.contacts.spring.numpy()[:2])
+
+
+def test_bridge_survives_rebuild():
+    """A liquid bridge at a positive gap is never dropped by a rebuild."""
+    law = wd.ContactLaw(cohesion=wd.EasoBridge(surface_tension=1.8, liquid_fraction=0.05))
+    sim = wd.Simulator(pair_scene(material(), gap=-1e-6), law, dt=1e-6, gravity=NO_GRAVITY, skin=1e-4)
+    d_rup = 0.1 * 2 * RADIUS  # the cap governs at f = 0.05
+    x = np.array([[-RADIUS - 0.4 * d_rup, 0, 0], [RADIUS + 0.4 * d_rup, 0, 0]])  # gap 0.8 D_rupture >> skin
+    f1, _ = evaluate(sim, x)
+    assert sim.live_bridges == 1 and f1[0, 0] > 0
+    for _ in range(3):
+        sim._rebuild()
+        assert sim.live_bridges == 1
+    f2, _ = evaluate(sim, x, rebuild=True)
+    assert np.array_equal(f1, f2)
+
+
+def dense_packing(seed=4, n=150):
+    rng = np.random.default_rng(seed)
+    side = int(math.ceil(n ** (1 / 3)))
+    grid = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)[:n] * 0.0098
+    pos = grid + rng.uniform(-2e-4, 2e-4, grid.shape)
+    b = wd.ModelBuilder()
+    mat = material(restitution=0.3, friction=0.5, rolling_friction=0.2)
+    b.add_particles(pos, rng.uniform(0.0049, 0.00505, n), mat, velocities=rng.normal(scale=0.3, size=(n, 3)))
+    b.add_plane((0, 0, -0.006), (0, 0, 1), mat)
+    return b.finalize("cpu")
+
+
+def run_dense(pair_capacity, steps=400):
+    law = wd.ContactLaw(cohesion=wd.EasoBridge(surface_tension=1.8))
+    sim = wd.Simulator(dense_packing(), law, dt=1e-5, pair_capacity=pair_capacity, initial_overlap_limit=None)
+    sim.step(steps)
+    return sim
+
+
+def test_capacity_overflow_grows():
+    """A tiny pair capacity grows at construction and gives the large-capacity result bit for bit."""
+    small = run_dense(4)
+    large = run_dense(100_000)
+    assert small.contacts.capacity > 4
+    assert small.contacts.capacity >= int(small.contacts.count.numpy().sum())
+    assert int(large.contacts.count.numpy().sum()) > 250  # a dense packing: far above the capacity of 4
+    assert np.array_equal(small.positions(), large.positions())
+    assert np.array_equal(small.velocities(), large.velocities())
+    assert small.bridges_formed == large.bridges_formed > 0
+
+
+def converging_column(spacing_xy):
+    """80 spheres on a 4x4x5 lattice, thrown towards the column axis and falling on a floor."""
+    mat = material(restitution=0.3, friction=0.5)
+    b = wd.ModelBuilder()
+    grid = np.stack(np.meshgrid(np.arange(4), np.arange(4), np.arange(5), indexing="ij"), -1).reshape(-1, 3)
+    pos = grid * [spacing_xy, spacing_xy, 0.0109] + [0, 0, 0.0055]
+    inward = -(grid - 1.5) * [1, 1, 0] * 0.2
+    b.add_particles(pos, 0.005, mat, velocities=inward + [0, 0, -0.3])
+    b.add_plane((0, 0, 0), (0, 0, 1), mat)
+    return b.finalize("cpu")
+
+
+def test_capacity_overflow_mid_run():
+    """Overflow during a run: the interval is repeated with larger buffers, the result unchanged.
+
+    The capacity is set just above the initial need (vertical neighbours only), so the run starts
+    tight; as the column converges new pairs appear and the buffers must grow mid-run.
+    """
+    probe = wd.Simulator(converging_column(0.013), wd.ContactLaw(), dt=1e-5, skin=1e-3)
+    initial_need = int(probe.contacts.count.numpy().sum())
+    assert initial_need >= 60  # vertical neighbours are listed from the start
+    grown = wd.Simulator(converging_column(0.013), wd.ContactLaw(), dt=1e-5, skin=1e-3, pair_capacity=initial_need + 4)
+    grown.step(1500)
+    large = wd.Simulator(converging_column(0.013), wd.ContactLaw(), dt=1e-5, skin=1e-3, pair_capacity=100_000)
+    large.step(1500)
+    final_need = int(large.contacts.count.numpy().sum())
+    assert final_need > initial_need + 4  # the run really needed more than the initial capacity
+    assert grown.contacts.capacity >= final_need
+    assert np.array_equal(grown.positions(), large.positions())
+    assert np.array_equal(grown.velocities(), large.velocities())
+
+
+def test_capacity_overflow_is_never_silent():
+    """A sudden overflow that cannot be repeated raises CapacityError naming pair_capacity."""
+    # Spacing 12 mm: nothing listed at first, so the simulator keeps no snapshot; the pairs
+    # formed in the collapse overflow a capacity of 8 within one interval.
+    sim = wd.Simulator(converging_column(0.012), wd.ContactLaw(), dt=1e-5, skin=1e-3, pair_capacity=8)
+    with pytest.raises(wd.CapacityError, match="pair_capacity"):
+        sim.step(1500)
+
+
+def test_worlds_do_not_interact():
+    """Particles of different worlds at the same coordinates never interact."""
+    mat = material(restitution=0.5)
+    b = wd.ModelBuilder()
+    for _ in range(3):
+        b.begin_world()
+        b.add_particle((0, 0, RADIUS), RADIUS, mat, velocity=(0.3, 0, 0))
+    b.add_plane((0, 0, 0), (0, 0, 1), mat)
+    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), dt=1e-5)
+    assert sim.model.world_count == 3
+    assert len(sim.contact_pairs()) == 0  # coincident centres, yet no pair
+    sim.step(200)
+    v = sim.velocities()
+    assert np.array_equal(v[0], v[1]) and np.array_equal(v[1], v[2])
+    assert np.all(np.isfinite(v)) and abs(v[0, 0] - 0.3) < 0.1  # no explosive overlap force
+
+
+def small_world(b, mat, seed, n=20):
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(0, 0.025, (n, 3)) + [0, 0, 0.0055]
+    keep = [0]
+    for k in range(1, n):  # reject initial overlaps
+        if np.all(np.linalg.norm(pos[keep] - pos[k], axis=1) > 0.0102):
+            keep.append(k)
+    vel = rng.normal(scale=0.3, size=(len(keep), 3)) - [0, 0, 0.5]
+    b.add_particles(pos[keep], 0.005, mat, velocities=vel)
+    return len(keep)
+
+
+def test_world_in_batch_equals_world_alone():
+    """One world inside a batch of three gives bit-identical results to the same world alone."""
+    mat = material(restitution=0.3, friction=0.5, rolling_friction=0.2)
+    law = wd.ContactLaw(cohesion=wd.SJKR(energy_density=18e5))
+    b = wd.ModelBuilder()
+    counts = []
+    for seed in (1, 2, 3):
+        b.begin_world()
+        counts.append(small_world(b, mat, seed))
+    b.add_plane((0, 0, 0), (0, 0, 1), mat)
+    batch = wd.Simulator(b.finalize("cpu"), law, dt=1e-5, world_strength=[18e5, 5e5, 0.0], skin=1e-3)
+    batch.step(2000)
+    alone_b = wd.ModelBuilder()
+    small_world(alone_b, mat, 2)
+    alone_b.add_plane((0, 0, 0), (0, 0, 1), mat)
+    alone = wd.Simulator(alone_b.finalize("cpu"), wd.ContactLaw(cohesion=wd.SJKR(energy_density=5e5)), dt=1e-5,
+                         skin=1e-3)
+    touched = 0.0
+    for _ in range(20):
+        alone.step(100)
+        touched = max(touched, float(np.abs(alone.forces()).max()))
+    s = slice(counts[0], counts[0] + counts[1])
+    assert touched > 0  # contacts (floor or pairs) acted during the run
+    assert alone.rebuild_count > 1 and batch.rebuild_count > 1
+    assert np.array_equal(batch.positions()[s], alone.positions())
+    assert np.array_equal(batch.velocities()[s], alone.velocities())

@@ -1,0 +1,140 @@
+"""Drawdown scene: size distribution, insertion, walls, settling cache, gate motion (CPU)."""
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+import warp_dem as wd
+from warp_dem.scenes import (
+    DrawdownConfig,
+    build_drawdown,
+    drawdown_walls,
+    random_sequential_insertion,
+    sample_power_law_diameters,
+)
+
+# A reduced scene: the study's box and sizes coarse-grained x2.25, a few hundred particles.
+SMALL = dict(coarse_graining=2.25, particle_count=4000, settle_max_time=0.6, relax_time=0.01)
+
+
+def test_power_law_sizes_match_reference():
+    rng = np.random.default_rng(1)
+    d = sample_power_law_diameters(200_000, 0.006, 0.0135, -6.0, rng)
+    assert d.min() >= 0.006 and d.max() <= 0.0135
+    assert np.median(d) == pytest.approx(0.0069, abs=1.5e-4)  # REFERENCE 3: median about 6.9 mm
+    # 27,000 particles weigh about 17.1 kg at 2750 kg/m^3.
+    mass = 2750 * math.pi / 6 * np.mean(d**3) * 27000
+    assert mass == pytest.approx(17.1, rel=0.02)
+    assert DrawdownConfig().effective_particle_count == 27000
+    assert DrawdownConfig(coarse_graining=2.25).effective_particle_count == round(27000 / 2.25**3)
+
+
+def test_insertion_has_no_overlaps_and_stays_inside():
+    rng = np.random.default_rng(0)
+    r = 0.5 * sample_power_law_diameters(600, 0.006, 0.0135, -6.0, rng)
+    lo, hi = (-0.05, -0.02, 0.0), (0.05, 0.02, 0.15)
+    pos, top = random_sequential_insertion(r, lo, hi, rng, gap=1e-4)
+    assert top >= 0.15
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    assert np.all(d >= (r[:, None] + r[None]) + 1e-4 - 1e-12)
+    assert np.all(pos - r[:, None] >= np.array(lo) - 1e-12)
+    assert np.all(pos[:, :2] + r[:, None] <= np.array(hi[:2]) + 1e-12)
+
+
+def test_walls_one_mesh_per_face():
+    cfg = DrawdownConfig()
+    faces = drawdown_walls(cfg, 0.6)
+    names = [f[0] for f in faces]
+    assert len(names) == len(set(names)) == 12
+    verts = {name: v for name, v, _ in faces}
+    # Floor plates leave the slot open; the gate sits gate_gap below and covers it plus the overlap.
+    assert verts["upper_floor_left"][:, 0].max() == pytest.approx(-0.06)
+    assert verts["upper_floor_right"][:, 0].min() == pytest.approx(0.06)
+    assert np.allclose(verts["gate"][:, 2], -0.001)
+    assert verts["gate"][:, 0].min() == pytest.approx(-0.08) and verts["gate"][:, 0].max() == pytest.approx(0.08)
+    assert np.allclose(verts["lower_floor"][:, 2], -0.3)
+    assert np.ptp(verts["lower_floor"][:, 0]) == pytest.approx(0.6)
+    assert np.ptp(verts["lower_front"][:, 1]) == 0 and np.ptp(verts["lower_left"][:, 1]) == pytest.approx(0.18)
+    for _, v, t in faces:  # every face is a planar rectangle of two triangles
+        assert t.shape == (2, 3) and np.linalg.matrix_rank(v - v[0]) == 2
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(slot_width=0.5), "slot_width"),
+    (dict(coarse_graining=0.5), "coarse_graining"),
+    (dict(gate_gap=0.01), "gate_gap"),
+    (dict(upper_depth=0.02), "upper_depth"),
+    (dict(cohesion_scaling="x"), "cohesion_scaling"),
+    (dict(settle_law="y"), "settle_law"),
+    (dict(gate_speed=-1.0), "gate_speed"),
+])
+def test_config_rejects_bad_values(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        DrawdownConfig(**kwargs)
+
+
+def test_coarse_graining_scales_cohesion():
+    law = wd.ContactLaw(cohesion=wd.EasoBridge(surface_tension=1.8))
+    assert DrawdownConfig(coarse_graining=2.0).scaled_law(law).cohesion.surface_tension == pytest.approx(3.6)
+    assert DrawdownConfig(coarse_graining=2.0, cohesion_scaling="bond").scaled_law(law).cohesion.surface_tension \
+        == pytest.approx(7.2)
+    sjkr = wd.ContactLaw(cohesion=wd.SJKR(energy_density=18e5))
+    assert DrawdownConfig(coarse_graining=2.0).scaled_law(sjkr).cohesion.energy_density == pytest.approx(18e5)
+    assert DrawdownConfig(coarse_graining=2.0, cohesion_scaling="bond").scaled_law(sjkr).cohesion.energy_density \
+        == pytest.approx(36e5)
+    assert DrawdownConfig().time_step == 1e-5 and DrawdownConfig(coarse_graining=2.0).time_step == 2e-5
+
+
+def test_settled_packing_is_cached_and_reused(tmp_path):
+    cfg = DrawdownConfig(**SMALL, cache_dir=str(tmp_path))
+    law = wd.ContactLaw(cohesion=wd.EasoBridge(surface_tension=1.8))
+    t0 = time.perf_counter()
+    first = build_drawdown(cfg, law, device="cpu")
+    t_first = time.perf_counter() - t0
+    assert not first.from_cache and first.packing_path.is_file()
+    assert first.settle_info["steps"] > 0 and first.settle_info["converged"]
+    x = first.sim.positions()
+    r = first.model.radius_host
+    # Settled: at rest, inside the upper box, on the floor/gate, below the insertion column.
+    assert first.sim.kinetic_energy() < 1e-3 * first.settle_info["peak_kinetic_energy"]
+    assert np.all(np.abs(x[:, 0]) + r <= cfg.upper_width / 2 + 1e-3)
+    assert np.all(x[:, 2] - r >= -cfg.gate_gap - 1e-3)
+    assert x[:, 2].max() < first.upper_height
+    t0 = time.perf_counter()
+    second = build_drawdown(cfg, law, device="cpu")
+    t_second = time.perf_counter() - t0
+    assert second.from_cache and second.packing_path == first.packing_path
+    assert second.settle_info == pytest.approx(first.settle_info)
+    assert t_second < 0.7 * t_first
+    # Fresh and cached builds both restart from the stored packing: identical states.
+    assert np.array_equal(second.sim.positions(), x)
+    # A different cohesion strength (settled with the run law) is a different packing ...
+    other = DrawdownConfig(**SMALL, cache_dir=str(tmp_path), settle_law="hertz")
+    third = build_drawdown(other, law, device="cpu")
+    assert not third.from_cache and third.packing_path != first.packing_path
+    # ... while a cohesionless settle serves every strength of a sweep.
+    law2 = wd.ContactLaw(cohesion=wd.EasoBridge(surface_tension=0.9))
+    fourth = build_drawdown(other, law2, device="cpu")
+    assert fourth.from_cache and fourth.packing_path == third.packing_path
+    assert fourth.law.cohesion.surface_tension == pytest.approx(0.9 * 2.25)
+
+
+def test_gate_opens_and_stops_after_clearing_the_slot(tmp_path):
+    cfg = DrawdownConfig(**SMALL, cache_dir=str(tmp_path), end_time=0.15)
+    dd = build_drawdown(cfg, wd.ContactLaw(rolling=True), device="cpu")
+    assert dd.walls["gate"] == dd.gate
+    assert set(dd.walls) >= {"upper_floor_left", "upper_floor_right", "gate", "lower_floor"}
+    m = dd.model.mass_host
+    up0 = m[dd.upper.contains(dd.sim.positions())].sum()
+    assert up0 == pytest.approx(m.sum())  # everything starts in the upper box
+    info = dd.run()
+    assert info.reason == "end_time" and info.time == pytest.approx(0.15, abs=dd.sim.dt)
+    off = dd.sim.wall_offsets()[dd.gate]
+    assert off[0] == pytest.approx(cfg.gate_travel, abs=cfg.gate_speed * dd.sim.dt * 1.01)
+    assert np.allclose(off[1:], 0.0)
+    assert np.allclose(dd.sim.wall_velocity.numpy()[dd.gate], 0.0)  # stopped
+    x = dd.sim.positions()
+    assert m[dd.lower.contains(x)].sum() > 0.02 * m.sum()  # material has left through the slot

@@ -1,0 +1,93 @@
+"""USD and VTK export round trips (CPU device)."""
+
+import math
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+import warp_dem as wd
+from warp_dem import metrics as M
+
+pxr = pytest.importorskip("pxr")
+meshio = pytest.importorskip("meshio")
+
+
+def _gate_scene():
+    rng = np.random.default_rng(7)
+    g = np.arange(4) * 0.008 + 0.005
+    sites = np.stack(np.meshgrid(g, g, g[:3], indexing="ij"), -1).reshape(-1, 3)[:40]
+    pos = sites + rng.uniform(-5e-4, 5e-4, size=(40, 3)) + np.array([0.0, 0.0, 0.02])
+    rad = rng.uniform(0.0025, 0.003, size=40)
+    b = wd.ModelBuilder()
+    b.add_particles(pos, rad, wd.Material())
+    wall = wd.Material(young_modulus=math.inf)
+    b.add_plane((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), wall, name="floor")
+    verts = np.array([[0.0, 0.0, 0.01], [0.05, 0.0, 0.01], [0.05, 0.05, 0.01], [0.0, 0.05, 0.01]])
+    b.add_mesh_wall(verts, [[0, 1, 2], [0, 2, 3]], wall, velocity=(1.6, 0.0, 0.0), name="gate")
+    return wd.Simulator(b.finalize("cpu", precision="float64"), wd.ContactLaw(rolling=False), 5e-6, check_interval=10)
+
+
+def test_usd_round_trip_live(tmp_path):
+    from pxr import Usd, UsdGeom
+
+    sim = _gate_scene()
+    path = tmp_path / "run.usd"
+    writer = wd.io.usd.UsdWriter(path, sim, every=20, regions=[M.Region((-1, -1, 0.03), (1, 1, 1))],
+                                 primvars=("speed", "contact_number", "region"))
+    sim.step(60)
+    final = sim.positions()
+    writer.close()
+    stage = Usd.Stage.Open(str(path))
+    assert open(path, "rb").read(8) == b"PXR-USDC"  # binary crate (usdc) behind the .usd extension
+    pts = UsdGeom.Points(stage.GetPrimAtPath("/World/Particles"))
+    codes = pts.GetPointsAttr().GetTimeSamples()
+    assert list(codes) == [0.0, 1.0, 2.0, 3.0]  # frames at steps 0, 20, 40, 60
+    back = np.asarray(pts.GetPointsAttr().Get(3), dtype=np.float64)
+    assert back.shape == (40, 3)
+    np.testing.assert_allclose(back, final, atol=1e-7)  # float32 storage: ~1e-8 m at 0.07 m
+    np.testing.assert_allclose(np.asarray(pts.GetWidthsAttr().Get()), 2 * sim.model.radius_host, rtol=1e-6)
+    times = wd.io.usd.read_usd_points(path)["times"]
+    np.testing.assert_allclose(times, [0.0, 1e-4, 2e-4, 3e-4], atol=1e-12)
+    assert stage.GetTimeCodesPerSecond() == pytest.approx(1 / 1e-4)
+    gate = UsdGeom.Xformable(stage.GetPrimAtPath("/World/Walls/gate"))
+    op = gate.GetOrderedXformOps()[0]
+    assert list(op.GetAttr().GetTimeSamples()) == [0.0, 1.0, 2.0, 3.0]
+    assert op.Get(3)[0] == pytest.approx(1.6 * 3e-4, rel=1e-9)
+    assert stage.GetPrimAtPath("/World/Walls/floor").IsValid()
+    cn = UsdGeom.PrimvarsAPI(pts).GetPrimvar("contact_number").Get(3)
+    np.testing.assert_array_equal(np.asarray(cn), sim.touch_count.numpy())
+    region = np.asarray(UsdGeom.PrimvarsAPI(pts).GetPrimvar("region").Get(3))
+    np.testing.assert_array_equal(region, np.where(final[:, 2] >= 0.03, 0, -1))
+
+
+def test_usd_from_saved_frames(tmp_path):
+    frames = [dict(time=0.1 * k, positions=np.full((5, 3), float(k)), radii=np.full(5, 0.01),
+                   wall_offsets=np.zeros((0, 3))) for k in range(3)]
+    path = wd.io.usd.export_usd(tmp_path / "saved.usd", frames)
+    data = wd.io.usd.read_usd_points(path)
+    assert len(data["positions"]) == 3
+    np.testing.assert_allclose(data["positions"][2], 2.0)
+    np.testing.assert_allclose(data["times"], [0.0, 0.1, 0.2])
+    np.testing.assert_allclose(data["widths"], 0.02)
+
+
+def test_vtk_series_round_trip(tmp_path):
+    sim = _gate_scene()
+    writer = wd.io.vtk.VtkWriter(tmp_path / "vtk", sim, every=30)
+    sim.step(60)
+    pvd = writer.close()
+    entries = wd.io.vtk.read_pvd(pvd)
+    assert [t for t, _ in entries] == pytest.approx([0.0, 1.5e-4, 3e-4])
+    mesh = meshio.read(entries[-1][1])
+    np.testing.assert_allclose(mesh.points, sim.positions(), atol=1e-12)
+    np.testing.assert_allclose(mesh.point_data["radius"], sim.model.radius_host)
+    np.testing.assert_allclose(mesh.point_data["velocity"], sim.velocities(), atol=1e-12)
+    np.testing.assert_array_equal(mesh.point_data["contact_number"], sim.touch_count.numpy())
+    walls = wd.io.vtk.read_pvd(writer.walls_pvd_path)
+    wmesh = meshio.read(walls[-1][1])
+    gate = wmesh.cell_data["wall_id"][0] == 1
+    tri = wmesh.cells_dict["triangle"][gate]
+    assert wmesh.points[tri.reshape(-1), 0].min() == pytest.approx(1.6 * 3e-4, abs=1e-12)
+    root = ET.parse(pvd).getroot()
+    assert root.get("type") == "Collection"

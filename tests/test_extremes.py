@@ -1,0 +1,228 @@
+"""Robust at the extremes: every case stays finite with bounded energy or raises the documented error.
+
+"Bounded energy" is the health check's own criterion (warp_dem.health): the energy gained since the
+start stays below twice everything the run had available; the tests also check it explicitly at
+the end. Particle counts <= 200 and a few thousand steps keep the suite fast on the CPU.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+import warp_dem as wd
+from warp_dem import timestep
+
+RIGID = wd.Material(young_modulus=math.inf, friction=0.35)
+NO_GRAVITY = (0.0, 0.0, 0.0)
+
+
+def lattice(n=(5, 5, 4), r=0.005, gap=1.02, origin=(0.0, 0.0, 0.0)):
+    g = np.stack(np.meshgrid(*(np.arange(k) for k in n), indexing="ij"), -1).reshape(-1, 3)
+    return g * (2 * r * gap) + r + np.asarray(origin)
+
+
+def packing(mat, *, r=0.005, n=(5, 5, 4), law=None, speed=0.2, dt=None, seed=0, dt_fraction=0.5, gap=1.02,
+            **sim_kw):
+    """A jittered lattice (spacing gap x 2r) with random velocities above a floor.
+
+    dt defaults to ``dt_fraction`` of the recommended step of the time-step report.
+    """
+    rng = np.random.default_rng(seed)
+    pos = lattice(n, r, gap=gap)
+    if gap > 1.01:
+        pos += rng.uniform(-0.005 * r, 0.005 * r, pos.shape)
+    b = wd.ModelBuilder()
+    b.add_particles(pos, r, mat, velocities=rng.normal(0, speed, pos.shape))
+    b.add_plane((0, 0, 0), (0, 0, 1), RIGID)
+    model = b.finalize("cpu")
+    law = law or wd.ContactLaw(rolling=True)
+    if dt is None:
+        dt = dt_fraction * _recommended(model, law, **sim_kw)
+    margin = 10 * float(np.ptp(pos, axis=0).max()) + 0.5  # [m]: generous, spreading is not escaping
+    sim_kw.setdefault("bounds", (pos.min(0) - margin, pos.max(0) + margin))
+    return wd.Simulator(model, law, dt, **sim_kw)
+
+
+def _recommended(model, law, **sim_kw):
+    kw = {k: v for k, v in sim_kw.items() if k in ("impact_speed", "gravity")}
+    probe = wd.Simulator(model, law, 1e-12, initial_overlap_limit=None, health_interval=0, **kw)
+    return probe.time_step_report()["recommended_dt"]
+
+
+def assert_healthy(sim):
+    """Finite everywhere, and the energy gain within the health check's budget."""
+    for name in ("positions", "velocities", "angular_velocities", "forces", "torques"):
+        assert np.all(np.isfinite(getattr(sim, name)())), name
+    e = sim.health.energy()
+    assert e["gain"] <= 2.0 * e["budget"]
+
+
+def pair(mat, v, *, r_a=0.005, r_b=0.005, gap=1e-5, dt_per_contact=50, **sim_kw):
+    """Two spheres approaching head-on at relative speed v [m/s], dt = t_c / dt_per_contact."""
+    b = wd.ModelBuilder()
+    b.add_particle((-r_a - gap / 2, 0, 0), r_a, mat, velocity=(v / 2, 0, 0))
+    b.add_particle((r_b + gap / 2, 0, 0), r_b, mat, velocity=(-v / 2, 0, 0))
+    model = b.finalize("cpu")
+    t_c = timestep.model_contact_time(model, v)[0]
+    sim = wd.Simulator(model, wd.ContactLaw(rolling=False), t_c / dt_per_contact, gravity=NO_GRAVITY,
+                       impact_speed=v, check_interval=20, health_interval=1, **sim_kw)
+    return sim, t_c
+
+
+def rebound(sim, v, steps):
+    sim.step(steps)
+    vel = sim.velocities()
+    return (vel[1, 0] - vel[0, 0]) / v
+
+
+# ---------------------------------------------------------------------- restitution, friction
+@pytest.mark.parametrize("e", [0.0, 1.0])
+def test_restitution_limits(e):
+    sim, t_c = pair(wd.Material(restitution=e), 1.0)
+    ratio = rebound(sim, 1.0, 3 * 50)
+    # e = 1: elastic, restitution 1 within 1% (50 steps per contact: Verlet's error is ~0.1%).
+    # e = 0: beta = -1 (critical damping), no NaN; the pair separates at under 5% of the impact speed.
+    assert ratio == pytest.approx(e, abs=0.01 if e == 1.0 else 0.05)
+    assert_healthy(sim)
+    sim = packing(wd.Material(restitution=e, rolling_friction=0.2))
+    sim.step(1500)
+    assert_healthy(sim)
+
+
+@pytest.mark.parametrize("mu, mu_r", [(0.0, 0.0), (1.0, 1.0), (0.0, 1.0), (1.0, 0.0)])
+def test_friction_limits(mu, mu_r):
+    sim = packing(wd.Material(friction=mu, rolling_friction=mu_r))
+    sim.step(1500)
+    assert_healthy(sim)
+
+
+# ---------------------------------------------------------------------- stiffness and time step
+@pytest.mark.parametrize("young", [1e5, 1e11])
+def test_young_modulus_extremes_with_matching_dt(young):
+    sim = packing(wd.Material(young_modulus=young, rolling_friction=0.2))
+    assert sim.time_step_report()["status"] == "ok"
+    sim.step(2000)
+    assert_healthy(sim)
+
+
+def test_dt_above_the_stable_limit_is_refused_and_caught_if_forced(tmp_path):
+    """dt > T_R is refused; forced through, the blow-up it causes is caught (never NaN in the output).
+
+    This is the evidence for the refusal threshold: the same settling packing runs stably at
+    dt = 1.0 T_R and explodes (energy x1e8 within 50 steps) at 1.2 T_R.
+    """
+    mat = wd.Material(restitution=0.5)
+    # A column resting in contact (0.5% overlaps); impact_speed 1 m/s: the Rayleigh limit governs.
+    kw = dict(n=(5, 5, 8), gap=0.995, speed=0.0, impact_speed=1.0)
+    probe = packing(mat, dt=1e-7, **kw)
+    t_r = probe.time_step_report()["rayleigh_time"]
+    with pytest.raises(ValueError, match=r"dt=.* above the stability limit"):
+        packing(mat, dt=1.2 * t_r, **kw)
+    stable = packing(mat, dt=1.0 * t_r, time_step_check="off", **kw)
+    stable.step(1500)
+    assert_healthy(stable)
+    path = tmp_path / "fail.npz"
+    forced = packing(mat, dt=1.2 * t_r, time_step_check="off", failure_checkpoint=path, **kw)
+    with pytest.raises(wd.SimulationUnstable) as info:
+        forced.step(1500)
+    err = info.value
+    assert err.what in ("energy", "non_finite", "overlap", "bounds") and "Rayleigh" in err.hint
+    assert "use <=" in err.hint
+    saved = wd.Simulator.load(path)
+    assert np.all(np.isfinite(saved.positions())) and np.all(np.isfinite(saved.velocities()))
+
+
+# ---------------------------------------------------------------------- sizes
+@pytest.mark.parametrize("diameter", [1e-4, 0.1])
+def test_particle_size_extremes(diameter):
+    r = diameter / 2
+    law = wd.ContactLaw(rolling=True, cohesion=wd.SJKR(18e5))
+    sim = packing(wd.Material(rolling_friction=0.2), r=r, law=law, speed=0.05)
+    sim.step(2000)
+    assert_healthy(sim)
+
+
+def test_size_ratio_20_to_1():
+    """100 small spheres (r = 1 mm) rained at 1 m/s onto a resting 20 mm sphere."""
+    big, small = 0.02, 0.001
+    b = wd.ModelBuilder()
+    mat = wd.Material(rolling_friction=0.2, restitution=0.0)  # the rain stays on the sphere
+    b.add_particle((0, 0, big), big, mat)
+    grid = lattice((10, 10, 1), small, gap=1.5, origin=(-0.0145, -0.0145, 2 * big + 0.5 * small))
+    b.add_particles(grid, small, mat, velocities=np.tile((0.0, 0.0, -1.0), (len(grid), 1)))
+    b.add_plane((0, 0, 0), (0, 0, 1), RIGID)
+    model = b.finalize("cpu")
+    law = wd.ContactLaw(rolling=True, cohesion=wd.SJKR(10e5))
+    dt = 0.5 * _recommended(model, law)
+    sim = wd.Simulator(model, law, dt, bounds=((-0.1, -0.1, -0.01), (0.1, 0.1, 0.2)))
+    steps = int(0.004 / dt)  # 4 ms: the rain has landed on the big sphere
+    sim.step(steps)
+    assert_healthy(sim)
+    assert sim.touch_count.numpy()[0] >= 5  # the big sphere carries many small ones
+    ratio = sim.health.ratio.numpy()
+    assert np.nanmax(ratio) < 0.5
+
+
+def test_coincident_centres_are_refused():
+    b = wd.ModelBuilder()
+    pos = lattice((3, 3, 3))
+    pos[13] = pos[4]
+    b.add_particles(pos, 0.005, wd.Material())
+    with pytest.raises(ValueError, match="particles 4 and 13 have coincident centres"):
+        wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-6)
+
+
+# ---------------------------------------------------------------------- fast impacts
+@pytest.mark.parametrize("e", [0.2, 0.9])
+def test_head_on_50_m_s_soft_spheres(e):
+    """Two 3e8 Pa spheres meeting at 2 x 50 m/s.
+
+    Undamped Hertz would peak at 0.73 R. With the study's e = 0.2 the damping keeps the peak at
+    0.46 R: the run stays finite and rebounds with e (within 0.02: the damping model at such
+    overlaps is only approximately e). With e = 0.9 the overlap passes overlap_limit = 0.5 and
+    the documented overlap error is raised, naming the pair and the remedy.
+    """
+    sim, t_c = pair(wd.Material(young_modulus=3e8, restitution=e), 100.0, gap=1e-4)
+    if e == 0.2:
+        assert rebound(sim, 100.0, 200) == pytest.approx(e, abs=0.02)
+        assert_healthy(sim)
+        return
+    with pytest.raises(wd.SimulationUnstable) as info:
+        sim.step(200)
+    err = info.value
+    assert err.what == "overlap" and err.index in (0, 1) and 0.5 < err.value < 0.8
+    assert "overlap_limit" in str(err) and "within the recommended range" in err.hint
+
+
+@pytest.mark.parametrize("target", ["pair", "wall"])
+def test_head_on_50_m_s_stiff_spheres_rebound(target):
+    """At 1e10 Pa the same impact peaks at ~0.16 R and rebounds with e within 3%."""
+    mat = wd.Material(young_modulus=1e10, restitution=0.5)
+    if target == "pair":
+        sim, t_c = pair(mat, 100.0, gap=1e-4)
+        ratio = rebound(sim, 100.0, 200)
+        assert ratio == pytest.approx(0.5, abs=0.015)
+    else:
+        b = wd.ModelBuilder()
+        b.add_particle((0, 0, 0.005 + 1e-4), 0.005, mat, velocity=(0, 0, -50.0))
+        b.add_plane((0, 0, 0), (0, 0, 1), wd.Material(young_modulus=1e10, restitution=0.5))
+        model = b.finalize("cpu")
+        t_c = timestep.model_contact_time(model, 50.0)[0]
+        sim = wd.Simulator(model, wd.ContactLaw(rolling=False), t_c / 50, gravity=NO_GRAVITY, impact_speed=50.0,
+                           health_interval=1)
+        sim.step(200)
+        assert sim.velocities()[0, 2] / 50.0 == pytest.approx(0.5, abs=0.015)
+    assert_healthy(sim)
+
+
+# ---------------------------------------------------------------------- strong cohesion
+@pytest.mark.parametrize("law", [wd.SJKR(18e5), wd.SJKR(30e5), wd.SJKR(30e5, area="paper"),
+                                 wd.EasoBridge(surface_tension=1.8), wd.EasoBridge(surface_tension=3.0)],
+                         ids=["ced18e5", "ced30e5", "ced30e5-paper", "st1.8", "st3"])
+def test_strong_cohesion_stays_bounded(law):
+    sim = packing(wd.Material(rolling_friction=0.2), law=wd.ContactLaw(rolling=True, cohesion=law))
+    sim.step(2000)
+    assert_healthy(sim)
+    if isinstance(law, wd.EasoBridge):
+        assert sim.bridges_formed > 0

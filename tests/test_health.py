@@ -1,0 +1,257 @@
+"""Health checks, time-step limits, initial-packing checks and input validation of the Simulator."""
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import warp as wp
+
+import warp_dem as wd
+from warp_dem import timestep
+
+R = 0.005  # [m]
+RIGID = wd.Material(young_modulus=math.inf, friction=0.35)
+NO_GRAVITY = (0.0, 0.0, 0.0)
+
+
+def lattice(nx=5, ny=5, nz=4, r=R, gap=1.05, origin=(0.0, 0.0, 0.0)):
+    """Simple cubic lattice of centres with spacing gap * 2r [m], shape [nx*ny*nz, 3]."""
+    g = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij"), -1).reshape(-1, 3)
+    return g * (2 * r * gap) + r + np.asarray(origin)
+
+
+def box_scene(law=None, *, n=(5, 5, 4), mat=None, velocities=None, precision="float32", **sim_kw):
+    """A lattice above a floor plane inside a bounds box; returns the Simulator."""
+    mat = mat or wd.Material(rolling_friction=0.2)
+    b = wd.ModelBuilder()
+    pos = lattice(*n)
+    b.add_particles(pos, R, mat, velocities=velocities)
+    b.add_plane((0, 0, 0), (0, 0, 1), RIGID)
+    sim_kw.setdefault("bounds", ((-0.2, -0.2, -0.01), (0.2, 0.2, 0.3)))
+    return wd.Simulator(b.finalize("cpu", precision=precision), law or wd.ContactLaw(), 1e-5, **sim_kw)
+
+
+@wp.kernel
+def _poison(v: wp.array(dtype=wp.vec3), index: int):
+    v[index] = wp.vec3(wp.nan, 0.0, 0.0)
+
+
+def set_row(arr, index, value):
+    host = arr.numpy().copy()
+    host[index] = value
+    arr.assign(host)
+
+
+# ---------------------------------------------------------------------- failures during a run
+def test_non_finite_is_caught_with_checkpoint_and_callbacks(tmp_path):
+    path = tmp_path / "failure.npz"
+    sim = box_scene(failure_checkpoint=path, health_interval=1, check_interval=50)
+    seen = []
+
+    def flush(s, error):  # runs after the checkpoint is written, before the raise
+        seen.append((error.what, path.exists()))
+
+    sim.on_failure.append(flush)
+    sim.step(100)
+    # A NaN appears inside the interval [100, 150), at step 120 (a device sampler, like a real blow-up).
+    sim.add_sampler(lambda: wp.launch(_poison, 1, inputs=[sim.v, 17], device=sim.device), every=120)
+    with pytest.raises(wd.SimulationUnstable) as info:
+        sim.step(100)
+    err = info.value
+    assert err.what == "non_finite" and err.index == 17
+    # Checked every step: caught at the next one, before the NaN spreads past the listed neighbours.
+    assert err.step == 121 and err.time == pytest.approx(121 * 1e-5)
+    assert "velocity" in str(err) and "Rayleigh" in err.hint
+    assert seen == [("non_finite", True)]
+    assert err.checkpoint == str(path) and str(path) in str(err)
+    # The failure checkpoint holds the last healthy state (start of the failed interval).
+    back = wd.Simulator.load(path, device="cpu")
+    assert back.step_count == 100 and np.all(np.isfinite(back.velocities()))
+    assert "non-finite" in back.checkpoint_meta["failure"]
+    # The simulator stays failed: stepping again re-raises instead of integrating NaNs.
+    with pytest.raises(wd.SimulationUnstable):
+        sim.step(10)
+
+
+def test_deep_overlap_is_caught_with_pair_indices():
+    sim = box_scene(health_interval=1, check_interval=20)
+    sim.step(20)
+    x = sim.positions()
+    # Push particle 1 down into particle 0 below it: an overlap of 0.8 of the radius.
+    set_row(sim.x, 1, x[0] + (0, 0, 2 * R - 0.8 * R))
+    with pytest.raises(wd.SimulationUnstable) as info:
+        sim.step(20)
+    err = info.value
+    assert err.what == "overlap" and err.index in (0, 1)
+    assert err.value == pytest.approx(0.8, abs=0.05)  # checked at the next step: barely moved yet
+    assert "particle 0" in str(err) and "particle 1" in str(err)
+
+
+def test_escape_from_bounds_is_caught():
+    # Particle 3 tops its column; shot up at 100 m/s it leaves the 0.3 m high box after ~270 steps.
+    # (energy_factor=None: the kick itself is an energy source the energy check would report first.)
+    sim = box_scene(health_interval=10, energy_factor=None)
+    set_row(sim.v, 3, (0.0, 0.0, 100.0))
+    with pytest.raises(wd.SimulationUnstable) as info:
+        sim.step(400)
+    assert info.value.what == "bounds" and info.value.index == 3
+    assert 260 <= info.value.step <= 280
+
+
+def test_energy_gain_without_source_is_caught():
+    sim = box_scene(gravity=NO_GRAVITY, velocities=np.full((100, 3), 0.01), health_interval=10)
+    sim.step(50)
+    # An impossible source: every particle is kicked to 5 m/s without NaN or overlap.
+    sim.v.assign(np.full((100, 3), 5.0, dtype=np.float32))
+    with pytest.raises(wd.SimulationUnstable) as info:
+        sim.step(50)
+    assert info.value.what == "energy" and info.value.value > 2.0
+
+
+def test_health_interval_zero_disables_checks_and_interval_sets_detection_step():
+    sim = box_scene(health_interval=0)
+    set_row(sim.v, 5, (np.nan, 0, 0))
+    sim.step(100)  # no check, no raise
+    assert np.isnan(sim.velocities()[5, 0])
+    sim = box_scene(health_interval=7, check_interval=50)
+    sim.step(30)
+    set_row(sim.v, 5, (np.nan, 0, 0))
+    with pytest.raises(wd.SimulationUnstable) as info:
+        sim.step(50)
+    assert info.value.step == 35  # the first multiple of 7 after step 30
+
+
+@pytest.mark.parametrize("law", [wd.ContactLaw(rolling=True, cohesion=wd.SJKR(30e5)),
+                                 wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=3.0))],
+                         ids=["sjkr", "elb"])
+def test_healthy_cohesive_settling_with_moving_wall_raises_nothing(law):
+    b = wd.ModelBuilder()
+    b.add_particles(lattice(4, 4, 4), R, wd.Material(rolling_friction=0.2))
+    b.add_plane((0, 0, 0), (0, 0, 1), RIGID)
+    b.add_plane((-0.001, 0, 0), (1, 0, 0), RIGID, velocity=(0.2, 0, 0))  # a pusher doing work
+    sim = wd.Simulator(b.finalize("cpu"), law, 1e-5, bounds=((-0.1, -0.1, -0.01), (0.2, 0.2, 0.2)),
+                       health_interval=10)
+    sim.step(3000)
+    e = sim.health.energy()
+    assert np.all(np.isfinite(sim.positions()))
+    assert e["gain"] < 2.0 * e["budget"]
+
+
+# ---------------------------------------------------------------------- initial packing
+def test_initial_deep_overlap_is_refused_with_pair():
+    b = wd.ModelBuilder()
+    b.add_particles([(0, 0, 0.1), (0.04, 0, 0.1), (0.04 + 2 * R - 0.2 * R, 0, 0.1)], R, wd.Material())
+    with pytest.raises(ValueError, match=r"particle [12] overlaps particle [12] by .* = 0\.2 of the smaller"):
+        wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-5)
+    # Accepted when the user opts out, and mild overlaps (1% of the radius) pass by default.
+    wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-6, initial_overlap_limit=None)
+    b = wd.ModelBuilder()
+    b.add_particles([(0, 0, 0.1), (2 * R - 0.01 * R, 0, 0.1)], R, wd.Material())
+    wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-5)
+
+
+def test_coincident_centres_and_wall_overlap_are_refused():
+    b = wd.ModelBuilder()
+    b.add_particles([(0, 0, 0.1), (0.05, 0, 0.1), (0.05, 0, 0.1)], [R, R, 0.5 * R], wd.Material())
+    with pytest.raises(ValueError, match="particles 1 and 2 have coincident centres"):
+        wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-6)
+    b = wd.ModelBuilder()
+    b.add_particle((0, 0, 0.5 * R), R, wd.Material())
+    b.add_plane((0, 0, 0), (0, 0, 1), RIGID)
+    with pytest.raises(ValueError, match="particle 0 overlaps wall 0"):
+        wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-6)
+
+
+# ---------------------------------------------------------------------- time step
+def test_rayleigh_and_hertz_times_match_hand_values():
+    mat = wd.Material(density=2750, young_modulus=3e8, poisson_ratio=0.3)
+    g = 3e8 / 2.6
+    expected = math.pi * R * math.sqrt(2750 / g) / (0.1631 * 0.3 + 0.8766)
+    assert timestep.rayleigh_time(R, 2750, 3e8, 0.3) == pytest.approx(expected, rel=1e-12)
+    b = wd.ModelBuilder()
+    b.add_particles([(0, 0, 0.1), (0.05, 0, 0.1)], [R, 2 * R], mat)
+    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-6, impact_speed=2.0)
+    rep = sim.time_step_report()
+    assert rep["rayleigh_time"] == pytest.approx(expected, rel=1e-12) and rep["rayleigh_particle"] == 0
+    m = 2750 * 4 / 3 * math.pi * R**3
+    e_eff = 3e8 / (2 * (1 - 0.09))
+    t_c = 2.87 * ((m / 2) ** 2 / (R / 2 * e_eff**2 * 2.0)) ** 0.2  # shortest: two of the small spheres
+    assert rep["contact_time"] == pytest.approx(t_c, rel=1e-12)
+    assert rep["rayleigh_fraction"] == pytest.approx(1e-6 / expected)
+    assert rep["status"] == "ok" and "Rayleigh" in rep["line"] and "%" in rep["line"]
+
+
+def test_hertz_contact_time_matches_simulated_impact():
+    """An elastic (e = 1) head-on impact lasts t_c = 2.87 (m*^2/(R* E*^2 v))^(1/5).
+
+    Tolerance 2%: the step (t_c/200) resolves the duration to 0.5%, float32 overlap adds less.
+    """
+    v = 2.0
+    mat = wd.Material(restitution=1.0)
+    b = wd.ModelBuilder()
+    b.add_particle((-R - 1e-5, 0, 0), R, mat, velocity=(v / 2, 0, 0))
+    b.add_particle((R + 1e-5, 0, 0), R, mat, velocity=(-v / 2, 0, 0))
+    probe = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(rolling=False), 1e-9, gravity=NO_GRAVITY, impact_speed=v)
+    t_c = probe.time_step_report()["contact_time"]
+    dt = t_c / 200
+    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(rolling=False), dt, gravity=NO_GRAVITY, impact_speed=v,
+                       check_interval=1)
+    touching = 0
+    for _ in range(400):
+        sim.step(1)
+        touching += int(sim.touch_count.numpy()[0] > 0)
+    assert touching * dt == pytest.approx(t_c, rel=0.02)
+
+
+def test_time_step_warns_and_refuses_with_named_limit():
+    b = wd.ModelBuilder()
+    b.add_particles(lattice(3, 3, 2), R, wd.Material())
+    model = b.finalize("cpu")
+    t_r = timestep.model_rayleigh_time(model)[0]
+    with pytest.warns(UserWarning, match="Rayleigh"):
+        wd.Simulator(model, wd.ContactLaw(), 0.5 * t_r, impact_speed=1.0)
+    with pytest.raises(ValueError, match=r"dt=.* is above the stability limit .*Use dt <="):
+        wd.Simulator(model, wd.ContactLaw(), 1.5 * t_r, impact_speed=1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        wd.Simulator(model, wd.ContactLaw(), 0.1 * t_r, impact_speed=1.0)  # no warning
+        wd.Simulator(model, wd.ContactLaw(), 1.5 * t_r, impact_speed=1.0, time_step_check="off")
+    with pytest.warns(UserWarning, match="unstable"):
+        wd.Simulator(model, wd.ContactLaw(), 1.5 * t_r, impact_speed=1.0, time_step_check="warn")
+
+
+# ---------------------------------------------------------------------- input validation
+@pytest.mark.parametrize("kw, name", [
+    (dict(dt=-1.0), "dt"), (dict(dt=float("nan")), "dt"), (dict(dt="1e-5"), "dt"),
+    (dict(gravity=(0, 0)), "gravity"), (dict(gravity=(0, 0, np.inf)), "gravity"),
+    (dict(skin=0.0), "skin"), (dict(skin="big"), "skin"), (dict(check_interval=0), "check_interval"),
+    (dict(check_interval=2.5), "check_interval"), (dict(pair_capacity=0), "pair_capacity"),
+    (dict(wall_slots=0), "wall_slots"), (dict(world_strength=[1.0, 2.0]), "world_strength"),
+    (dict(health_interval=-1), "health_interval"), (dict(overlap_limit=0.0), "overlap_limit"),
+    (dict(energy_factor=-2.0), "energy_factor"), (dict(initial_overlap_limit=-0.1), "initial_overlap_limit"),
+    (dict(bounds=((0, 0, 0), (1, 1))), "bounds"), (dict(bounds=((1, 1, 1), (0, 0, 0))), "bounds"),
+    (dict(time_step_check="maybe"), "time_step_check"), (dict(impact_speed=0.0), "impact_speed"),
+    (dict(failure_checkpoint=3), "failure_checkpoint"), (dict(failure_checkpoint="/no/such/dir/f.npz"),
+                                                         "failure_checkpoint"),
+    (dict(bounds=((0.1, 0.1, 0.1), (1, 1, 1))), "bounds"),  # the particle starts outside
+])
+def test_bad_simulator_arguments_name_the_parameter(kw, name):
+    b = wd.ModelBuilder()
+    b.add_particle((0, 0, 0.1), R, wd.Material())
+    args = dict(dt=1e-5)
+    args.update(kw)
+    dt = args.pop("dt")
+    with pytest.raises(ValueError, match=rf"^{name}=.* is out of range; valid: "):
+        wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), dt, **args)
+
+
+
+@pytest.mark.parametrize("steps", [-1, 2.5, "10", float("inf")])
+def test_bad_step_counts_name_the_parameter(steps):
+    sim = box_scene(n=(2, 2, 1))
+    with pytest.raises(ValueError, match=r"^steps=.* is out of range"):
+        sim.step(steps)
+    sim.step(10.0)  # an integral float is fine
+    with pytest.raises(ValueError, match=r"^every="):
+        sim.add_sampler(lambda: None, every=0)

@@ -1,0 +1,320 @@
+"""Metrics on analytic packings, synthetic surfaces and random packings vs NumPy (CPU device)."""
+
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+from scipy import integrate
+
+import warp_dem as wd
+from warp_dem import metrics as M
+
+R = 0.005
+
+
+def make_sim(positions, radii=R, velocities=None, precision="float64", walls=()):
+    b = wd.ModelBuilder()
+    b.add_particles(positions, radii, wd.Material(), velocities=velocities)
+    for verts, tris, vel, name in walls:
+        b.add_mesh_wall(verts, tris, wd.Material(young_modulus=math.inf), velocity=vel, name=name)
+    model = b.finalize("cpu", precision=precision)
+    # Gravity 0: construction computes the forces once, which fills touch_count.
+    return wd.Simulator(model, wd.ContactLaw(rolling=False), 1e-5, gravity=(0.0, 0.0, 0.0))
+
+
+def simple_cubic(n, a):
+    g = np.arange(n) * a
+    return np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+
+
+def fcc(n, a):
+    base = np.array([[0, 0, 0], [0.5, 0.5, 0], [0.5, 0, 0.5], [0, 0.5, 0.5]]) * a
+    cells = simple_cubic(n, a)
+    return (cells[:, None, :] + base[None]).reshape(-1, 3)
+
+
+@pytest.fixture(scope="module")
+def sc_sim():
+    a = 2 * R * (1 - 1e-4)  # slight overlap: every lattice neighbour touches
+    return make_sim(simple_cubic(6, a)), a
+
+
+@pytest.fixture(scope="module")
+def fcc_sim():
+    a = 4 * R / math.sqrt(2) * (1 - 1e-4)
+    return make_sim(fcc(5, a)), a
+
+
+def test_simple_cubic_contact_number_and_porosity(sc_sim):
+    sim, a = sc_sim
+    inner = M.Region((1.5 * a,) * 3, (3.5 * a,) * 3)  # interior particles only: exactly 6 each
+    assert M.region_count(sim, inner) == 8
+    assert M.average_contact_number(sim, inner) == 6.0
+    assert M.region_contacts(sim, inner) == 48
+    # Whole system: 2 N_c / N with N_c = 3 n^2 (n - 1) lattice bonds.
+    assert M.average_contact_number(sim) == pytest.approx(2 * 3 * 36 * 5 / 216, abs=1e-12)
+    dist = M.contact_number_distribution(sim, inner)
+    assert dist[6] == 1.0 and dist.sum() == 1.0
+    assert M.n_peak(dist) == pytest.approx(6.0, abs=1e-9)  # symmetric smoothing keeps a single spike's peak
+    # A box whose edges are whole lattice periods holds exactly one sphere volume per cell, whatever
+    # its offset: exact box intersection (cut spheres by Simpson quadrature, error ~1e-9 here).
+    box = M.Region((0.3 * a, 0.7 * a, 1.1 * a), (3.3 * a, 3.7 * a, 4.1 * a))
+    expected = 1 - (4 / 3) * math.pi * R**3 / a**3  # = 1 - pi/6 up to the 1e-4 overlap
+    assert M.porosity(sim, box) == pytest.approx(expected, abs=1e-6)
+    assert expected == pytest.approx(1 - math.pi / 6, abs=2e-4)
+
+
+def test_fcc_contact_number_and_porosity(fcc_sim):
+    sim, a = fcc_sim
+    inner = M.Region((1.9 * a,) * 3, (3.1 * a,) * 3)
+    assert M.region_count(sim, inner) > 0
+    assert M.average_contact_number(sim, inner) == 12.0
+    box = M.Region((1.2 * a, 0.9 * a, 1.35 * a), (3.2 * a, 2.9 * a, 3.35 * a))
+    expected = 1 - 4 * (4 / 3) * math.pi * R**3 / a**3
+    assert M.porosity(sim, box) == pytest.approx(expected, abs=1e-6)
+    assert expected == pytest.approx(1 - math.pi / (3 * math.sqrt(2)), abs=3e-4)  # 3 x 1e-4 x 0.74
+    assert M.n_peak(M.contact_number_distribution(sim, inner)) == pytest.approx(12.0, abs=1e-9)
+
+
+def test_sphere_box_volume_special_cases():
+    # One sphere: fully inside, half cut by a face, a quarter at an edge, an eighth at a corner, a cap.
+    sim = make_sim([[0.0, 0.0, 0.0]], 0.01)
+    v = 4 / 3 * math.pi * 0.01**3
+    big = 1.0
+    cases = [((-big,) * 3, (big,) * 3, v), ((-big, -big, 0.0), (big, big, big), v / 2),
+             ((0.0, 0.0, -big), (big, big, big), v / 4), ((0.0, 0.0, 0.0), (big, big, big), v / 8),
+             ((0.0, -big, -big), (big, big, big), v / 2)]
+    for lo, hi, expected in cases:
+        assert M.solid_volume(sim, M.Region(lo, hi)) == pytest.approx(expected, rel=1e-7)
+    h = 0.004  # spherical cap of height h: pi h^2 (3R - h) / 3
+    cap = math.pi * h**2 * (3 * 0.01 - h) / 3
+    assert M.solid_volume(sim, M.Region((-big, -big, 0.01 - h), (big, big, big))) == pytest.approx(cap, rel=1e-9)
+
+
+def _reference_sphere_box(c, r, lo, hi):
+    """Independent reference: nested SciPy quadrature of the chord length."""
+    def area(z):
+        rz2 = r * r - (z - c[2]) ** 2
+        if rz2 <= 0:
+            return 0.0
+        rz = math.sqrt(rz2)
+
+        def chord(x):
+            s2 = rz * rz - (x - c[0]) ** 2
+            if s2 <= 0:
+                return 0.0
+            s = math.sqrt(s2)
+            return max(0.0, min(hi[1], c[1] + s) - max(lo[1], c[1] - s))
+        a, b = max(lo[0], c[0] - rz), min(hi[0], c[0] + rz)
+        return integrate.quad(chord, a, b, epsabs=1e-13, limit=200)[0] if b > a else 0.0
+    za, zb = max(lo[2], c[2] - r), min(hi[2], c[2] + r)
+    return integrate.quad(area, za, zb, epsabs=1e-13, limit=200)[0] if zb > za else 0.0
+
+
+def random_packing(n, seed, speed=0.3):
+    """n random sites of a jittered 7^3 lattice (10 mm), radii 4.85-5 mm: shallow random contacts only."""
+    rng = np.random.default_rng(seed)
+    sites = simple_cubic(7, 0.01)[rng.choice(343, size=n, replace=False)]
+    pos = sites + rng.uniform(-4e-5, 4e-5, size=(n, 3))
+    rad = rng.uniform(0.00485, 0.005, size=n)
+    vel = rng.normal(0.0, speed, size=(n, 3))
+    return pos, rad, vel
+
+
+@pytest.mark.filterwarnings("ignore::scipy.integrate.IntegrationWarning")  # reference round-off at 1e-13
+def test_porosity_random_packing_matches_scipy():
+    pos, rad, _ = random_packing(40, 1)
+    sim = make_sim(pos, rad)
+    lo, hi = (0.012, 0.017, 0.0225), (0.0581, 0.052, 0.0613)
+    ref = sum(_reference_sphere_box(p, r, lo, hi) for p, r in zip(pos, rad))
+    assert ref > 0
+    # Tolerance: Simpson in phi leaves ~1e-6 relative error on cut spheres; the reference ~1e-10.
+    assert M.solid_volume(sim, M.Region(lo, hi)) == pytest.approx(ref, rel=1e-5)
+
+
+@pytest.mark.parametrize("precision", ["float32", "float64"])
+def test_region_reductions_match_numpy(precision):
+    pos, rad, vel = random_packing(300, 2)
+    sim = make_sim(pos, rad, velocities=vel, precision=precision)
+    rng = np.random.default_rng(3)
+    w = rng.normal(0.0, 5.0, size=(300, 3)).astype(np.float32 if precision == "float32" else np.float64)
+    sim.w.assign(w)
+    region = M.Region((0.0, 0.0, 0.0), (0.1, 0.1, 0.05))
+    x = sim.x.numpy().astype(np.float64)
+    inside = region.contains(x)
+    mass = sim.model.mass_host
+    touch = sim.touch_count.numpy()
+    fsum = sim.force_sum.numpy().astype(np.float64)
+    v = sim.v.numpy().astype(np.float64)
+    ke = 0.5 * mass * np.sum(v * v, 1) + 0.2 * mass * rad**2 * np.sum(w.astype(np.float64) ** 2, 1)
+    # float32 state: the device sums exactly the float32 inputs in float64; NumPy uses float64 masses.
+    rel = 1e-6 if precision == "float32" else 1e-12
+    assert M.region_count(sim, region) == int(inside.sum())
+    assert M.region_mass(sim, region) == pytest.approx(mass[inside].sum(), rel=rel)
+    assert M.region_kinetic_energy(sim, region) == pytest.approx(ke[inside].sum(), rel=rel)
+    assert M.region_contacts(sim, region) == int(touch[inside].sum())
+    assert touch.sum() > 0
+    assert M.average_contact_number(sim, region) == pytest.approx(touch[inside].mean(), rel=1e-12)
+    assert M.region_mean_contact_force(sim, region) == pytest.approx(fsum[inside].mean(), rel=rel)
+    assert M.bridge_number(sim, region) == 0.0
+    hist = np.bincount(np.minimum(touch[inside], 20), minlength=21) / inside.sum()
+    np.testing.assert_allclose(M.contact_number_distribution(sim, region), hist, atol=1e-15)
+    # Surface profile vs NumPy: highest top per bin.
+    bins = 10
+    prof = M.surface_profile(sim, 0.0, 0.1, bins, region)
+    k = np.floor(x[:, 0] / 0.01).astype(int)
+    top = x[:, 2] + rad
+    for b in range(bins):
+        sel = inside & (k == b)
+        if sel.any():
+            assert prof[b] == pytest.approx(top[sel].max(), rel=1e-6)
+        else:
+            assert np.isnan(prof[b])
+    # Determinism: the same state gives bitwise the same sums.
+    assert M.region_stats(sim, [region, None]).tobytes() == M.region_stats(sim, [region, None]).tobytes()
+
+
+def test_n_peak_of_smoothed_distribution():
+    k = np.arange(21)
+    d = np.exp(-0.5 * ((k - 5.3) / 1.5) ** 2)
+    # Gaussian smoothing of a Gaussian keeps its centre; the parabola vertex is within 0.05 of it.
+    assert M.n_peak(d / d.sum()) == pytest.approx(5.3, abs=0.05)
+    assert math.isnan(M.n_peak(np.zeros(5)))
+
+
+def test_deformation_index_volumes_losses():
+    x = M.bin_centres(0.0, 0.45, 45)
+    floor, H0, depth = 0.0, 0.25, 0.1
+    h = np.full(45, H0)
+    h[(x > 0.165) & (x < 0.285)] = 0.1  # centre strip settled by 0.15 m
+    h[0] = np.nan  # empty bin counts as floor
+    assert M.deformation_index(h, H0, (0.17, 0.28), profile_x=x, floor_z=floor) == pytest.approx(0.6)
+    assert M.deformation_index(h, H0, slice(17, 28), floor_z=floor) == pytest.approx(0.6)
+    v = M.profile_volume(h, 0.01, floor, depth)
+    expected = (44 * 0.25 - 11 * 0.15) * 0.01 * depth
+    assert v == pytest.approx(expected, rel=1e-12)
+    v0 = M.profile_volume(np.full(45, H0), 0.01, floor, depth)
+    vl = M.volumetric_loss(v, v0)
+    ml = M.mass_loss(10.0, 12.5)
+    assert vl == pytest.approx(1 - expected / v0) and ml == pytest.approx(0.2)
+    assert M.loss_difference(ml, vl) == pytest.approx(ml - vl)
+    assert M.loss_ratio(ml, vl) == pytest.approx(ml / vl)
+    assert M.bulk_density_upper(10.0, v) == pytest.approx(10.0 / expected)
+    np.testing.assert_allclose(M.mass_loss(np.array([12.5, 10.0]), 12.5), [0.0, 0.2])
+
+
+@pytest.mark.parametrize("angle", [35.0, 58.0, 67.0, 80.0])
+def test_shear_angle_synthetic_slopes(angle):
+    x = M.bin_centres(0.0, 0.45, 90)
+    edges = (0.165, 0.285)
+    top = 0.25
+    t = math.tan(math.radians(angle))
+    h = np.where(x <= edges[0], np.minimum(top, t * (edges[0] - x)), 0.0)
+    h = np.where(x >= edges[1], np.minimum(top, t * (x - edges[1])), h)
+    res = M.shear_angle(x, h, edges, 0.0)
+    # Chord ends on the exact line (bins sampled on it): within 0.5 deg (rounding the 95% point only).
+    assert res["chord_deg"] == pytest.approx(angle, abs=0.5)
+    assert res["left"]["chord_deg"] == pytest.approx(angle, abs=0.5)
+    assert res["right"]["fit_deg"] == pytest.approx(angle, abs=0.5)
+    assert res["fit_deg"] == pytest.approx(angle, abs=0.5)
+    assert res["left"]["r2"] > 0.999
+
+
+@pytest.mark.parametrize("angle", [30.0, 38.0, 45.0])
+def test_angle_of_repose_synthetic_heap(angle):
+    # Surface particles on a triangular heap (tops on the line), fill well below, a fast stream above the slot.
+    r = 0.002
+    xs = np.arange(0.0, 0.6, 0.002) + 0.001
+    t = math.tan(math.radians(angle))
+    centre, floor = 0.3, -0.3
+    height = 0.12
+    h = np.maximum(0.0, height - t * np.abs(xs - centre))
+    keep = h > 0.005
+    surf = np.stack([xs[keep], np.full(keep.sum(), 0.09), floor + h[keep] - r], 1)
+    rng = np.random.default_rng(4)
+    fill = np.stack([rng.uniform(0.25, 0.35, 200), rng.uniform(0.0, 0.18, 200), np.full(200, floor + r)], 1)
+    stream = np.stack([rng.uniform(0.25, 0.35, 50), np.full(50, 0.09), rng.uniform(-0.2, -0.02, 50)], 1)
+    pos = np.concatenate([surf, fill, stream])
+    vel = np.zeros_like(pos)
+    vel[-50:, 2] = -2.0
+    region = M.Region((0.0, 0.0, floor), (0.6, 0.18, 0.0))
+    res = M.angle_of_repose(pos, np.full(len(pos), r), region, bins=150, slot_edges=(0.24, 0.36), velocities=vel)
+    # Bins of 4 mm: the highest top per bin sits within one bin's rise of the line: fit within 0.5 deg.
+    assert res["aor_deg"] == pytest.approx(angle, abs=0.5)
+    assert res["left"]["angle_deg"] == pytest.approx(angle, abs=0.5)
+    assert res["right"]["angle_deg"] == pytest.approx(angle, abs=0.5)
+    # Without the velocity filter the slot window alone also ignores the stream.
+    res2 = M.angle_of_repose(pos, np.full(len(pos), r), region, bins=150, slot_edges=(0.24, 0.36))
+    assert res2["aor_deg"] == pytest.approx(angle, abs=0.5)
+
+
+def test_flow_time():
+    t = np.arange(0.0, 2.0, 0.001)
+    m0 = 17.0
+    m = np.where(t < 0.2, m0, np.maximum(m0 * (1 - 0.5 * (t - 0.2) / 1.0), 0.5 * m0))  # drains 0.2..1.2 s
+    ft = M.flow_time(t, m, m0, t_open=0.1)
+    # Stops changing at 1.2 s; windows moving less than 0.1% x m0 (0.002 s of drain here) count as still.
+    assert ft == pytest.approx(1.1, abs=0.003)
+    assert M.flow_time(t, np.full_like(t, m0), m0) == 0.0
+    assert math.isnan(M.flow_time(t, m0 * (1 - 0.1 * t), m0))
+
+
+def test_recorder_series_growth_and_state():
+    pos, rad, vel = random_packing(60, 5, speed=0.05)
+    b = wd.ModelBuilder()
+    b.add_particles(pos, rad, wd.Material(), velocities=vel)
+    sim = wd.Simulator(b.finalize("cpu", precision="float64"), wd.ContactLaw(rolling=False), 1e-5,
+                       check_interval=10)
+    lower = M.Region((-1.0, -1.0, -1.0), (1.0, 1.0, 0.05))
+    upper = M.Region((-1.0, -1.0, 0.05), (1.0, 1.0, 1.0))
+    rec = M.Recorder(sim, every=5, capacity=2, regions=dict(upper=upper, lower=lower),
+                     profile=dict(x_min=0.0, x_max=0.1, bins=8, region="upper"))
+    sim.step(40)
+    data = rec.arrays()
+    assert rec.capacity >= 8 and len(data["time"]) == 8  # grew from 2 rows without losing samples
+    np.testing.assert_allclose(data["time"], np.arange(1, 9) * 5 * 1e-5, rtol=1e-12)
+    # The last row equals a direct evaluation of the current state.
+    assert data["mass_upper"][-1] == pytest.approx(M.region_mass(sim, upper), rel=1e-12)
+    assert data["kinetic_energy_system"][-1] == pytest.approx(M.region_kinetic_energy(sim), rel=1e-12)
+    assert data["n_ca_lower"][-1] == pytest.approx(M.average_contact_number(sim, lower), rel=1e-12, nan_ok=True)
+    np.testing.assert_allclose(data["profile"][-1], M.surface_profile(sim, 0.0, 0.1, 8, upper), equal_nan=True)
+    assert data["count_upper"][-1] + data["count_lower"][-1] == 60
+    state = {k: v.numpy().copy() for k, v in rec.state_arrays().items()}
+    assert set(state) >= {"stats", "time", "rows", "overflow", "meta"}
+    sim.step(10)
+    assert rec.row_count == 10
+    # A fresh recorder (as after reloading a checkpoint) takes over the saved rows and row numbering.
+    rec.detach()
+    rec2 = M.Recorder(sim, every=5, capacity=4, regions=dict(upper=upper, lower=lower),
+                      profile=dict(x_min=0.0, x_max=0.1, bins=8, region="upper"))
+    rec2.load_state(state)
+    assert rec2.row_count == 8 and rec2.capacity >= 8
+    sim.step(10)
+    data2 = rec2.arrays()
+    # Rows 8-9 (steps 45, 50) were taken after the saved state; the simulator was not rolled back here.
+    assert len(data2["time"]) == 12
+    np.testing.assert_allclose(data2["time"][[*range(8), 10, 11]], np.array([*range(1, 9), 11, 12]) * 5e-5,
+                               rtol=1e-12)
+    np.testing.assert_array_equal(data2["mass_upper"][:8], data["mass_upper"])
+
+
+def test_recorder_overflow_raises_without_growth(tmp_path):
+    sim = make_sim([[0.0, 0.0, 0.0]])
+    rec = M.Recorder(sim, every=1, capacity=100, grow=False)
+    with pytest.raises(wd.CapacityError):
+        sim.step(100 + sim.check_interval)
+    path = rec.to_csv(tmp_path / "series.csv")
+    header = open(path).readline().strip().split(",")
+    assert header[0] == "time" and "mass_system" in header
+    wp.synchronize()
+
+
+def test_shear_angle_vertical_face():
+    # Cohesive crust: the remaining material ends in a vertical face at the slot edge.
+    x = M.bin_centres(0.0, 0.45, 90)
+    edges = (0.165, 0.285)
+    h = np.where((x <= edges[0]) | (x >= edges[1]), 0.25, np.nan)
+    res = M.shear_angle(x, h, edges, 0.0)
+    assert res["chord_deg"] == pytest.approx(math.degrees(math.atan(0.25 / 0.0025)), abs=1e-9)
+    assert res["fit_deg"] == pytest.approx(res["chord_deg"], abs=1e-6)  # two points: the fit is the chord

@@ -1,0 +1,302 @@
+"""Case grids, the runner wrapper, the result store and the serial sweep (no Dask needed)."""
+
+import argparse
+import csv
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import warp_dem as wd
+from warp_dem import sweep
+from warp_dem.sweep import Case, ResultStore, execute_batch, expand_grid, make_batches, parse_values, run_serial
+
+HERE = pathlib.Path(__file__).resolve()
+
+
+# ------------------------------------------------------------------------------------------ grid parsing
+def test_range_includes_stop_within_tolerance():
+    assert parse_values("0:2:0.25", "ced") == [0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0]
+    values = parse_values("0:1:0.1", "ced")
+    assert len(values) == 11 and values[3] == 0.3 and values[-1] == 1.0  # 3 * 0.1 rounds to 0.3
+    assert parse_values("0:0.95:0.1", "ced")[-1] == 0.9
+    assert parse_values("1e5:2e6:5e5", "ced") == [1e5, 6e5, 1.1e6, 1.6e6]
+    assert parse_values("2:0:-1", "x") == [2.0, 1.0, 0.0]
+
+
+def test_lists_single_values_and_kinds():
+    assert parse_values("0.1,0.2,0.3", "surface_tension") == [0.1, 0.2, 0.3]
+    assert parse_values(" 0.5 ", "x") == [0.5]
+    assert parse_values("1,1,2", "x") == [1.0, 2.0]  # duplicates removed, order kept
+    assert parse_values("0:4:2", "seed", kind=int) == [0, 2, 4]
+    assert parse_values("3,1", "seed", kind=int) == [3, 1]
+    assert parse_values("1,2", "n", kind="auto") == [1, 2]
+    assert parse_values("1,2.5", "n", kind="auto") == [1.0, 2.5]
+    assert parse_values("fast,slow", "mode", kind="auto") == ["fast", "slow"]
+
+
+@pytest.mark.parametrize("text, match", [
+    ("", "empty"), ("abc", "not a number"), ("0:1", "three parts"), ("0:1:0", "must not be 0"),
+    ("1:0:0.1", "cannot be reached"), ("0:1e6:1e-3", "expands to"), ("0.1,,0.2", "empty item"),
+    ("nan", "not finite"), ("0:inf:1", "not finite"),
+])
+def test_bad_values_name_the_option(text, match):
+    with pytest.raises(ValueError, match=match) as err:
+        parse_values(text, "surface_tension")
+    assert "--surface-tension" in str(err.value)
+
+
+def test_int_kind_rejects_fractions():
+    with pytest.raises(ValueError, match="--seed.*not an integer"):
+        parse_values("0.5", "seed", kind=int)
+
+
+# ------------------------------------------------------------------------------------------ cases
+def test_case_id_is_stable_and_canonical():
+    a = Case(model="SJKR", ced=1e5, seed=0, preset="quick")
+    assert a.canonical_json() == '{"ced":100000.0,"model":"sjkr","preset":"quick","seed":0}'
+    assert a.case_id.startswith("sjkr-") and len(a.case_id) == 21
+    assert a.case_id == Case(model="sjkr", ced=100000, seed=0.0).case_id  # int/float spellings agree
+    b = Case(model="elb", surface_tension=0.1, overrides={"b": 1, "a": "x"})
+    assert b.case_id == Case(model="elb", surface_tension=0.1, overrides=(("a", "x"), ("b", 1))).case_id
+    assert b.case_id != Case(model="elb", surface_tension=0.1, overrides={"b": 2, "a": "x"}).case_id
+    assert Case.from_dict(json.loads(json.dumps(b.to_dict()))) == b
+    assert hash(b) == hash(Case.from_dict(b.to_dict()))
+    assert b.get("a") == "x" and b.get("ced", 7.0) == 7.0 and b.get("seed") == 0
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"model": "dmt"}, "model"), ({"ced": -1.0}, "ced"), ({"surface_tension": float("nan")}, "surface_tension"),
+    ({"seed": -1}, "seed"), ({"seed": 1.5}, "seed"), ({"preset": ""}, "preset"),
+    ({"overrides": {"ced": 1.0}}, "clashes"), ({"overrides": {"x": [1, 2]}}, "must be a str"),
+])
+def test_bad_cases_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        Case(**kwargs)
+
+
+def test_grid_is_a_product_without_irrelevant_duplicates():
+    cases = expand_grid(models=["hertz", "sjkr", "elb"], ced=[0.0, 1e5], surface_tension=[0.05, 0.1, 0.2],
+                        rolling_friction=[0.0, 0.1], seeds=[0, 1], overrides={"steps": [100, 200]})
+    # hertz ignores ced and ST; sjkr ignores ST; elb ignores ced.
+    assert len(cases) == (1 + 2 + 3) * 2 * 2 * 2
+    assert len({c.case_id for c in cases}) == len(cases)
+    assert all(c.ced is None for c in cases if c.model != "sjkr")
+    assert all(c.surface_tension is None for c in cases if c.model != "elb")
+    assert cases[0].model == "hertz" and cases[-1].model == "elb"
+    assert expand_grid() == [Case()]
+
+
+def test_batches_hold_one_model_and_preset():
+    cases = expand_grid(models=["sjkr", "elb"], ced=[1.0, 2.0, 3.0], surface_tension=[1.0, 2.0],
+                        presets=["tiny", "quick"])
+    batches = make_batches(cases, 2)
+    assert sum(len(b) for b in batches) == len(cases)
+    assert all(len(b) <= 2 and len({(c.model, c.preset) for c in b}) == 1 for b in batches)
+    with pytest.raises(ValueError, match="batch_size"):
+        make_batches(cases, 0)
+
+
+# ------------------------------------------------------------------------------------------ runners
+def fake_runner(cases, device):
+    """Cheap deterministic results; ``fail`` overrides: "case" -> that case fails, "batch" -> the call raises."""
+    if len(cases) > 1 and any(c.get("fail") == "batch" for c in cases):
+        raise RuntimeError("the batch as a whole failed")
+    out = []
+    for c in cases:
+        if c.get("fail") in ("case", "batch"):
+            out.append(wd.SimulationUnstable("boom", step=7, what="non_finite", hint="smaller dt"))
+        else:
+            out.append({"value": 0.5 * c.seed, "device": device, "label": c.label(),
+                        "series": {"t": np.arange(3.0)}, "curve": [1.0, 2.0 * c.seed]})
+    return out
+
+
+def wrong_count_runner(cases, device):
+    return [{"value": 1.0}] * (len(cases) + 1)
+
+
+def test_resolve_runner():
+    assert sweep.resolve_runner("warp_dem.sweep:toy_runner") is sweep.toy_runner
+    fn = sweep.resolve_runner(f"{HERE}:fake_runner")
+    assert fn.__name__ == "fake_runner"
+    assert sweep.resolve_runner(fake_runner) is fake_runner
+    for bad, match in [("nocolon", "module:function"), ("warp_dem.sweep:nope", "no callable"),
+                       ("no_such_module_xyz:f", "cannot import"), ("/no/such/file.py:f", "cannot import")]:
+        with pytest.raises(ValueError, match=match) as err:
+            sweep.resolve_runner(bad)
+        assert "--runner" in str(err.value)
+
+
+def test_execute_batch_records_failures_and_falls_back_to_single_cases():
+    cases = [Case(seed=1), Case(seed=2, overrides={"fail": "case"}), Case(seed=3)]
+    recs = execute_batch(fake_runner, cases, "cpu")
+    assert [r["status"] for r in recs] == ["ok", "failed", "ok"]
+    assert recs[0]["summary"]["value"] == 0.5 and recs[0]["summary"]["device"] == "cpu"
+    assert set(recs[0]["series"]) == {"t", "curve"} and recs[0]["batch_size"] == 3
+    assert recs[1]["error"] == "SimulationUnstable: boom Hint: smaller dt"
+    assert recs[1]["summary"]["error_what"] == "non_finite" and recs[1]["summary"]["error_step"] == 7
+    # The runner raises for the batch: each case is run alone, only the culprit fails.
+    cases[1] = Case(seed=2, overrides={"fail": "batch"})
+    recs = execute_batch(fake_runner, cases, "cpu")
+    assert [r["status"] for r in recs] == ["ok", "failed", "ok"]
+    assert all(r["batch_size"] == 1 for r in recs)
+    recs = execute_batch(wrong_count_runner, cases[:1], "cpu")
+    assert recs[0]["status"] == "failed" and "2 results for 1 cases" in recs[0]["error"]
+
+
+# ------------------------------------------------------------------------------------------ store
+def _record(case, value):
+    return execute_batch(lambda cs, d: [{"value": value, "series": {"t": np.arange(2.0) * value}}], [case], "cpu")[0]
+
+
+def test_store_writes_atomically_and_repairs_an_interrupted_summary(tmp_path):
+    a, b, c = Case(seed=0), Case(seed=1), Case(seed=2)
+    with ResultStore(tmp_path) as store:
+        store.write(_record(a, 1.0))
+        store.write(_record(b, 2.0))
+    assert sorted(p.name for p in (tmp_path / "cases").iterdir()) == sorted([f"{a.case_id}.json", f"{b.case_id}.json"])
+    assert np.array_equal(store.load_series(b.case_id)["t"], [0.0, 2.0])
+    assert not list(tmp_path.rglob("*.tmp"))
+    # An interruption: a cut-off CSV row, a lost row, a stray temporary file, a half-written record.
+    lines = (tmp_path / "summary.csv").read_text().splitlines(keepends=True)
+    (tmp_path / "summary.csv").write_text(lines[0] + lines[1][:15])
+    (tmp_path / "cases" / f".{c.case_id}.json.abc.tmp").write_text("{")
+    (tmp_path / "cases" / f"{c.case_id}.json").write_text('{"case_id": ')
+    with ResultStore(tmp_path) as store:
+        assert set(store.records) == {a.case_id, b.case_id}
+        assert store.pending([a, b, c]) == [c]
+    rows = sweep.read_summary(tmp_path)
+    assert sorted(r["case_id"] for r in rows) == sorted([a.case_id, b.case_id])
+    assert {r["value"] for r in rows} == {"1.0", "2.0"}
+    assert not list(tmp_path.rglob("*.tmp"))
+
+
+def test_store_header_grows_and_a_retried_case_replaces_its_row(tmp_path):
+    store = ResultStore(tmp_path)
+    assert (tmp_path / ".lock").exists()
+    failed = execute_batch(fake_runner, [Case(seed=4, overrides={"fail": "case"})], "cpu")[0]
+    store.write(failed)  # no result columns yet
+    store.write(_record(Case(seed=5), 3.0))  # new column: the CSV is rewritten with it
+    rows = sweep.read_summary(tmp_path)
+    assert [r["status"] for r in rows] == ["failed", "ok"] and rows[1]["value"] == "3.0" and rows[0]["value"] == ""
+    assert "boom" in rows[0]["error"]
+    fixed = dict(_record(Case(seed=4, overrides={"fail": "case"}), 9.0))
+    store.write(fixed)  # a retry that succeeded
+    rows = sweep.read_summary(tmp_path)
+    assert len(rows) == 2 and {r["status"] for r in rows} == {"ok"}
+    assert json.loads((tmp_path / "cases" / f"{fixed['case_id']}.json").read_text())["status"] == "ok"
+    store.close()
+    assert not (tmp_path / ".lock").exists()
+
+
+def test_one_writer_per_directory(tmp_path, capsys):
+    with ResultStore(tmp_path) as store:
+        store.write(_record(Case(seed=1), 1.0))
+        with pytest.raises(sweep.SweepLocked, match="another sweep"):
+            ResultStore(tmp_path)
+        reader = ResultStore(tmp_path, lock=False)  # read-only beside the writer (--dry-run)
+        assert reader.status(Case(seed=1).case_id) == "ok"
+        with pytest.raises(RuntimeError, match="read-only"):
+            reader.write(_record(Case(seed=2), 2.0))
+        assert sweep.sweep_main(_args("--out", str(tmp_path), "--workers", "0",
+                                      "--runner", f"{HERE}:fake_runner")) == 2
+        assert "another sweep" in capsys.readouterr().err
+    # A lock left by a process that is gone (same host) is taken over.
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    (tmp_path / ".lock").write_text(json.dumps({"pid": int(dead.stdout), "host": sweep.socket.gethostname()}))
+    with ResultStore(tmp_path) as store:
+        assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
+
+
+# ------------------------------------------------------------------------------------------ serial sweep
+def test_serial_sweep_resumes_and_retries_failed(tmp_path, capsys):
+    cases = [Case(seed=s) for s in range(4)] + [Case(seed=9, overrides={"fail": "case"})]
+    first = run_serial(cases[:2], tmp_path, f"{HERE}:fake_runner", batch_size=2)
+    assert (first.ran, first.failed, first.skipped) == (2, 0, 0)
+    assert "sweep: 2/2 done" in capsys.readouterr().err
+    again = run_serial(cases, tmp_path, f"{HERE}:fake_runner", batch_size=2)
+    assert (again.ran, again.failed, again.skipped) == (3, 1, 2)
+    assert set(again.case_ids) == {c.case_id for c in cases[2:]}
+    rows = sweep.read_summary(tmp_path)
+    assert len(rows) == 5 and len({r["case_id"] for r in rows}) == 5
+    assert run_serial(cases, tmp_path, fake_runner).ran == 0  # failed cases are finished too
+    assert run_serial(cases, tmp_path, fake_runner, retry_failed=True).ran == 1
+    manifest = json.loads((tmp_path / "sweep.json").read_text())
+    assert len(manifest["cases"]) == 5
+
+
+def test_toy_runner_is_real_deterministic_physics(tmp_path):
+    cases = [Case(model="hertz", preset="tiny"), Case(model="sjkr", ced=1e5, preset="tiny"),
+             Case(model="elb", surface_tension=0.1, preset="tiny"),
+             Case(model="sjkr", ced=2e6, preset="tiny")]  # cohesion this strong pulls spheres too deep
+    out = sweep.toy_runner(cases, "cpu")
+    again = sweep.toy_runner(cases[:1], "cpu")[0]
+    hertz, sjkr, elb, deep = out
+    assert again["kinetic_energy"] == hertz["kinetic_energy"] and np.array_equal(
+        again["series"]["mean_height"], hertz["series"]["mean_height"])
+    for r in (hertz, sjkr, elb):
+        assert np.isfinite(r["kinetic_energy"]) and 0.0 < r["mean_height"] < 0.02
+        assert len(r["series"]["time"]) == r["steps"] // 50 + 1
+    assert r["particles"] == 8
+    assert elb["live_bridges"] > 0 and hertz["live_bridges"] == 0
+    assert sjkr["mean_height"] != hertz["mean_height"]
+    assert isinstance(deep, wd.SimulationUnstable)
+    result = run_serial(cases, tmp_path, sweep.TOY_RUNNER, device="cpu", progress=False)
+    assert (result.ran, result.failed) == (4, 1)
+    rows = {r["case_id"]: r for r in sweep.read_summary(tmp_path)}
+    assert rows[cases[3].case_id]["status"] == "failed" and "SimulationUnstable" in rows[cases[3].case_id]["error"]
+    assert float(rows[cases[0].case_id]["kinetic_energy"]) == hertz["kinetic_energy"]
+
+
+# ------------------------------------------------------------------------------------------ CLI
+def _args(*argv):
+    return sweep.add_sweep_arguments(argparse.ArgumentParser()).parse_args(list(argv))
+
+
+def test_cli_grid_dry_run_and_run(tmp_path, capsys):
+    args = _args("--model", "sjkr,elb", "--ced", "0:1e5:5e4", "--surface-tension", "0.05,0.1", "--seed", "0,1",
+                 "--preset", "tiny", "--set", "steps=100,200", "--out", str(tmp_path), "--workers", "0",
+                 "--runner", f"{HERE}:fake_runner", "--dry-run")
+    cases = sweep.cases_from_args(args)
+    assert len(cases) == (3 + 2) * 2 * 2 and {c.get("steps") for c in cases} == {100, 200}
+    assert sweep.sweep_main(args) == 0
+    assert capsys.readouterr().out.count("pending") == 20
+    args.dry_run = False
+    assert sweep.sweep_main(args) == 0
+    assert len(sweep.read_summary(tmp_path)) == 20
+    args = _args("--model", "hertz", "--seed", "0", "--set", "fail=case", "--out", str(tmp_path / "f"),
+                 "--workers", "0", "--no-progress", "--runner", f"{HERE}:fake_runner")
+    assert sweep.sweep_main(args) == 1  # a case failed (and was recorded)
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--ced", "0:1"], "--ced"), (["--surface-tension", "-1"], "--surface-tension"),
+    (["--model", "dmt"], "--model"), (["--seed", "0.5"], "--seed"), (["--set", "noequals"], "--set"),
+    (["--set", "ced=1"], "--ced"), (["--runner", "no_such_module_xyz:run"], "--runner"),
+    (["--batch-size", "0"], "--batch-size"),
+])
+def test_cli_bad_options_name_the_option(argv, match, tmp_path, capsys):
+    assert sweep.sweep_main(_args("--runner", f"{HERE}:fake_runner", *argv, "--out", str(tmp_path))) == 2
+    assert match in capsys.readouterr().err
+
+
+def test_import_stays_light():
+    code = ("import sys, warp_dem, warp_dem.sweep, warp_dem.distributed; "
+            "assert not any(m == 'dask' or m.startswith(('dask.', 'distributed')) for m in sys.modules), "
+            "sorted(m for m in sys.modules if 'dask' in m or 'distributed' in m)")
+    subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+
+
+def test_summary_csv_is_plain_csv(tmp_path):
+    run_serial([Case(seed=1), Case(seed=2)], tmp_path, fake_runner, progress=False)
+    with open(tmp_path / "summary.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    header = rows[0]
+    assert header[:2] == ["case_id", "status"] and header[-4:] == ["error", "elapsed_s", "device", "finished_at"]
+    assert "value" in header and "result_device" in header  # a result named like a column gets a prefix
+    assert len(rows) == 3 and all(len(r) == len(header) for r in rows)

@@ -1,0 +1,180 @@
+"""Speed-vs-accuracy helpers: time scales, variants, two-body measurements, errors, Pareto fronts."""
+
+import math
+
+import numpy as np
+import pytest
+
+import warp_dem as wd
+from warp_dem import tradeoff as to
+
+R = 3e-3  # [m]
+SPEED = 1.0  # [m/s]
+
+
+def study_material(**kw):
+    base = dict(density=2750.0, young_modulus=3e8, poisson_ratio=0.3, restitution=0.2, friction=0.5)
+    base.update(kw)
+    return wd.Material(**base)
+
+
+# ---------------------------------------------------------------------------------------------- time scales
+
+
+def test_rayleigh_time_value_and_scaling():
+    mat = study_material()
+    t = to.material_rayleigh_time(mat, R)
+    g = 3e8 / 2.6
+    assert t == pytest.approx(math.pi * R * math.sqrt(2750 / g) / (0.1631 * 0.3 + 0.8766), rel=1e-12)
+    assert t == pytest.approx(4.9713e-5, rel=1e-4)
+    soft = to.material_rayleigh_time(study_material(young_modulus=3e6), R)
+    assert soft / t == pytest.approx(10.0, rel=1e-12)  # T_R ~ 1/sqrt(E)
+
+
+def test_rayleigh_time_matches_timestep_module():
+    timestep = pytest.importorskip("warp_dem.timestep")
+    assert float(timestep.rayleigh_time(R, 2750.0, 3e8, 0.3)) == pytest.approx(to.rayleigh_time(R, 2750.0, 3e8, 0.3),
+                                                                               rel=1e-12)
+
+
+def test_hertz_closed_forms_consistent():
+    m, r, e, _ = to.impact_effective(study_material(), R, "pair")
+    t_c = to.hertz_contact_time(m, r, e, SPEED)
+    d = to.hertz_peak_overlap(m, r, e, SPEED)
+    # t_c = 2.9432 delta_max / v for the elastic Hertz impact (2.87 = 2.9432 (15/16)^(2/5)).
+    assert t_c == pytest.approx(2.9432 * d / SPEED, rel=2e-3)
+    # Energy: (8/15) E* sqrt(R*) delta_max^(5/2) = m* v^2 / 2.
+    assert 8.0 / 15.0 * e * math.sqrt(r) * d**2.5 == pytest.approx(0.5 * m * SPEED**2, rel=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["pair", "wall"])
+def test_impact_theory_elastic_is_closed_form_and_damped_keeps_restitution(kind):
+    mat = study_material(restitution=1.0)
+    m, r, e, _ = to.impact_effective(mat, R, kind)
+    th = to.impact_theory(mat, R, SPEED, kind)
+    assert th.contact_time == pytest.approx(to.hertz_contact_time(m, r, e, SPEED), rel=1e-12)
+    damped = to.impact_theory(study_material(restitution=0.2), R, SPEED, kind)
+    assert damped.restitution == pytest.approx(0.2, rel=1e-6)  # the damping law's defining property
+    assert damped.contact_time > th.contact_time and damped.peak_force < th.peak_force
+
+
+# ---------------------------------------------------------------------------------------------- variants
+
+
+def test_variant_table_time_steps():
+    mat = study_material()
+    t_r = to.material_rayleigh_time(mat, R)
+    variants = to.build_variants(level="two-body")
+    by_name = {v.name: v for v in variants}
+    assert variants[0] is to.REFERENCE and variants[0].precision == "float64"
+    assert variants[0].time_step(mat, R) == pytest.approx(0.025 * t_r, rel=1e-12)
+    for f in (0.05, 0.1, 0.2, 0.4):
+        v = by_name[f"dt {100 * f:g}%"]
+        assert v.axis == "dt" and v.precision == "float64"
+        assert v.time_step(mat, R) == pytest.approx(f * t_r, rel=1e-12)
+    for s in (0.1, 0.01):  # softer material: dt at 2.5% of its own, longer, Rayleigh time
+        v = by_name[f"E x{s:g}"]
+        assert v.material(mat).young_modulus == pytest.approx(3e8 * s)
+        assert v.time_step(mat, R) == pytest.approx(0.025 * t_r / math.sqrt(s), rel=1e-12)
+    assert by_name["float32"].precision == "float32" and by_name["float32"].time_step(mat, R) == pytest.approx(
+        0.025 * t_r)
+    assert {v.skin_factor for v in variants if v.axis == "skin"} == {0.05, 0.1, 0.4}
+    assert not any(v.axis == "coarse_graining" for v in variants)
+    assert not any(v.axis == "noise" for v in variants)
+    rigid = wd.Material(young_modulus=math.inf)
+    assert by_name["E x0.01"].material(rigid) is rigid
+
+
+def test_drawdown_variants_add_coarse_graining_and_noise_floor():
+    mat = study_material()
+    t_r = to.material_rayleigh_time(mat, R)
+    variants = to.build_variants(level="drawdown")
+    cg = {v.coarse_graining: v for v in variants if v.axis == "coarse_graining"}
+    assert set(cg) == {1.5, 2.0}
+    assert cg[2.0].time_step(mat, R) == pytest.approx(2.0 * 0.025 * t_r, rel=1e-12)  # T_R ~ R_min
+    noise = [v for v in variants if v.axis == "noise"]
+    assert len(noise) == 1 and noise[0].jitter > 0 and noise[0].time_step(mat, R) == variants[0].time_step(mat, R)
+    assert len({v.name for v in variants}) == len(variants)
+    with pytest.raises(ValueError):
+        to.build_variants(level="bogus")
+
+
+# ---------------------------------------------------------------------------------------------- two-body measurements
+
+
+@pytest.mark.parametrize("kind", ["pair", "wall"])
+def test_simulated_elastic_impact_matches_closed_form_hertz(kind):
+    """At 2.5% of the Rayleigh time in float64 the measurement reproduces Hertz within 0.1%."""
+    mat = study_material(restitution=1.0)
+    m, r, e, _ = to.impact_effective(mat, R, kind)
+    dt = 0.025 * to.material_rayleigh_time(mat, R)
+    res = to.simulate_impact(mat, R, SPEED, kind=kind, dt=dt, precision="float64", timing_repeats=0)
+    assert res.restitution == pytest.approx(1.0, abs=1e-4)
+    assert res.contact_time == pytest.approx(to.hertz_contact_time(m, r, e, SPEED), rel=1e-3)
+    assert res.peak_force == pytest.approx(to.hertz_peak_force(m, r, e, SPEED), rel=1e-3)
+    assert res.peak_overlap == pytest.approx(to.hertz_peak_overlap(m, r, e, SPEED), rel=1e-3)
+
+
+def test_simulated_damped_impact_matches_exact_solution():
+    """e = 0.2: within 2% of the exact solution at 2.5% T_R; the error grows with dt."""
+    mat = study_material(restitution=0.2)
+    th = to.impact_theory(mat, R, SPEED, "pair")
+    t_r = to.material_rayleigh_time(mat, R)
+    fine = to.simulate_impact(mat, R, SPEED, kind="pair", dt=0.025 * t_r, timing_repeats=0)
+    coarse = to.simulate_impact(mat, R, SPEED, kind="pair", dt=0.4 * t_r, timing_repeats=0)
+    for q in to.IMPACT_QUANTITIES:
+        assert to.relative_error(getattr(fine, q), getattr(th, q)) < 0.02, q
+    assert to.relative_error(coarse.peak_force, th.peak_force) > to.relative_error(fine.peak_force, th.peak_force)
+    assert fine.steps > 0 and math.isnan(fine.run_time)  # timing skipped
+
+
+def test_two_body_level_rows():
+    mat = study_material()
+    variants = [v for v in to.build_variants(level="two-body") if v.name in ("reference", "dt 40%", "E x0.01")]
+    rows = to.run_two_body_level(variants, mat, radius=R, speed=SPEED)
+    ref, coarse, soft = rows
+    assert ref["err_ref_max"] == 0.0 and ref["speedup"] == pytest.approx(1.0)
+    assert coarse["speedup"] > 3.0  # 16x fewer steps; generous for timing noise
+    # A 100x softer material lengthens the contact by 100^(2/5) = 6.3x: a >400% error against Hertz.
+    assert soft["err_theory_contact_time"] > 4.0
+    assert soft["err_theory_restitution"] < 0.05
+    assert "theory_pair" in ref and "theory_wall" in ref
+
+
+# ---------------------------------------------------------------------------------------------- errors and fronts
+
+
+def test_relative_and_curve_errors():
+    assert to.relative_error(1.1, 1.0) == pytest.approx(0.1)
+    assert math.isnan(to.relative_error(1.0, 0.0))
+    assert math.isnan(to.absolute_error(float("nan"), 1.0))
+    t = np.linspace(0.0, 1.0, 11)
+    t2 = np.linspace(0.0, 1.2, 7)  # different sampling and range: compared on [0, 1]
+    assert to.curve_l2(t, t, t2, t2) == pytest.approx(0.0, abs=1e-12)
+    assert to.curve_l2(t, t, t2, t2 + 0.1) == pytest.approx(0.1, rel=1e-9)
+    assert to.curve_l2(t, np.zeros(11), t, 0.1 * np.ones(11), samples=1000) == pytest.approx(0.1)
+
+
+def test_pareto_front_on_synthetic_points():
+    cost = np.array([1.0, 2.0, 3.0, 4.0, 2.5, 1.0, np.nan])
+    error = np.array([0.5, 0.2, 0.3, 0.01, 0.2, 0.6, 0.0])
+    mask = to.pareto_front(cost, error)
+    # (3, 0.3) is beaten by (2, 0.2); (2.5, 0.2) by (2, 0.2); (1, 0.6) by (1, 0.5); NaN never on the front.
+    assert mask.tolist() == [True, True, False, True, False, False, False]
+    # Duplicates are both on the front (neither strictly beats the other).
+    assert to.pareto_front([1.0, 1.0], [0.1, 0.1]).tolist() == [True, True]
+    rng = np.random.default_rng(0)
+    c, e = rng.random(200), rng.random(200)
+    m = to.pareto_front(c, e)
+    order = np.argsort(c[m])
+    assert np.all(np.diff(e[m][order]) < 0)  # the front is a strictly descending staircase
+
+
+def test_tables_and_plot(tmp_path):
+    rows = [dict(name="reference", axis="reference", run_time=10.0, err=0.0),
+            dict(name="dt 10%", axis="dt", run_time=2.0, err=1e-3),
+            dict(name="float32", axis="precision", run_time=9.0, err=1e-5)]
+    text = to.markdown_table(rows, [("name", "variant", str), ("run_time", "run [s]", ".3g"), ("err", "err", ".1e")])
+    assert text.splitlines()[0] == "| variant | run [s] | err |" and "| dt 10% | 2 | 1.0e-03 |" in text
+    path = to.plot_pareto(rows, [("err", "error [-]")], tmp_path / "p.png")
+    assert path.exists() and path.stat().st_size > 1000

@@ -1,0 +1,116 @@
+"""Walls: mesh walls equal planes, rigid walls, moving walls, friction and restitution of the wall material."""
+
+import math
+
+import numpy as np
+import pytest
+import reference as ref
+from simtools import RADIUS, contact_duration, material, plane_scene, run_impact
+
+import warp_dem as wd
+
+E, NU, RHO, G = 3e8, 0.3, 2750.0, 9.81
+NO_GRAVITY = (0.0, 0.0, 0.0)
+
+
+def plane_gap(x):
+    return float(x[0, 2] - RADIUS)
+
+
+def sphere_run(mesh, *, velocity, omega=(0, 0, 0), mat=None, wall_mat=None, dt=1e-5, steps=1000, gravity=True,
+               gap=1e-5):
+    mat = mat or material(restitution=0.5, friction=0.4, rolling_friction=0.1)
+    model = plane_scene(mat, wall_mat, gap=gap, velocity=velocity, omega=omega, mesh=mesh)
+    sim = wd.Simulator(model, wd.ContactLaw(rolling=True), dt=dt, gravity=(0, 0, -G) if gravity else NO_GRAVITY)
+    sim.step(steps)
+    return sim
+
+
+@pytest.mark.parametrize("case", ["bounce", "slide"])
+def test_mesh_wall_equals_plane(case):
+    """A sphere on a flat two-triangle mesh behaves as on the equivalent plane."""
+    if case == "bounce":
+        kw = dict(velocity=(0.0, 0.0, -0.5), dt=2e-6, steps=600, gravity=False)
+    else:
+        kw = dict(velocity=(0.3, 0.1, 0.0), omega=(0, 0, 5.0), gap=-1e-6, dt=2e-5, steps=1500)
+    plane = sphere_run(False, **kw)
+    mesh = sphere_run(True, **kw)
+    # Inside a face the mesh distance is the projection onto the face plane, the same arithmetic
+    # as the plane's signed distance (measured: bit-identical here). 1e-7 of the speed fails for
+    # the float32 barycentric closest point (which tilted the normal: 2e-5 measured before the fix
+    # in kernels/walls.py), a wrong normal or a lost contact history.
+    scale = np.abs(plane.velocities()).max()
+    np.testing.assert_allclose(mesh.velocities(), plane.velocities(), rtol=0, atol=1e-7 * scale)
+    np.testing.assert_allclose(mesh.angular_velocities(), plane.angular_velocities(), rtol=0,
+                               atol=1e-7 * np.abs(plane.angular_velocities()).max() + 1e-12)
+    np.testing.assert_allclose(mesh.positions(), plane.positions(), rtol=0, atol=1e-10)
+    if case == "bounce":
+        assert plane.velocities()[0, 2] == pytest.approx(0.25, rel=6e-3)  # e = 0.5 rebound (first order in dt)
+    else:
+        assert plane.velocities()[0, 0] < 0.3  # friction acted
+
+
+def test_rigid_wall():
+    """young_modulus = inf: E* = E_p/(1 - nu_p^2), and the impact matches closed-form Hertz."""
+    rigid = material(young_modulus=math.inf, restitution=1.0, friction=0.0)
+    mat = material(restitution=1.0, friction=0.0)
+    m = ref.sphere_mass(RADIUS, RHO)
+    es = ref.e_star(E, NU, math.inf, 0.3)
+    assert es == pytest.approx(E / (1 - NU**2))
+    t_c = ref.hertz_contact_time(m, RADIUS, es, 1.0)
+    dt = t_c / 200
+    model = plane_scene(mat, rigid, gap=2 * dt, velocity=(0.0, 0.0, -1.0))
+    sim = wd.Simulator(model, wd.ContactLaw(rolling=False), dt=dt, gravity=NO_GRAVITY)
+    out = run_impact(sim, plane_gap, 4000)
+    # Same tolerances as the sphere-sphere Hertz checks (200 steps per contact, see test_contact_laws).
+    assert out["delta"].max() == pytest.approx(ref.hertz_max_overlap(m, RADIUS, es, 1.0), rel=1e-3)
+    assert out["force"].max() == pytest.approx(ref.hertz_peak_force(m, RADIUS, es, 1.0), rel=1e-3)
+    assert contact_duration(out["t"], out["delta"]) == pytest.approx(t_c, rel=3e-3)
+    assert out["v_end"][0, 2] == pytest.approx(1.0, abs=1e-3)
+
+
+@pytest.mark.parametrize("e", [0.5, 1.0])
+def test_moving_wall_pushes_particle(e):
+    """A wall moving at U hits a resting sphere: it leaves at (1 + e) U (infinite wall mass)."""
+    u = 0.2
+    mat = material(restitution=e, friction=0.3)
+    b = wd.ModelBuilder()
+    b.add_particle((0.0, 0.0, 0.0), RADIUS, mat)
+    b.add_plane((-RADIUS - 2e-6, 0, 0), (1, 0, 0), mat, velocity=(u, 0, 0))
+    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), dt=1e-6, gravity=NO_GRAVITY)
+    sim.step(1500)
+    v = sim.velocities()[0]
+    # In the wall frame this is a restitution-e impact at speed U; the half-step damping error at
+    # ~300 steps per contact is < 0.1% for e >= 0.5 (test_contact_laws): 0.5% tolerance.
+    assert v[0] == pytest.approx((1 + e) * u, rel=5e-3)
+    assert abs(v[1]) < 1e-9 and abs(v[2]) < 1e-9
+    assert sim.wall_offsets()[0, 0] == pytest.approx(u * sim.time, rel=1e-5)
+
+
+def test_wall_friction_and_restitution_from_wall_material():
+    """Particle-wall contacts use the wall material's friction and restitution."""
+    particle = material(friction=0.5, restitution=0.9)
+    wall = material(friction=0.35, restitution=0.3)
+    m, rs = ref.sphere_mass(RADIUS, RHO), RADIUS
+    es = ref.e_star(E, NU, E, NU)
+    delta0 = (3.0 * m * G / (4.0 * es * math.sqrt(rs))) ** (2.0 / 3.0)
+    v0 = 0.2
+    model = plane_scene(particle, wall, gap=-delta0, velocity=(v0, 0, 0))
+    sim = wd.Simulator(model, wd.ContactLaw(rolling=False), dt=2e-5)
+    t_slide = 2 * v0 / (7 * 0.35 * G)
+    ts, vs = [], []
+    while sim.time < 0.9 * t_slide:
+        sim.step(10)
+        ts.append(sim.time)
+        vs.append(sim.velocities()[0, 0])
+    slope = np.polyfit(np.array(ts)[5:], np.array(vs)[5:], 1)[0]
+    # Deceleration mu_wall g = 0.35 g (particle friction 0.5 would give 0.5 g); 2e-3 as in the
+    # Coulomb test of test_contact_laws.
+    assert slope == pytest.approx(-0.35 * G, rel=2e-3)
+    # Restitution: a vertical bounce on the same wall rebounds with e_wall = 0.3, not 0.9.
+    t_c = ref.hertz_contact_time(m, rs, es, 1.0)
+    model = plane_scene(particle, wall, gap=2 * t_c / 400, velocity=(0.0, 0.0, -1.0))
+    sim = wd.Simulator(model, wd.ContactLaw(rolling=False), dt=t_c / 400, gravity=NO_GRAVITY)
+    out = run_impact(sim, plane_gap, 8000)
+    # First-order half-step damping error at 400 steps per contact: ~0.2% at e = 0.3 (see test_restitution).
+    assert out["v_end"][0, 2] == pytest.approx(0.3, rel=6e-3)

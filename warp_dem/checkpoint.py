@@ -1,0 +1,427 @@
+"""Checkpoint and restart: the whole run in one ``.npz`` file, resumed bit for bit.
+
+A checkpoint holds everything needed to rebuild the simulator and continue it exactly:
+
+* the model: host particle arrays (radius, mass, material, world, initial state), the device
+  arrays exactly as the kernels read them, materials as dicts, wall specs (with mesh vertices and
+  triangles);
+* the law (as a dict), the time step, gravity, skin, capacities and the other constructor options;
+* every evolving device array (:meth:`Simulator.state_arrays`: positions, velocities, angular
+  velocities, forces and torques, the CSR neighbour lists with tangential and rolling springs and
+  bridge states, wall slots, wall offsets and velocities, counters, health state) and the step
+  count;
+* registered objects (:meth:`Simulator.register_state`, e.g. recorders) and user ``extra``
+  arrays and ``meta``.
+
+The file is written to a temporary name in the same directory, flushed to disk and renamed over
+the target (``os.replace``), so a crash never leaves a half-written checkpoint. On reading, the
+format name and version, the manifest of array names, dtypes and shapes, a SHA-256 checksum of
+all array bytes and the particle count are checked; anything wrong raises :class:`CheckpointError`
+with what is wrong.
+
+Typical use (what ``warp-dem ... --resume DIR`` does)::
+
+    sim.monitors.append(PeriodicCheckpoint(os.path.join(run_dir, "checkpoint.npz"), every=5000))
+    ...
+    sim = wd.Simulator.load(os.path.join(run_dir, "checkpoint.npz"), device="cuda:0")
+    sim.register_state("recorder", recorder)   # restores the recorder's buffers
+    sim.step(remaining)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import zipfile
+
+import numpy as np
+import warp as wp
+
+from .errors import require
+from .laws import SJKR, ContactLaw, EasoBridge
+from .materials import Material
+from .model import WallSpec
+
+FORMAT = "warp_dem-checkpoint"
+VERSION = 1
+_META_KEY = "__meta__"
+_COHESION_TYPES = {"SJKR": SJKR, "EasoBridge": EasoBridge}
+_MODEL_HOST = ("radius_host", "mass_host", "material_host", "world_host", "initial_positions",
+               "initial_velocities", "initial_angular_velocities")
+_MODEL_DEVICE = ("particle_radius", "particle_mass", "particle_inv_mass", "particle_inv_inertia",
+                 "particle_material", "particle_world", "pair_table", "wall_table", "wall_kind", "wall_point",
+                 "wall_normal", "wall_cohesive")
+_SIM_DEVICE = ("particle_liquid", "particle_theta", "wall_theta", "world_strength")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is corrupt, truncated, of another format version or of another scene."""
+
+
+# ---------------------------------------------------------------------- law and materials as dicts
+def law_to_dict(law: ContactLaw) -> dict:
+    """A JSON-serialisable description of a :class:`ContactLaw`."""
+    out = {}
+    for f in dataclasses.fields(law):
+        value = getattr(law, f.name)
+        if dataclasses.is_dataclass(value):
+            value = {"type": type(value).__name__, **dataclasses.asdict(value)}
+        out[f.name] = value
+    return out
+
+
+def law_from_dict(data: dict) -> ContactLaw:
+    """Inverse of :func:`law_to_dict`."""
+    data = dict(data)
+    coh = data.get("cohesion")
+    if coh is not None:
+        coh = dict(coh)
+        kind = coh.pop("type")
+        if kind not in _COHESION_TYPES:
+            raise CheckpointError(f"unknown cohesion model {kind!r} in checkpoint")
+        data["cohesion"] = _COHESION_TYPES[kind](**coh)
+    return ContactLaw(**data)
+
+
+def _wall_to_dict(spec: WallSpec) -> dict:
+    return {"kind": int(spec.kind), "material": int(spec.material), "point": spec.point.tolist(),
+            "normal": spec.normal.tolist(), "velocity": spec.velocity.tolist(), "cohesive": bool(spec.cohesive),
+            "name": spec.name, "mesh": spec.vertices is not None}
+
+
+# ---------------------------------------------------------------------- writing
+def _host(arr) -> np.ndarray:
+    return arr.numpy() if isinstance(arr, wp.array) else np.asarray(arr)
+
+
+def _checksum(arrays: dict) -> str:
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(name.encode())
+        h.update(str(a.dtype).encode())
+        h.update(repr(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _config(sim) -> dict:
+    return {
+        "dt": sim.dt, "gravity": sim.gravity.tolist(), "skin": sim.skin, "check_interval": sim.check_interval,
+        "pair_capacity": sim.contacts.capacity, "wall_slots": sim.contacts.wall_slots,
+        "use_graphs": bool(sim.use_graphs or not sim.device.is_cuda), "health_interval": sim.health_interval,
+        "overlap_limit": sim.health.overlap_limit, "energy_factor": sim.health.energy_factor,
+        "bounds": None if sim.bounds is None else [b.tolist() for b in sim.bounds],
+        "initial_overlap_limit": sim.initial_overlap_limit, "time_step_check": sim.time_step_check,
+        "impact_speed": sim.impact_speed,
+    }
+
+
+def save(sim, path, *, extra=None, meta=None, arrays=None, step_count=None) -> str:
+    """Write ``sim`` to ``path`` atomically (see :meth:`Simulator.save`).
+
+    Args:
+        sim: The simulator.
+        path: Target file [str or os.PathLike].
+        extra: Optional dict of NumPy arrays.
+        meta: Optional JSON-serialisable dict.
+        arrays: Device arrays to store instead of the current state (the failure snapshot).
+        step_count: Step count of ``arrays`` (default the current one).
+
+    Returns:
+        The path written, as a str.
+    """
+    require(isinstance(path, (str, os.PathLike)), "path", path, "a file path")
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    require(os.path.isdir(folder), "path", path, "a file in an existing directory")
+    model = sim.model
+    out = {}
+    for name in _MODEL_HOST:
+        out["model/" + name] = np.asarray(getattr(model, name))
+    for name in _MODEL_DEVICE:
+        out["model/" + name] = _host(getattr(model, name))
+    for k, spec in enumerate(model.walls):
+        if spec.vertices is not None:
+            out[f"wall/{k}/vertices"] = np.asarray(spec.vertices)
+            out[f"wall/{k}/triangles"] = np.asarray(spec.triangles)
+    for name in _SIM_DEVICE:
+        out["sim/" + name] = _host(getattr(sim, name))
+    if arrays is None:
+        arrays = sim._checkpoint_arrays()
+    for name, arr in arrays.items():
+        out[("object/" if "/" in name else "state/") + name] = _host(arr)
+    objects = {}
+    for name, obj in sim._registered.items():
+        host = obj.host_state() if callable(getattr(obj, "host_state", None)) else None
+        objects[name] = {"host": host, "keys": sorted(k for k, a in obj.state_arrays().items()
+                                                      if isinstance(a, wp.array))}
+    if extra is not None:
+        require(isinstance(extra, dict), "extra", type(extra).__name__, "a dict of NumPy arrays")
+        for name, arr in extra.items():
+            require(isinstance(name, str) and name, "extra key", name, "a non-empty string")
+            out["extra/" + name] = np.asarray(arr)
+    require(meta is None or isinstance(meta, dict), "meta", type(meta).__name__, "None or a JSON-serialisable dict")
+    from . import __version__
+
+    header = {
+        "format": FORMAT, "version": VERSION, "warp_dem": __version__, "warp": wp.__version__,
+        "precision": model.precision, "device": str(sim.device), "particle_count": model.particle_count,
+        "world_count": model.world_count, "materials": [dataclasses.asdict(m) for m in model.materials],
+        "walls": [_wall_to_dict(w) for w in model.walls], "law": law_to_dict(sim.law), "config": _config(sim),
+        "step_count": int(sim.step_count if step_count is None else step_count), "objects": objects,
+        "user": meta or {}, "manifest": {k: [str(v.dtype), list(v.shape)] for k, v in out.items()},
+        "checksum": _checksum(out),
+    }
+    try:
+        encoded = json.dumps(header).encode()
+    except TypeError as exc:
+        raise ValueError(f"meta={meta!r} is out of range; valid: a JSON-serialisable dict ({exc})") from None
+    out[_META_KEY] = np.frombuffer(encoded, dtype=np.uint8)
+    tmp = f"{path}.tmp{os.getpid()}"
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **out)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return path
+
+
+# ---------------------------------------------------------------------- reading
+def read(path):
+    """Read and validate a checkpoint. Returns (header dict, arrays dict of NumPy arrays)."""
+    require(isinstance(path, (str, os.PathLike)), "path", path, "a file path")
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"checkpoint {path!r} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
+        raise CheckpointError(f"checkpoint {path!r} is truncated or corrupt (not a readable .npz: {exc})") from None
+    if _META_KEY not in arrays:
+        raise CheckpointError(f"{path!r} is not a warp_dem checkpoint (no header)")
+    try:
+        header = json.loads(arrays.pop(_META_KEY).tobytes().decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"checkpoint {path!r} has a corrupt header ({exc})") from None
+    if header.get("format") != FORMAT:
+        raise CheckpointError(f"{path!r} is not a warp_dem checkpoint (format {header.get('format')!r})")
+    if header.get("version") != VERSION:
+        raise CheckpointError(f"checkpoint {path!r} has format version {header.get('version')!r}; this warp_dem "
+                              f"reads version {VERSION} only")
+    manifest = header.get("manifest", {})
+    if set(manifest) != set(arrays):
+        missing = sorted(set(manifest) - set(arrays))
+        unexpected = sorted(set(arrays) - set(manifest))
+        raise CheckpointError(f"checkpoint {path!r} does not match its manifest (missing {missing[:5]}, "
+                              f"unexpected {unexpected[:5]})")
+    for name, (dtype, shape) in manifest.items():
+        a = arrays[name]
+        if str(a.dtype) != dtype or list(a.shape) != shape:
+            raise CheckpointError(f"checkpoint {path!r}: array {name!r} is {a.dtype}{list(a.shape)}, the header "
+                                  f"says {dtype}{shape}")
+    if _checksum(arrays) != header.get("checksum"):
+        raise CheckpointError(f"checkpoint {path!r} fails its checksum: the file was modified or damaged")
+    n = header["particle_count"]
+    for name in ("model/radius_host", "model/initial_positions", "state/x", "state/v", "state/w"):
+        if name not in arrays or arrays[name].shape[0] != n:
+            got = arrays[name].shape[0] if name in arrays else None
+            raise CheckpointError(f"checkpoint {path!r}: {name!r} holds {got} particles, the header says {n}")
+    return header, arrays
+
+
+def _build_model(header, arrays, device):
+    from .builder import ModelBuilder
+
+    builder = ModelBuilder()
+    materials = [Material(**m) for m in header["materials"]]
+    for m in materials:
+        builder.material_index(m)
+    if len(builder.materials) != len(materials):
+        raise CheckpointError("checkpoint materials are not distinct")
+    mat = arrays["model/material_host"]
+    world = arrays["model/world_host"]
+    pos, vel, om = (arrays["model/" + k] for k in ("initial_positions", "initial_velocities",
+                                                    "initial_angular_velocities"))
+    rad = arrays["model/radius_host"]
+    n = len(rad)
+    start = 0
+    current_world = 0
+    while start < n:
+        stop = start + 1
+        while stop < n and mat[stop] == mat[start] and world[stop] == world[start]:
+            stop += 1
+        while current_world < world[start]:
+            builder.begin_world()
+            current_world += 1
+        builder.add_particles(pos[start:stop], rad[start:stop], materials[int(mat[start])],
+                              velocities=vel[start:stop], angular_velocities=om[start:stop])
+        start = stop
+    for k, w in enumerate(header["walls"]):
+        verts = arrays.get(f"wall/{k}/vertices") if w["mesh"] else None
+        tris = arrays.get(f"wall/{k}/triangles") if w["mesh"] else None
+        builder.walls.append(WallSpec(w["kind"], w["material"], np.array(w["point"]), np.array(w["normal"]),
+                                      np.array(w["velocity"]), vertices=verts, triangles=tris,
+                                      cohesive=w["cohesive"], name=w["name"]))
+    model = builder.finalize(device, precision=header["precision"])
+    # The kernels read exactly the saved arrays (also when a scene edited them after finalize).
+    for name in _MODEL_HOST:
+        setattr(model, name, arrays["model/" + name].copy())
+    for name in _MODEL_DEVICE:
+        _assign(getattr(model, name), arrays["model/" + name], "model/" + name)
+    return model
+
+
+def _assign(dst: wp.array, src: np.ndarray, name: str):
+    """Copy host ``src`` into device ``dst``; ``dst`` may be longer (a grown contact buffer)."""
+    expected = tuple(dst.shape) + tuple(getattr(dst.dtype, "_shape_", ()))
+    if src.shape[1:] != expected[1:] or src.shape[0] > expected[0]:
+        raise CheckpointError(f"checkpoint array {name!r} has shape {src.shape}; this simulator needs {expected}")
+    staged = wp.array(np.ascontiguousarray(src), dtype=dst.dtype, device=dst.device)
+    wp.copy(dst, staged, count=src.shape[0])
+
+
+def restore_object(name, obj, arrays, host_state):
+    """Restore a registered object from its saved arrays (``arrays``: key -> NumPy).
+
+    Objects with a ``load_state(arrays)`` method (e.g. :class:`warp_dem.metrics.Recorder`, whose
+    buffers grow) restore themselves; otherwise each array of ``obj.state_arrays()`` is copied
+    in place and must keep its saved shape.
+    """
+    if callable(getattr(obj, "load_state", None)):
+        obj.load_state(arrays)
+        if host_state is not None and callable(getattr(obj, "load_host_state", None)):
+            obj.load_host_state(host_state)
+        return
+    targets = obj.state_arrays()
+    for key, dst in targets.items():
+        if not isinstance(dst, wp.array):
+            continue
+        if key not in arrays:
+            raise CheckpointError(f"checkpoint has no array {key!r} for registered object {name!r}")
+        src = arrays[key]
+        if tuple(src.shape) != tuple(dst.numpy().shape):
+            raise CheckpointError(f"checkpoint array {name}/{key} has shape {src.shape}; the object's is "
+                                  f"{dst.numpy().shape}")
+        _assign(dst, src, f"{name}/{key}")
+    if host_state is not None and callable(getattr(obj, "load_host_state", None)):
+        obj.load_host_state(host_state)
+
+
+def _apply(sim, header, arrays):
+    config = header["config"]
+    capacity = int(config["pair_capacity"])
+    if sim.contacts.capacity < capacity:
+        sim.contacts.grow_pairs(capacity)
+    for name in _SIM_DEVICE:
+        _assign(getattr(sim, name), arrays["sim/" + name], "sim/" + name)
+    for name, dst in sim.state_arrays().items():
+        key = "state/" + name
+        if key not in arrays:
+            raise CheckpointError(f"checkpoint has no state array {name!r}")
+        _assign(dst, arrays[key], key)
+    sim.step_count = int(header["step_count"])
+    sim._last_status = sim.status.numpy()
+    sim._graphs.clear()
+    sim._good = None
+    sim.checkpoint_meta = dict(header.get("user", {}))
+    sim.checkpoint_extra = {k[len("extra/"):]: v for k, v in arrays.items() if k.startswith("extra/")}
+    sim._pending_state = {}
+    for name, info in header.get("objects", {}).items():
+        prefix = f"object/{name}/"
+        obj_arrays = {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)}
+        if name in sim._registered:
+            restore_object(name, sim._registered[name], obj_arrays, info.get("host"))
+        else:
+            sim._pending_state[name] = (obj_arrays, info.get("host"))
+
+
+def load(path, *, device=None, **overrides):
+    """Rebuild a :class:`Simulator` from a checkpoint (see :meth:`Simulator.load`)."""
+    from .simulator import Simulator
+
+    header, arrays = read(path)
+    config = dict(header["config"])
+    config["bounds"] = None if config["bounds"] is None else tuple(np.array(b) for b in config["bounds"])
+    config["initial_overlap_limit"] = None  # the saved state continues a run; its start was checked
+    config["world_strength"] = arrays["sim/world_strength"].astype(np.float64)
+    saved_initial_limit = header["config"]["initial_overlap_limit"]
+    unknown = set(overrides) - set(config) - {"failure_checkpoint"}
+    require(not unknown, "overrides", sorted(unknown), f"constructor options among {sorted(config)}")
+    config.update(overrides)
+    model = _build_model(header, arrays, device)
+    law = law_from_dict(header["law"])
+    dt = config.pop("dt")
+    gravity = config.pop("gravity")
+    sim = Simulator(model, law, dt, gravity, **config)
+    if "initial_overlap_limit" not in overrides:
+        sim.initial_overlap_limit = saved_initial_limit
+    _apply(sim, header, arrays)
+    return sim
+
+
+def load_state(sim, path):
+    """Restore a checkpoint into an existing simulator of the same scene (see :meth:`Simulator.load_state`)."""
+    header, arrays = read(path)
+    model = sim.model
+    problems = []
+    if header["particle_count"] != model.particle_count:
+        problems.append(f"{header['particle_count']} particles, this simulator has {model.particle_count}")
+    if header["precision"] != model.precision:
+        problems.append(f"precision {header['precision']}, this simulator's is {model.precision}")
+    if len(header["walls"]) != model.wall_count:
+        problems.append(f"{len(header['walls'])} walls, this simulator has {model.wall_count}")
+    if header["law"] != json.loads(json.dumps(law_to_dict(sim.law))):
+        problems.append(f"law {header['law']}, this simulator's is {law_to_dict(sim.law)}")
+    if header["config"]["wall_slots"] != sim.contacts.wall_slots:
+        problems.append(f"wall_slots={header['config']['wall_slots']}, this simulator has {sim.contacts.wall_slots}")
+    if not math.isclose(header["config"]["dt"], sim.dt, rel_tol=0, abs_tol=0):
+        problems.append(f"dt={header['config']['dt']!r} s, this simulator's is {sim.dt!r} s")
+    if not problems and not np.array_equal(arrays["model/radius_host"], model.radius_host):
+        problems.append("other particle radii")
+    if problems:
+        raise CheckpointError(f"checkpoint {os.fspath(path)!r} is of another scene: " + "; ".join(problems))
+    _apply(sim, header, arrays)
+
+
+class PeriodicCheckpoint:
+    """A simulator monitor that saves a checkpoint every ``every`` steps.
+
+    Append it to ``sim.monitors``. It runs at interval ends, so checkpoints fall on the first
+    interval end at or after each multiple of ``every`` steps.
+
+    Args:
+        path: Checkpoint path; may contain ``{step}`` to keep one file per checkpoint.
+        every: Steps between checkpoints, >= 1.
+        meta: Optional callable ``meta(sim) -> dict`` (or a dict) stored as the checkpoint's meta.
+        extra: Optional callable ``extra(sim) -> dict of arrays`` (or a dict).
+    """
+
+    def __init__(self, path, every, *, meta=None, extra=None):
+        require(isinstance(path, (str, os.PathLike)), "path", path, "a file path")
+        require(isinstance(every, int) and every >= 1, "every", every, "an integer >= 1 step")
+        self.path = os.fspath(path)
+        self.every = every
+        self.meta = meta
+        self.extra = extra
+        self.last_step = None
+        self.last_path = None
+
+    def __call__(self, sim):
+        if self.last_step is None:
+            self.last_step = sim.step_count - sim.step_count % self.every
+        if sim.step_count - self.last_step < self.every:
+            return
+        meta = self.meta(sim) if callable(self.meta) else self.meta
+        extra = self.extra(sim) if callable(self.extra) else self.extra
+        path = self.path.format(step=sim.step_count) if "{step" in self.path else self.path
+        self.last_path = sim.save(path, meta=meta, extra=extra)
+        self.last_step = sim.step_count - sim.step_count % self.every

@@ -1,0 +1,522 @@
+"""``warp-dem`` command line: ``warp-dem drawdown ...`` runs the drawdown test and writes its results.
+
+Outputs in ``--out DIR``: ``metrics.csv`` (time series), ``summary.json`` (final metrics and the full
+configuration), PNG figures, ``drawdown.usd`` and, with ``--vtk``, a VTK series in ``DIR/vtk``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import pathlib
+import sys
+import time
+
+PRESETS = ("paper", "quick")
+MODELS = ("hertz", "sjkr", "elb")
+SNAPSHOT_TIMES = (0.2, 0.6, 1.2)
+CHECKPOINT_NAME = "checkpoint.npz"
+
+#: CPU cost model for the printed estimate (Warp CPU backend, one thread): per step and per
+#: particle-step [s], measured on the development machine with the ELB law.
+CPU_STEP_OVERHEAD = 6e-5
+CPU_PARTICLE_STEP = 5.5e-7
+
+
+class ProgressBar:
+    """Plain-text progress bar on a stream (``\\r`` updates): simulated time, steps/s, time left.
+
+    Args:
+        label: Text before the bar.
+        total: Simulated time at 100% [s].
+        stream: Output stream (default stderr).
+        min_interval: Least wall time between redraws [s].
+        enabled: False draws nothing.
+    """
+
+    def __init__(self, label, total, *, stream=None, min_interval=0.2, width=28, enabled=True):
+        self.label = label
+        self.total = float(total)
+        self.stream = stream if stream is not None else sys.stderr
+        self.min_interval = min_interval
+        self.width = width
+        self.enabled = enabled
+        self.t0 = time.perf_counter()
+        self.start_steps = None
+        self.last = 0.0
+        self.start_time = None
+        self._sim = None
+
+    def __call__(self, sim, sim_time=None):
+        """Redraw from a simulator (``sim.step_count``, ``sim.time``); ``sim_time`` overrides the time shown."""
+        now = time.perf_counter()
+        if self.start_steps is None or sim is not self._sim:  # a new simulator restarts the rate
+            self._sim = sim
+            self.start_steps, self.start_time, self.t0 = sim.step_count, sim.time, now
+        if not self.enabled or (now - self.last < self.min_interval):
+            return
+        self.last = now
+        t = (sim.time - self.start_time) if sim_time is None else sim_time
+        self.draw(t, sim.step_count - self.start_steps, now - self.t0)
+
+    def draw(self, t, steps, elapsed):
+        """Draw the bar for simulated time ``t`` [s] after ``steps`` steps in ``elapsed`` wall seconds."""
+        frac = min(max(t / self.total, 0.0), 1.0) if self.total > 0 else 1.0
+        fill = int(round(frac * self.width))
+        rate = steps / elapsed if elapsed > 0 else 0.0
+        left = elapsed * (1.0 - frac) / frac if frac > 0 else math.nan
+        text = (f"\r{self.label} [{'#' * fill}{'.' * (self.width - fill)}] {t:6.3f}/{self.total:.3f} s "
+                f"{rate:8.0f} steps/s  left {format_duration(left)} ")
+        self.stream.write(text)
+        self.stream.flush()
+
+    def close(self, note=""):
+        """Finish the line."""
+        if self.enabled:
+            self.stream.write(f"  {note}\n" if note else "\n")
+            self.stream.flush()
+
+
+def format_duration(seconds) -> str:
+    """'1h02m', '3m05s', '42s' or '--' for NaN."""
+    if seconds is None or not math.isfinite(seconds):
+        return "--"
+    s = int(round(seconds))
+    if s >= 3600:
+        return f"{s // 3600}h{(s % 3600) // 60:02d}m"
+    if s >= 60:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s}s"
+
+
+def _positive_float(name):
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not (math.isfinite(v) and v > 0):
+            raise argparse.ArgumentTypeError(f"{name} must be > 0, got {text!r}")
+        return v
+
+    return parse
+
+
+def _nonneg_float(name):
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not (math.isfinite(v) and v >= 0):
+            raise argparse.ArgumentTypeError(f"{name} must be >= 0, got {text!r}")
+        return v
+
+    return parse
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows defaults, except None and False (their help text says what happens)."""
+
+    def _get_help_string(self, action):
+        if action.default in (None, False):
+            return action.help
+        return super()._get_help_string(action)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``warp-dem`` argument parser."""
+    parser = argparse.ArgumentParser(prog="warp-dem", description="DEM of wet cohesive granular materials on Warp.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    p = sub.add_parser("drawdown", help="run the drawdown test (REFERENCE.md section 3)",
+                       description="Run the drawdown test: fill and settle the upper box (cached), open the gate, "
+                                   "run until at rest, and write metrics.csv, summary.json, figures and USD.",
+                       formatter_class=_HelpFormatter)
+    p.add_argument("--model", choices=MODELS, default="elb", help="contact law: Hertz-Mindlin, SJKR or Easo bridge")
+    p.add_argument("--ced", type=_nonneg_float("--ced"), default=18e5, help="SJKR cohesion energy density [J/m^3]")
+    p.add_argument("--surface-tension", type=_nonneg_float("--surface-tension"), default=1.8,
+                   help="ELB surface tension [N/m]")
+    p.add_argument("--rolling-friction", type=_nonneg_float("--rolling-friction"), default=0.2,
+                   help="rolling friction mu_r (EPSD2; 0 disables rolling resistance)")
+    p.add_argument("--liquid-fraction", type=_positive_float("--liquid-fraction"), default=0.05,
+                   help="ELB liquid volume per solid volume [-]")
+    p.add_argument("--contact-angle", type=_nonneg_float("--contact-angle"), default=40.0,
+                   help="ELB contact angle [deg]")
+    p.add_argument("--preset", choices=PRESETS, default="paper",
+                   help="paper: 27,000 particles as in the study; quick: coarse-grained x2.25 (~2,400 "
+                        "particles, same box, cohesion scaled), a few minutes on a CPU")
+    p.add_argument("--coarse-graining", type=_positive_float("--coarse-graining"), default=None,
+                   help="override the preset's coarse-graining factor (>= 1)")
+    p.add_argument("--cohesion-scaling", choices=("stress", "bond"), default="stress",
+                   help="coarse-grained cohesion: keep the bulk cohesive stress or the granular Bond number")
+    p.add_argument("--particles", type=int, default=None, help="particle count before coarse graining "
+                   "(default 27,000)")
+    p.add_argument("--device", default=None, help="Warp device, e.g. cpu, cuda:0 (default: CUDA when available)")
+    p.add_argument("--precision", choices=("float32", "float64"), default="float32")
+    p.add_argument("--dt", type=_positive_float("--dt"), default=None,
+                   help="time step [s] (default 1e-5 x coarse-graining factor)")
+    p.add_argument("--end-time", type=_positive_float("--end-time"), default=None,
+                   help="longest run after gate opening [s] (stops earlier once at rest; default 3.0, quick 2.5)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the size draw and the insertion")
+    p.add_argument("--settle-law", choices=("run", "hertz"), default="run",
+                   help="settle with the run law, or cohesionless (one packing for a whole cohesion sweep)")
+    p.add_argument("--cache-dir", default=None, help="settled-packing cache (default $WARP_DEM_CACHE or "
+                   "~/.cache/warp_dem/packings)")
+    p.add_argument("--no-cache", action="store_true", help="always settle; do not store the packing")
+    p.add_argument("--out", default="results/drawdown", help="output directory")
+    p.add_argument("--vtk", action="store_true", help="also write a VTK series (needs meshio) to OUT/vtk")
+    p.add_argument("--frame-interval", type=_positive_float("--frame-interval"), default=0.02,
+                   help="simulated time between USD/VTK frames [s]")
+    p.add_argument("--checkpoint-interval", type=_nonneg_float("--checkpoint-interval"), default=0.25,
+                   help="simulated time between checkpoints OUT/checkpoint.npz [s] (0: only at the end)")
+    p.add_argument("--resume", metavar="DIR", default=None,
+                   help="continue the run whose checkpoint is in DIR (its options are reused; --end-time may "
+                        "extend it); results are rewritten in DIR, frames go to drawdown_resume.usd")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_drawdown)
+    return parser
+
+
+def make_law(args):
+    """The :class:`warp_dem.ContactLaw` selected by the arguments (study particle scale)."""
+    from .laws import SJKR, ContactLaw, EasoBridge
+
+    rolling = args.rolling_friction > 0
+    if args.model == "sjkr":
+        return ContactLaw(rolling=rolling, cohesion=SJKR(energy_density=args.ced))
+    if args.model == "elb":
+        return ContactLaw(rolling=rolling, cohesion=EasoBridge(surface_tension=args.surface_tension,
+                                                               contact_angle=math.radians(args.contact_angle),
+                                                               liquid_fraction=args.liquid_fraction))
+    return ContactLaw(rolling=rolling, cohesion=None)
+
+
+def make_config(args):
+    """The :class:`warp_dem.scenes.DrawdownConfig` selected by the arguments."""
+    from .scenes import DrawdownConfig
+
+    kw = dict(seed=args.seed, rolling_friction=args.rolling_friction, liquid_fraction=args.liquid_fraction,
+              contact_angle_deg=args.contact_angle, settle_law=args.settle_law, cache_dir=args.cache_dir,
+              use_cache=not args.no_cache, cohesion_scaling=args.cohesion_scaling, dt=args.dt)
+    if args.preset == "quick":
+        kw.update(coarse_graining=2.25, end_time=2.5)
+    if args.coarse_graining is not None:
+        kw["coarse_graining"] = args.coarse_graining
+    if args.end_time is not None:
+        kw["end_time"] = args.end_time
+    if args.particles is not None:
+        kw["particle_count"] = args.particles
+    return DrawdownConfig(**kw)
+
+
+def estimate_cpu_seconds(config, cached=False) -> tuple[float, float]:
+    """Rough single-thread CPU wall time (settling, run) [s] from the cost model constants."""
+    n = config.effective_particle_count
+    per_step = CPU_STEP_OVERHEAD + CPU_PARTICLE_STEP * n
+    settle_steps = 0 if cached else min(config.settle_max_time, 0.4) / config.time_step
+    run_steps = (config.relax_time + min(config.end_time, 2.2)) / config.time_step
+    return settle_steps * per_step, run_steps * per_step
+
+
+def _log(msg):
+    sys.stderr.write(msg + "\n")
+    sys.stderr.flush()
+
+
+def _saved_args(args) -> dict:
+    return {k: v for k, v in vars(args).items() if k not in ("func",)}
+
+
+def _setup_device(device):
+    import warp as wp
+
+    wp.config.quiet = True
+    if hasattr(wp, "LOG_WARNING"):  # Warp >= 1.19: module-load messages are INFO
+        wp.config.log_level = wp.LOG_WARNING
+    wp.init()
+    if device is None:
+        device = "cuda:0" if wp.is_cuda_available() else "cpu"
+    try:
+        return wp.get_device(device)
+    except (RuntimeError, ValueError) as exc:
+        raise ValueError(f"--device {device!r} is not available ({exc}); "
+                         f"available: {', '.join(str(d) for d in wp.get_devices())}") from None
+
+
+def run_drawdown(args) -> int:
+    """Run the drawdown test as configured by ``args`` (see :func:`build_parser`). Returns the exit code."""
+    t_start = time.perf_counter()
+    resume = args.resume is not None
+    if resume:
+        ckpt = pathlib.Path(args.resume) / CHECKPOINT_NAME
+        if not ckpt.is_file():
+            _log(f"warp-dem drawdown: error: --resume {args.resume}: no {CHECKPOINT_NAME} there (a run writes it "
+                 f"every --checkpoint-interval s and at its end)")
+            return 2
+        try:
+            dev = _setup_device(args.device)
+            from .simulator import Simulator
+
+            sim = Simulator.load(ckpt, device=dev)
+        except ValueError as exc:
+            _log(f"warp-dem drawdown: error: --resume {args.resume}: {exc}")
+            return 2
+        meta = sim.checkpoint_meta
+        saved = dict(meta["args"])
+        for key in ("quiet",):
+            saved[key] = getattr(args, key)
+        if args.end_time is not None:
+            saved["end_time"] = args.end_time
+        saved.update(out=str(args.resume), resume=None, device=str(dev))
+        args = argparse.Namespace(**saved, func=run_drawdown)
+    try:
+        config = make_config(args)
+        law = make_law(args)
+        if not resume:
+            dev = _setup_device(args.device)
+    except ValueError as exc:
+        _log(f"warp-dem drawdown: error: {exc}")
+        return 2
+    out = pathlib.Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        _log(f"warp-dem drawdown: error: cannot create --out {out}: {exc}")
+        return 2
+
+    from . import metrics
+    from .checkpoint import PeriodicCheckpoint
+    from .io import results
+    from .scenes import Drawdown, build_drawdown
+
+    n = config.effective_particle_count
+    _log(f"drawdown: {args.model} law, {n} particles (coarse graining {config.coarse_graining:g}), "
+         f"dt {config.time_step:.3g} s, device {dev}, {args.precision}" + (f"; resuming from {ckpt}" if resume else ""))
+    if dev.is_cpu and not resume:
+        s, r = estimate_cpu_seconds(config)
+        _log(f"running on the CPU (no CUDA device): estimated {format_duration(s)} settling (skipped when the "
+             f"packing is cached) + up to {format_duration(r)} run")
+
+    quiet = args.quiet
+    if resume:
+        dd = Drawdown.restore(config, sim, meta["drawdown"])
+        cli_state = meta["cli"]
+    else:
+        settle_bar = ProgressBar("settle", config.settle_max_time + config.relax_time, enabled=not quiet)
+        try:
+            dd = build_drawdown(config, law, device=dev, precision=args.precision, progress=settle_bar)
+        except ValueError as exc:
+            settle_bar.close()
+            _log(f"warp-dem drawdown: error: {exc}")
+            return 2
+        settle_bar.close("packing loaded from cache" if dd.from_cache else
+                         f"settled in {dd.settle_info.get('time', 0):.3f} s")
+        sim = dd.sim
+        cli_state = {}
+    dt = sim.dt
+    rec_every = cli_state.get("rec_every", max(1, round(0.01 / dt)))
+    if not resume:
+        pad = (-(sim.step_count + 1)) % rec_every  # a sample falls exactly on the gate-opening step
+        if pad:
+            dd.step(pad)
+    width, depth = config.upper_width, config.upper_depth
+    bins = cli_state.get("bins", results.profile_bins(width, 2.0 * float(dd.model.radius_host.mean())))
+    capacity = int(math.ceil(config.end_time / (rec_every * dt))) + 8
+    recorder = metrics.Recorder(sim, every=rec_every, capacity=capacity, regions=dict(upper=dd.upper, lower=dd.lower),
+                                profile=dict(x_min=-width / 2, x_max=width / 2, bins=bins, region="upper"))
+    sim.register_state("recorder", recorder)  # restores the recorded rows on resume
+    frame_every = max(sim.check_interval, round(args.frame_interval / dt / sim.check_interval) * sim.check_interval)
+    suffix = "_resume" if resume else ""
+    writers = []
+    try:
+        from .io.usd import UsdWriter
+
+        writers.append(UsdWriter(out / f"drawdown{suffix}.usd", sim, every=frame_every, regions=[dd.upper, dd.lower],
+                                 primvars=("speed", "contact_number", "region")))
+    except ImportError as exc:
+        _log(f"warning: USD export skipped ({exc})")
+    if args.vtk:
+        try:
+            from .io.vtk import VtkWriter
+
+            writers.append(VtkWriter(out / f"vtk{suffix}", sim, every=frame_every, regions=[dd.upper, dd.lower]))
+        except ImportError as exc:
+            _log(f"warning: VTK export skipped ({exc}); install meshio (pip install 'warp_dem[vtk]')")
+    if not resume:
+        dd.step(1)
+        dd.open_gate()
+    t_open = dd.gate_open_time
+
+    slot_edges = (-config.slot_width / 2, config.slot_width / 2)
+    snap_geometry = dict(upper=dd.upper, lower=dd.lower, slot_edges=slot_edges, profile_x_range=(-width / 2, width / 2),
+                         bins=bins, lower_floor_z=-config.lower_drop, device=dev)
+    radii = dd.model.radius_host
+    pending = list(cli_state.get("pending", [t for t in SNAPSHOT_TIMES if t < config.end_time]))
+    snapshots = []
+
+    def add_snapshot(label, t, pos, vel):
+        snap = dict(label=label, time=t, positions=pos, velocities=vel, radii=radii)
+        snap.update(results.snapshot_angles(pos, radii, vel, **snap_geometry))
+        snapshots.append(snap)
+
+    for k, (label, t) in enumerate(cli_state.get("snapshots", [])):
+        extra = sim.checkpoint_extra
+        add_snapshot(label, t, extra[f"snapshot{k}_positions"], extra[f"snapshot{k}_velocities"])
+
+    def on_interval(d):
+        while pending and d.time >= pending[0] - 0.5 * dt:
+            add_snapshot(f"t = {pending.pop(0):.1f} s", d.time, sim.positions(), sim.velocities())
+
+    def ckpt_meta(_sim=None):
+        return {"args": _saved_args(args), "drawdown": dd.state(),
+                "cli": {"rec_every": rec_every, "bins": bins, "pending": pending,
+                        "snapshots": [(s["label"], s["time"]) for s in snapshots]}}
+
+    def ckpt_extra(_sim=None):
+        extra = {}
+        for k, snap in enumerate(snapshots):
+            extra[f"snapshot{k}_positions"] = snap["positions"]
+            extra[f"snapshot{k}_velocities"] = snap["velocities"]
+        return extra
+
+    ckpt_path = out / CHECKPOINT_NAME
+    if args.checkpoint_interval > 0:
+        every = max(1, round(args.checkpoint_interval / dt))
+        sim.monitors.append(PeriodicCheckpoint(ckpt_path, every, meta=ckpt_meta, extra=ckpt_extra))
+
+    run_bar = ProgressBar("run   ", config.end_time, enabled=not quiet)
+    interrupted = False
+    error = None
+    try:
+        info = dd.run(interval=rec_every, on_interval=on_interval,
+                      progress=lambda s: run_bar(s, sim_time=s.time - t_open))
+    except KeyboardInterrupt:
+        interrupted = True
+        info = None
+    except Exception as exc:  # keep what was recorded, then report
+        error = exc
+        info = None
+    run_bar.close("" if info is None else f"{info.reason} at {info.time:.3f} s")
+    for w in writers:
+        try:
+            w.close()
+        except Exception as exc:  # pragma: no cover - export failures must not lose the metrics
+            _log(f"warning: closing {type(w).__name__} failed: {exc}")
+    if error is None:
+        sim.save(ckpt_path, meta=ckpt_meta(), extra=ckpt_extra())  # continue later with --resume/--end-time
+
+    raw = recorder.arrays()
+    series = results.derive_series(raw, depth=depth, slot_edges=slot_edges, t_open=t_open)
+    results.write_csv(out / "metrics.csv", series)
+    if error is not None or interrupted:
+        why = "interrupted (checkpoint saved: continue with --resume)" if interrupted else f"failed: {error}"
+        _log(f"warp-dem drawdown: run {why}; metrics.csv holds the series up to t = {series['time'][-1]:.3f} s")
+        return 1
+
+    add_snapshot(f"final, t = {dd.time:.2f} s", dd.time, sim.positions(), sim.velocities())
+    final = snapshots[-1]
+    dist = {name: metrics.contact_number_distribution(sim, reg, max_k=16)
+            for name, reg in (("system", None), ("upper", dd.upper), ("lower", dd.lower))}
+    peaks = {name: metrics.n_peak(d) for name, d in dist.items()}
+    d_max = 2.0 * float(radii.max())
+    zf = -config.lower_drop
+    por_region = metrics.Region((-0.095, -0.084, zf), (0.095, 0.084, zf + d_max))
+    porosity_lower = metrics.porosity(sim, por_region)
+    flow = metrics.flow_time(series["time"], series["mass_upper"], series["m0"])
+    shear, repose = final["shear"], final["repose"]
+    summary = {
+        "shear_angle_deg": shear["chord_deg"],
+        "shear_angle_fit_deg": shear["fit_deg"],
+        "shear_angle_left_deg": shear["left"]["chord_deg"],
+        "shear_angle_right_deg": shear["right"]["chord_deg"],
+        "angle_of_repose_deg": repose["aor_deg"],
+        "angle_of_repose_left_deg": repose["left"]["angle_deg"],
+        "angle_of_repose_right_deg": repose["right"]["angle_deg"],
+        "heap_height_m": repose["heap_height"],
+        "flow_time_s": flow,
+        "mass_loss": float(series["mass_loss"][-1]),
+        "volume_loss": float(series["volume_loss"][-1]),
+        "deformation_index": float(series["deformation_index"][-1]),
+        "bulk_density_upper_initial": float(series["bulk_density_upper"][0]),
+        "n_peak": peaks["system"],
+        "n_peak_upper": peaks["upper"],
+        "n_peak_lower": peaks["lower"],
+        "n_ca_all": float(series["n_ca_all"][-1]),
+        "porosity_lower": porosity_lower,
+        "porosity_region": {"lower": por_region.lower, "upper": por_region.upper},
+        "initial_fill_height_m": series["H0"],
+        "initial_upper_mass_kg": series["m0"],
+        "particle_count": dd.model.particle_count,
+        "steps": sim.step_count - round(t_open / dt),
+        "simulated_time_s": info.time,
+        "stop_reason": info.reason,
+        "peak_kinetic_energy_j": info.peak_kinetic_energy,
+        "final_kinetic_energy_j": float(series["kinetic_energy"][-1]),
+        "wall_time_s": None,  # filled below
+        "run_wall_time_s": info.wall_time,
+        "build_wall_time_s": dd.build_wall_time,
+        "resumed": resume,
+        "packing_from_cache": dd.from_cache,
+        "packing_path": str(dd.packing_path) if dd.packing_path else None,
+        "settle": dd.settle_info,
+        "device": str(dev),
+        "precision": args.precision,
+        "preset": args.preset,
+        "model": args.model,
+        "law": law_to_dict(dd.law),
+        "config": config.to_dict(),
+        "command": sys.argv,
+    }
+    from .io import plots
+
+    title = f"{args.model.upper()} ({_strength_text(args)}, mu_r {args.rolling_friction:g}), {args.preset} preset"
+    plots.plot_losses(out / "losses.png", series, title=title)
+    plots.plot_density_contacts(out / "density_contacts.png", series, title=title)
+    plots.plot_contact_distribution(out / "contact_distribution.png", dist, peaks)
+    geometry = dict(upper_width=width, slot_width=config.slot_width, upper_height=dd.upper_height,
+                    lower_width=config.lower_width, lower_drop=config.lower_drop, fill_height=config.fill_height)
+    plots.plot_side_views(out / "side_views.png", snapshots, geometry, title=title)
+    summary["wall_time_s"] = time.perf_counter() - t_start
+    results.write_summary(out / "summary.json", summary)
+    _log(f"mass loss {summary['mass_loss'] * 100:.1f}%, SA {_fmt(summary['shear_angle_deg'])} deg, "
+         f"AoR {_fmt(summary['angle_of_repose_deg'])} deg, flow time {_fmt(flow, 2)} s, "
+         f"n_peak {_fmt(summary['n_peak'], 2)}, porosity {_fmt(porosity_lower, 3)}; "
+         f"{summary['wall_time_s']:.0f} s wall; results in {out}")
+    return 0
+
+
+def law_to_dict(law):
+    """JSON-ready description of a contact law (see :func:`warp_dem.scenes.law_to_dict`)."""
+    from .scenes import law_to_dict as _law_to_dict
+
+    return _law_to_dict(law)
+
+
+def _fmt(v, digits=1):
+    return "nan" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
+
+
+def _strength_text(args):
+    if args.model == "elb":
+        return f"ST {args.surface_tension:g} N/m"
+    if args.model == "sjkr":
+        return f"CED {args.ced:g} J/m^3"
+    return "no cohesion"
+
+
+def main(argv=None) -> int:
+    """Entry point of the ``warp-dem`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "particles", None) is not None and args.particles < 1:
+        parser.error(f"--particles must be >= 1, got {args.particles}")
+    if getattr(args, "coarse_graining", None) is not None and args.coarse_graining < 1:
+        parser.error(f"--coarse-graining must be >= 1, got {args.coarse_graining}")
+    if getattr(args, "contact_angle", 0.0) > 90.0:
+        parser.error(f"--contact-angle must be in [0, 90] deg, got {args.contact_angle}")
+    return args.func(args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

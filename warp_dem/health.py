@@ -1,0 +1,460 @@
+"""On-device health checks: non-finite state, deep overlaps, escaping particles, runaway energy.
+
+Every ``health_interval`` steps a device sampler (no host synchronisation) runs two kernels:
+
+1. ``particle_health`` (one thread per particle) flags non-finite positions, velocities,
+   angular velocities, forces or torques; the deepest overlap over the particle's listed
+   contacts and wall slots, as a ratio of the *smaller* radius (walls: of the particle radius);
+   particles outside the optional scene bounds; and accumulates (float64) the kinetic energy,
+   the gravitational potential energy, the Hertz elastic energy of touching contacts and, for
+   SJKR, the cohesion energy a contact can release at its current overlap.
+2. ``finish_health`` (one thread) turns those sums into the energy check and latches the first
+   failure (bitmask and step) into two spare slots of the simulator's ``status`` array, which the
+   host reads after every interval anyway. Once latched, later checks leave the per-particle
+   record of the failure untouched.
+
+Thresholds (all configurable on the Simulator) and why:
+
+* ``overlap_limit = 0.5`` of the smaller radius. Hertz theory holds for overlaps of a few per
+  cent of the radius; a healthy dense flow stays below 1-2 %. At half the smaller radius the
+  contact law has lost its meaning, and from 1.0 on the small particle's centre is inside the
+  other, where a particle can tunnel through and the normal flips. Impacts that are merely fast
+  reach 10-40 %, so 0.5 flags only the broken runs and the physically meaningless ones: two soft
+  (3e8 Pa) 10 mm spheres meeting head-on at 2 x 50 m/s peak at 0.46 R with the study's e = 0.2
+  (accepted) but above 0.5 R with e = 0.9 (raised; undamped Hertz would reach 0.73 R).
+* Energy: with E = KE + PE_gravity + E_elastic (Hertz, normal), a run with no energy source can
+  only lose energy. The check fails when the gain E(t) - E(0) exceeds
+  ``energy_factor`` (default 2) times the budget
+  ``KE(0) + E_el(0) + max(PE(0) - PE(t')) + 2 M v_wall_max^2 + U_cohesion + 0.5 M (1 mm/s)^2``:
+  everything the run ever had available (initial energy, the largest potential-energy drop so
+  far, a bound on what moving walls can give the particles (bouncing off a wall at v_w gives at
+  most 2 v_w), the cohesion energy (SJKR: pi R* CED delta^2 summed over touching contacts, the
+  work the attraction does while pulling a contact in to its overlap; ELB: the number of bridges
+  formed so far times twice the largest bridge force times its range), plus a floor so that a
+  scene at rest never trips on round-off). Numerical blow-ups grow exponentially, so the
+  generous factor delays detection by only a few checks. Not covered: sustained wall work that
+  goes into potential or elastic energy (a piston); pass ``energy_factor=None`` there.
+* Bounds: a particle centre outside ``bounds=(lo, hi)`` (scenes pass their box).
+
+Failures raise ``warp_dem.SimulationUnstable`` after the simulator has written its failure
+checkpoint and called its ``on_failure`` callbacks (see :class:`warp_dem.Simulator`).
+"""
+
+
+import functools
+import math
+
+import numpy as np
+import warp as wp
+
+from .kernels.detection import STATUS_SIZE
+from .kernels.walls import make_wall_geometry
+from .laws import SJKR, EasoBridge, bridge_volume, easo_force
+from .model import PAIR_COLUMNS, PAIR_E, vec3_type
+from .timestep import time_step_hint
+
+# Spare slots of Simulator.status used by the health check (kernels/detection.py uses 0-3).
+STATUS_HEALTH = 4  # bitmask of failed checks, 0 while healthy
+STATUS_HEALTH_STEP = 5  # step counter at the first failed check
+assert STATUS_SIZE > STATUS_HEALTH_STEP
+
+FAIL_NON_FINITE = 1
+FAIL_OVERLAP = 2
+FAIL_BOUNDS = 4
+FAIL_ENERGY = 8
+# Per-particle detail bits of a non-finite state (Simulator.health.code), in the order reported.
+BAD_FIELDS = (("position", 16), ("velocity", 32), ("angular velocity", 64), ("force", 128), ("torque", 256))
+BAD_POSITION, BAD_VELOCITY, BAD_ANGULAR_VELOCITY, BAD_FORCE, BAD_TORQUE = (bit for _, bit in BAD_FIELDS)
+FAILURE_NAMES = {FAIL_NON_FINITE: "non_finite", FAIL_OVERLAP: "overlap", FAIL_BOUNDS: "bounds",
+                 FAIL_ENERGY: "energy"}
+FAILURE_ORDER = (FAIL_NON_FINITE, FAIL_OVERLAP, FAIL_BOUNDS, FAIL_ENERGY)  # the most specific set bit is reported
+
+# Sums (float64): kinetic, potential, elastic, cohesion energy [J].
+SUM_KE, SUM_PE, SUM_EL, SUM_COH = range(4)
+# Parameters and last values (float64).
+(P_KE0, P_PE0, P_EL0, P_FLOOR, P_BRIDGE_ENERGY, P_FACTOR, P_PE_MIN, P_WALL_V2, P_MASS,
+ P_LAST_KE, P_LAST_PE, P_LAST_EL, P_LAST_GAIN, P_LAST_BUDGET) = range(14)
+PARAM_SIZE = 14
+
+DEFAULT_OVERLAP_LIMIT = 0.5
+DEFAULT_INITIAL_OVERLAP_LIMIT = 0.05
+DEFAULT_ENERGY_FACTOR = 2.0
+ENERGY_FLOOR_SPEED = 1e-3  # [m/s]
+
+
+@functools.cache
+def make_health_kernels(scalar):
+    """Build (particle_health, finish_health) for ``scalar``."""
+    vec3 = vec3_type(scalar)
+    wall_distance = make_wall_geometry(scalar)
+    zero = scalar(0.0)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def particle_health(
+        # Model:
+        particle_radius: wp.array(dtype=scalar),
+        particle_mass: wp.array(dtype=scalar),
+        particle_material: wp.array(dtype=wp.int32),
+        particle_world: wp.array(dtype=wp.int32),
+        pair_table: wp.array(dtype=scalar),
+        material_count: wp.int32,
+        wall_table: wp.array(dtype=scalar),
+        wall_count: wp.int32,
+        wall_kind: wp.array(dtype=wp.int32),
+        wall_mesh: wp.array(dtype=wp.uint64),
+        wall_point: wp.array(dtype=vec3),
+        wall_normal: wp.array(dtype=vec3),
+        wall_cohesive: wp.array(dtype=wp.int32),
+        world_strength: wp.array(dtype=scalar),
+        sjkr_area_factor: wp.float64,
+        gravity: wp.vec3d,
+        bounds_lo: vec3,
+        bounds_hi: vec3,
+        use_bounds: wp.int32,
+        overlap_limit: scalar,
+        # State in:
+        x_in: wp.array(dtype=vec3),
+        v_in: wp.array(dtype=vec3),
+        w_in: wp.array(dtype=vec3),
+        force_in: wp.array(dtype=vec3),
+        torque_in: wp.array(dtype=vec3),
+        wall_offset: wp.array(dtype=vec3),
+        contact_offset: wp.array(dtype=wp.int32),
+        contact_count: wp.array(dtype=wp.int32),
+        contact_neighbor: wp.array(dtype=wp.int32),
+        wall_slots: wp.int32,
+        wall_slot_wall: wp.array(dtype=wp.int32),
+        status: wp.array(dtype=wp.int32),
+        # Out:
+        ratio_out: wp.array(dtype=scalar),
+        partner_out: wp.array(dtype=wp.int32),
+        code_out: wp.array(dtype=wp.int32),
+        kinds_out: wp.array(dtype=wp.int32),
+        sums_out: wp.array(dtype=wp.float64),
+    ):
+        i = wp.tid()
+        if status[STATUS_HEALTH] != 0:
+            return  # keep the record of the first failure
+        x_i = x_in[i]
+        r_i = particle_radius[i]
+        m_i = wp.float64(particle_mass[i])
+        code = int(0)
+        if not wp.isfinite(x_i):
+            code = code | BAD_POSITION
+        if not wp.isfinite(v_in[i]):
+            code = code | BAD_VELOCITY
+        if not wp.isfinite(w_in[i]):
+            code = code | BAD_ANGULAR_VELOCITY
+        if not wp.isfinite(force_in[i]):
+            code = code | BAD_FORCE
+        if not wp.isfinite(torque_in[i]):
+            code = code | BAD_TORQUE
+        finite = code == 0
+        if not finite:
+            code = code | FAIL_NON_FINITE
+        if use_bounds != 0:
+            for k in range(3):
+                if x_i[k] < bounds_lo[k] or x_i[k] > bounds_hi[k]:
+                    code = code | FAIL_BOUNDS
+        worst = scalar(0.0)
+        partner = int(-1)
+        elastic = wp.float64(0.0)
+        cohesion = wp.float64(0.0)
+        strength = wp.float64(world_strength[particle_world[i]])
+        mat_i = particle_material[i]
+        start = contact_offset[i]
+        for c in range(start, start + contact_count[i]):
+            j = contact_neighbor[c]
+            r_j = particle_radius[j]
+            delta = r_i + r_j - wp.length(x_in[j] - x_i)
+            ratio = delta / wp.min(r_i, r_j)
+            if ratio > worst or partner == -1:
+                worst = ratio
+                partner = j
+            if delta > zero:
+                r_eff = wp.float64(r_i * r_j / (r_i + r_j))
+                e_eff = wp.float64(pair_table[(mat_i * material_count + particle_material[j]) * PAIR_COLUMNS
+                                              + PAIR_E])
+                d64 = wp.float64(delta)
+                # Half of each pair's energy: the pair is listed by both particles.
+                elastic += wp.float64(0.5 * 8.0 / 15.0) * e_eff * wp.sqrt(r_eff) * wp.pow(d64, wp.float64(2.5))
+                cohesion += wp.float64(0.5 * math.pi) * sjkr_area_factor * strength * r_eff * d64 * d64
+        if finite:
+            for k in range(wall_slots):
+                w = wall_slot_wall[i * wall_slots + k]
+                if w >= 0:
+                    dist, n, found = wall_distance(wall_kind[w], wall_mesh[w], wall_point[w], wall_normal[w],
+                                                   wall_offset[w], x_i, scalar(4.0) * r_i)
+                    if found:
+                        delta = r_i - dist
+                        ratio = delta / r_i
+                        if ratio > worst or partner == -1:
+                            worst = ratio
+                            partner = -2 - w
+                        if delta > zero:
+                            e_eff = wp.float64(wall_table[(mat_i * wall_count + w) * PAIR_COLUMNS + PAIR_E])
+                            d64 = wp.float64(delta)
+                            elastic += wp.float64(8.0 / 15.0) * e_eff * wp.sqrt(wp.float64(r_i)) * wp.pow(
+                                d64, wp.float64(2.5))
+                            if wall_cohesive[w] != 0:
+                                cohesion += (wp.float64(math.pi) * sjkr_area_factor * strength * wp.float64(r_i)
+                                             * d64 * d64)
+        if worst > overlap_limit:
+            code = code | FAIL_OVERLAP
+        ratio_out[i] = worst
+        partner_out[i] = partner
+        code_out[i] = code
+        if code & FAIL_NON_FINITE:
+            kinds_out[0] = 1
+        if code & FAIL_OVERLAP:
+            kinds_out[1] = 1
+        if code & FAIL_BOUNDS:
+            kinds_out[2] = 1
+        if finite:
+            v = wp.vec3d(wp.float64(v_in[i][0]), wp.float64(v_in[i][1]), wp.float64(v_in[i][2]))
+            om = wp.vec3d(wp.float64(w_in[i][0]), wp.float64(w_in[i][1]), wp.float64(w_in[i][2]))
+            xd = wp.vec3d(wp.float64(x_i[0]), wp.float64(x_i[1]), wp.float64(x_i[2]))
+            inertia = wp.float64(0.4) * m_i * wp.float64(r_i) * wp.float64(r_i)
+            wp.atomic_add(sums_out, SUM_KE, wp.float64(0.5) * (m_i * wp.dot(v, v) + inertia * wp.dot(om, om)))
+            wp.atomic_add(sums_out, SUM_PE, -m_i * wp.dot(gravity, xd))
+            wp.atomic_add(sums_out, SUM_EL, elastic)
+            wp.atomic_add(sums_out, SUM_COH, cohesion)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def finish_health(
+        wall_count: wp.int32,
+        wall_velocity: wp.array(dtype=vec3),
+        bridge_events: wp.array(dtype=wp.int32),
+        step_counter: wp.array(dtype=wp.int32),
+        kinds: wp.array(dtype=wp.int32),
+        sums: wp.array(dtype=wp.float64),
+        params: wp.array(dtype=wp.float64),
+        status: wp.array(dtype=wp.int32),
+    ):
+        if status[STATUS_HEALTH] == 0:
+            code = int(0)
+            if kinds[0] != 0:
+                code = code | FAIL_NON_FINITE
+            if kinds[1] != 0:
+                code = code | FAIL_OVERLAP
+            if kinds[2] != 0:
+                code = code | FAIL_BOUNDS
+            ke = sums[SUM_KE]
+            pe = sums[SUM_PE]
+            el = sums[SUM_EL]
+            v2 = params[P_WALL_V2]
+            for k in range(wall_count):
+                v2 = wp.max(v2, wp.float64(wp.length_sq(wall_velocity[k])))
+            params[P_WALL_V2] = v2
+            pe_min = wp.min(params[P_PE_MIN], pe)
+            params[P_PE_MIN] = pe_min
+            gain = ke + pe + el - (params[P_KE0] + params[P_PE0] + params[P_EL0])
+            budget = (params[P_KE0] + params[P_EL0] + wp.max(params[P_PE0] - pe_min, wp.float64(0.0))
+                      + wp.float64(2.0) * params[P_MASS] * v2 + sums[SUM_COH]
+                      + params[P_BRIDGE_ENERGY] * wp.float64(bridge_events[0]) + params[P_FLOOR])
+            params[P_LAST_KE] = ke
+            params[P_LAST_PE] = pe
+            params[P_LAST_EL] = el
+            params[P_LAST_GAIN] = gain
+            params[P_LAST_BUDGET] = budget
+            if params[P_FACTOR] > wp.float64(0.0) and gain > params[P_FACTOR] * budget:
+                code = code | FAIL_ENERGY
+            if code != 0:
+                status[STATUS_HEALTH] = code
+                status[STATUS_HEALTH_STEP] = step_counter[0]
+        for k in range(3):
+            kinds[k] = 0
+        for k in range(4):
+            sums[k] = wp.float64(0.0)
+
+    return particle_health, finish_health
+
+
+class HealthMonitor:
+    """Device health checks of one :class:`warp_dem.Simulator` (created by the simulator).
+
+    Args:
+        sim: The simulator.
+        overlap_limit: Largest allowed overlap, as a ratio of the smaller radius [-], > 0.
+        energy_factor: Allowed energy gain as a multiple of the energy budget [-], > 0, or None
+            to disable the energy check.
+        bounds: ``(lo, hi)`` corners [m] of the box particle centres must stay in, or None.
+    """
+
+    def __init__(self, sim, *, overlap_limit, energy_factor, bounds):
+        self.sim = sim
+        self.overlap_limit = float(overlap_limit)
+        self.energy_factor = None if energy_factor is None else float(energy_factor)
+        self.bounds = None if bounds is None else (np.asarray(bounds[0], float), np.asarray(bounds[1], float))
+        model = sim.model
+        dev = sim.device
+        n = model.particle_count
+        scalar = model.scalar
+        self._particle_kernel, self._finish_kernel = make_health_kernels(scalar)
+        self.ratio = wp.zeros(n, dtype=scalar, device=dev)
+        self.partner = wp.zeros(n, dtype=wp.int32, device=dev)
+        self.code = wp.zeros(n, dtype=wp.int32, device=dev)
+        self.kinds = wp.zeros(3, dtype=wp.int32, device=dev)
+        self.sums = wp.zeros(4, dtype=wp.float64, device=dev)
+        self.params = wp.zeros(PARAM_SIZE, dtype=wp.float64, device=dev)
+        coh = sim.law.cohesion
+        self._sjkr_factor = 0.0
+        if isinstance(coh, SJKR):
+            self._sjkr_factor = 1.0 if coh.area == "intersection" else 0.5
+        self._bridge_energy = 0.0
+        if isinstance(coh, EasoBridge):
+            r = float(model.radius_host.max())
+            liquid = float(sim.particle_liquid.numpy().max())
+            volume = bridge_volume(r, r, liquid, liquid)
+            strength = float(sim.world_strength.numpy().max())
+            force = max(easo_force(strength, volume, th, r, r, 0.0) for th in (0.0, math.pi / 2)) if volume > 0 else 0.0
+            self._bridge_energy = 2.0 * force * (sim.max_reach + 0.1 * r)
+
+    # ------------------------------------------------------------------ launches
+    def _inputs(self):
+        sim, m, c = self.sim, self.sim.model, self.sim.contacts
+        vec3 = m.vec3
+        lo, hi = self.bounds if self.bounds is not None else (np.zeros(3), np.zeros(3))
+        return [
+            m.particle_radius, m.particle_mass, m.particle_material, m.particle_world, m.pair_table,
+            m.material_count, m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal,
+            m.wall_cohesive, sim.world_strength, wp.float64(self._sjkr_factor), wp.vec3d(*sim.gravity),
+            vec3(*lo), vec3(*hi), int(self.bounds is not None), m.scalar(self.overlap_limit),
+            sim.x, sim.v, sim.w, sim.force, sim.torque, sim.wall_offset, c.offset, c.count, c.neighbor,
+            c.wall_slots, c.wall_wall, sim.status,
+            self.ratio, self.partner, self.code, self.kinds, self.sums,
+        ]
+
+    def launch(self):
+        """Run one check (device work only; capturable). Used as the simulator's sampler."""
+        sim = self.sim
+        wp.launch(self._particle_kernel, sim.model.particle_count, inputs=self._inputs(), device=sim.device)
+        wp.launch(self._finish_kernel, 1, inputs=[sim.model.wall_count, sim.wall_velocity, sim.bridge_events,
+                                                  sim.step_counter, self.kinds, self.sums, self.params, sim.status],
+                  device=sim.device)
+
+    def measure(self):
+        """Run the per-particle check once and return host copies (ratio, partner, code, sums)."""
+        sim = self.sim
+        wp.launch(self._particle_kernel, sim.model.particle_count, inputs=self._inputs(), device=sim.device)
+        # .copy(): on the CPU device numpy() is a view of the device memory zeroed below.
+        out = (self.ratio.numpy().astype(np.float64), self.partner.numpy().copy(), self.code.numpy().copy(),
+               self.sums.numpy().copy())
+        self.sums.zero_()
+        self.kinds.zero_()
+        return out
+
+    def initialise(self, sums):
+        """Set the energy reference from the sums of :meth:`measure` at the start of a run."""
+        m = self.sim.model
+        mass = float(m.mass_host.sum())
+        p = np.zeros(PARAM_SIZE)
+        p[P_KE0], p[P_PE0], p[P_EL0] = sums[SUM_KE], sums[SUM_PE], sums[SUM_EL]
+        p[P_PE_MIN] = sums[SUM_PE]
+        p[P_FLOOR] = 0.5 * mass * ENERGY_FLOOR_SPEED**2
+        p[P_BRIDGE_ENERGY] = self._bridge_energy
+        p[P_FACTOR] = self.energy_factor if self.energy_factor is not None else -1.0
+        wall_v = self.sim.wall_velocity.numpy()[: m.wall_count]
+        p[P_WALL_V2] = float(np.max(np.sum(wall_v.astype(np.float64) ** 2, axis=1))) if m.wall_count else 0.0
+        p[P_MASS] = mass
+        p[P_LAST_KE], p[P_LAST_PE], p[P_LAST_EL] = p[P_KE0], p[P_PE0], p[P_EL0]
+        p[P_LAST_BUDGET] = p[P_KE0] + p[P_EL0] + p[P_FLOOR]
+        self.params.assign(p)
+
+    def arrays(self) -> dict:
+        """Evolving device arrays (part of :meth:`Simulator.state_arrays`)."""
+        return {"health_params": self.params, "health_ratio": self.ratio, "health_partner": self.partner,
+                "health_code": self.code, "health_kinds": self.kinds, "health_sums": self.sums}
+
+    def energy(self) -> dict:
+        """Energies at the last check [J]: kinetic, potential, elastic, gain since the start and budget."""
+        p = self.params.numpy()
+        return {"kinetic": p[P_LAST_KE], "potential": p[P_LAST_PE], "elastic": p[P_LAST_EL],
+                "gain": p[P_LAST_GAIN], "budget": p[P_LAST_BUDGET]}
+
+    # ------------------------------------------------------------------ reporting
+    def failure(self, status, hint_report) -> dict:
+        """Describe a latched failure (``status``: host copy of the status array).
+
+        Returns:
+            The keyword arguments of :class:`warp_dem.SimulationUnstable`, plus ``message``.
+        """
+        sim = self.sim
+        code = int(status[STATUS_HEALTH])
+        step = int(status[STATUS_HEALTH_STEP])
+        time = step * sim.dt
+        failed = [FAILURE_NAMES[b] for b in FAILURE_ORDER if code & b]
+        first = next(b for b in FAILURE_ORDER if code & b)
+        ratio, partner, pcode = self.ratio.numpy(), self.partner.numpy(), self.code.numpy()
+        dt_hint = time_step_hint(hint_report)
+        index, value = -1, float("nan")
+        if first == FAIL_NON_FINITE:
+            # A NaN reaches the neighbours' forces and velocities one step before their positions:
+            # name a particle with a non-finite position first (the origin, when checks are frequent).
+            # The per-particle record is the one latched at detection, not the state now.
+            bad = np.flatnonzero(pcode & FAIL_NON_FINITE)
+            order = [k for _, bit in BAD_FIELDS for k in np.flatnonzero(pcode[bad] & bit)]
+            index = int(bad[order[0]])
+            names = [name for name, bit in BAD_FIELDS if pcode[index] & bit]
+            others = f" ({len(bad) - 1} other particle(s) too)" if len(bad) > 1 else ""
+            what = f"particle {index} has a non-finite {' and '.join(names) or 'state'}{others}"
+            hint = dt_hint
+        elif first == FAIL_ENERGY:
+            p = self.params.numpy()
+            value = float(p[P_LAST_GAIN] / max(p[P_LAST_BUDGET], 1e-300))
+            what = (f"the energy grew by {p[P_LAST_GAIN]:.3g} J, {value:.3g} x the budget {p[P_LAST_BUDGET]:.3g} J "
+                    f"(limit {self.energy_factor:g} x) with no source to explain it")
+            hint = dt_hint + " (or pass energy_factor=None if walls do sustained work)"
+        elif first == FAIL_OVERLAP:
+            index = int(np.argmax(np.where(pcode & FAIL_OVERLAP, ratio, -np.inf)))
+            value = float(ratio[index])
+            j = int(partner[index])
+            other = f"particle {j}" if j >= 0 else f"wall {-2 - j}"
+            what = (f"particle {index} overlaps {other} by {value:.3g} of the smaller radius "
+                    f"(limit overlap_limit={self.overlap_limit:g})")
+            physical = ("the contact is harder than Hertz can represent: raise young_modulus, lower the impact "
+                        "speed, or raise overlap_limit")
+            hint = f"{physical} ({dt_hint})" if hint_report["status"] == "ok" else f"{dt_hint}; or {physical}"
+        else:
+            index = int(np.flatnonzero(pcode & FAIL_BOUNDS)[0])
+            pos = sim.x.numpy()[index].astype(np.float64)
+            value = float(np.max(np.maximum(self.bounds[0] - pos, pos - self.bounds[1])))
+            what = (f"particle {index} at {np.array2string(pos, precision=4)} m left the scene bounds "
+                    f"{self.bounds[0].tolist()}..{self.bounds[1].tolist()} by {value:.3g} m")
+            hint = ("check the walls (planes are one-sided; a particle moving more than its radius per step can "
+                    f"tunnel through a mesh wall), enlarge bounds, or: {dt_hint}")
+        message = f"simulation unstable at step {step} (t = {time:.6g} s): {what} [{', '.join(failed)}]."
+        return {"message": message, "step": step, "time": time, "what": FAILURE_NAMES[first], "index": index,
+                "value": value, "hint": hint}
+
+
+def check_initial_overlaps(sim, ratio, partner, limit):
+    """Raise ``ValueError`` if the initial packing overlaps by more than ``limit`` of the smaller radius.
+
+    Coincident centres (distance below 1e-9 of the radius) get their own message.
+    """
+    if limit is None or ratio.size == 0:
+        return
+    k = int(np.argmax(ratio))
+    worst = float(ratio[k])
+    if not worst > limit:
+        return
+    j = int(partner[k])
+    r = sim.model.radius_host
+    if j >= 0:
+        pos = sim.model.initial_positions
+        d = float(np.linalg.norm(pos[j] - pos[k]))
+        if d <= 1e-9 * min(r[k], r[j]):
+            raise ValueError(f"initial packing: particles {min(j, k)} and {max(j, k)} have coincident centres "
+                             f"(distance {d:.3g} m); place every particle at a distinct position")
+        other = f"particle {j}"
+        overlap = r[k] + r[j] - d
+    else:
+        other = f"wall {-2 - j}"
+        overlap = worst * r[k]
+    bad = int(np.sum(ratio > limit))
+    raise ValueError(
+        f"initial packing: particle {k} overlaps {other} by {overlap:.3g} m = {worst:.3g} of the smaller radius "
+        f"(initial_overlap_limit={limit:g}; {bad} particle(s) above it). Such overlaps store elastic energy that "
+        "explodes at the first step. Hint: generate the packing with a gap (or shrink the radii and let it "
+        "settle), or pass initial_overlap_limit=None to accept it")

@@ -1,0 +1,112 @@
+"""Export of runs: USD (``warp_dem.io.usd``, needs usd-core) and VTK/ParaView (``warp_dem.io.vtk``, needs meshio).
+
+Both writers take frames: host snapshots of a run made by :func:`capture_frame` (positions,
+radii, velocities, contact numbers, wall offsets), either live from a simulator every given number of
+steps (a host copy per frame, never per step) or from frames saved earlier. ``pxr`` and ``meshio``
+are imported only when a writer is used, so ``import warp_dem.io`` stays light.
+"""
+
+import numpy as np
+
+FRAME_KEYS = ("time", "positions", "radii", "velocities", "contact_number", "wall_offsets", "region")
+
+
+def capture_frame(sim, regions=None) -> dict:
+    """Host snapshot of a simulator for export.
+
+    Args:
+        sim: :class:`warp_dem.Simulator`.
+        regions: Optional sequence of :class:`warp_dem.metrics.Region`; each particle gets the index
+            of the first region holding its centre (-1: none) as ``region``.
+
+    Returns:
+        dict: ``time`` [s]; ``positions`` [m] [N, 3]; ``radii`` [m] [N]; ``velocities`` [m/s] [N, 3];
+        ``contact_number`` [N] int32 (touching contacts); ``wall_offsets`` [m] [W, 3]; ``region`` [N]
+        int32 (only with ``regions``).
+    """
+    frame = {
+        "time": float(sim.time),
+        "positions": sim.positions(),
+        "radii": np.asarray(sim.model.radius_host, dtype=np.float64),
+        "velocities": sim.velocities(),
+        "contact_number": sim.touch_count.numpy().astype(np.int32),
+        "wall_offsets": sim.wall_offsets(),
+    }
+    if regions is not None:
+        frame["region"] = region_ids(frame["positions"], regions)
+    return frame
+
+
+def region_ids(positions, regions) -> np.ndarray:
+    """Index of the first region holding each centre (-1 if none), int32 [N]."""
+    from ..metrics.regions import as_region
+
+    ids = np.full(len(positions), -1, dtype=np.int32)
+    for k, reg in reversed(list(enumerate(regions))):
+        ids[as_region(reg).contains(positions)] = k
+    return ids
+
+
+class FrameSource:
+    """Common live-recording logic: take a frame every ``every`` steps from a simulator's monitors.
+
+    The simulator calls its monitors after each interval of ``check_interval`` steps, so a frame is
+    taken at the first interval end at or after each multiple of ``every`` steps (exact when
+    ``every`` is a multiple of ``check_interval``).
+    """
+
+    def attach(self, sim, every, regions=None):
+        """Record a frame now and then every ``every`` steps of ``sim`` (host copy per frame)."""
+        if int(every) < 1:
+            raise ValueError(f"every={every!r} is out of range; valid: >= 1 step")
+        self._sim = sim
+        self._every = int(every)
+        self._regions = regions
+        self._next_step = sim.step_count
+        self._monitor(sim)
+        sim.monitors.append(self._monitor)
+        return self
+
+    def detach(self):
+        """Stop recording from the simulator."""
+        sim = getattr(self, "_sim", None)
+        if sim is not None and self._monitor in sim.monitors:
+            sim.monitors.remove(self._monitor)
+        self._sim = None
+
+    def _monitor(self, sim):
+        if sim.step_count >= self._next_step:
+            self.add_frame(capture_frame(sim, self._regions))
+            while self._next_step <= sim.step_count:
+                self._next_step += self._every
+
+    def add_frame(self, frame):  # pragma: no cover - implemented by writers
+        raise NotImplementedError
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    def close(self):  # pragma: no cover - implemented by writers
+        raise NotImplementedError
+
+
+_LAZY = {"usd": None, "vtk": None, "UsdWriter": "usd", "export_usd": "usd", "read_usd_points": "usd",
+         "VtkWriter": "vtk", "export_vtk": "vtk", "read_pvd": "vtk", "write_pvd": "vtk"}
+
+
+def __getattr__(name):
+    # ``warp_dem.io.usd`` / ``.vtk`` and their writers load on first use (pxr, meshio stay unimported).
+    if name in _LAZY:
+        import importlib
+
+        module = importlib.import_module(f"{__name__}.{_LAZY[name] or name}")
+        return module if _LAZY[name] is None else getattr(module, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = ["FRAME_KEYS", "FrameSource", "UsdWriter", "VtkWriter", "capture_frame", "export_usd", "export_vtk",
+           "read_pvd", "read_usd_points", "region_ids", "write_pvd"]

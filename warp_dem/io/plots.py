@@ -1,0 +1,184 @@
+"""The study's drawdown figures (matplotlib, Agg backend; no display needed).
+
+Every function writes one PNG and returns its path. Sizes are ``figsize x dpi`` pixels exactly
+(no tight bounding box), so tests and reports can rely on them.
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+
+import numpy as np
+
+DPI = 100
+#: Pixel size (width, height) of each figure.
+SIZES = {"losses": (1000, 700), "density_contacts": (1000, 700), "contact_distribution": (800, 500),
+         "side_views": (1400, 900)}
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _figure(kind, rows=1, cols=1):
+    plt = _pyplot()
+    w, h = SIZES[kind]
+    fig, axes = plt.subplots(rows, cols, figsize=(w / DPI, h / DPI), dpi=DPI, squeeze=False)
+    return plt, fig, axes
+
+
+def _save(plt, fig, path):
+    path = pathlib.Path(path)
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def plot_losses(path, series: dict, *, title=""):
+    """DI, mass loss, volumetric loss and their difference against time since gate opening."""
+    plt, fig, axes = _figure("losses", 2, 1)
+    t = series["time"]
+    ax = axes[0, 0]
+    ax.plot(t, series["deformation_index"], label="deformation index DI")
+    ax.plot(t, series["mass_loss"], label="mass loss")
+    ax.plot(t, series["volume_loss"], label="volumetric loss")
+    ax.set_ylabel("[-]")
+    ax.set_ylim(-0.05, 1.05)
+    ax.legend(loc="best")
+    ax.grid(alpha=0.3)
+    ax.set_title(title or "Drawdown: deformation index and losses")
+    ax = axes[1, 0]
+    ax.plot(t, series["loss_difference"], color="C3", label="mass - volumetric loss")
+    ax.axhline(0.0, color="k", lw=0.5)
+    ax.set_xlabel("time since gate opening [s]")
+    ax.set_ylabel("[-]")
+    ax.legend(loc="best")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(plt, fig, path)
+
+
+def plot_density_contacts(path, series: dict, *, title=""):
+    """Bulk density of the upper box and average contact numbers (system, upper, lower) against time."""
+    plt, fig, axes = _figure("density_contacts", 2, 1)
+    t = series["time"]
+    ax = axes[0, 0]
+    ax.plot(t, series["bulk_density_upper"], color="C0")
+    ax.set_ylabel("bulk density, upper box [kg/m$^3$]")
+    ax.grid(alpha=0.3)
+    ax.set_title(title or "Drawdown: bulk density and contact number")
+    ax = axes[1, 0]
+    for key, label in (("n_ca_all", "system"), ("n_ca_upper", "upper box"), ("n_ca_lower", "lower box")):
+        ax.plot(t, series[key], label=label)
+    ax.set_xlabel("time since gate opening [s]")
+    ax.set_ylabel("average contact number n$_{ca}$ [-]")
+    ax.legend(loc="best")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(plt, fig, path)
+
+
+def plot_contact_distribution(path, distributions: dict, peaks: dict | None = None, *, title=""):
+    """Fraction of particles with k contacts, one bar group per region, with n_peak marked.
+
+    Args:
+        path: Output PNG.
+        distributions: Region name -> fractions per k, shape [K].
+        peaks: Region name -> n_peak (contacts), drawn as dashed lines.
+    """
+    plt, fig, axes = _figure("contact_distribution")
+    ax = axes[0, 0]
+    names = list(distributions)
+    width = 0.8 / max(len(names), 1)
+    for m, name in enumerate(names):
+        d = np.asarray(distributions[name], dtype=np.float64)
+        k = np.arange(len(d))
+        ax.bar(k + (m - (len(names) - 1) / 2) * width, d, width=width, label=name, color=f"C{m}")
+        if peaks and peaks.get(name) is not None and math.isfinite(peaks[name]):
+            ax.axvline(peaks[name], color=f"C{m}", ls="--", lw=1)
+    ax.set_xlabel("contacts per particle k")
+    ax.set_ylabel("fraction of particles")
+    ax.set_title(title or "Contact-number distribution (dashed: n$_{peak}$)")
+    ax.legend(loc="best")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(plt, fig, path)
+
+
+def _box_outline(ax, geometry):
+    hw, hs, hu = geometry["upper_width"] / 2, geometry["slot_width"] / 2, geometry["upper_height"]
+    lw, zl = geometry["lower_width"] / 2, -geometry["lower_drop"]
+    kw = dict(color="k", lw=1.2)
+    ax.plot([-hw, -hw, -hs], [hu, 0, 0], **kw)
+    ax.plot([hw, hw, hs], [hu, 0, 0], **kw)
+    ax.plot([-lw, -lw, lw, lw], [0, zl, zl, 0], **kw)
+
+
+def plot_side_views(path, snapshots, geometry: dict, *, title=""):
+    """Side views (x-z) of the particles at several times, with the fitted SA and AoR lines.
+
+    Args:
+        path: Output PNG.
+        snapshots: List of dicts with ``label``, ``positions`` [m] [N, 3], ``radii`` [m] [N], and
+            optional ``shear`` / ``repose`` results (see :func:`warp_dem.io.results.snapshot_angles`).
+        geometry: upper_width, slot_width, upper_height, lower_width, lower_drop, fill_height [m].
+    """
+    from matplotlib.collections import EllipseCollection
+
+    n = max(len(snapshots), 1)
+    cols = min(n, 2)
+    rows = math.ceil(n / cols)
+    plt, fig, axes = _figure("side_views", rows, cols)
+    hw = max(geometry["lower_width"], geometry["upper_width"]) / 2
+    tops = [float(np.max(np.asarray(s["positions"])[:, 2] + np.asarray(s["radii"]))) for s in snapshots
+            if len(s["positions"])]
+    z_top = min(geometry["upper_height"], 1.15 * max(tops + [geometry["fill_height"] * 0.5]))
+    for ax in axes.flat[n:]:
+        ax.axis("off")
+    for ax, snap in zip(axes.flat, snapshots):
+        pos = np.asarray(snap["positions"], dtype=np.float64)
+        r = np.asarray(snap["radii"], dtype=np.float64)
+        order = np.argsort(pos[:, 1])[::-1]  # draw back to front
+        y = pos[order, 1]
+        span = max(float(np.ptp(y)), 1e-9) if len(y) else 1.0
+        colors = plt.cm.viridis((y - y.min()) / span) if len(y) else "C0"
+        ec = EllipseCollection(2 * r[order], 2 * r[order], 0.0, units="xy", offsets=pos[order][:, [0, 2]],
+                               offset_transform=ax.transData, facecolors=colors, edgecolors="none")
+        ax.add_collection(ec)
+        _box_outline(ax, geometry)
+        shear = snap.get("shear")
+        hs = geometry["slot_width"] / 2
+        if shear:
+            for side, edge in (("left", -hs), ("right", hs)):
+                s = shear.get(side) or {}
+                if s.get("x_top") is not None and math.isfinite(s.get("x_top", math.nan)):
+                    ax.plot([edge, s["x_top"]], [0.0, s["h_top"]], color="r", lw=2)
+        repose = snap.get("repose")
+        aor_text = ""
+        if repose and math.isfinite(repose.get("aor_deg", math.nan)):
+            zf = -geometry["lower_drop"]
+            height = repose["heap_height"]
+            px = repose["peak_x"]
+            for side, sign in (("left", -1.0), ("right", 1.0)):
+                a = repose[side].get("angle_deg", math.nan)
+                if math.isfinite(a) and a > 0:
+                    run = height / math.tan(math.radians(a))
+                    ax.plot([px, px + sign * run], [zf + height, zf], color="orange", lw=2)
+            aor_text = f"AoR {repose['aor_deg']:.1f}°"
+        sa_text = f"SA {shear['chord_deg']:.1f}°" if shear and math.isfinite(shear.get("chord_deg", math.nan)) else ""
+        ax.set_title(f"{snap.get('label', '')}   {sa_text}   {aor_text}".strip())
+        ax.set_xlim(-hw * 1.05, hw * 1.05)
+        ax.set_ylim(-geometry["lower_drop"] * 1.05, z_top)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("z [m]")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return _save(plt, fig, path)

@@ -1,0 +1,194 @@
+"""Drawdown results: derived time series, final metrics, and the files a run writes.
+
+The raw series come from a :class:`warp_dem.metrics.Recorder` (region reductions and the
+upper-box surface profile sampled on the device); everything here post-processes small host arrays.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import pathlib
+
+import numpy as np
+
+from .. import metrics
+
+#: Column order of ``metrics.csv`` (name -> meaning, SI units).
+CSV_COLUMNS = {
+    "time": "time since gate opening [s]",
+    "mass_loss": "1 - m_upper(t)/m_upper(0) [-]",
+    "volume_loss": "1 - V(t)/V_0, V under the upper-box surface profile [-]",
+    "loss_difference": "mass_loss - volume_loss [-]",
+    "loss_ratio": "mass_loss / volume_loss [-]",
+    "deformation_index": "settlement above the slot / initial height H_0 [-]",
+    "bulk_density_upper": "m_upper / V [kg/m^3]",
+    "surface_height_slot": "mean surface height above the slot [m]",
+    "upper_volume": "volume under the upper-box surface profile [m^3]",
+    "mass_upper": "mass in the upper box [kg]",
+    "mass_lower": "mass in the lower box [kg]",
+    "count_upper": "particles in the upper box [-]",
+    "count_lower": "particles in the lower box [-]",
+    "n_ca_all": "average contact number, whole system [-]",
+    "n_ca_upper": "average contact number, upper box [-]",
+    "n_ca_lower": "average contact number, lower box [-]",
+    "mean_contact_force_all": "mean per-particle sum of |contact force|, system [N]",
+    "mean_contact_force_upper": "same, upper box [N]",
+    "mean_contact_force_lower": "same, lower box [N]",
+    "bridge_number_all": "liquid bridges at a positive gap per particle, system [-]",
+    "kinetic_energy": "system kinetic energy (translational + rotational) [J]",
+    "kinetic_energy_upper": "kinetic energy, upper box [J]",
+    "kinetic_energy_lower": "kinetic energy, lower box [J]",
+}
+
+#: Summary fields and their meaning.
+SUMMARY_FIELDS = ("shear_angle_deg", "shear_angle_fit_deg", "angle_of_repose_deg", "flow_time_s", "mass_loss",
+                  "volume_loss", "deformation_index", "n_peak", "porosity_lower", "particle_count", "steps",
+                  "wall_time_s", "device")
+
+
+def profile_bins(width, mean_diameter) -> int:
+    """Surface-profile bins across the upper box: about one mean diameter wide (at least 8)."""
+    return max(8, int(round(width / mean_diameter)))
+
+
+def derive_series(raw: dict, *, depth, slot_edges, t_open=0.0, floor_z=0.0) -> dict:
+    """Derived drawdown series from a recorder's arrays.
+
+    Args:
+        raw: :meth:`Recorder.arrays` with regions ``system``, ``upper``, ``lower`` and an upper-box profile.
+        depth: Upper-box depth [m] (volume = profile area x depth).
+        slot_edges: (x_left, x_right) of the slot [m]; its strip defines the deformation index.
+        t_open: Simulator time of gate opening [s]; rows before it are dropped and time starts at 0.
+        floor_z: Upper-box floor height [m].
+
+    Returns:
+        dict of float64 arrays [T] keyed by :data:`CSV_COLUMNS`, plus ``profile`` [T, B] and
+        ``profile_x`` [B] [m], and scalars ``H0`` [m], ``V0`` [m^3], ``m0`` [kg].
+    """
+    t_all = np.asarray(raw["time"], dtype=np.float64)
+    keep = t_all >= t_open - 1e-9
+    t = t_all[keep] - t_open
+    prof = np.asarray(raw["profile"])[keep]
+    px = np.asarray(raw["profile_x"])
+    bin_width = float(px[1] - px[0]) if len(px) > 1 else 1.0
+    m_up = np.asarray(raw["mass_upper"])[keep]
+    m0 = float(m_up[0])
+    vol = np.array([metrics.profile_volume(h, bin_width, floor_z, depth) for h in prof])
+    v0 = float(vol[0])
+    strip = (px >= slot_edges[0]) & (px <= slot_edges[1])
+    filled = np.where(np.isnan(prof), floor_z, np.maximum(prof, floor_z))
+    h_slot = filled[:, strip].mean(axis=1) - floor_z
+    h0 = float(h_slot[0])
+    ml = metrics.mass_loss(m_up, m0)
+    vl = metrics.volumetric_loss(vol, v0)
+    out = {
+        "time": t,
+        "mass_loss": ml,
+        "volume_loss": vl,
+        "loss_difference": metrics.loss_difference(ml, vl),
+        "loss_ratio": metrics.loss_ratio(ml, vl),
+        "deformation_index": np.array([metrics.deformation_index(h, h0, strip, floor_z=floor_z) for h in prof]),
+        "bulk_density_upper": metrics.bulk_density_upper(m_up, vol),
+        "surface_height_slot": h_slot,
+        "upper_volume": vol,
+        "mass_upper": m_up,
+        "mass_lower": np.asarray(raw["mass_lower"])[keep],
+        "count_upper": np.asarray(raw["count_upper"])[keep],
+        "count_lower": np.asarray(raw["count_lower"])[keep],
+        "n_ca_all": np.asarray(raw["n_ca_system"])[keep],
+        "n_ca_upper": np.asarray(raw["n_ca_upper"])[keep],
+        "n_ca_lower": np.asarray(raw["n_ca_lower"])[keep],
+        "mean_contact_force_all": np.asarray(raw["contact_force_system"])[keep],
+        "mean_contact_force_upper": np.asarray(raw["contact_force_upper"])[keep],
+        "mean_contact_force_lower": np.asarray(raw["contact_force_lower"])[keep],
+        "bridge_number_all": np.asarray(raw["bridge_number_system"])[keep],
+        "kinetic_energy": np.asarray(raw["kinetic_energy_system"])[keep],
+        "kinetic_energy_upper": np.asarray(raw["kinetic_energy_upper"])[keep],
+        "kinetic_energy_lower": np.asarray(raw["kinetic_energy_lower"])[keep],
+        "profile": prof,
+        "profile_x": px,
+        "H0": h0,
+        "V0": v0,
+        "m0": m0,
+    }
+    return out
+
+
+def write_csv(path, series: dict) -> pathlib.Path:
+    """Write the :data:`CSV_COLUMNS` of ``series`` to ``path`` (one row per sample, full precision)."""
+    path = pathlib.Path(path)
+    cols = [c for c in CSV_COLUMNS if c in series]
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(cols)
+        for i in range(len(series["time"])):
+            w.writerow([repr(float(series[c][i])) for c in cols])
+    return path
+
+
+def read_csv(path) -> dict:
+    """Read a ``metrics.csv`` back as float64 arrays by column."""
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    header, body = rows[0], np.array(rows[1:], dtype=np.float64).reshape(-1, len(rows[0]))
+    return {name: body[:, k] for k, name in enumerate(header)}
+
+
+def snapshot_angles(positions, radii, velocities, *, upper, lower, slot_edges, profile_x_range, bins,
+                    lower_floor_z, device=None) -> dict:
+    """SA (upper-box profile) and AoR (lower-box heap) of one particle snapshot.
+
+    Args:
+        positions: Centres [m], shape [N, 3]; radii [m], shape [N]; velocities [m/s], shape [N, 3].
+        upper, lower: Regions of the two boxes.
+        slot_edges: (x_left, x_right) of the slot [m].
+        profile_x_range: (x_min, x_max) of the upper-box profile [m]; bins: its bin count.
+        lower_floor_z: Height of the lower-box floor [m].
+
+    Returns:
+        dict with ``shear`` (see :func:`warp_dem.metrics.shear_angle`), ``repose`` (see
+        :func:`warp_dem.metrics.angle_of_repose`), ``profile_x``, ``profile_h``.
+    """
+    x0, x1 = profile_x_range
+    px = metrics.bin_centres(x0, x1, bins)
+    ph = metrics.binned_top_heights(np.asarray(positions, dtype=np.float64), np.asarray(radii, dtype=np.float64),
+                                    upper, x0, x1, bins, device=device)
+    shear = metrics.shear_angle(px, ph, slot_edges, float(upper.lower[2]))
+    repose = metrics.angle_of_repose(np.asarray(positions, dtype=np.float64), np.asarray(radii, dtype=np.float64),
+                                     lower, slot_edges=slot_edges, velocities=velocities,
+                                     floor_z=float(lower_floor_z), device=device)
+    return {"shear": shear, "repose": repose, "profile_x": px, "profile_h": ph}
+
+
+def finite_or_none(value):
+    """JSON-safe float: NaN/inf -> None."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return value
+    return v if math.isfinite(v) else None
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return [_jsonable(v) for v in obj.tolist()]
+    if isinstance(obj, (np.floating, float)):
+        return finite_or_none(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, (str, int, bool)) or obj is None:
+        return obj
+    return repr(obj)
+
+
+def write_summary(path, summary: dict) -> pathlib.Path:
+    """Write ``summary`` as JSON (NaN/inf become null)."""
+    path = pathlib.Path(path)
+    path.write_text(json.dumps(_jsonable(summary), indent=2, sort_keys=False) + "\n")
+    return path

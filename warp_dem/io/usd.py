@@ -1,0 +1,210 @@
+"""USD export (usd-core ``pxr``): particles as UsdGeom.Points, walls as UsdGeom.Mesh, one time code per frame.
+
+Layout of the stage (Z up, metres)::
+
+    /World                     Xform; attribute ``warp_dem:time`` [s] time-sampled per frame
+    /World/Particles           Points: points [m] (time-sampled), widths = 2 R [m], optional
+                               velocities [m/s] and primvars ``speed`` [m/s], ``contact_number``,
+                               ``region`` (vertex interpolation, time-sampled)
+    /World/Walls/<name>        Mesh per wall (planes as a square of ``plane_size``), with an
+                               ``xformOp:translate`` time-sampled from the wall offsets (the gate)
+
+Time code k is frame k; ``timeCodesPerSecond`` is set from the frame interval so that players show
+simulated time, and the exact simulated time of each frame is the ``warp_dem:time`` sample. The file
+is written in the binary crate format (``usdc``) whatever its extension. ``pxr`` is imported lazily.
+"""
+
+import math
+import re
+
+import numpy as np
+
+from . import FrameSource
+
+PRIMVARS = ("speed", "contact_number", "region")
+
+
+def _prim_name(name, k):
+    clean = re.sub(r"[^A-Za-z0-9_]", "_", name or "")
+    if not clean or clean[0].isdigit():
+        clean = f"wall_{k}" if not clean else f"wall_{clean}"
+    return clean
+
+
+def wall_geometry(wall, plane_size=1.0):
+    """(vertices [V, 3] m, triangles [T, 3]) of a WallSpec; a plane becomes a square of side ``plane_size``."""
+    if wall.vertices is not None:
+        return np.asarray(wall.vertices, dtype=np.float64), np.asarray(wall.triangles, dtype=np.int64)
+    n = np.asarray(wall.normal, dtype=np.float64)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(n, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    s = 0.5 * float(plane_size)
+    p = np.asarray(wall.point, dtype=np.float64)
+    verts = np.array([p - s * u - s * v, p + s * u - s * v, p + s * u + s * v, p - s * u + s * v])
+    return verts, np.array([[0, 1, 2], [0, 2, 3]])
+
+
+class UsdWriter(FrameSource):
+    """Write a run to a binary USD file, live from a simulator or frame by frame.
+
+    Args:
+        path: Output file (``.usd`` / ``.usdc``; always crate format).
+        sim: Optional :class:`warp_dem.Simulator` to record from (with ``every``); its walls are
+            written. Without it pass ``walls`` and call :meth:`add_frame`.
+        every: Frame interval [steps] when recording from ``sim``.
+        walls: Wall descriptions (``Model.walls``), default ``sim.model.walls``.
+        primvars: Per-particle primvars to write, from ``PRIMVARS``.
+        velocities: Also write the ``velocities`` attribute.
+        regions: Regions for the ``region`` primvar (see :func:`warp_dem.io.capture_frame`).
+        plane_size: Edge of the square drawn for an infinite plane wall [m].
+        frame_interval: Seconds between frames for ``timeCodesPerSecond`` (default from ``sim``:
+            ``every * dt``, else from the first two frames).
+    """
+
+    def __init__(self, path, sim=None, *, every=None, walls=None, primvars=("speed", "contact_number"),
+                 velocities=True, regions=None, plane_size=1.0, frame_interval=None):
+        from pxr import Sdf, Usd, UsdGeom
+
+        unknown = [p for p in primvars if p not in PRIMVARS]
+        if unknown:
+            raise ValueError(f"primvars={unknown!r} is out of range; valid: {PRIMVARS}")
+        self.path = str(path)
+        self.primvars = tuple(primvars)
+        self.write_velocities = bool(velocities)
+        self.frame_count = 0
+        self._times = []
+        self._frame_interval = frame_interval
+        if frame_interval is None and sim is not None and every is not None:
+            self._frame_interval = float(every) * sim.dt
+        layer = Sdf.Layer.CreateNew(self.path, args={"format": "usdc"})
+        self.stage = Usd.Stage.Open(layer)
+        UsdGeom.SetStageUpAxis(self.stage, UsdGeom.Tokens.z)
+        UsdGeom.SetStageMetersPerUnit(self.stage, 1.0)
+        world = UsdGeom.Xform.Define(self.stage, "/World")
+        self.stage.SetDefaultPrim(world.GetPrim())
+        self._time_attr = world.GetPrim().CreateAttribute("warp_dem:time", Sdf.ValueTypeNames.Double)
+        self.points = UsdGeom.Points.Define(self.stage, "/World/Particles")
+        api = UsdGeom.PrimvarsAPI(self.points)
+        self._pv = {}
+        if "speed" in self.primvars:
+            self._pv["speed"] = api.CreatePrimvar("speed", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex)
+        if "contact_number" in self.primvars:
+            self._pv["contact_number"] = api.CreatePrimvar("contact_number", Sdf.ValueTypeNames.IntArray,
+                                                           UsdGeom.Tokens.vertex)
+        if "region" in self.primvars:
+            self._pv["region"] = api.CreatePrimvar("region", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.vertex)
+        self._widths_set = False
+        self._walls = []
+        walls = walls if walls is not None else (sim.model.walls if sim is not None else [])
+        UsdGeom.Scope.Define(self.stage, "/World/Walls")
+        used = set()
+        for k, wall in enumerate(walls):
+            name = _prim_name(getattr(wall, "name", ""), k)
+            while name in used:
+                name = f"{name}_{k}"
+            used.add(name)
+            verts, tris = wall_geometry(wall, plane_size)
+            mesh = UsdGeom.Mesh.Define(self.stage, f"/World/Walls/{name}")
+            mesh.CreatePointsAttr(verts.astype(np.float32))
+            mesh.CreateFaceVertexCountsAttr(np.full(len(tris), 3, dtype=np.int32))
+            mesh.CreateFaceVertexIndicesAttr(tris.reshape(-1).astype(np.int32))
+            mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+            translate = mesh.AddTranslateOp(UsdGeom.XformOp.PrecisionDouble)
+            self._walls.append(translate)
+        if sim is not None and every is not None:
+            self.attach(sim, every, regions)
+
+    def add_frame(self, frame):
+        """Append one frame (a dict as from :func:`warp_dem.io.capture_frame`) at the next time code."""
+        from pxr import Gf, Vt
+
+        k = self.frame_count
+        pos = np.asarray(frame["positions"], dtype=np.float32).reshape(-1, 3)
+        radii = np.broadcast_to(np.asarray(frame["radii"], dtype=np.float32), (len(pos),))
+        self.points.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(pos)), k)
+        if not self._widths_set:
+            self.points.CreateWidthsAttr(Vt.FloatArray.FromNumpy(np.ascontiguousarray(2.0 * radii)))
+            self.points.SetWidthsInterpolation("vertex")
+            self._widths_set = True
+        lo = (pos - radii[:, None]).min(axis=0) if len(pos) else np.zeros(3)
+        hi = (pos + radii[:, None]).max(axis=0) if len(pos) else np.zeros(3)
+        self.points.GetExtentAttr().Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]), k)
+        vel = frame.get("velocities")
+        if vel is not None:
+            vel = np.asarray(vel, dtype=np.float32).reshape(-1, 3)
+            if self.write_velocities:
+                self.points.GetVelocitiesAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(vel)), k)
+            if "speed" in self._pv:
+                speed = np.linalg.norm(vel, axis=1).astype(np.float32)
+                self._pv["speed"].Set(Vt.FloatArray.FromNumpy(speed), k)
+        if "contact_number" in self._pv and frame.get("contact_number") is not None:
+            cn = np.ascontiguousarray(np.asarray(frame["contact_number"], dtype=np.int32))
+            self._pv["contact_number"].Set(Vt.IntArray.FromNumpy(cn), k)
+        if "region" in self._pv and frame.get("region") is not None:
+            rg = np.ascontiguousarray(np.asarray(frame["region"], dtype=np.int32))
+            self._pv["region"].Set(Vt.IntArray.FromNumpy(rg), k)
+        offsets = frame.get("wall_offsets")
+        for w, op in enumerate(self._walls):
+            off = np.zeros(3) if offsets is None or w >= len(offsets) else np.asarray(offsets[w], dtype=np.float64)
+            op.Set(Gf.Vec3d(*map(float, off)), k)
+        t = float(frame.get("time", k))
+        self._time_attr.Set(t, k)
+        self._times.append(t)
+        self.frame_count += 1
+        return k
+
+    def close(self):
+        """Set the time range and save the file. Returns its path."""
+        self.detach()
+        last = max(self.frame_count - 1, 0)
+        self.stage.SetStartTimeCode(0)
+        self.stage.SetEndTimeCode(last)
+        interval = self._frame_interval
+        if interval is None and len(self._times) >= 2:
+            interval = float(np.median(np.diff(self._times)))
+        if interval is not None and interval > 0 and math.isfinite(interval):
+            self.stage.SetTimeCodesPerSecond(1.0 / interval)
+            self.stage.SetFramesPerSecond(1.0 / interval)
+        from pxr import Vt
+
+        self.stage.GetRootLayer().customLayerData = {"warp_dem:frame_times": Vt.DoubleArray(list(self._times))}
+        self.stage.GetRootLayer().Save()
+        return self.path
+
+    save = close
+
+
+def export_usd(path, frames, walls=(), **options):
+    """Write saved frames (dicts as from :func:`warp_dem.io.capture_frame`) to a binary USD file.
+
+    Args:
+        path: Output file.
+        frames: Iterable of frame dicts.
+        walls: Wall descriptions (``Model.walls``); their motion comes from each frame's ``wall_offsets``.
+        **options: Passed to :class:`UsdWriter` (primvars, velocities, plane_size, frame_interval).
+
+    Returns:
+        The path written.
+    """
+    writer = UsdWriter(path, walls=list(walls), **options)
+    for frame in frames:
+        writer.add_frame(frame)
+    return writer.close()
+
+
+def read_usd_points(path) -> dict:
+    """Read back a file written here: dict(times [T], positions list of [N, 3], widths [N], time_codes [T])."""
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(path))
+    pts = UsdGeom.Points(stage.GetPrimAtPath("/World/Particles"))
+    codes = pts.GetPointsAttr().GetTimeSamples()
+    time_attr = stage.GetPrimAtPath("/World").GetAttribute("warp_dem:time")
+    return {
+        "time_codes": np.asarray(codes, dtype=np.float64),
+        "times": np.array([time_attr.Get(c) for c in codes], dtype=np.float64),
+        "positions": [np.asarray(pts.GetPointsAttr().Get(c), dtype=np.float64) for c in codes],
+        "widths": np.asarray(pts.GetWidthsAttr().Get(), dtype=np.float64),
+    }

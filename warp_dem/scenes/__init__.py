@@ -1,0 +1,15 @@
+"""Ready-made scenes: recipes that call the builder (the drawdown test and its packing helpers)."""
+
+from .drawdown import Drawdown, DrawdownConfig, RunInfo, build_drawdown, drawdown_walls, law_to_dict
+from .packing import (
+    default_cache_dir,
+    load_packing,
+    packing_key,
+    random_sequential_insertion,
+    sample_power_law_diameters,
+    save_packing,
+)
+
+__all__ = ["Drawdown", "DrawdownConfig", "RunInfo", "build_drawdown", "default_cache_dir", "drawdown_walls",
+           "law_to_dict", "load_packing", "packing_key", "random_sequential_insertion",
+           "sample_power_law_diameters", "save_packing"]

@@ -1,0 +1,609 @@
+"""The drawdown (DD) test: an upper box with a gated central slot above a lower box.
+
+Coordinates: x along the width (the gate slides in +x), y front-to-back (depth), z vertical.
+The upper-box floor is the plane z = 0 with the slot centred at x = 0; the lower-box floor is at
+z = -lower_drop. See REFERENCE.md section 3 for the inferred dimensions.
+
+The scene is built from one triangle-mesh wall per planar face (a particle makes at most one
+contact per mesh wall):
+
+* upper box: ``upper_floor_left``, ``upper_floor_right`` (either side of the slot), ``upper_left``,
+  ``upper_right`` (x faces), ``upper_front``, ``upper_back`` (y faces);
+* ``gate``: a plate ``gate_gap`` below the floor, covering the slot and ``gate_overlap`` beyond
+  each slot edge; it slides out in +x at ``gate_speed`` and stops once it has cleared the slot;
+* lower box: ``lower_floor``, ``lower_left``, ``lower_right``, ``lower_front``, ``lower_back``.
+
+Typical use::
+
+    dd = wd.scenes.build_drawdown(wd.scenes.DrawdownConfig(), law, device="cuda:0")
+    info = dd.run(on_interval=callback)          # opens the gate, runs until at rest
+
+Building fills the upper box by random sequential insertion in a taller column (no compaction),
+settles under gravity until the kinetic energy is negligible, and stores the settled packing in
+a cache keyed by everything that influences it; a later build with the same key loads it.
+Every run (fresh or cached) then starts from the stored positions at rest and relaxes for
+``relax_time`` with the gate closed, so fresh and cached runs are identical.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+import time as _time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..builder import ModelBuilder
+from ..errors import SimulationUnstable, require
+from ..laws import SJKR, ContactLaw, EasoBridge
+from ..materials import Material
+from ..simulator import Simulator
+from .packing import (
+    default_cache_dir,
+    load_packing,
+    packing_key,
+    random_sequential_insertion,
+    sample_power_law_diameters,
+    save_packing,
+)
+
+try:  # the metrics package provides the region type used everywhere else
+    from ..metrics import Region
+except ImportError:  # pragma: no cover - only while metrics is not installed
+
+    @dataclass(frozen=True)
+    class Region:
+        """Axis-aligned box [m] (fallback while ``warp_dem.metrics`` is unavailable)."""
+
+        lower: tuple
+        upper: tuple
+
+
+@dataclass(frozen=True)
+class DrawdownConfig:
+    """Geometry, particles, materials and procedure of the drawdown test (SI units).
+
+    Geometry [m] (REFERENCE.md section 3):
+        upper_width: Inner width of the upper box (x).
+        upper_depth: Inner depth of the upper box (y).
+        upper_height: Height of the upper-box walls; None: the insertion column height plus margin.
+        fill_height: Nominal fill height H_0 (used to size the particle count when
+            ``particle_count`` is None, and reported; the metrics use the measured settled height).
+        slot_width: Width of the central slot (x), spanning the full depth.
+        gate_gap: Distance of the gate plate below the upper floor.
+        gate_overlap: How far the gate extends under the floor beyond each slot edge.
+        gate_speed: Gate opening speed along +x [m/s].
+        lower_width, lower_depth: Inner size of the lower box.
+        lower_drop: Depth of the lower floor below the upper floor.
+    Particles:
+        diameter_min, diameter_max: Size range before coarse graining [m].
+        psd_exponent: Number density ~ d**psd_exponent.
+        particle_count: Number of particles before coarse graining (None: enough to fill
+            ``fill_height`` at ``fill_solid_fraction``).
+        fill_solid_fraction: Assumed settled solid fraction, used only when particle_count is None.
+        coarse_graining: Factor c >= 1: diameters x c, particle count / c^3, time step x c, and
+            cohesion scaled per ``cohesion_scaling``.
+        cohesion_scaling: How cohesion strength follows coarse graining. ``"stress"`` (default):
+            the bulk cohesive stress F_coh/d^2 is unchanged (ELB ST x c, SJKR CED x 1), which keeps
+            the macroscopic strength against the fixed box (slope, arching) unchanged.
+            ``"bond"``: the granular Bond number F_coh/(m g) is unchanged (ELB ST x c^2, SJKR CED x c).
+        seed: Seed of the size draw and the insertion.
+    Materials:
+        density [kg/m^3], young_modulus [Pa], poisson_ratio, restitution, friction (particle-particle),
+        wall_friction, rolling_friction (particle-particle and particle-wall), wall_young_modulus [Pa]
+        (default: the particle modulus), wall_cohesion (cohesion acts on walls),
+        liquid_fraction (ELB liquid per solid volume), contact_angle_deg (ELB, degrees).
+    Procedure:
+        dt: Time step [s]; None: 1e-5 x coarse_graining.
+        insertion_solid_fraction: Solid fraction of the loose insertion column.
+        settle_law: ``"run"``: settle with the run's law; ``"hertz"``: settle without cohesion (the
+            same packing then serves every cohesion strength of a sweep; the relaxation with the run
+            law before the gate opens lets bridges form).
+        settle_ke_ratio: Settling stops when KE < ratio x peak KE of the settling phase...
+        settle_min_time, settle_max_time: ...after at least / at most this long [s].
+        relax_time: Relaxation with the gate closed after loading the packing [s].
+        end_time: Longest run after the gate opens [s].
+        stop_ke_ratio: The run stops when KE stays below ratio x its peak after gate opening...
+        stop_hold_time: ...for this long [s]...
+        stop_min_time: ...and at least this long after gate opening [s].
+        cache_dir: Packing cache directory (None: :func:`default_cache_dir`); ``use_cache=False``
+            always settles and does not write.
+    """
+
+    upper_width: float = 0.45
+    upper_depth: float = 0.10
+    upper_height: float | None = None
+    fill_height: float = 0.25
+    slot_width: float = 0.12
+    gate_gap: float = 0.001
+    gate_overlap: float = 0.02
+    gate_speed: float = 1.6
+    lower_width: float = 0.60
+    lower_depth: float = 0.18
+    lower_drop: float = 0.30
+    diameter_min: float = 0.006
+    diameter_max: float = 0.0135
+    psd_exponent: float = -6.0
+    particle_count: int | None = 27000
+    fill_solid_fraction: float = 0.53
+    coarse_graining: float = 1.0
+    cohesion_scaling: str = "stress"
+    seed: int = 0
+    density: float = 2750.0
+    young_modulus: float = 3e8
+    poisson_ratio: float = 0.3
+    restitution: float = 0.2
+    friction: float = 0.5
+    wall_friction: float = 0.35
+    rolling_friction: float = 0.2
+    wall_young_modulus: float | None = None
+    wall_cohesion: bool = True
+    liquid_fraction: float = 0.05
+    contact_angle_deg: float = 40.0
+    dt: float | None = None
+    insertion_solid_fraction: float = 0.25
+    settle_law: str = "run"
+    settle_ke_ratio: float = 1e-4
+    settle_min_time: float = 0.15
+    settle_max_time: float = 1.5
+    relax_time: float = 0.03
+    end_time: float = 3.0
+    stop_ke_ratio: float = 1e-3
+    stop_hold_time: float = 0.1
+    stop_min_time: float = 0.5
+    cache_dir: str | None = None
+    use_cache: bool = True
+
+    def __post_init__(self):
+        for name in ("upper_width", "upper_depth", "fill_height", "slot_width", "gate_gap", "gate_speed",
+                     "lower_width", "lower_depth", "lower_drop", "diameter_min", "diameter_max", "density",
+                     "young_modulus", "coarse_graining", "insertion_solid_fraction", "fill_solid_fraction",
+                     "settle_max_time", "end_time", "stop_hold_time"):
+            v = getattr(self, name)
+            require(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, v, "a finite value > 0")
+        for name in ("gate_overlap", "friction", "wall_friction", "rolling_friction", "relax_time",
+                     "settle_min_time", "stop_min_time", "settle_ke_ratio", "stop_ke_ratio"):
+            v = getattr(self, name)
+            require(math.isfinite(v) and v >= 0, name, v, "a finite value >= 0")
+        require(self.diameter_max >= self.diameter_min, "diameter_max", self.diameter_max,
+                f">= diameter_min={self.diameter_min}")
+        require(self.coarse_graining >= 1.0, "coarse_graining", self.coarse_graining, ">= 1")
+        require(self.slot_width < self.upper_width, "slot_width", self.slot_width, f"< upper_width={self.upper_width}")
+        require(self.slot_width > self.diameter_max * self.coarse_graining, "slot_width", self.slot_width,
+                "> the largest (coarse-grained) diameter")
+        require(self.upper_depth > 2 * self.diameter_max * self.coarse_graining, "upper_depth", self.upper_depth,
+                "> 2 x the largest (coarse-grained) diameter")
+        require(self.lower_width >= self.upper_width and self.lower_depth >= self.upper_depth, "lower box",
+                (self.lower_width, self.lower_depth), "at least as wide and deep as the upper box")
+        require(self.gate_gap < self.diameter_min * self.coarse_graining / 2, "gate_gap", self.gate_gap,
+                "< the smallest radius (particles must not slip between gate and floor)")
+        require(self.particle_count is None or int(self.particle_count) >= 1, "particle_count",
+                self.particle_count, ">= 1 or None")
+        require(self.cohesion_scaling in ("stress", "bond"), "cohesion_scaling", self.cohesion_scaling,
+                "'stress' or 'bond'")
+        require(self.settle_law in ("run", "hertz"), "settle_law", self.settle_law, "'run' or 'hertz'")
+        require(0.0 <= self.liquid_fraction <= 1.0, "liquid_fraction", self.liquid_fraction, "[0, 1]")
+        require(0.0 <= self.contact_angle_deg <= 90.0, "contact_angle_deg", self.contact_angle_deg, "[0, 90] deg")
+        require(-1.0 < self.poisson_ratio < 0.5, "poisson_ratio", self.poisson_ratio, "(-1, 0.5)")
+        require(0.0 <= self.restitution <= 1.0, "restitution", self.restitution, "[0, 1]")
+        if self.dt is not None:
+            require(math.isfinite(self.dt) and self.dt > 0, "dt", self.dt, "> 0 s")
+
+    # ------------------------------------------------------------------ derived quantities
+    @property
+    def diameter_range(self) -> tuple[float, float]:
+        """(d_min, d_max) after coarse graining [m]."""
+        return self.diameter_min * self.coarse_graining, self.diameter_max * self.coarse_graining
+
+    @property
+    def time_step(self) -> float:
+        """The time step used [s]."""
+        return self.dt if self.dt is not None else 1e-5 * self.coarse_graining
+
+    def mean_particle_volume(self) -> float:
+        """Expected volume of one particle of the (coarse-grained) distribution [m^3]."""
+        d0, d1 = self.diameter_range
+        d = np.linspace(d0, d1, 4001)
+        p = d**self.psd_exponent
+        return float(np.trapezoid(p * math.pi / 6 * d**3, d) / np.trapezoid(p, d))
+
+    @property
+    def effective_particle_count(self) -> int:
+        """Particles in the scene (after coarse graining)."""
+        if self.particle_count is None:
+            vol = self.fill_solid_fraction * self.upper_width * self.upper_depth * self.fill_height
+            return max(1, round(vol / self.mean_particle_volume()))
+        return max(1, round(self.particle_count / self.coarse_graining**3))
+
+    @property
+    def gate_travel(self) -> float:
+        """Distance [m] the gate moves before it stops: its trailing edge clears the slot by d_max."""
+        return self.slot_width + self.gate_overlap + self.diameter_range[1]
+
+    def particle_material(self) -> Material:
+        """Particle :class:`Material`."""
+        return Material(density=self.density, young_modulus=self.young_modulus, poisson_ratio=self.poisson_ratio,
+                        restitution=self.restitution, friction=self.friction,
+                        rolling_friction=self.rolling_friction, liquid_fraction=self.liquid_fraction,
+                        contact_angle=math.radians(self.contact_angle_deg))
+
+    def wall_material(self) -> Material:
+        """Wall :class:`Material` (friction and rolling friction of particle-wall contacts)."""
+        e = self.wall_young_modulus if self.wall_young_modulus is not None else self.young_modulus
+        return Material(density=self.density, young_modulus=e, poisson_ratio=self.poisson_ratio,
+                        restitution=self.restitution, friction=self.wall_friction,
+                        rolling_friction=self.rolling_friction, liquid_fraction=self.liquid_fraction,
+                        contact_angle=math.radians(self.contact_angle_deg))
+
+    def scaled_law(self, law: ContactLaw) -> ContactLaw:
+        """``law`` with its cohesion strength scaled for coarse graining (see ``cohesion_scaling``)."""
+        c = self.coarse_graining
+        coh = law.cohesion
+        if c == 1.0 or coh is None:
+            return law
+        if isinstance(coh, EasoBridge):
+            p = 1.0 if self.cohesion_scaling == "stress" else 2.0
+            coh = dataclasses.replace(coh, surface_tension=coh.surface_tension * c**p)
+        elif isinstance(coh, SJKR):
+            p = 0.0 if self.cohesion_scaling == "stress" else 1.0
+            coh = dataclasses.replace(coh, energy_density=coh.energy_density * c**p)
+        return dataclasses.replace(law, cohesion=coh)
+
+    def to_dict(self) -> dict:
+        """All fields plus the derived ones (JSON-ready)."""
+        out = dataclasses.asdict(self)
+        out.update(effective_particle_count=self.effective_particle_count, time_step=self.time_step,
+                   diameter_range=list(self.diameter_range), gate_travel=self.gate_travel)
+        return out
+
+
+def law_to_dict(law: ContactLaw) -> dict:
+    """A JSON-ready description of a :class:`ContactLaw`."""
+    coh = law.cohesion
+    return {"rolling": law.rolling, "friction_includes_cohesion": law.friction_includes_cohesion,
+            "cohesion": law.cohesion_kind, "cohesion_params": dataclasses.asdict(coh) if coh is not None else None}
+
+
+def _rect(origin, u, v):
+    """Two triangles spanning origin + a u + b v, a, b in [0, 1]."""
+    o, u, v = (np.asarray(a, dtype=np.float64) for a in (origin, u, v))
+    verts = np.array([o, o + u, o + u + v, o + v])
+    return verts, np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32)
+
+
+def drawdown_walls(config: DrawdownConfig, upper_height: float) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The planar faces of the scene as (name, vertices [m] shape [4, 3], triangles shape [2, 3])."""
+    hw, hd = config.upper_width / 2, config.upper_depth / 2
+    hs = config.slot_width / 2
+    lw, ld, zl = config.lower_width / 2, config.lower_depth / 2, -config.lower_drop
+    h = upper_height
+    gx0 = -hs - config.gate_overlap
+    gy = hd + config.diameter_range[1]
+    faces = [
+        ("upper_floor_left", (-hw, -hd, 0.0), (hw - hs, 0, 0), (0, 2 * hd, 0)),
+        ("upper_floor_right", (hs, -hd, 0.0), (hw - hs, 0, 0), (0, 2 * hd, 0)),
+        ("upper_left", (-hw, -hd, 0.0), (0, 2 * hd, 0), (0, 0, h)),
+        ("upper_right", (hw, -hd, 0.0), (0, 2 * hd, 0), (0, 0, h)),
+        ("upper_front", (-hw, -hd, 0.0), (2 * hw, 0, 0), (0, 0, h)),
+        ("upper_back", (-hw, hd, 0.0), (2 * hw, 0, 0), (0, 0, h)),
+        ("gate", (gx0, -gy, -config.gate_gap), (2 * (hs + config.gate_overlap), 0, 0), (0, 2 * gy, 0)),
+        ("lower_floor", (-lw, -ld, zl), (2 * lw, 0, 0), (0, 2 * ld, 0)),
+        ("lower_left", (-lw, -ld, zl), (0, 2 * ld, 0), (0, 0, -zl)),
+        ("lower_right", (lw, -ld, zl), (0, 2 * ld, 0), (0, 0, -zl)),
+        ("lower_front", (-lw, -ld, zl), (2 * lw, 0, 0), (0, 0, -zl)),
+        ("lower_back", (-lw, ld, zl), (2 * lw, 0, 0), (0, 0, -zl)),
+    ]
+    return [(name, *_rect(o, u, v)) for name, o, u, v in faces]
+
+
+@dataclass
+class RunInfo:
+    """How a drawdown run ended.
+
+    Attributes:
+        reason: ``"at_rest"`` (kinetic-energy criterion) or ``"end_time"``.
+        time: Time since gate opening at the end [s].
+        steps: Steps since gate opening.
+        peak_kinetic_energy: Peak system kinetic energy after gate opening [J].
+        wall_time: Wall-clock time of the run [s].
+    """
+
+    reason: str
+    time: float
+    steps: int
+    peak_kinetic_energy: float
+    wall_time: float
+
+
+@dataclass
+class Drawdown:
+    """A built drawdown scene, settled, gate closed, ready to :meth:`run`.
+
+    Attributes:
+        config: The :class:`DrawdownConfig`.
+        law: The contact law used by the run (cohesion already scaled for coarse graining).
+        model, sim: The :class:`~warp_dem.Model` and :class:`~warp_dem.Simulator`.
+        walls: Wall index by name (see the module docstring).
+        gate: Index of the gate wall.
+        upper, lower: Regions (``warp_dem.metrics.Region``) of the upper box (z >= 0) and the lower
+            box (z < 0).
+        upper_height: Height of the upper-box walls [m].
+        packing_path: Cache file of the settled packing (None if caching is off).
+        from_cache: True when the packing was loaded instead of settled.
+        settle_info: Settling statistics (time [s], steps, wall time [s], final/peak KE [J]).
+        build_wall_time: Wall-clock time of :func:`build_drawdown` [s].
+        gate_open_time: Simulator time at which the gate opened [s] (None before :meth:`open_gate`).
+        peak_kinetic_energy: Peak system kinetic energy since gate opening [J].
+        quiet_since: Time since gate opening [s] from which KE has stayed below the stop threshold, or None.
+        stop_reason: How the last :meth:`run` ended (see :class:`RunInfo`).
+    """
+
+    config: DrawdownConfig
+    law: ContactLaw
+    model: object
+    sim: Simulator
+    walls: dict
+    gate: int
+    upper: Region
+    lower: Region
+    upper_height: float
+    packing_path: pathlib.Path | None
+    from_cache: bool
+    settle_info: dict = field(default_factory=dict)
+    build_wall_time: float = 0.0
+    gate_open_time: float | None = None
+    peak_kinetic_energy: float = 0.0
+    quiet_since: float | None = None
+    stop_reason: str = ""
+    _gate_stop_step: int | None = None
+
+    @property
+    def time(self) -> float:
+        """Time since gate opening [s] (0 before it opens)."""
+        if self.gate_open_time is None:
+            return 0.0
+        return self.sim.time - self.gate_open_time
+
+    @property
+    def gate_open(self) -> bool:
+        """True once the gate has started to open."""
+        return self.gate_open_time is not None
+
+    def open_gate(self):
+        """Start the gate moving along +x at ``gate_speed``; it stops once it has cleared the slot."""
+        require(self.gate_open_time is None, "open_gate", "called twice", "once per run")
+        self.sim.set_wall_velocity(self.gate, (self.config.gate_speed, 0.0, 0.0))
+        self.gate_open_time = self.sim.time
+        steps = math.ceil(self.config.gate_travel / (self.config.gate_speed * self.sim.dt))
+        self._gate_stop_step = self.sim.step_count + steps
+
+    def step(self, steps, progress=None):
+        """Advance ``steps`` steps, stopping the gate at the step it has cleared the slot."""
+        remaining = int(steps)
+        while remaining > 0:
+            n = remaining
+            stop = self._gate_stop_step
+            if stop is not None and self.sim.step_count < stop:
+                n = min(n, stop - self.sim.step_count)
+            self.sim.step(n, progress=progress)
+            remaining -= n
+            if stop is not None and self.sim.step_count >= stop:
+                self.sim.set_wall_velocity(self.gate, (0.0, 0.0, 0.0))
+                self._gate_stop_step = None
+
+    def run(self, end_time=None, *, interval=None, on_interval=None, progress=None) -> RunInfo:
+        """Open the gate (if not yet open) and run until the system is at rest or ``end_time``.
+
+        The run stops when the kinetic energy has stayed below ``stop_ke_ratio`` x its peak since
+        gate opening for ``stop_hold_time``, no earlier than ``stop_min_time`` and not while the gate
+        moves. Calling it again (or on a scene restored with :meth:`restore`) continues the run.
+
+        Args:
+            end_time: Longest time after gate opening [s] (default ``config.end_time``).
+            interval: Steps between energy checks and ``on_interval`` calls (default: 0.01 s of steps).
+            on_interval: Optional ``on_interval(dd)`` called at the start and after every interval.
+            progress: Optional ``progress(sim)`` passed to :meth:`Simulator.step`.
+        """
+        cfg = self.config
+        end_time = cfg.end_time if end_time is None else float(end_time)
+        require(math.isfinite(end_time) and end_time > 0, "end_time", end_time, "> 0 s")
+        dt = self.sim.dt
+        if interval is None:
+            interval = max(1, round(0.01 / dt))
+        interval = int(interval)
+        if not self.gate_open:
+            self.open_gate()
+        end_step = round(self.gate_open_time / dt) + math.ceil(end_time / dt - 1e-9)
+        start_steps = self.sim.step_count
+        t0 = _time.perf_counter()
+        self.stop_reason = "end_time"
+        if on_interval is not None:
+            on_interval(self)
+        while self.sim.step_count < end_step:
+            self.step(min(interval, end_step - self.sim.step_count), progress=progress)
+            if on_interval is not None:
+                on_interval(self)
+            ke = self.sim.kinetic_energy()
+            if not math.isfinite(ke):
+                raise SimulationUnstable("kinetic energy is not finite", step=self.sim.step_count,
+                                         time=self.sim.time, what="non_finite",
+                                         hint="reduce dt (--dt) or check the contact parameters")
+            self.peak_kinetic_energy = max(self.peak_kinetic_energy, ke)
+            t = self.time
+            if ke < cfg.stop_ke_ratio * self.peak_kinetic_energy and self._gate_stop_step is None:
+                if self.quiet_since is None:
+                    self.quiet_since = t
+                if t - self.quiet_since >= cfg.stop_hold_time - 1e-12 and t >= cfg.stop_min_time:
+                    self.stop_reason = "at_rest"
+                    break
+            else:
+                self.quiet_since = None
+        return RunInfo(self.stop_reason, self.time, self.sim.step_count - start_steps, self.peak_kinetic_energy,
+                       _time.perf_counter() - t0)
+
+    def state(self) -> dict:
+        """The scene's run state (JSON-ready), to store with a checkpoint (see :meth:`restore`)."""
+        return {"gate_open_time": self.gate_open_time, "gate_stop_step": self._gate_stop_step,
+                "peak_kinetic_energy": self.peak_kinetic_energy, "quiet_since": self.quiet_since,
+                "upper_height": self.upper_height, "from_cache": self.from_cache,
+                "packing_path": str(self.packing_path) if self.packing_path else None,
+                "settle_info": self.settle_info, "build_wall_time": self.build_wall_time}
+
+    @classmethod
+    def restore(cls, config: DrawdownConfig, sim: Simulator, state: dict) -> Drawdown:
+        """Wrap a simulator loaded from a checkpoint (:meth:`Simulator.load`) with its scene state.
+
+        Args:
+            config: The configuration the run was built with.
+            sim: The loaded simulator (its model holds the named walls).
+            state: :meth:`state` as saved with the checkpoint.
+        """
+        walls = {w.name: k for k, w in enumerate(sim.model.walls)}
+        require("gate" in walls, "sim", "no wall named 'gate'", "a simulator of a drawdown scene")
+        upper, lower = _regions(config, float(state["upper_height"]))
+        path = state.get("packing_path")
+        dd = cls(config=config, law=sim.law, model=sim.model, sim=sim, walls=walls, gate=walls["gate"], upper=upper,
+                 lower=lower, upper_height=float(state["upper_height"]), packing_path=pathlib.Path(path) if path
+                 else None, from_cache=bool(state.get("from_cache", False)),
+                 settle_info=dict(state.get("settle_info") or {}),
+                 build_wall_time=float(state.get("build_wall_time", 0.0)))
+        dd.gate_open_time = state.get("gate_open_time")
+        dd._gate_stop_step = state.get("gate_stop_step")
+        dd.peak_kinetic_energy = float(state.get("peak_kinetic_energy", 0.0))
+        dd.quiet_since = state.get("quiet_since")
+        return dd
+
+
+def _regions(config, upper_height):
+    d1 = config.diameter_range[1]
+    upper = Region((-config.upper_width / 2, -config.upper_depth / 2, 0.0),
+                   (config.upper_width / 2, config.upper_depth / 2, upper_height + d1))
+    lower = Region((-config.lower_width / 2, -config.lower_depth / 2, -config.lower_drop - d1),
+                   (config.lower_width / 2, config.lower_depth / 2, 0.0))
+    return upper, lower
+
+
+def _make_sim(config, law, positions, radii, upper_height, device, precision, sim_options):
+    builder = ModelBuilder()
+    builder.add_particles(positions, radii, config.particle_material())
+    walls = {}
+    wall_mat = config.wall_material()
+    for name, verts, tris in drawdown_walls(config, upper_height):
+        walls[name] = builder.add_mesh_wall(verts, tris, wall_mat, cohesive=config.wall_cohesion, name=name)
+    model = builder.finalize(device=device, precision=precision)
+    opts = dict(check_interval=100)
+    opts.update(sim_options or {})
+    sim = Simulator(model, law, config.time_step, (0.0, 0.0, -9.81), **opts)
+    return model, sim, walls
+
+
+def _cohesionless(law: ContactLaw) -> ContactLaw:
+    return dataclasses.replace(law, cohesion=None)
+
+
+def _settle(sim, config, *, progress=None, log=None):
+    """Run until KE < settle_ke_ratio x peak KE (after settle_min_time) or settle_max_time."""
+    dt = sim.dt
+    interval = max(1, round(0.005 / dt))
+    max_steps = math.ceil(config.settle_max_time / dt)
+    min_steps = math.ceil(config.settle_min_time / dt)
+    peak = 0.0
+    ke = 0.0
+    t0 = _time.perf_counter()
+    while sim.step_count < max_steps:
+        sim.step(min(interval, max_steps - sim.step_count), progress=progress)
+        ke = sim.kinetic_energy()
+        peak = max(peak, ke)
+        if sim.step_count >= min_steps and ke < config.settle_ke_ratio * peak:
+            break
+    info = {"time": sim.time, "steps": sim.step_count, "wall_time": _time.perf_counter() - t0,
+            "kinetic_energy": ke, "peak_kinetic_energy": peak,
+            "converged": bool(ke < config.settle_ke_ratio * peak)}
+    if log is not None:
+        log(f"settled in {sim.time:.3f} s simulated ({info['wall_time']:.1f} s wall), KE {ke:.3g} J "
+            f"(peak {peak:.3g} J){'' if info['converged'] else ' - max settle time reached'}")
+    return info
+
+
+def build_drawdown(config: DrawdownConfig | None = None, law: ContactLaw | None = None, *, device=None,
+                   precision="float32", sim_options=None, progress=None, log=None) -> Drawdown:
+    """Build the drawdown scene: fill and settle (or load the cached packing), relax, gate closed.
+
+    Args:
+        config: Scene configuration (default :class:`DrawdownConfig`).
+        law: Contact law at the study's particle scale (default: Easo bridge, ST 1.8 N/m, rolling);
+            cohesion is scaled for ``config.coarse_graining``.
+        device: Warp device ("cpu", "cuda:0"); None: Warp's default.
+        precision: "float32" or "float64".
+        sim_options: Extra keyword arguments for :class:`~warp_dem.Simulator` (skin, check_interval, ...).
+        progress: Optional ``progress(sim)`` during settling and relaxation.
+        log: Optional ``log(str)`` for one-line status messages.
+
+    Returns:
+        A :class:`Drawdown` with the gate closed, at simulator time ``relax_time``.
+    """
+    t_build = _time.perf_counter()
+    config = config or DrawdownConfig()
+    law = law or ContactLaw(rolling=True, cohesion=EasoBridge(surface_tension=1.8))
+    require(isinstance(config, DrawdownConfig), "config", type(config).__name__, "a DrawdownConfig")
+    require(isinstance(law, ContactLaw), "law", type(law).__name__, "a warp_dem.ContactLaw")
+    run_law = config.scaled_law(law)
+    settle_law = run_law if config.settle_law == "run" else _cohesionless(run_law)
+    rng = np.random.default_rng(config.seed)
+    n = config.effective_particle_count
+    d0, d1 = config.diameter_range
+    radii = 0.5 * sample_power_law_diameters(n, d0, d1, config.psd_exponent, rng)
+
+    solid = float(np.sum(math.pi / 6 * (2 * radii) ** 3))
+    base = config.upper_width * config.upper_depth
+    column = solid / (config.insertion_solid_fraction * base)
+    settle_params = {k: getattr(config, k) for k in ("settle_ke_ratio", "settle_min_time", "settle_max_time",
+                                                    "insertion_solid_fraction")}
+    geometry = {k: getattr(config, k) for k in ("upper_width", "upper_depth", "upper_height", "slot_width",
+                                               "gate_gap", "gate_overlap", "lower_width", "lower_depth",
+                                               "lower_drop")}
+    psd = {k: getattr(config, k) for k in ("diameter_min", "diameter_max", "psd_exponent", "coarse_graining")}
+    key_payload = {"geometry": geometry, "psd": psd, "count": n, "seed": config.seed,
+                   "particle": dataclasses.asdict(config.particle_material()),
+                   "wall": dataclasses.asdict(config.wall_material()), "wall_cohesion": config.wall_cohesion,
+                   "law": law_to_dict(settle_law), "settle": settle_params, "dt": config.time_step,
+                   "precision": precision}
+    key = packing_key(key_payload)
+    cache_dir = pathlib.Path(config.cache_dir) if config.cache_dir else default_cache_dir()
+    path = cache_dir / f"drawdown_{key}.npz" if config.use_cache else None
+    stored = load_packing(path, key) if path is not None else None
+
+    if stored is None:
+        lo = (-config.upper_width / 2, -config.upper_depth / 2, config.gate_gap)
+        hi = (config.upper_width / 2, config.upper_depth / 2, column)
+        pos, top = random_sequential_insertion(radii, lo, hi, rng, gap=0.02 * d0)
+        upper_height = config.upper_height or top + 2 * d1
+        if log is not None:
+            log(f"inserted {n} particles in a {top:.3f} m column; settling "
+                f"({'run law' if config.settle_law == 'run' else 'cohesionless'}) ...")
+        _, sim, _ = _make_sim(config, settle_law, pos, radii, upper_height, device, precision, sim_options)
+        settle_info = _settle(sim, config, progress=progress, log=log)
+        settle_info["upper_height"] = upper_height
+        positions = sim.positions()
+        if path is not None:
+            save_packing(path, positions=positions, radii=radii, key=key, info=settle_info)
+        from_cache = False
+        del sim
+    else:
+        positions = stored["positions"]
+        require(np.allclose(stored["radii"], radii), "packing cache", str(path), "radii matching the config")
+        settle_info = dict(stored["info"])
+        upper_height = float(settle_info.get("upper_height", config.upper_height or column + 2 * d1))
+        from_cache = True
+        if log is not None:
+            log(f"loaded settled packing {path}")
+
+    model, sim, walls = _make_sim(config, run_law, positions, radii, upper_height, device, precision, sim_options)
+    if config.relax_time > 0:
+        sim.step(math.ceil(config.relax_time / sim.dt), progress=progress)
+    upper, lower = _regions(config, upper_height)
+    return Drawdown(config=config, law=run_law, model=model, sim=sim, walls=walls, gate=walls["gate"],
+                    upper=upper, lower=lower, upper_height=upper_height, packing_path=path, from_cache=from_cache,
+                    settle_info=settle_info, build_wall_time=_time.perf_counter() - t_build)
