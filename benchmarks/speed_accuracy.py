@@ -231,6 +231,7 @@ def run_drawdown(args, preset, out):
         dd = to.build_variant_drawdown(base, law, packings[cg], v, device=args.device, sim_options=sim_options)
         t0 = time.perf_counter()
         res = to.run_drawdown_variant(dd, end_time=end_time, sample_period=p["sample_period"])
+        np.savez_compressed(d / "variants" / f"{_slug(v.name)}_final.npz", **res.pop("final_state"))
         row = dict(name=v.name, axis=v.axis, settings=v.describe(), dt_fraction=v.dt_fraction, precision=v.precision,
                    young_scale=v.young_scale, coarse_graining=v.coarse_graining, skin_factor=v.skin_factor,
                    rebuilds=dd.sim.rebuild_count, total_wall_time=time.perf_counter() - t0, **res)
