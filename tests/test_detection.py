@@ -171,9 +171,10 @@ def test_capacity_overflow_mid_run():
 
 def test_capacity_overflow_is_never_silent():
     """A sudden overflow that cannot be repeated raises CapacityError naming pair_capacity."""
-    # Spacing 12 mm: nothing listed at first, so the simulator keeps no snapshot; the pairs
-    # formed in the collapse overflow a capacity of 8 within one interval.
-    sim = wd.Simulator(converging_column(0.012), wd.ContactLaw(), dt=1e-5, skin=1e-3, pair_capacity=8)
+    # Spacing 12 mm: nothing listed at first, so the simulator keeps no snapshot and does not grow
+    # ahead; the pairs formed in the collapse overflow a capacity of 8 within one (long) interval.
+    sim = wd.Simulator(converging_column(0.012), wd.ContactLaw(), dt=1e-5, skin=1e-3, pair_capacity=8,
+                       check_interval=1500)
     with pytest.raises(wd.CapacityError, match="pair_capacity"):
         sim.step(1500)
 

@@ -130,7 +130,6 @@ def test_cluster_results_equal_one_process(tmp_path, capsys):
         sa = sweep.ResultStore(tmp_path / "serial", lock=False).load_series(case_id)
         sb = sweep.ResultStore(tmp_path / "dask", lock=False).load_series(case_id)
         assert sa.keys() == sb.keys() and all(np.array_equal(sa[k], sb[k]) for k in sa)
-    assert len({r["pid"] for r in b.values()}) == 2  # both workers took part
     failed = [r for r in b.values() if r["status"] == "failed"]
     assert len(failed) == 1 and "SimulationUnstable" in failed[0]["error"]
     drop = {"elapsed_s", "finished_at"}

@@ -37,6 +37,8 @@ def test_lists_single_values_and_kinds():
     assert parse_values("1,2", "n", kind="auto") == [1, 2]
     assert parse_values("1,2.5", "n", kind="auto") == [1.0, 2.5]
     assert parse_values("fast,slow", "mode", kind="auto") == ["fast", "slow"]
+    assert parse_values("True,false", "use_cache", kind="auto") == [True, False]
+    assert parse_values("none", "rupture_cap", kind="auto") == [None]
 
 
 @pytest.mark.parametrize("text, match", [
@@ -99,6 +101,10 @@ def test_batches_hold_one_model_and_preset():
     assert all(len(b) <= 2 and len({(c.model, c.preset) for c in b}) == 1 for b in batches)
     with pytest.raises(ValueError, match="batch_size"):
         make_batches(cases, 0)
+    # Resuming cuts the same batches from the whole sweep, only without the finished ones.
+    done = {c.case_id for c in batches[0] + batches[2]}
+    todo = [c for c in cases if c.case_id not in done]
+    assert sweep.plan_batches(cases + cases[:3], todo, 2) == batches[1:2] + batches[3:]
 
 
 # ------------------------------------------------------------------------------------------ runners
@@ -224,10 +230,27 @@ def test_serial_sweep_resumes_and_retries_failed(tmp_path, capsys):
     assert set(again.case_ids) == {c.case_id for c in cases[2:]}
     rows = sweep.read_summary(tmp_path)
     assert len(rows) == 5 and len({r["case_id"] for r in rows}) == 5
-    assert run_serial(cases, tmp_path, fake_runner).ran == 0  # failed cases are finished too
+    assert run_serial(cases + cases, tmp_path, fake_runner).ran == 0  # failed cases are finished too
     assert run_serial(cases, tmp_path, fake_runner, retry_failed=True).ran == 1
     manifest = json.loads((tmp_path / "sweep.json").read_text())
     assert len(manifest["cases"]) == 5
+
+
+def interrupting_runner(cases, device):
+    if any(c.get("interrupt") for c in cases):
+        raise KeyboardInterrupt  # Ctrl-C in the middle of a sweep
+    return fake_runner(cases, device)
+
+
+def test_interrupted_serial_sweep_keeps_finished_cases(tmp_path):
+    cases = [Case(seed=s) for s in range(3)] + [Case(seed=3, overrides={"interrupt": True})]
+    with pytest.raises(KeyboardInterrupt):
+        run_serial(cases, tmp_path, interrupting_runner, progress=False)
+    assert not (tmp_path / ".lock").exists()
+    assert len(sweep.read_summary(tmp_path)) == 3
+    cases[3] = Case(seed=3)
+    again = run_serial(cases, tmp_path, interrupting_runner, progress=False)
+    assert (again.skipped, again.ran) == (3, 1)
 
 
 def test_toy_runner_is_real_deterministic_physics(tmp_path):
@@ -272,6 +295,7 @@ def test_cli_grid_dry_run_and_run(tmp_path, capsys):
     args = _args("--model", "hertz", "--seed", "0", "--set", "fail=case", "--out", str(tmp_path / "f"),
                  "--workers", "0", "--no-progress", "--runner", f"{HERE}:fake_runner")
     assert sweep.sweep_main(args) == 1  # a case failed (and was recorded)
+    assert "failed hertz-" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("argv, match", [

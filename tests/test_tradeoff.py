@@ -52,7 +52,12 @@ def test_impact_theory_elastic_is_closed_form_and_damped_keeps_restitution(kind)
     mat = study_material(restitution=1.0)
     m, r, e, _ = to.impact_effective(mat, R, kind)
     th = to.impact_theory(mat, R, SPEED, kind)
-    assert th.contact_time == pytest.approx(to.hertz_contact_time(m, r, e, SPEED), rel=1e-12)
+    d_max = to.hertz_peak_overlap(m, r, e, SPEED)
+    assert th.restitution == pytest.approx(1.0, abs=1e-9)
+    assert th.peak_overlap == pytest.approx(d_max, rel=1e-6)
+    assert th.peak_force == pytest.approx(to.hertz_peak_force(m, r, e, SPEED), rel=1e-6)
+    assert th.contact_time == pytest.approx(2.94328 * d_max / SPEED, rel=1e-5)
+    assert th.contact_time == pytest.approx(to.hertz_contact_time(m, r, e, SPEED), rel=1e-3)  # 2.87 is rounded
     damped = to.impact_theory(study_material(restitution=0.2), R, SPEED, kind)
     assert damped.restitution == pytest.approx(0.2, rel=1e-6)  # the damping law's defining property
     assert damped.contact_time > th.contact_time and damped.peak_force < th.peak_force
@@ -104,7 +109,7 @@ def test_drawdown_variants_add_coarse_graining_and_noise_floor():
 
 @pytest.mark.parametrize("kind", ["pair", "wall"])
 def test_simulated_elastic_impact_matches_closed_form_hertz(kind):
-    """At 2.5% of the Rayleigh time in float64 the measurement reproduces Hertz within 0.1%."""
+    """At 2.5% of the Rayleigh time in float64 the measurement reproduces Hertz within 0.1% (exact: 0.02%)."""
     mat = study_material(restitution=1.0)
     m, r, e, _ = to.impact_effective(mat, R, kind)
     dt = 0.025 * to.material_rayleigh_time(mat, R)
@@ -113,6 +118,9 @@ def test_simulated_elastic_impact_matches_closed_form_hertz(kind):
     assert res.contact_time == pytest.approx(to.hertz_contact_time(m, r, e, SPEED), rel=1e-3)
     assert res.peak_force == pytest.approx(to.hertz_peak_force(m, r, e, SPEED), rel=1e-3)
     assert res.peak_overlap == pytest.approx(to.hertz_peak_overlap(m, r, e, SPEED), rel=1e-3)
+    exact = to.impact_theory(mat, R, SPEED, kind)
+    assert res.contact_time == pytest.approx(exact.contact_time, rel=2e-4)  # second order: ~3e-5 here
+    assert res.peak_force == pytest.approx(exact.peak_force, rel=2e-4)
 
 
 def test_simulated_damped_impact_matches_exact_solution():
@@ -131,7 +139,7 @@ def test_simulated_damped_impact_matches_exact_solution():
 def test_two_body_level_rows():
     mat = study_material()
     variants = [v for v in to.build_variants(level="two-body") if v.name in ("reference", "dt 40%", "E x0.01")]
-    rows = to.run_two_body_level(variants, mat, radius=R, speed=SPEED)
+    rows = to.run_two_body_level(variants, mat, radius=R, speed=SPEED, timing_repeats=2)
     ref, coarse, soft = rows
     assert ref["err_ref_max"] == 0.0 and ref["speedup"] == pytest.approx(1.0)
     assert coarse["speedup"] > 3.0  # 16x fewer steps; generous for timing noise
@@ -153,6 +161,22 @@ def test_relative_and_curve_errors():
     assert to.curve_l2(t, t, t2, t2) == pytest.approx(0.0, abs=1e-12)
     assert to.curve_l2(t, t, t2, t2 + 0.1) == pytest.approx(0.1, rel=1e-9)
     assert to.curve_l2(t, np.zeros(11), t, 0.1 * np.ones(11), samples=1000) == pytest.approx(0.1)
+
+
+def test_time_to_fraction_and_drawdown_errors():
+    t = np.linspace(0.0, 1.0, 101)
+    y = np.minimum(t, 0.5)  # reaches its final 0.5 at t = 0.5; 90% (0.45) at t = 0.45
+    assert to.time_to_fraction(t, y) == pytest.approx(0.45, abs=1e-9)
+    assert math.isnan(to.time_to_fraction(t, np.zeros_like(t)))
+    ref = dict(mass_loss=0.5, shear_angle_deg=60.0, angle_of_repose_deg=35.0, flow_time_s=0.5, run_time=10.0,
+               times=t.tolist(), mass_loss_series=y.tolist(), di_series=(0.5 * y).tolist())
+    row = dict(ref, mass_loss=0.45, shear_angle_deg=62.0, flow_time_s=float("nan"), run_time=2.0,
+               mass_loss_series=(0.9 * y).tolist())
+    err = to.drawdown_errors(row, ref)
+    assert err["err_mass_loss"] == pytest.approx(0.05) and err["err_shear_angle_deg"] == pytest.approx(2.0)
+    assert err["err_angle_of_repose_deg"] == 0.0 and math.isnan(err["err_flow_time_s"])
+    assert err["err_t90_s"] == pytest.approx(0.0, abs=1e-9) and err["speedup"] == pytest.approx(5.0)
+    assert err["err_di_curve"] == 0.0 and err["err_mass_loss_curve"] > 0.0
 
 
 def test_pareto_front_on_synthetic_points():

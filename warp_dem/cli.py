@@ -18,9 +18,10 @@ SNAPSHOT_TIMES = (0.2, 0.6, 1.2)
 CHECKPOINT_NAME = "checkpoint.npz"
 
 #: CPU cost model for the printed estimate (Warp CPU backend, one thread): per step and per
-#: particle-step [s], measured on the development machine with the ELB law.
+#: particle-step [s], measured on the 2-core development machine with the ELB law (0.5-0.9 us per
+#: particle-step depending on load; the upper value is used).
 CPU_STEP_OVERHEAD = 6e-5
-CPU_PARTICLE_STEP = 5.5e-7
+CPU_PARTICLE_STEP = 8.5e-7
 
 
 class ProgressBar:
@@ -175,6 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "extend it); results are rewritten in DIR, frames go to drawdown_resume.usd")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_drawdown)
+    from .sweep_command import add_sweep_command  # warp-dem sweep (batched drawdown worlds)
+
+    add_sweep_command(sub)
     return parser
 
 
@@ -366,7 +370,8 @@ def run_drawdown(args) -> int:
 
     def on_interval(d):
         while pending and d.time >= pending[0] - 0.5 * dt:
-            add_snapshot(f"t = {pending.pop(0):.1f} s", d.time, sim.positions(), sim.velocities())
+            pending.pop(0)
+            add_snapshot(f"t = {d.time:.2f} s", d.time, sim.positions(), sim.velocities())
 
     def ckpt_meta(_sim=None):
         return {"args": _saved_args(args), "drawdown": dd.state(),

@@ -1,6 +1,6 @@
 """Calibration sweeps on Dask distributed: one worker per GPU, results streamed into a resumable store.
 
-:func:`run_sweep` splits the cases into batches (:func:`warp_dem.sweep.make_batches`), submits one
+:func:`run_sweep` splits the cases into batches (:func:`warp_dem.sweep.plan_batches`), submits one
 Dask task per batch and writes each batch's records into the output directory as soon as it
 finishes (:class:`warp_dem.sweep.ResultStore`), so an interrupted sweep is resumed by running the
 same command again.
@@ -47,8 +47,9 @@ from .sweep import (
     SweepResult,
     execute_batch,
     failure_record,
-    make_batches,
+    plan_batches,
     resolve_runner,
+    unique_cases,
 )
 
 __all__ = ["WorkerLost", "gpu_count", "kernel_cache_dir", "run_sweep", "start_local_cluster"]
@@ -110,6 +111,10 @@ def _configure_warp(kernel_cache):
 
     wp.config.quiet = True
     if kernel_cache and not _warp_initialized():
+        try:
+            os.makedirs(kernel_cache, exist_ok=True)
+        except OSError:
+            return  # not usable on this host: Warp's default cache
         os.environ["WARP_CACHE_PATH"] = kernel_cache
         wp.config.kernel_cache_dir = kernel_cache
 
@@ -176,7 +181,10 @@ def _connect(scheduler, workers, kernel_cache, allowed_failures):
         yield scheduler
         return
     if scheduler is not None:
-        client = Client(scheduler)
+        try:
+            client = Client(scheduler)
+        except (OSError, TimeoutError) as exc:
+            raise ConnectionError(f"--scheduler={scheduler!r}: cannot connect to the Dask scheduler: {exc}") from exc
         try:
             yield client
         finally:
@@ -225,7 +233,8 @@ def run_sweep(cases: Sequence[Case], out_dir, runner=DEFAULT_RUNNER, *, schedule
             which a local cluster pins to one GPU per worker, else ``"cpu"``).
         progress: Print a progress line on stderr.
         retry_failed: Run cases recorded as failed again.
-        kernel_cache: Warp kernel cache for the workers (default: :func:`kernel_cache_dir`).
+        kernel_cache: Warp kernel cache directory for the workers (default: for a local cluster,
+            :func:`kernel_cache_dir`; with ``scheduler``, the workers' own).
         allowed_failures: Worker deaths per task before the local scheduler gives the task up.
         max_attempts: Submissions of a single-case task whose workers died before the case is
             recorded as failed with :class:`WorkerLost`.
@@ -241,6 +250,7 @@ def run_sweep(cases: Sequence[Case], out_dir, runner=DEFAULT_RUNNER, *, schedule
     resolve_runner(runner)  # fail now, not once per worker
     if int(max_attempts) < 1:
         raise ValueError(f"max_attempts={max_attempts!r} is out of range; valid: >= 1")
+    cases = unique_cases(cases)
     with ResultStore(out_dir) as store:
         store.write_manifest(runner, cases)
         todo = store.pending(cases, retry_failed=retry_failed)
@@ -248,8 +258,9 @@ def run_sweep(cases: Sequence[Case], out_dir, runner=DEFAULT_RUNNER, *, schedule
         if not todo:
             Progress(0, skipped=result.skipped, enabled=progress).close()
             return result
-        batches = make_batches(todo, batch_size or getattr(resolve_runner(runner), "batch_size", 1))
-        cache = kernel_cache_dir(kernel_cache)
+        batches = plan_batches(cases, todo, batch_size or getattr(resolve_runner(runner), "batch_size", 1))
+        # A local cluster shares this process's kernel cache; remote workers keep their own unless told.
+        cache = kernel_cache_dir(kernel_cache) if scheduler is None else kernel_cache and str(kernel_cache)
         try:
             with _connect(scheduler, workers, cache, allowed_failures) as client:
                 _stream(client, store, batches, result, runner=runner, device=device, kernel_cache=cache,
@@ -307,9 +318,7 @@ def _stream(client, store, batches, result, *, runner, device, kernel_cache, pro
                 future.release()
             for rec in records:
                 store.write(rec)
-                result.case_ids.append(rec["case_id"])
-            result.ran += len(records)
-            result.failed += sum(rec["status"] != "ok" for rec in records)
+            result.add(records)
             bar.add(records)
             show()
     except BaseException:

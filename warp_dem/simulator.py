@@ -68,7 +68,8 @@ class Simulator:
         skin: Verlet skin [m]: neighbours are listed up to cutoff + skin and the list is rebuilt
             when any particle (or wall) has moved more than skin/2. Default 0.2 x mean radius.
         check_interval: Steps between host status checks (one CUDA graph per interval).
-        pair_capacity: Initial directed-contact capacity (default 24 per particle; grows on demand).
+        pair_capacity: Initial directed-contact capacity (default 8 per particle); the buffers grow to twice
+            the need at construction and whenever they are 3/4 full between intervals.
         wall_slots: Wall contacts per particle (default 6).
         world_strength: Per-world cohesion strength, shape [world_count]: CED [J/m^3] for SJKR,
             ST [N/m] for ELB. Default: the law's value in every world.
@@ -230,7 +231,7 @@ class Simulator:
         self.status = wp.zeros(STATUS_SIZE, dtype=wp.int32, device=dev)
         self.rebuild_flag = wp.ones(1, dtype=wp.int32, device=dev)
         self.step_counter = wp.zeros(1, dtype=wp.int32, device=dev)
-        self.contacts = ContactBuffers(n, pair_capacity or 24 * n, wall_slots, vec3, rolling=law.rolling,
+        self.contacts = ContactBuffers(n, pair_capacity or 8 * n, wall_slots, vec3, rolling=law.rolling,
                                        bridges=law.has_bridges, device=dev)
         self.cells = CellList(n, self.query_radius, scalar, dev)
         self.pair_scan = ExclusiveScan(n, dev)
@@ -400,9 +401,10 @@ class Simulator:
         if not status[STATUS_PAIR_OVERFLOW]:
             if status[STATUS_HEALTH]:
                 self._fail(status, chunk)
+            self._grow_ahead(int(status[STATUS_PAIR_NEEDED]))
             return True
         needed = int(status[STATUS_PAIR_NEEDED])
-        new_capacity = int(needed * 1.5) + 64
+        new_capacity = 2 * needed + 64
         if first:
             self.contacts.grow_pairs(new_capacity)
             self._reset_status_flags()
@@ -420,6 +422,12 @@ class Simulator:
         self._restore(snapshot)
         self._reset_status_flags()
         return False
+
+    def _grow_ahead(self, needed):
+        """Grow the pair buffers between intervals once they are 3/4 full (the list is kept)."""
+        if needed > 0.75 * self.contacts.capacity:
+            self.contacts.grow_pairs(2 * needed + 64)
+            self._graphs.clear()
 
     def _reset_status_flags(self):
         s = self.status.numpy()

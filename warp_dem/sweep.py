@@ -48,8 +48,8 @@ import numpy as np
 MODELS = ("hertz", "sjkr", "elb")
 """Contact models a case can name: Hertz-Mindlin + EPSD2 rolling, plus SJKR or Easo-bridge cohesion."""
 
-DEFAULT_RUNNER = "warp_dem.scenes.drawdown:sweep_runner"
-"""The drawdown runner, ``sweep_runner(cases, device)`` in :mod:`warp_dem.scenes.drawdown`."""
+DEFAULT_RUNNER = "warp_dem.scenes.batch:drawdown_runner"
+"""The drawdown test, the cases of a batch as worlds of one model (:mod:`warp_dem.scenes.batch`)."""
 
 TOY_RUNNER = "warp_dem.sweep:toy_runner"
 """A small settling scene with real physics, for tests and for trying a cluster out."""
@@ -213,7 +213,8 @@ def parse_values(text, name, *, kind=float) -> list:
         text: The option's text, e.g. ``"0:2e6:5e5"`` or ``"0.1,0.2,0.3"``.
         name: The option's name for error messages (``"ced"`` or ``"--ced"``).
         kind: ``float`` (values rounded to 12 significant digits), ``int``, or ``"auto"``: ints
-            where every item is an integer literal, floats where all are numbers, else strings.
+            where every item is an integer literal, floats where all are numbers, booleans or None
+            where all are true/false/none (any case), else strings.
 
     Returns:
         The values, in order, duplicates removed.
@@ -261,6 +262,9 @@ def parse_values(text, name, *, kind=float) -> list:
         if any(not t for t in tokens):
             raise ValueError(f"{opt}={text!r}: empty item in the list")
         if kind == "auto" and not all(_is_number(t) for t in tokens):
+            words = {"true": True, "false": False, "none": None, "null": None}
+            if all(t.lower() in words for t in tokens):
+                return list(dict.fromkeys(words[t.lower()] for t in tokens))
             return list(dict.fromkeys(tokens))
         values = [number(t) for t in tokens]
         integral = kind is int or (kind == "auto" and all(_is_int_literal(t) for t in tokens))
@@ -338,6 +342,27 @@ def make_batches(cases: Sequence[Case], batch_size: int) -> list[list[Case]]:
         groups.setdefault((case.model, case.preset), []).append(case)
     size = int(batch_size)
     return [g[i:i + size] for g in groups.values() for i in range(0, len(g), size)]
+
+
+def plan_batches(cases: Sequence[Case], todo: Iterable[Case], batch_size: int) -> list[list[Case]]:
+    """Batches of the pending cases ``todo``, cut from the whole sweep ``cases``.
+
+    Cutting the batches from the full case list keeps their composition independent of what an
+    interrupted run finished (a batch is written as a whole), so a runner whose results depend on
+    its batch (e.g. batched worlds sharing one neighbour grid) sees the same batches on resume.
+    """
+    todo_ids = {c.case_id for c in todo}
+    batches = []
+    for batch in make_batches(unique_cases(cases), batch_size):
+        keep = [c for c in batch if c.case_id in todo_ids]
+        if keep:
+            batches.append(keep)
+    return batches
+
+
+def unique_cases(cases: Iterable[Case]) -> list[Case]:
+    """The cases without repeats (same ``case_id``), in their first order."""
+    return list({c.case_id: c for c in cases}.values())
 
 
 # ---------------------------------------------------------------------------------------------- runners
@@ -843,6 +868,7 @@ class SweepResult:
         failed: Cases computed now that failed (their errors are in ``summary.csv``).
         elapsed_s: Wall time [s].
         case_ids: Ids of the cases computed now, in the order they finished.
+        errors: Case id -> error message of the cases that failed now.
     """
 
     out_dir: pathlib.Path
@@ -852,6 +878,16 @@ class SweepResult:
     failed: int = 0
     elapsed_s: float = 0.0
     case_ids: list = dataclasses.field(default_factory=list)
+    errors: dict = dataclasses.field(default_factory=dict)
+
+    def add(self, records: Sequence[dict]):
+        """Count records just written."""
+        for rec in records:
+            self.case_ids.append(rec["case_id"])
+            self.ran += 1
+            if rec.get("status") != "ok":
+                self.failed += 1
+                self.errors[rec["case_id"]] = rec.get("error") or "failed"
 
 
 def run_serial(cases: Sequence[Case], out_dir, runner=DEFAULT_RUNNER, *, batch_size=None, device=None,
@@ -870,21 +906,20 @@ def run_serial(cases: Sequence[Case], out_dir, runner=DEFAULT_RUNNER, *, batch_s
     start = time.monotonic()
     fn = resolve_runner(runner)
     device = resolve_device(device)
+    cases = unique_cases(cases)
     with ResultStore(out_dir) as store:
         store.write_manifest(runner, cases)
         todo = store.pending(cases, retry_failed=retry_failed)
         result = SweepResult(store.root, total=len(cases), skipped=len(cases) - len(todo))
         bar = Progress(len(todo), skipped=result.skipped, workers=1, enabled=progress)
         try:
-            for batch in make_batches(todo, batch_size or getattr(fn, "batch_size", 1)):
+            for batch in plan_batches(cases, todo, batch_size or getattr(fn, "batch_size", 1)):
                 bar.running = len(batch)
                 bar.show()
                 records = execute_batch(fn, batch, device)
                 for rec in records:
                     store.write(rec)
-                    result.case_ids.append(rec["case_id"])
-                result.ran += len(records)
-                result.failed += sum(r["status"] != "ok" for r in records)
+                result.add(records)
                 bar.running = 0
                 bar.add(records)
                 bar.show()
@@ -983,28 +1018,33 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     sweep runs their cartesian product.
     """
     grid = parser.add_argument_group("case grid (start:stop:step or a,b,c)")
-    grid.add_argument("--model", default="sjkr", help="contact models: hertz, sjkr, elb (default: sjkr)")
-    grid.add_argument("--ced", default=None, help="SJKR cohesion energy density [J/m^3] (default: runner's)")
-    grid.add_argument("--surface-tension", default=None, help="ELB surface tension [N/m] (default: runner's)")
-    grid.add_argument("--rolling-friction", default=None, help="rolling friction mu_r [-] (default: runner's)")
-    grid.add_argument("--seed", default="0", help="random seeds (default: 0)")
-    grid.add_argument("--preset", default="quick", help="scene presets (default: quick)")
+    grid.add_argument("--model", default="sjkr", metavar="LIST",
+                      help="contact models: hertz, sjkr, elb (default: sjkr)")
+    grid.add_argument("--ced", default=None, metavar="GRID",
+                      help="SJKR cohesion energy density [J/m^3] (default: runner's)")
+    grid.add_argument("--surface-tension", default=None, metavar="GRID",
+                      help="ELB surface tension [N/m] (default: runner's)")
+    grid.add_argument("--rolling-friction", default=None, metavar="GRID",
+                      help="rolling friction mu_r [-] (default: runner's)")
+    grid.add_argument("--seed", default="0", metavar="GRID", help="random seeds (default: 0)")
+    grid.add_argument("--preset", default="quick", metavar="LIST", help="scene presets (default: quick)")
     grid.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUES",
                       help="another runner option as a grid axis, e.g. --set gate_speed=0.1,0.2 (repeatable)")
     run = parser.add_argument_group("execution")
-    run.add_argument("--out", default="results/sweep", help="output directory; finished cases there are "
+    run.add_argument("--out", default="results/sweep", metavar="DIR", help="output directory; finished cases there are "
                      "skipped, so rerunning the same command resumes a sweep (default: results/sweep)")
-    run.add_argument("--runner", default=DEFAULT_RUNNER,
+    run.add_argument("--runner", default=DEFAULT_RUNNER, metavar="MODULE:FUNC",
                      help=f"case runner 'module:function' or 'file.py:function' (default: {DEFAULT_RUNNER}; "
                           f"{TOY_RUNNER} is a tiny test scene)")
     run.add_argument("--scheduler", default=None, metavar="ADDRESS",
                      help="Dask scheduler address (e.g. tcp://host:8786); default: start a local cluster "
                           "with one worker per GPU (one CPU worker without GPUs)")
-    run.add_argument("--workers", type=int, default=None,
+    run.add_argument("--workers", type=int, default=None, metavar="N",
                      help="local cluster size (default: GPU count, or 1); 0 runs in this process without Dask")
-    run.add_argument("--batch-size", type=int, default=None,
+    run.add_argument("--batch-size", type=int, default=None, metavar="N",
                      help="cases per runner call, e.g. batched worlds on one GPU (default: the runner's, or 1)")
-    run.add_argument("--device", default=None, help="Warp device for the runner (default: cuda:0 of each "
+    run.add_argument("--device", default=None, metavar="DEVICE",
+                     help="Warp device for the runner (default: cuda:0 of each "
                      "worker's GPU if it has one, else cpu)")
     run.add_argument("--retry-failed", action="store_true", help="run cases recorded as failed again")
     run.add_argument("--dry-run", action="store_true", help="list the cases and their state, run nothing")
@@ -1079,21 +1119,25 @@ def sweep_main(args) -> int:
                 return 2
             result = run_serial(cases, args.out, args.runner, **options)
         else:
+            if importlib.util.find_spec("distributed") is None:
+                print("warp-dem sweep: error: Dask is not installed (pip install 'warp_dem[dask]'); or run in "
+                      "this process with --workers 0", file=sys.stderr)
+                return 2
             from .distributed import run_sweep
 
             result = run_sweep(cases, args.out, args.runner, scheduler=args.scheduler, workers=args.workers,
                                **options)
-    except SweepLocked as exc:
+    except (SweepLocked, ConnectionError) as exc:
         print(f"warp-dem sweep: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"\nwarp-dem sweep: interrupted; finished cases are in {args.out}; run the same command again "
               "to resume", file=sys.stderr)
         return 130
-    except ImportError as exc:
-        print(f"warp-dem sweep: error: {exc} (install the Dask extra: pip install 'warp_dem[dask]', "
-              "or run in this process with --workers 0)", file=sys.stderr)
-        return 2
+    for case_id, error in list(result.errors.items())[:5]:
+        print(f"  failed {case_id}: {error.splitlines()[0][:300] if error else ''}", file=sys.stderr)
+    if len(result.errors) > 5:
+        print(f"  ... and {len(result.errors) - 5} more (see the error column of summary.csv)", file=sys.stderr)
     print(f"warp-dem sweep: {result.ran} cases run ({result.failed} failed), {result.skipped} already done, "
           f"in {result.elapsed_s:.1f} s -> {result.out_dir / 'summary.csv'}", file=sys.stderr)
     return 1 if result.failed else 0

@@ -268,9 +268,11 @@ def impact_effective(material: Material, radius: float, kind: str):
 def impact_theory(material: Material, radius: float, speed: float, kind: str = "pair") -> ImpactResult:
     """Exact impact of the library's normal law (Hertz + viscoelastic damping), no discretisation.
 
-    For e = 1 this is the closed-form Hertz solution; for e < 1 the contact duration and peak
-    force follow from integrating m* delta'' = -(k delta^(3/2) + c delta^(1/4) delta') with a
-    high-order ODE solver (relative tolerance 1e-11); the restitution is the input e.
+    The contact duration and peak force follow from integrating
+    m* delta'' = -(k delta^(3/2) + c delta^(1/4) delta') with a high-order ODE solver (relative
+    tolerance 1e-11); the restitution is the input e. For e = 1 (c = 0) this is the elastic Hertz
+    impact: peak force (4/3) E* sqrt(R*) delta_max^(3/2) and duration 2.9432 delta_max / v (the
+    textbook 2.87 (m*^2 / (R* E*^2 v))^(1/5) rounds this constant, 6e-4 high).
 
     Args:
         material: Particle material.
@@ -283,8 +285,6 @@ def impact_theory(material: Material, radius: float, speed: float, kind: str = "
     m, r, e_star, beta = impact_effective(material, radius, kind)
     t_hertz = hertz_contact_time(m, r, e_star, speed)
     d_hertz = hertz_peak_overlap(m, r, e_star, speed)
-    if material.restitution >= 1.0:
-        return ImpactResult(1.0, t_hertz, hertz_peak_force(m, r, e_star, speed), d_hertz)
     k = 4.0 / 3.0 * e_star * math.sqrt(r)
     c = -2.0 * math.sqrt(5.0 / 6.0) * beta * math.sqrt(2.0 * e_star * math.sqrt(r) * m)
 
@@ -612,7 +612,8 @@ def plot_pareto(rows, panels, path, *, cost_key="run_time", title="", floor=None
 TWO_BODY_KINDS = ("pair", "wall")
 
 
-def run_two_body_level(variants, material: Material, *, radius=3e-3, speed=1.0, device="cpu", log=None) -> list[dict]:
+def run_two_body_level(variants, material: Material, *, radius=3e-3, speed=1.0, device="cpu", timing_repeats=7,
+                       log=None) -> list[dict]:
     """Measure every variant on a head-on sphere-sphere and a sphere-wall impact.
 
     Errors are relative: ``err_theory_<q>`` against the exact impact of the *unscaled* material
@@ -627,6 +628,7 @@ def run_two_body_level(variants, material: Material, *, radius=3e-3, speed=1.0, 
         radius: Sphere radius [m]; also the smallest radius the Rayleigh time uses.
         speed: Normal approach speed [m/s].
         device: Warp device.
+        timing_repeats: Timed repeats per impact (the fastest counts).
         log: Optional ``log(str)``.
 
     Returns:
@@ -643,7 +645,7 @@ def run_two_body_level(variants, material: Material, *, radius=3e-3, speed=1.0, 
         wall = 0.0
         for k in TWO_BODY_KINDS:
             r = simulate_impact(mat, radius, speed, kind=k, dt=dt, precision=v.precision, device=device,
-                                skin_factor=v.skin_factor, time_window=windows[k])
+                                skin_factor=v.skin_factor, time_window=windows[k], timing_repeats=timing_repeats)
             wall += r.run_time
             row[f"{k}_restitution"] = r.restitution
             row[f"{k}_contact_time"] = r.contact_time
@@ -786,8 +788,9 @@ def run_drawdown_variant(dd, *, end_time, sample_period=0.01, relax_time=None) -
     Returns:
         dict: ``mass_loss`` [-], ``shear_angle_deg``, ``shear_angle_fit_deg``, ``angle_of_repose_deg``,
         ``flow_time_s`` (NaN if still flowing), ``run_time`` [s], ``wall_time`` [s], ``steps``,
-        ``particles``, and the
-        series ``times`` [s], ``mass_loss_series`` [-], ``di_series`` [-].
+        ``particles``, the series ``times`` [s], ``mass_loss_series`` [-], ``di_series`` [-], and
+        ``final_state`` (host arrays ``positions`` [m] and ``velocities`` [m/s], shape [N, 3], and
+        ``radii`` [m], shape [N], for re-analysis).
     """
     import warp as wp
 
@@ -848,11 +851,38 @@ def run_drawdown_variant(dd, *, end_time, sample_period=0.01, relax_time=None) -
                 flow_time_s=float(flow_time(t, m, m0)), run_time=float(cost), wall_time=float(wall),
                 steps=int(info.steps),
                 particles=int(dd.model.particle_count), fill_height=h0, dt=float(sim.dt),
-                times=t.tolist(), mass_loss_series=(1.0 - m / m0).tolist(), di_series=list(map(float, dis)))
+                times=t.tolist(), mass_loss_series=(1.0 - m / m0).tolist(), di_series=list(map(float, dis)),
+                final_state=dict(positions=sim.positions(), velocities=sim.velocities(),
+                                 radii=dd.model.radius_host.copy()))
+
+
+def time_to_fraction(times, values, fraction=0.9) -> float:
+    """First time [s] at which a rising series reaches ``fraction`` of its final value (interpolated).
+
+    A flow-time substitute that exists even when the record ends before the flow stops: t90 of
+    the mass-loss curve is when 90% of the mass that will have left by the end has left.
+
+    Args:
+        times: Sample times [s], increasing.
+        values: The series (e.g. mass loss [-]).
+        fraction: Fraction of the final value, in (0, 1].
+
+    Returns:
+        The time [s], NaN if the final value is not positive.
+    """
+    t = np.asarray(times, dtype=np.float64)
+    y = np.asarray(values, dtype=np.float64)
+    if len(y) == 0 or not y[-1] > 0:
+        return float("nan")
+    target = fraction * y[-1]
+    k = int(np.argmax(y >= target))
+    if k == 0:
+        return float(t[0])
+    return float(_crossing(t[k - 1], y[k - 1] - target, t[k], y[k] - target))
 
 
 DRAWDOWN_SCALARS = (("mass_loss", "abs"), ("shear_angle_deg", "abs"), ("angle_of_repose_deg", "abs"),
-                    ("flow_time_s", "rel"))
+                    ("flow_time_s", "rel"), ("t90_s", "rel"))
 
 
 def drawdown_errors(row: dict, ref: dict) -> dict:
@@ -860,11 +890,16 @@ def drawdown_errors(row: dict, ref: dict) -> dict:
 
     Returns:
         dict: ``err_mass_loss`` (absolute, fraction of the initial mass), ``err_shear_angle_deg`` and
-        ``err_angle_of_repose_deg`` (absolute [deg]), ``err_flow_time_s`` (relative [-]),
+        ``err_angle_of_repose_deg`` (absolute [deg]), ``err_flow_time_s`` and ``err_t90_s``
+        (relative [-]; t90: :func:`time_to_fraction` of the mass-loss curve, also stored as ``t90_s``),
         ``err_mass_loss_curve`` and ``err_di_curve`` (RMS differences of the series on common times
         [-]), ``speedup`` (reference run time / variant run time).
     """
     out = {}
+    for r in (row, ref):
+        if "t90_s" not in r:
+            r["t90_s"] = time_to_fraction(r["times"], r["mass_loss_series"])
+    out["t90_s"] = row["t90_s"]
     for key, kind in DRAWDOWN_SCALARS:
         f = absolute_error if kind == "abs" else relative_error
         out[f"err_{key}"] = f(row[key], ref[key])
@@ -877,9 +912,10 @@ def drawdown_errors(row: dict, ref: dict) -> dict:
 DRAWDOWN_COLUMNS = [
     ("name", "variant", str), ("dt", "dt [s]", ".3g"), ("particles", "N", ".0f"), ("run_time", "run time [s]", ".3g"),
     ("speedup", "speed-up", ".2f"), ("mass_loss", "mass loss", ".3f"), ("shear_angle_deg", "SA [deg]", ".1f"),
-    ("angle_of_repose_deg", "AoR [deg]", ".1f"), ("flow_time_s", "flow [s]", ".3f"),
+    ("angle_of_repose_deg", "AoR [deg]", ".1f"), ("flow_time_s", "flow [s]", ".3f"), ("t90_s", "t90 [s]", ".3f"),
     ("err_mass_loss", "d mass loss", ".3f"), ("err_shear_angle_deg", "d SA [deg]", ".1f"),
     ("err_angle_of_repose_deg", "d AoR [deg]", ".1f"), ("err_flow_time_s", "flow rel err", ".2f"),
+    ("err_t90_s", "t90 rel err", ".2f"),
     ("err_mass_loss_curve", "L2 mass-loss curve", ".3g"), ("err_di_curve", "L2 DI curve", ".3g"),
 ]
 
@@ -887,4 +923,5 @@ DRAWDOWN_PANELS = [
     ("err_mass_loss_curve", "L2 error, mass-loss curve [-]"), ("err_di_curve", "L2 error, DI curve [-]"),
     ("err_mass_loss", "|d final mass loss| [-]"), ("err_shear_angle_deg", "|d SA| [deg]"),
     ("err_angle_of_repose_deg", "|d AoR| [deg]"), ("err_flow_time_s", "flow time rel. error [-]"),
+    ("err_t90_s", "t90 (90% of final mass loss) rel. error [-]"),
 ]

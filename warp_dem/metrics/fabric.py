@@ -18,7 +18,7 @@ import warp as wp
 
 from ..errors import require
 from ..model import vec3_type
-from .regions import Q_COUNT, Q_TOUCH, as_region, reduce_blocks, region_stats
+from .regions import Q_COUNT, Q_TOUCH, as_region, reduce_blocks, region_stats, world_range
 
 #: Simpson intervals (even) over phi for spheres cut by a side face of a porosity box.
 POROSITY_SIMPSON_INTERVALS = 256
@@ -115,12 +115,13 @@ def make_fabric_kernels(scalar):
         region_lower: vec3,
         region_upper: vec3,
         max_k: int,
+        particle_start: int,
         x: wp.array(dtype=vec3),
         touch_count: wp.array(dtype=wp.int32),
         hist_out: wp.array(dtype=wp.int32),
     ):
-        """hist[min(k, max_k)] += 1 for every particle in the region (integer atomics: deterministic)."""
-        i = wp.tid()
+        """hist[min(k, max_k)] += 1 for every particle (from particle_start) in the region (integer atomics)."""
+        i = particle_start + wp.tid()
         p = x[i]
         if (p[0] >= region_lower[0] and p[1] >= region_lower[1] and p[2] >= region_lower[2]
                 and p[0] < region_upper[0] and p[1] < region_upper[1] and p[2] < region_upper[2]):
@@ -131,6 +132,7 @@ def make_fabric_kernels(scalar):
     def solid_volume(
         box_lower: wp.vec3d,
         box_upper: wp.vec3d,
+        particle_start: int,
         particle_count: int,
         chunk: int,
         intervals: int,
@@ -138,10 +140,10 @@ def make_fabric_kernels(scalar):
         x: wp.array(dtype=vec3),
         partial_out: wp.array(dtype=wp.float64),
     ):
-        """Thread b sums the in-box volumes of particles [b*chunk, (b+1)*chunk) in index order."""
+        """Thread b sums the in-box volumes of particles start + [b*chunk, (b+1)*chunk) in index order."""
         b = wp.tid()
-        start = b * chunk
-        stop = wp.min(start + chunk, particle_count)
+        start = particle_start + b * chunk
+        stop = wp.min(start + chunk, particle_start + particle_count)
         total = wp.float64(0.0)
         for i in range(start, stop):
             p = x[i]
@@ -153,7 +155,7 @@ def make_fabric_kernels(scalar):
     return contact_histogram, solid_volume
 
 
-def average_contact_number(sim, region=None) -> float:
+def average_contact_number(sim, region=None, *, world=None) -> float:
     """Average contact number n_ca = 2 N_contacts / N_particles, per region by centre.
 
     For a region, each particle's touching particle-particle contacts (``sim.touch_count``, overlap
@@ -164,39 +166,45 @@ def average_contact_number(sim, region=None) -> float:
     Args:
         sim: :class:`warp_dem.Simulator`.
         region: :class:`Region` or None (every particle).
+        world: Only the particles of this world (batched models); None: every particle.
 
     Returns:
         n_ca [-]; NaN if the region holds no particle.
     """
-    s = region_stats(sim, [region])[0]
+    s = region_stats(sim, [region], world=world)[0]
     return float(s[Q_TOUCH] / s[Q_COUNT]) if s[Q_COUNT] > 0 else math.nan
 
 
-def contact_number_histogram(sim, region=None, max_k=20) -> np.ndarray:
-    """Particles with k touching contacts, k = 0..max_k (k > max_k counted in the last bin), int64 [max_k+1]."""
+def contact_number_histogram(sim, region=None, max_k=20, *, world=None) -> np.ndarray:
+    """Particles with k touching contacts, k = 0..max_k (k > max_k counted in the last bin), int64 [max_k+1].
+
+    ``world``: only the particles of this world (batched models); None: every particle.
+    """
     require(int(max_k) >= 1, "max_k", max_k, ">= 1")
     reg = as_region(region)
     scalar, vec3 = sim.model.scalar, sim.model.vec3
     hist = wp.zeros(int(max_k) + 1, dtype=wp.int32, device=sim.device)
     kernel, _ = make_fabric_kernels(scalar)
-    wp.launch(kernel, sim.model.particle_count,
-              inputs=[vec3(*reg.lower), vec3(*reg.upper), int(max_k), sim.x, sim.touch_count, hist],
+    start, stop = world_range(sim.model, world)
+    wp.launch(kernel, stop - start,
+              inputs=[vec3(*reg.lower), vec3(*reg.upper), int(max_k), start, sim.x, sim.touch_count, hist],
               device=sim.device)
     return hist.numpy().astype(np.int64)
 
 
-def contact_number_distribution(sim, region=None, max_k=20) -> np.ndarray:
+def contact_number_distribution(sim, region=None, max_k=20, *, world=None) -> np.ndarray:
     """Fraction of the particles in ``region`` with k touching contacts, k = 0..max_k.
 
     Args:
         sim: :class:`warp_dem.Simulator`.
         region: :class:`Region` or None.
         max_k: Largest k listed; particles with more contacts are counted at ``max_k``.
+        world: Only the particles of this world (batched models); None: every particle.
 
     Returns:
         float64 array [max_k + 1] summing to 1 (all zeros if the region is empty).
     """
-    hist = contact_number_histogram(sim, region, max_k)
+    hist = contact_number_histogram(sim, region, max_k, world=world)
     total = hist.sum()
     return hist / total if total > 0 else np.zeros(len(hist))
 
@@ -230,20 +238,24 @@ def n_peak(distribution, sigma=N_PEAK_SIGMA) -> float:
     return float(k)
 
 
-def solid_volume(sim, region) -> float:
-    """Volume of the particles inside the box ``region`` (exact sphere-box intersections) [m^3]."""
+def solid_volume(sim, region, *, world=None) -> float:
+    """Volume of the particles inside the box ``region`` (exact sphere-box intersections) [m^3].
+
+    ``world``: only the particles of this world (batched models); None: every particle.
+    """
     reg = as_region(region)
-    n = sim.model.particle_count
+    start, stop = world_range(sim.model, world)
+    n = stop - start
     blocks, chunk = reduce_blocks(n)
     partial = wp.zeros(blocks, dtype=wp.float64, device=sim.device)
     _, kernel = make_fabric_kernels(sim.model.scalar)
     wp.launch(kernel, blocks,
-              inputs=[wp.vec3d(*reg.lower), wp.vec3d(*reg.upper), n, chunk, POROSITY_SIMPSON_INTERVALS,
+              inputs=[wp.vec3d(*reg.lower), wp.vec3d(*reg.upper), start, n, chunk, POROSITY_SIMPSON_INTERVALS,
                       sim.model.particle_radius, sim.x, partial], device=sim.device)
     return float(np.sum(partial.numpy()))  # block sums in fixed order: deterministic
 
 
-def porosity(sim, region) -> float:
+def porosity(sim, region, *, world=None) -> float:
     """Porosity of the box ``region``: 1 - (solid volume inside it) / (box volume).
 
     Solid volume from exact sphere-box intersection volumes (see the module notes). Overlaps
@@ -252,10 +264,11 @@ def porosity(sim, region) -> float:
     Args:
         sim: :class:`warp_dem.Simulator`.
         region: Finite :class:`Region` (e.g. the heap's bottom layer, one largest diameter thick).
+        world: Only the particles of this world (batched models); None: every particle.
 
     Returns:
         Porosity [-].
     """
     reg = as_region(region)
     require(reg.volume < 1e30, "region", region, "a finite box")
-    return 1.0 - solid_volume(sim, reg) / reg.volume
+    return 1.0 - solid_volume(sim, reg, world=world) / reg.volume

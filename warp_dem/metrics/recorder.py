@@ -32,6 +32,7 @@ from .regions import (
     Q_TOUCH,
     RegionReducer,
     as_region,
+    world_range,
 )
 from .surface import _EMPTY, bin_centres, launch_profile, make_profile_kernels
 
@@ -66,9 +67,15 @@ class Recorder:
         profile: Optional surface profile per sample: dict(x_min=, x_max=, bins=, region=name or
             Region) [m].
         grow: Double the buffers when the next interval could overflow (default); False raises.
+        world: Record only the particles of this world of a batched model (None: every particle);
+            the series are bitwise those of the same world simulated alone.
+        attach: Register the sampler and the capacity monitor with ``sim`` (default). With False
+            the owner calls :meth:`sample` from its own sampler and :meth:`after_interval` from
+            its own monitor, e.g. one sampler for the recorders of every world of a batch.
     """
 
-    def __init__(self, sim, every, capacity=1024, quantities=None, regions=None, *, profile=None, grow=True):
+    def __init__(self, sim, every, capacity=1024, quantities=None, regions=None, *, profile=None, grow=True,
+                 world=None, attach=True):
         require(int(every) >= 1, "every", every, ">= 1 step")
         require(int(capacity) >= 1, "capacity", capacity, ">= 1 row")
         quantities = list(QUANTITIES) if quantities is None else list(quantities)
@@ -87,7 +94,9 @@ class Recorder:
             regions = {"system": None, **regions}
         self.region_names = list(regions)
         self.regions = {name: as_region(r) for name, r in regions.items()}
-        self.reducer = RegionReducer(sim, [self.regions[n] for n in self.region_names])
+        self.world = world
+        self.particle_range = world_range(sim.model, world)
+        self.reducer = RegionReducer(sim, [self.regions[n] for n in self.region_names], world=world)
         self.device = sim.device
         # First row: the first sample after the current step (samples fire when step % every == 0).
         self.row_base = sim.step_count // self.every + 1
@@ -108,8 +117,10 @@ class Recorder:
         for kernel in kernels:
             wp.load_module(kernel.module, device=self.device)
         self._ensure_capacity()
-        self.sampler = sim.add_sampler(self._sample, self.every)
-        sim.monitors.append(self._after_interval)
+        self.sampler = None
+        if attach:
+            self.sampler = sim.add_sampler(self._sample, self.every)
+            sim.monitors.append(self._after_interval)
 
     # ------------------------------------------------------------------ device buffers
     def _allocate(self, capacity, old=None):
@@ -155,6 +166,14 @@ class Recorder:
     def _after_interval(self, sim):
         self._ensure_capacity()
 
+    def after_interval(self, sim=None):
+        """Capacity check after an interval (for ``attach=False``: call it from the owner's monitor)."""
+        self._ensure_capacity()
+
+    def sample(self):
+        """Record one sample (device launches only; for ``attach=False``, call it from the owner's sampler)."""
+        self._sample()
+
     def _sample(self):
         """Sampler callback: device launches only."""
         self.reducer.launch_partial()
@@ -164,7 +183,7 @@ class Recorder:
             p = self.profile
             launch_profile(self.sim.x, self.sim.model.particle_radius, p["region"], p["x_min"], p["x_max"], p["bins"],
                            self.heights, step_counter=self.sim.step_counter, every=self.every, row_base=self.row_base,
-                           device=self.device)
+                           device=self.device, particle_range=self.particle_range)
 
     def state_arrays(self) -> dict:
         """Every device array of the recorder by name (for checkpoints: save and restore these)."""
@@ -262,7 +281,7 @@ class Recorder:
 
     def detach(self):
         """Stop recording (removes the sampler and the capacity monitor)."""
-        if self.sampler in self.sim.samplers:
+        if self.sampler is not None and self.sampler in self.sim.samplers:
             self.sim.samplers.remove(self.sampler)
             if hasattr(self.sim, "_graphs"):
                 self.sim._graphs.clear()

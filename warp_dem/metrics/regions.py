@@ -8,6 +8,10 @@ or fewer), each adding a contiguous chunk of particles in index order (integers 
 in float64), and a one-thread kernel adds the partial sums in block order. No float atomics, so the
 same state gives bitwise the same result on the same device. Only the small result table
 (regions x quantities, float64) is copied to the host.
+
+Batched models: every reduction takes ``world=`` and then sums only that world's particles, a
+contiguous index range chunked relative to its start, so a world of a batch gives bitwise the
+numbers of the same world simulated alone.
 """
 
 import functools
@@ -117,6 +121,7 @@ def make_region_kernels(scalar):
         particle_mass: wp.array(dtype=scalar),
         region_lower: wp.array(dtype=vec3),
         region_upper: wp.array(dtype=vec3),
+        particle_start: int,
         particle_count: int,
         chunk: int,
         # State in:
@@ -129,10 +134,10 @@ def make_region_kernels(scalar):
         # Out:
         partial_out: wp.array3d(dtype=wp.float64),
     ):
-        """Thread b sums particles [b*chunk, (b+1)*chunk) for every region, in index order."""
+        """Thread b sums particles start + [b*chunk, (b+1)*chunk) for every region, in index order."""
         b = wp.tid()
-        start = b * chunk
-        stop = wp.min(start + chunk, particle_count)
+        start = particle_start + b * chunk
+        stop = wp.min(start + chunk, particle_start + particle_count)
         for r in range(region_lower.shape[0]):
             lo = region_lower[r]
             hi = region_upper[r]
@@ -198,22 +203,45 @@ def make_region_kernels(scalar):
     return partial_sums, finish_sums
 
 
+def world_range(model, world=None) -> tuple[int, int]:
+    """Index range [start, stop) of the particles of ``world`` (None: every particle).
+
+    Worlds are contiguous (see :meth:`warp_dem.Model.world_slices`), so a per-world reduction is a
+    reduction over an index range. Chunked the same way relative to its start, it adds the same
+    numbers in the same order as the reduction of that world alone in its own model: bitwise equal.
+
+    Args:
+        model: :class:`warp_dem.Model` (or anything with a ``model`` attribute, e.g. a Simulator).
+        world: World index in [0, world_count), or None.
+    """
+    model = getattr(model, "model", model)
+    if world is None:
+        return 0, int(model.particle_count)
+    require(isinstance(world, (int, np.integer)) and not isinstance(world, bool)
+            and 0 <= int(world) < model.world_count, "world", world, f"None or an integer in [0, {model.world_count})")
+    return tuple(int(v) for v in model.world_slices()[int(world)])
+
+
 class RegionReducer:
     """Preallocated two-stage reduction of one simulator over a fixed list of regions.
 
     Args:
         sim: :class:`warp_dem.Simulator`.
         regions: Sequence of :class:`Region` (or None for everything), length R.
+        world: Reduce over the particles of this world only (None: every particle).
     """
 
-    def __init__(self, sim, regions):
+    def __init__(self, sim, regions, *, world=None):
         self.sim = sim
         self.regions = [as_region(r) for r in regions]
         model = sim.model
         self.scalar = model.scalar
         self.device = sim.device
+        self.world = world
+        self.particle_start, stop = world_range(model, world)
+        self.particle_count = stop - self.particle_start
         self.lower, self.upper = region_bounds(self.regions, self.scalar, self.device)
-        self.blocks, self.chunk = reduce_blocks(model.particle_count)
+        self.blocks, self.chunk = reduce_blocks(self.particle_count)
         self.partial = wp.zeros((self.blocks, len(self.regions), Q_SIZE), dtype=wp.float64, device=self.device)
         self._partial_kernel, self._finish_kernel = make_region_kernels(self.scalar)
 
@@ -221,7 +249,8 @@ class RegionReducer:
         """Launch the first stage (device work only)."""
         sim, m = self.sim, self.sim.model
         wp.launch(self._partial_kernel, self.blocks,
-                  inputs=[m.particle_radius, m.particle_mass, self.lower, self.upper, m.particle_count, self.chunk,
+                  inputs=[m.particle_radius, m.particle_mass, self.lower, self.upper, self.particle_start,
+                          self.particle_count, self.chunk,
                           sim.x, sim.v, sim.w, sim.touch_count, sim.bridge_count, sim.force_sum, self.partial],
                   device=self.device)
 
@@ -243,57 +272,58 @@ class RegionReducer:
         return stats.numpy()[0]
 
 
-def region_stats(sim, regions) -> np.ndarray:
+def region_stats(sim, regions, *, world=None) -> np.ndarray:
     """Sums over the particles of each region, computed on the device.
 
     Args:
         sim: :class:`warp_dem.Simulator`.
         regions: Sequence of :class:`Region` (None = every particle), length R.
+        world: Only the particles of this world (batched models); None: every particle.
 
     Returns:
         float64 array [R, 7]; columns ``Q_COUNT`` (particles), ``Q_MASS`` [kg], ``Q_KE_TRANS`` and
         ``Q_KE_ROT`` [J], ``Q_TOUCH`` (sum of touching contacts per particle), ``Q_BRIDGE`` (sum of
         bridges at a positive gap per particle), ``Q_FORCE`` (sum of ``force_sum`` [N]).
     """
-    return RegionReducer(sim, regions).compute()
+    return RegionReducer(sim, regions, world=world).compute()
 
 
-def _one(sim, region, column) -> float:
-    return float(region_stats(sim, [region])[0, column])
+def _one(sim, region, column, world=None) -> float:
+    return float(region_stats(sim, [region], world=world)[0, column])
 
 
-def region_count(sim, region=None) -> int:
+def region_count(sim, region=None, *, world=None) -> int:
     """Number of particles whose centre is in ``region`` (None: all)."""
-    return int(round(_one(sim, region, Q_COUNT)))
+    return int(round(_one(sim, region, Q_COUNT, world)))
 
 
-def region_mass(sim, region=None) -> float:
+def region_mass(sim, region=None, *, world=None) -> float:
     """Mass of the particles whose centre is in ``region`` [kg]."""
-    return _one(sim, region, Q_MASS)
+    return _one(sim, region, Q_MASS, world)
 
 
-def region_kinetic_energy(sim, region=None, *, rotational=True) -> float:
+def region_kinetic_energy(sim, region=None, *, rotational=True, world=None) -> float:
     """Kinetic energy of the particles in ``region`` [J]: translational plus (default) rotational."""
-    s = region_stats(sim, [region])[0]
+    s = region_stats(sim, [region], world=world)[0]
     return float(s[Q_KE_TRANS] + (s[Q_KE_ROT] if rotational else 0.0))
 
 
-def region_contacts(sim, region=None) -> int:
+def region_contacts(sim, region=None, *, world=None) -> int:
     """Sum over the particles in ``region`` of their touching particle-particle contacts.
 
     A contact between two particles of the region counts twice (once per particle), one with a
     particle outside counts once: the numerator of the per-region contact number.
     """
-    return int(round(_one(sim, region, Q_TOUCH)))
+    return int(round(_one(sim, region, Q_TOUCH, world)))
 
 
-def region_mean_contact_force(sim, region=None) -> float:
+def region_mean_contact_force(sim, region=None, *, world=None) -> float:
     """Mean over the particles in ``region`` of the sum of |contact force| on each [N] (NaN if empty)."""
-    s = region_stats(sim, [region])[0]
+    s = region_stats(sim, [region], world=world)[0]
     return float(s[Q_FORCE] / s[Q_COUNT]) if s[Q_COUNT] > 0 else math.nan
 
 
-def bridge_number(sim, region=None) -> float:
+def bridge_number(sim, region=None, *, world=None) -> float:
     """Liquid bridges at a positive gap per particle in ``region`` (ELB; 0 otherwise; NaN if empty)."""
-    s = region_stats(sim, [region])[0]
+    s = region_stats(sim, [region], world=world)[0]
     return float(s[Q_BRIDGE] / s[Q_COUNT]) if s[Q_COUNT] > 0 else math.nan

@@ -14,7 +14,7 @@ import warp as wp
 
 from ..errors import require
 from ..model import vec3_type
-from .regions import as_region
+from .regions import as_region, world_range
 
 #: Shear angle: the chord ends where the surface first reaches this fraction of its highest level.
 SA_LEVEL = 0.95
@@ -58,6 +58,7 @@ def make_profile_kernels(scalar):
         x_min: scalar,
         bin_width: scalar,
         bins: int,
+        particle_start: int,
         particle_radius: wp.array(dtype=scalar),
         x: wp.array(dtype=vec3),
         step_counter: wp.array(dtype=wp.int32),
@@ -65,8 +66,8 @@ def make_profile_kernels(scalar):
         row_base: int,
         heights_out: wp.array2d(dtype=scalar),
     ):
-        """heights[row, bin(x)] = max(z + R) over the particles whose centre is in the region."""
-        i = wp.tid()
+        """heights[row, bin(x)] = max(z + R) over the particles (from particle_start) whose centre is in the region."""
+        i = particle_start + wp.tid()
         row = int(0)
         if row_base >= 0:
             row = step_counter[0] // every - row_base
@@ -89,8 +90,12 @@ def bin_centres(x_min, x_max, bins) -> np.ndarray:
 
 
 def launch_profile(positions, radii, region, x_min, x_max, bins, heights, *, step_counter=None, every=1,
-                   row_base=-1, device=None):
-    """Launch the profile kernels into ``heights`` (device work only; see :func:`binned_top_heights`)."""
+                   row_base=-1, device=None, particle_range=None):
+    """Launch the profile kernels into ``heights`` (device work only; see :func:`binned_top_heights`).
+
+    ``particle_range``: (start, stop) index range of the particles that count (a world of a batched
+    model, see :func:`warp_dem.metrics.regions.world_range`); None: all of them.
+    """
     reg = as_region(region)
     scalar = radii.dtype
     vec3 = vec3_type(scalar)
@@ -100,8 +105,10 @@ def launch_profile(positions, radii, region, x_min, x_max, bins, heights, *, ste
     width = (float(x_max) - float(x_min)) / int(bins)
     wp.launch(fill_row, int(bins), inputs=[step_counter, int(every), int(row_base), scalar(_EMPTY), heights],
               device=device)
-    wp.launch(profile_max, positions.shape[0],
-              inputs=[vec3(*reg.lower), vec3(*reg.upper), scalar(x_min), scalar(width), int(bins), radii, positions,
+    start, stop = (0, positions.shape[0]) if particle_range is None else (int(v) for v in particle_range)
+    wp.launch(profile_max, max(stop - start, 0),
+              inputs=[vec3(*reg.lower), vec3(*reg.upper), scalar(x_min), scalar(width), int(bins), start, radii,
+                      positions,
                       step_counter, int(every), int(row_base), heights], device=device)
 
 
@@ -119,7 +126,8 @@ def _device_arrays(positions, radii, device):
                                                                    device=device), device)
 
 
-def binned_top_heights(positions, radii, region, x_min, x_max, bins, *, device=None) -> np.ndarray:
+def binned_top_heights(positions, radii, region, x_min, x_max, bins, *, device=None,
+                       particle_range=None) -> np.ndarray:
     """Height of the highest particle top per x bin, computed on the device.
 
     Args:
@@ -130,6 +138,7 @@ def binned_top_heights(positions, radii, region, x_min, x_max, bins, *, device=N
         x_max: Right edge of the last bin [m], > x_min.
         bins: Number of bins, >= 1.
         device: Device for host inputs (default "cpu").
+        particle_range: (start, stop) index range of the particles that count; None: all.
 
     Returns:
         float64 heights [m], shape [bins]; NaN in empty bins.
@@ -138,13 +147,13 @@ def binned_top_heights(positions, radii, region, x_min, x_max, bins, *, device=N
     require(float(x_max) > float(x_min), "x_max", x_max, f"> x_min={x_min}")
     pos, rad, dev = _device_arrays(positions, radii, device)
     heights = wp.zeros((1, int(bins)), dtype=rad.dtype, device=dev)
-    launch_profile(pos, rad, region, x_min, x_max, bins, heights, device=dev)
+    launch_profile(pos, rad, region, x_min, x_max, bins, heights, device=dev, particle_range=particle_range)
     h = heights.numpy()[0].astype(np.float64)
     h[h < 0.5 * _EMPTY] = np.nan
     return h
 
 
-def surface_profile(sim, x_min, x_max, bins, region=None) -> np.ndarray:
+def surface_profile(sim, x_min, x_max, bins, region=None, *, world=None) -> np.ndarray:
     """Surface profile h(x) of the material in ``region`` (e.g. the upper box) [m].
 
     Args:
@@ -153,12 +162,14 @@ def surface_profile(sim, x_min, x_max, bins, region=None) -> np.ndarray:
         x_max: Right edge of the last bin [m].
         bins: Number of bins (about one mean diameter wide is the study's choice).
         region: :class:`Region` whose particles (by centre) make the surface, or None.
+        world: Only the particles of this world (batched models); None: every particle.
 
     Returns:
         float64 heights of the highest particle top per bin [m], shape [bins]; NaN where empty.
         Bin centres: :func:`bin_centres` (x_min, x_max, bins).
     """
-    return binned_top_heights(sim.x, sim.model.particle_radius, region, x_min, x_max, bins)
+    return binned_top_heights(sim.x, sim.model.particle_radius, region, x_min, x_max, bins,
+                              particle_range=world_range(sim.model, world))
 
 
 # ---------------------------------------------------------------------- profile scalars (host)

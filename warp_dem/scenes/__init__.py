@@ -1,5 +1,6 @@
 """Ready-made scenes: recipes that call the builder (the drawdown test and its packing helpers)."""
 
+from .batch import BatchWorldResult, DrawdownBatch, build_drawdown_batch, drawdown_runner
 from .drawdown import Drawdown, DrawdownConfig, RunInfo, build_drawdown, drawdown_walls, law_to_dict
 from .packing import (
     default_cache_dir,
@@ -10,6 +11,7 @@ from .packing import (
     save_packing,
 )
 
-__all__ = ["Drawdown", "DrawdownConfig", "RunInfo", "build_drawdown", "default_cache_dir", "drawdown_walls",
+__all__ = ["BatchWorldResult", "DrawdownBatch", "build_drawdown_batch", "drawdown_runner",
+           "Drawdown", "DrawdownConfig", "RunInfo", "build_drawdown", "default_cache_dir", "drawdown_walls",
            "law_to_dict", "load_packing", "packing_key", "random_sequential_insertion",
            "sample_power_law_diameters", "save_packing"]

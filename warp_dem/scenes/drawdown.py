@@ -527,28 +527,21 @@ def _settle(sim, config, *, progress=None, log=None):
     return info
 
 
-def build_drawdown(config: DrawdownConfig | None = None, law: ContactLaw | None = None, *, device=None,
-                   precision="float32", sim_options=None, progress=None, log=None) -> Drawdown:
-    """Build the drawdown scene: fill and settle (or load the cached packing), relax, gate closed.
+def settled_packing(config: DrawdownConfig, law: ContactLaw, *, device=None, precision="float32", sim_options=None,
+                    progress=None, log=None):
+    """The settled packing of ``config`` under ``law``: loaded from the cache, or filled and settled (and stored).
+
+    Shared by :func:`build_drawdown` and :func:`warp_dem.scenes.build_drawdown_batch`.
 
     Args:
-        config: Scene configuration (default :class:`DrawdownConfig`).
-        law: Contact law at the study's particle scale (default: Easo bridge, ST 1.8 N/m, rolling);
-            cohesion is scaled for ``config.coarse_graining``.
-        device: Warp device ("cpu", "cuda:0"); None: Warp's default.
-        precision: "float32" or "float64".
-        sim_options: Extra keyword arguments for :class:`~warp_dem.Simulator` (skin, check_interval, ...).
-        progress: Optional ``progress(sim)`` during settling and relaxation.
-        log: Optional ``log(str)`` for one-line status messages.
+        config: Scene configuration.
+        law: Contact law at the study's particle scale (scaled for coarse graining here).
+        device, precision, sim_options, progress, log: As for :func:`build_drawdown`.
 
     Returns:
-        A :class:`Drawdown` with the gate closed, at simulator time ``relax_time``.
+        ``(positions [m] shape [N, 3], radii [m] shape [N], upper_height [m], cache path or None,
+        from_cache, settle_info)``.
     """
-    t_build = _time.perf_counter()
-    config = config or DrawdownConfig()
-    law = law or ContactLaw(rolling=True, cohesion=EasoBridge(surface_tension=1.8))
-    require(isinstance(config, DrawdownConfig), "config", type(config).__name__, "a DrawdownConfig")
-    require(isinstance(law, ContactLaw), "law", type(law).__name__, "a warp_dem.ContactLaw")
     run_law = config.scaled_law(law)
     settle_law = run_law if config.settle_law == "run" else _cohesionless(run_law)
     rng = np.random.default_rng(config.seed)
@@ -599,6 +592,35 @@ def build_drawdown(config: DrawdownConfig | None = None, law: ContactLaw | None 
         from_cache = True
         if log is not None:
             log(f"loaded settled packing {path}")
+
+    return positions, radii, upper_height, path, from_cache, settle_info
+
+
+def build_drawdown(config: DrawdownConfig | None = None, law: ContactLaw | None = None, *, device=None,
+                   precision="float32", sim_options=None, progress=None, log=None) -> Drawdown:
+    """Build the drawdown scene: fill and settle (or load the cached packing), relax, gate closed.
+
+    Args:
+        config: Scene configuration (default :class:`DrawdownConfig`).
+        law: Contact law at the study's particle scale (default: Easo bridge, ST 1.8 N/m, rolling);
+            cohesion is scaled for ``config.coarse_graining``.
+        device: Warp device ("cpu", "cuda:0"); None: Warp's default.
+        precision: "float32" or "float64".
+        sim_options: Extra keyword arguments for :class:`~warp_dem.Simulator` (skin, check_interval, ...).
+        progress: Optional ``progress(sim)`` during settling and relaxation.
+        log: Optional ``log(str)`` for one-line status messages.
+
+    Returns:
+        A :class:`Drawdown` with the gate closed, at simulator time ``relax_time``.
+    """
+    t_build = _time.perf_counter()
+    config = config or DrawdownConfig()
+    law = law or ContactLaw(rolling=True, cohesion=EasoBridge(surface_tension=1.8))
+    require(isinstance(config, DrawdownConfig), "config", type(config).__name__, "a DrawdownConfig")
+    require(isinstance(law, ContactLaw), "law", type(law).__name__, "a warp_dem.ContactLaw")
+    run_law = config.scaled_law(law)
+    positions, radii, upper_height, path, from_cache, settle_info = settled_packing(
+        config, law, device=device, precision=precision, sim_options=sim_options, progress=progress, log=log)
 
     model, sim, walls = _make_sim(config, run_law, positions, radii, upper_height, device, precision, sim_options)
     if config.relax_time > 0:

@@ -1,0 +1,184 @@
+"""Drawdown throughput: one paper-scale drawdown end to end, and a batch of cases as worlds of one model.
+
+The paper-scale case (27,000 particles, ELB ST 1.8 N/m, mu_r 0.2, dt 1e-5 s) runs the full
+``--end-time`` (2 s by default) after gate opening with the drawdown procedure of ``warp-dem
+drawdown`` (device recorder every 0.01 s, energy check per interval, final metrics); early stopping
+is off (``stop_ke_ratio=0``) so every run does the same work. Settling is excluded and reported on
+its own line: the packing is settled once (cohesionless settle, ``settle_law="hertz"``, so one
+packing serves every surface tension) or loaded from the packing cache.
+
+The batch runs ``--cases`` worlds of the same packing with surface tensions spread over the study's
+range 0-2 N/m (one model, one simulator, gates opening together), and reports its wall time, the
+cases per hour (build + run) and the particle-steps per second.
+
+    python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --json results/bench_drawdown.json
+    python benchmarks/bench_drawdown.py --device cpu --preset quick --cases 2 --end-time 0.02   # smoke test
+
+Prints a compact table; with --json PATH writes every number.
+"""
+
+import argparse
+import json
+import math
+import pathlib
+import platform
+import sys
+import time
+
+import numpy as np
+import warp as wp
+
+import warp_dem as wd
+from warp_dem import metrics
+from warp_dem.io import results
+from warp_dem.scenes import DrawdownConfig, build_drawdown, build_drawdown_batch
+from warp_dem.scenes.batch import PRESETS, RECORD_PERIOD, drawdown_summary
+
+ST_RANGE = (0.0, 2.0)  # surface tensions of the batch [N/m], the study's range
+
+
+def make_config(args) -> DrawdownConfig:
+    """The benchmark scene: the preset, cohesionless settle (one packing for all strengths), no early stop."""
+    kw = dict(PRESETS[args.preset], settle_law="hertz", stop_ke_ratio=0.0, end_time=args.end_time,
+              rolling_friction=0.2)
+    if args.cache_dir:
+        kw["cache_dir"] = args.cache_dir
+    if args.settle_max_time is not None:
+        kw.update(settle_max_time=args.settle_max_time, settle_min_time=min(args.settle_max_time, 0.15))
+    if args.particles is not None:
+        kw["particle_count"] = args.particles
+    return DrawdownConfig(**kw)
+
+
+def law(st) -> wd.ContactLaw:
+    return wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=float(st)))
+
+
+def run_single(config, device, precision):
+    """One drawdown as ``warp-dem drawdown`` runs it: returns (build info, run row)."""
+    t0 = time.perf_counter()
+    dd = build_drawdown(config, law(1.8), device=device, precision=precision)
+    wp.synchronize_device(device)
+    build_s = time.perf_counter() - t0
+    sim = dd.sim
+    t0 = time.perf_counter()
+    every = max(1, round(RECORD_PERIOD / sim.dt))
+    pad = (-(sim.step_count + 1)) % every
+    if pad:
+        dd.step(pad)
+    bins = results.profile_bins(config.upper_width, 2.0 * float(dd.model.radius_host.mean()))
+    rec = metrics.Recorder(sim, every=every, capacity=int(math.ceil(config.end_time / (every * sim.dt))) + 8,
+                           regions=dict(upper=dd.upper, lower=dd.lower),
+                           profile=dict(x_min=-config.upper_width / 2, x_max=config.upper_width / 2, bins=bins,
+                                        region="upper"))
+    dd.step(1)
+    dd.open_gate()
+    info = dd.run(interval=every)
+    series = results.derive_series(rec.arrays(), depth=config.upper_depth,
+                                   slot_edges=(-config.slot_width / 2, config.slot_width / 2),
+                                   t_open=dd.gate_open_time)
+    summary = drawdown_summary(sim, config, upper=dd.upper, lower=dd.lower, series=series,
+                               positions=sim.positions(), velocities=sim.velocities())
+    wall = time.perf_counter() - t0
+    n = dd.model.particle_count
+    settle = dict(dd.settle_info)
+    return ({"from_cache": dd.from_cache, "build_s": build_s, "settle": settle, "particles": n},
+            {"worlds": 1, "particles": n, "steps": info.steps, "wall_s": wall, "run_loop_s": info.wall_time,
+             "particle_steps_per_s": n * info.steps / wall, "cases_per_hour": 3600.0 / wall,
+             "mass_loss": summary["mass_loss"], "shear_angle_deg": summary["shear_angle_deg"],
+             "angle_of_repose_deg": summary["angle_of_repose_deg"], "rebuilds": sim.rebuild_count})
+
+
+def run_batch(config, cases, device, precision):
+    """``cases`` worlds (surface tensions over ST_RANGE) in one model: build and run rows."""
+    sts = np.linspace(*ST_RANGE, cases) if cases > 1 else np.array([1.8])
+    t0 = time.perf_counter()
+    batch = build_drawdown_batch([config] * cases, [law(st) for st in sts], device=device, precision=precision)
+    wp.synchronize_device(device)
+    build_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = batch.run()
+    run_s = time.perf_counter() - t0
+    n = batch.model.particle_count
+    steps = max(r.info.steps for r in res)
+    total = build_s + run_s
+    return ({"worlds": cases, "particles": n, "wall_s": build_s},
+            {"worlds": cases, "particles": n, "steps": steps, "wall_s": run_s,
+             "particle_steps_per_s": n * steps / run_s, "cases_per_hour": 3600.0 * cases / total,
+             "build_plus_run_s": total, "rebuilds": batch.sim.rebuild_count,
+             "mass_loss": [r.summary["mass_loss"] for r in res], "surface_tension": sts.tolist(),
+             "shear_angle_deg": [r.summary["shear_angle_deg"] for r in res]})
+
+
+def _fmt(v, spec):
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+
+def print_table(report):
+    rows = [("settle (once, excluded)", report["settle_row"]),
+            ("single: build (cached packing)", report["single_build"]), ("single: run", report["single"]),
+            (f"batch x{report['cases']}: build", report["batch_build"]),
+            (f"batch x{report['cases']}: run", report["batch"])]
+    print(f"drawdown benchmark: {report['device_name']} ({report['device']}), {report['precision']}, ELB, "
+          f"{report['preset']} preset, dt {report['dt']:.3g} s, end time {report['end_time']:g} s")
+    print(f"{'phase':32s} {'worlds':>6s} {'particles':>10s} {'steps':>8s} {'wall [s]':>10s} {'cases/h':>9s} "
+          f"{'particle-steps/s':>17s}")
+    for name, r in rows:
+        print(f"{name:32s} {_fmt(r.get('worlds'), '6d')} {_fmt(r.get('particles'), '10d')} "
+              f"{_fmt(r.get('steps'), '8d')} {_fmt(r.get('wall_s'), '10.2f')} {_fmt(r.get('cases_per_hour'), '9.1f')} "
+              f"{_fmt(r.get('particle_steps_per_s'), '17.3e')}")
+    s, b = report["single"], report["batch"]
+    print(f"batch speed-up per case: {b['cases_per_hour'] / s['cases_per_hour']:.2f}x "
+          f"(single {s['wall_s']:.1f} s per case; batch {b['build_plus_run_s'] / report['cases']:.2f} s per case)")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu)")
+    p.add_argument("--cases", type=int, default=64, help="worlds in the batch")
+    p.add_argument("--end-time", type=float, default=2.0, help="simulated time after gate opening [s]")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="paper: 27,000 particles")
+    p.add_argument("--precision", choices=("float32", "float64"), default="float32")
+    p.add_argument("--particles", type=int, default=None, help="particle count before coarse graining")
+    p.add_argument("--settle-max-time", type=float, default=None, help="cap the settling [s] (CPU smoke tests)")
+    p.add_argument("--cache-dir", default=None, help="packing cache (default: the library's)")
+    p.add_argument("--skip-single", action="store_true", help="only the batch")
+    p.add_argument("--json", default=None, metavar="PATH", help="write every number to PATH")
+    args = p.parse_args(argv)
+    if args.cases < 1 or not (math.isfinite(args.end_time) and args.end_time > 0):
+        p.error("--cases must be >= 1 and --end-time > 0")
+    wp.config.quiet = True
+    wp.init()
+    device = wp.get_device(args.device or ("cuda:0" if wp.is_cuda_available() else "cpu"))
+    config = make_config(args)
+    # Settle (or load) the shared packing first: excluded from every timing below.
+    t0 = time.perf_counter()
+    pre = build_drawdown(config, law(1.8), device=device, precision=args.precision)
+    wp.synchronize_device(device)
+    settle_wall = time.perf_counter() - t0
+    settle_row = {"worlds": 1, "particles": pre.model.particle_count, "steps": int(pre.settle_info.get("steps", 0)),
+                  "wall_s": settle_wall if not pre.from_cache else float(pre.settle_info.get("wall_time", math.nan))}
+    from_cache_at_start = pre.from_cache
+    del pre
+    report = {"device": str(device), "device_name": device.name, "precision": args.precision, "preset": args.preset,
+              "cases": args.cases, "end_time": args.end_time, "dt": config.time_step, "host": platform.node(),
+              "warp": wp.config.version, "settle_row": settle_row, "packing_was_cached": from_cache_at_start,
+              "config": config.to_dict(), "command": sys.argv}
+    if args.skip_single:
+        report["single_build"], report["single"] = {}, {"cases_per_hour": math.nan, "wall_s": math.nan}
+    else:
+        report["single_build"], report["single"] = run_single(config, device, args.precision)
+        report["single_build"]["wall_s"] = report["single_build"]["build_s"]
+    report["batch_build"], report["batch"] = run_batch(config, args.cases, device, args.precision)
+    print_table(report)
+    if args.json:
+        path = pathlib.Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(report, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+                        + "\n")
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,135 @@
+"""Batched drawdown worlds: a world of a batch equals the same world run alone, bit for bit (CPU)."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+import warp_dem as wd
+from warp_dem import metrics
+from warp_dem.io import results
+from warp_dem.scenes import DrawdownConfig, build_drawdown, build_drawdown_batch
+from warp_dem.scenes.batch import RECORD_PERIOD, check_batch, drawdown_summary
+
+# ~150 particles per world: a narrow box, coarse-grained x2.25, a short settle and a short run. The
+# wall height is given so that packings of other seeds share the walls with the single runs.
+TINY = dict(coarse_graining=2.25, particle_count=1700, upper_width=0.2, upper_depth=0.08, upper_height=0.17,
+            slot_width=0.07, lower_width=0.3, lower_depth=0.12, lower_drop=0.12, gate_speed=3.0,
+            settle_max_time=0.12, settle_min_time=0.05, relax_time=0.005, end_time=0.12, stop_min_time=0.02)
+STRENGTHS = (1.8, 0.5, 1.2)  # ST [N/m] per world, study scale
+
+
+def _scenes(cache_dir):
+    base = DrawdownConfig(**TINY, cache_dir=cache_dir)
+    configs = [base, dataclasses.replace(base, rolling_friction=0.1),
+               dataclasses.replace(base, seed=1, rolling_friction=0.3)]
+    laws = [wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=st)) for st in STRENGTHS]
+    return configs, laws
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("packings"))
+
+
+@pytest.fixture(scope="module")
+def batch(cache_dir):
+    configs, laws = _scenes(cache_dir)
+    b = build_drawdown_batch(configs, laws, device="cpu")
+    x_built = b.sim.positions()
+    return b, x_built, b.run()
+
+
+def _single(config, law):
+    """The same world alone: build_drawdown + the drawdown procedure (recorder, gate, run) of the CLI."""
+    dd = build_drawdown(config, law, device="cpu")
+    sim = dd.sim
+    x_built = sim.positions()
+    every = max(1, round(RECORD_PERIOD / sim.dt))
+    pad = (-(sim.step_count + 1)) % every
+    if pad:
+        dd.step(pad)
+    bins = results.profile_bins(config.upper_width, 2.0 * float(dd.model.radius_host.mean()))
+    rec = metrics.Recorder(sim, every=every, capacity=64, regions=dict(upper=dd.upper, lower=dd.lower),
+                           profile=dict(x_min=-config.upper_width / 2, x_max=config.upper_width / 2, bins=bins,
+                                        region="upper"))
+    dd.step(1)
+    dd.open_gate()
+    info = dd.run(interval=every)
+    series = results.derive_series(rec.arrays(), depth=config.upper_depth,
+                                   slot_edges=(-config.slot_width / 2, config.slot_width / 2),
+                                   t_open=dd.gate_open_time)
+    summary = drawdown_summary(sim, config, upper=dd.upper, lower=dd.lower, series=series,
+                               positions=sim.positions(), velocities=sim.velocities())
+    return dd, x_built, info, series, summary
+
+
+def _same(a, b):
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    return a.shape == b.shape and np.array_equal(a, b, equal_nan=True)
+
+
+def test_batch_layout_and_per_world_parameters(batch):
+    b, _, res = batch
+    assert b.model.world_count == 3 and len(res) == 3
+    sizes = [stop - start for start, stop in b.world_slices]
+    assert all(120 <= n <= 200 for n in sizes)
+    # Cohesion per world, scaled for coarse graining ("stress": ST x c).
+    assert np.allclose(b.sim.world_strength.numpy(), np.array(STRENGTHS) * 2.25, rtol=1e-6)
+    # Rolling friction per world, particle-particle and particle-wall.
+    pair = b.model.pair_table.numpy().reshape(b.model.material_count, b.model.material_count, -1)
+    wall = b.model.wall_table.numpy().reshape(b.model.material_count, b.model.wall_count, -1)
+    for k, (start, _) in enumerate(b.world_slices):
+        a = b.model.material_host[start]
+        mu_r = b.configs[k].rolling_friction
+        assert pair[a, a, wd.model.PAIR_MU_R] == pytest.approx(mu_r)
+        assert np.allclose(wall[a, :, wd.model.PAIR_MU_R], mu_r)
+    # The world-aware reductions partition the whole model.
+    total = metrics.region_stats(b.sim, [None, b.upper])
+    parts = sum(metrics.region_stats(b.sim, [None, b.upper], world=k) for k in range(3))
+    assert np.allclose(parts, total, rtol=1e-12)
+    assert sum(metrics.region_count(b.sim, world=k) for k in range(3)) == b.model.particle_count
+    for r in res:
+        s = r.summary
+        assert s["stop_reason"] in ("end_time", "at_rest") and s["particle_count"] == sizes[r.world]
+        assert 0.0 <= s["mass_loss"] < 1.0 and math.isfinite(s["n_ca_all"]) and 0.0 < s["porosity_lower"] <= 1.0
+        assert len(r.series["time"]) >= 3 and r.series["time"][0] == 0.0
+
+
+@pytest.mark.parametrize("world", [0, 1, 2])
+def test_world_equals_single_run_bitwise(batch, world):
+    """World k of the batch = the same config run alone: state, run end, time series and summary, bit for bit."""
+    b, x_built, res = batch
+    configs, laws = _scenes(b.configs[0].cache_dir)
+    dd, x_single, info, series, summary = _single(configs[world], laws[world])
+    start, stop = b.world_slices[world]
+    assert np.array_equal(x_built[start:stop], x_single)  # same packing, same relaxation
+    r = res[world]
+    assert (r.info.reason, r.info.steps, r.info.time) == (info.reason, info.steps, info.time)
+    assert r.info.peak_kinetic_energy == info.peak_kinetic_energy
+    assert np.array_equal(r.positions, dd.sim.positions())
+    assert np.array_equal(r.velocities, dd.sim.velocities())
+    for key, value in series.items():
+        assert _same(r.series[key], value), key
+    for key, value in summary.items():
+        assert _same(r.summary[key], value), key
+
+
+def test_batch_rejects_mixed_geometry_and_law_structure(cache_dir):
+    configs, laws = _scenes(cache_dir)
+    other = dataclasses.replace(configs[0], slot_width=0.08)
+    with pytest.raises(ValueError, match="slot_width"):
+        check_batch([configs[0], other], laws[:2])
+    with pytest.raises(ValueError, match="time_step"):
+        check_batch([configs[0], dataclasses.replace(configs[0], dt=1e-5)], laws[:2])
+    sjkr = wd.ContactLaw(rolling=True, cohesion=wd.SJKR(energy_density=18e5))
+    with pytest.raises(ValueError, match="cohesion kind"):
+        check_batch(configs[:2], [laws[0], sjkr])
+    with pytest.raises(ValueError, match="rolling"):
+        check_batch(configs[:2], [laws[0], dataclasses.replace(laws[0], rolling=False)])
+    viscous = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.0, viscous=True))
+    with pytest.raises(ValueError, match="cohesion parameters"):
+        check_batch(configs[:2], [laws[0], viscous])
+    with pytest.raises(ValueError, match="laws"):
+        build_drawdown_batch(configs, laws[:2], device="cpu")

@@ -1,0 +1,50 @@
+"""``warp-dem sweep`` end to end on the CPU: a tiny drawdown grid as batched worlds, summary.csv and the figure."""
+
+import csv
+import math
+
+import matplotlib.image as mpimg
+import pytest
+
+from warp_dem import cli
+
+# A narrow box of ~150 coarse-grained particles per case, a short settle and a short run.
+TINY = dict(particle_count=1700, upper_width=0.2, upper_depth=0.08, upper_height=0.17, slot_width=0.07,
+            lower_width=0.3, lower_depth=0.12, lower_drop=0.12, gate_speed=3.0, settle_max_time=0.1,
+            settle_min_time=0.05, relax_time=0.005)
+
+
+def test_sweep_command_writes_one_row_per_case_and_the_figure(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    argv = ["sweep", "--model", "elb", "--surface-tension", "0.5:1.5:1", "--rolling-friction", "0.1,0.3",
+            "--preset", "quick", "--end-time", "0.1", "--device", "cpu", "--batch-size", "4", "--out", str(out),
+            "--no-progress"]
+    for key, value in TINY.items():
+        argv += ["--set", f"{key}={value}"]
+    argv += ["--set", f"cache_dir={tmp_path / 'packings'}"]
+    assert cli.main(argv) == 0
+    with open(out / "summary.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 4
+    grid = sorted((float(r["surface_tension"]), float(r["rolling_friction"])) for r in rows)
+    assert grid == [(0.5, 0.1), (0.5, 0.3), (1.5, 0.1), (1.5, 0.3)]
+    for r in rows:
+        assert r["status"] == "ok" and r["model"] == "elb" and r["preset"] == "quick"
+        assert r["world_count"] == "4"  # the four cases ran as worlds of one model
+        assert 120 <= int(r["particles"]) <= 200
+        assert 0.0 <= float(r["mass_loss"]) < 1.0
+        assert 0.0 < float(r["shear_angle_deg"]) <= 90.0
+        assert float(r["simulated_time_s"]) == pytest.approx(0.1, abs=1e-3)
+        assert float(r["end_time"]) == 0.1
+        assert math.isfinite(float(r["n_ca_all"])) and float(r["n_ca_all"]) > 1.0
+        assert float(r["cohesion_strength_scaled"]) == pytest.approx(float(r["surface_tension"]) * 2.25)
+    # Distinct parameters give distinct runs.
+    assert len({r["mass_loss"] + r["shear_angle_deg"] for r in rows}) == 4
+    png = out / "sweep_summary.png"
+    assert png.stat().st_size > 15_000
+    img = mpimg.imread(png)
+    assert img.shape[0] > 400 and img.shape[1] > 400 and img[..., :3].std() > 0.05
+    # Rerunning the same command finds every case done and runs nothing.
+    capsys.readouterr()
+    assert cli.main(argv) == 0
+    assert "0 cases run" in capsys.readouterr().err

@@ -1,0 +1,611 @@
+"""Batched drawdown: many drawdown configurations as independent worlds of one model, on one device.
+
+A calibration sweep (the study's 66 cases of cohesion strength x rolling friction) runs as one
+GPU job: every configuration becomes a world (its own settled packing, contact-law strength and
+rolling friction), the walls and the gate are shared, and all gates open at the same step.
+Worlds never interact, and the engine is built so that a world's trajectory does not depend on
+the other worlds (grouped cells, per-particle sorted neighbour lists, deterministic gathers); the
+metrics reduce each world over its own contiguous index range, chunked as for that world alone.
+So a world of a batch gives bitwise the results of the same world run alone, on the same device
+and in the same precision (tests/test_batch.py checks it on the CPU).
+
+What a batch shares, and therefore requires to be equal in every configuration (else
+``ValueError`` naming the field): the geometry and the gate motion (:data:`SHARED_FIELDS`), the
+time step, the relaxation time, and the structure of the contact law (rolling on/off, cohesion
+model, area rule, every cohesion parameter except the strength). What may differ per world: the
+cohesion strength (CED for SJKR, ST for ELB, through the simulator's ``world_strength``), the
+particle material (rolling friction, friction, restitution, liquid fraction, ...), the particle-wall
+properties (each world's particles meet the walls with that world's wall material, e.g. its
+rolling friction), the seed and size distribution (each world settles its own packing, through
+the same cache as :func:`~warp_dem.scenes.build_drawdown`), the stop criteria and ``end_time``.
+
+Wall height: with ``upper_height=None`` every packing proposes its own (insertion column + margin);
+the batch uses the largest. A world then equals the single run built with
+``DrawdownConfig(upper_height=batch.upper_height)`` (the height only decides where the side walls
+end, far above the settled material, but the wall triangles enter the contact geometry).
+
+Typical use::
+
+    configs = [dataclasses.replace(base, rolling_friction=mu) for mu in (0.1, 0.2, 0.3) for st in sts]
+    laws = [wd.ContactLaw(cohesion=wd.EasoBridge(surface_tension=st)) for mu in ... for st in sts]
+    batch = wd.scenes.build_drawdown_batch(configs, laws, device="cuda:0")
+    results = batch.run()          # one BatchWorldResult per config: summary, series, run info
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time as _time
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from .. import metrics
+from ..builder import ModelBuilder
+from ..errors import SimulationUnstable, require
+from ..laws import SJKR, ContactLaw, EasoBridge
+from ..materials import mix_wall
+from ..model import NUMPY_TYPES, PAIR_COLUMNS
+from ..simulator import Simulator
+from .drawdown import (
+    DrawdownConfig,
+    RunInfo,
+    _regions,
+    drawdown_walls,
+    settled_packing,
+)
+
+#: DrawdownConfig fields every world of a batch shares (walls, gate motion, time step, relaxation).
+SHARED_FIELDS = ("upper_width", "upper_depth", "upper_height", "slot_width", "gate_gap", "gate_overlap",
+                 "gate_speed", "lower_width", "lower_depth", "lower_drop", "time_step", "gate_travel",
+                 "diameter_range", "wall_cohesion", "contact_angle_deg", "relax_time")
+
+#: Contact-number distributions of the summary go up to this many contacts (as the CLI's).
+SUMMARY_MAX_K = 16
+
+#: Porosity box of the heap's bottom layer: half extents in x and y [m] (the study's 190 x 168 mm).
+POROSITY_HALF_EXTENT = (0.095, 0.084)
+
+#: Default recorder period [s] (one sample per 0.01 s, as the CLI).
+RECORD_PERIOD = 0.01
+
+
+def default_law() -> ContactLaw:
+    """The default drawdown law: Easo bridge, ST 1.8 N/m, with rolling resistance."""
+    return ContactLaw(rolling=True, cohesion=EasoBridge(surface_tension=1.8))
+
+
+def _strength_field(coh):
+    return "energy_density" if isinstance(coh, SJKR) else "surface_tension"
+
+
+def law_structure(law: ContactLaw) -> tuple:
+    """Everything of ``law`` a batch shares: the law with its cohesion strength set to zero, as a hashable key."""
+    coh = law.cohesion
+    if coh is not None:
+        coh = dataclasses.replace(coh, **{_strength_field(coh): 0.0})
+    return (law.rolling, law.friction_includes_cohesion, law.cohesion_kind, coh)
+
+
+def check_batch(configs, laws) -> None:
+    """Raise ``ValueError`` unless ``configs`` and ``laws`` can share one model (see the module notes)."""
+    require(len(configs) >= 1, "configs", "an empty list", "at least one DrawdownConfig")
+    first = configs[0]
+    for k, cfg in enumerate(configs):
+        require(isinstance(cfg, DrawdownConfig), f"configs[{k}]", type(cfg).__name__, "a DrawdownConfig")
+        for name in SHARED_FIELDS:
+            a, b = getattr(first, name), getattr(cfg, name)
+            if a != b:
+                raise ValueError(f"configs[{k}].{name}={b!r} differs from configs[0].{name}={a!r}: every world of a "
+                                 f"batch shares the walls, the gate motion, the time step and the relaxation; run "
+                                 f"configurations with another {name} in another batch")
+    key0 = law_structure(laws[0])
+    for k, law in enumerate(laws):
+        require(isinstance(law, ContactLaw), f"laws[{k}]", type(law).__name__, "a warp_dem.ContactLaw")
+        key = law_structure(law)
+        if key != key0:
+            names = ("rolling", "friction_includes_cohesion", "cohesion kind", "cohesion parameters")
+            what = next(n for n, a, b in zip(names, key0, key) if a != b)
+            raise ValueError(f"laws[{k}] differs from laws[0] in its {what} ({key[names.index(what)]!r} vs "
+                             f"{key0[names.index(what)]!r}): the worlds of a batch share the law structure and "
+                             "differ only in the cohesion strength (CED or ST); run it in another batch")
+
+
+@dataclass
+class BatchWorldResult:
+    """The outcome of one world of a :class:`DrawdownBatch` run.
+
+    Attributes:
+        world: World index.
+        config: Its :class:`~warp_dem.scenes.DrawdownConfig`.
+        law: Its contact law (cohesion scaled for coarse graining).
+        info: How its run ended (:class:`~warp_dem.scenes.RunInfo`; wall time is the batch's up to then).
+        summary: Final metrics (see :func:`drawdown_summary`) plus run facts.
+        series: Time series from gate opening (see :func:`warp_dem.io.results.derive_series`).
+        positions: Final particle centres [m], shape [n, 3]; velocities [m/s], shape [n, 3].
+    """
+
+    world: int
+    config: DrawdownConfig
+    law: ContactLaw
+    info: RunInfo
+    summary: dict
+    series: dict
+    positions: np.ndarray
+    velocities: np.ndarray
+
+
+def kinetic_energy(mass, radius, velocities, angular_velocities) -> float:
+    """Translational plus rotational kinetic energy [J] of spheres (host; the same sums as the Simulator's).
+
+    Args:
+        mass: Masses [kg], shape [n]; radius: radii [m], shape [n].
+        velocities: [m/s], shape [n, 3]; angular_velocities: [rad/s], shape [n, 3].
+    """
+    m, v, w = mass, velocities, angular_velocities
+    inertia = 0.4 * m * radius**2
+    return float(0.5 * np.sum(m * np.sum(v * v, 1)) + 0.5 * np.sum(inertia * np.sum(w * w, 1)))
+
+
+def drawdown_summary(sim, config, *, upper, lower, series, positions, velocities, world=None) -> dict:
+    """Final drawdown metrics of one world (or of a whole single-world model), as the CLI reports them.
+
+    Uses the same functions as ``warp-dem drawdown``: the angles of the final snapshot
+    (:func:`warp_dem.io.results.snapshot_angles`), the contact-number distributions and n_peak,
+    the porosity of the heap's bottom layer, and the flow time of the recorded upper-box mass.
+
+    Args:
+        sim: The :class:`~warp_dem.Simulator` at the final state.
+        config: The world's :class:`~warp_dem.scenes.DrawdownConfig`.
+        upper, lower: Regions of the two boxes.
+        series: :func:`warp_dem.io.results.derive_series` of the world's recorder.
+        positions, velocities: The world's final centres [m] and velocities [m/s], shape [n, 3].
+        world: World index, or None for every particle of ``sim``.
+
+    Returns:
+        dict of floats: shear_angle_deg (chord rule, two-side mean), shear_angle_fit_deg and the two
+        sides, angle_of_repose_deg and sides, heap_height_m, flow_time_s, mass_loss, volume_loss,
+        deformation_index, bulk_density_upper_initial [kg/m^3], n_peak (system, upper, lower),
+        n_ca_all, porosity_lower, initial_fill_height_m, initial_upper_mass_kg; NaN where undefined.
+    """
+    from ..io import results
+
+    start, stop = metrics.regions.world_range(sim.model, world)
+    radii = sim.model.radius_host[start:stop]
+    width = config.upper_width
+    bins = results.profile_bins(width, 2.0 * float(radii.mean()))
+    slot_edges = (-config.slot_width / 2, config.slot_width / 2)
+    final = results.snapshot_angles(positions, radii, velocities, upper=upper, lower=lower, slot_edges=slot_edges,
+                                    profile_x_range=(-width / 2, width / 2), bins=bins,
+                                    lower_floor_z=-config.lower_drop, device=sim.device)
+    dist = {name: metrics.contact_number_distribution(sim, reg, max_k=SUMMARY_MAX_K, world=world)
+            for name, reg in (("system", None), ("upper", upper), ("lower", lower))}
+    peaks = {name: metrics.n_peak(d) for name, d in dist.items()}
+    d_max = 2.0 * float(radii.max())
+    zf = -config.lower_drop
+    hx, hy = POROSITY_HALF_EXTENT
+    por_region = metrics.Region((-hx, -hy, zf), (hx, hy, zf + d_max))
+    shear, repose = final["shear"], final["repose"]
+    return {
+        "shear_angle_deg": shear["chord_deg"],
+        "shear_angle_fit_deg": shear["fit_deg"],
+        "shear_angle_left_deg": shear["left"]["chord_deg"],
+        "shear_angle_right_deg": shear["right"]["chord_deg"],
+        "angle_of_repose_deg": repose["aor_deg"],
+        "angle_of_repose_left_deg": repose["left"]["angle_deg"],
+        "angle_of_repose_right_deg": repose["right"]["angle_deg"],
+        "heap_height_m": repose["heap_height"],
+        "flow_time_s": metrics.flow_time(series["time"], series["mass_upper"], series["m0"]),
+        "mass_loss": float(series["mass_loss"][-1]),
+        "volume_loss": float(series["volume_loss"][-1]),
+        "deformation_index": float(series["deformation_index"][-1]),
+        "bulk_density_upper_initial": float(series["bulk_density_upper"][0]),
+        "n_peak": peaks["system"],
+        "n_peak_upper": peaks["upper"],
+        "n_peak_lower": peaks["lower"],
+        "n_ca_all": float(series["n_ca_all"][-1]),
+        "porosity_lower": metrics.porosity(sim, por_region, world=world),
+        "initial_fill_height_m": series["H0"],
+        "initial_upper_mass_kg": series["m0"],
+    }
+
+
+@dataclass
+class DrawdownBatch:
+    """Drawdown worlds in one model, settled, gates closed, ready to :meth:`run`.
+
+    Attributes:
+        configs: One :class:`~warp_dem.scenes.DrawdownConfig` per world.
+        laws: One contact law per world (cohesion scaled for coarse graining).
+        model, sim: The batched :class:`~warp_dem.Model` and its :class:`~warp_dem.Simulator`.
+        walls: Wall index by name; gate: index of the gate wall.
+        upper, lower: Regions of the two boxes (shared by every world).
+        upper_height: Height of the upper-box walls [m] (shared; see the module notes).
+        world_slices: Particle index range [start, stop) of each world.
+        packing_paths, from_cache, settle_infos: Per world: cache file, whether loaded, settling stats.
+        build_wall_time: Wall-clock time of :func:`build_drawdown_batch` [s].
+        gate_open_time: Simulator time of gate opening [s] (None before :meth:`run`).
+    """
+
+    configs: list
+    laws: list
+    model: object
+    sim: Simulator
+    walls: dict
+    gate: int
+    upper: object
+    lower: object
+    upper_height: float
+    world_slices: list
+    packing_paths: list
+    from_cache: list
+    settle_infos: list
+    build_wall_time: float = 0.0
+    gate_open_time: float | None = None
+    _gate_stop_step: int | None = None
+    recorders: list = field(default_factory=list)
+
+    @property
+    def world_count(self) -> int:
+        return len(self.configs)
+
+    def open_gate(self):
+        """Start the shared gate along +x at ``gate_speed``; it stops once it has cleared the slot."""
+        require(self.gate_open_time is None, "open_gate", "called twice", "once per run")
+        cfg = self.configs[0]
+        self.sim.set_wall_velocity(self.gate, (cfg.gate_speed, 0.0, 0.0))
+        self.gate_open_time = self.sim.time
+        self._gate_stop_step = self.sim.step_count + math.ceil(cfg.gate_travel / (cfg.gate_speed * self.sim.dt))
+
+    def step(self, steps, progress=None):
+        """Advance ``steps`` steps, stopping the gate at the step it has cleared the slot."""
+        remaining = int(steps)
+        while remaining > 0:
+            n = remaining
+            stop = self._gate_stop_step
+            if stop is not None and self.sim.step_count < stop:
+                n = min(n, stop - self.sim.step_count)
+            self.sim.step(n, progress=progress)
+            remaining -= n
+            if stop is not None and self.sim.step_count >= stop:
+                self.sim.set_wall_velocity(self.gate, (0.0, 0.0, 0.0))
+                self._gate_stop_step = None
+
+    def _attach_recorders(self, every):
+        from ..io import results
+
+        sim = self.sim
+        dt = sim.dt
+        width = self.configs[0].upper_width
+        self.recorders = []
+        for k, (start, stop) in enumerate(self.world_slices):
+            cfg = self.configs[k]
+            bins = results.profile_bins(width, 2.0 * float(self.model.radius_host[start:stop].mean()))
+            capacity = int(math.ceil(cfg.end_time / (every * dt))) + 8
+            self.recorders.append(metrics.Recorder(
+                sim, every=every, capacity=capacity, regions=dict(upper=self.upper, lower=self.lower),
+                profile=dict(x_min=-width / 2, x_max=width / 2, bins=bins, region="upper"), world=k, attach=False))
+        recorders = list(self.recorders)
+
+        def sample():
+            for rec in recorders:
+                rec.sample()
+
+        def after_interval(s):
+            for rec in recorders:
+                rec.after_interval(s)
+
+        sim.add_sampler(sample, every)
+        sim.monitors.append(after_interval)
+
+    def run(self, *, interval=None, progress=None, log=None) -> list[BatchWorldResult]:
+        """Open the gate for every world at once and run until every world is at rest or at its ``end_time``.
+
+        The procedure of ``warp-dem drawdown`` per world: a recorder sample every 0.01 s with one on
+        the gate-opening step; after every ``interval`` steps each running world's kinetic energy is
+        checked, and a world stops (its final metrics are taken at that step) once its energy has
+        stayed below ``stop_ke_ratio`` x its peak since gate opening for ``stop_hold_time``, no
+        earlier than ``stop_min_time`` and not while the gate moves, or at its ``end_time``. The
+        simulation goes on while any world runs (a finished world keeps resting).
+
+        Args:
+            interval: Steps between energy checks (default: the recorder period, 0.01 s of steps).
+            progress: Optional ``progress(sim)`` passed to :meth:`Simulator.step`.
+            log: Optional ``log(str)``: one line per world that finishes.
+
+        Returns:
+            One :class:`BatchWorldResult` per world, in world order.
+        """
+        from ..io import results
+
+        require(self.gate_open_time is None, "run", "called twice", "once per batch")
+        sim = self.sim
+        dt = sim.dt
+        every = max(1, round(RECORD_PERIOD / dt))
+        interval = every if interval is None else int(interval)
+        require(interval >= 1, "interval", interval, ">= 1 step")
+        pad = (-(sim.step_count + 1)) % every  # a sample falls exactly on the gate-opening step
+        if pad:
+            self.step(pad)
+        self._attach_recorders(every)
+        self.step(1)
+        self.open_gate()
+        t_open = self.gate_open_time
+        open_step = round(t_open / dt)
+        w_count = self.world_count
+        end_step = [open_step + math.ceil(cfg.end_time / dt - 1e-9) for cfg in self.configs]
+        next_check = [min(sim.step_count + interval, end_step[k]) for k in range(w_count)]
+        peak = [0.0] * w_count
+        quiet = [None] * w_count
+        done: dict[int, BatchWorldResult] = {}
+        t0 = _time.perf_counter()
+        mass, radius = self.model.mass_host, self.model.radius_host
+        while len(done) < w_count:
+            target = min(next_check[k] for k in range(w_count) if k not in done)
+            self.step(target - sim.step_count, progress=progress)
+            due = [k for k in range(w_count) if k not in done and next_check[k] == sim.step_count]
+            v_all, w_all = sim.velocities(), sim.angular_velocities()
+            for k in due:
+                cfg = self.configs[k]
+                s, e = self.world_slices[k]
+                ke = kinetic_energy(mass[s:e], radius[s:e], v_all[s:e], w_all[s:e])
+                if not math.isfinite(ke):
+                    raise SimulationUnstable(f"kinetic energy of world {k} is not finite", step=sim.step_count,
+                                             time=sim.time, what="non_finite",
+                                             hint="reduce dt or check the contact parameters")
+                peak[k] = max(peak[k], ke)
+                t = sim.time - t_open
+                reason = None
+                if ke < cfg.stop_ke_ratio * peak[k] and self._gate_stop_step is None:
+                    if quiet[k] is None:
+                        quiet[k] = t
+                    if t - quiet[k] >= cfg.stop_hold_time - 1e-12 and t >= cfg.stop_min_time:
+                        reason = "at_rest"
+                else:
+                    quiet[k] = None
+                if reason is None and sim.step_count >= end_step[k]:
+                    reason = "end_time"
+                if reason is None:
+                    next_check[k] = min(sim.step_count + interval, end_step[k])
+                    continue
+                info = RunInfo(reason, t, sim.step_count - open_step, peak[k], _time.perf_counter() - t0)
+                done[k] = self._finish_world(k, info, results, t_open, v_all)
+                if log is not None:
+                    sm = done[k].summary
+                    log(f"world {k}: {reason} at {t:.3f} s, mass loss {100 * sm['mass_loss']:.1f}%, "
+                        f"SA {sm['shear_angle_deg']:.1f} deg, AoR {sm['angle_of_repose_deg']:.1f} deg")
+        return [done[k] for k in range(w_count)]
+
+    def _finish_world(self, k, info, results, t_open, v_all):
+        sim, cfg = self.sim, self.configs[k]
+        s, e = self.world_slices[k]
+        raw = self.recorders[k].arrays()
+        series = results.derive_series(raw, depth=cfg.upper_depth, slot_edges=(-cfg.slot_width / 2,
+                                                                               cfg.slot_width / 2), t_open=t_open)
+        positions = sim.positions()[s:e]
+        velocities = v_all[s:e]
+        summary = drawdown_summary(sim, cfg, upper=self.upper, lower=self.lower, series=series, positions=positions,
+                                   velocities=velocities, world=k)
+        summary.update({
+            "particle_count": e - s,
+            "steps": info.steps,
+            "simulated_time_s": info.time,
+            "stop_reason": info.reason,
+            "peak_kinetic_energy_j": info.peak_kinetic_energy,
+            "final_kinetic_energy_j": float(series["kinetic_energy"][-1]),
+            "run_wall_time_s": info.wall_time,
+            "packing_from_cache": bool(self.from_cache[k]),
+            "world": k,
+            "world_count": self.world_count,
+        })
+        return BatchWorldResult(world=k, config=cfg, law=self.laws[k], info=info, summary=summary, series=series,
+                                positions=positions, velocities=velocities)
+
+
+def _wall_table(builder, model, configs, world_of_material):
+    """Particle-wall table with each particle material mixed with its own world's wall material."""
+    m_count, w_count = len(builder.materials), len(builder.walls)
+    table = model.wall_table.numpy().astype(np.float64).reshape(m_count, max(w_count, 1), PAIR_COLUMNS)
+    for a, k in world_of_material.items():
+        wall_mat = configs[k].wall_material()
+        for w in range(w_count):
+            p = mix_wall(builder.materials[a], wall_mat)
+            table[a, w] = (p.young_modulus, p.shear_modulus, p.beta, p.friction, p.rolling_friction)
+    return wp.array(table.reshape(-1).astype(NUMPY_TYPES[model.precision]), dtype=model.scalar, device=model.device)
+
+
+def build_drawdown_batch(configs, laws=None, *, device=None, precision="float32", sim_options=None, progress=None,
+                         log=None) -> DrawdownBatch:
+    """Build one model with one drawdown world per configuration (settled packings, gates closed, relaxed).
+
+    Args:
+        configs: Sequence of :class:`~warp_dem.scenes.DrawdownConfig`, one per world; they must agree
+            on :data:`SHARED_FIELDS` (else ``ValueError`` naming the field).
+        laws: None (the default law, :func:`default_law`, in every world), one
+            :class:`~warp_dem.ContactLaw` for every world, or a sequence with one law per config, at
+            the study's particle scale (scaled per config for coarse graining). They must share the
+            law structure (:func:`law_structure`); only the cohesion strength (CED [J/m^3] or
+            ST [N/m]) may differ.
+        device: Warp device ("cpu", "cuda:0"); None: Warp's default.
+        precision: "float32" or "float64".
+        sim_options: Extra keyword arguments for :class:`~warp_dem.Simulator` (as for
+            :func:`~warp_dem.scenes.build_drawdown`; ``world_strength`` is set here).
+        progress: Optional ``progress(sim)`` during settling and relaxation.
+        log: Optional ``log(str)`` for status lines.
+
+    Returns:
+        A :class:`DrawdownBatch` at simulator time ``relax_time``, gates closed.
+    """
+    t_build = _time.perf_counter()
+    configs = list(configs)
+    if laws is None:
+        laws = [default_law()] * len(configs)
+    elif isinstance(laws, ContactLaw):
+        laws = [laws] * len(configs)
+    else:
+        laws = list(laws)
+    require(len(laws) == len(configs), "laws", f"{len(laws)} laws", f"None, one law or {len(configs)} laws")
+    check_batch(configs, laws)
+    opts = dict(sim_options or {})
+    require("world_strength" not in opts, "sim_options", "world_strength", "not set (the batch sets it per world)")
+
+    packings = {}  # identical (config, law) -> one packing, settled or loaded once
+    worlds = []
+    for k, (cfg, law) in enumerate(zip(configs, laws)):
+        key = (cfg, law)
+        if key not in packings:
+            if log is not None:
+                log(f"world {k}: packing ...")
+            packings[key] = settled_packing(cfg, law, device=device, precision=precision, sim_options=sim_options,
+                                            progress=progress, log=log)
+        worlds.append(packings[key])
+    first = configs[0]
+    upper_height = first.upper_height if first.upper_height is not None else max(w[2] for w in worlds)
+
+    builder = ModelBuilder()
+    world_of_material = {}
+    for k, (cfg, (positions, radii, *_)) in enumerate(zip(configs, worlds)):
+        builder.begin_world()
+        mat = cfg.particle_material()
+        builder.add_particles(positions, radii, mat)
+        world_of_material.setdefault(builder.material_index(mat), k)
+    walls = {}
+    wall_mat = first.wall_material()
+    for name, verts, tris in drawdown_walls(first, upper_height):
+        walls[name] = builder.add_mesh_wall(verts, tris, wall_mat, cohesive=first.wall_cohesion, name=name)
+    model = builder.finalize(device=device, precision=precision)
+    # Worlds with equal particle materials share one table row; their wall materials may differ only in
+    # what mix_wall ignores or in the row they share, so each material is mixed with its first world's walls.
+    for k, cfg in enumerate(configs):
+        a = builder.material_index(cfg.particle_material())
+        ref = configs[world_of_material[a]].wall_material()
+        require(mix_wall(builder.materials[a], ref) == mix_wall(builder.materials[a], cfg.wall_material()),
+                f"configs[{k}]", "a wall material that differs from another world with the same particle material",
+                "worlds with equal particle materials to have equal wall friction/restitution/modulus")
+    model.wall_table = _wall_table(builder, model, configs, world_of_material)
+
+    run_laws = [cfg.scaled_law(law) for cfg, law in zip(configs, laws)]
+    strength = None
+    if run_laws[0].cohesion is not None:
+        strength = np.array([law.cohesion.strength for law in run_laws], dtype=np.float64)
+    sim_opts = dict(check_interval=100)
+    sim_opts.update(opts)
+    sim = Simulator(model, run_laws[0], first.time_step, (0.0, 0.0, -9.81), world_strength=strength, **sim_opts)
+    if first.relax_time > 0:
+        sim.step(math.ceil(first.relax_time / sim.dt), progress=progress)
+    upper, lower = _regions(first, upper_height)
+    return DrawdownBatch(configs=configs, laws=run_laws, model=model, sim=sim, walls=walls, gate=walls["gate"],
+                         upper=upper, lower=lower, upper_height=float(upper_height), world_slices=model.world_slices(),
+                         packing_paths=[w[3] for w in worlds], from_cache=[w[4] for w in worlds],
+                         settle_infos=[w[5] for w in worlds], build_wall_time=_time.perf_counter() - t_build)
+
+
+# ---------------------------------------------------------------------------------------------- sweep runner
+#: Scene presets of the sweep runner (as ``warp-dem drawdown --preset``).
+PRESETS = {"paper": {}, "quick": {"coarse_graining": 2.25, "end_time": 2.5}}
+
+#: Defaults of the case fields the runner uses when a case leaves them unset (the study's best values).
+CASE_DEFAULTS = {"ced": 18e5, "surface_tension": 1.8, "rolling_friction": 0.2}
+
+_CONFIG_FIELDS = {f.name for f in dataclasses.fields(DrawdownConfig)}
+_RUNNER_OPTIONS = ("precision", "area", "friction_includes_cohesion", "viscous", "rupture_cap")
+
+#: Time series a runner result carries (the rest of derive_series stays out of the sweep store).
+SERIES_KEYS = ("time", "mass_loss", "volume_loss", "deformation_index", "bulk_density_upper", "mass_upper",
+               "mass_lower", "n_ca_all", "n_ca_upper", "n_ca_lower", "kinetic_energy", "bridge_number_all")
+
+
+def case_scene(case):
+    """The (DrawdownConfig, ContactLaw, precision) of a sweep case (:class:`warp_dem.sweep.Case`).
+
+    Case fields: ``model`` (hertz, sjkr, elb), ``ced`` [J/m^3], ``surface_tension`` [N/m],
+    ``rolling_friction`` [-] (unset: :data:`CASE_DEFAULTS`; mu_r = 0 turns rolling resistance off),
+    ``preset`` (:data:`PRESETS`), ``seed``. Overrides: any :class:`DrawdownConfig` field (e.g.
+    ``end_time`` [s], ``settle_law``, ``particle_count``, ``cache_dir``, ``liquid_fraction``,
+    ``contact_angle_deg``), plus ``precision`` ("float32"/"float64"), ``area`` (SJKR),
+    ``friction_includes_cohesion``, ``viscous`` and ``rupture_cap`` (ELB).
+
+    Raises:
+        ValueError: An unknown preset or override.
+    """
+    params = case.params
+    unknown = [k for k in params if k not in _CONFIG_FIELDS and k not in _RUNNER_OPTIONS]
+    require(not unknown, "override", unknown, f"DrawdownConfig fields or {', '.join(_RUNNER_OPTIONS)}")
+    require(case.preset in PRESETS, "preset", case.preset, f"one of {', '.join(PRESETS)}")
+    mu_r = float(case.get("rolling_friction", CASE_DEFAULTS["rolling_friction"]))
+    kw = dict(PRESETS[case.preset], seed=case.seed, rolling_friction=mu_r)
+    kw.update({k: v for k, v in params.items() if k in _CONFIG_FIELDS})
+    config = DrawdownConfig(**kw)
+    rolling = mu_r > 0
+    fic = bool(params.get("friction_includes_cohesion", False))
+    if case.model == "sjkr":
+        coh = SJKR(energy_density=float(case.get("ced", CASE_DEFAULTS["ced"])),
+                   area=str(params.get("area", "intersection")))
+    elif case.model == "elb":
+        cap = params.get("rupture_cap", 1.1)
+        coh = EasoBridge(surface_tension=float(case.get("surface_tension", CASE_DEFAULTS["surface_tension"])),
+                         contact_angle=math.radians(config.contact_angle_deg), liquid_fraction=config.liquid_fraction,
+                         viscous=bool(params.get("viscous", False)), rupture_cap=None if cap is None else float(cap))
+    else:
+        coh = None
+    precision = str(params.get("precision", "float32"))
+    require(precision in ("float32", "float64"), "precision", precision, "'float32' or 'float64'")
+    return config, ContactLaw(rolling=rolling, cohesion=coh, friction_includes_cohesion=fic), precision
+
+
+def _group_key(config, law, precision):
+    shared = tuple(getattr(config, name) for name in SHARED_FIELDS)
+    return shared, law_structure(law), precision
+
+
+def _result_dict(res: BatchWorldResult, law, config, build_s, batch_wall_s) -> dict:
+    out = {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in res.summary.items()}
+    out["particles"] = out.pop("particle_count")  # "particle_count" is a DrawdownConfig override column
+    out.update(cohesion=law.cohesion_kind, cohesion_strength_scaled=law.cohesion.strength if law.cohesion else 0.0,
+               coarse_graining=config.coarse_graining, build_wall_time_s=build_s, batch_wall_time_s=batch_wall_s)
+    out["series"] = {k: np.asarray(res.series[k]) for k in SERIES_KEYS if k in res.series}
+    return out
+
+
+def drawdown_runner(cases, device) -> list:
+    """Sweep runner (``runner(cases, device) -> list``, see :mod:`warp_dem.sweep`): cases as worlds of one model.
+
+    The cases are grouped by what a batch must share (geometry, time step, law structure,
+    precision; see :func:`check_batch`); each group is one :func:`build_drawdown_batch` and one
+    :meth:`DrawdownBatch.run`. See :func:`case_scene` for the case fields and overrides.
+
+    Returns:
+        Per case, in order: a dict with the summary scalars of :func:`drawdown_summary` and the run
+        (particles, stop_reason, simulated_time_s, steps, wall times [s], ...) and ``series`` (time [s] from
+        gate opening, mass_loss, volume_loss, ... as arrays); or the exception of a case whose
+        configuration is invalid. A failing batch raises (the sweep then reruns its cases one by one).
+    """
+    out: list = [None] * len(cases)
+    groups: dict = {}
+    for i, case in enumerate(cases):
+        try:
+            config, law, precision = case_scene(case)
+        except (ValueError, TypeError) as exc:
+            out[i] = exc
+            continue
+        groups.setdefault(_group_key(config, law, precision), []).append((i, config, law))
+    for (_, _, precision), members in groups.items():
+        t0 = _time.perf_counter()
+        batch = build_drawdown_batch([m[1] for m in members], [m[2] for m in members], device=device,
+                                     precision=precision)
+        build_s = _time.perf_counter() - t0
+        results = batch.run()
+        batch_s = _time.perf_counter() - t0
+        for (i, config, _), res in zip(members, results):
+            out[i] = _result_dict(res, batch.laws[res.world], config, build_s, batch_s)
+            out[i]["precision"] = precision
+    return out
+
+
+drawdown_runner.batch_size = 64  # cases per call: one GPU job for the study's sweep (66 cases: two calls)
+
+
+__all__ = ["SHARED_FIELDS", "BatchWorldResult", "DrawdownBatch", "build_drawdown_batch", "case_scene", "check_batch",
+           "drawdown_runner", "drawdown_summary", "kinetic_energy", "law_structure"]

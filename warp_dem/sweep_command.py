@@ -1,0 +1,186 @@
+"""``warp-dem sweep``: a drawdown calibration sweep, each batch of cases run as worlds of one model.
+
+Example (the study's ELB sweep, 27 cases)::
+
+    warp-dem sweep --model elb --surface-tension 0:2:0.25 --rolling-friction 0.1,0.2,0.3 --out results/sweep
+
+Writes in ``--out``: ``summary.csv`` (one row per case: the case fields, then the final metrics
+of :func:`warp_dem.scenes.batch.drawdown_summary`, run facts and timing), per-case JSON records and
+time series (see :class:`warp_dem.sweep.ResultStore`), and ``sweep_summary.png``: the shear angle
+and the angle of repose against cohesion (CED or ST), one line per rolling friction. Finished cases
+are skipped, so rerunning the same command resumes a sweep.
+
+Execution: with ``--scheduler`` or ``--workers N`` the batches go to a Dask cluster
+(:func:`warp_dem.distributed.run_sweep`); without them, on a machine with at most one GPU, the
+batches run in this process (each batch is one model of ``--batch-size`` worlds, default 64).
+This module imports neither Warp nor Dask at import time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import pathlib
+import sys
+
+BATCH_RUNNER = "warp_dem.scenes.batch:drawdown_runner"
+"""The batched drawdown runner (:func:`warp_dem.scenes.batch.drawdown_runner`)."""
+
+FIGURE_NAME = "sweep_summary.png"
+
+#: Cohesion axis per model: (summary column, axis label, scale of the plotted value).
+COHESION_AXES = {"sjkr": ("ced", "CED [10^5 J/m^3]", 1e-5), "elb": ("surface_tension", "ST [N/m]", 1.0),
+                 "hertz": (None, "cohesion (none)", 1.0)}
+
+
+def _end_time(text):
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--end-time must be a number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"--end-time must be > 0 s, got {text!r}")
+    return v
+
+
+def add_sweep_command(subparsers, formatter_class=None) -> argparse.ArgumentParser:
+    """Add the ``sweep`` subcommand to ``subparsers`` (from ``ArgumentParser.add_subparsers``); returns its parser."""
+    kw = {"formatter_class": formatter_class} if formatter_class is not None else {}
+    p = subparsers.add_parser(
+        "sweep", help="drawdown calibration sweep: cases batched as worlds of one model",
+        description="Run a grid of drawdown cases (cartesian product of the grid options), each batch of cases as "
+                    "independent worlds of one model on one device; write summary.csv (one row per case) and "
+                    f"{FIGURE_NAME} (SA and AoR against cohesion, one line per mu_r). Rerun to resume.", **kw)
+    from .sweep import add_sweep_arguments
+
+    add_sweep_arguments(p)
+    p.add_argument("--precision", choices=("float32", "float64"), default="float32",
+                   help="floating-point precision of the runs")
+    p.add_argument("--end-time", type=_end_time, default=None,
+                   help="longest run after gate opening [s] (default: the preset's, paper 3.0, quick 2.5)")
+    p.set_defaults(func=run_sweep_command, runner=BATCH_RUNNER)
+    return p
+
+
+def _single_device(args) -> bool:
+    if args.device not in (None, "auto"):
+        return True
+    try:
+        import warp as wp
+
+        wp.config.quiet = True
+        return wp.get_cuda_device_count() <= 1
+    except Exception:  # no usable Warp: the runner will report it
+        return True
+
+
+def run_sweep_command(args) -> int:
+    """Run ``warp-dem sweep`` (see the module notes); returns the exit status of :func:`warp_dem.sweep.sweep_main`."""
+    from .sweep import sweep_main
+
+    args.overrides = list(args.overrides or [])
+    if args.precision != "float32":
+        args.overrides.append(f"precision={args.precision}")
+    if args.end_time is not None:
+        args.overrides.append(f"end_time={args.end_time!r}")
+    if args.scheduler is None and args.workers is None and _single_device(args):
+        args.workers = 0  # one device: batched worlds in this process, no cluster needed
+    status = sweep_main(args)
+    summary = pathlib.Path(args.out) / "summary.csv"
+    if not args.dry_run and summary.is_file():
+        try:
+            path = plot_sweep_summary(pathlib.Path(args.out) / FIGURE_NAME, read_rows(summary))
+            if path is not None:
+                print(f"warp-dem sweep: figure {path}", file=sys.stderr)
+        except Exception as exc:  # the results are written; a figure failure must not hide them
+            print(f"warp-dem sweep: warning: {FIGURE_NAME} not written: {exc}", file=sys.stderr)
+    return status
+
+
+def read_rows(path) -> list[dict]:
+    """Rows of a ``summary.csv`` as dicts of strings."""
+    import csv
+
+    with open(path, encoding="utf-8", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _num(text):
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        return math.nan
+    return v
+
+
+def sweep_curves(rows) -> dict:
+    """Mean SA and AoR over seeds per (model, mu_r) and cohesion value, from ``summary.csv`` rows.
+
+    Returns:
+        ``{model: {mu_r: (cohesion [axis units], SA [deg], AoR [deg])}}``, each an array sorted by cohesion.
+    """
+    import numpy as np
+
+    acc: dict = {}
+    for row in rows:
+        if row.get("status") != "ok":
+            continue
+        model = row.get("model", "")
+        column, _, scale = COHESION_AXES.get(model, (None, "", 1.0))
+        x = _num(row.get(column)) * scale if column else 0.0
+        mu_r = _num(row.get("rolling_friction"))
+        cell = acc.setdefault(model, {}).setdefault(mu_r, {}).setdefault(x, ([], []))
+        cell[0].append(_num(row.get("shear_angle_deg")))
+        cell[1].append(_num(row.get("angle_of_repose_deg")))
+    out = {}
+    for model, by_mu in acc.items():
+        out[model] = {}
+        for mu_r, by_x in by_mu.items():
+            xs = sorted(by_x)
+            with np.errstate(all="ignore"):
+                sa = [np.nanmean(by_x[x][0]) if np.any(np.isfinite(by_x[x][0])) else np.nan for x in xs]
+                aor = [np.nanmean(by_x[x][1]) if np.any(np.isfinite(by_x[x][1])) else np.nan for x in xs]
+            out[model][mu_r] = (np.array(xs), np.array(sa), np.array(aor))
+    return out
+
+
+def plot_sweep_summary(path, rows):
+    """One figure: shear angle (top) and angle of repose (bottom) against cohesion, one line per mu_r.
+
+    Args:
+        path: PNG path.
+        rows: ``summary.csv`` rows (see :func:`read_rows`); failed cases are left out.
+
+    Returns:
+        The path written, or None when no case succeeded.
+    """
+    curves = sweep_curves(rows)
+    if not curves:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    models = sorted(curves)
+    fig, axes = plt.subplots(2, len(models), figsize=(5.2 * len(models), 6.4), squeeze=False, sharex="col")
+    for c, model in enumerate(models):
+        label = COHESION_AXES.get(model, (None, "cohesion", 1.0))[1]
+        for mu_r in sorted(curves[model]):
+            x, sa, aor = curves[model][mu_r]
+            name = f"mu_r = {mu_r:g}" if math.isfinite(mu_r) else "mu_r default"
+            axes[0, c].plot(x, sa, "o-", label=name)
+            axes[1, c].plot(x, aor, "s--", label=name)
+        axes[0, c].set_title(model.upper())
+        axes[0, c].set_ylabel("shear angle SA [deg]")
+        axes[1, c].set_ylabel("angle of repose AoR [deg]")
+        axes[1, c].set_xlabel(label)
+        for ax in axes[:, c]:
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+    fig.suptitle(f"drawdown sweep: {sum(r.get('status') == 'ok' for r in rows)} cases")
+    fig.tight_layout()
+    path = pathlib.Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
