@@ -28,11 +28,15 @@ import time
 import numpy as np
 import warp as wp
 
-import warp_dem as wd
-from warp_dem import metrics
-from warp_dem.io import results
-from warp_dem.scenes import DrawdownConfig, build_drawdown, build_drawdown_batch
-from warp_dem.scenes.batch import PRESETS, RECORD_PERIOD, drawdown_summary
+wp.config.quiet = True
+if hasattr(wp, "LOG_WARNING"):  # Warp >= 1.19: module-load messages are INFO
+    wp.config.log_level = wp.LOG_WARNING
+
+import warp_dem as wd  # noqa: E402
+from warp_dem import metrics  # noqa: E402
+from warp_dem.io import results  # noqa: E402
+from warp_dem.scenes import DrawdownConfig, build_drawdown, build_drawdown_batch  # noqa: E402
+from warp_dem.scenes.batch import PRESETS, RECORD_PERIOD, drawdown_summary  # noqa: E402
 
 ST_RANGE = (0.0, 2.0)  # surface tensions of the batch [N/m], the study's range
 
@@ -82,7 +86,7 @@ def run_single(config, device, precision):
     wall = time.perf_counter() - t0
     n = dd.model.particle_count
     settle = dict(dd.settle_info)
-    return ({"from_cache": dd.from_cache, "build_s": build_s, "settle": settle, "particles": n},
+    return ({"worlds": 1, "from_cache": dd.from_cache, "build_s": build_s, "settle": settle, "particles": n},
             {"worlds": 1, "particles": n, "steps": info.steps, "wall_s": wall, "run_loop_s": info.wall_time,
              "particle_steps_per_s": n * info.steps / wall, "cases_per_hour": 3600.0 / wall,
              "mass_loss": summary["mass_loss"], "shear_angle_deg": summary["shear_angle_deg"],
@@ -111,7 +115,10 @@ def run_batch(config, cases, device, precision):
 
 
 def _fmt(v, spec):
-    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+    width = int(spec.split(".")[0].rstrip("dfe") or 0)
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-".rjust(width)
+    return format(v, spec)
 
 
 def print_table(report):
@@ -147,7 +154,6 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.cases < 1 or not (math.isfinite(args.end_time) and args.end_time > 0):
         p.error("--cases must be >= 1 and --end-time > 0")
-    wp.config.quiet = True
     wp.init()
     device = wp.get_device(args.device or ("cuda:0" if wp.is_cuda_available() else "cpu"))
     config = make_config(args)

@@ -280,11 +280,15 @@ def plot_curves(rows, path):
     from warp_dem.tradeoff import AXIS_MARKERS
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    styles = ("-", "--", ":", "-.")
+    seen = {}
     for r in rows:
         _, color = AXIS_MARKERS.get(r["axis"], ("x", "gray"))
-        lw, alpha = (2.5, 1.0) if r["axis"] == "reference" else (1.0, 0.7)
+        style = styles[seen.get(r["axis"], 0) % len(styles)]
+        seen[r["axis"]] = seen.get(r["axis"], 0) + 1
+        lw, alpha = (2.5, 1.0) if r["axis"] == "reference" else (1.1, 0.8)
         for ax, key in zip(axes, ("mass_loss_series", "di_series")):
-            ax.plot(r["times"], r[key], color=color, lw=lw, alpha=alpha, label=r["name"])
+            ax.plot(r["times"], r[key], color=color, ls=style, lw=lw, alpha=alpha, label=r["name"])
     axes[0].set_ylabel("mass loss [-]")
     axes[1].set_ylabel("deformation index DI [-]")
     for ax in axes:

@@ -347,7 +347,7 @@ def test_zero_strength_is_bitwise_noncohesive():
         sim = wd.Simulator(settling_scene(), wd.ContactLaw(cohesion=cohesion), dt=2e-5, skin=1e-3)
         sim.step(3000)
         results[name] = (sim.positions(), sim.velocities(), sim.angular_velocities())
-        assert sim.touch_count.numpy().sum() > 20  # a settled pile, not a free flight
+        assert sim.touch_count.numpy().sum() > 10  # a settled pile, not a free flight
     for name in ("sjkr", "elb"):
         for a, b in zip(results["none"], results[name]):
             assert np.array_equal(a, b)

@@ -219,6 +219,8 @@ class Simulator:
         self.force = wp.zeros(n, dtype=vec3, device=dev)
         self.torque = wp.zeros(n, dtype=vec3, device=dev)
         self.x_ref = wp.zeros(n, dtype=vec3, device=dev)
+        # Compensated-summation remainder of the float32 position update (unused in float64).
+        self.x_carry = wp.zeros(n if model.precision == "float32" else 1, dtype=vec3, device=dev)
         walls = max(model.wall_count, 1)
         wall_v = np.array([w.velocity for w in model.walls] or [np.zeros(3)])
         self.wall_velocity = wp.array(wall_v.astype(np_t), dtype=vec3, device=dev)
@@ -318,7 +320,7 @@ class Simulator:
         half_skin = self._scalar(0.5 * self.skin)
         wp.launch(self._kick_drift, m.particle_count,
                   inputs=[m.particle_inv_mass, m.particle_inv_inertia, g, dt, half_skin, self.x, self.v, self.w,
-                          self.force, self.torque, self.x_ref, self.rebuild_flag], device=self.device)
+                          self.force, self.torque, self.x_ref, self.x_carry, self.rebuild_flag], device=self.device)
         if m.wall_count:
             wp.launch(self._advance_walls, m.wall_count,
                       inputs=[dt, half_skin, self.wall_velocity, self.wall_offset, self.wall_offset_ref,
@@ -438,7 +440,7 @@ class Simulator:
     def state_arrays(self) -> dict:
         """Every device array that evolves during a run, by name (checkpoints, snapshots)."""
         arrays = {"x": self.x, "v": self.v, "w": self.w, "force": self.force, "torque": self.torque,
-                  "x_ref": self.x_ref, "wall_velocity": self.wall_velocity, "wall_offset": self.wall_offset,
+                  "x_ref": self.x_ref, "x_carry": self.x_carry, "wall_velocity": self.wall_velocity, "wall_offset": self.wall_offset,
                   "wall_offset_ref": self.wall_offset_ref, "bridge_events": self.bridge_events,
                   "status": self.status, "rebuild_flag": self.rebuild_flag, "step_counter": self.step_counter,
                   "touch_count": self.touch_count, "bridge_count": self.bridge_count, "force_sum": self.force_sum}

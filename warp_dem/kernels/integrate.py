@@ -12,6 +12,7 @@ def make_integrators(scalar):
     """Build (kick_drift, kick, advance_walls, count_step) kernels for ``scalar``."""
     vec3 = vec3_type(scalar)
     half = scalar(0.5)
+    compensated = scalar == wp.float32
 
     @wp.kernel(module="unique", enable_backward=False)
     def kick_drift(
@@ -28,13 +29,24 @@ def make_integrators(scalar):
         force_in: wp.array(dtype=vec3),
         torque_in: wp.array(dtype=vec3),
         x_ref: wp.array(dtype=vec3),
+        x_carry: wp.array(dtype=vec3),
         # Out:
         rebuild_flag: wp.array(dtype=wp.int32),
     ):
-        """v(t+dt/2) = v + dt/2 a(t); x(t+dt) = x + dt v(t+dt/2); flag a rebuild past half the skin."""
+        """v(t+dt/2) = v + dt/2 a(t); x(t+dt) = x + dt v(t+dt/2); flag a rebuild past half the skin.
+
+        In float32 the position update is compensated (Kahan): ``x_carry`` keeps the part of
+        dt v that did not fit into x, so a slow particle (|v| dt below half the spacing of float32
+        numbers at |x|) still moves instead of freezing while its velocity stays non-zero.
+        """
         i = wp.tid()
         v_half = v[i] + (half * dt) * (force_in[i] * particle_inv_mass[i] + gravity)
-        x_new = x[i] + dt * v_half
+        x_old = x[i]
+        x_new = x_old + dt * v_half
+        if wp.static(compensated):
+            increment = dt * v_half + x_carry[i]
+            x_new = x_old + increment
+            x_carry[i] = increment - (x_new - x_old)
         v[i] = v_half
         w[i] = w[i] + (half * dt * particle_inv_inertia[i]) * torque_in[i]
         x[i] = x_new
