@@ -129,6 +129,18 @@ def _sim_options(args):
     return opts
 
 
+def code_version() -> str:
+    """``git describe`` of the checkout (with ``-dirty`` for local changes), or "unknown"."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True, timeout=10,
+                             cwd=pathlib.Path(__file__).resolve().parent)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
 def compact_table(rows, columns) -> str:
     """Fixed-width text table for the terminal."""
     from warp_dem.tradeoff import _fmt
@@ -160,7 +172,8 @@ def run_two_body(args, preset, out):
                                  log=_log)
     d = out / "two_body"
     d.mkdir(parents=True, exist_ok=True)
-    meta = dict(level="two-body", preset=args.preset, device=args.device_name, radius=p["radius"], speed=p["speed"],
+    meta = dict(level="two-body", preset=args.preset, device=args.device_name, code=code_version(),
+                radius=p["radius"], speed=p["speed"],
                 material=dataclasses.asdict(material), variants=[dataclasses.asdict(v) for v in variants])
     _write_json(d / "results.json", dict(meta=meta, rows=rows))
     table = to.markdown_table(rows, to.TWO_BODY_COLUMNS)
@@ -234,7 +247,8 @@ def run_drawdown(args, preset, out):
         np.savez_compressed(d / "variants" / f"{_slug(v.name)}_final.npz", **res.pop("final_state"))
         row = dict(name=v.name, axis=v.axis, settings=v.describe(), dt_fraction=v.dt_fraction, precision=v.precision,
                    young_scale=v.young_scale, coarse_graining=v.coarse_graining, skin_factor=v.skin_factor,
-                   rebuilds=dd.sim.rebuild_count, total_wall_time=time.perf_counter() - t0, **res)
+                   rebuilds=dd.sim.rebuild_count, total_wall_time=time.perf_counter() - t0, code=code_version(),
+                   **res)
         _write_json(path, dict(key=key, payload=payload, row=row))
         _log(f"  {v.name:<14} dt {row['dt']:.3e} s  N {row['particles']}  run {row['run_time']:.1f} s "
              f"(wall {row['wall_time']:.1f} s)  "
@@ -255,13 +269,13 @@ def run_drawdown(args, preset, out):
     ref = rows[0]
     for row in rows:
         row.update(to.drawdown_errors(row, ref))
-    meta = dict(level="drawdown", preset=args.preset, device=args.device_name, law=law_name,
+    meta = dict(level="drawdown", preset=args.preset, device=args.device_name, code=code_version(), law=law_name,
                 law_params=wd.scenes.law_to_dict(law), end_time=end_time, config=base.to_dict(),
                 sim_options=sim_options, settle_fraction=args.settle_fraction)
     _write_json(d / "results.json", dict(meta=meta, rows=rows))
     table = to.markdown_table(rows, to.DRAWDOWN_COLUMNS)
     (d / "table.md").write_text(table + "\n")
-    to.plot_pareto(rows[1:], to.DRAWDOWN_PANELS, d / "pareto.png",
+    to.plot_pareto(rows, to.DRAWDOWN_PANELS, d / "pareto.png",
                    title=f"drawdown ({base.effective_particle_count} particles, {law_name}, {args.device_name}): "
                          "error vs reference against run time")
     plot_curves(rows, d / "curves.png")

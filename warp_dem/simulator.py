@@ -440,7 +440,8 @@ class Simulator:
     def state_arrays(self) -> dict:
         """Every device array that evolves during a run, by name (checkpoints, snapshots)."""
         arrays = {"x": self.x, "v": self.v, "w": self.w, "force": self.force, "torque": self.torque,
-                  "x_ref": self.x_ref, "x_carry": self.x_carry, "wall_velocity": self.wall_velocity, "wall_offset": self.wall_offset,
+                  "x_ref": self.x_ref, "x_carry": self.x_carry, "wall_velocity": self.wall_velocity,
+                  "wall_offset": self.wall_offset,
                   "wall_offset_ref": self.wall_offset_ref, "bridge_events": self.bridge_events,
                   "status": self.status, "rebuild_flag": self.rebuild_flag, "step_counter": self.step_counter,
                   "touch_count": self.touch_count, "bridge_count": self.bridge_count, "force_sum": self.force_sum}

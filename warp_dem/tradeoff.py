@@ -544,7 +544,7 @@ def plot_pareto(rows, panels, path, *, cost_key="run_time", title="", floor=None
 
     Args:
         rows: List of dicts with "name", "axis", ``cost_key`` and each panel's error key.
-        panels: List of (error key, axis label).
+        panels: List of (error key, axis label); panels without any finite error are left out.
         path: Output PNG path.
         cost_key: Key of the cost (run time [s]).
         title: Figure title.
@@ -552,26 +552,44 @@ def plot_pareto(rows, panels, path, *, cost_key="run_time", title="", floor=None
             with an open marker; default a tenth of the panel's smallest positive error. The
             reference's zero error against itself is not drawn.
         cost_label: Label of the cost axis.
+
+    The reference's run time is drawn as a dotted vertical line where its own error is not
+    defined (errors against itself), and a "noise" row's error as a dashed horizontal line: the
+    chaotic noise floor below which differences are not resolved. Returns ``path`` (None if no
+    panel had data).
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ncol = min(3, len(panels))
-    nrow = int(math.ceil(len(panels) / ncol))
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.8 * nrow), squeeze=False)
-    cost = np.array([float(r.get(cost_key, np.nan)) for r in rows])
-    for k, (key, label) in enumerate(panels):
-        ax = axes[k // ncol][k % ncol]
+    def errors(key):
         err = np.array([float(r.get(key, np.nan)) if r.get(key) is not None else np.nan for r in rows])
         for i, r in enumerate(rows):
             if r["axis"] == "reference" and err[i] == 0.0:
                 err[i] = np.nan  # the reference against itself
+        return err
+
+    cost = np.array([float(r.get(cost_key, np.nan)) for r in rows])
+    panels = [p for p in panels if np.any(np.isfinite(errors(p[0])) & np.isfinite(cost))]
+    if not panels:
+        return None
+    ncol = min(3, len(panels))
+    nrow = int(math.ceil(len(panels) / ncol))
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.8 * nrow), squeeze=False)
+    for k, (key, label) in enumerate(panels):
+        ax = axes[k // ncol][k % ncol]
+        err = errors(key)
+        for i, r in enumerate(rows):
+            if r["axis"] == "reference" and np.isnan(err[i]) and np.isfinite(cost[i]):
+                ax.axvline(cost[i], color="black", ls=":", lw=1.0, label="reference run time")
+            if r["axis"] == "noise" and np.isfinite(err[i]) and err[i] > 0:
+                ax.axhline(err[i], color="gray", ls="--", lw=1.0, label="noise floor (ref jitter)")
         positive = err[np.isfinite(err) & (err > 0)]
         low = floor if floor is not None else (0.1 * float(positive.min()) if len(positive) else 1e-12)
         shown = np.where(np.isfinite(err), np.maximum(err, low), np.nan)
-        front = pareto_front(cost, err)
+        choice = np.array([r["axis"] != "noise" for r in rows])  # the noise floor is no setting to pick
+        front = pareto_front(np.where(choice, cost, np.nan), err)
         seen = set()
         for i, r in enumerate(rows):
             if not (np.isfinite(shown[i]) and np.isfinite(cost[i])):
@@ -596,7 +614,7 @@ def plot_pareto(rows, panels, path, *, cost_key="run_time", title="", floor=None
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
         if k == 0:
-            ax.legend(fontsize=7, loc="best")
+            ax.legend(fontsize=6, loc="best")
     for k in range(len(panels), nrow * ncol):
         axes[k // ncol][k % ncol].axis("off")
     if title:

@@ -33,7 +33,7 @@ def make_force_kernel(scalar, law_key: tuple):
                 g_eff: scalar, beta: scalar, mu: scalar, mu_r: scalar, attraction: scalar, spring_old: vec3,
                 roll_old: vec3, dt: scalar):
         """Returns (force on a, tangential force on a, rolling torque on a, spring, rolling spring)."""
-        if delta <= zero:
+        if not (delta > zero):  # also catches NaN, so a bad particle does not poison its neighbours
             return attraction * n, zero3, zero3, zero3, zero3
         v_n = wp.dot(v_rel, n)
         f_n = t.normal_force(delta, v_n, r_eff, m_eff, e_eff, beta)

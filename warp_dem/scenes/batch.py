@@ -16,20 +16,28 @@ model, area rule, every cohesion parameter except the strength). What may differ
 cohesion strength (CED for SJKR, ST for ELB, through the simulator's ``world_strength``), the
 particle material (rolling friction, friction, restitution, liquid fraction, ...), the particle-wall
 properties (each world's particles meet the walls with that world's wall material, e.g. its
-rolling friction), the seed and size distribution (each world settles its own packing, through
-the same cache as :func:`~warp_dem.scenes.build_drawdown`), the stop criteria and ``end_time``.
+rolling friction), the seed, the particle count and the PSD exponent (each world settles its own
+packing, through the same cache as :func:`~warp_dem.scenes.build_drawdown`; equal packings are
+settled or loaded once), the stop criteria and ``end_time``.
 
-Wall height: with ``upper_height=None`` every packing proposes its own (insertion column + margin);
-the batch uses the largest. A world then equals the single run built with
-``DrawdownConfig(upper_height=batch.upper_height)`` (the height only decides where the side walls
-end, far above the settled material, but the wall triangles enter the contact geometry).
+Wall height: with ``upper_height=None`` every packing proposes its own height for the upper-box
+walls (insertion column + margin; equal for equal seeds and sizes), and the batch uses the
+largest. The walls then reach higher than in a single run of a world with a lower proposal; they
+end far above the settled material and, in the checks made (tests and a 3-seed batch), the results
+stayed bitwise those of the single runs, but that is not guaranteed by construction: give
+``upper_height`` explicitly for worlds of different seeds when bitwise equality matters.
 
 Typical use::
 
-    configs = [dataclasses.replace(base, rolling_friction=mu) for mu in (0.1, 0.2, 0.3) for st in sts]
-    laws = [wd.ContactLaw(cohesion=wd.EasoBridge(surface_tension=st)) for mu in ... for st in sts]
+    grid = [(st, mu) for st in (0.0, 0.6, 1.2, 1.8) for mu in (0.1, 0.2, 0.3)]
+    configs = [dataclasses.replace(base, rolling_friction=mu) for st, mu in grid]
+    laws = [wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=st)) for st, mu in grid]
     batch = wd.scenes.build_drawdown_batch(configs, laws, device="cuda:0")
-    results = batch.run()          # one BatchWorldResult per config: summary, series, run info
+    for r in batch.run():          # one BatchWorldResult per config
+        print(r.world, r.summary["shear_angle_deg"], r.summary["angle_of_repose_deg"])
+
+The command line: ``warp-dem sweep`` (:mod:`warp_dem.sweep_command`), whose runner is
+:func:`drawdown_runner`.
 """
 
 from __future__ import annotations
@@ -249,6 +257,7 @@ class DrawdownBatch:
 
     @property
     def world_count(self) -> int:
+        """Number of worlds (configurations)."""
         return len(self.configs)
 
     def open_gate(self):
