@@ -1,0 +1,325 @@
+"""The drawdown study of Huynh, Nguyen & Indraratna (2025), batched on one device, and its report.
+
+Two steps, so the expensive one can run on a GPU machine and the report here:
+
+    python examples/drawdown_study.py run --device cuda:0 --out study/          # all cases -> study/study.json
+    python examples/drawdown_study.py report study/ --docs docs/                 # docs/validation.md, .json, PNGs
+
+Cases: cohesionless Hertz; SJKR with CED in {0, 5, 10, 15, 18}e5 J/m^3; ELB with ST in
+{0, 0.3, 0.75, 1.0, 1.5, 1.8, 2.0} N/m; each at mu_r in {0.1, 0.2, 0.3}. The cohesionless
+case is ELB with ST = 0, which reproduces the non-cohesive law bit for bit
+(tests/test_cohesion.py::test_zero_strength_is_bitwise_noncohesive), so it runs inside the ELB
+batch; SJKR with CED = 0 is a second, independent cohesionless run. All worlds share one
+packing, settled without cohesion (``settle_law="hertz"``).
+
+``run`` also times the paper-scale case (ELB, ST 1.8 N/m, mu_r 0.2) alone, end to end.
+``--smoke`` shrinks everything (particles, times, case list) for a CPU check of the pipeline.
+"""
+
+import argparse
+import json
+import math
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+ELB_ST = (0.0, 0.3, 0.75, 1.0, 1.5, 1.8, 2.0)  # N/m
+SJKR_CED = (0.0, 5e5, 10e5, 15e5, 18e5)  # J/m^3
+ROLLING = (0.1, 0.2, 0.3)
+BEST = {"hertz": ("elb", 0.0), "elb": ("elb", 1.8), "sjkr": ("sjkr", 18e5)}  # the study's best-fit cases, mu_r 0.2
+
+# Table 2 of the study (final stage): experiment, ELB (ST 1.8, mu_r 0.2), SJKR (CED 18e5, mu_r 0.2).
+TABLE2 = {
+    "shear_angle_deg": {"experiment": 66.0, "elb": 67.0, "sjkr": 58.0},
+    "angle_of_repose_deg": {"experiment": 38.0, "elb": 33.0, "sjkr": 40.0},
+    "flow_time_s": {"experiment": 1.2, "elb": 1.1, "sjkr": 1.7},
+    "mass_loss_pct": {"experiment": 41.2, "elb": 46.5, "sjkr": 62.3},
+}
+
+
+def study_cases(smoke=False, overrides=None):
+    """The study's case list as warp_dem.sweep.Case objects (ELB batch first, then SJKR)."""
+    from warp_dem.sweep import Case
+
+    over = dict(overrides or {})
+    st = (0.0, 1.8) if smoke else ELB_ST
+    ced = (0.0, 18e5) if smoke else SJKR_CED
+    mu = (0.2,) if smoke else ROLLING
+    preset = "quick" if smoke else "paper"
+    elb = [Case(model="elb", surface_tension=s, rolling_friction=m, preset=preset, overrides=over)
+           for s in st for m in mu]
+    sjkr = [Case(model="sjkr", ced=c, rolling_friction=m, preset=preset, overrides=over) for c in ced for m in mu]
+    return elb, sjkr
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return [_jsonable(v) for v in x.tolist()]
+    if isinstance(x, (np.floating, float)):
+        return None if not math.isfinite(float(x)) else float(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def run(args):
+    import warp as wp
+
+    wp.config.quiet = True
+    from warp_dem.scenes.batch import drawdown_runner
+
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    over = {"settle_law": "hertz", "end_time": args.end_time}
+    if args.smoke:
+        over.update(particle_count=args.particles or 300, settle_max_time=0.3, settle_min_time=0.1,
+                    stop_min_time=0.05)
+    elif args.particles:
+        over["particle_count"] = args.particles
+    if args.cache_dir:
+        over["cache_dir"] = args.cache_dir
+    elb, sjkr = study_cases(args.smoke, over)
+    record = {"device": str(wp.get_device(args.device)), "warp": wp.__version__, "overrides": over,
+              "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "batches": [], "cases": []}
+
+    def save():
+        tmp = out / "study.json.tmp"
+        tmp.write_text(json.dumps(_jsonable(record)))
+        tmp.replace(out / "study.json")
+
+    if not args.skip_single:
+        from warp_dem.sweep import Case
+
+        single = Case(model="elb", surface_tension=1.8, rolling_friction=0.2, preset=elb[0].preset, overrides=over)
+        t0 = time.perf_counter()
+        res = drawdown_runner([single], args.device)[0]
+        wall = time.perf_counter() - t0
+        if isinstance(res, Exception):
+            raise res
+        record["single_case"] = {"wall_time_s": wall, **{k: v for k, v in res.items() if k != "series"}}
+        print(f"single paper-scale case (ELB 1.8, mu_r 0.2): {wall:.1f} s end to end "
+              f"(run {res.get('run_wall_time_s', float('nan')):.1f} s)", flush=True)
+        save()
+    for name, cases in (("elb", elb), ("sjkr", sjkr)):
+        t0 = time.perf_counter()
+        results = drawdown_runner(cases, args.device)
+        wall = time.perf_counter() - t0
+        record["batches"].append({"model": name, "cases": len(cases), "wall_time_s": wall})
+        for case, res in zip(cases, results):
+            if isinstance(res, Exception):
+                record["cases"].append({"case": case.to_dict(), "error": repr(res)})
+                continue
+            record["cases"].append({"case": case.to_dict(), **res})
+        print(f"{name} batch: {len(cases)} cases in {wall:.1f} s ({3600 * len(cases) / wall:.0f} cases/hour)",
+              flush=True)
+        save()
+    record["finished"] = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+    save()
+    print_table(record)
+    return 0
+
+
+def strength(case):
+    """CED [J/m^3] of an SJKR case or ST [N/m] of an ELB case (0 when unset)."""
+    return float(case.get("surface_tension" if case["model"] == "elb" else "ced") or 0.0)
+
+
+def case_label(entry):
+    c = entry["case"]
+    if c["model"] == "elb":
+        return ("hertz" if strength(c) == 0 else "elb"), strength(c)
+    return "sjkr", strength(c)
+
+
+def print_table(record):
+    print(f"{'model':6s} {'strength':>9s} {'mu_r':>5s} {'mass loss':>9s} {'SA':>6s} {'AoR':>6s} {'flow t':>7s}")
+    for e in record["cases"]:
+        if "error" in e:
+            print(e["case"], e["error"])
+            continue
+        c = e["case"]
+        print(f"{c['model']:6s} {strength(c):9.3g} {c['rolling_friction']:5.2f} "
+              f"{(e.get('mass_loss') or float('nan')):9.3f} {(e.get('shear_angle_deg') or float('nan')):6.1f} "
+              f"{(e.get('angle_of_repose_deg') or float('nan')):6.1f} {(e.get('flow_time_s') or float('nan')):7.2f}")
+
+
+def find(record, model, value, mu_r=0.2):
+    for e in record["cases"]:
+        c = e["case"]
+        if c["model"] == model and abs(strength(c) - value) < 1e-9 and abs(c["rolling_friction"] - mu_r) < 1e-9:
+            return e
+    return None
+
+
+def _num(x):
+    return float("nan") if x is None else float(x)
+
+
+def report(args):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    src = pathlib.Path(args.dir)
+    record = json.loads((src / "study.json").read_text())
+    docs = pathlib.Path(args.docs)
+    docs.mkdir(parents=True, exist_ok=True)
+    ok = [e for e in record["cases"] if "error" not in e]
+
+    # One record per case: model, CED, ST, mu_r, the summary fields and the time series.
+    per_case = []
+    for e in ok:
+        c = e["case"]
+        per_case.append({"model": case_label(e)[0], "ced": float(c.get("ced") or 0.0),
+                         "surface_tension": float(c.get("surface_tension") or 0.0), "mu_r": c["rolling_friction"], **{k: v for k, v in e.items() if k != "case"}})
+    (docs / "validation.json").write_text(json.dumps(_jsonable(per_case), indent=1))
+
+    # SA and AoR against cohesion (Fig. 4 and Fig. 18 trends).
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharey="row")
+    for col, model, xlabel, scale in ((0, "elb", "ST [N/m]", 1.0), (1, "sjkr", "CED [1e5 J/m$^3$]", 1e-5)):
+        for mu in sorted({e["case"]["rolling_friction"] for e in ok}):
+            rows = sorted((strength(e["case"]) * scale, _num(e.get("shear_angle_deg")),
+                           _num(e.get("angle_of_repose_deg"))) for e in ok
+                          if e["case"]["model"] == model and e["case"]["rolling_friction"] == mu)
+            if not rows:
+                continue
+            x, sa, aor = np.array(rows).T
+            axes[0, col].plot(x, sa, "o-", label=f"$\\mu_r$ = {mu:g}")
+            axes[1, col].plot(x, aor, "s-", label=f"$\\mu_r$ = {mu:g}")
+        axes[1, col].set_xlabel(xlabel)
+        axes[0, col].set_title(model.upper())
+    exp = TABLE2["shear_angle_deg"]["experiment"], TABLE2["angle_of_repose_deg"]["experiment"]
+    for col in range(2):
+        axes[0, col].axhline(exp[0], color="k", ls=":", label="experiment")
+        axes[1, col].axhline(exp[1], color="k", ls=":", label="experiment")
+        axes[0, col].legend(fontsize=8)
+    axes[0, 0].set_ylabel("shear angle SA [deg]")
+    axes[1, 0].set_ylabel("angle of repose AoR [deg]")
+    fig.tight_layout()
+    fig.savefig(docs / "validation_angles.png", dpi=110)
+    plt.close(fig)
+
+    # Time series of the best-fit cases.
+    series_keys = (("deformation_index", "DI [-]"), ("mass_loss", "mass loss [-]"),
+                   ("volume_loss", "volumetric loss [-]"), ("bulk_density_upper", "bulk density upper [kg/m$^3$]"),
+                   ("n_ca_all", "n$_{ca}$ system"), ("n_ca_upper", "n$_{ca}$ upper"))
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7))
+    for label, (model, value) in BEST.items():
+        e = find(record, model, value)
+        if e is None or "series" not in e:
+            continue
+        s = e["series"]
+        t = np.asarray(s["time"], dtype=float)
+        for ax, (key, ylabel) in zip(axes.flat, series_keys):
+            if key in s:
+                ax.plot(t, np.asarray(s[key], dtype=float), label=label.upper())
+            ax.set_ylabel(ylabel)
+            ax.set_xlabel("time after gate opening [s]")
+    axes.flat[0].legend()
+    fig.tight_layout()
+    fig.savefig(docs / "validation_series.png", dpi=110)
+    plt.close(fig)
+
+    # Porosity and n_peak against cohesion (mu_r 0.2).
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for model, scale, name in (("elb", 1.0, "ELB: ST [N/m]"), ("sjkr", 1e-5, "SJKR: CED [1e5 J/m$^3$]")):
+        rows = sorted((strength(e["case"]) * scale, _num(e.get("porosity_lower")), _num(e.get("n_peak")))
+                      for e in ok if e["case"]["model"] == model and e["case"]["rolling_friction"] == 0.2)
+        if rows:
+            x, por, npk = np.array(rows).T
+            axes[0].plot(x, por, "o-", label=name)
+            axes[1].plot(x, npk, "s-", label=name)
+    axes[0].set_ylabel("porosity of the heap's bottom layer [-]")
+    axes[1].set_ylabel("n$_{peak}$ [-]")
+    for ax in axes:
+        ax.set_xlabel("cohesion")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(docs / "validation_fabric.png", dpi=110)
+    plt.close(fig)
+
+    write_markdown(record, docs)
+    print(f"wrote {docs / 'validation.md'}, validation.json and 3 figures")
+    return 0
+
+
+def _ours_value(entry, key):
+    if entry is None:
+        return float("nan")
+    if key == "mass_loss_pct":
+        return 100.0 * _num(entry.get("mass_loss"))
+    return _num(entry.get(key))
+
+
+def write_markdown(record, docs):
+    ours = {label: find(record, *BEST[label]) for label in ("elb", "sjkr", "hertz")}
+    lines = ["# Validation: the drawdown study", "",
+             f"Run on {record['device']} (Warp {record['warp']}), started {record['started']}; overrides "
+             f"`{json.dumps(record['overrides'])}`.", ""]
+    for b in record["batches"]:
+        lines.append(f"- {b['model'].upper()} batch: {b['cases']} cases in {b['wall_time_s']:.1f} s "
+                     f"({3600 * b['cases'] / b['wall_time_s']:.0f} cases per hour).")
+    if "single_case" in record:
+        lines.append(f"- Paper-scale case alone (ELB ST 1.8, mu_r 0.2): {record['single_case']['wall_time_s']:.1f} s "
+                     "end to end.")
+    lines += ["", "## Table 2, side by side (final stage, mu_r = 0.2)", "",
+              "| metric | experiment | study ELB (ST 1.8) | ours ELB | dev. | study SJKR (CED 18e5) | ours SJKR "
+             "| dev. |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for key, ref in TABLE2.items():
+        oe, osj = _ours_value(ours["elb"], key), _ours_value(ours["sjkr"], key)
+        lines.append(f"| {key} | {ref['experiment']:g} | {ref['elb']:g} | {oe:.3g} | {oe - ref['elb']:+.3g} | "
+                     f"{ref['sjkr']:g} | {osj:.3g} | {osj - ref['sjkr']:+.3g} |")
+    hz = ours["hertz"]
+    if hz is not None:
+        lines += ["", f"Cohesionless (Hertz, mu_r 0.2): mass loss {100 * _num(hz.get('mass_loss')):.1f}% "
+                  "(study: up to about 75%), SA "
+                  f"{_num(hz.get('shear_angle_deg')):.1f} deg, AoR {_num(hz.get('angle_of_repose_deg')):.1f} deg."]
+    lines += ["", "## All cases", "",
+              "| model | CED [J/m^3] | ST [N/m] | mu_r | mass loss | SA [deg] | AoR [deg] | flow time [s] | porosity "
+              "| n_peak | stop |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    for e in record["cases"]:
+        c = e["case"]
+        if "error" in e:
+            lines.append(f"| {c['model']} | {c.get('ced', '')} | {c.get('surface_tension', '')} | "
+                         f"{c['rolling_friction']} | error: {e['error']} |||||||")
+            continue
+        lines.append(f"| {case_label(e)[0]} | {float(c.get('ced') or 0):.3g} | "
+                     f"{float(c.get('surface_tension') or 0):.3g} | "
+                     f"{c['rolling_friction']:g} | {_num(e.get('mass_loss')):.3f} | "
+                     f"{_num(e.get('shear_angle_deg')):.1f} | {_num(e.get('angle_of_repose_deg')):.1f} | "
+                     f"{_num(e.get('flow_time_s')):.2f} | {_num(e.get('porosity_lower')):.3f} | "
+                     f"{_num(e.get('n_peak')):.2f} | {e.get('stop_reason', '')} |")
+    lines += ["", "![SA and AoR against cohesion](validation_angles.png)", "",
+              "![Time series of the best-fit cases](validation_series.png)", "",
+              "![Porosity and n_peak against cohesion](validation_fabric.png)", ""]
+    (docs / "validation.md").write_text("\n".join(lines) + "\n")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run every case (batched) and write DIR/study.json")
+    r.add_argument("--device", default=None)
+    r.add_argument("--out", required=True)
+    r.add_argument("--end-time", type=float, default=2.0, help="longest run after gate opening [s]")
+    r.add_argument("--particles", type=int, default=None, help="particle count override")
+    r.add_argument("--cache-dir", default=None)
+    r.add_argument("--skip-single", action="store_true", help="skip the single-case timing")
+    r.add_argument("--smoke", action="store_true", help="tiny CPU check of the pipeline")
+    rep = sub.add_parser("report", help="write docs/validation.md, validation.json and figures from DIR")
+    rep.add_argument("dir")
+    rep.add_argument("--docs", default="docs")
+    args = p.parse_args(argv)
+    return run(args) if args.command == "run" else report(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
