@@ -39,14 +39,14 @@ TABLE2 = {
 }
 
 
-def study_cases(smoke=False, overrides=None):
+def study_cases(smoke=False, overrides=None, rolling=ROLLING):
     """The study's case list as warp_dem.sweep.Case objects (ELB batch first, then SJKR)."""
     from warp_dem.sweep import Case
 
     over = dict(overrides or {})
     st = (0.0, 1.8) if smoke else ELB_ST
     ced = (0.0, 18e5) if smoke else SJKR_CED
-    mu = (0.2,) if smoke else ROLLING
+    mu = (0.2,) if smoke else tuple(rolling)
     preset = "quick" if smoke else "paper"
     elb = [Case(model="elb", surface_tension=s, rolling_friction=m, preset=preset, overrides=over)
            for s in st for m in mu]
@@ -84,7 +84,7 @@ def run(args):
         over["particle_count"] = args.particles
     if args.cache_dir:
         over["cache_dir"] = args.cache_dir
-    elb, sjkr = study_cases(args.smoke, over)
+    elb, sjkr = study_cases(args.smoke, over, [float(v) for v in args.rolling.split(",")])
     record = {"device": str(wp.get_device(args.device)), "warp": wp.__version__, "overrides": over,
               "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "batches": [], "cases": []}
 
@@ -312,6 +312,7 @@ def main(argv=None):
     r.add_argument("--end-time", type=float, default=2.0, help="longest run after gate opening [s]")
     r.add_argument("--particles", type=int, default=None, help="particle count override")
     r.add_argument("--cache-dir", default=None)
+    r.add_argument("--rolling", default="0.1,0.2,0.3", help="rolling friction values, comma-separated")
     r.add_argument("--skip-single", action="store_true", help="skip the single-case timing")
     r.add_argument("--smoke", action="store_true", help="tiny CPU check of the pipeline")
     rep = sub.add_parser("report", help="write docs/validation.md, validation.json and figures from DIR")

@@ -1,6 +1,6 @@
 """Quick drawdown test from Python: build, run, and print the study's four metrics.
 
-Runs the quick preset (the study's box and particle sizes coarse-grained x2.25, ~2,400 particles,
+Runs the quick preset (the study's box and particle sizes coarse-grained x2.5, 1,728 particles,
 surface tension scaled to keep the bulk cohesive stress) with the Easo liquid bridge. A few minutes
 on one CPU core; seconds on a GPU. The settled packing is cached, so a second run starts at once.
 
@@ -10,8 +10,11 @@ on one CPU core; seconds on a GPU. The settled packing is cached, so a second ru
 import argparse
 
 import numpy as np
+import warp as wp
 
 import warp_dem as wd
+
+wp.config.log_level = wp.LOG_WARNING  # no per-module load messages
 
 
 def main():
@@ -21,7 +24,7 @@ def main():
     parser.add_argument("--end-time", type=float, default=2.5, help="longest run after gate opening [s]")
     args = parser.parse_args()
 
-    config = wd.scenes.DrawdownConfig(coarse_graining=2.25, end_time=args.end_time)
+    config = wd.scenes.DrawdownConfig(coarse_graining=2.5, end_time=args.end_time)
     law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=args.surface_tension))
     dd = wd.scenes.build_drawdown(config, law, device=args.device, log=print)
     sim = dd.sim

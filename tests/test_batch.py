@@ -116,6 +116,20 @@ def test_world_equals_single_run_bitwise(batch, world):
         assert _same(r.summary[key], value), key
 
 
+@pytest.mark.parametrize("world", [2])
+def test_batched_settling_equals_settling_alone(batch, tmp_path, world):
+    """The batch settles its packings together; each is bitwise the packing a single build settles alone."""
+    b, x_built, _ = batch
+    assert not any(b.from_cache) and all(info["batch_worlds"] == 3 for info in b.settle_infos)
+    configs, laws = _scenes(str(tmp_path))  # an empty cache: build_drawdown settles on its own
+    dd = build_drawdown(configs[world], laws[world], device="cpu")
+    assert not dd.from_cache
+    start, stop = b.world_slices[world]
+    assert np.array_equal(x_built[start:stop], dd.sim.positions())
+    for key in ("time", "steps", "kinetic_energy", "peak_kinetic_energy", "converged", "upper_height"):
+        assert b.settle_infos[world][key] == dd.settle_info[key], key
+
+
 def test_batch_rejects_mixed_geometry_and_law_structure(cache_dir):
     configs, laws = _scenes(cache_dir)
     other = dataclasses.replace(configs[0], slot_width=0.08)

@@ -11,7 +11,8 @@ from warp_dem.io import plots, results
 
 END_TIME = 0.5
 STUDY_PARTICLES = 6000
-# Quick preset (coarse graining 2.25) with 6000 study particles -> 527 particles; 0.5 s after opening.
+CG = cli.QUICK_COARSE_GRAINING
+# Quick preset (coarse graining 2.5) with 6000 study particles -> 384 particles; 0.5 s after opening.
 ARGS = ["drawdown", "--preset", "quick", "--particles", str(STUDY_PARTICLES), "--end-time", str(END_TIME),
         "--device", "cpu", "--seed", "3", "--quiet", "--frame-interval", "0.05"]
 
@@ -45,6 +46,7 @@ def test_metrics_csv_content(run_dir):
     rho = data["bulk_density_upper"]
     assert 800 < rho[0] < 2000  # loose wet packing: solid fraction about 0.4-0.6 of 2750 kg/m^3
     assert np.all(data["n_ca_all"] >= 0) and 2.0 < data["n_ca_upper"][0] < 8.0
+    assert np.all(data["bridge_number_all"] >= 0) and data["bridge_number_all"].max() > 0  # ELB: bridges beyond touch
     assert np.all(data["kinetic_energy"] >= 0) and data["kinetic_energy"].max() > 10 * data["kinetic_energy"][0]
     # Mass is conserved between the two boxes and the stream.
     assert np.all(data["mass_upper"] + data["mass_lower"] <= data["mass_upper"][0] * (1 + 1e-9))
@@ -52,9 +54,9 @@ def test_metrics_csv_content(run_dir):
 
 def test_summary_content(run_dir):
     s = json.loads((run_dir / "summary.json").read_text())
-    assert s["particle_count"] == round(STUDY_PARTICLES / 2.25**3)
+    assert s["particle_count"] == round(STUDY_PARTICLES / CG**3)
     assert s["steps"] == math.ceil(END_TIME / s["config"]["time_step"] - 1e-9)
-    assert s["device"] == "cpu" and s["config"]["coarse_graining"] == 2.25
+    assert s["device"] == "cpu" and s["config"]["coarse_graining"] == CG
     csv_final = results.read_csv(run_dir / "metrics.csv")["mass_loss"][-1]
     assert s["mass_loss"] == pytest.approx(csv_final) and 0.05 < s["mass_loss"] < 1
     assert 20 < s["shear_angle_deg"] < 90
@@ -71,14 +73,15 @@ def test_summary_content(run_dir):
     assert 0.2 < s["porosity_lower"] <= 1.0
     assert s["wall_time_s"] > 0 and s["stop_reason"] in ("at_rest", "end_time")
     assert s["law"]["cohesion"] == "elb"
-    assert s["law"]["cohesion_params"]["surface_tension"] == pytest.approx(1.8 * 2.25)  # stress scaling
+    assert s["law"]["cohesion_params"]["surface_tension"] == pytest.approx(1.8 * CG)  # stress scaling
 
 
 def test_figures_are_images_of_the_expected_size(run_dir):
     import matplotlib.image as mpimg
 
     for name, kind in (("losses", "losses"), ("density_contacts", "density_contacts"),
-                       ("contact_distribution", "contact_distribution"), ("side_views", "side_views")):
+                       ("contact_distribution", "contact_distribution"), ("side_views", "side_views"),
+                       ("bridges", "bridges")):
         img = mpimg.imread(run_dir / f"{name}.png")
         w, h = plots.SIZES[kind]
         assert img.shape[:2] == (h, w), name
@@ -92,7 +95,7 @@ def test_usd_has_every_particle(run_dir):
     pts = UsdGeom.Points(stage.GetPrimAtPath("/World/Particles"))
     codes = pts.GetPointsAttr().GetTimeSamples()
     assert len(codes) >= int(END_TIME / 0.05)
-    n = round(STUDY_PARTICLES / 2.25**3)
+    n = round(STUDY_PARTICLES / CG**3)
     for c in (codes[0], codes[-1]):
         assert len(pts.GetPointsAttr().Get(c)) == n
     assert len(pts.GetWidthsAttr().Get()) == n

@@ -16,6 +16,8 @@ PRESETS = ("paper", "quick")
 MODELS = ("hertz", "sjkr", "elb")
 SNAPSHOT_TIMES = (0.2, 0.6, 1.2)
 CHECKPOINT_NAME = "checkpoint.npz"
+#: Coarse-graining factor of the quick preset: 27,000 / 2.5^3 = 1,728 particles (ELB: ST x 2.5).
+QUICK_COARSE_GRAINING = 2.5
 
 #: CPU cost model for the printed estimate (Warp CPU backend, one thread): per step and per
 #: particle-step [s], measured on the 2-core development machine with the ELB law (0.5-0.9 us per
@@ -145,8 +147,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--contact-angle", type=_nonneg_float("--contact-angle"), default=40.0,
                    help="ELB contact angle [deg]")
     p.add_argument("--preset", choices=PRESETS, default="paper",
-                   help="paper: 27,000 particles as in the study; quick: coarse-grained x2.25 (~2,400 "
-                        "particles, same box, cohesion scaled), a few minutes on a CPU")
+                   help="paper: 27,000 particles as in the study; quick: the same box and physics coarse-grained "
+                        "x2.5 (1,728 particles, cohesion scaled to keep the bulk cohesive stress), about 3 min "
+                        "on one CPU core")
     p.add_argument("--coarse-graining", type=_positive_float("--coarse-graining"), default=None,
                    help="override the preset's coarse-graining factor (>= 1)")
     p.add_argument("--cohesion-scaling", choices=("stress", "bond"), default="stress",
@@ -204,7 +207,7 @@ def make_config(args):
               contact_angle_deg=args.contact_angle, settle_law=args.settle_law, cache_dir=args.cache_dir,
               use_cache=not args.no_cache, cohesion_scaling=args.cohesion_scaling, dt=args.dt)
     if args.preset == "quick":
-        kw.update(coarse_graining=2.25, end_time=2.5)
+        kw.update(coarse_graining=QUICK_COARSE_GRAINING, end_time=2.5)
     if args.coarse_graining is not None:
         kw["coarse_graining"] = args.coarse_graining
     if args.end_time is not None:
@@ -353,9 +356,12 @@ def run_drawdown(args) -> int:
     t_open = dd.gate_open_time
 
     slot_edges = (-config.slot_width / 2, config.slot_width / 2)
-    snap_geometry = dict(upper=dd.upper, lower=dd.lower, slot_edges=slot_edges, profile_x_range=(-width / 2, width / 2),
-                         bins=bins, lower_floor_z=-config.lower_drop, device=dev)
     radii = dd.model.radius_host
+    # The heap is the lower box below two largest diameters under the upper floor: cohesion holds some
+    # particles at rest at the slot edges and under the floor plates, which would read as a heap top.
+    heap = metrics.Region(dd.lower.lower, (dd.lower.upper[0], dd.lower.upper[1], -4.0 * float(radii.max())))
+    snap_geometry = dict(upper=dd.upper, lower=heap, slot_edges=slot_edges, profile_x_range=(-width / 2, width / 2),
+                         bins=bins, lower_floor_z=-config.lower_drop, device=dev)
     pending = list(cli_state.get("pending", [t for t in SNAPSHOT_TIMES if t < config.end_time]))
     snapshots = []
 
@@ -480,6 +486,8 @@ def run_drawdown(args) -> int:
         plots.plot_losses(out / "losses.png", series, title=title)
         plots.plot_density_contacts(out / "density_contacts.png", series, title=title)
         plots.plot_contact_distribution(out / "contact_distribution.png", dist, peaks)
+        if dd.law.has_bridges:
+            plots.plot_bridges(out / "bridges.png", series, title=title)
         geometry = dict(upper_width=width, slot_width=config.slot_width, upper_height=dd.upper_height,
                         lower_width=config.lower_width, lower_drop=config.lower_drop, fill_height=config.fill_height)
         plots.plot_side_views(out / "side_views.png", snapshots, geometry, title=title)

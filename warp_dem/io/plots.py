@@ -14,7 +14,7 @@ import numpy as np
 DPI = 100
 #: Pixel size (width, height) of each figure.
 SIZES = {"losses": (1000, 700), "density_contacts": (1000, 700), "contact_distribution": (800, 500),
-         "side_views": (1400, 900)}
+         "side_views": (1400, 900), "bridges": (1000, 450)}
 
 
 def _pyplot():
@@ -78,6 +78,23 @@ def plot_density_contacts(path, series: dict, *, title=""):
         ax.plot(t, series[key], label=label)
     ax.set_xlabel("time since gate opening [s]")
     ax.set_ylabel("average contact number n$_{ca}$ [-]")
+    ax.legend(loc="best")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(plt, fig, path)
+
+
+def plot_bridges(path, series: dict, *, title=""):
+    """Liquid bridges at a positive gap per particle (ELB), system / upper / lower box, against time."""
+    plt, fig, axes = _figure("bridges")
+    ax = axes[0, 0]
+    t = series["time"]
+    for key, label in (("bridge_number_all", "system"), ("bridge_number_upper", "upper box"),
+                       ("bridge_number_lower", "lower box")):
+        ax.plot(t, series[key], label=label)
+    ax.set_xlabel("time since gate opening [s]")
+    ax.set_ylabel("bridges at a positive gap per particle [-]")
+    ax.set_title(title or "Liquid bridges beyond touch (not counted in n$_{ca}$)")
     ax.legend(loc="best")
     ax.grid(alpha=0.3)
     fig.tight_layout()

@@ -37,6 +37,8 @@ CSV_COLUMNS = {
     "mean_contact_force_upper": "same, upper box [N]",
     "mean_contact_force_lower": "same, lower box [N]",
     "bridge_number_all": "liquid bridges at a positive gap per particle, system [-]",
+    "bridge_number_upper": "same, upper box [-]",
+    "bridge_number_lower": "same, lower box [-]",
     "kinetic_energy": "system kinetic energy (translational + rotational) [J]",
     "kinetic_energy_upper": "kinetic energy, upper box [J]",
     "kinetic_energy_lower": "kinetic energy, lower box [J]",
@@ -104,6 +106,8 @@ def derive_series(raw: dict, *, depth, slot_edges, t_open=0.0, floor_z=0.0) -> d
         "mean_contact_force_upper": np.asarray(raw["contact_force_upper"])[keep],
         "mean_contact_force_lower": np.asarray(raw["contact_force_lower"])[keep],
         "bridge_number_all": np.asarray(raw["bridge_number_system"])[keep],
+        "bridge_number_upper": np.asarray(raw["bridge_number_upper"])[keep],
+        "bridge_number_lower": np.asarray(raw["bridge_number_lower"])[keep],
         "kinetic_energy": np.asarray(raw["kinetic_energy_system"])[keep],
         "kinetic_energy_upper": np.asarray(raw["kinetic_energy_upper"])[keep],
         "kinetic_energy_lower": np.asarray(raw["kinetic_energy_lower"])[keep],
@@ -156,9 +160,22 @@ def snapshot_angles(positions, radii, velocities, *, upper, lower, slot_edges, p
     ph = metrics.binned_top_heights(np.asarray(positions, dtype=np.float64), np.asarray(radii, dtype=np.float64),
                                     upper, x0, x1, bins, device=device)
     shear = metrics.shear_angle(px, ph, slot_edges, float(upper.lower[2]))
-    repose = metrics.angle_of_repose(np.asarray(positions, dtype=np.float64), np.asarray(radii, dtype=np.float64),
-                                     lower, slot_edges=slot_edges, velocities=velocities,
+    pos = np.asarray(positions, dtype=np.float64)
+    rad = np.asarray(radii, dtype=np.float64)
+    repose = metrics.angle_of_repose(pos, rad, lower, slot_edges=slot_edges, velocities=velocities,
                                      floor_z=float(lower_floor_z), device=device)
+    # The flank fit starts at AOR_LOW (10%) of the heap height, but never below one largest diameter:
+    # lower down the "profile" is single particles rolled away on the floor, not the flank.
+    # (For the study's particles and heap the two coincide; coarse-grained particles need the latter.)
+    height = repose.get("heap_height", math.nan)
+    d_max = 2.0 * float(rad.max()) if len(rad) else 0.0
+    if math.isfinite(height) and height > 0 and d_max / height > metrics.AOR_LOW:
+        low = min(d_max / height, 0.5)
+        repose = metrics.angle_of_repose(pos, rad, lower, slot_edges=slot_edges, velocities=velocities,
+                                         floor_z=float(lower_floor_z), device=device, low=low)
+        repose["fit_low"] = low
+    else:
+        repose["fit_low"] = metrics.AOR_LOW
     return {"shear": shear, "repose": repose, "profile_x": px, "profile_h": ph}
 
 

@@ -425,9 +425,130 @@ def _wall_table(builder, model, configs, world_of_material):
     return wp.array(table.reshape(-1).astype(NUMPY_TYPES[model.precision]), dtype=model.scalar, device=model.device)
 
 
+def _batch_model(configs, positions, radii, upper_height, device, precision):
+    """One model: world k holds ``positions[k]``/``radii[k]`` with ``configs[k]``'s particle material; shared walls."""
+    first = configs[0]
+    builder = ModelBuilder()
+    world_of_material = {}
+    for k, cfg in enumerate(configs):
+        builder.begin_world()
+        mat = cfg.particle_material()
+        builder.add_particles(positions[k], radii[k], mat)
+        world_of_material.setdefault(builder.material_index(mat), k)
+    walls = {}
+    wall_mat = first.wall_material()
+    for name, verts, tris in drawdown_walls(first, upper_height):
+        walls[name] = builder.add_mesh_wall(verts, tris, wall_mat, cohesive=first.wall_cohesion, name=name)
+    model = builder.finalize(device=device, precision=precision)
+    # Worlds with equal particle materials share one table row, so they must meet the walls alike.
+    for k, cfg in enumerate(configs):
+        a = builder.material_index(cfg.particle_material())
+        ref = configs[world_of_material[a]].wall_material()
+        require(mix_wall(builder.materials[a], ref) == mix_wall(builder.materials[a], cfg.wall_material()),
+                f"configs[{k}]", "a wall material that differs from another world with the same particle material",
+                "worlds with equal particle materials to have equal wall friction/restitution/modulus")
+    model.wall_table = _wall_table(builder, model, configs, world_of_material)
+    return model, walls
+
+
+def _batch_sim(model, laws, dt, sim_options):
+    """The simulator of a batched model: ``laws[0]``'s structure, each world's cohesion strength."""
+    strength = None
+    if laws[0].cohesion is not None:
+        strength = np.array([law.cohesion.strength for law in laws], dtype=np.float64)
+    opts = dict(check_interval=100)  # as drawdown._make_sim
+    opts.update(sim_options or {})
+    return Simulator(model, laws[0], dt, (0.0, 0.0, -9.81), world_strength=strength, **opts)
+
+
+def settle_worlds(items, *, device=None, precision="float32", sim_options=None, progress=None, log=None) -> list:
+    """Settle loose packings together, as worlds of one model, each exactly as it would settle alone.
+
+    Each world follows the settling of :func:`~warp_dem.scenes.build_drawdown` (its config's settle
+    law and criteria, checked every 0.005 s): its packing is taken at the step its own criterion is
+    met, so it is bitwise the packing a single build would settle. Settled packings are stored in the
+    cache under the single build's key. Packings with the same cache key are settled once. Worlds
+    are grouped by settle-law structure (``settle_law="hertz"`` settles cohesionless).
+
+    Args:
+        items: Sequence of ``(config, law, packing)``, ``packing`` as returned by
+            :func:`~warp_dem.scenes.drawdown.settled_packing` with ``settle=False`` (pending).
+        device, precision, sim_options, progress, log: As for :func:`build_drawdown_batch`.
+
+    Returns:
+        One settled packing tuple ``(positions, radii, upper_height, path, False, settle_info)`` per item.
+    """
+    from .drawdown import _cohesionless
+    from .packing import save_packing
+
+    out = [None] * len(items)
+    by_key = {}
+    for i, (_, _, packing) in enumerate(items):
+        by_key.setdefault(packing[5]["key"], []).append(i)
+    groups = {}
+    for key, members in by_key.items():
+        cfg, law, _ = items[members[0]]
+        run_law = cfg.scaled_law(law)
+        settle_law = run_law if cfg.settle_law == "run" else _cohesionless(run_law)
+        groups.setdefault(law_structure(settle_law), []).append((key, members, settle_law))
+    for group in groups.values():
+        first = [items[members[0]] for _, members, _ in group]
+        configs = [cfg for cfg, _, _ in first]
+        heights = [packing[2] for _, _, packing in first]
+        if log is not None:
+            log(f"settling {len(group)} packing(s) of {sum(len(p[1]) for *_, p in first)} particles as worlds of "
+                f"one model ...")
+        model, _ = _batch_model(configs, [p[0] for *_, p in first], [p[1] for *_, p in first], max(heights), device,
+                                precision)
+        sim = _batch_sim(model, [law for *_, law in group], configs[0].time_step, sim_options)
+        dt = sim.dt
+        interval = max(1, round(0.005 / dt))  # as drawdown._settle
+        w_count = len(group)
+        max_steps = [math.ceil(c.settle_max_time / dt) for c in configs]
+        min_steps = [math.ceil(c.settle_min_time / dt) for c in configs]
+        next_check = [min(interval, max_steps[k]) for k in range(w_count)]
+        peak = [0.0] * w_count
+        done = {}
+        slices = model.world_slices()
+        mass, radius = model.mass_host, model.radius_host
+        t0 = _time.perf_counter()
+        while len(done) < w_count:
+            target = min(next_check[k] for k in range(w_count) if k not in done)
+            sim.step(target - sim.step_count, progress=progress)
+            v_all, w_all, x_all = sim.velocities(), sim.angular_velocities(), None
+            for k in [k for k in range(w_count) if k not in done and next_check[k] == sim.step_count]:
+                s, e = slices[k]
+                ke = kinetic_energy(mass[s:e], radius[s:e], v_all[s:e], w_all[s:e])
+                peak[k] = max(peak[k], ke)
+                ratio = configs[k].settle_ke_ratio
+                if not ((sim.step_count >= min_steps[k] and ke < ratio * peak[k]) or sim.step_count >= max_steps[k]):
+                    next_check[k] = min(sim.step_count + interval, max_steps[k])
+                    continue
+                x_all = sim.positions() if x_all is None else x_all
+                info = {"time": sim.time, "steps": sim.step_count, "wall_time": _time.perf_counter() - t0,
+                        "kinetic_energy": ke, "peak_kinetic_energy": peak[k], "converged": bool(ke < ratio * peak[k]),
+                        "upper_height": heights[k], "batch_worlds": w_count}
+                done[k] = x_all[s:e].copy(), info
+                if log is not None:
+                    log(f"  packing {k}: settled in {sim.time:.3f} s simulated, KE {ke:.3g} J (peak {peak[k]:.3g} J)"
+                        f"{'' if info['converged'] else ' - max settle time reached'}")
+        for k, (key, members, _) in enumerate(group):
+            positions, info = done[k]
+            _, radii, height, path, _, _ = first[k][2]
+            if path is not None:
+                save_packing(path, positions=positions, radii=radii, key=key, info=info)
+            for i in members:
+                out[i] = (positions, radii, height, path, False, info)
+    return out
+
+
 def build_drawdown_batch(configs, laws=None, *, device=None, precision="float32", sim_options=None, progress=None,
                          log=None) -> DrawdownBatch:
     """Build one model with one drawdown world per configuration (settled packings, gates closed, relaxed).
+
+    Packings come from the cache of :func:`~warp_dem.scenes.build_drawdown` (the same keys); the
+    missing ones are settled together as worlds of one model (:func:`settle_worlds`), each bitwise
+    as it would settle alone, and stored.
 
     Args:
         configs: Sequence of :class:`~warp_dem.scenes.DrawdownConfig`, one per world; they must agree
@@ -457,51 +578,27 @@ def build_drawdown_batch(configs, laws=None, *, device=None, precision="float32"
         laws = list(laws)
     require(len(laws) == len(configs), "laws", f"{len(laws)} laws", f"None, one law or {len(configs)} laws")
     check_batch(configs, laws)
-    opts = dict(sim_options or {})
-    require("world_strength" not in opts, "sim_options", "world_strength", "not set (the batch sets it per world)")
+    require("world_strength" not in (sim_options or {}), "sim_options", "world_strength",
+            "not set (the batch sets it per world)")
 
     packings = {}  # identical (config, law) -> one packing, settled or loaded once
-    worlds = []
-    for k, (cfg, law) in enumerate(zip(configs, laws)):
-        key = (cfg, law)
-        if key not in packings:
-            if log is not None:
-                log(f"world {k}: packing ...")
-            packings[key] = settled_packing(cfg, law, device=device, precision=precision, sim_options=sim_options,
-                                            progress=progress, log=log)
-        worlds.append(packings[key])
+    for cfg, law in zip(configs, laws):
+        if (cfg, law) not in packings:
+            packings[(cfg, law)] = settled_packing(cfg, law, device=device, precision=precision,
+                                                   sim_options=sim_options, progress=progress, log=log, settle=False)
+    pending = [key for key, w in packings.items() if w[5].get("pending")]
+    if pending:
+        settled = settle_worlds([(cfg, law, packings[(cfg, law)]) for cfg, law in pending], device=device,
+                                precision=precision, sim_options=sim_options, progress=progress, log=log)
+        packings.update(zip(pending, settled))
+    worlds = [packings[(cfg, law)] for cfg, law in zip(configs, laws)]
     first = configs[0]
     upper_height = first.upper_height if first.upper_height is not None else max(w[2] for w in worlds)
-
-    builder = ModelBuilder()
-    world_of_material = {}
-    for k, (cfg, (positions, radii, *_)) in enumerate(zip(configs, worlds)):
-        builder.begin_world()
-        mat = cfg.particle_material()
-        builder.add_particles(positions, radii, mat)
-        world_of_material.setdefault(builder.material_index(mat), k)
-    walls = {}
-    wall_mat = first.wall_material()
-    for name, verts, tris in drawdown_walls(first, upper_height):
-        walls[name] = builder.add_mesh_wall(verts, tris, wall_mat, cohesive=first.wall_cohesion, name=name)
-    model = builder.finalize(device=device, precision=precision)
-    # Worlds with equal particle materials share one table row; their wall materials may differ only in
-    # what mix_wall ignores or in the row they share, so each material is mixed with its first world's walls.
-    for k, cfg in enumerate(configs):
-        a = builder.material_index(cfg.particle_material())
-        ref = configs[world_of_material[a]].wall_material()
-        require(mix_wall(builder.materials[a], ref) == mix_wall(builder.materials[a], cfg.wall_material()),
-                f"configs[{k}]", "a wall material that differs from another world with the same particle material",
-                "worlds with equal particle materials to have equal wall friction/restitution/modulus")
-    model.wall_table = _wall_table(builder, model, configs, world_of_material)
+    model, walls = _batch_model(configs, [w[0] for w in worlds], [w[1] for w in worlds], upper_height, device,
+                                precision)
 
     run_laws = [cfg.scaled_law(law) for cfg, law in zip(configs, laws)]
-    strength = None
-    if run_laws[0].cohesion is not None:
-        strength = np.array([law.cohesion.strength for law in run_laws], dtype=np.float64)
-    sim_opts = dict(check_interval=100)
-    sim_opts.update(opts)
-    sim = Simulator(model, run_laws[0], first.time_step, (0.0, 0.0, -9.81), world_strength=strength, **sim_opts)
+    sim = _batch_sim(model, run_laws, first.time_step, sim_options)
     if first.relax_time > 0:
         sim.step(math.ceil(first.relax_time / sim.dt), progress=progress)
     upper, lower = _regions(first, upper_height)
@@ -617,4 +714,4 @@ drawdown_runner.batch_size = 64  # cases per call: one GPU job for the study's s
 
 
 __all__ = ["SHARED_FIELDS", "BatchWorldResult", "DrawdownBatch", "build_drawdown_batch", "case_scene", "check_batch",
-           "drawdown_runner", "drawdown_summary", "kinetic_energy", "law_structure"]
+           "drawdown_runner", "drawdown_summary", "kinetic_energy", "law_structure", "settle_worlds"]

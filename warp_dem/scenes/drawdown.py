@@ -528,7 +528,7 @@ def _settle(sim, config, *, progress=None, log=None):
 
 
 def settled_packing(config: DrawdownConfig, law: ContactLaw, *, device=None, precision="float32", sim_options=None,
-                    progress=None, log=None):
+                    progress=None, log=None, settle=True):
     """The settled packing of ``config`` under ``law``: loaded from the cache, or filled and settled (and stored).
 
     Shared by :func:`build_drawdown` and :func:`warp_dem.scenes.build_drawdown_batch`.
@@ -537,6 +537,9 @@ def settled_packing(config: DrawdownConfig, law: ContactLaw, *, device=None, pre
         config: Scene configuration.
         law: Contact law at the study's particle scale (scaled for coarse graining here).
         device, precision, sim_options, progress, log: As for :func:`build_drawdown`.
+        settle: If False and the packing is not cached, return the loose inserted packing with
+            ``settle_info = {"pending": True, "key": <cache key>, "upper_height": ...}`` instead of
+            settling it (the batch settles such packings together, see :mod:`warp_dem.scenes.batch`).
 
     Returns:
         ``(positions [m] shape [N, 3], radii [m] shape [N], upper_height [m], cache path or None,
@@ -573,6 +576,8 @@ def settled_packing(config: DrawdownConfig, law: ContactLaw, *, device=None, pre
         hi = (config.upper_width / 2, config.upper_depth / 2, column)
         pos, top = random_sequential_insertion(radii, lo, hi, rng, gap=0.02 * d0)
         upper_height = config.upper_height or top + 2 * d1
+        if not settle:
+            return pos, radii, upper_height, path, False, {"pending": True, "key": key, "upper_height": upper_height}
         if log is not None:
             log(f"inserted {n} particles in a {top:.3f} m column; settling "
                 f"({'run law' if config.settle_law == 'run' else 'cohesionless'}) ...")
