@@ -41,8 +41,8 @@ import numpy as np
 
 PRESETS = {
     # CPU-sized: a 0.10 m x 0.04 m box filled 0.04 m high (469 particles of 6-9 mm) over a 0.04 m
-    # slot, ELB with ST 0.6 N/m (at 1.8 N/m this narrow slot arches at once): about 15% drains in
-    # 0.15 s, then an arch holds. 0.25 s of discharge. Two-body: the study's material at 1 m/s.
+    # slot, ELB with ST 0.6 N/m (at 1.8 N/m this narrow slot arches at once): about 30% drains in
+    # 0.25 s with intermittent arching. Two-body: the study's material at 1 m/s.
     "quick": dict(
         two_body=dict(radius=3e-3, speed=1.0),
         drawdown=dict(
@@ -93,7 +93,9 @@ def _write_json(path, data):
 
 
 def _select(variants, only, skip):
-    names = {v.name for v in variants}
+    from warp_dem import tradeoff as to
+
+    names = {v.name for v in to.build_variants(level="drawdown")} | {v.name for v in variants}  # either level
     for group in (only, skip):
         unknown = [n for n in group if n not in names]
         if unknown:

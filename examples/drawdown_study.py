@@ -39,15 +39,15 @@ TABLE2 = {
 }
 
 
-def study_cases(smoke=False, overrides=None, rolling=ROLLING):
+def study_cases(smoke=False, overrides=None, rolling=ROLLING, preset="paper", strengths=None):
     """The study's case list as warp_dem.sweep.Case objects (ELB batch first, then SJKR)."""
     from warp_dem.sweep import Case
 
     over = dict(overrides or {})
-    st = (0.0, 1.8) if smoke else ELB_ST
-    ced = (0.0, 18e5) if smoke else SJKR_CED
-    mu = (0.2,) if smoke else tuple(rolling)
-    preset = "quick" if smoke else "paper"
+    st, ced = strengths if strengths is not None else (ELB_ST, SJKR_CED)
+    mu = tuple(rolling)
+    if smoke:
+        st, ced, mu, preset = (0.0, 1.8), (0.0, 18e5), (0.2,), "quick"
     elb = [Case(model="elb", surface_tension=s, rolling_friction=m, preset=preset, overrides=over)
            for s in st for m in mu]
     sjkr = [Case(model="sjkr", ced=c, rolling_friction=m, preset=preset, overrides=over) for c in ced for m in mu]
@@ -84,7 +84,10 @@ def run(args):
         over["particle_count"] = args.particles
     if args.cache_dir:
         over["cache_dir"] = args.cache_dir
-    elb, sjkr = study_cases(args.smoke, over, [float(v) for v in args.rolling.split(",")])
+    strengths = None
+    if args.subset:
+        strengths = ((0.0, 1.8, 2.0), (18e5,))
+    elb, sjkr = study_cases(args.smoke, over, [float(v) for v in args.rolling.split(",")], args.preset, strengths)
     record = {"device": str(wp.get_device(args.device)), "warp": wp.__version__, "overrides": over,
               "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "batches": [], "cases": []}
 
@@ -96,7 +99,8 @@ def run(args):
     if not args.skip_single:
         from warp_dem.sweep import Case
 
-        single = Case(model="elb", surface_tension=1.8, rolling_friction=0.2, preset=elb[0].preset, overrides=over)
+        single = Case(model="elb", surface_tension=1.8, rolling_friction=0.2, preset=elb[0].preset,
+                      overrides=over)
         t0 = time.perf_counter()
         res = drawdown_runner([single], args.device)[0]
         wall = time.perf_counter() - t0
@@ -313,6 +317,9 @@ def main(argv=None):
     r.add_argument("--particles", type=int, default=None, help="particle count override")
     r.add_argument("--cache-dir", default=None)
     r.add_argument("--rolling", default="0.1,0.2,0.3", help="rolling friction values, comma-separated")
+    r.add_argument("--preset", default="paper", choices=("paper", "quick"), help="scene preset (quick: coarse-grained)")
+    r.add_argument("--subset", action="store_true",
+                   help="only the best-fit cases: ELB ST 0, 1.8, 2.0 and SJKR CED 18e5 (a CPU-sized study)")
     r.add_argument("--skip-single", action="store_true", help="skip the single-case timing")
     r.add_argument("--smoke", action="store_true", help="tiny CPU check of the pipeline")
     rep = sub.add_parser("report", help="write docs/validation.md, validation.json and figures from DIR")

@@ -7,6 +7,9 @@ import matplotlib.image as mpimg
 import pytest
 
 from warp_dem import cli
+from warp_dem.scenes.drawdown import PRESETS
+
+CG = PRESETS["quick"]["coarse_graining"]
 
 # A narrow box of ~150 coarse-grained particles per case, a short settle and a short run.
 TINY = dict(particle_count=1700, upper_width=0.2, upper_depth=0.08, upper_height=0.17, slot_width=0.07,
@@ -31,13 +34,13 @@ def test_sweep_command_writes_one_row_per_case_and_the_figure(tmp_path, capsys):
     for r in rows:
         assert r["status"] == "ok" and r["model"] == "elb" and r["preset"] == "quick"
         assert r["world_count"] == "4"  # the four cases ran as worlds of one model
-        assert 120 <= int(r["particles"]) <= 200
+        assert int(r["particles"]) == round(1700 / CG**3)  # the count survives coarse graining
         assert 0.0 <= float(r["mass_loss"]) < 1.0
         assert 0.0 < float(r["shear_angle_deg"]) <= 90.0
         assert float(r["simulated_time_s"]) == pytest.approx(0.1, abs=1e-3)
         assert float(r["end_time"]) == 0.1
         assert math.isfinite(float(r["n_ca_all"])) and float(r["n_ca_all"]) > 1.0
-        assert float(r["cohesion_strength_scaled"]) == pytest.approx(float(r["surface_tension"]) * 2.25)
+        assert float(r["cohesion_strength_scaled"]) == pytest.approx(float(r["surface_tension"]) * CG)
     # Distinct parameters give distinct runs.
     assert len({r["mass_loss"] + r["shear_angle_deg"] for r in rows}) == 4
     png = out / "sweep_summary.png"

@@ -33,7 +33,11 @@ def test_rayleigh_time_value_and_scaling():
 
 def test_rayleigh_time_matches_timestep_module():
     timestep = pytest.importorskip("warp_dem.timestep")
-    assert float(timestep.rayleigh_time(R, 2750.0, 3e8, 0.3)) == pytest.approx(to.rayleigh_time(R, 2750.0, 3e8, 0.3),
+    own = to._rayleigh_time_formula(R, 2750.0, 3e8, 0.3)
+    assert float(timestep.rayleigh_time(R, 2750.0, 3e8, 0.3)) == pytest.approx(own, rel=1e-12)
+    assert to.rayleigh_time(R, 2750.0, 3e8, 0.3) == pytest.approx(own, rel=1e-12)
+    m, r, e, _ = to.impact_effective(study_material(), R, "pair")
+    assert float(timestep.hertz_contact_time(m, r, e, SPEED)) == pytest.approx(to.hertz_contact_time(m, r, e, SPEED),
                                                                                rel=1e-12)
 
 

@@ -12,12 +12,14 @@ import pathlib
 import sys
 import time
 
-PRESETS = ("paper", "quick")
+from .scenes.drawdown import PRESETS as SCENE_PRESETS
+
+PRESETS = tuple(SCENE_PRESETS)
 MODELS = ("hertz", "sjkr", "elb")
 SNAPSHOT_TIMES = (0.2, 0.6, 1.2)
 CHECKPOINT_NAME = "checkpoint.npz"
 #: Coarse-graining factor of the quick preset: 27,000 / 2.5^3 = 1,728 particles (ELB: ST x 2.5).
-QUICK_COARSE_GRAINING = 2.5
+QUICK_COARSE_GRAINING = SCENE_PRESETS["quick"]["coarse_graining"]
 
 #: CPU cost model for the printed estimate (Warp CPU backend, one thread): per step and per
 #: particle-step [s], measured on the 2-core development machine with the ELB law (0.5-0.9 us per

@@ -19,8 +19,9 @@ Formulae:
     peak overlap delta_max = (15 m* v^2 / (16 E* sqrt(R*)))^(2/5),
     peak force F_max = (4/3) E* sqrt(R*) delta_max^(3/2).
 
-``warp_dem.timestep`` (the robustness module) did not exist when this module was written, so the
-Rayleigh time is implemented here; if it appears, both must agree (a test checks it).
+The Rayleigh time and the contact time come from ``warp_dem.timestep`` (the robustness module)
+when it is importable; the same formulae are implemented here as a fallback (the module did not
+exist when this one was written), and a test checks that both agree.
 """
 
 from __future__ import annotations
@@ -35,6 +36,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from .materials import Material, damping_beta, effective_young_modulus
+
+try:  # the robustness module's implementation, when present
+    from . import timestep as _timestep
+except ImportError:  # pragma: no cover - only without warp_dem.timestep
+    _timestep = None
 
 REFERENCE_DT_FRACTION = 0.025
 DEFAULT_SKIN_FACTOR = 0.2  # Simulator's default skin, x mean radius
@@ -51,6 +57,12 @@ def rayleigh_time(radius, density, young_modulus, poisson_ratio) -> float:
         young_modulus: Young's modulus E [Pa].
         poisson_ratio: Poisson ratio nu [-].
     """
+    if _timestep is not None and hasattr(_timestep, "rayleigh_time"):
+        return float(_timestep.rayleigh_time(radius, density, young_modulus, poisson_ratio))
+    return _rayleigh_time_formula(radius, density, young_modulus, poisson_ratio)
+
+
+def _rayleigh_time_formula(radius, density, young_modulus, poisson_ratio) -> float:
     shear = young_modulus / (2.0 * (1.0 + poisson_ratio))
     return math.pi * radius * math.sqrt(density / shear) / (0.1631 * poisson_ratio + 0.8766)
 

@@ -58,6 +58,7 @@ from ..materials import mix_wall
 from ..model import NUMPY_TYPES, PAIR_COLUMNS
 from ..simulator import Simulator
 from .drawdown import (
+    PRESETS,
     DrawdownConfig,
     RunInfo,
     _regions,
@@ -609,8 +610,6 @@ def build_drawdown_batch(configs, laws=None, *, device=None, precision="float32"
 
 
 # ---------------------------------------------------------------------------------------------- sweep runner
-#: Scene presets of the sweep runner (as ``warp-dem drawdown --preset``).
-PRESETS = {"paper": {}, "quick": {"coarse_graining": 2.25, "end_time": 2.5}}
 
 #: Defaults of the case fields the runner uses when a case leaves them unset (the study's best values).
 CASE_DEFAULTS = {"ced": 18e5, "surface_tension": 1.8, "rolling_friction": 0.2}

@@ -39,6 +39,7 @@ from ..builder import ModelBuilder
 from ..errors import SimulationUnstable, require
 from ..laws import SJKR, ContactLaw, EasoBridge
 from ..materials import Material
+from ..metrics import Region
 from ..simulator import Simulator
 from .packing import (
     default_cache_dir,
@@ -49,16 +50,9 @@ from .packing import (
     save_packing,
 )
 
-try:  # the metrics package provides the region type used everywhere else
-    from ..metrics import Region
-except ImportError:  # pragma: no cover - only while metrics is not installed
-
-    @dataclass(frozen=True)
-    class Region:
-        """Axis-aligned box [m] (fallback while ``warp_dem.metrics`` is unavailable)."""
-
-        lower: tuple
-        upper: tuple
+#: Scene presets (``warp-dem drawdown --preset``, the sweep runner): DrawdownConfig overrides.
+#: quick: 27,000 / 2.5^3 = 1,728 particles in the same box, a few minutes on one CPU core.
+PRESETS = {"paper": {}, "quick": {"coarse_graining": 2.5, "end_time": 2.5}}
 
 
 @dataclass(frozen=True)
