@@ -429,38 +429,15 @@ def run_drawdown(args) -> int:
 
     def finish():
         add_snapshot(f"final, t = {dd.time:.2f} s", dd.time, sim.positions(), sim.velocities())
-        final = snapshots[-1]
-        dist = {name: metrics.contact_number_distribution(sim, reg, max_k=16)
-                for name, reg in (("system", None), ("upper", dd.upper), ("lower", dd.lower))}
-        peaks = {name: metrics.n_peak(d) for name, d in dist.items()}
+        from .scenes.batch import POROSITY_HALF_EXTENT, SUMMARY_MAX_K, drawdown_summary
+
+        summary = drawdown_summary(sim, config, upper=dd.upper, lower=dd.lower, series=series,
+                                   positions=sim.positions(), velocities=sim.velocities())
         d_max = 2.0 * float(radii.max())
         zf = -config.lower_drop
-        por_region = metrics.Region((-0.095, -0.084, zf), (0.095, 0.084, zf + d_max))
-        porosity_lower = metrics.porosity(sim, por_region)
-        flow = metrics.flow_time(series["time"], series["mass_upper"], series["m0"])
-        shear, repose = final["shear"], final["repose"]
-        summary = {
-            "shear_angle_deg": shear["chord_deg"],
-            "shear_angle_fit_deg": shear["fit_deg"],
-            "shear_angle_left_deg": shear["left"]["chord_deg"],
-            "shear_angle_right_deg": shear["right"]["chord_deg"],
-            "angle_of_repose_deg": repose["aor_deg"],
-            "angle_of_repose_left_deg": repose["left"]["angle_deg"],
-            "angle_of_repose_right_deg": repose["right"]["angle_deg"],
-            "heap_height_m": repose["heap_height"],
-            "flow_time_s": flow,
-            "mass_loss": float(series["mass_loss"][-1]),
-            "volume_loss": float(series["volume_loss"][-1]),
-            "deformation_index": float(series["deformation_index"][-1]),
-            "bulk_density_upper_initial": float(series["bulk_density_upper"][0]),
-            "n_peak": peaks["system"],
-            "n_peak_upper": peaks["upper"],
-            "n_peak_lower": peaks["lower"],
-            "n_ca_all": float(series["n_ca_all"][-1]),
-            "porosity_lower": porosity_lower,
-            "porosity_region": {"lower": por_region.lower, "upper": por_region.upper},
-            "initial_fill_height_m": series["H0"],
-            "initial_upper_mass_kg": series["m0"],
+        hx, hy = POROSITY_HALF_EXTENT
+        summary.update({
+            "porosity_region": {"lower": (-hx, -hy, zf), "upper": (hx, hy, zf + d_max)},
             "particle_count": dd.model.particle_count,
             "steps": sim.step_count - round(t_open / dt),
             "simulated_time_s": info.time,
@@ -481,7 +458,10 @@ def run_drawdown(args) -> int:
             "law": law_to_dict(dd.law),
             "config": config.to_dict(),
             "command": sys.argv,
-        }
+        })
+        dist = {name: metrics.contact_number_distribution(sim, reg, max_k=SUMMARY_MAX_K)
+                for name, reg in (("system", None), ("upper", dd.upper), ("lower", dd.lower))}
+        peaks = {"system": summary["n_peak"], "upper": summary["n_peak_upper"], "lower": summary["n_peak_lower"]}
         from .io import plots
 
         title = f"{args.model.upper()} ({_strength_text(args)}, mu_r {args.rolling_friction:g}), {args.preset} preset"
@@ -496,8 +476,8 @@ def run_drawdown(args) -> int:
         summary["wall_time_s"] = time.perf_counter() - t_start
         results.write_summary(out / "summary.json", summary)
         _log(f"mass loss {summary['mass_loss'] * 100:.1f}%, SA {_fmt(summary['shear_angle_deg'])} deg, "
-             f"AoR {_fmt(summary['angle_of_repose_deg'])} deg, flow time {_fmt(flow, 2)} s, "
-             f"n_peak {_fmt(summary['n_peak'], 2)}, porosity {_fmt(porosity_lower, 3)}; "
+             f"AoR {_fmt(summary['angle_of_repose_deg'])} deg, flow time {_fmt(summary['flow_time_s'], 2)} s, "
+             f"n_peak {_fmt(summary['n_peak'], 2)}, porosity {_fmt(summary['porosity_lower'], 3)}; "
              f"{summary['wall_time_s']:.0f} s wall; results in {out}")
 
     try:

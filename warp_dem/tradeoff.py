@@ -724,14 +724,9 @@ TWO_BODY_PANELS = [
 
 
 def _drawdown_regions(config, upper_height):
-    from .metrics import Region
+    from .scenes.drawdown import _regions
 
-    d1 = config.diameter_range[1]
-    upper = Region((-config.upper_width / 2, -config.upper_depth / 2, 0.0),
-                   (config.upper_width / 2, config.upper_depth / 2, upper_height + d1))
-    lower = Region((-config.lower_width / 2, -config.lower_depth / 2, -config.lower_drop - d1),
-                   (config.lower_width / 2, config.lower_depth / 2, 0.0))
-    return upper, lower
+    return _regions(config, upper_height)
 
 
 def settle_drawdown(config, law, *, device="cpu", precision="float64", sim_options=None, log=None):

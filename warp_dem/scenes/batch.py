@@ -64,6 +64,7 @@ from .drawdown import (
     _regions,
     drawdown_walls,
     settled_packing,
+    step_with_gate,
 )
 
 #: DrawdownConfig fields every world of a batch shares (walls, gate motion, time step, relaxation).
@@ -271,17 +272,7 @@ class DrawdownBatch:
 
     def step(self, steps, progress=None):
         """Advance ``steps`` steps, stopping the gate at the step it has cleared the slot."""
-        remaining = int(steps)
-        while remaining > 0:
-            n = remaining
-            stop = self._gate_stop_step
-            if stop is not None and self.sim.step_count < stop:
-                n = min(n, stop - self.sim.step_count)
-            self.sim.step(n, progress=progress)
-            remaining -= n
-            if stop is not None and self.sim.step_count >= stop:
-                self.sim.set_wall_velocity(self.gate, (0.0, 0.0, 0.0))
-                self._gate_stop_step = None
+        self._gate_stop_step = step_with_gate(self.sim, self.gate, self._gate_stop_step, steps, progress)
 
     def _attach_recorders(self, every):
         from ..io import results

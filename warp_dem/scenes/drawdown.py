@@ -375,17 +375,7 @@ class Drawdown:
 
     def step(self, steps, progress=None):
         """Advance ``steps`` steps, stopping the gate at the step it has cleared the slot."""
-        remaining = int(steps)
-        while remaining > 0:
-            n = remaining
-            stop = self._gate_stop_step
-            if stop is not None and self.sim.step_count < stop:
-                n = min(n, stop - self.sim.step_count)
-            self.sim.step(n, progress=progress)
-            remaining -= n
-            if stop is not None and self.sim.step_count >= stop:
-                self.sim.set_wall_velocity(self.gate, (0.0, 0.0, 0.0))
-                self._gate_stop_step = None
+        self._gate_stop_step = step_with_gate(self.sim, self.gate, self._gate_stop_step, steps, progress)
 
     def run(self, end_time=None, *, interval=None, on_interval=None, progress=None) -> RunInfo:
         """Open the gate (if not yet open) and run until the system is at rest or ``end_time``.
@@ -468,6 +458,24 @@ class Drawdown:
         dd.peak_kinetic_energy = float(state.get("peak_kinetic_energy", 0.0))
         dd.quiet_since = state.get("quiet_since")
         return dd
+
+
+def step_with_gate(sim, gate, stop_step, steps, progress=None):
+    """Advance ``steps`` steps, stopping wall ``gate`` on the step ``stop_step`` (None: it is not moving).
+
+    Returns the stop step still pending (None once the gate has stopped).
+    """
+    remaining = int(steps)
+    while remaining > 0:
+        n = remaining
+        if stop_step is not None and sim.step_count < stop_step:
+            n = min(n, stop_step - sim.step_count)
+        sim.step(n, progress=progress)
+        remaining -= n
+        if stop_step is not None and sim.step_count >= stop_step:
+            sim.set_wall_velocity(gate, (0.0, 0.0, 0.0))
+            stop_step = None
+    return stop_step
 
 
 def _regions(config, upper_height):
