@@ -182,7 +182,8 @@ def report(args):
     for e in ok:
         c = e["case"]
         per_case.append({"model": case_label(e)[0], "ced": float(c.get("ced") or 0.0),
-                         "surface_tension": float(c.get("surface_tension") or 0.0), "mu_r": c["rolling_friction"], **{k: v for k, v in e.items() if k != "case"}})
+                         "surface_tension": float(c.get("surface_tension") or 0.0), "mu_r": c["rolling_friction"],
+                         **{k: v for k, v in e.items() if k != "case"}})
     (docs / "validation.json").write_text(json.dumps(_jsonable(per_case), indent=1))
 
     # SA and AoR against cohesion (Fig. 4 and Fig. 18 trends).
