@@ -88,7 +88,8 @@ def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bo
             if delta > zero:
                 if wp.static(paper_area):
                     return pi * r_eff * delta * strength, 0
-                return t.sphere_intersection_area(d, r_a, r_b) * strength, 0
+                else:
+                    return t.sphere_intersection_area(d, r_a, r_b) * strength, 0
             return zero, 0
         if wp.static(is_elb):
             volume = pair_bridge_volume(r_a, r_b, liquid_a, liquid_b)
@@ -110,7 +111,8 @@ def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bo
             if delta > zero:
                 if wp.static(paper_area):
                     return pi * r_a * delta * strength, 0
-                return t.plane_cap_area(delta, r_a) * strength, 0
+                else:
+                    return t.plane_cap_area(delta, r_a) * strength, 0
             return zero, 0
         if wp.static(is_elb):
             volume = half * liquid_a
