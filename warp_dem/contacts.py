@@ -56,12 +56,12 @@ class ContactBuffers:
             setattr(self, prefix + "bridge", self._history(cap, wp.int32, self.bridges))
 
     def _allocate_walls(self):
+        # Wall slots are updated in place by the rebuild (no scratch half): each thread owns its own.
         size = self.particle_count * self.wall_slots
-        for prefix in ("", "scratch_"):
-            setattr(self, prefix + "wall_wall", wp.full(size, -1, dtype=wp.int32, device=self.device))
-            setattr(self, prefix + "wall_spring", wp.zeros(size, dtype=self.vec3, device=self.device))
-            setattr(self, prefix + "wall_roll", self._history(size, self.vec3, self.rolling))
-            setattr(self, prefix + "wall_bridge", self._history(size, wp.int32, self.bridges))
+        self.wall_wall = wp.full(size, -1, dtype=wp.int32, device=self.device)
+        self.wall_spring = wp.zeros(size, dtype=self.vec3, device=self.device)
+        self.wall_roll = self._history(size, self.vec3, self.rolling)
+        self.wall_bridge = self._history(size, wp.int32, self.bridges)
 
     def grow_pairs(self, capacity):
         """Reallocate pair buffers with a larger capacity; the current list is kept."""
@@ -76,9 +76,9 @@ class ContactBuffers:
         """Make the freshly built scratch lists current (device copies, capturable)."""
         wp.copy(self.offset, self.scratch_offset)
         wp.copy(self.count, self.scratch_count)
-        for name in PAIR_ARRAYS + tuple("wall_" + n for n in WALL_ARRAYS):
+        for name in PAIR_ARRAYS:
             dst = getattr(self, name)
-            if dst.shape[0] > 1 or name in ("neighbor", "spring", "wall_wall", "wall_spring"):
+            if dst.shape[0] > 1 or name in ("neighbor", "spring"):
                 wp.copy(dst, getattr(self, "scratch_" + name))
 
     def arrays(self) -> dict:

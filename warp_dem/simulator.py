@@ -290,9 +290,7 @@ class Simulator:
                   inputs=[self.x, m.particle_radius, self.particle_liquid, self.particle_theta, m.wall_count,
                           m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal, self.wall_offset, m.wall_cohesive,
                           self.wall_theta, self._scalar(self.cap_factor), self._scalar(self.skin), c.wall_slots,
-                          c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge,
-                          c.scratch_wall_wall, c.scratch_wall_spring, c.scratch_wall_roll, c.scratch_wall_bridge,
-                          self.status], device=self.device)
+                          c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge, self.status], device=self.device)
         c.commit_scratch()
         wp.copy(self.x_ref, self.x)
         wp.copy(self.wall_offset_ref, self.wall_offset)
@@ -654,6 +652,35 @@ class Simulator:
         j = np.concatenate([nb[o:o + k] for o, k in zip(offs, cnt)]) if cnt.sum() else np.zeros(0, int)
         keep = i < j
         return np.stack([i[keep], j[keep]], axis=1)
+
+    def memory_report(self) -> dict:
+        """Device bytes held by this simulator and its model, by group, and per particle.
+
+        Counts every Warp array reachable from the model, the state, the contact buffers (both
+        halves of the double buffer), the cell list and the health monitor; mesh BVHs and the
+        memory pool's slack are not included.
+
+        Returns:
+            dict: ``{"model": B, "state": B, "contacts": B, "cells": B, "other": B, "total": B,
+            "per_particle": B / N}`` in bytes.
+        """
+        seen = set()
+
+        def size(obj):
+            total = 0
+            for value in vars(obj).values():
+                if isinstance(value, wp.array) and id(value) not in seen:
+                    seen.add(id(value))
+                    total += value.capacity
+            return total
+
+        groups = {"model": size(self.model), "contacts": size(self.contacts),
+                  "cells": size(self.cells) + size(self.cells._scan) + size(self.pair_scan)}
+        groups["state"] = size(self)
+        groups["other"] = size(self.health) if getattr(self, "health", None) is not None else 0
+        groups["total"] = sum(groups.values())
+        groups["per_particle"] = groups["total"] / self.model.particle_count
+        return groups
 
     def kinetic_energy(self) -> float:
         """Translational plus rotational kinetic energy [J] (host reduction; metrics has a device one)."""

@@ -179,6 +179,33 @@ def make_detection_kernels(scalar, law_key: tuple):
             if wp.static(has_bridges):
                 new_bridge[c] = bridge
 
+    @wp.func
+    def wall_candidate(x_i: vec3, r_i: scalar, particle_liquid: wp.array(dtype=scalar),
+                       particle_theta: wp.array(dtype=scalar), i: int, w: int, wall_kind: wp.array(dtype=wp.int32),
+                       wall_mesh: wp.array(dtype=wp.uint64), wall_point: wp.array(dtype=vec3),
+                       wall_normal: wp.array(dtype=vec3), wall_offset: wp.array(dtype=vec3),
+                       wall_cohesive: wp.array(dtype=wp.int32), wall_theta: wp.array(dtype=scalar),
+                       cap_factor: scalar, skin: scalar) -> bool:
+        """True if wall w is within the particle's reach (radius + bridge range) plus the skin."""
+        reach = zero
+        if wp.static(has_bridges):
+            if wall_cohesive[w] != 0:
+                reach = wall_range(r_i, particle_liquid[i], particle_theta[i], wall_theta[w], cap_factor)
+        limit = r_i + reach + skin
+        dist, n, found = wall_distance(wall_kind[w], wall_mesh[w], wall_point[w], wall_normal[w], wall_offset[w],
+                                       x_i, limit)
+        return found and dist < limit
+
+    @wp.func
+    def clear_slot(slot: int, slot_wall: wp.array(dtype=wp.int32), slot_spring: wp.array(dtype=vec3),
+                   slot_roll: wp.array(dtype=vec3), slot_bridge: wp.array(dtype=wp.int32)):
+        slot_wall[slot] = -1
+        slot_spring[slot] = vec3(zero, zero, zero)
+        if wp.static(rolling):
+            slot_roll[slot] = vec3(zero, zero, zero)
+        if wp.static(has_bridges):
+            slot_bridge[slot] = 0
+
     @wp.kernel(module="unique", enable_backward=False)
     def rebuild_wall_slots(
         x_in: wp.array(dtype=vec3),
@@ -196,57 +223,43 @@ def make_detection_kernels(scalar, law_key: tuple):
         cap_factor: scalar,
         skin: scalar,
         wall_slots: wp.int32,
-        old_wall: wp.array(dtype=wp.int32),
-        old_spring: wp.array(dtype=vec3),
-        old_roll: wp.array(dtype=vec3),
-        old_bridge: wp.array(dtype=wp.int32),
         slot_wall: wp.array(dtype=wp.int32),
         slot_spring: wp.array(dtype=vec3),
         slot_roll: wp.array(dtype=vec3),
         slot_bridge: wp.array(dtype=wp.int32),
         status: wp.array(dtype=wp.int32),
     ):
-        """Candidate walls within reach + skin, in wall order; history kept for walls kept."""
+        """Candidate walls within reach + skin, updated in place (each thread owns its slots).
+
+        A wall that stays a candidate keeps its slot and history; a wall that is no longer one frees
+        its slot; a new candidate takes the first free slot with zero history.
+        """
         i = wp.tid()
         x_i = x_in[i]
         r_i = particle_radius[i]
         base = i * wall_slots
-        filled = int(0)
+        for k in range(wall_slots):
+            w = slot_wall[base + k]
+            if w >= 0:
+                if not wall_candidate(x_i, r_i, particle_liquid, particle_theta, i, w, wall_kind, wall_mesh,
+                                      wall_point, wall_normal, wall_offset, wall_cohesive, wall_theta, cap_factor,
+                                      skin):
+                    clear_slot(base + k, slot_wall, slot_spring, slot_roll, slot_bridge)
         for w in range(wall_count):
-            reach = zero
-            if wp.static(has_bridges):
-                if wall_cohesive[w] != 0:
-                    reach = wall_range(r_i, particle_liquid[i], particle_theta[i], wall_theta[w], cap_factor)
-            limit = r_i + reach + skin
-            dist, n, found = wall_distance(wall_kind[w], wall_mesh[w], wall_point[w], wall_normal[w], wall_offset[w],
-                                           x_i, limit)
-            if found and dist < limit:
-                if filled >= wall_slots:
-                    status[STATUS_WALL_OVERFLOW] = 1
-                else:
-                    spring = vec3(zero, zero, zero)
-                    roll = vec3(zero, zero, zero)
-                    bridge = int(0)
-                    for k in range(wall_slots):
-                        if old_wall[base + k] == w:
-                            spring = old_spring[base + k]
-                            if wp.static(rolling):
-                                roll = old_roll[base + k]
-                            if wp.static(has_bridges):
-                                bridge = old_bridge[base + k]
-                    slot_wall[base + filled] = w
-                    slot_spring[base + filled] = spring
-                    if wp.static(rolling):
-                        slot_roll[base + filled] = roll
-                    if wp.static(has_bridges):
-                        slot_bridge[base + filled] = bridge
-                    filled += 1
-        for k in range(filled, wall_slots):
-            slot_wall[base + k] = -1
-            slot_spring[base + k] = vec3(zero, zero, zero)
-            if wp.static(rolling):
-                slot_roll[base + k] = vec3(zero, zero, zero)
-            if wp.static(has_bridges):
-                slot_bridge[base + k] = 0
+            if wall_candidate(x_i, r_i, particle_liquid, particle_theta, i, w, wall_kind, wall_mesh, wall_point,
+                              wall_normal, wall_offset, wall_cohesive, wall_theta, cap_factor, skin):
+                present = bool(False)
+                free = int(-1)
+                for k in range(wall_slots):
+                    if slot_wall[base + k] == w:
+                        present = True
+                    if free < 0 and slot_wall[base + k] < 0:
+                        free = k
+                if not present:
+                    if free < 0:
+                        status[STATUS_WALL_OVERFLOW] = 1
+                    else:
+                        clear_slot(base + free, slot_wall, slot_spring, slot_roll, slot_bridge)
+                        slot_wall[base + free] = w
 
     return list_neighbors, carry_pair_history, rebuild_wall_slots
