@@ -28,6 +28,10 @@ import numpy as np
 ELB_ST = (0.0, 0.3, 0.75, 1.0, 1.5, 1.8, 2.0)  # N/m
 SJKR_CED = (0.0, 5e5, 10e5, 15e5, 18e5)  # J/m^3
 ROLLING = (0.1, 0.2, 0.3)
+# SJKR contact-area rule of the study: "paper" (a = sqrt(R* delta)) reproduces the study's SJKR row (it
+# drains: 48% in the quick preset on CPU); the exact intersection circle (twice the force) blocks the
+# slot (2.5%). See docs/validation.md.
+SJKR_AREA = "paper"
 BEST = {"hertz": ("elb", 0.0), "elb": ("elb", 1.8), "sjkr": ("sjkr", 18e5)}  # the study's best-fit cases, mu_r 0.2
 
 # Table 2 of the study (final stage): experiment, ELB (ST 1.8, mu_r 0.2), SJKR (CED 18e5, mu_r 0.2).
@@ -39,7 +43,7 @@ TABLE2 = {
 }
 
 
-def study_cases(smoke=False, overrides=None, rolling=ROLLING, preset="paper", strengths=None):
+def study_cases(smoke=False, overrides=None, rolling=ROLLING, preset="paper", strengths=None, sjkr_area=SJKR_AREA):
     """The study's case list as warp_dem.sweep.Case objects (ELB batch first, then SJKR)."""
     from warp_dem.sweep import Case
 
@@ -50,7 +54,8 @@ def study_cases(smoke=False, overrides=None, rolling=ROLLING, preset="paper", st
         st, ced, mu, preset = (0.0, 1.8), (0.0, 18e5), (0.2,), "quick"
     elb = [Case(model="elb", surface_tension=s, rolling_friction=m, preset=preset, overrides=over)
            for s in st for m in mu]
-    sjkr = [Case(model="sjkr", ced=c, rolling_friction=m, preset=preset, overrides=over) for c in ced for m in mu]
+    sjkr_over = dict(over, area=sjkr_area)
+    sjkr = [Case(model="sjkr", ced=c, rolling_friction=m, preset=preset, overrides=sjkr_over) for c in ced for m in mu]
     return elb, sjkr
 
 
@@ -87,7 +92,8 @@ def run(args):
     strengths = None
     if args.subset:
         strengths = ((0.0, 1.8, 2.0), (18e5,))
-    elb, sjkr = study_cases(args.smoke, over, [float(v) for v in args.rolling.split(",")], args.preset, strengths)
+    elb, sjkr = study_cases(args.smoke, over, [float(v) for v in args.rolling.split(",")], args.preset, strengths,
+                            args.sjkr_area)
     record = {"device": str(wp.get_device(args.device)), "warp": wp.__version__, "overrides": over,
               "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "batches": [], "cases": []}
 
@@ -153,9 +159,21 @@ def print_table(record):
               f"{(e.get('angle_of_repose_deg') or float('nan')):6.1f} {(e.get('flow_time_s') or float('nan')):7.2f}")
 
 
-def find(record, model, value, mu_r=0.2):
+def area_of(case):
+    """SJKR area rule of a case ("intersection" when not overridden, the library default)."""
+    return (case.get("overrides") or {}).get("area", "intersection") if case["model"] == "sjkr" else ""
+
+
+def usable(entry, model):
+    """True unless an SJKR case uses the other area rule (figures show the study's rule only)."""
+    return model != "sjkr" or area_of(entry["case"]) == SJKR_AREA
+
+
+def find(record, model, value, mu_r=0.2, area=SJKR_AREA):
     for e in record["cases"]:
         c = e["case"]
+        if model == "sjkr" and area_of(c) != area:
+            continue
         if c["model"] == model and abs(strength(c) - value) < 1e-9 and abs(c["rolling_friction"] - mu_r) < 1e-9:
             return e
     return None
@@ -172,7 +190,7 @@ def report(args):
     import matplotlib.pyplot as plt
 
     src = pathlib.Path(args.dir)
-    record = json.loads((src / "study.json").read_text())
+    record = json.loads((src if src.is_file() else src / "study.json").read_text())
     docs = pathlib.Path(args.docs)
     docs.mkdir(parents=True, exist_ok=True)
     ok = [e for e in record["cases"] if "error" not in e]
@@ -190,9 +208,12 @@ def report(args):
     fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharey="row")
     for col, model, xlabel, scale in ((0, "elb", "ST [N/m]", 1.0), (1, "sjkr", "CED [1e5 J/m$^3$]", 1e-5)):
         for mu in sorted({e["case"]["rolling_friction"] for e in ok}):
-            rows = sorted((strength(e["case"]) * scale, _num(e.get("shear_angle_deg")),
-                           _num(e.get("angle_of_repose_deg"))) for e in ok
-                          if e["case"]["model"] == model and e["case"]["rolling_friction"] == mu)
+            members = [e for e in ok if e["case"]["model"] == model and e["case"]["rolling_friction"] == mu
+                       and usable(e, model)]
+            if model == "sjkr" and members and not any(strength(e["case"]) == 0 for e in members):
+                members += [e for e in ok if case_label(e)[0] == "hertz" and e["case"]["rolling_friction"] == mu]
+            rows = sorted((strength(e["case"]) * scale if e["case"]["model"] == model else 0.0,
+                           _num(e.get("shear_angle_deg")), _num(e.get("angle_of_repose_deg"))) for e in members)
             if not rows:
                 continue
             x, sa, aor = np.array(rows).T
@@ -236,7 +257,8 @@ def report(args):
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for model, scale, name in (("elb", 1.0, "ELB: ST [N/m]"), ("sjkr", 1e-5, "SJKR: CED [1e5 J/m$^3$]")):
         rows = sorted((strength(e["case"]) * scale, _num(e.get("porosity_lower")), _num(e.get("n_peak")))
-                      for e in ok if e["case"]["model"] == model and e["case"]["rolling_friction"] == 0.2)
+                      for e in ok if e["case"]["model"] == model and e["case"]["rolling_friction"] == 0.2
+                      and usable(e, model))
         if rows:
             x, por, npk = np.array(rows).T
             axes[0].plot(x, por, "o-", label=name)
@@ -251,6 +273,9 @@ def report(args):
     plt.close(fig)
 
     write_markdown(record, docs)
+    if args.notes:
+        with open(docs / "validation.md", "a") as f:
+            f.write("\n" + pathlib.Path(args.notes).read_text())
     print(f"wrote {docs / 'validation.md'}, validation.json and 3 figures")
     return 0
 
@@ -289,7 +314,7 @@ def write_markdown(record, docs):
                   f"{_num(hz.get('shear_angle_deg')):.1f} deg, AoR {_num(hz.get('angle_of_repose_deg')):.1f} deg."]
     lines += ["", "## All cases", "",
               "| model | CED [J/m^3] | ST [N/m] | mu_r | mass loss | SA [deg] | AoR [deg] | flow time [s] | porosity "
-              "| n_peak | stop |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+              "| n_peak | stop | SJKR area |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|"]
     for e in record["cases"]:
         c = e["case"]
         if "error" in e:
@@ -301,7 +326,7 @@ def write_markdown(record, docs):
                      f"{c['rolling_friction']:g} | {_num(e.get('mass_loss')):.3f} | "
                      f"{_num(e.get('shear_angle_deg')):.1f} | {_num(e.get('angle_of_repose_deg')):.1f} | "
                      f"{_num(e.get('flow_time_s')):.2f} | {_num(e.get('porosity_lower')):.3f} | "
-                     f"{_num(e.get('n_peak')):.2f} | {e.get('stop_reason', '')} |")
+                     f"{_num(e.get('n_peak')):.2f} | {e.get('stop_reason', '')} | {area_of(c)} |")
     lines += ["", "![SA and AoR against cohesion](validation_angles.png)", "",
               "![Time series of the best-fit cases](validation_series.png)", "",
               "![Porosity and n_peak against cohesion](validation_fabric.png)", ""]
@@ -321,11 +346,14 @@ def main(argv=None):
     r.add_argument("--preset", default="paper", choices=("paper", "quick"), help="scene preset (quick: coarse-grained)")
     r.add_argument("--subset", action="store_true",
                    help="only the best-fit cases: ELB ST 0, 1.8, 2.0 and SJKR CED 18e5 (a CPU-sized study)")
+    r.add_argument("--sjkr-area", default=SJKR_AREA, choices=("paper", "intersection"),
+                   help="SJKR contact-area rule (default: the one that reproduces the study)")
     r.add_argument("--skip-single", action="store_true", help="skip the single-case timing")
     r.add_argument("--smoke", action="store_true", help="tiny CPU check of the pipeline")
     rep = sub.add_parser("report", help="write docs/validation.md, validation.json and figures from DIR")
-    rep.add_argument("dir")
+    rep.add_argument("dir", help="the run's output directory (or its study.json)")
     rep.add_argument("--docs", default="docs")
+    rep.add_argument("--notes", default=None, help="markdown file appended to validation.md (the discussion)")
     args = p.parse_args(argv)
     return run(args) if args.command == "run" else report(args)
 
