@@ -33,10 +33,8 @@ if hasattr(wp, "LOG_WARNING"):  # Warp >= 1.19: module-load messages are INFO
     wp.config.log_level = wp.LOG_WARNING
 
 import warp_dem as wd  # noqa: E402
-from warp_dem import metrics  # noqa: E402
-from warp_dem.io import results  # noqa: E402
 from warp_dem.scenes import DrawdownConfig, build_drawdown, build_drawdown_batch  # noqa: E402
-from warp_dem.scenes.batch import PRESETS, RECORD_PERIOD, drawdown_summary  # noqa: E402
+from warp_dem.scenes.batch import PRESETS, run_drawdown_case  # noqa: E402
 
 ST_RANGE = (0.0, 2.0)  # surface tensions of the batch [N/m], the study's range
 
@@ -66,23 +64,7 @@ def run_single(config, device, precision):
     build_s = time.perf_counter() - t0
     sim = dd.sim
     t0 = time.perf_counter()
-    every = max(1, round(RECORD_PERIOD / sim.dt))
-    pad = (-(sim.step_count + 1)) % every
-    if pad:
-        dd.step(pad)
-    bins = results.profile_bins(config.upper_width, 2.0 * float(dd.model.radius_host.mean()))
-    rec = metrics.Recorder(sim, every=every, capacity=int(math.ceil(config.end_time / (every * sim.dt))) + 8,
-                           regions=dict(upper=dd.upper, lower=dd.lower),
-                           profile=dict(x_min=-config.upper_width / 2, x_max=config.upper_width / 2, bins=bins,
-                                        region="upper"))
-    dd.step(1)
-    dd.open_gate()
-    info = dd.run(interval=every)
-    series = results.derive_series(rec.arrays(), depth=config.upper_depth,
-                                   slot_edges=(-config.slot_width / 2, config.slot_width / 2),
-                                   t_open=dd.gate_open_time)
-    summary = drawdown_summary(sim, config, upper=dd.upper, lower=dd.lower, series=series,
-                               positions=sim.positions(), velocities=sim.velocities())
+    info, series, summary = run_drawdown_case(dd)
     wall = time.perf_counter() - t0
     n = dd.model.particle_count
     settle = dict(dd.settle_info)

@@ -8,9 +8,8 @@ import pytest
 
 import warp_dem as wd
 from warp_dem import metrics
-from warp_dem.io import results
 from warp_dem.scenes import DrawdownConfig, build_drawdown, build_drawdown_batch
-from warp_dem.scenes.batch import RECORD_PERIOD, check_batch, drawdown_summary
+from warp_dem.scenes.batch import check_batch, run_drawdown_case
 
 # ~150 particles per world: a narrow box, coarse-grained x2.25, a short settle and a short run. The
 # wall height is given so that packings of other seeds share the walls with the single runs.
@@ -46,22 +45,7 @@ def _single(config, law):
     dd = build_drawdown(config, law, device="cpu")
     sim = dd.sim
     x_built = sim.positions()
-    every = max(1, round(RECORD_PERIOD / sim.dt))
-    pad = (-(sim.step_count + 1)) % every
-    if pad:
-        dd.step(pad)
-    bins = results.profile_bins(config.upper_width, 2.0 * float(dd.model.radius_host.mean()))
-    rec = metrics.Recorder(sim, every=every, capacity=64, regions=dict(upper=dd.upper, lower=dd.lower),
-                           profile=dict(x_min=-config.upper_width / 2, x_max=config.upper_width / 2, bins=bins,
-                                        region="upper"))
-    dd.step(1)
-    dd.open_gate()
-    info = dd.run(interval=every)
-    series = results.derive_series(rec.arrays(), depth=config.upper_depth,
-                                   slot_edges=(-config.slot_width / 2, config.slot_width / 2),
-                                   t_open=dd.gate_open_time)
-    summary = drawdown_summary(sim, config, upper=dd.upper, lower=dd.lower, series=series,
-                               positions=sim.positions(), velocities=sim.velocities())
+    info, series, summary = run_drawdown_case(dd, capacity=64)
     return dd, x_built, info, series, summary
 
 

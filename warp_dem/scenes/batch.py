@@ -222,6 +222,46 @@ def drawdown_summary(sim, config, *, upper, lower, series, positions, velocities
     }
 
 
+def run_drawdown_case(dd, *, capacity=None):
+    """Run one built :class:`~warp_dem.scenes.Drawdown` with the procedure of ``warp-dem drawdown``.
+
+    A device recorder samples every :data:`RECORD_PERIOD` of simulated time with one sample on the
+    gate-opening step; the gate opens; the run goes until rest or ``end_time``; the final metrics
+    come from :func:`drawdown_summary`. The batch runs each world the same way, so a world of a
+    batch and the same scene run alone give the same numbers.
+
+    Args:
+        dd: The scene from :func:`~warp_dem.scenes.build_drawdown` (gate closed).
+        capacity: Recorder rows (default: enough for ``end_time``).
+
+    Returns:
+        (info, series, summary): the :class:`~warp_dem.scenes.RunInfo`, the derived time series and
+        the summary dict.
+    """
+    from ..io import results
+
+    sim, config = dd.sim, dd.config
+    every = max(1, round(RECORD_PERIOD / sim.dt))
+    pad = (-(sim.step_count + 1)) % every
+    if pad:
+        dd.step(pad)
+    if capacity is None:
+        capacity = int(math.ceil(config.end_time / (every * sim.dt))) + 8
+    bins = results.profile_bins(config.upper_width, 2.0 * float(dd.model.radius_host.mean()))
+    rec = metrics.Recorder(sim, every=every, capacity=capacity, regions=dict(upper=dd.upper, lower=dd.lower),
+                           profile=dict(x_min=-config.upper_width / 2, x_max=config.upper_width / 2, bins=bins,
+                                        region="upper"))
+    dd.step(1)
+    dd.open_gate()
+    info = dd.run(interval=every)
+    series = results.derive_series(rec.arrays(), depth=config.upper_depth,
+                                   slot_edges=(-config.slot_width / 2, config.slot_width / 2),
+                                   t_open=dd.gate_open_time)
+    summary = drawdown_summary(sim, config, upper=dd.upper, lower=dd.lower, series=series,
+                               positions=sim.positions(), velocities=sim.velocities())
+    return info, series, summary
+
+
 @dataclass
 class DrawdownBatch:
     """Drawdown worlds in one model, settled, gates closed, ready to :meth:`run`.
@@ -704,4 +744,5 @@ drawdown_runner.batch_size = 64  # cases per call: one GPU job for the study's s
 
 
 __all__ = ["SHARED_FIELDS", "BatchWorldResult", "DrawdownBatch", "build_drawdown_batch", "case_scene", "check_batch",
-           "drawdown_runner", "drawdown_summary", "kinetic_energy", "law_structure", "settle_worlds"]
+           "drawdown_runner", "drawdown_summary", "kinetic_energy", "law_structure", "run_drawdown_case",
+           "settle_worlds"]
