@@ -92,6 +92,9 @@ def run(args):
     strengths = None
     if args.subset:
         strengths = ((0.0, 1.8, 2.0), (18e5,))
+    if args.st is not None or args.ced is not None:
+        strengths = (tuple(float(v) for v in args.st.split(",")) if args.st else (),
+                     tuple(float(v) for v in args.ced.split(",")) if args.ced else ())
     elb, sjkr = study_cases(args.smoke, over, [float(v) for v in args.rolling.split(",")], args.preset, strengths,
                             args.sjkr_area)
     record = {"device": str(wp.get_device(args.device)), "warp": wp.__version__, "overrides": over,
@@ -117,6 +120,8 @@ def run(args):
               f"(run {res.get('run_wall_time_s', float('nan')):.1f} s)", flush=True)
         save()
     for name, cases in (("elb", elb), ("sjkr", sjkr)):
+        if not cases:
+            continue
         t0 = time.perf_counter()
         results = drawdown_runner(cases, args.device)
         wall = time.perf_counter() - t0
@@ -346,6 +351,8 @@ def main(argv=None):
     r.add_argument("--preset", default="paper", choices=("paper", "quick"), help="scene preset (quick: coarse-grained)")
     r.add_argument("--subset", action="store_true",
                    help="only the best-fit cases: ELB ST 0, 1.8, 2.0 and SJKR CED 18e5 (a CPU-sized study)")
+    r.add_argument("--st", default=None, help="ELB surface tensions [N/m], comma-separated (replaces the study's)")
+    r.add_argument("--ced", default=None, help="SJKR energy densities [J/m^3], comma-separated (replaces the study's)")
     r.add_argument("--sjkr-area", default=SJKR_AREA, choices=("paper", "intersection"),
                    help="SJKR contact-area rule (default: the one that reproduces the study)")
     r.add_argument("--skip-single", action="store_true", help="skip the single-case timing")

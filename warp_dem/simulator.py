@@ -54,7 +54,6 @@ class Sampler:
         require(_is_real(every) and every >= 1 and every == int(every), "every", every, "an integer >= 1 step")
         self.callback = callback
         self.every = int(every)
-        self.flag = None
 
 
 class Simulator:
@@ -241,7 +240,7 @@ class Simulator:
         key = law.kernel_key()
         self._force_kernel = make_force_kernel(scalar, key)
         self._list_kernel, self._carry_kernel, self._wall_kernel = make_detection_kernels(scalar, key)
-        self._kick_drift, self._kick, self._advance_walls, self._count_step = make_integrators(scalar)
+        self._kick_drift, self._kick, self._advance_walls = make_integrators(scalar)
         self._last_status = np.zeros(STATUS_SIZE, dtype=np.int32)
 
         self._rebuild()
@@ -311,7 +310,8 @@ class Simulator:
             self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum, self.bridge_events,
         ], device=self.device)
 
-    def _step_once(self):
+    def _step_once(self, samplers=()):
+        """One velocity-Verlet step, then the ``samplers`` due after it (device work only)."""
         m = self.model
         g = self._vec3(*self.gravity)
         dt = self._scalar(self.dt)
@@ -327,30 +327,39 @@ class Simulator:
         self._compute_forces()
         wp.launch(self._kick, m.particle_count,
                   inputs=[m.particle_inv_mass, m.particle_inv_inertia, g, dt, self.v, self.w, self.force,
-                          self.torque], device=self.device)
-        wp.launch(self._count_step, 1, inputs=[self.step_counter], device=self.device)
-        for sampler in self.samplers:
-            wp.launch(_every_flag, 1, inputs=[self.step_counter, sampler.every, sampler.flag], device=self.device)
-            wp.capture_if(sampler.flag, on_true=sampler.callback)
+                          self.torque, self.step_counter], device=self.device)
+        for sampler in samplers:
+            sampler.callback()
+
+    def _sampler_schedule(self, steps):
+        """For each step of the next interval, the samplers due after it.
+
+        The schedule is known on the host (the step count at the start of the interval), so a
+        captured interval holds exactly the sampler work it needs: no per-step flag kernels or
+        conditional nodes.
+        """
+        s0 = self.step_count
+        return tuple(tuple(smp for smp in self.samplers if (s0 + k + 1) % smp.every == 0) for k in range(steps))
 
     def _run_interval(self, steps):
+        schedule = self._sampler_schedule(steps)
         if not self.use_graphs:
-            for _ in range(steps):
-                self._step_once()
+            for due in schedule:
+                self._step_once(due)
             return
-        graph = self._graphs.get(steps)
+        key = (steps, tuple(tuple(id(smp) for smp in due) for due in schedule))
+        graph = self._graphs.get(key)
         if graph is None:
             with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
-                for _ in range(steps):
-                    self._step_once()
-            graph = self._graphs[steps] = capture.graph
+                for due in schedule:
+                    self._step_once(due)
+            graph = self._graphs[key] = capture.graph
         wp.capture_launch(graph)
 
     # ------------------------------------------------------------------ public stepping
     def add_sampler(self, callback, every) -> Sampler:
         """Run ``callback()`` (device work only, no host sync) after every ``every``-th step."""
         sampler = Sampler(callback, every)
-        sampler.flag = wp.zeros(1, dtype=wp.int32, device=self.device)
         self.samplers.append(sampler)
         self._graphs.clear()
         return sampler
@@ -717,8 +726,5 @@ def _increment(counter: wp.array(dtype=wp.int32), index: int):
     counter[index] = counter[index] + 1
 
 
-@wp.kernel
-def _every_flag(step_counter: wp.array(dtype=wp.int32), every: int, flag: wp.array(dtype=wp.int32)):
-    flag[0] = wp.where(step_counter[0] % every == 0, 1, 0)
 
 

@@ -9,7 +9,7 @@ from ..model import vec3_type
 
 @functools.cache
 def make_integrators(scalar):
-    """Build (kick_drift, kick, advance_walls, count_step) kernels for ``scalar``."""
+    """Build (kick_drift, kick, advance_walls) kernels for ``scalar``."""
     vec3 = vec3_type(scalar)
     half = scalar(0.5)
     compensated = scalar == wp.float32
@@ -63,9 +63,12 @@ def make_integrators(scalar):
         w: wp.array(dtype=vec3),
         force_in: wp.array(dtype=vec3),
         torque_in: wp.array(dtype=vec3),
+        step_counter: wp.array(dtype=wp.int32),
     ):
-        """v(t+dt) = v(t+dt/2) + dt/2 a(t+dt)."""
+        """v(t+dt) = v(t+dt/2) + dt/2 a(t+dt); thread 0 also counts the step on the device."""
         i = wp.tid()
+        if i == 0:
+            step_counter[0] = step_counter[0] + 1
         v[i] = v[i] + (half * dt) * (force_in[i] * particle_inv_mass[i] + gravity)
         w[i] = w[i] + (half * dt * particle_inv_inertia[i]) * torque_in[i]
 
@@ -85,8 +88,4 @@ def make_integrators(scalar):
         if wp.length(offset - wall_offset_ref[k]) > half_skin:
             rebuild_flag[0] = 1
 
-    @wp.kernel(module="unique", enable_backward=False)
-    def count_step(step_counter: wp.array(dtype=wp.int32)):
-        step_counter[0] = step_counter[0] + 1
-
-    return kick_drift, kick, advance_walls, count_step
+    return kick_drift, kick, advance_walls
