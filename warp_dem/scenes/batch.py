@@ -63,6 +63,7 @@ from .drawdown import (
     RunInfo,
     _regions,
     drawdown_walls,
+    scene_bounds,
     settled_packing,
     step_with_gate,
 )
@@ -483,12 +484,12 @@ def _batch_model(configs, positions, radii, upper_height, device, precision):
     return model, walls
 
 
-def _batch_sim(model, laws, dt, sim_options):
+def _batch_sim(model, laws, dt, sim_options, bounds=None):
     """The simulator of a batched model: ``laws[0]``'s structure, each world's cohesion strength."""
     strength = None
     if laws[0].cohesion is not None:
         strength = np.array([law.cohesion.strength for law in laws], dtype=np.float64)
-    opts = dict(check_interval=100)  # as drawdown._make_sim
+    opts = dict(check_interval=100, bounds=bounds)  # as drawdown._make_sim
     opts.update(sim_options or {})
     return Simulator(model, laws[0], dt, (0.0, 0.0, -9.81), world_strength=strength, **opts)
 
@@ -532,7 +533,8 @@ def settle_worlds(items, *, device=None, precision="float32", sim_options=None, 
                 f"one model ...")
         model, _ = _batch_model(configs, [p[0] for *_, p in first], [p[1] for *_, p in first], max(heights), device,
                                 precision)
-        sim = _batch_sim(model, [law for *_, law in group], configs[0].time_step, sim_options)
+        sim = _batch_sim(model, [law for *_, law in group], configs[0].time_step, sim_options,
+                         scene_bounds(configs[0], max(heights)))
         dt = sim.dt
         interval = max(1, round(0.005 / dt))  # as drawdown._settle
         w_count = len(group)
@@ -630,7 +632,7 @@ def build_drawdown_batch(configs, laws=None, *, device=None, precision="float32"
                                 precision)
 
     run_laws = [cfg.scaled_law(law) for cfg, law in zip(configs, laws)]
-    sim = _batch_sim(model, run_laws, first.time_step, sim_options)
+    sim = _batch_sim(model, run_laws, first.time_step, sim_options, scene_bounds(first, upper_height))
     if first.relax_time > 0:
         sim.step(math.ceil(first.relax_time / sim.dt), progress=progress)
     upper, lower = _regions(first, upper_height)

@@ -495,10 +495,20 @@ def _make_sim(config, law, positions, radii, upper_height, device, precision, si
     for name, verts, tris in drawdown_walls(config, upper_height):
         walls[name] = builder.add_mesh_wall(verts, tris, wall_mat, cohesive=config.wall_cohesion, name=name)
     model = builder.finalize(device=device, precision=precision)
-    opts = dict(check_interval=100)
+    opts = dict(check_interval=100, bounds=scene_bounds(config, upper_height))
     opts.update(sim_options or {})
     sim = Simulator(model, law, config.time_step, (0.0, 0.0, -9.81), **opts)
     return model, sim, walls
+
+
+def scene_bounds(config, upper_height, margin=0.1):
+    """Box [m] the particle centres must stay in (the health check stops a run whose particles escape).
+
+    The walls' extent plus the gate's travel along x, enlarged by ``margin`` [m] on every side.
+    """
+    half_x = 0.5 * max(config.upper_width, config.lower_width) + config.gate_travel + margin
+    half_y = 0.5 * max(config.upper_depth, config.lower_depth) + margin
+    return ((-half_x, -half_y, -config.lower_drop - margin), (half_x, half_y, upper_height + margin))
 
 
 def _cohesionless(law: ContactLaw) -> ContactLaw:
