@@ -255,3 +255,26 @@ def test_bad_step_counts_name_the_parameter(steps):
     sim.step(10.0)  # an integral float is fine
     with pytest.raises(ValueError, match=r"^every="):
         sim.add_sampler(lambda: None, every=0)
+
+
+def test_energy_budget_is_per_world():
+    """A world that gains energy with no source fails even when another world of the batch is losing far
+    more potential energy: budgets are not pooled across worlds. World 0 is a falling lattice (its
+    potential-energy drop, about m g x 5 mm per particle, would hide a small gain elsewhere); world 1 is one
+    sphere at rest on the floor that is given 0.05 m/s by hand (1.25e-3 m J against a budget of about
+    5e-7 m J: a 2500 x gain, far past the 2 x limit)."""
+    mat = wd.Material(rolling_friction=0.2)
+    b = wd.ModelBuilder()
+    b.add_particles(lattice(5, 5, 4, origin=(0.0, 0.0, 0.005)), R, mat)
+    b.begin_world()
+    lone = b.add_particle((0.05, 0.05, R), R, mat)
+    b.add_plane((0, 0, 0), (0, 0, 1), RIGID)
+    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-5, check_interval=20,
+                       bounds=((-0.2, -0.2, -0.01), (0.2, 0.2, 0.3)))
+    sim.step(20)
+    v = sim.v.numpy()
+    v[lone] = (0.05, 0.0, 0.0)
+    sim.v.assign(v)
+    with pytest.raises(wd.SimulationUnstable, match="world 1") as err:
+        sim.step(200)
+    assert err.value.what == "energy"

@@ -71,6 +71,7 @@ FAILURE_ORDER = (FAIL_NON_FINITE, FAIL_OVERLAP, FAIL_BOUNDS, FAIL_ENERGY)  # the
 
 # Sums (float64): kinetic, potential, elastic, cohesion energy [J].
 SUM_KE, SUM_PE, SUM_EL, SUM_COH = range(4)
+SUM_SIZE = 4  # per world
 # Parameters and last values (float64).
 (P_KE0, P_PE0, P_EL0, P_FLOOR, P_BRIDGE_ENERGY, P_FACTOR, P_PE_MIN, P_WALL_V2, P_MASS,
  P_LAST_KE, P_LAST_PE, P_LAST_EL, P_LAST_GAIN, P_LAST_BUDGET) = range(14)
@@ -215,10 +216,11 @@ def make_health_kernels(scalar):
             om = wp.vec3d(wp.float64(w_in[i][0]), wp.float64(w_in[i][1]), wp.float64(w_in[i][2]))
             xd = wp.vec3d(wp.float64(x_i[0]), wp.float64(x_i[1]), wp.float64(x_i[2]))
             inertia = wp.float64(0.4) * m_i * wp.float64(r_i) * wp.float64(r_i)
-            wp.atomic_add(sums_out, SUM_KE, wp.float64(0.5) * (m_i * wp.dot(v, v) + inertia * wp.dot(om, om)))
-            wp.atomic_add(sums_out, SUM_PE, -m_i * wp.dot(gravity, xd))
-            wp.atomic_add(sums_out, SUM_EL, elastic)
-            wp.atomic_add(sums_out, SUM_COH, cohesion)
+            base = particle_world[i] * SUM_SIZE
+            wp.atomic_add(sums_out, base + SUM_KE, wp.float64(0.5) * (m_i * wp.dot(v, v) + inertia * wp.dot(om, om)))
+            wp.atomic_add(sums_out, base + SUM_PE, -m_i * wp.dot(gravity, xd))
+            wp.atomic_add(sums_out, base + SUM_EL, elastic)
+            wp.atomic_add(sums_out, base + SUM_COH, cohesion)
 
     @wp.kernel(module="unique", enable_backward=False)
     def finish_health(
@@ -231,41 +233,48 @@ def make_health_kernels(scalar):
         params: wp.array(dtype=wp.float64),
         status: wp.array(dtype=wp.int32),
     ):
+        # One thread per world: each world has its own energy budget, so one exploding world of a
+        # batch is not diluted by the others. Thread 0 also reports the per-particle checks.
+        world = wp.tid()
+        s = world * SUM_SIZE
+        q = world * PARAM_SIZE
         if status[STATUS_HEALTH] == 0:
             code = int(0)
-            if kinds[0] != 0:
-                code = code | FAIL_NON_FINITE
-            if kinds[1] != 0:
-                code = code | FAIL_OVERLAP
-            if kinds[2] != 0:
-                code = code | FAIL_BOUNDS
-            ke = sums[SUM_KE]
-            pe = sums[SUM_PE]
-            el = sums[SUM_EL]
-            v2 = params[P_WALL_V2]
+            if world == 0:
+                if kinds[0] != 0:
+                    code = code | FAIL_NON_FINITE
+                if kinds[1] != 0:
+                    code = code | FAIL_OVERLAP
+                if kinds[2] != 0:
+                    code = code | FAIL_BOUNDS
+            ke = sums[s + SUM_KE]
+            pe = sums[s + SUM_PE]
+            el = sums[s + SUM_EL]
+            v2 = params[q + P_WALL_V2]
             for k in range(wall_count):
                 v2 = wp.max(v2, wp.float64(wp.length_sq(wall_velocity[k])))
-            params[P_WALL_V2] = v2
-            pe_min = wp.min(params[P_PE_MIN], pe)
-            params[P_PE_MIN] = pe_min
-            gain = ke + pe + el - (params[P_KE0] + params[P_PE0] + params[P_EL0])
-            budget = (params[P_KE0] + params[P_EL0] + wp.max(params[P_PE0] - pe_min, wp.float64(0.0))
-                      + wp.float64(2.0) * params[P_MASS] * v2 + sums[SUM_COH]
-                      + params[P_BRIDGE_ENERGY] * wp.float64(bridge_events[0]) + params[P_FLOOR])
-            params[P_LAST_KE] = ke
-            params[P_LAST_PE] = pe
-            params[P_LAST_EL] = el
-            params[P_LAST_GAIN] = gain
-            params[P_LAST_BUDGET] = budget
-            if params[P_FACTOR] > wp.float64(0.0) and gain > params[P_FACTOR] * budget:
+            params[q + P_WALL_V2] = v2
+            pe_min = wp.min(params[q + P_PE_MIN], pe)
+            params[q + P_PE_MIN] = pe_min
+            gain = ke + pe + el - (params[q + P_KE0] + params[q + P_PE0] + params[q + P_EL0])
+            budget = (params[q + P_KE0] + params[q + P_EL0] + wp.max(params[q + P_PE0] - pe_min, wp.float64(0.0))
+                      + wp.float64(2.0) * params[q + P_MASS] * v2 + sums[s + SUM_COH]
+                      + params[q + P_BRIDGE_ENERGY] * wp.float64(bridge_events[0]) + params[q + P_FLOOR])
+            params[q + P_LAST_KE] = ke
+            params[q + P_LAST_PE] = pe
+            params[q + P_LAST_EL] = el
+            params[q + P_LAST_GAIN] = gain
+            params[q + P_LAST_BUDGET] = budget
+            if params[q + P_FACTOR] > wp.float64(0.0) and gain > params[q + P_FACTOR] * budget:
                 code = code | FAIL_ENERGY
             if code != 0:
-                status[STATUS_HEALTH] = code
+                wp.atomic_or(status, STATUS_HEALTH, code)
                 status[STATUS_HEALTH_STEP] = step_counter[0]
-        for k in range(3):
-            kinds[k] = 0
-        for k in range(4):
-            sums[k] = wp.float64(0.0)
+        if world == 0:
+            for k in range(3):
+                kinds[k] = 0
+        for k in range(SUM_SIZE):
+            sums[s + k] = wp.float64(0.0)
 
     return particle_health, finish_health
 
@@ -295,8 +304,9 @@ class HealthMonitor:
         self.partner = wp.zeros(n, dtype=wp.int32, device=dev)
         self.code = wp.zeros(n, dtype=wp.int32, device=dev)
         self.kinds = wp.zeros(3, dtype=wp.int32, device=dev)
-        self.sums = wp.zeros(4, dtype=wp.float64, device=dev)
-        self.params = wp.zeros(PARAM_SIZE, dtype=wp.float64, device=dev)
+        self.worlds = model.world_count
+        self.sums = wp.zeros(SUM_SIZE * self.worlds, dtype=wp.float64, device=dev)  # per world
+        self.params = wp.zeros(PARAM_SIZE * self.worlds, dtype=wp.float64, device=dev)  # per world
         coh = sim.law.cohesion
         self._sjkr_factor = 0.0
         if isinstance(coh, SJKR):
@@ -329,7 +339,7 @@ class HealthMonitor:
         """Run one check (device work only; capturable). Used as the simulator's sampler."""
         sim = self.sim
         wp.launch(self._particle_kernel, sim.model.particle_count, inputs=self._inputs(), device=sim.device)
-        wp.launch(self._finish_kernel, 1, inputs=[sim.model.wall_count, sim.wall_velocity, sim.bridge_events,
+        wp.launch(self._finish_kernel, self.worlds, inputs=[sim.model.wall_count, sim.wall_velocity, sim.bridge_events,
                                                   sim.step_counter, self.kinds, self.sums, self.params, sim.status],
                   device=sim.device)
 
@@ -345,21 +355,33 @@ class HealthMonitor:
         return out
 
     def initialise(self, sums):
-        """Set the energy reference from the sums of :meth:`measure` at the start of a run."""
+        """Set each world's energy reference from the sums of :meth:`measure` at the start of a run."""
         m = self.sim.model
-        mass = float(m.mass_host.sum())
-        p = np.zeros(PARAM_SIZE)
-        p[P_KE0], p[P_PE0], p[P_EL0] = sums[SUM_KE], sums[SUM_PE], sums[SUM_EL]
-        p[P_PE_MIN] = sums[SUM_PE]
-        p[P_FLOOR] = 0.5 * mass * ENERGY_FLOOR_SPEED**2
-        p[P_BRIDGE_ENERGY] = self._bridge_energy
-        p[P_FACTOR] = self.energy_factor if self.energy_factor is not None else -1.0
+        sums = np.asarray(sums, dtype=np.float64).reshape(self.worlds, SUM_SIZE)
         wall_v = self.sim.wall_velocity.numpy()[: m.wall_count]
-        p[P_WALL_V2] = float(np.max(np.sum(wall_v.astype(np.float64) ** 2, axis=1))) if m.wall_count else 0.0
-        p[P_MASS] = mass
-        p[P_LAST_KE], p[P_LAST_PE], p[P_LAST_EL] = p[P_KE0], p[P_PE0], p[P_EL0]
-        p[P_LAST_BUDGET] = p[P_KE0] + p[P_EL0] + p[P_FLOOR]
-        self.params.assign(p)
+        wall_v2 = float(np.max(np.sum(wall_v.astype(np.float64) ** 2, axis=1))) if m.wall_count else 0.0
+        params = np.zeros((self.worlds, PARAM_SIZE))
+        for world, (start, stop) in enumerate(m.world_slices()):
+            p = params[world]
+            mass = float(m.mass_host[start:stop].sum())
+            p[P_KE0], p[P_PE0], p[P_EL0] = sums[world, SUM_KE], sums[world, SUM_PE], sums[world, SUM_EL]
+            p[P_PE_MIN] = sums[world, SUM_PE]
+            p[P_FLOOR] = 0.5 * mass * ENERGY_FLOOR_SPEED**2
+            p[P_BRIDGE_ENERGY] = self._bridge_energy
+            p[P_FACTOR] = self.energy_factor if self.energy_factor is not None else -1.0
+            p[P_WALL_V2] = wall_v2
+            p[P_MASS] = mass
+            p[P_LAST_KE], p[P_LAST_PE], p[P_LAST_EL] = p[P_KE0], p[P_PE0], p[P_EL0]
+            p[P_LAST_BUDGET] = p[P_KE0] + p[P_EL0] + p[P_FLOOR]
+        self.params.assign(params.reshape(-1))
+
+    def _world_params(self):
+        return self.params.numpy().reshape(self.worlds, PARAM_SIZE)
+
+    def worst_world(self) -> int:
+        """The world whose energy gain is the largest multiple of its budget at the last check."""
+        p = self._world_params()
+        return int(np.argmax(p[:, P_LAST_GAIN] / np.maximum(p[:, P_LAST_BUDGET], 1e-300)))
 
     def arrays(self) -> dict:
         """Evolving device arrays (part of :meth:`Simulator.state_arrays`)."""
@@ -368,7 +390,7 @@ class HealthMonitor:
 
     def energy(self) -> dict:
         """Energies at the last check [J]: kinetic, potential, elastic, gain since the start and budget."""
-        p = self.params.numpy()
+        p = self._world_params().sum(axis=0)  # a sum over worlds (one world: its own values)
         return {"kinetic": p[P_LAST_KE], "potential": p[P_LAST_PE], "elastic": p[P_LAST_EL],
                 "gain": p[P_LAST_GAIN], "budget": p[P_LAST_BUDGET]}
 
@@ -400,10 +422,12 @@ class HealthMonitor:
             what = f"particle {index} has a non-finite {' and '.join(names) or 'state'}{others}"
             hint = dt_hint
         elif first == FAIL_ENERGY:
-            p = self.params.numpy()
+            world = self.worst_world()
+            p = self._world_params()[world]
             value = float(p[P_LAST_GAIN] / max(p[P_LAST_BUDGET], 1e-300))
-            what = (f"the energy grew by {p[P_LAST_GAIN]:.3g} J, {value:.3g} x the budget {p[P_LAST_BUDGET]:.3g} J "
-                    f"(limit {self.energy_factor:g} x) with no source to explain it")
+            where = f"world {world}: " if self.worlds > 1 else ""
+            what = (f"{where}the energy grew by {p[P_LAST_GAIN]:.3g} J, {value:.3g} x the budget "
+                    f"{p[P_LAST_BUDGET]:.3g} J (limit {self.energy_factor:g} x) with no source to explain it")
             hint = dt_hint + " (or pass energy_factor=None if walls do sustained work)"
         elif first == FAIL_OVERLAP:
             index = int(np.argmax(np.where(pcode & FAIL_OVERLAP, ratio, -np.inf)))
