@@ -359,10 +359,7 @@ def run_drawdown(args) -> int:
 
     slot_edges = (-config.slot_width / 2, config.slot_width / 2)
     radii = dd.model.radius_host
-    # The heap is the lower box below two largest diameters under the upper floor: cohesion holds some
-    # particles at rest at the slot edges and under the floor plates, which would read as a heap top.
-    heap = metrics.Region(dd.lower.lower, (dd.lower.upper[0], dd.lower.upper[1], -4.0 * float(radii.max())))
-    snap_geometry = dict(upper=dd.upper, lower=heap, slot_edges=slot_edges, profile_x_range=(-width / 2, width / 2),
+    snap_geometry = dict(upper=dd.upper, lower=dd.lower, slot_edges=slot_edges, profile_x_range=(-width / 2, width / 2),
                          bins=bins, lower_floor_z=-config.lower_drop, device=dev)
     pending = list(cli_state.get("pending", [t for t in SNAPSHOT_TIMES if t < config.end_time]))
     snapshots = []

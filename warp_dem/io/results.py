@@ -162,6 +162,11 @@ def snapshot_angles(positions, radii, velocities, *, upper, lower, slot_edges, p
     shear = metrics.shear_angle(px, ph, slot_edges, float(upper.lower[2]))
     pos = np.asarray(positions, dtype=np.float64)
     rad = np.asarray(radii, dtype=np.float64)
+    # The heap is the lower box below two largest diameters under its top (the upper floor): cohesion
+    # holds some particles at rest at the slot edges and under the floor plates, which would read as a
+    # heap top.
+    r_max = float(rad.max()) if len(rad) else 0.0
+    lower = metrics.Region(lower.lower, (lower.upper[0], lower.upper[1], lower.upper[2] - 4.0 * r_max))
     repose = metrics.angle_of_repose(pos, rad, lower, slot_edges=slot_edges, velocities=velocities,
                                      floor_z=float(lower_floor_z), device=device)
     # The flank fit starts at AOR_LOW (10%) of the heap height, but never below one largest diameter:

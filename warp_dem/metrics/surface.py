@@ -322,6 +322,20 @@ def shear_angle(profile_x, profile_h, slot_edges, floor_z, *, level=SA_LEVEL, fi
     return result
 
 
+def _flank(h, use, h_low, h_high, outward):
+    """Bins of one heap flank: walking away from the peak (``outward`` = +1 right, -1 left) over the
+    usable bins, those between ``h_low`` and ``h_high`` up to the heap's foot, the first usable bin below
+    ``h_low``. Particles that rolled out beyond the foot (a gap, then isolated grains on the floor) are
+    not part of the flank and would flatten the fit."""
+    sel = np.zeros(len(h), dtype=bool)
+    idx = np.flatnonzero(use)
+    for k in (idx if outward > 0 else idx[::-1]):
+        if h[k] < h_low:
+            break
+        sel[k] = h[k] <= h_high
+    return sel
+
+
 def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=None, slot_edges=None,
                     floor_z=None, velocities=None, stream_speed=AOR_STREAM_SPEED, stream_margin=AOR_STREAM_MARGIN,
                     exclude_slot=None, low=AOR_LOW, high=AOR_HIGH, device=None) -> dict:
@@ -332,8 +346,9 @@ def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=No
     faster than ``stream_speed`` are dropped, and with ``slot_edges`` the bins within the slot's x-range
     widened by ``stream_margin`` largest diameters are excluded. The heap height H is the highest
     remaining bin above the floor; the peak is the slot centre (or the highest bin without a slot). On
-    each side of the peak the bins with height between ``low`` H and ``high`` H are fitted by least
-    squares, and the angle is atan(|slope|). Both flanks are averaged; a side without two such bins
+    each side of the peak the bins with height between ``low`` H and ``high`` H, from the peak out to the
+    heap's foot (the first bin below ``low`` H), are fitted by least squares, and the angle is
+    atan(|slope|). Both flanks are averaged; a side without two such bins
     gives NaN (e.g. early in the discharge, before a heap wider than the slot has formed).
 
     Args:
@@ -389,10 +404,9 @@ def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=No
     if exclude_slot:
         peak_x = 0.5 * (float(slot_edges[0]) + float(slot_edges[1]))
     result["heap_height"], result["peak_x"] = height, peak_x
-    window = use & (h >= low * height) & (h <= high * height)
     angles = []
     for name, side in (("left", x < peak_x), ("right", x > peak_x)):
-        sel = window & side
+        sel = _flank(h, use & side, low * height, high * height, outward=-1 if name == "left" else 1)
         slope, r2, rms = _line_fit(x[sel], h[sel])
         if not math.isnan(slope):
             angle = math.degrees(math.atan(abs(slope)))
