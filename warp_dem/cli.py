@@ -12,6 +12,7 @@ import pathlib
 import sys
 import time
 
+from .cli_args import positive_float
 from .scenes.drawdown import PRESETS as SCENE_PRESETS
 
 PRESETS = tuple(SCENE_PRESETS)
@@ -94,19 +95,6 @@ def format_duration(seconds) -> str:
     return f"{s}s"
 
 
-def _positive_float(name):
-    def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not (math.isfinite(v) and v > 0):
-            raise argparse.ArgumentTypeError(f"{name} must be > 0, got {text!r}")
-        return v
-
-    return parse
-
-
 def _nonneg_float(name):
     def parse(text):
         try:
@@ -144,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ELB surface tension [N/m]")
     p.add_argument("--rolling-friction", type=_nonneg_float("--rolling-friction"), default=0.2,
                    help="rolling friction mu_r (EPSD2; 0 disables rolling resistance)")
-    p.add_argument("--liquid-fraction", type=_positive_float("--liquid-fraction"), default=0.05,
+    p.add_argument("--liquid-fraction", type=positive_float("--liquid-fraction"), default=0.05,
                    help="ELB liquid volume per solid volume [-]")
     p.add_argument("--contact-angle", type=_nonneg_float("--contact-angle"), default=40.0,
                    help="ELB contact angle [deg]")
@@ -152,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="paper: 27,000 particles as in the study; quick: the same box and physics coarse-grained "
                         "x2.5 (1,728 particles, cohesion scaled to keep the bulk cohesive stress), about 3 min "
                         "on one CPU core")
-    p.add_argument("--coarse-graining", type=_positive_float("--coarse-graining"), default=None,
+    p.add_argument("--coarse-graining", type=positive_float("--coarse-graining"), default=None,
                    help="override the preset's coarse-graining factor (>= 1)")
     p.add_argument("--cohesion-scaling", choices=("stress", "bond"), default="stress",
                    help="coarse-grained cohesion: keep the bulk cohesive stress or the granular Bond number")
@@ -160,9 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default 27,000)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu, cuda:0 (default: CUDA when available)")
     p.add_argument("--precision", choices=("float32", "float64"), default="float32")
-    p.add_argument("--dt", type=_positive_float("--dt"), default=None,
+    p.add_argument("--dt", type=positive_float("--dt"), default=None,
                    help="time step [s] (default 1e-5 x coarse-graining factor)")
-    p.add_argument("--end-time", type=_positive_float("--end-time"), default=None,
+    p.add_argument("--end-time", type=positive_float("--end-time"), default=None,
                    help="longest run after gate opening [s] (stops earlier once at rest; default 3.0, quick 2.5)")
     p.add_argument("--seed", type=int, default=0, help="seed of the size draw and the insertion")
     p.add_argument("--settle-law", choices=("run", "hertz"), default="run",
@@ -172,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-cache", action="store_true", help="always settle; do not store the packing")
     p.add_argument("--out", default="results/drawdown", help="output directory")
     p.add_argument("--vtk", action="store_true", help="also write a VTK series (needs meshio) to OUT/vtk")
-    p.add_argument("--frame-interval", type=_positive_float("--frame-interval"), default=0.02,
+    p.add_argument("--frame-interval", type=positive_float("--frame-interval"), default=0.02,
                    help="simulated time between USD/VTK frames [s]")
     p.add_argument("--checkpoint-interval", type=_nonneg_float("--checkpoint-interval"), default=0.25,
                    help="simulated time between checkpoints OUT/checkpoint.npz [s] (0: only at the end)")

@@ -3,7 +3,8 @@
 The stepping loop never synchronises with the host inside an interval of ``check_interval``
 steps: rebuilds are conditional on a device flag (``wp.capture_if``) and on CUDA each interval
 runs as one CUDA graph. After each interval one small status array is read to catch capacity
-overflow (the interval is then repeated with larger buffers) and failed health checks.
+overflow (buffers grow ahead of need; an overflow within one interval raises CapacityError) and failed
+health checks.
 """
 
 from __future__ import annotations
@@ -382,12 +383,10 @@ class Simulator:
         remaining = int(steps)
         while remaining > 0:
             chunk = min(self.check_interval, remaining)
-            snapshot = self._snapshot_if_tight()
             if self.failure_checkpoint is not None:
                 self._keep_good()
             self._run_interval(chunk)
-            if not self._check_status(snapshot=snapshot, chunk=chunk):
-                continue  # repeated with grown buffers
+            self._check_status(chunk=chunk)
             self.step_count += chunk
             remaining -= chunk
             for monitor in self.monitors:
@@ -395,13 +394,13 @@ class Simulator:
             if progress is not None:
                 progress(self)
 
-    def _snapshot_if_tight(self):
-        needed = int(self._last_status[STATUS_PAIR_NEEDED])
-        if needed <= 0.75 * self.contacts.capacity:
-            return None
-        return {name: wp.clone(arr) for name, arr in self.state_arrays().items()}
+    def _check_status(self, chunk=0, first=False):
+        """Read the status after an interval: overflow, health; grow the pair buffers ahead of need.
 
-    def _check_status(self, snapshot=None, chunk=0, first=False):
+        At construction (``first``) an overflow grows the buffers and rebuilds. During a run the
+        buffers are grown whenever they are 3/4 full, so an overflow means the contacts jumped by more
+        than a third within one interval: that raises CapacityError (nothing is dropped silently).
+        """
         status = self.status.numpy()
         self._last_status = status
         if status[STATUS_WALL_OVERFLOW]:
@@ -420,17 +419,11 @@ class Simulator:
             self.rebuild_flag.fill_(1)
             self._rebuild()
             return self._check_status(first=True)
-        if snapshot is None:
-            raise CapacityError(f"contact list overflow at step {self.step_count}: {needed} contacts needed, capacity "
-                                f"{self.contacts.capacity} (a jump past 4/3 of the capacity within one interval "
-                                "cannot be repeated with grown buffers); pass "
-                                f"pair_capacity={new_capacity}. A sudden jump usually means particles collapsed "
-                                "onto each other: check dt (sim.time_step_report()) and the initial packing")
-        self.contacts.grow_pairs(new_capacity)
-        self._graphs.clear()
-        self._restore(snapshot)
-        self._reset_status_flags()
-        return False
+        raise CapacityError(f"contact list overflow at step {self.step_count}: {needed} contacts needed, capacity "
+                            f"{self.contacts.capacity} (a jump past 4/3 of the capacity within one interval "
+                            "cannot be repeated with grown buffers); pass "
+                            f"pair_capacity={new_capacity}. A sudden jump usually means particles collapsed "
+                            "onto each other: check dt (sim.time_step_report()) and the initial packing")
 
     def _grow_ahead(self, needed):
         """Grow the pair buffers between intervals once they are 3/4 full (the list is kept)."""
@@ -585,10 +578,6 @@ class Simulator:
         """
         _checkpoint.load_state(self, path)
 
-    def _restore(self, snapshot):
-        for name, arr in self.state_arrays().items():
-            src = snapshot[name]
-            wp.copy(arr, src, count=min(arr.shape[0], src.shape[0]))
 
     # ------------------------------------------------------------------ host access
     def positions(self) -> np.ndarray:

@@ -23,6 +23,8 @@ import math
 import pathlib
 import sys
 
+from .cli_args import positive_float
+
 BATCH_RUNNER = "warp_dem.scenes.batch:drawdown_runner"
 """The batched drawdown runner (:func:`warp_dem.scenes.batch.drawdown_runner`)."""
 
@@ -31,16 +33,6 @@ FIGURE_NAME = "sweep_summary.png"
 #: Cohesion axis per model: (summary column, axis label, scale of the plotted value).
 COHESION_AXES = {"sjkr": ("ced", "CED [10^5 J/m^3]", 1e-5), "elb": ("surface_tension", "ST [N/m]", 1.0),
                  "hertz": (None, "cohesion (none)", 1.0)}
-
-
-def _end_time(text):
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--end-time must be a number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"--end-time must be > 0 s, got {text!r}")
-    return v
 
 
 def add_sweep_command(subparsers, formatter_class=None) -> argparse.ArgumentParser:
@@ -56,7 +48,7 @@ def add_sweep_command(subparsers, formatter_class=None) -> argparse.ArgumentPars
     add_sweep_arguments(p)
     p.add_argument("--precision", choices=("float32", "float64"), default="float32",
                    help="floating-point precision of the runs")
-    p.add_argument("--end-time", type=_end_time, default=None,
+    p.add_argument("--end-time", type=positive_float("--end-time"), default=None,
                    help="longest run after gate opening [s] (default: the preset's, paper 3.0, quick 2.5)")
     p.set_defaults(func=run_sweep_command, runner=BATCH_RUNNER)
     return p

@@ -3,7 +3,7 @@
 A rebuild writes a fresh list into scratch arrays (count -> scan -> fill -> sort), then copies
 each contact's history from the old list by binary search on the neighbour index, so springs
 and bridge states survive. Overflow never loses contacts silently: the needed size is
-recorded in ``status`` and the simulator grows the buffers and repeats the interval.
+recorded in ``status``; the simulator grows the buffers ahead of need and raises CapacityError on an overflow.
 """
 
 import functools
@@ -98,7 +98,7 @@ def make_detection_kernels(scalar, law_key: tuple):
                     status[STATUS_PAIR_OVERFLOW] = 1
             if end > capacity:
                 # This particle's list does not fit: list no contacts for it, so that no kernel reads or
-                # writes past the buffers. The overflow flag makes the simulator grow the buffers and repeat.
+                # writes past the buffers. The overflow flag makes the simulator grow (at construction) or raise.
                 count_io[i] = 0
                 return
         coord = cell_coord[i]

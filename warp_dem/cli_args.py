@@ -1,0 +1,19 @@
+"""Argument types shared by the ``warp-dem`` subcommands (no Warp import)."""
+
+import argparse
+import math
+
+
+def positive_float(name):
+    """An argparse ``type`` accepting a finite number > 0; errors name the option ``name``."""
+
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not (math.isfinite(v) and v > 0):
+            raise argparse.ArgumentTypeError(f"{name} must be > 0, got {text!r}")
+        return v
+
+    return parse
