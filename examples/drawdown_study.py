@@ -59,6 +59,38 @@ def study_cases(smoke=False, overrides=None, rolling=ROLLING, preset="paper", st
     return elb, sjkr
 
 
+def parse_settings(items):
+    """``["slot_width=0.1,0.14", "gate_speed=0.8"]`` -> {"slot_width": [0.1, 0.14], "gate_speed": [0.8]}."""
+    out = {}
+    for item in items:
+        name, sep, values = item.partition("=")
+        if not sep or not name.strip() or not values.strip():
+            raise SystemExit(f"--set {item!r}: expected NAME=VALUE[,VALUE...] (a DrawdownConfig field)")
+        parsed = []
+        for v in values.split(","):
+            try:
+                parsed.append(float(v))
+            except ValueError:
+                parsed.append(v.strip())
+        out[name.strip()] = parsed
+    return out
+
+
+def expand_overrides(cases, settings):
+    """Every case once per combination of the ``settings`` values (cross product), as extra overrides."""
+    import dataclasses
+    import itertools
+
+    names = list(settings)
+    out = []
+    for case in cases:
+        for combo in itertools.product(*(settings[n] for n in names)):
+            over = dict(case.overrides)
+            over.update(zip(names, combo))
+            out.append(dataclasses.replace(case, overrides=over))
+    return out
+
+
 def _jsonable(x):
     if isinstance(x, dict):
         return {k: _jsonable(v) for k, v in x.items()}
@@ -97,6 +129,8 @@ def run(args):
                      tuple(float(v) for v in args.ced.split(",")) if args.ced else ())
     elb, sjkr = study_cases(args.smoke, over, [float(v) for v in args.rolling.split(",")], args.preset, strengths,
                             args.sjkr_area)
+    if args.set:
+        elb, sjkr = expand_overrides(elb, parse_settings(args.set)), expand_overrides(sjkr, parse_settings(args.set))
     record = {"device": str(wp.get_device(args.device)), "warp": wp.__version__, "overrides": over,
               "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "batches": [], "cases": []}
 
@@ -357,6 +391,9 @@ def main(argv=None):
                    help="SJKR contact-area rule (default: the one that reproduces the study)")
     r.add_argument("--skip-single", action="store_true", help="skip the single-case timing")
     r.add_argument("--smoke", action="store_true", help="tiny CPU check of the pipeline")
+    r.add_argument("--set", action="append", default=[], metavar="NAME=V1[,V2...]",
+                   help="DrawdownConfig override for every case (repeatable; several values: every case once per "
+                        "value, cross product over repeated --set), e.g. --set slot_width=0.10,0.14")
     rep = sub.add_parser("report", help="write docs/validation.md, validation.json and figures from DIR")
     rep.add_argument("dir", help="the run's output directory (or its study.json)")
     rep.add_argument("--docs", default="docs")

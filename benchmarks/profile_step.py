@@ -1,0 +1,111 @@
+"""Where a step's time goes: GPU time per kernel (Warp activity timing), against the graph-replay step time.
+
+For each size and law, the benchmark packing of ``bench_engine.py`` is stepped twice:
+
+* with CUDA graphs (what users run): wall time per step;
+* with plain launches under ``wp.timing_begin`` (CUDA events per launch): GPU time per kernel.
+
+The difference between the graph step time and the summed kernel time is the launch and
+dependency overhead the graph still pays (gaps between nodes). The table lists, per kernel, the
+launches per step, the GPU time per step [µs] and its share.
+
+    python benchmarks/profile_step.py --sizes 27000,1000000 --laws hertz,elb --json results/profile.json
+
+Under Nsight Compute (hardware counters of a few launches after warm-up, plain launches):
+
+    ncu --clock-control none --launch-skip 400 --launch-count 12 --section SpeedOfLight \\
+        --section MemoryWorkloadAnalysis --section Occupancy --csv \\
+        python benchmarks/profile_step.py --sizes 1000000 --laws elb --ncu
+"""
+
+import argparse
+import json
+import sys
+import time
+from collections import defaultdict
+
+import numpy as np
+import warp as wp
+
+import warp_dem as wd
+from benchmarks.bench_engine import LAWS, settling_box
+
+
+def kernel_times(sim, steps):
+    """GPU time per kernel over ``steps`` plain-launch steps: {name: (launches, seconds)}."""
+    wp.synchronize_device(sim.device)
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+    sim.step(steps)
+    results = wp.timing_end()
+    table = defaultdict(lambda: [0, 0.0])
+    for r in results:
+        name = r.name.split("(")[0].strip()
+        name = name.replace("forward kernel ", "")
+        table[name][0] += 1
+        table[name][1] += r.elapsed * 1e-3  # ms -> s
+    return {k: tuple(v) for k, v in table.items()}
+
+
+def graph_step_time(model_args, law, steps, check_interval):
+    """Median seconds per step with CUDA graphs (3 timed runs after warm-up)."""
+    model = settling_box(*model_args)
+    sim = wd.Simulator(model, LAWS[law](), dt=1e-6, check_interval=check_interval)
+    sim.step(check_interval)
+    wp.synchronize_device(sim.device)
+    samples = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        sim.step(steps)
+        wp.synchronize_device(sim.device)
+        samples.append((time.perf_counter() - t0) / steps)
+    return float(np.median(samples)), sim.rebuild_count
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sizes", default="27000,1000000")
+    p.add_argument("--laws", default="hertz,elb")
+    p.add_argument("--steps", type=int, default=200, help="steps per measurement")
+    p.add_argument("--check-interval", type=int, default=50)
+    p.add_argument("--device", default=None)
+    p.add_argument("--ncu", action="store_true", help="plain launches only, few steps (run under ncu)")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    wp.config.quiet = True
+    wp.init()
+    device = wp.get_device(args.device or ("cuda:0" if wp.is_cuda_available() else "cpu"))
+    report = {"device": device.name, "warp": wp.config.version, "rows": []}
+    for n in (int(s) for s in args.sizes.split(",")):
+        for law in args.laws.split(","):
+            model = settling_box(n, device)
+            sim = wd.Simulator(model, LAWS[law](), dt=1e-6, check_interval=args.check_interval, use_graphs=False)
+            sim.step(args.check_interval)  # warm-up: compile, first rebuilds
+            if args.ncu:
+                sim.step(4)
+                wp.synchronize_device(device)
+                continue
+            rebuilds0 = sim.rebuild_count
+            kernels = kernel_times(sim, args.steps)
+            rebuilds = sim.rebuild_count - rebuilds0
+            del sim
+            graph_s, _ = (graph_step_time((n, device), law, args.steps, args.check_interval) if device.is_cuda
+                          else (float("nan"), 0))
+            total = sum(t for _, t in kernels.values())
+            print(f"\n{law} {n:,} particles on {device.name}: {rebuilds} rebuilds in {args.steps} steps; "
+                  f"kernels {1e6 * total / args.steps:.1f} us/step of GPU time; graph replay "
+                  f"{1e6 * graph_s:.1f} us/step (overhead {1e6 * (graph_s - total / args.steps):.1f} us/step)")
+            print(f"  {'kernel':56s} {'launches/step':>13s} {'us/step':>9s} {'share':>6s}")
+            for name, (count, t) in sorted(kernels.items(), key=lambda kv: -kv[1][1]):
+                print(f"  {name[:56]:56s} {count / args.steps:13.3f} {1e6 * t / args.steps:9.2f} "
+                      f"{t / total:6.1%}")
+            report["rows"].append({"law": law, "particles": n, "steps": args.steps, "rebuilds": rebuilds,
+                                   "kernel_s_per_step": total / args.steps, "graph_s_per_step": graph_s,
+                                   "kernels": {k: {"launches": c, "seconds": t} for k, (c, t) in kernels.items()}})
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
