@@ -6,10 +6,11 @@ from .errors import CapacityError, SimulationUnstable
 from .laws import SJKR, ContactLaw, EasoBridge
 from .materials import Material
 from .model import Model
+from .ordering import spatial_order
 from .simulator import Simulator
 
 __all__ = ["SJKR", "CapacityError", "CheckpointError", "ContactLaw", "EasoBridge", "Material", "Model",
-           "ModelBuilder", "SimulationUnstable", "Simulator"]
+           "ModelBuilder", "SimulationUnstable", "Simulator", "spatial_order"]
 __version__ = "0.1.0"
 
 _SUBMODULES = ("io", "metrics", "scenes")

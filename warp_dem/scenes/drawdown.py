@@ -40,6 +40,7 @@ from ..errors import SimulationUnstable, require
 from ..laws import SJKR, ContactLaw, EasoBridge
 from ..materials import Material
 from ..metrics import Region
+from ..ordering import spatial_order
 from ..simulator import Simulator
 from .packing import (
     default_cache_dir,
@@ -587,6 +588,9 @@ def settled_packing(config: DrawdownConfig, law: ContactLaw, *, device=None, pre
         lo = (-config.upper_width / 2, -config.upper_depth / 2, config.gate_gap)
         hi = (config.upper_width / 2, config.upper_depth / 2, column)
         pos, top = random_sequential_insertion(radii, lo, hi, rng, gap=0.02 * d0)
+        # Particle indices follow space (Z-order of d_max cells): coalesced neighbour gathers.
+        order = spatial_order(pos, d1)
+        pos, radii = pos[order], radii[order]
         upper_height = config.upper_height or top + 2 * d1
         if not settle:
             return pos, radii, upper_height, path, False, {"pending": True, "key": key, "upper_height": upper_height}
@@ -603,7 +607,10 @@ def settled_packing(config: DrawdownConfig, law: ContactLaw, *, device=None, pre
         del sim
     else:
         positions = stored["positions"]
-        require(np.allclose(stored["radii"], radii), "packing cache", str(path), "radii matching the config")
+        # The stored order is the spatial order of the insertion: the same radii, permuted.
+        require(stored["radii"].shape == radii.shape and np.allclose(np.sort(stored["radii"]), np.sort(radii)),
+                "packing cache", str(path), "radii matching the config")
+        radii = np.asarray(stored["radii"], dtype=radii.dtype)
         settle_info = dict(stored["info"])
         upper_height = float(settle_info.get("upper_height", config.upper_height or column + 2 * d1))
         from_cache = True
