@@ -4,6 +4,7 @@ Two steps, so the expensive one can run on a GPU machine and the report here:
 
     python examples/drawdown_study.py run --device cuda:0 --out study/          # all cases -> study/study.json
     python examples/drawdown_study.py report study/ --docs docs/                 # docs/validation.md, .json, PNGs
+    python examples/drawdown_study.py checks slot/ sens/ --base study/ --docs docs/  # geometry + sensitivity
 
 Cases: cohesionless Hertz; SJKR with CED in {0, 5, 10, 15, 18}e5 J/m^3; ELB with ST in
 {0, 0.3, 0.75, 1.0, 1.5, 1.8, 2.0} N/m; each at mu_r in {0.1, 0.2, 0.3}. The cohesionless
@@ -398,7 +399,19 @@ def main(argv=None):
     rep.add_argument("dir", help="the run's output directory (or its study.json)")
     rep.add_argument("--docs", default="docs")
     rep.add_argument("--notes", default=None, help="markdown file appended to validation.md (the discussion)")
+    chk = sub.add_parser("checks", help="slot-width / liquid-fraction sweep and sensitivity table from run DIRs")
+    chk.add_argument("dirs", nargs="+", help="run output directories (or study.json files) made with --set")
+    chk.add_argument("--base", action="append", default=[], help="run holding the unperturbed ELB 1.8 case")
+    chk.add_argument("--docs", default="docs")
+    chk.add_argument("--note", default="", help="a sentence placed under the title (scale, device)")
     args = p.parse_args(argv)
+    if args.command == "checks":
+        import study_checks
+
+        best = study_checks.write(study_checks.load_cases(args.dirs), args.docs, args.base, args.note)
+        print(f"wrote {pathlib.Path(args.docs) / 'validation_checks.md'}; best geometry (slot width, liquid "
+              f"fraction): {best}")
+        return 0
     return run(args) if args.command == "run" else report(args)
 
 

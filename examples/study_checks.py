@@ -1,0 +1,183 @@
+"""Checks of the study's inferred inputs: the slot-width / liquid-fraction sweep and a sensitivity table.
+
+Used by ``python examples/drawdown_study.py checks``; reads the ``study.json`` of runs made with
+``drawdown_study.py run --set NAME=V1,V2,...`` and writes ``validation_checks.md``,
+``validation_checks.json`` and ``validation_geometry.png``.
+
+Geometry rule (issue 9, REFERENCE.md section 3): the study reports that cohesionless material loses
+about 75% of its mass, ELB ST 1.8 N/m drains to about 45% and ELB ST 2.0 N/m arches over the slot.
+Each (slot width, liquid fraction) is scored by
+
+    score = |ML_hertz - 75| + |ML_elb1.8 - 45| + max(0, ML_elb2.0 - ARCH_MAX)      [percentage points]
+
+and the lowest score is the geometry that reproduces the reported behaviour best.
+"""
+
+import json
+import math
+import pathlib
+
+import numpy as np
+
+TARGETS = {"hertz": 75.0, "elb1.8": 45.0}  # mass loss [%] reported by the study
+ARCH_MAX = 15.0  # ELB ST 2.0 "arches": at most this mass loss [%] (a few grains fall before the arch holds)
+SWEPT = ("slot_width", "liquid_fraction")
+DEFAULTS = {"slot_width": 0.12, "liquid_fraction": 0.05, "gate_speed": 1.6, "psd_exponent": -6.0}
+IGNORED = {"end_time", "settle_law", "cache_dir", "particle_count", "settle_max_time", "settle_min_time",
+           "stop_min_time", "area"}
+
+
+def load_cases(paths):
+    """Every successful case of the study.json files (or directories holding one) in ``paths``."""
+    out = []
+    for p in paths:
+        p = pathlib.Path(p)
+        record = json.loads((p if p.is_file() else p / "study.json").read_text())
+        out += [dict(e, source=str(p), device=record.get("device")) for e in record["cases"] if "error" not in e]
+    return out
+
+
+def label(entry):
+    """"hertz", "elb<ST>" or "sjkr<CED>" of a case."""
+    c = entry["case"]
+    if c["model"] == "elb":
+        st = float(c.get("surface_tension") or 0.0)
+        return "hertz" if st == 0 else f"elb{st:g}"
+    return f"sjkr{float(c.get('ced') or 0.0):g}"
+
+
+def perturbation(entry):
+    """{name: value} of the scene inputs a case sets away from the defaults (rolling friction included)."""
+    over = {k: v for k, v in (entry["case"].get("overrides") or {}).items() if k not in IGNORED}
+    out = {k: v for k, v in over.items() if not (k in DEFAULTS and math.isclose(float(v), DEFAULTS[k]))}
+    mu = entry["case"]["rolling_friction"]
+    if not math.isclose(mu, 0.2):
+        out["rolling_friction"] = mu
+    return out
+
+
+def _pct(entry):
+    v = entry.get("mass_loss")
+    return float("nan") if v is None else 100.0 * float(v)
+
+
+def geometry_table(cases):
+    """Rows (slot_width, liquid_fraction, {law: mass loss %}, score), sorted by score."""
+    cells = {}
+    for e in cases:
+        over = e["case"].get("overrides") or {}
+        key = tuple(float(over.get(k, DEFAULTS[k])) for k in SWEPT)
+        lab = label(e)
+        if lab in ("hertz", "elb1.8", "elb2") and math.isclose(e["case"]["rolling_friction"], 0.2):
+            cells.setdefault(key, {})[lab] = _pct(e)
+    rows = []
+    for (slot, lf), ml in cells.items():
+        hertz = ml.get("hertz", float("nan"))
+        if math.isnan(hertz):  # Hertz does not depend on the liquid: take it from any lf at this slot
+            hertz = next((v["hertz"] for (s, _), v in cells.items() if s == slot and "hertz" in v), float("nan"))
+            ml = dict(ml, hertz=hertz)
+        arch = ml.get("elb2", float("nan")) - ARCH_MAX  # NaN (missing) stays NaN: max() would drop it
+        score = (abs(hertz - TARGETS["hertz"]) + abs(ml.get("elb1.8", float("nan")) - TARGETS["elb1.8"])
+                 + (arch if arch > 0 or math.isnan(arch) else 0.0))
+        rows.append((slot, lf, ml, score))
+    return sorted(rows, key=lambda r: (math.isnan(r[3]), r[3]))
+
+
+def sensitivity_table(cases, base):
+    """Rows for each one-factor perturbation of ``base`` (a case entry): the change of each result."""
+    keys = (("mass_loss", 100.0, "mass loss [pp]"), ("shear_angle_deg", 1.0, "SA [deg]"),
+            ("angle_of_repose_deg", 1.0, "AoR [deg]"), ("flow_time_s", 1.0, "flow time [s]"))
+    rows = []
+    for e in cases:
+        if label(e) != label(base):
+            continue
+        pert = perturbation(e)
+        if len(pert) != 1:
+            continue
+        (name, value), = pert.items()
+        ref = DEFAULTS.get(name, 0.2 if name == "rolling_friction" else None)
+        deltas = {}
+        for key, scale, _ in keys:
+            a, b = e.get(key), base.get(key)
+            deltas[key] = float("nan") if a is None or b is None else scale * (float(a) - float(b))
+        rows.append({"parameter": name, "value": value, "default": ref, **deltas, "source": e["source"]})
+    rows.sort(key=lambda r: (r["parameter"], float(r["value"])))
+    return rows, keys
+
+
+def write(cases, docs, base_paths=(), preset_note=""):
+    """Write the geometry and sensitivity report under ``docs``; returns the chosen (slot, lf) or None."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    docs = pathlib.Path(docs)
+    docs.mkdir(parents=True, exist_ok=True)
+    lines = ["# Validation checks: inferred geometry and sensitivity", ""]
+    if preset_note:
+        lines += [preset_note, ""]
+    devices = sorted({str(e.get("device")) for e in cases})
+    lines += [f"Runs: {', '.join(sorted({e['source'] for e in cases}))} (device: {', '.join(devices)}).", ""]
+    geo = geometry_table(cases)
+    best = None
+    if geo:
+        best = geo[0][:2]
+        lines += ["## Slot width and liquid fraction", "",
+                  f"Mass loss [%] at mu_r 0.2. Score = |Hertz - {TARGETS['hertz']:g}| + |ELB 1.8 - "
+                  f"{TARGETS['elb1.8']:g}| + max(0, ELB 2.0 - {ARCH_MAX:g}) in percentage points (lower is "
+                  "closer to the study's reported behaviour: cohesionless ~75%, ELB 1.8 ~45%, ELB 2.0 arches).", "",
+                  "| slot width [mm] | liquid fraction | Hertz | ELB 1.8 | ELB 2.0 | score |",
+                  "|---:|---:|---:|---:|---:|---:|"]
+        for slot, lf, ml, score in geo:
+            lines.append(f"| {1000 * slot:.0f} | {lf:g} | {ml.get('hertz', math.nan):.1f} | "
+                         f"{ml.get('elb1.8', math.nan):.1f} | {ml.get('elb2', math.nan):.1f} | {score:.1f} |")
+        lines += ["", f"Best: slot width {1000 * best[0]:.0f} mm, liquid fraction {best[1]:g}.", "",
+                  "![Mass loss against slot width](validation_geometry.png)", ""]
+        lfs = sorted({r[1] for r in geo})
+        fig, axes = plt.subplots(1, len(lfs), figsize=(4.2 * len(lfs), 3.6), sharey=True, squeeze=False)
+        for ax, lf in zip(axes[0], lfs):
+            rows = sorted(r for r in geo if r[1] == lf)
+            for lab, marker in (("hertz", "o"), ("elb1.8", "s"), ("elb2", "^")):
+                x = [1000 * r[0] for r in rows if lab in r[2]]
+                y = [r[2][lab] for r in rows if lab in r[2]]
+                ax.plot(x, y, marker + "-", label={"hertz": "Hertz", "elb1.8": "ELB 1.8", "elb2": "ELB 2.0"}[lab])
+            ax.axhline(TARGETS["hertz"], color="C0", ls=":", lw=1)
+            ax.axhline(TARGETS["elb1.8"], color="C1", ls=":", lw=1)
+            ax.axhspan(0, ARCH_MAX, color="C2", alpha=0.1)
+            ax.set_title(f"liquid fraction {lf:g}")
+            ax.set_xlabel("slot width [mm]")
+        axes[0, 0].set_ylabel("mass loss [%]")
+        axes[0, 0].legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(docs / "validation_geometry.png", dpi=110)
+        plt.close(fig)
+
+    base_cases = load_cases(base_paths) if base_paths else cases
+    base = next((e for e in base_cases if label(e) == "elb1.8" and not perturbation(e)), None)
+    sens = []
+    if base is not None:
+        sens, keys = sensitivity_table(cases + [e for e in base_cases if e not in cases], base)
+    if sens:
+        lines += ["## Sensitivity of ELB ST 1.8 N/m (mu_r 0.2) to one input at a time", "",
+                  f"Base: mass loss {_pct(base):.1f}%, SA {base.get('shear_angle_deg') or math.nan:.1f} deg, "
+                  f"AoR {base.get('angle_of_repose_deg') or math.nan:.1f} deg, flow time "
+                  f"{base.get('flow_time_s') or math.nan:.2f} s.", "",
+                  "| input | default | value | " + " | ".join(f"change of {k[2]}" for k in keys) + " |",
+                  "|---|---:|---:|" + "---:|" * len(keys)]
+        for r in sens:
+            lines.append(f"| {r['parameter']} | {r['default']} | {r['value']:g} | "
+                         + " | ".join(f"{r[k[0]]:+.1f}" if k[0] != "flow_time_s" else f"{r[k[0]]:+.2f}"
+                                      for k in keys) + " |")
+        spread = {}
+        for r in sens:
+            spread.setdefault(r["parameter"], []).append(abs(r["mass_loss"]))
+        ranked = sorted(((max(v), k) for k, v in spread.items() if v and not all(np.isnan(v))), reverse=True)
+        if ranked:
+            lines += ["", "Largest change of the mass loss, by input: "
+                      + ", ".join(f"{k} {v:.1f} pp" for v, k in ranked) + ".", ""]
+    (docs / "validation_checks.md").write_text("\n".join(lines) + "\n")
+    (docs / "validation_checks.json").write_text(json.dumps(
+        {"geometry": [{"slot_width": s, "liquid_fraction": lf, "mass_loss_pct": ml, "score": sc}
+                      for s, lf, ml, sc in geo], "best": best, "sensitivity": sens}, indent=1, default=float))
+    return best
