@@ -11,7 +11,8 @@
 #
 # A: GPU correctness check, the whole validation study (39 cases, batched), per-kernel profile at 27k
 #    and 1M, Nsight Compute counters of the main kernels at 1M.
-# B: engine throughput table, the 64-case drawdown batch, slot-width / liquid-fraction sweep, sensitivity.
+# B: the 64-case drawdown batch, slot-width sweep, paper-scale speed-accuracy (1 s), engine re-measure.
+# C: liquid-fraction sweep and sensitivity (gate speed, PSD).
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/warp_dem_out}
@@ -30,15 +31,19 @@ A)
       --log-file "$OUT/ncu_elb_1m.csv" python benchmarks/profile_step.py --sizes 1000000 --laws elb --ncu
   ;;
 B)
-  step 150 python benchmarks/bench_engine.py --sizes 27000,250000,1000000,4000000 --laws hertz,sjkr,elb --steps 200 \
+  step 240 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --skip-single --json "$OUT/bench_drawdown.json"
+  step 140 study --st 0,1.8,2.0 --ced "" --rolling 0.2 --skip-single --set slot_width=0.09,0.10,0.14 --out "$OUT/slot"
+  step 150 python benchmarks/speed_accuracy.py --level drawdown --device cuda --preset paper --end-time 1.0 \
+      --only "dt 5%,dt 10%,dt 20%,dt 40%,E x0.1,CG 2" --out "$OUT/sa"
+  step 50 python benchmarks/bench_engine.py --sizes 27000,1000000 --laws hertz,elb --steps 200 \
       --json "$OUT/bench_engine.json"
-  step 250 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --skip-single --json "$OUT/bench_drawdown.json"
-  step 190 study --st 0,1.8,2.0 --ced "" --rolling 0.2 --skip-single --set slot_width=0.08,0.10,0.14 \
-      --set liquid_fraction=0.02,0.05,0.10 --out "$OUT/slot"
   ;;
 C)
+  step 100 study --st 1.8,2.0 --ced "" --rolling 0.2 --skip-single --set liquid_fraction=0.02,0.10 --out "$OUT/lf"
   step 200 study --st 1.8 --ced "" --rolling 0.2 --skip-single --set gate_speed=0.8,3.2 --out "$OUT/sens_gate"
   step 200 study --st 1.8 --ced "" --rolling 0.2 --skip-single --set psd_exponent=0,-3,-9 --out "$OUT/sens_psd"
   ;;
 esac
+# One archive of everything (only files at most two folders down come back, at most 8 of them).
+(cd "$OUT" && tar czf all.tgz --remove-files --exclude all.tgz -- * && ls -la all.tgz)
 echo "== $(date +%T) done"
