@@ -19,12 +19,12 @@ OUT=${OUT:-/tmp/warp_dem_out}
 mkdir -p "$OUT"
 export WARP_DEM_CACHE=/tmp/warp_dem_packings
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
-step() { local limit=$1; shift; echo "== $(date +%T) $* (limit ${limit}s)"; timeout "$limit" "$@" 2>&1 | grep -v '^Module\|^ \|^Warp'; }
-study() { python examples/drawdown_study.py run --device cuda:0 "$@"; }
+step() { local limit=$1; shift; echo "== $(date +%T) $* (limit ${limit}s)"; timeout "$limit" "$@" 2>&1 | grep -v '^Module\|^Warp'; }
+STUDY="python examples/drawdown_study.py run --device cuda:0"
 case "${1:-A}" in
 A)
   step 55 python benchmarks/gpu_check.py
-  step 380 study --out "$OUT/study"
+  step 380 $STUDY --out "$OUT/study"
   step 70 python benchmarks/profile_step.py --sizes 27000,1000000 --laws hertz,elb --json "$OUT/profile.json"
   step 55 ncu --clock-control none -k 'regex:compute_forces|kick|list_neighbors' --launch-skip 3 --launch-count 6 \
       --section SpeedOfLight --section MemoryWorkloadAnalysis --section Occupancy --section LaunchStats --csv \
@@ -32,16 +32,16 @@ A)
   ;;
 B)
   step 240 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --skip-single --json "$OUT/bench_drawdown.json"
-  step 140 study --st 0,1.8,2.0 --ced "" --rolling 0.2 --skip-single --set slot_width=0.09,0.10,0.14 --out "$OUT/slot"
+  step 140 $STUDY --st 0,1.8,2.0 --ced "" --rolling 0.2 --skip-single --set slot_width=0.09,0.10,0.14 --out "$OUT/slot"
   step 150 python benchmarks/speed_accuracy.py --level drawdown --device cuda --preset paper --end-time 1.0 \
       --only "dt 5%,dt 10%,dt 20%,dt 40%,E x0.1,CG 2" --out "$OUT/sa"
   step 50 python benchmarks/bench_engine.py --sizes 27000,1000000 --laws hertz,elb --steps 200 \
       --json "$OUT/bench_engine.json"
   ;;
 C)
-  step 100 study --st 1.8,2.0 --ced "" --rolling 0.2 --skip-single --set liquid_fraction=0.02,0.10 --out "$OUT/lf"
-  step 200 study --st 1.8 --ced "" --rolling 0.2 --skip-single --set gate_speed=0.8,3.2 --out "$OUT/sens_gate"
-  step 200 study --st 1.8 --ced "" --rolling 0.2 --skip-single --set psd_exponent=0,-3,-9 --out "$OUT/sens_psd"
+  step 100 $STUDY --st 1.8,2.0 --ced "" --rolling 0.2 --skip-single --set liquid_fraction=0.02,0.10 --out "$OUT/lf"
+  step 200 $STUDY --st 1.8 --ced "" --rolling 0.2 --skip-single --set gate_speed=0.8,3.2 --out "$OUT/sens_gate"
+  step 200 $STUDY --st 1.8 --ced "" --rolling 0.2 --skip-single --set psd_exponent=0,-3,-9 --out "$OUT/sens_psd"
   ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).

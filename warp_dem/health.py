@@ -72,6 +72,10 @@ FAILURE_ORDER = (FAIL_NON_FINITE, FAIL_OVERLAP, FAIL_BOUNDS, FAIL_ENERGY)  # the
 # Sums (float64): kinetic, potential, elastic, cohesion energy [J].
 SUM_KE, SUM_PE, SUM_EL, SUM_COH = range(4)
 SUM_SIZE = 4  # per world
+#: Each world's sums are spread over this many stripes (particle i adds to stripe i % SUM_STRIPES):
+#: a million threads adding to the same four float64 addresses serialise on them (7 ms per check
+#: at 1M particles on an H100); striped, the contention drops by this factor.
+SUM_STRIPES = 32
 # Parameters and last values (float64).
 (P_KE0, P_PE0, P_EL0, P_FLOOR, P_BRIDGE_ENERGY, P_FACTOR, P_PE_MIN, P_WALL_V2, P_MASS,
  P_LAST_KE, P_LAST_PE, P_LAST_EL, P_LAST_GAIN, P_LAST_BUDGET) = range(14)
@@ -216,7 +220,7 @@ def make_health_kernels(scalar):
             om = wp.vec3d(wp.float64(w_in[i][0]), wp.float64(w_in[i][1]), wp.float64(w_in[i][2]))
             xd = wp.vec3d(wp.float64(x_i[0]), wp.float64(x_i[1]), wp.float64(x_i[2]))
             inertia = wp.float64(0.4) * m_i * wp.float64(r_i) * wp.float64(r_i)
-            base = particle_world[i] * SUM_SIZE
+            base = (particle_world[i] * SUM_STRIPES + i % SUM_STRIPES) * SUM_SIZE
             wp.atomic_add(sums_out, base + SUM_KE, wp.float64(0.5) * (m_i * wp.dot(v, v) + inertia * wp.dot(om, om)))
             wp.atomic_add(sums_out, base + SUM_PE, -m_i * wp.dot(gravity, xd))
             wp.atomic_add(sums_out, base + SUM_EL, elastic)
@@ -236,8 +240,17 @@ def make_health_kernels(scalar):
         # One thread per world: each world has its own energy budget, so one exploding world of a
         # batch is not diluted by the others. Thread 0 also reports the per-particle checks.
         world = wp.tid()
-        s = world * SUM_SIZE
+        s = world * SUM_STRIPES * SUM_SIZE
         q = world * PARAM_SIZE
+        ke = wp.float64(0.0)
+        pe = wp.float64(0.0)
+        el = wp.float64(0.0)
+        coh = wp.float64(0.0)
+        for k in range(SUM_STRIPES):
+            ke += sums[s + k * SUM_SIZE + SUM_KE]
+            pe += sums[s + k * SUM_SIZE + SUM_PE]
+            el += sums[s + k * SUM_SIZE + SUM_EL]
+            coh += sums[s + k * SUM_SIZE + SUM_COH]
         if status[STATUS_HEALTH] == 0:
             code = int(0)
             if world == 0:
@@ -247,9 +260,6 @@ def make_health_kernels(scalar):
                     code = code | FAIL_OVERLAP
                 if kinds[2] != 0:
                     code = code | FAIL_BOUNDS
-            ke = sums[s + SUM_KE]
-            pe = sums[s + SUM_PE]
-            el = sums[s + SUM_EL]
             v2 = params[q + P_WALL_V2]
             for k in range(wall_count):
                 v2 = wp.max(v2, wp.float64(wp.length_sq(wall_velocity[k])))
@@ -258,7 +268,7 @@ def make_health_kernels(scalar):
             params[q + P_PE_MIN] = pe_min
             gain = ke + pe + el - (params[q + P_KE0] + params[q + P_PE0] + params[q + P_EL0])
             budget = (params[q + P_KE0] + params[q + P_EL0] + wp.max(params[q + P_PE0] - pe_min, wp.float64(0.0))
-                      + wp.float64(2.0) * params[q + P_MASS] * v2 + sums[s + SUM_COH]
+                      + wp.float64(2.0) * params[q + P_MASS] * v2 + coh
                       + params[q + P_BRIDGE_ENERGY] * wp.float64(bridge_events[0]) + params[q + P_FLOOR])
             params[q + P_LAST_KE] = ke
             params[q + P_LAST_PE] = pe
@@ -273,7 +283,7 @@ def make_health_kernels(scalar):
         if world == 0:
             for k in range(3):
                 kinds[k] = 0
-        for k in range(SUM_SIZE):
+        for k in range(SUM_STRIPES * SUM_SIZE):
             sums[s + k] = wp.float64(0.0)
 
     return particle_health, finish_health
@@ -305,7 +315,7 @@ class HealthMonitor:
         self.code = wp.zeros(n, dtype=wp.int32, device=dev)
         self.kinds = wp.zeros(3, dtype=wp.int32, device=dev)
         self.worlds = model.world_count
-        self.sums = wp.zeros(SUM_SIZE * self.worlds, dtype=wp.float64, device=dev)  # per world
+        self.sums = wp.zeros(SUM_SIZE * SUM_STRIPES * self.worlds, dtype=wp.float64, device=dev)  # [world][stripe]
         self.params = wp.zeros(PARAM_SIZE * self.worlds, dtype=wp.float64, device=dev)  # per world
         coh = sim.law.cohesion
         self._sjkr_factor = 0.0
@@ -349,7 +359,7 @@ class HealthMonitor:
         wp.launch(self._particle_kernel, sim.model.particle_count, inputs=self._inputs(), device=sim.device)
         # .copy(): on the CPU device numpy() is a view of the device memory zeroed below.
         out = (self.ratio.numpy().astype(np.float64), self.partner.numpy().copy(), self.code.numpy().copy(),
-               self.sums.numpy().copy())
+               self.sums.numpy().reshape(self.worlds, SUM_STRIPES, SUM_SIZE).sum(axis=1).reshape(-1))
         self.sums.zero_()
         self.kinds.zero_()
         return out

@@ -206,6 +206,9 @@ class Simulator:
                     "world_strength", world_strength, f"{model.world_count} finite values >= 0")
             strength = ws
         self.max_reach = float(max_reach)
+        # Bound for the list kernel's cheap reject: a relative margin covers the rounding of the
+        # per-pair reach in the kernel's precision.
+        self.max_reach_bound = self.max_reach * (1.0 + 1e-4)
         self.query_radius = 2.0 * float(r.max()) + self.max_reach + self.skin
         self.particle_liquid = wp.array(liquid.astype(np_t), dtype=scalar, device=dev)
         self.particle_theta = wp.array(theta.astype(np_t), dtype=scalar, device=dev)
@@ -276,7 +279,7 @@ class Simulator:
         cells.build(self.x, m.particle_world)
         listing = [cells.coord, cells.bucket_start, cells.bucket_count, cells.sorted_index, cells.mask,
                    self.x, m.particle_radius, m.particle_world, self.particle_liquid, self.particle_theta,
-                   self._scalar(self.cap_factor), self._scalar(self.skin)]
+                   self._scalar(self.cap_factor), self._scalar(self.skin), self._scalar(self.max_reach_bound)]
         wp.launch(self._list_kernel, n, inputs=[*listing, 0, c.scratch_offset, self.pair_scan.total, c.capacity,
                                                 c.scratch_count, c.scratch_neighbor, self.status], device=self.device)
         self.pair_scan(c.scratch_count, c.scratch_offset)

@@ -35,29 +35,26 @@ def make_detection_kernels(scalar, law_key: tuple):
     @wp.func
     def within_cutoff(x_in: wp.array(dtype=vec3), particle_radius: wp.array(dtype=scalar),
                       particle_liquid: wp.array(dtype=scalar), particle_theta: wp.array(dtype=scalar),
-                      i: int, j: int, cap_factor: scalar, skin: scalar) -> bool:
+                      i: int, j: int, cap_factor: scalar, skin: scalar, max_reach: scalar) -> bool:
         a = wp.min(i, j)
         b = wp.max(i, j)
         r_a = particle_radius[a]
         r_b = particle_radius[b]
-        reach = zero
-        if wp.static(has_bridges):
-            reach = pair_range(r_a, r_b, particle_liquid[a], particle_liquid[b], particle_theta[a],
-                               particle_theta[b], cap_factor)
-        return wp.length(x_in[b] - x_in[a]) < r_a + r_b + reach + skin
+        d = wp.length(x_in[b] - x_in[a])
+        if not wp.static(has_bridges):
+            return d < r_a + r_b + zero + skin
+        # max_reach bounds every pair's reach, so this cheap test rejects exactly the pairs the
+        # exact one would (float addition is monotonic) without the rupture-distance arithmetic.
+        if not (d < r_a + r_b + max_reach + skin):
+            return False
+        reach = pair_range(r_a, r_b, particle_liquid[a], particle_liquid[b], particle_theta[a],
+                           particle_theta[b], cap_factor)
+        return d < r_a + r_b + reach + skin
 
     @wp.func
     def neighbor_bucket(coord: wp.vec3i, k: int, world: wp.int32, mask: wp.int32) -> wp.int32:
         """Bucket of the k-th of the 27 cells around ``coord`` (k in [0, 27))."""
         return cell_hash(coord[0] + k % 3 - 1, coord[1] + (k // 3) % 3 - 1, coord[2] + k // 9 - 1, world, mask)
-
-    @wp.func
-    def repeated_bucket(coord: wp.vec3i, k: int, world: wp.int32, mask: wp.int32, bucket: wp.int32) -> bool:
-        """True if an earlier of the 27 cells hashes to the same bucket (visit each bucket once)."""
-        for k2 in range(k):
-            if neighbor_bucket(coord, k2, world, mask) == bucket:
-                return True
-        return False
 
     @wp.kernel(module="unique", enable_backward=False)
     def list_neighbors(
@@ -75,6 +72,7 @@ def make_detection_kernels(scalar, law_key: tuple):
         particle_theta: wp.array(dtype=scalar),
         cap_factor: scalar,
         skin: scalar,
+        max_reach: scalar,
         # Fill pass only (fill == 0: count only):
         fill: int,
         offset_in: wp.array(dtype=wp.int32),
@@ -106,14 +104,18 @@ def make_detection_kernels(scalar, law_key: tuple):
         slot = start
         found = int(0)
         for k in range(27):
+            cell = wp.vec3i(coord[0] + k % 3 - 1, coord[1] + (k // 3) % 3 - 1, coord[2] + k // 9 - 1)
             bucket = neighbor_bucket(coord, k, world, mask)
-            if not repeated_bucket(coord, k, world, mask, bucket):
-                first = bucket_start[bucket]
-                for q in range(first, first + bucket_count[bucket]):
-                    j = sorted_index[q]
+            first = bucket_start[bucket]
+            for q in range(first, first + bucket_count[bucket]):
+                j = sorted_index[q]
+                # A bucket may hold other cells (hash collisions, or two of the 27 cells sharing a
+                # bucket): take j only in the visit of its own cell, so each j is seen once.
+                cj = cell_coord[j]
+                if cj[0] == cell[0] and cj[1] == cell[1] and cj[2] == cell[2]:
                     if j != i and particle_world[j] == world:
                         if within_cutoff(x_in, particle_radius, particle_liquid, particle_theta, i, j, cap_factor,
-                                         skin):
+                                         skin, max_reach):
                             if fill != 0:
                                 neighbor_out[slot] = j
                                 slot += 1
