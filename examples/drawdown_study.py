@@ -223,14 +223,37 @@ def _num(x):
     return float("nan") if x is None else float(x)
 
 
+def load_record(paths):
+    """One study record from one or more run outputs (directories or study.json files), cases concatenated.
+
+    Runs split over several device calls (e.g. one per rolling friction) report as one study; the
+    single-case timing is taken from the first run that has it.
+    """
+    paths = [paths] if isinstance(paths, (str, pathlib.Path)) else list(paths)
+    merged = None
+    for p in paths:
+        p = pathlib.Path(p)
+        rec = json.loads((p if p.is_file() else p / "study.json").read_text())
+        rec.setdefault("batches", [])
+        if merged is None:
+            merged = dict(rec, sources=[str(p)])
+            continue
+        merged["sources"].append(str(p))
+        merged["cases"] = merged["cases"] + rec["cases"]
+        merged["batches"] = merged["batches"] + rec["batches"]
+        if "single_case" in rec and "single_case" not in merged:
+            merged["single_case"] = rec["single_case"]
+        merged["finished"] = rec.get("finished", merged.get("finished"))
+    return merged
+
+
 def report(args):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    src = pathlib.Path(args.dir)
-    record = json.loads((src if src.is_file() else src / "study.json").read_text())
+    record = load_record(args.dir)
     docs = pathlib.Path(args.docs)
     docs.mkdir(parents=True, exist_ok=True)
     ok = [e for e in record["cases"] if "error" not in e]
@@ -336,6 +359,13 @@ def write_markdown(record, docs):
     for b in record["batches"]:
         lines.append(f"- {b['model'].upper()} batch: {b['cases']} cases in {b['wall_time_s']:.1f} s "
                      f"({3600 * b['cases'] / b['wall_time_s']:.0f} cases per hour).")
+    if len(record["batches"]) > 1:
+        total = sum(b["wall_time_s"] for b in record["batches"])
+        count = sum(b["cases"] for b in record["batches"])
+        lines.append(f"- All batches: {count} cases in {total:.0f} s ({total / 60:.1f} min), build and settling "
+                     "included.")
+    if record.get("sources"):
+        lines.append(f"- Runs: {', '.join(f'`{s}`' for s in record['sources'])}.")
     if "single_case" in record:
         lines.append(f"- Paper-scale case alone (ELB ST 1.8, mu_r 0.2): {record['single_case']['wall_time_s']:.1f} s "
                      "end to end.")
@@ -396,7 +426,7 @@ def main(argv=None):
                    help="DrawdownConfig override for every case (repeatable; several values: every case once per "
                         "value, cross product over repeated --set), e.g. --set slot_width=0.10,0.14")
     rep = sub.add_parser("report", help="write docs/validation.md, validation.json and figures from DIR")
-    rep.add_argument("dir", help="the run's output directory (or its study.json)")
+    rep.add_argument("dir", nargs="+", help="the run's output directory (or its study.json); several are merged")
     rep.add_argument("--docs", default="docs")
     rep.add_argument("--notes", default=None, help="markdown file appended to validation.md (the discussion)")
     chk = sub.add_parser("checks", help="slot-width / liquid-fraction sweep and sensitivity table from run DIRs")

@@ -62,25 +62,26 @@ def _pct(entry):
 
 
 def geometry_table(cases):
-    """Rows (slot_width, liquid_fraction, {law: mass loss %}, score), sorted by score."""
+    """Rows (preset, slot_width, liquid_fraction, {law: mass loss %}, score): the paper preset first, by score."""
     cells = {}
     for e in cases:
         over = e["case"].get("overrides") or {}
-        key = tuple(float(over.get(k, DEFAULTS[k])) for k in SWEPT)
+        key = (e["case"].get("preset", "paper"), *(float(over.get(k, DEFAULTS[k])) for k in SWEPT))
         lab = label(e)
         if lab in ("hertz", "elb1.8", "elb2") and math.isclose(e["case"]["rolling_friction"], 0.2):
             cells.setdefault(key, {})[lab] = _pct(e)
     rows = []
-    for (slot, lf), ml in cells.items():
+    for (preset, slot, lf), ml in cells.items():
         hertz = ml.get("hertz", float("nan"))
         if math.isnan(hertz):  # Hertz does not depend on the liquid: take it from any lf at this slot
-            hertz = next((v["hertz"] for (s, _), v in cells.items() if s == slot and "hertz" in v), float("nan"))
+            hertz = next((v["hertz"] for (p, s, _), v in cells.items() if (p, s) == (preset, slot) and "hertz" in v),
+                         float("nan"))
             ml = dict(ml, hertz=hertz)
         arch = ml.get("elb2", float("nan")) - ARCH_MAX  # NaN (missing) stays NaN: max() would drop it
         score = (abs(hertz - TARGETS["hertz"]) + abs(ml.get("elb1.8", float("nan")) - TARGETS["elb1.8"])
                  + (arch if arch > 0 or math.isnan(arch) else 0.0))
-        rows.append((slot, lf, ml, score))
-    return sorted(rows, key=lambda r: (math.isnan(r[3]), r[3]))
+        rows.append((preset, slot, lf, ml, score))
+    return sorted(rows, key=lambda r: (r[0] != "paper", r[0], math.isnan(r[4]), r[4]))
 
 
 def sensitivity_table(cases, base):
@@ -89,7 +90,7 @@ def sensitivity_table(cases, base):
             ("angle_of_repose_deg", 1.0, "AoR [deg]"), ("flow_time_s", 1.0, "flow time [s]"))
     rows = []
     for e in cases:
-        if label(e) != label(base):
+        if label(e) != label(base) or e["case"].get("preset") != base["case"].get("preset"):
             continue
         pert = perturbation(e)
         if len(pert) != 1:
@@ -122,30 +123,31 @@ def write(cases, docs, base_paths=(), preset_note=""):
     geo = geometry_table(cases)
     best = None
     if geo:
-        best = geo[0][:2]
+        best = geo[0][:3]
         lines += ["## Slot width and liquid fraction", "",
                   f"Mass loss [%] at mu_r 0.2. Score = |Hertz - {TARGETS['hertz']:g}| + |ELB 1.8 - "
                   f"{TARGETS['elb1.8']:g}| + max(0, ELB 2.0 - {ARCH_MAX:g}) in percentage points (lower is "
-                  "closer to the study's reported behaviour: cohesionless ~75%, ELB 1.8 ~45%, ELB 2.0 arches).", "",
-                  "| slot width [mm] | liquid fraction | Hertz | ELB 1.8 | ELB 2.0 | score |",
-                  "|---:|---:|---:|---:|---:|---:|"]
-        for slot, lf, ml, score in geo:
-            lines.append(f"| {1000 * slot:.0f} | {lf:g} | {ml.get('hertz', math.nan):.1f} | "
+                  "closer to the study's reported behaviour: cohesionless ~75%, ELB 1.8 ~45%, ELB 2.0 arches). "
+                  "Preset quick = coarse-grained x2.5 (1,728 particles).", "",
+                  "| preset | slot width [mm] | liquid fraction | Hertz | ELB 1.8 | ELB 2.0 | score |",
+                  "|---|---:|---:|---:|---:|---:|---:|"]
+        for preset, slot, lf, ml, score in geo:
+            lines.append(f"| {preset} | {1000 * slot:.0f} | {lf:g} | {ml.get('hertz', math.nan):.1f} | "
                          f"{ml.get('elb1.8', math.nan):.1f} | {ml.get('elb2', math.nan):.1f} | {score:.1f} |")
-        lines += ["", f"Best: slot width {1000 * best[0]:.0f} mm, liquid fraction {best[1]:g}.", "",
+        lines += ["", f"Best ({best[0]} preset): slot width {1000 * best[1]:.0f} mm, liquid fraction {best[2]:g}.", "",
                   "![Mass loss against slot width](validation_geometry.png)", ""]
-        lfs = sorted({r[1] for r in geo})
-        fig, axes = plt.subplots(1, len(lfs), figsize=(4.2 * len(lfs), 3.6), sharey=True, squeeze=False)
-        for ax, lf in zip(axes[0], lfs):
-            rows = sorted(r for r in geo if r[1] == lf)
+        panels = sorted({(r[0], r[2]) for r in geo}, key=lambda k: (k[0] != "paper", k))
+        fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), sharey=True, squeeze=False)
+        for ax, (preset, lf) in zip(axes[0], panels):
+            rows = sorted(r for r in geo if (r[0], r[2]) == (preset, lf))
             for lab, marker in (("hertz", "o"), ("elb1.8", "s"), ("elb2", "^")):
-                x = [1000 * r[0] for r in rows if lab in r[2]]
-                y = [r[2][lab] for r in rows if lab in r[2]]
+                x = [1000 * r[1] for r in rows if lab in r[3]]
+                y = [r[3][lab] for r in rows if lab in r[3]]
                 ax.plot(x, y, marker + "-", label={"hertz": "Hertz", "elb1.8": "ELB 1.8", "elb2": "ELB 2.0"}[lab])
             ax.axhline(TARGETS["hertz"], color="C0", ls=":", lw=1)
             ax.axhline(TARGETS["elb1.8"], color="C1", ls=":", lw=1)
             ax.axhspan(0, ARCH_MAX, color="C2", alpha=0.1)
-            ax.set_title(f"liquid fraction {lf:g}")
+            ax.set_title(f"{preset} preset, liquid fraction {lf:g}", fontsize=9)
             ax.set_xlabel("slot width [mm]")
         axes[0, 0].set_ylabel("mass loss [%]")
         axes[0, 0].legend(fontsize=8)
@@ -154,7 +156,8 @@ def write(cases, docs, base_paths=(), preset_note=""):
         plt.close(fig)
 
     base_cases = load_cases(base_paths) if base_paths else cases
-    base = next((e for e in base_cases if label(e) == "elb1.8" and not perturbation(e)), None)
+    candidates = [e for e in base_cases if label(e) == "elb1.8" and not perturbation(e)]
+    base = min(candidates, key=lambda e: e["case"].get("preset") != "paper", default=None)
     sens = []
     if base is not None:
         sens, keys = sensitivity_table(cases + [e for e in base_cases if e not in cases], base)
@@ -178,6 +181,6 @@ def write(cases, docs, base_paths=(), preset_note=""):
                       + ", ".join(f"{k} {v:.1f} pp" for v, k in ranked) + ".", ""]
     (docs / "validation_checks.md").write_text("\n".join(lines) + "\n")
     (docs / "validation_checks.json").write_text(json.dumps(
-        {"geometry": [{"slot_width": s, "liquid_fraction": lf, "mass_loss_pct": ml, "score": sc}
-                      for s, lf, ml, sc in geo], "best": best, "sensitivity": sens}, indent=1, default=float))
+        {"geometry": [{"preset": p, "slot_width": s, "liquid_fraction": lf, "mass_loss_pct": ml, "score": sc}
+                      for p, s, lf, ml, sc in geo], "best": best, "sensitivity": sens}, indent=1, default=float))
     return best

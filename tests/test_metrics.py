@@ -318,3 +318,25 @@ def test_shear_angle_vertical_face():
     res = M.shear_angle(x, h, edges, 0.0)
     assert res["chord_deg"] == pytest.approx(math.degrees(math.atan(0.25 / 0.0025)), abs=1e-9)
     assert res["fit_deg"] == pytest.approx(res["chord_deg"], abs=1e-6)  # two points: the fit is the chord
+
+
+def test_surface_region_ignores_grains_stuck_to_front_and_back_walls():
+    """A drained bed 20 mm high with a column of grains stuck to the front wall up to 200 mm: the
+    profile over the whole depth reads the stuck column, the surface region (one d_max in from each
+    wall) reads the bed. Exact: heights are particle tops (z + R) of placed grains."""
+    from warp_dem.io.results import surface_region
+
+    r = 0.005
+    upper = M.Region((-0.1, -0.05, 0.0), (0.1, 0.05, 0.4))
+    xs = np.arange(-0.095, 0.1, 0.01)
+    bed = np.array([(x, y, 0.015) for x in xs for y in (-0.02, 0.0, 0.02)])
+    stuck = np.array([(x, -0.05 + r, z) for x in xs for z in np.arange(0.015, 0.2, 0.01)])
+    pos = np.concatenate([bed, stuck])
+    rad = np.full(len(pos), r)
+    whole = M.binned_top_heights(pos, rad, upper, -0.1, 0.1, 20)
+    band = M.binned_top_heights(pos, rad, surface_region(upper, 2 * r), -0.1, 0.1, 20)
+    np.testing.assert_allclose(whole, stuck[:, 2].max() + r)
+    np.testing.assert_allclose(band, 0.015 + r)
+    # A box too shallow for the margin keeps the whole region.
+    shallow = M.Region((-0.1, -0.01, 0.0), (0.1, 0.01, 0.4))
+    assert surface_region(shallow, 2 * r) == shallow

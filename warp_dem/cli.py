@@ -321,7 +321,7 @@ def run_drawdown(args) -> int:
     bins = cli_state.get("bins", results.profile_bins(width, 2.0 * float(dd.model.radius_host.mean())))
     capacity = int(math.ceil(config.end_time / (rec_every * dt))) + 8
     recorder = metrics.Recorder(sim, every=rec_every, capacity=capacity, regions=dict(upper=dd.upper, lower=dd.lower),
-                                profile=dict(x_min=-width / 2, x_max=width / 2, bins=bins, region="upper"))
+                                profile=dict(x_min=-width / 2, x_max=width / 2, bins=bins, region=dd.surface))
     sim.register_state("recorder", recorder)  # restores the recorded rows on resume
     frame_every = max(sim.check_interval, round(args.frame_interval / dt / sim.check_interval) * sim.check_interval)
     suffix = "_resume" if resume else ""
@@ -348,7 +348,7 @@ def run_drawdown(args) -> int:
     slot_edges = (-config.slot_width / 2, config.slot_width / 2)
     radii = dd.model.radius_host
     snap_geometry = dict(upper=dd.upper, lower=dd.lower, slot_edges=slot_edges, profile_x_range=(-width / 2, width / 2),
-                         bins=bins, lower_floor_z=-config.lower_drop, device=dev)
+                         bins=bins, lower_floor_z=-config.lower_drop, device=dev, surface=dd.surface)
     pending = list(cli_state.get("pending", [t for t in SNAPSHOT_TIMES if t < config.end_time]))
     snapshots = []
 

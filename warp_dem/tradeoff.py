@@ -840,7 +840,7 @@ def run_drawdown_variant(dd, *, end_time, sample_period=0.01, relax_time=None) -
     px = bin_centres(-hw, hw, bins)
     slot = (-cfg.slot_width / 2, cfg.slot_width / 2)
     m0 = region_mass(sim, dd.upper)
-    h0_profile = surface_profile(sim, -hw, hw, bins, dd.upper)
+    h0_profile = surface_profile(sim, -hw, hw, bins, dd.surface)
     h0 = float(np.nanmean(h0_profile))
     times, masses, dis = [], [], []
     clock = run_clock(sim.device)
@@ -850,7 +850,7 @@ def run_drawdown_variant(dd, *, end_time, sample_period=0.01, relax_time=None) -
         t0, c0 = time.perf_counter(), clock()
         times.append(d.time)
         masses.append(region_mass(d.sim, d.upper))
-        h = surface_profile(d.sim, -hw, hw, bins, d.upper)
+        h = surface_profile(d.sim, -hw, hw, bins, d.surface)
         dis.append(deformation_index(h, h0, slot, profile_x=px))
         spent[0] += time.perf_counter() - t0
         spent[1] += clock() - c0
@@ -866,7 +866,7 @@ def run_drawdown_variant(dd, *, end_time, sample_period=0.01, relax_time=None) -
         cost = clock() - c0 - spent[1]
     finally:
         dd.config = cfg
-    h = surface_profile(sim, -hw, hw, bins, dd.upper)
+    h = surface_profile(sim, -hw, hw, bins, dd.surface)
     sa = shear_angle(px, h, slot, 0.0)
     aor = angle_of_repose(sim.x, dd.model.particle_radius, dd.lower, slot_edges=slot, velocities=sim.v)
     t = np.asarray(times)

@@ -140,13 +140,40 @@ def read_csv(path) -> dict:
     return {name: body[:, k] for k, name in enumerate(header)}
 
 
+#: The surface profile (DI, volumetric loss, SA) leaves out the grains within this many largest
+#: diameters of the upper box's front and back walls: cohesive grains (SJKR at CED >= 15e5 J/m^3 in
+#: the paper-scale study) can stay stuck to those walls after the bulk has drained, and the highest
+#: grain per bin would then read that layer instead of the bulk's surface.
+SURFACE_WALL_MARGIN = 1.0
+
+
+def surface_region(upper, d_max):
+    """The part of the upper-box region whose grains define the surface profile.
+
+    Args:
+        upper: Upper-box :class:`~warp_dem.metrics.Region` (y spans the box depth).
+        d_max: Largest particle diameter [m], >= 0.
+
+    Returns:
+        ``upper`` less a layer of :data:`SURFACE_WALL_MARGIN` x ``d_max`` at each of its y faces (the
+        whole region if the box is too shallow for that).
+    """
+    m = SURFACE_WALL_MARGIN * float(d_max)
+    lo, hi = upper.lower, upper.upper
+    if hi[1] - lo[1] <= 4.0 * m:
+        return upper
+    return metrics.Region((lo[0], lo[1] + m, lo[2]), (hi[0], hi[1] - m, hi[2]))
+
+
 def snapshot_angles(positions, radii, velocities, *, upper, lower, slot_edges, profile_x_range, bins,
-                    lower_floor_z, device=None) -> dict:
+                    lower_floor_z, device=None, surface=None) -> dict:
     """SA (upper-box profile) and AoR (lower-box heap) of one particle snapshot.
 
     Args:
         positions: Centres [m], shape [N, 3]; radii [m], shape [N]; velocities [m/s], shape [N, 3].
         upper, lower: Regions of the two boxes.
+        surface: Region whose grains define the upper-box profile (default ``upper``; the drawdown
+            scenes pass :func:`surface_region`).
         slot_edges: (x_left, x_right) of the slot [m].
         profile_x_range: (x_min, x_max) of the upper-box profile [m]; bins: its bin count.
         lower_floor_z: Height of the lower-box floor [m].
@@ -158,7 +185,7 @@ def snapshot_angles(positions, radii, velocities, *, upper, lower, slot_edges, p
     x0, x1 = profile_x_range
     px = metrics.bin_centres(x0, x1, bins)
     ph = metrics.binned_top_heights(np.asarray(positions, dtype=np.float64), np.asarray(radii, dtype=np.float64),
-                                    upper, x0, x1, bins, device=device)
+                                    upper if surface is None else surface, x0, x1, bins, device=device)
     shear = metrics.shear_angle(px, ph, slot_edges, float(upper.lower[2]))
     pos = np.asarray(positions, dtype=np.float64)
     rad = np.asarray(radii, dtype=np.float64)

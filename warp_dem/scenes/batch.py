@@ -190,7 +190,8 @@ def drawdown_summary(sim, config, *, upper, lower, series, positions, velocities
     slot_edges = (-config.slot_width / 2, config.slot_width / 2)
     final = results.snapshot_angles(positions, radii, velocities, upper=upper, lower=lower, slot_edges=slot_edges,
                                     profile_x_range=(-width / 2, width / 2), bins=bins,
-                                    lower_floor_z=-config.lower_drop, device=sim.device)
+                                    lower_floor_z=-config.lower_drop, device=sim.device,
+                                    surface=results.surface_region(upper, config.diameter_range[1]))
     dist = {name: metrics.contact_number_distribution(sim, reg, max_k=SUMMARY_MAX_K, world=world)
             for name, reg in (("system", None), ("upper", upper), ("lower", lower))}
     peaks = {name: metrics.n_peak(d) for name, d in dist.items()}
@@ -251,7 +252,7 @@ def run_drawdown_case(dd, *, capacity=None):
     bins = results.profile_bins(config.upper_width, 2.0 * float(dd.model.radius_host.mean()))
     rec = metrics.Recorder(sim, every=every, capacity=capacity, regions=dict(upper=dd.upper, lower=dd.lower),
                            profile=dict(x_min=-config.upper_width / 2, x_max=config.upper_width / 2, bins=bins,
-                                        region="upper"))
+                                        region=dd.surface))
     dd.step(1)
     dd.open_gate()
     info = dd.run(interval=every)
@@ -299,6 +300,13 @@ class DrawdownBatch:
     recorders: list = field(default_factory=list)
 
     @property
+    def surface(self):
+        """Region of the grains that define the upper-box surface profile (front/back wall layers left out)."""
+        from ..io.results import surface_region
+
+        return surface_region(self.upper, self.configs[0].diameter_range[1])
+
+    @property
     def world_count(self) -> int:
         """Number of worlds (configurations)."""
         return len(self.configs)
@@ -328,7 +336,8 @@ class DrawdownBatch:
             capacity = int(math.ceil(cfg.end_time / (every * dt))) + 8
             self.recorders.append(metrics.Recorder(
                 sim, every=every, capacity=capacity, regions=dict(upper=self.upper, lower=self.lower),
-                profile=dict(x_min=-width / 2, x_max=width / 2, bins=bins, region="upper"), world=k, attach=False))
+                profile=dict(x_min=-width / 2, x_max=width / 2, bins=bins, region=self.surface), world=k,
+                attach=False))
         recorders = list(self.recorders)
 
         def sample():

@@ -323,7 +323,8 @@ class Drawdown:
         walls: Wall index by name (see the module docstring).
         gate: Index of the gate wall.
         upper, lower: Regions (``warp_dem.metrics.Region``) of the upper box (z >= 0) and the lower
-            box (z < 0).
+            box (z < 0). ``surface`` (property): the part of ``upper`` whose grains define the surface
+            profile (:func:`warp_dem.io.results.surface_region`).
         upper_height: Height of the upper-box walls [m].
         packing_path: Cache file of the settled packing (None if caching is off).
         from_cache: True when the packing was loaded instead of settled.
@@ -353,6 +354,13 @@ class Drawdown:
     quiet_since: float | None = None
     stop_reason: str = ""
     _gate_stop_step: int | None = None
+
+    @property
+    def surface(self):
+        """Region of the grains that define the upper-box surface profile (front/back wall layers left out)."""
+        from ..io.results import surface_region
+
+        return surface_region(self.upper, self.config.diameter_range[1])
 
     @property
     def time(self) -> float:
