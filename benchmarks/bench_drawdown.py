@@ -75,6 +75,23 @@ def run_single(config, device, precision):
              "angle_of_repose_deg": summary["angle_of_repose_deg"], "rebuilds": sim.rebuild_count})
 
 
+def _progress_printer(sim, t0, n_particles, every_s=0.1):
+    """A progress(sim) callback printing simulated time, wall time and the rate every ``every_s`` simulated
+    seconds, so a run stopped by a time limit still tells how fast it went."""
+    state = {"next": sim.time + every_s, "steps0": sim.step_count}
+
+    def progress(s):
+        if s.time + 1e-12 < state["next"]:
+            return
+        state["next"] = s.time + every_s
+        wall = time.perf_counter() - t0
+        steps = s.step_count - state["steps0"]
+        print(f"  t = {s.time:.2f} s simulated, {wall:.1f} s wall, {steps} steps, "
+              f"{n_particles * steps / max(wall, 1e-9):.3e} particle-steps/s, {s.rebuild_count} rebuilds", flush=True)
+
+    return progress
+
+
 def run_batch(config, cases, device, precision):
     """``cases`` worlds (surface tensions over ST_RANGE) in one model: build and run rows."""
     sts = np.linspace(*ST_RANGE, cases) if cases > 1 else np.array([1.8])
@@ -83,7 +100,8 @@ def run_batch(config, cases, device, precision):
     wp.synchronize_device(device)
     build_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    res = batch.run()
+    res = batch.run(progress=_progress_printer(batch.sim, t0, n_particles=batch.model.particle_count),
+                    log=lambda line: print(f"  {line}", flush=True))
     run_s = time.perf_counter() - t0
     n = batch.model.particle_count
     steps = max(r.info.steps for r in res)

@@ -11,6 +11,12 @@ launches per step, the GPU time per step [µs] and its share.
 
     python benchmarks/profile_step.py --sizes 27000,1000000 --laws hertz,elb --json results/profile.json
 
+The drawdown scene (paper preset: 27,000 particles, ELB ST 1.8 N/m; settled packing from the cache or
+settled first), profiled while it flows: the gate opens, ``--warmup`` steps run, then ``--steps``
+are timed, so rebuilds (triggered by the falling grains) and mesh-wall contacts are included:
+
+    python benchmarks/profile_step.py --scene drawdown --preset paper --steps 2000 --json results/profile_dd.json
+
 Under Nsight Compute (hardware counters of a few launches after warm-up, plain launches):
 
     ncu --clock-control none --launch-skip 400 --launch-count 12 --section SpeedOfLight \\
@@ -61,6 +67,53 @@ def graph_step_time(model_args, law, steps, check_interval):
     return float(np.median(samples)), sim.rebuild_count
 
 
+def drawdown_sim(device, preset, graphs):
+    """A flowing drawdown (gate open) of ``preset``: returns its simulator."""
+    from warp_dem.scenes import DrawdownConfig, build_drawdown
+    from warp_dem.scenes.batch import PRESETS
+
+    config = DrawdownConfig(**dict(PRESETS[preset], settle_law="hertz"))
+    dd = build_drawdown(config, wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)),
+                        device=device, sim_options=dict(use_graphs=graphs))
+    dd.sim.set_wall_velocity(dd.gate, (config.gate_speed, 0.0, 0.0))
+    return dd.sim
+
+
+def report_rows(label, n, device, steps, rebuilds, kernels, graph_s):
+    total = sum(t for _, t in kernels.values())
+    print(f"\n{label} {n:,} particles on {device.name}: {rebuilds} rebuilds in {steps} steps; "
+          f"kernels {1e6 * total / steps:.1f} us/step of GPU time; graph replay "
+          f"{1e6 * graph_s:.1f} us/step (overhead {1e6 * (graph_s - total / steps):.1f} us/step)")
+    print(f"  {'kernel':56s} {'launches/step':>13s} {'us/step':>9s} {'share':>6s}")
+    for name, (count, t) in sorted(kernels.items(), key=lambda kv: -kv[1][1]):
+        print(f"  {name[:56]:56s} {count / steps:13.3f} {1e6 * t / steps:9.2f} {t / max(total, 1e-30):6.1%}")
+    return {"law": label, "particles": n, "steps": steps, "rebuilds": rebuilds, "kernel_s_per_step": total / steps,
+            "graph_s_per_step": graph_s,
+            "kernels": {k: {"launches": c, "seconds": t} for k, (c, t) in kernels.items()}}
+
+
+def profile_drawdown(args, device):
+    """Kernel times of the flowing drawdown (plain launches), then its graph-replay step time."""
+    sim = drawdown_sim(device, args.preset, graphs=False)
+    sim.step(args.warmup)
+    r0 = sim.rebuild_count
+    kernels = kernel_times(sim, args.steps) if device.is_cuda else {}
+    rebuilds = sim.rebuild_count - r0
+    n = sim.model.particle_count
+    del sim
+    graph_s = float("nan")
+    if device.is_cuda:
+        sim = drawdown_sim(device, args.preset, graphs=True)
+        sim.step(args.warmup)
+        wp.synchronize_device(device)
+        t0 = time.perf_counter()
+        sim.step(args.steps)
+        wp.synchronize_device(device)
+        graph_s = (time.perf_counter() - t0) / args.steps
+    return report_rows(f"drawdown ({args.preset}, ELB 1.8, gate open)", n, device, args.steps, rebuilds, kernels,
+                       graph_s)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", default="27000,1000000")
@@ -69,13 +122,22 @@ def main(argv=None):
     p.add_argument("--check-interval", type=int, default=50)
     p.add_argument("--device", default=None)
     p.add_argument("--ncu", action="store_true", help="plain launches only, few steps (run under ncu)")
+    p.add_argument("--scene", choices=("box", "drawdown"), default="box",
+                   help="box: the bench_engine packing per size and law; drawdown: the flowing drawdown")
+    p.add_argument("--preset", default="paper", help="drawdown preset (paper: 27,000 particles)")
+    p.add_argument("--warmup", type=int, default=3000, help="drawdown: steps after gate opening before timing")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     wp.config.quiet = True
+    if hasattr(wp, "LOG_WARNING"):
+        wp.config.log_level = wp.LOG_WARNING
     wp.init()
     device = wp.get_device(args.device or ("cuda:0" if wp.is_cuda_available() else "cpu"))
     report = {"device": device.name, "warp": wp.config.version, "rows": []}
-    for n in (int(s) for s in args.sizes.split(",")):
+    if args.scene == "drawdown":
+        report["rows"].append(profile_drawdown(args, device))
+        args.sizes = ""
+    for n in (int(s) for s in args.sizes.split(",") if s):
         for law in args.laws.split(","):
             model = settling_box(n, device)
             sim = wd.Simulator(model, LAWS[law](), dt=1e-6, check_interval=args.check_interval, use_graphs=False)
@@ -90,17 +152,7 @@ def main(argv=None):
             del sim
             graph_s, _ = (graph_step_time((n, device), law, args.steps, args.check_interval) if device.is_cuda
                           else (float("nan"), 0))
-            total = sum(t for _, t in kernels.values())
-            print(f"\n{law} {n:,} particles on {device.name}: {rebuilds} rebuilds in {args.steps} steps; "
-                  f"kernels {1e6 * total / args.steps:.1f} us/step of GPU time; graph replay "
-                  f"{1e6 * graph_s:.1f} us/step (overhead {1e6 * (graph_s - total / args.steps):.1f} us/step)")
-            print(f"  {'kernel':56s} {'launches/step':>13s} {'us/step':>9s} {'share':>6s}")
-            for name, (count, t) in sorted(kernels.items(), key=lambda kv: -kv[1][1]):
-                print(f"  {name[:56]:56s} {count / args.steps:13.3f} {1e6 * t / args.steps:9.2f} "
-                      f"{t / total:6.1%}")
-            report["rows"].append({"law": law, "particles": n, "steps": args.steps, "rebuilds": rebuilds,
-                                   "kernel_s_per_step": total / args.steps, "graph_s_per_step": graph_s,
-                                   "kernels": {k: {"launches": c, "seconds": t} for k, (c, t) in kernels.items()}})
+            report["rows"].append(report_rows(law, n, device, args.steps, rebuilds, kernels, graph_s))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=1)

@@ -748,6 +748,8 @@ def drawdown_runner(cases, device) -> list:
         for (i, config, _), res in zip(members, results):
             out[i] = _result_dict(res, batch.laws[res.world], config, build_s, batch_s)
             out[i]["precision"] = precision
+            # Rebuilds of the batch's model (shared by its worlds, so not a per-world result).
+            out[i]["batch_rebuilds"] = int(batch.sim.rebuild_count)
     return out
 
 
