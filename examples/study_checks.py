@@ -156,24 +156,32 @@ def write(cases, docs, base_paths=(), preset_note=""):
         plt.close(fig)
 
     base_cases = load_cases(base_paths) if base_paths else cases
-    candidates = [e for e in base_cases if label(e) == "elb1.8" and not perturbation(e)]
-    base = min(candidates, key=lambda e: e["case"].get("preset") != "paper", default=None)
+    pool = cases + [e for e in base_cases if e not in cases]
+    presets = sorted({e["case"].get("preset", "paper") for e in pool}, key=lambda p: (p != "paper", p))
     sens = []
-    if base is not None:
-        sens, keys = sensitivity_table(cases + [e for e in base_cases if e not in cases], base)
-    if sens:
-        lines += ["## Sensitivity of ELB ST 1.8 N/m (mu_r 0.2) to one input at a time", "",
+    for preset in presets:
+        base = next((e for e in base_cases if label(e) == "elb1.8" and not perturbation(e)
+                     and e["case"].get("preset", "paper") == preset), None)
+        if base is None:
+            continue
+        rows, keys = sensitivity_table(pool, base)
+        if not rows:
+            continue
+        for r in rows:
+            r["preset"] = preset
+        sens += rows
+        lines += [f"## Sensitivity of ELB ST 1.8 N/m (mu_r 0.2) to one input at a time ({preset} preset)", "",
                   f"Base: mass loss {_pct(base):.1f}%, SA {base.get('shear_angle_deg') or math.nan:.1f} deg, "
                   f"AoR {base.get('angle_of_repose_deg') or math.nan:.1f} deg, flow time "
                   f"{base.get('flow_time_s') or math.nan:.2f} s.", "",
                   "| input | default | value | " + " | ".join(f"change of {k[2]}" for k in keys) + " |",
                   "|---|---:|---:|" + "---:|" * len(keys)]
-        for r in sens:
+        for r in rows:
             lines.append(f"| {r['parameter']} | {r['default']} | {r['value']:g} | "
                          + " | ".join(f"{r[k[0]]:+.1f}" if k[0] != "flow_time_s" else f"{r[k[0]]:+.2f}"
                                       for k in keys) + " |")
         spread = {}
-        for r in sens:
+        for r in rows:
             spread.setdefault(r["parameter"], []).append(abs(r["mass_loss"]))
         ranked = sorted(((max(v), k) for k, v in spread.items() if v and not all(np.isnan(v))), reverse=True)
         if ranked:
