@@ -13,7 +13,7 @@
 # A: correctness check, where a flowing drawdown step goes (it was 4.5x the benchmark box's step), the box
 #    profile after the listing and health fixes, the finer slot sweep (105-115 mm) of issue 9.
 # B: the 64-case drawdown batch (progress lines give the rate even if the call's limit stops it).
-# C: paper-scale speed-accuracy subset (1 s after gate opening), liquid-fraction and gate-speed checks.
+# C: paper-scale speed-accuracy subset (1 s after gate opening), the liquid-fraction check.
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/warp_dem_out}
