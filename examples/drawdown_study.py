@@ -247,6 +247,15 @@ def load_record(paths):
     return merged
 
 
+def study_cases_only(record):
+    """``record`` without the cases that change a scene input other than mu_r (``run --set``): the
+    report's table and figures compare cohesion strengths in one geometry. Returns (record, dropped)."""
+    import study_checks
+
+    keep = [e for e in record["cases"] if not set(study_checks.perturbation(e)) - {"rolling_friction"}]
+    return dict(record, cases=keep), len(record["cases"]) - len(keep)
+
+
 def report(args):
     import matplotlib
 
@@ -254,6 +263,9 @@ def report(args):
     import matplotlib.pyplot as plt
 
     record = load_record(args.dir)
+    record, dropped = study_cases_only(record)
+    if dropped:
+        print(f"left out {dropped} case(s) that change a scene input (--set runs): see the checks command")
     docs = pathlib.Path(args.docs)
     docs.mkdir(parents=True, exist_ok=True)
     ok = [e for e in record["cases"] if "error" not in e]

@@ -40,7 +40,7 @@ def main():
     width = config.upper_width
     bins = max(8, round(width / (2 * dd.model.radius_host.mean())))
     x = wd.metrics.bin_centres(-width / 2, width / 2, bins)
-    h = wd.metrics.surface_profile(sim, -width / 2, width / 2, bins, dd.upper)
+    h = wd.metrics.surface_profile(sim, -width / 2, width / 2, bins, dd.surface)
     slot = (-config.slot_width / 2, config.slot_width / 2)
     sa = wd.metrics.shear_angle(x, h, slot, 0.0)["chord_deg"]
     aor = wd.metrics.angle_of_repose(sim.x, dd.model.particle_radius, dd.lower, slot_edges=slot,

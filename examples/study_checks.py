@@ -68,6 +68,8 @@ def geometry_table(cases):
         over = e["case"].get("overrides") or {}
         key = (e["case"].get("preset", "paper"), *(float(over.get(k, DEFAULTS[k])) for k in SWEPT))
         lab = label(e)
+        if set(perturbation(e)) - set(SWEPT):  # another input changed too (gate speed, ...): not a geometry cell
+            continue
         if lab in ("hertz", "elb1.8", "elb2") and math.isclose(e["case"]["rolling_friction"], 0.2):
             cells.setdefault(key, {})[lab] = _pct(e)
     rows = []
@@ -102,7 +104,7 @@ def sensitivity_table(cases, base):
             a, b = e.get(key), base.get(key)
             deltas[key] = float("nan") if a is None or b is None else scale * (float(a) - float(b))
         rows.append({"parameter": name, "value": value, "default": ref, **deltas, "source": e["source"]})
-    rows.sort(key=lambda r: (r["parameter"], float(r["value"])))
+    rows.sort(key=lambda r: (r["parameter"], str(type(r["value"])), r["value"]))
     return rows, keys
 
 
@@ -123,7 +125,7 @@ def write(cases, docs, base_paths=(), preset_note=""):
     geo = geometry_table(cases)
     best = None
     if geo:
-        best = geo[0][:3]
+        best = next((r[:3] for r in geo if math.isfinite(r[4])), geo[0][:3])
         lines += ["## Slot width and liquid fraction", "",
                   f"Mass loss [%] at mu_r 0.2. Score = |Hertz - {TARGETS['hertz']:g}| + |ELB 1.8 - "
                   f"{TARGETS['elb1.8']:g}| + max(0, ELB 2.0 - {ARCH_MAX:g}) in percentage points (lower is "
@@ -183,7 +185,8 @@ def write(cases, docs, base_paths=(), preset_note=""):
         spread = {}
         for r in rows:
             spread.setdefault(r["parameter"], []).append(abs(r["mass_loss"]))
-        ranked = sorted(((max(v), k) for k, v in spread.items() if v and not all(np.isnan(v))), reverse=True)
+        ranked = sorted(((float(np.nanmax(v)), k) for k, v in spread.items() if v and not all(np.isnan(v))),
+                        reverse=True)
         if ranked:
             lines += ["", "Largest change of the mass loss, by input: "
                       + ", ".join(f"{k} {v:.1f} pp" for v, k in ranked) + ".", ""]

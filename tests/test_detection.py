@@ -234,3 +234,31 @@ def test_world_in_batch_equals_world_alone():
     assert alone.rebuild_count > 1 and batch.rebuild_count > 1
     assert np.array_equal(batch.positions()[s], alone.positions())
     assert np.array_equal(batch.velocities()[s], alone.velocities())
+
+
+def test_bridge_reach_bound_covers_a_small_wet_particle_beside_a_large_dry_one():
+    """Two materials: a large dry sphere (R = 1 mm) and a small wet one (r = 0.1 mm, liquid fraction 1).
+    The small one gives almost half its liquid to the bridge (phi -> 0.5), more than the equal-radii
+    pair the single-fraction bound assumes; a gap just inside that pair's rupture distance must be listed."""
+    import math
+
+    from warp_dem.laws import bridge_volume, rupture_distance
+
+    R, r = 1.0e-3, 1.0e-4
+    theta = math.radians(40.0)
+    wet = wd.Material(young_modulus=3e8, liquid_fraction=1.0, contact_angle=theta)
+    dry = wd.Material(young_modulus=3e8, liquid_fraction=0.0, contact_angle=theta)
+    v_wet = 4.0 / 3.0 * math.pi * r**3
+    # Uncapped rupture distance: with the default cap (0.1 (R_i + R_j)) the cap would govern here.
+    reach = rupture_distance(bridge_volume(r, R, v_wet, 0.0), theta, r, R, None)
+    equal_pair = rupture_distance(bridge_volume(R, R, v_wet, v_wet), theta, R, R, None)
+    assert reach > equal_pair  # the case the old bound missed
+    gap = 0.5 * (reach + equal_pair)
+    b = wd.ModelBuilder()
+    b.add_particles([[0.0, 0.0, 0.0]], [R], dry)
+    b.add_particles([[R + r + gap, 0.0, 0.0]], [r], wet)
+    law = wd.ContactLaw(cohesion=wd.EasoBridge(surface_tension=0.07, rupture_cap=None))
+    sim = wd.Simulator(b.finalize(device="cpu"), law,
+                       dt=1e-7, gravity=(0.0, 0.0, 0.0))
+    assert sim.max_reach >= reach
+    assert sim.contacts.count.numpy().tolist() == [1, 1]

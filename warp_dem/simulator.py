@@ -197,7 +197,13 @@ class Simulator:
             self.cap_factor = coh.rupture_cap if coh.rupture_cap is not None else 1.1
             self.viscosity = coh.viscosity
             k = int(np.argmax(r))
-            v_max = bridge_volume(r[k], r[k], float(liquid.max()), float(liquid.max()))
+            if np.ptp(f[model.material_host]) == 0.0:
+                # One liquid fraction: a pair's bridge volume is largest for two largest particles.
+                v_max = bridge_volume(r[k], r[k], float(liquid.max()), float(liquid.max()))
+            else:
+                # Several: a small wet particle gives up to half its liquid to a large neighbour
+                # (phi -> 0.5), so only V_LB <= 0.5 (V_i + V_j) <= max V_liq bounds every pair.
+                v_max = float(liquid.max())
             max_reach = rupture_distance(v_max, float(theta.max()), r[k], r[k], coh.rupture_cap)
         strength = np.full(model.world_count, coh.strength if coh is not None else 0.0)
         if world_strength is not None:

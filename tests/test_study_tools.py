@@ -1,0 +1,100 @@
+"""The study scripts' host logic (examples/drawdown_study.py, examples/study_checks.py) on synthetic records.
+
+Exact checks: the expected values follow from the synthetic numbers by hand.
+"""
+
+import importlib
+import json
+import math
+import pathlib
+import sys
+
+import pytest
+
+EXAMPLES = pathlib.Path(__file__).resolve().parents[1] / "examples"
+
+
+@pytest.fixture(scope="module")
+def tools():
+    sys.path.insert(0, str(EXAMPLES))
+    try:
+        yield importlib.import_module("drawdown_study"), importlib.import_module("study_checks")
+    finally:
+        sys.path.remove(str(EXAMPLES))
+
+
+def entry(model, strength, mass_loss, mu_r=0.2, preset="paper", **overrides):
+    key = "surface_tension" if model == "elb" else "ced"
+    case = {"model": model, key: strength, "rolling_friction": mu_r, "preset": preset,
+            "overrides": dict({"end_time": 2.0, "settle_law": "hertz"}, **overrides)}
+    return {"case": case, "mass_loss": mass_loss, "shear_angle_deg": 60.0 + 10 * strength,
+            "angle_of_repose_deg": 35.0, "flow_time_s": 1.2}
+
+
+def write(tmp_path, name, cases, **extra):
+    path = tmp_path / name
+    path.write_text(json.dumps({"device": "cpu", "warp": "x", "started": "t", "overrides": {}, "batches": [],
+                                "cases": cases, **extra}))
+    return path
+
+
+def test_parse_settings_and_cross_product(tools):
+    study, _ = tools
+    settings = study.parse_settings(["slot_width=0.1,0.14", "gate_speed=0.8"])
+    assert settings == {"slot_width": [0.1, 0.14], "gate_speed": [0.8]}
+    from warp_dem.sweep import Case
+
+    cases = study.expand_overrides([Case(model="elb", surface_tension=1.8, overrides={"end_time": 2.0})], settings)
+    assert [(c.params["slot_width"], c.params["gate_speed"], c.params["end_time"]) for c in cases] == [
+        (0.1, 0.8, 2.0), (0.14, 0.8, 2.0)]
+    with pytest.raises(SystemExit, match="NAME=VALUE"):
+        study.parse_settings(["slot_width"])
+
+
+def test_load_record_merges_runs_and_report_drops_set_cases(tools, tmp_path):
+    study, _ = tools
+    a = write(tmp_path, "a.json", [entry("elb", 1.8, 0.47)], batches=[{"model": "elb", "cases": 1, "wall_time_s": 2}],
+              single_case={"wall_time_s": 5.0})
+    b = write(tmp_path, "b.json", [entry("elb", 1.8, 0.05, slot_width=0.10), entry("elb", 1.8, 0.52, mu_r=0.1)],
+              batches=[{"model": "elb", "cases": 2, "wall_time_s": 3}])
+    rec = study.load_record([a, b])
+    assert len(rec["cases"]) == 3 and len(rec["batches"]) == 2 and rec["single_case"]["wall_time_s"] == 5.0
+    kept, dropped = study.study_cases_only(rec)
+    assert dropped == 1 and [e["mass_loss"] for e in kept["cases"]] == [0.47, 0.52]
+
+
+def test_geometry_score_and_filtering(tools):
+    _, checks = tools
+    cases = [entry("elb", 0.0, 0.75), entry("elb", 1.8, 0.45), entry("elb", 2.0, 0.05),  # a perfect geometry
+             entry("elb", 0.0, 0.70, slot_width=0.10), entry("elb", 1.8, 0.10, slot_width=0.10),
+             entry("elb", 2.0, 0.30, slot_width=0.10),
+             entry("elb", 1.8, 0.99, gate_speed=0.8)]  # another input changed: not a geometry cell
+    rows = checks.geometry_table(cases)
+    assert [(r[1], r[4]) for r in rows] == [(0.12, 0.0), (0.10, pytest.approx(5 + 35 + 15))]
+    # A missing law makes the score NaN (not 0) and it sorts last.
+    rows = checks.geometry_table(cases[:2])
+    assert math.isnan(rows[0][4])
+
+
+def test_sensitivity_rows_are_one_factor_changes_of_the_base(tools):
+    _, checks = tools
+    base = dict(entry("elb", 1.8, 0.40), source="s")
+    cases = [base, dict(entry("elb", 1.8, 0.30, slot_width=0.10), source="s"),
+             dict(entry("elb", 1.8, 0.45, mu_r=0.3), source="s"),
+             dict(entry("elb", 1.8, 0.10, slot_width=0.10, gate_speed=0.8), source="s"),  # two factors
+             dict(entry("elb", 1.8, 0.20, preset="quick", slot_width=0.10), source="s")]  # other preset
+    rows, _ = checks.sensitivity_table(cases, base)
+    assert [(r["parameter"], r["value"], round(r["mass_loss"], 9)) for r in rows] == [
+        ("rolling_friction", 0.3, 5.0), ("slot_width", 0.10, -10.0)]
+
+
+def test_checks_command_writes_report(tools, tmp_path):
+    study, _ = tools
+    run = write(tmp_path, "run.json", [entry("elb", 0.0, 0.75), entry("elb", 1.8, 0.45), entry("elb", 2.0, 0.05),
+                                       entry("elb", 1.8, 0.30, slot_width=0.10)])
+    docs = tmp_path / "docs"
+    assert study.main(["checks", str(run), "--docs", str(docs)]) == 0
+    text = (docs / "validation_checks.md").read_text()
+    assert "| paper | 120 | 0.05 | 75.0 | 45.0 | 5.0 | 0.0 |" in text
+    assert "| slot_width | 0.12 | 0.1 | -15.0 |" in text
+    assert (docs / "validation_geometry.png").stat().st_size > 0
