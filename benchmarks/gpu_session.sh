@@ -13,7 +13,8 @@
 # A: correctness check, where a flowing drawdown step goes (it was 4.5x the benchmark box's step), the box
 #    profile after the listing and health fixes, the finer slot sweep (105-115 mm) of issue 9.
 # B: the 64-case drawdown batch (progress lines give the rate even if the call's limit stops it).
-# C: paper-scale speed-accuracy subset (1 s after gate opening), the liquid-fraction check.
+# C, D: paper-scale speed-accuracy (1 s after gate opening; the stored reference of C is reused by D while
+#    the machine stays warm, /tmp/warp_dem_sa), then the paper-scale liquid-fraction check.
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/warp_dem_out}
@@ -33,8 +34,16 @@ B)
   step 580 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --skip-single --json "$OUT/bench_drawdown.json"
   ;;
 C)
+  # The float64 reference (dt 2.5% T_R, ~0.8M steps for 1 s) dominates; variants are stored one file each
+  # under $OUT/sa/drawdown/variants and reused by part D (copy them back in before running D).
+  step 580 python benchmarks/speed_accuracy.py --level drawdown --device cuda --preset paper --end-time 1.0 \
+      --only "dt 5%,dt 10%,dt 20%,dt 40%" --out /tmp/warp_dem_sa
+  cp -r /tmp/warp_dem_sa "$OUT/sa"
+  ;;
+D)
   step 330 python benchmarks/speed_accuracy.py --level drawdown --device cuda --preset paper --end-time 1.0 \
-      --only "dt 5%,dt 10%,dt 20%,dt 40%,E x0.1,CG 2" --out "$OUT/sa"
+      --only "float32,E x0.1,E x0.01,CG 1.5,CG 2,f32 dt 20%" --out /tmp/warp_dem_sa
+  cp -r /tmp/warp_dem_sa "$OUT/sa"
   step 250 $STUDY --st 1.8,2.0 --ced "" --rolling 0.2 --skip-single --set liquid_fraction=0.02,0.10 --out "$OUT/lf"
   ;;
 esac
