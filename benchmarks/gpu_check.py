@@ -15,9 +15,9 @@ import warp_dem as wd
 from benchmarks.bench_engine import LAWS, settling_box
 
 
-def run(device, law_name, graphs, n=3000, steps=600):
+def run(device, law_name, graphs, n=3000, steps=600, force_mode="particle"):
     model = settling_box(n, device, seed=1)
-    sim = wd.Simulator(model, LAWS[law_name](), dt=1e-6, check_interval=50, use_graphs=graphs)
+    sim = wd.Simulator(model, LAWS[law_name](), dt=1e-6, check_interval=50, use_graphs=graphs, force_mode=force_mode)
     try:
         sim.step(steps)
         err = ""
@@ -49,12 +49,16 @@ def main(argv=None):
         xg, vg, rg, keg, errg = run("cuda:0", law, True)
         xp, vp, rp, kep, errp = run("cuda:0", law, False)
         same = np.array_equal(xg, xp) and np.array_equal(vg, vp)
+        xc, vc, _, _, _ = run("cuda:0", law, True, force_mode="contact")
+        modes = np.array_equal(xg, xc) and np.array_equal(vg, vc)
+        print(f"{law:6s} force_mode contact == particle bitwise: {modes} "
+              f"(max |dv| {np.abs(vc - vg).max():.2e} m/s)", flush=True)
         print(f"{law:6s} graphs==plain bitwise: {same}; rebuilds {rg}/{rp}; KE {keg:.4e}/{kep:.4e}; "
               f"max speed {np.linalg.norm(vg, axis=1).max():.3e} m/s; finite {np.isfinite(xg).all()} {errg} {errp}",
               flush=True)
         if args.out:
             np.savez(os.path.join(args.out, f"gpu_{law}.npz"), x=xg, v=vg, ke=keg, rebuilds=rg)
-        ok &= same and bool(np.isfinite(xg).all()) and "unstable" not in errg
+        ok &= same and bool(np.isfinite(xg).all()) and "unstable" not in errg and bool(np.isfinite(xc).all())
     print("GPU CHECK", "PASS" if ok else "FAIL")
     return 0 if ok else 1
 

@@ -52,10 +52,10 @@ def kernel_times(sim, steps):
     return {k: tuple(v) for k, v in table.items()}
 
 
-def graph_step_time(model_args, law, steps, check_interval):
+def graph_step_time(model_args, law, steps, check_interval, force_mode="particle"):
     """Median seconds per step with CUDA graphs (3 timed runs after warm-up)."""
     model = settling_box(*model_args)
-    sim = wd.Simulator(model, LAWS[law](), dt=1e-6, check_interval=check_interval)
+    sim = wd.Simulator(model, LAWS[law](), dt=1e-6, check_interval=check_interval, force_mode=force_mode)
     sim.step(check_interval)
     wp.synchronize_device(sim.device)
     samples = []
@@ -67,14 +67,14 @@ def graph_step_time(model_args, law, steps, check_interval):
     return float(np.median(samples)), sim.rebuild_count
 
 
-def drawdown_sim(device, preset, graphs):
+def drawdown_sim(device, preset, graphs, force_mode="particle"):
     """A flowing drawdown (gate open) of ``preset``: returns its simulator."""
     from warp_dem.scenes import DrawdownConfig, build_drawdown
     from warp_dem.scenes.batch import PRESETS
 
     config = DrawdownConfig(**dict(PRESETS[preset], settle_law="hertz"))
     dd = build_drawdown(config, wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)),
-                        device=device, sim_options=dict(use_graphs=graphs))
+                        device=device, sim_options=dict(use_graphs=graphs, force_mode=force_mode))
     dd.sim.set_wall_velocity(dd.gate, (config.gate_speed, 0.0, 0.0))
     return dd.sim
 
@@ -94,7 +94,7 @@ def report_rows(label, n, device, steps, rebuilds, kernels, graph_s):
 
 def profile_drawdown(args, device):
     """Kernel times of the flowing drawdown (plain launches), then its graph-replay step time."""
-    sim = drawdown_sim(device, args.preset, graphs=False)
+    sim = drawdown_sim(device, args.preset, graphs=False, force_mode=args.force_mode)
     sim.step(args.warmup)
     r0 = sim.rebuild_count
     kernels = kernel_times(sim, args.steps) if device.is_cuda else {}
@@ -103,7 +103,7 @@ def profile_drawdown(args, device):
     del sim
     graph_s = float("nan")
     if device.is_cuda:
-        sim = drawdown_sim(device, args.preset, graphs=True)
+        sim = drawdown_sim(device, args.preset, graphs=True, force_mode=args.force_mode)
         sim.step(args.warmup)
         wp.synchronize_device(device)
         t0 = time.perf_counter()
@@ -122,6 +122,7 @@ def main(argv=None):
     p.add_argument("--check-interval", type=int, default=50)
     p.add_argument("--device", default=None)
     p.add_argument("--ncu", action="store_true", help="plain launches only, few steps (run under ncu)")
+    p.add_argument("--force-mode", choices=("particle", "contact"), default="particle", help="Simulator force_mode")
     p.add_argument("--scene", choices=("box", "drawdown"), default="box",
                    help="box: the bench_engine packing per size and law; drawdown: the flowing drawdown")
     p.add_argument("--preset", default="paper", help="drawdown preset (paper: 27,000 particles)")
@@ -140,7 +141,8 @@ def main(argv=None):
     for n in (int(s) for s in args.sizes.split(",") if s):
         for law in args.laws.split(","):
             model = settling_box(n, device)
-            sim = wd.Simulator(model, LAWS[law](), dt=1e-6, check_interval=args.check_interval, use_graphs=False)
+            sim = wd.Simulator(model, LAWS[law](), dt=1e-6, check_interval=args.check_interval, use_graphs=False,
+                               force_mode=args.force_mode)
             sim.step(args.check_interval)  # warm-up: compile, first rebuilds
             if args.ncu:
                 sim.step(4)
@@ -150,7 +152,8 @@ def main(argv=None):
             kernels = kernel_times(sim, args.steps)
             rebuilds = sim.rebuild_count - rebuilds0
             del sim
-            graph_s, _ = (graph_step_time((n, device), law, args.steps, args.check_interval) if device.is_cuda
+            graph_s, _ = (graph_step_time((n, device), law, args.steps, args.check_interval, args.force_mode)
+                          if device.is_cuda
                           else (float("nan"), 0))
             report["rows"].append(report_rows(law, n, device, args.steps, rebuilds, kernels, graph_s))
     if args.json:

@@ -116,7 +116,7 @@ def _config(sim) -> dict:
         "overlap_limit": sim.health.overlap_limit, "energy_factor": sim.health.energy_factor,
         "bounds": None if sim.bounds is None else [b.tolist() for b in sim.bounds],
         "initial_overlap_limit": sim.initial_overlap_limit, "time_step_check": sim.time_step_check,
-        "impact_speed": sim.impact_speed,
+        "impact_speed": sim.impact_speed, "force_mode": sim.force_mode,
     }
 
 
@@ -328,6 +328,7 @@ def _apply(sim, header, arrays):
         if key not in arrays:
             raise CheckpointError(f"checkpoint has no state array {name!r}")
         _assign(dst, arrays[key], key)
+    sim._write_owners()
     sim.step_count = int(header["step_count"])
     sim._last_status = sim.status.numpy()
     sim._graphs.clear()

@@ -25,16 +25,19 @@ class ContactBuffers:
         spring: Tangential spring displacement [m], shape [capacity] vec3.
         roll: Rolling spring torque [N m], shape [capacity] vec3 (rolling only).
         bridge: Liquid-bridge state (1 alive), shape [capacity] int32 (ELB only).
+        owner, slot_force, slot_torque, slot_flags: Per-slot buffers of the contact force mode
+            (``slot_buffers=True``; shape [capacity], else one-element placeholders).
         wall_*: The same per wall slot, shape [N * wall_slots].
     """
 
-    def __init__(self, particle_count, capacity, wall_slots, vec3, *, rolling, bridges, device):
+    def __init__(self, particle_count, capacity, wall_slots, vec3, *, rolling, bridges, device, slot_buffers=False):
         self.particle_count = particle_count
         self.capacity = int(capacity)
         self.wall_slots = int(wall_slots)
         self.vec3 = vec3
         self.rolling = rolling
         self.bridges = bridges
+        self.slot_buffers = bool(slot_buffers)
         self.device = device
         n = particle_count
         self.offset = wp.zeros(n, dtype=wp.int32, device=device)
@@ -54,6 +57,13 @@ class ContactBuffers:
             setattr(self, prefix + "spring", wp.zeros(cap, dtype=self.vec3, device=self.device))
             setattr(self, prefix + "roll", self._history(cap, self.vec3, self.rolling))
             setattr(self, prefix + "bridge", self._history(cap, wp.int32, self.bridges))
+        # Contact force mode: per-slot owner, force and torque on the owner, touch/bridge flags (transient:
+        # recomputed every step, owners after every rebuild or growth).
+        size = cap if self.slot_buffers else 1
+        self.owner = wp.full(size, -1, dtype=wp.int32, device=self.device)
+        self.slot_force = wp.zeros(size, dtype=self.vec3, device=self.device)
+        self.slot_torque = wp.zeros(size, dtype=self.vec3, device=self.device)
+        self.slot_flags = wp.zeros(size, dtype=wp.int32, device=self.device)
 
     def _allocate_walls(self):
         # Wall slots are updated in place by the rebuild (no scratch half): each thread owns its own.

@@ -38,7 +38,7 @@ from .kernels.detection import (
     STATUS_WALL_OVERFLOW,
     make_detection_kernels,
 )
-from .kernels.forces import make_force_kernel
+from .kernels.forces import make_force_kernels
 from .kernels.integrate import make_integrators
 from .laws import ContactLaw, EasoBridge, bridge_volume, rupture_distance
 from .model import NUMPY_TYPES, Model
@@ -74,6 +74,11 @@ class Simulator:
         world_strength: Per-world cohesion strength, shape [world_count]: CED [J/m^3] for SJKR,
             ST [N/m] for ELB. Default: the law's value in every world.
         use_graphs: Capture intervals as CUDA graphs on CUDA devices (default True).
+        force_mode: ``"particle"`` (default): one thread per particle gathers all its contacts.
+            ``"contact"``: one thread per directed contact evaluates it, then one thread per particle
+            sums the results in list order — bitwise the same forces, more threads in flight (for
+            small scenes and latency-bound GPUs), 32 B more per contact slot (float32). Not yet
+            measured on a GPU against the default: see benchmarks/RESULTS.md.
         health_interval: Steps between device health checks (non-finite state, overlaps,
             bounds, energy; see :mod:`warp_dem.health`), >= 1; default ``check_interval``;
             0 disables them. Checks run inside the captured interval, with no host sync; a
@@ -107,6 +112,7 @@ class Simulator:
 
     def __init__(self, model: Model, law: ContactLaw, dt: float, gravity=(0.0, 0.0, -9.81), *, skin=None,
                  check_interval=50, pair_capacity=None, wall_slots=6, world_strength=None, use_graphs=True,
+                 force_mode="particle",
                  health_interval=None, overlap_limit=DEFAULT_OVERLAP_LIMIT, energy_factor=DEFAULT_ENERGY_FACTOR,
                  bounds=None, initial_overlap_limit=DEFAULT_INITIAL_OVERLAP_LIMIT, failure_checkpoint=None,
                  time_step_check="refuse", impact_speed=None):
@@ -161,6 +167,8 @@ class Simulator:
         self._good_step = 0
         self._check_time_step()
         self.use_graphs = bool(use_graphs) and self.device.is_cuda
+        require(force_mode in ("particle", "contact"), "force_mode", force_mode, "'particle' or 'contact'")
+        self.force_mode = force_mode
         self.step_count = 0
         self.samplers: list[Sampler] = []
         self.monitors = []  # host callables run after every interval: monitor(sim)
@@ -243,12 +251,12 @@ class Simulator:
         self.rebuild_flag = wp.ones(1, dtype=wp.int32, device=dev)
         self.step_counter = wp.zeros(1, dtype=wp.int32, device=dev)
         self.contacts = ContactBuffers(n, pair_capacity or 8 * n, wall_slots, vec3, rolling=law.rolling,
-                                       bridges=law.has_bridges, device=dev)
+                                       bridges=law.has_bridges, device=dev, slot_buffers=force_mode == "contact")
         self.cells = CellList(n, self.query_radius, scalar, dev)
         self.pair_scan = ExclusiveScan(n, dev)
 
         key = law.kernel_key()
-        self._force_kernel = make_force_kernel(scalar, key)
+        self._force_kernels = make_force_kernels(scalar, key)
         self._list_kernel, self._carry_kernel, self._wall_kernel = make_detection_kernels(scalar, key)
         self._kick_drift, self._kick, self._advance_walls = make_integrators(scalar)
         self._last_status = np.zeros(STATUS_SIZE, dtype=np.int32)
@@ -301,15 +309,25 @@ class Simulator:
                           self.wall_theta, self._scalar(self.cap_factor), self._scalar(self.skin), c.wall_slots,
                           c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge, self.status], device=self.device)
         c.commit_scratch()
+        self._write_owners()
         wp.copy(self.x_ref, self.x)
         wp.copy(self.wall_offset_ref, self.wall_offset)
         self.rebuild_flag.zero_()
         wp.launch(_increment, 1, inputs=[self.status, STATUS_REBUILDS], device=self.device)
 
+    def _write_owners(self):
+        """Contact force mode: map every used contact slot to its particle (after a rebuild or a growth)."""
+        if self.force_mode != "contact":
+            return
+        c = self.contacts
+        c.owner.fill_(-1)
+        wp.launch(self._force_kernels["owners"], self.model.particle_count, inputs=[c.offset, c.count, c.owner],
+                  device=self.device)
+
     def _compute_forces(self, dt=None):
         """Contact forces and torques at the current state; history advances by ``dt`` (default self.dt)."""
         m, c = self.model, self.contacts
-        wp.launch(self._force_kernel, m.particle_count, inputs=[
+        inputs = [
             m.particle_radius, m.particle_mass, m.particle_material, m.particle_world, self.particle_liquid,
             self.particle_theta, m.pair_table, m.material_count, m.wall_table, m.wall_count, m.wall_kind,
             m.wall_mesh, m.wall_point, m.wall_normal, m.wall_cohesive, self.wall_theta, self.world_strength,
@@ -318,7 +336,13 @@ class Simulator:
             c.offset, c.count, c.neighbor, c.spring, c.roll, c.bridge,
             c.wall_slots, c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge,
             self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum, self.bridge_events,
-        ], device=self.device)
+        ]
+        if self.force_mode == "contact":
+            inputs += [c.owner, c.slot_force, c.slot_torque, c.slot_flags]
+            wp.launch(self._force_kernels["contact"], c.capacity, inputs=inputs, device=self.device)
+            wp.launch(self._force_kernels["sum"], m.particle_count, inputs=inputs, device=self.device)
+            return
+        wp.launch(self._force_kernels["particle"], m.particle_count, inputs=inputs, device=self.device)
 
     def _step_once(self, samplers=()):
         """One velocity-Verlet step, then the ``samplers`` due after it (device work only)."""
@@ -438,6 +462,7 @@ class Simulator:
         """Grow the pair buffers between intervals once they are 3/4 full (the list is kept)."""
         if needed > 0.75 * self.contacts.capacity:
             self.contacts.grow_pairs(2 * needed + 64)
+            self._write_owners()
             self._graphs.clear()
 
     def _reset_status_flags(self):

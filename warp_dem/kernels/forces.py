@@ -16,9 +16,21 @@ from .terms import make_terms
 from .walls import make_wall_geometry
 
 
-@functools.cache
 def make_force_kernel(scalar, law_key: tuple):
-    """Build the force kernel for a scalar type and a :meth:`ContactLaw.kernel_key`."""
+    """The per-particle force kernel for a scalar type and a :meth:`ContactLaw.kernel_key`."""
+    return make_force_kernels(scalar, law_key)["particle"]
+
+
+@functools.cache
+def make_force_kernels(scalar, law_key: tuple):
+    """Build the force kernels for a scalar type and a :meth:`ContactLaw.kernel_key`.
+
+    Returns a dict: ``particle`` (one thread per particle gathers all its contacts: the default);
+    ``contact``, ``sum`` and ``owners`` (contact mode: one thread per directed contact evaluates it into
+    per-slot force/torque buffers, then one thread per particle sums them in list order — more threads
+    in flight for the same arithmetic, bitwise the same results; ``owners`` maps slots to particles
+    after each rebuild).
+    """
     rolling, kind, area, viscous, capped, friction_includes_cohesion = law_key
     vec3 = vec3_type(scalar)
     t = make_terms(scalar)
@@ -47,6 +59,150 @@ def make_force_kernel(scalar, law_key: tuple):
         if wp.static(rolling):
             m_roll, roll = t.rolling_torque(roll_old, n, w_rel, k_t, r_eff, mu_r * r_eff * f_cap, dt)
         return (attraction - f_n) * n + f_t, f_t, m_roll, spring, roll
+
+    @wp.func
+    def pair_term(i: int, c: int, strength: scalar, cap_factor: scalar, viscosity: scalar, dt: scalar,
+                  particle_radius: wp.array(dtype=scalar), particle_mass: wp.array(dtype=scalar),
+                  particle_material: wp.array(dtype=wp.int32), particle_liquid: wp.array(dtype=scalar),
+                  particle_theta: wp.array(dtype=scalar), pair_table: wp.array(dtype=scalar), material_count: wp.int32,
+                  x_in: wp.array(dtype=vec3), v_in: wp.array(dtype=vec3), w_in: wp.array(dtype=vec3),
+                  contact_neighbor: wp.array(dtype=wp.int32), contact_spring: wp.array(dtype=vec3),
+                  contact_roll: wp.array(dtype=vec3), contact_bridge: wp.array(dtype=wp.int32),
+                  bridge_events: wp.array(dtype=wp.int32)):
+        """Contact ``c`` of particle ``i``, evaluated in the canonical order (a = min, b = max); history updated.
+
+        Returns (force on i, torque on i, touching 0/1, bridged across a gap 0/1).
+        """
+        j = contact_neighbor[c]
+        a = wp.min(i, j)
+        b = wp.max(i, j)
+        r_a = particle_radius[a]
+        r_b = particle_radius[b]
+        d_vec = x_in[b] - x_in[a]
+        d = wp.length(d_vec)
+        delta = r_a + r_b - d
+        n = d_vec / wp.max(d, scalar(1.0e-30))
+        l_a = r_a - scalar(0.5) * delta
+        l_b = r_b - scalar(0.5) * delta
+        w_a = w_in[a]
+        w_b = w_in[b]
+        v_rel = v_in[a] - v_in[b] + wp.cross(w_a, l_a * n) + wp.cross(w_b, l_b * n)
+        m_a = particle_mass[a]
+        m_b = particle_mass[b]
+        r_eff = r_a * r_b / (r_a + r_b)
+        m_eff = m_a * m_b / (m_a + m_b)
+        row = (particle_material[a] * material_count + particle_material[b]) * PAIR_COLUMNS
+        liquid_a = zero
+        liquid_b = zero
+        theta_a = zero
+        theta_b = zero
+        if wp.static(has_bridges):
+            liquid_a = particle_liquid[a]
+            liquid_b = particle_liquid[b]
+            theta_a = particle_theta[a]
+            theta_b = particle_theta[b]
+        bridge_old = int(0)
+        if wp.static(has_bridges):
+            bridge_old = contact_bridge[c]
+        attraction, bridge = pair_attraction(d, delta, wp.dot(v_rel, n), r_a, r_b, r_eff, liquid_a, liquid_b,
+                                             theta_a, theta_b, strength, cap_factor, viscosity, bridge_old)
+        spring_old = contact_spring[c]
+        roll_old = zero3
+        if wp.static(rolling):
+            roll_old = contact_roll[c]
+        f_a, f_t, m_roll, spring, roll = contact(
+            n, delta, v_rel, w_a - w_b, r_eff, m_eff, pair_table[row + PAIR_E], pair_table[row + PAIR_G],
+            pair_table[row + PAIR_BETA], pair_table[row + PAIR_MU], pair_table[row + PAIR_MU_R], attraction,
+            spring_old, roll_old, dt)
+        contact_spring[c] = spring
+        if wp.static(rolling):
+            contact_roll[c] = roll
+        bridged = int(0)
+        if wp.static(has_bridges):
+            contact_bridge[c] = bridge
+            if i == a:
+                if bridge == 1 and bridge_old == 0:
+                    wp.atomic_add(bridge_events, 0, 1)
+                if bridge == 0 and bridge_old == 1:
+                    wp.atomic_add(bridge_events, 1, 1)
+            if bridge == 1 and delta < zero:
+                bridged = 1
+        touching = int(0)
+        if delta > zero:
+            touching = 1
+        if i == a:
+            return f_a, wp.cross(l_a * n, f_t) + m_roll, touching, bridged
+        # -f_a: x + (-y) is x - y bit for bit, so summing this equals subtracting f_a.
+        return -f_a, wp.cross(l_b * n, f_t) - m_roll, touching, bridged
+
+    @wp.func
+    def wall_terms(i: int, force: vec3, torque: vec3, x_i: vec3, r_i: scalar, mat_i: wp.int32, liquid_i: scalar,
+                   theta_i: scalar, strength: scalar, cap_factor: scalar, viscosity: scalar, dt: scalar,
+                   particle_mass: wp.array(dtype=scalar), wall_table: wp.array(dtype=scalar), wall_count: wp.int32,
+                   wall_kind: wp.array(dtype=wp.int32), wall_mesh: wp.array(dtype=wp.uint64),
+                   wall_point: wp.array(dtype=vec3), wall_normal: wp.array(dtype=vec3),
+                   wall_cohesive: wp.array(dtype=wp.int32), wall_theta: wp.array(dtype=scalar),
+                   v_in: wp.array(dtype=vec3), w_in: wp.array(dtype=vec3), wall_offset: wp.array(dtype=vec3),
+                   wall_velocity: wp.array(dtype=vec3), wall_slots: wp.int32, wall_slot_wall: wp.array(dtype=wp.int32),
+                   wall_spring: wp.array(dtype=vec3), wall_roll: wp.array(dtype=vec3),
+                   wall_bridge: wp.array(dtype=wp.int32), bridge_events: wp.array(dtype=wp.int32)):
+        """Add particle ``i``'s wall contacts (in slot order) to ``force`` and ``torque``; history updated."""
+        # Walls: body b is the wall (R = inf, m = inf, no rotation).
+        v_i = v_in[i]
+        w_i = w_in[i]
+        m_i = particle_mass[i]
+        for k in range(wall_slots):
+            slot = i * wall_slots + k
+            w = wall_slot_wall[slot]
+            if w >= 0:
+                dist, n, found = wall_distance(wall_kind[w], wall_mesh[w], wall_point[w], wall_normal[w],
+                                               wall_offset[w], x_i, scalar(4.0) * r_i)
+                if found:
+                    delta = r_i - dist
+                    l_i = r_i - scalar(0.5) * delta
+                    v_rel = v_i - wall_velocity[w] + wp.cross(w_i, l_i * n)
+                    row = (mat_i * wall_count + w) * PAIR_COLUMNS
+                    attraction = zero
+                    bridge = int(0)
+                    bridge_old = int(0)
+                    if wp.static(kind != "none"):
+                        if wall_cohesive[w] != 0:
+                            theta_w = zero
+                            if wp.static(has_bridges):
+                                bridge_old = wall_bridge[slot]
+                                theta_w = wall_theta[w]
+                            attraction, bridge = wall_attraction(delta, wp.dot(v_rel, n), r_i, liquid_i, theta_i,
+                                                                 theta_w, strength, cap_factor, viscosity,
+                                                                 bridge_old)
+                    spring_old = wall_spring[slot]
+                    roll_old = zero3
+                    if wp.static(rolling):
+                        roll_old = wall_roll[slot]
+                    f_a, f_t, m_roll, spring, roll = contact(
+                        n, delta, v_rel, w_i, r_i, m_i, wall_table[row + PAIR_E], wall_table[row + PAIR_G],
+                        wall_table[row + PAIR_BETA], wall_table[row + PAIR_MU], wall_table[row + PAIR_MU_R],
+                        attraction, spring_old, roll_old, dt)
+                    wall_spring[slot] = spring
+                    if wp.static(rolling):
+                        wall_roll[slot] = roll
+                    if wp.static(has_bridges):
+                        wall_bridge[slot] = bridge
+                        if bridge == 1 and bridge_old == 0:
+                            wp.atomic_add(bridge_events, 0, 1)
+                        if bridge == 0 and bridge_old == 1:
+                            wp.atomic_add(bridge_events, 1, 1)
+                    force += f_a
+                    torque += wp.cross(l_i * n, f_t) + m_roll
+                else:
+                    wall_spring[slot] = zero3
+                    if wp.static(rolling):
+                        wall_roll[slot] = zero3
+                    if wp.static(has_bridges):
+                        if wall_bridge[slot] == 1:
+                            wp.atomic_add(bridge_events, 1, 1)
+                        wall_bridge[slot] = 0
+
+        return force, torque
 
     @wp.kernel(module="unique", enable_backward=False)
     def compute_forces(
@@ -115,123 +271,22 @@ def make_force_kernel(scalar, law_key: tuple):
 
         start = contact_offset[i]
         for c in range(start, start + contact_count[i]):
-            j = contact_neighbor[c]
-            a = wp.min(i, j)
-            b = wp.max(i, j)
-            r_a = particle_radius[a]
-            r_b = particle_radius[b]
-            d_vec = x_in[b] - x_in[a]
-            d = wp.length(d_vec)
-            delta = r_a + r_b - d
-            n = d_vec / wp.max(d, scalar(1.0e-30))
-            l_a = r_a - scalar(0.5) * delta
-            l_b = r_b - scalar(0.5) * delta
-            w_a = w_in[a]
-            w_b = w_in[b]
-            v_rel = v_in[a] - v_in[b] + wp.cross(w_a, l_a * n) + wp.cross(w_b, l_b * n)
-            m_a = particle_mass[a]
-            m_b = particle_mass[b]
-            r_eff = r_a * r_b / (r_a + r_b)
-            m_eff = m_a * m_b / (m_a + m_b)
-            row = (particle_material[a] * material_count + particle_material[b]) * PAIR_COLUMNS
-            liquid_a = zero
-            liquid_b = zero
-            theta_a = zero
-            theta_b = zero
-            if wp.static(has_bridges):
-                liquid_a = particle_liquid[a]
-                liquid_b = particle_liquid[b]
-                theta_a = particle_theta[a]
-                theta_b = particle_theta[b]
-            bridge_old = int(0)
-            if wp.static(has_bridges):
-                bridge_old = contact_bridge[c]
-            attraction, bridge = pair_attraction(d, delta, wp.dot(v_rel, n), r_a, r_b, r_eff, liquid_a, liquid_b,
-                                                 theta_a, theta_b, strength, cap_factor, viscosity, bridge_old)
-            spring_old = contact_spring[c]
-            roll_old = zero3
-            if wp.static(rolling):
-                roll_old = contact_roll[c]
-            f_a, f_t, m_roll, spring, roll = contact(
-                n, delta, v_rel, w_a - w_b, r_eff, m_eff, pair_table[row + PAIR_E], pair_table[row + PAIR_G],
-                pair_table[row + PAIR_BETA], pair_table[row + PAIR_MU], pair_table[row + PAIR_MU_R], attraction,
-                spring_old, roll_old, dt)
-            contact_spring[c] = spring
-            if wp.static(rolling):
-                contact_roll[c] = roll
-            if wp.static(has_bridges):
-                contact_bridge[c] = bridge
-                if i == a:
-                    if bridge == 1 and bridge_old == 0:
-                        wp.atomic_add(bridge_events, 0, 1)
-                    if bridge == 0 and bridge_old == 1:
-                        wp.atomic_add(bridge_events, 1, 1)
-                if bridge == 1 and delta < zero:
-                    bridged += 1
-            if i == a:
-                force += f_a
-                torque += wp.cross(l_a * n, f_t) + m_roll
-            else:
-                force -= f_a
-                torque += wp.cross(l_b * n, f_t) - m_roll
-            if delta > zero:
+            f_i, t_i, touched, across = pair_term(i, c, strength, cap_factor, viscosity, dt, particle_radius,
+                                                  particle_mass, particle_material, particle_liquid, particle_theta,
+                                                  pair_table, material_count, x_in, v_in, w_in, contact_neighbor,
+                                                  contact_spring, contact_roll, contact_bridge, bridge_events)
+            force += f_i
+            torque += t_i
+            bridged += across
+            if touched != 0:
                 touching += 1
-                force_sum += wp.length(f_a)
+                force_sum += wp.length(f_i)
 
-        # Walls: body b is the wall (R = inf, m = inf, no rotation).
-        v_i = v_in[i]
-        w_i = w_in[i]
-        m_i = particle_mass[i]
-        for k in range(wall_slots):
-            slot = i * wall_slots + k
-            w = wall_slot_wall[slot]
-            if w >= 0:
-                dist, n, found = wall_distance(wall_kind[w], wall_mesh[w], wall_point[w], wall_normal[w],
-                                               wall_offset[w], x_i, scalar(4.0) * r_i)
-                if found:
-                    delta = r_i - dist
-                    l_i = r_i - scalar(0.5) * delta
-                    v_rel = v_i - wall_velocity[w] + wp.cross(w_i, l_i * n)
-                    row = (mat_i * wall_count + w) * PAIR_COLUMNS
-                    attraction = zero
-                    bridge = int(0)
-                    bridge_old = int(0)
-                    if wp.static(kind != "none"):
-                        if wall_cohesive[w] != 0:
-                            theta_w = zero
-                            if wp.static(has_bridges):
-                                bridge_old = wall_bridge[slot]
-                                theta_w = wall_theta[w]
-                            attraction, bridge = wall_attraction(delta, wp.dot(v_rel, n), r_i, liquid_i, theta_i,
-                                                                 theta_w, strength, cap_factor, viscosity,
-                                                                 bridge_old)
-                    spring_old = wall_spring[slot]
-                    roll_old = zero3
-                    if wp.static(rolling):
-                        roll_old = wall_roll[slot]
-                    f_a, f_t, m_roll, spring, roll = contact(
-                        n, delta, v_rel, w_i, r_i, m_i, wall_table[row + PAIR_E], wall_table[row + PAIR_G],
-                        wall_table[row + PAIR_BETA], wall_table[row + PAIR_MU], wall_table[row + PAIR_MU_R],
-                        attraction, spring_old, roll_old, dt)
-                    wall_spring[slot] = spring
-                    if wp.static(rolling):
-                        wall_roll[slot] = roll
-                    if wp.static(has_bridges):
-                        wall_bridge[slot] = bridge
-                        if bridge == 1 and bridge_old == 0:
-                            wp.atomic_add(bridge_events, 0, 1)
-                        if bridge == 0 and bridge_old == 1:
-                            wp.atomic_add(bridge_events, 1, 1)
-                    force += f_a
-                    torque += wp.cross(l_i * n, f_t) + m_roll
-                else:
-                    wall_spring[slot] = zero3
-                    if wp.static(rolling):
-                        wall_roll[slot] = zero3
-                    if wp.static(has_bridges):
-                        if wall_bridge[slot] == 1:
-                            wp.atomic_add(bridge_events, 1, 1)
-                        wall_bridge[slot] = 0
+        force, torque = wall_terms(i, force, torque, x_i, r_i, mat_i, liquid_i, theta_i, strength, cap_factor,
+                                   viscosity, dt, particle_mass, wall_table, wall_count, wall_kind, wall_mesh,
+                                   wall_point, wall_normal, wall_cohesive, wall_theta, v_in, w_in, wall_offset,
+                                   wall_velocity, wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge,
+                                   bridge_events)
 
         force_out[i] = force
         torque_out[i] = torque
@@ -239,4 +294,178 @@ def make_force_kernel(scalar, law_key: tuple):
         bridge_count_out[i] = bridged
         force_sum_out[i] = force_sum
 
-    return compute_forces
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def contact_forces(
+        # Model:
+        particle_radius: wp.array(dtype=scalar),
+        particle_mass: wp.array(dtype=scalar),
+        particle_material: wp.array(dtype=wp.int32),
+        particle_world: wp.array(dtype=wp.int32),
+        particle_liquid: wp.array(dtype=scalar),
+        particle_theta: wp.array(dtype=scalar),
+        pair_table: wp.array(dtype=scalar),
+        material_count: wp.int32,
+        wall_table: wp.array(dtype=scalar),
+        wall_count: wp.int32,
+        wall_kind: wp.array(dtype=wp.int32),
+        wall_mesh: wp.array(dtype=wp.uint64),
+        wall_point: wp.array(dtype=vec3),
+        wall_normal: wp.array(dtype=vec3),
+        wall_cohesive: wp.array(dtype=wp.int32),
+        wall_theta: wp.array(dtype=scalar),
+        world_strength: wp.array(dtype=scalar),
+        cap_factor: scalar,
+        viscosity: scalar,
+        dt: scalar,
+        # State in:
+        x_in: wp.array(dtype=vec3),
+        v_in: wp.array(dtype=vec3),
+        w_in: wp.array(dtype=vec3),
+        wall_offset: wp.array(dtype=vec3),
+        wall_velocity: wp.array(dtype=vec3),
+        # Contacts (history updated in place):
+        contact_offset: wp.array(dtype=wp.int32),
+        contact_count: wp.array(dtype=wp.int32),
+        contact_neighbor: wp.array(dtype=wp.int32),
+        contact_spring: wp.array(dtype=vec3),
+        contact_roll: wp.array(dtype=vec3),
+        contact_bridge: wp.array(dtype=wp.int32),
+        wall_slots: wp.int32,
+        wall_slot_wall: wp.array(dtype=wp.int32),
+        wall_spring: wp.array(dtype=vec3),
+        wall_roll: wp.array(dtype=vec3),
+        wall_bridge: wp.array(dtype=wp.int32),
+        # Out:
+        force_out: wp.array(dtype=vec3),
+        torque_out: wp.array(dtype=vec3),
+        touch_count_out: wp.array(dtype=wp.int32),
+        bridge_count_out: wp.array(dtype=wp.int32),
+        force_sum_out: wp.array(dtype=scalar),
+        bridge_events: wp.array(dtype=wp.int32),
+        # Contact mode (see make_contact_force_kernels):
+        contact_owner: wp.array(dtype=wp.int32),
+        slot_force: wp.array(dtype=vec3),
+        slot_torque: wp.array(dtype=vec3),
+        slot_flags: wp.array(dtype=wp.int32),
+    ):
+        """Contact mode, pass 1: one thread per directed contact slot evaluates it for its owner."""
+        c = wp.tid()
+        i = contact_owner[c]
+        if i < 0:
+            return
+        strength = world_strength[particle_world[i]]
+        f_i, t_i, touched, across = pair_term(i, c, strength, cap_factor, viscosity, dt, particle_radius,
+                                              particle_mass, particle_material, particle_liquid, particle_theta,
+                                              pair_table, material_count, x_in, v_in, w_in, contact_neighbor,
+                                              contact_spring, contact_roll, contact_bridge, bridge_events)
+        slot_force[c] = f_i
+        slot_torque[c] = t_i
+        slot_flags[c] = touched | (across << 1)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def sum_forces(
+        # Model:
+        particle_radius: wp.array(dtype=scalar),
+        particle_mass: wp.array(dtype=scalar),
+        particle_material: wp.array(dtype=wp.int32),
+        particle_world: wp.array(dtype=wp.int32),
+        particle_liquid: wp.array(dtype=scalar),
+        particle_theta: wp.array(dtype=scalar),
+        pair_table: wp.array(dtype=scalar),
+        material_count: wp.int32,
+        wall_table: wp.array(dtype=scalar),
+        wall_count: wp.int32,
+        wall_kind: wp.array(dtype=wp.int32),
+        wall_mesh: wp.array(dtype=wp.uint64),
+        wall_point: wp.array(dtype=vec3),
+        wall_normal: wp.array(dtype=vec3),
+        wall_cohesive: wp.array(dtype=wp.int32),
+        wall_theta: wp.array(dtype=scalar),
+        world_strength: wp.array(dtype=scalar),
+        cap_factor: scalar,
+        viscosity: scalar,
+        dt: scalar,
+        # State in:
+        x_in: wp.array(dtype=vec3),
+        v_in: wp.array(dtype=vec3),
+        w_in: wp.array(dtype=vec3),
+        wall_offset: wp.array(dtype=vec3),
+        wall_velocity: wp.array(dtype=vec3),
+        # Contacts (history updated in place):
+        contact_offset: wp.array(dtype=wp.int32),
+        contact_count: wp.array(dtype=wp.int32),
+        contact_neighbor: wp.array(dtype=wp.int32),
+        contact_spring: wp.array(dtype=vec3),
+        contact_roll: wp.array(dtype=vec3),
+        contact_bridge: wp.array(dtype=wp.int32),
+        wall_slots: wp.int32,
+        wall_slot_wall: wp.array(dtype=wp.int32),
+        wall_spring: wp.array(dtype=vec3),
+        wall_roll: wp.array(dtype=vec3),
+        wall_bridge: wp.array(dtype=wp.int32),
+        # Out:
+        force_out: wp.array(dtype=vec3),
+        torque_out: wp.array(dtype=vec3),
+        touch_count_out: wp.array(dtype=wp.int32),
+        bridge_count_out: wp.array(dtype=wp.int32),
+        force_sum_out: wp.array(dtype=scalar),
+        bridge_events: wp.array(dtype=wp.int32),
+        # Contact mode (see make_contact_force_kernels):
+        contact_owner: wp.array(dtype=wp.int32),
+        slot_force: wp.array(dtype=vec3),
+        slot_torque: wp.array(dtype=vec3),
+        slot_flags: wp.array(dtype=wp.int32),
+    ):
+        """Contact mode, pass 2: one thread per particle sums its slots in list order, then its walls.
+
+        The same values added in the same order as :func:`compute_forces`: the results are bitwise equal.
+        """
+        i = wp.tid()
+        x_i = x_in[i]
+        r_i = particle_radius[i]
+        mat_i = particle_material[i]
+        strength = world_strength[particle_world[i]]
+        liquid_i = zero
+        theta_i = zero
+        if wp.static(has_bridges):
+            liquid_i = particle_liquid[i]
+            theta_i = particle_theta[i]
+        force = zero3
+        torque = zero3
+        touching = int(0)
+        bridged = int(0)
+        force_sum = zero
+        start = contact_offset[i]
+        for c in range(start, start + contact_count[i]):
+            f_i = slot_force[c]
+            force += f_i
+            torque += slot_torque[c]
+            flags = slot_flags[c]
+            bridged += flags >> 1
+            if (flags & 1) != 0:
+                touching += 1
+                force_sum += wp.length(f_i)
+
+        force, torque = wall_terms(i, force, torque, x_i, r_i, mat_i, liquid_i, theta_i, strength, cap_factor,
+                                   viscosity, dt, particle_mass, wall_table, wall_count, wall_kind, wall_mesh,
+                                   wall_point, wall_normal, wall_cohesive, wall_theta, v_in, w_in, wall_offset,
+                                   wall_velocity, wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge,
+                                   bridge_events)
+
+        force_out[i] = force
+        torque_out[i] = torque
+        touch_count_out[i] = touching
+        bridge_count_out[i] = bridged
+        force_sum_out[i] = force_sum
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def write_owners(contact_offset: wp.array(dtype=wp.int32), contact_count: wp.array(dtype=wp.int32),
+                     contact_owner: wp.array(dtype=wp.int32)):
+        """Contact mode: the owner (listing particle) of every used slot; unused slots keep -1."""
+        i = wp.tid()
+        start = contact_offset[i]
+        for c in range(start, start + contact_count[i]):
+            contact_owner[c] = i
+
+    return {"particle": compute_forces, "contact": contact_forces, "sum": sum_forces, "owners": write_owners}

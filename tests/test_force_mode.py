@@ -1,0 +1,71 @@
+"""force_mode="contact" (one thread per contact, then a per-particle sum) against the default per-particle gather.
+
+The contact mode adds the same per-contact values in the same order, so every result must be bitwise
+equal (exact comparison, no tolerance): across rebuilds, buffer growth, moving mesh walls, bridges,
+and a checkpoint round trip.
+"""
+
+import numpy as np
+import pytest
+from test_determinism import settling_box
+
+import warp_dem as wd
+
+FIELDS = ("positions", "velocities", "angular_velocities", "forces", "torques")
+
+
+def assert_same(a, b):
+    for name in FIELDS:
+        assert np.array_equal(getattr(a, name)(), getattr(b, name)()), name
+    for name in ("touch_count", "bridge_count", "force_sum"):
+        assert np.array_equal(getattr(a, name).numpy(), getattr(b, name).numpy()), name
+    assert a.rebuild_count == b.rebuild_count and a.bridges_formed == b.bridges_formed
+    assert a.bridges_ruptured == b.bridges_ruptured
+
+
+@pytest.mark.parametrize("law", [wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)),
+                                 wd.ContactLaw(rolling=True, cohesion=wd.SJKR(energy_density=5e5)),
+                                 wd.ContactLaw(rolling=False)], ids=["elb", "sjkr", "hertz-no-rolling"])
+def test_contact_mode_is_bitwise_the_particle_mode(law):
+    # A small initial capacity forces growth during the run as well as at construction.
+    sims = [wd.Simulator(settling_box(), law, dt=1.5e-5, pair_capacity=64, force_mode=mode)
+            for mode in ("particle", "contact")]
+    for sim in sims:
+        sim.step(900)
+    assert sims[0].rebuild_count > 1 and sims[1].contacts.capacity > 64
+    assert sims[0].contacts.owner.shape[0] == 1  # the default allocates no slot buffers
+    assert sims[1].contacts.owner.shape[0] == sims[1].contacts.capacity
+    assert_same(*sims)
+
+
+def test_contact_mode_in_the_drawdown_with_moving_mesh_walls(tmp_path):
+    from warp_dem.scenes import DrawdownConfig, build_drawdown
+
+    config = DrawdownConfig(coarse_graining=2.5, particle_count=8000, settle_max_time=0.2, settle_min_time=0.1,
+                            relax_time=0.01, cache_dir=str(tmp_path), settle_law="hertz")
+    law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
+    runs = []
+    for mode in ("particle", "contact"):
+        dd = build_drawdown(config, law, device="cpu", sim_options=dict(force_mode=mode))
+        dd.sim.set_wall_velocity(dd.gate, (config.gate_speed, 0.0, 0.0))
+        dd.sim.step(1500)
+        runs.append(dd.sim)
+    assert runs[0].model.wall_count == 12 and runs[0].bridges_formed > 0
+    assert_same(*runs)
+
+
+def test_contact_mode_checkpoint_round_trip(tmp_path):
+    law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
+    ref = wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode="contact")
+    ref.step(300)
+    path = ref.save(tmp_path / "c.npz")
+    ref.step(300)
+    loaded = wd.Simulator.load(path, device="cpu")
+    assert loaded.force_mode == "contact"
+    loaded.step(300)
+    assert_same(ref, loaded)
+
+
+def test_force_mode_is_validated():
+    with pytest.raises(ValueError, match="force_mode"):
+        wd.Simulator(settling_box(), wd.ContactLaw(), dt=1e-5, force_mode="pairs")
