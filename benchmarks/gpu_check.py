@@ -49,7 +49,7 @@ def main(argv=None):
         xg, vg, rg, keg, errg = run("cuda:0", law, True)
         xp, vp, rp, kep, errp = run("cuda:0", law, False)
         same = np.array_equal(xg, xp) and np.array_equal(vg, vp)
-        xc, vc, _, _, _ = run("cuda:0", law, True, force_mode="contact")
+        xc, vc, _, _, errc = run("cuda:0", law, True, force_mode="contact")
         modes = np.array_equal(xg, xc) and np.array_equal(vg, vc)
         print(f"{law:6s} force_mode contact == particle bitwise: {modes} "
               f"(max |dv| {np.abs(vc - vg).max():.2e} m/s)", flush=True)
@@ -58,7 +58,7 @@ def main(argv=None):
               flush=True)
         if args.out:
             np.savez(os.path.join(args.out, f"gpu_{law}.npz"), x=xg, v=vg, ke=keg, rebuilds=rg)
-        ok &= same and bool(np.isfinite(xg).all()) and "unstable" not in errg and bool(np.isfinite(xc).all())
+        ok &= same and modes and bool(np.isfinite(xg).all()) and "unstable" not in errg and "unstable" not in errc
     print("GPU CHECK", "PASS" if ok else "FAIL")
     return 0 if ok else 1
 

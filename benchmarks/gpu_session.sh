@@ -25,12 +25,12 @@ step() { local limit=$1; shift; echo "== $(date +%T) $* (limit ${limit}s)"; time
 STUDY="python examples/drawdown_study.py run --device cuda:0"
 case "${1:-A}" in
 A)
-  step 45 python benchmarks/gpu_check.py
+  step 75 python benchmarks/gpu_check.py
   step 90 python benchmarks/profile_step.py --scene drawdown --preset paper --steps 2000 --json "$OUT/profile_dd.json"
   step 70 python benchmarks/bench_engine.py --sizes 27000,1000000 --laws hertz,elb --force-modes particle,contact \
       --steps 200 --json "$OUT/bench_engine.json"
   step 40 python benchmarks/profile_step.py --sizes 27000,1000000 --laws elb --force-mode contact --json "$OUT/profile.json"
-  step 330 $STUDY --st 0,1.8,2.0 --ced "" --rolling 0.2 --skip-single --set slot_width=0.105,0.11,0.115 --out "$OUT/slot"
+  step 300 $STUDY --st 0,1.8,2.0 --ced "" --rolling 0.2 --skip-single --set slot_width=0.105,0.11,0.115 --out "$OUT/slot"
   ;;
 B)
   step 580 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --skip-single --json "$OUT/bench_drawdown.json"

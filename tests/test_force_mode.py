@@ -69,3 +69,30 @@ def test_contact_mode_checkpoint_round_trip(tmp_path):
 def test_force_mode_is_validated():
     with pytest.raises(ValueError, match="force_mode"):
         wd.Simulator(settling_box(), wd.ContactLaw(), dt=1e-5, force_mode="pairs")
+
+
+def test_checkpoint_from_before_the_option_loads_in_either_mode(tmp_path):
+    """A checkpoint whose config has no force_mode (written before the option) loads with the default or
+    with force_mode="contact" given as an override, and both continue bitwise alike."""
+    import json
+
+    import numpy as np
+
+    from warp_dem import checkpoint
+
+    law = wd.ContactLaw(rolling=True)
+    sim = wd.Simulator(settling_box(), law, dt=1.5e-5)
+    sim.step(200)
+    path = sim.save(tmp_path / "new.npz")
+    header, arrays = checkpoint.read(path)
+    del header["config"]["force_mode"]
+    old = tmp_path / "old.npz"
+    arrays[checkpoint._META_KEY] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
+    np.savez(old, **arrays)
+    assert "force_mode" not in checkpoint.read(old)[0]["config"]
+    a = wd.Simulator.load(old, device="cpu")
+    b = wd.Simulator.load(old, device="cpu", force_mode="contact")
+    assert (a.force_mode, b.force_mode) == ("particle", "contact")
+    a.step(200)
+    b.step(200)
+    assert_same(a, b)

@@ -354,6 +354,7 @@ def load(path, *, device=None, **overrides):
     config["bounds"] = None if config["bounds"] is None else tuple(np.array(b) for b in config["bounds"])
     config["initial_overlap_limit"] = None  # the saved state continues a run; its start was checked
     config["world_strength"] = arrays["sim/world_strength"].astype(np.float64)
+    config.setdefault("force_mode", "particle")  # checkpoints written before the option existed
     saved_initial_limit = header["config"]["initial_overlap_limit"]
     unknown = set(overrides) - set(config) - {"failure_checkpoint"}
     require(not unknown, "overrides", sorted(unknown), f"constructor options among {sorted(config)}")
