@@ -338,9 +338,20 @@ class Simulator:
             self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum, self.bridge_events,
         ]
         if self.force_mode == "contact":
-            inputs += [c.owner, c.slot_force, c.slot_torque, c.slot_flags]
-            wp.launch(self._force_kernels["contact"], c.capacity, inputs=inputs, device=self.device)
-            wp.launch(self._force_kernels["sum"], m.particle_count, inputs=inputs, device=self.device)
+            particles = inputs[:6]
+            scalars = [self._scalar(self.cap_factor), self._scalar(self.viscosity),
+                       self._scalar(self.dt if dt is None else dt)]
+            slots = [c.slot_force, c.slot_torque, c.slot_flags]
+            wp.launch(self._force_kernels["contact"], c.capacity, inputs=[
+                *particles, m.pair_table, m.material_count, self.world_strength, *scalars, self.x, self.v, self.w,
+                c.owner, c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots], device=self.device)
+            wp.launch(self._force_kernels["sum"], m.particle_count, inputs=[
+                *particles, m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal,
+                m.wall_cohesive, self.wall_theta, self.world_strength, *scalars, self.x, self.v, self.w,
+                self.wall_offset, self.wall_velocity, c.offset, c.count, *slots,
+                c.wall_slots, c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge,
+                self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum, self.bridge_events],
+                device=self.device)
             return
         wp.launch(self._force_kernels["particle"], m.particle_count, inputs=inputs, device=self.device)
 

@@ -136,17 +136,31 @@ def make_force_kernels(scalar, law_key: tuple):
         return -f_a, wp.cross(l_b * n, f_t) - m_roll, touching, bridged
 
     @wp.func
-    def wall_terms(i: int, force: vec3, torque: vec3, x_i: vec3, r_i: scalar, mat_i: wp.int32, liquid_i: scalar,
-                   theta_i: scalar, strength: scalar, cap_factor: scalar, viscosity: scalar, dt: scalar,
-                   particle_mass: wp.array(dtype=scalar), wall_table: wp.array(dtype=scalar), wall_count: wp.int32,
-                   wall_kind: wp.array(dtype=wp.int32), wall_mesh: wp.array(dtype=wp.uint64),
-                   wall_point: wp.array(dtype=vec3), wall_normal: wp.array(dtype=vec3),
-                   wall_cohesive: wp.array(dtype=wp.int32), wall_theta: wp.array(dtype=scalar),
-                   v_in: wp.array(dtype=vec3), w_in: wp.array(dtype=vec3), wall_offset: wp.array(dtype=vec3),
-                   wall_velocity: wp.array(dtype=vec3), wall_slots: wp.int32, wall_slot_wall: wp.array(dtype=wp.int32),
-                   wall_spring: wp.array(dtype=vec3), wall_roll: wp.array(dtype=vec3),
-                   wall_bridge: wp.array(dtype=wp.int32), bridge_events: wp.array(dtype=wp.int32)):
-        """Add particle ``i``'s wall contacts (in slot order) to ``force`` and ``torque``; history updated."""
+    def finish_particle(
+        i: int, force: vec3, torque: vec3, touching: int, bridged: int, force_sum: scalar, cap_factor: scalar,
+        viscosity: scalar, dt: scalar, particle_radius: wp.array(dtype=scalar),
+        particle_material: wp.array(dtype=wp.int32), particle_world: wp.array(dtype=wp.int32),
+        particle_liquid: wp.array(dtype=scalar), particle_theta: wp.array(dtype=scalar),
+        world_strength: wp.array(dtype=scalar), x_in: wp.array(dtype=vec3), particle_mass: wp.array(dtype=scalar),
+        wall_table: wp.array(dtype=scalar), wall_count: wp.int32, wall_kind: wp.array(dtype=wp.int32),
+        wall_mesh: wp.array(dtype=wp.uint64), wall_point: wp.array(dtype=vec3), wall_normal: wp.array(dtype=vec3),
+        wall_cohesive: wp.array(dtype=wp.int32), wall_theta: wp.array(dtype=scalar), v_in: wp.array(dtype=vec3),
+        w_in: wp.array(dtype=vec3), wall_offset: wp.array(dtype=vec3), wall_velocity: wp.array(dtype=vec3),
+        wall_slots: wp.int32, wall_slot_wall: wp.array(dtype=wp.int32), wall_spring: wp.array(dtype=vec3),
+        wall_roll: wp.array(dtype=vec3), wall_bridge: wp.array(dtype=wp.int32), bridge_events: wp.array(dtype=wp.int32),
+        force_out: wp.array(dtype=vec3), torque_out: wp.array(dtype=vec3), touch_count_out: wp.array(dtype=wp.int32),
+        bridge_count_out: wp.array(dtype=wp.int32), force_sum_out: wp.array(dtype=scalar),
+    ):
+        """Add particle ``i``'s wall contacts (in slot order, history updated) to its pair sums and store them."""
+        x_i = x_in[i]
+        r_i = particle_radius[i]
+        mat_i = particle_material[i]
+        strength = world_strength[particle_world[i]]
+        liquid_i = zero
+        theta_i = zero
+        if wp.static(has_bridges):
+            liquid_i = particle_liquid[i]
+            theta_i = particle_theta[i]
         # Walls: body b is the wall (R = inf, m = inf, no rotation).
         v_i = v_in[i]
         w_i = w_in[i]
@@ -202,7 +216,11 @@ def make_force_kernels(scalar, law_key: tuple):
                             wp.atomic_add(bridge_events, 1, 1)
                         wall_bridge[slot] = 0
 
-        return force, torque
+        force_out[i] = force
+        torque_out[i] = torque
+        touch_count_out[i] = touching
+        bridge_count_out[i] = bridged
+        force_sum_out[i] = force_sum
 
     @wp.kernel(module="unique", enable_backward=False)
     def compute_forces(
@@ -254,15 +272,7 @@ def make_force_kernels(scalar, law_key: tuple):
         bridge_events: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
-        x_i = x_in[i]
-        r_i = particle_radius[i]
-        mat_i = particle_material[i]
         strength = world_strength[particle_world[i]]
-        liquid_i = zero
-        theta_i = zero
-        if wp.static(has_bridges):
-            liquid_i = particle_liquid[i]
-            theta_i = particle_theta[i]
         force = zero3
         torque = zero3
         touching = int(0)
@@ -282,22 +292,15 @@ def make_force_kernels(scalar, law_key: tuple):
                 touching += 1
                 force_sum += wp.length(f_i)
 
-        force, torque = wall_terms(i, force, torque, x_i, r_i, mat_i, liquid_i, theta_i, strength, cap_factor,
-                                   viscosity, dt, particle_mass, wall_table, wall_count, wall_kind, wall_mesh,
-                                   wall_point, wall_normal, wall_cohesive, wall_theta, v_in, w_in, wall_offset,
-                                   wall_velocity, wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge,
-                                   bridge_events)
-
-        force_out[i] = force
-        torque_out[i] = torque
-        touch_count_out[i] = touching
-        bridge_count_out[i] = bridged
-        force_sum_out[i] = force_sum
-
+        finish_particle(i, force, torque, touching, bridged, force_sum, cap_factor, viscosity, dt, particle_radius,
+                        particle_material, particle_world, particle_liquid, particle_theta, world_strength, x_in,
+                        particle_mass, wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal,
+                        wall_cohesive, wall_theta, v_in, w_in, wall_offset, wall_velocity, wall_slots, wall_slot_wall,
+                        wall_spring, wall_roll, wall_bridge, bridge_events, force_out, torque_out, touch_count_out,
+                        bridge_count_out, force_sum_out)
 
     @wp.kernel(module="unique", enable_backward=False)
     def contact_forces(
-        # Model:
         particle_radius: wp.array(dtype=scalar),
         particle_mass: wp.array(dtype=scalar),
         particle_material: wp.array(dtype=wp.int32),
@@ -306,45 +309,19 @@ def make_force_kernels(scalar, law_key: tuple):
         particle_theta: wp.array(dtype=scalar),
         pair_table: wp.array(dtype=scalar),
         material_count: wp.int32,
-        wall_table: wp.array(dtype=scalar),
-        wall_count: wp.int32,
-        wall_kind: wp.array(dtype=wp.int32),
-        wall_mesh: wp.array(dtype=wp.uint64),
-        wall_point: wp.array(dtype=vec3),
-        wall_normal: wp.array(dtype=vec3),
-        wall_cohesive: wp.array(dtype=wp.int32),
-        wall_theta: wp.array(dtype=scalar),
         world_strength: wp.array(dtype=scalar),
         cap_factor: scalar,
         viscosity: scalar,
         dt: scalar,
-        # State in:
         x_in: wp.array(dtype=vec3),
         v_in: wp.array(dtype=vec3),
         w_in: wp.array(dtype=vec3),
-        wall_offset: wp.array(dtype=vec3),
-        wall_velocity: wp.array(dtype=vec3),
-        # Contacts (history updated in place):
-        contact_offset: wp.array(dtype=wp.int32),
-        contact_count: wp.array(dtype=wp.int32),
+        contact_owner: wp.array(dtype=wp.int32),
         contact_neighbor: wp.array(dtype=wp.int32),
         contact_spring: wp.array(dtype=vec3),
         contact_roll: wp.array(dtype=vec3),
         contact_bridge: wp.array(dtype=wp.int32),
-        wall_slots: wp.int32,
-        wall_slot_wall: wp.array(dtype=wp.int32),
-        wall_spring: wp.array(dtype=vec3),
-        wall_roll: wp.array(dtype=vec3),
-        wall_bridge: wp.array(dtype=wp.int32),
-        # Out:
-        force_out: wp.array(dtype=vec3),
-        torque_out: wp.array(dtype=vec3),
-        touch_count_out: wp.array(dtype=wp.int32),
-        bridge_count_out: wp.array(dtype=wp.int32),
-        force_sum_out: wp.array(dtype=scalar),
         bridge_events: wp.array(dtype=wp.int32),
-        # Contact mode (see make_contact_force_kernels):
-        contact_owner: wp.array(dtype=wp.int32),
         slot_force: wp.array(dtype=vec3),
         slot_torque: wp.array(dtype=vec3),
         slot_flags: wp.array(dtype=wp.int32),
@@ -365,15 +342,12 @@ def make_force_kernels(scalar, law_key: tuple):
 
     @wp.kernel(module="unique", enable_backward=False)
     def sum_forces(
-        # Model:
         particle_radius: wp.array(dtype=scalar),
         particle_mass: wp.array(dtype=scalar),
         particle_material: wp.array(dtype=wp.int32),
         particle_world: wp.array(dtype=wp.int32),
         particle_liquid: wp.array(dtype=scalar),
         particle_theta: wp.array(dtype=scalar),
-        pair_table: wp.array(dtype=scalar),
-        material_count: wp.int32,
         wall_table: wp.array(dtype=scalar),
         wall_count: wp.int32,
         wall_kind: wp.array(dtype=wp.int32),
@@ -386,51 +360,33 @@ def make_force_kernels(scalar, law_key: tuple):
         cap_factor: scalar,
         viscosity: scalar,
         dt: scalar,
-        # State in:
         x_in: wp.array(dtype=vec3),
         v_in: wp.array(dtype=vec3),
         w_in: wp.array(dtype=vec3),
         wall_offset: wp.array(dtype=vec3),
         wall_velocity: wp.array(dtype=vec3),
-        # Contacts (history updated in place):
         contact_offset: wp.array(dtype=wp.int32),
         contact_count: wp.array(dtype=wp.int32),
-        contact_neighbor: wp.array(dtype=wp.int32),
-        contact_spring: wp.array(dtype=vec3),
-        contact_roll: wp.array(dtype=vec3),
-        contact_bridge: wp.array(dtype=wp.int32),
+        slot_force: wp.array(dtype=vec3),
+        slot_torque: wp.array(dtype=vec3),
+        slot_flags: wp.array(dtype=wp.int32),
         wall_slots: wp.int32,
         wall_slot_wall: wp.array(dtype=wp.int32),
         wall_spring: wp.array(dtype=vec3),
         wall_roll: wp.array(dtype=vec3),
         wall_bridge: wp.array(dtype=wp.int32),
-        # Out:
         force_out: wp.array(dtype=vec3),
         torque_out: wp.array(dtype=vec3),
         touch_count_out: wp.array(dtype=wp.int32),
         bridge_count_out: wp.array(dtype=wp.int32),
         force_sum_out: wp.array(dtype=scalar),
         bridge_events: wp.array(dtype=wp.int32),
-        # Contact mode (see make_contact_force_kernels):
-        contact_owner: wp.array(dtype=wp.int32),
-        slot_force: wp.array(dtype=vec3),
-        slot_torque: wp.array(dtype=vec3),
-        slot_flags: wp.array(dtype=wp.int32),
     ):
         """Contact mode, pass 2: one thread per particle sums its slots in list order, then its walls.
 
         The same values added in the same order as :func:`compute_forces`: the results are bitwise equal.
         """
         i = wp.tid()
-        x_i = x_in[i]
-        r_i = particle_radius[i]
-        mat_i = particle_material[i]
-        strength = world_strength[particle_world[i]]
-        liquid_i = zero
-        theta_i = zero
-        if wp.static(has_bridges):
-            liquid_i = particle_liquid[i]
-            theta_i = particle_theta[i]
         force = zero3
         torque = zero3
         touching = int(0)
@@ -447,17 +403,12 @@ def make_force_kernels(scalar, law_key: tuple):
                 touching += 1
                 force_sum += wp.length(f_i)
 
-        force, torque = wall_terms(i, force, torque, x_i, r_i, mat_i, liquid_i, theta_i, strength, cap_factor,
-                                   viscosity, dt, particle_mass, wall_table, wall_count, wall_kind, wall_mesh,
-                                   wall_point, wall_normal, wall_cohesive, wall_theta, v_in, w_in, wall_offset,
-                                   wall_velocity, wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge,
-                                   bridge_events)
-
-        force_out[i] = force
-        torque_out[i] = torque
-        touch_count_out[i] = touching
-        bridge_count_out[i] = bridged
-        force_sum_out[i] = force_sum
+        finish_particle(i, force, torque, touching, bridged, force_sum, cap_factor, viscosity, dt, particle_radius,
+                        particle_material, particle_world, particle_liquid, particle_theta, world_strength, x_in,
+                        particle_mass, wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal,
+                        wall_cohesive, wall_theta, v_in, w_in, wall_offset, wall_velocity, wall_slots, wall_slot_wall,
+                        wall_spring, wall_roll, wall_bridge, bridge_events, force_out, torque_out, touch_count_out,
+                        bridge_count_out, force_sum_out)
 
     @wp.kernel(module="unique", enable_backward=False)
     def write_owners(contact_offset: wp.array(dtype=wp.int32), contact_count: wp.array(dtype=wp.int32),
