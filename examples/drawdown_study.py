@@ -19,12 +19,13 @@ packing, settled without cohesion (``settle_law="hertz"``).
 
 import argparse
 import json
-import math
 import pathlib
 import sys
 import time
 
 import numpy as np
+
+from warp_dem.io.results import jsonable
 
 ELB_ST = (0.0, 0.3, 0.75, 1.0, 1.5, 1.8, 2.0)  # N/m
 SJKR_CED = (0.0, 5e5, 10e5, 15e5, 18e5)  # J/m^3
@@ -61,19 +62,22 @@ def study_cases(smoke=False, overrides=None, rolling=ROLLING, preset="paper", st
 
 
 def parse_settings(items):
-    """``["slot_width=0.1,0.14", "gate_speed=0.8"]`` -> {"slot_width": [0.1, 0.14], "gate_speed": [0.8]}."""
+    """``["slot_width=0.1,0.14", "gate_speed=0.8:1.6:0.8"]`` -> {"slot_width": [0.1, 0.14], "gate_speed": [0.8, 1.6]}.
+
+    Values as for ``warp-dem sweep`` (:func:`warp_dem.sweep.parse_values`): a list ``a,b``, a range
+    ``start:stop:step`` or one value; numbers where they parse, else strings.
+    """
+    from warp_dem.sweep import parse_values
+
     out = {}
     for item in items:
         name, sep, values = item.partition("=")
         if not sep or not name.strip() or not values.strip():
             raise SystemExit(f"--set {item!r}: expected NAME=VALUE[,VALUE...] (a DrawdownConfig field)")
-        parsed = []
-        for v in values.split(","):
-            try:
-                parsed.append(float(v))
-            except ValueError:
-                parsed.append(v.strip())
-        out[name.strip()] = parsed
+        try:
+            out[name.strip()] = parse_values(values, f"--set {name.strip()}", kind="auto")
+        except ValueError as exc:
+            raise SystemExit(str(exc)) from None
     return out
 
 
@@ -92,22 +96,10 @@ def expand_overrides(cases, settings):
     return out
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return [_jsonable(v) for v in x.tolist()]
-    if isinstance(x, (np.floating, float)):
-        return None if not math.isfinite(float(x)) else float(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
-
-
 def run(args):
     import warp as wp
+
+    from warp_dem.sweep import parse_values
 
     wp.config.quiet = True
     from warp_dem.scenes.batch import drawdown_runner
@@ -126,9 +118,9 @@ def run(args):
     if args.subset:
         strengths = ((0.0, 1.8, 2.0), (18e5,))
     if args.st is not None or args.ced is not None:
-        strengths = (tuple(float(v) for v in args.st.split(",")) if args.st else (),
-                     tuple(float(v) for v in args.ced.split(",")) if args.ced else ())
-    elb, sjkr = study_cases(args.smoke, over, [float(v) for v in args.rolling.split(",")], args.preset, strengths,
+        strengths = (tuple(parse_values(args.st, "--st")) if args.st else (),
+                     tuple(parse_values(args.ced, "--ced")) if args.ced else ())
+    elb, sjkr = study_cases(args.smoke, over, parse_values(args.rolling, "--rolling"), args.preset, strengths,
                             args.sjkr_area)
     if args.set:
         elb, sjkr = expand_overrides(elb, parse_settings(args.set)), expand_overrides(sjkr, parse_settings(args.set))
@@ -137,7 +129,7 @@ def run(args):
 
     def save():
         tmp = out / "study.json.tmp"
-        tmp.write_text(json.dumps(_jsonable(record)))
+        tmp.write_text(json.dumps(jsonable(record)))
         tmp.replace(out / "study.json")
 
     if not args.skip_single:
@@ -277,7 +269,7 @@ def report(args):
         per_case.append({"model": case_label(e)[0], "ced": float(c.get("ced") or 0.0),
                          "surface_tension": float(c.get("surface_tension") or 0.0), "mu_r": c["rolling_friction"],
                          **{k: v for k, v in e.items() if k != "case"}})
-    (docs / "validation.json").write_text(json.dumps(_jsonable(per_case), indent=1))
+    (docs / "validation.json").write_text(json.dumps(jsonable(per_case), indent=1))
 
     # SA and AoR against cohesion (Fig. 4 and Fig. 18 trends).
     fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharey="row")
@@ -435,8 +427,9 @@ def main(argv=None):
     r.add_argument("--skip-single", action="store_true", help="skip the single-case timing")
     r.add_argument("--smoke", action="store_true", help="tiny CPU check of the pipeline")
     r.add_argument("--set", action="append", default=[], metavar="NAME=V1[,V2...]",
-                   help="DrawdownConfig override for every case (repeatable; several values: every case once per "
-                        "value, cross product over repeated --set), e.g. --set slot_width=0.10,0.14")
+                   help="DrawdownConfig override for every case (repeatable; several values, a,b or "
+                        "start:stop:step: every case once per value, cross product over repeated --set), "
+                        "e.g. --set slot_width=0.10,0.14")
     rep = sub.add_parser("report", help="write docs/validation.md, validation.json and figures from DIR")
     rep.add_argument("dir", nargs="+", help="the run's output directory (or its study.json); several are merged")
     rep.add_argument("--docs", default="docs")

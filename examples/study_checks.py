@@ -13,16 +13,24 @@ Each (slot width, liquid fraction) is scored by
 and the lowest score is the geometry that reproduces the reported behaviour best.
 """
 
+import dataclasses
 import json
 import math
 import pathlib
 
 import numpy as np
 
+from warp_dem.io.results import jsonable
+from warp_dem.scenes import DrawdownConfig
+from warp_dem.scenes.batch import CASE_DEFAULTS
+
 TARGETS = {"hertz": 75.0, "elb1.8": 45.0}  # mass loss [%] reported by the study
 ARCH_MAX = 15.0  # ELB ST 2.0 "arches": at most this mass loss [%] (a few grains fall before the arch holds)
 SWEPT = ("slot_width", "liquid_fraction")
-DEFAULTS = {"slot_width": 0.12, "liquid_fraction": 0.05, "gate_speed": 1.6, "psd_exponent": -6.0}
+#: The scene's defaults (the study's inferred inputs), against which a case's overrides count as changes.
+DEFAULTS = {f.name: f.default for f in dataclasses.fields(DrawdownConfig)}
+BASE_ROLLING = CASE_DEFAULTS["rolling_friction"]
+#: Overrides of the procedure, not of the scene: they never make a case a perturbation.
 IGNORED = {"end_time", "settle_law", "cache_dir", "particle_count", "settle_max_time", "settle_min_time",
            "stop_min_time", "area"}
 
@@ -49,11 +57,18 @@ def label(entry):
 def perturbation(entry):
     """{name: value} of the scene inputs a case sets away from the defaults (rolling friction included)."""
     over = {k: v for k, v in (entry["case"].get("overrides") or {}).items() if k not in IGNORED}
-    out = {k: v for k, v in over.items() if not (k in DEFAULTS and math.isclose(float(v), DEFAULTS[k]))}
+    out = {k: v for k, v in over.items() if not _is_default(k, v)}
     mu = entry["case"]["rolling_friction"]
-    if not math.isclose(mu, 0.2):
+    if not math.isclose(mu, BASE_ROLLING):
         out["rolling_friction"] = mu
     return out
+
+
+def _is_default(name, value):
+    default = DEFAULTS.get(name, dataclasses.MISSING)
+    if isinstance(value, (int, float)) and isinstance(default, (int, float)) and not isinstance(default, bool):
+        return math.isclose(float(value), float(default))
+    return value == default
 
 
 def _pct(entry):
@@ -98,7 +113,7 @@ def sensitivity_table(cases, base):
         if len(pert) != 1:
             continue
         (name, value), = pert.items()
-        ref = DEFAULTS.get(name, 0.2 if name == "rolling_friction" else None)
+        ref = BASE_ROLLING if name == "rolling_friction" else DEFAULTS.get(name)
         deltas = {}
         for key, scale, _ in keys:
             a, b = e.get(key), base.get(key)
@@ -191,7 +206,7 @@ def write(cases, docs, base_paths=(), preset_note=""):
             lines += ["", "Largest change of the mass loss, by input: "
                       + ", ".join(f"{k} {v:.1f} pp" for v, k in ranked) + ".", ""]
     (docs / "validation_checks.md").write_text("\n".join(lines) + "\n")
-    (docs / "validation_checks.json").write_text(json.dumps(
+    (docs / "validation_checks.json").write_text(json.dumps(jsonable(
         {"geometry": [{"preset": p, "slot_width": s, "liquid_fraction": lf, "mass_loss_pct": ml, "score": sc}
-                      for p, s, lf, ml, sc in geo], "best": best, "sensitivity": sens}, indent=1, default=float))
+                      for p, s, lf, ml, sc in geo], "best": best, "sensitivity": sens}), indent=1))
     return best

@@ -49,6 +49,23 @@ def test_parse_settings_and_cross_product(tools):
         (0.1, 0.8, 2.0), (0.14, 0.8, 2.0)]
     with pytest.raises(SystemExit, match="NAME=VALUE"):
         study.parse_settings(["slot_width"])
+    # The grid syntax of `warp-dem sweep`: ranges too; a bad value names the option.
+    assert study.parse_settings(["gate_speed=0.8:2.4:0.8"]) == {"gate_speed": [0.8, 1.6, 2.4]}
+    with pytest.raises(SystemExit, match="--set slot_width"):
+        study.parse_settings(["slot_width=0.1:0.2:0"])
+
+
+def test_perturbation_compares_against_the_scene_defaults(tools):
+    _, checks = tools
+    from warp_dem.scenes import DrawdownConfig
+
+    d = DrawdownConfig()
+    # Any field at its default is no change (not only the swept ones); procedure overrides never count.
+    same = entry("elb", 1.8, 0.4, diameter_max=d.diameter_max, wall_friction=d.wall_friction, end_time=9.0)
+    assert checks.perturbation(same) == {}
+    changed = entry("elb", 1.8, 0.4, mu_r=0.3, wall_friction=d.wall_friction + 0.1)
+    assert checks.perturbation(changed) == {"wall_friction": pytest.approx(d.wall_friction + 0.1),
+                                            "rolling_friction": 0.3}
 
 
 def test_load_record_merges_runs_and_report_drops_set_cases(tools, tmp_path):

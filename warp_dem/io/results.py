@@ -220,13 +220,14 @@ def finite_or_none(value):
     return v if math.isfinite(v) else None
 
 
-def _jsonable(obj):
+def jsonable(obj):
+    """``obj`` with NumPy scalars/arrays as Python values and NaN/inf as None (strict JSON)."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return [_jsonable(v) for v in obj.tolist()]
+        return [jsonable(v) for v in obj.tolist()]
     if isinstance(obj, (np.floating, float)):
         return finite_or_none(obj)
     if isinstance(obj, np.integer):
@@ -239,5 +240,5 @@ def _jsonable(obj):
 def write_summary(path, summary: dict) -> pathlib.Path:
     """Write ``summary`` as JSON (NaN/inf become null)."""
     path = pathlib.Path(path)
-    path.write_text(json.dumps(_jsonable(summary), indent=2, sort_keys=False) + "\n")
+    path.write_text(json.dumps(jsonable(summary), indent=2, sort_keys=False) + "\n")
     return path
