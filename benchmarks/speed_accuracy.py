@@ -222,6 +222,12 @@ def run_drawdown(args, preset, out):
                     end_time=end_time, sample_period=p["sample_period"], device=args.device_name,
                     sim_options=sim_options)
 
+    if args.tabulate_only:  # tabulate what another machine stored: its device name is part of the keys
+        ref_path = d / "variants" / "reference.json"
+        if not ref_path.exists():
+            raise SystemExit(f"--tabulate-only: no stored reference run at {ref_path}")
+        args.device_name = json.loads(ref_path.read_text())["payload"]["device"]
+        variants = []
     keys = {v.name: _variant_key(payload_of(v)) for v in all_variants}
     packings = {}
     for v in variants:
@@ -335,6 +341,8 @@ def main(argv=None):
     ap.add_argument("--settle-fraction", type=float, default=0.2,
                     help="drawdown: settling time step as a fraction of the Rayleigh time (shared packing)")
     ap.add_argument("--restitution", type=float, default=0.2, help="two-body: coefficient of restitution")
+    ap.add_argument("--tabulate-only", action="store_true",
+                    help="drawdown: run nothing; tabulate and plot the variants stored under --out (from any device)")
     ap.add_argument("--no-health", action="store_true", help="disable the simulator's periodic health checks")
     args = ap.parse_args(argv)
     args.only = [s.strip() for s in args.only.split(",") if s.strip()]

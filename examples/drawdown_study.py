@@ -439,7 +439,21 @@ def main(argv=None):
     chk.add_argument("--base", action="append", default=[], help="run holding the unperturbed ELB 1.8 case")
     chk.add_argument("--docs", default="docs")
     chk.add_argument("--note", default="", help="a sentence placed under the title (scale, device)")
+    bst = sub.add_parser("best-geometry", help="print 'SLOT_WIDTH LIQUID_FRACTION SCORE' of the best-scoring "
+                                               "paper-preset geometry of run DIRs (exit 1 if none is scored)")
+    bst.add_argument("dirs", nargs="+", help="run output directories (or study.json files)")
+    bst.add_argument("--preset", default="paper", choices=("paper", "quick"))
     args = p.parse_args(argv)
+    if args.command == "best-geometry":
+        import study_checks
+
+        best = study_checks.best_geometry(study_checks.load_cases(args.dirs), args.preset)
+        if best is None:
+            print(f"no {args.preset} geometry with Hertz, ELB 1.8 and ELB 2.0 at mu_r 0.2 in {args.dirs}",
+                  file=sys.stderr)
+            return 1
+        print(f"{best[0]:g} {best[1]:g} {best[2]:.1f}")
+        return 0
     if args.command == "checks":
         import study_checks
 

@@ -101,6 +101,15 @@ def geometry_table(cases):
     return sorted(rows, key=lambda r: (r[0] != "paper", r[0], math.isnan(r[4]), r[4]))
 
 
+def best_geometry(cases, preset="paper"):
+    """(slot_width [m], liquid_fraction [-], score [pp]) of the lowest finite score of ``preset``, or None."""
+    rows = [r for r in geometry_table(cases) if r[0] == preset and math.isfinite(r[4])]
+    if not rows:
+        return None
+    _, slot, lf, _, score = min(rows, key=lambda r: r[4])
+    return slot, lf, score
+
+
 def sensitivity_table(cases, base):
     """Rows for each one-factor perturbation of ``base`` (a case entry): the change of each result."""
     keys = (("mass_loss", 100.0, "mass loss [pp]"), ("shear_angle_deg", 1.0, "SA [deg]"),

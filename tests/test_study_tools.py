@@ -93,6 +93,21 @@ def test_geometry_score_and_filtering(tools):
     assert math.isnan(rows[0][4])
 
 
+def test_best_geometry_command_prints_the_lowest_finite_score(tools, tmp_path, capsys):
+    study, checks = tools
+    cases = [entry("elb", 0.0, 0.70, slot_width=0.10), entry("elb", 1.8, 0.10, slot_width=0.10),
+             entry("elb", 2.0, 0.30, slot_width=0.10),  # score 5 + 35 + 15 = 55
+             entry("elb", 0.0, 0.78, slot_width=0.11), entry("elb", 1.8, 0.40, slot_width=0.11),
+             entry("elb", 2.0, 0.10, slot_width=0.11),  # score 3 + 5 + 0 = 8
+             entry("elb", 1.8, 0.45, slot_width=0.13)]  # no Hertz or ELB 2.0 at 130 mm: NaN, never chosen
+    path = write(tmp_path, "s.json", cases)
+    assert checks.best_geometry(checks.load_cases([path])) == (0.11, 0.05, pytest.approx(8.0))
+    assert checks.best_geometry(checks.load_cases([path]), preset="quick") is None
+    assert study.main(["best-geometry", str(path)]) == 0
+    assert capsys.readouterr().out.split() == ["0.11", "0.05", "8.0"]
+    assert study.main(["best-geometry", str(write(tmp_path, "e.json", cases[-1:]))]) == 1
+
+
 def test_sensitivity_rows_are_one_factor_changes_of_the_base(tools):
     _, checks = tools
     base = dict(entry("elb", 1.8, 0.40), source="s")
