@@ -49,7 +49,7 @@ mps_off() { [ "$MPS" = 1 ] && echo quit | nvidia-cuda-mps-control && sleep 1; MP
 side() { if [ "$MPS" = 1 ]; then step "$@" > "$OUT/log_$RANDOM.txt" & else step "$@"; fi; }
 case "${1:-A}" in
 A)
-  step 75 python benchmarks/gpu_check.py
+  step 75 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
   step 90 python benchmarks/profile_step.py --scene drawdown --preset paper --steps 2000 --json "$OUT/profile_dd.json"
   step 70 python benchmarks/bench_engine.py --sizes 27000,1000000 --laws hertz,elb --force-modes particle,contact \
       --steps 200 --json "$OUT/bench_engine.json"
