@@ -37,6 +37,8 @@ def main(argv=None):
     wp.config.quiet = True
     wp.init()
     ok = True
+    if args.out:
+        os.makedirs(args.out, exist_ok=True)
     for law in ("hertz", "sjkr", "elb"):
         if args.compare:
             ref = np.load(os.path.join(args.compare, f"gpu_{law}.npz"))

@@ -96,16 +96,10 @@ def expand_overrides(cases, settings):
     return out
 
 
-def run(args):
-    import warp as wp
-
+def build_cases(args):
+    """(overrides, ELB cases, SJKR cases) of a parsed ``run`` command line."""
     from warp_dem.sweep import parse_values
 
-    wp.config.quiet = True
-    from warp_dem.scenes.batch import drawdown_runner
-
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     over = {"settle_law": "hertz", "end_time": args.end_time}
     if args.smoke:
         over.update(particle_count=args.particles or 300, settle_max_time=0.3, settle_min_time=0.1,
@@ -117,13 +111,26 @@ def run(args):
     strengths = None
     if args.subset:
         strengths = ((0.0, 1.8, 2.0), (18e5,))
-    if args.st is not None or args.ced is not None:
-        strengths = (tuple(parse_values(args.st, "--st")) if args.st else (),
-                     tuple(parse_values(args.ced, "--ced")) if args.ced else ())
+    if args.st is not None or args.ced is not None:  # one given: the other model keeps its list ("" = none)
+        default_st, default_ced = strengths or (ELB_ST, SJKR_CED)
+        strengths = tuple(default if text is None else tuple(parse_values(text, flag)) if text else ()
+                          for text, flag, default in ((args.st, "--st", default_st), (args.ced, "--ced", default_ced)))
     elb, sjkr = study_cases(args.smoke, over, parse_values(args.rolling, "--rolling"), args.preset, strengths,
                             args.sjkr_area)
     if args.set:
         elb, sjkr = expand_overrides(elb, parse_settings(args.set)), expand_overrides(sjkr, parse_settings(args.set))
+    return over, elb, sjkr
+
+
+def run(args):
+    import warp as wp
+
+    wp.config.quiet = True
+    from warp_dem.scenes.batch import drawdown_runner
+
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    over, elb, sjkr = build_cases(args)
     record = {"device": str(wp.get_device(args.device)), "warp": wp.__version__, "overrides": over,
               "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "batches": [], "cases": []}
 
@@ -407,7 +414,8 @@ def write_markdown(record, docs):
     (docs / "validation.md").write_text("\n".join(lines) + "\n")
 
 
-def main(argv=None):
+def make_parser():
+    """The command line: subcommands run, report, checks and best-geometry."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run every case (batched) and write DIR/study.json")
@@ -420,8 +428,10 @@ def main(argv=None):
     r.add_argument("--preset", default="paper", choices=("paper", "quick"), help="scene preset (quick: coarse-grained)")
     r.add_argument("--subset", action="store_true",
                    help="only the best-fit cases: ELB ST 0, 1.8, 2.0 and SJKR CED 18e5 (a CPU-sized study)")
-    r.add_argument("--st", default=None, help="ELB surface tensions [N/m], comma-separated (replaces the study's)")
-    r.add_argument("--ced", default=None, help="SJKR energy densities [J/m^3], comma-separated (replaces the study's)")
+    r.add_argument("--st", default=None,
+                   help="ELB surface tensions [N/m], comma-separated (replaces the study's; '' runs no ELB case)")
+    r.add_argument("--ced", default=None,
+                   help="SJKR energy densities [J/m^3], comma-separated (replaces the study's; '' runs no SJKR case)")
     r.add_argument("--sjkr-area", default=SJKR_AREA, choices=("paper", "intersection"),
                    help="SJKR contact-area rule (default: the one that reproduces the study)")
     r.add_argument("--skip-single", action="store_true", help="skip the single-case timing")
@@ -443,7 +453,11 @@ def main(argv=None):
                                                "paper-preset geometry of run DIRs (exit 1 if none is scored)")
     bst.add_argument("dirs", nargs="+", help="run output directories (or study.json files)")
     bst.add_argument("--preset", default="paper", choices=("paper", "quick"))
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None):
+    args = make_parser().parse_args(argv)
     if args.command == "best-geometry":
         import study_checks
 

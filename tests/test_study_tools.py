@@ -93,6 +93,21 @@ def test_geometry_score_and_filtering(tools):
     assert math.isnan(rows[0][4])
 
 
+def test_strength_flags_replace_only_their_own_model(tools):
+    study, _ = tools
+
+    def strengths(*argv):
+        _, elb, sjkr = study.build_cases(study.make_parser().parse_args(["run", "--out", "x", *argv]))
+        return sorted({c.surface_tension for c in elb}), sorted({c.ced for c in sjkr})
+
+    assert strengths() == (sorted(study.ELB_ST), sorted(study.SJKR_CED))
+    # The bug this guards against: --ced '' alone used to drop the ELB cases too.
+    assert strengths("--ced", "") == (sorted(study.ELB_ST), [])
+    assert strengths("--st", "1.8,2.0") == ([1.8, 2.0], sorted(study.SJKR_CED))
+    assert strengths("--st", "", "--ced", "18e5") == ([], [18e5])
+    assert strengths("--subset", "--ced", "") == ([0.0, 1.8, 2.0], [])
+
+
 def test_best_geometry_command_prints_the_lowest_finite_score(tools, tmp_path, capsys):
     study, checks = tools
     cases = [entry("elb", 0.0, 0.70, slot_width=0.10), entry("elb", 1.8, 0.10, slot_width=0.10),
