@@ -10,6 +10,7 @@ Prints a table; with --json PATH writes every number.
 """
 
 import argparse
+import gc
 import json
 import math
 import sys
@@ -158,6 +159,8 @@ def main(argv=None):
         model = settling_box(n, device, args.precision)
         for law_name, mode in [(law, mode) for law in args.laws.split(",") for mode in args.force_modes.split(",")]:
             law = LAWS[law_name]()
+            sim = None  # free the previous simulator first: its arrays must not count against (or for) this one
+            gc.collect()
             if device.is_cuda:
                 wp.synchronize_device(device)
                 mem0 = wp.get_mempool_used_mem_current(device) if wp.is_mempool_enabled(device) else 0

@@ -51,10 +51,12 @@ PRESETS = {
                         diameter_max=0.009, particle_count=None, relax_time=0.02, settle_law="hertz"),
             end_time=0.25, law="elb", strength=0.6, sample_period=0.01),
     ),
-    # The study's scene (REFERENCE.md section 3): 27,000 particles, ELB ST 1.8 N/m, 2 s of discharge.
+    # The study's scene (REFERENCE.md section 3): 27,000 particles, ELB ST 1.8 N/m, 2 s of discharge, in the
+    # inferred 120 mm slot the GPU figures of docs/speed_accuracy.md were measured in (the scene's default
+    # became 110 mm afterwards; the numerics compared here do not depend on it).
     "paper": dict(
         two_body=dict(radius=3e-3, speed=1.0),
-        drawdown=dict(config=dict(), end_time=2.0, law="elb", strength=None, sample_period=0.01),
+        drawdown=dict(config=dict(slot_width=0.12), end_time=2.0, law="elb", strength=None, sample_period=0.01),
     ),
 }
 

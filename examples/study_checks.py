@@ -22,6 +22,7 @@ import numpy as np
 
 from warp_dem.io.results import jsonable
 from warp_dem.scenes import DrawdownConfig
+from warp_dem.scenes.drawdown import PRESETS
 from warp_dem.scenes.batch import CASE_DEFAULTS
 
 TARGETS = {"hertz": 75.0, "elb1.8": 45.0}  # mass loss [%] reported by the study
@@ -29,6 +30,13 @@ ARCH_MAX = 15.0  # ELB ST 2.0 "arches": at most this mass loss [%] (a few grains
 SWEPT = ("slot_width", "liquid_fraction")
 #: The scene's defaults (the study's inferred inputs), against which a case's overrides count as changes.
 DEFAULTS = {f.name: f.default for f in dataclasses.fields(DrawdownConfig)}
+
+
+def preset_defaults(preset):
+    """The scene inputs of a case of ``preset`` that sets nothing: the defaults with the preset's values."""
+    return dict(DEFAULTS, **PRESETS.get(preset or "paper", {}))
+
+
 BASE_ROLLING = CASE_DEFAULTS["rolling_friction"]
 #: Overrides of the procedure, not of the scene: they never make a case a perturbation.
 IGNORED = {"end_time", "settle_law", "cache_dir", "particle_count", "settle_max_time", "settle_min_time",
@@ -57,15 +65,16 @@ def label(entry):
 def perturbation(entry):
     """{name: value} of the scene inputs a case sets away from the defaults (rolling friction included)."""
     over = {k: v for k, v in (entry["case"].get("overrides") or {}).items() if k not in IGNORED}
-    out = {k: v for k, v in over.items() if not _is_default(k, v)}
+    defaults = preset_defaults(entry["case"].get("preset"))
+    out = {k: v for k, v in over.items() if not _is_default(k, v, defaults)}
     mu = entry["case"]["rolling_friction"]
     if not math.isclose(mu, BASE_ROLLING):
         out["rolling_friction"] = mu
     return out
 
 
-def _is_default(name, value):
-    default = DEFAULTS.get(name, dataclasses.MISSING)
+def _is_default(name, value, defaults):
+    default = defaults.get(name, dataclasses.MISSING)
     if isinstance(value, (int, float)) and isinstance(default, (int, float)) and not isinstance(default, bool):
         return math.isclose(float(value), float(default))
     return value == default
@@ -81,7 +90,8 @@ def geometry_table(cases):
     cells = {}
     for e in cases:
         over = e["case"].get("overrides") or {}
-        key = (e["case"].get("preset", "paper"), *(float(over.get(k, DEFAULTS[k])) for k in SWEPT))
+        preset = e["case"].get("preset", "paper")
+        key = (preset, *(float(over.get(k, preset_defaults(preset)[k])) for k in SWEPT))
         lab = label(e)
         if set(perturbation(e)) - set(SWEPT):  # another input changed too (gate speed, ...): not a geometry cell
             continue
@@ -122,7 +132,7 @@ def sensitivity_table(cases, base):
         if len(pert) != 1:
             continue
         (name, value), = pert.items()
-        ref = BASE_ROLLING if name == "rolling_friction" else DEFAULTS.get(name)
+        ref = BASE_ROLLING if name == "rolling_friction" else preset_defaults(base["case"].get("preset")).get(name)
         deltas = {}
         for key, scale, _ in keys:
             a, b = e.get(key), base.get(key)
@@ -185,8 +195,10 @@ def write(cases, docs, base_paths=(), preset_note=""):
     pool = cases + [e for e in base_cases if e not in cases]
     presets = sorted({e["case"].get("preset", "paper") for e in pool}, key=lambda p: (p != "paper", p))
     sens = []
-    for preset in presets:
-        base = next((e for e in base_cases if label(e) == "elb1.8" and not perturbation(e)
+    # ST 1.8 (drains) and ST 2.0 (arches): how far each input moves the case, and how close the arch is
+    # to its threshold.
+    for preset, (lab, st) in ((p, b) for p in presets for b in (("elb1.8", 1.8), ("elb2", 2.0))):
+        base = next((e for e in base_cases if label(e) == lab and not perturbation(e)
                      and e["case"].get("preset", "paper") == preset), None)
         if base is None:
             continue
@@ -194,9 +206,9 @@ def write(cases, docs, base_paths=(), preset_note=""):
         if not rows:
             continue
         for r in rows:
-            r["preset"] = preset
+            r["preset"], r["case"] = preset, lab
         sens += rows
-        lines += [f"## Sensitivity of ELB ST 1.8 N/m (mu_r 0.2) to one input at a time ({preset} preset)", "",
+        lines += [f"## Sensitivity of ELB ST {st:g} N/m (mu_r 0.2) to one input at a time ({preset} preset)", "",
                   f"Base: mass loss {_pct(base):.1f}%, SA {base.get('shear_angle_deg') or math.nan:.1f} deg, "
                   f"AoR {base.get('angle_of_repose_deg') or math.nan:.1f} deg, flow time "
                   f"{base.get('flow_time_s') or math.nan:.2f} s.", "",

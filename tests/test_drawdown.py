@@ -45,7 +45,7 @@ def test_insertion_has_no_overlaps_and_stays_inside():
 
 
 def test_walls_one_mesh_per_face():
-    cfg = DrawdownConfig()
+    cfg = DrawdownConfig(slot_width=0.12)
     faces = drawdown_walls(cfg, 0.6)
     names = [f[0] for f in faces]
     assert len(names) == len(set(names)) == 12

@@ -87,10 +87,22 @@ def test_geometry_score_and_filtering(tools):
              entry("elb", 2.0, 0.30, slot_width=0.10),
              entry("elb", 1.8, 0.99, gate_speed=0.8)]  # another input changed: not a geometry cell
     rows = checks.geometry_table(cases)
-    assert [(r[1], r[4]) for r in rows] == [(0.12, 0.0), (0.10, pytest.approx(5 + 35 + 15))]
+    default = checks.DEFAULTS["slot_width"]
+    assert [(r[1], r[4]) for r in rows] == [(default, 0.0), (0.10, pytest.approx(5 + 35 + 15))]
     # A missing law makes the score NaN (not 0) and it sorts last.
     rows = checks.geometry_table(cases[:2])
     assert math.isnan(rows[0][4])
+
+
+def test_perturbations_count_from_the_preset_defaults(tools):
+    _, checks = tools
+    quick_slot = checks.PRESETS["quick"]["slot_width"]
+    assert quick_slot != checks.DEFAULTS["slot_width"]  # else this test checks nothing
+    # The quick preset's own slot is no change of a quick case, but is one of a paper case.
+    assert checks.perturbation(entry("elb", 1.8, 0.4, preset="quick", slot_width=quick_slot)) == {}
+    assert checks.perturbation(entry("elb", 1.8, 0.4, slot_width=quick_slot)) == {"slot_width": quick_slot}
+    rows = checks.geometry_table([entry("elb", 1.8, 0.4, preset="quick")])
+    assert rows[0][1] == quick_slot
 
 
 def test_strength_flags_replace_only_their_own_model(tools):
@@ -136,12 +148,13 @@ def test_sensitivity_rows_are_one_factor_changes_of_the_base(tools):
 
 
 def test_checks_command_writes_report(tools, tmp_path):
-    study, _ = tools
+    study, checks = tools
     run = write(tmp_path, "run.json", [entry("elb", 0.0, 0.75), entry("elb", 1.8, 0.45), entry("elb", 2.0, 0.05),
                                        entry("elb", 1.8, 0.30, slot_width=0.10)])
     docs = tmp_path / "docs"
     assert study.main(["checks", str(run), "--docs", str(docs)]) == 0
     text = (docs / "validation_checks.md").read_text()
-    assert "| paper | 120 | 0.05 | 75.0 | 45.0 | 5.0 | 0.0 |" in text
-    assert "| slot_width | 0.12 | 0.1 | -15.0 |" in text
+    default = checks.DEFAULTS["slot_width"]
+    assert f"| paper | {1000 * default:.0f} | 0.05 | 75.0 | 45.0 | 5.0 | 0.0 |" in text
+    assert f"| slot_width | {default:g} | 0.1 | -15.0 |" in text
     assert (docs / "validation_geometry.png").stat().st_size > 0

@@ -196,8 +196,7 @@ def make_config(args):
     kw = dict(seed=args.seed, rolling_friction=args.rolling_friction, liquid_fraction=args.liquid_fraction,
               contact_angle_deg=args.contact_angle, settle_law=args.settle_law, cache_dir=args.cache_dir,
               use_cache=not args.no_cache, cohesion_scaling=args.cohesion_scaling, dt=args.dt)
-    if args.preset == "quick":
-        kw.update(coarse_graining=QUICK_COARSE_GRAINING, end_time=2.5)
+    kw.update(SCENE_PRESETS[args.preset])
     if args.coarse_graining is not None:
         kw["coarse_graining"] = args.coarse_graining
     if args.end_time is not None:

@@ -52,8 +52,10 @@ from .packing import (
 )
 
 #: Scene presets (``warp-dem drawdown --preset``, the sweep runner): DrawdownConfig overrides.
-#: quick: 27,000 / 2.5^3 = 1,728 particles in the same box, a few minutes on one CPU core.
-PRESETS = {"paper": {}, "quick": {"coarse_graining": 2.5, "end_time": 2.5}}
+#: quick: 27,000 / 2.5^3 = 1,728 particles in the same box, a few minutes on one CPU core. Its slot
+#: stays at the 120 mm of REFERENCE.md section 3: coarse grained x2.5, that width reproduces the study's
+#: behaviour (CPU sweep 80-140 mm), while full-size grains need 110 mm (GPU sweep; docs/validation_checks.md).
+PRESETS = {"paper": {}, "quick": {"coarse_graining": 2.5, "end_time": 2.5, "slot_width": 0.12}}
 
 
 @dataclass(frozen=True)
@@ -66,7 +68,10 @@ class DrawdownConfig:
         upper_height: Height of the upper-box walls; None: the insertion column height plus margin.
         fill_height: Nominal fill height H_0 (used to size the particle count when
             ``particle_count`` is None, and reported; the metrics use the measured settled height).
-        slot_width: Width of the central slot (x), spanning the full depth.
+        slot_width: Width of the central slot (x), spanning the full depth. Default 110 mm: of the
+            widths swept at 27,000 particles (100-120 mm, docs/validation_checks.md) the one where
+            cohesionless material loses ~75% of its mass, ELB ST 1.8 N/m drains (~45%) and ST 2.0 N/m
+            arches, as the study reports (REFERENCE.md section 3 inferred 120 mm).
         gate_gap: Distance of the gate plate below the upper floor.
         gate_overlap: How far the gate extends under the floor beyond each slot edge.
         gate_speed: Gate opening speed along +x [m/s].
@@ -111,7 +116,7 @@ class DrawdownConfig:
     upper_depth: float = 0.10
     upper_height: float | None = None
     fill_height: float = 0.25
-    slot_width: float = 0.12
+    slot_width: float = 0.11
     gate_gap: float = 0.001
     gate_overlap: float = 0.02
     gate_speed: float = 1.6
