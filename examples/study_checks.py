@@ -22,8 +22,8 @@ import numpy as np
 
 from warp_dem.io.results import jsonable
 from warp_dem.scenes import DrawdownConfig
-from warp_dem.scenes.drawdown import PRESETS
 from warp_dem.scenes.batch import CASE_DEFAULTS
+from warp_dem.scenes.drawdown import PRESETS
 
 TARGETS = {"hertz": 75.0, "elb1.8": 45.0}  # mass loss [%] reported by the study
 ARCH_MAX = 15.0  # ELB ST 2.0 "arches": at most this mass loss [%] (a few grains fall before the arch holds)
