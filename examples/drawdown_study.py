@@ -280,8 +280,10 @@ def report(args):
 
     # SA and AoR against cohesion (Fig. 4 and Fig. 18 trends).
     fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharey="row")
+    mus = sorted({e["case"]["rolling_friction"] for e in ok})
+    color = {mu: f"C{k}" for k, mu in enumerate(mus)}  # one colour per mu_r in both panels
     for col, model, xlabel, scale in ((0, "elb", "ST [N/m]", 1.0), (1, "sjkr", "CED [1e5 J/m$^3$]", 1e-5)):
-        for mu in sorted({e["case"]["rolling_friction"] for e in ok}):
+        for mu in mus:
             members = [e for e in ok if e["case"]["model"] == model and e["case"]["rolling_friction"] == mu
                        and usable(e, model)]
             if model == "sjkr" and members and not any(strength(e["case"]) == 0 for e in members):
@@ -291,8 +293,8 @@ def report(args):
             if not rows:
                 continue
             x, sa, aor = np.array(rows).T
-            axes[0, col].plot(x, sa, "o-", label=f"$\\mu_r$ = {mu:g}")
-            axes[1, col].plot(x, aor, "s-", label=f"$\\mu_r$ = {mu:g}")
+            axes[0, col].plot(x, sa, "o-", color=color[mu], label=f"$\\mu_r$ = {mu:g}")
+            axes[1, col].plot(x, aor, "s-", color=color[mu], label=f"$\\mu_r$ = {mu:g}")
         axes[1, col].set_xlabel(xlabel)
         axes[0, col].set_title(model.upper())
     exp = TABLE2["shear_angle_deg"]["experiment"], TABLE2["angle_of_repose_deg"]["experiment"]
