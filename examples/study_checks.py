@@ -28,19 +28,17 @@ from warp_dem.scenes.drawdown import PRESETS
 TARGETS = {"hertz": 75.0, "elb1.8": 45.0}  # mass loss [%] reported by the study
 ARCH_MAX = 15.0  # ELB ST 2.0 "arches": at most this mass loss [%] (a few grains fall before the arch holds)
 SWEPT = ("slot_width", "liquid_fraction")
-#: The scene's defaults (the study's inferred inputs), against which a case's overrides count as changes.
+#: The scene's defaults (the paper preset's inputs), against which a case's overrides count as changes.
 DEFAULTS = {f.name: f.default for f in dataclasses.fields(DrawdownConfig)}
+BASE_ROLLING = CASE_DEFAULTS["rolling_friction"]
+#: Overrides of the procedure, not of the scene: they never make a case a perturbation.
+IGNORED = {"end_time", "settle_law", "cache_dir", "particle_count", "settle_max_time", "settle_min_time",
+           "stop_min_time", "area"}
 
 
 def preset_defaults(preset):
     """The scene inputs of a case of ``preset`` that sets nothing: the defaults with the preset's values."""
     return dict(DEFAULTS, **PRESETS.get(preset or "paper", {}))
-
-
-BASE_ROLLING = CASE_DEFAULTS["rolling_friction"]
-#: Overrides of the procedure, not of the scene: they never make a case a perturbation.
-IGNORED = {"end_time", "settle_law", "cache_dir", "particle_count", "settle_max_time", "settle_min_time",
-           "stop_min_time", "area"}
 
 
 def load_cases(paths):
