@@ -170,21 +170,32 @@ def write(cases, docs, base_paths=(), preset_note=""):
                          f"{ml.get('elb1.8', math.nan):.1f} | {ml.get('elb2', math.nan):.1f} | {score:.1f} |")
         lines += ["", f"Best ({best[0]} preset): slot width {1000 * best[1]:.0f} mm, liquid fraction {best[2]:g}.", "",
                   "![Mass loss against slot width](validation_geometry.png)", ""]
-        panels = sorted({(r[0], r[2]) for r in geo}, key=lambda k: (k[0] != "paper", k))
-        fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), sharey=True, squeeze=False)
-        for ax, (preset, lf) in zip(axes[0], panels):
-            rows = sorted(r for r in geo if (r[0], r[2]) == (preset, lf))
-            for lab, marker in (("hertz", "o"), ("elb1.8", "s"), ("elb2", "^")):
-                x = [1000 * r[1] for r in rows if lab in r[3]]
-                y = [r[3][lab] for r in rows if lab in r[3]]
-                ax.plot(x, y, marker + "-", label={"hertz": "Hertz", "elb1.8": "ELB 1.8", "elb2": "ELB 2.0"}[lab])
+        presets = sorted({r[0] for r in geo}, key=lambda p: (p != "paper", p))
+        fig, axes = plt.subplots(1, len(presets), figsize=(6.0 * len(presets), 4.2), sharey=True, squeeze=False)
+        names = {"hertz": "Hertz", "elb1.8": "ELB 1.8", "elb2": "ELB 2.0"}
+        for ax, preset in zip(axes[0], presets):
+            base_lf = preset_defaults(preset)["liquid_fraction"]
+            # The default liquid fraction as lines over the slot width; the others as open markers.
+            lfs = sorted({r[2] for r in geo if r[0] == preset}, key=lambda v: (v != base_lf, v))
+            for j, lf in enumerate(lfs):
+                rows = sorted(r for r in geo if (r[0], r[2]) == (preset, lf))
+                other = not math.isclose(lf, base_lf)
+                shapes = ("o", "s", "^") if not other else ("o",) + 2 * ("DvpP"[(j - 1) % 4],)  # shape: liquid
+                for k, (lab, marker) in enumerate(zip(("hertz", "elb1.8", "elb2"), shapes)):
+                    if other and lab == "hertz":  # Hertz has no liquid: copied across liquid fractions
+                        continue
+                    x = [1000 * r[1] for r in rows if lab in r[3]]
+                    y = [r[3][lab] for r in rows if lab in r[3]]
+                    ax.plot(x, y, marker + ("" if other else "-"), color=f"C{k}", ms=8 if other else 6,
+                            mfc="none" if other else f"C{k}",
+                            label=f"{names[lab]}, liquid fraction {lf:g}" if other else names[lab])
             ax.axhline(TARGETS["hertz"], color="C0", ls=":", lw=1)
             ax.axhline(TARGETS["elb1.8"], color="C1", ls=":", lw=1)
             ax.axhspan(0, ARCH_MAX, color="C2", alpha=0.1)
-            ax.set_title(f"{preset} preset, liquid fraction {lf:g}", fontsize=9)
+            ax.set_title(f"{preset} preset (lines: liquid fraction {base_lf:g})", fontsize=9)
             ax.set_xlabel("slot width [mm]")
+            ax.legend(fontsize=7)
         axes[0, 0].set_ylabel("mass loss [%]")
-        axes[0, 0].legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(docs / "validation_geometry.png", dpi=110)
         plt.close(fig)
