@@ -10,12 +10,13 @@
 #     export PYTHONPATH=/tmp/site:$PWD && bash benchmarks/gpu_session.sh B [SECONDS]
 #
 # Parts A-C of 2026-12-13 ran (benchmarks/RESULTS.md, H200 section). What is left, one part per call:
-# A: the full correctness check, the engine benchmark and the drawdown profile on an H100 (the card of
-#    issue 6's targets and of the 64644b1 figures), then the 18 study runs still missing at the
-#    calibrated 110 mm slot (mu_r 0.1 and 0.3 for ELB ST 0.3-1.5 and every SJKR CED) side by side.
+# A: the full correctness check and the engine benchmark on an H100 (the card of issue 6's targets and
+#    of the 64644b1 figures), then the 18 study runs still missing at the calibrated 110 mm slot
+#    (mu_r 0.1 and 0.3 for ELB ST 0.3-1.5 and every SJKR CED). Give it 560 s: `gpu_session.sh A 560`.
 # B: paper-scale speed-accuracy, the axes the call limit cut: coarse graining, skin, f32 at 10% T_R
 #    (the reference is rerun: stored variants are keyed by the device).
-# C: the 64-case drawdown batch (progress lines give the rate even if the limit stops it).
+# C: the drawdown profile in the H200's geometry (120 mm), then the 64-case drawdown batch (progress
+#    lines give the rate even if the limit stops it).
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/warp_dem_out}
@@ -50,11 +51,9 @@ A)
   step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
   step 70 python benchmarks/bench_engine.py --sizes 27000,1000000 --laws hertz,elb --force-modes particle,contact \
       --steps 200 --json "$OUT/bench_engine.json"
-  step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --steps 2000 --json "$OUT/profile_dd.json"
-  mps_on
-  side 280 $STUDY --st 0.3,0.75,1.0,1.5 --ced "" --rolling 0.1,0.3 --skip-single --out "$OUT/mu_elb"
-  side 280 $STUDY --st "" --rolling 0.1,0.3 --skip-single --out "$OUT/mu_sjkr"
-  wait; mps_off; cat "$OUT"/log_*.txt 2>/dev/null; rm -f "$OUT"/log_*.txt
+  # One process: the ELB batch settles the two packings (mu_r 0.1, 0.3) that the SJKR batch then loads;
+  # study.json is rewritten after each batch. The same profile as the H200's (120 mm) comes in part C.
+  step 360 $STUDY --st 0.3,0.75,1.0,1.5 --rolling 0.1,0.3 --skip-single --set slot_width=0.11 --out "$OUT/mu"
   ;;
 B)
   SA="python benchmarks/speed_accuracy.py --level drawdown --device cuda --preset paper --end-time 0.6 --out /tmp/warp_dem_sa"
@@ -62,9 +61,11 @@ B)
   cp -r /tmp/warp_dem_sa "$OUT/sa"
   ;;
 C)
-  step 580 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --skip-single --json "$OUT/bench_drawdown.json"
+  step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --steps 2000 \
+      --json "$OUT/profile_dd.json"
+  step 500 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --skip-single --json "$OUT/bench_drawdown.json"
   ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).
-(cd "$OUT" && tar czf all.tgz --remove-files --exclude all.tgz -- * && ls -la all.tgz)
+(cd "$OUT" && [ -n "$(ls -A)" ] && tar czf all.tgz --remove-files --exclude all.tgz -- * && ls -la all.tgz)
 echo "== $(date +%T) done"

@@ -67,16 +67,20 @@ def graph_step_time(model_args, law, steps, check_interval, force_mode="particle
     return float(np.median(samples)), sim.rebuild_count
 
 
-def drawdown_sim(device, preset, graphs, force_mode="particle"):
-    """A flowing drawdown (gate open) of ``preset``: returns its simulator."""
+def drawdown_sim(device, preset, graphs, force_mode="particle", slot_width=None):
+    """A flowing drawdown (gate open) of ``preset`` (``slot_width`` [m]: None keeps the preset's): returns
+    (its simulator, its DrawdownConfig)."""
     from warp_dem.scenes import DrawdownConfig, build_drawdown
     from warp_dem.scenes.batch import PRESETS
 
-    config = DrawdownConfig(**dict(PRESETS[preset], settle_law="hertz"))
+    kw = dict(PRESETS[preset], settle_law="hertz")
+    if slot_width is not None:
+        kw["slot_width"] = slot_width
+    config = DrawdownConfig(**kw)
     dd = build_drawdown(config, wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)),
                         device=device, sim_options=dict(use_graphs=graphs, force_mode=force_mode))
     dd.sim.set_wall_velocity(dd.gate, (config.gate_speed, 0.0, 0.0))
-    return dd.sim
+    return dd.sim, config
 
 
 def report_rows(label, n, device, steps, rebuilds, kernels, graph_s):
@@ -94,7 +98,8 @@ def report_rows(label, n, device, steps, rebuilds, kernels, graph_s):
 
 def profile_drawdown(args, device):
     """Kernel times of the flowing drawdown (plain launches), then its graph-replay step time."""
-    sim = drawdown_sim(device, args.preset, graphs=False, force_mode=args.force_mode)
+    sim, config = drawdown_sim(device, args.preset, graphs=False, force_mode=args.force_mode,
+                               slot_width=args.slot_width)
     sim.step(args.warmup)
     r0 = sim.rebuild_count
     kernels = kernel_times(sim, args.steps) if device.is_cuda else {}
@@ -103,15 +108,18 @@ def profile_drawdown(args, device):
     del sim
     graph_s = float("nan")
     if device.is_cuda:
-        sim = drawdown_sim(device, args.preset, graphs=True, force_mode=args.force_mode)
+        sim, _ = drawdown_sim(device, args.preset, graphs=True, force_mode=args.force_mode,
+                              slot_width=args.slot_width)
         sim.step(args.warmup)
         wp.synchronize_device(device)
         t0 = time.perf_counter()
         sim.step(args.steps)
         wp.synchronize_device(device)
         graph_s = (time.perf_counter() - t0) / args.steps
-    return report_rows(f"drawdown ({args.preset}, ELB 1.8, gate open)", n, device, args.steps, rebuilds, kernels,
-                       graph_s)
+    row = report_rows(f"drawdown ({args.preset}, {1000 * config.slot_width:.0f} mm slot, ELB 1.8, gate open)", n,
+                      device, args.steps, rebuilds, kernels, graph_s)
+    row["config"] = config.to_dict()
+    return row
 
 
 def main(argv=None):
@@ -126,6 +134,8 @@ def main(argv=None):
     p.add_argument("--scene", choices=("box", "drawdown"), default="box",
                    help="box: the bench_engine packing per size and law; drawdown: the flowing drawdown")
     p.add_argument("--preset", default="paper", help="drawdown preset (paper: 27,000 particles)")
+    p.add_argument("--slot-width", type=float, default=None,
+                   help="drawdown: slot width [m] (default: the preset's; the H200 profile of 2026-12-13 used 0.12)")
     p.add_argument("--warmup", type=int, default=3000, help="drawdown: steps after gate opening before timing")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)

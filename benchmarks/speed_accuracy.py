@@ -228,7 +228,13 @@ def run_drawdown(args, preset, out):
         ref_path = d / "variants" / "reference.json"
         if not ref_path.exists():
             raise SystemExit(f"--tabulate-only: no stored reference run at {ref_path}")
-        args.device_name = json.loads(ref_path.read_text())["payload"]["device"]
+        stored = json.loads(ref_path.read_text())["payload"]
+        args.device_name = stored["device"]
+        wanted = json.loads(json.dumps(payload_of(all_variants[0]), default=_json_default))
+        differ = sorted(k for k in set(stored) | set(wanted) if stored.get(k) != wanted.get(k))
+        if differ:  # else every key misses and nothing would be tabulated
+            raise SystemExit(f"--tabulate-only: the stored reference was run with other settings ({', '.join(differ)}"
+                             f"); give the same --preset, --end-time, --particles, --law, --strength, --no-health")
         variants = []
     keys = {v.name: _variant_key(payload_of(v)) for v in all_variants}
     packings = {}
@@ -366,6 +372,8 @@ def main(argv=None):
              "comparison only")
     t0 = time.perf_counter()
     summary = {}
+    if args.tabulate_only:
+        args.level = "drawdown"  # the two-body level stores nothing to tabulate
     if args.level in ("two-body", "all"):
         summary["two_body"] = run_two_body(args, preset, out)
     if args.level in ("drawdown", "all"):

@@ -119,6 +119,8 @@ def build_cases(args):
                             args.sjkr_area)
     if args.set:
         elb, sjkr = expand_overrides(elb, parse_settings(args.set)), expand_overrides(sjkr, parse_settings(args.set))
+    if not elb and not sjkr:
+        raise SystemExit("no cases to run: --st and --ced are both empty")
     return over, elb, sjkr
 
 
@@ -142,7 +144,7 @@ def run(args):
     if not args.skip_single:
         from warp_dem.sweep import Case
 
-        single = Case(model="elb", surface_tension=1.8, rolling_friction=0.2, preset=elb[0].preset,
+        single = Case(model="elb", surface_tension=1.8, rolling_friction=0.2, preset=(elb or sjkr)[0].preset,
                       overrides=over)
         t0 = time.perf_counter()
         res = drawdown_runner([single], args.device)[0]
@@ -247,12 +249,26 @@ def load_record(paths):
 
 
 def study_cases_only(record):
-    """``record`` without the cases that change a scene input other than mu_r (``run --set``): the
-    report's table and figures compare cohesion strengths in one geometry. Returns (record, dropped)."""
+    """``record`` with only the cases of its study geometry: the report's table and figures compare
+    cohesion strengths in one scene. Returns (record, dropped).
+
+    The study geometry is the set of scene inputs, other than mu_r, that most cases change from the
+    defaults (none for a study in the default scene; slot_width 0.12 for the 120 mm runs); cases that
+    change anything else (``run --set`` sweeps merged in) are dropped.
+    """
+    import collections
+
     import study_checks
 
-    keep = [e for e in record["cases"] if not set(study_checks.perturbation(e)) - {"rolling_friction"}]
-    return dict(record, cases=keep), len(record["cases"]) - len(keep)
+    def inputs(e):
+        return frozenset((k, v) for k, v in study_checks.perturbation(e).items() if k != "rolling_friction")
+
+    counts = collections.Counter(inputs(e) for e in record["cases"])
+    if not counts:
+        return record, 0
+    geometry = max(counts, key=lambda g: (counts[g], -len(g)))  # ties: the fewer changes
+    keep = [e for e in record["cases"] if inputs(e) == geometry]
+    return dict(record, cases=keep, study_inputs=dict(geometry)), len(record["cases"]) - len(keep)
 
 
 def report(args):
@@ -263,8 +279,10 @@ def report(args):
 
     record = load_record(args.dir)
     record, dropped = study_cases_only(record)
+    if record.get("study_inputs"):
+        print(f"study scene: the defaults with {record['study_inputs']}")
     if dropped:
-        print(f"left out {dropped} case(s) that change a scene input (--set runs): see the checks command")
+        print(f"left out {dropped} case(s) that change another scene input (--set runs): see the checks command")
     docs = pathlib.Path(args.docs)
     docs.mkdir(parents=True, exist_ok=True)
     ok = [e for e in record["cases"] if "error" not in e]

@@ -24,7 +24,7 @@ def main():
     parser.add_argument("--end-time", type=float, default=2.5, help="longest run after gate opening [s]")
     args = parser.parse_args()
 
-    config = wd.scenes.DrawdownConfig(coarse_graining=2.5, end_time=args.end_time)
+    config = wd.scenes.DrawdownConfig(**dict(wd.scenes.drawdown.PRESETS["quick"], end_time=args.end_time))
     law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=args.surface_tension))
     dd = wd.scenes.build_drawdown(config, law, device=args.device, log=print)
     sim = dd.sim

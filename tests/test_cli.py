@@ -177,3 +177,24 @@ def test_progress_bar_text():
     bar.draw(0.5, 1000, 2.0)
     text = stream.getvalue()
     assert text.startswith("\rrun [") and "0.500/2.000 s" in text and "500 steps/s" in text and "left 6s" in text
+
+
+def test_presets_set_the_slot_width():
+    """paper: the calibrated 110 mm slot (docs/validation_checks.md); quick: its own 120 mm, in the CLI and
+    in sweep cases alike."""
+    from warp_dem.scenes.batch import case_scene
+    from warp_dem.sweep import Case
+
+    parser = cli.build_parser()
+    for preset, width in (("paper", 0.11), ("quick", 0.12)):
+        args = parser.parse_args(["drawdown", "--preset", preset])
+        assert cli.make_config(args).slot_width == pytest.approx(width)
+        config, _, _ = case_scene(Case(model="elb", surface_tension=1.8, preset=preset))
+        assert config.slot_width == pytest.approx(width)
+
+
+def test_resume_keeps_the_checkpoints_geometry():
+    config = cli.make_config(cli.build_parser().parse_args(["drawdown"]))
+    assert cli._resumed_geometry(config, {"geometry": {"slot_width": 0.105}}).slot_width == pytest.approx(0.105)
+    # A checkpoint that records no geometry predates the 110 mm default: it was built in 120 mm.
+    assert cli._resumed_geometry(config, {}).slot_width == pytest.approx(0.12)

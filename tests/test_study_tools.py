@@ -78,6 +78,10 @@ def test_load_record_merges_runs_and_report_drops_set_cases(tools, tmp_path):
     assert len(rec["cases"]) == 3 and len(rec["batches"]) == 2 and rec["single_case"]["wall_time_s"] == 5.0
     kept, dropped = study.study_cases_only(rec)
     assert dropped == 1 and [e["mass_loss"] for e in kept["cases"]] == [0.47, 0.52]
+    # A study run wholly in another geometry is a study (the 120 mm runs), not a --set sweep to drop.
+    other = [entry("elb", st, 0.5, mu_r=mu, slot_width=0.12) for st in (0.0, 1.8) for mu in (0.1, 0.2)]
+    kept, dropped = study.study_cases_only(dict(rec, cases=other + [entry("elb", 1.8, 0.05, slot_width=0.10)]))
+    assert dropped == 1 and len(kept["cases"]) == 4 and kept["study_inputs"] == {"slot_width": 0.12}
 
 
 def test_geometry_score_and_filtering(tools):
@@ -118,6 +122,8 @@ def test_strength_flags_replace_only_their_own_model(tools):
     assert strengths("--st", "1.8,2.0") == ([1.8, 2.0], sorted(study.SJKR_CED))
     assert strengths("--st", "", "--ced", "18e5") == ([], [18e5])
     assert strengths("--subset", "--ced", "") == ([0.0, 1.8, 2.0], [])
+    with pytest.raises(SystemExit, match="both empty"):
+        strengths("--st", "", "--ced", "")
 
 
 def test_best_geometry_command_prints_the_lowest_finite_score(tools, tmp_path, capsys):

@@ -137,9 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--contact-angle", type=_nonneg_float("--contact-angle"), default=40.0,
                    help="ELB contact angle [deg]")
     p.add_argument("--preset", choices=PRESETS, default="paper",
-                   help="paper: 27,000 particles as in the study; quick: the same box and physics coarse-grained "
-                        "x2.5 (1,728 particles, cohesion scaled to keep the bulk cohesive stress), about 3 min "
-                        "on one CPU core")
+                   help="paper: 27,000 particles as in the study (110 mm slot); quick: the same box with a 120 mm "
+                        "slot and physics coarse-grained x2.5 (1,728 particles, cohesion scaled to keep the bulk "
+                        "cohesive stress), about 3 min on one CPU core")
     p.add_argument("--coarse-graining", type=positive_float("--coarse-graining"), default=None,
                    help="override the preset's coarse-graining factor (>= 1)")
     p.add_argument("--cohesion-scaling", choices=("stress", "bond"), default="stress",
@@ -187,6 +187,28 @@ def make_law(args):
                                                                contact_angle=math.radians(args.contact_angle),
                                                                liquid_fraction=args.liquid_fraction))
     return ContactLaw(rolling=rolling, cohesion=None)
+
+
+#: DrawdownConfig fields a checkpoint records, so that a resumed run keeps the walls it was built with
+#: even where the scene's defaults changed since.
+GEOMETRY_FIELDS = ("upper_width", "upper_depth", "upper_height", "fill_height", "slot_width", "gate_gap",
+                   "gate_overlap", "gate_speed", "lower_width", "lower_depth", "lower_drop")
+
+
+def _resumed_geometry(config, meta):
+    """``config`` with the geometry recorded in checkpoint ``meta``.
+
+    Checkpoints written before the geometry was recorded date from the 120 mm default slot
+    (REFERENCE.md section 3, before the 110 mm calibration); they resume in that slot.
+    """
+    import dataclasses
+
+    geometry = meta.get("geometry")
+    if geometry is None:
+        _log("note: the checkpoint records no geometry (written before the 110 mm default slot): resuming "
+             "with its 120 mm slot")
+        geometry = {"slot_width": 0.12}
+    return dataclasses.replace(config, **geometry)
 
 
 def make_config(args):
@@ -268,6 +290,8 @@ def run_drawdown(args) -> int:
         args = argparse.Namespace(**saved, func=run_drawdown)
     try:
         config = make_config(args)
+        if resume:
+            config = _resumed_geometry(config, meta)
         law = make_law(args)
         if not resume:
             dev = _setup_device(args.device)
@@ -367,6 +391,7 @@ def run_drawdown(args) -> int:
 
     def ckpt_meta(_sim=None):
         return {"args": _saved_args(args), "drawdown": dd.state(),
+                "geometry": {k: getattr(config, k) for k in GEOMETRY_FIELDS},
                 "cli": {"rec_every": rec_every, "bins": bins, "pending": pending,
                         "snapshots": [(s["label"], s["time"]) for s in snapshots]}}
 

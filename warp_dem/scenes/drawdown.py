@@ -69,9 +69,10 @@ class DrawdownConfig:
         fill_height: Nominal fill height H_0 (used to size the particle count when
             ``particle_count`` is None, and reported; the metrics use the measured settled height).
         slot_width: Width of the central slot (x), spanning the full depth. Default 110 mm: of the
-            widths swept at 27,000 particles (100-120 mm, docs/validation_checks.md) the one where
-            cohesionless material loses ~75% of its mass, ELB ST 1.8 N/m drains (~45%) and ST 2.0 N/m
-            arches, as the study reports (REFERENCE.md section 3 inferred 120 mm).
+            widths swept at 27,000 particles (100-120 mm, docs/validation_checks.md) the one closest,
+            in sum, to what the study reports: cohesionless material loses ~75% of its mass (77.7%),
+            ELB ST 1.8 N/m drains to ~45% (45.5%) and ST 2.0 N/m arches (8.6%). REFERENCE.md
+            section 3 inferred 120 mm.
         gate_gap: Distance of the gate plate below the upper floor.
         gate_overlap: How far the gate extends under the floor beyond each slot edge.
         gate_speed: Gate opening speed along +x [m/s].
