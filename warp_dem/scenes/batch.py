@@ -179,7 +179,8 @@ def drawdown_summary(sim, config, *, upper, lower, series, positions, velocities
         dict of floats: shear_angle_deg (chord rule, two-side mean), shear_angle_fit_deg and the two
         sides, angle_of_repose_deg and sides, heap_height_m, flow_time_s, mass_loss, volume_loss,
         deformation_index, bulk_density_upper_initial [kg/m^3], n_peak (system, upper, lower),
-        n_ca_all, porosity_lower, initial_fill_height_m, initial_upper_mass_kg; NaN where undefined.
+        n_ca_all, porosity_lower, initial_fill_height_m, initial_upper_mass_kg, slot_width_m; NaN where
+        undefined.
     """
     from ..io import results
 
@@ -221,6 +222,7 @@ def drawdown_summary(sim, config, *, upper, lower, series, positions, velocities
         "porosity_lower": metrics.porosity(sim, por_region, world=world),
         "initial_fill_height_m": series["H0"],
         "initial_upper_mass_kg": series["m0"],
+        "slot_width_m": config.slot_width,  # the records say which geometry they ran in
     }
 
 
