@@ -15,8 +15,9 @@
 #    (mu_r 0.1 and 0.3 for ELB ST 0.3-1.5 and every SJKR CED). Give it 560 s: `gpu_session.sh A 560`.
 # B: paper-scale speed-accuracy, the axes the call limit cut: coarse graining, skin, f32 at 10% T_R
 #    (the reference is rerun: stored variants are keyed by the device).
-# C: the drawdown profile in the H200's geometry (120 mm), then the 64-case drawdown batch (progress
-#    lines give the rate even if the limit stops it).
+# C: the drawdown profile in the H200's geometry (120 mm), SJKR 18e5 and Hertz run to 4 s (they still
+#    drain at 2 s), then the 64-case drawdown batch (progress lines give the rate even if the limit
+#    stops it).
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/warp_dem_out}
@@ -63,7 +64,10 @@ B)
 C)
   step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --steps 2000 \
       --json "$OUT/profile_dd.json"
-  step 500 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --skip-single --json "$OUT/bench_drawdown.json"
+  # SJKR 18e5 and Hertz still drain at 2.0 s: run them to 4 s for the final mass loss and the flow time.
+  step 200 $STUDY --st 0 --ced 18e5 --rolling 0.2 --end-time 4.0 --skip-single --set slot_width=0.11 \
+      --out "$OUT/long"
+  step 300 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --skip-single --json "$OUT/bench_drawdown.json"
   ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).
