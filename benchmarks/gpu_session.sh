@@ -65,7 +65,7 @@ C)
   step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --steps 2000 \
       --json "$OUT/profile_dd.json"
   step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --warmup 15000 --steps 2000 \
-      --json "$OUT/profile_dd_flow.json"   # after the gate has stopped (it moves for 10,000 steps)
+      --json "$OUT/profile_dd_flow.json"   # after the gate has stopped (it moves for 9,600 steps)
   # SJKR 18e5 and Hertz still drain at 2.0 s: run them to 4 s for the final mass loss and the flow time.
   step 240 $STUDY --st 0 --ced 18e5 --rolling 0.2 --end-time 4.0 --skip-single --set slot_width=0.11 \
       --out "$OUT/long"
