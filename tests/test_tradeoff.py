@@ -206,3 +206,25 @@ def test_tables_and_plot(tmp_path):
     assert text.splitlines()[0] == "| variant | run [s] | err |" and "| dt 10% | 2 | 1.0e-03 |" in text
     path = to.plot_pareto(rows, [("err", "error [-]")], tmp_path / "p.png")
     assert path.exists() and path.stat().st_size > 1000
+
+
+def test_tabulate_only_refuses_a_reference_of_other_settings(tmp_path):
+    """``speed_accuracy.py --tabulate-only`` names the settings that differ from the stored reference's
+    instead of silently tabulating nothing (the keys would all miss)."""
+    import importlib.util
+    import json
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "speed_accuracy.py"
+    spec = importlib.util.spec_from_file_location("speed_accuracy_script", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    variants = tmp_path / "drawdown" / "variants"
+    variants.mkdir(parents=True)
+    args = ["--preset", "quick", "--device", "cpu", "--end-time", "0.05", "--tabulate-only", "--out", str(tmp_path)]
+    with pytest.raises(SystemExit, match="no stored reference"):
+        script.main(args)
+    (variants / "reference.json").write_text(json.dumps({"key": "x", "payload": {"device": "cuda:0 (GPU)",
+                                                                                  "end_time": 0.6}}))
+    with pytest.raises(SystemExit, match="end_time"):
+        script.main(args)
