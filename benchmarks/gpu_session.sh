@@ -66,10 +66,14 @@ C)
       --json "$OUT/profile_dd.json"
   step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --warmup 15000 --steps 2000 \
       --json "$OUT/profile_dd_flow.json"   # after the gate has stopped (it moves for 9,600 steps)
+  # One thread per contact: the polydisperse packing fills a warp unevenly (max/mean listed pairs ~2,
+  # against 1.01 in the lattice of bench_engine), which the per-particle gather pays and this mode avoids.
+  step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --warmup 15000 --steps 2000 \
+      --force-mode contact --json "$OUT/profile_dd_contact.json"
   # SJKR 18e5 and Hertz still drain at 2.0 s: run them to 4 s for the final mass loss and the flow time.
-  step 240 $STUDY --st 0 --ced 18e5 --rolling 0.2 --end-time 4.0 --skip-single --set slot_width=0.11 \
+  step 220 $STUDY --st 0 --ced 18e5 --rolling 0.2 --end-time 4.0 --skip-single --set slot_width=0.11 \
       --out "$OUT/long"
-  step 200 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --skip-single --json "$OUT/bench_drawdown.json"
+  step 150 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --skip-single --json "$OUT/bench_drawdown.json"
   ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).

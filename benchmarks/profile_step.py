@@ -52,6 +52,45 @@ def kernel_times(sim, steps):
     return {k: tuple(v) for k, v in table.items()}
 
 
+def force_attribution(sim, reps=200):
+    """Where the force evaluation's time goes, at the current state: seconds per evaluation as it is and
+    with every wall slot emptied (the mesh-wall share), and how unevenly the listed pairs fill a warp.
+
+    Evaluating the forces again updates the contact histories: call this last on a simulator.
+    """
+    c = sim.contacts
+    n = sim.model.particle_count
+    clock = time.perf_counter if sim.device.is_cuda else time.process_time  # CPU: one thread's work
+
+    def per_call():
+        sim._compute_forces()
+        wp.synchronize_device(sim.device)
+        t0 = clock()
+        for _ in range(reps):
+            sim._compute_forces()
+        wp.synchronize_device(sim.device)
+        return (clock() - t0) / reps
+
+    counts = c.count.numpy()[:n].astype(np.float64)
+    warps = counts[: n - n % 32].reshape(-1, 32) if n >= 32 else counts.reshape(1, -1)
+    slots = c.wall_wall.numpy()
+    out = {"pairs_per_particle": float(counts.mean()), "pairs_max": int(counts.max()),
+           # a warp runs as long as its busiest thread: mean over warps of max/mean listed pairs
+           "warp_pair_imbalance": float(np.mean(warps.max(axis=1) / np.maximum(warps.mean(axis=1), 1e-30))),
+           "wall_slots_per_particle": float((slots >= 0).sum() / n)}
+    out["force_s"] = per_call()
+    saved = wp.clone(c.wall_wall)
+    c.wall_wall.fill_(-1)
+    out["force_no_walls_s"] = per_call()
+    wp.copy(c.wall_wall, saved)
+    out["wall_share"] = 1.0 - out["force_no_walls_s"] / out["force_s"]
+    print(f"  force evaluation {1e6 * out['force_s']:.1f} us, without wall slots "
+          f"{1e6 * out['force_no_walls_s']:.1f} us (walls {out['wall_share']:.0%}); listed pairs per particle "
+          f"{out['pairs_per_particle']:.2f} (max {out['pairs_max']}), warp imbalance max/mean "
+          f"{out['warp_pair_imbalance']:.2f}, wall slots per particle {out['wall_slots_per_particle']:.2f}")
+    return out
+
+
 def graph_step_time(model_args, law, steps, check_interval, force_mode="particle"):
     """Median seconds per step with CUDA graphs (3 timed runs after warm-up)."""
     model = settling_box(*model_args)
@@ -105,6 +144,7 @@ def profile_drawdown(args, device):
     kernels = kernel_times(sim, args.steps) if device.is_cuda else {}
     rebuilds = sim.rebuild_count - r0
     n = sim.model.particle_count
+    attribution = force_attribution(sim)
     del sim
     graph_s = float("nan")
     if device.is_cuda:
@@ -119,6 +159,7 @@ def profile_drawdown(args, device):
     row = report_rows(f"drawdown ({args.preset}, {1000 * config.slot_width:.0f} mm slot, ELB 1.8, gate open)", n,
                       device, args.steps, rebuilds, kernels, graph_s)
     row["config"] = config.to_dict()
+    row["force_attribution"] = attribution
     return row
 
 
