@@ -140,7 +140,7 @@ def main(argv=None):
     p.add_argument("--check-interval", type=int, default=50)
     p.add_argument("--no-reference", action="store_true")
     p.add_argument("--force-modes", default="particle",
-                   help="comma-separated Simulator force modes to time: particle (default), contact")
+                   help="comma-separated Simulator force modes to time: particle (default), contact, balanced")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     wp.config.quiet = True

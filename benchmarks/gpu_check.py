@@ -51,10 +51,14 @@ def main(argv=None):
         xg, vg, rg, keg, errg = run("cuda:0", law, True)
         xp, vp, rp, kep, errp = run("cuda:0", law, False)
         same = np.array_equal(xg, xp) and np.array_equal(vg, vp)
-        xc, vc, _, _, errc = run("cuda:0", law, True, force_mode="contact")
-        modes = np.array_equal(xg, xc) and np.array_equal(vg, vc)
-        print(f"{law:6s} force_mode contact == particle bitwise: {modes} "
-              f"(max |dv| {np.abs(vc - vg).max():.2e} m/s)", flush=True)
+        modes, errc = True, ""
+        for mode in ("contact", "balanced"):
+            xc, vc, _, _, err = run("cuda:0", law, True, force_mode=mode)
+            equal = np.array_equal(xg, xc) and np.array_equal(vg, vc)
+            modes &= equal
+            errc += err
+            print(f"{law:6s} force_mode {mode} == particle bitwise: {equal} "
+                  f"(max |dv| {np.abs(vc - vg).max():.2e} m/s)", flush=True)
         print(f"{law:6s} graphs==plain bitwise: {same}; rebuilds {rg}/{rp}; KE {keg:.4e}/{kep:.4e}; "
               f"max speed {np.linalg.norm(vg, axis=1).max():.3e} m/s; finite {np.isfinite(xg).all()} {errg} {errp}",
               flush=True)

@@ -10,14 +10,15 @@
 #     export PYTHONPATH=/tmp/site:$PWD && bash benchmarks/gpu_session.sh B [SECONDS]
 #
 # Parts A-C of 2026-12-13 ran (benchmarks/RESULTS.md, H200 section). What is left, one part per call:
-# A: the full correctness check and the engine benchmark on an H100 (the card of issue 6's targets and
-#    of the 64644b1 figures), then the 18 study runs still missing at the calibrated 110 mm slot
-#    (mu_r 0.1 and 0.3 for ELB ST 0.3-1.5 and every SJKR CED). Give it 560 s: `gpu_session.sh A 560`.
+# A: the full correctness check and the engine benchmark (three force modes) on an H100 (the card of
+#    issue 6's targets and of the 64644b1 figures), then the 18 study runs still missing at the
+#    calibrated 110 mm slot (mu_r 0.1 and 0.3 for ELB ST 0.3-1.5 and every SJKR CED).
+#    Give it 560 s: `gpu_session.sh A 560`.
 # B: paper-scale speed-accuracy, the axes the call limit cut: coarse graining, skin, f32 at 10% T_R
 #    (the reference is rerun: stored variants are keyed by the device).
-# C: the drawdown profile in the H200's geometry (120 mm), SJKR 18e5 and Hertz run to 4 s (they still
-#    drain at 2 s), then the 64-case drawdown batch (progress lines give the rate even if the limit
-#    stops it).
+# C: the flowing-drawdown profile in the H200's window and geometry (120 mm, gate still moving), then
+#    after the gate has stopped in the three force modes, then SJKR 18e5 and Hertz run to 4 s (they
+#    still drain at 2 s). The 64-case batch (15-30 min) fits no single call: its rate is in RESULTS.md.
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/warp_dem_out}
@@ -50,8 +51,8 @@ side() { if [ "$MPS" = 1 ]; then step "$@" > "$OUT/log_$RANDOM.txt" & else step 
 case "${1:-A}" in
 A)
   step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
-  step 70 python benchmarks/bench_engine.py --sizes 27000,1000000 --laws hertz,elb --force-modes particle,contact \
-      --steps 200 --json "$OUT/bench_engine.json"
+  step 90 python benchmarks/bench_engine.py --sizes 27000,1000000 --laws hertz,elb \
+      --force-modes particle,contact,balanced --steps 200 --json "$OUT/bench_engine.json"
   # One process: the ELB batch settles the two packings (mu_r 0.1, 0.3) that the SJKR batch then loads;
   # study.json is rewritten after each batch. The same profile as the H200's (120 mm) comes in part C.
   step 360 $STUDY --st 0.3,0.75,1.0,1.5 --rolling 0.1,0.3 --skip-single --set slot_width=0.11 --out "$OUT/mu"
@@ -66,14 +67,15 @@ C)
       --json "$OUT/profile_dd.json"
   step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --warmup 15000 --steps 2000 \
       --json "$OUT/profile_dd_flow.json"   # after the gate has stopped (it moves for 9,600 steps)
-  # One thread per contact: the polydisperse packing fills a warp unevenly (max/mean listed pairs ~2,
-  # against 1.01 in the lattice of bench_engine), which the per-particle gather pays and this mode avoids.
+  # The polydisperse packing fills a warp unevenly (max/mean listed pairs ~2, against 1.01 in the lattice
+  # of bench_engine), which the per-particle gather pays; the contact and balanced modes avoid it.
   step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --warmup 15000 --steps 2000 \
       --force-mode contact --json "$OUT/profile_dd_contact.json"
+  step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --warmup 15000 --steps 2000 \
+      --force-mode balanced --json "$OUT/profile_dd_balanced.json"
   # SJKR 18e5 and Hertz still drain at 2.0 s: run them to 4 s for the final mass loss and the flow time.
-  step 220 $STUDY --st 0 --ced 18e5 --rolling 0.2 --end-time 4.0 --skip-single --set slot_width=0.11 \
+  step 200 $STUDY --st 0 --ced 18e5 --rolling 0.2 --end-time 4.0 --skip-single --set slot_width=0.11 \
       --out "$OUT/long"
-  step 150 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --skip-single --json "$OUT/bench_drawdown.json"
   ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).

@@ -171,7 +171,7 @@ def main(argv=None):
     p.add_argument("--check-interval", type=int, default=50)
     p.add_argument("--device", default=None)
     p.add_argument("--ncu", action="store_true", help="plain launches only, few steps (run under ncu)")
-    p.add_argument("--force-mode", choices=("particle", "contact"), default="particle", help="Simulator force_mode")
+    p.add_argument("--force-mode", choices=wd.simulator.FORCE_MODES, default="particle", help="Simulator force_mode")
     p.add_argument("--scene", choices=("box", "drawdown"), default="box",
                    help="box: the bench_engine packing per size and law; drawdown: the flowing drawdown")
     p.add_argument("--preset", default="paper", help="drawdown preset (paper: 27,000 particles)")

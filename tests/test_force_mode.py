@@ -1,8 +1,9 @@
-"""force_mode="contact" (one thread per contact, then a per-particle sum) against the default per-particle gather.
+"""force_mode="contact" (one thread per contact, then a per-particle sum) and "balanced" (the per-particle
+gather with threads regrouped by work) against the default per-particle gather.
 
-The contact mode adds the same per-contact values in the same order, so every result must be bitwise
-equal (exact comparison, no tolerance): across rebuilds, buffer growth, moving mesh walls, bridges,
-and a checkpoint round trip.
+Both add the same per-contact values in the same order for each particle, so every result must be
+bitwise equal (exact comparison, no tolerance): across rebuilds, buffer growth, moving mesh walls,
+bridges, and a checkpoint round trip.
 """
 
 import numpy as np
@@ -26,16 +27,39 @@ def assert_same(a, b):
 @pytest.mark.parametrize("law", [wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)),
                                  wd.ContactLaw(rolling=True, cohesion=wd.SJKR(energy_density=5e5)),
                                  wd.ContactLaw(rolling=False)], ids=["elb", "sjkr", "hertz-no-rolling"])
-def test_contact_mode_is_bitwise_the_particle_mode(law):
+def test_contact_and_balanced_modes_are_bitwise_the_particle_mode(law):
     # A small initial capacity forces growth during the run as well as at construction.
     sims = [wd.Simulator(settling_box(), law, dt=1.5e-5, pair_capacity=64, force_mode=mode)
-            for mode in ("particle", "contact")]
+            for mode in ("particle", "contact", "balanced")]
     for sim in sims:
         sim.step(900)
     assert sims[0].rebuild_count > 1 and sims[1].contacts.capacity > 64
     assert sims[0].contacts.owner.shape[0] == 1  # the default allocates no slot buffers
     assert sims[1].contacts.owner.shape[0] == sims[1].contacts.capacity
-    assert_same(*sims)
+    assert sims[0].particle_order.shape[0] == 0 and sims[2].particle_order.shape[0] == sims[2].model.particle_count
+    assert not np.array_equal(sims[2].particle_order.numpy(), np.arange(sims[2].model.particle_count))  # regrouped
+    assert_same(sims[0], sims[1])
+    assert_same(sims[0], sims[2])
+
+
+def test_balanced_order_groups_each_tile_by_listed_pairs():
+    import warp as wp
+
+    from warp_dem.kernels import balance
+
+    rng = np.random.default_rng(4)
+    n = 2 * balance.TILE + 37  # a partial last tile
+    counts = rng.integers(0, balance.BUCKETS + 10, n).astype(np.int32)  # some past the last bucket
+    order = wp.zeros(n, dtype=wp.int32, device="cpu")
+    histogram = wp.zeros(balance.tile_count(n) * balance.BUCKETS, dtype=wp.int32, device="cpu")
+    balance.write_particle_order(wp.array(counts, dtype=wp.int32, device="cpu"), histogram, order, "cpu")
+    o = order.numpy()
+    assert np.array_equal(np.sort(o), np.arange(n))  # a permutation: every particle exactly once
+    for start in range(0, n, balance.TILE):
+        tile = o[start:start + balance.TILE]
+        assert np.all(tile // balance.TILE == start // balance.TILE)  # particles stay in their tile
+        c = np.minimum(counts[tile], balance.BUCKETS - 1)
+        assert np.all(np.diff(c) <= 0)  # most listed pairs first
 
 
 def test_contact_mode_in_the_drawdown_with_moving_mesh_walls(tmp_path):
@@ -45,23 +69,25 @@ def test_contact_mode_in_the_drawdown_with_moving_mesh_walls(tmp_path):
                             relax_time=0.01, cache_dir=str(tmp_path), settle_law="hertz")
     law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
     runs = []
-    for mode in ("particle", "contact"):
+    for mode in ("particle", "contact", "balanced"):
         dd = build_drawdown(config, law, device="cpu", sim_options=dict(force_mode=mode))
         dd.sim.set_wall_velocity(dd.gate, (config.gate_speed, 0.0, 0.0))
         dd.sim.step(1500)
         runs.append(dd.sim)
     assert runs[0].model.wall_count == 12 and runs[0].bridges_formed > 0
-    assert_same(*runs)
+    assert_same(runs[0], runs[1])
+    assert_same(runs[0], runs[2])
 
 
-def test_contact_mode_checkpoint_round_trip(tmp_path):
+@pytest.mark.parametrize("mode", ["contact", "balanced"])
+def test_force_mode_checkpoint_round_trip(tmp_path, mode):
     law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
-    ref = wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode="contact")
+    ref = wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode=mode)
     ref.step(300)
     path = ref.save(tmp_path / "c.npz")
     ref.step(300)
     loaded = wd.Simulator.load(path, device="cpu")
-    assert loaded.force_mode == "contact"
+    assert loaded.force_mode == mode
     loaded.step(300)
     assert_same(ref, loaded)
 

@@ -328,7 +328,7 @@ def _apply(sim, header, arrays):
         if key not in arrays:
             raise CheckpointError(f"checkpoint has no state array {name!r}")
         _assign(dst, arrays[key], key)
-    sim._write_owners()
+    sim._write_thread_maps()
     sim.step_count = int(header["step_count"])
     sim._last_status = sim.status.numpy()
     sim._graphs.clear()

@@ -29,6 +29,8 @@ from .health import (
     HealthMonitor,
     check_initial_overlaps,
 )
+from .kernels.balance import BUCKETS as ORDER_BUCKETS
+from .kernels.balance import tile_count, write_particle_order
 from .kernels.cells import CellList, ExclusiveScan
 from .kernels.detection import (
     STATUS_PAIR_NEEDED,
@@ -45,6 +47,9 @@ from .model import NUMPY_TYPES, Model
 
 EVENT_FORMED = 0
 EVENT_RUPTURED = 1
+
+#: Simulator(force_mode=...): how the force kernels map threads to work (see the Simulator's docstring).
+FORCE_MODES = ("particle", "contact", "balanced")
 
 
 class Sampler:
@@ -76,9 +81,13 @@ class Simulator:
         use_graphs: Capture intervals as CUDA graphs on CUDA devices (default True).
         force_mode: ``"particle"`` (default): one thread per particle gathers all its contacts.
             ``"contact"``: one thread per directed contact evaluates it, then one thread per particle
-            sums the results in list order — bitwise the same forces, more threads in flight (for
-            small scenes and latency-bound GPUs), 32 B more per contact slot (float32). Not yet
-            measured on a GPU against the default: see benchmarks/RESULTS.md.
+            sums the results in list order — bitwise the same forces, more threads in flight, 32 B
+            more per contact slot (float32); on an H200 10% faster than the default at 27,000
+            particles and 3-8% slower at 1M (benchmarks/RESULTS.md). ``"balanced"``: the default's
+            gather, with the particles of each tile of 256 regrouped by listed-pair count after every
+            rebuild, so a warp's threads have about the same work in a polydisperse packing
+            (:mod:`warp_dem.kernels.balance`) — bitwise the same forces, 5 B more per particle; not
+            yet measured on a GPU.
         health_interval: Steps between device health checks (non-finite state, overlaps,
             bounds, energy; see :mod:`warp_dem.health`), >= 1; default ``check_interval``;
             0 disables them. Checks run inside the captured interval, with no host sync; a
@@ -167,7 +176,7 @@ class Simulator:
         self._good_step = 0
         self._check_time_step()
         self.use_graphs = bool(use_graphs) and self.device.is_cuda
-        require(force_mode in ("particle", "contact"), "force_mode", force_mode, "'particle' or 'contact'")
+        require(force_mode in FORCE_MODES, "force_mode", force_mode, " or ".join(map(repr, FORCE_MODES)))
         self.force_mode = force_mode
         self.step_count = 0
         self.samplers: list[Sampler] = []
@@ -252,6 +261,9 @@ class Simulator:
         self.step_counter = wp.zeros(1, dtype=wp.int32, device=dev)
         self.contacts = ContactBuffers(n, pair_capacity or 8 * n, wall_slots, vec3, rolling=law.rolling,
                                        bridges=law.has_bridges, device=dev, slot_buffers=force_mode == "contact")
+        balanced = force_mode == "balanced"
+        self.particle_order = wp.zeros(n if balanced else 0, dtype=wp.int32, device=dev)  # empty: thread = particle
+        self._order_histogram = wp.zeros(tile_count(n) * ORDER_BUCKETS if balanced else 1, dtype=wp.int32, device=dev)
         self.cells = CellList(n, self.query_radius, scalar, dev)
         self.pair_scan = ExclusiveScan(n, dev)
 
@@ -309,14 +321,17 @@ class Simulator:
                           self.wall_theta, self._scalar(self.cap_factor), self._scalar(self.skin), c.wall_slots,
                           c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge, self.status], device=self.device)
         c.commit_scratch()
-        self._write_owners()
+        self._write_thread_maps()
         wp.copy(self.x_ref, self.x)
         wp.copy(self.wall_offset_ref, self.wall_offset)
         self.rebuild_flag.zero_()
         wp.launch(_increment, 1, inputs=[self.status, STATUS_REBUILDS], device=self.device)
 
-    def _write_owners(self):
-        """Contact force mode: map every used contact slot to its particle (after a rebuild or a growth)."""
+    def _write_thread_maps(self):
+        """After the lists changed (rebuild, growth, checkpoint load): which thread handles what. Contact
+        mode: every used contact slot's particle; balanced mode: the particle of every thread."""
+        if self.force_mode == "balanced":
+            write_particle_order(self.contacts.count, self._order_histogram, self.particle_order, self.device)
         if self.force_mode != "contact":
             return
         c = self.contacts
@@ -336,6 +351,7 @@ class Simulator:
             c.offset, c.count, c.neighbor, c.spring, c.roll, c.bridge,
             c.wall_slots, c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge,
             self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum, self.bridge_events,
+            self.particle_order,
         ]
         if self.force_mode == "contact":
             particles = inputs[:6]
@@ -473,7 +489,7 @@ class Simulator:
         """Grow the pair buffers between intervals once they are 3/4 full (the list is kept)."""
         if needed > 0.75 * self.contacts.capacity:
             self.contacts.grow_pairs(2 * needed + 64)
-            self._write_owners()
+            self._write_thread_maps()
             self._graphs.clear()
 
     def _reset_status_flags(self):

@@ -270,8 +270,11 @@ def make_force_kernels(scalar, law_key: tuple):
         bridge_count_out: wp.array(dtype=wp.int32),
         force_sum_out: wp.array(dtype=scalar),
         bridge_events: wp.array(dtype=wp.int32),
+        particle_order: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
+        if particle_order.shape[0] > 0:  # force_mode="balanced": thread -> particle (kernels/balance.py)
+            i = particle_order[i]
         strength = world_strength[particle_world[i]]
         force = zero3
         torque = zero3
