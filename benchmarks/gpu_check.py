@@ -15,9 +15,9 @@ import warp_dem as wd
 from benchmarks.bench_engine import LAWS, settling_box
 
 
-def run(device, law_name, graphs, n=3000, steps=600, force_mode="particle"):
+def run(device, law_name, graphs, n=3000, steps=600, force_mode="particle", dt=1e-6):
     model = settling_box(n, device, seed=1)
-    sim = wd.Simulator(model, LAWS[law_name](), dt=1e-6, check_interval=50, use_graphs=graphs, force_mode=force_mode)
+    sim = wd.Simulator(model, LAWS[law_name](), dt=dt, check_interval=50, use_graphs=graphs, force_mode=force_mode)
     try:
         sim.step(steps)
         err = ""
@@ -51,14 +51,18 @@ def main(argv=None):
         xg, vg, rg, keg, errg = run("cuda:0", law, True)
         xp, vp, rp, kep, errp = run("cuda:0", law, False)
         same = np.array_equal(xg, xp) and np.array_equal(vg, vp)
-        modes, errc = True, ""
+        # The force modes over many rebuilds inside the captured graph (the lists, owners and thread
+        # order are rewritten in the conditional node): 6000 steps of 3 us, the column settling.
+        long = dict(steps=6000, dt=3e-6)
+        xr, vr, rr, _, errc = run("cuda:0", law, True, **long)
+        modes = rr > 3
         for mode in ("contact", "balanced"):
-            xc, vc, _, _, err = run("cuda:0", law, True, force_mode=mode)
-            equal = np.array_equal(xg, xc) and np.array_equal(vg, vc)
+            xc, vc, rc, _, err = run("cuda:0", law, True, force_mode=mode, **long)
+            equal = np.array_equal(xr, xc) and np.array_equal(vr, vc) and rc == rr
             modes &= equal
             errc += err
-            print(f"{law:6s} force_mode {mode} == particle bitwise: {equal} "
-                  f"(max |dv| {np.abs(vc - vg).max():.2e} m/s)", flush=True)
+            print(f"{law:6s} force_mode {mode} == particle bitwise over {rr} rebuilds: {equal} "
+                  f"(max |dv| {np.abs(vc - vr).max():.2e} m/s)", flush=True)
         print(f"{law:6s} graphs==plain bitwise: {same}; rebuilds {rg}/{rp}; KE {keg:.4e}/{kep:.4e}; "
               f"max speed {np.linalg.norm(vg, axis=1).max():.3e} m/s; finite {np.isfinite(xg).all()} {errg} {errp}",
               flush=True)

@@ -5,7 +5,7 @@
 # /tmp/warp_dem_packings, which survives between calls while the machine stays warm.
 #
 #   device run, carry [".device/warp2"]:
-#     bash .device/warp1/setup.sh && export PYTHONPATH=/tmp/site:$PWD && bash benchmarks/gpu_session.sh A
+#     bash .device/warp1/setup.sh && export PYTHONPATH=/tmp/site:$PWD && bash benchmarks/gpu_session.sh A 560
 #   next call (machine still warm, nothing carried):
 #     export PYTHONPATH=/tmp/site:$PWD && bash benchmarks/gpu_session.sh B [SECONDS]
 #
@@ -65,16 +65,16 @@ B)
 C)
   step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --steps 2000 \
       --json "$OUT/profile_dd.json"
-  step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --warmup 15000 --steps 2000 \
-      --json "$OUT/profile_dd_flow.json"   # after the gate has stopped (it moves for 9,600 steps)
+  step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 \
+      --steps 2000 --json "$OUT/profile_dd_flow.json"   # after the gate has stopped (it moves for 9,600 steps)
   # The polydisperse packing fills a warp unevenly (max/mean listed pairs ~2, against 1.01 in the lattice
   # of bench_engine), which the per-particle gather pays; the contact and balanced modes avoid it.
-  step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --warmup 15000 --steps 2000 \
-      --force-mode contact --json "$OUT/profile_dd_contact.json"
-  step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --warmup 15000 --steps 2000 \
-      --force-mode balanced --json "$OUT/profile_dd_balanced.json"
+  step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 \
+      --steps 2000 --force-mode contact --json "$OUT/profile_dd_contact.json"
+  step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 \
+      --steps 2000 --force-mode balanced --json "$OUT/profile_dd_balanced.json"
   # SJKR 18e5 and Hertz still drain at 2.0 s: run them to 4 s for the final mass loss and the flow time.
-  step 200 $STUDY --st 0 --ced 18e5 --rolling 0.2 --end-time 4.0 --skip-single --set slot_width=0.11 \
+  step 400 $STUDY --st 0 --ced 18e5 --rolling 0.2 --end-time 4.0 --skip-single --set slot_width=0.11 \
       --out "$OUT/long"
   ;;
 esac

@@ -72,6 +72,8 @@ def force_attribution(sim, reps=200):
         return (clock() - t0) / reps
 
     counts = c.count.numpy()[:n].astype(np.float64)
+    if sim.particle_order.shape[0]:  # force_mode="balanced": the threads' particles, in thread order
+        counts = counts[sim.particle_order.numpy()]
     warps = counts[: n - n % 32].reshape(-1, 32) if n >= 32 else counts.reshape(1, -1)
     slots = c.wall_wall.numpy()
     out = {"pairs_per_particle": float(counts.mean()), "pairs_max": int(counts.max()),
@@ -108,7 +110,7 @@ def graph_step_time(model_args, law, steps, check_interval, force_mode="particle
 
 def drawdown_sim(device, preset, graphs, force_mode="particle", slot_width=None):
     """A flowing drawdown (gate open) of ``preset`` (``slot_width`` [m]: None keeps the preset's): returns
-    (its simulator, its DrawdownConfig)."""
+    (the Drawdown with its gate opening, its DrawdownConfig)."""
     from warp_dem.scenes import DrawdownConfig, build_drawdown
     from warp_dem.scenes.batch import PRESETS
 
@@ -118,8 +120,8 @@ def drawdown_sim(device, preset, graphs, force_mode="particle", slot_width=None)
     config = DrawdownConfig(**kw)
     dd = build_drawdown(config, wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)),
                         device=device, sim_options=dict(use_graphs=graphs, force_mode=force_mode))
-    dd.sim.set_wall_velocity(dd.gate, (config.gate_speed, 0.0, 0.0))
-    return dd.sim, config
+    dd.open_gate()  # dd.step stops the gate once it has cleared the slot
+    return dd, config
 
 
 def report_rows(label, n, device, steps, rebuilds, kernels, graph_s):
@@ -137,29 +139,34 @@ def report_rows(label, n, device, steps, rebuilds, kernels, graph_s):
 
 def profile_drawdown(args, device):
     """Kernel times of the flowing drawdown (plain launches), then its graph-replay step time."""
-    sim, config = drawdown_sim(device, args.preset, graphs=False, force_mode=args.force_mode,
-                               slot_width=args.slot_width)
-    sim.step(args.warmup)
+    dd, config = drawdown_sim(device, args.preset, graphs=False, force_mode=args.force_mode,
+                              slot_width=args.slot_width)
+    dd.step(args.warmup)
+    sim = dd.sim
+    gate_moving = dd.gate_moving  # the timed steps below do not stop it: report it
     r0 = sim.rebuild_count
     kernels = kernel_times(sim, args.steps) if device.is_cuda else {}
     rebuilds = sim.rebuild_count - r0
     n = sim.model.particle_count
     attribution = force_attribution(sim)
-    del sim
+    del sim, dd
     graph_s = float("nan")
     if device.is_cuda:
-        sim, _ = drawdown_sim(device, args.preset, graphs=True, force_mode=args.force_mode,
-                              slot_width=args.slot_width)
-        sim.step(args.warmup)
+        dd, _ = drawdown_sim(device, args.preset, graphs=True, force_mode=args.force_mode,
+                             slot_width=args.slot_width)
+        dd.step(args.warmup)
+        sim = dd.sim
         wp.synchronize_device(device)
         t0 = time.perf_counter()
         sim.step(args.steps)
         wp.synchronize_device(device)
         graph_s = (time.perf_counter() - t0) / args.steps
-    row = report_rows(f"drawdown ({args.preset}, {1000 * config.slot_width:.0f} mm slot, ELB 1.8, gate open)", n,
+    state = "gate moving" if gate_moving else "gate stopped"
+    row = report_rows(f"drawdown ({args.preset}, {1000 * config.slot_width:.0f} mm slot, ELB 1.8, {state})", n,
                       device, args.steps, rebuilds, kernels, graph_s)
     row["config"] = config.to_dict()
     row["force_attribution"] = attribution
+    row["gate_moving"] = gate_moving
     return row
 
 

@@ -15,6 +15,20 @@ import warp_dem as wd
 FIELDS = ("positions", "velocities", "angular_velocities", "forces", "torques")
 
 
+def assert_order_is_current(sim):
+    """Balanced mode: the thread order groups each tile by the *current* listed-pair counts (a stale order
+    would still give the same forces, so the bitwise tests alone would not see it)."""
+    from warp_dem.kernels import balance
+
+    n = sim.model.particle_count
+    order = sim.particle_order.numpy()
+    counts = np.minimum(sim.contacts.count.numpy()[:n], balance.BUCKETS - 1)
+    for start in range(0, n, balance.TILE):
+        tile = order[start:start + balance.TILE]
+        assert np.array_equal(np.sort(tile), np.arange(start, min(start + balance.TILE, n)))
+        assert np.all(np.diff(counts[tile]) <= 0), start
+
+
 def assert_same(a, b):
     for name in FIELDS:
         assert np.array_equal(getattr(a, name)(), getattr(b, name)()), name
@@ -38,6 +52,7 @@ def test_contact_and_balanced_modes_are_bitwise_the_particle_mode(law):
     assert sims[1].contacts.owner.shape[0] == sims[1].contacts.capacity
     assert sims[0].particle_order.shape[0] == 0 and sims[2].particle_order.shape[0] == sims[2].model.particle_count
     assert not np.array_equal(sims[2].particle_order.numpy(), np.arange(sims[2].model.particle_count))  # regrouped
+    assert_order_is_current(sims[2])
     assert_same(sims[0], sims[1])
     assert_same(sims[0], sims[2])
 
@@ -52,7 +67,8 @@ def test_balanced_order_groups_each_tile_by_listed_pairs():
     counts = rng.integers(0, balance.BUCKETS + 10, n).astype(np.int32)  # some past the last bucket
     order = wp.zeros(n, dtype=wp.int32, device="cpu")
     histogram = wp.zeros(balance.tile_count(n) * balance.BUCKETS, dtype=wp.int32, device="cpu")
-    balance.write_particle_order(wp.array(counts, dtype=wp.int32, device="cpu"), histogram, order, "cpu")
+    for _ in range(2):  # the histogram is scratch: a second call on it must give a valid order too
+        balance.write_particle_order(wp.array(counts, dtype=wp.int32, device="cpu"), histogram, order, "cpu")
     o = order.numpy()
     assert np.array_equal(np.sort(o), np.arange(n))  # a permutation: every particle exactly once
     for start in range(0, n, balance.TILE):
@@ -65,7 +81,7 @@ def test_balanced_order_groups_each_tile_by_listed_pairs():
 def test_contact_mode_in_the_drawdown_with_moving_mesh_walls(tmp_path):
     from warp_dem.scenes import DrawdownConfig, build_drawdown
 
-    config = DrawdownConfig(coarse_graining=2.5, particle_count=8000, settle_max_time=0.2, settle_min_time=0.1,
+    config = DrawdownConfig(coarse_graining=2.5, particle_count=9000, settle_max_time=0.2, settle_min_time=0.1,
                             relax_time=0.01, cache_dir=str(tmp_path), settle_law="hertz")
     law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
     runs = []
@@ -77,6 +93,8 @@ def test_contact_mode_in_the_drawdown_with_moving_mesh_walls(tmp_path):
     assert runs[0].model.wall_count == 12 and runs[0].bridges_formed > 0
     assert_same(runs[0], runs[1])
     assert_same(runs[0], runs[2])
+    assert runs[2].model.particle_count % 256 and runs[2].model.particle_count > 512  # 3 tiles, the last partial
+    assert_order_is_current(runs[2])
 
 
 @pytest.mark.parametrize("mode", ["contact", "balanced"])
@@ -88,6 +106,8 @@ def test_force_mode_checkpoint_round_trip(tmp_path, mode):
     ref.step(300)
     loaded = wd.Simulator.load(path, device="cpu")
     assert loaded.force_mode == mode
+    if mode == "balanced":
+        assert_order_is_current(loaded)
     loaded.step(300)
     assert_same(ref, loaded)
 

@@ -82,8 +82,8 @@ class Simulator:
         force_mode: ``"particle"`` (default): one thread per particle gathers all its contacts.
             ``"contact"``: one thread per directed contact evaluates it, then one thread per particle
             sums the results in list order — bitwise the same forces, more threads in flight, 32 B
-            more per contact slot (float32); on an H200 10% faster than the default at 27,000
-            particles and 3-8% slower at 1M (benchmarks/RESULTS.md). ``"balanced"``: the default's
+            more per contact slot (float32); on an H200 10% (ELB) and 4% (Hertz) faster than the
+            default at 27,000 particles and 3-8% slower at 1M (benchmarks/RESULTS.md). ``"balanced"``: the default's
             gather, with the particles of each tile of 256 regrouped by listed-pair count after every
             rebuild, so a warp's threads have about the same work in a polydisperse packing
             (:mod:`warp_dem.kernels.balance`) — bitwise the same forces, 5 B more per particle; not

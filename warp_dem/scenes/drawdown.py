@@ -388,6 +388,11 @@ class Drawdown:
         steps = math.ceil(self.config.gate_travel / (self.config.gate_speed * self.sim.dt))
         self._gate_stop_step = self.sim.step_count + steps
 
+    @property
+    def gate_moving(self) -> bool:
+        """True from :meth:`open_gate` until the gate has cleared the slot (and :meth:`step` stopped it)."""
+        return self._gate_stop_step is not None
+
     def step(self, steps, progress=None):
         """Advance ``steps`` steps, stopping the gate at the step it has cleared the slot."""
         self._gate_stop_step = step_with_gate(self.sim, self.gate, self._gate_stop_step, steps, progress)
