@@ -35,19 +35,8 @@ step() {
   echo "== $(date +%T) $* (limit ${limit}s)"; timeout "$limit" "$@" 2>&1 | grep -v '^Module\|^Warp'
 }
 STUDY="python examples/drawdown_study.py run --device cuda:0"
-# Untimed study runs of a part go side by side under CUDA MPS when the machine has it (small batches
-# leave most of the GPU idle; MPS lets their kernels overlap), else one after another.
-MPS=0
-mps_on() {
-  command -v nvidia-cuda-mps-control >/dev/null || { echo "== no MPS: runs in sequence"; return; }
-  nvidia-cuda-mps-control -d && sleep 1 &&
-    timeout 60 python -c "import warp as wp; wp.config.quiet = True; wp.init(); wp.zeros(4, device='cuda:0')" &&
-    MPS=1 && echo "== MPS on: runs side by side" && return
-  echo quit | nvidia-cuda-mps-control 2>/dev/null; echo "== MPS failed: runs in sequence"
-}
-mps_off() { [ "$MPS" = 1 ] && echo quit | nvidia-cuda-mps-control && sleep 1; MPS=0; }
-# side LIMIT CMD...: in the background under MPS (collect with `wait`), else in the foreground.
-side() { if [ "$MPS" = 1 ]; then step "$@" > "$OUT/log_$RANDOM.txt" & else step "$@"; fi; }
+# (The runs of 2026-12-13 went side by side under CUDA MPS: `nvidia-cuda-mps-control -d` before them,
+# `echo quit | nvidia-cuda-mps-control` after; see this file's history in git.)
 case "${1:-A}" in
 A)
   step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
