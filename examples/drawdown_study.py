@@ -111,10 +111,15 @@ def build_cases(args):
     strengths = None
     if args.subset:
         strengths = ((0.0, 1.8, 2.0), (18e5,))
-    if args.st is not None or args.ced is not None:  # one given: the other model keeps its list ("" = none)
+    if args.st is not None or args.ced is not None:  # one given: the other model keeps its list
+
+        def values(text, flag, default):  # None: not given; "": no case of that model
+            if text is None:
+                return default
+            return tuple(parse_values(text, flag)) if text else ()
+
         default_st, default_ced = strengths or (ELB_ST, SJKR_CED)
-        strengths = tuple(default if text is None else tuple(parse_values(text, flag)) if text else ()
-                          for text, flag, default in ((args.st, "--st", default_st), (args.ced, "--ced", default_ced)))
+        strengths = (values(args.st, "--st", default_st), values(args.ced, "--ced", default_ced))
     elb, sjkr = study_cases(args.smoke, over, parse_values(args.rolling, "--rolling"), args.preset, strengths,
                             args.sjkr_area)
     if args.set:

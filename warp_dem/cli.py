@@ -7,6 +7,7 @@ configuration), PNG figures, ``drawdown.usd`` and, with ``--vtk``, a VTK series 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import pathlib
 import sys
@@ -201,8 +202,6 @@ def _resumed_geometry(config, meta):
     Checkpoints written before the geometry was recorded date from the 120 mm default slot
     (REFERENCE.md section 3, before the 110 mm calibration); they resume in that slot.
     """
-    import dataclasses
-
     geometry = meta.get("geometry")
     if geometry is None:
         _log("note: the checkpoint records no geometry (written before the 110 mm default slot): resuming "

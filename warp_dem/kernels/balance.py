@@ -18,12 +18,17 @@ TILE = 256
 BUCKETS = 64
 
 
+@wp.func
+def count_bucket(listed: wp.int32):
+    """Bucket of a particle listing ``listed`` pairs: 0 for the most, BUCKETS - 1 for none."""
+    return BUCKETS - 1 - wp.min(listed, BUCKETS - 1)
+
+
 @wp.kernel(module="unique", enable_backward=False)
 def count_by_tile(contact_count: wp.array(dtype=wp.int32), histogram: wp.array(dtype=wp.int32)):
     """histogram[tile, bucket] += 1 per particle; buckets run from the most listed pairs down."""
     p = wp.tid()
-    bucket = BUCKETS - 1 - wp.min(contact_count[p], BUCKETS - 1)
-    wp.atomic_add(histogram, (p // TILE) * BUCKETS + bucket, 1)
+    wp.atomic_add(histogram, (p // TILE) * BUCKETS + count_bucket(contact_count[p]), 1)
 
 
 @wp.kernel(module="unique", enable_backward=False)
@@ -43,8 +48,7 @@ def place_particles(contact_count: wp.array(dtype=wp.int32), histogram: wp.array
                     particle_order: wp.array(dtype=wp.int32)):
     """particle_order[thread] = particle, grouped by bucket within each tile."""
     p = wp.tid()
-    bucket = BUCKETS - 1 - wp.min(contact_count[p], BUCKETS - 1)
-    slot = wp.atomic_add(histogram, (p // TILE) * BUCKETS + bucket, 1)
+    slot = wp.atomic_add(histogram, (p // TILE) * BUCKETS + count_bucket(contact_count[p]), 1)
     particle_order[slot] = p
 
 

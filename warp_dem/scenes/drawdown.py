@@ -436,7 +436,7 @@ class Drawdown:
                                          hint="reduce dt (--dt) or check the contact parameters")
             self.peak_kinetic_energy = max(self.peak_kinetic_energy, ke)
             t = self.time
-            if ke < cfg.stop_ke_ratio * self.peak_kinetic_energy and self._gate_stop_step is None:
+            if ke < cfg.stop_ke_ratio * self.peak_kinetic_energy and not self.gate_moving:
                 if self.quiet_since is None:
                     self.quiet_since = t
                 if t - self.quiet_since >= cfg.stop_hold_time - 1e-12 and t >= cfg.stop_min_time:
