@@ -9,16 +9,17 @@
 #   next call (machine still warm, nothing carried):
 #     export PYTHONPATH=/tmp/site:$PWD && bash benchmarks/gpu_session.sh B [SECONDS]
 #
-# Parts A-C of 2026-12-13 ran (benchmarks/RESULTS.md, H200 section). What is left, one part per call:
-# A: the full correctness check and the engine benchmark (three force modes) on an H100 (the card of
-#    issue 6's targets and of the 64644b1 figures), then the 18 study runs still missing at the
-#    calibrated 110 mm slot (mu_r 0.1 and 0.3 for ELB ST 0.3-1.5 and every SJKR CED).
-#    Give it 560 s: `gpu_session.sh A 560`.
+# Parts A-C of 2026-12-13 (afternoon) ran (benchmarks/RESULTS.md, H200 section). What is left, one part
+# per call:
+# A: the engine benchmark in three force modes (alone on the card), then side by side under MPS the full
+#    correctness check, the 18 study runs still missing at the calibrated 110 mm slot (mu_r 0.1 and 0.3
+#    for ELB ST 0.3-1.5 and every SJKR CED), and SJKR 18e5 and Hertz run to 4 s (they still drain at
+#    2 s). Give it 560 s: `gpu_session.sh A 560`.
 # B: paper-scale speed-accuracy, the axes the call limit cut: coarse graining, skin, f32 at 10% T_R
 #    (the reference is rerun: stored variants are keyed by the device).
-# C: the flowing-drawdown profile in the H200's window and geometry (120 mm, gate still moving), then
-#    after the gate has stopped in the three force modes, then SJKR 18e5 and Hertz run to 4 s (they
-#    still drain at 2 s). The 64-case batch (15-30 min) fits no single call: its rate is in RESULTS.md.
+# C: the flowing-drawdown profile after the gate has stopped in the three force modes, then the window
+#    of the H200's profile (120 mm, gate still moving). The 64-case batch (15-30 min) fits no single
+#    call: its rate is in RESULTS.md.
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/warp_dem_out}
@@ -35,16 +36,33 @@ step() {
   echo "== $(date +%T) $* (limit ${limit}s)"; timeout "$limit" "$@" 2>&1 | grep -v '^Module\|^Warp'
 }
 STUDY="python examples/drawdown_study.py run --device cuda:0"
-# (The runs of 2026-12-13 went side by side under CUDA MPS: `nvidia-cuda-mps-control -d` before them,
-# `echo quit | nvidia-cuda-mps-control` after; see this file's history in git.)
+# Untimed runs of a part go side by side under CUDA MPS when the machine has it (a 27,000-particle
+# batch leaves most of the GPU idle; MPS lets the kernels of several processes overlap), else in turn.
+MPS=0
+mps_on() {
+  command -v nvidia-cuda-mps-control >/dev/null || { echo "== no MPS: runs in sequence"; return; }
+  nvidia-cuda-mps-control -d && sleep 1 &&
+    timeout 60 python -c "import warp as wp; wp.config.quiet = True; wp.init(); wp.zeros(4, device='cuda:0')" &&
+    MPS=1 && echo "== MPS on: runs side by side" && return
+  echo quit | nvidia-cuda-mps-control 2>/dev/null; echo "== MPS failed: runs in sequence"
+}
+mps_off() { [ "$MPS" = 1 ] && echo quit | nvidia-cuda-mps-control && sleep 1; MPS=0; }
+# side LIMIT CMD...: in the background under MPS (collect with `wait`), else in the foreground.
+side() { if [ "$MPS" = 1 ]; then step "$@" > "$OUT/log_$RANDOM.txt" & else step "$@"; fi; }
 case "${1:-A}" in
 A)
-  step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
+  # Timed first, alone on the card; then the untimed runs side by side.
   step 90 python benchmarks/bench_engine.py --sizes 27000,1000000 --laws hertz,elb \
       --force-modes particle,contact,balanced --steps 200 --json "$OUT/bench_engine.json"
+  mps_on
+  side 120 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
   # One process: the ELB batch settles the two packings (mu_r 0.1, 0.3) that the SJKR batch then loads;
-  # study.json is rewritten after each batch. The same profile as the H200's (120 mm) comes in part C.
-  step 360 $STUDY --st 0.3,0.75,1.0,1.5 --rolling 0.1,0.3 --skip-single --set slot_width=0.11 --out "$OUT/mu"
+  # study.json is rewritten after each batch.
+  side 440 $STUDY --st 0.3,0.75,1.0,1.5 --rolling 0.1,0.3 --skip-single --set slot_width=0.11 --out "$OUT/mu"
+  # SJKR 18e5 and Hertz still drain at 2.0 s: run them to 4 s for the final mass loss and the flow time.
+  side 440 $STUDY --st 0 --ced 18e5 --rolling 0.2 --end-time 4.0 --skip-single --set slot_width=0.11 \
+      --out "$OUT/long"
+  wait; mps_off; cat "$OUT"/log_*.txt 2>/dev/null; rm -f "$OUT"/log_*.txt
   ;;
 B)
   SA="python benchmarks/speed_accuracy.py --level drawdown --device cuda --preset paper --end-time 0.6 --out /tmp/warp_dem_sa"
@@ -52,8 +70,6 @@ B)
   cp -r /tmp/warp_dem_sa "$OUT/sa"
   ;;
 C)
-  step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --steps 2000 \
-      --json "$OUT/profile_dd.json"
   step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 \
       --steps 2000 --json "$OUT/profile_dd_flow.json"   # after the gate has stopped (it moves for 9,600 steps)
   # The polydisperse packing fills a warp unevenly (max/mean listed pairs ~2, against 1.01 in the lattice
@@ -62,9 +78,8 @@ C)
       --steps 2000 --force-mode contact --json "$OUT/profile_dd_contact.json"
   step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 \
       --steps 2000 --force-mode balanced --json "$OUT/profile_dd_balanced.json"
-  # SJKR 18e5 and Hertz still drain at 2.0 s: run them to 4 s for the final mass loss and the flow time.
-  step 400 $STUDY --st 0 --ced 18e5 --rolling 0.2 --end-time 4.0 --skip-single --set slot_width=0.11 \
-      --out "$OUT/long"
+  step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --steps 2000 \
+      --json "$OUT/profile_dd.json"
   ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).
