@@ -140,7 +140,8 @@ def main(argv=None):
     p.add_argument("--check-interval", type=int, default=50)
     p.add_argument("--no-reference", action="store_true")
     p.add_argument("--force-modes", default="particle",
-                   help="comma-separated Simulator force modes to time: particle (default), contact, balanced")
+                   help="comma-separated Simulator force modes to time: particle (default), contact, balanced; "
+                        "MODE:THREADS also sets the force kernels' block size (e.g. particle:64)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     wp.config.quiet = True
@@ -165,15 +166,20 @@ def main(argv=None):
                 wp.synchronize_device(device)
                 mem0 = wp.get_mempool_used_mem_current(device) if wp.is_mempool_enabled(device) else 0
             t0 = time.perf_counter()
-            sim = wd.Simulator(model, law, dt=1e-6, check_interval=args.check_interval, force_mode=mode)
+            mode, _, block = mode.partition(":")
+            block = int(block) if block else None
+            sim = wd.Simulator(model, law, dt=1e-6, check_interval=args.check_interval, force_mode=mode,
+                               force_block_dim=block)
+            mode_label = mode if block is None else f"{mode}:{block}"
             setup = time.perf_counter() - t0
             try:
                 sec = time_steps(sim, args.steps)
             except wd.SimulationUnstable as e:
-                print(f"{n:>9d} {law_name:>6s} {mode:>8s} UNSTABLE: {e}", flush=True)
+                print(f"{n:>9d} {law_name:>6s} {mode_label:>12s} UNSTABLE: {e}", flush=True)
                 continue
             moved, contacts = bytes_per_step(sim)
-            row = dict(particles=n, law=law_name, force_mode=mode, precision=args.precision, us_per_step=sec * 1e6,
+            row = dict(particles=n, law=law_name, force_mode=mode, force_block_dim=block, precision=args.precision,
+                       us_per_step=sec * 1e6,
                        particle_steps_per_s=n / sec, contacts_per_particle=contacts / n,
                        rebuilds=sim.rebuild_count, bytes_per_step=moved, setup_s=setup,
                        achieved_Bps=moved / sec)
@@ -184,7 +190,7 @@ def main(argv=None):
                 if "copy_bandwidth_Bps" in ref:
                     row["bandwidth_fraction"] = row["achieved_Bps"] / ref["copy_bandwidth_Bps"]
             rows.append(row)
-            print(f"{n:>9d} {law_name:>6s} {mode:>8s} {sec * 1e6:9.1f} us/step {n / sec:10.3g} p-steps/s "
+            print(f"{n:>9d} {law_name:>6s} {mode_label:>12s} {sec * 1e6:9.1f} us/step {n / sec:10.3g} p-steps/s "
                   f"{contacts / n:5.1f} nbr/p  rebuilds {sim.rebuild_count:3d}  "
                   f"{row.get('sim_bytes_per_particle', 0):7.0f} B/p  bw {row.get('bandwidth_fraction', 0):.2f}",
                   flush=True)

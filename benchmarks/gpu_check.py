@@ -15,9 +15,10 @@ import warp_dem as wd
 from benchmarks.bench_engine import LAWS, settling_box
 
 
-def run(device, law_name, graphs, n=3000, steps=600, force_mode="particle", dt=1e-6):
+def run(device, law_name, graphs, n=3000, steps=600, force_mode="particle", dt=1e-6, block_dim=None):
     model = settling_box(n, device, seed=1)
-    sim = wd.Simulator(model, LAWS[law_name](), dt=dt, check_interval=50, use_graphs=graphs, force_mode=force_mode)
+    sim = wd.Simulator(model, LAWS[law_name](), dt=dt, check_interval=50, use_graphs=graphs, force_mode=force_mode,
+                       force_block_dim=block_dim)
     try:
         sim.step(steps)
         err = ""
@@ -56,12 +57,12 @@ def main(argv=None):
         long = dict(steps=6000, dt=3e-6)
         xr, vr, rr, _, errc = run("cuda:0", law, True, **long)
         modes = rr > 3
-        for mode in ("contact", "balanced"):
-            xc, vc, rc, _, err = run("cuda:0", law, True, force_mode=mode, **long)
+        for mode, block in (("contact", None), ("balanced", None), ("particle", 64)):
+            xc, vc, rc, _, err = run("cuda:0", law, True, force_mode=mode, block_dim=block, **long)
             equal = np.array_equal(xr, xc) and np.array_equal(vr, vc) and rc == rr
             modes &= equal
             errc += err
-            print(f"{law:6s} force_mode {mode} == particle bitwise over {rr} rebuilds: {equal} "
+            print(f"{law:6s} force_mode {mode} (block {block or 256}) == particle bitwise over {rr} rebuilds: {equal} "
                   f"(max |dv| {np.abs(vc - vr).max():.2e} m/s)", flush=True)
         print(f"{law:6s} graphs==plain bitwise: {same}; rebuilds {rg}/{rp}; KE {keg:.4e}/{kep:.4e}; "
               f"max speed {np.linalg.norm(vg, axis=1).max():.3e} m/s; finite {np.isfinite(xg).all()} {errg} {errp}",

@@ -52,15 +52,17 @@ side() { if [ "$MPS" = 1 ]; then step "$@" > "$OUT/log_$RANDOM.txt" & else step 
 case "${1:-A}" in
 A)
   # Timed first, alone on the card; then the untimed runs side by side.
-  step 90 python benchmarks/bench_engine.py --sizes 27000,1000000 --laws hertz,elb \
-      --force-modes particle,contact,balanced --steps 200 --json "$OUT/bench_engine.json"
+  # MODE:THREADS: the force kernels' block size (Warp's default 256; 27,000 particles fill only 106 blocks
+  # of 256 on the 132 multiprocessors, and the force kernel's 100 registers per thread cap occupancy).
+  step 120 python benchmarks/bench_engine.py --sizes 27000,1000000 --laws hertz,elb \
+      --force-modes particle,contact,balanced,particle:64,balanced:64,contact:128 --steps 200 --json "$OUT/bench_engine.json"
   mps_on
   side 120 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
   # One process: the ELB batch settles the two packings (mu_r 0.1, 0.3) that the SJKR batch then loads;
   # study.json is rewritten after each batch.
-  side 440 $STUDY --st 0.3,0.75,1.0,1.5 --rolling 0.1,0.3 --skip-single --set slot_width=0.11 --out "$OUT/mu"
+  side 420 $STUDY --st 0.3,0.75,1.0,1.5 --rolling 0.1,0.3 --skip-single --set slot_width=0.11 --out "$OUT/mu"
   # SJKR 18e5 and Hertz still drain at 2.0 s: run them to 4 s for the final mass loss and the flow time.
-  side 440 $STUDY --st 0 --ced 18e5 --rolling 0.2 --end-time 4.0 --skip-single --set slot_width=0.11 \
+  side 420 $STUDY --st 0 --ced 18e5 --rolling 0.2 --end-time 4.0 --skip-single --set slot_width=0.11 \
       --out "$OUT/long"
   wait; mps_off; cat "$OUT"/log_*.txt 2>/dev/null; rm -f "$OUT"/log_*.txt
   ;;

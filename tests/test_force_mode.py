@@ -117,6 +117,21 @@ def test_force_mode_is_validated():
         wd.Simulator(settling_box(), wd.ContactLaw(), dt=1e-5, force_mode="pairs")
 
 
+@pytest.mark.parametrize("block_dim", [0, 48, 2048, 64.0, "128"])
+def test_force_block_dim_is_validated(block_dim):
+    with pytest.raises(ValueError, match=r"force_block_dim=.*multiple of 32 in \[32, 1024\]"):
+        wd.Simulator(settling_box(), wd.ContactLaw(), dt=1e-5, force_block_dim=block_dim)
+
+
+def test_force_block_dim_travels_with_the_checkpoint(tmp_path):
+    """The block size is a launch setting: it survives save/load, and an override replaces it."""
+    sim = wd.Simulator(settling_box(), wd.ContactLaw(), dt=1.5e-5, force_block_dim=64)
+    sim.step(20)
+    path = sim.save(tmp_path / "c.npz")
+    assert wd.Simulator.load(path, device="cpu").force_block_dim == 64
+    assert wd.Simulator.load(path, device="cpu", force_block_dim=None).force_block_dim is None
+
+
 def test_checkpoint_from_before_the_option_loads_in_either_mode(tmp_path):
     """A checkpoint whose config has no force_mode (written before the option) loads with the default or
     with force_mode="contact" given as an override, and both continue bitwise alike."""

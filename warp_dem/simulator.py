@@ -88,6 +88,9 @@ class Simulator:
             rebuild, so a warp's threads have about the same work in a polydisperse packing
             (:mod:`warp_dem.kernels.balance`) — bitwise the same forces, 5 B more per particle; not
             yet measured on a GPU.
+        force_block_dim: Threads per block of the force kernels, a multiple of 32 in [32, 1024], or
+            None (default: Warp's 256). A smaller block spreads a small scene over more of the GPU's
+            multiprocessors; each thread's arithmetic is unchanged, so the forces are bitwise the same.
         health_interval: Steps between device health checks (non-finite state, overlaps,
             bounds, energy; see :mod:`warp_dem.health`), >= 1; default ``check_interval``;
             0 disables them. Checks run inside the captured interval, with no host sync; a
@@ -121,7 +124,7 @@ class Simulator:
 
     def __init__(self, model: Model, law: ContactLaw, dt: float, gravity=(0.0, 0.0, -9.81), *, skin=None,
                  check_interval=50, pair_capacity=None, wall_slots=6, world_strength=None, use_graphs=True,
-                 force_mode="particle",
+                 force_mode="particle", force_block_dim=None,
                  health_interval=None, overlap_limit=DEFAULT_OVERLAP_LIMIT, energy_factor=DEFAULT_ENERGY_FACTOR,
                  bounds=None, initial_overlap_limit=DEFAULT_INITIAL_OVERLAP_LIMIT, failure_checkpoint=None,
                  time_step_check="refuse", impact_speed=None):
@@ -178,6 +181,10 @@ class Simulator:
         self.use_graphs = bool(use_graphs) and self.device.is_cuda
         require(force_mode in FORCE_MODES, "force_mode", force_mode, " or ".join(map(repr, FORCE_MODES)))
         self.force_mode = force_mode
+        require(force_block_dim is None or (_is_int(force_block_dim) and 32 <= force_block_dim <= 1024
+                                            and force_block_dim % 32 == 0), "force_block_dim", force_block_dim,
+                "None or a multiple of 32 in [32, 1024] threads")
+        self.force_block_dim = None if force_block_dim is None else int(force_block_dim)
         self.step_count = 0
         self.samplers: list[Sampler] = []
         self.monitors = []  # host callables run after every interval: monitor(sim)
@@ -360,16 +367,18 @@ class Simulator:
             slots = [c.slot_force, c.slot_torque, c.slot_flags]
             wp.launch(self._force_kernels["contact"], c.capacity, inputs=[
                 *particles, m.pair_table, m.material_count, self.world_strength, *scalars, self.x, self.v, self.w,
-                c.owner, c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots], device=self.device)
+                c.owner, c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots], device=self.device,
+                block_dim=self.force_block_dim)
             wp.launch(self._force_kernels["sum"], m.particle_count, inputs=[
                 *particles, m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal,
                 m.wall_cohesive, self.wall_theta, self.world_strength, *scalars, self.x, self.v, self.w,
                 self.wall_offset, self.wall_velocity, c.offset, c.count, *slots,
                 c.wall_slots, c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge,
                 self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum, self.bridge_events],
-                device=self.device)
+                device=self.device, block_dim=self.force_block_dim)
             return
-        wp.launch(self._force_kernels["particle"], m.particle_count, inputs=inputs, device=self.device)
+        wp.launch(self._force_kernels["particle"], m.particle_count, inputs=inputs, device=self.device,
+                  block_dim=self.force_block_dim)
 
     def _step_once(self, samplers=()):
         """One velocity-Verlet step, then the ``samplers`` due after it (device work only)."""
