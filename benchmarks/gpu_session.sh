@@ -80,6 +80,8 @@ C)
       --steps 2000 --force-mode contact --json "$OUT/profile_dd_contact.json"
   step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 \
       --steps 2000 --force-mode balanced --json "$OUT/profile_dd_balanced.json"
+  step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 \
+      --steps 2000 --force-mode balanced --force-block-dim 64 --json "$OUT/profile_dd_balanced64.json"
   step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --steps 2000 \
       --json "$OUT/profile_dd.json"
   ;;

@@ -108,7 +108,7 @@ def graph_step_time(model_args, law, steps, check_interval, force_mode="particle
     return float(np.median(samples)), sim.rebuild_count
 
 
-def drawdown_sim(device, preset, graphs, force_mode="particle", slot_width=None):
+def drawdown_sim(device, preset, graphs, force_mode="particle", slot_width=None, block_dim=None):
     """A flowing drawdown (gate open) of ``preset`` (``slot_width`` [m]: None keeps the preset's): returns
     (the Drawdown with its gate opening, its DrawdownConfig)."""
     from warp_dem.scenes import DrawdownConfig, build_drawdown
@@ -119,7 +119,7 @@ def drawdown_sim(device, preset, graphs, force_mode="particle", slot_width=None)
         kw["slot_width"] = slot_width
     config = DrawdownConfig(**kw)
     dd = build_drawdown(config, wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)),
-                        device=device, sim_options=dict(use_graphs=graphs, force_mode=force_mode))
+                        device=device, sim_options=dict(use_graphs=graphs, force_mode=force_mode, force_block_dim=block_dim))
     dd.open_gate()  # dd.step stops the gate once it has cleared the slot
     return dd, config
 
@@ -140,7 +140,7 @@ def report_rows(label, n, device, steps, rebuilds, kernels, graph_s):
 def profile_drawdown(args, device):
     """Kernel times of the flowing drawdown (plain launches), then its graph-replay step time."""
     dd, config = drawdown_sim(device, args.preset, graphs=False, force_mode=args.force_mode,
-                              slot_width=args.slot_width)
+                              slot_width=args.slot_width, block_dim=args.force_block_dim)
     dd.step(args.warmup)
     sim = dd.sim
     gate_moving = dd.gate_moving  # the timed steps below do not stop it: report it
@@ -153,7 +153,7 @@ def profile_drawdown(args, device):
     graph_s = float("nan")
     if device.is_cuda:
         dd, _ = drawdown_sim(device, args.preset, graphs=True, force_mode=args.force_mode,
-                             slot_width=args.slot_width)
+                             slot_width=args.slot_width, block_dim=args.force_block_dim)
         dd.step(args.warmup)
         sim = dd.sim
         wp.synchronize_device(device)
@@ -167,6 +167,7 @@ def profile_drawdown(args, device):
     row["config"] = config.to_dict()
     row["force_attribution"] = attribution
     row["gate_moving"] = gate_moving
+    row["force_mode"], row["force_block_dim"] = args.force_mode, args.force_block_dim
     return row
 
 
@@ -179,6 +180,8 @@ def main(argv=None):
     p.add_argument("--device", default=None)
     p.add_argument("--ncu", action="store_true", help="plain launches only, few steps (run under ncu)")
     p.add_argument("--force-mode", choices=wd.simulator.FORCE_MODES, default="particle", help="Simulator force_mode")
+    p.add_argument("--force-block-dim", type=int, default=None,
+                   help="drawdown: threads per block of the force kernels (default: Warp's 256)")
     p.add_argument("--scene", choices=("box", "drawdown"), default="box",
                    help="box: the bench_engine packing per size and law; drawdown: the flowing drawdown")
     p.add_argument("--preset", default="paper", help="drawdown preset (paper: 27,000 particles)")
