@@ -119,7 +119,8 @@ def drawdown_sim(device, preset, graphs, force_mode="particle", slot_width=None,
         kw["slot_width"] = slot_width
     config = DrawdownConfig(**kw)
     dd = build_drawdown(config, wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)),
-                        device=device, sim_options=dict(use_graphs=graphs, force_mode=force_mode, force_block_dim=block_dim))
+                        device=device,
+                        sim_options=dict(use_graphs=graphs, force_mode=force_mode, force_block_dim=block_dim))
     dd.open_gate()  # dd.step stops the gate once it has cleared the slot
     return dd, config
 
