@@ -68,7 +68,8 @@ A)
   ;;
 B)
   SA="python benchmarks/speed_accuracy.py --level drawdown --device cuda --preset paper --end-time 0.6 --out /tmp/warp_dem_sa"
-  step 520 $SA --only "ref jitter,CG 1.5,CG 2,f32 dt 10%,skin 0.1R,skin 0.4R"
+  # The noise floor (ref jitter) was measured on the H200 of 2026-12-13; the call fits the rest only.
+  step 525 $SA --only "CG 1.5,CG 2,f32 dt 10%,skin 0.1R,skin 0.4R"
   cp -r /tmp/warp_dem_sa "$OUT/sa"
   ;;
 C)
