@@ -15,10 +15,10 @@ import warp_dem as wd
 from benchmarks.bench_engine import LAWS, settling_box
 
 
-def run(device, law_name, graphs, n=3000, steps=600, force_mode="particle", dt=1e-6, block_dim=None):
+def run(device, law_name, graphs, n=3000, steps=600, force_mode="particle", dt=1e-6, block_dim=None, skin=None):
     model = settling_box(n, device, seed=1)
     sim = wd.Simulator(model, LAWS[law_name](), dt=dt, check_interval=50, use_graphs=graphs, force_mode=force_mode,
-                       force_block_dim=block_dim)
+                       force_block_dim=block_dim, skin=skin)
     try:
         sim.step(steps)
         err = ""
@@ -53,10 +53,11 @@ def main(argv=None):
         xp, vp, rp, kep, errp = run("cuda:0", law, False)
         same = np.array_equal(xg, xp) and np.array_equal(vg, vp)
         # The force modes over many rebuilds inside the captured graph (the lists, owners and thread
-        # order are rewritten in the conditional node): 6000 steps of 3 us, the column settling.
-        long = dict(steps=6000, dt=3e-6)
+        # order are rewritten in the conditional node): 6000 steps of 3 us, the column settling. The thin
+        # skin (0.02 R) makes the bridges' column, which barely moves, rebuild too (~60 times; 1 at 0.2 R).
+        long = dict(steps=6000, dt=3e-6, skin=2e-5)
         xr, vr, rr, _, errc = run("cuda:0", law, True, **long)
-        modes = rr > 3
+        modes = rr > 3  # else the in-graph rebuilds were not exercised: a failure
         for mode, block in (("contact", None), ("balanced", None), ("particle", 64)):
             xc, vc, rc, _, err = run("cuda:0", law, True, force_mode=mode, block_dim=block, **long)
             equal = np.array_equal(xr, xc) and np.array_equal(vr, vc) and rc == rr

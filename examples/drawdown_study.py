@@ -134,11 +134,14 @@ def run(args):
 
     wp.config.quiet = True
     from warp_dem.scenes.batch import drawdown_runner
+    from warp_dem.scenes.drawdown import SCENE_SIM_OPTIONS
 
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     over, elb, sjkr = build_cases(args)
+    sim_options = {"force_mode": args.force_mode} if args.force_mode else None
     record = {"device": str(wp.get_device(args.device)), "warp": wp.__version__, "overrides": over,
+              "force_mode": args.force_mode or SCENE_SIM_OPTIONS["force_mode"],
               "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "batches": [], "cases": []}
 
     def save():
@@ -152,7 +155,7 @@ def run(args):
         single = Case(model="elb", surface_tension=1.8, rolling_friction=0.2, preset=(elb or sjkr)[0].preset,
                       overrides=over)
         t0 = time.perf_counter()
-        res = drawdown_runner([single], args.device)[0]
+        res = drawdown_runner([single], args.device, sim_options)[0]
         wall = time.perf_counter() - t0
         if isinstance(res, Exception):
             raise res
@@ -164,7 +167,7 @@ def run(args):
         if not cases:
             continue
         t0 = time.perf_counter()
-        results = drawdown_runner(cases, args.device)
+        results = drawdown_runner(cases, args.device, sim_options)
         wall = time.perf_counter() - t0
         record["batches"].append({"model": name, "cases": len(cases), "wall_time_s": wall})
         for case, res in zip(cases, results):
@@ -460,6 +463,8 @@ def make_parser():
     r.add_argument("--sjkr-area", default=SJKR_AREA, choices=("paper", "intersection"),
                    help="SJKR contact-area rule (default: the one that reproduces the study)")
     r.add_argument("--skip-single", action="store_true", help="skip the single-case timing")
+    r.add_argument("--force-mode", default=None, choices=("particle", "contact", "balanced"),
+                   help="Simulator force_mode (default: the scene's, contact); bitwise the same results")
     r.add_argument("--smoke", action="store_true", help="tiny CPU check of the pipeline")
     r.add_argument("--set", action="append", default=[], metavar="NAME=V1[,V2...]",
                    help="DrawdownConfig override for every case (repeatable; several values, a,b or "

@@ -97,6 +97,37 @@ def test_contact_mode_in_the_drawdown_with_moving_mesh_walls(tmp_path):
     assert_order_is_current(runs[2])
 
 
+def test_drawdown_scenes_default_to_the_contact_mode(tmp_path, monkeypatch):
+    """The scenes run one thread per contact unless sim_options says otherwise (the single scene, the
+    batch, and the sweep runner that builds batches)."""
+    from warp_dem.scenes import DrawdownConfig, build_drawdown, build_drawdown_batch
+    from warp_dem.scenes.batch import drawdown_runner
+    from warp_dem.sweep import Case
+
+    config = DrawdownConfig(coarse_graining=2.5, particle_count=600, settle_max_time=0.05, settle_min_time=0.02,
+                            relax_time=0.005, cache_dir=str(tmp_path), settle_law="hertz", end_time=0.01,
+                            stop_min_time=0.005)
+    law = wd.ContactLaw(rolling=True)
+    assert build_drawdown(config, law, device="cpu").sim.force_mode == "contact"
+    assert build_drawdown(config, law, device="cpu", sim_options=dict(force_mode="particle")).sim.force_mode == \
+        "particle"
+    assert build_drawdown_batch([config, config], [law, law], device="cpu").sim.force_mode == "contact"
+    case = Case(model="hertz", rolling_friction=0.2, preset="quick",
+                overrides=dict(particle_count=600, settle_max_time=0.05, settle_min_time=0.02, relax_time=0.005,
+                               cache_dir=str(tmp_path), settle_law="hertz", end_time=0.01, stop_min_time=0.005))
+    seen = []
+    original = wd.Simulator.__init__
+
+    def spy(self, *a, **kw):
+        seen.append(kw.get("force_mode"))
+        original(self, *a, **kw)
+
+    monkeypatch.setattr(wd.Simulator, "__init__", spy)
+    results = drawdown_runner([case], "cpu", {"force_mode": "balanced"})
+    assert not isinstance(results[0], Exception), results[0]
+    assert seen and set(seen) == {"balanced"}
+
+
 @pytest.mark.parametrize("mode", ["contact", "balanced"])
 def test_force_mode_checkpoint_round_trip(tmp_path, mode):
     law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))

@@ -59,6 +59,7 @@ from ..model import NUMPY_TYPES, PAIR_COLUMNS
 from ..simulator import Simulator
 from .drawdown import (
     PRESETS,
+    SCENE_SIM_OPTIONS,
     DrawdownConfig,
     RunInfo,
     _regions,
@@ -500,7 +501,7 @@ def _batch_sim(model, laws, dt, sim_options, bounds=None):
     strength = None
     if laws[0].cohesion is not None:
         strength = np.array([law.cohesion.strength for law in laws], dtype=np.float64)
-    opts = dict(check_interval=100, bounds=bounds)  # as drawdown._make_sim
+    opts = dict(SCENE_SIM_OPTIONS, bounds=bounds)
     opts.update(sim_options or {})
     return Simulator(model, laws[0], dt, (0.0, 0.0, -9.81), world_strength=strength, **opts)
 
@@ -718,8 +719,9 @@ def _result_dict(res: BatchWorldResult, law, config, build_s, batch_wall_s) -> d
     return out
 
 
-def drawdown_runner(cases, device) -> list:
+def drawdown_runner(cases, device, sim_options=None) -> list:
     """Sweep runner (``runner(cases, device) -> list``, see :mod:`warp_dem.sweep`): cases as worlds of one model.
+    ``sim_options``: as for :func:`build_drawdown_batch` (e.g. ``{"force_mode": "particle"}``).
 
     The cases are grouped by what a batch must share (geometry, time step, law structure,
     precision; see :func:`check_batch`); each group is one :func:`build_drawdown_batch` and one
@@ -743,7 +745,7 @@ def drawdown_runner(cases, device) -> list:
     for (_, _, precision), members in groups.items():
         t0 = _time.perf_counter()
         batch = build_drawdown_batch([m[1] for m in members], [m[2] for m in members], device=device,
-                                     precision=precision)
+                                     precision=precision, sim_options=sim_options)
         build_s = _time.perf_counter() - t0
         results = batch.run()
         batch_s = _time.perf_counter() - t0

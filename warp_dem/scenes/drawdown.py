@@ -507,6 +507,13 @@ def _regions(config, upper_height):
     return upper, lower
 
 
+#: Simulator options of the drawdown scenes (``sim_options`` entries replace them). One thread per contact
+#: (``force_mode="contact"``): in the flowing paper-scale drawdown its force step took 67 us against 136 us
+#: for the per-particle gather on an H100 (benchmarks/RESULTS.md), whose warps wait for their busiest
+#: thread in a polydisperse packing and for the mesh-wall queries; bitwise the same results.
+SCENE_SIM_OPTIONS = {"check_interval": 100, "force_mode": "contact"}
+
+
 def _make_sim(config, law, positions, radii, upper_height, device, precision, sim_options):
     builder = ModelBuilder()
     builder.add_particles(positions, radii, config.particle_material())
@@ -515,7 +522,7 @@ def _make_sim(config, law, positions, radii, upper_height, device, precision, si
     for name, verts, tris in drawdown_walls(config, upper_height):
         walls[name] = builder.add_mesh_wall(verts, tris, wall_mat, cohesive=config.wall_cohesion, name=name)
     model = builder.finalize(device=device, precision=precision)
-    opts = dict(check_interval=100, bounds=scene_bounds(config, upper_height))
+    opts = dict(SCENE_SIM_OPTIONS, bounds=scene_bounds(config, upper_height))
     opts.update(sim_options or {})
     sim = Simulator(model, law, config.time_step, (0.0, 0.0, -9.81), **opts)
     return model, sim, walls
