@@ -20,8 +20,9 @@
 # C: the flowing-drawdown profile after the gate has stopped in the three force modes, then the window
 #    of the H200's profile (120 mm, gate still moving). The 64-case batch (15-30 min) fits no single
 #    call: its rate is in RESULTS.md.
-# D: (after A-C of the H100 session) the check with ELB rebuilding in the graph, then the drawdown scenes'
-#    new default force mode (contact) against the per-particle gather end to end, and the study's batch rate.
+# D: (after A-C of the H100 session) the check with ELB rebuilding in the graph, the engine and the flowing
+#    drawdown after the launch fusions, then the drawdown scenes' new default force mode (contact) against
+#    the per-particle gather end to end.
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/warp_dem_out}
@@ -89,13 +90,16 @@ C)
       --json "$OUT/profile_dd.json"
   ;;
 D)
-  step 90 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
+  step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
+  # After fusing the wall motion into kick_drift and, in the contact mode, the second kick into the sum.
+  step 70 python benchmarks/bench_engine.py --sizes 27000,1000000 --laws hertz,elb \
+      --force-modes particle,contact,particle:64 --steps 200 --json "$OUT/bench_engine.json"
+  step 45 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 \
+      --steps 2000 --force-mode contact --json "$OUT/profile_dd_contact.json"
   # The force mode on the real scene: the single case (end to end, settling its packing) and a 3-world
   # batch, first in the scenes' default (contact), then with the packings cached in the per-particle gather.
-  step 150 $STUDY --st 1.8 --ced '' --rolling 0.1,0.2,0.3 --out "$OUT/contact"
+  step 130 $STUDY --st 1.8 --ced '' --rolling 0.1,0.2,0.3 --out "$OUT/contact"
   step 150 $STUDY --st 1.8 --ced '' --rolling 0.1,0.2,0.3 --force-mode particle --out "$OUT/particle"
-  # The mu_r 0.2 study in the contact mode: the batch rate (cases per hour) of the scene default.
-  step 300 $STUDY --rolling 0.2 --skip-single --out "$OUT/study02"
   ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).

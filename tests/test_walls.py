@@ -87,6 +87,25 @@ def test_moving_wall_pushes_particle(e):
     assert sim.wall_offsets()[0, 0] == pytest.approx(u * sim.time, rel=1e-5)
 
 
+@pytest.mark.parametrize("force_mode", ["particle", "contact"])
+def test_every_wall_moves_when_walls_outnumber_particles(force_mode):
+    """The walls move in the integrator's launch (one thread per particle or wall, whichever is more):
+    with one particle and four moving walls each wall is displaced by its own u t (float64 sums of
+    1000 equal increments: 1e-9 relative)."""
+    mat = material()
+    b = wd.ModelBuilder()
+    b.add_particle((0.0, 0.0, 0.0), RADIUS, mat)
+    speeds = [0.1, 0.2, 0.3, 0.4]
+    for k, u in enumerate(speeds):
+        b.add_plane((0, 0, -10 * RADIUS - k * 1e-3), (0, 0, 1), mat, velocity=(u, 0, 0))
+    sim = wd.Simulator(b.finalize("cpu", precision="float64"), wd.ContactLaw(), dt=1e-6, gravity=NO_GRAVITY,
+                       force_mode=force_mode)
+    sim.step(1000)
+    assert sim.model.wall_count == 4 > sim.model.particle_count
+    np.testing.assert_allclose(sim.wall_offsets()[:, 0], np.array(speeds) * sim.time, rtol=1e-9)
+    assert sim.step_count == int(sim.step_counter.numpy()[0]) == 1000  # the device step count (recorders)
+
+
 def test_wall_friction_and_restitution_from_wall_material():
     """Particle-wall contacts use the wall material's friction and restitution."""
     particle = material(friction=0.5, restitution=0.9)

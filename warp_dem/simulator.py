@@ -81,16 +81,19 @@ class Simulator:
         use_graphs: Capture intervals as CUDA graphs on CUDA devices (default True).
         force_mode: ``"particle"`` (default): one thread per particle gathers all its contacts.
             ``"contact"``: one thread per directed contact evaluates it, then one thread per particle
-            sums the results in list order — bitwise the same forces, more threads in flight, 32 B
-            more per contact slot (float32); on an H200 10% (ELB) and 4% (Hertz) faster than the
-            default at 27,000 particles and 3-8% slower at 1M (benchmarks/RESULTS.md). ``"balanced"``: the default's
-            gather, with the particles of each tile of 256 regrouped by listed-pair count after every
-            rebuild, so a warp's threads have about the same work in a polydisperse packing
-            (:mod:`warp_dem.kernels.balance`) — bitwise the same forces, 5 B more per particle; not
-            yet measured on a GPU.
+            sums the results in list order and applies the step's second half kick — bitwise the same
+            forces, more threads in flight, 32 B more per contact slot (float32). On an H100 it halves
+            the step of the flowing paper-scale drawdown (67 against 136 us: the gather's warps wait for
+            their busiest thread in a polydisperse packing), so the drawdown scenes use it; it is 10%
+            faster on a 27,000-sphere lattice and 5-10% slower at 1M (benchmarks/RESULTS.md).
+            ``"balanced"``: the default's gather, with the particles of each tile of 256 regrouped by
+            listed-pair count after every rebuild, so a warp's threads have about the same work
+            (:mod:`warp_dem.kernels.balance`) — bitwise the same forces, 5 B more per particle; 14%
+            faster than the default on the flowing drawdown, slower than the contact mode.
         force_block_dim: Threads per block of the force kernels, a multiple of 32 in [32, 1024], or
-            None (default: Warp's 256). A smaller block spreads a small scene over more of the GPU's
-            multiprocessors; each thread's arithmetic is unchanged, so the forces are bitwise the same.
+            None (default: Warp's 256). Each thread's arithmetic is unchanged, so the forces are bitwise
+            the same. 64 makes the particle mode 4-10% faster at 1M particles on an H100 (more resident
+            warps for its register-heavy kernel); it changes nothing at 27,000.
         health_interval: Steps between device health checks (non-finite state, overlaps,
             bounds, energy; see :mod:`warp_dem.health`), >= 1; default ``check_interval``;
             0 disables them. Checks run inside the captured interval, with no host sync; a
@@ -277,7 +280,7 @@ class Simulator:
         key = law.kernel_key()
         self._force_kernels = make_force_kernels(scalar, key)
         self._list_kernel, self._carry_kernel, self._wall_kernel = make_detection_kernels(scalar, key)
-        self._kick_drift, self._kick, self._advance_walls = make_integrators(scalar)
+        self._kick_drift, self._kick = make_integrators(scalar)
         self._last_status = np.zeros(STATUS_SIZE, dtype=np.int32)
 
         self._rebuild()
@@ -346,8 +349,12 @@ class Simulator:
         wp.launch(self._force_kernels["owners"], self.model.particle_count, inputs=[c.offset, c.count, c.owner],
                   device=self.device)
 
-    def _compute_forces(self, dt=None):
-        """Contact forces and torques at the current state; history advances by ``dt`` (default self.dt)."""
+    def _compute_forces(self, dt=None, kick=False):
+        """Contact forces and torques at the current state; history advances by ``dt`` (default self.dt).
+
+        With ``kick`` the contact mode also applies the step's second half kick in its sum pass and
+        returns True; the other modes return False (the caller launches the kick).
+        """
         m, c = self.model, self.contacts
         inputs = [
             m.particle_radius, m.particle_mass, m.particle_material, m.particle_world, self.particle_liquid,
@@ -374,11 +381,13 @@ class Simulator:
                 m.wall_cohesive, self.wall_theta, self.world_strength, *scalars, self.x, self.v, self.w,
                 self.wall_offset, self.wall_velocity, c.offset, c.count, *slots,
                 c.wall_slots, c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge,
-                self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum, self.bridge_events],
+                self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum, self.bridge_events,
+                int(kick), m.particle_inv_mass, m.particle_inv_inertia, self._vec3(*self.gravity), self.step_counter],
                 device=self.device, block_dim=self.force_block_dim)
-            return
+            return bool(kick)
         wp.launch(self._force_kernels["particle"], m.particle_count, inputs=inputs, device=self.device,
                   block_dim=self.force_block_dim)
+        return False
 
     def _step_once(self, samplers=()):
         """One velocity-Verlet step, then the ``samplers`` due after it (device work only)."""
@@ -386,18 +395,15 @@ class Simulator:
         g = self._vec3(*self.gravity)
         dt = self._scalar(self.dt)
         half_skin = self._scalar(0.5 * self.skin)
-        wp.launch(self._kick_drift, m.particle_count,
+        wp.launch(self._kick_drift, max(m.particle_count, m.wall_count),
                   inputs=[m.particle_inv_mass, m.particle_inv_inertia, g, dt, half_skin, self.x, self.v, self.w,
-                          self.force, self.torque, self.x_ref, self.x_carry, self.rebuild_flag], device=self.device)
-        if m.wall_count:
-            wp.launch(self._advance_walls, m.wall_count,
-                      inputs=[dt, half_skin, self.wall_velocity, self.wall_offset, self.wall_offset_ref,
-                              self.rebuild_flag], device=self.device)
+                          self.force, self.torque, self.x_ref, self.x_carry, m.wall_count, self.wall_velocity,
+                          self.wall_offset, self.wall_offset_ref, self.rebuild_flag], device=self.device)
         wp.capture_if(self.rebuild_flag, on_true=self._rebuild)
-        self._compute_forces()
-        wp.launch(self._kick, m.particle_count,
-                  inputs=[m.particle_inv_mass, m.particle_inv_inertia, g, dt, self.v, self.w, self.force,
-                          self.torque, self.step_counter], device=self.device)
+        if not self._compute_forces(kick=True):
+            wp.launch(self._kick, m.particle_count,
+                      inputs=[m.particle_inv_mass, m.particle_inv_inertia, g, dt, self.v, self.w, self.force,
+                              self.torque, self.step_counter], device=self.device)
         for sampler in samplers:
             sampler.callback()
 

@@ -12,6 +12,7 @@ import warp as wp
 
 from ..model import PAIR_BETA, PAIR_COLUMNS, PAIR_E, PAIR_G, PAIR_MU, PAIR_MU_R, vec3_type
 from .cohesion import make_cohesion
+from .integrate import make_kick
 from .terms import make_terms
 from .walls import make_wall_geometry
 
@@ -36,6 +37,7 @@ def make_force_kernels(scalar, law_key: tuple):
     t = make_terms(scalar)
     _pair_range, _wall_range, pair_attraction, wall_attraction = make_cohesion(scalar, kind, area, viscous, capped)
     wall_distance = make_wall_geometry(scalar)
+    kick_particle = make_kick(scalar)
     has_bridges = kind == "elb"
     zero = scalar(0.0)
     zero3 = vec3(zero, zero, zero)
@@ -384,8 +386,16 @@ def make_force_kernels(scalar, law_key: tuple):
         bridge_count_out: wp.array(dtype=wp.int32),
         force_sum_out: wp.array(dtype=scalar),
         bridge_events: wp.array(dtype=wp.int32),
+        # The step's second half kick, fused (kick != 0): the particle's own velocity is read only by
+        # its own thread here, so it can be updated in place (the pair pass has read every velocity).
+        kick: wp.int32,
+        particle_inv_mass: wp.array(dtype=scalar),
+        particle_inv_inertia: wp.array(dtype=scalar),
+        gravity: vec3,
+        step_counter: wp.array(dtype=wp.int32),
     ):
-        """Contact mode, pass 2: one thread per particle sums its slots in list order, then its walls.
+        """Contact mode, pass 2: one thread per particle sums its slots in list order, then its walls;
+        with ``kick`` it then applies the step's second half kick (as the ``kick`` kernel, at ``dt``).
 
         The same values added in the same order as :func:`compute_forces`: the results are bitwise equal.
         """
@@ -412,6 +422,11 @@ def make_force_kernels(scalar, law_key: tuple):
                         wall_cohesive, wall_theta, v_in, w_in, wall_offset, wall_velocity, wall_slots, wall_slot_wall,
                         wall_spring, wall_roll, wall_bridge, bridge_events, force_out, torque_out, touch_count_out,
                         bridge_count_out, force_sum_out)
+        if kick != 0:
+            if i == 0:
+                step_counter[0] = step_counter[0] + 1
+            kick_particle(i, particle_inv_mass[i], particle_inv_inertia[i], gravity, dt, force_out[i], torque_out[i],
+                          v_in, w_in)
 
     @wp.kernel(module="unique", enable_backward=False)
     def write_owners(contact_offset: wp.array(dtype=wp.int32), contact_count: wp.array(dtype=wp.int32),

@@ -8,11 +8,29 @@ from ..model import vec3_type
 
 
 @functools.cache
+def make_kick(scalar):
+    """The second half kick of one particle as a ``wp.func`` (shared by :func:`make_integrators`' ``kick``
+    and the contact mode's force sum, which applies it to the force it has just summed)."""
+    vec3 = vec3_type(scalar)
+    half = scalar(0.5)
+
+    @wp.func
+    def kick_particle(i: int, inv_mass: scalar, inv_inertia: scalar, gravity: vec3, dt: scalar, force: vec3,
+                      torque: vec3, v: wp.array(dtype=vec3), w: wp.array(dtype=vec3)):
+        """v(t+dt) = v(t+dt/2) + dt/2 a(t+dt), w likewise, for particle ``i``."""
+        v[i] = v[i] + (half * dt) * (force * inv_mass + gravity)
+        w[i] = w[i] + (half * dt * inv_inertia) * torque
+
+    return kick_particle
+
+
+@functools.cache
 def make_integrators(scalar):
-    """Build (kick_drift, kick, advance_walls) kernels for ``scalar``."""
+    """Build (kick_drift, kick) kernels for ``scalar``."""
     vec3 = vec3_type(scalar)
     half = scalar(0.5)
     compensated = scalar == wp.float32
+    kick_particle = make_kick(scalar)
 
     @wp.kernel(module="unique", enable_backward=False)
     def kick_drift(
@@ -30,16 +48,30 @@ def make_integrators(scalar):
         torque_in: wp.array(dtype=vec3),
         x_ref: wp.array(dtype=vec3),
         x_carry: wp.array(dtype=vec3),
+        # Walls in/out:
+        wall_count: wp.int32,
+        wall_velocity: wp.array(dtype=vec3),
+        wall_offset: wp.array(dtype=vec3),
+        wall_offset_ref: wp.array(dtype=vec3),
         # Out:
         rebuild_flag: wp.array(dtype=wp.int32),
     ):
         """v(t+dt/2) = v + dt/2 a(t); x(t+dt) = x + dt v(t+dt/2); flag a rebuild past half the skin.
+        Thread k < ``wall_count`` also moves wall k by its prescribed velocity (one launch instead of two:
+        at small particle counts a step is bound by its launches). Launch max(particles, walls) threads.
 
         In float32 the position update is compensated (Kahan): ``x_carry`` keeps the part of
         dt v that did not fit into x, so a slow particle (|v| dt below half the spacing of float32
         numbers at |x|) still moves instead of freezing while its velocity stays non-zero.
         """
         i = wp.tid()
+        if i < wall_count:
+            offset = wall_offset[i] + dt * wall_velocity[i]
+            wall_offset[i] = offset
+            if wp.length(offset - wall_offset_ref[i]) > half_skin:
+                rebuild_flag[0] = 1
+        if i >= x.shape[0]:
+            return
         v_half = v[i] + (half * dt) * (force_in[i] * particle_inv_mass[i] + gravity)
         x_old = x[i]
         x_new = x_old + dt * v_half
@@ -69,23 +101,6 @@ def make_integrators(scalar):
         i = wp.tid()
         if i == 0:
             step_counter[0] = step_counter[0] + 1
-        v[i] = v[i] + (half * dt) * (force_in[i] * particle_inv_mass[i] + gravity)
-        w[i] = w[i] + (half * dt * particle_inv_inertia[i]) * torque_in[i]
+        kick_particle(i, particle_inv_mass[i], particle_inv_inertia[i], gravity, dt, force_in[i], torque_in[i], v, w)
 
-    @wp.kernel(module="unique", enable_backward=False)
-    def advance_walls(
-        dt: scalar,
-        half_skin: scalar,
-        wall_velocity: wp.array(dtype=vec3),
-        wall_offset: wp.array(dtype=vec3),
-        wall_offset_ref: wp.array(dtype=vec3),
-        rebuild_flag: wp.array(dtype=wp.int32),
-    ):
-        """Move every wall by its prescribed translation velocity."""
-        k = wp.tid()
-        offset = wall_offset[k] + dt * wall_velocity[k]
-        wall_offset[k] = offset
-        if wp.length(offset - wall_offset_ref[k]) > half_skin:
-            rebuild_flag[0] = 1
-
-    return kick_drift, kick, advance_walls
+    return kick_drift, kick
