@@ -99,7 +99,7 @@ D)
   # The force mode on the real scene: the single case (end to end, settling its packing) and a 3-world
   # batch, first in the scenes' default (contact), then with the packings cached in the per-particle gather.
   step 130 $STUDY --st 1.8 --ced '' --rolling 0.1,0.2,0.3 --out "$OUT/contact"
-  step 150 $STUDY --st 1.8 --ced '' --rolling 0.1,0.2,0.3 --force-mode particle --out "$OUT/particle"
+  step 150 $STUDY --st 1.8 --ced '' --rolling 0.1,0.2,0.3 --force-mode particle --out "$OUT/particle"  # if time is left
   ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).
