@@ -77,7 +77,7 @@ B)
   ;;
 C)
   step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 \
-      --steps 2000 --json "$OUT/profile_dd_flow.json"   # after the gate has stopped (it moves for 9,600 steps)
+      --steps 2000 --force-mode particle --json "$OUT/profile_dd_flow.json"   # after the gate has stopped (it moves for 9,600 steps)
   # The polydisperse packing fills a warp unevenly (max/mean listed pairs ~2, against 1.01 in the lattice
   # of bench_engine), which the per-particle gather pays; the contact and balanced modes avoid it.
   step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 \
@@ -87,7 +87,7 @@ C)
   step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 \
       --steps 2000 --force-mode balanced --force-block-dim 64 --json "$OUT/profile_dd_balanced64.json"
   step 80 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --steps 2000 \
-      --json "$OUT/profile_dd.json"
+      --force-mode particle --json "$OUT/profile_dd.json"
   ;;
 D)
   step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck"

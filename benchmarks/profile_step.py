@@ -108,7 +108,7 @@ def graph_step_time(model_args, law, steps, check_interval, force_mode="particle
     return float(np.median(samples)), sim.rebuild_count
 
 
-def drawdown_sim(device, preset, graphs, force_mode="particle", slot_width=None, block_dim=None):
+def drawdown_sim(device, preset, graphs, force_mode="contact", slot_width=None, block_dim=None):
     """A flowing drawdown (gate open) of ``preset`` (``slot_width`` [m]: None keeps the preset's): returns
     (the Drawdown with its gate opening, its DrawdownConfig)."""
     from warp_dem.scenes import DrawdownConfig, build_drawdown
@@ -180,7 +180,8 @@ def main(argv=None):
     p.add_argument("--check-interval", type=int, default=50)
     p.add_argument("--device", default=None)
     p.add_argument("--ncu", action="store_true", help="plain launches only, few steps (run under ncu)")
-    p.add_argument("--force-mode", choices=wd.simulator.FORCE_MODES, default="particle", help="Simulator force_mode")
+    p.add_argument("--force-mode", choices=wd.simulator.FORCE_MODES, default=None,
+                   help="Simulator force_mode (default: the scene's: particle for the box, contact for the drawdown)")
     p.add_argument("--force-block-dim", type=int, default=None,
                    help="drawdown: threads per block of the force kernels (default: Warp's 256)")
     p.add_argument("--scene", choices=("box", "drawdown"), default="box",
@@ -191,6 +192,10 @@ def main(argv=None):
     p.add_argument("--warmup", type=int, default=3000, help="drawdown: steps after gate opening before timing")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
+    if args.force_mode is None:
+        from warp_dem.scenes.drawdown import SCENE_SIM_OPTIONS
+
+        args.force_mode = SCENE_SIM_OPTIONS["force_mode"] if args.scene == "drawdown" else "particle"
     wp.config.quiet = True
     if hasattr(wp, "LOG_WARNING"):
         wp.config.log_level = wp.LOG_WARNING

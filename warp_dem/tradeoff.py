@@ -785,7 +785,9 @@ def build_variant_drawdown(config, law, packing, variant: Variant, *, device="cp
     for name, verts, tris in drawdown_walls(cfg, packing["upper_height"]):
         walls[name] = b.add_mesh_wall(verts, tris, wall_mat, cohesive=cfg.wall_cohesion, name=name)
     model = b.finalize(device=device, precision=variant.precision)
-    opts = dict(check_interval=100)
+    # The particle force mode, as when the stored speed-accuracy rows were timed (the scenes have run the
+    # contact mode since; either gives the same bits, so only the run times would change).
+    opts = dict(check_interval=100, force_mode="particle")
     opts.update(sim_options or {})
     opts["skin"] = variant.skin_factor * float(np.mean(packing["radii"]))
     run_law = cfg.scaled_law(law)
