@@ -5,24 +5,22 @@
 # /tmp/warp_dem_packings, which survives between calls while the machine stays warm.
 #
 #   device run, carry [".device/warp2"]:
-#     bash .device/warp1/setup.sh && export PYTHONPATH=/tmp/site:$PWD && bash benchmarks/gpu_session.sh A 560
+#     bash .device/warp1/setup.sh && export PYTHONPATH=/tmp/site:$PWD && bash benchmarks/gpu_session.sh D 540
 #   next call (machine still warm, nothing carried):
-#     export PYTHONPATH=/tmp/site:$PWD && bash benchmarks/gpu_session.sh B [SECONDS]
+#     export PYTHONPATH=/tmp/site:$PWD && bash benchmarks/gpu_session.sh PART [SECONDS]
 #
-# Parts A-C of 2026-12-13 (afternoon) ran (benchmarks/RESULTS.md, H200 section). What is left, one part
-# per call:
-# A: the engine benchmark in three force modes (alone on the card), then side by side under MPS the full
-#    correctness check, the 18 study runs still missing at the calibrated 110 mm slot (mu_r 0.1 and 0.3
-#    for ELB ST 0.3-1.5 and every SJKR CED), and SJKR 18e5 and Hertz run to 4 s (they still drain at
-#    2 s). Give it 560 s: `gpu_session.sh A 560`.
-# B: paper-scale speed-accuracy, the axes the call limit cut: coarse graining, skin, f32 at 10% T_R
-#    (the reference is rerun: stored variants are keyed by the device).
-# C: the flowing-drawdown profile after the gate has stopped in the three force modes, then the window
-#    of the H200's profile (120 mm, gate still moving). The 64-case batch (15-30 min) fits no single
-#    call: its rate is in RESULTS.md.
-# D: (after A-C of the H100 session) the check with ELB rebuilding in the graph, the engine and the flowing
-#    drawdown after the launch fusions, then the drawdown scenes' new default force mode (contact) against
-#    the per-particle gather end to end.
+# Parts A-C ran twice on 2026-12-13: on an H200 (tree 4296aa7) and on an H100 (tree 6674f9e; RESULTS.md,
+# "H100 session 2"); they stay here to rerun on another card or tree. What is left: part D.
+# A: the engine benchmark in six force-mode / block-size variants (alone on the card), then side by side
+#    under MPS the correctness check, the 18 study runs at 110 mm for mu_r 0.1 and 0.3 (ELB ST 0.3-1.5
+#    and every SJKR CED), and SJKR 18e5 and Hertz run to 4 s. 560 s.
+# B: paper-scale speed-accuracy: coarse graining, skin, f32 at 10% T_R (the reference is rerun: stored
+#    variants are keyed by the device). 545 s.
+# C: the flowing-drawdown profile after the gate has stopped in the force modes, then the window of the
+#    H200's profile (120 mm, gate still moving). The 64-case batch (15-30 min) fits no single call.
+# D: the check with ELB rebuilding in the graph and the launch fusions (walls in kick_drift, the second
+#    kick in the contact mode's sum), the engine and the flowing drawdown after them, then the drawdown
+#    scenes' default force mode (contact) against the per-particle gather end to end. Not yet run.
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/warp_dem_out}
