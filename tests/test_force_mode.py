@@ -53,8 +53,45 @@ def test_contact_and_balanced_modes_are_bitwise_the_particle_mode(law):
     assert sims[0].particle_order.shape[0] == 0 and sims[2].particle_order.shape[0] == sims[2].model.particle_count
     assert not np.array_equal(sims[2].particle_order.numpy(), np.arange(sims[2].model.particle_count))  # regrouped
     assert_order_is_current(sims[2])
+    assert_mirrors_are_current(sims[1])
     assert_same(sims[0], sims[1])
     assert_same(sims[0], sims[2])
+
+
+def assert_mirrors_are_current(sim):
+    """Contact mode: every used slot (i, j) has a mirror, the slot (j, i) of the same pair, in the current
+    lists (a stale or missing mirror would fall back to evaluating both directions: same forces)."""
+    c = sim.contacts
+    n = sim.model.particle_count
+    offset, count = c.offset.numpy()[:n], c.count.numpy()[:n]
+    neighbor, owner, mirror = c.neighbor.numpy(), c.owner.numpy(), c.mirror.numpy()
+    used = np.concatenate([np.arange(o, o + k) for o, k in zip(offset, count)])
+    assert used.size > n  # several contacts per particle
+    m = mirror[used]
+    assert np.all(m >= 0)
+    assert np.array_equal(owner[m], neighbor[used]) and np.array_equal(neighbor[m], owner[used])
+    assert np.array_equal(mirror[m], used)
+
+
+def test_contact_mode_without_mirrors_evaluates_both_directions():
+    """With the mirrors cleared (-1) every slot evaluates its own direction: still bitwise the default's
+    results, and still the same after the next rebuild restores the mirrors."""
+    law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
+    ref = wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode="particle")
+    sim = wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode="contact")
+    for s in (ref, sim):
+        s.step(300)
+    sim.contacts.mirror.fill_(-1)
+    rebuilds = sim.rebuild_count
+    sim.step(5)
+    ref.step(5)
+    assert sim.rebuild_count == rebuilds  # the cleared mirrors were used
+    assert_same(ref, sim)
+    sim.step(600)
+    ref.step(600)
+    assert sim.rebuild_count > rebuilds
+    assert_mirrors_are_current(sim)
+    assert_same(ref, sim)
 
 
 def test_balanced_order_groups_each_tile_by_listed_pairs():

@@ -25,7 +25,7 @@ class ContactBuffers:
         spring: Tangential spring displacement [m], shape [capacity] vec3.
         roll: Rolling spring torque [N m], shape [capacity] vec3 (rolling only).
         bridge: Liquid-bridge state (1 alive), shape [capacity] int32 (ELB only).
-        owner, slot_force, slot_torque, slot_flags: Per-slot buffers of the contact force mode
+        owner, mirror, slot_force, slot_torque, slot_flags: Per-slot buffers of the contact force mode
             (``slot_buffers=True``; shape [capacity], else one-element placeholders).
         wall_*: The same per wall slot, shape [N * wall_slots].
     """
@@ -61,6 +61,7 @@ class ContactBuffers:
         # recomputed every step, owners after every rebuild or growth).
         size = cap if self.slot_buffers else 1
         self.owner = wp.full(size, -1, dtype=wp.int32, device=self.device)
+        self.mirror = wp.full(size, -1, dtype=wp.int32, device=self.device)  # the pair's slot in the other list
         self.slot_force = wp.zeros(size, dtype=self.vec3, device=self.device)
         self.slot_torque = wp.zeros(size, dtype=self.vec3, device=self.device)
         self.slot_flags = wp.zeros(size, dtype=wp.int32, device=self.device)

@@ -346,8 +346,8 @@ class Simulator:
             return
         c = self.contacts
         c.owner.fill_(-1)
-        wp.launch(self._force_kernels["owners"], self.model.particle_count, inputs=[c.offset, c.count, c.owner],
-                  device=self.device)
+        wp.launch(self._force_kernels["owners"], self.model.particle_count,
+                  inputs=[c.offset, c.count, c.neighbor, c.owner, c.mirror], device=self.device)
 
     def _compute_forces(self, dt=None, kick=False):
         """Contact forces and torques at the current state; history advances by ``dt`` (default self.dt).
@@ -374,7 +374,8 @@ class Simulator:
             slots = [c.slot_force, c.slot_torque, c.slot_flags]
             wp.launch(self._force_kernels["contact"], c.capacity, inputs=[
                 *particles, m.pair_table, m.material_count, self.world_strength, *scalars, self.x, self.v, self.w,
-                c.owner, c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots], device=self.device,
+                c.owner, c.mirror, c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots],
+                device=self.device,
                 block_dim=self.force_block_dim)
             wp.launch(self._force_kernels["sum"], m.particle_count, inputs=[
                 *particles, m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal,

@@ -63,7 +63,7 @@ def make_force_kernels(scalar, law_key: tuple):
         return (attraction - f_n) * n + f_t, f_t, m_roll, spring, roll
 
     @wp.func
-    def pair_term(i: int, c: int, strength: scalar, cap_factor: scalar, viscosity: scalar, dt: scalar,
+    def pair_term(i: int, c: int, mirror: int, strength: scalar, cap_factor: scalar, viscosity: scalar, dt: scalar,
                   particle_radius: wp.array(dtype=scalar), particle_mass: wp.array(dtype=scalar),
                   particle_material: wp.array(dtype=wp.int32), particle_liquid: wp.array(dtype=scalar),
                   particle_theta: wp.array(dtype=scalar), pair_table: wp.array(dtype=scalar), material_count: wp.int32,
@@ -71,9 +71,11 @@ def make_force_kernels(scalar, law_key: tuple):
                   contact_neighbor: wp.array(dtype=wp.int32), contact_spring: wp.array(dtype=vec3),
                   contact_roll: wp.array(dtype=vec3), contact_bridge: wp.array(dtype=wp.int32),
                   bridge_events: wp.array(dtype=wp.int32)):
-        """Contact ``c`` of particle ``i``, evaluated in the canonical order (a = min, b = max); history updated.
+        """Contact ``c`` of particle ``i``, evaluated in the canonical order (a = min, b = max); history updated
+        in slot ``c`` and, if ``mirror`` >= 0, in the neighbour's slot of the same pair (the copies stay equal).
 
-        Returns (force on i, torque on i, touching 0/1, bridged across a gap 0/1).
+        Returns (force on i, torque on i, torque on the neighbour, touching 0/1, bridged across a gap 0/1);
+        the force on the neighbour is minus the force on i.
         """
         j = contact_neighbor[c]
         a = wp.min(i, j)
@@ -119,9 +121,15 @@ def make_force_kernels(scalar, law_key: tuple):
         contact_spring[c] = spring
         if wp.static(rolling):
             contact_roll[c] = roll
+        if mirror >= 0:
+            contact_spring[mirror] = spring
+            if wp.static(rolling):
+                contact_roll[mirror] = roll
         bridged = int(0)
         if wp.static(has_bridges):
             contact_bridge[c] = bridge
+            if mirror >= 0:
+                contact_bridge[mirror] = bridge
             if i == a:
                 if bridge == 1 and bridge_old == 0:
                     wp.atomic_add(bridge_events, 0, 1)
@@ -132,10 +140,12 @@ def make_force_kernels(scalar, law_key: tuple):
         touching = int(0)
         if delta > zero:
             touching = 1
+        torque_a = wp.cross(l_a * n, f_t) + m_roll
+        torque_b = wp.cross(l_b * n, f_t) - m_roll
         if i == a:
-            return f_a, wp.cross(l_a * n, f_t) + m_roll, touching, bridged
+            return f_a, torque_a, torque_b, touching, bridged
         # -f_a: x + (-y) is x - y bit for bit, so summing this equals subtracting f_a.
-        return -f_a, wp.cross(l_b * n, f_t) - m_roll, touching, bridged
+        return -f_a, torque_b, torque_a, touching, bridged
 
     @wp.func
     def finish_particle(
@@ -286,10 +296,10 @@ def make_force_kernels(scalar, law_key: tuple):
 
         start = contact_offset[i]
         for c in range(start, start + contact_count[i]):
-            f_i, t_i, touched, across = pair_term(i, c, strength, cap_factor, viscosity, dt, particle_radius,
-                                                  particle_mass, particle_material, particle_liquid, particle_theta,
-                                                  pair_table, material_count, x_in, v_in, w_in, contact_neighbor,
-                                                  contact_spring, contact_roll, contact_bridge, bridge_events)
+            f_i, t_i, _t_j, touched, across = pair_term(
+                i, c, -1, strength, cap_factor, viscosity, dt, particle_radius, particle_mass, particle_material,
+                particle_liquid, particle_theta, pair_table, material_count, x_in, v_in, w_in, contact_neighbor,
+                contact_spring, contact_roll, contact_bridge, bridge_events)
             force += f_i
             torque += t_i
             bridged += across
@@ -322,6 +332,7 @@ def make_force_kernels(scalar, law_key: tuple):
         v_in: wp.array(dtype=vec3),
         w_in: wp.array(dtype=vec3),
         contact_owner: wp.array(dtype=wp.int32),
+        contact_mirror: wp.array(dtype=wp.int32),
         contact_neighbor: wp.array(dtype=wp.int32),
         contact_spring: wp.array(dtype=vec3),
         contact_roll: wp.array(dtype=vec3),
@@ -331,19 +342,31 @@ def make_force_kernels(scalar, law_key: tuple):
         slot_torque: wp.array(dtype=vec3),
         slot_flags: wp.array(dtype=wp.int32),
     ):
-        """Contact mode, pass 1: one thread per directed contact slot evaluates it for its owner."""
+        """Contact mode, pass 1: one thread per directed contact slot. A pair is evaluated once, by the slot
+        of its lower-index particle, which also fills the pair's slot in the other particle's list (the
+        ``mirror``): half the contact arithmetic of evaluating both directions, and the same values. A slot
+        without a mirror (-1) evaluates itself, as in the particle mode."""
         c = wp.tid()
         i = contact_owner[c]
         if i < 0:
             return
+        mirror = contact_mirror[c]
+        if mirror >= 0 and i > contact_neighbor[c]:
+            return  # the other particle's slot evaluates this pair
         strength = world_strength[particle_world[i]]
-        f_i, t_i, touched, across = pair_term(i, c, strength, cap_factor, viscosity, dt, particle_radius,
-                                              particle_mass, particle_material, particle_liquid, particle_theta,
-                                              pair_table, material_count, x_in, v_in, w_in, contact_neighbor,
-                                              contact_spring, contact_roll, contact_bridge, bridge_events)
+        f_i, t_i, t_j, touched, across = pair_term(i, c, mirror, strength, cap_factor, viscosity, dt,
+                                                   particle_radius, particle_mass, particle_material,
+                                                   particle_liquid, particle_theta, pair_table, material_count, x_in,
+                                                   v_in, w_in, contact_neighbor, contact_spring, contact_roll,
+                                                   contact_bridge, bridge_events)
+        flags = touched | (across << 1)
         slot_force[c] = f_i
         slot_torque[c] = t_i
-        slot_flags[c] = touched | (across << 1)
+        slot_flags[c] = flags
+        if mirror >= 0:
+            slot_force[mirror] = -f_i
+            slot_torque[mirror] = t_j
+            slot_flags[mirror] = flags
 
     @wp.kernel(module="unique", enable_backward=False)
     def sum_forces(
@@ -430,11 +453,29 @@ def make_force_kernels(scalar, law_key: tuple):
 
     @wp.kernel(module="unique", enable_backward=False)
     def write_owners(contact_offset: wp.array(dtype=wp.int32), contact_count: wp.array(dtype=wp.int32),
-                     contact_owner: wp.array(dtype=wp.int32)):
-        """Contact mode: the owner (listing particle) of every used slot; unused slots keep -1."""
+                     contact_neighbor: wp.array(dtype=wp.int32), contact_owner: wp.array(dtype=wp.int32),
+                     contact_mirror: wp.array(dtype=wp.int32)):
+        """Contact mode: the owner (listing particle) of every used slot, and its mirror: the slot of the same
+        pair in the neighbour's list (binary search: lists are sorted by neighbour index), -1 if absent.
+        Unused slots keep owner -1."""
         i = wp.tid()
         start = contact_offset[i]
         for c in range(start, start + contact_count[i]):
             contact_owner[c] = i
+            j = contact_neighbor[c]
+            lo = contact_offset[j]
+            hi = lo + contact_count[j]
+            found = int(-1)
+            while lo < hi:
+                mid = (lo + hi) // 2
+                k = contact_neighbor[mid]
+                if k < i:
+                    lo = mid + 1
+                elif k > i:
+                    hi = mid
+                else:
+                    found = mid
+                    lo = hi
+            contact_mirror[c] = found
 
     return {"particle": compute_forces, "contact": contact_forces, "sum": sum_forces, "owners": write_owners}
