@@ -58,7 +58,7 @@ def main(argv=None):
         long = dict(steps=6000, dt=3e-6, skin=2e-5)
         xr, vr, rr, _, errc = run("cuda:0", law, True, **long)
         modes = rr > 3  # else the in-graph rebuilds were not exercised: a failure
-        for mode, block in (("contact", None), ("balanced", None), ("particle", 64)):
+        for mode, block in (("contact", None), ("balanced", None), ("pair", None), ("particle", 64)):
             xc, vc, rc, _, err = run("cuda:0", law, True, force_mode=mode, block_dim=block, **long)
             equal = np.array_equal(xr, xc) and np.array_equal(vr, vc) and rc == rr
             modes &= equal

@@ -19,8 +19,9 @@
 # C: the flowing-drawdown profile after the gate has stopped in the force modes, then the window of the
 #    H200's profile (120 mm, gate still moving). The 64-case batch (15-30 min) fits no single call.
 # D: the check with ELB rebuilding in the graph and the launch fusions (walls in kick_drift, the second
-#    kick in the contact mode's sum), the engine and the flowing drawdown after them, then the drawdown
-#    scenes' default force mode (contact) against the per-particle gather end to end. Not yet run.
+#    kick in the contact mode's sum) and the pair mode (each pair once), the engine and the flowing
+#    drawdown after them, then the drawdown scenes' default force mode (contact) against the per-particle
+#    gather end to end. Not yet run. If the pair mode is the fastest on the drawdown, make it the scenes'.
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/warp_dem_out}
@@ -90,10 +91,12 @@ C)
 D)
   step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
   # After fusing the wall motion into kick_drift and, in the contact mode, the second kick into the sum.
-  step 70 python benchmarks/bench_engine.py --sizes 27000,1000000 --laws hertz,elb \
-      --force-modes particle,contact,particle:64 --steps 200 --json "$OUT/bench_engine.json"
+  step 100 python benchmarks/bench_engine.py --sizes 27000,1000000 --laws hertz,elb \
+      --force-modes particle,contact,pair,particle:64,pair:128 --steps 200 --json "$OUT/bench_engine.json"
   step 45 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 \
       --steps 2000 --force-mode contact --json "$OUT/profile_dd_contact.json"
+  step 45 python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 \
+      --steps 2000 --force-mode pair --json "$OUT/profile_dd_pair.json"
   # The force mode on the real scene: the single case (end to end, settling its packing) and a 3-world
   # batch, first in the scenes' default (contact), then with the packings cached in the per-particle gather.
   step 130 $STUDY --st 1.8 --ced '' --rolling 0.1,0.2,0.3 --out "$OUT/contact"

@@ -463,7 +463,7 @@ def make_parser():
     r.add_argument("--sjkr-area", default=SJKR_AREA, choices=("paper", "intersection"),
                    help="SJKR contact-area rule (default: the one that reproduces the study)")
     r.add_argument("--skip-single", action="store_true", help="skip the single-case timing")
-    r.add_argument("--force-mode", default=None, choices=("particle", "contact", "balanced"),
+    r.add_argument("--force-mode", default=None, choices=("particle", "contact", "balanced", "pair"),
                    help="Simulator force_mode (default: the scene's, contact); bitwise the same results")
     r.add_argument("--smoke", action="store_true", help="tiny CPU check of the pipeline")
     r.add_argument("--set", action="append", default=[], metavar="NAME=V1[,V2...]",

@@ -44,7 +44,7 @@ def assert_same(a, b):
 def test_contact_and_balanced_modes_are_bitwise_the_particle_mode(law):
     # A small initial capacity forces growth during the run as well as at construction.
     sims = [wd.Simulator(settling_box(), law, dt=1.5e-5, pair_capacity=64, force_mode=mode)
-            for mode in ("particle", "contact", "balanced")]
+            for mode in ("particle", "contact", "balanced", "pair")]
     for sim in sims:
         sim.step(900)
     assert sims[0].rebuild_count > 1 and sims[1].contacts.capacity > 64
@@ -53,14 +53,16 @@ def test_contact_and_balanced_modes_are_bitwise_the_particle_mode(law):
     assert sims[0].particle_order.shape[0] == 0 and sims[2].particle_order.shape[0] == sims[2].model.particle_count
     assert not np.array_equal(sims[2].particle_order.numpy(), np.arange(sims[2].model.particle_count))  # regrouped
     assert_order_is_current(sims[2])
-    assert_mirrors_are_current(sims[1])
-    assert_same(sims[0], sims[1])
-    assert_same(sims[0], sims[2])
+    assert_mirrors_are_current(sims[3])
+    assert sims[3].contacts.capacity > 64 and sims[1].contacts.mirror.shape[0] == 0
+    for sim in sims[1:]:
+        assert_same(sims[0], sim)
 
 
 def assert_mirrors_are_current(sim):
-    """Contact mode: every used slot (i, j) has a mirror, the slot (j, i) of the same pair, in the current
-    lists (a stale or missing mirror would fall back to evaluating both directions: same forces)."""
+    """Pair mode: every used slot (i, j) has a mirror, the slot (j, i) of the same pair, in the current
+    lists, and the packed slots are each pair once, from its lower-index particle (stale mirrors or slots
+    would give wrong forces, missing mirrors the same forces at twice the work)."""
     c = sim.contacts
     n = sim.model.particle_count
     offset, count = c.offset.numpy()[:n], c.count.numpy()[:n]
@@ -71,17 +73,23 @@ def assert_mirrors_are_current(sim):
     assert np.all(m >= 0)
     assert np.array_equal(owner[m], neighbor[used]) and np.array_equal(neighbor[m], owner[used])
     assert np.array_equal(mirror[m], used)
+    packed = c.pair_slots.numpy()
+    packed = packed[packed >= 0]
+    assert np.array_equal(packed, used[owner[used] < neighbor[used]])
 
 
-def test_contact_mode_without_mirrors_evaluates_both_directions():
-    """With the mirrors cleared (-1) every slot evaluates its own direction: still bitwise the default's
-    results, and still the same after the next rebuild restores the mirrors."""
+def test_pair_mode_without_mirrors_evaluates_both_directions():
+    """With the mirrors cleared (-1) every slot is packed and evaluates its own direction: still bitwise
+    the default's results, and still the same after the next rebuild restores the mirrors."""
     law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
     ref = wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode="particle")
-    sim = wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode="contact")
+    sim = wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode="pair")
     for s in (ref, sim):
         s.step(300)
     sim.contacts.mirror.fill_(-1)
+    sim._pack_pair_slots()
+    used = int(sim.contacts.count.numpy().sum())
+    assert int((sim.contacts.pair_slots.numpy() >= 0).sum()) == used  # every directed slot
     rebuilds = sim.rebuild_count
     sim.step(5)
     ref.step(5)
@@ -122,14 +130,15 @@ def test_contact_mode_in_the_drawdown_with_moving_mesh_walls(tmp_path):
                             relax_time=0.01, cache_dir=str(tmp_path), settle_law="hertz")
     law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
     runs = []
-    for mode in ("particle", "contact", "balanced"):
+    for mode in ("particle", "contact", "balanced", "pair"):
         dd = build_drawdown(config, law, device="cpu", sim_options=dict(force_mode=mode))
         dd.sim.set_wall_velocity(dd.gate, (config.gate_speed, 0.0, 0.0))
         dd.sim.step(1500)
         runs.append(dd.sim)
     assert runs[0].model.wall_count == 12 and runs[0].bridges_formed > 0
-    assert_same(runs[0], runs[1])
-    assert_same(runs[0], runs[2])
+    for run in runs[1:]:
+        assert_same(runs[0], run)
+    assert_mirrors_are_current(runs[3])
     assert runs[2].model.particle_count % 256 and runs[2].model.particle_count > 512  # 3 tiles, the last partial
     assert_order_is_current(runs[2])
 
@@ -165,7 +174,7 @@ def test_drawdown_scenes_default_to_the_contact_mode(tmp_path, monkeypatch):
     assert seen and set(seen) == {"balanced"}
 
 
-@pytest.mark.parametrize("mode", ["contact", "balanced"])
+@pytest.mark.parametrize("mode", ["contact", "balanced", "pair"])
 def test_force_mode_checkpoint_round_trip(tmp_path, mode):
     law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
     ref = wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode=mode)
@@ -176,6 +185,8 @@ def test_force_mode_checkpoint_round_trip(tmp_path, mode):
     assert loaded.force_mode == mode
     if mode == "balanced":
         assert_order_is_current(loaded)
+    if mode == "pair":
+        assert_mirrors_are_current(loaded)
     loaded.step(300)
     assert_same(ref, loaded)
 

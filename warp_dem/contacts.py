@@ -25,19 +25,23 @@ class ContactBuffers:
         spring: Tangential spring displacement [m], shape [capacity] vec3.
         roll: Rolling spring torque [N m], shape [capacity] vec3 (rolling only).
         bridge: Liquid-bridge state (1 alive), shape [capacity] int32 (ELB only).
-        owner, mirror, slot_force, slot_torque, slot_flags: Per-slot buffers of the contact force mode
+        owner, slot_force, slot_torque, slot_flags: Per-slot buffers of the contact and pair force modes
             (``slot_buffers=True``; shape [capacity], else one-element placeholders).
+        mirror, pair_slots: Pair mode (``pair_slots=True``): the slot of the same pair in the other
+            particle's list, and the slots evaluated, packed (-1 past the end); shape [capacity], else empty.
         wall_*: The same per wall slot, shape [N * wall_slots].
     """
 
-    def __init__(self, particle_count, capacity, wall_slots, vec3, *, rolling, bridges, device, slot_buffers=False):
+    def __init__(self, particle_count, capacity, wall_slots, vec3, *, rolling, bridges, device, slot_buffers=False,
+                 pair_slots=False):
         self.particle_count = particle_count
         self.capacity = int(capacity)
         self.wall_slots = int(wall_slots)
         self.vec3 = vec3
         self.rolling = rolling
         self.bridges = bridges
-        self.slot_buffers = bool(slot_buffers)
+        self.slot_buffers = bool(slot_buffers) or bool(pair_slots)
+        self.pair_slots_enabled = bool(pair_slots)
         self.device = device
         n = particle_count
         self.offset = wp.zeros(n, dtype=wp.int32, device=device)
@@ -61,7 +65,10 @@ class ContactBuffers:
         # recomputed every step, owners after every rebuild or growth).
         size = cap if self.slot_buffers else 1
         self.owner = wp.full(size, -1, dtype=wp.int32, device=self.device)
-        self.mirror = wp.full(size, -1, dtype=wp.int32, device=self.device)  # the pair's slot in the other list
+        # Pair mode: each slot's mirror (the pair's slot in the other list) and the slots evaluated, packed.
+        pairs = cap if self.pair_slots_enabled else 0
+        self.mirror = wp.full(pairs, -1, dtype=wp.int32, device=self.device)
+        self.pair_slots = wp.full(pairs, -1, dtype=wp.int32, device=self.device)
         self.slot_force = wp.zeros(size, dtype=self.vec3, device=self.device)
         self.slot_torque = wp.zeros(size, dtype=self.vec3, device=self.device)
         self.slot_flags = wp.zeros(size, dtype=wp.int32, device=self.device)

@@ -49,7 +49,7 @@ EVENT_FORMED = 0
 EVENT_RUPTURED = 1
 
 #: Simulator(force_mode=...): how the force kernels map threads to work (see the Simulator's docstring).
-FORCE_MODES = ("particle", "contact", "balanced")
+FORCE_MODES = ("particle", "contact", "balanced", "pair")
 
 
 class Sampler:
@@ -90,6 +90,11 @@ class Simulator:
             listed-pair count after every rebuild, so a warp's threads have about the same work
             (:mod:`warp_dem.kernels.balance`) — bitwise the same forces, 5 B more per particle; 14%
             faster than the default on the flowing drawdown, slower than the contact mode.
+            ``"pair"``: the contact mode with each pair evaluated once, by the slot in its lower-index
+            particle's list, which also fills the pair's slot in the other list (found by binary
+            search after each rebuild) — bitwise the same forces, half the contact arithmetic and
+            gathers, 8 B more per contact slot than the contact mode; 1.5x faster force evaluation
+            than the contact mode on the CPU (one thread), not yet measured on a GPU.
         force_block_dim: Threads per block of the force kernels, a multiple of 32 in [32, 1024], or
             None (default: Warp's 256). Each thread's arithmetic is unchanged, so the forces are bitwise
             the same. 64 makes the particle mode 4-10% faster at 1M particles on an H100 (more resident
@@ -270,7 +275,11 @@ class Simulator:
         self.rebuild_flag = wp.ones(1, dtype=wp.int32, device=dev)
         self.step_counter = wp.zeros(1, dtype=wp.int32, device=dev)
         self.contacts = ContactBuffers(n, pair_capacity or 8 * n, wall_slots, vec3, rolling=law.rolling,
-                                       bridges=law.has_bridges, device=dev, slot_buffers=force_mode == "contact")
+                                       bridges=law.has_bridges, device=dev, slot_buffers=force_mode == "contact",
+                                       pair_slots=force_mode == "pair")
+        self._pair_count = wp.zeros(n if force_mode == "pair" else 0, dtype=wp.int32, device=dev)
+        self._pair_offset = wp.zeros(n if force_mode == "pair" else 0, dtype=wp.int32, device=dev)
+        self._pair_scan = ExclusiveScan(n, dev) if force_mode == "pair" else None
         balanced = force_mode == "balanced"
         self.particle_order = wp.zeros(n if balanced else 0, dtype=wp.int32, device=dev)  # empty: thread = particle
         self._order_histogram = wp.zeros(tile_count(n) * ORDER_BUCKETS if balanced else 1, dtype=wp.int32, device=dev)
@@ -339,15 +348,28 @@ class Simulator:
 
     def _write_thread_maps(self):
         """After the lists changed (rebuild, growth, checkpoint load): which thread handles what. Contact
-        mode: every used contact slot's particle; balanced mode: the particle of every thread."""
+        and pair modes: every used contact slot's particle; pair mode also each slot's mirror and the packed
+        slots evaluated; balanced mode: the particle of every thread."""
         if self.force_mode == "balanced":
             write_particle_order(self.contacts.count, self._order_histogram, self.particle_order, self.device)
-        if self.force_mode != "contact":
+        if self.force_mode not in ("contact", "pair"):
             return
-        c = self.contacts
+        c, n = self.contacts, self.model.particle_count
         c.owner.fill_(-1)
-        wp.launch(self._force_kernels["owners"], self.model.particle_count,
-                  inputs=[c.offset, c.count, c.neighbor, c.owner, c.mirror], device=self.device)
+        wp.launch(self._force_kernels["owners"], n, inputs=[c.offset, c.count, c.neighbor, c.owner, c.mirror],
+                  device=self.device)
+        if self.force_mode == "pair":
+            self._pack_pair_slots()
+
+    def _pack_pair_slots(self):
+        """Pair mode: the slots to evaluate, from the current mirrors, packed (count, scan, write)."""
+        c, n = self.contacts, self.model.particle_count
+        pack = self._force_kernels["pair_slots"]
+        common = [c.offset, c.count, c.neighbor, c.mirror]
+        wp.launch(pack, n, inputs=[*common, 0, self._pair_count, self._pair_offset, c.pair_slots], device=self.device)
+        self._pair_scan(self._pair_count, self._pair_offset)
+        c.pair_slots.fill_(-1)
+        wp.launch(pack, n, inputs=[*common, 1, self._pair_count, self._pair_offset, c.pair_slots], device=self.device)
 
     def _compute_forces(self, dt=None, kick=False):
         """Contact forces and torques at the current state; history advances by ``dt`` (default self.dt).
@@ -367,14 +389,14 @@ class Simulator:
             self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum, self.bridge_events,
             self.particle_order,
         ]
-        if self.force_mode == "contact":
+        if self.force_mode in ("contact", "pair"):
             particles = inputs[:6]
             scalars = [self._scalar(self.cap_factor), self._scalar(self.viscosity),
                        self._scalar(self.dt if dt is None else dt)]
             slots = [c.slot_force, c.slot_torque, c.slot_flags]
             wp.launch(self._force_kernels["contact"], c.capacity, inputs=[
                 *particles, m.pair_table, m.material_count, self.world_strength, *scalars, self.x, self.v, self.w,
-                c.owner, c.mirror, c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots],
+                c.owner, c.pair_slots, c.mirror, c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots],
                 device=self.device,
                 block_dim=self.force_block_dim)
             wp.launch(self._force_kernels["sum"], m.particle_count, inputs=[

@@ -332,6 +332,7 @@ def make_force_kernels(scalar, law_key: tuple):
         v_in: wp.array(dtype=vec3),
         w_in: wp.array(dtype=vec3),
         contact_owner: wp.array(dtype=wp.int32),
+        pair_slots: wp.array(dtype=wp.int32),
         contact_mirror: wp.array(dtype=wp.int32),
         contact_neighbor: wp.array(dtype=wp.int32),
         contact_spring: wp.array(dtype=vec3),
@@ -342,17 +343,24 @@ def make_force_kernels(scalar, law_key: tuple):
         slot_torque: wp.array(dtype=vec3),
         slot_flags: wp.array(dtype=wp.int32),
     ):
-        """Contact mode, pass 1: one thread per directed contact slot. A pair is evaluated once, by the slot
-        of its lower-index particle, which also fills the pair's slot in the other particle's list (the
-        ``mirror``): half the contact arithmetic of evaluating both directions, and the same values. A slot
-        without a mirror (-1) evaluates itself, as in the particle mode."""
+        """Contact and pair modes, pass 1.
+
+        Contact mode (``pair_slots`` empty): one thread per directed contact slot evaluates it for its owner.
+        Pair mode: thread k evaluates slot ``pair_slots[k]`` (-1: none), the slot of a pair in its
+        lower-index particle's list, and also fills the pair's slot in the other list (its ``mirror``):
+        half the contact arithmetic and gathers, the same values. A slot without a mirror (-1) is listed
+        too and evaluates its own direction only.
+        """
         c = wp.tid()
+        mirror = int(-1)
+        if pair_slots.shape[0] > 0:
+            c = pair_slots[c]
+            if c < 0:
+                return
+            mirror = contact_mirror[c]
         i = contact_owner[c]
         if i < 0:
             return
-        mirror = contact_mirror[c]
-        if mirror >= 0 and i > contact_neighbor[c]:
-            return  # the other particle's slot evaluates this pair
         strength = world_strength[particle_world[i]]
         f_i, t_i, t_j, touched, across = pair_term(i, c, mirror, strength, cap_factor, viscosity, dt,
                                                    particle_radius, particle_mass, particle_material,
@@ -455,13 +463,15 @@ def make_force_kernels(scalar, law_key: tuple):
     def write_owners(contact_offset: wp.array(dtype=wp.int32), contact_count: wp.array(dtype=wp.int32),
                      contact_neighbor: wp.array(dtype=wp.int32), contact_owner: wp.array(dtype=wp.int32),
                      contact_mirror: wp.array(dtype=wp.int32)):
-        """Contact mode: the owner (listing particle) of every used slot, and its mirror: the slot of the same
-        pair in the neighbour's list (binary search: lists are sorted by neighbour index), -1 if absent.
-        Unused slots keep owner -1."""
+        """Contact mode: the owner (listing particle) of every used slot; unused slots keep -1. Pair mode
+        (``contact_mirror`` not empty) also: each slot's mirror, the slot of the same pair in the
+        neighbour's list (binary search: lists are sorted by neighbour index), -1 if absent."""
         i = wp.tid()
         start = contact_offset[i]
         for c in range(start, start + contact_count[i]):
             contact_owner[c] = i
+            if contact_mirror.shape[0] == 0:
+                continue
             j = contact_neighbor[c]
             lo = contact_offset[j]
             hi = lo + contact_count[j]
@@ -478,4 +488,26 @@ def make_force_kernels(scalar, law_key: tuple):
                     lo = hi
             contact_mirror[c] = found
 
-    return {"particle": compute_forces, "contact": contact_forces, "sum": sum_forces, "owners": write_owners}
+    @wp.kernel(module="unique", enable_backward=False)
+    def write_pair_slots(contact_offset: wp.array(dtype=wp.int32), contact_count: wp.array(dtype=wp.int32),
+                         contact_neighbor: wp.array(dtype=wp.int32), contact_mirror: wp.array(dtype=wp.int32),
+                         fill: wp.int32, pair_count: wp.array(dtype=wp.int32), pair_offset: wp.array(dtype=wp.int32),
+                         pair_slots: wp.array(dtype=wp.int32)):
+        """Pair mode: the slots particle ``i`` evaluates (neighbours of higher index, and slots without a
+        mirror), counted (``fill`` = 0) or written packed from ``pair_offset[i]`` (fill = 1), in list order."""
+        i = wp.tid()
+        k = int(0)
+        if fill != 0:
+            k = pair_offset[i]
+        evaluated = int(0)
+        start = contact_offset[i]
+        for c in range(start, start + contact_count[i]):
+            if contact_mirror[c] < 0 or i < contact_neighbor[c]:
+                if fill != 0:
+                    pair_slots[k + evaluated] = c
+                evaluated += 1
+        if fill == 0:
+            pair_count[i] = evaluated
+
+    return {"particle": compute_forces, "contact": contact_forces, "sum": sum_forces, "owners": write_owners,
+            "pair_slots": write_pair_slots}
