@@ -772,7 +772,8 @@ class Simulator:
             return total
 
         groups = {"model": size(self.model), "contacts": size(self.contacts),
-                  "cells": size(self.cells) + size(self.cells._scan) + size(self.pair_scan)}
+                  "cells": size(self.cells) + size(self.cells._scan) + size(self.pair_scan)
+                  + (size(self._pair_scan) if self._pair_scan is not None else 0)}
         groups["state"] = size(self)
         groups["other"] = size(self.health) if getattr(self, "health", None) is not None else 0
         groups["total"] = sum(groups.values())
