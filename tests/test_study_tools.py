@@ -164,3 +164,28 @@ def test_checks_command_writes_report(tools, tmp_path):
     assert f"| paper | {1000 * default:.0f} | 0.05 | 75.0 | 45.0 | 5.0 | 0.0 |" in text
     assert f"| slot_width | {default:g} | 0.1 | -15.0 |" in text
     assert (docs / "validation_geometry.png").stat().st_size > 0
+
+
+def test_run_force_mode_changes_no_result(tools, tmp_path):
+    """`run --force-mode particle` against the scenes' default (contact) and the pair mode, end to end
+    through the batch runner on a smoke scene: every recorded number is the same (exact; NaN equals NaN)."""
+    study, _ = tools
+    records = []
+    for mode in (None, "particle", "pair"):
+        out = tmp_path / f"out_{mode}"
+        argv = ["run", "--smoke", "--preset", "quick", "--device", "cpu", "--skip-single", "--end-time", "0.05",
+                "--cache-dir", str(tmp_path / "cache"), "--out", str(out)]
+        assert study.main(argv + (["--force-mode", mode] if mode else [])) == 0
+        records.append(json.loads((out / "study.json").read_text()))
+    assert [r["force_mode"] for r in records] == ["contact", "particle", "pair"]
+
+    def numbers(record):
+        return [(k, v) for e in record["cases"] for k, v in sorted(e.items())
+                if k not in ("run_wall_time_s", "build_wall_time_s", "batch_wall_time_s", "packing_from_cache")]
+
+    reference = numbers(records[0])
+    assert len(reference) > 20
+    for record in records[1:]:
+        for (k, a), (k2, b) in zip(reference, numbers(record), strict=True):
+            assert k == k2
+            assert json.dumps(a) == json.dumps(b), k
