@@ -102,6 +102,32 @@ def test_pair_mode_without_mirrors_evaluates_both_directions():
     assert_same(ref, sim)
 
 
+def test_pair_mode_with_a_one_sided_mirror_stays_exact():
+    """A slot whose mirror does not name it back (one side cleared, on 10 touching pairs) is evaluated by
+    both sides, each for its own direction, and its partner writes nothing into it: still bitwise the
+    default's results."""
+    law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
+    ref = wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode="particle")
+    sim = wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode="pair")
+    for s in (ref, sim):
+        s.step(300)
+    c = sim.contacts
+    owner, neighbor, mirror = c.owner.numpy(), c.neighbor.numpy(), c.mirror.numpy()
+    packed_before = int((c.pair_slots.numpy() >= 0).sum())
+    touching = (c.slot_flags.numpy() & 1) == 1
+    high = np.flatnonzero((owner >= 0) & (owner > neighbor) & touching)[:10]  # their partners wrote them
+    assert high.size == 10 and np.all(mirror[mirror[high]] == high)
+    mirror[high] = -1
+    c.mirror.assign(mirror)
+    sim._pack_pair_slots()
+    assert int((c.pair_slots.numpy() >= 0).sum()) == packed_before + 10  # both sides of those 10 pairs
+    rebuilds = sim.rebuild_count
+    sim.step(5)
+    ref.step(5)
+    assert sim.rebuild_count == rebuilds  # the one-sided mirrors were used
+    assert_same(ref, sim)
+
+
 def test_balanced_order_groups_each_tile_by_listed_pairs():
     import warp as wp
 

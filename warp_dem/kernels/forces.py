@@ -63,6 +63,18 @@ def make_force_kernels(scalar, law_key: tuple):
         return (attraction - f_n) * n + f_t, f_t, m_roll, spring, roll
 
     @wp.func
+    def matched_mirror(c: int, contact_mirror: wp.array(dtype=wp.int32)):
+        """Pair mode: slot ``c``'s mirror if the two slots name each other (else -1: ``c`` evaluates its own
+        direction only). Lists from the detection are symmetric, so this always matches there; the check
+        keeps a one-sided, duplicate or self entry from being written by two threads."""
+        m = contact_mirror[c]
+        if m < 0 or m == c:
+            return -1
+        if contact_mirror[m] != c:
+            return -1
+        return m
+
+    @wp.func
     def pair_term(i: int, c: int, mirror: int, strength: scalar, cap_factor: scalar, viscosity: scalar, dt: scalar,
                   particle_radius: wp.array(dtype=scalar), particle_mass: wp.array(dtype=scalar),
                   particle_material: wp.array(dtype=wp.int32), particle_liquid: wp.array(dtype=scalar),
@@ -357,7 +369,7 @@ def make_force_kernels(scalar, law_key: tuple):
             c = pair_slots[c]
             if c < 0:
                 return
-            mirror = contact_mirror[c]
+            mirror = matched_mirror(c, contact_mirror)
         i = contact_owner[c]
         if i < 0:
             return
@@ -494,7 +506,8 @@ def make_force_kernels(scalar, law_key: tuple):
                          fill: wp.int32, pair_count: wp.array(dtype=wp.int32), pair_offset: wp.array(dtype=wp.int32),
                          pair_slots: wp.array(dtype=wp.int32)):
         """Pair mode: the slots particle ``i`` evaluates (neighbours of higher index, and slots without a
-        mirror), counted (``fill`` = 0) or written packed from ``pair_offset[i]`` (fill = 1), in list order."""
+        matched mirror), counted (``fill`` = 0) or written packed from ``pair_offset[i]`` (fill = 1), in list
+        order."""
         i = wp.tid()
         k = int(0)
         if fill != 0:
@@ -502,7 +515,7 @@ def make_force_kernels(scalar, law_key: tuple):
         evaluated = int(0)
         start = contact_offset[i]
         for c in range(start, start + contact_count[i]):
-            if contact_mirror[c] < 0 or i < contact_neighbor[c]:
+            if matched_mirror(c, contact_mirror) < 0 or i < contact_neighbor[c]:
                 if fill != 0:
                     pair_slots[k + evaluated] = c
                 evaluated += 1
