@@ -94,7 +94,8 @@ class Simulator:
             particle's list, which also fills the pair's slot in the other list (found by binary
             search after each rebuild) — bitwise the same forces, half the contact arithmetic and
             gathers, 8 B more per contact slot than the contact mode; 1.5x faster force evaluation
-            than the contact mode on the CPU (one thread), not yet measured on a GPU.
+            than the contact mode on the CPU (one thread); not yet measured on a GPU, where its mirror
+            writes are scattered stores, so it may be slower there.
         force_block_dim: Threads per block of the force kernels, a multiple of 32 in [32, 1024], or
             None (default: Warp's 256). Each thread's arithmetic is unchanged, so the forces are bitwise
             the same. 64 makes the particle mode 4-10% faster at 1M particles on an H100 (more resident
