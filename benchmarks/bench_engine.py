@@ -110,7 +110,9 @@ def example_dem_rate(device, dims=(30, 30, 30)):
 
 def bytes_per_step(sim):
     """Fewest bytes one step must move: every per-particle and per-contact array read once and
-    written once where the step updates it (a lower bound; cache reuse of neighbour data ignored)."""
+    written once where the step updates it (a lower bound; cache reuse of neighbour data ignored). It
+    counts the separate kick of the particle mode; the slot modes, which kick in their sum pass and skip
+    that force/torque read, but move their slot buffers too, use the same bound so the rows compare."""
     n = sim.model.particle_count
     s = 8 if sim.model.precision == "float64" else 4
     v = 3 * s

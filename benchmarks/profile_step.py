@@ -108,9 +108,9 @@ def graph_step_time(model_args, law, steps, check_interval, force_mode="particle
     return float(np.median(samples)), sim.rebuild_count
 
 
-def drawdown_sim(device, preset, graphs, force_mode="contact", slot_width=None, block_dim=None):
-    """A flowing drawdown (gate open) of ``preset`` (``slot_width`` [m]: None keeps the preset's): returns
-    (the Drawdown with its gate opening, its DrawdownConfig)."""
+def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block_dim=None):
+    """A flowing drawdown (gate open) of ``preset`` (``slot_width`` [m]: None keeps the preset's;
+    ``force_mode`` None: the scene's): returns (the Drawdown with its gate opening, its DrawdownConfig)."""
     from warp_dem.scenes import DrawdownConfig, build_drawdown
     from warp_dem.scenes.batch import PRESETS
 
@@ -120,7 +120,8 @@ def drawdown_sim(device, preset, graphs, force_mode="contact", slot_width=None, 
     config = DrawdownConfig(**kw)
     dd = build_drawdown(config, wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)),
                         device=device,
-                        sim_options=dict(use_graphs=graphs, force_mode=force_mode, force_block_dim=block_dim))
+                        sim_options=dict(use_graphs=graphs, force_block_dim=block_dim,
+                                         **({"force_mode": force_mode} if force_mode else {})))
     dd.open_gate()  # dd.step stops the gate once it has cleared the slot
     return dd, config
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import warp as wp
 
+from .errors import require
+
 PAIR_ARRAYS = ("neighbor", "spring", "roll", "bridge")
 WALL_ARRAYS = ("wall", "spring", "roll", "bridge")
 
@@ -40,7 +42,8 @@ class ContactBuffers:
         self.vec3 = vec3
         self.rolling = rolling
         self.bridges = bridges
-        self.slot_buffers = bool(slot_buffers) or bool(pair_slots)
+        require(slot_buffers or not pair_slots, "pair_slots", pair_slots, "False unless slot_buffers is True")
+        self.slot_buffers = bool(slot_buffers)
         self.pair_slots_enabled = bool(pair_slots)
         self.device = device
         n = particle_count

@@ -50,6 +50,8 @@ EVENT_RUPTURED = 1
 
 #: Simulator(force_mode=...): how the force kernels map threads to work (see the Simulator's docstring).
 FORCE_MODES = ("particle", "contact", "balanced", "pair")
+#: The force modes that evaluate contacts into per-slot buffers, then sum them per particle.
+SLOT_MODES = ("contact", "pair")
 
 
 class Sampler:
@@ -276,7 +278,7 @@ class Simulator:
         self.rebuild_flag = wp.ones(1, dtype=wp.int32, device=dev)
         self.step_counter = wp.zeros(1, dtype=wp.int32, device=dev)
         self.contacts = ContactBuffers(n, pair_capacity or 8 * n, wall_slots, vec3, rolling=law.rolling,
-                                       bridges=law.has_bridges, device=dev, slot_buffers=force_mode == "contact",
+                                       bridges=law.has_bridges, device=dev, slot_buffers=force_mode in SLOT_MODES,
                                        pair_slots=force_mode == "pair")
         self._pair_count = wp.zeros(n if force_mode == "pair" else 0, dtype=wp.int32, device=dev)
         self._pair_offset = wp.zeros(n if force_mode == "pair" else 0, dtype=wp.int32, device=dev)
@@ -353,7 +355,7 @@ class Simulator:
         slots evaluated; balanced mode: the particle of every thread."""
         if self.force_mode == "balanced":
             write_particle_order(self.contacts.count, self._order_histogram, self.particle_order, self.device)
-        if self.force_mode not in ("contact", "pair"):
+        if self.force_mode not in SLOT_MODES:
             return
         c, n = self.contacts, self.model.particle_count
         c.owner.fill_(-1)
@@ -390,7 +392,7 @@ class Simulator:
             self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum, self.bridge_events,
             self.particle_order,
         ]
-        if self.force_mode in ("contact", "pair"):
+        if self.force_mode in SLOT_MODES:
             particles = inputs[:6]
             scalars = [self._scalar(self.cap_factor), self._scalar(self.viscosity),
                        self._scalar(self.dt if dt is None else dt)]
