@@ -30,6 +30,19 @@ def run(device, law_name, graphs, n=3000, steps=600, force_mode="particle", dt=1
     return sim.positions(), sim.velocities(), sim.rebuild_count, sim.kinetic_energy(), err
 
 
+def fused_against_separate(law_name, force_mode, steps=400):
+    """The fused step boundaries (one interval of ``steps``, in a graph) against one-step intervals, which
+    never fuse, with the floor rising into the column: bitwise equal, or a thread read what another moved."""
+    runs = []
+    for interval in (steps, 1):
+        model = settling_box(3000, "cuda:0", seed=1)
+        sim = wd.Simulator(model, LAWS[law_name](), dt=1e-6, check_interval=interval, force_mode=force_mode)
+        sim.set_wall_velocity(0, (0.0, 0.0, 0.5))
+        sim.step(steps)
+        runs.append((sim.positions(), sim.velocities(), sim.wall_offset.numpy()))
+    return all(np.array_equal(a, b) for a, b in zip(*runs))
+
+
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--out", default=None)
@@ -65,6 +78,11 @@ def main(argv=None):
             errc += err
             print(f"{law:6s} force_mode {mode} (block {block or 256}) == particle bitwise over {rr} rebuilds: {equal} "
                   f"(max |dv| {np.abs(vc - vr).max():.2e} m/s)", flush=True)
+        for mode in ("particle", "contact", "pair"):
+            fused = fused_against_separate(law, mode)
+            modes &= fused
+            print(f"{law:6s} force_mode {mode}: fused step boundaries == one-step intervals bitwise: {fused}",
+                  flush=True)
         print(f"{law:6s} graphs==plain bitwise: {same}; rebuilds {rg}/{rp}; KE {keg:.4e}/{kep:.4e}; "
               f"max speed {np.linalg.norm(vg, axis=1).max():.3e} m/s; finite {np.isfinite(xg).all()} {errg} {errp}",
               flush=True)

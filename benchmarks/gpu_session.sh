@@ -19,9 +19,11 @@
 # C: the flowing-drawdown profile after the gate has stopped in the force modes, then the window of the
 #    H200's profile (120 mm, gate still moving). The 64-case batch (15-30 min) fits no single call.
 # D: the check with ELB rebuilding in the graph and the launch fusions (walls in kick_drift, the second
-#    kick in the contact mode's sum) and the pair mode (each pair once), the engine and the flowing
-#    drawdown after them, then the drawdown scenes' default force mode (contact) against the per-particle
-#    gather end to end. Not yet run. If the pair mode is the fastest on the drawdown, make it the scenes'.
+#    kick in the slot modes' sum, and at step boundaries inside an interval one launch for the kick that
+#    ends a step and the kick and drift that start the next: in the slot modes the sum pass) and the pair
+#    mode (each pair once), the engine and the flowing drawdown after them, then the drawdown scenes'
+#    default force mode (contact) against the per-particle gather end to end. If the pair mode is the
+#    fastest on the drawdown, make it the scenes'.
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/warp_dem_out}

@@ -262,3 +262,26 @@ def test_checkpoint_from_before_the_option_loads_in_either_mode(tmp_path):
     a.step(200)
     b.step(200)
     assert_same(a, b)
+
+
+@pytest.mark.parametrize("mode", ["particle", "contact", "pair"])
+def test_fused_step_boundaries_are_bitwise_the_separate_launches(mode):
+    """Within an interval the kick that ends one step and the kick and drift that start the next share a
+    launch (in the slot modes the sum pass does both and moves the walls on). One-step intervals never
+    fuse; the two runs must agree bit for bit, with a wall moving into the packing (on the CPU a sum pass
+    reading the offset its own wall threads move would differ here) and a sampler breaking the intervals."""
+    law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
+    sims = [wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode=mode, health_interval=70) for _ in range(2)]
+    calls = []
+    for sim in sims:
+        sim.set_wall_velocity(0, (0.0, 0.0, 0.5))  # the floor rises into the bottom layer
+        sim.add_sampler(lambda: calls.append(1), every=45)
+    sims[0].step(450)
+    for _ in range(450):
+        sims[1].step(1)
+    assert len(calls) == 20 and sims[0].rebuild_count > 1
+    assert np.array_equal(sims[0].wall_offset.numpy(), sims[1].wall_offset.numpy())
+    assert sims[0].wall_offset.numpy()[0, 2] > 0.003
+    assert np.count_nonzero(sims[0].contacts.wall_wall.numpy() == 0) > 10  # particles on the moving floor
+    assert_same(sims[0], sims[1])
+    assert sims[0].step_counter.numpy()[0] == sims[1].step_counter.numpy()[0] == 450

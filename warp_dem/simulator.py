@@ -270,6 +270,8 @@ class Simulator:
         self.wall_velocity = wp.array(wall_v.astype(np_t), dtype=vec3, device=dev)
         self.wall_offset = wp.zeros(walls, dtype=vec3, device=dev)
         self.wall_offset_ref = wp.zeros(walls, dtype=vec3, device=dev)
+        # Slot modes: the wall offsets the sum pass's wall contacts read while it moves the walls on.
+        self._wall_offset_seen = wp.zeros(walls if force_mode in SLOT_MODES else 0, dtype=vec3, device=dev)
         self.touch_count = wp.zeros(n, dtype=wp.int32, device=dev)
         self.bridge_count = wp.zeros(n, dtype=wp.int32, device=dev)
         self.force_sum = wp.zeros(n, dtype=scalar, device=dev)
@@ -374,11 +376,12 @@ class Simulator:
         c.pair_slots.fill_(-1)
         wp.launch(pack, n, inputs=[*common, 1, self._pair_count, self._pair_offset, c.pair_slots], device=self.device)
 
-    def _compute_forces(self, dt=None, kick=False):
+    def _compute_forces(self, dt=None, kick=False, drift=False):
         """Contact forces and torques at the current state; history advances by ``dt`` (default self.dt).
 
-        With ``kick`` the contact mode also applies the step's second half kick in its sum pass and
-        returns True; the other modes return False (the caller launches the kick).
+        With ``kick`` the slot modes also apply the step's second half kick in their sum pass, and with
+        ``drift`` the next step's first half kick and drift as well, and return True; the other modes
+        return False (the caller launches the kick, or the kick fused into the next kick_drift).
         """
         m, c = self.model, self.contacts
         inputs = [
@@ -397,41 +400,69 @@ class Simulator:
             scalars = [self._scalar(self.cap_factor), self._scalar(self.viscosity),
                        self._scalar(self.dt if dt is None else dt)]
             slots = [c.slot_force, c.slot_torque, c.slot_flags]
-            wp.launch(self._force_kernels["contact"], c.capacity, inputs=[
+            wp.launch(self._force_kernels["contact"], max(c.capacity, m.wall_count), inputs=[
                 *particles, m.pair_table, m.material_count, self.world_strength, *scalars, self.x, self.v, self.w,
-                c.owner, c.pair_slots, c.mirror, c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots],
+                c.owner, c.pair_slots, c.mirror, c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots,
+                m.wall_count, self.wall_offset, self._wall_offset_seen],
                 device=self.device,
                 block_dim=self.force_block_dim)
-            wp.launch(self._force_kernels["sum"], m.particle_count, inputs=[
+            wp.launch(self._force_kernels["sum"], max(m.particle_count, m.wall_count), inputs=[
                 *particles, m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal,
                 m.wall_cohesive, self.wall_theta, self.world_strength, *scalars, self.x, self.v, self.w,
-                self.wall_offset, self.wall_velocity, c.offset, c.count, *slots,
+                self._wall_offset_seen, self.wall_velocity, c.offset, c.count, *slots,
                 c.wall_slots, c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge,
                 self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum, self.bridge_events,
-                int(kick), m.particle_inv_mass, m.particle_inv_inertia, self._vec3(*self.gravity), self.step_counter],
+                int(kick), m.particle_inv_mass, m.particle_inv_inertia, self._vec3(*self.gravity), self.step_counter,
+                int(kick and drift), self._scalar(0.5 * self.skin), self.x_ref, self.x_carry, self.wall_offset,
+                self.wall_offset_ref, self.rebuild_flag],
                 device=self.device, block_dim=self.force_block_dim)
             return bool(kick)
         wp.launch(self._force_kernels["particle"], m.particle_count, inputs=inputs, device=self.device,
                   block_dim=self.force_block_dim)
         return False
 
-    def _step_once(self, samplers=()):
-        """One velocity-Verlet step, then the ``samplers`` due after it (device work only)."""
+    def _launch_kick_drift(self, prior_kick):
+        """The step's first half kick and drift (walls too); with ``prior_kick`` first the previous step's
+        second half kick, which the previous step left to this launch."""
+        m = self.model
+        wp.launch(self._kick_drift, max(m.particle_count, m.wall_count),
+                  inputs=[m.particle_inv_mass, m.particle_inv_inertia, self._vec3(*self.gravity),
+                          self._scalar(self.dt), self._scalar(0.5 * self.skin), self.x, self.v, self.w,
+                          self.force, self.torque, self.x_ref, self.x_carry, m.wall_count, self.wall_velocity,
+                          self.wall_offset, self.wall_offset_ref, self.rebuild_flag, int(prior_kick),
+                          self.step_counter], device=self.device)
+
+    def _run_steps(self, schedule):
+        """Velocity-Verlet steps, one per entry of ``schedule`` (the samplers due after that step; device
+        work only).
+
+        Where no sampler runs between two steps, the first one's second half kick and the next one's
+        first half kick and drift share a launch: in the slot modes the sum pass does both, in the others
+        the next kick_drift first completes the kick. Both kicks use the same force, so the bits are those
+        of separate launches; the state at the end of the schedule and before every sampler is whole
+        (full-step velocities).
+        """
         m = self.model
         g = self._vec3(*self.gravity)
         dt = self._scalar(self.dt)
-        half_skin = self._scalar(0.5 * self.skin)
-        wp.launch(self._kick_drift, max(m.particle_count, m.wall_count),
-                  inputs=[m.particle_inv_mass, m.particle_inv_inertia, g, dt, half_skin, self.x, self.v, self.w,
-                          self.force, self.torque, self.x_ref, self.x_carry, m.wall_count, self.wall_velocity,
-                          self.wall_offset, self.wall_offset_ref, self.rebuild_flag], device=self.device)
-        wp.capture_if(self.rebuild_flag, on_true=self._rebuild)
-        if not self._compute_forces(kick=True):
-            wp.launch(self._kick, m.particle_count,
-                      inputs=[m.particle_inv_mass, m.particle_inv_inertia, g, dt, self.v, self.w, self.force,
-                              self.torque, self.step_counter], device=self.device)
-        for sampler in samplers:
-            sampler.callback()
+        kick_pending = False  # the previous step's second half kick was left to this step's kick_drift
+        drifted = False  # the previous step's sum pass has already done this step's kick_drift
+        for k, due in enumerate(schedule):
+            if not drifted:
+                self._launch_kick_drift(prior_kick=kick_pending)
+            wp.capture_if(self.rebuild_flag, on_true=self._rebuild)
+            fuse = k + 1 < len(schedule) and not due
+            drifted = self._compute_forces(kick=True, drift=fuse) and fuse
+            kick_pending = False
+            if self.force_mode not in SLOT_MODES:
+                if fuse:
+                    kick_pending = True
+                else:
+                    wp.launch(self._kick, m.particle_count,
+                              inputs=[m.particle_inv_mass, m.particle_inv_inertia, g, dt, self.v, self.w,
+                                      self.force, self.torque, self.step_counter], device=self.device)
+            for sampler in due:
+                sampler.callback()
 
     def _sampler_schedule(self, steps):
         """For each step of the next interval, the samplers due after it.
@@ -446,15 +477,13 @@ class Simulator:
     def _run_interval(self, steps):
         schedule = self._sampler_schedule(steps)
         if not self.use_graphs:
-            for due in schedule:
-                self._step_once(due)
+            self._run_steps(schedule)
             return
         key = (steps, tuple(tuple(id(smp) for smp in due) for due in schedule))
         graph = self._graphs.get(key)
         if graph is None:
             with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
-                for due in schedule:
-                    self._step_once(due)
+                self._run_steps(schedule)
             graph = self._graphs[key] = capture.graph
         wp.capture_launch(graph)
 

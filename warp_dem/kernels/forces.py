@@ -12,7 +12,7 @@ import warp as wp
 
 from ..model import PAIR_BETA, PAIR_COLUMNS, PAIR_E, PAIR_G, PAIR_MU, PAIR_MU_R, vec3_type
 from .cohesion import make_cohesion
-from .integrate import make_kick
+from .integrate import make_drift, make_kick
 from .terms import make_terms
 from .walls import make_wall_geometry
 
@@ -38,6 +38,7 @@ def make_force_kernels(scalar, law_key: tuple):
     _pair_range, _wall_range, pair_attraction, wall_attraction = make_cohesion(scalar, kind, area, viscous, capped)
     wall_distance = make_wall_geometry(scalar)
     kick_particle = make_kick(scalar)
+    kick_drift_particle, advance_wall = make_drift(scalar)
     has_bridges = kind == "elb"
     zero = scalar(0.0)
     zero3 = vec3(zero, zero, zero)
@@ -354,8 +355,13 @@ def make_force_kernels(scalar, law_key: tuple):
         slot_force: wp.array(dtype=vec3),
         slot_torque: wp.array(dtype=vec3),
         slot_flags: wp.array(dtype=wp.int32),
+        wall_count: wp.int32,
+        wall_offset: wp.array(dtype=vec3),
+        wall_offset_seen: wp.array(dtype=vec3),
     ):
-        """Contact and pair modes, pass 1.
+        """Contact and pair modes, pass 1. Launch max(slots, walls) threads: thread k < ``wall_count`` also
+        copies wall k's offset into ``wall_offset_seen``, which the sum pass reads for the wall contacts
+        while it moves the walls themselves on to the next step.
 
         Contact mode (``pair_slots`` empty): one thread per directed contact slot evaluates it for its owner.
         Pair mode: thread k evaluates slot ``pair_slots[k]`` (-1: none), the slot of a pair in its
@@ -364,6 +370,10 @@ def make_force_kernels(scalar, law_key: tuple):
         too and evaluates its own direction only.
         """
         c = wp.tid()
+        if c < wall_count:
+            wall_offset_seen[c] = wall_offset[c]
+        if c >= contact_owner.shape[0]:
+            return
         mirror = int(-1)
         if pair_slots.shape[0] > 0:
             c = pair_slots[c]
@@ -436,13 +446,28 @@ def make_force_kernels(scalar, law_key: tuple):
         particle_inv_inertia: wp.array(dtype=scalar),
         gravity: vec3,
         step_counter: wp.array(dtype=wp.int32),
+        # The next step's first half kick and drift, fused (drift != 0, after the kick; as the
+        # ``kick_drift`` kernel): the walls move in ``wall_offset_next`` while the wall contacts read the
+        # copy the pair pass made of it (``wall_offset``), so no thread reads an offset another is moving.
+        drift: wp.int32,
+        half_skin: scalar,
+        x_ref: wp.array(dtype=vec3),
+        x_carry: wp.array(dtype=vec3),
+        wall_offset_next: wp.array(dtype=vec3),
+        wall_offset_ref: wp.array(dtype=vec3),
+        rebuild_flag: wp.array(dtype=wp.int32),
     ):
-        """Contact mode, pass 2: one thread per particle sums its slots in list order, then its walls;
-        with ``kick`` it then applies the step's second half kick (as the ``kick`` kernel, at ``dt``).
+        """Contact and pair modes, pass 2: one thread per particle sums its slots in list order, then its
+        walls; with ``kick`` it then applies the step's second half kick (as the ``kick`` kernel, at ``dt``),
+        with ``drift`` also the next step's first half kick and drift. Launch max(particles, walls) threads.
 
         The same values added in the same order as :func:`compute_forces`: the results are bitwise equal.
         """
         i = wp.tid()
+        if drift != 0 and i < wall_count:
+            advance_wall(i, dt, half_skin, wall_velocity, wall_offset_next, wall_offset_ref, rebuild_flag)
+        if i >= contact_offset.shape[0]:
+            return
         force = zero3
         torque = zero3
         touching = int(0)
@@ -468,8 +493,14 @@ def make_force_kernels(scalar, law_key: tuple):
         if kick != 0:
             if i == 0:
                 step_counter[0] = step_counter[0] + 1
-            kick_particle(i, particle_inv_mass[i], particle_inv_inertia[i], gravity, dt, force_out[i], torque_out[i],
-                          v_in, w_in)
+            inv_mass = particle_inv_mass[i]
+            inv_inertia = particle_inv_inertia[i]
+            force = force_out[i]
+            torque = torque_out[i]
+            kick_particle(i, inv_mass, inv_inertia, gravity, dt, force, torque, v_in, w_in)
+            if drift != 0:
+                kick_drift_particle(i, inv_mass, inv_inertia, gravity, dt, half_skin, force, torque, x_in, v_in,
+                                    w_in, x_ref, x_carry, rebuild_flag)
 
     @wp.kernel(module="unique", enable_backward=False)
     def write_owners(contact_offset: wp.array(dtype=wp.int32), contact_count: wp.array(dtype=wp.int32),

@@ -25,12 +25,57 @@ def make_kick(scalar):
 
 
 @functools.cache
-def make_integrators(scalar):
-    """Build (kick_drift, kick) kernels for ``scalar``."""
+def make_drift(scalar):
+    """The first half kick and drift of one particle, and the prescribed motion of one wall, as ``wp.func``s
+    (shared by :func:`make_integrators`' ``kick_drift`` and the slot modes' force sum, which fuses the next
+    step's drift into the pass that has just kicked)."""
     vec3 = vec3_type(scalar)
     half = scalar(0.5)
     compensated = scalar == wp.float32
+
+    @wp.func
+    def kick_drift_particle(i: int, inv_mass: scalar, inv_inertia: scalar, gravity: vec3, dt: scalar,
+                            half_skin: scalar, force: vec3, torque: vec3, x: wp.array(dtype=vec3),
+                            v: wp.array(dtype=vec3), w: wp.array(dtype=vec3), x_ref: wp.array(dtype=vec3),
+                            x_carry: wp.array(dtype=vec3), rebuild_flag: wp.array(dtype=wp.int32)):
+        """v(t+dt/2) = v + dt/2 a(t); x(t+dt) = x + dt v(t+dt/2); flag a rebuild past half the skin.
+
+        In float32 the position update is compensated (Kahan): ``x_carry`` keeps the part of
+        dt v that did not fit into x, so a slow particle (|v| dt below half the spacing of float32
+        numbers at |x|) still moves instead of freezing while its velocity stays non-zero.
+        """
+        v_half = v[i] + (half * dt) * (force * inv_mass + gravity)
+        x_old = x[i]
+        x_new = x_old + dt * v_half
+        if wp.static(compensated):
+            increment = dt * v_half + x_carry[i]
+            x_new = x_old + increment
+            x_carry[i] = increment - (x_new - x_old)
+        v[i] = v_half
+        w[i] = w[i] + (half * dt * inv_inertia) * torque
+        x[i] = x_new
+        if wp.length(x_new - x_ref[i]) > half_skin:
+            rebuild_flag[0] = 1
+
+    @wp.func
+    def advance_wall(k: int, dt: scalar, half_skin: scalar, wall_velocity: wp.array(dtype=vec3),
+                     wall_offset: wp.array(dtype=vec3), wall_offset_ref: wp.array(dtype=vec3),
+                     rebuild_flag: wp.array(dtype=wp.int32)):
+        """Wall ``k`` moves by its prescribed velocity over ``dt``; flag a rebuild past half the skin."""
+        offset = wall_offset[k] + dt * wall_velocity[k]
+        wall_offset[k] = offset
+        if wp.length(offset - wall_offset_ref[k]) > half_skin:
+            rebuild_flag[0] = 1
+
+    return kick_drift_particle, advance_wall
+
+
+@functools.cache
+def make_integrators(scalar):
+    """Build (kick_drift, kick) kernels for ``scalar``."""
+    vec3 = vec3_type(scalar)
     kick_particle = make_kick(scalar)
+    kick_drift_particle, advance_wall = make_drift(scalar)
 
     @wp.kernel(module="unique", enable_backward=False)
     def kick_drift(
@@ -55,35 +100,30 @@ def make_integrators(scalar):
         wall_offset_ref: wp.array(dtype=vec3),
         # Out:
         rebuild_flag: wp.array(dtype=wp.int32),
+        # The previous step's second half kick, fused (prior_kick != 0; as the ``kick`` kernel, counting
+        # the step): both kicks use the same force, so one pass does them in turn, bit for bit.
+        prior_kick: wp.int32,
+        step_counter: wp.array(dtype=wp.int32),
     ):
         """v(t+dt/2) = v + dt/2 a(t); x(t+dt) = x + dt v(t+dt/2); flag a rebuild past half the skin.
         Thread k < ``wall_count`` also moves wall k by its prescribed velocity (one launch instead of two:
         at small particle counts a step is bound by its launches). Launch max(particles, walls) threads.
-
-        In float32 the position update is compensated (Kahan): ``x_carry`` keeps the part of
-        dt v that did not fit into x, so a slow particle (|v| dt below half the spacing of float32
-        numbers at |x|) still moves instead of freezing while its velocity stays non-zero.
         """
         i = wp.tid()
         if i < wall_count:
-            offset = wall_offset[i] + dt * wall_velocity[i]
-            wall_offset[i] = offset
-            if wp.length(offset - wall_offset_ref[i]) > half_skin:
-                rebuild_flag[0] = 1
+            advance_wall(i, dt, half_skin, wall_velocity, wall_offset, wall_offset_ref, rebuild_flag)
         if i >= x.shape[0]:
             return
-        v_half = v[i] + (half * dt) * (force_in[i] * particle_inv_mass[i] + gravity)
-        x_old = x[i]
-        x_new = x_old + dt * v_half
-        if wp.static(compensated):
-            increment = dt * v_half + x_carry[i]
-            x_new = x_old + increment
-            x_carry[i] = increment - (x_new - x_old)
-        v[i] = v_half
-        w[i] = w[i] + (half * dt * particle_inv_inertia[i]) * torque_in[i]
-        x[i] = x_new
-        if wp.length(x_new - x_ref[i]) > half_skin:
-            rebuild_flag[0] = 1
+        inv_mass = particle_inv_mass[i]
+        inv_inertia = particle_inv_inertia[i]
+        force = force_in[i]
+        torque = torque_in[i]
+        if prior_kick != 0:
+            if i == 0:
+                step_counter[0] = step_counter[0] + 1
+            kick_particle(i, inv_mass, inv_inertia, gravity, dt, force, torque, v, w)
+        kick_drift_particle(i, inv_mass, inv_inertia, gravity, dt, half_skin, force, torque, x, v, w, x_ref,
+                            x_carry, rebuild_flag)
 
     @wp.kernel(module="unique", enable_backward=False)
     def kick(
