@@ -141,6 +141,9 @@ def main(argv=None):
     p.add_argument("--precision", default="float32")
     p.add_argument("--check-interval", type=int, default=50)
     p.add_argument("--no-reference", action="store_true")
+    p.add_argument("--no-graphs", action="store_true",
+                   help="plain launches instead of CUDA graphs (Nsight Compute cannot profile the kernel nodes of "
+                        "a graph with conditional nodes)")
     p.add_argument("--force-modes", default="particle",
                    help="comma-separated Simulator force modes to time: particle (default), contact, balanced; "
                         "MODE:THREADS also sets the force kernels' block size (e.g. particle:64)")
@@ -171,7 +174,7 @@ def main(argv=None):
             mode, _, block = mode.partition(":")
             block = int(block) if block else None
             sim = wd.Simulator(model, law, dt=1e-6, check_interval=args.check_interval, force_mode=mode,
-                               force_block_dim=block)
+                               force_block_dim=block, use_graphs=not args.no_graphs)
             mode_label = mode if block is None else f"{mode}:{block}"
             setup = time.perf_counter() - t0
             try:

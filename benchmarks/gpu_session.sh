@@ -104,6 +104,31 @@ D)
   step 130 $STUDY --st 1.8 --ced '' --rolling 0.1,0.2,0.3 --out "$OUT/contact"
   step 150 $STUDY --st 1.8 --ced '' --rolling 0.1,0.2,0.3 --force-mode particle --out "$OUT/particle"  # if time is left
   ;;
+E)
+  # Hardware counters of the step's kernels (Nsight Compute; clocks left as they are): speed of light,
+  # occupancy, launch statistics, memory workload, for ELB at 1M and 27k in the particle and pair modes.
+  # Plain launches: Nsight Compute cannot profile the kernel nodes of a graph with conditional nodes.
+  NCU="ncu --clock-control none --kernel-name regex:compute_forces|contact_forces|sum_forces|kick_drift --launch-skip 40 --launch-count 6 --section SpeedOfLight --section Occupancy --section LaunchStats --section MemoryWorkloadAnalysis --csv"
+  for size in 1000000 27000; do
+    for mode in particle:64 contact; do
+      step 60 $NCU --log-file "$OUT/ncu_${size}_${mode%%:*}.csv" python benchmarks/bench_engine.py --sizes $size \
+          --laws elb --force-modes $mode --steps 50 --no-reference --no-graphs
+    done
+  done
+  ;;
+F)
+  # After D (H200, 2026-12-13): the particle mode's kick fused into the next kick_drift gave other bits
+  # than separate launches (the compiler contracts the two kicks of one force differently), so only the
+  # slot modes' sum pass fuses the step boundary. First the check of that, then the same-card baseline:
+  # the tree of 6674f9e (no launch fusion; carried in .device/old_tree) against this one.
+  step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
+  BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --force-modes particle,contact,particle:64 --steps 200 --no-reference"
+  step 45 $BENCH --json "$OUT/bench_now.json"
+  step 90 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $BENCH --json "$OUT/bench_6674f9e.json"
+  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 2000 --force-mode contact"
+  step 45 $PROF --json "$OUT/profile_dd_contact_now.json"
+  step 90 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $PROF --json "$OUT/profile_dd_contact_6674f9e.json"
+  ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).
 (cd "$OUT" && [ -n "$(ls -A)" ] && tar czf all.tgz --remove-files --exclude all.tgz -- * && ls -la all.tgz)

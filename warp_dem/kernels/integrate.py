@@ -100,10 +100,6 @@ def make_integrators(scalar):
         wall_offset_ref: wp.array(dtype=vec3),
         # Out:
         rebuild_flag: wp.array(dtype=wp.int32),
-        # The previous step's second half kick, fused (prior_kick != 0; as the ``kick`` kernel, counting
-        # the step): both kicks use the same force, so one pass does them in turn, bit for bit.
-        prior_kick: wp.int32,
-        step_counter: wp.array(dtype=wp.int32),
     ):
         """v(t+dt/2) = v + dt/2 a(t); x(t+dt) = x + dt v(t+dt/2); flag a rebuild past half the skin.
         Thread k < ``wall_count`` also moves wall k by its prescribed velocity (one launch instead of two:
@@ -114,16 +110,8 @@ def make_integrators(scalar):
             advance_wall(i, dt, half_skin, wall_velocity, wall_offset, wall_offset_ref, rebuild_flag)
         if i >= x.shape[0]:
             return
-        inv_mass = particle_inv_mass[i]
-        inv_inertia = particle_inv_inertia[i]
-        force = force_in[i]
-        torque = torque_in[i]
-        if prior_kick != 0:
-            if i == 0:
-                step_counter[0] = step_counter[0] + 1
-            kick_particle(i, inv_mass, inv_inertia, gravity, dt, force, torque, v, w)
-        kick_drift_particle(i, inv_mass, inv_inertia, gravity, dt, half_skin, force, torque, x, v, w, x_ref,
-                            x_carry, rebuild_flag)
+        kick_drift_particle(i, particle_inv_mass[i], particle_inv_inertia[i], gravity, dt, half_skin, force_in[i],
+                            torque_in[i], x, v, w, x_ref, x_carry, rebuild_flag)
 
     @wp.kernel(module="unique", enable_backward=False)
     def kick(
