@@ -117,17 +117,19 @@ E)
   done
   ;;
 F)
-  # After D (H200, 2026-12-13): the particle mode's kick fused into the next kick_drift gave other bits
-  # than separate launches (the compiler contracts the two kicks of one force differently), so only the
-  # slot modes' sum pass fuses the step boundary. First the check of that, then the same-card baseline:
-  # the tree of 6674f9e (no launch fusion; carried in .device/old_tree) against this one.
+  # After D (H200, 2026-12-13): a kick fused into another kernel gave other bits than its own launch (the
+  # compiler contracts multiplies and adds into FMAs by context), so the step's kernels now compile without
+  # contraction. First the check of that, then the same-card baseline: the tree in .device/old_tree (its
+  # commit in .device/old_tree/COMMIT; first run: 6674f9e, no launch fusion; second: 8843d29, fusion
+  # with contraction) against this one.
   step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
   BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --force-modes particle,contact,particle:64 --steps 200 --no-reference"
+  OLD=$(cat .device/old_tree/COMMIT 2>/dev/null || echo old)
   step 45 $BENCH --json "$OUT/bench_now.json"
-  step 90 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $BENCH --json "$OUT/bench_6674f9e.json"
+  step 90 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $BENCH --json "$OUT/bench_$OLD.json"
   PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 2000 --force-mode contact"
   step 45 $PROF --json "$OUT/profile_dd_contact_now.json"
-  step 90 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $PROF --json "$OUT/profile_dd_contact_6674f9e.json"
+  step 90 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $PROF --json "$OUT/profile_dd_contact_$OLD.json"
   ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).

@@ -264,10 +264,11 @@ def test_checkpoint_from_before_the_option_loads_in_either_mode(tmp_path):
     assert_same(a, b)
 
 
-@pytest.mark.parametrize("mode", ["contact", "pair"])
+@pytest.mark.parametrize("mode", ["particle", "contact", "pair"])
 def test_fused_step_boundaries_are_bitwise_the_separate_launches(mode):
-    """Within an interval of the slot modes the sum pass that ends one step also does the kick and drift
-    that start the next, and moves the walls on. One-step intervals never fuse; the two runs must agree
+    """Within an interval the kick that ends one step and the kick and drift that start the next share a
+    launch (in the slot modes the sum pass does both and moves the walls on). One-step intervals never
+    fuse; the two runs must agree
     bit for bit, with a wall moving into the packing (on the CPU a sum pass reading the offset its own
     wall threads move would differ here) and a sampler breaking the intervals."""
     law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))

@@ -381,7 +381,7 @@ class Simulator:
 
         With ``kick`` the slot modes also apply the step's second half kick in their sum pass, and with
         ``drift`` the next step's first half kick and drift as well, and return True; the other modes
-        return False (the caller launches the kick).
+        return False (the caller launches the kick, or leaves it to the next kick_drift).
         """
         m, c = self.model, self.contacts
         inputs = [
@@ -425,29 +425,31 @@ class Simulator:
         """Velocity-Verlet steps, one per entry of ``schedule`` (the samplers due after that step; device
         work only).
 
-        In the slot modes, where no sampler runs between two steps, the sum pass that ends the first one
-        also does the next one's first half kick and drift (its thread reads and writes only its own
-        particle). The state at the end of the schedule and before every sampler is whole (full-step
-        velocities). The per-particle modes keep the kick a launch of its own: fused into the next
-        kick_drift, the two kicks of one force are one expression the GPU compiler contracts differently
-        (the H200 gave other bits than separate launches), where the sum pass gave the same bits.
+        Where no sampler runs between two steps, the first one's second half kick and the next one's
+        first half kick and drift share a launch: in the slot modes the sum pass does both (its thread
+        reads and writes only its own particle), in the others the next kick_drift first completes the
+        kick. Both kicks use the same force and the step's kernels round every operation once (no
+        contraction: ``STEP_KERNEL``), so the bits are those of separate launches; the state at the end of
+        the schedule and before every sampler is whole (full-step velocities).
         """
         m = self.model
         g = self._vec3(*self.gravity)
         dt = self._scalar(self.dt)
         half_skin = self._scalar(0.5 * self.skin)
+        kick_pending = False  # the previous step's second half kick was left to this step's kick_drift
         drifted = False  # the previous step's sum pass has already done this step's kick_drift
         for k, due in enumerate(schedule):
             if not drifted:
                 wp.launch(self._kick_drift, max(m.particle_count, m.wall_count),
                           inputs=[m.particle_inv_mass, m.particle_inv_inertia, g, dt, half_skin, self.x, self.v,
                                   self.w, self.force, self.torque, self.x_ref, self.x_carry, m.wall_count,
-                                  self.wall_velocity, self.wall_offset, self.wall_offset_ref, self.rebuild_flag],
-                          device=self.device)
+                                  self.wall_velocity, self.wall_offset, self.wall_offset_ref, self.rebuild_flag,
+                                  int(kick_pending), self.step_counter], device=self.device)
             wp.capture_if(self.rebuild_flag, on_true=self._rebuild)
             fuse = k + 1 < len(schedule) and not due
             drifted = self._compute_forces(kick=True, drift=fuse) and fuse
-            if self.force_mode not in SLOT_MODES:
+            kick_pending = self.force_mode not in SLOT_MODES and fuse
+            if self.force_mode not in SLOT_MODES and not fuse:
                 wp.launch(self._kick, m.particle_count,
                           inputs=[m.particle_inv_mass, m.particle_inv_inertia, g, dt, self.v, self.w, self.force,
                                   self.torque, self.step_counter], device=self.device)

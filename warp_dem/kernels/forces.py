@@ -12,7 +12,7 @@ import warp as wp
 
 from ..model import PAIR_BETA, PAIR_COLUMNS, PAIR_E, PAIR_G, PAIR_MU, PAIR_MU_R, vec3_type
 from .cohesion import make_cohesion
-from .integrate import make_drift, make_kick
+from .integrate import STEP_KERNEL, make_drift, make_kick
 from .terms import make_terms
 from .walls import make_wall_geometry
 
@@ -247,7 +247,7 @@ def make_force_kernels(scalar, law_key: tuple):
         bridge_count_out[i] = bridged
         force_sum_out[i] = force_sum
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @wp.kernel(**STEP_KERNEL)
     def compute_forces(
         # Model:
         particle_radius: wp.array(dtype=scalar),
@@ -327,7 +327,7 @@ def make_force_kernels(scalar, law_key: tuple):
                         wall_spring, wall_roll, wall_bridge, bridge_events, force_out, torque_out, touch_count_out,
                         bridge_count_out, force_sum_out)
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @wp.kernel(**STEP_KERNEL)
     def contact_forces(
         particle_radius: wp.array(dtype=scalar),
         particle_mass: wp.array(dtype=scalar),
@@ -398,7 +398,7 @@ def make_force_kernels(scalar, law_key: tuple):
             slot_torque[mirror] = t_j
             slot_flags[mirror] = flags
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @wp.kernel(**STEP_KERNEL)
     def sum_forces(
         particle_radius: wp.array(dtype=scalar),
         particle_mass: wp.array(dtype=scalar),
@@ -502,7 +502,7 @@ def make_force_kernels(scalar, law_key: tuple):
                 kick_drift_particle(i, inv_mass, inv_inertia, gravity, dt, half_skin, force, torque, x_in, v_in,
                                     w_in, x_ref, x_carry, rebuild_flag)
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @wp.kernel(**STEP_KERNEL)
     def write_owners(contact_offset: wp.array(dtype=wp.int32), contact_count: wp.array(dtype=wp.int32),
                      contact_neighbor: wp.array(dtype=wp.int32), contact_owner: wp.array(dtype=wp.int32),
                      contact_mirror: wp.array(dtype=wp.int32)):
@@ -531,7 +531,7 @@ def make_force_kernels(scalar, law_key: tuple):
                     lo = hi
             contact_mirror[c] = found
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @wp.kernel(**STEP_KERNEL)
     def write_pair_slots(contact_offset: wp.array(dtype=wp.int32), contact_count: wp.array(dtype=wp.int32),
                          contact_neighbor: wp.array(dtype=wp.int32), contact_mirror: wp.array(dtype=wp.int32),
                          fill: wp.int32, pair_count: wp.array(dtype=wp.int32), pair_offset: wp.array(dtype=wp.int32),

@@ -6,6 +6,14 @@ import warp as wp
 
 from ..model import vec3_type
 
+# The step's kernels (forces, sums, integration) are compiled without floating-point contraction. The same
+# arithmetic runs in several kernels (a kick in its own launch or in the slot modes' sum pass; a wall contact
+# in the gather or in the sum), and where the compiler fuses a multiply and an add into an FMA depends on
+# the code around it: on an H200 the same kick gave other bits in two kernels. Without contraction every
+# operation rounds once, wherever it runs, so the force modes and the fused step boundaries keep the bits
+# of separate launches.
+STEP_KERNEL = dict(module="unique", enable_backward=False, module_options={"fuse_fp": False})
+
 
 @functools.cache
 def make_kick(scalar):
@@ -77,7 +85,7 @@ def make_integrators(scalar):
     kick_particle = make_kick(scalar)
     kick_drift_particle, advance_wall = make_drift(scalar)
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @wp.kernel(**STEP_KERNEL)
     def kick_drift(
         # Model:
         particle_inv_mass: wp.array(dtype=scalar),
@@ -100,6 +108,10 @@ def make_integrators(scalar):
         wall_offset_ref: wp.array(dtype=vec3),
         # Out:
         rebuild_flag: wp.array(dtype=wp.int32),
+        # The previous step's second half kick, fused (prior_kick != 0; as the ``kick`` kernel, counting
+        # the step): both kicks use the same force, so one pass does them in turn, bit for bit.
+        prior_kick: wp.int32,
+        step_counter: wp.array(dtype=wp.int32),
     ):
         """v(t+dt/2) = v + dt/2 a(t); x(t+dt) = x + dt v(t+dt/2); flag a rebuild past half the skin.
         Thread k < ``wall_count`` also moves wall k by its prescribed velocity (one launch instead of two:
@@ -110,10 +122,18 @@ def make_integrators(scalar):
             advance_wall(i, dt, half_skin, wall_velocity, wall_offset, wall_offset_ref, rebuild_flag)
         if i >= x.shape[0]:
             return
-        kick_drift_particle(i, particle_inv_mass[i], particle_inv_inertia[i], gravity, dt, half_skin, force_in[i],
-                            torque_in[i], x, v, w, x_ref, x_carry, rebuild_flag)
+        inv_mass = particle_inv_mass[i]
+        inv_inertia = particle_inv_inertia[i]
+        force = force_in[i]
+        torque = torque_in[i]
+        if prior_kick != 0:
+            if i == 0:
+                step_counter[0] = step_counter[0] + 1
+            kick_particle(i, inv_mass, inv_inertia, gravity, dt, force, torque, v, w)
+        kick_drift_particle(i, inv_mass, inv_inertia, gravity, dt, half_skin, force, torque, x, v, w, x_ref,
+                            x_carry, rebuild_flag)
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @wp.kernel(**STEP_KERNEL)
     def kick(
         particle_inv_mass: wp.array(dtype=scalar),
         particle_inv_inertia: wp.array(dtype=scalar),
