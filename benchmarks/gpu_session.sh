@@ -122,7 +122,7 @@ F)
   # contraction. First the check of that, then the same-card baseline: the tree in .device/old_tree (its
   # commit in .device/old_tree/COMMIT; first run: 6674f9e, no launch fusion; second: 8843d29, fusion
   # with contraction) against this one.
-  step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
+  step 150 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
   BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --force-modes particle,contact,particle:64 --steps 200 --no-reference"
   OLD=$(cat .device/old_tree/COMMIT 2>/dev/null || echo old)
   step 45 $BENCH --json "$OUT/bench_now.json"
