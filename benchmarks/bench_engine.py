@@ -145,8 +145,9 @@ def main(argv=None):
                    help="plain launches instead of CUDA graphs (Nsight Compute cannot profile the kernel nodes of "
                         "a graph with conditional nodes)")
     p.add_argument("--force-modes", default="particle",
-                   help="comma-separated Simulator force modes to time: particle (default), contact, balanced; "
-                        "MODE:THREADS also sets the force kernels' block size (e.g. particle:64)")
+                   help="comma-separated Simulator force modes to time: particle (default), contact, balanced, "
+                        "pair; MODE:THREADS also sets the force kernels' block size (e.g. particle:64), "
+                        "MODE:THREADS:REGISTERS their register cap (e.g. particle:64:64, contact::80)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     wp.config.quiet = True
@@ -171,11 +172,14 @@ def main(argv=None):
                 wp.synchronize_device(device)
                 mem0 = wp.get_mempool_used_mem_current(device) if wp.is_mempool_enabled(device) else 0
             t0 = time.perf_counter()
-            mode, _, block = mode.partition(":")
+            mode_label = mode
+            mode, _, launch = mode.partition(":")
+            block, _, registers = launch.partition(":")
             block = int(block) if block else None
+            registers = int(registers) if registers else None
             sim = wd.Simulator(model, law, dt=1e-6, check_interval=args.check_interval, force_mode=mode,
-                               force_block_dim=block, use_graphs=not args.no_graphs)
-            mode_label = mode if block is None else f"{mode}:{block}"
+                               force_block_dim=block, force_max_registers=registers,
+                               use_graphs=not args.no_graphs)
             setup = time.perf_counter() - t0
             try:
                 sec = time_steps(sim, args.steps)
@@ -183,7 +187,8 @@ def main(argv=None):
                 print(f"{n:>9d} {law_name:>6s} {mode_label:>12s} UNSTABLE: {e}", flush=True)
                 continue
             moved, contacts = bytes_per_step(sim)
-            row = dict(particles=n, law=law_name, force_mode=mode, force_block_dim=block, precision=args.precision,
+            row = dict(particles=n, law=law_name, force_mode=mode, force_block_dim=block,
+                       force_max_registers=registers, precision=args.precision,
                        us_per_step=sec * 1e6,
                        particle_steps_per_s=n / sec, contacts_per_particle=contacts / n,
                        rebuilds=sim.rebuild_count, bytes_per_step=moved, setup_s=setup,

@@ -15,10 +15,11 @@ import warp_dem as wd
 from benchmarks.bench_engine import LAWS, settling_box
 
 
-def run(device, law_name, graphs, n=3000, steps=600, force_mode="particle", dt=1e-6, block_dim=None, skin=None):
+def run(device, law_name, graphs, n=3000, steps=600, force_mode="particle", dt=1e-6, block_dim=None, skin=None,
+        registers=None):
     model = settling_box(n, device, seed=1)
     sim = wd.Simulator(model, LAWS[law_name](), dt=dt, check_interval=50, use_graphs=graphs, force_mode=force_mode,
-                       force_block_dim=block_dim, skin=skin)
+                       force_block_dim=block_dim, skin=skin, force_max_registers=registers)
     try:
         sim.step(steps)
         err = ""
@@ -71,12 +72,14 @@ def main(argv=None):
         long = dict(steps=6000, dt=3e-6, skin=2e-5)
         xr, vr, rr, _, errc = run("cuda:0", law, True, **long)
         modes = rr > 3  # else the in-graph rebuilds were not exercised: a failure
-        for mode, block in (("contact", None), ("balanced", None), ("pair", None), ("particle", 64)):
-            xc, vc, rc, _, err = run("cuda:0", law, True, force_mode=mode, block_dim=block, **long)
+        for mode, block, registers in (("contact", None, None), ("balanced", None, None), ("pair", None, None),
+                                       ("particle", 64, None), ("particle", 64, 64)):
+            xc, vc, rc, _, err = run("cuda:0", law, True, force_mode=mode, block_dim=block, registers=registers,
+                                     **long)
             equal = np.array_equal(xr, xc) and np.array_equal(vr, vc) and rc == rr
             modes &= equal
             errc += err
-            print(f"{law:6s} force_mode {mode} (block {block or 256}) == particle bitwise over {rr} rebuilds: {equal} "
+            print(f"{law:6s} force_mode {mode} (block {block or 256}, registers {registers}) == particle bitwise over {rr} rebuilds: {equal} "
                   f"(max |dv| {np.abs(vc - vr).max():.2e} m/s)", flush=True)
         for mode in ("particle", "contact", "pair"):
             fused = fused_against_separate(law, mode)

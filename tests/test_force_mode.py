@@ -286,3 +286,19 @@ def test_fused_step_boundaries_are_bitwise_the_separate_launches(mode):
     assert np.count_nonzero(sims[0].contacts.wall_wall.numpy() == 0) > 10  # particles on the moving floor
     assert_same(sims[0], sims[1])
     assert sims[0].step_counter.numpy()[0] == sims[1].step_counter.numpy()[0] == 450
+
+
+@pytest.mark.parametrize("registers", [16, 256, 64.5, "64"])
+def test_force_max_registers_is_validated(registers):
+    with pytest.raises(ValueError, match=r"force_max_registers=.*integer in \[32, 255\]"):
+        wd.Simulator(settling_box(), wd.ContactLaw(), dt=1e-5, force_max_registers=registers)
+
+
+def test_force_max_registers_builds_capped_kernels_and_travels_with_the_checkpoint(tmp_path):
+    sim = wd.Simulator(settling_box(), wd.ContactLaw(rolling=True), dt=1.5e-5, force_max_registers=64)
+    assert sim._force_kernels["particle"] is not wd.Simulator(settling_box(), wd.ContactLaw(rolling=True),
+                                                               dt=1.5e-5)._force_kernels["particle"]
+    sim.step(20)
+    path = sim.save(tmp_path / "c.npz")
+    assert wd.Simulator.load(path, device="cpu").force_max_registers == 64
+    assert wd.Simulator.load(path, device="cpu", force_max_registers=None).force_max_registers is None

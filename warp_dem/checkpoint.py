@@ -117,7 +117,7 @@ def _config(sim) -> dict:
         "bounds": None if sim.bounds is None else [b.tolist() for b in sim.bounds],
         "initial_overlap_limit": sim.initial_overlap_limit, "time_step_check": sim.time_step_check,
         "impact_speed": sim.impact_speed, "force_mode": sim.force_mode,
-        "force_block_dim": sim.force_block_dim,
+        "force_block_dim": sim.force_block_dim, "force_max_registers": sim.force_max_registers,
     }
 
 
@@ -357,6 +357,7 @@ def load(path, *, device=None, **overrides):
     config["world_strength"] = arrays["sim/world_strength"].astype(np.float64)
     config.setdefault("force_mode", "particle")  # checkpoints written before the option existed
     config.setdefault("force_block_dim", None)
+    config.setdefault("force_max_registers", None)
     saved_initial_limit = header["config"]["initial_overlap_limit"]
     unknown = set(overrides) - set(config) - {"failure_checkpoint"}
     require(not unknown, "overrides", sorted(unknown), f"constructor options among {sorted(config)}")

@@ -102,6 +102,11 @@ class Simulator:
             None (default: Warp's 256). Each thread's arithmetic is unchanged, so the forces are bitwise
             the same. 64 makes the particle mode 4-10% faster at 1M particles on an H100 (more resident
             warps for its register-heavy kernel); it changes nothing at 27,000.
+        force_max_registers: Registers per thread the force kernels may use on CUDA, an integer in
+            [32, 255], or None (default: the compiler's choice, 105 for ELB + rolling in the particle
+            mode, which caps the resident warps at a quarter of the multiprocessor's). A lower cap lets
+            more warps run at once but may spill to local memory; the arithmetic, and so every bit of
+            the results, is unchanged.
         health_interval: Steps between device health checks (non-finite state, overlaps,
             bounds, energy; see :mod:`warp_dem.health`), >= 1; default ``check_interval``;
             0 disables them. Checks run inside the captured interval, with no host sync; a
@@ -135,7 +140,7 @@ class Simulator:
 
     def __init__(self, model: Model, law: ContactLaw, dt: float, gravity=(0.0, 0.0, -9.81), *, skin=None,
                  check_interval=50, pair_capacity=None, wall_slots=6, world_strength=None, use_graphs=True,
-                 force_mode="particle", force_block_dim=None,
+                 force_mode="particle", force_block_dim=None, force_max_registers=None,
                  health_interval=None, overlap_limit=DEFAULT_OVERLAP_LIMIT, energy_factor=DEFAULT_ENERGY_FACTOR,
                  bounds=None, initial_overlap_limit=DEFAULT_INITIAL_OVERLAP_LIMIT, failure_checkpoint=None,
                  time_step_check="refuse", impact_speed=None):
@@ -196,6 +201,9 @@ class Simulator:
                                             and force_block_dim % 32 == 0), "force_block_dim", force_block_dim,
                 "None or a multiple of 32 in [32, 1024] threads")
         self.force_block_dim = None if force_block_dim is None else int(force_block_dim)
+        require(force_max_registers is None or (_is_int(force_max_registers) and 32 <= force_max_registers <= 255),
+                "force_max_registers", force_max_registers, "None or an integer in [32, 255]")
+        self.force_max_registers = None if force_max_registers is None else int(force_max_registers)
         self.step_count = 0
         self.samplers: list[Sampler] = []
         self.monitors = []  # host callables run after every interval: monitor(sim)
@@ -292,7 +300,7 @@ class Simulator:
         self.pair_scan = ExclusiveScan(n, dev)
 
         key = law.kernel_key()
-        self._force_kernels = make_force_kernels(scalar, key)
+        self._force_kernels = make_force_kernels(scalar, key, self.force_max_registers)
         self._list_kernel, self._carry_kernel, self._wall_kernel = make_detection_kernels(scalar, key)
         self._kick_drift, self._kick = make_integrators(scalar)
         self._last_status = np.zeros(STATUS_SIZE, dtype=np.int32)

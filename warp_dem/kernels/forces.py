@@ -23,8 +23,9 @@ def make_force_kernel(scalar, law_key: tuple):
 
 
 @functools.cache
-def make_force_kernels(scalar, law_key: tuple):
-    """Build the force kernels for a scalar type and a :meth:`ContactLaw.kernel_key`.
+def make_force_kernels(scalar, law_key: tuple, max_registers=None):
+    """Build the force kernels for a scalar type and a :meth:`ContactLaw.kernel_key`; ``max_registers``
+    caps the registers per thread of the three force kernels on CUDA (None: the compiler's choice).
 
     Returns a dict: ``particle`` (one thread per particle gathers all its contacts: the default);
     ``contact``, ``sum`` and ``owners`` (contact mode: one thread per directed contact evaluates it into
@@ -247,7 +248,7 @@ def make_force_kernels(scalar, law_key: tuple):
         bridge_count_out[i] = bridged
         force_sum_out[i] = force_sum
 
-    @wp.kernel(**STEP_KERNEL)
+    @wp.kernel(**STEP_KERNEL, cuda_max_registers=max_registers)
     def compute_forces(
         # Model:
         particle_radius: wp.array(dtype=scalar),
@@ -327,7 +328,7 @@ def make_force_kernels(scalar, law_key: tuple):
                         wall_spring, wall_roll, wall_bridge, bridge_events, force_out, torque_out, touch_count_out,
                         bridge_count_out, force_sum_out)
 
-    @wp.kernel(**STEP_KERNEL)
+    @wp.kernel(**STEP_KERNEL, cuda_max_registers=max_registers)
     def contact_forces(
         particle_radius: wp.array(dtype=scalar),
         particle_mass: wp.array(dtype=scalar),
@@ -398,7 +399,7 @@ def make_force_kernels(scalar, law_key: tuple):
             slot_torque[mirror] = t_j
             slot_flags[mirror] = flags
 
-    @wp.kernel(**STEP_KERNEL)
+    @wp.kernel(**STEP_KERNEL, cuda_max_registers=max_registers)
     def sum_forces(
         particle_radius: wp.array(dtype=scalar),
         particle_mass: wp.array(dtype=scalar),
