@@ -79,7 +79,8 @@ def main(argv=None):
             equal = np.array_equal(xr, xc) and np.array_equal(vr, vc) and rc == rr
             modes &= equal
             errc += err
-            print(f"{law:6s} force_mode {mode} (block {block or 256}, registers {registers}) == particle bitwise over {rr} rebuilds: {equal} "
+            print(f"{law:6s} force_mode {mode} (block {block or 256}, registers {registers}) == particle bitwise "
+                  f"over {rr} rebuilds: {equal} "
                   f"(max |dv| {np.abs(vc - vr).max():.2e} m/s)", flush=True)
         for mode in ("particle", "contact", "pair"):
             fused = fused_against_separate(law, mode)
