@@ -122,18 +122,18 @@ F)
   # contraction. First the check of that, then the same-card baseline: the tree in .device/old_tree (its
   # commit in .device/old_tree/COMMIT; first run: 6674f9e, no launch fusion; second: 8843d29, fusion
   # with contraction) against this one.
-  step 150 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
+  step 120 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
   OLD=$(cat .device/old_tree/COMMIT 2>/dev/null || echo old)
   BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200 --no-reference"
   # MODE:THREADS:REGISTERS: the force kernels' register cap (105 per thread for ELB + rolling caps the
   # resident warps at 25% of the multiprocessor's: Nsight Compute, part E).
-  step 150 $BENCH --force-modes particle,contact,particle:64,particle:64:64,particle:64:80,contact::64,contact::80 \
+  step 120 $BENCH --force-modes particle,contact,particle:64,particle:64:64,particle:64:80,contact::64,contact::80 \
       --json "$OUT/bench_now.json"
+  step 80 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $BENCH --force-modes particle,contact,particle:64 \
+      --json "$OUT/bench_$OLD.json"
   PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 2000 --force-mode contact"
   step 45 $PROF --json "$OUT/profile_dd_contact_now.json"
-  step 90 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $BENCH --force-modes particle,contact,particle:64 \
-      --json "$OUT/bench_$OLD.json"
-  step 90 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $PROF --json "$OUT/profile_dd_contact_$OLD.json"
+  step 90 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $PROF --json "$OUT/profile_dd_contact_$OLD.json"  # if time is left
   ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).
