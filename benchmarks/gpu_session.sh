@@ -135,6 +135,24 @@ F)
   step 45 $PROF --json "$OUT/profile_dd_contact_now.json"
   step 90 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $PROF --json "$OUT/profile_dd_contact_$OLD.json"  # if time is left
   ;;
+G)
+  # After F: the neighbour search split over nine threads per particle and the chunk sums of the scan
+  # scanned by one block in tiles (the flowing drawdown rebuilds every ~20 steps; its listing took
+  # ~800 us and the scan's single-thread pass 72 us per rebuild on the H200), on top of the
+  # contraction-free step kernels. The check first, then this tree against .device/old_tree (8843d29:
+  # contraction on, one search thread per particle), then the paper-scale case end to end.
+  step 110 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
+  OLD=$(cat .device/old_tree/COMMIT 2>/dev/null || echo old)
+  BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200 --no-reference"
+  step 100 $BENCH --force-modes particle,contact,particle:64,particle:64:64,particle:64:80,contact::64 \
+      --json "$OUT/bench_now.json"
+  step 60 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $BENCH --force-modes particle,contact,particle:64 \
+      --json "$OUT/bench_$OLD.json"
+  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 2000 --force-mode contact"
+  step 45 $PROF --json "$OUT/profile_dd_contact_now.json"
+  step 90 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/single"
+  step 75 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $PROF --json "$OUT/profile_dd_contact_$OLD.json"
+  ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).
 (cd "$OUT" && [ -n "$(ls -A)" ] && tar czf all.tgz --remove-files --exclude all.tgz -- * && ls -la all.tgz)

@@ -57,6 +57,27 @@ def test_neighbour_list_matches_brute_force(kind):
     offs, cnt, nb = c.offset.numpy(), c.count.numpy(), c.neighbor.numpy()
     directed = {(i, int(j)) for i in range(n) for j in nb[offs[i]:offs[i] + cnt[i]]}
     assert all((j, i) in directed for i, j in directed)
+    # Each list is contiguous after the previous one and sorted by neighbour index (the nine search
+    # threads of a particle write their rows in turn; binary searches on the lists rely on the order).
+    assert np.array_equal(offs[1:n], offs[:n - 1] + cnt[:n - 1])
+    assert all(np.all(np.diff(nb[offs[i]:offs[i] + cnt[i]]) > 0) for i in range(n))
+
+
+@pytest.mark.parametrize("length", [1, 31, 33, 8192, 8193, 300001])
+def test_exclusive_scan_matches_numpy(length):
+    """The three-launch scan (chunk sums, one block scanning them a tile at a time, chunk writes) against
+    NumPy's cumulative sum: one chunk, a partial tile, exactly and just past whole tiles, 16 tiles."""
+    import warp as wp
+
+    from warp_dem.kernels.cells import ExclusiveScan
+
+    values = np.random.default_rng(length).integers(0, 40, length).astype(np.int32)
+    out = wp.full(length, -7, dtype=wp.int32, device="cpu")
+    scan = ExclusiveScan(length, "cpu")
+    for _ in range(2):  # the chunk sums are scratch: a second call must give the same
+        scan(wp.array(values, dtype=wp.int32, device="cpu"), out)
+        assert np.array_equal(out.numpy(), np.concatenate([[0], np.cumsum(values)[:-1]]))
+        assert int(scan.total.numpy()[0]) == int(values.sum())
 
 
 def sliding_pair(rebuild_every_step, steps=300):

@@ -33,6 +33,7 @@ from .kernels.balance import BUCKETS as ORDER_BUCKETS
 from .kernels.balance import tile_count, write_particle_order
 from .kernels.cells import CellList, ExclusiveScan
 from .kernels.detection import (
+    LIST_ROWS,
     STATUS_PAIR_NEEDED,
     STATUS_PAIR_OVERFLOW,
     STATUS_REBUILDS,
@@ -297,11 +298,15 @@ class Simulator:
         self.particle_order = wp.zeros(n if balanced else 0, dtype=wp.int32, device=dev)  # empty: thread = particle
         self._order_histogram = wp.zeros(tile_count(n) * ORDER_BUCKETS if balanced else 1, dtype=wp.int32, device=dev)
         self.cells = CellList(n, self.query_radius, scalar, dev)
-        self.pair_scan = ExclusiveScan(n, dev)
+        # The neighbour search's per-row counts and offsets (LIST_ROWS threads per particle).
+        self._row_count = wp.zeros(n * LIST_ROWS, dtype=wp.int32, device=dev)
+        self._row_offset = wp.zeros(n * LIST_ROWS, dtype=wp.int32, device=dev)
+        self.pair_scan = ExclusiveScan(n * LIST_ROWS, dev)
 
         key = law.kernel_key()
         self._force_kernels = make_force_kernels(scalar, key, self.force_max_registers)
-        self._list_kernel, self._carry_kernel, self._wall_kernel = make_detection_kernels(scalar, key)
+        self._list_kernel, self._finish_lists, self._carry_kernel, self._wall_kernel = make_detection_kernels(
+            scalar, key)
         self._kick_drift, self._kick = make_integrators(scalar)
         self._last_status = np.zeros(STATUS_SIZE, dtype=np.int32)
 
@@ -338,11 +343,13 @@ class Simulator:
         listing = [cells.coord, cells.bucket_start, cells.bucket_count, cells.sorted_index, cells.mask,
                    self.x, m.particle_radius, m.particle_world, self.particle_liquid, self.particle_theta,
                    self._scalar(self.cap_factor), self._scalar(self.skin), self._scalar(self.max_reach_bound)]
-        wp.launch(self._list_kernel, n, inputs=[*listing, 0, c.scratch_offset, self.pair_scan.total, c.capacity,
-                                                c.scratch_count, c.scratch_neighbor, self.status], device=self.device)
-        self.pair_scan(c.scratch_count, c.scratch_offset)
-        wp.launch(self._list_kernel, n, inputs=[*listing, 1, c.scratch_offset, self.pair_scan.total, c.capacity,
-                                                c.scratch_count, c.scratch_neighbor, self.status], device=self.device)
+        rows = [self._row_offset, c.capacity, self._row_count, c.scratch_neighbor]
+        wp.launch(self._list_kernel, n * LIST_ROWS, inputs=[*listing, 0, *rows], device=self.device)
+        self.pair_scan(self._row_count, self._row_offset)
+        wp.launch(self._list_kernel, n * LIST_ROWS, inputs=[*listing, 1, *rows], device=self.device)
+        wp.launch(self._finish_lists, n, inputs=[self._row_offset, self._row_count, self.pair_scan.total, c.capacity,
+                                                 c.scratch_offset, c.scratch_count, c.scratch_neighbor, self.status],
+                  device=self.device)
         wp.launch(self._carry_kernel, n,
                   inputs=[c.offset, c.count, c.neighbor, c.spring, c.roll, c.bridge,
                           c.scratch_offset, c.scratch_count, c.scratch_neighbor, c.capacity,

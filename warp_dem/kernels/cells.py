@@ -77,13 +77,19 @@ def _scan_chunk_sums(values: wp.array(dtype=wp.int32), chunk: int, sums: wp.arra
     sums[c] = total
 
 
+SCAN_TILE = 256  # threads of the one block that scans the chunk sums
+
+
 @wp.kernel(enable_backward=False)
 def _scan_chunk_offsets(sums: wp.array(dtype=wp.int32), count: int, total_out: wp.array(dtype=wp.int32)):
+    """One block scans the chunk sums a tile at a time (a single thread's serial loop over them took
+    72 us per scan on an H200 at 27,000 particles: one dependent global load per chunk)."""
     running = int(0)
-    for c in range(count):
-        s = sums[c]
-        sums[c] = running
-        running += s
+    for base in range(0, count, SCAN_TILE):
+        sums_tile = wp.tile_load(sums, shape=SCAN_TILE, offset=base)  # zero past the end
+        scanned = wp.tile_scan_exclusive(sums_tile) + wp.tile_full(SCAN_TILE, running, dtype=wp.int32)
+        wp.tile_store(sums, scanned, offset=base)
+        running += wp.tile_sum(sums_tile)[0]
     total_out[0] = running
 
 
@@ -103,21 +109,23 @@ def _scan_write(values: wp.array(dtype=wp.int32), chunk: int, sums: wp.array(dty
 class ExclusiveScan:
     """Exclusive prefix sum of an int32 array of fixed length, with preallocated scratch.
 
-    Three launches: per-chunk sums, one thread scanning the chunk sums, per-chunk writes.
-    ``total`` (shape [1]) receives the sum of all values.
+    Three launches: per-chunk sums (one thread a chunk of at least 32 values), one block scanning the
+    chunk sums in tiles (at most 16 tiles), per-chunk writes. ``total`` (shape [1]) receives the sum of
+    all values.
     """
 
     def __init__(self, length, device):
         self.length = int(length)
-        self.chunks = max(1, min(self.length, int(4 * math.sqrt(self.length))))
-        self.chunk = -(-self.length // self.chunks)
+        self.chunk = max(32, -(-self.length // (16 * SCAN_TILE)))
+        self.chunks = max(1, -(-self.length // self.chunk))
         self.sums = wp.zeros(self.chunks, dtype=wp.int32, device=device)
         self.total = wp.zeros(1, dtype=wp.int32, device=device)
         self.device = device
 
     def __call__(self, values, out):
         wp.launch(_scan_chunk_sums, self.chunks, inputs=[values, self.chunk, self.sums], device=self.device)
-        wp.launch(_scan_chunk_offsets, 1, inputs=[self.sums, self.chunks, self.total], device=self.device)
+        wp.launch_tiled(_scan_chunk_offsets, dim=[1], inputs=[self.sums, self.chunks, self.total], block_dim=SCAN_TILE,
+                        device=self.device)
         wp.launch(_scan_write, self.chunks, inputs=[values, self.chunk, self.sums, out], device=self.device)
 
 

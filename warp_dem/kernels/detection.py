@@ -1,6 +1,7 @@
 """Neighbour-list construction on a hashed cell list (see cells.py), with history carried across rebuilds.
 
-A rebuild writes a fresh list into scratch arrays (count -> scan -> fill -> sort), then copies
+A rebuild writes a fresh list into scratch arrays (count -> scan -> fill -> sort, the search split over
+nine threads per particle), then copies
 each contact's history from the old list by binary search on the neighbour index, so springs
 and bridge states survive. Overflow never loses contacts silently: the needed size is
 recorded in ``status``; the simulator grows the buffers ahead of need and raises CapacityError on an overflow.
@@ -20,6 +21,7 @@ STATUS_PAIR_OVERFLOW = 1
 STATUS_WALL_OVERFLOW = 2
 STATUS_REBUILDS = 3
 STATUS_SIZE = 8
+LIST_ROWS = 9  # threads per particle in the neighbour search: one per row of 3 of its 27 cells
 
 
 @functools.cache
@@ -75,35 +77,33 @@ def make_detection_kernels(scalar, law_key: tuple):
         max_reach: scalar,
         # Fill pass only (fill == 0: count only):
         fill: int,
-        offset_in: wp.array(dtype=wp.int32),
-        total_in: wp.array(dtype=wp.int32),
+        row_offset: wp.array(dtype=wp.int32),
         capacity: wp.int32,
         # Out:
-        count_io: wp.array(dtype=wp.int32),
+        row_count: wp.array(dtype=wp.int32),
         neighbor_out: wp.array(dtype=wp.int32),
-        status: wp.array(dtype=wp.int32),
     ):
-        """Count (fill = 0) or write and sort (fill = 1) each particle's neighbours within cutoff + skin."""
-        i = wp.tid()
-        start = int(0)
-        end = int(0)
+        """Count (fill = 0) or write (fill = 1) the neighbours within cutoff + skin that particle
+        ``t // LIST_ROWS`` has in row ``t % LIST_ROWS`` of its 27 surrounding cells (3 cells along x).
+
+        Nine threads per particle: each scans a ninth of the candidates, so the search's dependent loads
+        overlap nine times better than one thread's loop over all 27 cells (at 27,000 particles one thread
+        a particle fills a tenth of the GPU). The rows' segments follow each other in particle order, so
+        after the scan a particle's list is contiguous; :func:`finish_lists` sorts it.
+        """
+        t = wp.tid()
+        i = t // LIST_ROWS
+        row = t % LIST_ROWS
+        slot = int(0)
         if fill != 0:
-            start = offset_in[i]
-            end = start + count_io[i]
-            if i == 0:
-                status[STATUS_PAIR_NEEDED] = total_in[0]
-                if total_in[0] > capacity:
-                    status[STATUS_PAIR_OVERFLOW] = 1
-            if end > capacity:
-                # This particle's list does not fit: list no contacts for it, so that no kernel reads or
-                # writes past the buffers. The overflow flag makes the simulator grow (at construction) or raise.
-                count_io[i] = 0
-                return
+            slot = row_offset[t]
+            if slot + row_count[t] > capacity:
+                return  # this segment does not fit: finish_lists lists no contacts for the particle
         coord = cell_coord[i]
         world = particle_world[i]
-        slot = start
         found = int(0)
-        for k in range(27):
+        for dx in range(3):
+            k = row * 3 + dx
             cell = wp.vec3i(coord[0] + k % 3 - 1, coord[1] + (k // 3) % 3 - 1, coord[2] + k // 9 - 1)
             bucket = neighbor_bucket(coord, k, world, mask)
             first = bucket_start[bucket]
@@ -121,9 +121,37 @@ def make_detection_kernels(scalar, law_key: tuple):
                                 slot += 1
                             found += 1
         if fill == 0:
-            count_io[i] = found
+            row_count[t] = found
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def finish_lists(
+        row_offset: wp.array(dtype=wp.int32),
+        row_count: wp.array(dtype=wp.int32),
+        total_in: wp.array(dtype=wp.int32),
+        capacity: wp.int32,
+        offset_out: wp.array(dtype=wp.int32),
+        count_out: wp.array(dtype=wp.int32),
+        neighbor_out: wp.array(dtype=wp.int32),
+        status: wp.array(dtype=wp.int32),
+    ):
+        """Each particle's list from its rows' segments: offset, count, sorted by neighbour index (a
+        deterministic order, and binary search for history). A list that does not fit is left empty."""
+        i = wp.tid()
+        first = i * LIST_ROWS
+        last = first + LIST_ROWS - 1
+        start = row_offset[first]
+        end = row_offset[last] + row_count[last]
+        if i == 0:
+            status[STATUS_PAIR_NEEDED] = total_in[0]
+            if total_in[0] > capacity:
+                status[STATUS_PAIR_OVERFLOW] = 1
+        offset_out[i] = start
+        if end > capacity:
+            # This particle's list does not fit: list no contacts for it, so that no kernel reads or
+            # writes past the buffers. The overflow flag makes the simulator grow (at construction) or raise.
+            count_out[i] = 0
             return
-        # Insertion sort by neighbour index: a deterministic order, and binary search for history.
+        count_out[i] = end - start
         for s in range(start + 1, end):
             key = neighbor_out[s]
             k = s - 1
@@ -264,4 +292,4 @@ def make_detection_kernels(scalar, law_key: tuple):
                         clear_slot(base + free, slot_wall, slot_spring, slot_roll, slot_bridge)
                         slot_wall[base + free] = w
 
-    return list_neighbors, carry_pair_history, rebuild_wall_slots
+    return list_neighbors, finish_lists, carry_pair_history, rebuild_wall_slots
