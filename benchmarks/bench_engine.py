@@ -178,8 +178,8 @@ def main(argv=None):
             block = int(block) if block else None
             registers = int(registers) if registers else None
             sim = wd.Simulator(model, law, dt=1e-6, check_interval=args.check_interval, force_mode=mode,
-                               force_block_dim=block, force_max_registers=registers,
-                               use_graphs=not args.no_graphs)
+                               force_block_dim=block, use_graphs=not args.no_graphs,
+                               **({"force_max_registers": registers} if registers else {}))
             setup = time.perf_counter() - t0
             try:
                 sec = time_steps(sim, args.steps)

@@ -10,7 +10,10 @@
 #     export PYTHONPATH=/tmp/site:$PWD && bash benchmarks/gpu_session.sh PART [SECONDS]
 #
 # Parts A-C ran twice on 2026-12-13: on an H200 (tree 4296aa7) and on an H100 (tree 6674f9e; RESULTS.md,
-# "H100 session 2"); they stay here to rerun on another card or tree. What is left: part D.
+# "H100 session 2"); D, E and F on an H200 and G on an H100 in session 5 (RESULTS.md, "Session 5"). They
+# stay here to rerun on another card or tree; F and G time this tree against the one in .device/old_tree
+# (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
+# with the second staging call).
 # A: the engine benchmark in six force-mode / block-size variants (alone on the card), then side by side
 #    under MPS the correctness check, the 18 study runs at 110 mm for mu_r 0.1 and 0.3 (ELB ST 0.3-1.5
 #    and every SJKR CED), and SJKR 18e5 and Hertz run to 4 s. 560 s.
@@ -22,8 +25,8 @@
 #    kick in the slot modes' sum, and at step boundaries inside an interval one launch for the kick that
 #    ends a step and the kick and drift that start the next: in the slot modes the sum pass) and the pair
 #    mode (each pair once), the engine and the flowing drawdown after them, then the drawdown scenes'
-#    default force mode (contact) against the per-particle gather end to end. If the pair mode is the
-#    fastest on the drawdown, make it the scenes'.
+#    default force mode (contact) against the per-particle gather end to end. (Ran: the pair mode is
+#    slower on a GPU, and the check found the contraction problem that F and G answer.)
 set -u
 export PYTHONUNBUFFERED=1
 OUT=${OUT:-/tmp/warp_dem_out}

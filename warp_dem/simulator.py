@@ -97,17 +97,20 @@ class Simulator:
             particle's list, which also fills the pair's slot in the other list (found by binary
             search after each rebuild) — bitwise the same forces, half the contact arithmetic and
             gathers, 8 B more per contact slot than the contact mode; 1.5x faster force evaluation
-            than the contact mode on the CPU (one thread); not yet measured on a GPU, where its mirror
-            writes are scattered stores, so it may be slower there.
+            than the contact mode on the CPU (one thread), but slower on a GPU, where its mirror writes
+            are scattered stores (H200: 75.8 against 62.0 us per flowing-drawdown step, 926 against 663
+            us at 1M particles).
         force_block_dim: Threads per block of the force kernels, a multiple of 32 in [32, 1024], or
             None (default: Warp's 256). Each thread's arithmetic is unchanged, so the forces are bitwise
             the same. 64 makes the particle mode 4-10% faster at 1M particles on an H100 (more resident
-            warps for its register-heavy kernel); it changes nothing at 27,000.
+            warps for its register-heavy kernel); it changes nothing at 27,000. With
+            ``force_max_registers=80`` it is 9% faster there (534 against 587 us per ELB step).
         force_max_registers: Registers per thread the force kernels may use on CUDA, an integer in
             [32, 255], or None (default: the compiler's choice, 105 for ELB + rolling in the particle
             mode, which caps the resident warps at a quarter of the multiprocessor's). A lower cap lets
-            more warps run at once but may spill to local memory; the arithmetic, and so every bit of
-            the results, is unchanged.
+            more warps run at once but may spill to local memory (H100, ELB at 1M particles, block 64:
+            80 registers 5% faster, 64 registers 50% slower); the arithmetic, and so every bit of the
+            results, is unchanged.
         health_interval: Steps between device health checks (non-finite state, overlaps,
             bounds, energy; see :mod:`warp_dem.health`), >= 1; default ``check_interval``;
             0 disables them. Checks run inside the captured interval, with no host sync; a
