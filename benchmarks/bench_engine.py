@@ -110,9 +110,11 @@ def example_dem_rate(device, dims=(30, 30, 30)):
 
 def bytes_per_step(sim):
     """Fewest bytes one step must move: every per-particle and per-contact array read once and
-    written once where the step updates it (a lower bound; cache reuse of neighbour data ignored). It
-    counts the separate kick of the particle mode; the slot modes, which kick in their sum pass and skip
-    that force/torque read, but move their slot buffers too, use the same bound so the rows compare."""
+    written once where the step updates it (a lower bound; cache reuse of neighbour data ignored). Inside
+    an interval the kick that ends a step shares its pass with the next kick and drift, so the
+    integration reads x, v, w, force and torque once and writes x, v, w once. The slot modes, which move
+    their slot buffers too, use the same bound so the rows compare. (Until session 5 the bound also
+    counted a separate kick pass, 6 vectors more per particle: older bandwidth fractions are higher.)"""
     n = sim.model.particle_count
     s = 8 if sim.model.precision == "float64" else 4
     v = 3 * s
@@ -122,7 +124,6 @@ def bytes_per_step(sim):
         + 2 * v  # force, torque read (kick-drift)
         + 3 * v + 4 * s  # forces: x, v, w, radius, mass, material, world read (neighbour gathers ignored)
         + 2 * v + 2 * 4 + s  # forces: write force, torque, counts, force sum
-        + 2 * v + 2 * v  # kick: v, w read+write, force, torque read
     )
     per_contact = 4 + 2 * v  # neighbour index + tangential spring read+write
     if sim.law.rolling:

@@ -302,3 +302,10 @@ def test_force_max_registers_builds_capped_kernels_and_travels_with_the_checkpoi
     path = sim.save(tmp_path / "c.npz")
     assert wd.Simulator.load(path, device="cpu").force_max_registers == 64
     assert wd.Simulator.load(path, device="cpu", force_max_registers=None).force_max_registers is None
+
+
+def test_force_max_registers_must_fit_a_block():
+    """CUDA has 65,536 registers a block: 1024 threads of 128 registers cannot launch."""
+    with pytest.raises(ValueError, match=r"force_max_registers=128.*at most 64 with 1024 threads"):
+        wd.Simulator(settling_box(), wd.ContactLaw(), dt=1e-5, force_block_dim=1024, force_max_registers=128)
+    wd.Simulator(settling_box(), wd.ContactLaw(), dt=1e-5, force_block_dim=1024, force_max_registers=64)

@@ -208,6 +208,10 @@ class Simulator:
         require(force_max_registers is None or (_is_int(force_max_registers) and 32 <= force_max_registers <= 255),
                 "force_max_registers", force_max_registers, "None or an integer in [32, 255]")
         self.force_max_registers = None if force_max_registers is None else int(force_max_registers)
+        threads = 256 if self.force_block_dim is None else self.force_block_dim
+        require(self.force_max_registers is None or threads * self.force_max_registers <= 65536,
+                "force_max_registers", force_max_registers,
+                f"at most {65536 // threads} with {threads} threads per block (CUDA's 65,536 registers a block)")
         self.step_count = 0
         self.samplers: list[Sampler] = []
         self.monitors = []  # host callables run after every interval: monitor(sim)
@@ -813,8 +817,10 @@ class Simulator:
                     total += value.capacity
             return total
 
+        seen.update((id(self._row_count), id(self._row_offset)))  # the search's rows belong with the cells
+        rows = self._row_count.capacity + self._row_offset.capacity
         groups = {"model": size(self.model), "contacts": size(self.contacts),
-                  "cells": size(self.cells) + size(self.cells._scan) + size(self.pair_scan)
+                  "cells": rows + size(self.cells) + size(self.cells._scan) + size(self.pair_scan)
                   + (size(self._pair_scan) if self._pair_scan is not None else 0)}
         groups["state"] = size(self)
         groups["other"] = size(self.health) if getattr(self, "health", None) is not None else 0

@@ -77,7 +77,8 @@ def _scan_chunk_sums(values: wp.array(dtype=wp.int32), chunk: int, sums: wp.arra
     sums[c] = total
 
 
-SCAN_TILE = 256  # threads of the one block that scans the chunk sums
+SCAN_TILE = 1024  # threads of the one block that scans the chunk sums
+SCAN_MAX_TILES = 64  # past 64 x 1024 chunks the chunks grow instead (at 1M particles: 9M row counts, 138 a chunk)
 
 
 @wp.kernel(enable_backward=False)
@@ -110,13 +111,13 @@ class ExclusiveScan:
     """Exclusive prefix sum of an int32 array of fixed length, with preallocated scratch.
 
     Three launches: per-chunk sums (one thread a chunk of at least 32 values), one block scanning the
-    chunk sums in tiles (at most 16 tiles), per-chunk writes. ``total`` (shape [1]) receives the sum of
+    chunk sums in tiles (at most ``SCAN_MAX_TILES``), per-chunk writes. ``total`` (shape [1]) receives the sum of
     all values.
     """
 
     def __init__(self, length, device):
         self.length = int(length)
-        self.chunk = max(32, -(-self.length // (16 * SCAN_TILE)))
+        self.chunk = max(32, -(-self.length // (SCAN_MAX_TILES * SCAN_TILE)))
         self.chunks = max(1, -(-self.length // self.chunk))
         self.sums = wp.zeros(self.chunks, dtype=wp.int32, device=device)
         self.total = wp.zeros(1, dtype=wp.int32, device=device)

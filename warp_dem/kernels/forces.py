@@ -19,7 +19,7 @@ from .walls import make_wall_geometry
 
 def make_force_kernel(scalar, law_key: tuple):
     """The per-particle force kernel for a scalar type and a :meth:`ContactLaw.kernel_key`."""
-    return make_force_kernels(scalar, law_key)["particle"]
+    return make_force_kernels(scalar, law_key, None)["particle"]
 
 
 @functools.cache

@@ -18,7 +18,8 @@ STEP_KERNEL = dict(module="unique", enable_backward=False, module_options={"fuse
 @functools.cache
 def make_kick(scalar):
     """The second half kick of one particle as a ``wp.func`` (shared by :func:`make_integrators`' ``kick``
-    and the contact mode's force sum, which applies it to the force it has just summed)."""
+    and ``kick_drift``, which completes a previous step's kick, and the slot modes' force sum, which
+    applies it to the force it has just summed)."""
     vec3 = vec3_type(scalar)
     half = scalar(0.5)
 
