@@ -159,6 +159,7 @@ G)
 H)
   # A 64-world batch of the paper-scale case (ELB ST 0.03-1.92, mu_r 0.2: one settled packing), cut at
   # 0.05 s after gate opening: the batched step's cost at 64 x 27,000 particles, for the 64-case wall time.
+  # Not yet run (session 5's device time ran out).
   step 200 $STUDY --st 0.03,0.06,0.09,0.12,0.15,0.18,0.21,0.24,0.27,0.30,0.33,0.36,0.39,0.42,0.45,0.48,0.51,0.54,0.57,0.60,0.63,0.66,0.69,0.72,0.75,0.78,0.81,0.84,0.87,0.90,0.93,0.96,0.99,1.02,1.05,1.08,1.11,1.14,1.17,1.20,1.23,1.26,1.29,1.32,1.35,1.38,1.41,1.44,1.47,1.50,1.53,1.56,1.59,1.62,1.65,1.68,1.71,1.74,1.77,1.80,1.83,1.86,1.89,1.92 --ced '' --rolling 0.2 --end-time 0.05 --skip-single --out "$OUT/batch64"
   ;;
 esac
