@@ -1,0 +1,23 @@
+"""benchmarks/kernel_registers.py reads register counts from cubins compiled here by NVRTC (no GPU)."""
+
+import warp as wp
+
+from benchmarks.kernel_registers import kernel_registers
+
+
+def test_register_cap_shows_in_the_compiled_kernel():
+    """A tiny kernel uses few registers; the force_max_registers cap bounds the ELB gather (102 uncapped on
+    sm_90 with Warp 1.19), so a parse that misread the attribute would fail one of the two."""
+    import warp_dem as wd
+    from warp_dem.kernels.forces import make_force_kernels
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def scale(a: wp.array(dtype=wp.float32)):
+        i = wp.tid()
+        a[i] = 2.0 * a[i]
+
+    assert 4 <= kernel_registers(scale) <= 32  # 22 with Warp 1.19: the index arithmetic of its launch
+    key = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)).kernel_key()
+    free = kernel_registers(make_force_kernels(wp.float32, key, None)["particle"])
+    capped = kernel_registers(make_force_kernels(wp.float32, key, 64)["particle"])
+    assert free > 80 and capped <= 64
