@@ -84,11 +84,13 @@ class Simulator:
         use_graphs: Capture intervals as CUDA graphs on CUDA devices (default True).
         force_mode: ``"particle"`` (default): one thread per particle gathers all its contacts.
             ``"contact"``: one thread per directed contact evaluates it, then one thread per particle
-            sums the results in list order and applies the step's second half kick — bitwise the same
-            forces, more threads in flight, 32 B more per contact slot (float32). On an H100 it halves
-            the step of the flowing paper-scale drawdown (67 against 136 us: the gather's warps wait for
-            their busiest thread in a polydisperse packing), so the drawdown scenes use it; it is 10%
-            faster on a 27,000-sphere lattice and 5-10% slower at 1M (benchmarks/RESULTS.md).
+            sums the results in list order, applies the step's second half kick and, inside an
+            interval, the next step's kick and drift (two kernels a step) — bitwise the same forces,
+            more threads in flight, 32 B more per contact slot (float32). On an H100 it halves the step
+            of the flowing paper-scale drawdown (67 against 136 us: the gather's warps wait for their
+            busiest thread in a polydisperse packing; 53.7 us since session 5's faster rebuilds), so the
+            drawdown scenes use it; it is 15-20% faster on a 27,000-sphere lattice and 10-20% slower at
+            1M (benchmarks/RESULTS.md).
             ``"balanced"``: the default's gather, with the particles of each tile of 256 regrouped by
             listed-pair count after every rebuild, so a warp's threads have about the same work
             (:mod:`warp_dem.kernels.balance`) — bitwise the same forces, 5 B more per particle; 14%
