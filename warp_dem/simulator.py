@@ -108,7 +108,7 @@ class Simulator:
             warps for its register-heavy kernel); it changes nothing at 27,000. With
             ``force_max_registers=80`` it is 9% faster there (534 against 587 us per ELB step).
         force_max_registers: Registers per thread the force kernels may use on CUDA, an integer in
-            [32, 255], or None (default: the compiler's choice, 105 for ELB + rolling in the particle
+            [32, 255], or None (default: the compiler's choice, about 100 for ELB + rolling in the particle
             mode, which caps the resident warps at a quarter of the multiprocessor's). A lower cap lets
             more warps run at once but may spill to local memory (H100, ELB at 1M particles, block 64:
             80 registers 5% faster, 64 registers 50% slower); the arithmetic, and so every bit of the
