@@ -180,6 +180,7 @@ def main(argv=None):
             registers = int(registers) if registers else None
             sim = wd.Simulator(model, law, dt=1e-6, check_interval=args.check_interval, force_mode=mode,
                                force_block_dim=block, use_graphs=not args.no_graphs,
+                               # only when asked: gpu_session.sh times older trees without the option
                                **({"force_max_registers": registers} if registers else {}))
             setup = time.perf_counter() - t0
             try:

@@ -6,8 +6,9 @@ from benchmarks.kernel_registers import kernel_registers
 
 
 def test_register_cap_shows_in_the_compiled_kernel():
-    """A tiny kernel uses few registers; the force_max_registers cap bounds the ELB gather (102 uncapped on
-    sm_90 with Warp 1.19), so a parse that misread the attribute would fail one of the two."""
+    """A tiny kernel uses few registers; the force_max_registers cap bounds the ELB gather, which uses more
+    than the cap without it (102 on sm_90 with Warp 1.19), so a parse that misread the attribute would fail
+    one of the two."""
     import warp_dem as wd
     from warp_dem.kernels.forces import make_force_kernels
 
@@ -20,4 +21,4 @@ def test_register_cap_shows_in_the_compiled_kernel():
     key = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)).kernel_key()
     free = kernel_registers(make_force_kernels(wp.float32, key, None)["particle"])
     capped = kernel_registers(make_force_kernels(wp.float32, key, 64)["particle"])
-    assert free > 80 and capped <= 64
+    assert free > 64 >= capped

@@ -404,8 +404,8 @@ class Simulator:
         """Contact forces and torques at the current state; history advances by ``dt`` (default self.dt).
 
         With ``kick`` the slot modes also apply the step's second half kick in their sum pass, and with
-        ``drift`` the next step's first half kick and drift as well, and return True; the other modes
-        return False (the caller launches the kick, or leaves it to the next kick_drift).
+        ``drift`` the next step's first half kick and drift as well; the other modes ignore both (the
+        caller launches the kick, or leaves it to the next kick_drift).
         """
         m, c = self.model, self.contacts
         inputs = [
@@ -440,10 +440,9 @@ class Simulator:
                 int(kick and drift), self._scalar(0.5 * self.skin), self.x_ref, self.x_carry, self.wall_offset,
                 self.wall_offset_ref, self.rebuild_flag],
                 device=self.device, block_dim=self.force_block_dim)
-            return bool(kick)
+            return
         wp.launch(self._force_kernels["particle"], m.particle_count, inputs=inputs, device=self.device,
                   block_dim=self.force_block_dim)
-        return False
 
     def _run_steps(self, schedule):
         """Velocity-Verlet steps, one per entry of ``schedule`` (the samplers due after that step; device
@@ -460,6 +459,7 @@ class Simulator:
         g = self._vec3(*self.gravity)
         dt = self._scalar(self.dt)
         half_skin = self._scalar(0.5 * self.skin)
+        slot = self.force_mode in SLOT_MODES
         kick_pending = False  # the previous step's second half kick was left to this step's kick_drift
         drifted = False  # the previous step's sum pass has already done this step's kick_drift
         for k, due in enumerate(schedule):
@@ -471,12 +471,13 @@ class Simulator:
                                   int(kick_pending), self.step_counter], device=self.device)
             wp.capture_if(self.rebuild_flag, on_true=self._rebuild)
             fuse = k + 1 < len(schedule) and not due
-            drifted = self._compute_forces(kick=True, drift=fuse) and fuse
-            kick_pending = self.force_mode not in SLOT_MODES and fuse
-            if self.force_mode not in SLOT_MODES and not fuse:
+            self._compute_forces(kick=True, drift=fuse)
+            if not slot and not fuse:
                 wp.launch(self._kick, m.particle_count,
                           inputs=[m.particle_inv_mass, m.particle_inv_inertia, g, dt, self.v, self.w, self.force,
                                   self.torque, self.step_counter], device=self.device)
+            drifted = slot and fuse
+            kick_pending = not slot and fuse
             for sampler in due:
                 sampler.callback()
 

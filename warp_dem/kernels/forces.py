@@ -492,13 +492,11 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
                         wall_spring, wall_roll, wall_bridge, bridge_events, force_out, torque_out, touch_count_out,
                         bridge_count_out, force_sum_out)
         if kick != 0:
-            if i == 0:
-                step_counter[0] = step_counter[0] + 1
             inv_mass = particle_inv_mass[i]
             inv_inertia = particle_inv_inertia[i]
             force = force_out[i]
             torque = torque_out[i]
-            kick_particle(i, inv_mass, inv_inertia, gravity, dt, force, torque, v_in, w_in)
+            kick_particle(i, inv_mass, inv_inertia, gravity, dt, force, torque, v_in, w_in, step_counter)
             if drift != 0:
                 kick_drift_particle(i, inv_mass, inv_inertia, gravity, dt, half_skin, force, torque, x_in, v_in,
                                     w_in, x_ref, x_carry, rebuild_flag)

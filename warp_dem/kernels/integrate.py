@@ -25,8 +25,12 @@ def make_kick(scalar):
 
     @wp.func
     def kick_particle(i: int, inv_mass: scalar, inv_inertia: scalar, gravity: vec3, dt: scalar, force: vec3,
-                      torque: vec3, v: wp.array(dtype=vec3), w: wp.array(dtype=vec3)):
-        """v(t+dt) = v(t+dt/2) + dt/2 a(t+dt), w likewise, for particle ``i``."""
+                      torque: vec3, v: wp.array(dtype=vec3), w: wp.array(dtype=vec3),
+                      step_counter: wp.array(dtype=wp.int32)):
+        """v(t+dt) = v(t+dt/2) + dt/2 a(t+dt), w likewise, for particle ``i``: the step's end, which thread 0
+        also counts on the device."""
+        if i == 0:
+            step_counter[0] = step_counter[0] + 1
         v[i] = v[i] + (half * dt) * (force * inv_mass + gravity)
         w[i] = w[i] + (half * dt * inv_inertia) * torque
 
@@ -55,11 +59,12 @@ def make_drift(scalar):
         """
         v_half = v[i] + (half * dt) * (force * inv_mass + gravity)
         x_old = x[i]
-        x_new = x_old + dt * v_half
         if wp.static(compensated):
             increment = dt * v_half + x_carry[i]
             x_new = x_old + increment
             x_carry[i] = increment - (x_new - x_old)
+        else:
+            x_new = x_old + dt * v_half
         v[i] = v_half
         w[i] = w[i] + (half * dt * inv_inertia) * torque
         x[i] = x_new
@@ -128,9 +133,7 @@ def make_integrators(scalar):
         force = force_in[i]
         torque = torque_in[i]
         if prior_kick != 0:
-            if i == 0:
-                step_counter[0] = step_counter[0] + 1
-            kick_particle(i, inv_mass, inv_inertia, gravity, dt, force, torque, v, w)
+            kick_particle(i, inv_mass, inv_inertia, gravity, dt, force, torque, v, w, step_counter)
         kick_drift_particle(i, inv_mass, inv_inertia, gravity, dt, half_skin, force, torque, x, v, w, x_ref,
                             x_carry, rebuild_flag)
 
@@ -148,8 +151,7 @@ def make_integrators(scalar):
     ):
         """v(t+dt) = v(t+dt/2) + dt/2 a(t+dt); thread 0 also counts the step on the device."""
         i = wp.tid()
-        if i == 0:
-            step_counter[0] = step_counter[0] + 1
-        kick_particle(i, particle_inv_mass[i], particle_inv_inertia[i], gravity, dt, force_in[i], torque_in[i], v, w)
+        kick_particle(i, particle_inv_mass[i], particle_inv_inertia[i], gravity, dt, force_in[i], torque_in[i], v, w,
+                      step_counter)
 
     return kick_drift, kick
