@@ -84,8 +84,8 @@ def main(argv=None):
         key = LAWS[law_name]().kernel_key()
         forces = make_force_kernels(wp.float32, key, args.max_registers)
         search = make_detection_kernels(wp.float32, key)[0]
-        for name, kernel in (("particle", forces["particle"]), ("contact", forces["contact"]), ("sum", forces["sum"]),
-                             ("search", search), ("kick_drift", kick_drift), ("kick", kick)):
+        kernels = [(name, forces[name]) for name in ("walls", "particle", "contact", "sum")]
+        for name, kernel in (*kernels, ("search", search), ("kick_drift", kick_drift), ("kick", kick)):
             print(f"{law_name:6s} {name:14s} {kernel_registers(kernel, args.arch):4d}", flush=True)
     return 0
 

@@ -309,3 +309,35 @@ def test_force_max_registers_must_fit_a_block():
     with pytest.raises(ValueError, match=r"force_max_registers=128.*at most 64 with 1024 threads"):
         wd.Simulator(settling_box(), wd.ContactLaw(), dt=1e-5, force_block_dim=1024, force_max_registers=128)
     wd.Simulator(settling_box(), wd.ContactLaw(), dt=1e-5, force_block_dim=1024, force_max_registers=64)
+
+
+@pytest.mark.parametrize("mode", ["particle", "contact"])
+def test_wall_pass_lists_the_particles_at_walls_and_ignores_their_order(mode):
+    """The wall pass runs over the particles with a wall slot in use, packed after every rebuild. The list
+    must name exactly those (a particle left out would lose its wall force, one too many is wasted work),
+    and its order (set by atomics on a GPU, ascending on the CPU) must not change a bit of the results."""
+    law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
+    a, b = (wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode=mode) for _ in range(2))
+    for sim in (a, b):
+        sim.step(600)
+    rebuilds = a.rebuild_count
+    while a.rebuild_count == rebuilds:  # to just after a rebuild, so that the next window has none
+        for sim in (a, b):
+            sim.step(1)
+    c = b.contacts
+    n = b.model.particle_count
+    used = (c.wall_wall.numpy().reshape(n, c.wall_slots) >= 0).any(axis=1)
+    count = int(c.wall_particle_count.numpy()[0])
+    listed = c.wall_particles.numpy()[:count]
+    assert 10 < count < n  # the floor and the side walls hold some particles, not all
+    assert np.array_equal(np.sort(listed), np.flatnonzero(used))
+    assert np.array_equal(c.wall_mark.numpy(), used.astype(np.int32))
+    import warp as wp
+
+    c.wall_particles.assign(wp.array(np.concatenate([listed[::-1], c.wall_particles.numpy()[count:]]),
+                                     dtype=wp.int32))
+    rebuilds = b.rebuild_count
+    for sim in (a, b):
+        sim.step(10)
+    assert b.rebuild_count == rebuilds  # the reversed list was used throughout (a rebuild rewrites it)
+    assert_same(a, b)

@@ -32,6 +32,9 @@ class ContactBuffers:
         mirror, pair_slots: Pair mode (``pair_slots=True``): the slot of the same pair in the other
             particle's list, and the slots evaluated, packed (-1 past the end); shape [capacity], else empty.
         wall_*: The same per wall slot, shape [N * wall_slots].
+        wall_particles, wall_particle_count, wall_mark: The particles with a wall slot in use (packed, in no
+            particular order, shape [N] int32; their number, shape [1]) and a per-particle flag of the same
+            (1 listed, shape [N] int32), written after every rebuild: the wall pass runs over these only.
     """
 
     def __init__(self, particle_count, capacity, wall_slots, vec3, *, rolling, bridges, device, slot_buffers=False,
@@ -83,6 +86,9 @@ class ContactBuffers:
         self.wall_spring = wp.zeros(size, dtype=self.vec3, device=self.device)
         self.wall_roll = self._history(size, self.vec3, self.rolling)
         self.wall_bridge = self._history(size, wp.int32, self.bridges)
+        self.wall_particles = wp.zeros(self.particle_count, dtype=wp.int32, device=self.device)
+        self.wall_particle_count = wp.zeros(1, dtype=wp.int32, device=self.device)
+        self.wall_mark = wp.zeros(self.particle_count, dtype=wp.int32, device=self.device)
 
     def grow_pairs(self, capacity):
         """Reallocate pair buffers with a larger capacity; the current list is kept."""

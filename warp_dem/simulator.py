@@ -288,8 +288,6 @@ class Simulator:
         self.wall_velocity = wp.array(wall_v.astype(np_t), dtype=vec3, device=dev)
         self.wall_offset = wp.zeros(walls, dtype=vec3, device=dev)
         self.wall_offset_ref = wp.zeros(walls, dtype=vec3, device=dev)
-        # Slot modes: the wall offsets the sum pass's wall contacts read while it moves the walls on.
-        self._wall_offset_seen = wp.zeros(walls if force_mode in SLOT_MODES else 0, dtype=vec3, device=dev)
         self.touch_count = wp.zeros(n, dtype=wp.int32, device=dev)
         self.bridge_count = wp.zeros(n, dtype=wp.int32, device=dev)
         self.force_sum = wp.zeros(n, dtype=scalar, device=dev)
@@ -297,6 +295,7 @@ class Simulator:
         self.status = wp.zeros(STATUS_SIZE, dtype=wp.int32, device=dev)
         self.rebuild_flag = wp.ones(1, dtype=wp.int32, device=dev)
         self.step_counter = wp.zeros(1, dtype=wp.int32, device=dev)
+        self._no_wall_mark = wp.zeros(0, dtype=wp.int32, device=dev)  # the pair passes' wall_mark without walls
         self.contacts = ContactBuffers(n, pair_capacity or 8 * n, wall_slots, vec3, rolling=law.rolling,
                                        bridges=law.has_bridges, device=dev, slot_buffers=force_mode in SLOT_MODES,
                                        pair_slots=force_mode == "pair")
@@ -376,14 +375,19 @@ class Simulator:
         wp.launch(_increment, 1, inputs=[self.status, STATUS_REBUILDS], device=self.device)
 
     def _write_thread_maps(self):
-        """After the lists changed (rebuild, growth, checkpoint load): which thread handles what. Contact
-        and pair modes: every used contact slot's particle; pair mode also each slot's mirror and the packed
-        slots evaluated; balanced mode: the particle of every thread."""
+        """After the lists changed (rebuild, growth, checkpoint load): which thread handles what. The wall
+        pass: the particles with a wall slot in use; contact and pair modes: every used contact slot's
+        particle; pair mode also each slot's mirror and the packed slots evaluated; balanced mode: the
+        particle of every thread."""
+        c, n = self.contacts, self.model.particle_count
+        if self.model.wall_count > 0:
+            c.wall_particle_count.zero_()
+            wp.launch(self._force_kernels["wall_list"], n, inputs=[c.wall_slots, c.wall_wall, c.wall_particle_count,
+                                                                  c.wall_particles, c.wall_mark], device=self.device)
         if self.force_mode == "balanced":
             write_particle_order(self.contacts.count, self._order_histogram, self.particle_order, self.device)
         if self.force_mode not in SLOT_MODES:
             return
-        c, n = self.contacts, self.model.particle_count
         c.owner.fill_(-1)
         wp.launch(self._force_kernels["owners"], n, inputs=[c.offset, c.count, c.neighbor, c.owner, c.mirror],
                   device=self.device)
@@ -408,41 +412,37 @@ class Simulator:
         caller launches the kick, or leaves it to the next kick_drift).
         """
         m, c = self.model, self.contacts
-        inputs = [
-            m.particle_radius, m.particle_mass, m.particle_material, m.particle_world, self.particle_liquid,
-            self.particle_theta, m.pair_table, m.material_count, m.wall_table, m.wall_count, m.wall_kind,
-            m.wall_mesh, m.wall_point, m.wall_normal, m.wall_cohesive, self.wall_theta, self.world_strength,
-            self._scalar(self.cap_factor), self._scalar(self.viscosity), self._scalar(self.dt if dt is None else dt),
-            self.x, self.v, self.w, self.wall_offset, self.wall_velocity,
-            c.offset, c.count, c.neighbor, c.spring, c.roll, c.bridge,
-            c.wall_slots, c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge,
-            self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum, self.bridge_events,
-            self.particle_order,
-        ]
-        if self.force_mode in SLOT_MODES:
-            particles = inputs[:6]
-            scalars = [self._scalar(self.cap_factor), self._scalar(self.viscosity),
-                       self._scalar(self.dt if dt is None else dt)]
-            slots = [c.slot_force, c.slot_torque, c.slot_flags]
-            wp.launch(self._force_kernels["contact"], max(c.capacity, m.wall_count), inputs=[
-                *particles, m.pair_table, m.material_count, self.world_strength, *scalars, self.x, self.v, self.w,
-                c.owner, c.pair_slots, c.mirror, c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots,
-                m.wall_count, self.wall_offset, self._wall_offset_seen],
-                device=self.device,
-                block_dim=self.force_block_dim)
-            wp.launch(self._force_kernels["sum"], max(m.particle_count, m.wall_count), inputs=[
+        dt = self._scalar(self.dt if dt is None else dt)
+        particles = [m.particle_radius, m.particle_mass, m.particle_material, m.particle_world, self.particle_liquid,
+                     self.particle_theta]
+        laws = [self.world_strength, self._scalar(self.cap_factor), self._scalar(self.viscosity), dt]
+        state = [self.x, self.v, self.w]
+        walls = c.wall_mark if m.wall_count > 0 else self._no_wall_mark
+        if m.wall_count > 0:
+            wp.launch(self._force_kernels["walls"], m.particle_count, inputs=[
                 *particles, m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal,
-                m.wall_cohesive, self.wall_theta, self.world_strength, *scalars, self.x, self.v, self.w,
-                self._wall_offset_seen, self.wall_velocity, c.offset, c.count, *slots,
-                c.wall_slots, c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge,
-                self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum, self.bridge_events,
-                int(kick), m.particle_inv_mass, m.particle_inv_inertia, self._vec3(*self.gravity), self.step_counter,
-                int(kick and drift), self._scalar(0.5 * self.skin), self.x_ref, self.x_carry, self.wall_offset,
-                self.wall_offset_ref, self.rebuild_flag],
+                m.wall_cohesive, self.wall_theta, *laws, *state, self.wall_offset, self.wall_velocity, c.wall_slots,
+                c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge, c.wall_particle_count, c.wall_particles,
+                self.bridge_events, self.force, self.torque],
+                device=self.device, block_dim=self.force_block_dim)
+        sums = [self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum]
+        if self.force_mode in SLOT_MODES:
+            slots = [c.slot_force, c.slot_torque, c.slot_flags]
+            wp.launch(self._force_kernels["contact"], c.capacity, inputs=[
+                *particles, m.pair_table, m.material_count, *laws, *state, c.owner, c.pair_slots, c.mirror,
+                c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots],
+                device=self.device, block_dim=self.force_block_dim)
+            wp.launch(self._force_kernels["sum"], max(m.particle_count, m.wall_count), inputs=[
+                c.offset, c.count, *slots, walls, *sums, int(kick), dt, m.particle_inv_mass, m.particle_inv_inertia,
+                self._vec3(*self.gravity), *state, self.step_counter, int(kick and drift),
+                self._scalar(0.5 * self.skin), self.x_ref, self.x_carry, m.wall_count, self.wall_velocity,
+                self.wall_offset, self.wall_offset_ref, self.rebuild_flag],
                 device=self.device, block_dim=self.force_block_dim)
             return
-        wp.launch(self._force_kernels["particle"], m.particle_count, inputs=inputs, device=self.device,
-                  block_dim=self.force_block_dim)
+        wp.launch(self._force_kernels["particle"], m.particle_count, inputs=[
+            *particles, m.pair_table, m.material_count, *laws, *state, c.offset, c.count, c.neighbor, c.spring,
+            c.roll, c.bridge, walls, *sums, self.bridge_events, self.particle_order],
+            device=self.device, block_dim=self.force_block_dim)
 
     def _run_steps(self, schedule):
         """Velocity-Verlet steps, one per entry of ``schedule`` (the samplers due after that step; device

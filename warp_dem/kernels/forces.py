@@ -1,7 +1,8 @@
-"""The fused contact-force kernel: one thread per particle gathers all its contacts.
+"""The contact-force kernels: a wall pass (one thread per particle sums its wall contacts), then the
+pair contacts, gathered by one thread per particle or evaluated per contact slot and summed.
 
-Each particle loops over its own (sorted) neighbour list and its wall slots, so force sums
-need no atomics and are deterministic. A pair appears in both particles' lists; both copies
+Each particle loops over its own wall slots and (sorted) neighbour list, so force sums need no
+atomics and are deterministic. A pair appears in both particles' lists; both copies
 evaluate the contact in the canonical order (a = min(i, j), b = max(i, j)) from identical
 inputs, so their histories stay bitwise equal and Newton's third law holds exactly.
 """
@@ -27,7 +28,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
     """Build the force kernels for a scalar type and a :meth:`ContactLaw.kernel_key`; ``max_registers``
     caps the registers per thread of the three force kernels on CUDA (None: the compiler's choice).
 
-    Returns a dict: ``particle`` (one thread per particle gathers all its contacts: the default);
+    Returns a dict: ``walls`` (one thread per particle sums its wall contacts, launched first in every
+    mode); ``particle`` (one thread per particle gathers its pair contacts onto that: the default);
     ``contact``, ``sum`` and ``owners`` (contact mode: one thread per directed contact evaluates it into
     per-slot force/torque buffers, then one thread per particle sums them in list order — more threads
     in flight for the same arithmetic, bitwise the same results; ``owners`` maps slots to particles
@@ -161,87 +163,140 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         # -f_a: x + (-y) is x - y bit for bit, so summing this equals subtracting f_a.
         return -f_a, torque_b, torque_a, touching, bridged
 
-    @wp.func
-    def finish_particle(
-        i: int, force: vec3, torque: vec3, touching: int, bridged: int, force_sum: scalar, cap_factor: scalar,
-        viscosity: scalar, dt: scalar, particle_radius: wp.array(dtype=scalar),
-        particle_material: wp.array(dtype=wp.int32), particle_world: wp.array(dtype=wp.int32),
-        particle_liquid: wp.array(dtype=scalar), particle_theta: wp.array(dtype=scalar),
-        world_strength: wp.array(dtype=scalar), x_in: wp.array(dtype=vec3), particle_mass: wp.array(dtype=scalar),
-        wall_table: wp.array(dtype=scalar), wall_count: wp.int32, wall_kind: wp.array(dtype=wp.int32),
-        wall_mesh: wp.array(dtype=wp.uint64), wall_point: wp.array(dtype=vec3), wall_normal: wp.array(dtype=vec3),
-        wall_cohesive: wp.array(dtype=wp.int32), wall_theta: wp.array(dtype=scalar), v_in: wp.array(dtype=vec3),
-        w_in: wp.array(dtype=vec3), wall_offset: wp.array(dtype=vec3), wall_velocity: wp.array(dtype=vec3),
-        wall_slots: wp.int32, wall_slot_wall: wp.array(dtype=wp.int32), wall_spring: wp.array(dtype=vec3),
-        wall_roll: wp.array(dtype=vec3), wall_bridge: wp.array(dtype=wp.int32), bridge_events: wp.array(dtype=wp.int32),
-        force_out: wp.array(dtype=vec3), torque_out: wp.array(dtype=vec3), touch_count_out: wp.array(dtype=wp.int32),
-        bridge_count_out: wp.array(dtype=wp.int32), force_sum_out: wp.array(dtype=scalar),
+    @wp.kernel(**STEP_KERNEL)
+    def list_wall_particles(wall_slots: wp.int32, wall_slot_wall: wp.array(dtype=wp.int32),
+                            wall_particle_count: wp.array(dtype=wp.int32), wall_particles: wp.array(dtype=wp.int32),
+                            wall_mark: wp.array(dtype=wp.int32)):
+        """After a rebuild: append particle ``i`` to ``wall_particles`` if any of its wall slots is in use
+        (``wall_particle_count`` zeroed before the launch) and flag it in ``wall_mark``. The order of the list
+        depends on the atomics, the results do not: each particle's walls are summed by one thread."""
+        i = wp.tid()
+        used = int(0)
+        for k in range(wall_slots):
+            if wall_slot_wall[i * wall_slots + k] >= 0:
+                used = 1
+        wall_mark[i] = used
+        if used != 0:
+            wall_particles[wp.atomic_add(wall_particle_count, 0, 1)] = i
+
+    @wp.kernel(**STEP_KERNEL, cuda_max_registers=max_registers)
+    def wall_forces(
+        particle_radius: wp.array(dtype=scalar),
+        particle_mass: wp.array(dtype=scalar),
+        particle_material: wp.array(dtype=wp.int32),
+        particle_world: wp.array(dtype=wp.int32),
+        particle_liquid: wp.array(dtype=scalar),
+        particle_theta: wp.array(dtype=scalar),
+        wall_table: wp.array(dtype=scalar),
+        wall_count: wp.int32,
+        wall_kind: wp.array(dtype=wp.int32),
+        wall_mesh: wp.array(dtype=wp.uint64),
+        wall_point: wp.array(dtype=vec3),
+        wall_normal: wp.array(dtype=vec3),
+        wall_cohesive: wp.array(dtype=wp.int32),
+        wall_theta: wp.array(dtype=scalar),
+        world_strength: wp.array(dtype=scalar),
+        cap_factor: scalar,
+        viscosity: scalar,
+        dt: scalar,
+        x_in: wp.array(dtype=vec3),
+        v_in: wp.array(dtype=vec3),
+        w_in: wp.array(dtype=vec3),
+        wall_offset: wp.array(dtype=vec3),
+        wall_velocity: wp.array(dtype=vec3),
+        wall_slots: wp.int32,
+        wall_slot_wall: wp.array(dtype=wp.int32),
+        wall_spring: wp.array(dtype=vec3),
+        wall_roll: wp.array(dtype=vec3),
+        wall_bridge: wp.array(dtype=wp.int32),
+        wall_particle_count: wp.array(dtype=wp.int32),
+        wall_particles: wp.array(dtype=wp.int32),
+        bridge_events: wp.array(dtype=wp.int32),
+        force_out: wp.array(dtype=vec3),
+        torque_out: wp.array(dtype=vec3),
     ):
-        """Add particle ``i``'s wall contacts (in slot order, history updated) to its pair sums and store them."""
+        """Thread t < ``wall_particle_count``: the wall contacts of particle ``wall_particles[t]`` (in slot
+        order, history updated), summed into ``force_out`` / ``torque_out`` [N, N m], which the pair pass then
+        adds to (for the particles ``wall_mark`` flags). Launch N threads.
+
+        A pass of its own because a wall contact (the mesh query and a full contact law) needs about as many
+        registers as the pair law: in the pair kernels it held them at a quarter of the resident warps. The
+        packed list keeps the threads near a wall together (about one particle in ten in the drawdown).
+        """
+        t = wp.tid()
+        if t >= wall_particle_count[0]:
+            return
+        i = wall_particles[t]
+        force = zero3
+        torque = zero3
+        base = i * wall_slots
         x_i = x_in[i]
         r_i = particle_radius[i]
-        mat_i = particle_material[i]
-        strength = world_strength[particle_world[i]]
-        liquid_i = zero
-        theta_i = zero
-        if wp.static(has_bridges):
-            liquid_i = particle_liquid[i]
-            theta_i = particle_theta[i]
-        # Walls: body b is the wall (R = inf, m = inf, no rotation).
-        v_i = v_in[i]
-        w_i = w_in[i]
-        m_i = particle_mass[i]
         for k in range(wall_slots):
-            slot = i * wall_slots + k
+            slot = base + k
             w = wall_slot_wall[slot]
-            if w >= 0:
-                dist, n, found = wall_distance(wall_kind[w], wall_mesh[w], wall_point[w], wall_normal[w],
-                                               wall_offset[w], x_i, scalar(4.0) * r_i)
-                if found:
-                    delta = r_i - dist
-                    l_i = r_i - scalar(0.5) * delta
-                    v_rel = v_i - wall_velocity[w] + wp.cross(w_i, l_i * n)
-                    row = (mat_i * wall_count + w) * PAIR_COLUMNS
-                    attraction = zero
-                    bridge = int(0)
-                    bridge_old = int(0)
-                    if wp.static(kind != "none"):
-                        if wall_cohesive[w] != 0:
-                            theta_w = zero
-                            if wp.static(has_bridges):
-                                bridge_old = wall_bridge[slot]
-                                theta_w = wall_theta[w]
-                            attraction, bridge = wall_attraction(delta, wp.dot(v_rel, n), r_i, liquid_i, theta_i,
-                                                                 theta_w, strength, cap_factor, viscosity,
-                                                                 bridge_old)
-                    spring_old = wall_spring[slot]
-                    roll_old = zero3
-                    if wp.static(rolling):
-                        roll_old = wall_roll[slot]
-                    f_a, f_t, m_roll, spring, roll = contact(
-                        n, delta, v_rel, w_i, r_i, m_i, wall_table[row + PAIR_E], wall_table[row + PAIR_G],
-                        wall_table[row + PAIR_BETA], wall_table[row + PAIR_MU], wall_table[row + PAIR_MU_R],
-                        attraction, spring_old, roll_old, dt)
-                    wall_spring[slot] = spring
-                    if wp.static(rolling):
-                        wall_roll[slot] = roll
+            if w < 0:
+                continue
+            # Body b is the wall (R = inf, m = inf, no rotation).
+            dist, n, found = wall_distance(wall_kind[w], wall_mesh[w], wall_point[w], wall_normal[w],
+                                           wall_offset[w], x_i, scalar(4.0) * r_i)
+            if not found:
+                wall_spring[slot] = zero3
+                if wp.static(rolling):
+                    wall_roll[slot] = zero3
+                if wp.static(has_bridges):
+                    if wall_bridge[slot] == 1:
+                        wp.atomic_add(bridge_events, 1, 1)
+                    wall_bridge[slot] = 0
+                continue
+            delta = r_i - dist
+            l_i = r_i - scalar(0.5) * delta
+            w_i = w_in[i]
+            v_rel = v_in[i] - wall_velocity[w] + wp.cross(w_i, l_i * n)
+            row = (particle_material[i] * wall_count + w) * PAIR_COLUMNS
+            attraction = zero
+            bridge = int(0)
+            bridge_old = int(0)
+            if wp.static(kind != "none"):
+                if wall_cohesive[w] != 0:
+                    liquid_i = zero
+                    theta_i = zero
+                    theta_w = zero
                     if wp.static(has_bridges):
-                        wall_bridge[slot] = bridge
-                        if bridge == 1 and bridge_old == 0:
-                            wp.atomic_add(bridge_events, 0, 1)
-                        if bridge == 0 and bridge_old == 1:
-                            wp.atomic_add(bridge_events, 1, 1)
-                    force += f_a
-                    torque += wp.cross(l_i * n, f_t) + m_roll
-                else:
-                    wall_spring[slot] = zero3
-                    if wp.static(rolling):
-                        wall_roll[slot] = zero3
-                    if wp.static(has_bridges):
-                        if wall_bridge[slot] == 1:
-                            wp.atomic_add(bridge_events, 1, 1)
-                        wall_bridge[slot] = 0
+                        bridge_old = wall_bridge[slot]
+                        liquid_i = particle_liquid[i]
+                        theta_i = particle_theta[i]
+                        theta_w = wall_theta[w]
+                    attraction, bridge = wall_attraction(delta, wp.dot(v_rel, n), r_i, liquid_i, theta_i, theta_w,
+                                                         world_strength[particle_world[i]], cap_factor, viscosity,
+                                                         bridge_old)
+            spring_old = wall_spring[slot]
+            roll_old = zero3
+            if wp.static(rolling):
+                roll_old = wall_roll[slot]
+            f_a, f_t, m_roll, spring, roll = contact(
+                n, delta, v_rel, w_i, r_i, particle_mass[i], wall_table[row + PAIR_E], wall_table[row + PAIR_G],
+                wall_table[row + PAIR_BETA], wall_table[row + PAIR_MU], wall_table[row + PAIR_MU_R], attraction,
+                spring_old, roll_old, dt)
+            wall_spring[slot] = spring
+            if wp.static(rolling):
+                wall_roll[slot] = roll
+            if wp.static(has_bridges):
+                wall_bridge[slot] = bridge
+                if bridge == 1 and bridge_old == 0:
+                    wp.atomic_add(bridge_events, 0, 1)
+                if bridge == 0 and bridge_old == 1:
+                    wp.atomic_add(bridge_events, 1, 1)
+            force += f_a
+            torque += wp.cross(l_i * n, f_t) + m_roll
+        force_out[i] = force
+        torque_out[i] = torque
 
+    @wp.func
+    def store_particle(i: int, force: vec3, torque: vec3, touching: int, bridged: int, force_sum: scalar,
+                       force_out: wp.array(dtype=vec3), torque_out: wp.array(dtype=vec3),
+                       touch_count_out: wp.array(dtype=wp.int32), bridge_count_out: wp.array(dtype=wp.int32),
+                       force_sum_out: wp.array(dtype=scalar)):
         force_out[i] = force
         torque_out[i] = torque
         touch_count_out[i] = touching
@@ -259,14 +314,6 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         particle_theta: wp.array(dtype=scalar),
         pair_table: wp.array(dtype=scalar),
         material_count: wp.int32,
-        wall_table: wp.array(dtype=scalar),
-        wall_count: wp.int32,
-        wall_kind: wp.array(dtype=wp.int32),
-        wall_mesh: wp.array(dtype=wp.uint64),
-        wall_point: wp.array(dtype=vec3),
-        wall_normal: wp.array(dtype=vec3),
-        wall_cohesive: wp.array(dtype=wp.int32),
-        wall_theta: wp.array(dtype=scalar),
         world_strength: wp.array(dtype=scalar),
         cap_factor: scalar,
         viscosity: scalar,
@@ -275,8 +322,6 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         x_in: wp.array(dtype=vec3),
         v_in: wp.array(dtype=vec3),
         w_in: wp.array(dtype=vec3),
-        wall_offset: wp.array(dtype=vec3),
-        wall_velocity: wp.array(dtype=vec3),
         # Contacts (history updated in place):
         contact_offset: wp.array(dtype=wp.int32),
         contact_count: wp.array(dtype=wp.int32),
@@ -284,11 +329,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         contact_spring: wp.array(dtype=vec3),
         contact_roll: wp.array(dtype=vec3),
         contact_bridge: wp.array(dtype=wp.int32),
-        wall_slots: wp.int32,
-        wall_slot_wall: wp.array(dtype=wp.int32),
-        wall_spring: wp.array(dtype=vec3),
-        wall_roll: wp.array(dtype=vec3),
-        wall_bridge: wp.array(dtype=wp.int32),
+        # The wall pass's sums are in force_out / torque_out where wall_mark is 1 (empty: no walls).
+        wall_mark: wp.array(dtype=wp.int32),
         # Out:
         force_out: wp.array(dtype=vec3),
         torque_out: wp.array(dtype=vec3),
@@ -304,6 +346,10 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         strength = world_strength[particle_world[i]]
         force = zero3
         torque = zero3
+        if wall_mark.shape[0] > 0:
+            if wall_mark[i] != 0:
+                force = force_out[i]
+                torque = torque_out[i]
         touching = int(0)
         bridged = int(0)
         force_sum = zero
@@ -320,13 +366,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
             if touched != 0:
                 touching += 1
                 force_sum += wp.length(f_i)
-
-        finish_particle(i, force, torque, touching, bridged, force_sum, cap_factor, viscosity, dt, particle_radius,
-                        particle_material, particle_world, particle_liquid, particle_theta, world_strength, x_in,
-                        particle_mass, wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal,
-                        wall_cohesive, wall_theta, v_in, w_in, wall_offset, wall_velocity, wall_slots, wall_slot_wall,
-                        wall_spring, wall_roll, wall_bridge, bridge_events, force_out, torque_out, touch_count_out,
-                        bridge_count_out, force_sum_out)
+        store_particle(i, force, torque, touching, bridged, force_sum, force_out, torque_out, touch_count_out,
+                       bridge_count_out, force_sum_out)
 
     @wp.kernel(**STEP_KERNEL, cuda_max_registers=max_registers)
     def contact_forces(
@@ -356,13 +397,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         slot_force: wp.array(dtype=vec3),
         slot_torque: wp.array(dtype=vec3),
         slot_flags: wp.array(dtype=wp.int32),
-        wall_count: wp.int32,
-        wall_offset: wp.array(dtype=vec3),
-        wall_offset_seen: wp.array(dtype=vec3),
     ):
-        """Contact and pair modes, pass 1. Launch max(slots, walls) threads: thread k < ``wall_count`` also
-        copies wall k's offset into ``wall_offset_seen``, which the sum pass reads for the wall contacts
-        while it moves the walls themselves on to the next step.
+        """Contact and pair modes, pass 1 (after the wall pass).
 
         Contact mode (``pair_slots`` empty): one thread per directed contact slot evaluates it for its owner.
         Pair mode: thread k evaluates slot ``pair_slots[k]`` (-1: none), the slot of a pair in its
@@ -371,10 +407,6 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         too and evaluates its own direction only.
         """
         c = wp.tid()
-        if c < wall_count:
-            wall_offset_seen[c] = wall_offset[c]
-        if c >= contact_owner.shape[0]:
-            return
         mirror = int(-1)
         if pair_slots.shape[0] > 0:
             c = pair_slots[c]
@@ -401,76 +433,56 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
 
     @wp.kernel(**STEP_KERNEL, cuda_max_registers=max_registers)
     def sum_forces(
-        particle_radius: wp.array(dtype=scalar),
-        particle_mass: wp.array(dtype=scalar),
-        particle_material: wp.array(dtype=wp.int32),
-        particle_world: wp.array(dtype=wp.int32),
-        particle_liquid: wp.array(dtype=scalar),
-        particle_theta: wp.array(dtype=scalar),
-        wall_table: wp.array(dtype=scalar),
-        wall_count: wp.int32,
-        wall_kind: wp.array(dtype=wp.int32),
-        wall_mesh: wp.array(dtype=wp.uint64),
-        wall_point: wp.array(dtype=vec3),
-        wall_normal: wp.array(dtype=vec3),
-        wall_cohesive: wp.array(dtype=wp.int32),
-        wall_theta: wp.array(dtype=scalar),
-        world_strength: wp.array(dtype=scalar),
-        cap_factor: scalar,
-        viscosity: scalar,
-        dt: scalar,
-        x_in: wp.array(dtype=vec3),
-        v_in: wp.array(dtype=vec3),
-        w_in: wp.array(dtype=vec3),
-        wall_offset: wp.array(dtype=vec3),
-        wall_velocity: wp.array(dtype=vec3),
         contact_offset: wp.array(dtype=wp.int32),
         contact_count: wp.array(dtype=wp.int32),
         slot_force: wp.array(dtype=vec3),
         slot_torque: wp.array(dtype=vec3),
         slot_flags: wp.array(dtype=wp.int32),
-        wall_slots: wp.int32,
-        wall_slot_wall: wp.array(dtype=wp.int32),
-        wall_spring: wp.array(dtype=vec3),
-        wall_roll: wp.array(dtype=vec3),
-        wall_bridge: wp.array(dtype=wp.int32),
+        wall_mark: wp.array(dtype=wp.int32),
         force_out: wp.array(dtype=vec3),
         torque_out: wp.array(dtype=vec3),
         touch_count_out: wp.array(dtype=wp.int32),
         bridge_count_out: wp.array(dtype=wp.int32),
         force_sum_out: wp.array(dtype=scalar),
-        bridge_events: wp.array(dtype=wp.int32),
         # The step's second half kick, fused (kick != 0): the particle's own velocity is read only by
         # its own thread here, so it can be updated in place (the pair pass has read every velocity).
         kick: wp.int32,
+        dt: scalar,
         particle_inv_mass: wp.array(dtype=scalar),
         particle_inv_inertia: wp.array(dtype=scalar),
         gravity: vec3,
+        x: wp.array(dtype=vec3),
+        v: wp.array(dtype=vec3),
+        w: wp.array(dtype=vec3),
         step_counter: wp.array(dtype=wp.int32),
         # The next step's first half kick and drift, fused (drift != 0, after the kick; as the
-        # ``kick_drift`` kernel): the walls move in ``wall_offset_next`` while the wall contacts read the
-        # copy the pair pass made of it (``wall_offset``), so no thread reads an offset another is moving.
+        # ``kick_drift`` kernel), with the walls' motion (no thread of this pass reads a wall offset).
         drift: wp.int32,
         half_skin: scalar,
         x_ref: wp.array(dtype=vec3),
         x_carry: wp.array(dtype=vec3),
-        wall_offset_next: wp.array(dtype=vec3),
+        wall_count: wp.int32,
+        wall_velocity: wp.array(dtype=vec3),
+        wall_offset: wp.array(dtype=vec3),
         wall_offset_ref: wp.array(dtype=vec3),
         rebuild_flag: wp.array(dtype=wp.int32),
     ):
-        """Contact and pair modes, pass 2: one thread per particle sums its slots in list order, then its
-        walls; with ``kick`` it then applies the step's second half kick (as the ``kick`` kernel, at ``dt``),
-        with ``drift`` also the next step's first half kick and drift. Launch max(particles, walls) threads.
-
-        The same values added in the same order as :func:`compute_forces`: the results are bitwise equal.
+        """Contact and pair modes, pass 2: one thread per particle adds its slots in list order to its wall
+        sum (as :func:`compute_forces`: the results are bitwise equal); with ``kick`` it then applies the
+        step's second half kick (as the ``kick`` kernel, at ``dt``), with ``drift`` also the next step's first
+        half kick and drift. Launch max(particles, walls) threads.
         """
         i = wp.tid()
         if drift != 0 and i < wall_count:
-            advance_wall(i, dt, half_skin, wall_velocity, wall_offset_next, wall_offset_ref, rebuild_flag)
+            advance_wall(i, dt, half_skin, wall_velocity, wall_offset, wall_offset_ref, rebuild_flag)
         if i >= contact_offset.shape[0]:
             return
         force = zero3
         torque = zero3
+        if wall_mark.shape[0] > 0:
+            if wall_mark[i] != 0:
+                force = force_out[i]
+                torque = torque_out[i]
         touching = int(0)
         bridged = int(0)
         force_sum = zero
@@ -484,22 +496,15 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
             if (flags & 1) != 0:
                 touching += 1
                 force_sum += wp.length(f_i)
-
-        finish_particle(i, force, torque, touching, bridged, force_sum, cap_factor, viscosity, dt, particle_radius,
-                        particle_material, particle_world, particle_liquid, particle_theta, world_strength, x_in,
-                        particle_mass, wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal,
-                        wall_cohesive, wall_theta, v_in, w_in, wall_offset, wall_velocity, wall_slots, wall_slot_wall,
-                        wall_spring, wall_roll, wall_bridge, bridge_events, force_out, torque_out, touch_count_out,
-                        bridge_count_out, force_sum_out)
+        store_particle(i, force, torque, touching, bridged, force_sum, force_out, torque_out, touch_count_out,
+                       bridge_count_out, force_sum_out)
         if kick != 0:
             inv_mass = particle_inv_mass[i]
             inv_inertia = particle_inv_inertia[i]
-            force = force_out[i]
-            torque = torque_out[i]
-            kick_particle(i, inv_mass, inv_inertia, gravity, dt, force, torque, v_in, w_in, step_counter)
+            kick_particle(i, inv_mass, inv_inertia, gravity, dt, force, torque, v, w, step_counter)
             if drift != 0:
-                kick_drift_particle(i, inv_mass, inv_inertia, gravity, dt, half_skin, force, torque, x_in, v_in,
-                                    w_in, x_ref, x_carry, rebuild_flag)
+                kick_drift_particle(i, inv_mass, inv_inertia, gravity, dt, half_skin, force, torque, x, v, w, x_ref,
+                                    x_carry, rebuild_flag)
 
     @wp.kernel(**STEP_KERNEL)
     def write_owners(contact_offset: wp.array(dtype=wp.int32), contact_count: wp.array(dtype=wp.int32),
@@ -552,5 +557,6 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         if fill == 0:
             pair_count[i] = evaluated
 
-    return {"particle": compute_forces, "contact": contact_forces, "sum": sum_forces, "owners": write_owners,
+    return {"walls": wall_forces, "wall_list": list_wall_particles, "particle": compute_forces,
+            "contact": contact_forces, "sum": sum_forces, "owners": write_owners,
             "pair_slots": write_pair_slots}
