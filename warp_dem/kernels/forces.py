@@ -104,6 +104,26 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         n = d_vec / wp.max(d, scalar(1.0e-30))
         l_a = r_a - scalar(0.5) * delta
         l_b = r_b - scalar(0.5) * delta
+        bridge_old = int(0)
+        if wp.static(has_bridges):
+            bridge_old = contact_bridge[c]
+        if delta < zero and bridge_old == 0:
+            # Listed but apart and without a bridge (a third of the list or more: the skin and the bridges'
+            # reach): no force, the springs restart from zero. The values below are those of the full
+            # evaluation with these inputs, signed zeros included, without its loads and arithmetic.
+            contact_spring[c] = zero3
+            if wp.static(rolling):
+                contact_roll[c] = zero3
+            if mirror >= 0:
+                contact_spring[mirror] = zero3
+                if wp.static(rolling):
+                    contact_roll[mirror] = zero3
+            f_apart = zero * n
+            torque_a_apart = wp.cross(l_a * n, zero3) + zero3
+            torque_b_apart = wp.cross(l_b * n, zero3) - zero3
+            if i == a:
+                return f_apart, torque_a_apart, torque_b_apart, 0, 0
+            return -f_apart, torque_b_apart, torque_a_apart, 0, 0
         w_a = w_in[a]
         w_b = w_in[b]
         v_rel = v_in[a] - v_in[b] + wp.cross(w_a, l_a * n) + wp.cross(w_b, l_b * n)
@@ -111,7 +131,9 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         m_b = particle_mass[b]
         r_eff = r_a * r_b / (r_a + r_b)
         m_eff = m_a * m_b / (m_a + m_b)
-        row = (particle_material[a] * material_count + particle_material[b]) * PAIR_COLUMNS
+        row = int(0)
+        if material_count > 1:
+            row = (particle_material[a] * material_count + particle_material[b]) * PAIR_COLUMNS
         liquid_a = zero
         liquid_b = zero
         theta_a = zero
@@ -121,9 +143,6 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
             liquid_b = particle_liquid[b]
             theta_a = particle_theta[a]
             theta_b = particle_theta[b]
-        bridge_old = int(0)
-        if wp.static(has_bridges):
-            bridge_old = contact_bridge[c]
         attraction, bridge = pair_attraction(d, delta, wp.dot(v_rel, n), r_a, r_b, r_eff, liquid_a, liquid_b,
                                              theta_a, theta_b, strength, cap_factor, viscosity, bridge_old)
         spring_old = contact_spring[c]
