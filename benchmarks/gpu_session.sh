@@ -162,6 +162,29 @@ H)
   # Not yet run (session 5's device time ran out).
   step 200 $STUDY --st 0.03,0.06,0.09,0.12,0.15,0.18,0.21,0.24,0.27,0.30,0.33,0.36,0.39,0.42,0.45,0.48,0.51,0.54,0.57,0.60,0.63,0.66,0.69,0.72,0.75,0.78,0.81,0.84,0.87,0.90,0.93,0.96,0.99,1.02,1.05,1.08,1.11,1.14,1.17,1.20,1.23,1.26,1.29,1.32,1.35,1.38,1.41,1.44,1.47,1.50,1.53,1.56,1.59,1.62,1.65,1.68,1.71,1.74,1.77,1.80,1.83,1.86,1.89,1.92 --ced '' --rolling 0.2 --end-time 0.05 --skip-single --out "$OUT/batch64"
   ;;
+I)
+  # Session 6: the wall contacts in a pass of their own over the particles at a wall (the pair kernels lose
+  # the wall loop's registers: ELB gather 102 -> 77, sum 104 -> 32), and listed pairs that are apart and
+  # unbridged skipping the law. The check, this tree against .device/old_tree (1856b4c: walls inside the
+  # pair kernels), then the paper-scale case end to end (it settles the packing part J loads).
+  step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
+  OLD=$(cat .device/old_tree/COMMIT 2>/dev/null || echo old)
+  BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200"
+  step 120 $BENCH --force-modes particle,contact,particle:64,particle:64:64,particle:64:72,contact::64 \
+      --json "$OUT/bench_now.json"
+  step 70 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $BENCH --no-reference \
+      --force-modes particle,contact,particle:64:80 --json "$OUT/bench_$OLD.json"
+  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 2000 --force-mode contact"
+  step 45 $PROF --json "$OUT/profile_dd_contact_now.json"
+  step 60 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $PROF --json "$OUT/profile_dd_contact_$OLD.json"
+  step 90 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/single"
+  ;;
+J)
+  # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
+  # gate opening, no early stop. Progress lines every 0.1 s simulated give the rate if the limit cuts it.
+  step 575 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 2.0 --skip-single \
+      --json "$OUT/bench_drawdown64.json"
+  ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).
 (cd "$OUT" && [ -n "$(ls -A)" ] && tar czf all.tgz --remove-files --exclude all.tgz -- * && ls -la all.tgz)
