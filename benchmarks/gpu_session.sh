@@ -166,17 +166,19 @@ I)
   # Session 6: the wall contacts in a pass of their own over the particles at a wall (the pair kernels lose
   # the wall loop's registers: ELB gather 102 -> 77, sum 104 -> 32), and listed pairs that are apart and
   # unbridged skipping the law. The check, this tree against .device/old_tree (1856b4c: walls inside the
-  # pair kernels), then the paper-scale case end to end (it settles the packing part J loads).
+  # pair kernels), a wider skin (apart pairs are cheap now), then the paper-scale case end to end (it
+  # settles the packing part J loads).
   step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck"
   OLD=$(cat .device/old_tree/COMMIT 2>/dev/null || echo old)
   BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200"
-  step 120 $BENCH --force-modes particle,contact,particle:64,particle:64:64,particle:64:72,contact::64 \
+  step 110 $BENCH --force-modes particle,contact,particle:64,particle:64:64,particle:64:72,contact::64 \
       --json "$OUT/bench_now.json"
-  step 70 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $BENCH --no-reference \
-      --force-modes particle,contact,particle:64:80 --json "$OUT/bench_$OLD.json"
+  step 50 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $BENCH --no-reference \
+      --force-modes contact,particle:64:80 --json "$OUT/bench_$OLD.json"
   PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 2000 --force-mode contact"
   step 45 $PROF --json "$OUT/profile_dd_contact_now.json"
   step 60 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $PROF --json "$OUT/profile_dd_contact_$OLD.json"
+  step 45 $PROF --skin 2.25e-3 --json "$OUT/profile_dd_contact_skin06.json"   # 0.6 R (default 0.2 R)
   step 90 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/single"
   ;;
 J)

@@ -83,8 +83,10 @@ def force_attribution(sim, reps=200):
     out["force_s"] = per_call()
     saved = wp.clone(c.wall_wall)
     c.wall_wall.fill_(-1)
+    sim._write_thread_maps()  # the wall pass's list, now empty
     out["force_no_walls_s"] = per_call()
     wp.copy(c.wall_wall, saved)
+    sim._write_thread_maps()
     out["wall_share"] = 1.0 - out["force_no_walls_s"] / out["force_s"]
     print(f"  force evaluation {1e6 * out['force_s']:.1f} us, without wall slots "
           f"{1e6 * out['force_no_walls_s']:.1f} us (walls {out['wall_share']:.0%}); listed pairs per particle "
@@ -108,9 +110,10 @@ def graph_step_time(model_args, law, steps, check_interval, force_mode="particle
     return float(np.median(samples)), sim.rebuild_count
 
 
-def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block_dim=None):
+def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block_dim=None, skin=None):
     """A flowing drawdown (gate open) of ``preset`` (``slot_width`` [m]: None keeps the preset's;
-    ``force_mode`` None: the scene's): returns (the Drawdown with its gate opening, its DrawdownConfig)."""
+    ``force_mode`` None: the scene's; ``skin`` [m] None: the Simulator's default, 0.2 x mean radius): returns
+    (the Drawdown with its gate opening, its DrawdownConfig)."""
     from warp_dem.scenes import DrawdownConfig, build_drawdown
     from warp_dem.scenes.batch import PRESETS
 
@@ -121,7 +124,8 @@ def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block
     dd = build_drawdown(config, wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)),
                         device=device,
                         sim_options=dict(use_graphs=graphs, force_block_dim=block_dim,
-                                         **({"force_mode": force_mode} if force_mode else {})))
+                                         **({"force_mode": force_mode} if force_mode else {}),
+                                         **({"skin": skin} if skin else {})))
     dd.open_gate()  # dd.step stops the gate once it has cleared the slot
     return dd, config
 
@@ -142,7 +146,7 @@ def report_rows(label, n, device, steps, rebuilds, kernels, graph_s):
 def profile_drawdown(args, device):
     """Kernel times of the flowing drawdown (plain launches), then its graph-replay step time."""
     dd, config = drawdown_sim(device, args.preset, graphs=False, force_mode=args.force_mode,
-                              slot_width=args.slot_width, block_dim=args.force_block_dim)
+                              slot_width=args.slot_width, block_dim=args.force_block_dim, skin=args.skin)
     dd.step(args.warmup)
     sim = dd.sim
     gate_moving = dd.gate_moving  # the timed steps below do not stop it: report it
@@ -150,12 +154,13 @@ def profile_drawdown(args, device):
     kernels = kernel_times(sim, args.steps) if device.is_cuda else {}
     rebuilds = sim.rebuild_count - r0
     n = sim.model.particle_count
+    skin = {"skin_m": sim.skin, "skin_over_mean_radius": sim.skin / float(np.mean(sim.model.radius_host))}
     attribution = force_attribution(sim)
     del sim, dd
     graph_s = float("nan")
     if device.is_cuda:
         dd, _ = drawdown_sim(device, args.preset, graphs=True, force_mode=args.force_mode,
-                             slot_width=args.slot_width, block_dim=args.force_block_dim)
+                             slot_width=args.slot_width, block_dim=args.force_block_dim, skin=args.skin)
         dd.step(args.warmup)
         sim = dd.sim
         wp.synchronize_device(device)
@@ -164,10 +169,13 @@ def profile_drawdown(args, device):
         wp.synchronize_device(device)
         graph_s = (time.perf_counter() - t0) / args.steps
     state = "gate moving" if gate_moving else "gate stopped"
-    row = report_rows(f"drawdown ({args.preset}, {1000 * config.slot_width:.0f} mm slot, ELB 1.8, {state})", n,
+    label = (f"drawdown ({args.preset}, {1000 * config.slot_width:.0f} mm slot, ELB 1.8, {state}, skin "
+             f"{skin['skin_over_mean_radius']:.2f} R)")
+    row = report_rows(label, n,
                       device, args.steps, rebuilds, kernels, graph_s)
     row["config"] = config.to_dict()
     row["force_attribution"] = attribution
+    row.update(skin)
     row["gate_moving"] = gate_moving
     row["force_mode"], row["force_block_dim"] = args.force_mode, args.force_block_dim
     return row
@@ -190,6 +198,8 @@ def main(argv=None):
     p.add_argument("--preset", default="paper", help="drawdown preset (paper: 27,000 particles)")
     p.add_argument("--slot-width", type=float, default=None,
                    help="drawdown: slot width [m] (default: the preset's; the H200 profile of 2026-12-13 used 0.12)")
+    p.add_argument("--skin", type=float, default=None,
+                   help="drawdown: Verlet skin [m] (default: the Simulator's, 0.2 x mean radius)")
     p.add_argument("--warmup", type=int, default=3000, help="drawdown: steps after gate opening before timing")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
