@@ -283,3 +283,23 @@ def test_bridge_reach_bound_covers_a_small_wet_particle_beside_a_large_dry_one()
                        dt=1e-7, gravity=(0.0, 0.0, 0.0))
     assert sim.max_reach >= reach
     assert sim.contacts.count.numpy().tolist() == [1, 1]
+
+
+def test_skin_changes_the_work_not_the_results():
+    """A wider skin lists more pairs and rebuilds less often; a listed pair that is apart and unbridged adds
+    nothing, and a pair enters the lists before it can interact, so the results are bitwise those of the
+    default skin (ELB with bridges and walls; the DrawdownConfig's skin_factor relies on this)."""
+    from test_determinism import settling_box
+
+    law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
+    r = settling_box().radius_host.mean()
+    sims = [wd.Simulator(settling_box(), law, dt=1.5e-5, skin=f * r) for f in (0.2, 0.6, 1.0)]
+    for sim in sims:
+        sim.step(1500)
+    rebuilds = [sim.rebuild_count for sim in sims]
+    listed = [int(sim.contacts.count.numpy().sum()) for sim in sims]
+    assert rebuilds[0] > rebuilds[1] > rebuilds[2] and listed[0] < listed[1] < listed[2]
+    for sim in sims[1:]:
+        for name in ("positions", "velocities", "angular_velocities", "forces", "torques"):
+            assert np.array_equal(getattr(sims[0], name)(), getattr(sim, name)()), name
+        assert sim.bridges_formed == sims[0].bridges_formed and sim.bridges_ruptured == sims[0].bridges_ruptured

@@ -70,6 +70,8 @@ def test_walls_one_mesh_per_face():
     (dict(cohesion_scaling="x"), "cohesion_scaling"),
     (dict(settle_law="y"), "settle_law"),
     (dict(gate_speed=-1.0), "gate_speed"),
+    (dict(skin_factor=0.0), "skin_factor"),
+    (dict(skin_factor=float("nan")), "skin_factor"),
 ])
 def test_config_rejects_bad_values(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -120,6 +122,14 @@ def test_settled_packing_is_cached_and_reused(tmp_path):
     fourth = build_drawdown(other, law2, device="cpu")
     assert fourth.from_cache and fourth.packing_path == third.packing_path
     assert fourth.law.cohesion.surface_tension == pytest.approx(0.9 * 2.25)
+
+
+def test_skin_factor_sets_the_skin(tmp_path):
+    """skin_factor x the mean radius [m] becomes the Simulator's skin; None keeps its 0.2 x mean radius."""
+    for factor, expected in ((None, 0.2), (0.6, 0.6)):
+        dd = build_drawdown(DrawdownConfig(**SMALL, cache_dir=str(tmp_path), skin_factor=factor),
+                            wd.ContactLaw(rolling=True), device="cpu")
+        assert dd.sim.skin == pytest.approx(expected * dd.model.radius_host.mean(), rel=1e-12)
 
 
 def test_gate_opens_and_stops_after_clearing_the_slot(tmp_path):

@@ -59,12 +59,12 @@ from ..model import NUMPY_TYPES, PAIR_COLUMNS
 from ..simulator import Simulator
 from .drawdown import (
     PRESETS,
-    SCENE_SIM_OPTIONS,
     DrawdownConfig,
     RunInfo,
     _regions,
     drawdown_walls,
     scene_bounds,
+    scene_sim_options,
     settled_packing,
     step_with_gate,
 )
@@ -72,7 +72,7 @@ from .drawdown import (
 #: DrawdownConfig fields every world of a batch shares (walls, gate motion, time step, relaxation).
 SHARED_FIELDS = ("upper_width", "upper_depth", "upper_height", "slot_width", "gate_gap", "gate_overlap",
                  "gate_speed", "lower_width", "lower_depth", "lower_drop", "time_step", "gate_travel",
-                 "diameter_range", "wall_cohesion", "contact_angle_deg", "relax_time")
+                 "diameter_range", "wall_cohesion", "contact_angle_deg", "relax_time", "skin_factor")
 
 #: Contact-number distributions of the summary go up to this many contacts (as the CLI's).
 SUMMARY_MAX_K = 16
@@ -496,14 +496,14 @@ def _batch_model(configs, positions, radii, upper_height, device, precision):
     return model, walls
 
 
-def _batch_sim(model, laws, dt, sim_options, bounds=None):
-    """The simulator of a batched model: ``laws[0]``'s structure, each world's cohesion strength."""
+def _batch_sim(model, laws, config, sim_options, bounds=None):
+    """The simulator of a batched model: ``laws[0]``'s structure, each world's cohesion strength, ``config``'s
+    time step and skin."""
     strength = None
     if laws[0].cohesion is not None:
         strength = np.array([law.cohesion.strength for law in laws], dtype=np.float64)
-    opts = dict(SCENE_SIM_OPTIONS, bounds=bounds)
-    opts.update(sim_options or {})
-    return Simulator(model, laws[0], dt, (0.0, 0.0, -9.81), world_strength=strength, **opts)
+    opts = scene_sim_options(config, model.radius_host, sim_options, bounds)
+    return Simulator(model, laws[0], config.time_step, (0.0, 0.0, -9.81), world_strength=strength, **opts)
 
 
 def settle_worlds(items, *, device=None, precision="float32", sim_options=None, progress=None, log=None) -> list:
@@ -545,7 +545,7 @@ def settle_worlds(items, *, device=None, precision="float32", sim_options=None, 
                 f"one model ...")
         model, _ = _batch_model(configs, [p[0] for *_, p in first], [p[1] for *_, p in first], max(heights), device,
                                 precision)
-        sim = _batch_sim(model, [law for *_, law in group], configs[0].time_step, sim_options,
+        sim = _batch_sim(model, [law for *_, law in group], configs[0], sim_options,
                          scene_bounds(configs[0], max(heights)))
         dt = sim.dt
         interval = max(1, round(0.005 / dt))  # as drawdown._settle
@@ -644,7 +644,7 @@ def build_drawdown_batch(configs, laws=None, *, device=None, precision="float32"
                                 precision)
 
     run_laws = [cfg.scaled_law(law) for cfg, law in zip(configs, laws)]
-    sim = _batch_sim(model, run_laws, first.time_step, sim_options, scene_bounds(first, upper_height))
+    sim = _batch_sim(model, run_laws, first, sim_options, scene_bounds(first, upper_height))
     if first.relax_time > 0:
         sim.step(math.ceil(first.relax_time / sim.dt), progress=progress)
     upper, lower = _regions(first, upper_height)

@@ -98,6 +98,10 @@ class DrawdownConfig:
         liquid_fraction (ELB liquid per solid volume), contact_angle_deg (ELB, degrees).
     Procedure:
         dt: Time step [s]; None: 1e-5 x coarse_graining.
+        skin_factor: Verlet skin of the neighbour lists as a multiple of the mean particle radius
+            (> 0); None: the Simulator's default, 0.2. A performance setting only: the forces do not
+            depend on it (a listed pair that is apart and unbridged adds nothing); a wider skin lists
+            more such pairs and rebuilds less often (benchmarks/RESULTS.md, session 6).
         insertion_solid_fraction: Solid fraction of the loose insertion column.
         settle_law: ``"run"``: settle with the run's law; ``"hertz"``: settle without cohesion (the
             same packing then serves every cohesion strength of a sweep; the relaxation with the run
@@ -144,6 +148,7 @@ class DrawdownConfig:
     liquid_fraction: float = 0.05
     contact_angle_deg: float = 40.0
     dt: float | None = None
+    skin_factor: float | None = None
     insertion_solid_fraction: float = 0.25
     settle_law: str = "run"
     settle_ke_ratio: float = 1e-4
@@ -191,6 +196,9 @@ class DrawdownConfig:
         require(0.0 <= self.restitution <= 1.0, "restitution", self.restitution, "[0, 1]")
         if self.dt is not None:
             require(math.isfinite(self.dt) and self.dt > 0, "dt", self.dt, "> 0 s")
+        if self.skin_factor is not None:
+            require(isinstance(self.skin_factor, (int, float)) and math.isfinite(self.skin_factor)
+                    and self.skin_factor > 0, "skin_factor", self.skin_factor, "None or a finite value > 0")
 
     # ------------------------------------------------------------------ derived quantities
     @property
@@ -514,6 +522,16 @@ def _regions(config, upper_height):
 SCENE_SIM_OPTIONS = {"check_interval": 100, "force_mode": "contact"}
 
 
+def scene_sim_options(config, radii, sim_options=None, bounds=None) -> dict:
+    """Simulator keyword arguments of a drawdown scene: :data:`SCENE_SIM_OPTIONS`, the health check's
+    ``bounds``, the skin from ``config.skin_factor`` x the mean of ``radii`` [m], then ``sim_options``."""
+    opts = dict(SCENE_SIM_OPTIONS, bounds=bounds)
+    if config.skin_factor is not None:
+        opts["skin"] = float(config.skin_factor) * float(np.mean(radii))
+    opts.update(sim_options or {})
+    return opts
+
+
 def _make_sim(config, law, positions, radii, upper_height, device, precision, sim_options):
     builder = ModelBuilder()
     builder.add_particles(positions, radii, config.particle_material())
@@ -522,8 +540,7 @@ def _make_sim(config, law, positions, radii, upper_height, device, precision, si
     for name, verts, tris in drawdown_walls(config, upper_height):
         walls[name] = builder.add_mesh_wall(verts, tris, wall_mat, cohesive=config.wall_cohesion, name=name)
     model = builder.finalize(device=device, precision=precision)
-    opts = dict(SCENE_SIM_OPTIONS, bounds=scene_bounds(config, upper_height))
-    opts.update(sim_options or {})
+    opts = scene_sim_options(config, radii, sim_options, scene_bounds(config, upper_height))
     sim = Simulator(model, law, config.time_step, (0.0, 0.0, -9.81), **opts)
     return model, sim, walls
 
