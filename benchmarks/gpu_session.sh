@@ -181,6 +181,17 @@ I)
   step 45 $PROF --skin 2.25e-3 --json "$OUT/profile_dd_contact_skin06.json"   # 0.6 R (default 0.2 R)
   step 90 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/single"
   ;;
+K)
+  # The skin, now that a listed pair that is apart costs little (results bitwise the same at any skin:
+  # tests/test_detection.py): the gate-moving window (the falling stream and the gate trigger rebuilds) at
+  # 0.2 (default), 0.6 and 1.0 R, then the paper-scale case end to end at 0.6 R.
+  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 3000 --steps 2000 --force-mode contact"
+  step 45 $PROF --json "$OUT/profile_dd_moving_skin02.json"
+  step 45 $PROF --skin 2.25e-3 --json "$OUT/profile_dd_moving_skin06.json"
+  step 45 $PROF --skin 3.75e-3 --json "$OUT/profile_dd_moving_skin10.json"
+  step 90 $STUDY --st 1.8 --ced '' --rolling 0.2 --set skin_factor=0.6 --out "$OUT/single_skin06"
+  step 90 $STUDY --st 1.8 --ced '' --rolling 0.2 --set skin_factor=1.0 --out "$OUT/single_skin10"
+  ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
   # gate opening, no early stop. Progress lines every 0.1 s simulated give the rate if the limit cuts it.
