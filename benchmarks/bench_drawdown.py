@@ -49,6 +49,8 @@ def make_config(args) -> DrawdownConfig:
         kw.update(settle_max_time=args.settle_max_time, settle_min_time=min(args.settle_max_time, 0.15))
     if args.particles is not None:
         kw["particle_count"] = args.particles
+    if args.skin_factor is not None:
+        kw["skin_factor"] = args.skin_factor
     return DrawdownConfig(**kw)
 
 
@@ -148,6 +150,8 @@ def main(argv=None) -> int:
     p.add_argument("--precision", choices=("float32", "float64"), default="float32")
     p.add_argument("--particles", type=int, default=None, help="particle count before coarse graining")
     p.add_argument("--settle-max-time", type=float, default=None, help="cap the settling [s] (CPU smoke tests)")
+    p.add_argument("--skin-factor", type=float, default=None,
+                   help="Verlet skin / mean radius (DrawdownConfig.skin_factor; default: the Simulator's 0.2)")
     p.add_argument("--cache-dir", default=None, help="packing cache (default: the library's)")
     p.add_argument("--skip-single", action="store_true", help="only the batch")
     p.add_argument("--json", default=None, metavar="PATH", help="write every number to PATH")
