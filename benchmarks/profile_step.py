@@ -110,7 +110,8 @@ def graph_step_time(model_args, law, steps, check_interval, force_mode="particle
     return float(np.median(samples)), sim.rebuild_count
 
 
-def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block_dim=None, skin=None):
+def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block_dim=None, skin=None,
+                 max_registers=None):
     """A flowing drawdown (gate open) of ``preset`` (``slot_width`` [m]: None keeps the preset's;
     ``force_mode`` None: the scene's; ``skin`` [m] None: the Simulator's default, 0.2 x mean radius): returns
     (the Drawdown with its gate opening, its DrawdownConfig)."""
@@ -125,7 +126,8 @@ def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block
                         device=device,
                         sim_options=dict(use_graphs=graphs, force_block_dim=block_dim,
                                          **({"force_mode": force_mode} if force_mode else {}),
-                                         **({"skin": skin} if skin else {})))
+                                         **({"skin": skin} if skin else {}),
+                                         **({"force_max_registers": max_registers} if max_registers else {})))
     dd.open_gate()  # dd.step stops the gate once it has cleared the slot
     return dd, config
 
@@ -146,7 +148,8 @@ def report_rows(label, n, device, steps, rebuilds, kernels, graph_s):
 def profile_drawdown(args, device):
     """Kernel times of the flowing drawdown (plain launches), then its graph-replay step time."""
     dd, config = drawdown_sim(device, args.preset, graphs=False, force_mode=args.force_mode,
-                              slot_width=args.slot_width, block_dim=args.force_block_dim, skin=args.skin)
+                              slot_width=args.slot_width, block_dim=args.force_block_dim, skin=args.skin,
+                              max_registers=args.force_max_registers)
     dd.step(args.warmup)
     sim = dd.sim
     gate_moving = dd.gate_moving  # the timed steps below do not stop it: report it
@@ -160,7 +163,8 @@ def profile_drawdown(args, device):
     graph_s = float("nan")
     if device.is_cuda:
         dd, _ = drawdown_sim(device, args.preset, graphs=True, force_mode=args.force_mode,
-                             slot_width=args.slot_width, block_dim=args.force_block_dim, skin=args.skin)
+                             slot_width=args.slot_width, block_dim=args.force_block_dim, skin=args.skin,
+                              max_registers=args.force_max_registers)
         dd.step(args.warmup)
         sim = dd.sim
         wp.synchronize_device(device)
@@ -198,6 +202,8 @@ def main(argv=None):
     p.add_argument("--preset", default="paper", help="drawdown preset (paper: 27,000 particles)")
     p.add_argument("--slot-width", type=float, default=None,
                    help="drawdown: slot width [m] (default: the preset's; the H200 profile of 2026-12-13 used 0.12)")
+    p.add_argument("--force-max-registers", type=int, default=None,
+                   help="drawdown: Simulator force_max_registers (default: the compiler's choice)")
     p.add_argument("--skin", type=float, default=None,
                    help="drawdown: Verlet skin [m] (default: the Simulator's, 0.2 x mean radius)")
     p.add_argument("--warmup", type=int, default=3000, help="drawdown: steps after gate opening before timing")

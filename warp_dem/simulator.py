@@ -418,20 +418,17 @@ class Simulator:
         laws = [self.world_strength, self._scalar(self.cap_factor), self._scalar(self.viscosity), dt]
         state = [self.x, self.v, self.w]
         walls = c.wall_mark if m.wall_count > 0 else self._no_wall_mark
-        if m.wall_count > 0:
-            wp.launch(self._force_kernels["walls"], m.particle_count, inputs=[
-                *particles, m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal,
-                m.wall_cohesive, self.wall_theta, *laws, *state, self.wall_offset, self.wall_velocity, c.wall_slots,
-                c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge, c.wall_particle_count, c.wall_particles,
-                self.bridge_events, self.force, self.torque],
-                device=self.device, block_dim=self.force_block_dim)
         sums = [self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum]
-        if self.force_mode in SLOT_MODES:
+        if self.force_mode in SLOT_MODES:  # the wall contacts ride in the contact pass's first threads
             slots = [c.slot_force, c.slot_torque, c.slot_flags]
-            wp.launch(self._force_kernels["contact"], c.capacity, inputs=[
-                *particles, m.pair_table, m.material_count, *laws, *state, c.owner, c.pair_slots, c.mirror,
-                c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots],
-                device=self.device, block_dim=self.force_block_dim)
+            wp.launch(self._force_kernels["contact"], c.capacity + (m.particle_count if m.wall_count > 0 else 0),
+                      inputs=[*particles, m.pair_table, m.material_count, *laws, *state, c.owner, c.pair_slots,
+                              c.mirror, c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots,
+                              m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal,
+                              m.wall_cohesive, self.wall_theta, self.wall_offset, self.wall_velocity, c.wall_slots,
+                              c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge, c.wall_particle_count,
+                              c.wall_particles, walls, self.force, self.torque],
+                      device=self.device, block_dim=self.force_block_dim)
             wp.launch(self._force_kernels["sum"], max(m.particle_count, m.wall_count), inputs=[
                 c.offset, c.count, *slots, walls, *sums, int(kick), dt, m.particle_inv_mass, m.particle_inv_inertia,
                 self._vec3(*self.gravity), *state, self.step_counter, int(kick and drift),
@@ -439,6 +436,13 @@ class Simulator:
                 self.wall_offset, self.wall_offset_ref, self.rebuild_flag],
                 device=self.device, block_dim=self.force_block_dim)
             return
+        if m.wall_count > 0:
+            wp.launch(self._force_kernels["walls"], m.particle_count, inputs=[
+                *particles, m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal,
+                m.wall_cohesive, self.wall_theta, *laws, *state, self.wall_offset, self.wall_velocity, c.wall_slots,
+                c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge, c.wall_particle_count, c.wall_particles,
+                self.bridge_events, self.force, self.torque],
+                device=self.device, block_dim=self.force_block_dim)
         wp.launch(self._force_kernels["particle"], m.particle_count, inputs=[
             *particles, m.pair_table, m.material_count, *laws, *state, c.offset, c.count, c.neighbor, c.spring,
             c.roll, c.bridge, walls, *sums, self.bridge_events, self.particle_order],

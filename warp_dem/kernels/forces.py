@@ -198,54 +198,22 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         if used != 0:
             wall_particles[wp.atomic_add(wall_particle_count, 0, 1)] = i
 
-    @wp.kernel(**STEP_KERNEL, cuda_max_registers=max_registers)
-    def wall_forces(
-        particle_radius: wp.array(dtype=scalar),
-        particle_mass: wp.array(dtype=scalar),
-        particle_material: wp.array(dtype=wp.int32),
-        particle_world: wp.array(dtype=wp.int32),
-        particle_liquid: wp.array(dtype=scalar),
-        particle_theta: wp.array(dtype=scalar),
-        wall_table: wp.array(dtype=scalar),
-        wall_count: wp.int32,
-        wall_kind: wp.array(dtype=wp.int32),
-        wall_mesh: wp.array(dtype=wp.uint64),
-        wall_point: wp.array(dtype=vec3),
-        wall_normal: wp.array(dtype=vec3),
-        wall_cohesive: wp.array(dtype=wp.int32),
-        wall_theta: wp.array(dtype=scalar),
-        world_strength: wp.array(dtype=scalar),
-        cap_factor: scalar,
-        viscosity: scalar,
-        dt: scalar,
-        x_in: wp.array(dtype=vec3),
-        v_in: wp.array(dtype=vec3),
-        w_in: wp.array(dtype=vec3),
-        wall_offset: wp.array(dtype=vec3),
-        wall_velocity: wp.array(dtype=vec3),
-        wall_slots: wp.int32,
-        wall_slot_wall: wp.array(dtype=wp.int32),
-        wall_spring: wp.array(dtype=vec3),
-        wall_roll: wp.array(dtype=vec3),
-        wall_bridge: wp.array(dtype=wp.int32),
-        wall_particle_count: wp.array(dtype=wp.int32),
-        wall_particles: wp.array(dtype=wp.int32),
-        bridge_events: wp.array(dtype=wp.int32),
-        force_out: wp.array(dtype=vec3),
-        torque_out: wp.array(dtype=vec3),
-    ):
-        """Thread t < ``wall_particle_count``: the wall contacts of particle ``wall_particles[t]`` (in slot
-        order, history updated), summed into ``force_out`` / ``torque_out`` [N, N m], which the pair pass then
-        adds to (for the particles ``wall_mark`` flags). Launch N threads.
-
-        A pass of its own because a wall contact (the mesh query and a full contact law) needs about as many
-        registers as the pair law: in the pair kernels it held them at a quarter of the resident warps. The
-        packed list keeps the threads near a wall together (about one particle in ten in the drawdown).
-        """
-        t = wp.tid()
-        if t >= wall_particle_count[0]:
-            return
-        i = wall_particles[t]
+    @wp.func
+    def wall_contacts(i: int, particle_radius: wp.array(dtype=scalar), particle_mass: wp.array(dtype=scalar),
+                      particle_material: wp.array(dtype=wp.int32), particle_world: wp.array(dtype=wp.int32),
+                      particle_liquid: wp.array(dtype=scalar), particle_theta: wp.array(dtype=scalar),
+                      wall_table: wp.array(dtype=scalar), wall_count: wp.int32, wall_kind: wp.array(dtype=wp.int32),
+                      wall_mesh: wp.array(dtype=wp.uint64), wall_point: wp.array(dtype=vec3),
+                      wall_normal: wp.array(dtype=vec3), wall_cohesive: wp.array(dtype=wp.int32),
+                      wall_theta: wp.array(dtype=scalar), world_strength: wp.array(dtype=scalar), cap_factor: scalar,
+                      viscosity: scalar, dt: scalar, x_in: wp.array(dtype=vec3), v_in: wp.array(dtype=vec3),
+                      w_in: wp.array(dtype=vec3), wall_offset: wp.array(dtype=vec3),
+                      wall_velocity: wp.array(dtype=vec3), wall_slots: wp.int32,
+                      wall_slot_wall: wp.array(dtype=wp.int32), wall_spring: wp.array(dtype=vec3),
+                      wall_roll: wp.array(dtype=vec3), wall_bridge: wp.array(dtype=wp.int32),
+                      bridge_events: wp.array(dtype=wp.int32)):
+        """Particle ``i``'s wall contacts, in slot order, history updated: returns their (force [N], torque
+        [N m]) sums."""
         force = zero3
         torque = zero3
         base = i * wall_slots
@@ -308,6 +276,61 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
                     wp.atomic_add(bridge_events, 1, 1)
             force += f_a
             torque += wp.cross(l_i * n, f_t) + m_roll
+        return force, torque
+
+    @wp.kernel(**STEP_KERNEL, cuda_max_registers=max_registers)
+    def wall_forces(
+        particle_radius: wp.array(dtype=scalar),
+        particle_mass: wp.array(dtype=scalar),
+        particle_material: wp.array(dtype=wp.int32),
+        particle_world: wp.array(dtype=wp.int32),
+        particle_liquid: wp.array(dtype=scalar),
+        particle_theta: wp.array(dtype=scalar),
+        wall_table: wp.array(dtype=scalar),
+        wall_count: wp.int32,
+        wall_kind: wp.array(dtype=wp.int32),
+        wall_mesh: wp.array(dtype=wp.uint64),
+        wall_point: wp.array(dtype=vec3),
+        wall_normal: wp.array(dtype=vec3),
+        wall_cohesive: wp.array(dtype=wp.int32),
+        wall_theta: wp.array(dtype=scalar),
+        world_strength: wp.array(dtype=scalar),
+        cap_factor: scalar,
+        viscosity: scalar,
+        dt: scalar,
+        x_in: wp.array(dtype=vec3),
+        v_in: wp.array(dtype=vec3),
+        w_in: wp.array(dtype=vec3),
+        wall_offset: wp.array(dtype=vec3),
+        wall_velocity: wp.array(dtype=vec3),
+        wall_slots: wp.int32,
+        wall_slot_wall: wp.array(dtype=wp.int32),
+        wall_spring: wp.array(dtype=vec3),
+        wall_roll: wp.array(dtype=vec3),
+        wall_bridge: wp.array(dtype=wp.int32),
+        wall_particle_count: wp.array(dtype=wp.int32),
+        wall_particles: wp.array(dtype=wp.int32),
+        bridge_events: wp.array(dtype=wp.int32),
+        force_out: wp.array(dtype=vec3),
+        torque_out: wp.array(dtype=vec3),
+    ):
+        """Particle and balanced modes: thread t < ``wall_particle_count`` sums the wall contacts of particle
+        ``wall_particles[t]`` into ``force_out`` / ``torque_out`` [N, N m], which the gather then adds to (for
+        the particles ``wall_mark`` flags). Launch N threads.
+
+        A pass of its own because a wall contact (the mesh query and a full contact law) needs about as many
+        registers as the pair law: in the gather it held it at a quarter of the resident warps. The packed
+        list keeps the threads near a wall together (about one particle in ten in the drawdown).
+        """
+        t = wp.tid()
+        if t >= wall_particle_count[0]:
+            return
+        i = wall_particles[t]
+        force, torque = wall_contacts(
+            i, particle_radius, particle_mass, particle_material, particle_world, particle_liquid, particle_theta,
+            wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal, wall_cohesive, wall_theta,
+            world_strength, cap_factor, viscosity, dt, x_in, v_in, w_in, wall_offset, wall_velocity, wall_slots,
+            wall_slot_wall, wall_spring, wall_roll, wall_bridge, bridge_events)
         force_out[i] = force
         torque_out[i] = torque
 
@@ -416,8 +439,35 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         slot_force: wp.array(dtype=vec3),
         slot_torque: wp.array(dtype=vec3),
         slot_flags: wp.array(dtype=wp.int32),
+        # Walls (wall_mark empty: none):
+        wall_table: wp.array(dtype=scalar),
+        wall_count: wp.int32,
+        wall_kind: wp.array(dtype=wp.int32),
+        wall_mesh: wp.array(dtype=wp.uint64),
+        wall_point: wp.array(dtype=vec3),
+        wall_normal: wp.array(dtype=vec3),
+        wall_cohesive: wp.array(dtype=wp.int32),
+        wall_theta: wp.array(dtype=scalar),
+        wall_offset: wp.array(dtype=vec3),
+        wall_velocity: wp.array(dtype=vec3),
+        wall_slots: wp.int32,
+        wall_slot_wall: wp.array(dtype=wp.int32),
+        wall_spring: wp.array(dtype=vec3),
+        wall_roll: wp.array(dtype=vec3),
+        wall_bridge: wp.array(dtype=wp.int32),
+        wall_particle_count: wp.array(dtype=wp.int32),
+        wall_particles: wp.array(dtype=wp.int32),
+        wall_mark: wp.array(dtype=wp.int32),
+        force_out: wp.array(dtype=vec3),
+        torque_out: wp.array(dtype=vec3),
     ):
-        """Contact and pair modes, pass 1 (after the wall pass).
+        """Contact and pair modes, pass 1: the wall contacts and the pair contacts, in one launch of
+        (slots + particles) threads.
+
+        The first ``wall_particle_count`` threads each sum the wall contacts of one particle of
+        ``wall_particles`` into ``force_out`` / ``torque_out`` (as the particle mode's wall pass), the rest
+        take the contact slots: the few long wall threads (mesh queries) run beside the pair work instead
+        of before it, and the sum pass keeps few registers.
 
         Contact mode (``pair_slots`` empty): one thread per directed contact slot evaluates it for its owner.
         Pair mode: thread k evaluates slot ``pair_slots[k]`` (-1: none), the slot of a pair in its
@@ -426,6 +476,22 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         too and evaluates its own direction only.
         """
         c = wp.tid()
+        if wall_mark.shape[0] > 0:
+            walled = wall_particle_count[0]
+            if c < walled:
+                i = wall_particles[c]
+                force, torque = wall_contacts(
+                    i, particle_radius, particle_mass, particle_material, particle_world, particle_liquid,
+                    particle_theta, wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal,
+                    wall_cohesive, wall_theta, world_strength, cap_factor, viscosity, dt, x_in, v_in, w_in,
+                    wall_offset, wall_velocity, wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge,
+                    bridge_events)
+                force_out[i] = force
+                torque_out[i] = torque
+                return
+            c = c - walled
+        if c >= contact_owner.shape[0]:
+            return
         mirror = int(-1)
         if pair_slots.shape[0] > 0:
             c = pair_slots[c]
