@@ -193,16 +193,19 @@ K)
   step 90 $STUDY --st 1.8 --ced '' --rolling 0.2 --set skin_factor=1.0 --out "$OUT/single_skin10"
   ;;
 L)
-  # After I (H200): the separate wall pass made the flowing drawdown's contact-mode step slower (61.8
-  # against 53.1 us: its few long mesh-query threads ran alone before the pair pass). Now the slot modes
-  # run the wall threads inside the contact pass. The drawdown step (gate stopped) of four trees: 1856b4c
-  # (walls in the sum pass), f171772 (.device/sep_tree: separate pass), this tree, and this tree with
-  # the force kernels capped at 80 registers (the fused contact pass needs 102).
+  # Not yet run (session 6's device time ran out). After I (H200): the separate wall pass made the flowing
+  # drawdown's contact-mode step slower (61.8 against 53.1 us: its few long mesh-query threads ran alone
+  # before the pair pass), so the slot modes went back to their walls in the sum pass (now only for the
+  # particles the wall list flags) while the particle mode keeps the pass (2.12e9 against 1.95e9
+  # particle-steps/s at 1M). The drawdown step (gate stopped) and the box of three trees: 1856b4c
+  # (.device/old_tree), f171772 (.device/sep_tree: separate pass in every mode) and this one.
   PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --force-mode contact"
+  BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200 --no-reference --force-modes contact,particle:64"
   step 70 $PROF --json "$OUT/profile_dd_now.json"
-  step 40 $PROF --force-max-registers 80 --json "$OUT/profile_dd_now_r80.json"
   step 45 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $PROF --json "$OUT/profile_dd_1856b4c.json"
   step 45 env PYTHONPATH=/tmp/site:$PWD/.device/sep_tree:$PWD $PROF --json "$OUT/profile_dd_f171772.json"
+  step 40 $BENCH --json "$OUT/bench_now.json"
+  step 40 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $BENCH --json "$OUT/bench_1856b4c.json"
   ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after

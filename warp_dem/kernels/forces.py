@@ -439,35 +439,13 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         slot_force: wp.array(dtype=vec3),
         slot_torque: wp.array(dtype=vec3),
         slot_flags: wp.array(dtype=wp.int32),
-        # Walls (wall_mark empty: none):
-        wall_table: wp.array(dtype=scalar),
         wall_count: wp.int32,
-        wall_kind: wp.array(dtype=wp.int32),
-        wall_mesh: wp.array(dtype=wp.uint64),
-        wall_point: wp.array(dtype=vec3),
-        wall_normal: wp.array(dtype=vec3),
-        wall_cohesive: wp.array(dtype=wp.int32),
-        wall_theta: wp.array(dtype=scalar),
         wall_offset: wp.array(dtype=vec3),
-        wall_velocity: wp.array(dtype=vec3),
-        wall_slots: wp.int32,
-        wall_slot_wall: wp.array(dtype=wp.int32),
-        wall_spring: wp.array(dtype=vec3),
-        wall_roll: wp.array(dtype=vec3),
-        wall_bridge: wp.array(dtype=wp.int32),
-        wall_particle_count: wp.array(dtype=wp.int32),
-        wall_particles: wp.array(dtype=wp.int32),
-        wall_mark: wp.array(dtype=wp.int32),
-        force_out: wp.array(dtype=vec3),
-        torque_out: wp.array(dtype=vec3),
+        wall_offset_seen: wp.array(dtype=vec3),
     ):
-        """Contact and pair modes, pass 1: the wall contacts and the pair contacts, in one launch of
-        (slots + particles) threads.
-
-        The first ``wall_particle_count`` threads each sum the wall contacts of one particle of
-        ``wall_particles`` into ``force_out`` / ``torque_out`` (as the particle mode's wall pass), the rest
-        take the contact slots: the few long wall threads (mesh queries) run beside the pair work instead
-        of before it, and the sum pass keeps few registers.
+        """Contact and pair modes, pass 1. Launch max(slots, walls) threads: thread k < ``wall_count`` also
+        copies wall k's offset into ``wall_offset_seen``, which the sum pass's wall contacts read while it
+        moves the walls themselves on to the next step.
 
         Contact mode (``pair_slots`` empty): one thread per directed contact slot evaluates it for its owner.
         Pair mode: thread k evaluates slot ``pair_slots[k]`` (-1: none), the slot of a pair in its
@@ -476,20 +454,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         too and evaluates its own direction only.
         """
         c = wp.tid()
-        if wall_mark.shape[0] > 0:
-            walled = wall_particle_count[0]
-            if c < walled:
-                i = wall_particles[c]
-                force, torque = wall_contacts(
-                    i, particle_radius, particle_mass, particle_material, particle_world, particle_liquid,
-                    particle_theta, wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal,
-                    wall_cohesive, wall_theta, world_strength, cap_factor, viscosity, dt, x_in, v_in, w_in,
-                    wall_offset, wall_velocity, wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge,
-                    bridge_events)
-                force_out[i] = force
-                torque_out[i] = torque
-                return
-            c = c - walled
+        if c < wall_count:
+            wall_offset_seen[c] = wall_offset[c]
         if c >= contact_owner.shape[0]:
             return
         mirror = int(-1)
@@ -523,7 +489,31 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         slot_force: wp.array(dtype=vec3),
         slot_torque: wp.array(dtype=vec3),
         slot_flags: wp.array(dtype=wp.int32),
+        # Walls (wall_mark empty: none); wall_offset_seen: the offsets the pair pass copied.
+        particle_radius: wp.array(dtype=scalar),
+        particle_mass: wp.array(dtype=scalar),
+        particle_material: wp.array(dtype=wp.int32),
+        particle_world: wp.array(dtype=wp.int32),
+        particle_liquid: wp.array(dtype=scalar),
+        particle_theta: wp.array(dtype=scalar),
+        wall_table: wp.array(dtype=scalar),
+        wall_kind: wp.array(dtype=wp.int32),
+        wall_mesh: wp.array(dtype=wp.uint64),
+        wall_point: wp.array(dtype=vec3),
+        wall_normal: wp.array(dtype=vec3),
+        wall_cohesive: wp.array(dtype=wp.int32),
+        wall_theta: wp.array(dtype=scalar),
+        world_strength: wp.array(dtype=scalar),
+        cap_factor: scalar,
+        viscosity: scalar,
+        wall_offset_seen: wp.array(dtype=vec3),
+        wall_slots: wp.int32,
+        wall_slot_wall: wp.array(dtype=wp.int32),
+        wall_spring: wp.array(dtype=vec3),
+        wall_roll: wp.array(dtype=vec3),
+        wall_bridge: wp.array(dtype=wp.int32),
         wall_mark: wp.array(dtype=wp.int32),
+        bridge_events: wp.array(dtype=wp.int32),
         force_out: wp.array(dtype=vec3),
         torque_out: wp.array(dtype=vec3),
         touch_count_out: wp.array(dtype=wp.int32),
@@ -541,7 +531,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         w: wp.array(dtype=vec3),
         step_counter: wp.array(dtype=wp.int32),
         # The next step's first half kick and drift, fused (drift != 0, after the kick; as the
-        # ``kick_drift`` kernel), with the walls' motion (no thread of this pass reads a wall offset).
+        # ``kick_drift`` kernel), with the walls' motion in ``wall_offset`` (the wall contacts read the copy).
         drift: wp.int32,
         half_skin: scalar,
         x_ref: wp.array(dtype=vec3),
@@ -552,10 +542,15 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         wall_offset_ref: wp.array(dtype=vec3),
         rebuild_flag: wp.array(dtype=wp.int32),
     ):
-        """Contact and pair modes, pass 2: one thread per particle adds its slots in list order to its wall
-        sum (as :func:`compute_forces`: the results are bitwise equal); with ``kick`` it then applies the
-        step's second half kick (as the ``kick`` kernel, at ``dt``), with ``drift`` also the next step's first
-        half kick and drift. Launch max(particles, walls) threads.
+        """Contact and pair modes, pass 2: one thread per particle sums its wall contacts (if ``wall_mark``
+        flags it), then adds its slots in list order (as the wall pass and :func:`compute_forces`: the
+        results are bitwise equal); with ``kick`` it then applies the step's second half kick (as the
+        ``kick`` kernel, at ``dt``), with ``drift`` also the next step's first half kick and drift. Launch
+        max(particles, walls) threads.
+
+        The walls stay in this pass, not in one of their own as in the particle mode: on an H200 the
+        flowing drawdown's step took 53.1 us against 61.8 us with the few long mesh-query threads in a
+        launch before the pair pass (benchmarks/RESULTS.md, session 6).
         """
         i = wp.tid()
         if drift != 0 and i < wall_count:
@@ -566,8 +561,11 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         torque = zero3
         if wall_mark.shape[0] > 0:
             if wall_mark[i] != 0:
-                force = force_out[i]
-                torque = torque_out[i]
+                force, torque = wall_contacts(
+                    i, particle_radius, particle_mass, particle_material, particle_world, particle_liquid,
+                    particle_theta, wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal,
+                    wall_cohesive, wall_theta, world_strength, cap_factor, viscosity, dt, x, v, w, wall_offset_seen,
+                    wall_velocity, wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge, bridge_events)
         touching = int(0)
         bridged = int(0)
         force_sum = zero
