@@ -109,6 +109,11 @@ def build_cases(args):
         over["particle_count"] = args.particles
     if args.cache_dir:
         over["cache_dir"] = args.cache_dir
+    settings = parse_settings(args.set) if args.set else {}
+    # A --set of one value applies to every case, the single paper-scale case included; several values
+    # multiply the study's cases (below).
+    over.update({name: values[0] for name, values in settings.items() if len(values) == 1})
+    settings = {name: values for name, values in settings.items() if len(values) > 1}
     strengths = None
     if args.subset:
         strengths = ((0.0, 1.8, 2.0), (18e5,))
@@ -123,8 +128,8 @@ def build_cases(args):
         strengths = (values(args.st, "--st", default_st), values(args.ced, "--ced", default_ced))
     elb, sjkr = study_cases(args.smoke, over, parse_values(args.rolling, "--rolling"), args.preset, strengths,
                             args.sjkr_area)
-    if args.set:
-        elb, sjkr = expand_overrides(elb, parse_settings(args.set)), expand_overrides(sjkr, parse_settings(args.set))
+    if settings:
+        elb, sjkr = expand_overrides(elb, settings), expand_overrides(sjkr, settings)
     if not elb and not sjkr:
         raise SystemExit("no cases to run: --st and --ced are both empty")
     return over, elb, sjkr
@@ -468,8 +473,8 @@ def make_parser():
                    help="Simulator force_mode (default: the scene's, contact); bitwise the same results")
     r.add_argument("--smoke", action="store_true", help="tiny CPU check of the pipeline")
     r.add_argument("--set", action="append", default=[], metavar="NAME=V1[,V2...]",
-                   help="DrawdownConfig override for every case (repeatable; several values, a,b or "
-                        "start:stop:step: every case once per value, cross product over repeated --set), "
+                   help="DrawdownConfig override for every case, the single case too (repeatable; several values, "
+                        "a,b or start:stop:step: every case once per value, cross product over repeated --set), "
                         "e.g. --set slot_width=0.10,0.14")
     rep = sub.add_parser("report", help="write docs/validation.md, validation.json and figures from DIR")
     rep.add_argument("dir", nargs="+", help="the run's output directory (or its study.json); several are merged")

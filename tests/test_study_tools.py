@@ -126,6 +126,18 @@ def test_strength_flags_replace_only_their_own_model(tools):
         strengths("--st", "", "--ced", "")
 
 
+def test_single_valued_set_reaches_the_single_case(tools):
+    """A --set of one value is an override of every case, the single paper-scale case included (it used to
+    reach only the batch cases); several values multiply the cases instead."""
+    study, _ = tools
+    args = study.make_parser().parse_args(["run", "--out", "x", "--st", "1.8", "--ced", "", "--rolling", "0.2",
+                                           "--set", "skin_factor=0.6", "--set", "slot_width=0.10,0.12"])
+    over, elb, sjkr = study.build_cases(args)
+    assert over["skin_factor"] == 0.6 and "slot_width" not in over and not sjkr
+    assert sorted(c.params["slot_width"] for c in elb) == [0.10, 0.12]
+    assert all(c.params["skin_factor"] == 0.6 for c in elb)
+
+
 def test_best_geometry_command_prints_the_lowest_finite_score(tools, tmp_path, capsys):
     study, checks = tools
     cases = [entry("elb", 0.0, 0.70, slot_width=0.10), entry("elb", 1.8, 0.10, slot_width=0.10),
