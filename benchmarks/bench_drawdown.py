@@ -151,7 +151,7 @@ def main(argv=None) -> int:
     p.add_argument("--particles", type=int, default=None, help="particle count before coarse graining")
     p.add_argument("--settle-max-time", type=float, default=None, help="cap the settling [s] (CPU smoke tests)")
     p.add_argument("--skin-factor", type=float, default=None,
-                   help="Verlet skin / mean radius (DrawdownConfig.skin_factor; default: the Simulator's 0.2)")
+                   help="Verlet skin / mean radius (DrawdownConfig.skin_factor; default: the scene's, 0.6)")
     p.add_argument("--cache-dir", default=None, help="packing cache (default: the library's)")
     p.add_argument("--skip-single", action="store_true", help="only the batch")
     p.add_argument("--json", default=None, metavar="PATH", help="write every number to PATH")

@@ -184,9 +184,10 @@ I)
 K)
   # The skin, now that a listed pair that is apart costs little (results bitwise the same at any skin:
   # tests/test_detection.py): the gate-moving window (the falling stream and the gate trigger rebuilds) at
-  # 0.2 (default), 0.6 and 1.0 R, then the paper-scale case end to end at 0.6 R.
+  # 0.2, 0.6 and 1.0 R, then the paper-scale case end to end at 0.6 and 1.0 R. (Session 6 ran the last two
+  # and the 64-world batch at 0.6 R by hand; the drawdown scenes' default is 0.6 R since.)
   PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 3000 --steps 2000 --force-mode contact"
-  step 45 $PROF --json "$OUT/profile_dd_moving_skin02.json"
+  step 45 $PROF --skin 7.5e-4 --json "$OUT/profile_dd_moving_skin02.json"
   step 45 $PROF --skin 2.25e-3 --json "$OUT/profile_dd_moving_skin06.json"
   step 45 $PROF --skin 3.75e-3 --json "$OUT/profile_dd_moving_skin10.json"
   step 90 $STUDY --st 1.8 --ced '' --rolling 0.2 --set skin_factor=0.6 --out "$OUT/single_skin06"

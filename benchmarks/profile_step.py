@@ -113,7 +113,7 @@ def graph_step_time(model_args, law, steps, check_interval, force_mode="particle
 def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block_dim=None, skin=None,
                  max_registers=None):
     """A flowing drawdown (gate open) of ``preset`` (``slot_width`` [m]: None keeps the preset's;
-    ``force_mode`` None: the scene's; ``skin`` [m] None: the Simulator's default, 0.2 x mean radius): returns
+    ``force_mode`` None: the scene's; ``skin`` [m] None: the scene's, DrawdownConfig.skin_factor x mean radius): returns
     (the Drawdown with its gate opening, its DrawdownConfig)."""
     from warp_dem.scenes import DrawdownConfig, build_drawdown
     from warp_dem.scenes.batch import PRESETS
@@ -205,7 +205,7 @@ def main(argv=None):
     p.add_argument("--force-max-registers", type=int, default=None,
                    help="drawdown: Simulator force_max_registers (default: the compiler's choice)")
     p.add_argument("--skin", type=float, default=None,
-                   help="drawdown: Verlet skin [m] (default: the Simulator's, 0.2 x mean radius)")
+                   help="drawdown: Verlet skin [m] (default: the scene's, DrawdownConfig.skin_factor x mean radius)")
     p.add_argument("--warmup", type=int, default=3000, help="drawdown: steps after gate opening before timing")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)

@@ -125,8 +125,10 @@ def test_settled_packing_is_cached_and_reused(tmp_path):
 
 
 def test_skin_factor_sets_the_skin(tmp_path):
-    """skin_factor x the mean radius [m] becomes the Simulator's skin; None keeps its 0.2 x mean radius."""
-    for factor, expected in ((None, 0.2), (0.6, 0.6)):
+    """skin_factor x the mean radius [m] becomes the Simulator's skin (default 0.6); None keeps the Simulator's
+    0.2 x mean radius."""
+    assert DrawdownConfig().skin_factor == 0.6
+    for factor, expected in ((None, 0.2), (1.0, 1.0)):
         dd = build_drawdown(DrawdownConfig(**SMALL, cache_dir=str(tmp_path), skin_factor=factor),
                             wd.ContactLaw(rolling=True), device="cpu")
         assert dd.sim.skin == pytest.approx(expected * dd.model.radius_host.mean(), rel=1e-12)

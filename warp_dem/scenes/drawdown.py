@@ -99,9 +99,11 @@ class DrawdownConfig:
     Procedure:
         dt: Time step [s]; None: 1e-5 x coarse_graining.
         skin_factor: Verlet skin of the neighbour lists as a multiple of the mean particle radius
-            (> 0); None: the Simulator's default, 0.2. A performance setting only: the forces do not
-            depend on it (a listed pair that is apart and unbridged adds nothing); a wider skin lists
-            more such pairs and rebuilds less often (benchmarks/RESULTS.md, session 6).
+            (> 0); None: the Simulator's default, 0.2. A performance setting only: the results do not
+            depend on it (a listed pair that is apart and unbridged adds nothing, tested bitwise); a wider
+            skin lists more such pairs and rebuilds less often. Default 0.6: on an H200 the paper-scale
+            case ran in 12.7 s against 14.0 s at 0.2 (2,785 rebuilds against 8,211; 13.97 s at 1.0), and
+            a 64-world batch's flow 11% faster (benchmarks/RESULTS.md, session 6).
         insertion_solid_fraction: Solid fraction of the loose insertion column.
         settle_law: ``"run"``: settle with the run's law; ``"hertz"``: settle without cohesion (the
             same packing then serves every cohesion strength of a sweep; the relaxation with the run
@@ -148,7 +150,7 @@ class DrawdownConfig:
     liquid_fraction: float = 0.05
     contact_angle_deg: float = 40.0
     dt: float | None = None
-    skin_factor: float | None = None
+    skin_factor: float | None = 0.6
     insertion_solid_fraction: float = 0.25
     settle_law: str = "run"
     settle_ke_ratio: float = 1e-4
