@@ -82,10 +82,14 @@ class Simulator:
         world_strength: Per-world cohesion strength, shape [world_count]: CED [J/m^3] for SJKR,
             ST [N/m] for ELB. Default: the law's value in every world.
         use_graphs: Capture intervals as CUDA graphs on CUDA devices (default True).
-        force_mode: ``"particle"`` (default): one thread per particle gathers all its contacts.
+        force_mode: ``"particle"`` (default): one thread per particle gathers all its pair contacts,
+            after a launch over the particles at a wall sums their wall contacts (the gather without the
+            wall loop needs 77 registers instead of 102: 2.12e9 against 1.95e9 particle-steps/s at 1M on
+            an H200).
             ``"contact"``: one thread per directed contact evaluates it, then one thread per particle
-            sums the results in list order, applies the step's second half kick and, inside an
-            interval, the next step's kick and drift (two kernels a step) — bitwise the same forces,
+            sums its wall contacts and the results in list order, applies the step's second half kick
+            and, inside an interval, the next step's kick and drift (two kernels a step; a separate wall
+            launch made the flowing drawdown 16% slower on an H200) — bitwise the same forces,
             more threads in flight, 32 B more per contact slot (float32). On an H100 it halves the step
             of the flowing paper-scale drawdown (67 against 136 us: the gather's warps wait for their
             busiest thread in a polydisperse packing; 53.7 us since session 5's faster rebuilds), so the
@@ -104,14 +108,13 @@ class Simulator:
             us at 1M particles).
         force_block_dim: Threads per block of the force kernels, a multiple of 32 in [32, 1024], or
             None (default: Warp's 256). Each thread's arithmetic is unchanged, so the forces are bitwise
-            the same. 64 makes the particle mode 4-10% faster at 1M particles on an H100 (more resident
-            warps for its register-heavy kernel); it changes nothing at 27,000. With
-            ``force_max_registers=80`` it is 9% faster there (534 against 587 us per ELB step).
+            the same. 64 makes the particle mode 2-4% faster at 1M particles on an H200 (471.5 against
+            480.6 us per ELB step); it changes nothing at 27,000.
         force_max_registers: Registers per thread the force kernels may use on CUDA, an integer in
-            [32, 255], or None (default: the compiler's choice, about 100 for ELB + rolling in the particle
-            mode, which caps the resident warps at a quarter of the multiprocessor's). A lower cap lets
-            more warps run at once but may spill to local memory (H100, ELB at 1M particles, block 64:
-            80 registers 5% faster, 64 registers 50% slower); the arithmetic, and so every bit of the
+            [32, 255], or None (default: the compiler's choice, 77 for the ELB + rolling gather). A lower
+            cap lets more warps run at once but may spill to local memory (H200, ELB at 1M particles,
+            block 64: 72 registers 2% slower, 64 registers 11% slower; before the walls left the gather,
+            at 102 registers, 80 was 5% faster on an H100); the arithmetic, and so every bit of the
             results, is unchanged.
         health_interval: Steps between device health checks (non-finite state, overlaps,
             bounds, energy; see :mod:`warp_dem.health`), >= 1; default ``check_interval``;

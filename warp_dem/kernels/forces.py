@@ -1,5 +1,7 @@
-"""The contact-force kernels: a wall pass (one thread per particle sums its wall contacts), then the
-pair contacts, gathered by one thread per particle or evaluated per contact slot and summed.
+"""The contact-force kernels. Particle and balanced modes: a wall pass (one thread per particle at a wall
+sums its wall contacts), then one thread per particle gathers its pair contacts onto that. Contact and
+pair modes: one thread per contact slot, then one thread per particle sums its wall contacts and its
+slots.
 
 Each particle loops over its own wall slots and (sorted) neighbour list, so force sums need no
 atomics and are deterministic. A pair appears in both particles' lists; both copies
@@ -26,12 +28,13 @@ def make_force_kernel(scalar, law_key: tuple):
 @functools.cache
 def make_force_kernels(scalar, law_key: tuple, max_registers=None):
     """Build the force kernels for a scalar type and a :meth:`ContactLaw.kernel_key`; ``max_registers``
-    caps the registers per thread of the three force kernels on CUDA (None: the compiler's choice).
+    caps the registers per thread of the four force kernels on CUDA (None: the compiler's choice).
 
-    Returns a dict: ``walls`` (one thread per particle sums its wall contacts, launched first in every
-    mode); ``particle`` (one thread per particle gathers its pair contacts onto that: the default);
+    Returns a dict: ``walls`` and ``wall_list`` (the particle and balanced modes' wall pass over the
+    particles at a wall, and the kernel that lists them after each rebuild); ``particle`` (one thread per
+    particle gathers its pair contacts onto the wall sums: the default);
     ``contact``, ``sum`` and ``owners`` (contact mode: one thread per directed contact evaluates it into
-    per-slot force/torque buffers, then one thread per particle sums them in list order — more threads
+    per-slot force/torque buffers, then one thread per particle sums its walls and them in list order — more threads
     in flight for the same arithmetic, bitwise the same results; ``owners`` maps slots to particles
     after each rebuild).
     """
