@@ -10,8 +10,9 @@
 #     export PYTHONPATH=/tmp/site:$PWD && bash benchmarks/gpu_session.sh PART [SECONDS]
 #
 # Parts A-C ran twice on 2026-12-13: on an H200 (tree 4296aa7) and on an H100 (tree 6674f9e; RESULTS.md,
-# "H100 session 2"); D, E and F on an H200 and G on an H100 in session 5 (RESULTS.md, "Session 5"). They
-# stay here to rerun on another card or tree; F and G time this tree against the one in .device/old_tree
+# "H100 session 2"); D, E and F on an H200 and G on an H100 in session 5 (RESULTS.md, "Session 5"); I, J
+# and part of K on an H200 in session 6 (RESULTS.md, "Session 6"; L and M are next: they time the tree
+# after it, with .device/old_tree = 1856b4c and .device/sep_tree = f171772). They stay here to rerun on another card or tree; F and G time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
 # A: the engine benchmark in six force-mode / block-size variants (alone on the card), then side by side
@@ -207,6 +208,12 @@ L)
   step 45 env PYTHONPATH=/tmp/site:$PWD/.device/sep_tree:$PWD $PROF --json "$OUT/profile_dd_f171772.json"
   step 40 $BENCH --json "$OUT/bench_now.json"
   step 40 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $BENCH --json "$OUT/bench_1856b4c.json"
+  ;;
+M)
+  # The 64-world batch to 0.5 s on this tree (the scenes' skin is 0.6 R since session 6), against session
+  # 6's run of f171772 at 0.6 R on an H200 (149.0 s of stepping, 141.2 s to t = 0.53 s). Not yet run.
+  step 200 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.5 --skip-single \
+      --json "$OUT/bench_drawdown64_0.5s.json"
   ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
