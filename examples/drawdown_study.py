@@ -57,7 +57,7 @@ def study_cases(smoke=False, overrides=None, rolling=ROLLING, preset="paper", st
         st, ced, mu, preset = (0.0, 1.8), (0.0, 18e5), (0.2,), "quick"
     elb = [Case(model="elb", surface_tension=s, rolling_friction=m, preset=preset, overrides=over)
            for s in st for m in mu]
-    sjkr_over = dict(over, area=sjkr_area)
+    sjkr_over = {"area": sjkr_area, **over}  # a --set area=... wins over --sjkr-area
     sjkr = [Case(model="sjkr", ced=c, rolling_friction=m, preset=preset, overrides=sjkr_over) for c in ced for m in mu]
     return elb, sjkr
 

@@ -33,7 +33,7 @@ DEFAULTS = {f.name: f.default for f in dataclasses.fields(DrawdownConfig)}
 BASE_ROLLING = CASE_DEFAULTS["rolling_friction"]
 #: Overrides of the procedure, not of the scene: they never make a case a perturbation.
 IGNORED = {"end_time", "settle_law", "cache_dir", "particle_count", "settle_max_time", "settle_min_time",
-           "stop_min_time", "area"}
+           "stop_min_time", "area", "skin_factor"}
 
 
 def preset_defaults(preset):

@@ -269,3 +269,24 @@ def test_killed_run_resumes_bitwise(tmp_path):
     reference = scene()
     reference.step(total)
     assert_same_state(reference, resumed)
+
+
+@pytest.mark.parametrize("mode", ["particle", "contact"])
+def test_resume_lists_the_particles_now_at_walls(tmp_path, mode):
+    """The wall passes run over a list of the particles at a wall, built after every rebuild; a loaded state
+    must rebuild it (the spheres of the settling box start in the air and moving, so the list made at
+    construction from the model's initial positions names other particles than the one at the save)."""
+    from test_determinism import settling_box
+
+    law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
+    run = wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode=mode)
+    fresh = wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode=mode)
+    run.step(700)
+    marks = run.contacts.wall_mark.numpy()
+    assert np.sum(marks != fresh.contacts.wall_mark.numpy()) > 10
+    path = run.save(tmp_path / "walls.npz")
+    resumed = wd.Simulator.load(path, device="cpu")
+    assert np.array_equal(resumed.contacts.wall_mark.numpy(), marks)
+    for sim in (run, resumed):
+        sim.step(60)
+    assert_same_state(run, resumed)

@@ -303,3 +303,36 @@ def test_skin_changes_the_work_not_the_results():
         for name in ("positions", "velocities", "angular_velocities", "forces", "torques"):
             assert np.array_equal(getattr(sims[0], name)(), getattr(sim, name)()), name
         assert sim.bridges_formed == sims[0].bridges_formed and sim.bridges_ruptured == sims[0].bridges_ruptured
+
+
+def test_wall_sums_do_not_depend_on_when_walls_entered_the_skin():
+    """Three tilted planes meet one sphere: which slot a wall takes depends on when it entered the skin
+    shell (so on the skin), but the slots are kept in wall order, so the three wall forces add up in the
+    same order and give the same bits at any skin and in any force mode (float sums are not associative:
+    before the sort, skins 0.2 R and 1.0 R differed in the last bits of F_z)."""
+    import numpy as np
+
+    r = 0.005
+    normals = np.array([[0.9, 0.3, 0.2], [0.25, 0.85, 0.35], [0.3, 0.2, 0.95]])
+    normals /= np.linalg.norm(normals, axis=1)[:, None]
+
+    def at_gaps(gaps):  # the centre at these surface gaps [radii] from the three planes (through the origin)
+        return np.linalg.solve(normals, r + np.asarray(gaps, dtype=float) * r)[None]
+
+    results = []
+    for mode in ("particle", "contact"):
+        for factor in (0.2, 1.0):
+            b = wd.ModelBuilder()
+            mat = material(rolling_friction=0.2)
+            b.add_particle(at_gaps([0.1, 2, 2])[0], r, mat)
+            for normal in normals:
+                b.add_plane((0.0, 0.0, 0.0), tuple(normal), mat)
+            sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(rolling=True), dt=1e-6, gravity=(0, 0, 0),
+                               skin=factor * r, force_mode=mode, time_step_check="off")
+            for gaps in ([0.1, 2, 2], [0.5, 0.1, 2], [0.5, 0.1, 0.1]):  # the walls come into reach one by one
+                evaluate(sim, at_gaps(gaps))
+            force, torque = evaluate(sim, at_gaps([-0.02, -0.03, -0.01]), v=[[0.3, -0.2, 0.1]], w=[[5.0, -3.0, 2.0]])
+            assert sim.contacts.wall_wall.numpy()[:3].tolist() == [0, 1, 2]
+            assert np.all(np.abs(force) > 0) and np.all(np.abs(torque) > 0)  # all three walls act
+            results.append((force.tobytes(), torque.tobytes()))
+    assert all(res == results[0] for res in results[1:])

@@ -311,11 +311,12 @@ def test_force_max_registers_must_fit_a_block():
     wd.Simulator(settling_box(), wd.ContactLaw(), dt=1e-5, force_block_dim=1024, force_max_registers=64)
 
 
-@pytest.mark.parametrize("mode", ["particle", "contact"])
+@pytest.mark.parametrize("mode", ["particle", "balanced", "contact"])
 def test_wall_pass_lists_the_particles_at_walls_and_ignores_their_order(mode):
-    """The wall pass runs over the particles with a wall slot in use, packed after every rebuild. The list
-    must name exactly those (a particle left out would lose its wall force, one too many is wasted work),
-    and its order (set by atomics on a GPU, ascending on the CPU) must not change a bit of the results."""
+    """The particles with a wall slot in use are listed and flagged after every rebuild: the particle and
+    balanced modes' wall pass runs over the list, the slot modes' sum pass reads the flags. Both must name
+    exactly those particles (one left out would lose its wall force), and the list's order (set by atomics
+    on a GPU, ascending on the CPU) must not change a bit of the results."""
     law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
     a, b = (wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode=mode) for _ in range(2))
     for sim in (a, b):
@@ -332,6 +333,8 @@ def test_wall_pass_lists_the_particles_at_walls_and_ignores_their_order(mode):
     assert 10 < count < n  # the floor and the side walls hold some particles, not all
     assert np.array_equal(np.sort(listed), np.flatnonzero(used))
     assert np.array_equal(c.wall_mark.numpy(), used.astype(np.int32))
+    if mode in wd.simulator.SLOT_MODES:
+        return  # their sum pass reads the flags only
     import warp as wp
 
     c.wall_particles.assign(wp.array(np.concatenate([listed[::-1], c.wall_particles.numpy()[count:]]),

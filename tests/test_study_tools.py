@@ -136,6 +136,10 @@ def test_single_valued_set_reaches_the_single_case(tools):
     assert over["skin_factor"] == 0.6 and "slot_width" not in over and not sjkr
     assert sorted(c.params["slot_width"] for c in elb) == [0.10, 0.12]
     assert all(c.params["skin_factor"] == 0.6 for c in elb)
+    # ... and a --set area=... reaches the SJKR cases over the --sjkr-area default.
+    _, _, sjkr = study.build_cases(study.make_parser().parse_args(
+        ["run", "--out", "x", "--st", "", "--ced", "18e5", "--set", "area=intersection"]))
+    assert sjkr and {c.params["area"] for c in sjkr} == {"intersection"}
 
 
 def test_best_geometry_command_prints_the_lowest_finite_score(tools, tmp_path, capsys):

@@ -236,6 +236,30 @@ def make_detection_kernels(scalar, law_key: tuple):
         if wp.static(has_bridges):
             slot_bridge[slot] = 0
 
+    @wp.func
+    def slot_key(w: int) -> int:
+        if w < 0:
+            return 2147483647  # free slots sort last
+        return w
+
+    @wp.func
+    def swap_slots(a: int, b: int, slot_wall: wp.array(dtype=wp.int32), slot_spring: wp.array(dtype=vec3),
+                   slot_roll: wp.array(dtype=vec3), slot_bridge: wp.array(dtype=wp.int32)):
+        w = slot_wall[a]
+        slot_wall[a] = slot_wall[b]
+        slot_wall[b] = w
+        s = slot_spring[a]
+        slot_spring[a] = slot_spring[b]
+        slot_spring[b] = s
+        if wp.static(rolling):
+            m = slot_roll[a]
+            slot_roll[a] = slot_roll[b]
+            slot_roll[b] = m
+        if wp.static(has_bridges):
+            f = slot_bridge[a]
+            slot_bridge[a] = slot_bridge[b]
+            slot_bridge[b] = f
+
     @wp.kernel(module="unique", enable_backward=False)
     def rebuild_wall_slots(
         x_in: wp.array(dtype=vec3),
@@ -261,8 +285,11 @@ def make_detection_kernels(scalar, law_key: tuple):
     ):
         """Candidate walls within reach + skin, updated in place (each thread owns its slots).
 
-        A wall that stays a candidate keeps its slot and history; a wall that is no longer one frees
-        its slot; a new candidate takes the first free slot with zero history.
+        A wall that stays a candidate keeps its history; a wall that is no longer one frees its slot; a
+        new candidate takes a free slot with zero history. The slots are then sorted by wall index (free
+        ones last, histories moved along): the wall contacts are summed in slot order, and without a
+        canonical order the sum of three or more would depend on when each wall entered the skin shell,
+        and so on the skin.
         """
         i = wp.tid()
         x_i = x_in[i]
@@ -291,5 +318,12 @@ def make_detection_kernels(scalar, law_key: tuple):
                     else:
                         clear_slot(base + free, slot_wall, slot_spring, slot_roll, slot_bridge)
                         slot_wall[base + free] = w
+        for k in range(1, wall_slots):  # insertion sort: a handful of slots
+            j = k
+            while j > 0:
+                if slot_key(slot_wall[base + j - 1]) <= slot_key(slot_wall[base + j]):
+                    break
+                swap_slots(base + j - 1, base + j, slot_wall, slot_spring, slot_roll, slot_bridge)
+                j -= 1
 
     return list_neighbors, finish_lists, carry_pair_history, rebuild_wall_slots

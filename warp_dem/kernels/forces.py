@@ -30,9 +30,10 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
     """Build the force kernels for a scalar type and a :meth:`ContactLaw.kernel_key`; ``max_registers``
     caps the registers per thread of the four force kernels on CUDA (None: the compiler's choice).
 
-    Returns a dict: ``walls`` and ``wall_list`` (the particle and balanced modes' wall pass over the
-    particles at a wall, and the kernel that lists them after each rebuild); ``particle`` (one thread per
-    particle gathers its pair contacts onto the wall sums: the default);
+    Returns a dict: ``walls`` (the particle and balanced modes' wall pass over the particles at a wall);
+    ``wall_list`` (lists and flags those particles after each rebuild, in every mode: the slot modes' sum
+    pass reads the flags); ``particle`` (one thread per particle gathers its pair contacts onto the wall
+    sums: the default);
     ``contact``, ``sum`` and ``owners`` (contact mode: one thread per directed contact evaluates it into
     per-slot force/torque buffers, then one thread per particle sums its walls and them in list order — more threads
     in flight for the same arithmetic, bitwise the same results; ``owners`` maps slots to particles

@@ -199,7 +199,8 @@ class DrawdownConfig:
         if self.dt is not None:
             require(math.isfinite(self.dt) and self.dt > 0, "dt", self.dt, "> 0 s")
         if self.skin_factor is not None:
-            require(isinstance(self.skin_factor, (int, float)) and math.isfinite(self.skin_factor)
+            require(isinstance(self.skin_factor, (int, float, np.integer, np.floating))
+                    and not isinstance(self.skin_factor, bool) and math.isfinite(self.skin_factor)
                     and self.skin_factor > 0, "skin_factor", self.skin_factor, "None or a finite value > 0")
 
     # ------------------------------------------------------------------ derived quantities

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..errors import require
 
-PACKING_FORMAT = 2  # bump when the stored content or the settling procedure changes
+PACKING_FORMAT = 3  # bump when the stored content or the settling procedure changes (3: walls summed first)
 
 
 def sample_power_law_diameters(count, d_min, d_max, exponent, rng):
