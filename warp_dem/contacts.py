@@ -34,7 +34,8 @@ class ContactBuffers:
         wall_*: The same per wall slot, shape [N * wall_slots].
         wall_particles, wall_particle_count, wall_mark: The particles with a wall slot in use (packed, in no
             particular order, shape [N] int32; their number, shape [1]) and a per-particle flag of the same
-            (1 listed, shape [N] int32), written after every rebuild: the wall pass runs over these only.
+            (1 listed, shape [N] int32), written after every rebuild: the particle and balanced modes' wall
+            pass runs over the list, the slot modes' sum pass reads the flags.
     """
 
     def __init__(self, particle_count, capacity, wall_slots, vec3, *, rolling, bridges, device, slot_buffers=False,

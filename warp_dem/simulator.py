@@ -380,8 +380,8 @@ class Simulator:
         wp.launch(_increment, 1, inputs=[self.status, STATUS_REBUILDS], device=self.device)
 
     def _write_thread_maps(self):
-        """After the lists changed (rebuild, growth, checkpoint load): which thread handles what. The wall
-        pass: the particles with a wall slot in use; contact and pair modes: every used contact slot's
+        """After the lists changed (rebuild, growth, checkpoint load): which thread handles what. Walls: the
+        particles with a wall slot in use, listed and flagged; contact and pair modes: every used contact slot's
         particle; pair mode also each slot's mirror and the packed slots evaluated; balanced mode: the
         particle of every thread."""
         c, n = self.contacts, self.model.particle_count
