@@ -77,9 +77,10 @@ def run_single(config, device, precision):
              "angle_of_repose_deg": summary["angle_of_repose_deg"], "rebuilds": sim.rebuild_count})
 
 
-def _progress_printer(sim, t0, n_particles, every_s=0.1):
+def _progress_printer(sim, t0, n_particles, every_s=0.1, on_line=None):
     """A progress(sim) callback printing simulated time, wall time and the rate every ``every_s`` simulated
-    seconds, so a run stopped by a time limit still tells how fast it went."""
+    seconds, so a run stopped by a time limit still tells how fast it went; ``on_line(row)`` also gets each
+    line as a dict (the report keeps them, written as they come)."""
     state = {"next": sim.time + every_s, "steps0": sim.step_count}
 
     def progress(s):
@@ -88,21 +89,27 @@ def _progress_printer(sim, t0, n_particles, every_s=0.1):
         state["next"] = s.time + every_s
         wall = time.perf_counter() - t0
         steps = s.step_count - state["steps0"]
+        rate = n_particles * steps / max(wall, 1e-9)
         print(f"  t = {s.time:.2f} s simulated, {wall:.1f} s wall, {steps} steps, "
-              f"{n_particles * steps / max(wall, 1e-9):.3e} particle-steps/s, {s.rebuild_count} rebuilds", flush=True)
+              f"{rate:.3e} particle-steps/s, {s.rebuild_count} rebuilds", flush=True)
+        if on_line is not None:
+            on_line({"time_s": s.time, "wall_s": wall, "steps": steps, "particle_steps_per_s": rate,
+                     "rebuilds": s.rebuild_count})
 
     return progress
 
 
-def run_batch(config, cases, device, precision):
-    """``cases`` worlds (surface tensions over ST_RANGE) in one model: build and run rows."""
+def run_batch(config, cases, device, precision, on_line=None):
+    """``cases`` worlds (surface tensions over ST_RANGE) in one model: build and run rows (``on_line``: as
+    for :func:`_progress_printer`)."""
     sts = np.linspace(*ST_RANGE, cases) if cases > 1 else np.array([1.8])
     t0 = time.perf_counter()
     batch = build_drawdown_batch([config] * cases, [law(st) for st in sts], device=device, precision=precision)
     wp.synchronize_device(device)
     build_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    res = batch.run(progress=_progress_printer(batch.sim, t0, n_particles=batch.model.particle_count),
+    res = batch.run(progress=_progress_printer(batch.sim, t0, n_particles=batch.model.particle_count,
+                                               on_line=on_line),
                     log=lambda line: print(f"  {line}", flush=True))
     run_s = time.perf_counter() - t0
     n = batch.model.particle_count
@@ -179,15 +186,31 @@ def main(argv=None) -> int:
     else:
         report["single_build"], report["single"] = run_single(config, device, args.precision)
         report["single_build"]["wall_s"] = report["single_build"]["build_s"]
-    report["batch_build"], report["batch"] = run_batch(config, args.cases, device, args.precision)
+    report["complete"], report["batch_progress"] = False, []
+
+    def on_line(row):  # a run cut by a time limit keeps its rates on file
+        report["batch_progress"].append(row)
+        write_report(report, args.json)
+
+    report["batch_build"], report["batch"] = run_batch(config, args.cases, device, args.precision, on_line)
+    report["complete"] = True
     print_table(report)
     if args.json:
-        path = pathlib.Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(report, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
-                        + "\n")
-        print(f"wrote {path}")
+        write_report(report, args.json)
+        print(f"wrote {args.json}")
     return 0
+
+
+def write_report(report, path):
+    """Write ``report`` as JSON to ``path`` (None: nothing), atomically: a cut run leaves the last whole file."""
+    if path is None:
+        return
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(report, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+                   + "\n")
+    tmp.replace(path)
 
 
 if __name__ == "__main__":
