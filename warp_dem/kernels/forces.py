@@ -324,7 +324,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
 
         A pass of its own because a wall contact (the mesh query and a full contact law) needs about as many
         registers as the pair law: in the gather it held it at a quarter of the resident warps. The packed
-        list keeps the threads near a wall together (about one particle in ten in the drawdown).
+        list keeps the threads near a wall together (0.17 wall slots in use per particle in the drawdown).
         """
         t = wp.tid()
         if t >= wall_particle_count[0]:
