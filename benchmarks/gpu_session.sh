@@ -179,7 +179,7 @@ I)
   PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 2000 --force-mode contact"
   step 45 $PROF --json "$OUT/profile_dd_contact_now.json"
   step 60 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $PROF --json "$OUT/profile_dd_contact_$OLD.json"
-  step 45 $PROF --skin 2.25e-3 --json "$OUT/profile_dd_contact_skin06.json"   # 0.6 R (default 0.2 R)
+  step 45 $PROF --skin 2.25e-3 --json "$OUT/profile_dd_contact_skin06.json"   # 0.6 R (then the default was 0.2 R)
   step 90 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/single"
   ;;
 K)
@@ -188,7 +188,7 @@ K)
   # 0.2, 0.6 and 1.0 R, then the paper-scale case end to end at 0.6 and 1.0 R. (Session 6 ran the last two
   # and the 64-world batch at 0.6 R by hand; the drawdown scenes' default is 0.6 R since.)
   PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 3000 --steps 2000 --force-mode contact"
-  step 45 $PROF --skin 7.5e-4 --json "$OUT/profile_dd_moving_skin02.json"
+  step 45 $PROF --skin 7.5e-4 --json "$OUT/profile_dd_moving_skin02.json"   # --skin in m: 0.2, 0.6, 1.0 R
   step 45 $PROF --skin 2.25e-3 --json "$OUT/profile_dd_moving_skin06.json"
   step 45 $PROF --skin 3.75e-3 --json "$OUT/profile_dd_moving_skin10.json"
   step 90 $STUDY --st 1.8 --ced '' --rolling 0.2 --set skin_factor=0.6 --out "$OUT/single_skin06"
@@ -201,7 +201,9 @@ L)
   # particles the wall list flags) while the particle mode keeps the pass (2.12e9 against 1.95e9
   # particle-steps/s at 1M). The drawdown step (gate stopped) and the box of three trees: 1856b4c
   # (.device/old_tree), f171772 (.device/sep_tree: separate pass in every mode) and this one.
-  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --force-mode contact"
+  # The skin is pinned at 0.2 R (7.5e-4 m for the paper preset's mean radius; profile_step prints the ratio):
+  # the older trees do not know DrawdownConfig.skin_factor and would run at 0.2 R against this tree's 0.6 R.
+  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --force-mode contact --skin 7.5e-4"
   BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200 --no-reference --force-modes contact,particle:64"
   step 70 $PROF --json "$OUT/profile_dd_now.json"
   step 45 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $PROF --json "$OUT/profile_dd_1856b4c.json"

@@ -205,7 +205,8 @@ def main(argv=None):
     p.add_argument("--force-max-registers", type=int, default=None,
                    help="drawdown: Simulator force_max_registers (default: the compiler's choice)")
     p.add_argument("--skin", type=float, default=None,
-                   help="drawdown: Verlet skin [m] (default: the scene's, DrawdownConfig.skin_factor x mean radius)")
+                   help="drawdown: Verlet skin [m] (default: the scene's, DrawdownConfig.skin_factor x mean radius); "
+                        "metres, not a factor, so that trees without skin_factor run the same skin")
     p.add_argument("--warmup", type=int, default=3000, help="drawdown: steps after gate opening before timing")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)

@@ -8,6 +8,7 @@ bridges, and a checkpoint round trip.
 
 import numpy as np
 import pytest
+import warp as wp
 from test_determinism import settling_box
 
 import warp_dem as wd
@@ -129,8 +130,6 @@ def test_pair_mode_with_a_one_sided_mirror_stays_exact():
 
 
 def test_balanced_order_groups_each_tile_by_listed_pairs():
-    import warp as wp
-
     from warp_dem.kernels import balance
 
     rng = np.random.default_rng(4)
@@ -335,8 +334,6 @@ def test_wall_pass_lists_the_particles_at_walls_and_ignores_their_order(mode):
     assert np.array_equal(c.wall_mark.numpy(), used.astype(np.int32))
     if mode in wd.simulator.SLOT_MODES:
         return  # their sum pass reads the flags only
-    import warp as wp
-
     c.wall_particles.assign(wp.array(np.concatenate([listed[::-1], c.wall_particles.numpy()[count:]]),
                                      dtype=wp.int32))
     rebuilds = b.rebuild_count

@@ -35,11 +35,12 @@ class ContactBuffers:
         wall_particles, wall_particle_count, wall_mark: The particles with a wall slot in use (packed, in no
             particular order, shape [N] int32; their number, shape [1]) and a per-particle flag of the same
             (1 listed, shape [N] int32), written after every rebuild: the particle and balanced modes' wall
-            pass runs over the list, the slot modes' sum pass reads the flags.
+            pass runs over the list, the slot modes' sum pass reads the flags. Empty without walls
+            (``walls=False``), which the force kernels read as "no wall contacts".
     """
 
     def __init__(self, particle_count, capacity, wall_slots, vec3, *, rolling, bridges, device, slot_buffers=False,
-                 pair_slots=False):
+                 pair_slots=False, walls=True):
         self.particle_count = particle_count
         self.capacity = int(capacity)
         self.wall_slots = int(wall_slots)
@@ -49,6 +50,7 @@ class ContactBuffers:
         require(slot_buffers or not pair_slots, "pair_slots", pair_slots, "False unless slot_buffers is True")
         self.slot_buffers = bool(slot_buffers)
         self.pair_slots_enabled = bool(pair_slots)
+        self.walls = bool(walls)
         self.device = device
         n = particle_count
         self.offset = wp.zeros(n, dtype=wp.int32, device=device)
@@ -87,9 +89,10 @@ class ContactBuffers:
         self.wall_spring = wp.zeros(size, dtype=self.vec3, device=self.device)
         self.wall_roll = self._history(size, self.vec3, self.rolling)
         self.wall_bridge = self._history(size, wp.int32, self.bridges)
-        self.wall_particles = wp.zeros(self.particle_count, dtype=wp.int32, device=self.device)
+        listed = self.particle_count if self.walls else 0
+        self.wall_particles = wp.zeros(listed, dtype=wp.int32, device=self.device)
         self.wall_particle_count = wp.zeros(1, dtype=wp.int32, device=self.device)
-        self.wall_mark = wp.zeros(self.particle_count, dtype=wp.int32, device=self.device)
+        self.wall_mark = wp.zeros(listed, dtype=wp.int32, device=self.device)
 
     def grow_pairs(self, capacity):
         """Reallocate pair buffers with a larger capacity; the current list is kept."""

@@ -300,10 +300,9 @@ class Simulator:
         self.status = wp.zeros(STATUS_SIZE, dtype=wp.int32, device=dev)
         self.rebuild_flag = wp.ones(1, dtype=wp.int32, device=dev)
         self.step_counter = wp.zeros(1, dtype=wp.int32, device=dev)
-        self._no_wall_mark = wp.zeros(0, dtype=wp.int32, device=dev)  # the pair passes' wall_mark without walls
         self.contacts = ContactBuffers(n, pair_capacity or 8 * n, wall_slots, vec3, rolling=law.rolling,
                                        bridges=law.has_bridges, device=dev, slot_buffers=force_mode in SLOT_MODES,
-                                       pair_slots=force_mode == "pair")
+                                       pair_slots=force_mode == "pair", walls=model.wall_count > 0)
         self._pair_count = wp.zeros(n if force_mode == "pair" else 0, dtype=wp.int32, device=dev)
         self._pair_offset = wp.zeros(n if force_mode == "pair" else 0, dtype=wp.int32, device=dev)
         self._pair_scan = ExclusiveScan(n, dev) if force_mode == "pair" else None
@@ -385,7 +384,7 @@ class Simulator:
         particle; pair mode also each slot's mirror and the packed slots evaluated; balanced mode: the
         particle of every thread."""
         c, n = self.contacts, self.model.particle_count
-        if self.model.wall_count > 0:
+        if c.walls:
             c.wall_particle_count.zero_()
             wp.launch(self._force_kernels["wall_list"], n, inputs=[c.wall_slots, c.wall_wall, c.wall_particle_count,
                                                                   c.wall_particles, c.wall_mark], device=self.device)
@@ -420,9 +419,9 @@ class Simulator:
         dt = self._scalar(self.dt if dt is None else dt)
         particles = [m.particle_radius, m.particle_mass, m.particle_material, m.particle_world, self.particle_liquid,
                      self.particle_theta]
-        laws = [self.world_strength, self._scalar(self.cap_factor), self._scalar(self.viscosity), dt]
+        cohesion = [self.world_strength, self._scalar(self.cap_factor), self._scalar(self.viscosity)]
+        laws = [*cohesion, dt]
         state = [self.x, self.v, self.w]
-        walls = c.wall_mark if m.wall_count > 0 else self._no_wall_mark
         sums = [self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum]
         if self.force_mode in SLOT_MODES:
             slots = [c.slot_force, c.slot_torque, c.slot_flags]
@@ -433,14 +432,14 @@ class Simulator:
                 device=self.device, block_dim=self.force_block_dim)
             wp.launch(self._force_kernels["sum"], max(m.particle_count, m.wall_count), inputs=[
                 c.offset, c.count, *slots, *particles, m.wall_table, m.wall_kind, m.wall_mesh, m.wall_point,
-                m.wall_normal, m.wall_cohesive, self.wall_theta, *laws[:3], self._wall_offset_seen, c.wall_slots,
-                c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge, walls, self.bridge_events, *sums, int(kick),
-                dt, m.particle_inv_mass, m.particle_inv_inertia, self._vec3(*self.gravity), *state, self.step_counter,
-                int(kick and drift), self._scalar(0.5 * self.skin), self.x_ref, self.x_carry, m.wall_count,
-                self.wall_velocity, self.wall_offset, self.wall_offset_ref, self.rebuild_flag],
+                m.wall_normal, m.wall_cohesive, self.wall_theta, *cohesion, self._wall_offset_seen, c.wall_slots,
+                c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge, c.wall_mark, self.bridge_events, *sums,
+                int(kick), dt, m.particle_inv_mass, m.particle_inv_inertia, self._vec3(*self.gravity), *state,
+                self.step_counter, int(kick and drift), self._scalar(0.5 * self.skin), self.x_ref, self.x_carry,
+                m.wall_count, self.wall_velocity, self.wall_offset, self.wall_offset_ref, self.rebuild_flag],
                 device=self.device, block_dim=self.force_block_dim)
             return
-        if m.wall_count > 0:
+        if c.walls:
             wp.launch(self._force_kernels["walls"], m.particle_count, inputs=[
                 *particles, m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal,
                 m.wall_cohesive, self.wall_theta, *laws, *state, self.wall_offset, self.wall_velocity, c.wall_slots,
@@ -449,7 +448,7 @@ class Simulator:
                 device=self.device, block_dim=self.force_block_dim)
         wp.launch(self._force_kernels["particle"], m.particle_count, inputs=[
             *particles, m.pair_table, m.material_count, *laws, *state, c.offset, c.count, c.neighbor, c.spring,
-            c.roll, c.bridge, walls, *sums, self.bridge_events, self.particle_order],
+            c.roll, c.bridge, c.wall_mark, *sums, self.bridge_events, self.particle_order],
             device=self.device, block_dim=self.force_block_dim)
 
     def _run_steps(self, schedule):

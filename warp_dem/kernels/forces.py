@@ -35,8 +35,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
     pass reads the flags); ``particle`` (one thread per particle gathers its pair contacts onto the wall
     sums: the default);
     ``contact``, ``sum`` and ``owners`` (contact mode: one thread per directed contact evaluates it into
-    per-slot force/torque buffers, then one thread per particle sums its walls and them in list order — more threads
-    in flight for the same arithmetic, bitwise the same results; ``owners`` maps slots to particles
+    per-slot force/torque buffers, then one thread per particle adds them in list order to its wall sums —
+    more threads in flight for the same arithmetic, bitwise the same results; ``owners`` maps slots to particles
     after each rebuild).
     """
     rolling, kind, area, viscous, capped, friction_includes_cohesion = law_key
