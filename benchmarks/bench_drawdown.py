@@ -99,12 +99,21 @@ def _progress_printer(sim, t0, n_particles, every_s=0.1, on_line=None):
     return progress
 
 
-def run_batch(config, cases, device, precision, on_line=None):
+def force_options(spec):
+    """Simulator options of ``--force-mode`` MODE[:THREADS] (None or "": the scene's)."""
+    if not spec:
+        return {}
+    mode, _, block = spec.partition(":")
+    return {"force_mode": mode, **({"force_block_dim": int(block)} if block else {})}
+
+
+def run_batch(config, cases, device, precision, on_line=None, sim_options=None):
     """``cases`` worlds (surface tensions over ST_RANGE) in one model: build and run rows (``on_line``: as
-    for :func:`_progress_printer`)."""
+    for :func:`_progress_printer`; ``sim_options``: extra Simulator options)."""
     sts = np.linspace(*ST_RANGE, cases) if cases > 1 else np.array([1.8])
     t0 = time.perf_counter()
-    batch = build_drawdown_batch([config] * cases, [law(st) for st in sts], device=device, precision=precision)
+    batch = build_drawdown_batch([config] * cases, [law(st) for st in sts], device=device, precision=precision,
+                                 sim_options=sim_options)
     wp.synchronize_device(device)
     build_s = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -159,6 +168,8 @@ def main(argv=None) -> int:
     p.add_argument("--settle-max-time", type=float, default=None, help="cap the settling [s] (CPU smoke tests)")
     p.add_argument("--skin-factor", type=float, default=None,
                    help="Verlet skin / mean radius (DrawdownConfig.skin_factor; default: the scene's, 0.6)")
+    p.add_argument("--force-mode", default=None, metavar="MODE[:THREADS]",
+                   help="the batch's Simulator force mode and force-kernel block size (default: the scene's, contact)")
     p.add_argument("--cache-dir", default=None, help="packing cache (default: the library's)")
     p.add_argument("--skip-single", action="store_true", help="only the batch")
     p.add_argument("--json", default=None, metavar="PATH", help="write every number to PATH")
@@ -192,7 +203,9 @@ def main(argv=None) -> int:
         report["batch_progress"].append(row)
         write_report(report, args.json)
 
-    report["batch_build"], report["batch"] = run_batch(config, args.cases, device, args.precision, on_line)
+    report["force_mode"] = args.force_mode
+    report["batch_build"], report["batch"] = run_batch(config, args.cases, device, args.precision, on_line,
+                                                       force_options(args.force_mode))
     report["complete"] = True
     print_table(report)
     if args.json:

@@ -217,6 +217,17 @@ M)
   step 200 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.5 --skip-single \
       --json "$OUT/bench_drawdown64_0.5s.json"
   ;;
+N)
+  # Where the 64-world batch's step goes (it reached 5.4e8 particle-steps/s against 2.1e9 in the box at 1M):
+  # kernel times of the flowing batch (gate still moving, 3,000 steps after opening) in the scenes' contact
+  # mode and in the particle mode at block 64 (the box's fastest at 1M), then the batch to 0.5 s in both.
+  PROFB="python benchmarks/profile_step.py --scene drawdown --preset paper --worlds 64 --warmup 3000 --steps 500"
+  step 75 $PROFB --force-mode contact --json "$OUT/profile_batch64_contact.json"
+  step 75 $PROFB --force-mode particle --force-block-dim 64 --json "$OUT/profile_batch64_particle64.json"
+  BD="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.5 --skip-single"
+  step 190 $BD --force-mode particle:64 --json "$OUT/bench_drawdown64_0.5s_particle64.json"
+  step 190 $BD --json "$OUT/bench_drawdown64_0.5s_contact.json"
+  ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
   # gate opening, no early stop. Progress lines every 0.1 s simulated give the rate if the limit cuts it.

@@ -111,23 +111,29 @@ def graph_step_time(model_args, law, steps, check_interval, force_mode="particle
 
 
 def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block_dim=None, skin=None,
-                 max_registers=None):
+                 max_registers=None, worlds=1):
     """A flowing drawdown (gate open) of ``preset`` (``slot_width`` [m]: None keeps the preset's;
-    ``force_mode`` None: the scene's; ``skin`` [m] None: the scene's, DrawdownConfig.skin_factor x mean radius): returns
-    (the Drawdown with its gate opening, its DrawdownConfig)."""
-    from warp_dem.scenes import DrawdownConfig, build_drawdown
+    ``force_mode`` None: the scene's; ``skin`` [m] None: the scene's, DrawdownConfig.skin_factor x mean radius;
+    ``worlds`` > 1: a :class:`~warp_dem.scenes.DrawdownBatch` of that many worlds, ELB ST 0-2 N/m): returns
+    (the Drawdown or batch with its gate opening, its DrawdownConfig)."""
+    from warp_dem.scenes import DrawdownConfig, build_drawdown, build_drawdown_batch
     from warp_dem.scenes.batch import PRESETS
 
     kw = dict(PRESETS[preset], settle_law="hertz")
     if slot_width is not None:
         kw["slot_width"] = slot_width
     config = DrawdownConfig(**kw)
-    dd = build_drawdown(config, wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)),
-                        device=device,
-                        sim_options=dict(use_graphs=graphs, force_block_dim=block_dim,
-                                         **({"force_mode": force_mode} if force_mode else {}),
-                                         **({"skin": skin} if skin else {}),
-                                         **({"force_max_registers": max_registers} if max_registers else {})))
+    sim_options = dict(use_graphs=graphs, force_block_dim=block_dim,
+                       **({"force_mode": force_mode} if force_mode else {}),
+                       **({"skin": skin} if skin else {}),
+                       **({"force_max_registers": max_registers} if max_registers else {}))
+    if worlds > 1:  # the batch benchmark's worlds: one packing, surface tensions over the study's 0-2 N/m
+        laws = [wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=float(st)))
+                for st in np.linspace(0.0, 2.0, worlds)]
+        dd = build_drawdown_batch([config] * worlds, laws, device=device, sim_options=sim_options)
+    else:
+        dd = build_drawdown(config, wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)),
+                            device=device, sim_options=sim_options)
     dd.open_gate()  # dd.step stops the gate once it has cleared the slot
     return dd, config
 
@@ -149,7 +155,7 @@ def profile_drawdown(args, device):
     """Kernel times of the flowing drawdown (plain launches), then its graph-replay step time."""
     dd, config = drawdown_sim(device, args.preset, graphs=False, force_mode=args.force_mode,
                               slot_width=args.slot_width, block_dim=args.force_block_dim, skin=args.skin,
-                              max_registers=args.force_max_registers)
+                              max_registers=args.force_max_registers, worlds=args.worlds)
     dd.step(args.warmup)
     sim = dd.sim
     gate_moving = dd.gate_moving  # the timed steps below do not stop it: report it
@@ -164,7 +170,7 @@ def profile_drawdown(args, device):
     if device.is_cuda:
         dd, _ = drawdown_sim(device, args.preset, graphs=True, force_mode=args.force_mode,
                              slot_width=args.slot_width, block_dim=args.force_block_dim, skin=args.skin,
-                              max_registers=args.force_max_registers)
+                             max_registers=args.force_max_registers, worlds=args.worlds)
         dd.step(args.warmup)
         sim = dd.sim
         wp.synchronize_device(device)
@@ -173,7 +179,8 @@ def profile_drawdown(args, device):
         wp.synchronize_device(device)
         graph_s = (time.perf_counter() - t0) / args.steps
     state = "gate moving" if gate_moving else "gate stopped"
-    label = (f"drawdown ({args.preset}, {1000 * config.slot_width:.0f} mm slot, ELB 1.8, {state}, skin "
+    cohesion = "ELB 1.8" if args.worlds == 1 else f"{args.worlds} worlds, ELB 0-2"
+    label = (f"drawdown ({args.preset}, {1000 * config.slot_width:.0f} mm slot, {cohesion}, {state}, skin "
              f"{skin['skin_over_mean_radius']:.2f} R)")
     row = report_rows(label, n,
                       device, args.steps, rebuilds, kernels, graph_s)
@@ -181,6 +188,7 @@ def profile_drawdown(args, device):
     row["force_attribution"] = attribution
     row.update(skin)
     row["gate_moving"] = gate_moving
+    row["worlds"] = args.worlds
     row["force_mode"], row["force_block_dim"] = args.force_mode, args.force_block_dim
     return row
 
@@ -208,6 +216,8 @@ def main(argv=None):
                    help="drawdown: Verlet skin [m] (default: the scene's, DrawdownConfig.skin_factor x mean radius); "
                         "metres, not a factor, so that trees without skin_factor run the same skin")
     p.add_argument("--warmup", type=int, default=3000, help="drawdown: steps after gate opening before timing")
+    p.add_argument("--worlds", type=int, default=1,
+                   help="drawdown: worlds of a batch (bench_drawdown's: one packing, ELB ST 0-2 N/m); 1: one scene")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     if args.force_mode is None:

@@ -314,6 +314,11 @@ class DrawdownBatch:
         """Number of worlds (configurations)."""
         return len(self.configs)
 
+    @property
+    def gate_moving(self) -> bool:
+        """True from :meth:`open_gate` until the gate has cleared the slot (and :meth:`step` stopped it)."""
+        return self._gate_stop_step is not None
+
     def open_gate(self):
         """Start the shared gate along +x at ``gate_speed``; it stops once it has cleared the slot."""
         require(self.gate_open_time is None, "open_gate", "called twice", "once per run")
@@ -412,7 +417,7 @@ class DrawdownBatch:
                 peak[k] = max(peak[k], ke)
                 t = sim.time - t_open
                 reason = None
-                if ke < cfg.stop_ke_ratio * peak[k] and self._gate_stop_step is None:
+                if ke < cfg.stop_ke_ratio * peak[k] and not self.gate_moving:
                     if quiet[k] is None:
                         quiet[k] = t
                     if t - quiet[k] >= cfg.stop_hold_time - 1e-12 and t >= cfg.stop_min_time:
