@@ -228,6 +228,24 @@ N)
   step 190 $BD --force-mode particle:64 --json "$OUT/bench_drawdown64_0.5s_particle64.json"
   step 190 $BD --json "$OUT/bench_drawdown64_0.5s_contact.json"
   ;;
+O)
+  # Session 7: the slot modes' wall contacts moved from the sum pass into the pair pass (threads of the
+  # wall list first, then the slots), against the tree before it in .device/old_tree. The GPU check first
+  # (every mode bitwise), then the flowing drawdown (gate stopped, skin pinned at 0.2 R as in L) and the box
+  # of both trees, the paper-scale case end to end, and the 64-world batch's kernel times (each step's
+  # output also in a log of its own, so that a step cut by its limit still tells where it was).
+  OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
+  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --force-mode contact --skin 7.5e-4"
+  BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200 --no-reference --force-modes contact,pair,particle:64"
+  step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck" > "$OUT/log_check.txt"; tail -5 "$OUT/log_check.txt"
+  step 70 $PROF --json "$OUT/profile_dd_now.json" > "$OUT/log_prof.txt"; head -9 "$OUT/log_prof.txt"
+  step 45 $OLD $PROF --json "$OUT/profile_dd_old.json" > "$OUT/log_prof_old.txt"; head -9 "$OUT/log_prof_old.txt"
+  step 45 $BENCH --json "$OUT/bench_now.json"
+  step 45 $OLD $BENCH --json "$OUT/bench_old.json"
+  step 60 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -8 "$OUT/log_paper.txt"
+  step 150 python benchmarks/profile_step.py --scene drawdown --preset paper --worlds 64 --warmup 3000 --steps 300 \
+      --json "$OUT/profile_batch64_contact.json" > "$OUT/log_batch.txt"; tail -25 "$OUT/log_batch.txt"
+  ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
   # gate opening, no early stop. Progress lines every 0.1 s simulated give the rate if the limit cuts it.

@@ -267,9 +267,8 @@ def test_checkpoint_from_before_the_option_loads_in_either_mode(tmp_path):
 def test_fused_step_boundaries_are_bitwise_the_separate_launches(mode):
     """Within an interval the kick that ends one step and the kick and drift that start the next share a
     launch (in the slot modes the sum pass does both and moves the walls on). One-step intervals never
-    fuse; the two runs must agree
-    bit for bit, with a wall moving into the packing (on the CPU a sum pass reading the offset its own
-    wall threads move would differ here) and a sampler breaking the intervals."""
+    fuse; the two runs must agree bit for bit, with a wall moving into the packing (a wall contact that
+    read an offset already moved on would differ here) and a sampler breaking the intervals."""
     law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
     sims = [wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode=mode, health_interval=70) for _ in range(2)]
     calls = []
@@ -310,12 +309,12 @@ def test_force_max_registers_must_fit_a_block():
     wd.Simulator(settling_box(), wd.ContactLaw(), dt=1e-5, force_block_dim=1024, force_max_registers=64)
 
 
-@pytest.mark.parametrize("mode", ["particle", "balanced", "contact"])
+@pytest.mark.parametrize("mode", ["particle", "balanced", "contact", "pair"])
 def test_wall_pass_lists_the_particles_at_walls_and_ignores_their_order(mode):
     """The particles with a wall slot in use are listed and flagged after every rebuild: the particle and
-    balanced modes' wall pass runs over the list, the slot modes' sum pass reads the flags. Both must name
-    exactly those particles (one left out would lose its wall force), and the list's order (set by atomics
-    on a GPU, ascending on the CPU) must not change a bit of the results."""
+    balanced modes' wall pass and the slot modes' pair pass run over the list, the gather and the sum pass
+    read the flags. Both must name exactly those particles (one left out would lose its wall force), and
+    the list's order (set by atomics on a GPU, ascending on the CPU) must not change a bit of the results."""
     law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
     a, b = (wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode=mode) for _ in range(2))
     for sim in (a, b):
@@ -332,8 +331,6 @@ def test_wall_pass_lists_the_particles_at_walls_and_ignores_their_order(mode):
     assert 10 < count < n  # the floor and the side walls hold some particles, not all
     assert np.array_equal(np.sort(listed), np.flatnonzero(used))
     assert np.array_equal(c.wall_mark.numpy(), used.astype(np.int32))
-    if mode in wd.simulator.SLOT_MODES:
-        return  # their sum pass reads the flags only
     c.wall_particles.assign(wp.array(np.concatenate([listed[::-1], c.wall_particles.numpy()[count:]]),
                                      dtype=wp.int32))
     rebuilds = b.rebuild_count

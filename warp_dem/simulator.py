@@ -291,8 +291,6 @@ class Simulator:
         self.wall_velocity = wp.array(wall_v.astype(np_t), dtype=vec3, device=dev)
         self.wall_offset = wp.zeros(walls, dtype=vec3, device=dev)
         self.wall_offset_ref = wp.zeros(walls, dtype=vec3, device=dev)
-        # Slot modes: the wall offsets the sum pass's wall contacts read while it moves the walls on.
-        self._wall_offset_seen = wp.zeros(walls if force_mode in SLOT_MODES else 0, dtype=vec3, device=dev)
         self.touch_count = wp.zeros(n, dtype=wp.int32, device=dev)
         self.bridge_count = wp.zeros(n, dtype=wp.int32, device=dev)
         self.force_sum = wp.zeros(n, dtype=scalar, device=dev)
@@ -423,27 +421,27 @@ class Simulator:
         laws = [*cohesion, dt]
         state = [self.x, self.v, self.w]
         sums = [self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum]
+        walls = [m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal, m.wall_cohesive,
+                 self.wall_theta, self.wall_offset, self.wall_velocity, c.wall_slots, c.wall_wall, c.wall_spring,
+                 c.wall_roll, c.wall_bridge]
         if self.force_mode in SLOT_MODES:
             slots = [c.slot_force, c.slot_torque, c.slot_flags]
-            wp.launch(self._force_kernels["contact"], max(c.capacity, m.wall_count), inputs=[
+            # Wall-list threads first, then one per slot (see the kernel).
+            wp.launch(self._force_kernels["contact"], c.wall_particles.shape[0] + c.capacity, inputs=[
                 *particles, m.pair_table, m.material_count, *laws, *state, c.owner, c.pair_slots, c.mirror,
-                c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots, m.wall_count, self.wall_offset,
-                self._wall_offset_seen],
+                c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots, *walls, c.wall_particle_count,
+                c.wall_particles, self.force, self.torque],
                 device=self.device, block_dim=self.force_block_dim)
             wp.launch(self._force_kernels["sum"], max(m.particle_count, m.wall_count), inputs=[
-                c.offset, c.count, *slots, *particles, m.wall_table, m.wall_kind, m.wall_mesh, m.wall_point,
-                m.wall_normal, m.wall_cohesive, self.wall_theta, *cohesion, self._wall_offset_seen, c.wall_slots,
-                c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge, c.wall_mark, self.bridge_events, *sums,
-                int(kick), dt, m.particle_inv_mass, m.particle_inv_inertia, self._vec3(*self.gravity), *state,
-                self.step_counter, int(kick and drift), self._scalar(0.5 * self.skin), self.x_ref, self.x_carry,
-                m.wall_count, self.wall_velocity, self.wall_offset, self.wall_offset_ref, self.rebuild_flag],
+                c.offset, c.count, *slots, c.wall_mark, *sums, int(kick), dt, m.particle_inv_mass,
+                m.particle_inv_inertia, self._vec3(*self.gravity), *state, self.step_counter, int(kick and drift),
+                self._scalar(0.5 * self.skin), self.x_ref, self.x_carry, m.wall_count, self.wall_velocity,
+                self.wall_offset, self.wall_offset_ref, self.rebuild_flag],
                 device=self.device, block_dim=self.force_block_dim)
             return
         if c.walls:
             wp.launch(self._force_kernels["walls"], m.particle_count, inputs=[
-                *particles, m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal,
-                m.wall_cohesive, self.wall_theta, *laws, *state, self.wall_offset, self.wall_velocity, c.wall_slots,
-                c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge, c.wall_particle_count, c.wall_particles,
+                *particles, *walls[:8], *laws, *state, *walls[8:], c.wall_particle_count, c.wall_particles,
                 self.bridge_events, self.force, self.torque],
                 device=self.device, block_dim=self.force_block_dim)
         wp.launch(self._force_kernels["particle"], m.particle_count, inputs=[

@@ -1,7 +1,7 @@
 """The contact-force kernels. Particle and balanced modes: a wall pass (one thread per particle at a wall
 sums its wall contacts), then one thread per particle gathers its pair contacts onto that. Contact and
-pair modes: one thread per contact slot, then one thread per particle sums its wall contacts and its
-slots.
+pair modes: one launch with a thread per particle at a wall (its wall contacts) and one per contact slot,
+then one thread per particle adds its slots to its wall sums.
 
 Each particle loops over its own wall slots and (sorted) neighbour list, so force sums need no
 atomics and are deterministic. A pair appears in both particles' lists; both copies
@@ -31,13 +31,12 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
     caps the registers per thread of the four force kernels on CUDA (None: the compiler's choice).
 
     Returns a dict: ``walls`` (the particle and balanced modes' wall pass over the particles at a wall);
-    ``wall_list`` (lists and flags those particles after each rebuild, in every mode: the slot modes' sum
-    pass reads the flags); ``particle`` (one thread per particle gathers its pair contacts onto the wall
-    sums: the default);
-    ``contact``, ``sum`` and ``owners`` (contact mode: one thread per directed contact evaluates it into
-    per-slot force/torque buffers, then one thread per particle adds them in list order to its wall sums —
-    more threads in flight for the same arithmetic, bitwise the same results; ``owners`` maps slots to particles
-    after each rebuild).
+    ``wall_list`` (lists and flags those particles after each rebuild, in every mode); ``particle`` (one
+    thread per particle gathers its pair contacts onto the wall sums: the default);
+    ``contact``, ``sum`` and ``owners`` (contact mode: the wall list's threads sum their particles' wall
+    contacts and one thread per directed contact evaluates it into per-slot force/torque buffers, then one
+    thread per particle adds its slots in list order to its wall sums — more threads in flight for the same
+    arithmetic, bitwise the same results; ``owners`` maps slots to particles after each rebuild).
     """
     rolling, kind, area, viscous, capped, friction_includes_cohesion = law_key
     vec3 = vec3_type(scalar)
@@ -282,6 +281,36 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
             torque += wp.cross(l_i * n, f_t) + m_roll
         return force, torque
 
+    @wp.func
+    def listed_wall_contacts(t: int, particle_radius: wp.array(dtype=scalar), particle_mass: wp.array(dtype=scalar),
+                             particle_material: wp.array(dtype=wp.int32), particle_world: wp.array(dtype=wp.int32),
+                             particle_liquid: wp.array(dtype=scalar), particle_theta: wp.array(dtype=scalar),
+                             wall_table: wp.array(dtype=scalar), wall_count: wp.int32,
+                             wall_kind: wp.array(dtype=wp.int32), wall_mesh: wp.array(dtype=wp.uint64),
+                             wall_point: wp.array(dtype=vec3), wall_normal: wp.array(dtype=vec3),
+                             wall_cohesive: wp.array(dtype=wp.int32), wall_theta: wp.array(dtype=scalar),
+                             world_strength: wp.array(dtype=scalar), cap_factor: scalar, viscosity: scalar,
+                             dt: scalar, x_in: wp.array(dtype=vec3), v_in: wp.array(dtype=vec3),
+                             w_in: wp.array(dtype=vec3), wall_offset: wp.array(dtype=vec3),
+                             wall_velocity: wp.array(dtype=vec3), wall_slots: wp.int32,
+                             wall_slot_wall: wp.array(dtype=wp.int32), wall_spring: wp.array(dtype=vec3),
+                             wall_roll: wp.array(dtype=vec3), wall_bridge: wp.array(dtype=wp.int32),
+                             wall_particle_count: wp.array(dtype=wp.int32), wall_particles: wp.array(dtype=wp.int32),
+                             bridge_events: wp.array(dtype=wp.int32), force_out: wp.array(dtype=vec3),
+                             torque_out: wp.array(dtype=vec3)):
+        """Entry ``t`` of the wall list (nothing past its count): that particle's wall contacts, summed into
+        ``force_out`` / ``torque_out`` [N, N m]."""
+        if t >= wall_particle_count[0]:
+            return
+        i = wall_particles[t]
+        force, torque = wall_contacts(
+            i, particle_radius, particle_mass, particle_material, particle_world, particle_liquid, particle_theta,
+            wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal, wall_cohesive, wall_theta,
+            world_strength, cap_factor, viscosity, dt, x_in, v_in, w_in, wall_offset, wall_velocity, wall_slots,
+            wall_slot_wall, wall_spring, wall_roll, wall_bridge, bridge_events)
+        force_out[i] = force
+        torque_out[i] = torque
+
     @wp.kernel(**STEP_KERNEL, cuda_max_registers=max_registers)
     def wall_forces(
         particle_radius: wp.array(dtype=scalar),
@@ -326,17 +355,12 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         registers as the pair law: in the gather it held it at a quarter of the resident warps. The packed
         list keeps the threads near a wall together (0.17 wall slots in use per particle in the drawdown).
         """
-        t = wp.tid()
-        if t >= wall_particle_count[0]:
-            return
-        i = wall_particles[t]
-        force, torque = wall_contacts(
-            i, particle_radius, particle_mass, particle_material, particle_world, particle_liquid, particle_theta,
-            wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal, wall_cohesive, wall_theta,
-            world_strength, cap_factor, viscosity, dt, x_in, v_in, w_in, wall_offset, wall_velocity, wall_slots,
-            wall_slot_wall, wall_spring, wall_roll, wall_bridge, bridge_events)
-        force_out[i] = force
-        torque_out[i] = torque
+        listed_wall_contacts(
+            wp.tid(), particle_radius, particle_mass, particle_material, particle_world, particle_liquid,
+            particle_theta, wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal, wall_cohesive,
+            wall_theta, world_strength, cap_factor, viscosity, dt, x_in, v_in, w_in, wall_offset, wall_velocity,
+            wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge, wall_particle_count, wall_particles,
+            bridge_events, force_out, torque_out)
 
     @wp.func
     def store_particle(i: int, force: vec3, torque: vec3, touching: int, bridged: int, force_sum: scalar,
@@ -443,23 +467,49 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         slot_force: wp.array(dtype=vec3),
         slot_torque: wp.array(dtype=vec3),
         slot_flags: wp.array(dtype=wp.int32),
+        # Walls (wall_particles empty: none), as for the wall pass:
+        wall_table: wp.array(dtype=scalar),
         wall_count: wp.int32,
+        wall_kind: wp.array(dtype=wp.int32),
+        wall_mesh: wp.array(dtype=wp.uint64),
+        wall_point: wp.array(dtype=vec3),
+        wall_normal: wp.array(dtype=vec3),
+        wall_cohesive: wp.array(dtype=wp.int32),
+        wall_theta: wp.array(dtype=scalar),
         wall_offset: wp.array(dtype=vec3),
-        wall_offset_seen: wp.array(dtype=vec3),
+        wall_velocity: wp.array(dtype=vec3),
+        wall_slots: wp.int32,
+        wall_slot_wall: wp.array(dtype=wp.int32),
+        wall_spring: wp.array(dtype=vec3),
+        wall_roll: wp.array(dtype=vec3),
+        wall_bridge: wp.array(dtype=wp.int32),
+        wall_particle_count: wp.array(dtype=wp.int32),
+        wall_particles: wp.array(dtype=wp.int32),
+        force_out: wp.array(dtype=vec3),
+        torque_out: wp.array(dtype=vec3),
     ):
-        """Contact and pair modes, pass 1. Launch max(slots, walls) threads: thread k < ``wall_count`` also
-        copies wall k's offset into ``wall_offset_seen``, which the sum pass's wall contacts read while it
-        moves the walls themselves on to the next step.
+        """Contact and pair modes, pass 1. Launch N + slots threads (N: the length of ``wall_particles``, 0
+        without walls). Thread t < N sums the wall contacts of the wall list's entry t into ``force_out`` /
+        ``torque_out``, which the sum pass then adds to (as the wall pass of the particle mode); the wall
+        threads come first, so that their longer chains (mesh queries) start first and overlap the pairs.
 
-        Contact mode (``pair_slots`` empty): one thread per directed contact slot evaluates it for its owner.
-        Pair mode: thread k evaluates slot ``pair_slots[k]`` (-1: none), the slot of a pair in its
-        lower-index particle's list, and also fills the pair's slot in the other list (its ``mirror``):
-        half the contact arithmetic and gathers, the same values. A slot without a mirror (-1) is listed
-        too and evaluates its own direction only.
+        The other threads, k = t - N: contact mode (``pair_slots`` empty): one thread per directed contact
+        slot evaluates it for its owner. Pair mode: thread k evaluates slot ``pair_slots[k]`` (-1: none), the
+        slot of a pair in its lower-index particle's list, and also fills the pair's slot in the other list
+        (its ``mirror``): half the contact arithmetic and gathers, the same values. A slot without a mirror
+        (-1) is listed too and evaluates its own direction only.
         """
-        c = wp.tid()
-        if c < wall_count:
-            wall_offset_seen[c] = wall_offset[c]
+        t = wp.tid()
+        walls_listed = wall_particles.shape[0]
+        if t < walls_listed:
+            listed_wall_contacts(
+                t, particle_radius, particle_mass, particle_material, particle_world, particle_liquid,
+                particle_theta, wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal, wall_cohesive,
+                wall_theta, world_strength, cap_factor, viscosity, dt, x_in, v_in, w_in, wall_offset, wall_velocity,
+                wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge, wall_particle_count, wall_particles,
+                bridge_events, force_out, torque_out)
+            return
+        c = t - walls_listed
         if c >= contact_owner.shape[0]:
             return
         mirror = int(-1)
@@ -493,31 +543,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         slot_force: wp.array(dtype=vec3),
         slot_torque: wp.array(dtype=vec3),
         slot_flags: wp.array(dtype=wp.int32),
-        # Walls (wall_mark empty: none); wall_offset_seen: the offsets the pair pass copied.
-        particle_radius: wp.array(dtype=scalar),
-        particle_mass: wp.array(dtype=scalar),
-        particle_material: wp.array(dtype=wp.int32),
-        particle_world: wp.array(dtype=wp.int32),
-        particle_liquid: wp.array(dtype=scalar),
-        particle_theta: wp.array(dtype=scalar),
-        wall_table: wp.array(dtype=scalar),
-        wall_kind: wp.array(dtype=wp.int32),
-        wall_mesh: wp.array(dtype=wp.uint64),
-        wall_point: wp.array(dtype=vec3),
-        wall_normal: wp.array(dtype=vec3),
-        wall_cohesive: wp.array(dtype=wp.int32),
-        wall_theta: wp.array(dtype=scalar),
-        world_strength: wp.array(dtype=scalar),
-        cap_factor: scalar,
-        viscosity: scalar,
-        wall_offset_seen: wp.array(dtype=vec3),
-        wall_slots: wp.int32,
-        wall_slot_wall: wp.array(dtype=wp.int32),
-        wall_spring: wp.array(dtype=vec3),
-        wall_roll: wp.array(dtype=vec3),
-        wall_bridge: wp.array(dtype=wp.int32),
+        # The pair pass's wall sums are in force_out / torque_out where wall_mark is 1 (empty: no walls).
         wall_mark: wp.array(dtype=wp.int32),
-        bridge_events: wp.array(dtype=wp.int32),
         force_out: wp.array(dtype=vec3),
         torque_out: wp.array(dtype=vec3),
         touch_count_out: wp.array(dtype=wp.int32),
@@ -546,15 +573,15 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         wall_offset_ref: wp.array(dtype=vec3),
         rebuild_flag: wp.array(dtype=wp.int32),
     ):
-        """Contact and pair modes, pass 2: one thread per particle sums its wall contacts (if ``wall_mark``
-        flags it), then adds its slots in list order (as the wall pass and :func:`compute_forces`: the
-        results are bitwise equal); with ``kick`` it then applies the step's second half kick (as the
-        ``kick`` kernel, at ``dt``), with ``drift`` also the next step's first half kick and drift. Launch
+        """Contact and pair modes, pass 2: one thread per particle starts from its wall sums (if ``wall_mark``
+        flags it) and adds its slots in list order (as :func:`compute_forces`: the results are bitwise
+        equal); with ``kick`` it then applies the step's second half kick (as the ``kick`` kernel, at
+        ``dt``), with ``drift`` also the next step's first half kick and drift, and moves the walls. Launch
         max(particles, walls) threads.
 
-        The walls stay in this pass, not in one of their own as in the particle mode: on an H200 the
-        flowing drawdown's step took 53.1 us against 61.8 us with the few long mesh-query threads in a
-        launch before the pair pass (benchmarks/RESULTS.md, session 6).
+        The walls' contacts are in the pair pass, not here: the few long mesh-query threads held this pass
+        (53.1 us for the flowing drawdown's step on an H200, 61.8 us with them in a launch of their own:
+        benchmarks/RESULTS.md, session 6), and the pair pass runs them beside its many short threads.
         """
         i = wp.tid()
         if drift != 0 and i < wall_count:
@@ -565,11 +592,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         torque = zero3
         if wall_mark.shape[0] > 0:
             if wall_mark[i] != 0:
-                force, torque = wall_contacts(
-                    i, particle_radius, particle_mass, particle_material, particle_world, particle_liquid,
-                    particle_theta, wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal,
-                    wall_cohesive, wall_theta, world_strength, cap_factor, viscosity, dt, x, v, w, wall_offset_seen,
-                    wall_velocity, wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge, bridge_events)
+                force = force_out[i]
+                torque = torque_out[i]
         touching = int(0)
         bridged = int(0)
         force_sum = zero
