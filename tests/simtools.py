@@ -64,11 +64,15 @@ def pair_scene(mat, *, r_a=RADIUS, r_b=RADIUS, gap=0.0, v_rel=0.0, precision="fl
 
 def plane_scene(mat, wall_mat=None, *, radius=RADIUS, gap=0.0, velocity=(0.0, 0.0, 0.0), omega=(0.0, 0.0, 0.0),
                 mesh=False, wall_velocity=(0.0, 0.0, 0.0), cohesive=True, precision="float32"):
-    """One sphere above the wall z = 0 (a plane, or a 1 m square of two triangles when ``mesh``)."""
+    """One sphere above the wall z = 0: a plane, or a 1 m square (``mesh`` True: of two triangles;
+    ``mesh="rect"``: a rectangle wall)."""
     b = wd.ModelBuilder()
     b.add_particle((0.0, 0.0, radius + gap), radius, mat, velocity=velocity, angular_velocity=omega)
     wall_mat = mat if wall_mat is None else wall_mat
-    if mesh:
+    if mesh == "rect":
+        b.add_rect_wall((-0.5, -0.5, 0.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), wall_mat, velocity=wall_velocity,
+                        cohesive=cohesive)
+    elif mesh:
         verts = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]])
         b.add_mesh_wall(verts, [[0, 1, 2], [0, 2, 3]], wall_mat, velocity=wall_velocity, cohesive=cohesive)
     else:

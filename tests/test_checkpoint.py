@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+import zipfile
 
 import numpy as np
 import pytest
@@ -158,9 +159,12 @@ def test_bad_files_are_refused_with_a_clear_message(tmp_path):
     (tmp_path / "cut.npz").write_bytes(raw[: len(raw) // 2])
     with pytest.raises(wd.CheckpointError, match="truncated or corrupt"):
         wd.Simulator.load(tmp_path / "cut.npz")
-    # One flipped byte deep in the array data: the zip CRC or the checksum catches it.
+    # One flipped byte in the middle of an array's data (not in the padding of a .npy header, which no
+    # reader looks at): the zip CRC or the checksum catches it.
+    member = zipfile.ZipFile(path).getinfo("state/x.npy")
+    data_start = member.header_offset + 30 + len(member.filename) + len(member.extra)
     flipped = bytearray(raw)
-    flipped[len(raw) // 3] ^= 0xFF
+    flipped[data_start + member.compress_size // 2] ^= 0xFF
     (tmp_path / "flip.npz").write_bytes(bytes(flipped))
     with pytest.raises(wd.CheckpointError, match="corrupt|checksum|manifest"):
         wd.Simulator.load(tmp_path / "flip.npz")

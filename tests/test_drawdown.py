@@ -9,6 +9,7 @@ import pytest
 import warp_dem as wd
 from warp_dem.scenes import (
     DrawdownConfig,
+    add_drawdown_walls,
     build_drawdown,
     drawdown_walls,
     random_sequential_insertion,
@@ -44,7 +45,7 @@ def test_insertion_has_no_overlaps_and_stays_inside():
     assert np.all(pos[:, :2] + r[:, None] <= np.array(hi[:2]) + 1e-12)
 
 
-def test_walls_one_mesh_per_face():
+def test_walls_one_rectangle_per_face():
     cfg = DrawdownConfig(slot_width=0.12)
     faces = drawdown_walls(cfg, 0.6)
     names = [f[0] for f in faces]
@@ -60,6 +61,16 @@ def test_walls_one_mesh_per_face():
     assert np.ptp(verts["lower_front"][:, 1]) == 0 and np.ptp(verts["lower_left"][:, 1]) == pytest.approx(0.18)
     for _, v, t in faces:  # every face is a planar rectangle of two triangles
         assert t.shape == (2, 3) and np.linalg.matrix_rank(v - v[0]) == 2
+    # The scene adds them as rectangle walls (closed-form contacts) of the same corners.
+    b = wd.ModelBuilder()
+    b.add_particle((0.0, 0.0, 0.1), 1e-3, cfg.particle_material())
+    index = add_drawdown_walls(b, cfg, 0.6)
+    assert list(index) == names
+    for name, v, _ in faces:
+        spec = b.walls[index[name]]
+        assert spec.kind == wd.model.WALL_RECT and spec.name == name
+        assert np.allclose(spec.vertices, v, rtol=0, atol=1e-15)
+        assert abs(np.dot(*spec.edges)) == 0.0 and np.linalg.norm(spec.normal) == pytest.approx(1.0)
 
 
 @pytest.mark.parametrize("kwargs, match", [

@@ -1,4 +1,5 @@
-"""Walls: mesh walls equal planes, rigid walls, moving walls, friction and restitution of the wall material."""
+"""Walls: mesh and rectangle walls equal planes and each other, rigid walls, moving walls, friction and
+restitution of the wall material."""
 
 import math
 
@@ -26,15 +27,21 @@ def sphere_run(mesh, *, velocity, omega=(0, 0, 0), mat=None, wall_mat=None, dt=1
     return sim
 
 
+@pytest.mark.parametrize("wall", ["mesh", "rect"])
 @pytest.mark.parametrize("case", ["bounce", "slide"])
-def test_mesh_wall_equals_plane(case):
-    """A sphere on a flat two-triangle mesh behaves as on the equivalent plane."""
+def test_mesh_wall_equals_plane(case, wall):
+    """A sphere on a flat two-triangle mesh, or on a rectangle wall, behaves as on the equivalent plane."""
     if case == "bounce":
         kw = dict(velocity=(0.0, 0.0, -0.5), dt=2e-6, steps=600, gravity=False)
     else:
         kw = dict(velocity=(0.3, 0.1, 0.0), omega=(0, 0, 5.0), gap=-1e-6, dt=2e-5, steps=1500)
     plane = sphere_run(False, **kw)
-    mesh = sphere_run(True, **kw)
+    mesh = sphere_run(True if wall == "mesh" else "rect", **kw)
+    if wall == "rect":
+        # Inside the rectangle the distance is the plane's dot product with the same unit normal (the
+        # in-plane terms are multiplied by exact zeros): the same bits.
+        assert np.array_equal(mesh.velocities(), plane.velocities())
+        assert np.array_equal(mesh.positions(), plane.positions())
     # Inside a face the mesh distance is the projection onto the face plane, the same arithmetic
     # as the plane's signed distance (measured: bit-identical here). 1e-7 of the speed fails for
     # the float32 barycentric closest point (which tilted the normal: 2e-5 measured before the fix
@@ -133,3 +140,69 @@ def test_wall_friction_and_restitution_from_wall_material():
     out = run_impact(sim, plane_gap, 8000)
     # First-order half-step damping error at 400 steps per contact: ~0.2% at e = 0.3 (see test_restitution).
     assert out["v_end"][0, 2] == pytest.approx(0.3, rel=6e-3)
+
+
+RECT_CORNER, RECT_U, RECT_V = (0.0, 0.0, 0.0), (0.1, 0.0, 0.0), (0.0, 0.06, 0.0)
+# Sphere centres [m] around the 0.1 x 0.06 m rectangle z = 0 (radius 1 mm): above and below a face, on the
+# mesh's diagonal, beyond an edge, beyond a corner, beyond the reach; spaced so that no two touch.
+RECT_PROBES = [(0.02, 0.03, 0.97e-3), (0.08, 0.03, -0.96e-3), (0.05, 0.03, 0.98e-3), (0.1006, 0.02, 0.75e-3),
+               (0.0, 0.045, -0.97e-3), (0.1005, 0.0605, 0.65e-3), (-0.0005, -0.0005, -0.66e-3), (0.05, 0.01, 5e-3),
+               (0.05, 0.0613, 0.0)]
+
+
+def rect_probe_run(wall, steps=40, precision="float32"):
+    mat = material(restitution=0.5, friction=0.4, rolling_friction=0.1)
+    b = wd.ModelBuilder()
+    for k, x in enumerate(RECT_PROBES):
+        b.add_particle(x, 1e-3, mat, velocity=(0.01 * (k % 3 - 1), 0.02, -0.01), angular_velocity=(0.0, 3.0, 1.0))
+    if wall == "rect":
+        b.add_rect_wall(RECT_CORNER, RECT_U, RECT_V, mat)
+    else:
+        o, u, v = (np.array(a) for a in (RECT_CORNER, RECT_U, RECT_V))
+        b.add_mesh_wall([o, o + u, o + u + v, o + v], [[0, 1, 2], [0, 2, 3]], mat)
+    sim = wd.Simulator(b.finalize(precision=precision), wd.ContactLaw(rolling=True), dt=2e-6, gravity=NO_GRAVITY)
+    sim.step(steps)
+    return sim
+
+
+def test_rectangle_wall_equals_the_mesh_of_its_two_triangles_at_faces_edges_and_corners():
+    """The closed-form rectangle against the mesh query, probes in every region, after 40 steps.
+
+    Tolerances, of the largest change of speed and of spin: 2e-4 and 1e-2 (measured 4.2e-5 and 2.5e-3,
+    on the mesh's diagonal and at its edge: the mesh is queried in float32, and its closest points off
+    the face interior are barycentric, which tilts the normal and with it the friction); a wrong region,
+    normal side or reach is off by O(1). Against float64 rectangles, the float32 rectangle is the closer
+    of the two (measured 5.5e-6 against 2.5e-3 of the spin change on the diagonal)."""
+    mesh, rect = rect_probe_run("mesh"), rect_probe_run("rect")
+    rect64 = rect_probe_run("rect", precision="float64")
+    v0 = np.array([[0.01 * (k % 3 - 1), 0.02, -0.01] for k in range(len(RECT_PROBES))])
+    change = np.abs(mesh.velocities() - v0)
+    spin = np.abs(mesh.angular_velocities() - (0.0, 3.0, 1.0)).max()
+    assert change[:7].max(axis=1).min() > 0.1  # every probe near the rectangle was pushed
+    assert change[7:].max() < 1e-8  # beyond the reach, and beside the long edge but 0.3 mm too far: nothing
+    for other in (mesh, rect64):
+        np.testing.assert_allclose(rect.velocities(), other.velocities(), rtol=0, atol=2e-4 * change.max())
+        np.testing.assert_allclose(rect.angular_velocities(), other.angular_velocities(), rtol=0, atol=1e-2 * spin)
+    w64 = rect64.angular_velocities()
+    assert np.abs(rect.angular_velocities() - w64).sum() < 0.5 * np.abs(mesh.angular_velocities() - w64).sum()
+
+
+@pytest.mark.parametrize("edges, bad", [(((0.1, 0, 0), (0.01, 0.06, 0)), "edge_v"),
+                                        (((0, 0, 0), (0, 0.06, 0)), "edge_u"), (((0.1, 0, 0), (0, 0, 0)), "edge_v"),
+                                        (((0.1, 0, 0), (0, np.nan, 0)), "edge_v")])
+def test_rectangle_wall_is_validated(edges, bad):
+    b = wd.ModelBuilder()
+    with pytest.raises(ValueError, match=bad):
+        b.add_rect_wall((0, 0, 0), *edges, material())
+
+
+def test_rectangle_wall_resumes_bitwise_from_a_checkpoint(tmp_path):
+    """Its edges travel with the checkpoint (a resumed run would otherwise meet a zero rectangle)."""
+    a = rect_probe_run("rect", steps=20)
+    a.save(tmp_path / "rect.npz")
+    b = wd.Simulator.load(tmp_path / "rect.npz")
+    assert b.model.walls[0].kind == wd.model.WALL_RECT
+    for sim in (a, b):
+        sim.step(30)
+    assert np.array_equal(a.velocities(), b.velocities())
+    assert np.array_equal(a.angular_velocities(), b.angular_velocities())

@@ -9,7 +9,7 @@ import warp as wp
 
 from .errors import require
 from .materials import Material, mix_particles, mix_wall
-from .model import NUMPY_TYPES, PAIR_COLUMNS, SCALAR_TYPES, WALL_MESH, WALL_PLANE, Model, WallSpec, vec3_type
+from .model import NUMPY_TYPES, PAIR_COLUMNS, SCALAR_TYPES, WALL_MESH, WALL_PLANE, WALL_RECT, Model, WallSpec, vec3_type
 
 
 def _vec3(value, name):
@@ -122,6 +122,36 @@ class ModelBuilder:
                                    n / length, _vec3(velocity, "velocity"), cohesive=cohesive, name=name))
         return len(self.walls) - 1
 
+    def add_rect_wall(self, origin, edge_u, edge_v, material, velocity=(0.0, 0.0, 0.0), cohesive=True,
+                      name="") -> int:
+        """Add a rectangular wall: the points ``origin + a edge_u + b edge_v``, a, b in [0, 1]. Returns its
+        index.
+
+        The contact is the mesh wall's of the same two triangles (two-sided, one contact at the closest
+        point), computed in closed form in the working precision instead of by a mesh query: faster on
+        a GPU, where the query's tree walk is the longest chain of a wall contact.
+
+        Args:
+            origin: A corner [m].
+            edge_u, edge_v: The two edges from that corner [m]: non-zero and perpendicular (to 1e-9 of
+                their lengths' product).
+            material: Wall :class:`Material`.
+            velocity: Prescribed translation velocity [m/s].
+            cohesive: Whether the law's cohesion acts on this wall.
+        """
+        o, u, v = (_vec3(a, name_) for a, name_ in ((origin, "origin"), (edge_u, "edge_u"), (edge_v, "edge_v")))
+        lu, lv = float(np.linalg.norm(u)), float(np.linalg.norm(v))
+        require(lu > 0, "edge_u", edge_u, "a non-zero 3-vector")
+        require(lv > 0, "edge_v", edge_v, "a non-zero 3-vector")
+        require(abs(float(np.dot(u, v))) <= 1e-9 * lu * lv, "edge_v", edge_v,
+                f"perpendicular to edge_u={u.tolist()} (|u.v| <= 1e-9 |u||v|)")
+        normal = np.cross(u, v) / (lu * lv)
+        corners = np.array([o, o + u, o + u + v, o + v])
+        self.walls.append(WallSpec(WALL_RECT, self.material_index(material), o, normal, _vec3(velocity, "velocity"),
+                                   vertices=corners, triangles=np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32),
+                                   edges=np.array([u, v]), cohesive=cohesive, name=name))
+        return len(self.walls) - 1
+
     def add_mesh_wall(self, vertices, triangles, material, velocity=(0.0, 0.0, 0.0), cohesive=True,
                       name="") -> int:
         """Add a triangle-mesh wall. Returns its index.
@@ -199,6 +229,10 @@ class ModelBuilder:
         w_kind = np.array([s.kind for s in self.walls] or [0], dtype=np.int32)
         w_point = np.array([s.point for s in self.walls] or [np.zeros(3)])
         w_normal = np.array([s.normal for s in self.walls] or [np.array([0, 0, 1.0])])
+        w_edges = np.zeros((max(w_count, 1), 2, 3))
+        for k, spec in enumerate(self.walls):
+            if spec.kind == WALL_RECT:
+                w_edges[k] = spec.edges
         w_coh = np.array([int(s.cohesive) for s in self.walls] or [0], dtype=np.int32)
 
         def arr(x, dtype):
@@ -217,5 +251,6 @@ class ModelBuilder:
             wall_table=arr(wall.reshape(-1).astype(np_t), scalar),
             wall_kind=arr(w_kind, wp.int32), wall_mesh=arr(mesh_ids, wp.uint64),
             wall_point=arr(w_point.astype(np_t), vec3), wall_normal=arr(w_normal.astype(np_t), vec3),
+            wall_edges=arr(w_edges.reshape(-1, 3).astype(np_t), vec3),
             wall_cohesive=arr(w_coh, wp.int32), meshes=meshes,
         )

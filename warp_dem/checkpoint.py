@@ -53,7 +53,8 @@ _MODEL_HOST = ("radius_host", "mass_host", "material_host", "world_host", "initi
                "initial_velocities", "initial_angular_velocities")
 _MODEL_DEVICE = ("particle_radius", "particle_mass", "particle_inv_mass", "particle_inv_inertia",
                  "particle_material", "particle_world", "pair_table", "wall_table", "wall_kind", "wall_point",
-                 "wall_normal", "wall_cohesive")
+                 "wall_normal", "wall_edges", "wall_cohesive")
+_MODEL_SINCE = {"wall_edges"}  # absent from older checkpoints (they have no rectangle walls): finalize's zeros
 _SIM_DEVICE = ("particle_liquid", "particle_theta", "wall_theta", "world_strength")
 
 
@@ -89,7 +90,8 @@ def law_from_dict(data: dict) -> ContactLaw:
 def _wall_to_dict(spec: WallSpec) -> dict:
     return {"kind": int(spec.kind), "material": int(spec.material), "point": spec.point.tolist(),
             "normal": spec.normal.tolist(), "velocity": spec.velocity.tolist(), "cohesive": bool(spec.cohesive),
-            "name": spec.name, "mesh": spec.vertices is not None}
+            "name": spec.name, "mesh": spec.vertices is not None,
+            **({"edges": np.asarray(spec.edges).tolist()} if spec.edges is not None else {})}
 
 
 # ---------------------------------------------------------------------- writing
@@ -271,12 +273,15 @@ def _build_model(header, arrays, device):
         tris = arrays.get(f"wall/{k}/triangles") if w["mesh"] else None
         builder.walls.append(WallSpec(w["kind"], w["material"], np.array(w["point"]), np.array(w["normal"]),
                                       np.array(w["velocity"]), vertices=verts, triangles=tris,
+                                      edges=np.array(w["edges"]) if "edges" in w else None,
                                       cohesive=w["cohesive"], name=w["name"]))
     model = builder.finalize(device, precision=header["precision"])
     # The kernels read exactly the saved arrays (also when a scene edited them after finalize).
     for name in _MODEL_HOST:
         setattr(model, name, arrays["model/" + name].copy())
     for name in _MODEL_DEVICE:
+        if name in _MODEL_SINCE and "model/" + name not in arrays:
+            continue
         _assign(getattr(model, name), arrays["model/" + name], "model/" + name)
     return model
 

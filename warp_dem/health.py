@@ -109,6 +109,7 @@ def make_health_kernels(scalar):
         wall_mesh: wp.array(dtype=wp.uint64),
         wall_point: wp.array(dtype=vec3),
         wall_normal: wp.array(dtype=vec3),
+        wall_edges: wp.array(dtype=vec3),
         wall_cohesive: wp.array(dtype=wp.int32),
         world_strength: wp.array(dtype=scalar),
         sjkr_area_factor: wp.float64,
@@ -189,7 +190,8 @@ def make_health_kernels(scalar):
                 w = wall_slot_wall[i * wall_slots + k]
                 if w >= 0:
                     dist, n, found = wall_distance(wall_kind[w], wall_mesh[w], wall_point[w], wall_normal[w],
-                                                   wall_offset[w], x_i, scalar(4.0) * r_i)
+                                                   wall_edges[2 * w], wall_edges[2 * w + 1], wall_offset[w], x_i,
+                                                   scalar(4.0) * r_i)
                     if found:
                         delta = r_i - dist
                         ratio = delta / r_i
@@ -338,7 +340,7 @@ class HealthMonitor:
         return [
             m.particle_radius, m.particle_mass, m.particle_material, m.particle_world, m.pair_table,
             m.material_count, m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal,
-            m.wall_cohesive, sim.world_strength, wp.float64(self._sjkr_factor), wp.vec3d(*sim.gravity),
+            m.wall_edges, m.wall_cohesive, sim.world_strength, wp.float64(self._sjkr_factor), wp.vec3d(*sim.gravity),
             vec3(*lo), vec3(*hi), int(self.bounds is not None), m.scalar(self.overlap_limit),
             sim.x, sim.v, sim.w, sim.force, sim.torque, sim.wall_offset, c.offset, c.count, c.neighbor,
             c.wall_slots, c.wall_wall, sim.status,

@@ -12,6 +12,7 @@ NUMPY_TYPES = {"float32": np.float32, "float64": np.float64}
 
 WALL_PLANE = 0
 WALL_MESH = 1
+WALL_RECT = 2
 
 # Per-pair property columns in Model.pair_table / Model.wall_table.
 PAIR_E, PAIR_G, PAIR_BETA, PAIR_MU, PAIR_MU_R = range(5)
@@ -25,15 +26,16 @@ def vec3_type(scalar):
 
 @dataclass
 class WallSpec:
-    """Host description of one wall (plane or triangle mesh)."""
+    """Host description of one wall (plane, rectangle or triangle mesh)."""
 
     kind: int
     material: int
-    point: np.ndarray  # plane point [m]
-    normal: np.ndarray  # plane unit normal (side the particles are on)
+    point: np.ndarray  # plane point or rectangle corner [m]
+    normal: np.ndarray  # unit normal (a plane's: the side the particles are on)
     velocity: np.ndarray  # initial translation velocity [m/s]
-    vertices: np.ndarray | None = None  # mesh vertices [m], shape [V, 3]
+    vertices: np.ndarray | None = None  # mesh vertices [m], shape [V, 3] (a rectangle's corners, for export)
     triangles: np.ndarray | None = None  # mesh triangles, shape [T, 3]
+    edges: np.ndarray | None = None  # rectangle edge vectors u, v [m] from ``point``, shape [2, 3]
     cohesive: bool = True
     name: str = ""
 
@@ -56,6 +58,10 @@ class Model:
         particle_world: World index, shape [N] int32.
         pair_table: Mixed particle-particle properties, shape [M*M*5] (see PAIR_* columns).
         wall_table: Mixed particle-wall properties, shape [M*W*5].
+        wall_kind, wall_point, wall_normal: Per wall (:data:`WALL_PLANE`, :data:`WALL_MESH`,
+            :data:`WALL_RECT`), the plane point or rectangle corner [m] and the unit normal, shape [W].
+        wall_edges: A rectangle's edge vectors u, v [m] at [2 w] and [2 w + 1] (zero for the other
+            kinds), shape [2 W].
         walls: Host descriptions of the walls.
     """
 
@@ -84,6 +90,7 @@ class Model:
     wall_mesh: wp.array = None
     wall_point: wp.array = None
     wall_normal: wp.array = None
+    wall_edges: wp.array = None
     wall_cohesive: wp.array = None
     meshes: list = field(default_factory=list)
 

@@ -366,9 +366,10 @@ class Simulator:
                           c.scratch_spring, c.scratch_roll, c.scratch_bridge], device=self.device)
         wp.launch(self._wall_kernel, n,
                   inputs=[self.x, m.particle_radius, self.particle_liquid, self.particle_theta, m.wall_count,
-                          m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal, self.wall_offset, m.wall_cohesive,
-                          self.wall_theta, self._scalar(self.cap_factor), self._scalar(self.skin), c.wall_slots,
-                          c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge, self.status], device=self.device)
+                          m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal, m.wall_edges, self.wall_offset,
+                          m.wall_cohesive, self.wall_theta, self._scalar(self.cap_factor), self._scalar(self.skin),
+                          c.wall_slots, c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge, self.status],
+                  device=self.device)
         c.commit_scratch()
         self._write_thread_maps()
         wp.copy(self.x_ref, self.x)
@@ -421,9 +422,9 @@ class Simulator:
         laws = [*cohesion, dt]
         state = [self.x, self.v, self.w]
         sums = [self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum]
-        walls = [m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal, m.wall_cohesive,
-                 self.wall_theta, self.wall_offset, self.wall_velocity, c.wall_slots, c.wall_wall, c.wall_spring,
-                 c.wall_roll, c.wall_bridge]
+        walls = [m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal, m.wall_edges,
+                 m.wall_cohesive, self.wall_theta, self.wall_offset, self.wall_velocity, c.wall_slots, c.wall_wall,
+                 c.wall_spring, c.wall_roll, c.wall_bridge]
         if self.force_mode in SLOT_MODES:
             slots = [c.slot_force, c.slot_torque, c.slot_flags]
             # Wall-list threads first, then one per slot (see the kernel).
@@ -441,7 +442,7 @@ class Simulator:
             return
         if c.walls:
             wp.launch(self._force_kernels["walls"], m.particle_count, inputs=[
-                *particles, *walls[:8], *laws, *state, *walls[8:], c.wall_particle_count, c.wall_particles,
+                *particles, *walls[:9], *laws, *state, *walls[9:], c.wall_particle_count, c.wall_particles,
                 self.bridge_events, self.force, self.torque],
                 device=self.device, block_dim=self.force_block_dim)
         wp.launch(self._force_kernels["particle"], m.particle_count, inputs=[

@@ -765,12 +765,13 @@ def variant_drawdown_config(config, variant: Variant):
 def build_variant_drawdown(config, law, packing, variant: Variant, *, device="cpu", sim_options=None):
     """A :class:`warp_dem.scenes.Drawdown` of ``variant`` starting from a settled ``packing``.
 
-    The walls and regions are the scene's own (``drawdown_walls``); the packing comes from
+    The walls and regions are the scene's own (``add_drawdown_walls``); the packing comes from
     :func:`settle_drawdown` for the variant's coarse-graining factor, so every variant of one
     factor starts from the same positions. The caller relaxes it (gate closed) before opening.
     """
     from .builder import ModelBuilder
-    from .scenes import Drawdown, drawdown_walls
+    from .scenes import Drawdown
+    from .scenes.drawdown import add_drawdown_walls
     from .simulator import Simulator
 
     cfg = variant_drawdown_config(config, variant)
@@ -780,10 +781,7 @@ def build_variant_drawdown(config, law, packing, variant: Variant, *, device="cp
         rng = np.random.default_rng(12345)
         positions = positions + rng.uniform(-1.0, 1.0, positions.shape) * variant.jitter * 0.5 * config.diameter_min
     b.add_particles(positions, packing["radii"], cfg.particle_material())
-    walls = {}
-    wall_mat = cfg.wall_material()
-    for name, verts, tris in drawdown_walls(cfg, packing["upper_height"]):
-        walls[name] = b.add_mesh_wall(verts, tris, wall_mat, cohesive=cfg.wall_cohesion, name=name)
+    walls = add_drawdown_walls(b, cfg, packing["upper_height"])
     model = b.finalize(device=device, precision=variant.precision)
     # The particle force mode, as when the stored speed-accuracy rows were timed (the scenes have run the
     # contact mode since; either gives the same bits, so only the run times would change).

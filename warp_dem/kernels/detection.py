@@ -213,7 +213,8 @@ def make_detection_kernels(scalar, law_key: tuple):
     def wall_candidate(x_i: vec3, r_i: scalar, particle_liquid: wp.array(dtype=scalar),
                        particle_theta: wp.array(dtype=scalar), i: int, w: int, wall_kind: wp.array(dtype=wp.int32),
                        wall_mesh: wp.array(dtype=wp.uint64), wall_point: wp.array(dtype=vec3),
-                       wall_normal: wp.array(dtype=vec3), wall_offset: wp.array(dtype=vec3),
+                       wall_normal: wp.array(dtype=vec3), wall_edges: wp.array(dtype=vec3),
+                       wall_offset: wp.array(dtype=vec3),
                        wall_cohesive: wp.array(dtype=wp.int32), wall_theta: wp.array(dtype=scalar),
                        cap_factor: scalar, skin: scalar) -> bool:
         """True if wall w is within the particle's reach (radius + bridge range) plus the skin."""
@@ -222,8 +223,8 @@ def make_detection_kernels(scalar, law_key: tuple):
             if wall_cohesive[w] != 0:
                 reach = wall_range(r_i, particle_liquid[i], particle_theta[i], wall_theta[w], cap_factor)
         limit = r_i + reach + skin
-        dist, n, found = wall_distance(wall_kind[w], wall_mesh[w], wall_point[w], wall_normal[w], wall_offset[w],
-                                       x_i, limit)
+        dist, n, found = wall_distance(wall_kind[w], wall_mesh[w], wall_point[w], wall_normal[w], wall_edges[2 * w],
+                                       wall_edges[2 * w + 1], wall_offset[w], x_i, limit)
         return found and dist < limit
 
     @wp.func
@@ -271,6 +272,7 @@ def make_detection_kernels(scalar, law_key: tuple):
         wall_mesh: wp.array(dtype=wp.uint64),
         wall_point: wp.array(dtype=vec3),
         wall_normal: wp.array(dtype=vec3),
+        wall_edges: wp.array(dtype=vec3),
         wall_offset: wp.array(dtype=vec3),
         wall_cohesive: wp.array(dtype=wp.int32),
         wall_theta: wp.array(dtype=scalar),
@@ -299,12 +301,12 @@ def make_detection_kernels(scalar, law_key: tuple):
             w = slot_wall[base + k]
             if w >= 0:
                 if not wall_candidate(x_i, r_i, particle_liquid, particle_theta, i, w, wall_kind, wall_mesh,
-                                      wall_point, wall_normal, wall_offset, wall_cohesive, wall_theta, cap_factor,
-                                      skin):
+                                      wall_point, wall_normal, wall_edges, wall_offset, wall_cohesive, wall_theta,
+                                      cap_factor, skin):
                     clear_slot(base + k, slot_wall, slot_spring, slot_roll, slot_bridge)
         for w in range(wall_count):
             if wall_candidate(x_i, r_i, particle_liquid, particle_theta, i, w, wall_kind, wall_mesh, wall_point,
-                              wall_normal, wall_offset, wall_cohesive, wall_theta, cap_factor, skin):
+                              wall_normal, wall_edges, wall_offset, wall_cohesive, wall_theta, cap_factor, skin):
                 present = bool(False)
                 free = int(-1)
                 for k in range(wall_slots):

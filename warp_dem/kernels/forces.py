@@ -207,7 +207,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
                       particle_liquid: wp.array(dtype=scalar), particle_theta: wp.array(dtype=scalar),
                       wall_table: wp.array(dtype=scalar), wall_count: wp.int32, wall_kind: wp.array(dtype=wp.int32),
                       wall_mesh: wp.array(dtype=wp.uint64), wall_point: wp.array(dtype=vec3),
-                      wall_normal: wp.array(dtype=vec3), wall_cohesive: wp.array(dtype=wp.int32),
+                      wall_normal: wp.array(dtype=vec3), wall_edges: wp.array(dtype=vec3),
+                      wall_cohesive: wp.array(dtype=wp.int32),
                       wall_theta: wp.array(dtype=scalar), world_strength: wp.array(dtype=scalar), cap_factor: scalar,
                       viscosity: scalar, dt: scalar, x_in: wp.array(dtype=vec3), v_in: wp.array(dtype=vec3),
                       w_in: wp.array(dtype=vec3), wall_offset: wp.array(dtype=vec3),
@@ -229,7 +230,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
                 continue
             # Body b is the wall (R = inf, m = inf, no rotation).
             dist, n, found = wall_distance(wall_kind[w], wall_mesh[w], wall_point[w], wall_normal[w],
-                                           wall_offset[w], x_i, scalar(4.0) * r_i)
+                                           wall_edges[2 * w], wall_edges[2 * w + 1], wall_offset[w], x_i,
+                                           scalar(4.0) * r_i)
             if not found:
                 wall_spring[slot] = zero3
                 if wp.static(rolling):
@@ -288,7 +290,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
                              wall_table: wp.array(dtype=scalar), wall_count: wp.int32,
                              wall_kind: wp.array(dtype=wp.int32), wall_mesh: wp.array(dtype=wp.uint64),
                              wall_point: wp.array(dtype=vec3), wall_normal: wp.array(dtype=vec3),
-                             wall_cohesive: wp.array(dtype=wp.int32), wall_theta: wp.array(dtype=scalar),
+                             wall_edges: wp.array(dtype=vec3), wall_cohesive: wp.array(dtype=wp.int32),
+                             wall_theta: wp.array(dtype=scalar),
                              world_strength: wp.array(dtype=scalar), cap_factor: scalar, viscosity: scalar,
                              dt: scalar, x_in: wp.array(dtype=vec3), v_in: wp.array(dtype=vec3),
                              w_in: wp.array(dtype=vec3), wall_offset: wp.array(dtype=vec3),
@@ -305,8 +308,9 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         i = wall_particles[t]
         force, torque = wall_contacts(
             i, particle_radius, particle_mass, particle_material, particle_world, particle_liquid, particle_theta,
-            wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal, wall_cohesive, wall_theta,
-            world_strength, cap_factor, viscosity, dt, x_in, v_in, w_in, wall_offset, wall_velocity, wall_slots,
+            wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal, wall_edges, wall_cohesive,
+            wall_theta, world_strength, cap_factor, viscosity, dt, x_in, v_in, w_in, wall_offset, wall_velocity,
+            wall_slots,
             wall_slot_wall, wall_spring, wall_roll, wall_bridge, bridge_events)
         force_out[i] = force
         torque_out[i] = torque
@@ -325,6 +329,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         wall_mesh: wp.array(dtype=wp.uint64),
         wall_point: wp.array(dtype=vec3),
         wall_normal: wp.array(dtype=vec3),
+        wall_edges: wp.array(dtype=vec3),
         wall_cohesive: wp.array(dtype=wp.int32),
         wall_theta: wp.array(dtype=scalar),
         world_strength: wp.array(dtype=scalar),
@@ -357,10 +362,10 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         """
         listed_wall_contacts(
             wp.tid(), particle_radius, particle_mass, particle_material, particle_world, particle_liquid,
-            particle_theta, wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal, wall_cohesive,
-            wall_theta, world_strength, cap_factor, viscosity, dt, x_in, v_in, w_in, wall_offset, wall_velocity,
-            wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge, wall_particle_count, wall_particles,
-            bridge_events, force_out, torque_out)
+            particle_theta, wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal, wall_edges,
+            wall_cohesive, wall_theta, world_strength, cap_factor, viscosity, dt, x_in, v_in, w_in, wall_offset,
+            wall_velocity, wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge, wall_particle_count,
+            wall_particles, bridge_events, force_out, torque_out)
 
     @wp.func
     def store_particle(i: int, force: vec3, torque: vec3, touching: int, bridged: int, force_sum: scalar,
@@ -474,6 +479,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         wall_mesh: wp.array(dtype=wp.uint64),
         wall_point: wp.array(dtype=vec3),
         wall_normal: wp.array(dtype=vec3),
+        wall_edges: wp.array(dtype=vec3),
         wall_cohesive: wp.array(dtype=wp.int32),
         wall_theta: wp.array(dtype=scalar),
         wall_offset: wp.array(dtype=vec3),
@@ -504,10 +510,10 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
         if t < walls_listed:
             listed_wall_contacts(
                 t, particle_radius, particle_mass, particle_material, particle_world, particle_liquid,
-                particle_theta, wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal, wall_cohesive,
-                wall_theta, world_strength, cap_factor, viscosity, dt, x_in, v_in, w_in, wall_offset, wall_velocity,
-                wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge, wall_particle_count, wall_particles,
-                bridge_events, force_out, torque_out)
+                particle_theta, wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal, wall_edges,
+                wall_cohesive, wall_theta, world_strength, cap_factor, viscosity, dt, x_in, v_in, w_in, wall_offset,
+                wall_velocity, wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge, wall_particle_count,
+                wall_particles, bridge_events, force_out, torque_out)
             return
         c = t - walls_listed
         if c >= contact_owner.shape[0]:

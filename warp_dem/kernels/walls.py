@@ -1,30 +1,57 @@
-"""Distance from a sphere centre to a wall (infinite plane or triangle mesh)."""
+"""Distance from a sphere centre to a wall (infinite plane, rectangle or triangle mesh)."""
 
 import functools
 
 import warp as wp
 
-from ..model import WALL_PLANE, vec3_type
+from ..model import WALL_PLANE, WALL_RECT, vec3_type
 
 
 @functools.cache
 def make_wall_geometry(scalar):
     """Build ``wall_distance`` for ``scalar``.
 
-    ``wall_distance(kind, mesh, point, normal, offset, x, max_dist)`` returns
+    ``wall_distance(kind, mesh, point, normal, edge_u, edge_v, offset, x, max_dist)`` returns
     (distance from x to the wall [m], unit vector from x towards the wall, found). Walls move by
     rigid translation ``offset`` [m]; meshes are queried at ``x - offset`` so they never refit.
-    A plane is one-sided: the distance is signed, negative behind the plane.
+    A plane is one-sided: the distance is signed, negative behind the plane. A rectangle (corner
+    ``point``, perpendicular edges ``edge_u``, ``edge_v`` [m], unit ``normal``) and a mesh are
+    two-sided and found only within ``max_dist`` [m].
     """
     vec3 = vec3_type(scalar)
     bary_eps = scalar(1.0e-6)  # barycentric margin: closer to an edge, use the edge/vertex closest point
 
     @wp.func
-    def wall_distance(kind: wp.int32, mesh: wp.uint64, point: vec3, normal: vec3, offset: vec3, x: vec3,
-                      max_dist: scalar):
+    def wall_distance(kind: wp.int32, mesh: wp.uint64, point: vec3, normal: vec3, edge_u: vec3, edge_v: vec3,
+                      offset: vec3, x: vec3, max_dist: scalar):
         p = x - offset
         if kind == WALL_PLANE:
             return wp.dot(p - point, normal), -normal, True
+        if kind == WALL_RECT:
+            # Closed form, in the working precision: no mesh query (a BVH walk of dependent loads, the
+            # longest chain of a wall contact) and no float32 round trip.
+            r = p - point
+            a = wp.dot(r, edge_u) / wp.dot(edge_u, edge_u)
+            b = wp.dot(r, edge_v) / wp.dot(edge_v, edge_v)
+            signed = wp.dot(r, normal)
+            if a > scalar(0.0) and a < scalar(1.0) and b > scalar(0.0) and b < scalar(1.0):
+                if wp.abs(signed) > max_dist:
+                    return scalar(0.0), vec3(scalar(0.0), scalar(0.0), scalar(1.0)), False
+                if signed >= scalar(0.0):
+                    return signed, -normal, True
+                return -signed, normal, True
+            # Beyond an edge: the closest point is on the rim (the edges are perpendicular).
+            closest = point + wp.clamp(a, scalar(0.0), scalar(1.0)) * edge_u + wp.clamp(b, scalar(0.0),
+                                                                                           scalar(1.0)) * edge_v
+            away = p - closest
+            dist = wp.length(away)
+            if dist > max_dist:
+                return scalar(0.0), vec3(scalar(0.0), scalar(0.0), scalar(1.0)), False
+            if dist > scalar(1.0e-12):
+                return dist, -away / dist, True
+            if signed >= scalar(0.0):
+                return scalar(0.0), -normal, True
+            return scalar(0.0), normal, True
         pf = wp.vec3(wp.float32(p[0]), wp.float32(p[1]), wp.float32(p[2]))
         q = wp.mesh_query_point_no_sign(mesh, pf, wp.float32(max_dist))
         if not q.result:

@@ -62,7 +62,7 @@ from .drawdown import (
     DrawdownConfig,
     RunInfo,
     _regions,
-    drawdown_walls,
+    add_drawdown_walls,
     scene_bounds,
     scene_sim_options,
     settled_packing,
@@ -485,10 +485,7 @@ def _batch_model(configs, positions, radii, upper_height, device, precision):
         mat = cfg.particle_material()
         builder.add_particles(positions[k], radii[k], mat)
         world_of_material.setdefault(builder.material_index(mat), k)
-    walls = {}
-    wall_mat = first.wall_material()
-    for name, verts, tris in drawdown_walls(first, upper_height):
-        walls[name] = builder.add_mesh_wall(verts, tris, wall_mat, cohesive=first.wall_cohesion, name=name)
+    walls = add_drawdown_walls(builder, first, upper_height)
     model = builder.finalize(device=device, precision=precision)
     # Worlds with equal particle materials share one table row, so they must meet the walls alike.
     for k, cfg in enumerate(configs):

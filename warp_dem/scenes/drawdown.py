@@ -285,8 +285,8 @@ def _rect(origin, u, v):
     return verts, np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32)
 
 
-def drawdown_walls(config: DrawdownConfig, upper_height: float) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """The planar faces of the scene as (name, vertices [m] shape [4, 3], triangles shape [2, 3])."""
+def drawdown_faces(config: DrawdownConfig, upper_height: float) -> list[tuple[str, tuple, tuple, tuple]]:
+    """The scene's walls as rectangles: (name, corner [m], edge u [m], edge v [m]), edges perpendicular."""
     hw, hd = config.upper_width / 2, config.upper_depth / 2
     hs = config.slot_width / 2
     lw, ld, zl = config.lower_width / 2, config.lower_depth / 2, -config.lower_drop
@@ -307,7 +307,20 @@ def drawdown_walls(config: DrawdownConfig, upper_height: float) -> list[tuple[st
         ("lower_front", (-lw, -ld, zl), (2 * lw, 0, 0), (0, 0, -zl)),
         ("lower_back", (-lw, ld, zl), (2 * lw, 0, 0), (0, 0, -zl)),
     ]
-    return [(name, *_rect(o, u, v)) for name, o, u, v in faces]
+    return faces
+
+
+def drawdown_walls(config: DrawdownConfig, upper_height: float) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The planar faces of the scene as (name, vertices [m] shape [4, 3], triangles shape [2, 3])."""
+    return [(name, *_rect(o, u, v)) for name, o, u, v in drawdown_faces(config, upper_height)]
+
+
+def add_drawdown_walls(builder, config: DrawdownConfig, upper_height: float) -> dict:
+    """Add the scene's walls to ``builder`` as rectangle walls (closed-form contacts; the same geometry as
+    :func:`drawdown_walls`' meshes) of ``config``'s wall material: returns {name: wall index}."""
+    wall_mat = config.wall_material()
+    return {name: builder.add_rect_wall(o, u, v, wall_mat, cohesive=config.wall_cohesion, name=name)
+            for name, o, u, v in drawdown_faces(config, upper_height)}
 
 
 @dataclass
@@ -538,10 +551,7 @@ def scene_sim_options(config, radii, sim_options=None, bounds=None) -> dict:
 def _make_sim(config, law, positions, radii, upper_height, device, precision, sim_options):
     builder = ModelBuilder()
     builder.add_particles(positions, radii, config.particle_material())
-    walls = {}
-    wall_mat = config.wall_material()
-    for name, verts, tris in drawdown_walls(config, upper_height):
-        walls[name] = builder.add_mesh_wall(verts, tris, wall_mat, cohesive=config.wall_cohesion, name=name)
+    walls = add_drawdown_walls(builder, config, upper_height)
     model = builder.finalize(device=device, precision=precision)
     opts = scene_sim_options(config, radii, sim_options, scene_bounds(config, upper_height))
     sim = Simulator(model, law, config.time_step, (0.0, 0.0, -9.81), **opts)

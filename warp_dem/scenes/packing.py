@@ -16,7 +16,8 @@ import numpy as np
 
 from ..errors import require
 
-PACKING_FORMAT = 3  # bump when the stored content or the settling procedure changes (3: walls summed first)
+# Bump when the stored content or the settling procedure changes (3: walls summed first; 4: rectangle walls).
+PACKING_FORMAT = 4
 
 
 def sample_power_law_diameters(count, d_min, d_max, exponent, rng):
