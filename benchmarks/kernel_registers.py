@@ -70,6 +70,8 @@ def main(argv=None):
     p.add_argument("--arch", type=int, default=90, help="CUDA compute capability x 10 (default 90: H100/H200)")
     p.add_argument("--max-registers", type=int, default=None, help="Simulator force_max_registers to apply")
     p.add_argument("--laws", default="hertz,sjkr,elb")
+    p.add_argument("--wall-kinds", default="plane,mesh,rect",
+                   help="the wall kinds compiled in (the drawdown scenes: rect; the box benchmark: plane)")
     args = p.parse_args(argv)
     wp.config.quiet = True
     wp.init()
@@ -77,13 +79,18 @@ def main(argv=None):
     from warp_dem.kernels.detection import make_detection_kernels
     from warp_dem.kernels.forces import make_force_kernels
     from warp_dem.kernels.integrate import make_integrators
+    from warp_dem.model import WALL_MESH, WALL_PLANE, WALL_RECT
+
+    names = {"plane": WALL_PLANE, "mesh": WALL_MESH, "rect": WALL_RECT}
+    kinds = tuple(sorted(names[k] for k in args.wall_kinds.split(",") if k))
 
     kick_drift, kick = make_integrators(wp.float32)
-    print(f"{'law':6s} {'kernel':14s} registers (sm_{args.arch}, float32, force_max_registers={args.max_registers})")
+    print(f"{'law':6s} {'kernel':14s} registers (sm_{args.arch}, float32, force_max_registers={args.max_registers}, "
+          f"walls {args.wall_kinds})")
     for law_name in args.laws.split(","):
         key = LAWS[law_name]().kernel_key()
-        forces = make_force_kernels(wp.float32, key, args.max_registers)
-        search = make_detection_kernels(wp.float32, key)[0]
+        forces = make_force_kernels(wp.float32, key, args.max_registers, kinds)
+        search = make_detection_kernels(wp.float32, key, kinds)[0]
         kernels = [(name, forces[name]) for name in ("walls", "particle", "contact", "sum")]
         for name, kernel in (*kernels, ("search", search), ("kick_drift", kick_drift), ("kick", kick)):
             print(f"{law_name:6s} {name:14s} {kernel_registers(kernel, args.arch):4d}", flush=True)

@@ -64,3 +64,23 @@ def test_history_arrays_exist_only_for_enabled_terms(law, rolling, bridges):
     assert (sim.particle_liquid.shape[0] > 1) == bridges
     sim.step(10)
     assert np.all(np.isfinite(sim.positions()))
+
+
+@pytest.mark.parametrize("kinds, present, absent", [
+    ((wd.model.WALL_RECT,), ["rect_distance"], ["mesh_query_point", "mesh_distance"]),
+    ((wd.model.WALL_PLANE,), [], ["mesh_query_point", "rect_distance"]),
+    (wd.model.WALL_KINDS, ["mesh_query_point", "rect_distance"], []),
+])
+def test_force_kernels_compile_only_the_wall_kinds_of_the_scene(kinds, present, absent):
+    """The drawdown's rectangles need no mesh query (its tree walk and stack cost the wall contacts their
+    registers); a model's kinds select what is generated."""
+    from warp_dem.kernels.forces import make_force_kernels
+
+    law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge())
+    module = make_force_kernels(wp.float32, law.kernel_key(), None, kinds)["contact"].module
+    src = "\n".join(part for part in module._run_codegen(module.options, True) if isinstance(part, str))
+    for name in present:
+        assert name in src, name
+    for name in absent:
+        assert name not in src, name
+    assert two_spheres().wall_kinds == (wd.model.WALL_PLANE,)

@@ -50,7 +50,7 @@ import warp as wp
 from .kernels.detection import STATUS_SIZE
 from .kernels.walls import make_wall_geometry
 from .laws import SJKR, EasoBridge, bridge_volume, easo_force
-from .model import PAIR_COLUMNS, PAIR_E, vec3_type
+from .model import PAIR_COLUMNS, PAIR_E, WALL_KINDS, vec3_type
 from .timestep import time_step_hint
 
 # Spare slots of Simulator.status used by the health check (kernels/detection.py uses 0-3).
@@ -88,10 +88,10 @@ ENERGY_FLOOR_SPEED = 1e-3  # [m/s]
 
 
 @functools.cache
-def make_health_kernels(scalar):
-    """Build (particle_health, finish_health) for ``scalar``."""
+def make_health_kernels(scalar, wall_kinds=WALL_KINDS):
+    """Build (particle_health, finish_health) for ``scalar`` and the wall kinds to compile."""
     vec3 = vec3_type(scalar)
-    wall_distance = make_wall_geometry(scalar)
+    wall_distance = make_wall_geometry(scalar, wall_kinds)
     zero = scalar(0.0)
 
     @wp.kernel(module="unique", enable_backward=False)
@@ -311,7 +311,7 @@ class HealthMonitor:
         dev = sim.device
         n = model.particle_count
         scalar = model.scalar
-        self._particle_kernel, self._finish_kernel = make_health_kernels(scalar)
+        self._particle_kernel, self._finish_kernel = make_health_kernels(scalar, model.wall_kinds)
         self.ratio = wp.zeros(n, dtype=scalar, device=dev)
         self.partner = wp.zeros(n, dtype=wp.int32, device=dev)
         self.code = wp.zeros(n, dtype=wp.int32, device=dev)

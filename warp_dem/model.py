@@ -13,6 +13,7 @@ NUMPY_TYPES = {"float32": np.float32, "float64": np.float64}
 WALL_PLANE = 0
 WALL_MESH = 1
 WALL_RECT = 2
+WALL_KINDS = (WALL_PLANE, WALL_MESH, WALL_RECT)
 
 # Per-pair property columns in Model.pair_table / Model.wall_table.
 PAIR_E, PAIR_G, PAIR_BETA, PAIR_MU, PAIR_MU_R = range(5)
@@ -107,6 +108,11 @@ class Model:
     @property
     def wall_count(self) -> int:
         return len(self.walls)
+
+    @property
+    def wall_kinds(self) -> tuple:
+        """The wall kinds present, sorted (the kernels compile only their geometry)."""
+        return tuple(sorted({int(spec.kind) for spec in self.walls}))
 
     @property
     def material_count(self) -> int:

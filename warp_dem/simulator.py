@@ -314,9 +314,9 @@ class Simulator:
         self.pair_scan = ExclusiveScan(n * LIST_ROWS, dev)
 
         key = law.kernel_key()
-        self._force_kernels = make_force_kernels(scalar, key, self.force_max_registers)
+        self._force_kernels = make_force_kernels(scalar, key, self.force_max_registers, model.wall_kinds)
         self._list_kernel, self._finish_lists, self._carry_kernel, self._wall_kernel = make_detection_kernels(
-            scalar, key)
+            scalar, key, model.wall_kinds)
         self._kick_drift, self._kick = make_integrators(scalar)
         self._last_status = np.zeros(STATUS_SIZE, dtype=np.int32)
 

@@ -11,7 +11,7 @@ import functools
 
 import warp as wp
 
-from ..model import vec3_type
+from ..model import WALL_KINDS, vec3_type
 from .cells import cell_hash
 from .cohesion import make_cohesion
 from .walls import make_wall_geometry
@@ -25,12 +25,12 @@ LIST_ROWS = 9  # threads per particle in the neighbour search: one per row of 3 
 
 
 @functools.cache
-def make_detection_kernels(scalar, law_key: tuple):
-    """Build the detection kernels for a scalar type and a law's kernel key."""
+def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS):
+    """Build the detection kernels for a scalar type, a law's kernel key and the wall kinds to compile."""
     rolling, kind, area, viscous, capped, _ = law_key
     vec3 = vec3_type(scalar)
     pair_range, wall_range, _pa, _wa = make_cohesion(scalar, kind, area, viscous, capped)
-    wall_distance = make_wall_geometry(scalar)
+    wall_distance = make_wall_geometry(scalar, wall_kinds)
     has_bridges = kind == "elb"
     zero = scalar(0.0)
 

@@ -13,7 +13,7 @@ import functools
 
 import warp as wp
 
-from ..model import PAIR_BETA, PAIR_COLUMNS, PAIR_E, PAIR_G, PAIR_MU, PAIR_MU_R, vec3_type
+from ..model import PAIR_BETA, PAIR_COLUMNS, PAIR_E, PAIR_G, PAIR_MU, PAIR_MU_R, WALL_KINDS, vec3_type
 from .cohesion import make_cohesion
 from .integrate import STEP_KERNEL, make_drift, make_kick
 from .terms import make_terms
@@ -26,9 +26,10 @@ def make_force_kernel(scalar, law_key: tuple):
 
 
 @functools.cache
-def make_force_kernels(scalar, law_key: tuple, max_registers=None):
+def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WALL_KINDS):
     """Build the force kernels for a scalar type and a :meth:`ContactLaw.kernel_key`; ``max_registers``
-    caps the registers per thread of the four force kernels on CUDA (None: the compiler's choice).
+    caps the registers per thread of the four force kernels on CUDA (None: the compiler's choice);
+    ``wall_kinds``: the wall kinds to compile (:attr:`Model.wall_kinds`).
 
     Returns a dict: ``walls`` (the particle and balanced modes' wall pass over the particles at a wall);
     ``wall_list`` (lists and flags those particles after each rebuild, in every mode); ``particle`` (one
@@ -42,7 +43,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None):
     vec3 = vec3_type(scalar)
     t = make_terms(scalar)
     _pair_range, _wall_range, pair_attraction, wall_attraction = make_cohesion(scalar, kind, area, viscous, capped)
-    wall_distance = make_wall_geometry(scalar)
+    wall_distance = make_wall_geometry(scalar, wall_kinds)
     kick_particle = make_kick(scalar)
     kick_drift_particle, advance_wall = make_drift(scalar)
     has_bridges = kind == "elb"
