@@ -255,15 +255,15 @@ P)
   OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
   PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --force-mode contact --skin 7.5e-4"
   BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200 --no-reference --force-modes contact,contact::80,particle:64"
-  step 60 $PROF --json "$OUT/profile_dd_now.json" > "$OUT/log_prof.txt"; head -8 "$OUT/log_prof.txt"
-  step 40 $PROF --force-max-registers 80 --json "$OUT/profile_dd_now80.json" > "$OUT/log_prof80.txt"; head -8 "$OUT/log_prof80.txt"
-  step 45 $OLD $PROF --json "$OUT/profile_dd_old.json" > "$OUT/log_prof_old.txt"; head -8 "$OUT/log_prof_old.txt"
-  step 40 $BENCH --json "$OUT/bench_now.json"
-  step 50 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -4 "$OUT/log_paper.txt"
-  step 60 python benchmarks/gpu_check.py --out "$OUT/gpucheck" > "$OUT/log_check.txt"; tail -2 "$OUT/log_check.txt"
   PROFB="python benchmarks/profile_step.py --scene drawdown --preset paper --worlds 64 --warmup 1500 --steps 200"
-  step 45 $PROFB --force-mode particle --force-block-dim 64 --json "$OUT/profile_b64_particle64.json" > "$OUT/log_b64_p64.txt"; grep -A4 "^drawdown" "$OUT/log_b64_p64.txt"
-  step 45 $PROFB --force-mode contact --json "$OUT/profile_b64_contact.json" > "$OUT/log_b64_c.txt"; grep -A4 "^drawdown" "$OUT/log_b64_c.txt"
+  step 60 $PROF --json "$OUT/profile_dd_now.json" > "$OUT/log_prof.txt"; head -8 "$OUT/log_prof.txt"
+  step 55 $OLD $PROF --json "$OUT/profile_dd_old.json" > "$OUT/log_prof_old.txt"; head -8 "$OUT/log_prof_old.txt"
+  step 60 python benchmarks/gpu_check.py --out "$OUT/gpucheck" > "$OUT/log_check.txt"; tail -2 "$OUT/log_check.txt"
+  step 30 $PROF --force-max-registers 80 --json "$OUT/profile_dd_now80.json" > "$OUT/log_prof80.txt"; head -8 "$OUT/log_prof80.txt"
+  step 30 $BENCH --json "$OUT/bench_now.json"
+  step 60 $PROFB --force-mode particle --force-block-dim 64 --json "$OUT/profile_b64_particle64.json" > "$OUT/log_b64_p64.txt"; grep -A4 "^drawdown" "$OUT/log_b64_p64.txt"
+  step 40 $PROFB --force-mode contact --json "$OUT/profile_b64_contact.json" > "$OUT/log_b64_c.txt"; grep -A4 "^drawdown" "$OUT/log_b64_c.txt"
+  step 45 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -4 "$OUT/log_paper.txt"
   ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
