@@ -169,7 +169,7 @@ def main(argv=None) -> int:
     p.add_argument("--skin-factor", type=float, default=None,
                    help="Verlet skin / mean radius (DrawdownConfig.skin_factor; default: the scene's, 0.6)")
     p.add_argument("--force-mode", default=None, metavar="MODE[:THREADS]",
-                   help="the batch's Simulator force mode and force-kernel block size (default: the scene's, contact)")
+                   help="the batch's Simulator force mode and force-kernel block size (default: the scene's, auto)")
     p.add_argument("--cache-dir", default=None, help="packing cache (default: the library's)")
     p.add_argument("--skip-single", action="store_true", help="only the batch")
     p.add_argument("--json", default=None, metavar="PATH", help="write every number to PATH")

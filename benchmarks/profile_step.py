@@ -159,6 +159,7 @@ def profile_drawdown(args, device):
     dd.step(args.warmup)
     sim = dd.sim
     gate_moving = dd.gate_moving  # the timed steps below do not stop it: report it
+    mode = (sim.force_mode, sim.force_block_dim)  # as resolved ("auto" picks by size)
     r0 = sim.rebuild_count
     kernels = kernel_times(sim, args.steps) if device.is_cuda else {}
     rebuilds = sim.rebuild_count - r0
@@ -189,7 +190,7 @@ def profile_drawdown(args, device):
     row.update(skin)
     row["gate_moving"] = gate_moving
     row["worlds"] = args.worlds
-    row["force_mode"], row["force_block_dim"] = args.force_mode, args.force_block_dim
+    row["force_mode"], row["force_block_dim"] = mode
     return row
 
 
@@ -201,8 +202,8 @@ def main(argv=None):
     p.add_argument("--check-interval", type=int, default=50)
     p.add_argument("--device", default=None)
     p.add_argument("--ncu", action="store_true", help="plain launches only, few steps (run under ncu)")
-    p.add_argument("--force-mode", choices=wd.simulator.FORCE_MODES, default=None,
-                   help="Simulator force_mode (default: the scene's: particle for the box, contact for the drawdown)")
+    p.add_argument("--force-mode", choices=wd.simulator.FORCE_MODE_CHOICES, default=None,
+                   help="Simulator force_mode (default: the scene's: particle for the box, auto for the drawdown)")
     p.add_argument("--force-block-dim", type=int, default=None,
                    help="drawdown: threads per block of the force kernels (default: Warp's 256)")
     p.add_argument("--scene", choices=("box", "drawdown"), default="box",

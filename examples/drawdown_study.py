@@ -26,7 +26,7 @@ import time
 import numpy as np
 
 from warp_dem.io.results import jsonable
-from warp_dem.simulator import FORCE_MODES
+from warp_dem.simulator import FORCE_MODE_CHOICES
 
 ELB_ST = (0.0, 0.3, 0.75, 1.0, 1.5, 1.8, 2.0)  # N/m
 SJKR_CED = (0.0, 5e5, 10e5, 15e5, 18e5)  # J/m^3
@@ -469,8 +469,9 @@ def make_parser():
     r.add_argument("--sjkr-area", default=SJKR_AREA, choices=("paper", "intersection"),
                    help="SJKR contact-area rule (default: the one that reproduces the study)")
     r.add_argument("--skip-single", action="store_true", help="skip the single-case timing")
-    r.add_argument("--force-mode", default=None, choices=FORCE_MODES,
-                   help="Simulator force_mode (default: the scene's, contact); bitwise the same results")
+    r.add_argument("--force-mode", default=None, choices=FORCE_MODE_CHOICES,
+                   help="Simulator force_mode (default: the scene's, auto: contact below 262,144 particles, "
+                        "particle above); bitwise the same results")
     r.add_argument("--smoke", action="store_true", help="tiny CPU check of the pipeline")
     r.add_argument("--set", action="append", default=[], metavar="NAME=V1[,V2...]",
                    help="DrawdownConfig override for every case, the single case too (repeatable; several values, "

@@ -168,9 +168,22 @@ def test_contact_mode_in_the_drawdown_with_moving_mesh_walls(tmp_path):
     assert_order_is_current(runs[2])
 
 
+def test_auto_force_mode_picks_by_particle_count():
+    """"auto": the contact mode for scenes that fill a GPU only partly, the particle mode at block 64 from
+    AUTO_PARTICLE_MODE_FROM particles on (a block size asked for is kept); other modes pass through."""
+    from warp_dem.simulator import AUTO_PARTICLE_MODE_FROM, resolve_force_mode
+
+    assert resolve_force_mode("auto", AUTO_PARTICLE_MODE_FROM - 1) == ("contact", None)
+    assert resolve_force_mode("auto", AUTO_PARTICLE_MODE_FROM) == ("particle", 64)
+    assert resolve_force_mode("auto", 10**7, 128) == ("particle", 128)
+    assert resolve_force_mode("pair", 10**7) == ("pair", None)
+    sim = wd.Simulator(settling_box(), wd.ContactLaw(), dt=1e-5, force_mode="auto")
+    assert sim.force_mode == "contact" and sim.contacts.slot_buffers
+
+
 def test_drawdown_scenes_default_to_the_contact_mode(tmp_path, monkeypatch):
-    """The scenes run one thread per contact unless sim_options says otherwise (the single scene, the
-    batch, and the sweep runner that builds batches)."""
+    """The scenes' "auto" runs one thread per contact at their size unless sim_options says otherwise (the
+    single scene, the batch, and the sweep runner that builds batches)."""
     from warp_dem.scenes import DrawdownConfig, build_drawdown, build_drawdown_batch
     from warp_dem.scenes.batch import drawdown_runner
     from warp_dem.sweep import Case

@@ -22,3 +22,15 @@ def test_register_cap_shows_in_the_compiled_kernel():
     free = kernel_registers(make_force_kernels(wp.float32, key, None)["particle"])
     capped = kernel_registers(make_force_kernels(wp.float32, key, 64)["particle"])
     assert free > 64 >= capped
+
+
+def test_the_pair_pass_is_capped_at_80_registers_by_default_in_float32():
+    """It carries the wall contacts: the compiler's choice (86 with rectangle walls, Warp 1.19, sm_90) would
+    hold a third fewer warps resident; force_max_registers still overrides the default cap."""
+    import warp_dem as wd
+    from warp_dem.kernels.forces import PAIR_PASS_REGISTERS, make_force_kernels
+
+    key = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)).kernel_key()
+    kinds = (wd.model.WALL_RECT,)
+    assert kernel_registers(make_force_kernels(wp.float32, key, None, kinds)["contact"]) <= PAIR_PASS_REGISTERS
+    assert kernel_registers(make_force_kernels(wp.float32, key, 255, kinds)["contact"]) > PAIR_PASS_REGISTERS

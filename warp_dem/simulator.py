@@ -51,6 +51,24 @@ EVENT_RUPTURED = 1
 
 #: Simulator(force_mode=...): how the force kernels map threads to work (see the Simulator's docstring).
 FORCE_MODES = ("particle", "contact", "balanced", "pair")
+#: Simulator(force_mode="auto"): the contact mode below this many particles, the particle mode (block 64)
+#: from it on. Measured at the two ends only (H200, ELB, session 7): at 27,000 the contact mode is 1.6x the
+#: particle mode's speed, at 1M 0.68x; a 64-world batch (1.73M) ran 8.5% faster in the particle mode.
+AUTO_PARTICLE_MODE_FROM = 262_144
+
+
+#: What Simulator(force_mode=...) accepts.
+FORCE_MODE_CHOICES = (*FORCE_MODES, "auto")
+
+
+def resolve_force_mode(force_mode, particle_count, force_block_dim=None):
+    """The (force mode, force-kernel block size) that ``force_mode`` names for ``particle_count``
+    particles: ``"auto"`` picks by :data:`AUTO_PARTICLE_MODE_FROM`; any other mode is returned as is."""
+    if force_mode != "auto":
+        return force_mode, force_block_dim
+    if particle_count >= AUTO_PARTICLE_MODE_FROM:
+        return "particle", 64 if force_block_dim is None else force_block_dim
+    return "contact", force_block_dim
 #: The force modes that evaluate contacts into per-slot buffers, then sum them per particle.
 SLOT_MODES = ("contact", "pair")
 
@@ -86,15 +104,15 @@ class Simulator:
             after a launch over the particles at a wall sums their wall contacts (the gather without the
             wall loop needs 77 registers instead of 102: 2.12e9 against 1.95e9 particle-steps/s at 1M on
             an H200).
-            ``"contact"``: one thread per directed contact evaluates it, then one thread per particle
-            sums its wall contacts and the results in list order, applies the step's second half kick
-            and, inside an interval, the next step's kick and drift (two kernels a step; a separate wall
-            launch made the flowing drawdown 16% slower on an H200) — bitwise the same forces,
-            more threads in flight, 32 B more per contact slot (float32). On an H100 it halves the step
-            of the flowing paper-scale drawdown (67 against 136 us: the gather's warps wait for their
-            busiest thread in a polydisperse packing; 53.7 us since session 5's faster rebuilds), so the
-            drawdown scenes use it; it is 15-20% faster on a 27,000-sphere lattice and 10-20% slower at
-            1M (benchmarks/RESULTS.md).
+            ``"contact"``: one launch with a thread per particle at a wall (its wall contacts) and one
+            per directed contact (it evaluates the contact), then one thread per particle adds its slots
+            in list order to its wall sums, applies the step's second half kick and, inside an interval,
+            the next step's kick and drift (two kernels a step) — bitwise the same forces, more threads
+            in flight, 32 B more per contact slot (float32). It is the mode of small scenes, where a
+            launch fills the GPU only partly: on an H200 the flowing paper-scale drawdown's step takes
+            47.0 us (the gather's warps wait for their busiest thread in a polydisperse packing) and a
+            27,000-sphere lattice's 32.6 against 51.6 us; at 1M the particle mode is 1.5x faster
+            (benchmarks/RESULTS.md, session 7).
             ``"balanced"``: the default's gather, with the particles of each tile of 256 regrouped by
             listed-pair count after every rebuild, so a warp's threads have about the same work
             (:mod:`warp_dem.kernels.balance`) — bitwise the same forces, 5 B more per particle; 14%
@@ -106,16 +124,20 @@ class Simulator:
             than the contact mode on the CPU (one thread), but slower on a GPU, where its mirror writes
             are scattered stores (H200: 75.8 against 62.0 us per flowing-drawdown step, 926 against 663
             us at 1M particles).
+            ``"auto"``: the contact mode below :data:`AUTO_PARTICLE_MODE_FROM` particles (262,144), the
+            particle mode at block 64 (unless ``force_block_dim`` says otherwise) from there on; the
+            drawdown scenes and their batches use it. ``force_mode`` then holds the mode chosen.
         force_block_dim: Threads per block of the force kernels, a multiple of 32 in [32, 1024], or
             None (default: Warp's 256). Each thread's arithmetic is unchanged, so the forces are bitwise
             the same. 64 makes the particle mode 2-4% faster at 1M particles on an H200 (471.5 against
             480.6 us per ELB step); it changes nothing at 27,000.
         force_max_registers: Registers per thread the force kernels may use on CUDA, an integer in
-            [32, 255], or None (default: the compiler's choice, 77 for the ELB + rolling gather). A lower
-            cap lets more warps run at once but may spill to local memory (H200, ELB at 1M particles,
-            block 64: 72 registers 2% slower, 64 registers 11% slower; before the walls left the gather,
-            at 102 registers, 80 was 5% faster on an H100); the arithmetic, and so every bit of the
-            results, is unchanged.
+            [32, 255], or None (default: the compiler's choice, 77 for the ELB + rolling gather, except
+            the slot modes' pair pass in float32, capped at 80: it carries the wall contacts and would
+            take 86, leaving a third fewer warps resident). A lower cap lets more warps run at once but
+            may spill to local memory (H200, ELB at 1M particles, block 64: 72 registers 2% slower, 64
+            registers 11% slower; before the walls left the gather, at 102 registers, 80 was 5% faster
+            on an H100); the arithmetic, and so every bit of the results, is unchanged.
         health_interval: Steps between device health checks (non-finite state, overlaps,
             bounds, energy; see :mod:`warp_dem.health`), >= 1; default ``check_interval``;
             0 disables them. Checks run inside the captured interval, with no host sync; a
@@ -204,11 +226,13 @@ class Simulator:
         self._good_step = 0
         self._check_time_step()
         self.use_graphs = bool(use_graphs) and self.device.is_cuda
-        require(force_mode in FORCE_MODES, "force_mode", force_mode, " or ".join(map(repr, FORCE_MODES)))
-        self.force_mode = force_mode
+        require(force_mode in FORCE_MODE_CHOICES, "force_mode", force_mode,
+                " or ".join(map(repr, FORCE_MODE_CHOICES)))
         require(force_block_dim is None or (_is_int(force_block_dim) and 32 <= force_block_dim <= 1024
                                             and force_block_dim % 32 == 0), "force_block_dim", force_block_dim,
                 "None or a multiple of 32 in [32, 1024] threads")
+        force_mode, force_block_dim = resolve_force_mode(force_mode, model.particle_count, force_block_dim)
+        self.force_mode = force_mode
         self.force_block_dim = None if force_block_dim is None else int(force_block_dim)
         require(force_max_registers is None or (_is_int(force_max_registers) and 32 <= force_max_registers <= 255),
                 "force_max_registers", force_max_registers, "None or an integer in [32, 255]")

@@ -19,6 +19,12 @@ from .integrate import STEP_KERNEL, make_drift, make_kick
 from .terms import make_terms
 from .walls import make_wall_geometry
 
+#: The slot modes' pair pass in float32 is capped at this many registers unless force_max_registers says
+#: otherwise: it carries the wall contacts (86 registers uncapped with rectangle walls, 96 with mesh walls)
+#: and would hold 2 blocks of 256 per multiprocessor instead of 3; capped, it spills 24 B. H200, ELB:
+#: the flowing drawdown's step 51.3 -> 47.0 us, 906 -> 696 us at 1M (benchmarks/RESULTS.md, session 7).
+PAIR_PASS_REGISTERS = 80
+
 
 def make_force_kernel(scalar, law_key: tuple):
     """The per-particle force kernel for a scalar type and a :meth:`ContactLaw.kernel_key`."""
@@ -28,7 +34,8 @@ def make_force_kernel(scalar, law_key: tuple):
 @functools.cache
 def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WALL_KINDS):
     """Build the force kernels for a scalar type and a :meth:`ContactLaw.kernel_key`; ``max_registers``
-    caps the registers per thread of the four force kernels on CUDA (None: the compiler's choice);
+    caps the registers per thread of the four force kernels on CUDA (None: the compiler's choice, except
+    :data:`PAIR_PASS_REGISTERS` for the slot modes' pair pass in float32);
     ``wall_kinds``: the wall kinds to compile (:attr:`Model.wall_kinds`).
 
     Returns a dict: ``walls`` (the particle and balanced modes' wall pass over the particles at a wall);
@@ -49,6 +56,9 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
     has_bridges = kind == "elb"
     zero = scalar(0.0)
     zero3 = vec3(zero, zero, zero)
+    pair_pass_registers = max_registers
+    if max_registers is None and scalar == wp.float32:
+        pair_pass_registers = PAIR_PASS_REGISTERS
 
     @wp.func
     def contact(n: vec3, delta: scalar, v_rel: vec3, w_rel: vec3, r_eff: scalar, m_eff: scalar, e_eff: scalar,
@@ -445,7 +455,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         store_particle(i, force, torque, touching, bridged, force_sum, force_out, torque_out, touch_count_out,
                        bridge_count_out, force_sum_out)
 
-    @wp.kernel(**STEP_KERNEL, cuda_max_registers=max_registers)
+    @wp.kernel(**STEP_KERNEL, cuda_max_registers=pair_pass_registers)
     def contact_forces(
         particle_radius: wp.array(dtype=scalar),
         particle_mass: wp.array(dtype=scalar),

@@ -531,11 +531,12 @@ def _regions(config, upper_height):
     return upper, lower
 
 
-#: Simulator options of the drawdown scenes (``sim_options`` entries replace them). One thread per contact
-#: (``force_mode="contact"``): in the flowing paper-scale drawdown its force step took 67 us against 136 us
-#: for the per-particle gather on an H100 (benchmarks/RESULTS.md), whose warps wait for their busiest
-#: thread in a polydisperse packing and for the mesh-wall queries; bitwise the same results.
-SCENE_SIM_OPTIONS = {"check_interval": 100, "force_mode": "contact"}
+#: Simulator options of the drawdown scenes (``sim_options`` entries replace them). ``force_mode="auto"``:
+#: one thread per contact for one scene (in the flowing paper-scale drawdown its force step took 67 us
+#: against 136 us for the per-particle gather on an H100, whose warps wait for their busiest thread in a
+#: polydisperse packing), the per-particle gather for batches of 262,144 particles and more, where the
+#: GPU is full either way and the gather moves fewer bytes (benchmarks/RESULTS.md); bitwise the same.
+SCENE_SIM_OPTIONS = {"check_interval": 100, "force_mode": "auto"}
 
 
 def scene_sim_options(config, radii, sim_options=None, bounds=None) -> dict:
