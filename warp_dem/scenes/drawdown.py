@@ -4,8 +4,8 @@ Coordinates: x along the width (the gate slides in +x), y front-to-back (depth),
 The upper-box floor is the plane z = 0 with the slot centred at x = 0; the lower-box floor is at
 z = -lower_drop. See REFERENCE.md section 3 for the inferred dimensions.
 
-The scene is built from one triangle-mesh wall per planar face (a particle makes at most one
-contact per mesh wall):
+The scene is built from one rectangle wall per planar face (``ModelBuilder.add_rect_wall``: the mesh
+wall of its two triangles in closed form; a particle makes at most one contact per wall):
 
 * upper box: ``upper_floor_left``, ``upper_floor_right`` (either side of the slot), ``upper_left``,
   ``upper_right`` (x faces), ``upper_front``, ``upper_back`` (y faces);
