@@ -128,6 +128,7 @@ def run_batch(config, cases, device, precision, on_line=None, sim_options=None):
             {"worlds": cases, "particles": n, "steps": steps, "wall_s": run_s,
              "particle_steps_per_s": n * steps / run_s, "cases_per_hour": 3600.0 * cases / total,
              "build_plus_run_s": total, "rebuilds": batch.sim.rebuild_count,
+             "force_mode": batch.sim.force_mode, "force_block_dim": batch.sim.force_block_dim,
              "mass_loss": [r.summary["mass_loss"] for r in res], "surface_tension": sts.tolist(),
              "shear_angle_deg": [r.summary["shear_angle_deg"] for r in res]})
 
@@ -203,7 +204,7 @@ def main(argv=None) -> int:
         report["batch_progress"].append(row)
         write_report(report, args.json)
 
-    report["force_mode"] = args.force_mode
+    report["force_mode_asked"] = args.force_mode  # None: the scene's (auto); the batch row has the mode run
     report["batch_build"], report["batch"] = run_batch(config, args.cases, device, args.precision, on_line,
                                                        force_options(args.force_mode))
     report["complete"] = True

@@ -175,7 +175,8 @@ def run(args):
         t0 = time.perf_counter()
         results = drawdown_runner(cases, args.device, sim_options)
         wall = time.perf_counter() - t0
-        record["batches"].append({"model": name, "cases": len(cases), "wall_time_s": wall})
+        modes = sorted({r["force_mode"] for r in results if isinstance(r, dict)})
+        record["batches"].append({"model": name, "cases": len(cases), "wall_time_s": wall, "force_modes": modes})
         for case, res in zip(cases, results):
             if isinstance(res, Exception):
                 record["cases"].append({"case": case.to_dict(), "error": repr(res)})

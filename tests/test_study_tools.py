@@ -183,8 +183,9 @@ def test_checks_command_writes_report(tools, tmp_path):
 
 
 def test_run_force_mode_changes_no_result(tools, tmp_path):
-    """`run --force-mode particle` against the scenes' default (contact) and the pair mode, end to end
-    through the batch runner on a smoke scene: every recorded number is the same (exact; NaN equals NaN)."""
+    """`run --force-mode particle` against the scenes' default (auto: contact at this size) and the pair mode,
+    end to end through the batch runner on a smoke scene: every recorded number is the same (exact; NaN
+    equals NaN), and each case records the mode its batch ran."""
     study, _ = tools
     records = []
     for mode in (None, "particle", "pair"):
@@ -193,11 +194,14 @@ def test_run_force_mode_changes_no_result(tools, tmp_path):
                 "--cache-dir", str(tmp_path / "cache"), "--out", str(out)]
         assert study.main(argv + (["--force-mode", mode] if mode else [])) == 0
         records.append(json.loads((out / "study.json").read_text()))
-    assert [r["force_mode"] for r in records] == ["contact", "particle", "pair"]
+    assert [r["force_mode"] for r in records] == ["auto", "particle", "pair"]
+    assert [{e["force_mode"] for e in r["cases"]} for r in records] == [{"contact"}, {"particle"}, {"pair"}]
+    assert [r["batches"][0]["force_modes"] for r in records] == [["contact"], ["particle"], ["pair"]]
 
     def numbers(record):
         return [(k, v) for e in record["cases"] for k, v in sorted(e.items())
-                if k not in ("run_wall_time_s", "build_wall_time_s", "batch_wall_time_s", "packing_from_cache")]
+                if k not in ("run_wall_time_s", "build_wall_time_s", "batch_wall_time_s", "packing_from_cache",
+                             "force_mode")]
 
     reference = numbers(records[0])
     assert len(reference) > 20

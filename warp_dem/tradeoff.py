@@ -783,8 +783,10 @@ def build_variant_drawdown(config, law, packing, variant: Variant, *, device="cp
     b.add_particles(positions, packing["radii"], cfg.particle_material())
     walls = add_drawdown_walls(b, cfg, packing["upper_height"])
     model = b.finalize(device=device, precision=variant.precision)
-    # The particle force mode, as when the stored speed-accuracy rows were timed (the scenes have run the
-    # contact mode since; either gives the same bits, so only the run times would change).
+    # The particle force mode, as when the stored speed-accuracy rows were timed (the scenes run "auto"
+    # since; every mode gives the same bits, so only the run times would change). The stored rows predate
+    # the scenes' rectangle walls (session 7): rerun now, a variant differs from them at the rounding of
+    # the walls, within the noise floor that the study measures.
     opts = dict(check_interval=100, force_mode="particle")
     opts.update(sim_options or {})
     opts["skin"] = variant.skin_factor * float(np.mean(packing["radii"]))

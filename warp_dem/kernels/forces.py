@@ -579,7 +579,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         w: wp.array(dtype=vec3),
         step_counter: wp.array(dtype=wp.int32),
         # The next step's first half kick and drift, fused (drift != 0, after the kick; as the
-        # ``kick_drift`` kernel), with the walls' motion in ``wall_offset`` (the wall contacts read the copy).
+        # ``kick_drift`` kernel), with the walls' motion in ``wall_offset`` (the pair pass has evaluated
+        # this step's wall contacts).
         drift: wp.int32,
         half_skin: scalar,
         x_ref: wp.array(dtype=vec3),

@@ -731,7 +731,8 @@ def drawdown_runner(cases, device, sim_options=None) -> list:
 
     Returns:
         Per case, in order: a dict with the summary scalars of :func:`drawdown_summary` and the run
-        (particles, stop_reason, simulated_time_s, steps, wall times [s], ...) and ``series`` (time [s] from
+        (particles, stop_reason, simulated_time_s, steps, wall times [s], the batch's rebuilds and force
+        mode, ...) and ``series`` (time [s] from
         gate opening, mass_loss, volume_loss, ... as arrays); or the exception of a case whose
         configuration is invalid. A failing batch raises (the sweep then reruns its cases one by one).
     """
@@ -754,8 +755,10 @@ def drawdown_runner(cases, device, sim_options=None) -> list:
         for (i, config, _), res in zip(members, results):
             out[i] = _result_dict(res, batch.laws[res.world], config, build_s, batch_s)
             out[i]["precision"] = precision
-            # Rebuilds of the batch's model (shared by its worlds, so not a per-world result).
+            # Rebuilds of the batch's model (shared by its worlds, so not a per-world result), and the force
+            # mode it ran ("auto" picks by the batch's size; every mode gives the same bits).
             out[i]["batch_rebuilds"] = int(batch.sim.rebuild_count)
+            out[i]["force_mode"] = batch.sim.force_mode
     return out
 
 
