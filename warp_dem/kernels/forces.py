@@ -321,8 +321,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
             i, particle_radius, particle_mass, particle_material, particle_world, particle_liquid, particle_theta,
             wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal, wall_edges, wall_cohesive,
             wall_theta, world_strength, cap_factor, viscosity, dt, x_in, v_in, w_in, wall_offset, wall_velocity,
-            wall_slots,
-            wall_slot_wall, wall_spring, wall_roll, wall_bridge, bridge_events)
+            wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge, bridge_events)
         force_out[i] = force
         torque_out[i] = torque
 
