@@ -11,8 +11,9 @@
 #
 # Parts A-C ran twice on 2026-12-13: on an H200 (tree 4296aa7) and on an H100 (tree 6674f9e; RESULTS.md,
 # "H100 session 2"); D, E and F on an H200 and G on an H100 in session 5 (RESULTS.md, "Session 5"); I, J
-# and part of K on an H200 in session 6 (RESULTS.md, "Session 6"; L and M are next: they time the tree
-# after it, with .device/old_tree = 1856b4c and .device/sep_tree = f171772). They stay here to rerun on another card or tree; F and G time this tree against the one in .device/old_tree
+# and part of K on an H200 in session 6 (RESULTS.md, "Session 6"); L, N, O and P in session 7 (RESULTS.md,
+# "Session 7"; Q is next: the final tree as a whole, .device/old_tree = 1c47f97). They stay here to rerun on
+# another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
 # A: the engine benchmark in six force-mode / block-size variants (alone on the card), then side by side
@@ -264,6 +265,24 @@ P)
   step 60 $PROFB --force-mode particle --force-block-dim 64 --json "$OUT/profile_b64_particle64.json" > "$OUT/log_b64_p64.txt"; grep -A4 "^drawdown" "$OUT/log_b64_p64.txt"
   step 40 $PROFB --force-mode contact --json "$OUT/profile_b64_contact.json" > "$OUT/log_b64_c.txt"; grep -A4 "^drawdown" "$OUT/log_b64_c.txt"
   step 45 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -4 "$OUT/log_paper.txt"
+  ;;
+Q)
+  # Not yet run: session 7's final tree as a whole (the pair pass capped at 80 registers by default,
+  # force_mode="auto" in the scenes), against .device/old_tree (1c47f97, session 6's last tree). The
+  # drawdown step and the box first, the paper-scale case end to end, then the 64-world batch's kernel
+  # times in the mode "auto" picks for it (the particle mode at block 64; call P's ran out of time on a
+  # fresh machine: the limits here allow for the settling and the builds), then the batch to 0.5 s.
+  OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
+  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --skin 7.5e-4"
+  step 60 $PROF --json "$OUT/profile_dd_now.json" > "$OUT/log_prof.txt"; head -8 "$OUT/log_prof.txt"
+  step 55 $OLD $PROF --force-mode contact --json "$OUT/profile_dd_old.json" > "$OUT/log_prof_old.txt"; head -8 "$OUT/log_prof_old.txt"
+  step 40 python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200 --force-modes contact,particle:64 \
+      --json "$OUT/bench_now.json"
+  step 50 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -4 "$OUT/log_paper.txt"
+  step 120 python benchmarks/profile_step.py --scene drawdown --preset paper --worlds 64 --warmup 3000 --steps 300 \
+      --json "$OUT/profile_b64.json" > "$OUT/log_b64.txt"; grep -A6 "^drawdown" "$OUT/log_b64.txt"
+  step 180 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.5 --skip-single \
+      --json "$OUT/bd64.json" > "$OUT/log_bd64.txt"; grep "t = \|x64: run" "$OUT/log_bd64.txt"
   ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
