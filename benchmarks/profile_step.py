@@ -202,7 +202,9 @@ def main(argv=None):
     p.add_argument("--check-interval", type=int, default=50)
     p.add_argument("--device", default=None)
     p.add_argument("--ncu", action="store_true", help="plain launches only, few steps (run under ncu)")
-    p.add_argument("--force-mode", choices=wd.simulator.FORCE_MODE_CHOICES, default=None,
+    # (older trees, timed with this script by gpu_session.sh, have no "auto")
+    modes = getattr(wd.simulator, "FORCE_MODE_CHOICES", wd.simulator.FORCE_MODES)
+    p.add_argument("--force-mode", choices=modes, default=None,
                    help="Simulator force_mode (default: the scene's: particle for the box, auto for the drawdown)")
     p.add_argument("--force-block-dim", type=int, default=None,
                    help="drawdown: threads per block of the force kernels (default: Warp's 256)")
