@@ -25,9 +25,16 @@ def brute_force_pairs(x, r, reach):
     return {(int(a), int(b)) for a, b in zip(i[keep], j[keep])}
 
 
+def directed_pairs(c, n):
+    offs, cnt, nb = c.offset.numpy(), c.count.numpy(), c.neighbor.numpy()
+    return {(i, int(j)) for i in range(n) for j in nb[offs[i]:offs[i] + cnt[i]]}
+
+
 @pytest.mark.parametrize("kind", ["none", "elb"])
 def test_neighbour_list_matches_brute_force(kind):
-    """Every interacting pair is listed, and nothing beyond cutoff + skin is."""
+    """Every pair that can interact before the next rebuild is listed, and nothing beyond: pairs within
+    contact + skin, and with ELB the pairs that had a bridge in the lists being replaced within rupture
+    distance + skin (a bridge forms only on touch, so an unbridged pair beyond contact + skin adds nothing)."""
     rng = np.random.default_rng(21)
     x, r = random_packing(rng)
     b = wd.ModelBuilder()
@@ -37,7 +44,7 @@ def test_neighbour_list_matches_brute_force(kind):
     law = wd.ContactLaw(cohesion=wd.EasoBridge(liquid_fraction=f_liq, contact_angle=theta) if kind == "elb" else None)
     # Random centres overlap deeply: accept them (no steps are taken).
     sim = wd.Simulator(b.finalize("cpu"), law, dt=1e-7, gravity=NO_GRAVITY, skin=skin, initial_overlap_limit=None,
-                       time_step_check="off")
+                       time_step_check="off", pair_capacity=40_000)
     x32 = sim.positions()  # the float32 positions the kernels saw
     n = len(r)
     reach = np.zeros((n, n))
@@ -45,20 +52,45 @@ def test_neighbour_list_matches_brute_force(kind):
         for i in range(n):
             for j in range(i + 1, n):
                 reach[i, j] = ref.rupture_distance(ref.bridge_volume(r[i], r[j], f_liq, f_liq), theta, r[i] + r[j])
-    listed = {tuple(p) for p in sim.contact_pairs().tolist()}
-    must = brute_force_pairs(x32, r, reach)
+    zero = np.zeros((n, n))
     # float32 distances: pairs within 1e-7 m of a threshold may fall either way; none are here.
-    may = brute_force_pairs(x32, r, reach + skin + 1e-7)
-    assert len(must) > 100  # a dense packing with many contacts
+    touching, touching_may = brute_force_pairs(x32, r, zero + skin), brute_force_pairs(x32, r, zero + skin + 1e-7)
+    assert len(touching) > 100  # a dense packing with many contacts
+    c = sim.contacts
+    bridged = set()
+    if kind == "elb":
+        # Lists to replace: every pair within reach + skin, a random half of them bridged (both copies).
+        old = sorted(brute_force_pairs(x32, r, reach + skin + 1e-7))
+        bridged = {p for p in old if rng.random() < 0.5}
+        lists = [[] for _ in range(n)]
+        for a, b_ in old:
+            lists[a].append((b_, (a, b_) in bridged))
+            lists[b_].append((a, (a, b_) in bridged))
+        count = np.array([len(lst) for lst in lists], dtype=np.int32)
+        offset = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int32)
+        flat = [e for lst in lists for e in sorted(lst)]
+        pad = c.capacity - len(flat)
+        c.offset.assign(offset)
+        c.count.assign(count)
+        c.neighbor.assign(np.array([e[0] for e in flat] + [0] * pad, dtype=np.int32))
+        c.bridge.assign(np.array([int(e[1]) for e in flat] + [0] * pad, dtype=np.int32))
+        sim._rebuild()
+    must = touching | brute_force_pairs(x32, r, reach) & bridged
+    may = touching_may | brute_force_pairs(x32, r, reach + skin + 1e-7) & bridged
+    listed = {tuple(p) for p in sim.contact_pairs().tolist()}
     assert must <= listed, f"missing pairs: {sorted(must - listed)[:5]}"
     assert listed <= may, f"pairs beyond cutoff + skin: {sorted(listed - may)[:5]}"
+    if kind == "elb":
+        assert len(must - touching) > 15  # bridged pairs beyond contact + skin: the reach matters
+        unbridged_reach = brute_force_pairs(x32, r, reach) - touching_may - bridged
+        assert len(unbridged_reach) > 15 and not (listed & unbridged_reach)  # left out
+        assert sim.live_bridges == len(listed & bridged)  # the carried history kept their bridges
     # And the list is symmetric: each pair sits in both particles' lists.
-    c = sim.contacts
-    offs, cnt, nb = c.offset.numpy(), c.count.numpy(), c.neighbor.numpy()
-    directed = {(i, int(j)) for i in range(n) for j in nb[offs[i]:offs[i] + cnt[i]]}
+    directed = directed_pairs(c, n)
     assert all((j, i) in directed for i, j in directed)
     # Each list is contiguous after the previous one and sorted by neighbour index (the nine search
     # threads of a particle write their rows in turn; binary searches on the lists rely on the order).
+    offs, cnt, nb = c.offset.numpy(), c.count.numpy(), c.neighbor.numpy()
     assert np.array_equal(offs[1:n], offs[:n - 1] + cnt[:n - 1])
     assert all(np.all(np.diff(nb[offs[i]:offs[i] + cnt[i]]) > 0) for i in range(n))
 
@@ -152,7 +184,7 @@ def test_capacity_overflow_grows():
     large = run_dense(100_000)
     assert small.contacts.capacity > 4
     assert small.contacts.capacity >= int(small.contacts.count.numpy().sum())
-    assert int(large.contacts.count.numpy().sum()) > 250  # a dense packing: far above the capacity of 4
+    assert int(large.contacts.count.numpy().sum()) > 150  # a dense packing: far above the capacity of 4
     assert np.array_equal(small.positions(), large.positions())
     assert np.array_equal(small.velocities(), large.velocities())
     assert small.bridges_formed == large.bridges_formed > 0
@@ -277,12 +309,14 @@ def test_bridge_reach_bound_covers_a_small_wet_particle_beside_a_large_dry_one()
     gap = 0.5 * (reach + equal_pair)
     b = wd.ModelBuilder()
     b.add_particles([[0.0, 0.0, 0.0]], [R], dry)
-    b.add_particles([[R + r + gap, 0.0, 0.0]], [r], wet)
+    b.add_particles([[R + r - 1e-7, 0.0, 0.0]], [r], wet)  # touching: the bridge forms
     law = wd.ContactLaw(cohesion=wd.EasoBridge(surface_tension=0.07, rupture_cap=None))
-    sim = wd.Simulator(b.finalize(device="cpu"), law,
-                       dt=1e-7, gravity=(0.0, 0.0, 0.0))
+    sim = wd.Simulator(b.finalize(device="cpu"), law, dt=1e-7, gravity=(0.0, 0.0, 0.0), skin=1e-6)
     assert sim.max_reach >= reach
-    assert sim.contacts.count.numpy().tolist() == [1, 1]
+    evaluate(sim, [[0.0, 0.0, 0.0], [R + r - 1e-7, 0.0, 0.0]], rebuild=False)
+    assert sim.live_bridges == 1
+    f, _ = evaluate(sim, [[0.0, 0.0, 0.0], [R + r + gap, 0.0, 0.0]])  # rebuilt at the gap
+    assert sim.contacts.count.numpy().tolist() == [1, 1] and sim.live_bridges == 1 and f[0, 0] > 0
 
 
 def test_skin_changes_the_work_not_the_results():

@@ -376,7 +376,8 @@ class Simulator:
         cells.build(self.x, m.particle_world)
         listing = [cells.coord, cells.bucket_start, cells.bucket_count, cells.sorted_index, cells.mask,
                    self.x, m.particle_radius, m.particle_world, self.particle_liquid, self.particle_theta,
-                   self._scalar(self.cap_factor), self._scalar(self.skin), self._scalar(self.max_reach_bound)]
+                   self._scalar(self.cap_factor), self._scalar(self.skin), self._scalar(self.max_reach_bound),
+                   c.offset, c.count, c.neighbor, c.bridge]
         rows = [self._row_offset, c.capacity, self._row_count, c.scratch_neighbor]
         wp.launch(self._list_kernel, n * LIST_ROWS, inputs=[*listing, 0, *rows], device=self.device)
         self.pair_scan(self._row_count, self._row_offset)

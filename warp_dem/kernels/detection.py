@@ -35,19 +35,48 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS):
     zero = scalar(0.0)
 
     @wp.func
+    def bridged_before(i: int, j: int, old_offset: wp.array(dtype=wp.int32), old_count: wp.array(dtype=wp.int32),
+                       old_neighbor: wp.array(dtype=wp.int32), old_bridge: wp.array(dtype=wp.int32)) -> bool:
+        """Whether pair (i, j) has a liquid bridge in the lists being replaced (binary search of i's
+        sorted list; both copies of a pair hold the same state, so i and j decide alike)."""
+        lo = old_offset[i]
+        hi = lo + old_count[i]
+        end = hi
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if old_neighbor[mid] < j:
+                lo = mid + 1
+            else:
+                hi = mid
+        if lo < end:
+            if old_neighbor[lo] == j:
+                return old_bridge[lo] != 0
+        return False
+
+    @wp.func
     def within_cutoff(x_in: wp.array(dtype=vec3), particle_radius: wp.array(dtype=scalar),
                       particle_liquid: wp.array(dtype=scalar), particle_theta: wp.array(dtype=scalar),
-                      i: int, j: int, cap_factor: scalar, skin: scalar, max_reach: scalar) -> bool:
+                      i: int, j: int, cap_factor: scalar, skin: scalar, max_reach: scalar,
+                      old_offset: wp.array(dtype=wp.int32), old_count: wp.array(dtype=wp.int32),
+                      old_neighbor: wp.array(dtype=wp.int32), old_bridge: wp.array(dtype=wp.int32)) -> bool:
         a = wp.min(i, j)
         b = wp.max(i, j)
         r_a = particle_radius[a]
         r_b = particle_radius[b]
         d = wp.length(x_in[b] - x_in[a])
+        if d < r_a + r_b + zero + skin:
+            return True
         if not wp.static(has_bridges):
-            return d < r_a + r_b + zero + skin
+            return False
+        # Beyond contact + skin only a bridge acts, and a bridge forms only on touch: a pair without
+        # one cannot touch before the next rebuild (no particle moves more than half the skin), so it
+        # adds nothing and is left out (half of a drawdown's listed pairs were such). A bridged pair
+        # stays listed to its rupture distance + skin.
         # max_reach bounds every pair's reach, so this cheap test rejects exactly the pairs the
         # exact one would (float addition is monotonic) without the rupture-distance arithmetic.
         if not (d < r_a + r_b + max_reach + skin):
+            return False
+        if not bridged_before(i, j, old_offset, old_count, old_neighbor, old_bridge):
             return False
         reach = pair_range(r_a, r_b, particle_liquid[a], particle_liquid[b], particle_theta[a],
                            particle_theta[b], cap_factor)
@@ -75,6 +104,11 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS):
         cap_factor: scalar,
         skin: scalar,
         max_reach: scalar,
+        # The lists being replaced (their bridge states):
+        old_offset: wp.array(dtype=wp.int32),
+        old_count: wp.array(dtype=wp.int32),
+        old_neighbor: wp.array(dtype=wp.int32),
+        old_bridge: wp.array(dtype=wp.int32),
         # Fill pass only (fill == 0: count only):
         fill: int,
         row_offset: wp.array(dtype=wp.int32),
@@ -83,7 +117,8 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS):
         row_count: wp.array(dtype=wp.int32),
         neighbor_out: wp.array(dtype=wp.int32),
     ):
-        """Count (fill = 0) or write (fill = 1) the neighbours within cutoff + skin that particle
+        """Count (fill = 0) or write (fill = 1) the neighbours within cutoff + skin (the cutoff: contact, or
+        with a bridge in the old lists its rupture distance) that particle
         ``t // LIST_ROWS`` has in row ``t % LIST_ROWS`` of its 27 surrounding cells (3 cells along x).
 
         Nine threads per particle: each scans a ninth of the candidates, so the search's dependent loads
@@ -115,7 +150,7 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS):
                 if cj[0] == cell[0] and cj[1] == cell[1] and cj[2] == cell[2]:
                     if j != i and particle_world[j] == world:
                         if within_cutoff(x_in, particle_radius, particle_liquid, particle_theta, i, j, cap_factor,
-                                         skin, max_reach):
+                                         skin, max_reach, old_offset, old_count, old_neighbor, old_bridge):
                             if fill != 0:
                                 neighbor_out[slot] = j
                                 slot += 1
