@@ -91,8 +91,9 @@ class Simulator:
         law: Contact law.
         dt: Time step [s], > 0.
         gravity: Gravitational acceleration [m/s^2], 3-vector (z is vertical).
-        skin: Verlet skin [m]: neighbours are listed up to cutoff + skin and the list is rebuilt
-            when any particle (or wall) has moved more than skin/2. Default 0.2 x mean radius.
+        skin: Verlet skin [m]: neighbours are listed up to cutoff + skin (the cutoff: contact, or for a
+            pair with a liquid bridge its rupture distance) and the list is rebuilt when any particle (or
+            wall) has moved more than skin/2. Default 0.2 x mean radius.
         check_interval: Steps between host status checks (one CUDA graph per interval).
         pair_capacity: Initial directed-contact capacity (default 8 per particle); the buffers grow to twice
             the need at construction and whenever they are 3/4 full between intervals.
@@ -822,7 +823,8 @@ class Simulator:
         return total + int(np.sum(c.wall_bridge.numpy() == 1))
 
     def contact_pairs(self) -> np.ndarray:
-        """Listed neighbour pairs (i < j) within cutoff + skin, shape [P, 2] int."""
+        """Listed neighbour pairs (i < j), shape [P, 2] int: within contact + skin, and with ELB the pairs
+        bridged at the last rebuild within their rupture distance + skin."""
         c = self.contacts
         offs, cnt, nb = c.offset.numpy(), c.count.numpy(), c.neighbor.numpy()
         i = np.repeat(np.arange(self.model.particle_count), cnt)

@@ -76,6 +76,10 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS):
         # exact one would (float addition is monotonic) without the rupture-distance arithmetic.
         if not (d < r_a + r_b + max_reach + skin):
             return False
+        # A margin of 1% of the skin against rounding (of d here and of the displacement check): a touch
+        # missed by a few ulp would not form its bridge, a full capillary force from then on.
+        if d < r_a + r_b + scalar(1.01) * skin:
+            return True
         if not bridged_before(i, j, old_offset, old_count, old_neighbor, old_bridge):
             return False
         reach = pair_range(r_a, r_b, particle_liquid[a], particle_liquid[b], particle_theta[a],
