@@ -53,7 +53,7 @@ EVENT_RUPTURED = 1
 FORCE_MODES = ("particle", "contact", "balanced", "pair")
 #: Simulator(force_mode="auto"): the contact mode below this many particles, the particle mode (block 64)
 #: from it on. Measured at the two ends only (H200, ELB, session 7): at 27,000 the contact mode is 1.6x the
-#: particle mode's speed, at 1M 0.68x; a 64-world batch (1.73M) ran 8.5% faster in the particle mode.
+#: particle mode's speed, at 1M 0.68x; a 64-world batch (1.73M) took 8.5% less time in the particle mode.
 AUTO_PARTICLE_MODE_FROM = 262_144
 
 
