@@ -448,16 +448,17 @@ class Simulator:
         laws = [*cohesion, dt]
         state = [self.x, self.v, self.w]
         sums = [self.force, self.torque, self.touch_count, self.bridge_count, self.force_sum]
-        walls = [m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal, m.wall_edges,
-                 m.wall_cohesive, self.wall_theta, self.wall_offset, self.wall_velocity, c.wall_slots, c.wall_wall,
-                 c.wall_spring, c.wall_roll, c.wall_bridge]
+        wall_geometry = [m.wall_table, m.wall_count, m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal,
+                         m.wall_edges, m.wall_cohesive, self.wall_theta]
+        wall_state = [self.wall_offset, self.wall_velocity, c.wall_slots, c.wall_wall, c.wall_spring, c.wall_roll,
+                      c.wall_bridge]
         if self.force_mode in SLOT_MODES:
             slots = [c.slot_force, c.slot_torque, c.slot_flags]
             # Wall-list threads first, then one per slot (see the kernel).
             wp.launch(self._force_kernels["contact"], c.wall_particles.shape[0] + c.capacity, inputs=[
                 *particles, m.pair_table, m.material_count, *laws, *state, c.owner, c.pair_slots, c.mirror,
-                c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots, *walls, c.wall_particle_count,
-                c.wall_particles, self.force, self.torque],
+                c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots, *wall_geometry, *wall_state,
+                c.wall_particle_count, c.wall_particles, self.force, self.torque],
                 device=self.device, block_dim=self.force_block_dim)
             wp.launch(self._force_kernels["sum"], max(m.particle_count, m.wall_count), inputs=[
                 c.offset, c.count, *slots, c.wall_mark, *sums, int(kick), dt, m.particle_inv_mass,
@@ -468,7 +469,7 @@ class Simulator:
             return
         if c.walls:
             wp.launch(self._force_kernels["walls"], m.particle_count, inputs=[
-                *particles, *walls[:9], *laws, *state, *walls[9:], c.wall_particle_count, c.wall_particles,
+                *particles, *wall_geometry, *laws, *state, *wall_state, c.wall_particle_count, c.wall_particles,
                 self.bridge_events, self.force, self.torque],
                 device=self.device, block_dim=self.force_block_dim)
         wp.launch(self._force_kernels["particle"], m.particle_count, inputs=[

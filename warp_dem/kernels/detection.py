@@ -24,6 +24,24 @@ STATUS_SIZE = 8
 LIST_ROWS = 9  # threads per particle in the neighbour search: one per row of 3 of its 27 cells
 
 
+@wp.func
+def list_slot(neighbor: wp.array(dtype=wp.int32), start: wp.int32, end: wp.int32, j: wp.int32) -> wp.int32:
+    """The slot in [start, end) of a list sorted by neighbour index that holds neighbour ``j``, or -1
+    (binary search)."""
+    lo = start
+    hi = end
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if neighbor[mid] < j:
+            lo = mid + 1
+        else:
+            hi = mid
+    if lo < end:
+        if neighbor[lo] == j:
+            return lo
+    return -1
+
+
 @functools.cache
 def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS):
     """Build the detection kernels for a scalar type, a law's kernel key and the wall kinds to compile."""
@@ -39,19 +57,10 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS):
                        old_neighbor: wp.array(dtype=wp.int32), old_bridge: wp.array(dtype=wp.int32)) -> bool:
         """Whether pair (i, j) has a liquid bridge in the lists being replaced (binary search of i's
         sorted list; both copies of a pair hold the same state, so i and j decide alike)."""
-        lo = old_offset[i]
-        hi = lo + old_count[i]
-        end = hi
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if old_neighbor[mid] < j:
-                lo = mid + 1
-            else:
-                hi = mid
-        if lo < end:
-            if old_neighbor[lo] == j:
-                return old_bridge[lo] != 0
-        return False
+        slot = list_slot(old_neighbor, old_offset[i], old_offset[i] + old_count[i], j)
+        if slot < 0:
+            return False
+        return old_bridge[slot] != 0
 
     @wp.func
     def within_cutoff(x_in: wp.array(dtype=vec3), particle_radius: wp.array(dtype=scalar),
@@ -220,28 +229,19 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS):
         end = start + new_count[i]
         if end > capacity:
             return
-        lo0 = old_offset[i]
-        hi0 = lo0 + old_count[i]
+        old_start = old_offset[i]
+        old_end = old_start + old_count[i]
         for c in range(start, end):
-            j = new_neighbor[c]
-            lo = lo0
-            hi = hi0
-            while lo < hi:
-                mid = (lo + hi) // 2
-                if old_neighbor[mid] < j:
-                    lo = mid + 1
-                else:
-                    hi = mid
+            lo = list_slot(old_neighbor, old_start, old_end, new_neighbor[c])
             spring = vec3(zero, zero, zero)
             roll = vec3(zero, zero, zero)
             bridge = int(0)
-            if lo < hi0:
-                if old_neighbor[lo] == j:
-                    spring = old_spring[lo]
-                    if wp.static(rolling):
-                        roll = old_roll[lo]
-                    if wp.static(has_bridges):
-                        bridge = old_bridge[lo]
+            if lo >= 0:
+                spring = old_spring[lo]
+                if wp.static(rolling):
+                    roll = old_roll[lo]
+                if wp.static(has_bridges):
+                    bridge = old_bridge[lo]
             new_spring[c] = spring
             if wp.static(rolling):
                 new_roll[c] = roll

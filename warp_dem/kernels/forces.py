@@ -15,6 +15,7 @@ import warp as wp
 
 from ..model import PAIR_BETA, PAIR_COLUMNS, PAIR_E, PAIR_G, PAIR_MU, PAIR_MU_R, WALL_KINDS, vec3_type
 from .cohesion import make_cohesion
+from .detection import list_slot
 from .integrate import STEP_KERNEL, make_drift, make_kick
 from .terms import make_terms
 from .walls import make_wall_geometry
@@ -648,20 +649,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
             if contact_mirror.shape[0] == 0:
                 continue
             j = contact_neighbor[c]
-            lo = contact_offset[j]
-            hi = lo + contact_count[j]
-            found = int(-1)
-            while lo < hi:
-                mid = (lo + hi) // 2
-                k = contact_neighbor[mid]
-                if k < i:
-                    lo = mid + 1
-                elif k > i:
-                    hi = mid
-                else:
-                    found = mid
-                    lo = hi
-            contact_mirror[c] = found
+            contact_mirror[c] = list_slot(contact_neighbor, contact_offset[j], contact_offset[j] + contact_count[j], i)
 
     @wp.kernel(**STEP_KERNEL)
     def write_pair_slots(contact_offset: wp.array(dtype=wp.int32), contact_count: wp.array(dtype=wp.int32),
