@@ -8,6 +8,7 @@ import reference as ref
 from simtools import RADIUS, evaluate, material, pair_scene
 
 import warp_dem as wd
+from warp_dem.kernels.cohesion import BRIDGE_ALIVE, BRIDGE_CLEARED, BRIDGE_NONE
 
 NO_GRAVITY = (0.0, 0.0, 0.0)
 
@@ -62,13 +63,15 @@ def test_neighbour_list_matches_brute_force(kind):
     c = sim.contacts
     bridged = set()
     if kind == "elb":
-        # Lists to replace: every pair within reach + skin, a random half of them bridged (both copies).
+        # Lists to replace: every pair within reach + skin, a random half of them bridged (both copies), the
+        # others without a bridge, half of those with their springs cleared (BRIDGE_CLEARED: no bridge either).
         old = sorted(brute_force_pairs(x32, r, reach + skin + 1e-7))
         bridged = {p for p in old if rng.random() < 0.5}
+        states = {p: BRIDGE_ALIVE if p in bridged else rng.choice([BRIDGE_NONE, BRIDGE_CLEARED]) for p in old}
         lists = [[] for _ in range(n)]
         for a, b_ in old:
-            lists[a].append((b_, (a, b_) in bridged))
-            lists[b_].append((a, (a, b_) in bridged))
+            lists[a].append((b_, states[a, b_]))
+            lists[b_].append((a, states[a, b_]))
         count = np.array([len(lst) for lst in lists], dtype=np.int32)
         offset = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int32)
         flat = [e for lst in lists for e in sorted(lst)]
@@ -76,7 +79,7 @@ def test_neighbour_list_matches_brute_force(kind):
         c.offset.assign(offset)
         c.count.assign(count)
         c.neighbor.assign(np.array([e[0] for e in flat] + [0] * pad, dtype=np.int32))
-        c.bridge.assign(np.array([int(e[1]) for e in flat] + [0] * pad, dtype=np.int32))
+        c.bridge.assign(np.array([e[1] for e in flat] + [0] * pad, dtype=np.int32))
         sim._rebuild()
     must = touching | brute_force_pairs(x32, r, reach) & bridged
     may = touching_may | brute_force_pairs(x32, r, reach + skin + 1e-7) & bridged

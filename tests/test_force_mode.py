@@ -351,3 +351,59 @@ def test_wall_pass_lists_the_particles_at_walls_and_ignores_their_order(mode):
         sim.step(10)
     assert b.rebuild_count == rebuilds  # the reversed list was used throughout (a rebuild rewrites it)
     assert_same(a, b)
+
+
+@pytest.mark.parametrize("mode", ["particle", "contact", "pair"])
+@pytest.mark.parametrize("law", [wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)),
+                                 wd.ContactLaw(rolling=True)], ids=["elb", "hertz"])
+def test_history_restarts_after_separation(law, mode):
+    """A listed pair that comes apart has its springs zeroed, and the next touch starts from zero history:
+    its force equals that of a pair touching for the first time, bit for bit. With ELB the springs are
+    zeroed once, at the first evaluation apart (bridge state BRIDGE_CLEARED after it), and not rewritten
+    while apart; in the slot modes an apart slot's force is not stored (SLOT_SKIPPED) and the sum leaves it
+    out. Forces of the apart pair must be exactly zero in every mode."""
+    from simtools import RADIUS, evaluate, material, pair_scene
+
+    from warp_dem.kernels.cohesion import BRIDGE_CLEARED
+    from warp_dem.kernels.forces import SLOT_SKIPPED
+
+    def touching_state(delta):
+        d = 2 * RADIUS - delta
+        x = np.array([[-d / 2, 0, 0], [d / 2, 0, 0]])
+        v = np.array([[0, 0.02, 0.01], [0, -0.02, 0]])  # sliding and spinning: both springs load
+        w = np.array([[0, 0, 3.0], [1.0, 0, -3.0]])
+        return x, v, w
+
+    def new_sim():
+        return wd.Simulator(pair_scene(material(rolling_friction=0.3), gap=-1e-5), law, dt=1e-6, gravity=(0, 0, 0),
+                            force_mode=mode, skin=0.5 * RADIUS)
+
+    sim = new_sim()
+    c = sim.contacts
+    for _ in range(3):
+        evaluate(sim, *touching_state(1e-5), rebuild=False)
+    assert np.all(np.abs(c.spring.numpy()[:2]).max(axis=1) > 0)
+    assert np.all(np.abs(c.roll.numpy()[:2]).max(axis=1) > 0)
+    # Apart by 0.3 R (beyond the bridge's rupture distance, inside the skin: still listed).
+    d = 2.3 * RADIUS
+    apart = np.array([[-d / 2, 0, 0], [d / 2, 0, 0]])
+    # With ELB the first evaluation apart is a full one (the bridge was alive: it ruptures there), the
+    # next ones take the apart path; without bridge state every one does.
+    for k in range(3):
+        f, t = evaluate(sim, apart, rebuild=False)
+        assert np.all(f == 0) and np.all(t == 0), k
+        assert np.all(c.spring.numpy()[:2] == 0) and np.all(c.roll.numpy()[:2] == 0), k
+        assert c.count.numpy()[:2].tolist() == [1, 1]
+        if law.has_bridges:
+            assert c.bridge.numpy()[:2].tolist() == [0 if k == 0 else BRIDGE_CLEARED] * 2, k
+        if c.slot_buffers and (k > 0 or not law.has_bridges):
+            assert c.slot_flags.numpy()[:2].tolist() == [SLOT_SKIPPED] * 2, k
+    assert sim.bridges_ruptured == (1 if law.has_bridges else 0)
+    state = touching_state(2e-5)
+    f_again, t_again = evaluate(sim, *state, rebuild=False)
+    fresh = new_sim()
+    f_first, t_first = evaluate(fresh, *state, rebuild=False)
+    assert np.array_equal(f_again, f_first) and np.array_equal(t_again, t_first)
+    assert np.array_equal(c.spring.numpy()[:2], fresh.contacts.spring.numpy()[:2])
+    assert np.array_equal(c.roll.numpy()[:2], fresh.contacts.roll.numpy()[:2])
+    assert sim.bridges_formed == fresh.bridges_formed + 1 if law.has_bridges else sim.bridges_formed == 0

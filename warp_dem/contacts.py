@@ -26,7 +26,8 @@ class ContactBuffers:
         neighbor: Neighbour index per contact, shape [capacity] int32.
         spring: Tangential spring displacement [m], shape [capacity] vec3.
         roll: Rolling spring torque [N m], shape [capacity] vec3 (rolling only).
-        bridge: Liquid-bridge state (1 alive), shape [capacity] int32 (ELB only).
+        bridge: Liquid-bridge state, shape [capacity] int32 (ELB only): 0 none, 1 alive, 2 none with the springs
+            zeroed (apart at the last evaluation; kernels/cohesion.py, BRIDGE_*).
         owner, slot_force, slot_torque, slot_flags: Per-slot buffers of the contact and pair force modes
             (``slot_buffers=True``; shape [capacity], else one-element placeholders).
         mirror, pair_slots: Pair mode (``pair_slots=True``): the slot of the same pair in the other

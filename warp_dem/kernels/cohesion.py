@@ -12,6 +12,13 @@ from .terms import make_terms
 
 NO_CAP = 1.0e30
 
+#: Pair bridge states (``ContactBuffers.bridge``): none, alive, and none with the springs already zeroed
+#: (the pair was apart and unbridged at its last evaluation, which then skips rewriting them). Wall slots
+#: use none and alive only. Without ELB there is no bridge state.
+BRIDGE_NONE = 0
+BRIDGE_ALIVE = 1
+BRIDGE_CLEARED = 2
+
 
 @functools.cache
 def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bool):
@@ -65,10 +72,10 @@ def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bo
     def bridge_update(bridge_old: wp.int32, delta: scalar, rupture: scalar) -> wp.int32:
         """Bridge state: forms on touch, lives while gap < rupture, then stays broken until a touch."""
         if delta >= zero:
-            return 1
-        if bridge_old == 1 and -delta < rupture:
-            return 1
-        return 0
+            return BRIDGE_ALIVE
+        if bridge_old == BRIDGE_ALIVE and -delta < rupture:
+            return BRIDGE_ALIVE
+        return BRIDGE_NONE
 
     @wp.func
     def bridge_force(strength: scalar, volume: scalar, theta: scalar, r_1: scalar, r_2: scalar, delta: scalar,
@@ -96,7 +103,7 @@ def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bo
             theta = half * (theta_a + theta_b)
             rupture = t.rupture_distance(volume, theta, cap_distance(cap_factor, r_a + r_b))
             bridge = bridge_update(bridge_old, delta, rupture)
-            if bridge == 1:
+            if bridge == BRIDGE_ALIVE:
                 return bridge_force(strength, volume, theta, wp.min(r_a, r_b), wp.max(r_a, r_b), delta, v_n,
                                     r_eff, viscosity), bridge
             return zero, bridge
@@ -119,7 +126,7 @@ def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bo
             theta = half * (theta_a + theta_w)
             rupture = t.rupture_distance(volume, theta, cap_distance(cap_factor, scalar(2.0) * r_a))
             bridge = bridge_update(bridge_old, delta, rupture)
-            if bridge == 1:
+            if bridge == BRIDGE_ALIVE:
                 return bridge_force(strength, volume, theta, r_a, r_a, delta, v_n, r_a, viscosity), bridge
             return zero, bridge
         return zero, 0

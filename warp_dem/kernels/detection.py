@@ -13,7 +13,7 @@ import warp as wp
 
 from ..model import WALL_KINDS, vec3_type
 from .cells import cell_hash
-from .cohesion import make_cohesion
+from .cohesion import BRIDGE_ALIVE, make_cohesion
 from .walls import make_wall_geometry
 
 STATUS_PAIR_NEEDED = 0  # contacts needed by the last rebuild (> capacity means overflow)
@@ -60,7 +60,7 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS):
         slot = list_slot(old_neighbor, old_offset[i], old_offset[i] + old_count[i], j)
         if slot < 0:
             return False
-        return old_bridge[slot] != 0
+        return old_bridge[slot] == BRIDGE_ALIVE
 
     @wp.func
     def within_cutoff(x_in: wp.array(dtype=vec3), particle_radius: wp.array(dtype=scalar),

@@ -14,7 +14,7 @@ import functools
 import warp as wp
 
 from ..model import PAIR_BETA, PAIR_COLUMNS, PAIR_E, PAIR_G, PAIR_MU, PAIR_MU_R, WALL_KINDS, vec3_type
-from .cohesion import make_cohesion
+from .cohesion import BRIDGE_ALIVE, BRIDGE_CLEARED, make_cohesion
 from .detection import list_slot
 from .integrate import STEP_KERNEL, make_drift, make_kick
 from .terms import make_terms
@@ -25,6 +25,10 @@ from .walls import make_wall_geometry
 #: and would hold 2 blocks of 256 per multiprocessor instead of 3; capped, it spills 24 B. H200, ELB:
 #: the flowing drawdown's step 51.3 -> 47.0 us, 906 -> 696 us at 1M (benchmarks/RESULTS.md, session 7).
 PAIR_PASS_REGISTERS = 80
+
+#: Slot modes: a slot flag (after touch = 1, bridged across a gap = 2) saying the pair term was skipped
+#: (apart, unbridged): the slot's force and torque were not written and the sum pass leaves them out.
+SLOT_SKIPPED = 4
 
 
 def make_force_kernel(scalar, law_key: tuple):
@@ -105,8 +109,10 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         """Contact ``c`` of particle ``i``, evaluated in the canonical order (a = min, b = max); history updated
         in slot ``c`` and, if ``mirror`` >= 0, in the neighbour's slot of the same pair (the copies stay equal).
 
-        Returns (force on i, torque on i, torque on the neighbour, touching 0/1, bridged across a gap 0/1);
-        the force on the neighbour is minus the force on i.
+        Returns (force on i, torque on i, torque on the neighbour, touching 0/1, bridged across a gap 0/1,
+        skipped 0/1); the force on the neighbour is minus the force on i. ``skipped`` = 1: the pair is apart
+        and unbridged, the force and torques are signed zeros and adding them to a sum that started at +0
+        changes no bit (a sum of floats is -0 only if every term is), so the caller may leave them out.
         """
         j = contact_neighbor[c]
         a = wp.min(i, j)
@@ -122,23 +128,30 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         bridge_old = int(0)
         if wp.static(has_bridges):
             bridge_old = contact_bridge[c]
-        if delta < zero and bridge_old == 0:
-            # Listed but apart and without a bridge (a third of the list or more: the skin and the bridges'
-            # reach): no force, the springs restart from zero. The values below are those of the full
-            # evaluation with these inputs, signed zeros included, without its loads and arithmetic.
-            contact_spring[c] = zero3
-            if wp.static(rolling):
-                contact_roll[c] = zero3
-            if mirror >= 0:
-                contact_spring[mirror] = zero3
+        if delta < zero and bridge_old != BRIDGE_ALIVE:
+            # Listed but apart and without a bridge (half the list: the skin and the bridges' reach): no
+            # force, the springs restart from zero. The values below are those of the full evaluation with
+            # these inputs, signed zeros included, without its loads and arithmetic. With bridge state the
+            # springs are zeroed once, at the first step apart (state BRIDGE_CLEARED after it), not rewritten
+            # every step: an apart slot then costs no stores.
+            if bridge_old != BRIDGE_CLEARED:
+                contact_spring[c] = zero3
                 if wp.static(rolling):
-                    contact_roll[mirror] = zero3
+                    contact_roll[c] = zero3
+                if wp.static(has_bridges):
+                    contact_bridge[c] = BRIDGE_CLEARED
+                if mirror >= 0:
+                    contact_spring[mirror] = zero3
+                    if wp.static(rolling):
+                        contact_roll[mirror] = zero3
+                    if wp.static(has_bridges):
+                        contact_bridge[mirror] = BRIDGE_CLEARED
             f_apart = zero * n
             torque_a_apart = wp.cross(l_a * n, zero3) + zero3
             torque_b_apart = wp.cross(l_b * n, zero3) - zero3
             if i == a:
-                return f_apart, torque_a_apart, torque_b_apart, 0, 0
-            return -f_apart, torque_b_apart, torque_a_apart, 0, 0
+                return f_apart, torque_a_apart, torque_b_apart, 0, 0, 1
+            return -f_apart, torque_b_apart, torque_a_apart, 0, 0, 1
         w_a = w_in[a]
         w_b = w_in[b]
         v_rel = v_in[a] - v_in[b] + wp.cross(w_a, l_a * n) + wp.cross(w_b, l_b * n)
@@ -181,11 +194,11 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
             if mirror >= 0:
                 contact_bridge[mirror] = bridge
             if i == a:
-                if bridge == 1 and bridge_old == 0:
+                if bridge == BRIDGE_ALIVE and bridge_old != BRIDGE_ALIVE:
                     wp.atomic_add(bridge_events, 0, 1)
-                if bridge == 0 and bridge_old == 1:
+                if bridge != BRIDGE_ALIVE and bridge_old == BRIDGE_ALIVE:
                     wp.atomic_add(bridge_events, 1, 1)
-            if bridge == 1 and delta < zero:
+            if bridge == BRIDGE_ALIVE and delta < zero:
                 bridged = 1
         touching = int(0)
         if delta > zero:
@@ -193,9 +206,9 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         torque_a = wp.cross(l_a * n, f_t) + m_roll
         torque_b = wp.cross(l_b * n, f_t) - m_roll
         if i == a:
-            return f_a, torque_a, torque_b, touching, bridged
+            return f_a, torque_a, torque_b, touching, bridged, 0
         # -f_a: x + (-y) is x - y bit for bit, so summing this equals subtracting f_a.
-        return -f_a, torque_b, torque_a, touching, bridged
+        return -f_a, torque_b, torque_a, touching, bridged, 0
 
     @wp.kernel(**STEP_KERNEL)
     def list_wall_particles(wall_slots: wp.int32, wall_slot_wall: wp.array(dtype=wp.int32),
@@ -287,9 +300,9 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
                 wall_roll[slot] = roll
             if wp.static(has_bridges):
                 wall_bridge[slot] = bridge
-                if bridge == 1 and bridge_old == 0:
+                if bridge == BRIDGE_ALIVE and bridge_old != BRIDGE_ALIVE:
                     wp.atomic_add(bridge_events, 0, 1)
-                if bridge == 0 and bridge_old == 1:
+                if bridge != BRIDGE_ALIVE and bridge_old == BRIDGE_ALIVE:
                     wp.atomic_add(bridge_events, 1, 1)
             force += f_a
             torque += wp.cross(l_i * n, f_t) + m_roll
@@ -442,7 +455,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
 
         start = contact_offset[i]
         for c in range(start, start + contact_count[i]):
-            f_i, t_i, _t_j, touched, across = pair_term(
+            f_i, t_i, _t_j, touched, across, _skipped = pair_term(
                 i, c, -1, strength, cap_factor, viscosity, dt, particle_radius, particle_mass, particle_material,
                 particle_liquid, particle_theta, pair_table, material_count, x_in, v_in, w_in, contact_neighbor,
                 contact_spring, contact_roll, contact_bridge, bridge_events)
@@ -539,11 +552,16 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         if i < 0:
             return
         strength = world_strength[particle_world[i]]
-        f_i, t_i, t_j, touched, across = pair_term(i, c, mirror, strength, cap_factor, viscosity, dt,
-                                                   particle_radius, particle_mass, particle_material,
-                                                   particle_liquid, particle_theta, pair_table, material_count, x_in,
-                                                   v_in, w_in, contact_neighbor, contact_spring, contact_roll,
-                                                   contact_bridge, bridge_events)
+        f_i, t_i, t_j, touched, across, skipped = pair_term(
+            i, c, mirror, strength, cap_factor, viscosity, dt, particle_radius, particle_mass, particle_material,
+            particle_liquid, particle_theta, pair_table, material_count, x_in, v_in, w_in, contact_neighbor,
+            contact_spring, contact_roll, contact_bridge, bridge_events)
+        if skipped != 0:
+            # Apart and unbridged: no force to store (24 B a slot each way), only the flag the sum pass skips.
+            slot_flags[c] = SLOT_SKIPPED
+            if mirror >= 0:
+                slot_flags[mirror] = SLOT_SKIPPED
+            return
         flags = touched | (across << 1)
         slot_force[c] = f_i
         slot_torque[c] = t_i
@@ -617,14 +635,15 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         force_sum = zero
         start = contact_offset[i]
         for c in range(start, start + contact_count[i]):
-            f_i = slot_force[c]
-            force += f_i
-            torque += slot_torque[c]
             flags = slot_flags[c]
-            bridged += flags >> 1
-            if (flags & 1) != 0:
-                touching += 1
-                force_sum += wp.length(f_i)
+            if flags != SLOT_SKIPPED:
+                f_i = slot_force[c]
+                force += f_i
+                torque += slot_torque[c]
+                bridged += flags >> 1
+                if (flags & 1) != 0:
+                    touching += 1
+                    force_sum += wp.length(f_i)
         store_particle(i, force, torque, touching, bridged, force_sum, force_out, torque_out, touch_count_out,
                        bridge_count_out, force_sum_out)
         if kick != 0:
