@@ -12,7 +12,7 @@
 # Parts A-C ran twice on 2026-12-13: on an H200 (tree 4296aa7) and on an H100 (tree 6674f9e; RESULTS.md,
 # "H100 session 2"); D, E and F on an H200 and G on an H100 in session 5 (RESULTS.md, "Session 5"); I, J
 # and part of K on an H200 in session 6 (RESULTS.md, "Session 6"); L, N, O and P in session 7 (RESULTS.md,
-# "Session 7"; Q is next: the final tree as a whole, .device/old_tree = 1c47f97). They stay here to rerun on
+# "Session 7"; Q did not run); R and S in session 8 (.device/old_tree = 05f6faf). They stay here to rerun on
 # another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
@@ -283,6 +283,33 @@ Q)
       --json "$OUT/profile_b64.json" > "$OUT/log_b64.txt"; grep -A6 "^drawdown" "$OUT/log_b64.txt"
   step 180 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.5 --skip-single \
       --json "$OUT/bd64.json" > "$OUT/log_bd64.txt"; grep "t = \|x64: run" "$OUT/log_bd64.txt"
+  ;;
+R)
+  # Session 8: apart pairs cost no stores (ELB: springs zeroed once, bridge state BRIDGE_CLEARED; slot modes:
+  # an apart slot's force is not stored, SLOT_SKIPPED), against .device/old_tree (05f6faf, session 7's last
+  # tree, never timed as a whole: part Q did not run). Both trees in one call: the GPU check (every mode
+  # bitwise), the drawdown step (gate stopped; "auto" runs the contact mode at 27,000), the box at 27,000
+  # and 1M in the two modes "auto" picks between, and the paper-scale case end to end.
+  OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
+  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --skin 7.5e-4"
+  BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200 --no-reference --force-modes contact,particle:64"
+  step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck" > "$OUT/log_check.txt"; tail -3 "$OUT/log_check.txt"
+  step 60 $PROF --json "$OUT/profile_dd_now.json" > "$OUT/log_prof.txt"; head -8 "$OUT/log_prof.txt"
+  step 55 $OLD $PROF --json "$OUT/profile_dd_old.json" > "$OUT/log_prof_old.txt"; head -8 "$OUT/log_prof_old.txt"
+  step 45 $BENCH --json "$OUT/bench_now.json"
+  step 45 $OLD $BENCH --json "$OUT/bench_old.json"
+  step 55 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -4 "$OUT/log_paper.txt"
+  step 50 $OLD $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper_old" > "$OUT/log_paper_old.txt"; tail -4 "$OUT/log_paper_old.txt"
+  ;;
+S)
+  # Session 8, after R (machine warm: packing and kernels cached): the 64-world batch, which "auto" runs in
+  # the particle mode at block 64: its kernel times, then the batch to 0.5 s of both trees.
+  OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
+  BD="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.5 --skip-single"
+  step 110 python benchmarks/profile_step.py --scene drawdown --preset paper --worlds 64 --warmup 2000 --steps 300 \
+      --json "$OUT/profile_b64.json" > "$OUT/log_b64.txt"; grep -A8 "^drawdown" "$OUT/log_b64.txt"
+  step 200 $BD --json "$OUT/bd64_now.json" > "$OUT/log_bd64.txt"; grep "t = \|x64: run" "$OUT/log_bd64.txt" | tail -4
+  step 200 $OLD $BD --json "$OUT/bd64_old.json" > "$OUT/log_bd64_old.txt"; grep "t = \|x64: run" "$OUT/log_bd64_old.txt" | tail -4
   ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after

@@ -34,3 +34,19 @@ def test_the_pair_pass_is_capped_at_80_registers_by_default_in_float32():
     kinds = (wd.model.WALL_RECT,)
     assert kernel_registers(make_force_kernels(wp.float32, key, None, kinds)["contact"]) <= PAIR_PASS_REGISTERS
     assert kernel_registers(make_force_kernels(wp.float32, key, 255, kinds)["contact"]) > PAIR_PASS_REGISTERS
+
+
+def test_the_default_pair_pass_cap_fits_the_block():
+    """Above 819 threads a block, 80 registers a thread exceed CUDA's 65,536 a block and the launch would
+    fail: the default cap is lowered to what the block holds (8 registers a thread at a time)."""
+    import warp_dem as wd
+    from warp_dem.kernels.forces import PAIR_PASS_REGISTERS, default_pair_pass_registers, make_force_kernels
+
+    assert default_pair_pass_registers(None) == default_pair_pass_registers(256) == PAIR_PASS_REGISTERS
+    assert default_pair_pass_registers(832) == 72 and default_pair_pass_registers(1024) == 64
+    for threads in range(32, 1025, 32):
+        cap = default_pair_pass_registers(threads)
+        assert cap * threads <= 65536 and cap % 8 == 0 and (cap == PAIR_PASS_REGISTERS or (cap + 8) * threads > 65536)
+    key = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)).kernel_key()
+    kinds = (wd.model.WALL_RECT,)
+    assert kernel_registers(make_force_kernels(wp.float32, key, None, kinds, 1024)["contact"]) <= 64

@@ -36,12 +36,20 @@ def make_force_kernel(scalar, law_key: tuple):
     return make_force_kernels(scalar, law_key, None)["particle"]
 
 
+def default_pair_pass_registers(block_dim=None) -> int:
+    """The slot modes' pair-pass cap in float32 without ``force_max_registers``: :data:`PAIR_PASS_REGISTERS`,
+    lowered to what a block of ``block_dim`` threads (None: Warp's 256) can hold, 65,536 registers a block
+    allocated 8 a thread at a time (above 819 threads 80 would not launch)."""
+    threads = 256 if block_dim is None else int(block_dim)
+    return min(PAIR_PASS_REGISTERS, 65536 // threads // 8 * 8)
+
+
 @functools.cache
-def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WALL_KINDS):
+def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WALL_KINDS, block_dim=None):
     """Build the force kernels for a scalar type and a :meth:`ContactLaw.kernel_key`; ``max_registers``
     caps the registers per thread of the four force kernels on CUDA (None: the compiler's choice, except
-    :data:`PAIR_PASS_REGISTERS` for the slot modes' pair pass in float32);
-    ``wall_kinds``: the wall kinds to compile (:attr:`Model.wall_kinds`).
+    :func:`default_pair_pass_registers` for the slot modes' pair pass in float32, which depends on the
+    launch's ``block_dim``); ``wall_kinds``: the wall kinds to compile (:attr:`Model.wall_kinds`).
 
     Returns a dict: ``walls`` (the particle and balanced modes' wall pass over the particles at a wall);
     ``wall_list`` (lists and flags those particles after each rebuild, in every mode); ``particle`` (one
@@ -63,7 +71,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
     zero3 = vec3(zero, zero, zero)
     pair_pass_registers = max_registers
     if max_registers is None and scalar == wp.float32:
-        pair_pass_registers = PAIR_PASS_REGISTERS
+        pair_pass_registers = default_pair_pass_registers(block_dim)
 
     @wp.func
     def contact(n: vec3, delta: scalar, v_rel: vec3, w_rel: vec3, r_eff: scalar, m_eff: scalar, e_eff: scalar,
