@@ -114,7 +114,11 @@ def bytes_per_step(sim):
     an interval the kick that ends a step shares its pass with the next kick and drift, so the
     integration reads x, v, w, force and torque once and writes x, v, w once. The slot modes, which move
     their slot buffers too, use the same bound so the rows compare. (Until session 5 the bound also
-    counted a separate kick pass, 6 vectors more per particle: older bandwidth fractions are higher.)"""
+    counted a separate kick pass, 6 vectors more per particle: older bandwidth fractions are higher.)
+
+    Returns (bytes, listed contacts, bytes if a listed pair that is apart and unbridged moves only its
+    neighbour index and bridge state, as it does since session 8: the tighter bound, from the touch and
+    bridge counts of the last step)."""
     n = sim.model.particle_count
     s = 8 if sim.model.precision == "float64" else 4
     v = 3 * s
@@ -130,7 +134,12 @@ def bytes_per_step(sim):
         per_contact += 2 * v
     if sim.law.has_bridges:
         per_contact += 2 * 4
-    return n * per_particle + contacts * per_contact, contacts
+    evaluated = int(sim.touch_count.numpy().sum()) + int(sim.bridge_count.numpy().sum())
+    # apart: neighbour + bridge state read; without bridge state the springs are written (zeros) every step
+    per_apart = 4 + (4 if sim.law.has_bridges else v * (2 if sim.law.rolling else 1))
+    apart = max(contacts - evaluated, 0)
+    total = n * per_particle + contacts * per_contact
+    return total, contacts, total - apart * (per_contact - per_apart)
 
 
 def main(argv=None):
@@ -188,13 +197,13 @@ def main(argv=None):
             except wd.SimulationUnstable as e:
                 print(f"{n:>9d} {law_name:>6s} {mode_label:>12s} UNSTABLE: {e}", flush=True)
                 continue
-            moved, contacts = bytes_per_step(sim)
+            moved, contacts, moved_tight = bytes_per_step(sim)
             row = dict(particles=n, law=law_name, force_mode=mode, force_block_dim=block,
                        force_max_registers=registers, precision=args.precision,
                        us_per_step=sec * 1e6,
                        particle_steps_per_s=n / sec, contacts_per_particle=contacts / n,
-                       rebuilds=sim.rebuild_count, bytes_per_step=moved, setup_s=setup,
-                       achieved_Bps=moved / sec)
+                       rebuilds=sim.rebuild_count, bytes_per_step=moved, bytes_per_step_tight=moved_tight,
+                       setup_s=setup, achieved_Bps=moved / sec, achieved_tight_Bps=moved_tight / sec)
             if device.is_cuda:
                 wp.synchronize_device(device)
                 used = wp.get_mempool_used_mem_current(device) - mem0 if wp.is_mempool_enabled(device) else 0
