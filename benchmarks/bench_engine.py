@@ -116,9 +116,10 @@ def bytes_per_step(sim):
     their slot buffers too, use the same bound so the rows compare. (Until session 5 the bound also
     counted a separate kick pass, 6 vectors more per particle: older bandwidth fractions are higher.)
 
-    Returns (bytes, listed contacts, bytes if a listed pair that is apart and unbridged moves only its
-    neighbour index and bridge state, as it does since session 8: the tighter bound, from the touch and
-    bridge counts of the last step)."""
+    Returns (bytes, listed contacts, the tighter bound of session 8: a listed pair that is apart and
+    unbridged reads only its neighbour index and bridge state with ELB, and writes zero springs without
+    bridge state; from the touch and bridge counts of the last step, so approximate: a pair at exactly
+    zero overlap, or one step after a rupture, moves a little more)."""
     n = sim.model.particle_count
     s = 8 if sim.model.precision == "float64" else 4
     v = 3 * s

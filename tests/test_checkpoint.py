@@ -174,6 +174,10 @@ def test_bad_files_are_refused_with_a_clear_message(tmp_path):
     _write(tmp_path / "v99.npz", header, arrays)
     with pytest.raises(wd.CheckpointError, match="format version 99"):
         wd.Simulator.load(tmp_path / "v99.npz")
+    # Version 1 (bridge states 0 and 1 only, which mean the same in version 2) still loads.
+    header["version"] = 1
+    _write(tmp_path / "v1.npz", header, arrays)
+    assert np.array_equal(wd.Simulator.load(tmp_path / "v1.npz").positions(), wd.Simulator.load(path).positions())
     np.savez(tmp_path / "foreign.npz", x=np.zeros(3))
     with pytest.raises(wd.CheckpointError, match="not a warp_dem checkpoint"):
         wd.Simulator.load(tmp_path / "foreign.npz")

@@ -359,13 +359,12 @@ def test_wall_pass_lists_the_particles_at_walls_and_ignores_their_order(mode):
 def test_history_restarts_after_separation(law, mode):
     """A listed pair that comes apart has its springs zeroed, and the next touch starts from zero history:
     its force equals that of a pair touching for the first time, bit for bit. With ELB the springs are
-    zeroed once, at the first evaluation apart (bridge state BRIDGE_CLEARED after it), and not rewritten
-    while apart; in the slot modes an apart slot's force is not stored (SLOT_SKIPPED) and the sum leaves it
-    out. Forces of the apart pair must be exactly zero in every mode."""
+    zeroed once, at the first evaluation apart without a bridge (bridge state BRIDGE_CLEARED after it), and
+    not rewritten while apart (a value planted in them survives); without bridge state they are rewritten
+    every evaluation. Forces of the apart pair must be exactly zero in every mode."""
     from simtools import RADIUS, evaluate, material, pair_scene
 
     from warp_dem.kernels.cohesion import BRIDGE_CLEARED
-    from warp_dem.kernels.forces import SLOT_SKIPPED
 
     def touching_state(delta):
         d = 2 * RADIUS - delta
@@ -396,9 +395,14 @@ def test_history_restarts_after_separation(law, mode):
         assert c.count.numpy()[:2].tolist() == [1, 1]
         if law.has_bridges:
             assert c.bridge.numpy()[:2].tolist() == [0 if k == 0 else BRIDGE_CLEARED] * 2, k
-        if c.slot_buffers and (k > 0 or not law.has_bridges):
-            assert c.slot_flags.numpy()[:2].tolist() == [SLOT_SKIPPED] * 2, k
     assert sim.bridges_ruptured == (1 if law.has_bridges else 0)
+    # No stores while cleared: a planted spring survives an evaluation apart (rewritten without bridge state).
+    spring = c.spring.numpy()
+    spring[:2] = 1e-9
+    c.spring.assign(spring)
+    evaluate(sim, apart, rebuild=False)
+    assert np.all(c.spring.numpy()[:2] == (1e-9 if law.has_bridges else 0.0))
+    c.spring.zero_()
     state = touching_state(2e-5)
     f_again, t_again = evaluate(sim, *state, rebuild=False)
     fresh = new_sim()

@@ -36,17 +36,27 @@ def test_the_pair_pass_is_capped_at_80_registers_by_default_in_float32():
     assert kernel_registers(make_force_kernels(wp.float32, key, 255, kinds)["contact"]) > PAIR_PASS_REGISTERS
 
 
-def test_the_default_pair_pass_cap_fits_the_block():
-    """Above 819 threads a block, 80 registers a thread exceed CUDA's 65,536 a block and the launch would
-    fail: the default cap is lowered to what the block holds (8 registers a thread at a time)."""
+def test_the_force_kernels_fit_large_blocks():
+    """Above 819 threads a block, 80 registers a thread exceed CUDA's 65,536 a block and a launch would fail
+    (the gather takes 77, allocated 80; the pair pass 80): without force_max_registers every force kernel is
+    capped at what the block holds (8 registers a thread at a time), the pair pass at its own default below."""
     import warp_dem as wd
-    from warp_dem.kernels.forces import PAIR_PASS_REGISTERS, default_pair_pass_registers, make_force_kernels
+    from warp_dem.kernels.forces import (
+        PAIR_PASS_REGISTERS,
+        block_register_limit,
+        default_pair_pass_registers,
+        make_force_kernels,
+    )
 
-    assert default_pair_pass_registers(None) == default_pair_pass_registers(256) == PAIR_PASS_REGISTERS
+    assert block_register_limit(None) is None and block_register_limit(256) is None
+    assert block_register_limit(288) == 224 and block_register_limit(832) == 72 and block_register_limit(1024) == 64
+    assert default_pair_pass_registers(None) == default_pair_pass_registers(512) == PAIR_PASS_REGISTERS
     assert default_pair_pass_registers(832) == 72 and default_pair_pass_registers(1024) == 64
     for threads in range(32, 1025, 32):
-        cap = default_pair_pass_registers(threads)
-        assert cap * threads <= 65536 and cap % 8 == 0 and (cap == PAIR_PASS_REGISTERS or (cap + 8) * threads > 65536)
+        limit = block_register_limit(threads)
+        if limit is not None:
+            assert limit * threads <= 65536 and limit % 8 == 0 and (limit + 8) * threads > 65536
     key = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)).kernel_key()
-    kinds = (wd.model.WALL_RECT,)
-    assert kernel_registers(make_force_kernels(wp.float32, key, None, kinds, 1024)["contact"]) <= 64
+    kernels = make_force_kernels(wp.float32, key, None, (wd.model.WALL_RECT,), 1024)
+    for name in ("particle", "walls", "contact", "sum"):
+        assert kernel_registers(kernels[name]) <= 64, name

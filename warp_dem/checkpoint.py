@@ -46,7 +46,9 @@ from .materials import Material
 from .model import WallSpec
 
 FORMAT = "warp_dem-checkpoint"
-VERSION = 1
+#: Version 2: pair bridge states may be BRIDGE_CLEARED (2), which version-1 readers would take for a bridge.
+VERSION = 2
+READS_VERSIONS = (1, 2)  # a version-1 file holds bridge states 0 and 1 only, which mean the same here
 _META_KEY = "__meta__"
 _COHESION_TYPES = {"SJKR": SJKR, "EasoBridge": EasoBridge}
 _MODEL_HOST = ("radius_host", "mass_host", "material_host", "world_host", "initial_positions",
@@ -217,9 +219,9 @@ def read(path):
         raise CheckpointError(f"checkpoint {path!r} has a corrupt header ({exc})") from None
     if header.get("format") != FORMAT:
         raise CheckpointError(f"{path!r} is not a warp_dem checkpoint (format {header.get('format')!r})")
-    if header.get("version") != VERSION:
+    if header.get("version") not in READS_VERSIONS:
         raise CheckpointError(f"checkpoint {path!r} has format version {header.get('version')!r}; this warp_dem "
-                              f"reads version {VERSION} only")
+                              f"reads versions {', '.join(map(str, READS_VERSIONS))}")
     manifest = header.get("manifest", {})
     if set(manifest) != set(arrays):
         missing = sorted(set(manifest) - set(arrays))

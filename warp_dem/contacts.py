@@ -2,7 +2,7 @@
 
 Every pair (i, j) is stored twice, once in each particle's list (sorted by neighbour index),
 so the force kernel gathers without atomics. History arrays exist only for enabled terms:
-the rolling spring only with rolling resistance, bridge flags only with the Easo bridge
+the rolling spring only with rolling resistance, bridge states only with the Easo bridge
 (otherwise they are one-element placeholders the kernels never touch).
 """
 

@@ -41,7 +41,7 @@ from .kernels.detection import (
     STATUS_WALL_OVERFLOW,
     make_detection_kernels,
 )
-from .kernels.forces import make_force_kernels
+from .kernels.forces import block_register_limit, make_force_kernels
 from .kernels.integrate import make_integrators
 from .laws import ContactLaw, EasoBridge, bridge_volume, rupture_distance
 from .model import NUMPY_TYPES, Model
@@ -135,9 +135,10 @@ class Simulator:
         force_max_registers: Registers per thread the force kernels may use on CUDA, an integer in
             [32, 255], or None (default: the compiler's choice, 77 for the ELB + rolling gather, except
             the slot modes' pair pass in float32, capped at 80: it carries the wall contacts and would
-            take 86, leaving a third fewer warps resident; above 819 threads a block that cap is lowered to
-            what the block holds, 64 at 1024). A lower cap lets more warps run at once but
-            may spill to local memory (H200, ELB at 1M particles, block 64: 72 registers 2% slower, 64
+            take 86, leaving a third fewer warps resident; above 256 threads a block every force kernel is
+            capped at what the block holds, 64 registers at 1024, or it might not launch). A lower cap lets
+            more warps run at once but may spill to local memory (H200, ELB at 1M particles, block 64: 72
+            registers 2% slower, 64
             registers 11% slower; before the walls left the gather, at 102 registers, 80 was 5% faster
             on an H100); the arithmetic, and so every bit of the results, is unchanged.
         health_interval: Steps between device health checks (non-finite state, overlaps,
@@ -340,8 +341,9 @@ class Simulator:
         self.pair_scan = ExclusiveScan(n * LIST_ROWS, dev)
 
         key = law.kernel_key()
-        self._force_kernels = make_force_kernels(scalar, key, self.force_max_registers, model.wall_kinds,
-                                                 self.force_block_dim)
+        # The block size shapes the kernels only where it limits their registers (above 256 threads).
+        block = self.force_block_dim if block_register_limit(self.force_block_dim) is not None else None
+        self._force_kernels = make_force_kernels(scalar, key, self.force_max_registers, model.wall_kinds, block)
         self._list_kernel, self._finish_lists, self._carry_kernel, self._wall_kernel = make_detection_kernels(
             scalar, key, model.wall_kinds)
         self._kick_drift, self._kick = make_integrators(scalar)

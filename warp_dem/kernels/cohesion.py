@@ -13,8 +13,8 @@ from .terms import make_terms
 NO_CAP = 1.0e30
 
 #: Pair bridge states (``ContactBuffers.bridge``): none, alive, and none with the springs already zeroed
-#: (the pair was apart and unbridged at its last evaluation, which then skips rewriting them). Wall slots
-#: use none and alive only. Without ELB there is no bridge state.
+#: (the pair was apart and unbridged at an evaluation, which zeroed them; the next ones skip rewriting
+#: them while it stays apart). Wall slots use none and alive only. Without ELB there is no bridge state.
 BRIDGE_NONE = 0
 BRIDGE_ALIVE = 1
 BRIDGE_CLEARED = 2

@@ -14,7 +14,7 @@ import functools
 import warp as wp
 
 from ..model import PAIR_BETA, PAIR_COLUMNS, PAIR_E, PAIR_G, PAIR_MU, PAIR_MU_R, WALL_KINDS, vec3_type
-from .cohesion import BRIDGE_ALIVE, BRIDGE_CLEARED, make_cohesion
+from .cohesion import BRIDGE_ALIVE, BRIDGE_CLEARED, BRIDGE_NONE, make_cohesion
 from .detection import list_slot
 from .integrate import STEP_KERNEL, make_drift, make_kick
 from .terms import make_terms
@@ -26,30 +26,35 @@ from .walls import make_wall_geometry
 #: the flowing drawdown's step 51.3 -> 47.0 us, 906 -> 696 us at 1M (benchmarks/RESULTS.md, session 7).
 PAIR_PASS_REGISTERS = 80
 
-#: Slot modes: a slot flag (after touch = 1, bridged across a gap = 2) saying the pair term was skipped
-#: (apart, unbridged): the slot's force and torque were not written and the sum pass leaves them out.
-SLOT_SKIPPED = 4
-
 
 def make_force_kernel(scalar, law_key: tuple):
     """The per-particle force kernel for a scalar type and a :meth:`ContactLaw.kernel_key`."""
     return make_force_kernels(scalar, law_key, None)["particle"]
 
 
+def block_register_limit(block_dim=None):
+    """Registers a thread may use for a block of ``block_dim`` threads (None: Warp's 256) to launch: CUDA's
+    65,536 a block, allocated 8 a thread at a time (None where 255, a thread's most, fits: up to 256
+    threads). The force kernels take 77-96 uncapped, so above 819 threads they need the cap to launch."""
+    threads = 256 if block_dim is None else int(block_dim)
+    limit = 65536 // threads // 8 * 8
+    return None if limit >= 255 else limit
+
+
 def default_pair_pass_registers(block_dim=None) -> int:
     """The slot modes' pair-pass cap in float32 without ``force_max_registers``: :data:`PAIR_PASS_REGISTERS`,
-    lowered to what a block of ``block_dim`` threads (None: Warp's 256) can hold, 65,536 registers a block
-    allocated 8 a thread at a time (above 819 threads 80 would not launch)."""
-    threads = 256 if block_dim is None else int(block_dim)
-    return min(PAIR_PASS_REGISTERS, 65536 // threads // 8 * 8)
+    lowered to :func:`block_register_limit` for large blocks (64 at 1024 threads)."""
+    limit = block_register_limit(block_dim)
+    return PAIR_PASS_REGISTERS if limit is None else min(PAIR_PASS_REGISTERS, limit)
 
 
 @functools.cache
 def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WALL_KINDS, block_dim=None):
     """Build the force kernels for a scalar type and a :meth:`ContactLaw.kernel_key`; ``max_registers``
-    caps the registers per thread of the four force kernels on CUDA (None: the compiler's choice, except
-    :func:`default_pair_pass_registers` for the slot modes' pair pass in float32, which depends on the
-    launch's ``block_dim``); ``wall_kinds``: the wall kinds to compile (:attr:`Model.wall_kinds`).
+    caps the registers per thread of the four force kernels on CUDA (None: the compiler's choice up to
+    what a block of ``block_dim`` threads holds, :func:`block_register_limit`, and for the slot modes' pair
+    pass in float32 :func:`default_pair_pass_registers`); ``wall_kinds``: the wall kinds to compile
+    (:attr:`Model.wall_kinds`).
 
     Returns a dict: ``walls`` (the particle and balanced modes' wall pass over the particles at a wall);
     ``wall_list`` (lists and flags those particles after each rebuild, in every mode); ``particle`` (one
@@ -69,8 +74,11 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
     has_bridges = kind == "elb"
     zero = scalar(0.0)
     zero3 = vec3(zero, zero, zero)
+    compiler_choice = max_registers is None
+    if compiler_choice:
+        max_registers = block_register_limit(block_dim)
     pair_pass_registers = max_registers
-    if max_registers is None and scalar == wp.float32:
+    if compiler_choice and scalar == wp.float32:
         pair_pass_registers = default_pair_pass_registers(block_dim)
 
     @wp.func
@@ -117,10 +125,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         """Contact ``c`` of particle ``i``, evaluated in the canonical order (a = min, b = max); history updated
         in slot ``c`` and, if ``mirror`` >= 0, in the neighbour's slot of the same pair (the copies stay equal).
 
-        Returns (force on i, torque on i, torque on the neighbour, touching 0/1, bridged across a gap 0/1,
-        skipped 0/1); the force on the neighbour is minus the force on i. ``skipped`` = 1: the pair is apart
-        and unbridged, the force and torques are signed zeros and adding them to a sum that started at +0
-        changes no bit (a sum of floats is -0 only if every term is), so the caller may leave them out.
+        Returns (force on i, torque on i, torque on the neighbour, touching 0/1, bridged across a gap 0/1);
+        the force on the neighbour is minus the force on i.
         """
         j = contact_neighbor[c]
         a = wp.min(i, j)
@@ -140,8 +146,9 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
             # Listed but apart and without a bridge (half the list: the skin and the bridges' reach): no
             # force, the springs restart from zero. The values below are those of the full evaluation with
             # these inputs, signed zeros included, without its loads and arithmetic. With bridge state the
-            # springs are zeroed once, at the first step apart (state BRIDGE_CLEARED after it), not rewritten
-            # every step: an apart slot then costs no stores.
+            # springs are zeroed at the first evaluation apart without a bridge (state BRIDGE_CLEARED after
+            # it) and not rewritten while the pair stays apart: the particle mode's apart slot costs no
+            # stores then (a 64-world batch 4% faster on an H200, benchmarks/RESULTS.md, session 8).
             if bridge_old != BRIDGE_CLEARED:
                 contact_spring[c] = zero3
                 if wp.static(rolling):
@@ -158,8 +165,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
             torque_a_apart = wp.cross(l_a * n, zero3) + zero3
             torque_b_apart = wp.cross(l_b * n, zero3) - zero3
             if i == a:
-                return f_apart, torque_a_apart, torque_b_apart, 0, 0, 1
-            return -f_apart, torque_b_apart, torque_a_apart, 0, 0, 1
+                return f_apart, torque_a_apart, torque_b_apart, 0, 0
+            return -f_apart, torque_b_apart, torque_a_apart, 0, 0
         w_a = w_in[a]
         w_b = w_in[b]
         v_rel = v_in[a] - v_in[b] + wp.cross(w_a, l_a * n) + wp.cross(w_b, l_b * n)
@@ -214,9 +221,9 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         torque_a = wp.cross(l_a * n, f_t) + m_roll
         torque_b = wp.cross(l_b * n, f_t) - m_roll
         if i == a:
-            return f_a, torque_a, torque_b, touching, bridged, 0
+            return f_a, torque_a, torque_b, touching, bridged
         # -f_a: x + (-y) is x - y bit for bit, so summing this equals subtracting f_a.
-        return -f_a, torque_b, torque_a, touching, bridged, 0
+        return -f_a, torque_b, torque_a, touching, bridged
 
     @wp.kernel(**STEP_KERNEL)
     def list_wall_particles(wall_slots: wp.int32, wall_slot_wall: wp.array(dtype=wp.int32),
@@ -270,9 +277,9 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
                 if wp.static(rolling):
                     wall_roll[slot] = zero3
                 if wp.static(has_bridges):
-                    if wall_bridge[slot] == 1:
+                    if wall_bridge[slot] == BRIDGE_ALIVE:
                         wp.atomic_add(bridge_events, 1, 1)
-                    wall_bridge[slot] = 0
+                    wall_bridge[slot] = BRIDGE_NONE
                 continue
             delta = r_i - dist
             l_i = r_i - scalar(0.5) * delta
@@ -463,7 +470,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
 
         start = contact_offset[i]
         for c in range(start, start + contact_count[i]):
-            f_i, t_i, _t_j, touched, across, _skipped = pair_term(
+            f_i, t_i, _t_j, touched, across = pair_term(
                 i, c, -1, strength, cap_factor, viscosity, dt, particle_radius, particle_mass, particle_material,
                 particle_liquid, particle_theta, pair_table, material_count, x_in, v_in, w_in, contact_neighbor,
                 contact_spring, contact_roll, contact_bridge, bridge_events)
@@ -560,16 +567,12 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         if i < 0:
             return
         strength = world_strength[particle_world[i]]
-        f_i, t_i, t_j, touched, across, skipped = pair_term(
+        # Apart slots store their signed zeros too: leaving them out (a flag the sum pass tested first) made
+        # the sum pass slower, its loads waiting on the flag (H200, session 8: 16.0 against 14.3 us).
+        f_i, t_i, t_j, touched, across = pair_term(
             i, c, mirror, strength, cap_factor, viscosity, dt, particle_radius, particle_mass, particle_material,
             particle_liquid, particle_theta, pair_table, material_count, x_in, v_in, w_in, contact_neighbor,
             contact_spring, contact_roll, contact_bridge, bridge_events)
-        if skipped != 0:
-            # Apart and unbridged: no force to store (24 B a slot each way), only the flag the sum pass skips.
-            slot_flags[c] = SLOT_SKIPPED
-            if mirror >= 0:
-                slot_flags[mirror] = SLOT_SKIPPED
-            return
         flags = touched | (across << 1)
         slot_force[c] = f_i
         slot_torque[c] = t_i
@@ -643,15 +646,14 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         force_sum = zero
         start = contact_offset[i]
         for c in range(start, start + contact_count[i]):
+            f_i = slot_force[c]
+            force += f_i
+            torque += slot_torque[c]
             flags = slot_flags[c]
-            if flags != SLOT_SKIPPED:
-                f_i = slot_force[c]
-                force += f_i
-                torque += slot_torque[c]
-                bridged += flags >> 1
-                if (flags & 1) != 0:
-                    touching += 1
-                    force_sum += wp.length(f_i)
+            bridged += flags >> 1
+            if (flags & 1) != 0:
+                touching += 1
+                force_sum += wp.length(f_i)
         store_particle(i, force, torque, touching, bridged, force_sum, force_out, torque_out, touch_count_out,
                        bridge_count_out, force_sum_out)
         if kick != 0:
