@@ -311,6 +311,20 @@ S)
   step 200 $BD --json "$OUT/bd64_now.json" > "$OUT/log_bd64.txt"; grep "t = \|x64: run" "$OUT/log_bd64.txt" | tail -4
   step 200 $OLD $BD --json "$OUT/bd64_old.json" > "$OUT/log_bd64_old.txt"; grep "t = \|x64: run" "$OUT/log_bd64_old.txt" | tail -4
   ;;
+T)
+  # Session 8, after R and S: the slot modes store their apart slots' zeros again (R: leaving them out made the
+  # sum pass slower), the bridge state BRIDGE_CLEARED kept (S: the batch 4% faster), against .device/old_tree
+  # (05f6faf). The older tree first this time (R ran it second), then the step while the gate still moves.
+  OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
+  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --skin 7.5e-4"
+  step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck" > "$OUT/log_check.txt"; tail -1 "$OUT/log_check.txt"
+  step 55 $OLD $PROF --json "$OUT/profile_dd_old.json" > "$OUT/log_prof_old.txt"; head -8 "$OUT/log_prof_old.txt"
+  step 55 $PROF --json "$OUT/profile_dd_now.json" > "$OUT/log_prof.txt"; head -8 "$OUT/log_prof.txt"
+  step 60 $OLD $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper_old" > "$OUT/log_paper_old.txt"; tail -4 "$OUT/log_paper_old.txt"
+  step 50 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -4 "$OUT/log_paper.txt"
+  step 50 python benchmarks/profile_step.py --scene drawdown --preset paper --warmup 3000 --steps 1000 \
+      --json "$OUT/profile_dd_moving.json" > "$OUT/log_prof_moving.txt"; head -12 "$OUT/log_prof_moving.txt"
+  ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
   # gate opening, no early stop. Progress lines every 0.1 s simulated give the rate if the limit cuts it.
