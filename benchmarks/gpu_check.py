@@ -15,6 +15,11 @@ import warp_dem as wd
 from benchmarks.bench_engine import LAWS, settling_box
 
 
+def bitwise(a, b) -> bool:
+    """Same shape, dtype and bytes (np.array_equal takes -0.0 for +0.0)."""
+    return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
+
+
 def run(device, law_name, graphs, n=3000, steps=600, force_mode="particle", dt=1e-6, block_dim=None, skin=None,
         registers=None):
     model = settling_box(n, device, seed=1)
@@ -41,7 +46,7 @@ def fused_against_separate(law_name, force_mode, steps=400):
         sim.set_wall_velocity(0, (0.0, 0.0, 0.5))
         sim.step(steps)
         runs.append((sim.positions(), sim.velocities(), sim.wall_offset.numpy()))
-    return all(np.array_equal(a, b) for a, b in zip(*runs))
+    return all(bitwise(a, b) for a, b in zip(*runs))
 
 
 def main(argv=None):
@@ -65,7 +70,7 @@ def main(argv=None):
             continue
         xg, vg, rg, keg, errg = run("cuda:0", law, True)
         xp, vp, rp, kep, errp = run("cuda:0", law, False)
-        same = np.array_equal(xg, xp) and np.array_equal(vg, vp)
+        same = bitwise(xg, xp) and bitwise(vg, vp)
         # The force modes over many rebuilds inside the captured graph (the lists, owners and thread
         # order are rewritten in the conditional node): 6000 steps of 3 us, the column settling. The thin
         # skin (0.02 R) makes the bridges' column, which barely moves, rebuild too (~60 times; 1 at 0.2 R).
@@ -76,7 +81,7 @@ def main(argv=None):
                                        ("particle", 64, None), ("particle", 64, 64)):
             xc, vc, rc, _, err = run("cuda:0", law, True, force_mode=mode, block_dim=block, registers=registers,
                                      **long)
-            equal = np.array_equal(xr, xc) and np.array_equal(vr, vc) and rc == rr
+            equal = bitwise(xr, xc) and bitwise(vr, vc) and rc == rr
             modes &= equal
             errc += err
             print(f"{law:6s} force_mode {mode} (block {block or 256}, registers {registers}) == particle bitwise "

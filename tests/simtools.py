@@ -18,6 +18,12 @@ DEVICE = "cpu"
 RADIUS = 0.005  # [m], a 10 mm sphere like the study's coarse-grained bauxite
 
 
+def bitwise_equal(a, b) -> bool:
+    """Same shape, dtype and bytes: unlike ``np.array_equal`` it tells -0.0 from +0.0 (and compares NaNs)."""
+    a, b = np.asarray(a), np.asarray(b)
+    return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
+
+
 def material(**kw) -> wd.Material:
     """The study's particle material (Table 1) with overrides."""
     base = dict(density=2750.0, young_modulus=3e8, poisson_ratio=0.3, restitution=0.2, friction=0.5)

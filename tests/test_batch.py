@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+from simtools import bitwise_equal
 
 import warp_dem as wd
 from warp_dem import metrics
@@ -50,8 +51,8 @@ def _single(config, law):
 
 
 def _same(a, b):
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    return a.shape == b.shape and np.array_equal(a, b, equal_nan=True)
+    """Bit for bit after widening to float64 (exact: -0.0 stays -0.0, a NaN matches the same NaN)."""
+    return bitwise_equal(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64))
 
 
 def test_batch_layout_and_per_world_parameters(batch):
@@ -89,12 +90,12 @@ def test_world_equals_single_run_bitwise(batch, world):
     configs, laws = _scenes(b.configs[0].cache_dir)
     dd, x_single, info, series, summary = _single(configs[world], laws[world])
     start, stop = b.world_slices[world]
-    assert np.array_equal(x_built[start:stop], x_single)  # same packing, same relaxation
+    assert bitwise_equal(x_built[start:stop], x_single)  # same packing, same relaxation
     r = res[world]
     assert (r.info.reason, r.info.steps, r.info.time) == (info.reason, info.steps, info.time)
     assert r.info.peak_kinetic_energy == info.peak_kinetic_energy
-    assert np.array_equal(r.positions, dd.sim.positions())
-    assert np.array_equal(r.velocities, dd.sim.velocities())
+    assert bitwise_equal(r.positions, dd.sim.positions())
+    assert bitwise_equal(r.velocities, dd.sim.velocities())
     for key, value in series.items():
         assert _same(r.series[key], value), key
     for key, value in summary.items():
@@ -110,7 +111,7 @@ def test_batched_settling_equals_settling_alone(batch, tmp_path, world):
     dd = build_drawdown(configs[world], laws[world], device="cpu")
     assert not dd.from_cache
     start, stop = b.world_slices[world]
-    assert np.array_equal(x_built[start:stop], dd.sim.positions())
+    assert bitwise_equal(x_built[start:stop], dd.sim.positions())
     for key in ("time", "steps", "kinetic_energy", "peak_kinetic_energy", "converged", "upper_height"):
         assert b.settle_infos[world][key] == dd.settle_info[key], key
 

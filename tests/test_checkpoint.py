@@ -10,6 +10,7 @@ import zipfile
 
 import numpy as np
 import pytest
+from simtools import bitwise_equal
 
 import warp_dem as wd
 from warp_dem import checkpoint as ck
@@ -61,7 +62,7 @@ def assert_same_state(a, b):
     sa, sb = state_of(a), state_of(b)
     assert set(sa) == set(sb)
     for k in sa:
-        assert sa[k].shape == sb[k].shape and np.array_equal(sa[k], sb[k]), k
+        assert sa[k].shape == sb[k].shape and bitwise_equal(sa[k], sb[k]), k
     assert a.step_count == b.step_count
 
 
@@ -85,10 +86,10 @@ def test_resume_is_bitwise_identical(tmp_path, law):
     assert np.any(reference.contacts.spring.numpy() != 0)
     if law.has_bridges:
         assert reference.bridges_formed > 0
-    # np.array_equal, no tolerance: the same device, the same inputs, the same kernels.
+    # Byte for byte (signed zeros too), no tolerance: the same device, the same inputs, the same kernels.
     assert_same_state(reference, resumed)
     assert_same_state(reference, run)  # saving does not perturb the run
-    assert np.array_equal(reference.wall_offsets(), resumed.wall_offsets())
+    assert bitwise_equal(reference.wall_offsets(), resumed.wall_offsets())
 
 
 def test_load_state_into_existing_simulator_and_scene_mismatch(tmp_path):
@@ -147,7 +148,7 @@ def test_registered_recorder_and_objects_resume_bitwise(tmp_path):
     a, b = rec_ref.arrays(), rec2.arrays()
     assert len(a["time"]) == 40
     for k in a:
-        assert np.array_equal(a[k], b[k], equal_nan=True), k
+        assert bitwise_equal(a[k], b[k]), k
 
 
 def test_bad_files_are_refused_with_a_clear_message(tmp_path):
@@ -177,7 +178,7 @@ def test_bad_files_are_refused_with_a_clear_message(tmp_path):
     # Version 1 (bridge states 0 and 1 only, which mean the same in version 2) still loads.
     header["version"] = 1
     _write(tmp_path / "v1.npz", header, arrays)
-    assert np.array_equal(wd.Simulator.load(tmp_path / "v1.npz").positions(), wd.Simulator.load(path).positions())
+    assert bitwise_equal(wd.Simulator.load(tmp_path / "v1.npz").positions(), wd.Simulator.load(path).positions())
     np.savez(tmp_path / "foreign.npz", x=np.zeros(3))
     with pytest.raises(wd.CheckpointError, match="not a warp_dem checkpoint"):
         wd.Simulator.load(tmp_path / "foreign.npz")

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 import reference as ref
-from simtools import RADIUS, evaluate, material, pair_scene
+from simtools import RADIUS, bitwise_equal, evaluate, material, pair_scene
 
 import warp_dem as wd
 from warp_dem.kernels.cohesion import BRIDGE_ALIVE, BRIDGE_CLEARED, BRIDGE_NONE
@@ -141,13 +141,13 @@ def test_history_survives_rebuild():
     assert sim_a.rebuild_count == 1  # the large skin: no rebuild after the initial one
     assert sim_b.rebuild_count > 300
     assert np.abs(springs_a).max() > 1e-8  # the spring was loaded (a sheared contact)
-    assert np.array_equal(springs_a, springs_b)
-    assert np.array_equal(sim_a.positions(), sim_b.positions())
-    assert np.array_equal(sim_a.angular_velocities(), sim_b.angular_velocities())
+    assert bitwise_equal(springs_a, springs_b)
+    assert bitwise_equal(sim_a.positions(), sim_b.positions())
+    assert bitwise_equal(sim_a.angular_velocities(), sim_b.angular_velocities())
     # The spring value right before and after one forced rebuild, with no step between.
     before = sim_b.contacts.spring.numpy()[:2].copy()
     sim_b._rebuild()
-    assert np.array_equal(before, sim_b.contacts.spring.numpy()[:2])
+    assert bitwise_equal(before, sim_b.contacts.spring.numpy()[:2])
 
 
 def test_bridge_survives_rebuild():
@@ -162,7 +162,7 @@ def test_bridge_survives_rebuild():
         sim._rebuild()
         assert sim.live_bridges == 1
     f2, _ = evaluate(sim, x, rebuild=True)
-    assert np.array_equal(f1, f2)
+    assert bitwise_equal(f1, f2)
 
 
 def dense_packing(seed=4, n=150):
@@ -191,8 +191,8 @@ def test_capacity_overflow_grows():
     assert small.contacts.capacity > 4
     assert small.contacts.capacity >= int(small.contacts.count.numpy().sum())
     assert int(large.contacts.count.numpy().sum()) > 150  # a dense packing: far above the capacity of 4
-    assert np.array_equal(small.positions(), large.positions())
-    assert np.array_equal(small.velocities(), large.velocities())
+    assert bitwise_equal(small.positions(), large.positions())
+    assert bitwise_equal(small.velocities(), large.velocities())
     assert small.bridges_formed == large.bridges_formed > 0
 
 
@@ -224,8 +224,8 @@ def test_capacity_overflow_mid_run():
     final_need = int(large.contacts.count.numpy().sum())
     assert final_need > initial_need + 4  # the run really needed more than the initial capacity
     assert grown.contacts.capacity >= final_need
-    assert np.array_equal(grown.positions(), large.positions())
-    assert np.array_equal(grown.velocities(), large.velocities())
+    assert bitwise_equal(grown.positions(), large.positions())
+    assert bitwise_equal(grown.velocities(), large.velocities())
 
 
 def test_capacity_overflow_is_never_silent():
@@ -251,7 +251,7 @@ def test_worlds_do_not_interact():
     assert len(sim.contact_pairs()) == 0  # coincident centres, yet no pair
     sim.step(200)
     v = sim.velocities()
-    assert np.array_equal(v[0], v[1]) and np.array_equal(v[1], v[2])
+    assert bitwise_equal(v[0], v[1]) and bitwise_equal(v[1], v[2])
     assert np.all(np.isfinite(v)) and abs(v[0, 0] - 0.3) < 0.1  # no explosive overlap force
 
 
@@ -291,8 +291,8 @@ def test_world_in_batch_equals_world_alone():
     s = slice(counts[0], counts[0] + counts[1])
     assert touched > 0  # contacts (floor or pairs) acted during the run
     assert alone.rebuild_count > 1 and batch.rebuild_count > 1
-    assert np.array_equal(batch.positions()[s], alone.positions())
-    assert np.array_equal(batch.velocities()[s], alone.velocities())
+    assert bitwise_equal(batch.positions()[s], alone.positions())
+    assert bitwise_equal(batch.velocities()[s], alone.velocities())
 
 
 def test_bridge_reach_bound_covers_a_small_wet_particle_beside_a_large_dry_one():
@@ -341,7 +341,7 @@ def test_skin_changes_the_work_not_the_results():
     assert rebuilds[0] > rebuilds[1] > rebuilds[2] and listed[0] < listed[1] < listed[2]
     for sim in sims[1:]:
         for name in ("positions", "velocities", "angular_velocities", "forces", "torques"):
-            assert np.array_equal(getattr(sims[0], name)(), getattr(sim, name)()), name
+            assert bitwise_equal(getattr(sims[0], name)(), getattr(sim, name)()), name
         assert sim.bridges_formed == sims[0].bridges_formed and sim.bridges_ruptured == sims[0].bridges_ruptured
 
 

@@ -1,7 +1,7 @@
 """Same inputs on the same device give bit-identical results."""
 
 import numpy as np
-from simtools import material
+from simtools import bitwise_equal, material
 
 import warp_dem as wd
 
@@ -37,6 +37,6 @@ def test_two_runs_bit_identical():
     b = run_once()
     assert a.bridges_formed > 50 and a.rebuild_count > 1  # a run with contacts, bridges and rebuilds
     for name in ("positions", "velocities", "angular_velocities", "forces", "torques"):
-        assert np.array_equal(getattr(a, name)(), getattr(b, name)()), name
+        assert bitwise_equal(getattr(a, name)(), getattr(b, name)()), name
     assert a.bridges_formed == b.bridges_formed and a.bridges_ruptured == b.bridges_ruptured
-    assert np.array_equal(a.contacts.spring.numpy(), b.contacts.spring.numpy())
+    assert bitwise_equal(a.contacts.spring.numpy(), b.contacts.spring.numpy())

@@ -11,6 +11,7 @@ import uuid
 
 import numpy as np
 import pytest
+from simtools import bitwise_equal
 
 from warp_dem import sweep
 from warp_dem.sweep import Case, run_serial
@@ -129,7 +130,7 @@ def test_cluster_results_equal_one_process(tmp_path, capsys):
         assert b[case_id]["pid"] != os.getpid()  # computed in a worker process
         sa = sweep.ResultStore(tmp_path / "serial", lock=False).load_series(case_id)
         sb = sweep.ResultStore(tmp_path / "dask", lock=False).load_series(case_id)
-        assert sa.keys() == sb.keys() and all(np.array_equal(sa[k], sb[k]) for k in sa)
+        assert sa.keys() == sb.keys() and all(bitwise_equal(sa[k], sb[k]) for k in sa)
     failed = [r for r in b.values() if r["status"] == "failed"]
     assert len(failed) == 1 and "SimulationUnstable" in failed[0]["error"]
     drop = {"elapsed_s", "finished_at"}

@@ -9,6 +9,7 @@ bridges, and a checkpoint round trip.
 import numpy as np
 import pytest
 import warp as wp
+from simtools import bitwise_equal
 from test_determinism import settling_box
 
 import warp_dem as wd
@@ -32,9 +33,9 @@ def assert_order_is_current(sim):
 
 def assert_same(a, b):
     for name in FIELDS:
-        assert np.array_equal(getattr(a, name)(), getattr(b, name)()), name
+        assert bitwise_equal(getattr(a, name)(), getattr(b, name)()), name
     for name in ("touch_count", "bridge_count", "force_sum"):
-        assert np.array_equal(getattr(a, name).numpy(), getattr(b, name).numpy()), name
+        assert bitwise_equal(getattr(a, name).numpy(), getattr(b, name).numpy()), name
     assert a.rebuild_count == b.rebuild_count and a.bridges_formed == b.bridges_formed
     assert a.bridges_ruptured == b.bridges_ruptured
 
@@ -407,7 +408,7 @@ def test_history_restarts_after_separation(law, mode):
     f_again, t_again = evaluate(sim, *state, rebuild=False)
     fresh = new_sim()
     f_first, t_first = evaluate(fresh, *state, rebuild=False)
-    assert np.array_equal(f_again, f_first) and np.array_equal(t_again, t_first)
-    assert np.array_equal(c.spring.numpy()[:2], fresh.contacts.spring.numpy()[:2])
-    assert np.array_equal(c.roll.numpy()[:2], fresh.contacts.roll.numpy()[:2])
+    assert bitwise_equal(f_again, f_first) and bitwise_equal(t_again, t_first)
+    assert bitwise_equal(c.spring.numpy()[:2], fresh.contacts.spring.numpy()[:2])
+    assert bitwise_equal(c.roll.numpy()[:2], fresh.contacts.roll.numpy()[:2])
     assert sim.bridges_formed == fresh.bridges_formed + 1 if law.has_bridges else sim.bridges_formed == 0

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 import reference as ref
-from simtools import RADIUS, contact_duration, material, plane_scene, run_impact
+from simtools import RADIUS, bitwise_equal, contact_duration, material, plane_scene, run_impact
 
 import warp_dem as wd
 
@@ -40,8 +40,8 @@ def test_mesh_wall_equals_plane(case, wall):
     if wall == "rect":
         # Inside the rectangle the distance is the plane's dot product with the same unit normal (the
         # in-plane terms are multiplied by exact zeros): the same bits.
-        assert np.array_equal(mesh.velocities(), plane.velocities())
-        assert np.array_equal(mesh.positions(), plane.positions())
+        assert bitwise_equal(mesh.velocities(), plane.velocities())
+        assert bitwise_equal(mesh.positions(), plane.positions())
     # Inside a face the mesh distance is the projection onto the face plane, the same arithmetic
     # as the plane's signed distance (measured: bit-identical here). 1e-7 of the speed fails for
     # the float32 barycentric closest point (which tilted the normal: 2e-5 measured before the fix
@@ -204,5 +204,5 @@ def test_rectangle_wall_resumes_bitwise_from_a_checkpoint(tmp_path):
     assert b.model.walls[0].kind == wd.model.WALL_RECT
     for sim in (a, b):
         sim.step(30)
-    assert np.array_equal(a.velocities(), b.velocities())
-    assert np.array_equal(a.angular_velocities(), b.angular_velocities())
+    assert bitwise_equal(a.velocities(), b.velocities())
+    assert bitwise_equal(a.angular_velocities(), b.angular_velocities())
