@@ -325,6 +325,16 @@ T)
   step 50 python benchmarks/profile_step.py --scene drawdown --preset paper --warmup 3000 --steps 1000 \
       --json "$OUT/profile_dd_moving.json" > "$OUT/log_prof_moving.txt"; head -12 "$OUT/log_prof_moving.txt"
   ;;
+U)
+  # Session 8, last: the slot modes' sum pass without a branch in its loop (the touch count and force sum
+  # added branch-free, so that the next slot's loads can issue early; bitwise the same), against
+  # .device/old_tree (05f6faf): the drawdown step of both trees, the older one first and last.
+  OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
+  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --skin 7.5e-4"
+  step 50 $OLD $PROF --json "$OUT/profile_dd_old.json" > "$OUT/log_prof_old.txt"; head -6 "$OUT/log_prof_old.txt" | tail -4
+  step 35 $PROF --json "$OUT/profile_dd_now.json" > "$OUT/log_prof.txt"; head -6 "$OUT/log_prof.txt" | tail -4
+  step 35 $OLD $PROF --json "$OUT/profile_dd_old2.json" > "$OUT/log_prof_old2.txt"; head -6 "$OUT/log_prof_old2.txt" | tail -4
+  ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
   # gate opening, no early stop. Progress lines every 0.1 s simulated give the rate if the limit cuts it.
