@@ -326,9 +326,10 @@ T)
       --json "$OUT/profile_dd_moving.json" > "$OUT/log_prof_moving.txt"; head -12 "$OUT/log_prof_moving.txt"
   ;;
 U)
-  # Session 8, last: the slot modes' sum pass without a branch in its loop (the touch count and force sum
-  # added branch-free, so that the next slot's loads can issue early; bitwise the same), against
-  # .device/old_tree (05f6faf): the drawdown step of both trees, the older one first and last.
+  # Not yet run (session 8 had no device time left): the slot modes' sum pass without a branch in its loop
+  # (the touch count and force sum added branch-free, so that the next slot's loads can issue early;
+  # bitwise the same), on git branch sum-pass-branch-free: check it out, then time it against
+  # .device/old_tree (05f6faf or main): the drawdown step of both trees, the older one first and last.
   OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
   PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --skin 7.5e-4"
   step 50 $OLD $PROF --json "$OUT/profile_dd_old.json" > "$OUT/log_prof_old.txt"; head -6 "$OUT/log_prof_old.txt" | tail -4

@@ -651,11 +651,9 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
             torque += slot_torque[c]
             flags = slot_flags[c]
             bridged += flags >> 1
-            touched = flags & 1
-            touching += touched
-            # Without a branch, so that the next slot's loads can issue before this slot's sums: adding +0 to
-            # a sum that starts at +0 and adds lengths (>= +0) changes no bit.
-            force_sum += wp.where(touched != 0, wp.length(f_i), zero)
+            if (flags & 1) != 0:
+                touching += 1
+                force_sum += wp.length(f_i)
         store_particle(i, force, torque, touching, bridged, force_sum, force_out, torque_out, touch_count_out,
                        bridge_count_out, force_sum_out)
         if kick != 0:
