@@ -11,8 +11,9 @@ from ..model import vec3_type
 # in the gather or in the sum), and where the compiler fuses a multiply and an add into an FMA depends on
 # the code around it: on an H200 the same kick gave other bits in two kernels. Without contraction every
 # operation rounds once, wherever it runs, so the force modes and the fused step boundaries keep the bits
-# of separate launches.
-STEP_KERNEL = dict(module="unique", enable_backward=False, module_options={"fuse_fp": False})
+# of separate launches. Fast math stays off (Warp's default, pinned here): its approximate division and
+# square root and its flush of subnormals to zero would give other bits than the CPU's and the references'.
+STEP_KERNEL = dict(module="unique", enable_backward=False, module_options={"fuse_fp": False, "fast_math": False})
 
 
 @functools.cache
