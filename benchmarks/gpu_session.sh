@@ -335,6 +335,13 @@ U)
   step 50 $OLD $PROF --json "$OUT/profile_dd_old.json" > "$OUT/log_prof_old.txt"; head -6 "$OUT/log_prof_old.txt" | tail -4
   step 35 $PROF --json "$OUT/profile_dd_now.json" > "$OUT/log_prof.txt"; head -6 "$OUT/log_prof.txt" | tail -4
   step 35 $OLD $PROF --json "$OUT/profile_dd_old2.json" > "$OUT/log_prof_old2.txt"; head -6 "$OUT/log_prof_old2.txt" | tail -4
+  # Then the 64-world batch in the balanced mode, never timed at batch scale: the gather with each tile's
+  # threads regrouped by listed-pair count gained 14% on the single drawdown (H100 session 2), and the batch's
+  # packing is as polydisperse; against 118.4 s for "auto" (particle:64, call S).
+  BD="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.5 --skip-single"
+  for fm in balanced:64 balanced; do
+    step 150 $BD --force-mode $fm --json "$OUT/bd64_$fm.json" > "$OUT/log_bd64_$fm.txt"; grep "x64: run" "$OUT/log_bd64_$fm.txt"
+  done
   ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
