@@ -340,7 +340,7 @@ U)
   # packing is as polydisperse; against 118.4 s for "auto" (particle:64, call S).
   BD="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.5 --skip-single"
   for fm in balanced:64 balanced; do
-    step 150 $BD --force-mode $fm --json "$OUT/bd64_$fm.json" > "$OUT/log_bd64_$fm.txt"; grep "x64: run" "$OUT/log_bd64_$fm.txt"
+    f=${fm/:/_}; step 150 $BD --force-mode $fm --json "$OUT/bd64_$f.json" > "$OUT/log_bd64_$f.txt"; grep "x64: run" "$OUT/log_bd64_$f.txt"
   done
   ;;
 J)
