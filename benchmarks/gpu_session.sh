@@ -45,6 +45,12 @@ step() {
   echo "== $(date +%T) $* (limit ${limit}s)"; timeout "$limit" "$@" 2>&1 | grep -v '^Module\|^Warp'
 }
 STUDY="python examples/drawdown_study.py run --device cuda:0"
+# Shared by the parts that compare trees: the older tree carried in .device/old_tree; the flowing drawdown's
+# step with the gate stopped (the skin pinned at 0.2 R so that every tree runs the same lists; the scene's
+# force mode); the 64-world batch to 0.5 s.
+OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
+PROF_STOPPED="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --skin 7.5e-4"
+BD64="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.5 --skip-single"
 # Untimed runs of a part go side by side under CUDA MPS when the machine has it (a 27,000-particle
 # batch leaves most of the GPU idle; MPS lets the kernels of several processes overlap), else in turn.
 MPS=0
@@ -204,7 +210,7 @@ L)
   # (.device/old_tree), f171772 (.device/sep_tree: separate pass in every mode) and this one.
   # The skin is pinned at 0.2 R (7.5e-4 m for the paper preset's mean radius; profile_step prints the ratio):
   # the older trees do not know DrawdownConfig.skin_factor and would run at 0.2 R against this tree's 0.6 R.
-  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --force-mode contact --skin 7.5e-4"
+  PROF="$PROF_STOPPED --force-mode contact"
   BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200 --no-reference --force-modes contact,particle:64"
   step 70 $PROF --json "$OUT/profile_dd_now.json"
   step 45 env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD $PROF --json "$OUT/profile_dd_1856b4c.json"
@@ -225,7 +231,7 @@ N)
   PROFB="python benchmarks/profile_step.py --scene drawdown --preset paper --worlds 64 --warmup 3000 --steps 500"
   step 75 $PROFB --force-mode contact --json "$OUT/profile_batch64_contact.json"
   step 75 $PROFB --force-mode particle --force-block-dim 64 --json "$OUT/profile_batch64_particle64.json"
-  BD="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.5 --skip-single"
+  BD=$BD64
   step 190 $BD --force-mode particle:64 --json "$OUT/bench_drawdown64_0.5s_particle64.json"
   step 190 $BD --json "$OUT/bench_drawdown64_0.5s_contact.json"
   ;;
@@ -235,8 +241,7 @@ O)
   # (every mode bitwise), then the flowing drawdown (gate stopped, skin pinned at 0.2 R as in L) and the box
   # of both trees, the paper-scale case end to end, and the 64-world batch's kernel times (each step's
   # output also in a log of its own, so that a step cut by its limit still tells where it was).
-  OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
-  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --force-mode contact --skin 7.5e-4"
+  PROF="$PROF_STOPPED --force-mode contact"
   BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200 --no-reference --force-modes contact,pair,particle:64"
   step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck" > "$OUT/log_check.txt"; tail -5 "$OUT/log_check.txt"
   step 70 $PROF --json "$OUT/profile_dd_now.json" > "$OUT/log_prof.txt"; head -9 "$OUT/log_prof.txt"
@@ -253,8 +258,7 @@ P)
   # pass); the contact kernel capped at 80 registers (86 without: 2 blocks of 256 per multiprocessor
   # instead of 3); then the 64-world batch's step in the particle mode at block 64 and in the contact mode,
   # to choose the batch's force mode.
-  OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
-  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --force-mode contact --skin 7.5e-4"
+  PROF="$PROF_STOPPED --force-mode contact"
   BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200 --no-reference --force-modes contact,contact::80,particle:64"
   PROFB="python benchmarks/profile_step.py --scene drawdown --preset paper --worlds 64 --warmup 1500 --steps 200"
   step 60 $PROF --json "$OUT/profile_dd_now.json" > "$OUT/log_prof.txt"; head -8 "$OUT/log_prof.txt"
@@ -272,8 +276,7 @@ Q)
   # drawdown step and the box first, the paper-scale case end to end, then the 64-world batch's kernel
   # times in the mode "auto" picks for it (the particle mode at block 64; call P's ran out of time on a
   # fresh machine: the limits here allow for the settling and the builds), then the batch to 0.5 s.
-  OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
-  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --skin 7.5e-4"
+  PROF=$PROF_STOPPED
   step 60 $PROF --json "$OUT/profile_dd_now.json" > "$OUT/log_prof.txt"; head -8 "$OUT/log_prof.txt"
   step 55 $OLD $PROF --force-mode contact --json "$OUT/profile_dd_old.json" > "$OUT/log_prof_old.txt"; head -8 "$OUT/log_prof_old.txt"
   step 40 python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200 --force-modes contact,particle:64 \
@@ -290,8 +293,7 @@ R)
   # tree, never timed as a whole: part Q did not run). Both trees in one call: the GPU check (every mode
   # bitwise), the drawdown step (gate stopped; "auto" runs the contact mode at 27,000), the box at 27,000
   # and 1M in the two modes "auto" picks between, and the paper-scale case end to end.
-  OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
-  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --skin 7.5e-4"
+  PROF=$PROF_STOPPED
   BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200 --no-reference --force-modes contact,particle:64"
   step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck" > "$OUT/log_check.txt"; tail -3 "$OUT/log_check.txt"
   step 60 $PROF --json "$OUT/profile_dd_now.json" > "$OUT/log_prof.txt"; head -8 "$OUT/log_prof.txt"
@@ -304,8 +306,7 @@ R)
 S)
   # Session 8, after R (machine warm: packing and kernels cached): the 64-world batch, which "auto" runs in
   # the particle mode at block 64: its kernel times, then the batch to 0.5 s of both trees.
-  OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
-  BD="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.5 --skip-single"
+  BD=$BD64
   step 110 python benchmarks/profile_step.py --scene drawdown --preset paper --worlds 64 --warmup 2000 --steps 300 \
       --json "$OUT/profile_b64.json" > "$OUT/log_b64.txt"; grep -A8 "^drawdown" "$OUT/log_b64.txt"
   step 200 $BD --json "$OUT/bd64_now.json" > "$OUT/log_bd64.txt"; grep "t = \|x64: run" "$OUT/log_bd64.txt" | tail -4
@@ -315,8 +316,7 @@ T)
   # Session 8, after R and S: the slot modes store their apart slots' zeros again (R: leaving them out made the
   # sum pass slower), the bridge state BRIDGE_CLEARED kept (S: the batch 4% faster), against .device/old_tree
   # (05f6faf). The older tree first this time (R ran it second), then the step while the gate still moves.
-  OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
-  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --skin 7.5e-4"
+  PROF=$PROF_STOPPED
   step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck" > "$OUT/log_check.txt"; tail -1 "$OUT/log_check.txt"
   step 55 $OLD $PROF --json "$OUT/profile_dd_old.json" > "$OUT/log_prof_old.txt"; head -8 "$OUT/log_prof_old.txt"
   step 55 $PROF --json "$OUT/profile_dd_now.json" > "$OUT/log_prof.txt"; head -8 "$OUT/log_prof.txt"
@@ -330,15 +330,14 @@ U)
   # (the touch count and force sum added branch-free, so that the next slot's loads can issue early;
   # bitwise the same), on git branch sum-pass-branch-free: check it out, then time it against
   # .device/old_tree (05f6faf or main): the drawdown step of both trees, the older one first and last.
-  OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
-  PROF="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --skin 7.5e-4"
+  PROF=$PROF_STOPPED
   step 50 $OLD $PROF --json "$OUT/profile_dd_old.json" > "$OUT/log_prof_old.txt"; head -6 "$OUT/log_prof_old.txt" | tail -4
   step 35 $PROF --json "$OUT/profile_dd_now.json" > "$OUT/log_prof.txt"; head -6 "$OUT/log_prof.txt" | tail -4
   step 35 $OLD $PROF --json "$OUT/profile_dd_old2.json" > "$OUT/log_prof_old2.txt"; head -6 "$OUT/log_prof_old2.txt" | tail -4
   # Then the 64-world batch in the balanced mode, never timed at batch scale: the gather with each tile's
   # threads regrouped by listed-pair count gained 14% on the single drawdown (H100 session 2), and the batch's
   # packing is as polydisperse; against 118.4 s for "auto" (particle:64, call S).
-  BD="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.5 --skip-single"
+  BD=$BD64
   for fm in balanced:64 balanced; do
     f=${fm/:/_}; step 150 $BD --force-mode $fm --json "$OUT/bd64_$f.json" > "$OUT/log_bd64_$f.txt"; grep "x64: run" "$OUT/log_bd64_$f.txt"
   done
