@@ -118,6 +118,37 @@ def test_exclusive_scan_matches_numpy(length):
         assert int(scan.total.numpy()[0]) == int(values.sum())
 
 
+def test_cell_list_copies_follow_the_bucket_order():
+    """The search reads the candidates' positions, radii, cells and worlds from copies in bucket order:
+    each entry must be its particle's (exactly: the copies are bitwise those of the particle arrays), each
+    bucket must hold only particles that hash to it, and every particle must appear once."""
+    import warp as wp
+
+    from warp_dem.kernels.cells import CellList
+
+    rng = np.random.default_rng(5)
+    n, cell = 500, 0.01
+    x = rng.uniform(-0.05, 0.05, (n, 3)).astype(np.float32)
+    r = rng.uniform(0.001, 0.004, n).astype(np.float32)
+    world = rng.integers(0, 3, n).astype(np.int32)
+    cells = CellList(n, cell, wp.float32, "cpu")
+    cells.build(wp.array(x, dtype=wp.vec3, device="cpu"), wp.array(world, dtype=wp.int32, device="cpu"),
+                wp.array(r, dtype=wp.float32, device="cpu"))
+    order = cells.sorted_index.numpy()
+    assert np.array_equal(np.sort(order), np.arange(n))
+    assert bitwise_equal(cells.sorted_x.numpy(), x[order])
+    assert bitwise_equal(cells.sorted_radius.numpy(), r[order])
+    assert np.array_equal(cells.sorted_world.numpy(), world[order])
+    coord = cells.sorted_coord.numpy()
+    assert np.array_equal(coord, np.floor(x[order] * np.float32(1.0 / cell)).astype(np.int32))
+    start, count = cells.bucket_start.numpy(), cells.bucket_count.numpy()
+    u32 = [np.asarray(v).astype(np.int64).astype(np.uint32) for v in (*coord.T, world[order])]
+    primes = [np.uint32(p) for p in (73856093, 19349663, 83492791, 2654435761)]  # cells.cell_hash
+    bucket = ((u32[0] * primes[0]) ^ (u32[1] * primes[1]) ^ (u32[2] * primes[2]) ^ (u32[3] * primes[3])) & cells.mask
+    q = np.arange(n)
+    assert np.all((start[bucket] <= q) & (q < start[bucket] + count[bucket]))
+
+
 def sliding_pair(rebuild_every_step, steps=300):
     """Two spheres pressed together and sheared (no gravity); optionally rebuilt every step."""
     mat = material(restitution=0.5, friction=0.5)

@@ -378,9 +378,9 @@ class Simulator:
         m, c = self.model, self.contacts
         n = m.particle_count
         cells = self.cells
-        cells.build(self.x, m.particle_world)
-        listing = [cells.coord, cells.bucket_start, cells.bucket_count, cells.sorted_index, cells.mask,
-                   self.x, m.particle_radius, m.particle_world, self.particle_liquid, self.particle_theta,
+        cells.build(self.x, m.particle_world, m.particle_radius)
+        listing = [cells.bucket_start, cells.bucket_count, cells.sorted_index, cells.sorted_x, cells.sorted_radius,
+                   cells.sorted_coord, cells.sorted_world, cells.mask, self.particle_liquid, self.particle_theta,
                    self._scalar(self.cap_factor), self._scalar(self.skin), self._scalar(self.max_reach_bound),
                    c.offset, c.count, c.neighbor, c.bridge]
         rows = [self._row_offset, c.capacity, self._row_count, c.scratch_neighbor]

@@ -34,6 +34,10 @@ def make_cell_kernels(scalar):
         c = wp.floor(value * inv_cell)
         return wp.int32(wp.clamp(c, scalar(-CELL_LIMIT), scalar(CELL_LIMIT)))
 
+    @wp.func
+    def cell_of_point(p: vec3, inv_cell: scalar) -> wp.vec3i:
+        return wp.vec3i(cell_coord(p[0], inv_cell), cell_coord(p[1], inv_cell), cell_coord(p[2], inv_cell))
+
     @wp.kernel(module="unique", enable_backward=False)
     def assign_cells(
         x_in: wp.array(dtype=vec3),
@@ -41,27 +45,38 @@ def make_cell_kernels(scalar):
         inv_cell: scalar,
         mask: wp.int32,
         cell_of_out: wp.array(dtype=wp.int32),
-        coord_out: wp.array(dtype=wp.vec3i),
         bucket_count: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
-        p = x_in[i]
-        c = wp.vec3i(cell_coord(p[0], inv_cell), cell_coord(p[1], inv_cell), cell_coord(p[2], inv_cell))
+        c = cell_of_point(x_in[i], inv_cell)
         h = cell_hash(c[0], c[1], c[2], particle_world[i], mask)
-        coord_out[i] = c
         cell_of_out[i] = h
         wp.atomic_add(bucket_count, h, 1)
 
     @wp.kernel(module="unique", enable_backward=False)
     def scatter_cells(
+        x_in: wp.array(dtype=vec3),
+        particle_radius: wp.array(dtype=scalar),
+        particle_world: wp.array(dtype=wp.int32),
+        inv_cell: scalar,
         cell_of: wp.array(dtype=wp.int32),
         bucket_start: wp.array(dtype=wp.int32),
         bucket_fill: wp.array(dtype=wp.int32),
         sorted_out: wp.array(dtype=wp.int32),
+        sorted_x_out: wp.array(dtype=vec3),
+        sorted_radius_out: wp.array(dtype=scalar),
+        sorted_coord_out: wp.array(dtype=wp.vec3i),
+        sorted_world_out: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
         h = cell_of[i]
-        sorted_out[bucket_start[h] + wp.atomic_add(bucket_fill, h, 1)] = i
+        slot = bucket_start[h] + wp.atomic_add(bucket_fill, h, 1)
+        p = x_in[i]
+        sorted_out[slot] = i
+        sorted_x_out[slot] = p
+        sorted_radius_out[slot] = particle_radius[i]
+        sorted_coord_out[slot] = cell_of_point(p, inv_cell)
+        sorted_world_out[slot] = particle_world[i]
 
     return assign_cells, scatter_cells
 
@@ -133,10 +148,17 @@ class ExclusiveScan:
 class CellList:
     """Particles bucketed by hashed cell of edge ``cell_size`` [m], per world.
 
+    The neighbour search reads a bucket's candidates in bucket order, so the positions, radii, cells and
+    worlds it tests are copied into that order too: one contiguous load each per candidate instead of a
+    chain through ``sorted_index`` (the search is bound by the latency of its loads).
+
     Attributes:
         bucket_start, bucket_count: Start and length of each bucket in ``sorted_index``.
         sorted_index: Particle indices ordered by bucket, shape [N].
-        coord: Integer cell coordinates of each particle, shape [N] vec3i.
+        sorted_x: Positions [m] in that order, shape [N] vec3.
+        sorted_radius: Radii [m] in that order, shape [N].
+        sorted_coord: Integer cell coordinates in that order, shape [N] vec3i.
+        sorted_world: World indices in that order, shape [N].
         mask: Table size - 1 (the size is a power of two >= 2N).
     """
 
@@ -148,21 +170,28 @@ class CellList:
         self.scalar = scalar
         self.device = device
         self.cell_of = wp.zeros(n, dtype=wp.int32, device=device)
-        self.coord = wp.zeros(n, dtype=wp.vec3i, device=device)
         self.bucket_count = wp.zeros(size, dtype=wp.int32, device=device)
         self.bucket_fill = wp.zeros(size, dtype=wp.int32, device=device)
         self.bucket_start = wp.zeros(size, dtype=wp.int32, device=device)
         self.sorted_index = wp.zeros(n, dtype=wp.int32, device=device)
+        self.sorted_x = wp.zeros(n, dtype=vec3_type(scalar), device=device)
+        self.sorted_radius = wp.zeros(n, dtype=scalar, device=device)
+        self.sorted_coord = wp.zeros(n, dtype=wp.vec3i, device=device)
+        self.sorted_world = wp.zeros(n, dtype=wp.int32, device=device)
         self._scan = ExclusiveScan(size, device)
         self._assign, self._scatter = make_cell_kernels(scalar)
 
-    def build(self, x, particle_world):
-        """Bucket the particles at positions ``x`` (device work only, capturable)."""
+    def build(self, x, particle_world, particle_radius):
+        """Bucket the particles at positions ``x`` [m] (shape [N]) with their worlds and radii [m] (device
+        work only, capturable)."""
         n = x.shape[0]
+        inv_cell = self.scalar(1.0 / self.cell_size)
         self.bucket_count.zero_()
         self.bucket_fill.zero_()
-        wp.launch(self._assign, n, inputs=[x, particle_world, self.scalar(1.0 / self.cell_size), self.mask,
-                                           self.cell_of, self.coord, self.bucket_count], device=self.device)
+        wp.launch(self._assign, n, inputs=[x, particle_world, inv_cell, self.mask, self.cell_of, self.bucket_count],
+                  device=self.device)
         self._scan(self.bucket_count, self.bucket_start)
-        wp.launch(self._scatter, n, inputs=[self.cell_of, self.bucket_start, self.bucket_fill, self.sorted_index],
+        wp.launch(self._scatter, n, inputs=[x, particle_radius, particle_world, inv_cell, self.cell_of,
+                                            self.bucket_start, self.bucket_fill, self.sorted_index, self.sorted_x,
+                                            self.sorted_radius, self.sorted_coord, self.sorted_world],
                   device=self.device)

@@ -63,16 +63,21 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS):
         return old_bridge[slot] == BRIDGE_ALIVE
 
     @wp.func
-    def within_cutoff(x_in: wp.array(dtype=vec3), particle_radius: wp.array(dtype=scalar),
+    def within_cutoff(i: int, j: int, x_i: vec3, x_j: vec3, r_i: scalar, r_j: scalar,
                       particle_liquid: wp.array(dtype=scalar), particle_theta: wp.array(dtype=scalar),
-                      i: int, j: int, cap_factor: scalar, skin: scalar, max_reach: scalar,
+                      cap_factor: scalar, skin: scalar, max_reach: scalar,
                       old_offset: wp.array(dtype=wp.int32), old_count: wp.array(dtype=wp.int32),
                       old_neighbor: wp.array(dtype=wp.int32), old_bridge: wp.array(dtype=wp.int32)) -> bool:
+        # The pair's lower index a first in every operation, so that i and j decide alike, bit for bit.
         a = wp.min(i, j)
         b = wp.max(i, j)
-        r_a = particle_radius[a]
-        r_b = particle_radius[b]
-        d = wp.length(x_in[b] - x_in[a])
+        r_a = r_i
+        r_b = r_j
+        d = wp.length(x_j - x_i)
+        if j < i:
+            r_a = r_j
+            r_b = r_i
+            d = wp.length(x_i - x_j)
         if d < r_a + r_b + zero + skin:
             return True
         if not wp.static(has_bridges):
@@ -102,16 +107,16 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS):
 
     @wp.kernel(module="unique", enable_backward=False)
     def list_neighbors(
-        # Cells:
-        cell_coord: wp.array(dtype=wp.vec3i),
+        # Cells (the bucket-ordered copies: see CellList):
         bucket_start: wp.array(dtype=wp.int32),
         bucket_count: wp.array(dtype=wp.int32),
         sorted_index: wp.array(dtype=wp.int32),
+        sorted_x: wp.array(dtype=vec3),
+        sorted_radius: wp.array(dtype=scalar),
+        sorted_coord: wp.array(dtype=wp.vec3i),
+        sorted_world: wp.array(dtype=wp.int32),
         mask: wp.int32,
         # Model:
-        x_in: wp.array(dtype=vec3),
-        particle_radius: wp.array(dtype=scalar),
-        particle_world: wp.array(dtype=wp.int32),
         particle_liquid: wp.array(dtype=scalar),
         particle_theta: wp.array(dtype=scalar),
         cap_factor: scalar,
@@ -131,24 +136,31 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS):
         neighbor_out: wp.array(dtype=wp.int32),
     ):
         """Count (fill = 0) or write (fill = 1) the neighbours within cutoff + skin (the cutoff: contact, or
-        with a bridge in the old lists its rupture distance) that particle
-        ``t // LIST_ROWS`` has in row ``t % LIST_ROWS`` of its 27 surrounding cells (3 cells along x).
+        with a bridge in the old lists its rupture distance) that a particle has in one row of its 27
+        surrounding cells (3 cells along x); the row's count and segment are entry ``LIST_ROWS * i + row``
+        of ``row_count`` and ``row_offset``.
 
         Nine threads per particle: each scans a ninth of the candidates, so the search's dependent loads
         overlap nine times better than one thread's loop over all 27 cells (at 27,000 particles one thread
-        a particle fills a tenth of the GPU). The rows' segments follow each other in particle order, so
-        after the scan a particle's list is contiguous; :func:`finish_lists` sorts it.
+        a particle fills a tenth of the GPU). Thread ``t`` takes row ``t % LIST_ROWS`` of the particle at
+        bucket position ``t // LIST_ROWS``, so a warp's particles share cells: their threads load the same
+        candidates and loop alike. The rows' segments follow each other in particle order, so after the scan
+        a particle's list is contiguous; :func:`finish_lists` sorts it.
         """
         t = wp.tid()
-        i = t // LIST_ROWS
+        position = t // LIST_ROWS
         row = t % LIST_ROWS
+        i = sorted_index[position]
+        entry = i * LIST_ROWS + row
         slot = int(0)
         if fill != 0:
-            slot = row_offset[t]
-            if slot + row_count[t] > capacity:
+            slot = row_offset[entry]
+            if slot + row_count[entry] > capacity:
                 return  # this segment does not fit: finish_lists lists no contacts for the particle
-        coord = cell_coord[i]
-        world = particle_world[i]
+        coord = sorted_coord[position]
+        world = sorted_world[position]
+        x_i = sorted_x[position]
+        r_i = sorted_radius[position]
         found = int(0)
         for dx in range(3):
             k = row * 3 + dx
@@ -156,20 +168,21 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS):
             bucket = neighbor_bucket(coord, k, world, mask)
             first = bucket_start[bucket]
             for q in range(first, first + bucket_count[bucket]):
-                j = sorted_index[q]
                 # A bucket may hold other cells (hash collisions, or two of the 27 cells sharing a
-                # bucket): take j only in the visit of its own cell, so each j is seen once.
-                cj = cell_coord[j]
+                # bucket): take a candidate only in the visit of its own cell, so each is seen once.
+                cj = sorted_coord[q]
                 if cj[0] == cell[0] and cj[1] == cell[1] and cj[2] == cell[2]:
-                    if j != i and particle_world[j] == world:
-                        if within_cutoff(x_in, particle_radius, particle_liquid, particle_theta, i, j, cap_factor,
-                                         skin, max_reach, old_offset, old_count, old_neighbor, old_bridge):
+                    j = sorted_index[q]
+                    if j != i and sorted_world[q] == world:
+                        if within_cutoff(i, j, x_i, sorted_x[q], r_i, sorted_radius[q], particle_liquid,
+                                         particle_theta, cap_factor, skin, max_reach, old_offset, old_count,
+                                         old_neighbor, old_bridge):
                             if fill != 0:
                                 neighbor_out[slot] = j
                                 slot += 1
                             found += 1
         if fill == 0:
-            row_count[t] = found
+            row_count[entry] = found
 
     @wp.kernel(module="unique", enable_backward=False)
     def finish_lists(
