@@ -12,7 +12,8 @@
 # Parts A-C ran twice on 2026-12-13: on an H200 (tree 4296aa7) and on an H100 (tree 6674f9e; RESULTS.md,
 # "H100 session 2"); D, E and F on an H200 and G on an H100 in session 5 (RESULTS.md, "Session 5"); I, J
 # and part of K on an H200 in session 6 (RESULTS.md, "Session 6"); L, N, O and P in session 7 (RESULTS.md,
-# "Session 7"; Q did not run); R and S in session 8 (.device/old_tree = 05f6faf). They stay here to rerun on
+# "Session 7"; Q did not run); R, S and T in session 8 (.device/old_tree = 05f6faf; U did not run: V-X
+# supersede it); V, W and X in session 9 (.device/old_tree = 4613463). They stay here to rerun on
 # another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
@@ -341,6 +342,39 @@ U)
   for fm in balanced:64 balanced; do
     f=${fm/:/_}; step 150 $BD --force-mode $fm --json "$OUT/bd64_$f.json" > "$OUT/log_bd64_$f.txt"; grep "x64: run" "$OUT/log_bd64_$f.txt"
   done
+  ;;
+V)
+  # Session 9: the neighbour search on bucket-ordered copies (one contiguous load per candidate, threads in
+  # bucket order) and the slot modes' sum pass four slots a round, against .device/old_tree (4613463,
+  # session 8's last tree; both changes are bitwise neutral on the CPU). The GPU check, the drawdown step
+  # with the gate stopped (the sum pass) and moving (the search: 1 rebuild in ~70 steps), the box.
+  PROF=$PROF_STOPPED
+  MOVING="python benchmarks/profile_step.py --scene drawdown --preset paper --warmup 3000 --steps 1000"
+  BENCH="python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200 --force-modes contact,particle:64"
+  step 100 python benchmarks/gpu_check.py --out "$OUT/gpucheck" > "$OUT/log_check.txt"; tail -2 "$OUT/log_check.txt"
+  step 60 $OLD $PROF --json "$OUT/profile_dd_old.json" > "$OUT/log_prof_old.txt"; head -8 "$OUT/log_prof_old.txt"
+  step 45 $PROF --json "$OUT/profile_dd_now.json" > "$OUT/log_prof.txt"; head -8 "$OUT/log_prof.txt"
+  step 45 $OLD $MOVING --json "$OUT/profile_mv_old.json" > "$OUT/log_mv_old.txt"; head -9 "$OUT/log_mv_old.txt"
+  step 45 $MOVING --json "$OUT/profile_mv_now.json" > "$OUT/log_mv.txt"; head -9 "$OUT/log_mv.txt"
+  step 50 $BENCH --json "$OUT/bench_now.json"
+  step 45 $OLD $BENCH --no-reference --json "$OUT/bench_old.json"
+  ;;
+W)
+  # Session 9, after V (machine warm): the paper-scale case end to end and the 64-world batch to 0.5 s, both
+  # trees in one call (the case: 2,983 rebuilds, each two search launches of ~200 us on an H200 in session 8).
+  step 60 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -4 "$OUT/log_paper.txt"
+  step 50 $OLD $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper_old" > "$OUT/log_paper_old.txt"; tail -4 "$OUT/log_paper_old.txt"
+  step 200 $BD64 --json "$OUT/bd64_now.json" > "$OUT/log_bd64.txt"; grep "x64: run" "$OUT/log_bd64.txt"
+  step 200 $OLD $BD64 --json "$OUT/bd64_old.json" > "$OUT/log_bd64_old.txt"; grep "x64: run" "$OUT/log_bd64_old.txt"
+  ;;
+X)
+  # Session 9, after W: the batch in the balanced mode (never timed at batch scale; 14% over the particle mode
+  # on the single drawdown), and its kernel times in the mode "auto" picks.
+  for fm in balanced:64 balanced; do
+    f=${fm/:/_}; step 170 $BD64 --force-mode $fm --json "$OUT/bd64_$f.json" > "$OUT/log_bd64_$f.txt"; grep "x64: run" "$OUT/log_bd64_$f.txt"
+  done
+  step 110 python benchmarks/profile_step.py --scene drawdown --preset paper --worlds 64 --warmup 2000 --steps 300 \
+      --json "$OUT/profile_b64.json" > "$OUT/log_b64.txt"; grep -A8 "^drawdown" "$OUT/log_b64.txt"
   ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
