@@ -582,16 +582,6 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
             slot_torque[mirror] = t_j
             slot_flags[mirror] = flags
 
-    @wp.func
-    def add_slot(use: bool, f: vec3, t: vec3, flags: wp.int32, force: vec3, torque: vec3, touching: int,
-                 bridged: int, force_sum: scalar):
-        """The sums of :func:`sum_forces` with one slot's force, torque and flags added if ``use`` (without a
-        branch: a select keeps every bit of the sums when it is not)."""
-        touched = use and (flags & 1) != 0
-        return (wp.where(use, force + f, force), wp.where(use, torque + t, torque),
-                touching + wp.where(touched, 1, 0), bridged + wp.where(use, flags >> 1, 0),
-                wp.where(touched, force_sum + wp.length(f), force_sum))
-
     @wp.kernel(**STEP_KERNEL, cuda_max_registers=max_registers)
     def sum_forces(
         contact_offset: wp.array(dtype=wp.int32),
@@ -655,35 +645,15 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         bridged = int(0)
         force_sum = zero
         start = contact_offset[i]
-        end = start + contact_count[i]
-        # Four slots a round, their 28 loads issued together: this pass waits on their latency (one slot a
-        # round took 14 us of the flowing drawdown's 41 us step on an H200). A slot past the list loads the
-        # last one again and is not added. The slots are added one by one in list order, as compute_forces
-        # does, so the bits are the same.
-        for base in range(start, end, 4):
-            c1 = wp.min(base + 1, end - 1)
-            c2 = wp.min(base + 2, end - 1)
-            c3 = wp.min(base + 3, end - 1)
-            f0 = slot_force[base]
-            f1 = slot_force[c1]
-            f2 = slot_force[c2]
-            f3 = slot_force[c3]
-            t0 = slot_torque[base]
-            t1 = slot_torque[c1]
-            t2 = slot_torque[c2]
-            t3 = slot_torque[c3]
-            g0 = slot_flags[base]
-            g1 = slot_flags[c1]
-            g2 = slot_flags[c2]
-            g3 = slot_flags[c3]
-            force, torque, touching, bridged, force_sum = add_slot(True, f0, t0, g0, force, torque, touching,
-                                                                   bridged, force_sum)
-            force, torque, touching, bridged, force_sum = add_slot(base + 1 < end, f1, t1, g1, force, torque,
-                                                                   touching, bridged, force_sum)
-            force, torque, touching, bridged, force_sum = add_slot(base + 2 < end, f2, t2, g2, force, torque,
-                                                                   touching, bridged, force_sum)
-            force, torque, touching, bridged, force_sum = add_slot(base + 3 < end, f3, t3, g3, force, torque,
-                                                                   touching, bridged, force_sum)
+        for c in range(start, start + contact_count[i]):
+            f_i = slot_force[c]
+            force += f_i
+            torque += slot_torque[c]
+            flags = slot_flags[c]
+            bridged += flags >> 1
+            if (flags & 1) != 0:
+                touching += 1
+                force_sum += wp.length(f_i)
         store_particle(i, force, torque, touching, bridged, force_sum, force_out, torque_out, touch_count_out,
                        bridge_count_out, force_sum_out)
         if kick != 0:
