@@ -171,6 +171,8 @@ def main(argv=None) -> int:
                    help="Verlet skin / mean radius (DrawdownConfig.skin_factor; default: the scene's, 0.6)")
     p.add_argument("--force-mode", default=None, metavar="MODE[:THREADS]",
                    help="the batch's Simulator force mode and force-kernel block size (default: the scene's, auto)")
+    p.add_argument("--search-max-registers", type=int, default=None,
+                   help="the batch's Simulator search_max_registers (default: the compiler's choice)")
     p.add_argument("--cache-dir", default=None, help="packing cache (default: the library's)")
     p.add_argument("--skip-single", action="store_true", help="only the batch")
     p.add_argument("--json", default=None, metavar="PATH", help="write every number to PATH")
@@ -206,7 +208,9 @@ def main(argv=None) -> int:
 
     report["force_mode_asked"] = args.force_mode  # None: the scene's (auto); the batch row has the mode run
     report["batch_build"], report["batch"] = run_batch(config, args.cases, device, args.precision, on_line,
-                                                       force_options(args.force_mode))
+                                                       {**force_options(args.force_mode),
+                                                        **({"search_max_registers": args.search_max_registers}
+                                                           if args.search_max_registers else {})})
     report["complete"] = True
     print_table(report)
     if args.json:

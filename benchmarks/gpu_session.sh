@@ -13,7 +13,7 @@
 # "H100 session 2"); D, E and F on an H200 and G on an H100 in session 5 (RESULTS.md, "Session 5"); I, J
 # and part of K on an H200 in session 6 (RESULTS.md, "Session 6"); L, N, O and P in session 7 (RESULTS.md,
 # "Session 7"; Q did not run); R, S and T in session 8 (.device/old_tree = 05f6faf; U did not run: V-X
-# supersede it); V, W and X in session 9 (.device/old_tree = 4613463). They stay here to rerun on
+# supersede it); V and Y in session 9 (.device/old_tree = 4613463; W and X did not run: Y took their place). They stay here to rerun on
 # another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
@@ -375,6 +375,23 @@ X)
   done
   step 110 python benchmarks/profile_step.py --scene drawdown --preset paper --worlds 64 --warmup 2000 --steps 300 \
       --json "$OUT/profile_b64.json" > "$OUT/log_b64.txt"; grep -A8 "^drawdown" "$OUT/log_b64.txt"
+  ;;
+Y)
+  # Session 9, on a fresh machine after V (V: the bucket-ordered search gained only 5% of its launch, the
+  # four-slot sum pass lost 0.5-1.3 us and was reverted). The search's register cap (80 registers
+  # uncapped: 2.4 waves of the GPU at 27,000 particles) on the flowing drawdown and on the 64-world batch;
+  # the batch's best cap then times the batch against .device/old_tree (4613463), after the paper-scale case
+  # of both trees.
+  step 70 python benchmarks/bench_search.py --device cuda:0 --caps none,32,40,48,56,64,72 \
+      --json "$OUT/search_single.json" > "$OUT/log_search.txt"; grep -v "^ *$" "$OUT/log_search.txt" | tail -8
+  step 70 python benchmarks/bench_search.py --device cuda:0 --worlds 64 --warmup 2000 --repeats 10 \
+      --caps none,40,48,56,64 --json "$OUT/search_b64.json" > "$OUT/log_search_b64.txt"; tail -6 "$OUT/log_search_b64.txt"
+  CAP=$(python -c "import json; r = min(json.load(open('$OUT/search_b64.json'))['rows'], key=lambda r: r['rebuild_us']); print(r['search_max_registers'] or '')" 2>/dev/null)
+  echo "== the batch's cap: ${CAP:-none}"
+  step 60 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -4 "$OUT/log_paper.txt"
+  step 50 $OLD $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper_old" > "$OUT/log_paper_old.txt"; tail -4 "$OUT/log_paper_old.txt"
+  step 150 $BD64 ${CAP:+--search-max-registers $CAP} --json "$OUT/bd64_now.json" > "$OUT/log_bd64.txt"; grep "x64: run" "$OUT/log_bd64.txt"
+  step 150 $OLD $BD64 --json "$OUT/bd64_old.json" > "$OUT/log_bd64_old.txt"; grep "x64: run" "$OUT/log_bd64_old.txt"
   ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after

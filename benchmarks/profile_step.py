@@ -111,7 +111,7 @@ def graph_step_time(model_args, law, steps, check_interval, force_mode="particle
 
 
 def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block_dim=None, skin=None,
-                 max_registers=None, worlds=1):
+                 max_registers=None, worlds=1, search_registers=None):
     """A flowing drawdown (gate open) of ``preset`` (``slot_width`` [m]: None keeps the preset's;
     ``force_mode`` None: the scene's; ``skin`` [m] None: the scene's, DrawdownConfig.skin_factor x mean radius;
     ``worlds`` > 1: a :class:`~warp_dem.scenes.DrawdownBatch` of that many worlds, ELB ST 0-2 N/m): returns
@@ -126,7 +126,8 @@ def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block
     sim_options = dict(use_graphs=graphs, force_block_dim=block_dim,
                        **({"force_mode": force_mode} if force_mode else {}),
                        **({"skin": skin} if skin else {}),
-                       **({"force_max_registers": max_registers} if max_registers else {}))
+                       **({"force_max_registers": max_registers} if max_registers else {}),
+                       **({"search_max_registers": search_registers} if search_registers else {}))
     if worlds > 1:  # the batch benchmark's worlds: one packing, surface tensions over the study's 0-2 N/m
         laws = [wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=float(st)))
                 for st in np.linspace(0.0, 2.0, worlds)]
@@ -155,7 +156,8 @@ def profile_drawdown(args, device):
     """Kernel times of the flowing drawdown (plain launches), then its graph-replay step time."""
     dd, config = drawdown_sim(device, args.preset, graphs=False, force_mode=args.force_mode,
                               slot_width=args.slot_width, block_dim=args.force_block_dim, skin=args.skin,
-                              max_registers=args.force_max_registers, worlds=args.worlds)
+                              max_registers=args.force_max_registers, worlds=args.worlds,
+                             search_registers=args.search_max_registers)
     dd.step(args.warmup)
     sim = dd.sim
     gate_moving = dd.gate_moving  # the timed steps below do not stop it: report it
@@ -171,7 +173,8 @@ def profile_drawdown(args, device):
     if device.is_cuda:
         dd, _ = drawdown_sim(device, args.preset, graphs=True, force_mode=args.force_mode,
                              slot_width=args.slot_width, block_dim=args.force_block_dim, skin=args.skin,
-                             max_registers=args.force_max_registers, worlds=args.worlds)
+                             max_registers=args.force_max_registers, worlds=args.worlds,
+                             search_registers=args.search_max_registers)
         dd.step(args.warmup)
         sim = dd.sim
         wp.synchronize_device(device)
@@ -215,6 +218,8 @@ def main(argv=None):
                    help="drawdown: slot width [m] (default: the preset's; the H200 profile of 2026-12-13 used 0.12)")
     p.add_argument("--force-max-registers", type=int, default=None,
                    help="drawdown: Simulator force_max_registers (default: the compiler's choice)")
+    p.add_argument("--search-max-registers", type=int, default=None,
+                   help="drawdown: Simulator search_max_registers (default: the compiler's choice)")
     p.add_argument("--skin", type=float, default=None,
                    help="drawdown: Verlet skin [m] (default: the scene's, DrawdownConfig.skin_factor x mean radius); "
                         "metres, not a factor, so that trees without skin_factor run the same skin")

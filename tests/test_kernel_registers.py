@@ -60,3 +60,25 @@ def test_the_force_kernels_fit_large_blocks():
     kernels = make_force_kernels(wp.float32, key, None, (wd.model.WALL_RECT,), 1024)
     for name in ("particle", "walls", "contact", "sum"):
         assert kernel_registers(kernels[name]) <= 64, name
+
+
+def test_search_register_cap_shows_in_the_compiled_search():
+    """Simulator(search_max_registers=...) reaches the neighbour search's cubin (the ELB search takes 80
+    registers on sm_90 with Warp 1.19 without a cap), and bad values name the option and its range."""
+    import numpy as np
+    import pytest
+
+    import warp_dem as wd
+    from warp_dem.kernels.detection import make_detection_kernels
+
+    key = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)).kernel_key()
+    kinds = (wd.model.WALL_RECT,)
+    assert kernel_registers(make_detection_kernels(wp.float32, key, kinds)[0]) > 48
+    assert kernel_registers(make_detection_kernels(wp.float32, key, kinds, 48)[0]) <= 48
+    b = wd.ModelBuilder()
+    b.add_particles(np.zeros((1, 3)), np.array([1e-3]), wd.Material(density=2750.0, young_modulus=3e8))
+    model = b.finalize("cpu")
+    for bad in (16, 256, 40.5, "48"):
+        with pytest.raises(ValueError, match=r"search_max_registers.*\[32, 255\]"):
+            wd.Simulator(model, wd.ContactLaw(), dt=1e-6, search_max_registers=bad)
+    assert wd.Simulator(model, wd.ContactLaw(), dt=1e-6, search_max_registers=48).search_max_registers == 48

@@ -141,6 +141,9 @@ class Simulator:
             registers 2% slower, 64
             registers 11% slower; before the walls left the gather, at 102 registers, 80 was 5% faster
             on an H100); the arithmetic, and so every bit of the results, is unchanged.
+        search_max_registers: Registers per thread the neighbour search may use on CUDA, an integer
+            in [32, 255], or None (default: the compiler's choice, 80 for ELB). The lists, and so every
+            bit of the results, are unchanged.
         health_interval: Steps between device health checks (non-finite state, overlaps,
             bounds, energy; see :mod:`warp_dem.health`), >= 1; default ``check_interval``;
             0 disables them. Checks run inside the captured interval, with no host sync; a
@@ -174,7 +177,7 @@ class Simulator:
 
     def __init__(self, model: Model, law: ContactLaw, dt: float, gravity=(0.0, 0.0, -9.81), *, skin=None,
                  check_interval=50, pair_capacity=None, wall_slots=6, world_strength=None, use_graphs=True,
-                 force_mode="particle", force_block_dim=None, force_max_registers=None,
+                 force_mode="particle", force_block_dim=None, force_max_registers=None, search_max_registers=None,
                  health_interval=None, overlap_limit=DEFAULT_OVERLAP_LIMIT, energy_factor=DEFAULT_ENERGY_FACTOR,
                  bounds=None, initial_overlap_limit=DEFAULT_INITIAL_OVERLAP_LIMIT, failure_checkpoint=None,
                  time_step_check="refuse", impact_speed=None):
@@ -240,6 +243,9 @@ class Simulator:
         require(force_max_registers is None or (_is_int(force_max_registers) and 32 <= force_max_registers <= 255),
                 "force_max_registers", force_max_registers, "None or an integer in [32, 255]")
         self.force_max_registers = None if force_max_registers is None else int(force_max_registers)
+        require(search_max_registers is None or (_is_int(search_max_registers) and 32 <= search_max_registers <= 255),
+                "search_max_registers", search_max_registers, "None or an integer in [32, 255]")
+        self.search_max_registers = None if search_max_registers is None else int(search_max_registers)
         threads = 256 if self.force_block_dim is None else self.force_block_dim
         require(self.force_max_registers is None or threads * self.force_max_registers <= 65536,
                 "force_max_registers", force_max_registers,
@@ -345,7 +351,7 @@ class Simulator:
         block = self.force_block_dim if block_register_limit(self.force_block_dim) is not None else None
         self._force_kernels = make_force_kernels(scalar, key, self.force_max_registers, model.wall_kinds, block)
         self._list_kernel, self._finish_lists, self._carry_kernel, self._wall_kernel = make_detection_kernels(
-            scalar, key, model.wall_kinds)
+            scalar, key, model.wall_kinds, self.search_max_registers)
         self._kick_drift, self._kick = make_integrators(scalar)
         self._last_status = np.zeros(STATUS_SIZE, dtype=np.int32)
 

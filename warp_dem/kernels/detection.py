@@ -43,8 +43,10 @@ def list_slot(neighbor: wp.array(dtype=wp.int32), start: wp.int32, end: wp.int32
 
 
 @functools.cache
-def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS):
-    """Build the detection kernels for a scalar type, a law's kernel key and the wall kinds to compile."""
+def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search_max_registers=None):
+    """Build the detection kernels for a scalar type, a law's kernel key and the wall kinds to compile;
+    ``search_max_registers`` caps the neighbour search's registers per thread on CUDA (None: the
+    compiler's choice)."""
     rolling, kind, area, viscous, capped, _ = law_key
     vec3 = vec3_type(scalar)
     pair_range, wall_range, _pa, _wa = make_cohesion(scalar, kind, area, viscous, capped)
@@ -105,7 +107,7 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS):
         """Bucket of the k-th of the 27 cells around ``coord`` (k in [0, 27))."""
         return cell_hash(coord[0] + k % 3 - 1, coord[1] + (k // 3) % 3 - 1, coord[2] + k // 9 - 1, world, mask)
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=search_max_registers)
     def list_neighbors(
         # Cells (the bucket-ordered copies: see CellList):
         bucket_start: wp.array(dtype=wp.int32),

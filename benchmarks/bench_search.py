@@ -1,0 +1,94 @@
+"""The neighbour search of a flowing drawdown, in variants of its register cap.
+
+The paper-scale drawdown (27,000 particles, ELB ST 1.8 N/m; with ``--worlds`` a batch of it) flows
+for ``--warmup`` steps with the gate opening; then, on that state, the rebuild runs ``--repeats``
+times per variant of ``Simulator(search_max_registers=...)`` (the search kernel is swapped in place:
+the lists it writes are the same for every variant, and the benchmark checks it: exit status 1 if
+not). Reported per variant: GPU time of one rebuild and of its two search launches (count, fill)
+[µs], from CUDA events around each.
+
+    python benchmarks/bench_search.py --device cuda:0 --caps none,40,48,56,64 --json results/search.json
+
+On the CPU the numbers are one thread's and only compare variants with each other.
+"""
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+import warp as wp
+
+from warp_dem.kernels.detection import make_detection_kernels
+
+
+def time_rebuilds(sim, repeats):
+    """Mean GPU time [s] of one rebuild, and of the search launches in it (CUDA activity timing; on the
+    CPU wall time, the search not timed apart: NaN)."""
+    wp.synchronize_device(sim.device)
+    if not sim.device.is_cuda:
+        start = time.perf_counter()
+        for _ in range(repeats):
+            sim._rebuild()
+        return (time.perf_counter() - start) / repeats, float("nan")
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+    for _ in range(repeats):
+        sim._rebuild()
+    results = wp.timing_end(synchronize=True)
+    total = sum(r.elapsed for r in results) * 1e-3
+    search = sum(r.elapsed for r in results if "list_neighbors" in r.name) * 1e-3
+    return total / repeats, search / repeats
+
+
+def lists(sim):
+    c = sim.contacts
+    return c.offset.numpy().copy(), c.count.numpy().copy(), c.neighbor.numpy()[: sim.contacts.capacity].copy()
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default=None)
+    p.add_argument("--preset", default="paper")
+    p.add_argument("--worlds", type=int, default=1, help="> 1: a batch of that many worlds (ST 0-2 N/m)")
+    p.add_argument("--warmup", type=int, default=3000, help="steps of flow before the timing (gate opening)")
+    p.add_argument("--repeats", type=int, default=50)
+    p.add_argument("--caps", default="none,40,48,56,64", help="search_max_registers variants (none: no cap)")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    wp.config.quiet = True
+    wp.init()
+    device = wp.get_device(args.device)
+    from benchmarks.profile_step import drawdown_sim
+
+    dd, _config = drawdown_sim(device, args.preset, graphs=False, worlds=args.worlds)
+    dd.step(args.warmup)
+    sim = dd.sim
+    key = sim.law.kernel_key()
+    reference = None
+    rows = []
+    print(f"search of the flowing drawdown ({args.preset}, {sim.model.particle_count:,} particles, after "
+          f"{args.warmup} steps) on {device.name}: {args.repeats} rebuilds a variant")
+    for cap in args.caps.split(","):
+        registers = None if cap == "none" else int(cap)
+        sim._list_kernel = make_detection_kernels(sim.model.scalar, key, sim.model.wall_kinds, registers)[0]
+        sim._rebuild()  # compile and load outside the timing
+        now = lists(sim)
+        if reference is None:
+            reference = now
+        same = all(np.array_equal(a, b) for a, b in zip(reference, now))
+        rebuild_s, search_s = time_rebuilds(sim, args.repeats)
+        rows.append({"search_max_registers": registers, "rebuild_us": 1e6 * rebuild_s, "search_us": 1e6 * search_s,
+                     "lists_equal": same})
+        print(f"  cap {cap:>5s}: rebuild {1e6 * rebuild_s:8.1f} us, search (2 launches) {1e6 * search_s:8.1f} us, "
+              f"lists equal {same}", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"device": device.name, "preset": args.preset, "worlds": args.worlds, "warmup": args.warmup,
+                       "repeats": args.repeats,
+                       "particles": sim.model.particle_count, "command": sys.argv, "rows": rows}, f, indent=1)
+    return 0 if all(r["lists_equal"] for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
