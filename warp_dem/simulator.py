@@ -304,7 +304,8 @@ class Simulator:
         # Bound for the list kernel's cheap reject: a relative margin covers the rounding of the
         # per-pair reach in the kernel's precision.
         self.max_reach_bound = self.max_reach * (1.0 + 1e-4)
-        self.query_radius = 2.0 * float(r.max()) + self.max_reach + self.skin
+        self.max_radius = float(r.max())
+        self.query_radius = 2.0 * self.max_radius + self.max_reach + self.skin
         self.particle_liquid = wp.array(liquid.astype(np_t), dtype=scalar, device=dev)
         self.particle_theta = wp.array(theta.astype(np_t), dtype=scalar, device=dev)
         self.wall_theta = wp.array(wall_theta.astype(np_t), dtype=scalar, device=dev)
@@ -388,6 +389,7 @@ class Simulator:
         listing = [cells.bucket_start, cells.bucket_count, cells.sorted_index, cells.sorted_x, cells.sorted_radius,
                    cells.sorted_coord, cells.sorted_world, cells.mask, self.particle_liquid, self.particle_theta,
                    self._scalar(self.cap_factor), self._scalar(self.skin), self._scalar(self.max_reach_bound),
+                   self._scalar(cells.cell_size), self._scalar(self.max_radius),
                    c.offset, c.count, c.neighbor, c.bridge]
         rows = [self._row_offset, c.capacity, self._row_count, c.scratch_neighbor]
         wp.launch(self._list_kernel, n * LIST_ROWS, inputs=[*listing, 0, *rows], device=self.device)

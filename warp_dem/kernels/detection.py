@@ -12,7 +12,7 @@ import functools
 import warp as wp
 
 from ..model import WALL_KINDS, vec3_type
-from .cells import cell_hash
+from .cells import CELL_LIMIT, cell_hash
 from .cohesion import BRIDGE_ALIVE, make_cohesion
 from .walls import make_wall_geometry
 
@@ -107,6 +107,16 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         """Bucket of the k-th of the 27 cells around ``coord`` (k in [0, 27))."""
         return cell_hash(coord[0] + k % 3 - 1, coord[1] + (k // 3) % 3 - 1, coord[2] + k // 9 - 1, world, mask)
 
+    @wp.func
+    def cell_gap(offset: int, inside: scalar, cell_size: scalar) -> scalar:
+        """Along one axis, the distance [m] from a point ``inside`` [m] from its cell's lower face to the
+        neighbouring cell at ``offset`` (-1, 0, +1)."""
+        if offset < 0:
+            return inside
+        if offset > 0:
+            return cell_size - inside
+        return zero
+
     @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=search_max_registers)
     def list_neighbors(
         # Cells (the bucket-ordered copies: see CellList):
@@ -124,6 +134,8 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         cap_factor: scalar,
         skin: scalar,
         max_reach: scalar,
+        cell_size: scalar,
+        max_radius: scalar,
         # The lists being replaced (their bridge states):
         old_offset: wp.array(dtype=wp.int32),
         old_count: wp.array(dtype=wp.int32),
@@ -148,6 +160,13 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         bucket position ``t // LIST_ROWS``, so a warp's particles share cells: their threads load the same
         candidates and loop alike. The rows' segments follow each other in particle order, so after the scan
         a particle's list is contiguous; :func:`finish_lists` sorts it.
+
+        A neighbouring cell farther from the particle than its largest cutoff (its radius + ``max_radius`` +
+        ``max_reach`` + ``skin``) is not scanned: the cells are sized for two of the largest particles, so
+        for a smaller one, or one away from the cell's faces, most corner and edge cells hold no
+        neighbour (a drawdown's packing: 106 candidates scanned a particle instead of 184). The margin of
+        the test (1e-3 of a cell and 1e-6 of the coordinates) covers the rounding of the cell assignment,
+        so no pair is lost and the lists are those of a full scan.
         """
         t = wp.tid()
         position = t // LIST_ROWS
@@ -163,8 +182,19 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         world = sorted_world[position]
         x_i = sorted_x[position]
         r_i = sorted_radius[position]
+        # The particle's offset from its cell's lower corner; no culling for a clamped (far-away) cell.
+        inside = x_i - vec3(scalar(coord[0]), scalar(coord[1]), scalar(coord[2])) * cell_size
+        clamped = wp.max(wp.abs(coord[0]), wp.max(wp.abs(coord[1]), wp.abs(coord[2]))) >= CELL_LIMIT
+        scale = wp.max(wp.abs(x_i[0]), wp.max(wp.abs(x_i[1]), wp.abs(x_i[2])))
+        cutoff = r_i + max_radius + max_reach + skin + scalar(1e-3) * cell_size + scalar(1e-6) * scale
+        gap_y = cell_gap(row % 3 - 1, inside[1], cell_size)
+        gap_z = cell_gap(row // 3 - 1, inside[2], cell_size)
         found = int(0)
         for dx in range(3):
+            if not clamped:
+                gap_x = cell_gap(dx - 1, inside[0], cell_size)
+                if gap_x * gap_x + gap_y * gap_y + gap_z * gap_z > cutoff * cutoff:
+                    continue
             k = row * 3 + dx
             cell = wp.vec3i(coord[0] + k % 3 - 1, coord[1] + (k // 3) % 3 - 1, coord[2] + k // 9 - 1)
             bucket = neighbor_bucket(coord, k, world, mask)
