@@ -42,8 +42,12 @@ def time_rebuilds(sim, repeats):
 
 
 def lists(sim):
+    """The lists a rebuild wrote: offsets, counts, and the used part of the neighbour and bridge arrays."""
     c = sim.contacts
-    return c.offset.numpy().copy(), c.count.numpy().copy(), c.neighbor.numpy()[: sim.contacts.capacity].copy()
+    count = c.count.numpy().copy()
+    used = int(count.sum())
+    bridge = c.bridge.numpy()[:used].copy() if c.bridge.shape[0] else np.zeros(0)
+    return c.offset.numpy().copy(), count, c.neighbor.numpy()[:used].copy(), bridge
 
 
 def main(argv=None):

@@ -118,43 +118,50 @@ def test_exclusive_scan_matches_numpy(length):
         assert int(scan.total.numpy()[0]) == int(values.sum())
 
 
-def test_pairs_across_cell_corners_are_listed():
+@pytest.mark.parametrize("precision, shift, worlds", [("float32", 0.0, 1), ("float64", 0.0, 1),
+                                                      ("float32", -1000.0, 1), ("float32", 0.0, 2)])
+def test_pairs_across_cell_corners_are_listed(precision, shift, worlds):
     """The search skips neighbouring cells beyond a particle's largest cutoff: pairs placed across the faces,
     edges and corners of cells, at distances just inside and just outside contact + skin, are listed exactly
     when they are within it (no cell that holds a neighbour is skipped). The largest radius sets the cells;
-    a third of the pairs have it (their cutoff is the search's bound, without slack), the others less."""
+    a third of the pairs have it (their cutoff is the search's bound, without slack), the others less. Also
+    in float64, 1 km from the origin (the culling's margin grows with the coordinates), and with a second
+    world in the same place (its copies pair only among themselves)."""
     rng = np.random.default_rng(8)
     r_max, skin = 0.004, 4e-4
-    b = wd.ModelBuilder()
-    b.add_particle((-0.5, -0.5, -0.5), r_max, material())  # sets the largest radius, far from the pairs
     cell = 2 * r_max + skin  # the simulator's cell edge without bridges
-    pairs = []
+    placed = [((-0.5, -0.5, -0.5), r_max)]  # sets the largest radius, far from the pairs
     for k in range(150):
         # Each pair across a random corner (or edge, or face) of a cell, ten cells from any other: the one
         # particle deep in its cell, just under a pair distance from the corner, the other just past it.
-        corner = (np.array([k % 5, (k // 5) % 5, k // 25]) * 10 + 1) * cell
+        corner = (np.array([k % 5, (k // 5) % 5, k // 25]) * 10 + 1) * cell + shift
         r_a, r_b = rng.uniform(0.3, 1.0, 2) * r_max if k % 3 else (r_max, r_max)  # largest: no slack
         direction = np.abs(rng.normal(size=3)) * rng.choice([-1, 1], 3)
         direction[rng.permutation(3)[: k % 3]] = 0.0  # 0, 1 or 2 axes flat: corner, edge, face
         direction /= np.linalg.norm(direction)
         distance = r_a + r_b + rng.uniform(0.7, 1.3) * skin
         past = rng.uniform(0.0, 0.05) * distance
-        b.add_particle(corner - direction * (distance - past), r_a, material())
-        b.add_particle(corner + direction * past, r_b, material())
-        pairs.append((1 + 2 * k, 2 + 2 * k))
-    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), dt=1e-7, gravity=NO_GRAVITY, skin=skin,
-                       initial_overlap_limit=None, time_step_check="off")
+        placed += [(corner - direction * (distance - past), r_a), (corner + direction * past, r_b)]
+    b = wd.ModelBuilder()
+    for _ in range(worlds):
+        b.begin_world()
+        for position, radius in placed:
+            b.add_particle(position, radius, material())
+    sim = wd.Simulator(b.finalize("cpu", precision=precision), wd.ContactLaw(), dt=1e-7, gravity=NO_GRAVITY,
+                       skin=skin, initial_overlap_limit=None, time_step_check="off")
     assert sim.cells.cell_size == pytest.approx(cell)
     x, r = sim.positions(), sim.model.particle_radius.numpy().astype(np.float64)
     listed = {tuple(p) for p in sim.contact_pairs().tolist()}
     near = 0
-    for a, b_ in pairs:
-        margin = np.linalg.norm(x[a] - x[b_]) - (r[a] + r[b_] + skin)
-        if abs(margin) < 1e-7:
-            continue  # float32 may decide either way
-        assert ((a, b_) in listed) == (margin < 0), (a, b_, margin)
-        near += margin < 0
-    assert 50 < near < 100 and len(listed) == near
+    for world in range(worlds):
+        for k in range(150):
+            a = world * len(placed) + 1 + 2 * k
+            margin = np.linalg.norm(x[a] - x[a + 1]) - (r[a] + r[a + 1] + skin)
+            if abs(margin) < 1e-7:
+                continue  # float32 may decide either way
+            assert ((a, a + 1) in listed) == (margin < 0), (a, margin)
+            near += margin < 0
+    assert 50 * worlds < near < 100 * worlds and len(listed) == near
 
 
 def test_cell_list_copies_follow_the_bucket_order():

@@ -73,13 +73,9 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         # The pair's lower index a first in every operation, so that i and j decide alike, bit for bit.
         a = wp.min(i, j)
         b = wp.max(i, j)
-        r_a = r_i
-        r_b = r_j
-        d = wp.length(x_j - x_i)
-        if j < i:
-            r_a = r_j
-            r_b = r_i
-            d = wp.length(x_i - x_j)
+        r_a = wp.where(i < j, r_i, r_j)
+        r_b = wp.where(i < j, r_j, r_i)
+        d = wp.length(wp.where(i < j, x_j, x_i) - wp.where(i < j, x_i, x_j))
         if d < r_a + r_b + zero + skin:
             return True
         if not wp.static(has_bridges):
@@ -162,11 +158,12 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         a particle's list is contiguous; :func:`finish_lists` sorts it.
 
         A neighbouring cell farther from the particle than its largest cutoff (its radius + ``max_radius`` +
-        ``max_reach`` + ``skin``) is not scanned: the cells are sized for two of the largest particles, so
-        for a smaller one, or one away from the cell's faces, most corner and edge cells hold no
-        neighbour (a drawdown's packing: 106 candidates scanned a particle instead of 184). The margin of
-        the test (1e-3 of a cell and 1e-6 of the coordinates) covers the rounding of the cell assignment,
-        so no pair is lost and the lists are those of a full scan.
+        ``max_reach`` + ``skin``) is not scanned: the cell edge is that cutoff for the largest particle
+        (2 ``max_radius`` + ``max_reach`` + ``skin``), so for a smaller one, or one away from the cell's
+        faces, most corner and edge cells hold no neighbour (a drawdown's packing: 106 candidates scanned
+        a particle instead of 184). The margin of the test (1e-3 of a cell and 1e-6 of the coordinates)
+        covers the rounding of the cell assignment, so no pair is lost and the lists are those of a full
+        scan.
         """
         t = wp.tid()
         position = t // LIST_ROWS
@@ -182,7 +179,9 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         world = sorted_world[position]
         x_i = sorted_x[position]
         r_i = sorted_radius[position]
-        # The particle's offset from its cell's lower corner; no culling for a clamped (far-away) cell.
+        # The particle's offset from its cell's lower corner. A clamped (far-away) cell is scanned whole:
+        # its gaps would still bound the distances (the cells beyond the limit are empty), but nothing
+        # there is worth the reasoning.
         inside = x_i - vec3(scalar(coord[0]), scalar(coord[1]), scalar(coord[2])) * cell_size
         clamped = wp.max(wp.abs(coord[0]), wp.max(wp.abs(coord[1]), wp.abs(coord[2]))) >= CELL_LIMIT
         scale = wp.max(wp.abs(x_i[0]), wp.max(wp.abs(x_i[1]), wp.abs(x_i[2])))
