@@ -78,7 +78,15 @@ def test_search_register_cap_shows_in_the_compiled_search():
     b = wd.ModelBuilder()
     b.add_particles(np.zeros((1, 3)), np.array([1e-3]), wd.Material(density=2750.0, young_modulus=3e8))
     model = b.finalize("cpu")
-    for bad in (16, 256, 40.5, "48"):
+    for bad in (16, 256, 40.5, "48", "automatic"):
         with pytest.raises(ValueError, match=r"search_max_registers.*\[32, 255\]"):
             wd.Simulator(model, wd.ContactLaw(), dt=1e-6, search_max_registers=bad)
     assert wd.Simulator(model, wd.ContactLaw(), dt=1e-6, search_max_registers=48).search_max_registers == 48
+    assert wd.Simulator(model, wd.ContactLaw(), dt=1e-6, search_max_registers=None).search_max_registers is None
+    # "auto" (the default) by particle count, at the force modes' threshold.
+    from warp_dem.simulator import AUTO_PARTICLE_MODE_FROM, SEARCH_REGISTERS_AUTO, resolve_search_registers
+
+    assert wd.Simulator(model, wd.ContactLaw(), dt=1e-6).search_max_registers == SEARCH_REGISTERS_AUTO[0]
+    assert resolve_search_registers("auto", AUTO_PARTICLE_MODE_FROM - 1) == 56
+    assert resolve_search_registers("auto", AUTO_PARTICLE_MODE_FROM) == 40
+    assert resolve_search_registers(None, 10**6) is None and resolve_search_registers(64, 10) == 64

@@ -366,7 +366,7 @@ def load(path, *, device=None, **overrides):
     config.setdefault("force_mode", "particle")  # checkpoints written before the option existed
     config.setdefault("force_block_dim", None)
     config.setdefault("force_max_registers", None)
-    config.setdefault("search_max_registers", None)
+    config.setdefault("search_max_registers", "auto")
     saved_initial_limit = header["config"]["initial_overlap_limit"]
     unknown = set(overrides) - set(config) - {"failure_checkpoint"}
     require(not unknown, "overrides", sorted(unknown), f"constructor options among {sorted(config)}")

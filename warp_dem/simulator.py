@@ -57,6 +57,21 @@ FORCE_MODES = ("particle", "contact", "balanced", "pair")
 AUTO_PARTICLE_MODE_FROM = 262_144
 
 
+#: The neighbour search's register cap that Simulator(search_max_registers="auto") applies: below
+#: AUTO_PARTICLE_MODE_FROM particles, from it on. Uncapped it takes 80 with ELB, and fewer lets more of its
+#: threads wait on their loads at once. Measured on the flowing drawdown (H200, session 9, µs for the two
+#: search launches of a rebuild): at 27,000 particles 427 uncapped, 340 at 40, 318 at 48, 299 at 56, 298 at
+#: 64, 351 at 72; in a 64-world batch (1.73M) 30,694 uncapped, 16,461 at 40, 17,177 at 48, 18,185 at 56.
+SEARCH_REGISTERS_AUTO = (56, 40)
+
+
+def resolve_search_registers(search_max_registers, particle_count):
+    """The search's register cap that ``search_max_registers`` names for ``particle_count`` particles."""
+    if search_max_registers != "auto":
+        return search_max_registers
+    return SEARCH_REGISTERS_AUTO[particle_count >= AUTO_PARTICLE_MODE_FROM]
+
+
 #: What Simulator(force_mode=...) accepts.
 FORCE_MODE_CHOICES = (*FORCE_MODES, "auto")
 
@@ -141,9 +156,11 @@ class Simulator:
             registers 2% slower, 64
             registers 11% slower; before the walls left the gather, at 102 registers, 80 was 5% faster
             on an H100); the arithmetic, and so every bit of the results, is unchanged.
-        search_max_registers: Registers per thread the neighbour search may use on CUDA, an integer
-            in [32, 255], or None (default: the compiler's choice, 80 for ELB). The lists, and so every
-            bit of the results, are unchanged.
+        search_max_registers: Registers per thread the neighbour search may use on CUDA: an integer
+            in [32, 255], None (the compiler's choice, 80 for ELB), or ``"auto"`` (default: 56 below
+            :data:`AUTO_PARTICLE_MODE_FROM` particles, 40 from there on; :data:`SEARCH_REGISTERS_AUTO`:
+            a rebuild's search 30% faster at 27,000 particles and 46% in a 64-world batch on an H200).
+            The lists, and so every bit of the results, are unchanged.
         health_interval: Steps between device health checks (non-finite state, overlaps,
             bounds, energy; see :mod:`warp_dem.health`), >= 1; default ``check_interval``;
             0 disables them. Checks run inside the captured interval, with no host sync; a
@@ -177,7 +194,7 @@ class Simulator:
 
     def __init__(self, model: Model, law: ContactLaw, dt: float, gravity=(0.0, 0.0, -9.81), *, skin=None,
                  check_interval=50, pair_capacity=None, wall_slots=6, world_strength=None, use_graphs=True,
-                 force_mode="particle", force_block_dim=None, force_max_registers=None, search_max_registers=None,
+                 force_mode="particle", force_block_dim=None, force_max_registers=None, search_max_registers="auto",
                  health_interval=None, overlap_limit=DEFAULT_OVERLAP_LIMIT, energy_factor=DEFAULT_ENERGY_FACTOR,
                  bounds=None, initial_overlap_limit=DEFAULT_INITIAL_OVERLAP_LIMIT, failure_checkpoint=None,
                  time_step_check="refuse", impact_speed=None):
@@ -243,8 +260,10 @@ class Simulator:
         require(force_max_registers is None or (_is_int(force_max_registers) and 32 <= force_max_registers <= 255),
                 "force_max_registers", force_max_registers, "None or an integer in [32, 255]")
         self.force_max_registers = None if force_max_registers is None else int(force_max_registers)
-        require(search_max_registers is None or (_is_int(search_max_registers) and 32 <= search_max_registers <= 255),
-                "search_max_registers", search_max_registers, "None or an integer in [32, 255]")
+        require(search_max_registers is None or search_max_registers == "auto"
+                or (_is_int(search_max_registers) and 32 <= search_max_registers <= 255),
+                "search_max_registers", search_max_registers, "'auto', None or an integer in [32, 255]")
+        search_max_registers = resolve_search_registers(search_max_registers, model.particle_count)
         self.search_max_registers = None if search_max_registers is None else int(search_max_registers)
         threads = 256 if self.force_block_dim is None else self.force_block_dim
         require(self.force_max_registers is None or threads * self.force_max_registers <= 65536,
