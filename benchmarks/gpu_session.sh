@@ -394,6 +394,12 @@ Y)
   step 150 $BD64 ${CAP:+--search-max-registers $CAP} --json "$OUT/bd64_now.json" > "$OUT/log_bd64.txt"; grep "x64: run" "$OUT/log_bd64.txt"
   step 150 $OLD $BD64 --json "$OUT/bd64_old.json" > "$OUT/log_bd64_old.txt"; grep "x64: run" "$OUT/log_bd64_old.txt"
   ;;
+Z)
+  # Session 9, the last device minutes: the paper-scale case with the search's "auto" register cap (56 at
+  # 27,000 particles), then .device/old_tree's (4613463).
+  step 70 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -3 "$OUT/log_paper.txt"
+  step 50 $OLD $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper_old" > "$OUT/log_paper_old.txt"; tail -3 "$OUT/log_paper_old.txt"
+  ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
   # gate opening, no early stop. Progress lines every 0.1 s simulated give the rate if the limit cuts it.
