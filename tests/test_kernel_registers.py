@@ -90,3 +90,4 @@ def test_search_register_cap_shows_in_the_compiled_search():
     assert resolve_search_registers("auto", AUTO_PARTICLE_MODE_FROM - 1) == 56
     assert resolve_search_registers("auto", AUTO_PARTICLE_MODE_FROM) == 40
     assert resolve_search_registers(None, 10**6) is None and resolve_search_registers(64, 10) == 64
+    assert resolve_search_registers("auto", 10, "float64") is None  # measured in float32 only

@@ -65,10 +65,13 @@ AUTO_PARTICLE_MODE_FROM = 262_144
 SEARCH_REGISTERS_AUTO = (56, 40)
 
 
-def resolve_search_registers(search_max_registers, particle_count):
-    """The search's register cap that ``search_max_registers`` names for ``particle_count`` particles."""
+def resolve_search_registers(search_max_registers, particle_count, precision="float32"):
+    """The search's register cap that ``search_max_registers`` names for ``particle_count`` particles:
+    ``"auto"`` caps only in float32 (where it was measured; float64 values take two registers each)."""
     if search_max_registers != "auto":
         return search_max_registers
+    if precision != "float32":
+        return None
     return SEARCH_REGISTERS_AUTO[particle_count >= AUTO_PARTICLE_MODE_FROM]
 
 
@@ -157,9 +160,10 @@ class Simulator:
             registers 11% slower; before the walls left the gather, at 102 registers, 80 was 5% faster
             on an H100); the arithmetic, and so every bit of the results, is unchanged.
         search_max_registers: Registers per thread the neighbour search may use on CUDA: an integer
-            in [32, 255], None (the compiler's choice, 80 for ELB), or ``"auto"`` (default: 56 below
-            :data:`AUTO_PARTICLE_MODE_FROM` particles, 40 from there on; :data:`SEARCH_REGISTERS_AUTO`:
-            a rebuild's search 30% faster at 27,000 particles and 46% in a 64-world batch on an H200).
+            in [32, 255], None (the compiler's choice, 90 for ELB in float32), or ``"auto"`` (default: in
+            float32 56 below :data:`AUTO_PARTICLE_MODE_FROM` particles, 40 from there on,
+            :data:`SEARCH_REGISTERS_AUTO`: a rebuild's search 30% faster at 27,000 particles and 46% in a
+            64-world batch on an H200; in float64 no cap).
             The lists, and so every bit of the results, are unchanged.
         health_interval: Steps between device health checks (non-finite state, overlaps,
             bounds, energy; see :mod:`warp_dem.health`), >= 1; default ``check_interval``;
@@ -263,7 +267,7 @@ class Simulator:
         require(search_max_registers is None or search_max_registers == "auto"
                 or (_is_int(search_max_registers) and 32 <= search_max_registers <= 255),
                 "search_max_registers", search_max_registers, "'auto', None or an integer in [32, 255]")
-        search_max_registers = resolve_search_registers(search_max_registers, model.particle_count)
+        search_max_registers = resolve_search_registers(search_max_registers, model.particle_count, model.precision)
         self.search_max_registers = None if search_max_registers is None else int(search_max_registers)
         threads = 256 if self.force_block_dim is None else self.force_block_dim
         require(self.force_max_registers is None or threads * self.force_max_registers <= 65536,
