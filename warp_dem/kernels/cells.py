@@ -150,7 +150,7 @@ class CellList:
 
     The neighbour search reads a bucket's candidates in bucket order, so the positions, radii, cells and
     worlds it tests are copied into that order too: one contiguous load each per candidate instead of a
-    chain through ``sorted_index`` (the search is bound by the latency of its loads).
+    chain through ``sorted_index``.
 
     Attributes:
         bucket_start, bucket_count: Start and length of each bucket in ``sorted_index``.
