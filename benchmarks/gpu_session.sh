@@ -13,7 +13,7 @@
 # "H100 session 2"); D, E and F on an H200 and G on an H100 in session 5 (RESULTS.md, "Session 5"); I, J
 # and part of K on an H200 in session 6 (RESULTS.md, "Session 6"); L, N, O and P in session 7 (RESULTS.md,
 # "Session 7"; Q did not run); R, S and T in session 8 (.device/old_tree = 05f6faf; U did not run: V-X
-# supersede it); V and Y in session 9 (.device/old_tree = 4613463; W and X did not run: Y took their place). They stay here to rerun on
+# supersede it); V, Y and Z in session 9 (.device/old_tree = 4613463; W and X did not run: Y took their place). They stay here to rerun on
 # another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
