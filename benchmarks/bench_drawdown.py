@@ -99,6 +99,11 @@ def _progress_printer(sim, t0, n_particles, every_s=0.1, on_line=None):
     return progress
 
 
+def register_cap(text):
+    """``--search-max-registers``: "auto", "none" (None: the compiler's choice) or an integer."""
+    return text if text == "auto" else None if text == "none" else int(text)
+
+
 def force_options(spec):
     """Simulator options of ``--force-mode`` MODE[:THREADS] (None or "": the scene's)."""
     if not spec:
@@ -171,8 +176,8 @@ def main(argv=None) -> int:
                    help="Verlet skin / mean radius (DrawdownConfig.skin_factor; default: the scene's, 0.6)")
     p.add_argument("--force-mode", default=None, metavar="MODE[:THREADS]",
                    help="the batch's Simulator force mode and force-kernel block size (default: the scene's, auto)")
-    p.add_argument("--search-max-registers", type=int, default=None,
-                   help="the batch's Simulator search_max_registers (default: the compiler's choice)")
+    p.add_argument("--search-max-registers", type=register_cap, default="auto", metavar="auto|none|N",
+                   help="the batch's Simulator search_max_registers (default: the Simulator's auto; none: uncapped)")
     p.add_argument("--cache-dir", default=None, help="packing cache (default: the library's)")
     p.add_argument("--skip-single", action="store_true", help="only the batch")
     p.add_argument("--json", default=None, metavar="PATH", help="write every number to PATH")
@@ -209,8 +214,7 @@ def main(argv=None) -> int:
     report["force_mode_asked"] = args.force_mode  # None: the scene's (auto); the batch row has the mode run
     report["batch_build"], report["batch"] = run_batch(config, args.cases, device, args.precision, on_line,
                                                        {**force_options(args.force_mode),
-                                                        **({"search_max_registers": args.search_max_registers}
-                                                           if args.search_max_registers else {})})
+                                                        "search_max_registers": args.search_max_registers})
     report["complete"] = True
     print_table(report)
     if args.json:

@@ -379,7 +379,7 @@ X)
 Y)
   # Session 9, on a fresh machine after V (V: the bucket-ordered search gained only 5% of its launch, the
   # four-slot sum pass lost 0.5-1.3 us and was reverted), with the search skipping the cells beyond a
-  # particle's largest cutoff (42% fewer candidates on the CPU). The search's register cap (80 registers
+  # particle's largest cutoff (42% fewer candidates on the CPU). The search's register cap (90 registers
   # uncapped: 2.4 waves of the GPU at 27,000 particles) on the flowing drawdown and on the 64-world batch;
   # the batch's best cap then times the batch against .device/old_tree (4613463), after the paper-scale case
   # of both trees.

@@ -37,6 +37,11 @@ import warp_dem as wd
 from benchmarks.bench_engine import LAWS, settling_box
 
 
+def register_cap(text):
+    """A register-cap option: "auto", "none" (None: the compiler's choice) or an integer."""
+    return text if text == "auto" else None if text == "none" else int(text)
+
+
 def kernel_times(sim, steps):
     """GPU time per kernel over ``steps`` plain-launch steps: {name: (launches, seconds)}."""
     wp.synchronize_device(sim.device)
@@ -111,7 +116,7 @@ def graph_step_time(model_args, law, steps, check_interval, force_mode="particle
 
 
 def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block_dim=None, skin=None,
-                 max_registers=None, worlds=1, search_registers=None):
+                 max_registers=None, worlds=1, search_registers="auto"):
     """A flowing drawdown (gate open) of ``preset`` (``slot_width`` [m]: None keeps the preset's;
     ``force_mode`` None: the scene's; ``skin`` [m] None: the scene's, DrawdownConfig.skin_factor x mean radius;
     ``worlds`` > 1: a :class:`~warp_dem.scenes.DrawdownBatch` of that many worlds, ELB ST 0-2 N/m): returns
@@ -127,7 +132,7 @@ def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block
                        **({"force_mode": force_mode} if force_mode else {}),
                        **({"skin": skin} if skin else {}),
                        **({"force_max_registers": max_registers} if max_registers else {}),
-                       **({"search_max_registers": search_registers} if search_registers else {}))
+                       search_max_registers=search_registers)
     if worlds > 1:  # the batch benchmark's worlds: one packing, surface tensions over the study's 0-2 N/m
         laws = [wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=float(st)))
                 for st in np.linspace(0.0, 2.0, worlds)]
@@ -218,8 +223,8 @@ def main(argv=None):
                    help="drawdown: slot width [m] (default: the preset's; the H200 profile of 2026-12-13 used 0.12)")
     p.add_argument("--force-max-registers", type=int, default=None,
                    help="drawdown: Simulator force_max_registers (default: the compiler's choice)")
-    p.add_argument("--search-max-registers", type=int, default=None,
-                   help="drawdown: Simulator search_max_registers (default: the compiler's choice)")
+    p.add_argument("--search-max-registers", type=register_cap, default="auto", metavar="auto|none|N",
+                   help="drawdown: Simulator search_max_registers (default: the Simulator's auto; none: uncapped)")
     p.add_argument("--skin", type=float, default=None,
                    help="drawdown: Verlet skin [m] (default: the scene's, DrawdownConfig.skin_factor x mean radius); "
                         "metres, not a factor, so that trees without skin_factor run the same skin")

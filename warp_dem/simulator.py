@@ -58,7 +58,7 @@ AUTO_PARTICLE_MODE_FROM = 262_144
 
 
 #: The neighbour search's register cap that Simulator(search_max_registers="auto") applies: below
-#: AUTO_PARTICLE_MODE_FROM particles, from it on. Uncapped it takes 80 with ELB, and fewer lets more of its
+#: AUTO_PARTICLE_MODE_FROM particles, from it on. Uncapped it takes 90 with ELB (float32), and fewer lets more of its
 #: threads wait on their loads at once. Measured on the flowing drawdown (H200, session 9, µs for the two
 #: search launches of a rebuild): at 27,000 particles 427 uncapped, 340 at 40, 318 at 48, 299 at 56, 298 at
 #: 64, 351 at 72; in a 64-world batch (1.73M) 30,694 uncapped, 16,461 at 40, 17,177 at 48, 18,185 at 56.
@@ -128,10 +128,10 @@ class Simulator:
             in list order to its wall sums, applies the step's second half kick and, inside an interval,
             the next step's kick and drift (two kernels a step) — bitwise the same forces, more threads
             in flight, 32 B more per contact slot (float32). It is the mode of small scenes, where a
-            launch fills the GPU only partly: on an H200 the flowing paper-scale drawdown's step takes
-            47.0 us (the gather's warps wait for their busiest thread in a polydisperse packing) and a
-            27,000-sphere lattice's 32.6 against 51.6 us; at 1M the particle mode is 1.5x faster
-            (benchmarks/RESULTS.md, session 7).
+            launch fills the GPU only partly: on an H200 the flowing paper-scale drawdown's step took
+            47.0 us against twice that in the particle mode (the gather's warps wait for their busiest
+            thread in a polydisperse packing; 41 us since session 8) and a 27,000-sphere lattice's 32.6
+            against 51.6 us; at 1M the particle mode is 1.5x faster (benchmarks/RESULTS.md, session 7).
             ``"balanced"``: the default's gather, with the particles of each tile of 256 regrouped by
             listed-pair count after every rebuild, so a warp's threads have about the same work
             (:mod:`warp_dem.kernels.balance`) — bitwise the same forces, 5 B more per particle; 14%
