@@ -21,6 +21,7 @@ import numpy as np
 import warp as wp
 
 from warp_dem.kernels.detection import make_detection_kernels
+from warp_dem.simulator import resolve_search_registers
 
 
 def time_rebuilds(sim, repeats):
@@ -57,7 +58,8 @@ def main(argv=None):
     p.add_argument("--worlds", type=int, default=1, help="> 1: a batch of that many worlds (ST 0-2 N/m)")
     p.add_argument("--warmup", type=int, default=3000, help="steps of flow before the timing (gate opening)")
     p.add_argument("--repeats", type=int, default=50)
-    p.add_argument("--caps", default="none,40,48,56,64", help="search_max_registers variants (none: no cap)")
+    p.add_argument("--caps", default="none,40,48,56,64",
+                   help="search_max_registers variants (none: no cap; auto: the Simulator's default for the scene)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     wp.config.quiet = True
@@ -74,7 +76,8 @@ def main(argv=None):
     print(f"search of the flowing drawdown ({args.preset}, {sim.model.particle_count:,} particles, after "
           f"{args.warmup} steps) on {device.name}: {args.repeats} rebuilds a variant")
     for cap in args.caps.split(","):
-        registers = None if cap == "none" else int(cap)
+        registers = None if cap == "none" else int(cap) if cap != "auto" else resolve_search_registers(
+            "auto", sim.model.particle_count, sim.model.precision)
         sim._list_kernel = make_detection_kernels(sim.model.scalar, key, sim.model.wall_kinds, registers)[0]
         sim._rebuild()  # compile and load outside the timing
         now = lists(sim)
