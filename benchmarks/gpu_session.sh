@@ -12,8 +12,8 @@
 # Parts A-C ran twice on 2026-12-13: on an H200 (tree 4296aa7) and on an H100 (tree 6674f9e; RESULTS.md,
 # "H100 session 2"); D, E and F on an H200 and G on an H100 in session 5 (RESULTS.md, "Session 5"); I, J
 # and part of K on an H200 in session 6 (RESULTS.md, "Session 6"); L, N, O and P in session 7 (RESULTS.md,
-# "Session 7"; Q did not run); R, S and T in session 8 (.device/old_tree = 05f6faf; U did not run: V-X
-# supersede it); V, Y and Z in session 9 (.device/old_tree = 4613463; W and X did not run: Y took their place). They stay here to rerun on
+# "Session 7"; Q did not run); R, S and T in session 8 (.device/old_tree = 05f6faf; U did not run: it times
+# the branch-free sum pass of git branch sum-pass-branch-free); V, Y and Z in session 9 (.device/old_tree = 4613463). They stay here to rerun on
 # another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
@@ -358,23 +358,6 @@ V)
   step 45 $MOVING --json "$OUT/profile_mv_now.json" > "$OUT/log_mv.txt"; head -9 "$OUT/log_mv.txt"
   step 50 $BENCH --json "$OUT/bench_now.json"
   step 45 $OLD $BENCH --no-reference --json "$OUT/bench_old.json"
-  ;;
-W)
-  # Session 9, after V (machine warm): the paper-scale case end to end and the 64-world batch to 0.5 s, both
-  # trees in one call (the case: 2,983 rebuilds, each two search launches of ~200 us on an H200 in session 8).
-  step 60 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -4 "$OUT/log_paper.txt"
-  step 50 $OLD $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper_old" > "$OUT/log_paper_old.txt"; tail -4 "$OUT/log_paper_old.txt"
-  step 200 $BD64 --json "$OUT/bd64_now.json" > "$OUT/log_bd64.txt"; grep "x64: run" "$OUT/log_bd64.txt"
-  step 200 $OLD $BD64 --json "$OUT/bd64_old.json" > "$OUT/log_bd64_old.txt"; grep "x64: run" "$OUT/log_bd64_old.txt"
-  ;;
-X)
-  # Session 9, after W: the batch in the balanced mode (never timed at batch scale; 14% over the particle mode
-  # on the single drawdown), and its kernel times in the mode "auto" picks.
-  for fm in balanced:64 balanced; do
-    f=${fm/:/_}; step 170 $BD64 --force-mode $fm --json "$OUT/bd64_$f.json" > "$OUT/log_bd64_$f.txt"; grep "x64: run" "$OUT/log_bd64_$f.txt"
-  done
-  step 110 python benchmarks/profile_step.py --scene drawdown --preset paper --worlds 64 --warmup 2000 --steps 300 \
-      --json "$OUT/profile_b64.json" > "$OUT/log_b64.txt"; grep -A8 "^drawdown" "$OUT/log_b64.txt"
   ;;
 Y)
   # Session 9, on a fresh machine after V (V: the bucket-ordered search gained only 5% of its launch, the

@@ -119,14 +119,16 @@ def test_exclusive_scan_matches_numpy(length):
 
 
 @pytest.mark.parametrize("precision, shift, worlds", [("float32", 0.0, 1), ("float64", 0.0, 1),
-                                                      ("float32", -1000.0, 1), ("float32", 0.0, 2)])
+                                                      ("float32", -1000.0, 1), ("float32", 0.0, 2),
+                                                      ("float64", 2e4, 1)])
 def test_pairs_across_cell_corners_are_listed(precision, shift, worlds):
     """The search skips neighbouring cells beyond a particle's largest cutoff: pairs placed across the faces,
     edges and corners of cells, at distances just inside and just outside contact + skin, are listed exactly
     when they are within it (no cell that holds a neighbour is skipped). The largest radius sets the cells;
     a third of the pairs have it (their cutoff is the search's bound, without slack), the others less. Also
-    in float64, 1 km from the origin (the culling's margin grows with the coordinates), and with a second
-    world in the same place (its copies pair only among themselves)."""
+    in float64, 1 km from the origin (the culling's margin grows with the coordinates), with a second
+    world in the same place (its copies pair only among themselves), and 20 km out in float64, past the
+    cell coordinates' clamp (CELL_LIMIT cells), where every particle shares one clamped cell."""
     rng = np.random.default_rng(8)
     r_max, skin = 0.004, 4e-4
     cell = 2 * r_max + skin  # the simulator's cell edge without bridges

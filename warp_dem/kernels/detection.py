@@ -12,7 +12,7 @@ import functools
 import warp as wp
 
 from ..model import WALL_KINDS, vec3_type
-from .cells import CELL_LIMIT, cell_hash
+from .cells import cell_hash
 from .cohesion import BRIDGE_ALIVE, make_cohesion
 from .walls import make_wall_geometry
 
@@ -179,21 +179,18 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         world = sorted_world[position]
         x_i = sorted_x[position]
         r_i = sorted_radius[position]
-        # The particle's offset from its cell's lower corner. A clamped (far-away) cell is scanned whole:
-        # its gaps would still bound the distances (the cells beyond the limit are empty), but nothing
-        # there is worth the reasoning.
+        # The particle's offset from its cell's lower corner. In a clamped (far-away) cell it may exceed the
+        # cell, and the gaps still bound the distances: the cells beyond the clamp are empty.
         inside = x_i - vec3(scalar(coord[0]), scalar(coord[1]), scalar(coord[2])) * cell_size
-        clamped = wp.max(wp.abs(coord[0]), wp.max(wp.abs(coord[1]), wp.abs(coord[2]))) >= CELL_LIMIT
         scale = wp.max(wp.abs(x_i[0]), wp.max(wp.abs(x_i[1]), wp.abs(x_i[2])))
         cutoff = r_i + max_radius + max_reach + skin + scalar(1e-3) * cell_size + scalar(1e-6) * scale
         gap_y = cell_gap(row % 3 - 1, inside[1], cell_size)
         gap_z = cell_gap(row // 3 - 1, inside[2], cell_size)
         found = int(0)
         for dx in range(3):
-            if not clamped:
-                gap_x = cell_gap(dx - 1, inside[0], cell_size)
-                if gap_x * gap_x + gap_y * gap_y + gap_z * gap_z > cutoff * cutoff:
-                    continue
+            gap_x = cell_gap(dx - 1, inside[0], cell_size)
+            if gap_x * gap_x + gap_y * gap_y + gap_z * gap_z > cutoff * cutoff:
+                continue
             k = row * 3 + dx
             cell = wp.vec3i(coord[0] + k % 3 - 1, coord[1] + (k // 3) % 3 - 1, coord[2] + k // 9 - 1)
             bucket = neighbor_bucket(coord, k, world, mask)
