@@ -58,10 +58,11 @@ AUTO_PARTICLE_MODE_FROM = 262_144
 
 
 #: The neighbour search's register cap that Simulator(search_max_registers="auto") applies: below
-#: AUTO_PARTICLE_MODE_FROM particles, from it on. Uncapped it takes 90 with ELB (float32), and fewer lets more of its
-#: threads wait on their loads at once. Measured on the flowing drawdown (H200, session 9, µs for the two
-#: search launches of a rebuild): at 27,000 particles 427 uncapped, 340 at 40, 318 at 48, 299 at 56, 298 at
-#: 64, 351 at 72; in a 64-world batch (1.73M) 30,694 uncapped, 16,461 at 40, 17,177 at 48, 18,185 at 56.
+#: AUTO_PARTICLE_MODE_FROM particles, from it on. Uncapped it takes 80 with ELB in float32 (90 in the tree
+#: measured, b14827c), and fewer lets more of its threads wait on their loads at once. Measured on the
+#: flowing drawdown (H200, session 9, µs for the two search launches of a rebuild): at 27,000 particles 427
+#: uncapped, 340 at 40, 318 at 48, 299 at 56, 298 at 64, 351 at 72; in a 64-world batch (1.73M) 30,694
+#: uncapped, 16,461 at 40, 17,177 at 48, 18,185 at 56.
 SEARCH_REGISTERS_AUTO = (56, 40)
 
 
@@ -160,7 +161,7 @@ class Simulator:
             registers 11% slower; before the walls left the gather, at 102 registers, 80 was 5% faster
             on an H100); the arithmetic, and so every bit of the results, is unchanged.
         search_max_registers: Registers per thread the neighbour search may use on CUDA: an integer
-            in [32, 255], None (the compiler's choice, 90 for ELB in float32), or ``"auto"`` (default: in
+            in [32, 255], None (the compiler's choice, 80 for ELB in float32), or ``"auto"`` (default: in
             float32 56 below :data:`AUTO_PARTICLE_MODE_FROM` particles, 40 from there on,
             :data:`SEARCH_REGISTERS_AUTO`: a rebuild's search 30% faster at 27,000 particles and 46% in a
             64-world batch on an H200; in float64 no cap).
