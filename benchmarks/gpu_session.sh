@@ -505,6 +505,26 @@ AA)
         --json "$OUT/search_b64_now$k.json" | tail -1
   done
   ;;
+AL)
+  # Session 11, after AJ (force_mode="grouped", on git branch grouped-mode: slower everywhere): the scan as
+  # three parallel launches (tile scans, one block over the tile sums, the offsets added; 38 us for the
+  # three serial-chunk launches at 27,000 particles before) and the slot modes' sum pass at 64 threads a
+  # block (SUM_PASS_BLOCK; 106 blocks of 256 at 27,000 particles left a fifth of an H100 idle), against
+  # .device/old_tree (4ecd029). The GPU check for ELB, the flowing drawdown's step with the gate stopped (this
+  # tree, this tree with the sum pass at 256, the old tree), the rebuild and the search's register caps, then
+  # the paper-scale case of both trees.
+  step 90 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
+  grep "False\|FAIL\|PASS\|rror" "$OUT/log_check.txt" | head -8
+  step 35 $PROF_STOPPED --json "$OUT/prof_stopped_new.json" > "$OUT/log_prof_new.txt"
+  step 35 $PROF_STOPPED --force-block-dim 256 --json "$OUT/prof_stopped_new256.json" > "$OUT/log_prof_new256.txt"
+  step 35 $OLD $PROF_STOPPED --json "$OUT/prof_stopped_old.json" > "$OUT/log_prof_old.txt"
+  for f in new new256 old; do grep "drawdown\|contact_forces\|sum_forces\|_scan" "$OUT/log_prof_$f.txt" | head -7; done
+  step 50 $OLD python benchmarks/bench_search.py --device cuda:0 --caps 56 --json "$OUT/search_old.json" | tail -1
+  step 70 python benchmarks/bench_search.py --device cuda:0 --caps none,48,56,64 --json "$OUT/search_new.json" | tail -5
+  step 45 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -3 "$OUT/log_paper.txt"
+  step 45 $OLD $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper_old" > "$OUT/log_paper_old.txt"; tail -3 "$OUT/log_paper_old.txt"
+  step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper2" > "$OUT/log_paper2.txt"; tail -3 "$OUT/log_paper2.txt"
+  ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
   # gate opening, no early stop. Progress lines every 0.1 s simulated give the rate if the limit cuts it.

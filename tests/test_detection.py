@@ -101,10 +101,11 @@ def test_neighbour_list_matches_brute_force(kind):
     assert all(np.all(np.diff(nb[offs[i]:offs[i] + cnt[i]]) > 0) for i in range(n))
 
 
-@pytest.mark.parametrize("length", [1, 31, 33, 8192, 8193, 300001])
+@pytest.mark.parametrize("length", [1, 31, 1024, 1025, 8193, 1024 * 1024 + 3, 1200001])
 def test_exclusive_scan_matches_numpy(length):
-    """The three-launch scan (chunk sums, one block scanning them a tile at a time, chunk writes) against
-    NumPy's cumulative sum: one chunk, a partial tile, exactly and just past whole tiles, 16 tiles."""
+    """The three-launch scan (tile scans and sums, one block scanning the sums a tile at a time, the tiles'
+    offsets added) against NumPy's cumulative sum: one partial tile, exactly and just past one tile, just
+    past 1024 tiles (the sums' scan takes two of its tiles), 1,172 tiles."""
     import warp as wp
 
     from warp_dem.kernels.cells import ExclusiveScan

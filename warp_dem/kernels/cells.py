@@ -81,27 +81,26 @@ def make_cell_kernels(scalar):
     return assign_cells, scatter_cells
 
 
-@wp.kernel(enable_backward=False)
-def _scan_chunk_sums(values: wp.array(dtype=wp.int32), chunk: int, sums: wp.array(dtype=wp.int32)):
-    c = wp.tid()
-    start = c * chunk
-    end = wp.min(start + chunk, values.shape[0])
-    total = int(0)
-    for k in range(start, end):
-        total += values[k]
-    sums[c] = total
-
-
-SCAN_TILE = 1024  # threads of the one block that scans the chunk sums
-SCAN_MAX_TILES = 64  # past 64 x 1024 chunks the chunks grow instead (at 1M particles: 9M row counts, 138 a chunk)
+SCAN_BLOCK = 256  # threads of a block of the first and last launch
+SCAN_TILE = 1024  # values a block scans (the first launch), and the block sums the second scans a tile at a time
 
 
 @wp.kernel(enable_backward=False)
-def _scan_chunk_offsets(sums: wp.array(dtype=wp.int32), count: int, total_out: wp.array(dtype=wp.int32)):
-    """One block scans the chunk sums a tile at a time (a single thread's serial loop over them took
-    72 us per scan on an H200 at 27,000 particles: one dependent global load per chunk)."""
+def _scan_tiles(values: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32), sums: wp.array(dtype=wp.int32)):
+    """Block b scans values [b T, (b + 1) T) exclusively into ``out`` (T: SCAN_TILE; zero past the end) and
+    writes their sum to ``sums[b]``."""
+    b, _lane = wp.tid()
+    tile = wp.tile_load(values, shape=SCAN_TILE, offset=b * SCAN_TILE)
+    wp.tile_store(out, wp.tile_scan_exclusive(tile), offset=b * SCAN_TILE)
+    wp.tile_store(sums, wp.tile_sum(tile), offset=b)
+
+
+@wp.kernel(enable_backward=False)
+def _scan_block_sums(sums: wp.array(dtype=wp.int32), total_out: wp.array(dtype=wp.int32)):
+    """One block scans the block sums in place, a tile at a time (a single thread's serial loop over them
+    took 72 us per scan on an H200 at 27,000 particles: one dependent global load per value)."""
     running = int(0)
-    for base in range(0, count, SCAN_TILE):
+    for base in range(0, sums.shape[0], SCAN_TILE):
         sums_tile = wp.tile_load(sums, shape=SCAN_TILE, offset=base)  # zero past the end
         scanned = wp.tile_scan_exclusive(sums_tile) + wp.tile_full(SCAN_TILE, running, dtype=wp.int32)
         wp.tile_store(sums, scanned, offset=base)
@@ -110,39 +109,34 @@ def _scan_chunk_offsets(sums: wp.array(dtype=wp.int32), count: int, total_out: w
 
 
 @wp.kernel(enable_backward=False)
-def _scan_write(values: wp.array(dtype=wp.int32), chunk: int, sums: wp.array(dtype=wp.int32),
-                out: wp.array(dtype=wp.int32)):
-    c = wp.tid()
-    start = c * chunk
-    end = wp.min(start + chunk, values.shape[0])
-    running = sums[c]
-    for k in range(start, end):
-        v = values[k]
-        out[k] = running
-        running += v
+def _scan_add_offsets(sums: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
+    k = wp.tid()
+    out[k] += sums[k // SCAN_TILE]
 
 
 class ExclusiveScan:
     """Exclusive prefix sum of an int32 array of fixed length, with preallocated scratch.
 
-    Three launches: per-chunk sums (one thread a chunk of at least 32 values), one block scanning the
-    chunk sums in tiles (at most ``SCAN_MAX_TILES``), per-chunk writes. ``total`` (shape [1]) receives the sum of
-    all values.
+    Three launches: each block of threads scans a tile of :data:`SCAN_TILE` values and writes their sum,
+    one block scans those sums a tile at a time, and every value gets its tile's offset. (Until session 11
+    one thread scanned each chunk of 32 or more values in a serial loop: 38 us for the three launches at
+    27,000 particles on an H100, the search's row counts.) ``total`` (shape [1]) receives the sum of all
+    values.
     """
 
     def __init__(self, length, device):
         self.length = int(length)
-        self.chunk = max(32, -(-self.length // (SCAN_MAX_TILES * SCAN_TILE)))
-        self.chunks = max(1, -(-self.length // self.chunk))
-        self.sums = wp.zeros(self.chunks, dtype=wp.int32, device=device)
+        self.tiles = max(1, -(-self.length // SCAN_TILE))
+        self.sums = wp.zeros(self.tiles, dtype=wp.int32, device=device)
         self.total = wp.zeros(1, dtype=wp.int32, device=device)
         self.device = device
 
     def __call__(self, values, out):
-        wp.launch(_scan_chunk_sums, self.chunks, inputs=[values, self.chunk, self.sums], device=self.device)
-        wp.launch_tiled(_scan_chunk_offsets, dim=[1], inputs=[self.sums, self.chunks, self.total], block_dim=SCAN_TILE,
+        wp.launch_tiled(_scan_tiles, dim=[self.tiles], inputs=[values, out, self.sums], block_dim=SCAN_BLOCK,
                         device=self.device)
-        wp.launch(_scan_write, self.chunks, inputs=[values, self.chunk, self.sums, out], device=self.device)
+        wp.launch_tiled(_scan_block_sums, dim=[1], inputs=[self.sums, self.total], block_dim=SCAN_TILE,
+                        device=self.device)
+        wp.launch(_scan_add_offsets, self.length, inputs=[self.sums, out], device=self.device)
 
 
 class CellList:
