@@ -156,8 +156,9 @@ class Simulator:
             drawdown scenes and their batches use it. ``force_mode`` then holds the mode chosen.
         force_block_dim: Threads per block of the force kernels, a multiple of 32 in [32, 1024], or
             None (default: Warp's 256, and :data:`SUM_PASS_BLOCK` for the slot modes' sum pass). Each
-            thread's arithmetic is unchanged, so the forces are bitwise the same. 64 makes the particle mode 2-4% faster at 1M particles on an H200 (471.5 against
-            480.6 us per ELB step); it changes nothing at 27,000.
+            thread's arithmetic is unchanged, so the forces are bitwise the same. 64 makes the particle
+            mode 2-4% faster at 1M particles on an H200 (471.5 against 480.6 us per ELB step); it changes
+            nothing at 27,000.
         force_max_registers: Registers per thread the force kernels may use on CUDA, an integer in
             [32, 255], or None (default: the compiler's choice, 77 for the ELB + rolling gather, except
             the slot modes' pair pass in float32, capped at 80: it carries the wall contacts and would
