@@ -16,7 +16,8 @@
 # the branch-free sum pass of git branch sum-pass-branch-free); V, Y and Z in session 9 (.device/old_tree = 4613463);
 # AC, AD, AF and AH in session 10 (AH2 was a command of its own: RESULTS.md); AC, AD, AF and AH ran on trees
 # with the fused mode or the sum pass's lanes, which left main after them (git branches fused-step, sum-lanes):
-# their variants of those need those branches. They stay here to rerun on
+# their variants of those need those branches. AJ (session 11) is on git branch grouped-mode (the grouped force
+# mode, slower everywhere), AL ran in session 11 on this tree. They stay here to rerun on
 # another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).

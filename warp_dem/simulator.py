@@ -93,10 +93,6 @@ def resolve_force_mode(force_mode, particle_count, force_block_dim=None):
 
 #: The force modes that evaluate contacts into per-slot buffers, then sum them per particle.
 SLOT_MODES = ("contact", "pair")
-#: Threads per block of the slot modes' sum pass without force_block_dim. The pass is one thread per particle
-#: waiting on its loads, and a scene that fills a GPU only partly is its use: at 27,000 particles 256 a block
-#: left a fifth of an H100's 132 multiprocessors without a block (106 blocks).
-SUM_PASS_BLOCK = 64
 
 
 class Sampler:
@@ -155,10 +151,10 @@ class Simulator:
             particle mode at block 64 (unless ``force_block_dim`` says otherwise) from there on; the
             drawdown scenes and their batches use it. ``force_mode`` then holds the mode chosen.
         force_block_dim: Threads per block of the force kernels, a multiple of 32 in [32, 1024], or
-            None (default: Warp's 256, and :data:`SUM_PASS_BLOCK` for the slot modes' sum pass). Each
-            thread's arithmetic is unchanged, so the forces are bitwise the same. 64 makes the particle
-            mode 2-4% faster at 1M particles on an H200 (471.5 against 480.6 us per ELB step); it changes
-            nothing at 27,000.
+            None (default: Warp's 256). Each thread's arithmetic is unchanged, so the forces are bitwise
+            the same. 64 makes the particle mode 2-4% faster at 1M particles on an H200 (471.5 against
+            480.6 us per ELB step); it changes nothing at 27,000 (nor does it for the contact mode's sum
+            pass alone: benchmarks/RESULTS.md, session 11).
         force_max_registers: Registers per thread the force kernels may use on CUDA, an integer in
             [32, 255], or None (default: the compiler's choice, 77 for the ELB + rolling gather, except
             the slot modes' pair pass in float32, capped at 80: it carries the wall contacts and would
@@ -523,7 +519,7 @@ class Simulator:
                 m.particle_inv_inertia, self._vec3(*self.gravity), *state, self.step_counter, int(kick and drift),
                 self._scalar(0.5 * self.skin), self.x_ref, self.x_carry, m.wall_count, self.wall_velocity,
                 self.wall_offset, self.wall_offset_ref, self.rebuild_flag],
-                device=self.device, block_dim=self.force_block_dim or SUM_PASS_BLOCK)
+                device=self.device, block_dim=self.force_block_dim)
             return
         if c.walls:
             wp.launch(self._force_kernels["walls"], m.particle_count, inputs=[
