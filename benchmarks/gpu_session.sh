@@ -547,18 +547,6 @@ AM)
   step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper2" > "$OUT/log_paper2.txt"; tail -3 "$OUT/log_paper2.txt"
   step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --force-max-blocks $B --out "$OUT/paper_b2" > "$OUT/log_paper_b2.txt"; tail -3 "$OUT/log_paper_b2.txt"
   ;;
-AN)
-  # AM cut to what 6 device minutes hold: no GPU check; the drawdown's step uncapped, at 396, 264 and 792
-  # blocks and in the pair mode; the paper-scale case uncapped and at B (argument 3, default 396).
-  B=${3:-396}
-  for v in "" "--force-max-blocks 396" "--force-max-blocks 264" "--force-max-blocks 792" "--force-mode pair"; do
-    f=$(echo "$v" | tr -d ' -'); step ${L:-90} $PROF_STOPPED $v --json "$OUT/prof_stopped_$f.json" > "$OUT/log_prof_$f.txt"
-    grep "drawdown\|contact_forces\|sum_forces" "$OUT/log_prof_$f.txt" | head -3
-    L=30  # the first settles the packing on a fresh machine
-  done
-  step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -3 "$OUT/log_paper.txt"
-  step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --force-max-blocks $B --out "$OUT/paper_b" > "$OUT/log_paper_b.txt"; tail -3 "$OUT/log_paper_b.txt"
-  ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
   # gate opening, no early stop. Progress lines every 0.1 s simulated give the rate if the limit cuts it.
