@@ -538,9 +538,8 @@ AM)
   grep "False\|FAIL\|PASS\|rror\|max_blocks" "$OUT/log_check.txt" | head -8
   for v in "" "--force-max-blocks 396" "--force-max-blocks 264" "--force-max-blocks 528" "--force-max-blocks 792" \
            "--force-max-blocks 132" "--force-mode pair" ""; do
-    f=$(echo "$v" | tr -d ' -'); step ${L:-90} $PROF_STOPPED $v --json "$OUT/prof_stopped_$f.json" > "$OUT/log_prof_$f.txt"
+    f=$(echo "$v" | tr -d ' -'); step 30 $PROF_STOPPED $v --json "$OUT/prof_stopped_$f.json" > "$OUT/log_prof_$f.txt"
     grep "drawdown\|contact_forces\|sum_forces" "$OUT/log_prof_$f.txt" | head -3
-    L=30  # the first settles the packing on a fresh machine
   done
   step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -3 "$OUT/log_paper.txt"
   step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --force-max-blocks $B --out "$OUT/paper_b" > "$OUT/log_paper_b.txt"; tail -3 "$OUT/log_paper_b.txt"
