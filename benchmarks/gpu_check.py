@@ -21,11 +21,11 @@ def bitwise(a, b) -> bool:
 
 
 def run(device, law_name, graphs, n=3000, steps=600, force_mode="particle", dt=1e-6, block_dim=None, skin=None,
-        registers=None, check_interval=50, fast_math=False, **options):
+        registers=None, check_interval=50, fast_math=False):
     model = settling_box(n, device, seed=1)
     sim = wd.Simulator(model, LAWS[law_name](), dt=dt, check_interval=check_interval, use_graphs=graphs,
                        force_mode=force_mode, force_block_dim=block_dim, skin=skin, force_max_registers=registers,
-                       **({"fast_math": True} if fast_math else {}), **options)
+                       **({"fast_math": True} if fast_math else {}))
     try:
         sim.step(steps)
         err = ""
@@ -107,15 +107,13 @@ def main(argv=None):
         modes = rr > 3  # else the in-graph rebuilds were not exercised: a failure
         variants = [("contact", None, None, 50), ("balanced", None, None, 50), ("pair", None, None, 50),
                     ("particle", 64, None, 50), ("particle", 64, 64, 50), ("contact", 64, None, 37)]
-        variants.append(("contact", None, None, 50, dict(force_max_blocks=7)))  # 7 x 256 threads loop over the slots
-        for mode, block, registers, interval, *options in variants:
+        for mode, block, registers, interval in variants:
             xc, vc, rc, _, err = run("cuda:0", law, True, force_mode=mode, block_dim=block, registers=registers,
-                                     check_interval=interval, **(options[0] if options else {}), **long)
+                                     check_interval=interval, **long)
             equal = bitwise(xr, xc) and bitwise(vr, vc) and rc == rr
             modes &= equal
             errc += err
-            print(f"{law:6s} force_mode {mode} (block {block or 256}, registers {registers}, interval {interval}"
-                  f"{', ' + str(options[0]) if options else ''}) "
+            print(f"{law:6s} force_mode {mode} (block {block or 256}, registers {registers}, interval {interval}) "
                   f"== particle bitwise "
                   f"over {rr} rebuilds: {equal} "
                   f"(max |dv| {np.abs(vc - vr).max():.2e} m/s)", flush=True)

@@ -526,26 +526,6 @@ AL)
   step 45 $OLD $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper_old" > "$OUT/log_paper_old.txt"; tail -3 "$OUT/log_paper_old.txt"
   step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper2" > "$OUT/log_paper2.txt"; tail -3 "$OUT/log_paper2.txt"
   ;;
-AM)
-  # Session 11, after AL (the parallel scan kept: a rebuild 10% faster; the sum pass at 64 threads a block
-  # gained nothing, reverted): Simulator(force_max_blocks=B), the slot modes' pair pass on a grid of B blocks
-  # whose threads loop over the slots (uncapped it launches a thread for every slot of the capacity, about
-  # twice those in use). The GPU check for ELB, the flowing drawdown's step with the gate stopped over B and
-  # in the pair mode, then the paper-scale case uncapped and at B (argument 3, default 396: 132
-  # multiprocessors x 3 blocks of 256 at 80 registers).
-  B=${3:-396}
-  step 90 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
-  grep "False\|FAIL\|PASS\|rror\|max_blocks" "$OUT/log_check.txt" | head -8
-  for v in "" "--force-max-blocks 396" "--force-max-blocks 264" "--force-max-blocks 528" "--force-max-blocks 792" \
-           "--force-max-blocks 132" "--force-mode pair" ""; do
-    f=$(echo "$v" | tr -d ' -'); step 30 $PROF_STOPPED $v --json "$OUT/prof_stopped_$f.json" > "$OUT/log_prof_$f.txt"
-    grep "drawdown\|contact_forces\|sum_forces" "$OUT/log_prof_$f.txt" | head -3
-  done
-  step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -3 "$OUT/log_paper.txt"
-  step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --force-max-blocks $B --out "$OUT/paper_b" > "$OUT/log_paper_b.txt"; tail -3 "$OUT/log_paper_b.txt"
-  step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper2" > "$OUT/log_paper2.txt"; tail -3 "$OUT/log_paper2.txt"
-  step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --force-max-blocks $B --out "$OUT/paper_b2" > "$OUT/log_paper_b2.txt"; tail -3 "$OUT/log_paper_b2.txt"
-  ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
   # gate opening, no early stop. Progress lines every 0.1 s simulated give the rate if the limit cuts it.

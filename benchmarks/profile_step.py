@@ -116,7 +116,7 @@ def graph_step_time(model_args, law, steps, check_interval, force_mode="particle
 
 
 def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block_dim=None, skin=None,
-                 max_registers=None, worlds=1, search_registers="auto", fast_math=False, max_blocks=None):
+                 max_registers=None, worlds=1, search_registers="auto", fast_math=False):
     """A flowing drawdown (gate open) of ``preset`` (``slot_width`` [m]: None keeps the preset's;
     ``force_mode`` None: the scene's; ``skin`` [m] None: the scene's, DrawdownConfig.skin_factor x mean radius;
     ``worlds`` > 1: a :class:`~warp_dem.scenes.DrawdownBatch` of that many worlds, ELB ST 0-2 N/m): returns
@@ -133,7 +133,6 @@ def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block
                        **({"skin": skin} if skin else {}),
                        **({"force_max_registers": max_registers} if max_registers else {}),
                        **({"fast_math": True} if fast_math else {}),
-                       **({"force_max_blocks": max_blocks} if max_blocks else {}),
                        search_max_registers=search_registers)
     if worlds > 1:  # the batch benchmark's worlds: one packing, surface tensions over the study's 0-2 N/m
         laws = [wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=float(st)))
@@ -164,8 +163,7 @@ def profile_drawdown(args, device):
     dd, config = drawdown_sim(device, args.preset, graphs=False, force_mode=args.force_mode,
                               slot_width=args.slot_width, block_dim=args.force_block_dim, skin=args.skin,
                               max_registers=args.force_max_registers, worlds=args.worlds,
-                              search_registers=args.search_max_registers, fast_math=args.fast_math,
-                              max_blocks=args.force_max_blocks)
+                              search_registers=args.search_max_registers, fast_math=args.fast_math)
     dd.step(args.warmup)
     sim = dd.sim
     gate_moving = dd.gate_moving  # the timed steps below do not stop it: report it
@@ -182,8 +180,7 @@ def profile_drawdown(args, device):
         dd, _ = drawdown_sim(device, args.preset, graphs=True, force_mode=args.force_mode,
                              slot_width=args.slot_width, block_dim=args.force_block_dim, skin=args.skin,
                              max_registers=args.force_max_registers, worlds=args.worlds,
-                             search_registers=args.search_max_registers, fast_math=args.fast_math,
-                              max_blocks=args.force_max_blocks)
+                             search_registers=args.search_max_registers, fast_math=args.fast_math)
         dd.step(args.warmup)
         sim = dd.sim
         wp.synchronize_device(device)
@@ -223,8 +220,6 @@ def main(argv=None):
                    help="Simulator fast_math=True (approximate division, square root and transcendentals on CUDA)")
     p.add_argument("--force-block-dim", type=int, default=None,
                    help="drawdown: threads per block of the force kernels (default: Warp's 256)")
-    p.add_argument("--force-max-blocks", type=int, default=None,
-                   help="drawdown: Simulator force_max_blocks (the slot modes' pair pass grid; default: uncapped)")
     p.add_argument("--scene", choices=("box", "drawdown"), default="box",
                    help="box: the bench_engine packing per size and law; drawdown: the flowing drawdown")
     p.add_argument("--preset", default="paper", help="drawdown preset (paper: 27,000 particles)")

@@ -148,8 +148,6 @@ def run(args):
     sim_options = {"force_mode": args.force_mode} if args.force_mode else {}
     if args.fast_math:
         sim_options["fast_math"] = True
-    if args.force_max_blocks:
-        sim_options["force_max_blocks"] = args.force_max_blocks
     sim_options = sim_options or None
     record = {"device": str(wp.get_device(args.device)), "warp": wp.__version__, "overrides": over,
               "force_mode": args.force_mode or SCENE_SIM_OPTIONS["force_mode"], "fast_math": args.fast_math,
@@ -481,9 +479,6 @@ def make_parser():
     r.add_argument("--fast-math", action="store_true",
                    help="Simulator fast_math=True: approximate division, square root and transcendentals on CUDA "
                         "(not bitwise the CPU's results)")
-    r.add_argument("--force-max-blocks", type=int, default=None,
-                   help="Simulator force_max_blocks: the slot modes' pair pass grid (default uncapped); bitwise the "
-                        "same results")
     r.add_argument("--smoke", action="store_true", help="tiny CPU check of the pipeline")
     r.add_argument("--set", action="append", default=[], metavar="NAME=V1[,V2...]",
                    help="DrawdownConfig override for every case, the single case too (repeatable; several values, "

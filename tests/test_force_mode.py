@@ -347,22 +347,6 @@ def test_fused_step_boundaries_are_bitwise_the_separate_launches(mode):
     assert sims[0].step_counter.numpy()[0] == sims[1].step_counter.numpy()[0] == 450
 
 
-@pytest.mark.parametrize("blocks", [0, 1 << 21, 8.0, "8"])
-def test_force_max_blocks_is_validated(blocks):
-    with pytest.raises(ValueError, match=r"force_max_blocks=.*integer in \[1, 1048576\]"):
-        wd.Simulator(settling_box(), wd.ContactLaw(), dt=1e-5, force_mode="contact", force_max_blocks=blocks)
-
-
-def test_force_max_blocks_travels_with_the_checkpoint(tmp_path):
-    """The pair pass's grid cap is a launch setting (on the CPU, which runs every launch on one thread,
-    it changes nothing): it survives save/load, and an override replaces it."""
-    sim = wd.Simulator(settling_box(), wd.ContactLaw(), dt=1.5e-5, force_mode="contact", force_max_blocks=8)
-    sim.step(20)
-    path = sim.save(tmp_path / "c.npz")
-    assert wd.Simulator.load(path, device="cpu").force_max_blocks == 8
-    assert wd.Simulator.load(path, device="cpu", force_max_blocks=None).force_max_blocks is None
-
-
 @pytest.mark.parametrize("registers", [16, 256, 64.5, "64"])
 def test_force_max_registers_is_validated(registers):
     with pytest.raises(ValueError, match=r"force_max_registers=.*integer in \[32, 255\]"):

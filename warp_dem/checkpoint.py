@@ -122,7 +122,6 @@ def _config(sim) -> dict:
         "initial_overlap_limit": sim.initial_overlap_limit, "time_step_check": sim.time_step_check,
         "impact_speed": sim.impact_speed, "force_mode": sim.force_mode,
         "force_block_dim": sim.force_block_dim, "force_max_registers": sim.force_max_registers,
-        "force_max_blocks": sim.force_max_blocks,
         "search_max_registers": sim.search_max_registers, "fast_math": sim.fast_math,
     }
 
@@ -367,7 +366,6 @@ def load(path, *, device=None, **overrides):
     config.setdefault("force_mode", "particle")  # checkpoints written before the option existed
     config.setdefault("force_block_dim", None)
     config.setdefault("force_max_registers", None)
-    config.setdefault("force_max_blocks", None)
     config.setdefault("search_max_registers", "auto")
     config.setdefault("fast_math", False)
     saved_initial_limit = header["config"]["initial_overlap_limit"]

@@ -155,11 +155,6 @@ class Simulator:
             the same. 64 makes the particle mode 2-4% faster at 1M particles on an H200 (471.5 against
             480.6 us per ELB step); it changes nothing at 27,000 (nor does it for the contact mode's sum
             pass alone: benchmarks/RESULTS.md, session 11).
-        force_max_blocks: Blocks of the slot modes' pair pass on CUDA, an integer in [1, 1048576], or None
-            (default: a thread per slot of the capacity, about twice the slots in use). With a cap each thread
-            loops over the slots a grid apart (Warp's grid-stride loop), so the slots past the lists' end cost
-            a loop turn instead of a block; each slot's arithmetic, and so every bit of the results, is
-            unchanged.
         force_max_registers: Registers per thread the force kernels may use on CUDA, an integer in
             [32, 255], or None (default: the compiler's choice, 77 for the ELB + rolling gather, except
             the slot modes' pair pass in float32, capped at 80: it carries the wall contacts and would
@@ -217,8 +212,7 @@ class Simulator:
 
     def __init__(self, model: Model, law: ContactLaw, dt: float, gravity=(0.0, 0.0, -9.81), *, skin=None,
                  check_interval=50, pair_capacity=None, wall_slots=6, world_strength=None, use_graphs=True,
-                 force_mode="particle", force_block_dim=None, force_max_registers=None, force_max_blocks=None,
-                 search_max_registers="auto",
+                 force_mode="particle", force_block_dim=None, force_max_registers=None, search_max_registers="auto",
                  fast_math=False,
                  health_interval=None, overlap_limit=DEFAULT_OVERLAP_LIMIT, energy_factor=DEFAULT_ENERGY_FACTOR,
                  bounds=None, initial_overlap_limit=DEFAULT_INITIAL_OVERLAP_LIMIT, failure_checkpoint=None,
@@ -285,9 +279,6 @@ class Simulator:
         require(force_max_registers is None or (_is_int(force_max_registers) and 32 <= force_max_registers <= 255),
                 "force_max_registers", force_max_registers, "None or an integer in [32, 255]")
         self.force_max_registers = None if force_max_registers is None else int(force_max_registers)
-        require(force_max_blocks is None or (_is_int(force_max_blocks) and 1 <= force_max_blocks <= 1 << 20),
-                "force_max_blocks", force_max_blocks, "None or an integer in [1, 1048576]")
-        self.force_max_blocks = None if force_max_blocks is None else int(force_max_blocks)
         require(search_max_registers is None or search_max_registers == "auto"
                 or (_is_int(search_max_registers) and 32 <= search_max_registers <= 255),
                 "search_max_registers", search_max_registers, "'auto', None or an integer in [32, 255]")
@@ -522,7 +513,7 @@ class Simulator:
                 *particles, m.pair_table, m.material_count, *laws, *state, c.owner, c.pair_slots, c.mirror,
                 c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots, *wall_geometry, *wall_state,
                 c.wall_particle_count, c.wall_particles, self.force, self.torque],
-                device=self.device, block_dim=self.force_block_dim, max_blocks=self.force_max_blocks or 0)
+                device=self.device, block_dim=self.force_block_dim)
             wp.launch(self._force_kernels["sum"], max(m.particle_count, m.wall_count), inputs=[
                 c.offset, c.count, *slots, c.wall_mark, *sums, int(kick), dt, m.particle_inv_mass,
                 m.particle_inv_inertia, self._vec3(*self.gravity), *state, self.step_counter, int(kick and drift),
