@@ -101,19 +101,21 @@ def test_neighbour_list_matches_brute_force(kind):
     assert all(np.all(np.diff(nb[offs[i]:offs[i] + cnt[i]]) > 0) for i in range(n))
 
 
-@pytest.mark.parametrize("length", [1, 31, 1024, 1025, 8193, 1024 * 1024 + 3, 1200001])
-def test_exclusive_scan_matches_numpy(length):
+@pytest.mark.parametrize("length", [1, 31, 1024, 1025, 2048, 8193, 1024 * 1024, 1024 * 1024 + 3, 1200001])
+def test_exclusive_scan_matches_numpy(length, monkeypatch):
     """The three-launch scan (tile scans and sums, one block scanning the sums a tile at a time, the tiles'
-    offsets added) against NumPy's cumulative sum: one partial tile, exactly and just past one tile, just
-    past 1024 tiles (the sums' scan takes two of its tiles), 1,172 tiles."""
+    offsets added) against NumPy's cumulative sum: one partial tile, exactly and just past one tile, whole
+    tiles, exactly 1024 tiles (one tile of sums) and just past (two), 1,172 tiles. With Warp's CPU blocks on,
+    so that the tile operations run with the GPU's 256 and 1024 threads a block, not one."""
     import warp as wp
 
     from warp_dem.kernels.cells import ExclusiveScan
 
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     values = np.random.default_rng(length).integers(0, 40, length).astype(np.int32)
     out = wp.full(length, -7, dtype=wp.int32, device="cpu")
     scan = ExclusiveScan(length, "cpu")
-    for _ in range(2):  # the chunk sums are scratch: a second call must give the same
+    for _ in range(2):  # the tile sums are scratch: a second call must give the same
         scan(wp.array(values, dtype=wp.int32, device="cpu"), out)
         assert np.array_equal(out.numpy(), np.concatenate([[0], np.cumsum(values)[:-1]]))
         assert int(scan.total.numpy()[0]) == int(values.sum())

@@ -111,7 +111,7 @@ def _scan_block_sums(sums: wp.array(dtype=wp.int32), total_out: wp.array(dtype=w
 @wp.kernel(enable_backward=False)
 def _scan_add_offsets(sums: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32)):
     k = wp.tid()
-    out[k] += sums[k // SCAN_TILE]
+    out[k] = out[k] + sums[k // SCAN_TILE]  # (+= on an array element compiles to an atomic add)
 
 
 class ExclusiveScan:
@@ -119,8 +119,9 @@ class ExclusiveScan:
 
     Three launches: each block of threads scans a tile of :data:`SCAN_TILE` values and writes their sum,
     one block scans those sums a tile at a time, and every value gets its tile's offset. (Until session 11
-    one thread scanned each chunk of 32 or more values in a serial loop: 38 us for the three launches at
-    27,000 particles on an H100, the search's row counts.) ``total`` (shape [1]) receives the sum of all
+    one thread scanned each chunk of 32 or more values in a serial loop: about 39 us a scan for its three
+    launches at 27,000 particles on an H100, plain launches, averaged over a rebuild's two scans; 27 us on an
+    H200 since, against 44: benchmarks/RESULTS.md, session 11.) ``total`` (shape [1]) receives the sum of all
     values.
     """
 
@@ -136,7 +137,7 @@ class ExclusiveScan:
                         device=self.device)
         wp.launch_tiled(_scan_block_sums, dim=[1], inputs=[self.sums, self.total], block_dim=SCAN_TILE,
                         device=self.device)
-        wp.launch(_scan_add_offsets, self.length, inputs=[self.sums, out], device=self.device)
+        wp.launch(_scan_add_offsets, self.length, inputs=[self.sums, out], device=self.device, block_dim=SCAN_BLOCK)
 
 
 class CellList:
