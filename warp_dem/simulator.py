@@ -153,7 +153,7 @@ class Simulator:
         force_block_dim: Threads per block of the force kernels, a multiple of 32 in [32, 1024], or
             None (default: Warp's 256). Each thread's arithmetic is unchanged, so the forces are bitwise
             the same. 64 makes the particle mode 2-4% faster at 1M particles on an H200 (471.5 against
-            480.6 us per ELB step); it changes nothing at 27,000 (nor does it for the contact mode's sum
+            480.6 us per ELB step); it changes nothing at 27,000 (nor does 64 for the contact mode's sum
             pass alone: benchmarks/RESULTS.md, session 11).
         force_max_registers: Registers per thread the force kernels may use on CUDA, an integer in
             [32, 255], or None (default: the compiler's choice, 77 for the ELB + rolling gather, except
