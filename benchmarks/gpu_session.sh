@@ -508,7 +508,7 @@ AA)
   ;;
 AL)
   # Session 11, after AJ (force_mode="grouped", on git branch grouped-mode: slower everywhere): the scan as
-  # three parallel launches (tile scans, one block over the tile sums, the offsets added; 38 us for the
+  # three parallel launches (tile scans, one block over the tile sums, the offsets added; about 39 us a scan for the
   # three serial-chunk launches at 27,000 particles before; kept) and the slot modes' sum pass at 64 threads a
   # block (106 blocks of 256 at 27,000 particles leave a fifth of an H100 without one; no gain, reverted), against
   # .device/old_tree (4ecd029). The GPU check for ELB, the flowing drawdown's step with the gate stopped (this
