@@ -526,6 +526,27 @@ AL)
   step 45 $OLD $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper_old" > "$OUT/log_paper_old.txt"; tail -3 "$OUT/log_paper_old.txt"
   step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper2" > "$OUT/log_paper2.txt"; tail -3 "$OUT/log_paper2.txt"
   ;;
+AO)
+  # Session 12 (ran on git branch pair-pass-max-blocks, which --force-max-blocks needs): the slot modes' force
+  # records particle-minor (.device/tree_ell = git branch ell-layout: record k of particle i at k * N + i, so
+  # the sum pass's warps read consecutive records) and the pair pass on a capped grid, against main uncapped, in alternation; the layouts'
+  # memory traffic alone first (bench_slot_layout.py); the paper-scale case of each; the GPU check of the
+  # particle-minor tree last.
+  ELL="env PYTHONPATH=/tmp/site:$PWD/.device/tree_ell:$PWD"
+  step 60 python benchmarks/bench_slot_layout.py --device cuda:0 --sizes 27000,1000000 --json "$OUT/slot_layout.json"
+  step 30 python benchmarks/bench_slot_layout.py --device cuda:0 --sizes 27000,1000000 --mean-count 16 --max-count 40
+  for v in base ell b396 base ell b264; do
+    case $v in base) P="$PROF_STOPPED";; ell) P="$ELL $PROF_STOPPED";; b*) P="$PROF_STOPPED --force-max-blocks ${v#b}";; esac
+    step ${L:-90} $P --json "$OUT/prof_$v.json" > "$OUT/log_prof_$v.txt"
+    echo "-- $v"; grep "drawdown\|contact_forces\|sum_forces" "$OUT/log_prof_$v.txt" | head -3
+    L=30  # the first settles the packing on a fresh machine
+  done
+  step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -3 "$OUT/log_paper.txt"
+  step 30 $ELL $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper_ell" > "$OUT/log_paper_ell.txt"; tail -3 "$OUT/log_paper_ell.txt"
+  step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --force-max-blocks 396 --out "$OUT/paper_b" > "$OUT/log_paper_b.txt"; tail -3 "$OUT/log_paper_b.txt"
+  step 90 $ELL python .device/tree_ell/benchmarks/gpu_check.py --laws elb > "$OUT/log_check_ell.txt"; grep -c "bitwise.*True" "$OUT/log_check_ell.txt"
+  grep "False\|FAIL\|PASS\|rror" "$OUT/log_check_ell.txt" | head -8
+  ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
   # gate opening, no early stop. Progress lines every 0.1 s simulated give the rate if the limit cuts it.
