@@ -17,8 +17,9 @@
 # AC, AD, AF and AH in session 10 (AH2 was a command of its own: RESULTS.md); AC, AD, AF and AH ran on trees
 # with the fused mode or the sum pass's lanes, which left main after them (git branches fused-step, sum-lanes):
 # their variants of those need those branches. AJ (session 11) is on git branch grouped-mode (the grouped force
-# mode, slower everywhere), AL ran in session 11 on this tree. They stay here to rerun on
-# another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
+# mode, slower everywhere), AL ran in session 11 on this tree; AO and AP (session 12) ran on git branches
+# pair-pass-max-blocks (with ell-layout in .device/tree_ell) and list-layout, whose options they need. They
+# stay here to rerun on another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
 # A: the engine benchmark in six force-mode / block-size variants (alone on the card), then side by side
@@ -546,6 +547,22 @@ AO)
   step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --force-max-blocks 396 --out "$OUT/paper_b" > "$OUT/log_paper_b.txt"; tail -3 "$OUT/log_paper_b.txt"
   step 90 $ELL python .device/tree_ell/benchmarks/gpu_check.py --laws elb > "$OUT/log_check_ell.txt"; grep -c "bitwise.*True" "$OUT/log_check_ell.txt"
   grep "False\|FAIL\|PASS\|rror" "$OUT/log_check_ell.txt" | head -8
+  ;;
+AP)
+  # Session 12 (ran on git branch list-layout, which the +ell labels and gpu_check's ELL variants need):
+  # list_layout="ell" (slot k of particle i at k * N + i: the particle mode's gather and the sum pass
+  # read consecutive slots a turn). The box at 1M and 27,000 in the particle (the default from 262,144
+  # particles) and contact modes in both layouts, then the 64-world batch (the particle mode) to 0.1 s in both,
+  # then the GPU check (the layouts bitwise equal over in-graph rebuilds).
+  step 220 python benchmarks/bench_engine.py --sizes 1000000,27000 --laws elb --steps 200 --no-reference \
+      --force-modes particle:64,particle:64+ell,contact,contact+ell --json "$OUT/engine.json"
+  for v in particle:64 particle:64+ell; do
+    step 150 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.1 --skip-single \
+        --force-mode $v --json "$OUT/batch_${v//[:+]/_}.json" > "$OUT/log_batch_${v//[:+]/_}.txt"
+    echo "-- batch $v"; tail -n 4 "$OUT/log_batch_${v//[:+]/_}.txt"
+  done
+  step 110 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
+  grep "False\|FAIL\|PASS\|rror\|ell lists" "$OUT/log_check.txt" | head -8
   ;;
 J)
   # The 64-case batch: 64 worlds of the paper-scale case (ELB, ST 0-2 N/m, mu_r 0.2, one packing), 2 s after
