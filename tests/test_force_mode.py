@@ -459,3 +459,17 @@ def test_history_restarts_after_separation(law, mode):
     assert bitwise_equal(c.spring.numpy()[:2], fresh.contacts.spring.numpy()[:2])
     assert bitwise_equal(c.roll.numpy()[:2], fresh.contacts.roll.numpy()[:2])
     assert sim.bridges_formed == fresh.bridges_formed + 1 if law.has_bridges else sim.bridges_formed == 0
+
+
+def test_pair_capacity_past_32_bit_slot_indices_raises():
+    """The kernels index contact slots with 32-bit integers: a capacity past that raises before anything is
+    allocated, at construction and at growth, instead of wrapping."""
+    from warp_dem.contacts import MAX_PAIR_CAPACITY
+
+    with pytest.raises(wd.CapacityError, match="2147483647"):
+        wd.Simulator(settling_box(), wd.ContactLaw(), dt=1e-5, pair_capacity=MAX_PAIR_CAPACITY + 1)
+    sim = wd.Simulator(settling_box(), wd.ContactLaw(), dt=1e-5)
+    capacity = sim.contacts.capacity
+    with pytest.raises(wd.CapacityError, match="32-bit"):
+        sim.contacts.grow_pairs(MAX_PAIR_CAPACITY + 1)
+    assert sim.contacts.capacity == capacity

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import warp as wp
 
-from .errors import require
+from .errors import CapacityError, require
 
 PAIR_ARRAYS = ("neighbor", "spring", "roll", "bridge")
+#: The kernels index contact slots with 32-bit integers.
+MAX_PAIR_CAPACITY = 2**31 - 1
 WALL_ARRAYS = ("wall", "spring", "roll", "bridge")
 
 
@@ -43,7 +45,7 @@ class ContactBuffers:
     def __init__(self, particle_count, capacity, wall_slots, vec3, *, rolling, bridges, device, slot_buffers=False,
                  pair_slots=False, walls=True):
         self.particle_count = particle_count
-        self.capacity = int(capacity)
+        self.capacity = self._checked(capacity)
         self.wall_slots = int(wall_slots)
         self.vec3 = vec3
         self.rolling = rolling
@@ -60,6 +62,13 @@ class ContactBuffers:
         self.scratch_count = wp.zeros(n, dtype=wp.int32, device=device)
         self._allocate_pairs()
         self._allocate_walls()
+
+    @staticmethod
+    def _checked(capacity):
+        if int(capacity) > MAX_PAIR_CAPACITY:
+            raise CapacityError(f"the contact lists would need {int(capacity)} slots; the kernels index at most "
+                                f"{MAX_PAIR_CAPACITY} (32-bit): split the scene, or run fewer worlds a batch")
+        return int(capacity)
 
     def _history(self, size, dtype, enabled):
         return wp.zeros(size if enabled else 1, dtype=dtype, device=self.device)
@@ -98,7 +107,7 @@ class ContactBuffers:
     def grow_pairs(self, capacity):
         """Reallocate pair buffers with a larger capacity; the current list is kept."""
         old = {name: getattr(self, name) for name in PAIR_ARRAYS}
-        self.capacity = int(capacity)
+        self.capacity = self._checked(capacity)
         self._allocate_pairs()
         for name, arr in old.items():
             if arr.shape[0] > 1:
