@@ -14,8 +14,8 @@ state per slot, then the neighbour's position) in both layouts.
     python benchmarks/bench_slot_layout.py --device cuda:0 --sizes 27000,1000000 --mean-count 9.5
 
 Counts are Poisson with the given mean, capped at ``--max-count``; µs per launch from CUDA events (the
-mean over ``--repeats`` launches after a warm-up). Exit status 1 if the layouts' sums differ (they add
-the same values in the same order, so they must be bitwise equal).
+mean over ``--repeats`` launches after a warm-up). Exit status 1 if the layouts' sums or gathers differ (they
+add the same values in the same order, so they must be bitwise equal).
 """
 
 import argparse
@@ -131,8 +131,9 @@ def run_size(n, args, device):
     arr = lambda a, dt=wp.int32: wp.array(a, dtype=dt, device=device)  # noqa: E731
     d_count, d_offset, d_owner, d_home = arr(count), arr(offset), arr(owner), arr(home)
     empty = wp.zeros(0, dtype=wp.int32, device=device)
+    x = arr(np.random.default_rng(1).random((n, 3)).astype(np.float32), wp.vec3)
     rows = {}
-    sums = {}
+    results = {}
     for layout, size, home_arg, stride in (("csr", capacity, empty, 1), ("ell", ell_size, d_home, n)):
         sf = wp.zeros(size, dtype=wp.vec3, device=device)
         st = wp.zeros(size, dtype=wp.vec3, device=device)
@@ -144,19 +145,21 @@ def run_size(n, args, device):
                                                  args.repeats, device)
         rows[f"{layout}_sum_us"] = time_launch(sum_slots, n, [d_offset, d_count, stride, sf, st, fl, fo, to, tc],
                                                args.repeats, device)
-        sums[layout] = (fo.numpy().copy(), to.numpy().copy(), tc.numpy().copy())
+        results[layout] = [fo.numpy().copy(), to.numpy().copy(), tc.numpy().copy()]
         # The particle mode's gather in this layout.
         nb = np.zeros(size, dtype=np.int32)
         index = np.arange(used) if layout == "csr" else home_np
         nb[index] = neighbor_np
-        x = arr(np.random.default_rng(1).random((n, 3)).astype(np.float32), wp.vec3)
         d_nb = arr(nb)
         sp = wp.ones(size, dtype=wp.vec3, device=device)
         rl = wp.ones(size, dtype=wp.vec3, device=device)
         br = wp.ones(size, dtype=wp.int32, device=device)
-        rows[f"{layout}_gather_us"] = time_launch(gather_lists, n, [d_offset, d_count, stride, d_nb, sp, rl, br, x, fo],
-                                                  args.repeats, device)
-    same = all(np.array_equal(a, b) for a, b in zip(sums["csr"], sums["ell"]))
+        gathered = wp.zeros(n, dtype=wp.vec3, device=device)
+        rows[f"{layout}_gather_us"] = time_launch(gather_lists, n, [d_offset, d_count, stride, d_nb, sp, rl, br, x,
+                                                                    gathered], args.repeats, device)
+        results[layout].append(gathered.numpy())
+    # Bitwise (np.array_equal would take -0.0 for +0.0).
+    same = all(a.tobytes() == b.tobytes() for a, b in zip(results["csr"], results["ell"]))
     rows.update(particles=n, used_slots=used, max_count=int(count.max()), ell_slots=ell_size, sums_equal=same)
     return rows
 
@@ -170,10 +173,11 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=200)
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
-    for name, value, low in (("--mean-count", args.mean_count, 0.0), ("--max-count", args.max_count, 1),
-                             ("--repeats", args.repeats, 1)):
-        if value < low:
-            p.error(f"{name} must be >= {low}, got {value}")
+    if not args.mean_count > 0:
+        p.error(f"--mean-count must be > 0, got {args.mean_count}")
+    for name, value in (("--max-count", args.max_count), ("--repeats", args.repeats)):
+        if value < 1:
+            p.error(f"{name} must be >= 1, got {value}")
     wp.config.quiet = True
     wp.init()
     device = wp.get_device(args.device)
