@@ -18,8 +18,8 @@
 # with the fused mode or the sum pass's lanes, which left main after them (git branches fused-step, sum-lanes):
 # their variants of those need those branches. AJ (session 11) is on git branch grouped-mode (the grouped force
 # mode, slower everywhere), AL ran in session 11 on this tree; AO and AP (session 12) ran on git branches
-# pair-pass-max-blocks (with ell-layout in .device/tree_ell) and list-layout, whose options they need. They
-# stay here to rerun on another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
+# pair-pass-max-blocks (with ell-layout in .device/tree_ell) and list-layout, whose options they need, and AQ
+# (session 13) on git branch bridge-cache. They stay here to rerun on another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
 # A: the engine benchmark in six force-mode / block-size variants (alone on the card), then side by side
@@ -569,6 +569,30 @@ J)
   # gate opening, no early stop. Progress lines every 0.1 s simulated give the rate if the limit cuts it.
   step 575 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 2.0 --skip-single \
       --json "$OUT/bench_drawdown64.json"
+  ;;
+AQ)
+  # Ran in session 13 on git branch bridge-cache, which its +cache labels need (slower: RESULTS.md, "Session
+  # 13"): the ELB pair constants (rupture distance, Easo coefficients) kept per slot between rebuilds, on by
+  # default in the slot modes.
+  # Against main in .device/old_tree (`git archive main warp_dem | tar -x -C .device/old_tree`): the flowing
+  # drawdown's step (contact mode) in alternation, the box at 27,000 and 1M, the 64-world batch to 0.1 s in the
+  # particle mode with and without the cache, the paper-scale case of each tree, the GPU check.
+  for v in new old new old; do
+    P="$PROF_STOPPED"; [ $v = old ] && P="$OLD $PROF_STOPPED"
+    step ${L:-90} $P --json "$OUT/prof_$v.json" > "$OUT/log_prof_$v.txt"
+    echo "-- $v"; grep "drawdown\|contact_forces\|sum_forces" "$OUT/log_prof_$v.txt" | head -3
+    L=30  # the first settles the packing on a fresh machine
+  done
+  step 150 python benchmarks/bench_engine.py --sizes 27000,1000000 --laws elb --steps 200 --no-reference \
+      --force-modes contact,particle:64,particle:64+cache --json "$OUT/engine.json"
+  for v in particle:64 particle:64+cache particle:64; do
+    step 70 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.1 --skip-single \
+        --force-mode $v 2>&1 | grep "batch x64: run" | sed "s/^/$v /"
+  done
+  step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -3 "$OUT/log_paper.txt"
+  step 30 $OLD $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper_old" > "$OUT/log_paper_old.txt"; tail -3 "$OUT/log_paper_old.txt"
+  step 90 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
+  grep "False\|FAIL\|PASS\|rror" "$OUT/log_check.txt" | head -8
   ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).
