@@ -19,8 +19,8 @@
 # their variants of those need those branches. AJ (session 11) is on git branch grouped-mode (the grouped force
 # mode, slower everywhere), AL ran in session 11 on this tree; AO and AP (session 12) ran on git branches
 # pair-pass-max-blocks (with ell-layout in .device/tree_ell) and list-layout, whose options they need, and AQ
-# (session 13) on git branch bridge-cache. They stay here to rerun on another card or tree; F, G, L, O, P and Q
-# time this tree against the one in .device/old_tree
+# (session 13) on git branch bridge-cache; AR (session 13) ran on this tree. They stay here to rerun on another
+# card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
 # A: the engine benchmark in six force-mode / block-size variants (alone on the card), then side by side
@@ -594,6 +594,15 @@ AQ)
   step 30 $OLD $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper_old" > "$OUT/log_paper_old.txt"; tail -3 "$OUT/log_paper_old.txt"
   step 90 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
   grep "False\|FAIL\|PASS\|rror" "$OUT/log_check.txt" | head -8
+  ;;
+AR)
+  # Session 13: the issue's sweep command at paper scale, end to end on a fresh machine (the packing's settle,
+  # the kernels' build, one batch of 27 worlds run to rest or 3 s), in this process (no Dask worker).
+  t0=$(date +%s)
+  step 560 python -m warp_dem.cli sweep --model elb --surface-tension 0:2:0.25 --rolling-friction 0.1,0.2,0.3 \
+      --preset paper --workers 0 --device cuda:0 --out "$OUT/sweep" > "$OUT/log_sweep.txt"
+  echo "== sweep: $(( $(date +%s) - t0 )) s wall"; tr '\r' '\n' < "$OUT/log_sweep.txt" | grep -v '^$' | tail -6
+  [ -f "$OUT/sweep/summary.csv" ] && wc -l "$OUT/sweep/summary.csv"
   ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).
