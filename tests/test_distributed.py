@@ -7,6 +7,7 @@ the worker processes import them themselves.
 import json
 import os
 import pathlib
+import time
 import uuid
 
 import numpy as np
@@ -21,6 +22,7 @@ from warp_dem.distributed import kernel_cache_dir, run_sweep, start_local_cluste
 
 HERE = pathlib.Path(__file__).resolve()
 COUNTING = f"{HERE}:counting_runner"
+REPORTING = f"{HERE}:reporting_runner"
 
 
 def counting_runner(cases, device):
@@ -38,6 +40,14 @@ def counting_runner(cases, device):
             os._exit(13)  # the worker process dies: no exception, no result
         out.append({"value": 0.25 + case.seed, "pid": os.getpid(), "series": {"x": np.arange(4.0) * case.seed}})
     return out
+
+
+def reporting_runner(cases, device, report=None):
+    """Reports a line on its batch, then holds the batch long enough for the line to reach the client."""
+    if report is not None:
+        report(f"worker pid {os.getpid()}: {len(cases)} cases half done")
+        time.sleep(1.5)
+    return [{"value": 0.25 + c.seed, "reported": report is not None} for c in cases]
 
 
 def _first_time(path):
@@ -139,6 +149,19 @@ def test_cluster_results_equal_one_process(tmp_path, capsys):
     rows_b = sorted(tuple(sorted((k, v) for k, v in r.items() if k not in drop)) for r in sweep.read_summary(
         tmp_path / "dask"))
     assert rows_a == rows_b
+
+
+def test_worker_reports_reach_the_progress_line(client, tmp_path, capsys, monkeypatch):
+    """A runner's report on a worker travels as a Dask event to this process's progress line."""
+    monkeypatch.setattr(sweep, "NOTE_GAP_S", 0.0)
+    cases = [Case(model="hertz", seed=s, preset="tiny") for s in range(4)]
+    result = run_sweep(cases, tmp_path / "out", REPORTING, scheduler=client, batch_size=2)
+    assert (result.ran, result.failed) == (4, 0)
+    err = capsys.readouterr().err
+    assert "cases half done" in err and f"worker pid {os.getpid()}:" not in err, err
+    lines = [line for line in err.splitlines() if line.startswith("sweep:")]
+    assert "|" not in lines[-1]  # a finished batch's report is gone from the line
+    assert all(r["summary"]["reported"] is True for r in _records(tmp_path / "out").values())
 
 
 @pytest.mark.parametrize("allowed_failures", [1, 0])

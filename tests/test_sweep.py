@@ -155,6 +155,127 @@ def test_execute_batch_records_failures_and_falls_back_to_single_cases():
     assert recs[0]["status"] == "failed" and "2 results for 1 cases" in recs[0]["error"]
 
 
+def reporting_runner(cases, device, report=None):
+    """Reports two lines on its batch (None: it was not given a report)."""
+    if report is not None:
+        report(f"batch of {len(cases)}: half done")
+        report(f"batch of {len(cases)}: all done")
+    return [{"value": float(c.seed), "reported": report is not None} for c in cases]
+
+
+def test_execute_batch_passes_report_only_to_runners_that_take_it():
+    lines = []
+    recs = execute_batch(reporting_runner, [Case(seed=1), Case(seed=2)], "cpu", lines.append)
+    assert lines == ["batch of 2: half done", "batch of 2: all done"]
+    assert all(r["summary"]["reported"] is True for r in recs)
+    recs = execute_batch(reporting_runner, [Case(seed=1)], "cpu")  # no report: the runner's default
+    assert recs[0]["summary"]["reported"] is False
+    recs = execute_batch(fake_runner, [Case(seed=1)], "cpu", lines.append)  # a runner without the keyword
+    assert recs[0]["status"] == "ok" and len(lines) == 2
+    assert sweep.takes_report(lambda cases, device, **options: None)
+    assert not sweep.takes_report(lambda cases, device, *report: None)
+    assert not sweep.takes_report(fake_runner)
+
+
+class _Terminal:
+    """A stderr stand-in that says it is a terminal."""
+
+    def __init__(self):
+        self.text = ""
+
+    def isatty(self):
+        return True
+
+    def write(self, text):
+        self.text += text
+
+    def flush(self):
+        pass
+
+
+def test_progress_line_shows_runner_reports_until_dropped(monkeypatch):
+    terminal = _Terminal()
+    bar = sweep.Progress(3, stream=terminal)
+    bar.running = 3
+    monkeypatch.setattr(sweep.shutil, "get_terminal_size", lambda *a: os.terminal_size((200, 20)))
+    bar.note("batch 1/1 (3 worlds): 0.50 of <= 3.00 s simulated")
+    assert bar.line().endswith(", left ~--:-- | batch 1/1 (3 worlds): 0.50 of <= 3.00 s simulated")
+    assert terminal.text.endswith(bar.line())
+    bar.note("on the other worker", source="task-2")
+    assert bar.line().count(" | ") == 2
+    bar.drop()
+    bar.drop("never reported")  # nothing to forget: no error
+    assert bar.line().endswith("| on the other worker")
+    bar.drop("task-2")
+    assert "|" not in bar.line()
+    # On a narrow terminal the counts shrink so that the report stays in view, and the line is cut to one
+    # row, so that the carriage return overwrites all of it.
+    monkeypatch.setattr(sweep.shutil, "get_terminal_size", lambda *a: os.terminal_size((80, 20)))
+    bar.note("batch 1/1 (3 worlds): 0.50 of <= 3.00 s simulated, 1/3 worlds finished")
+    bar.show(force=True)  # notes within 0.2 s of the last line wait for the next
+    row = terminal.text.rsplit("\r", 1)[-1]
+    assert row.startswith("\033[Ksweep 0/3, 0 failed, 00:00 | batch 1/1 (3 worlds): 0.50 of <= 3.00 s simulated")
+    assert len(row) == len("\033[K") + 79
+    bar.note("x" * 200)
+    bar.show(force=True)
+    assert len(terminal.text.rsplit("\r", 1)[-1]) == len("\033[K") + 79
+
+
+def test_serial_sweep_shows_runner_reports(tmp_path, capsys, monkeypatch):
+    """In a log (stderr not a terminal) a report-only change prints at most every NOTE_GAP_S."""
+    monkeypatch.setattr(sweep, "NOTE_GAP_S", 0.0)
+    run_serial([Case(seed=s) for s in range(2)], tmp_path, reporting_runner, batch_size=2)
+    err = capsys.readouterr().err
+    assert "| batch of 2: half done" in err and "| batch of 2: all done" in err
+    assert err.strip().splitlines()[-1].startswith("sweep: 2/2 done") and "|" not in err.strip().splitlines()[-1]
+    monkeypatch.setattr(sweep, "NOTE_GAP_S", 3600.0)
+    run_serial([Case(seed=s) for s in range(2, 4)], tmp_path / "b", reporting_runner, batch_size=2)
+    assert "half done" not in capsys.readouterr().err
+
+
+def test_batch_reporter_paces_its_reports(monkeypatch):
+    """At most one report per REPORT_PERIOD_S of wall time, except when a world finishes; the rate counts
+    the steps since the gate opened."""
+    from types import SimpleNamespace
+
+    from warp_dem.scenes import batch_report
+
+    monkeypatch.setattr(batch_report, "REPORT_PERIOD_S", 2.0)
+    now = [100.0]
+    lines = []
+    reporter = batch_report.BatchReporter(lines.append, "batch 1/1 (2 worlds)", 2, clock=lambda: now[0])
+    sim = SimpleNamespace(time=0.01, step_count=100)
+    reporter.building(sim)
+    now[0] += 1.0
+    reporter.building(sim)  # within 2 s: held back
+    assert lines == ["batch 1/1 (2 worlds): building, 0.010 s of settling/relaxation simulated"]
+    batch = SimpleNamespace(sim=sim, gate_open_time=None, model=SimpleNamespace(particle_count=1000),
+                            configs=[SimpleNamespace(end_time=2.0), SimpleNamespace(end_time=3.0)])
+    reporter.start(batch)
+    assert lines[-1] == "batch 1/1 (2 worlds): 1,000 particles built, running"
+    reporter.running(sim)  # the gate is not open yet: nothing
+    assert len(lines) == 2
+    batch.gate_open_time = 0.01
+    reporter.running(sim)  # the run's first report: no rate yet
+    assert lines[-1] == "batch 1/1 (2 worlds): 0.00 of <= 3.00 s simulated, 0/2 worlds finished"
+    sim.time, sim.step_count = 0.51, 50_100
+    now[0] += 1.0
+    reporter.running(sim)
+    assert len(lines) == 3
+    now[0] += 1.5
+    reporter.running(sim)  # 2.5 s after the last report: 50,000 steps of 1,000 particles in 2.5 s
+    assert lines[-1] == "batch 1/1 (2 worlds): 0.50 of <= 3.00 s simulated, 0/2 worlds finished, " \
+        "2.00e+07 particle-steps/s"
+    now[0] += 0.1
+    reporter.world_finished("world 1: at_rest ...")  # reported at once
+    assert lines[-1].startswith("batch 1/1 (2 worlds): 0.50 of <= 3.00 s simulated, 1/2 worlds finished")
+    silent = batch_report.BatchReporter(None, "x", 1)  # no report: every callback does nothing
+    silent.building(sim)
+    silent.start(batch)
+    silent.running(sim)
+    silent.world_finished("")
+
+
 # ------------------------------------------------------------------------------------------ store
 def _record(case, value):
     return execute_batch(lambda cs, d: [{"value": value, "series": {"t": np.arange(2.0) * value}}], [case], "cpu")[0]

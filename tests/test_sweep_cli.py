@@ -6,7 +6,8 @@ import math
 import matplotlib.image as mpimg
 import pytest
 
-from warp_dem import cli
+from warp_dem import cli, sweep
+from warp_dem.scenes import batch_report
 from warp_dem.scenes.drawdown import PRESETS
 
 CG = PRESETS["quick"]["coarse_graining"]
@@ -17,7 +18,7 @@ TINY = dict(particle_count=1700, upper_width=0.2, upper_depth=0.08, upper_height
             settle_min_time=0.05, relax_time=0.005)
 
 
-def test_sweep_command_writes_one_row_per_case_and_the_figure(tmp_path, capsys):
+def test_sweep_command_writes_one_row_per_case_and_the_figure(tmp_path, capsys, monkeypatch):
     out = tmp_path / "sweep"
     argv = ["sweep", "--model", "elb", "--surface-tension", "0.5:1.5:1", "--rolling-friction", "0.1,0.3",
             "--preset", "quick", "--end-time", "0.1", "--device", "cpu", "--batch-size", "4", "--out", str(out),
@@ -53,11 +54,20 @@ def test_sweep_command_writes_one_row_per_case_and_the_figure(tmp_path, capsys):
     assert cli.main(argv) == 0
     assert "0 cases run" in capsys.readouterr().err
     # --fast-math runs the batch runner with Simulator(fast_math=True) and records it; the CPU ignores the
-    # option, so here one case's row equals the default's.
-    fast = [a if a != str(out) else str(tmp_path / "fast") for a in argv]
+    # option, so here one case's row equals the default's. With the progress line on, it shows the batch's
+    # building and running (every report: none held back for time).
+    fast = [a if a != str(out) else str(tmp_path / "fast") for a in argv if a != "--no-progress"]
     fast[fast.index("0.5:1.5:1")] = "0.5"
     fast[fast.index("0.1,0.3")] = "0.1"
+    monkeypatch.setattr(sweep, "NOTE_GAP_S", 0.0)
+    monkeypatch.setattr(batch_report, "REPORT_PERIOD_S", 0.0)
     assert cli.main(fast + ["--fast-math"]) == 0
+    err = capsys.readouterr().err
+    for text in ("| batch 1/1 (1 world): building, ",
+                 f"| batch 1/1 (1 world): {round(1700 / CG**3)} particles built, running",
+                 "| batch 1/1 (1 world): 0.10 of <= 0.10 s simulated, 1/1 worlds finished, "):
+        assert text in err, err
+    assert "of <= 0.10 s simulated, 0/1 worlds finished" in err and "particle-steps/s" in err
     with open(tmp_path / "fast" / "summary.csv", newline="") as f:
         (row,) = list(csv.DictReader(f))
     (same,) = [r for r in rows if (r["surface_tension"], r["rolling_friction"]) == (row["surface_tension"], "0.1")]

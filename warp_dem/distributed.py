@@ -26,7 +26,8 @@ Running on a cluster of GPU machines::
     warp-dem sweep --model sjkr --ced 0:2e6:2.5e5 --scheduler tcp://HOST:8786 --out results/ced
 
 Workers need warp_dem installed and, for the output, nothing else: records travel back to the
-client, which alone writes ``--out``.
+client, which alone writes ``--out``. A runner's progress reports within its batch travel as Dask events
+(:data:`PROGRESS_TOPIC`) to the client's progress line.
 """
 
 from __future__ import annotations
@@ -52,7 +53,10 @@ from .sweep import (
     unique_cases,
 )
 
-__all__ = ["WorkerLost", "gpu_count", "kernel_cache_dir", "run_sweep", "start_local_cluster"]
+__all__ = ["PROGRESS_TOPIC", "WorkerLost", "gpu_count", "kernel_cache_dir", "run_sweep", "start_local_cluster"]
+
+#: The Dask event topic on which workers send their runners' progress reports to the client.
+PROGRESS_TOPIC = "warp-dem-progress"
 
 
 class WorkerLost(RuntimeError):
@@ -119,10 +123,31 @@ def _configure_warp(kernel_cache):
         wp.config.kernel_cache_dir = kernel_cache
 
 
+def _task_reporter():
+    """On a worker: ``report(text)`` sending the runner's lines to the client's progress line as events of
+    :data:`PROGRESS_TOPIC` tagged with the running task's key (None outside a task)."""
+    try:
+        from distributed import get_worker
+
+        worker = get_worker()
+        key = worker.get_current_task()
+    except (ImportError, ValueError, AttributeError):
+        return None
+
+    def report(text):
+        try:
+            worker.log_event(PROGRESS_TOPIC, {"key": key, "text": str(text)})
+        except Exception:  # progress only: never fail a batch over it
+            pass
+
+    return report
+
+
 def _worker_batch(runner, cases, device, kernel_cache):
-    """The task a worker runs: configure Warp once, then :func:`warp_dem.sweep.execute_batch`."""
+    """The task a worker runs: configure Warp once, then :func:`warp_dem.sweep.execute_batch` (with a
+    :func:`_task_reporter` for runners that report their progress)."""
     _configure_warp(kernel_cache)
-    return execute_batch(runner, cases, device)
+    return execute_batch(runner, cases, device, _task_reporter())
 
 
 def start_local_cluster(workers=None, *, kernel_cache=None, allowed_failures=3, dashboard=False,
@@ -280,13 +305,23 @@ def _stream(client, store, batches, result, *, runner, device, kernel_cache, pro
     tag = uuid.uuid4().hex[:8]
     counter = itertools.count()
     pending = {}  # future -> (batch, attempt), in submission order
+    live = set()  # keys of the tasks not finished: a report arriving after its task is ignored
     queue = as_completed()
+
+    def on_report(event):
+        message = event[1] if isinstance(event, tuple) and len(event) == 2 else event
+        if isinstance(message, dict) and message.get("key") in live:
+            bar.note(message.get("text", ""), source=message["key"])
 
     def submit(batch, attempt):
         key = f"warp-dem-{tag}-{next(counter)}-{batch[0].case_id}"
+        live.add(key)
         future = client.submit(_worker_batch, runner, list(batch), device, kernel_cache, key=key, pure=False)
         pending[future] = (batch, attempt)
         queue.add(future)
+
+    if progress:
+        client.subscribe_topic(PROGRESS_TOPIC, on_report)
 
     def show():
         bar.running = sum(len(b) for b, _ in list(pending.values())[:threads])
@@ -298,6 +333,8 @@ def _stream(client, store, batches, result, *, runner, device, kernel_cache, pro
         show()
         for future in queue:
             batch, attempt = pending.pop(future)
+            live.discard(future.key)
+            bar.drop(future.key)
             try:
                 records = future.result()
             except Exception as exc:  # the task never returned: its workers died, or it raised
@@ -325,5 +362,7 @@ def _stream(client, store, batches, result, *, runner, device, kernel_cache, pro
         client.cancel(list(pending))
         raise
     finally:
+        if progress:
+            client.unsubscribe_topic(PROGRESS_TOPIC)
         bar.running = 0
         bar.close()

@@ -10,7 +10,9 @@ one entry per case, in order: a result dict (scalars form the case's row in ``su
 arrays are its time series) or an exception instance for a case that failed. A runner that
 raises fails its whole batch; its cases are then run again one at a time, so only the case at
 fault is recorded as failed. Runners are named by import path (``"package.module:function"`` or
-``"path/to/file.py:function"``) so that Dask workers import them themselves.
+``"path/to/file.py:function"``) so that Dask workers import them themselves. A runner that also takes a
+keyword ``report`` gets a callable ``report(text)`` for lines on its progress within a batch, which the
+sweep's progress line shows (in this process and from Dask workers alike).
 
 :class:`ResultStore` writes every finished case at once (a JSON record and an NPZ of its time
 series, each through a temporary file and ``os.replace``, then a row of ``summary.csv``), so an
@@ -29,14 +31,17 @@ import dataclasses
 import hashlib
 import importlib
 import importlib.util
+import inspect
 import io
 import itertools
 import json
 import math
 import os
 import pathlib
+import shutil
 import socket
 import sys
+import threading
 import time
 import traceback
 import uuid
@@ -503,7 +508,17 @@ def failure_record(case: Case, error: BaseException, *, device=None) -> dict:
     return _record(case, error, elapsed=0.0, batch_elapsed=0.0, batch_size=1, device=device)
 
 
-def execute_batch(runner, cases: Sequence[Case], device=None) -> list[dict]:
+def takes_report(fn) -> bool:
+    """Whether runner ``fn`` accepts the keyword ``report`` (named, or through ``**kwargs``)."""
+    try:
+        params = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):  # no signature to read: call it plainly
+        return False
+    return any(p.name == "report" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) or p.kind == p.VAR_KEYWORD
+               for p in params)
+
+
+def execute_batch(runner, cases: Sequence[Case], device=None, report=None) -> list[dict]:
     """Run one batch of cases and return one record per case (never raises for a case's failure).
 
     This is the function a Dask worker runs. When the runner raises for the batch as a whole, or
@@ -514,6 +529,7 @@ def execute_batch(runner, cases: Sequence[Case], device=None) -> list[dict]:
         runner: A case runner or its import path (see :func:`resolve_runner`).
         cases: The batch.
         device: Warp device for the runner; None or ``"auto"``: see :func:`resolve_device`.
+        report: Optional ``report(text)``, passed on to a runner that :func:`takes_report`.
 
     Returns:
         Records (dicts) with ``case_id``, ``case``, ``status`` (``"ok"``/``"failed"``), ``error``,
@@ -522,14 +538,15 @@ def execute_batch(runner, cases: Sequence[Case], device=None) -> list[dict]:
     cases = [_as_case(c) for c in cases]
     fn = resolve_runner(runner)
     device = resolve_device(device)
+    extra = {"report": report} if report is not None and takes_report(fn) else {}
     start = time.perf_counter()
     try:
-        outputs = list(fn(list(cases), device))
+        outputs = list(fn(list(cases), device, **extra))
         if len(outputs) != len(cases):
             raise RuntimeError(f"the runner returned {len(outputs)} results for {len(cases)} cases")
     except Exception as exc:
         if len(cases) > 1:
-            return [rec for case in cases for rec in execute_batch(fn, [case], device)]
+            return [rec for case in cases for rec in execute_batch(fn, [case], device, report)]
         outputs = [exc]
     elapsed = time.perf_counter() - start
     return [_record(case, out, elapsed=elapsed / len(cases), batch_elapsed=elapsed, batch_size=len(cases),
@@ -778,6 +795,11 @@ def read_summary(out_dir) -> list[dict]:
 
 
 # ---------------------------------------------------------------------------------------------- progress
+#: Least time between two progress lines that only a runner's report changed, when stderr is not a terminal
+#: (a log file) [s].
+NOTE_GAP_S = 30.0
+
+
 def _clock(seconds):
     if seconds is None or not math.isfinite(seconds):
         return "--:--"
@@ -814,6 +836,20 @@ class Progress:
         self._last = 0.0
         self._shown = None  # (done, failed, running) of the last line printed
         self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.details: dict = {}  # source (a Dask task's key, or None) -> its runner's last report
+        self._lock = threading.RLock()  # Dask workers' reports arrive on the client's event thread
+
+    def note(self, text, source=None):
+        """A runner's report on the batch it runs (``source``: which task; None in this process), shown
+        after the counts until :meth:`drop` (printed at most every 0.2 s on a terminal, 30 s otherwise)."""
+        with self._lock:
+            self.details[source] = str(text)
+        self.show(gap=None if self._tty else NOTE_GAP_S)
+
+    def drop(self, source=None):
+        """Forget the reports of ``source`` (its batch has finished)."""
+        with self._lock:
+            self.details.pop(source, None)
 
     def add(self, records: Sequence[dict]):
         """Count finished records (``status``, ``elapsed_s``)."""
@@ -829,24 +865,36 @@ class Progress:
             return None
         return (self.total - self.done) * (self.compute_s / self.computed) / self.workers
 
-    def line(self) -> str:
-        """The current progress line."""
+    def line(self, width=None) -> str:
+        """The current progress line; given a ``width`` [characters] it is too long for, the counts
+        shortened first (so that the runners' reports stay in view), then the line cut."""
         skipped = f" ({self.skipped} already done)" if self.skipped else ""
-        return (f"sweep: {self.done}/{self.total} done{skipped}, {self.running} running, {self.failed} failed, "
-                f"elapsed {_clock(time.monotonic() - self.start)}, left ~{_clock(self.eta())}")
+        with self._lock:
+            details = "".join(f" | {text}" for text in self.details.values())
+        elapsed = _clock(time.monotonic() - self.start)
+        text = (f"sweep: {self.done}/{self.total} done{skipped}, {self.running} running, {self.failed} failed, "
+                f"elapsed {elapsed}, left ~{_clock(self.eta())}{details}")
+        if width is None or len(text) <= width:
+            return text
+        return f"sweep {self.done}/{self.total}, {self.failed} failed, {elapsed}{details}"[:max(20, width)]
 
-    def show(self, *, force=False):
-        """Print the line (at most every 0.2 s on a terminal, 2 s otherwise, unless ``force``)."""
+    def show(self, *, force=False, gap=None):
+        """Print the line (at most every ``gap`` seconds, by default 0.2 on a terminal and 2 otherwise,
+        unless ``force``)."""
         if not self.enabled:
             return
-        now = time.monotonic()
-        if not force and now - self._last < (0.2 if self._tty else 2.0):
-            return
-        self._last = now
-        self._shown = (self.done, self.failed, self.running)
-        end = "" if self._tty else "\n"
-        prefix = "\r\033[K" if self._tty else ""
-        print(prefix + self.line(), end=end, file=self.stream, flush=True)
+        with self._lock:
+            now = time.monotonic()
+            gap = (0.2 if self._tty else 2.0) if gap is None else gap
+            if not force and now - self._last < gap:
+                return
+            self._last = now
+            self._shown = (self.done, self.failed, self.running)
+            if self._tty:  # one terminal row, or the carriage return cannot overwrite it
+                text = "\r\033[K" + self.line(shutil.get_terminal_size().columns - 1)
+            else:
+                text = self.line()
+            print(text, end="" if self._tty else "\n", file=self.stream, flush=True)
 
     def close(self):
         """Print the final line (unless the last one printed already says the same)."""
@@ -916,11 +964,12 @@ def run_serial(cases: Sequence[Case], out_dir, runner=DEFAULT_RUNNER, *, batch_s
             for batch in plan_batches(cases, todo, batch_size or getattr(fn, "batch_size", 1)):
                 bar.running = len(batch)
                 bar.show()
-                records = execute_batch(fn, batch, device)
+                records = execute_batch(fn, batch, device, bar.note if progress else None)
                 for rec in records:
                     store.write(rec)
                 result.add(records)
                 bar.running = 0
+                bar.drop()
                 bar.add(records)
                 bar.show()
         finally:

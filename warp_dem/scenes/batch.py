@@ -57,6 +57,7 @@ from ..laws import SJKR, ContactLaw, EasoBridge
 from ..materials import mix_wall
 from ..model import NUMPY_TYPES, PAIR_COLUMNS
 from ..simulator import Simulator
+from .batch_report import BatchReporter
 from .drawdown import (
     PRESETS,
     DrawdownConfig,
@@ -722,9 +723,11 @@ def _result_dict(res: BatchWorldResult, law, config, build_s, batch_wall_s) -> d
     return out
 
 
-def drawdown_runner(cases, device, sim_options=None) -> list:
+def drawdown_runner(cases, device, sim_options=None, report=None) -> list:
     """Sweep runner (``runner(cases, device) -> list``, see :mod:`warp_dem.sweep`): cases as worlds of one model.
-    ``sim_options``: as for :func:`build_drawdown_batch` (e.g. ``{"force_mode": "particle"}``).
+    ``sim_options``: as for :func:`build_drawdown_batch` (e.g. ``{"force_mode": "particle"}``). ``report``:
+    optional ``report(text)`` (the sweep passes one), called with a line on each batch's progress every few
+    seconds and whenever a world finishes (:class:`~warp_dem.scenes.batch_report.BatchReporter`).
 
     The cases are grouped by what a batch must share (geometry, time step, law structure,
     precision; see :func:`check_batch`); each group is one :func:`build_drawdown_batch` and one
@@ -746,12 +749,15 @@ def drawdown_runner(cases, device, sim_options=None) -> list:
             out[i] = exc
             continue
         groups.setdefault(_group_key(config, law, precision), []).append((i, config, law))
-    for (_, _, precision), members in groups.items():
+    for g, ((_, _, precision), members) in enumerate(groups.items()):
+        worlds = f"{len(members)} world" + ("s" if len(members) != 1 else "")
+        reporter = BatchReporter(report, f"batch {g + 1}/{len(groups)} ({worlds})", len(members))
         t0 = _time.perf_counter()
         batch = build_drawdown_batch([m[1] for m in members], [m[2] for m in members], device=device,
-                                     precision=precision, sim_options=sim_options)
+                                     precision=precision, sim_options=sim_options, progress=reporter.building)
         build_s = _time.perf_counter() - t0
-        results = batch.run()
+        reporter.start(batch)
+        results = batch.run(progress=reporter.running, log=reporter.world_finished)
         batch_s = _time.perf_counter() - t0
         for (i, config, _), res in zip(members, results):
             out[i] = _result_dict(res, batch.laws[res.world], config, build_s, batch_s)
@@ -767,10 +773,10 @@ def drawdown_runner(cases, device, sim_options=None) -> list:
 drawdown_runner.batch_size = 64  # cases per call: one GPU job for the study's sweep (66 cases: two calls)
 
 
-def drawdown_runner_fast_math(cases, device) -> list:
+def drawdown_runner_fast_math(cases, device, report=None) -> list:
     """:func:`drawdown_runner` with ``Simulator(fast_math=True)``: CUDA's approximate division, roots and
     transcendentals in the step (``warp-dem sweep --fast-math``; the CPU ignores it). Each row records it."""
-    return drawdown_runner(cases, device, {"fast_math": True})
+    return drawdown_runner(cases, device, {"fast_math": True}, report=report)
 
 
 drawdown_runner_fast_math.batch_size = drawdown_runner.batch_size
