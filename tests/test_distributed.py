@@ -45,7 +45,7 @@ def counting_runner(cases, device):
 def reporting_runner(cases, device, report=None):
     """Reports a line on its batch, then holds the batch long enough for the line to reach the client."""
     if report is not None:
-        report(f"worker pid {os.getpid()}: {len(cases)} cases half done")
+        report(f"worker pid {os.getpid()}: cases {[c.seed for c in cases]} half done")
         time.sleep(1.5)
     return [{"value": 0.25 + c.seed, "reported": report is not None} for c in cases]
 
@@ -158,10 +158,33 @@ def test_worker_reports_reach_the_progress_line(client, tmp_path, capsys, monkey
     result = run_sweep(cases, tmp_path / "out", REPORTING, scheduler=client, batch_size=2)
     assert (result.ran, result.failed) == (4, 0)
     err = capsys.readouterr().err
-    assert "cases half done" in err and f"worker pid {os.getpid()}:" not in err, err
+    assert "cases [0, 1] half done" in err and "cases [2, 3] half done" in err, err
+    assert f"worker pid {os.getpid()}:" not in err  # computed and reported in the workers
     lines = [line for line in err.splitlines() if line.startswith("sweep:")]
     assert "|" not in lines[-1]  # a finished batch's report is gone from the line
     assert all(r["summary"]["reported"] is True for r in _records(tmp_path / "out").values())
+
+
+def test_two_sweeps_on_one_client_keep_their_reports(client, tmp_path, capsys, monkeypatch):
+    """Each sweep listens on a topic of its own: a second sweep on the same Client neither takes over nor
+    ends the first one's reports."""
+    import threading
+
+    monkeypatch.setattr(sweep, "NOTE_GAP_S", 0.0)
+    results = {}
+
+    def one(name, seeds):
+        cases = [Case(model="hertz", seed=s, preset="tiny") for s in seeds]
+        results[name] = run_sweep(cases, tmp_path / name, REPORTING, scheduler=client, batch_size=2)
+
+    threads = [threading.Thread(target=one, args=("a", (10, 11))), threading.Thread(target=one, args=("b", (20, 21)))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60)
+    assert results["a"].ran == results["b"].ran == 2
+    err = capsys.readouterr().err
+    assert "cases [10, 11] half done" in err and "cases [20, 21] half done" in err, err
 
 
 @pytest.mark.parametrize("allowed_failures", [1, 0])

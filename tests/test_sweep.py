@@ -172,9 +172,16 @@ def test_execute_batch_passes_report_only_to_runners_that_take_it():
     assert recs[0]["summary"]["reported"] is False
     recs = execute_batch(fake_runner, [Case(seed=1)], "cpu", lines.append)  # a runner without the keyword
     assert recs[0]["status"] == "ok" and len(lines) == 2
-    assert sweep.takes_report(lambda cases, device, **options: None)
+    assert sweep.takes_report(lambda cases, device, *, report: None)
+    assert not sweep.takes_report(lambda cases, device, **options: None)  # it may pass them on to a strict call
     assert not sweep.takes_report(lambda cases, device, *report: None)
     assert not sweep.takes_report(fake_runner)
+
+    def broken(text):
+        raise BrokenPipeError("stderr went away")
+
+    recs = execute_batch(reporting_runner, [Case(seed=1), Case(seed=2)], "cpu", broken)
+    assert [r["status"] for r in recs] == ["ok", "ok"] and recs[0]["batch_size"] == 2  # progress never fails cases
 
 
 class _Terminal:
@@ -219,6 +226,16 @@ def test_progress_line_shows_runner_reports_until_dropped(monkeypatch):
     bar.note("x" * 200)
     bar.show(force=True)
     assert len(terminal.text.rsplit("\r", 1)[-1]) == len("\033[K") + 79
+    monkeypatch.setattr(sweep.shutil, "get_terminal_size", lambda *a: os.terminal_size((10, 20)))
+    bar.note("two\nrows\x1b[2J")  # a report's control characters become spaces
+    assert bar.details[None] == "two rows [2J"
+    bar.show(force=True)
+    assert len(terminal.text.rsplit("\r", 1)[-1]) == len("\033[K") + 9
+    bar.close()
+    printed = terminal.text
+    bar.note("a report still in flight")  # after the final line: ignored, nothing printed
+    bar.show(force=True)
+    assert terminal.text == printed and "in flight" not in bar.line()
 
 
 def test_serial_sweep_shows_runner_reports(tmp_path, capsys, monkeypatch):

@@ -27,7 +27,7 @@ Running on a cluster of GPU machines::
 
 Workers need warp_dem installed and, for the output, nothing else: records travel back to the
 client, which alone writes ``--out``. A runner's progress reports within its batch travel as Dask events
-(:data:`PROGRESS_TOPIC`) to the client's progress line.
+(on a topic of the sweep's own, named from :data:`PROGRESS_TOPIC`) to the client's progress line.
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ import contextlib
 import itertools
 import os
 import pathlib
+import threading
 import time
 import uuid
 from collections.abc import Sequence
@@ -55,7 +56,8 @@ from .sweep import (
 
 __all__ = ["PROGRESS_TOPIC", "WorkerLost", "gpu_count", "kernel_cache_dir", "run_sweep", "start_local_cluster"]
 
-#: The Dask event topic on which workers send their runners' progress reports to the client.
+#: The start of the Dask event topic on which workers send their runners' progress reports to the client
+#: (each sweep adds a tag of its own, so that sweeps sharing one Client keep their reports apart).
 PROGRESS_TOPIC = "warp-dem-progress"
 
 
@@ -123,9 +125,11 @@ def _configure_warp(kernel_cache):
         wp.config.kernel_cache_dir = kernel_cache
 
 
-def _task_reporter():
+def _task_reporter(topic):
     """On a worker: ``report(text)`` sending the runner's lines to the client's progress line as events of
-    :data:`PROGRESS_TOPIC` tagged with the running task's key (None outside a task)."""
+    ``topic`` tagged with the running task's key (None outside a task, or without a topic)."""
+    if not topic:
+        return None
     try:
         from distributed import get_worker
 
@@ -136,18 +140,18 @@ def _task_reporter():
 
     def report(text):
         try:
-            worker.log_event(PROGRESS_TOPIC, {"key": key, "text": str(text)})
+            worker.log_event(topic, {"key": key, "text": str(text)})
         except Exception:  # progress only: never fail a batch over it
             pass
 
     return report
 
 
-def _worker_batch(runner, cases, device, kernel_cache):
+def _worker_batch(runner, cases, device, kernel_cache, topic=None):
     """The task a worker runs: configure Warp once, then :func:`warp_dem.sweep.execute_batch` (with a
-    :func:`_task_reporter` for runners that report their progress)."""
+    :func:`_task_reporter` on ``topic`` for runners that report their progress)."""
     _configure_warp(kernel_cache)
-    return execute_batch(runner, cases, device, _task_reporter())
+    return execute_batch(runner, cases, device, _task_reporter(topic))
 
 
 def start_local_cluster(workers=None, *, kernel_cache=None, allowed_failures=3, dashboard=False,
@@ -306,35 +310,41 @@ def _stream(client, store, batches, result, *, runner, device, kernel_cache, pro
     counter = itertools.count()
     pending = {}  # future -> (batch, attempt), in submission order
     live = set()  # keys of the tasks not finished: a report arriving after its task is ignored
+    live_lock = threading.Lock()  # reports arrive on the client's event thread
     queue = as_completed()
+    topic = f"{PROGRESS_TOPIC}-{tag}" if progress else None
 
     def on_report(event):
         message = event[1] if isinstance(event, tuple) and len(event) == 2 else event
-        if isinstance(message, dict) and message.get("key") in live:
-            bar.note(message.get("text", ""), source=message["key"])
+        if isinstance(message, dict):
+            with live_lock:
+                if message.get("key") in live:
+                    bar.note(message.get("text", ""), source=message["key"])
 
     def submit(batch, attempt):
         key = f"warp-dem-{tag}-{next(counter)}-{batch[0].case_id}"
-        live.add(key)
-        future = client.submit(_worker_batch, runner, list(batch), device, kernel_cache, key=key, pure=False)
+        with live_lock:
+            live.add(key)
+        future = client.submit(_worker_batch, runner, list(batch), device, kernel_cache, topic, key=key,
+                               pure=False)
         pending[future] = (batch, attempt)
         queue.add(future)
-
-    if progress:
-        client.subscribe_topic(PROGRESS_TOPIC, on_report)
 
     def show():
         bar.running = sum(len(b) for b, _ in list(pending.values())[:threads])
         bar.show()
 
-    for batch in batches:
-        submit(batch, 1)
     try:
+        if topic:
+            client.subscribe_topic(topic, on_report)
+        for batch in batches:
+            submit(batch, 1)
         show()
         for future in queue:
             batch, attempt = pending.pop(future)
-            live.discard(future.key)
-            bar.drop(future.key)
+            with live_lock:
+                live.discard(future.key)
+                bar.drop(future.key)
             try:
                 records = future.result()
             except Exception as exc:  # the task never returned: its workers died, or it raised
@@ -362,7 +372,12 @@ def _stream(client, store, batches, result, *, runner, device, kernel_cache, pro
         client.cancel(list(pending))
         raise
     finally:
-        if progress:
-            client.unsubscribe_topic(PROGRESS_TOPIC)
+        with live_lock:  # reports still in flight (of cancelled tasks) are ignored from here
+            live.clear()
         bar.running = 0
         bar.close()
+        if topic:
+            try:
+                client.unsubscribe_topic(topic)
+            except Exception:  # a closed client: nothing left to unsubscribe from
+                pass

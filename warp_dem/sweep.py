@@ -509,13 +509,25 @@ def failure_record(case: Case, error: BaseException, *, device=None) -> dict:
 
 
 def takes_report(fn) -> bool:
-    """Whether runner ``fn`` accepts the keyword ``report`` (named, or through ``**kwargs``)."""
+    """Whether runner ``fn`` names a keyword parameter ``report`` (a ``**kwargs`` runner may pass its options
+    on to something that does not expect it, so only the name counts)."""
     try:
-        params = inspect.signature(fn).parameters.values()
+        params = inspect.signature(fn).parameters
     except (TypeError, ValueError):  # no signature to read: call it plainly
         return False
-    return any(p.name == "report" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) or p.kind == p.VAR_KEYWORD
-               for p in params)
+    p = params.get("report")
+    return p is not None and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+
+
+def _harmless(report):
+    """``report`` with its exceptions swallowed: a broken progress stream must not fail the cases."""
+    def guarded(text):
+        try:
+            report(text)
+        except Exception:
+            pass
+
+    return guarded
 
 
 def execute_batch(runner, cases: Sequence[Case], device=None, report=None) -> list[dict]:
@@ -538,7 +550,7 @@ def execute_batch(runner, cases: Sequence[Case], device=None, report=None) -> li
     cases = [_as_case(c) for c in cases]
     fn = resolve_runner(runner)
     device = resolve_device(device)
-    extra = {"report": report} if report is not None and takes_report(fn) else {}
+    extra = {"report": _harmless(report)} if report is not None and takes_report(fn) else {}
     start = time.perf_counter()
     try:
         outputs = list(fn(list(cases), device, **extra))
@@ -838,12 +850,17 @@ class Progress:
         self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self.details: dict = {}  # source (a Dask task's key, or None) -> its runner's last report
         self._lock = threading.RLock()  # Dask workers' reports arrive on the client's event thread
+        self._closed = False
 
     def note(self, text, source=None):
         """A runner's report on the batch it runs (``source``: which task; None in this process), shown
-        after the counts until :meth:`drop` (printed at most every 0.2 s on a terminal, 30 s otherwise)."""
+        after the counts until :meth:`drop`. A report within 0.2 s of the last line printed (30 s when the
+        stream is not a terminal) waits for the next line; after :meth:`close`, reports are ignored."""
+        text = "".join(c if c.isprintable() else " " for c in str(text))  # one row: no newlines or escapes
         with self._lock:
-            self.details[source] = str(text)
+            if self._closed:
+                return
+            self.details[source] = text
         self.show(gap=None if self._tty else NOTE_GAP_S)
 
     def drop(self, source=None):
@@ -876,12 +893,12 @@ class Progress:
                 f"elapsed {elapsed}, left ~{_clock(self.eta())}{details}")
         if width is None or len(text) <= width:
             return text
-        return f"sweep {self.done}/{self.total}, {self.failed} failed, {elapsed}{details}"[:max(20, width)]
+        return f"sweep {self.done}/{self.total}, {self.failed} failed, {elapsed}{details}"[:max(1, width)]
 
     def show(self, *, force=False, gap=None):
         """Print the line (at most every ``gap`` seconds, by default 0.2 on a terminal and 2 otherwise,
         unless ``force``)."""
-        if not self.enabled:
+        if not self.enabled or self._closed:
             return
         with self._lock:
             now = time.monotonic()
@@ -891,17 +908,28 @@ class Progress:
             self._last = now
             self._shown = (self.done, self.failed, self.running)
             if self._tty:  # one terminal row, or the carriage return cannot overwrite it
-                text = "\r\033[K" + self.line(shutil.get_terminal_size().columns - 1)
+                text = "\r\033[K" + self.line(self._columns() - 1)
             else:
                 text = self.line()
             print(text, end="" if self._tty else "\n", file=self.stream, flush=True)
 
+    def _columns(self) -> int:
+        """The width of the terminal the stream writes to [characters] (that of stdout, else 80, if unknown)."""
+        try:
+            return os.get_terminal_size(self.stream.fileno()).columns
+        except (AttributeError, ValueError, OSError, io.UnsupportedOperation):
+            return shutil.get_terminal_size().columns
+
     def close(self):
-        """Print the final line (unless the last one printed already says the same)."""
-        if self._shown != (self.done, self.failed, self.running):
-            self.show(force=True)
-        if self.enabled and self._tty:
-            print(file=self.stream, flush=True)
+        """Print the final line (unless the last one printed already says the same); later reports are
+        ignored."""
+        with self._lock:
+            self.details.clear()
+            if self._shown != (self.done, self.failed, self.running):
+                self.show(force=True)
+            if self.enabled and self._tty:
+                print(file=self.stream, flush=True)
+            self._closed = True
 
 
 @dataclass
