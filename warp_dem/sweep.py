@@ -10,9 +10,9 @@ one entry per case, in order: a result dict (scalars form the case's row in ``su
 arrays are its time series) or an exception instance for a case that failed. A runner that
 raises fails its whole batch; its cases are then run again one at a time, so only the case at
 fault is recorded as failed. Runners are named by import path (``"package.module:function"`` or
-``"path/to/file.py:function"``) so that Dask workers import them themselves. A runner that also takes a
-keyword ``report`` gets a callable ``report(text)`` for lines on its progress within a batch, which the
-sweep's progress line shows (in this process and from Dask workers alike).
+``"path/to/file.py:function"``) so that Dask workers import them themselves. A runner that also names
+a keyword parameter ``report`` gets a callable ``report(text)`` for lines on its progress within a
+batch, which the sweep's progress line shows (in this process and from Dask workers alike).
 
 :class:`ResultStore` writes every finished case at once (a JSON record and an NPZ of its time
 series, each through a temporary file and ``os.replace``, then a row of ``summary.csv``), so an
