@@ -19,7 +19,7 @@
 # their variants of those need those branches. AJ (session 11) is on git branch grouped-mode (the grouped force
 # mode, slower everywhere), AL ran in session 11 on this tree; AO and AP (session 12) ran on git branches
 # pair-pass-max-blocks (with ell-layout in .device/tree_ell) and list-layout, whose options they need, and AQ
-# (session 13) on git branch bridge-cache; AR (session 13) ran on this tree. They stay here to rerun on another
+# (session 13) on git branch bridge-cache; AR (session 13) ran on this tree (AS not yet). They stay here to rerun on another
 # card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
@@ -603,6 +603,18 @@ AR)
       --preset paper --workers 0 --device cuda:0 --out "$OUT/sweep" > "$OUT/log_sweep.txt"
   echo "== sweep: $(( $(date +%s) - t0 )) s wall"; tr '\r' '\n' < "$OUT/log_sweep.txt" | grep -v '^$' | tail -6
   [ -f "$OUT/sweep/summary.csv" ] && wc -l "$OUT/sweep/summary.csv"
+  ;;
+AS)
+  # Not run yet (session 13 had no device time left): AR at the 2 s a case (--end-time 2.0: the paper
+  # preset's own is 3 s), with the runner's reports in the log (a line at most every 30 s), then the same
+  # with --fast-math into another folder (its packing and kernels cached by then).
+  for v in default fast; do
+    F=""; [ $v = fast ] && F="--fast-math"
+    t0=$(date +%s)
+    step 280 python -m warp_dem.cli sweep --model elb --surface-tension 0:2:0.25 --rolling-friction 0.1,0.2,0.3 \
+        --preset paper --end-time 2.0 --workers 0 --device cuda:0 $F --out "$OUT/sweep_$v" > "$OUT/log_sweep_$v.txt"
+    echo "== sweep $v: $(( $(date +%s) - t0 )) s wall"; tail -4 "$OUT/log_sweep_$v.txt"
+  done
   ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).
