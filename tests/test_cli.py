@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 
+import warp_dem as wd
 from warp_dem import cli
 from warp_dem.io import plots, results
 
@@ -119,6 +120,7 @@ def test_vtk_series_written(run_dir):
     (["drawdown", "--preset", "huge"], "invalid choice"),
     (["drawdown", "--coarse-graining", "0.5"], "--coarse-graining must be >= 1"),
     (["drawdown", "--contact-angle", "120"], "--contact-angle must be in [0, 90]"),
+    (["drawdown", "--seed", "-1"], "--seed must be >= 0"),
     ([], "required"),
 ])
 def test_bad_arguments_exit_with_a_clear_message(argv, message, capsys):
@@ -126,6 +128,42 @@ def test_bad_arguments_exit_with_a_clear_message(argv, message, capsys):
         cli.main(argv)
     assert exc.value.code == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--model", "elb", "--ced", "5e5"], "--ced applies to --model sjkr only (got --model elb)"),
+    (["--model", "hertz", "--surface-tension=3"], "--surface-tension applies to --model elb only (got --model hertz)"),
+    (["--model", "sjkr", "--surface-tension", "1.8"], "--surface-tension applies to --model elb only"),
+    (["--resume", "DIR", "--model", "elb", "--end-time", "3"], "only --end-time, --device, --quiet may go with it "
+                                                               "(got --model)"),
+])
+def test_options_that_would_be_ignored_are_refused(argv, message, capsys):
+    """A cohesion strength the model does not use, or a setting --resume would override with the
+    checkpoint's, is an error rather than a run that silently does something else."""
+    assert cli.main(["drawdown", *argv]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_defaults_of_the_cohesion_strengths():
+    args = cli.build_parser().parse_args(["drawdown", "--model", "sjkr"])
+    assert cli._check_drawdown_options(args, ["drawdown", "--model", "sjkr"]) is None
+    assert (args.ced, args.surface_tension) == (18e5, 1.8)
+    assert cli.make_law(args).cohesion.strength == 18e5
+
+
+def test_settling_failure_is_reported_without_a_traceback(tmp_path, capsys, monkeypatch):
+    """An unstable settle (e.g. a --dt the time-step check only warns about) ends with one line and exit 1."""
+    import warp_dem.scenes
+
+    def unstable(*args, **kwargs):
+        raise wd.SimulationUnstable("overlap of particles 3 and 4 is 1.9 of the smaller radius", step=1700,
+                                    what="overlap", hint="reduce dt")
+
+    monkeypatch.setattr(warp_dem.scenes, "build_drawdown", unstable)
+    assert cli.main(["drawdown", "--preset", "quick", "--device", "cpu", "--out", str(tmp_path), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "the packing's settling failed, before the gate opened: overlap of particles 3 and 4" in err
+    assert "Hint: reduce dt" in err and "Traceback" not in err
 
 
 def test_bad_device_is_reported(tmp_path, capsys):

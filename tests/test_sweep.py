@@ -437,7 +437,9 @@ def test_cli_grid_dry_run_and_run(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv, match", [
-    (["--ced", "0:1"], "--ced"), (["--surface-tension", "-1"], "--surface-tension"),
+    (["--ced", "0:1"], "--ced"), (["--model", "elb", "--surface-tension", "-1"], "-1 is negative"),
+    (["--model", "elb,hertz", "--ced", "1e5"], "--ced='1e5' applies to --model sjkr only"),
+    (["--surface-tension", "1.8"], "--surface-tension='1.8' applies to --model elb only"),
     (["--model", "dmt"], "--model"), (["--seed", "0.5"], "--seed"), (["--set", "noequals"], "--set"),
     (["--set", "ced=1"], "--ced"), (["--runner", "no_such_module_xyz:run"], "--runner"),
     (["--batch-size", "0"], "--batch-size"),

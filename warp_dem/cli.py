@@ -13,7 +13,8 @@ import pathlib
 import sys
 import time
 
-from .cli_args import positive_float
+from .cli_args import nonneg_int, positive_float
+from .errors import CapacityError, SimulationUnstable
 from .scenes.drawdown import PRESETS as SCENE_PRESETS
 
 PRESETS = tuple(SCENE_PRESETS)
@@ -128,9 +129,12 @@ def build_parser() -> argparse.ArgumentParser:
                                    "run until at rest, and write metrics.csv, summary.json, figures and USD.",
                        formatter_class=_HelpFormatter)
     p.add_argument("--model", choices=MODELS, default="elb", help="contact law: Hertz-Mindlin, SJKR or Easo bridge")
-    p.add_argument("--ced", type=_nonneg_float("--ced"), default=18e5, help="SJKR cohesion energy density [J/m^3]")
-    p.add_argument("--surface-tension", type=_nonneg_float("--surface-tension"), default=1.8,
-                   help="ELB surface tension [N/m]")
+    p.add_argument("--ced", type=_nonneg_float("--ced"), default=None,
+                   help=f"SJKR cohesion energy density [J/m^3] (default {DRAWDOWN_DEFAULTS['ced']:g}; --model sjkr "
+                        "only)")
+    p.add_argument("--surface-tension", type=_nonneg_float("--surface-tension"), default=None,
+                   help=f"ELB surface tension [N/m] (default {DRAWDOWN_DEFAULTS['surface_tension']:g}; --model elb "
+                        "only)")
     p.add_argument("--rolling-friction", type=_nonneg_float("--rolling-friction"), default=0.2,
                    help="rolling friction mu_r (EPSD2; 0 disables rolling resistance)")
     p.add_argument("--liquid-fraction", type=positive_float("--liquid-fraction"), default=0.05,
@@ -148,12 +152,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--particles", type=int, default=None, help="particle count before coarse graining "
                    "(default 27,000)")
     p.add_argument("--device", default=None, help="Warp device, e.g. cpu, cuda:0 (default: CUDA when available)")
-    p.add_argument("--precision", choices=("float32", "float64"), default="float32")
+    p.add_argument("--precision", choices=("float32", "float64"), default="float32",
+                   help="floating-point precision of every kernel")
     p.add_argument("--dt", type=positive_float("--dt"), default=None,
                    help="time step [s] (default 1e-5 x coarse-graining factor)")
     p.add_argument("--end-time", type=positive_float("--end-time"), default=None,
                    help="longest run after gate opening [s] (stops earlier once at rest; default 3.0, quick 2.5)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the size draw and the insertion")
+    p.add_argument("--seed", type=nonneg_int("--seed"), default=0, help="seed of the size draw and the insertion")
     p.add_argument("--settle-law", choices=("run", "hertz"), default="run",
                    help="settle with the run law, or cohesionless (one packing for a whole cohesion sweep)")
     p.add_argument("--cache-dir", default=None, help="settled-packing cache (default $WARP_DEM_CACHE or "
@@ -264,6 +269,7 @@ def _setup_device(device):
 def run_drawdown(args) -> int:
     """Run the drawdown test as configured by ``args`` (see :func:`build_parser`). Returns the exit code."""
     t_start = time.perf_counter()
+    _fill_drawdown_defaults(args)
     resume = args.resume is not None
     if resume:
         ckpt = pathlib.Path(args.resume) / CHECKPOINT_NAME
@@ -327,8 +333,13 @@ def run_drawdown(args) -> int:
             dd = build_drawdown(config, law, device=dev, precision=args.precision, progress=settle_bar)
         except ValueError as exc:
             settle_bar.close()
-            _log(f"warp-dem drawdown: error: {exc}")
+            hint = " (on the command line: a smaller --dt)" if "time_step_check" in str(exc) else ""
+            _log(f"warp-dem drawdown: error: {exc}{hint}")
             return 2
+        except (SimulationUnstable, CapacityError) as exc:  # nothing is run yet: no results to keep
+            settle_bar.close()
+            _log(f"warp-dem drawdown: the packing's settling failed, before the gate opened: {exc}")
+            return 1
         settle_bar.close("packing loaded from cache" if dd.from_cache else
                          f"settled in {dd.settle_info.get('time', 0):.3f} s")
         sim = dd.sim
@@ -516,10 +527,52 @@ def _strength_text(args):
     return "no cohesion"
 
 
+#: ``warp-dem drawdown``'s cohesion strengths when not given (the study's best ELB and SJKR values).
+DRAWDOWN_DEFAULTS = {"ced": 18e5, "surface_tension": 1.8}
+#: The options ``--resume`` may take: the checkpoint supplies all others.
+RESUME_OPTIONS = ("--resume", "--end-time", "--device", "--quiet")
+#: Drawdown options that only one contact model uses.
+MODEL_OPTIONS = {"--ced": "sjkr", "--surface-tension": "elb"}
+
+
+def _given_options(argv) -> set:
+    """The long options written on the command line ``argv`` (``--name`` or ``--name=value``)."""
+    return {token.split("=", 1)[0] for token in argv if token.startswith("--") and token != "--"}
+
+
+def _check_drawdown_options(args, argv) -> str | None:
+    """The error of options that would be ignored (a cohesion strength the model does not use; options
+    besides those of :data:`RESUME_OPTIONS` with ``--resume``), else None after filling in
+    :data:`DRAWDOWN_DEFAULTS`."""
+    given = _given_options(sys.argv[1:] if argv is None else argv)
+    if args.resume is not None:
+        extra = sorted(given - set(RESUME_OPTIONS))
+        if extra:
+            return (f"--resume reuses the checkpoint's options; only {', '.join(RESUME_OPTIONS[1:])} may go with "
+                    f"it (got {', '.join(extra)})")
+    else:
+        for option, model in MODEL_OPTIONS.items():
+            if option in given and args.model != model:
+                return f"{option} applies to --model {model} only (got --model {args.model})"
+    _fill_drawdown_defaults(args)
+    return None
+
+
+def _fill_drawdown_defaults(args):
+    for name, value in DRAWDOWN_DEFAULTS.items():
+        if getattr(args, name, None) is None:
+            setattr(args, name, value)
+
+
 def main(argv=None) -> int:
     """Entry point of the ``warp-dem`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command == "drawdown":
+        error = _check_drawdown_options(args, argv)
+        if error:
+            _log(f"warp-dem drawdown: error: {error}")
+            return 2
     if getattr(args, "particles", None) is not None and args.particles < 1:
         parser.error(f"--particles must be >= 1, got {args.particles}")
     if getattr(args, "coarse_graining", None) is not None and args.coarse_graining < 1:

@@ -17,3 +17,18 @@ def positive_float(name):
         return v
 
     return parse
+
+
+def nonneg_int(name):
+    """An argparse ``type`` accepting an integer >= 0; errors name the option ``name``."""
+
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
+        if v < 0:
+            raise argparse.ArgumentTypeError(f"{name} must be >= 0, got {text!r}")
+        return v
+
+    return parse

@@ -1156,7 +1156,12 @@ def cases_from_args(args) -> list[Case]:
         if name in _CASE_FIELDS:
             raise ValueError(f"--set={item!r}: use --{name.replace('_', '-')} for {name}")
         overrides[name] = parse_values(text, f"--set {name}", kind="auto")
-    return expand_grid(models=parse_names(args.model, "model", MODELS),
+    models = parse_names(args.model, "model", MODELS)
+    for option, user in (("ced", "sjkr"), ("surface_tension", "elb")):
+        if getattr(args, option, None) is not None and user not in models:
+            raise ValueError(f"{_option(option)}={getattr(args, option)!r} applies to --model {user} only, and "
+                             f"--model is {','.join(models)}: add {user} to --model or leave {_option(option)} out")
+    return expand_grid(models=models,
                        ced=floats(args.ced, "ced"), surface_tension=floats(args.surface_tension, "surface_tension"),
                        rolling_friction=floats(args.rolling_friction, "rolling_friction"), seeds=seeds,
                        presets=parse_names(args.preset, "preset"), overrides=overrides)
