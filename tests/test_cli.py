@@ -217,6 +217,25 @@ def test_progress_bar_text():
     assert text.startswith("\rrun [") and "0.500/2.000 s" in text and "500 steps/s" in text and "left 6s" in text
 
 
+def test_progress_bar_continues_across_simulators():
+    """The settle bar's relaxation (a new simulator whose clock starts at 0) continues the bar."""
+    import io
+    from types import SimpleNamespace
+
+    stream = io.StringIO()
+    bar = cli.ProgressBar("settle", 1.0, stream=stream, min_interval=0.0)
+    settle = SimpleNamespace(time=0.0, step_count=0)
+    bar(settle)
+    settle.time, settle.step_count = 0.3, 300
+    bar(settle)
+    relax = SimpleNamespace(time=0.0, step_count=0)
+    bar(relax)
+    relax.time, relax.step_count = 0.1, 100
+    bar(relax)
+    shown = [float(part.split("/")[0].split()[-1]) for part in stream.getvalue().split("\r")[1:]]
+    assert shown == pytest.approx([0.0, 0.3, 0.3, 0.4])
+
+
 def test_presets_set_the_slot_width():
     """paper: the calibrated 110 mm slot (docs/validation_checks.md); quick: its own 120 mm, in the CLI and
     in sweep cases alike."""

@@ -458,3 +458,26 @@ def test_wall_sums_do_not_depend_on_when_walls_entered_the_skin():
             assert np.all(np.abs(force) > 0) and np.all(np.abs(torque) > 0)  # all three walls act
             results.append((force.tobytes(), torque.tobytes()))
     assert all(res == results[0] for res in results[1:])
+
+
+def test_cell_hash_is_the_documented_formula():
+    """The bucket hash is (73856093 x ^ 19349663 y ^ 83492791 z ^ 2654435761 world) mod 2^32, masked: the last
+    multiplier is written as its int32 bits in the kernel (a C++ int32 literal), which must not change it."""
+    import warp as wp
+
+    from warp_dem.kernels.cells import cell_hash
+
+    @wp.kernel
+    def hashes(out: wp.array(dtype=wp.int32)):
+        i = wp.tid()
+        out[i] = cell_hash(i * 7 - 300, i * 3, -i, i * 131, 1048575)
+
+    out = wp.zeros(2000, dtype=wp.int32, device="cpu")
+    wp.launch(hashes, 2000, outputs=[out], device="cpu")
+    i = np.arange(2000, dtype=np.int64)
+
+    def term(value, multiplier):
+        return (value % (1 << 32)) * multiplier % (1 << 32)
+
+    expected = term(i * 7 - 300, 73856093) ^ term(i * 3, 19349663) ^ term(-i, 83492791) ^ term(i * 131, 2654435761)
+    assert np.array_equal(out.numpy(), (expected & 1048575).astype(np.int32))

@@ -72,6 +72,16 @@ class ModelBuilder:
                                  angular_velocities=[angular_velocity])
         return int(ids[0])
 
+    @staticmethod
+    def _per_particle(values, n, name, unit):
+        """``values`` as an [n, 3] array (None: zeros), or ``ValueError`` naming ``name`` and the shape."""
+        if values is None:
+            return np.zeros((n, 3))
+        arr = np.asarray(values, dtype=np.float64)
+        require(arr.shape == (n, 3) or (n == 1 and arr.shape == (3,)), f"{name}.shape", arr.shape,
+                f"({n}, 3), one vector per position {unit}")
+        return arr.reshape(n, 3)
+
     def add_particles(self, positions, radii, material, velocities=None, angular_velocities=None):
         """Add many spheres of one material. Returns their indices, shape [n].
 
@@ -82,15 +92,18 @@ class ModelBuilder:
             velocities: Initial velocities [m/s], shape [n, 3], or None for rest.
             angular_velocities: Initial angular velocities [rad/s], shape [n, 3], or None.
         """
-        pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        pos = np.asarray(positions, dtype=np.float64)
+        pos = pos.reshape(1, 3) if pos.shape == (3,) else pos
+        require(pos.ndim == 2 and pos.shape[1] == 3, "positions.shape", pos.shape, "(n, 3) [m]")
         n = len(pos)
-        rad = np.broadcast_to(np.asarray(radii, dtype=np.float64), (n,)).copy()
+        rad = np.asarray(radii, dtype=np.float64)
+        require(rad.shape in ((), (n,)), "radii.shape", rad.shape, f"() or ({n},), one radius per position [m]")
+        rad = np.broadcast_to(rad, (n,)).copy()
         require(np.all(np.isfinite(pos)), "positions", "non-finite values", "finite coordinates [m]")
         bad = ~(np.isfinite(rad) & (rad > 0))
         require(not bad.any(), "radius", rad[bad][:1].tolist() if bad.any() else None, "> 0 m")
-        vel = np.zeros((n, 3)) if velocities is None else np.asarray(velocities, dtype=np.float64).reshape(n, 3)
-        om = (np.zeros((n, 3)) if angular_velocities is None
-              else np.asarray(angular_velocities, dtype=np.float64).reshape(n, 3))
+        vel = self._per_particle(velocities, n, "velocities", "[m/s]")
+        om = self._per_particle(angular_velocities, n, "angular_velocities", "[rad/s]")
         require(np.all(np.isfinite(vel)), "velocity", "non-finite values", "finite [m/s]")
         require(np.all(np.isfinite(om)), "angular_velocity", "non-finite values", "finite [rad/s]")
         mat = self.material_index(material)

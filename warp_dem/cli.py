@@ -54,25 +54,32 @@ class ProgressBar:
         self.last = 0.0
         self.start_time = None
         self._sim = None
+        self.offset = 0.0  # simulated time [s] of the earlier simulators (settling, then relaxation)
 
     def __call__(self, sim, sim_time=None):
-        """Redraw from a simulator (``sim.step_count``, ``sim.time``); ``sim_time`` overrides the time shown."""
+        """Redraw from a simulator (``sim.step_count``, ``sim.time``); ``sim_time`` overrides the time shown.
+        A new simulator (the relaxation after the settling) continues the bar where the last one ended and
+        restarts the rate."""
         now = time.perf_counter()
-        if self.start_steps is None or sim is not self._sim:  # a new simulator restarts the rate
+        if self.start_steps is None or sim is not self._sim:
+            if self._sim is not None:
+                self.offset += self._sim.time - self.start_time
             self._sim = sim
             self.start_steps, self.start_time, self.t0 = sim.step_count, sim.time, now
         if not self.enabled or (now - self.last < self.min_interval):
             return
         self.last = now
-        t = (sim.time - self.start_time) if sim_time is None else sim_time
-        self.draw(t, sim.step_count - self.start_steps, now - self.t0)
+        t = (self.offset + sim.time - self.start_time) if sim_time is None else sim_time
+        self.draw(t, sim.step_count - self.start_steps, now - self.t0, t_from=self.offset if sim_time is None else 0.0)
 
-    def draw(self, t, steps, elapsed):
-        """Draw the bar for simulated time ``t`` [s] after ``steps`` steps in ``elapsed`` wall seconds."""
+    def draw(self, t, steps, elapsed, t_from=0.0):
+        """Draw the bar for simulated time ``t`` [s] after ``steps`` steps in ``elapsed`` wall seconds, those of
+        the simulated time since ``t_from`` [s] (the time left extrapolates their pace)."""
         frac = min(max(t / self.total, 0.0), 1.0) if self.total > 0 else 1.0
         fill = int(round(frac * self.width))
         rate = steps / elapsed if elapsed > 0 else 0.0
-        left = elapsed * (1.0 - frac) / frac if frac > 0 else math.nan
+        done = min(t, self.total) - t_from
+        left = elapsed * (self.total - min(t, self.total)) / done if done > 0 else math.nan
         text = (f"\r{self.label} [{'#' * fill}{'.' * (self.width - fill)}] {t:6.3f}/{self.total:.3f} s "
                 f"{rate:8.0f} steps/s  left {format_duration(left)} ")
         self.stream.write(text)

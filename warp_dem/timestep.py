@@ -105,7 +105,8 @@ def model_contact_time(model, impact_speed):
         for r_b, m_b, k_b, i_b in cands[a:]:
             e_eff = effective_young_modulus(model.materials[k_a], model.materials[k_b])
             t = hertz_contact_time(m_a * m_b / (m_a + m_b), r_a * r_b / (r_a + r_b), e_eff, impact_speed)
-            best = min(best, (float(t), f"particles {i_a} and {i_b}"))
+            pair = f"particles {i_a} and {i_b}" if i_a != i_b else f"two particles the size of particle {i_a}"
+            best = min(best, (float(t), pair))
         for w, spec in enumerate(model.walls):
             e_eff = effective_young_modulus(model.materials[k_a], model.materials[spec.material])
             t = hertz_contact_time(m_a, r_a, e_eff, impact_speed)

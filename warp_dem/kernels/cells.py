@@ -20,7 +20,9 @@ CELL_LIMIT = 1 << 20  # cell coordinates are clamped to +-CELL_LIMIT so far-away
 def cell_hash(cx: wp.int32, cy: wp.int32, cz: wp.int32, world: wp.int32, mask: wp.int32) -> wp.int32:
     """Bucket of cell (cx, cy, cz) of a world in a power-of-two table (mask = size - 1)."""
     h = (wp.uint32(cx) * wp.uint32(73856093)) ^ (wp.uint32(cy) * wp.uint32(19349663))
-    h = h ^ (wp.uint32(cz) * wp.uint32(83492791)) ^ (wp.uint32(world) * wp.uint32(2654435761))
+    # -1640531535 is 2654435761 (Knuth's multiplier) as int32 bits: Warp writes an integer literal as a C++
+    # int32, where 2654435761 would overflow (a compiler warning); the uint32 value and the hash are the same.
+    h = h ^ (wp.uint32(cz) * wp.uint32(83492791)) ^ (wp.uint32(world) * wp.uint32(-1640531535))
     return wp.int32(h & wp.uint32(mask))
 
 
