@@ -46,6 +46,12 @@ TABLE2 = {
 }
 
 
+def _scale(result) -> str:
+    """ "paper-scale" for the study's 27,000 particles, else the case's particle count (a --smoke or --set run)."""
+    n = result.get("particles")
+    return "paper-scale" if n in (None, 27000) else f"{int(n):,}-particle"
+
+
 def study_cases(smoke=False, overrides=None, rolling=ROLLING, preset="paper", strengths=None, sjkr_area=SJKR_AREA):
     """The study's case list as warp_dem.sweep.Case objects (ELB batch first, then SJKR)."""
     from warp_dem.sweep import Case
@@ -169,7 +175,7 @@ def run(args):
         if isinstance(res, Exception):
             raise res
         record["single_case"] = {"wall_time_s": wall, **{k: v for k, v in res.items() if k != "series"}}
-        print(f"single paper-scale case (ELB 1.8, mu_r 0.2): {wall:.1f} s end to end "
+        print(f"single {_scale(res)} case (ELB 1.8, mu_r 0.2): {wall:.1f} s end to end "
               f"(run {res.get('run_wall_time_s', float('nan')):.1f} s)", flush=True)
         save()
     for name, cases in (("elb", elb), ("sjkr", sjkr)):
@@ -416,7 +422,8 @@ def write_markdown(record, docs):
     if record.get("sources"):
         lines.append(f"- Runs: {', '.join(f'`{s}`' for s in record['sources'])}.")
     if "single_case" in record:
-        lines.append(f"- Paper-scale case alone (ELB ST 1.8, mu_r 0.2): {record['single_case']['wall_time_s']:.1f} s "
+        single = record["single_case"]
+        lines.append(f"- The {_scale(single)} case alone (ELB ST 1.8, mu_r 0.2): {single['wall_time_s']:.1f} s "
                      "end to end.")
     lines += ["", "## Table 2, side by side (final stage, mu_r = 0.2)", "",
               "| metric | experiment | study ELB (ST 1.8) | ours ELB | dev. | study SJKR (CED 18e5) | ours SJKR "

@@ -2,10 +2,14 @@
 
 import os
 import pathlib
+import sys
 
 import warp as wp
 
-_CACHE = os.environ.get("WARP_DEM_KERNEL_CACHE", str(pathlib.Path(__file__).resolve().parents[1] / ".warp_cache"))
+_ROOT = pathlib.Path(__file__).resolve().parents[1]
+if str(_ROOT) not in sys.path:  # the benchmarks' tests import them, from wherever pytest starts
+    sys.path.insert(0, str(_ROOT))
+_CACHE = os.environ.get("WARP_DEM_KERNEL_CACHE", str(_ROOT / ".warp_cache"))
 wp.config.kernel_cache_dir = _CACHE
 wp.config.quiet = True
 wp.init()

@@ -78,3 +78,18 @@ def test_sweep_command_writes_one_row_per_case_and_the_figure(tmp_path, capsys, 
     capsys.readouterr()
     assert cli.main(fast) == 2 and "with --fast-math" in capsys.readouterr().err
     assert cli.main(argv + ["--fast-math"]) == 2 and "without --fast-math" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--set", "nonsense=1"], "override 'nonsense' is neither a DrawdownConfig field nor a runner option"),
+    (["--preset", "paper,huge"], "1 of 2 cases cannot run: elb seed=0 huge: preset='huge'"),
+    (["--set", "precision=float16"], "precision='float16' is out of range"),
+])
+def test_cases_the_runner_cannot_build_are_refused_before_any_runs(argv, message, tmp_path, capsys):
+    """The drawdown runner checks every case first (its check_case), so a typo fails at once, in --dry-run
+    too, instead of as failed rows after the other cases have run."""
+    for extra in ([], ["--dry-run"]):
+        out = tmp_path / f"out{len(extra)}"
+        assert cli.main(["sweep", "--model", "elb", "--device", "cpu", "--out", str(out), *argv, *extra]) == 2
+        assert message in capsys.readouterr().err
+        assert not (out / "summary.csv").exists()

@@ -13,7 +13,7 @@ import pathlib
 import sys
 import time
 
-from .cli_args import nonneg_int, positive_float
+from .cli_args import nonneg_int, positive_float, quiet_warp
 from .errors import CapacityError, SimulationUnstable
 from .scenes.drawdown import PRESETS as SCENE_PRESETS
 
@@ -260,9 +260,7 @@ def _saved_args(args) -> dict:
 def _setup_device(device):
     import warp as wp
 
-    wp.config.quiet = True
-    if hasattr(wp, "LOG_WARNING"):  # Warp >= 1.19: module-load messages are INFO
-        wp.config.log_level = wp.LOG_WARNING
+    quiet_warp()
     wp.init()
     if device is None:
         device = "cuda:0" if wp.is_cuda_available() else "cpu"

@@ -32,3 +32,12 @@ def nonneg_int(name):
         return v
 
     return parse
+
+
+def quiet_warp():
+    """Keep Warp's banner and its module-load lines off the terminal (call before Warp initialises)."""
+    import warp as wp
+
+    wp.config.quiet = True
+    if hasattr(wp, "LOG_WARNING"):  # Warp >= 1.19: module-load messages are INFO
+        wp.config.log_level = wp.LOG_WARNING

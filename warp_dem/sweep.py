@@ -1167,6 +1167,26 @@ def cases_from_args(args) -> list[Case]:
                        presets=parse_names(args.preset, "preset"), overrides=overrides)
 
 
+def check_cases(runner, cases: Sequence[Case]):
+    """Run the runner's ``check_case(case)`` (if it has one) on every case before any runs.
+
+    Raises:
+        ValueError: Naming the first cases the runner cannot build and why.
+    """
+    check = getattr(runner, "check_case", None)
+    if check is None:
+        return
+    bad = []
+    for case in cases:
+        try:
+            check(case)
+        except (ValueError, TypeError) as exc:
+            bad.append(f"{case.label()}: {exc}")
+    if bad:
+        more = f"; and {len(bad) - 3} more" if len(bad) > 3 else ""
+        raise ValueError(f"{len(bad)} of {len(cases)} cases cannot run: " + "; ".join(bad[:3]) + more)
+
+
 def sweep_main(args) -> int:
     """Run ``warp-dem sweep`` from parsed ``add_sweep_arguments`` options.
 
@@ -1180,7 +1200,7 @@ def sweep_main(args) -> int:
             raise ValueError(f"--batch-size={args.batch_size}: must be >= 1")
         if args.workers is not None and args.workers < 0:
             raise ValueError(f"--workers={args.workers}: must be >= 0")
-        resolve_runner(args.runner)  # fail here, not on every worker
+        check_cases(resolve_runner(args.runner), cases)  # fail here, not on every worker
     except ValueError as exc:
         print(f"warp-dem sweep: error: {exc}", file=sys.stderr)
         return 2

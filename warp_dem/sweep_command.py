@@ -23,7 +23,7 @@ import math
 import pathlib
 import sys
 
-from .cli_args import positive_float
+from .cli_args import positive_float, quiet_warp
 
 BATCH_RUNNER = "warp_dem.scenes.batch:drawdown_runner"
 """The batched drawdown runner (:func:`warp_dem.scenes.batch.drawdown_runner`)."""
@@ -76,6 +76,7 @@ def run_sweep_command(args) -> int:
     """Run ``warp-dem sweep`` (see the module notes); returns the exit status of :func:`warp_dem.sweep.sweep_main`."""
     from .sweep import sweep_main
 
+    quiet_warp()
     args.overrides = list(args.overrides or [])
     if getattr(args, "fast_math", False):
         if args.runner != BATCH_RUNNER:
@@ -192,6 +193,11 @@ def plot_sweep_summary(path, rows):
             name = f"mu_r = {mu_r:g}" if math.isfinite(mu_r) else "mu_r default"
             axes[0, c].plot(x, sa, "o-", label=name)
             axes[1, c].plot(x, aor, "s--", label=name)
+        for row, (k, what) in enumerate(((1, "shear angle"), (2, "angle of repose"))):
+            if not any(v is not None and math.isfinite(v) for curve in curves[model].values() for v in curve[k]):
+                axes[row, c].text(0.5, 0.5, f"no {what} in any case:\nthe runs ended before the flow had\n"
+                                  "formed the slope it is measured on", ha="center", va="center",
+                                  transform=axes[row, c].transAxes, fontsize=9, color="0.35")
         axes[0, c].set_title(model.upper())
         axes[0, c].set_ylabel("shear angle SA [deg]")
         axes[1, c].set_ylabel("angle of repose AoR [deg]")

@@ -686,7 +686,9 @@ def case_scene(case):
     """
     params = case.params
     unknown = [k for k in params if k not in _CONFIG_FIELDS and k not in _RUNNER_OPTIONS]
-    require(not unknown, "override", unknown, f"DrawdownConfig fields or {', '.join(_RUNNER_OPTIONS)}")
+    if unknown:
+        raise ValueError(f"override {unknown[0]!r} is neither a DrawdownConfig field nor a runner option; valid: "
+                         f"{', '.join(sorted(_CONFIG_FIELDS))}, {', '.join(_RUNNER_OPTIONS)}")
     require(case.preset in PRESETS, "preset", case.preset, f"one of {', '.join(PRESETS)}")
     mu_r = float(case.get("rolling_friction", CASE_DEFAULTS["rolling_friction"]))
     kw = dict(PRESETS[case.preset], seed=case.seed, rolling_friction=mu_r)
@@ -773,6 +775,15 @@ def drawdown_runner(cases, device, sim_options=None, report=None) -> list:
 drawdown_runner.batch_size = 64  # cases per call: one GPU job for the study's sweep (66 cases: two calls)
 
 
+def check_case(case) -> None:
+    """Raise ``ValueError`` for a case :func:`drawdown_runner` cannot build (unknown preset or override, a bad
+    value), without running anything: ``warp-dem sweep`` checks every case so before it starts."""
+    case_scene(case)
+
+
+drawdown_runner.check_case = check_case
+
+
 def drawdown_runner_fast_math(cases, device, report=None) -> list:
     """:func:`drawdown_runner` with ``Simulator(fast_math=True)``: CUDA's approximate division, roots and
     transcendentals in the step (``warp-dem sweep --fast-math``; the CPU ignores it). Each row records it."""
@@ -780,8 +791,10 @@ def drawdown_runner_fast_math(cases, device, report=None) -> list:
 
 
 drawdown_runner_fast_math.batch_size = drawdown_runner.batch_size
+drawdown_runner_fast_math.check_case = check_case
 
 
 __all__ = ["SHARED_FIELDS", "BatchWorldResult", "DrawdownBatch", "build_drawdown_batch", "case_scene", "check_batch",
+           "check_case",
            "drawdown_runner", "drawdown_runner_fast_math", "drawdown_summary", "kinetic_energy", "law_structure",
            "run_drawdown_case", "settle_worlds"]
