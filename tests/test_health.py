@@ -247,6 +247,27 @@ def test_bad_simulator_arguments_name_the_parameter(kw, name):
 
 
 
+@pytest.mark.parametrize("call, match", [
+    (lambda b: b.add_particles(np.zeros((3, 3)), np.full(2, R), wd.Material()),
+     r"^radii.shape=\(2,\) .* \(\) or \(3,\)"),
+    (lambda b: b.add_particles(np.zeros((3, 2)), R, wd.Material()), r"^positions.shape=\(3, 2\) .* \(n, 3\)"),
+    (lambda b: b.add_particles(np.zeros((3, 3)), R, wd.Material(), velocities=np.zeros((2, 3))),
+     r"^velocities.shape=\(2, 3\) .* \(3, 3\)"),
+    (lambda b: b.add_particles(np.zeros((3, 3)), R, wd.Material(), angular_velocities=np.zeros(9)),
+     r"^angular_velocities.shape=\(9,\)"),
+])
+def test_bad_builder_shapes_name_the_array(call, match):
+    with pytest.raises(ValueError, match=match):
+        call(wd.ModelBuilder())
+
+
+def test_unknown_device_lists_the_valid_ones():
+    b = wd.ModelBuilder()
+    b.add_particle((0, 0, 0.1), R, wd.Material())
+    with pytest.raises(ValueError, match=r"^device='gpu' is not available .*; valid: .*cpu"):
+        b.finalize("gpu")
+
+
 @pytest.mark.parametrize("steps", [-1, 2.5, "10", float("inf")])
 def test_bad_step_counts_name_the_parameter(steps):
     sim = box_scene(n=(2, 2, 1))

@@ -198,7 +198,11 @@ class ModelBuilder:
         """
         require(precision in SCALAR_TYPES, "precision", precision, "'float32' or 'float64'")
         require(self.particle_count > 0, "particle_count", 0, ">= 1 particle")
-        device = wp.get_device(device)
+        try:
+            device = wp.get_device(device)
+        except (RuntimeError, ValueError) as exc:
+            raise ValueError(f"device={device!r} is not available ({exc}); valid: "
+                             f"{', '.join(str(d) for d in wp.get_devices())}") from None
         np_t = NUMPY_TYPES[precision]
         scalar = SCALAR_TYPES[precision]
         vec3 = vec3_type(scalar)

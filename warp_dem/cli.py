@@ -482,6 +482,7 @@ def run_drawdown(args) -> int:
             "law": law_to_dict(dd.law),
             "config": config.to_dict(),
             "command": sys.argv,
+            "arguments": _saved_args(args),  # as given: study-scale strengths, contact angle in degrees
         })
         dist = {name: metrics.contact_number_distribution(sim, reg, max_k=SUMMARY_MAX_K)
                 for name, reg in (("system", None), ("upper", dd.upper), ("lower", dd.lower))}

@@ -7,6 +7,7 @@ finishes. :class:`BatchReporter` turns the batch's ``progress(sim)`` and ``log(l
 it runs (simulated time since gate opening against the longest ``end_time``, worlds finished, throughput).
 """
 
+import math
 import time
 
 #: Least wall time between two progress reports of a batch [s] (a world that finishes reports at once).
@@ -71,7 +72,8 @@ class BatchReporter:
 
     def line(self, sim) -> str:
         """The batch's state: simulated time since gate opening [s] of the longest ``end_time``, worlds
-        finished, and particle-steps per second of wall time since gate opening."""
+        finished, particle-steps per second of wall time since gate opening, and the wall time left if the
+        batch runs to that end time at this pace (an upper bound: it stops once every world is at rest)."""
         batch = self._batch
         t = sim.time - batch.gate_open_time
         end = max(cfg.end_time for cfg in batch.configs)
@@ -80,8 +82,18 @@ class BatchReporter:
             wall = self.clock() - self._run_start[0]
             steps = sim.step_count - self._run_start[1]
             if wall > 0.0 and steps > 0:
-                text += f", {batch.model.particle_count * steps / wall:.2e} particle-steps/s"
+                rate = batch.model.particle_count * steps / wall
+                left = wall * max(end - t, 0.0) / t if t > 0.0 else math.nan
+                text += f", {rate:.2e} particle-steps/s, at most ~{_minutes(left)} left"
         return text
+
+
+def _minutes(seconds) -> str:
+    """'12:05' (minutes:seconds), '1:02:03' past an hour, '--:--' if unknown."""
+    if not math.isfinite(seconds):
+        return "--:--"
+    s = int(round(seconds))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60:02d}:{s % 60:02d}"
 
 
 __all__ = ["REPORT_PERIOD_S", "BatchReporter"]
