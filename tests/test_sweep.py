@@ -441,7 +441,8 @@ def test_cli_grid_dry_run_and_run(tmp_path, capsys):
     (["--model", "elb,hertz", "--ced", "1e5"], "--ced='1e5' applies to --model sjkr only"),
     (["--surface-tension", "1.8"], "--surface-tension='1.8' applies to --model elb only"),
     (["--model", "dmt"], "--model"), (["--seed", "0.5"], "--seed"), (["--set", "noequals"], "--set"),
-    (["--set", "ced=1"], "--ced"), (["--runner", "no_such_module_xyz:run"], "--runner"),
+    (["--set", "ced=1"], "--ced"), (["--set", "gate_speed=-3", "--set", "gate_speed=3"], "gate_speed is set twice"),
+    (["--runner", "no_such_module_xyz:run"], "--runner"),
     (["--batch-size", "0"], "--batch-size"),
 ])
 def test_cli_bad_options_name_the_option(argv, match, tmp_path, capsys):

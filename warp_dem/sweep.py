@@ -1155,6 +1155,8 @@ def cases_from_args(args) -> list[Case]:
         name = name.strip()
         if name in _CASE_FIELDS:
             raise ValueError(f"--set={item!r}: use --{name.replace('_', '-')} for {name}")
+        if name in overrides:
+            raise ValueError(f"--set={item!r}: {name} is set twice; give its values once, e.g. --set {name}=a,b")
         overrides[name] = parse_values(text, f"--set {name}", kind="auto")
     models = parse_names(args.model, "model", MODELS)
     for option, user in (("ced", "sjkr"), ("surface_tension", "elb")):
