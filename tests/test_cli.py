@@ -136,6 +136,8 @@ def test_bad_arguments_exit_with_a_clear_message(argv, message, capsys):
     (["--model", "sjkr", "--surface-tension", "1.8"], "--surface-tension applies to --model elb only"),
     (["--resume", "DIR", "--model", "elb", "--end-time", "3"], "only --end-time, --device, --quiet may go with it "
                                                                "(got --model)"),
+    (["--model", "hertz", "--surf", "3"], "--surface-tension applies to --model elb only"),  # an abbreviation
+    (["--res", "DIR", "--prec", "float64"], "(got --precision)"),
 ])
 def test_options_that_would_be_ignored_are_refused(argv, message, capsys):
     """A cohesion strength the model does not use, or a setting --resume would override with the
@@ -145,6 +147,8 @@ def test_options_that_would_be_ignored_are_refused(argv, message, capsys):
 
 
 def test_defaults_of_the_cohesion_strengths():
+    law = cli.make_law(cli.build_parser().parse_args(["drawdown"]))  # straight from the parser: defaults filled
+    assert law.cohesion.strength == 1.8
     args = cli.build_parser().parse_args(["drawdown", "--model", "sjkr"])
     assert cli._check_drawdown_options(args, ["drawdown", "--model", "sjkr"]) is None
     assert (args.ced, args.surface_tension) == (18e5, 1.8)
@@ -205,6 +209,9 @@ def test_resume_continues_the_run_exactly(tmp_path):
 def test_resume_without_checkpoint_is_reported(tmp_path, capsys):
     assert cli.main(["drawdown", "--resume", str(tmp_path), "--quiet"]) == 2
     assert "no checkpoint.npz" in capsys.readouterr().err
+    # The options --resume takes, abbreviated as argparse allows, pass its check.
+    assert cli.main(["drawdown", "--res", str(tmp_path), "--end", "2", "--dev", "cpu", "--qui"]) == 2
+    assert "no checkpoint.npz" in capsys.readouterr().err
 
 
 def test_progress_bar_text():
@@ -234,6 +241,24 @@ def test_progress_bar_continues_across_simulators():
     bar(relax)
     shown = [float(part.split("/")[0].split()[-1]) for part in stream.getvalue().split("\r")[1:]]
     assert shown == pytest.approx([0.0, 0.3, 0.3, 0.4])
+
+
+def test_progress_bar_time_left_counts_from_a_resume(monkeypatch):
+    """A run resumed at 2.5 s of 3 s that took 10 s of wall for 0.1 s has about 40 s left (the pace since the
+    resume, not since gate opening)."""
+    import io
+    from types import SimpleNamespace
+
+    clock = [100.0]
+    monkeypatch.setattr(cli.time, "perf_counter", lambda: clock[0])
+    stream = io.StringIO()
+    bar = cli.ProgressBar("run", 3.0, stream=stream, min_interval=0.0)
+    sim = SimpleNamespace(time=2.5, step_count=250_000)
+    bar(sim, sim_time=2.5)
+    clock[0] += 10.0
+    sim.time, sim.step_count = 2.6, 260_000
+    bar(sim, sim_time=2.6)
+    assert stream.getvalue().rsplit("\r", 1)[-1].split("left ")[1].strip() == "40s"
 
 
 def test_presets_set_the_slot_width():

@@ -282,7 +282,7 @@ def test_batch_reporter_paces_its_reports(monkeypatch):
     now[0] += 1.5
     reporter.running(sim)  # 2.5 s after the last report: 50,000 steps of 1,000 particles in 2.5 s
     assert lines[-1] == "batch 1/1 (2 worlds): 0.50 of <= 3.00 s simulated, 0/2 worlds finished, " \
-        "2.00e+07 particle-steps/s, at most ~00:12 left"  # 2.5 s more simulated at 5 s of wall a second
+        "2.00e+07 particle-steps/s, ~00:12 left at this pace (less once every world rests)"  # 2.5 s at 5 s a s
     now[0] += 0.1
     reporter.world_finished("world 1: at_rest ...")  # reported at once
     assert lines[-1].startswith("batch 1/1 (2 worlds): 0.50 of <= 3.00 s simulated, 1/2 worlds finished")

@@ -93,3 +93,25 @@ def test_cases_the_runner_cannot_build_are_refused_before_any_runs(argv, message
         assert cli.main(["sweep", "--model", "elb", "--device", "cpu", "--out", str(out), *argv, *extra]) == 2
         assert message in capsys.readouterr().err
         assert not (out / "summary.csv").exists()
+
+
+def test_a_recorded_failure_does_not_block_resuming(tmp_path, capsys):
+    """check_case looks at the cases still to run: a folder whose grid holds a case recorded as failed
+    resumes, and only --retry-failed checks (and refuses) that case again."""
+    from warp_dem.sweep import Case, ResultStore, failure_record
+
+    out = tmp_path / "out"
+    bad = Case(model="elb", preset="quick", overrides={"nonsense": 1})
+    with ResultStore(out) as store:
+        store.write(failure_record(bad, ValueError("recorded earlier")))
+    argv = ["sweep", "--model", "elb", "--set", "nonsense=1", "--device", "cpu", "--out", str(out), "--no-progress"]
+    assert cli.main(argv + ["--dry-run"]) == 0
+    assert cli.main(argv + ["--retry-failed", "--dry-run"]) == 2
+    assert "override 'nonsense'" in capsys.readouterr().err
+
+
+def test_end_time_and_set_end_time_exclude_each_other(tmp_path, capsys):
+    argv = ["sweep", "--model", "elb", "--device", "cpu", "--out", str(tmp_path), "--dry-run", "--end-time", "2",
+            "--set", "end_time=1,2"]
+    assert cli.main(argv) == 2
+    assert "--end-time and --set end_time exclude each other" in capsys.readouterr().err

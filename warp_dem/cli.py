@@ -55,6 +55,7 @@ class ProgressBar:
         self.start_time = None
         self._sim = None
         self.offset = 0.0  # simulated time [s] of the earlier simulators (settling, then relaxation)
+        self.t_from = 0.0
 
     def __call__(self, sim, sim_time=None):
         """Redraw from a simulator (``sim.step_count``, ``sim.time``); ``sim_time`` overrides the time shown.
@@ -66,11 +67,12 @@ class ProgressBar:
                 self.offset += self._sim.time - self.start_time
             self._sim = sim
             self.start_steps, self.start_time, self.t0 = sim.step_count, sim.time, now
+            self.t_from = self.offset if sim_time is None else sim_time  # the time shown when this pace began
         if not self.enabled or (now - self.last < self.min_interval):
             return
         self.last = now
         t = (self.offset + sim.time - self.start_time) if sim_time is None else sim_time
-        self.draw(t, sim.step_count - self.start_steps, now - self.t0, t_from=self.offset if sim_time is None else 0.0)
+        self.draw(t, sim.step_count - self.start_steps, now - self.t0, t_from=self.t_from)
 
     def draw(self, t, steps, elapsed, t_from=0.0):
         """Draw the bar for simulated time ``t`` [s] after ``steps`` steps in ``elapsed`` wall seconds, those of
@@ -192,6 +194,7 @@ def make_law(args):
     """The :class:`warp_dem.ContactLaw` selected by the arguments (study particle scale)."""
     from .laws import SJKR, ContactLaw, EasoBridge
 
+    _fill_drawdown_defaults(args)
     rolling = args.rolling_friction > 0
     if args.model == "sjkr":
         return ContactLaw(rolling=rolling, cohesion=SJKR(energy_density=args.ced))
@@ -482,7 +485,7 @@ def run_drawdown(args) -> int:
             "law": law_to_dict(dd.law),
             "config": config.to_dict(),
             "command": sys.argv,
-            "arguments": _saved_args(args),  # as given: study-scale strengths, contact angle in degrees
+            "arguments": _given_arguments(args),  # study-scale strengths, contact angle in degrees
         })
         dist = {name: metrics.contact_number_distribution(sim, reg, max_k=SUMMARY_MAX_K)
                 for name, reg in (("system", None), ("upper", dd.upper), ("lower", dd.lower))}
@@ -514,6 +517,11 @@ def run_drawdown(args) -> int:
     return 0
 
 
+def _given_arguments(args) -> dict:
+    """The command's arguments without the cohesion strength its model does not use (a filled default)."""
+    return {k: v for k, v in _saved_args(args).items() if MODEL_OPTIONS.get(k, args.model) == args.model}
+
+
 def law_to_dict(law):
     """JSON-ready description of a contact law (see :func:`warp_dem.scenes.law_to_dict`)."""
     from .scenes import law_to_dict as _law_to_dict
@@ -535,31 +543,41 @@ def _strength_text(args):
 
 #: ``warp-dem drawdown``'s cohesion strengths when not given (the study's best ELB and SJKR values).
 DRAWDOWN_DEFAULTS = {"ced": 18e5, "surface_tension": 1.8}
-#: The options ``--resume`` may take: the checkpoint supplies all others.
-RESUME_OPTIONS = ("--resume", "--end-time", "--device", "--quiet")
-#: Drawdown options that only one contact model uses.
-MODEL_OPTIONS = {"--ced": "sjkr", "--surface-tension": "elb"}
+#: The options (argparse destinations) ``--resume`` may take: the checkpoint supplies all others.
+RESUME_OPTIONS = ("resume", "end_time", "device", "quiet")
+#: Drawdown options (argparse destinations, None unless given) that only one contact model uses.
+MODEL_OPTIONS = {"ced": "sjkr", "surface_tension": "elb"}
 
 
-def _given_options(argv) -> set:
-    """The long options written on the command line ``argv`` (``--name`` or ``--name=value``)."""
-    return {token.split("=", 1)[0] for token in argv if token.startswith("--") and token != "--"}
+def _option(dest) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+def _given_drawdown_options(argv) -> set:
+    """The destinations of the ``drawdown`` options given in ``argv``, as argparse reads them (abbreviations
+    included): the command parsed again with every default suppressed."""
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices["drawdown"]
+    for action in sub._actions:
+        action.default = argparse.SUPPRESS
+    sub._defaults.clear()
+    return set(vars(parser.parse_args(argv))) - {"command"}
 
 
 def _check_drawdown_options(args, argv) -> str | None:
     """The error of options that would be ignored (a cohesion strength the model does not use; options
     besides those of :data:`RESUME_OPTIONS` with ``--resume``), else None after filling in
     :data:`DRAWDOWN_DEFAULTS`."""
-    given = _given_options(sys.argv[1:] if argv is None else argv)
     if args.resume is not None:
-        extra = sorted(given - set(RESUME_OPTIONS))
+        extra = sorted(_given_drawdown_options(sys.argv[1:] if argv is None else argv) - set(RESUME_OPTIONS))
         if extra:
-            return (f"--resume reuses the checkpoint's options; only {', '.join(RESUME_OPTIONS[1:])} may go with "
-                    f"it (got {', '.join(extra)})")
+            return (f"--resume reuses the checkpoint's options; only "
+                    f"{', '.join(_option(d) for d in RESUME_OPTIONS[1:])} may go with it (got "
+                    f"{', '.join(_option(d) for d in extra)})")
     else:
-        for option, model in MODEL_OPTIONS.items():
-            if option in given and args.model != model:
-                return f"{option} applies to --model {model} only (got --model {args.model})"
+        for dest, model in MODEL_OPTIONS.items():
+            if getattr(args, dest) is not None and args.model != model:
+                return f"{_option(dest)} applies to --model {model} only (got --model {args.model})"
     _fill_drawdown_defaults(args)
     return None
 

@@ -1202,7 +1202,10 @@ def sweep_main(args) -> int:
             raise ValueError(f"--batch-size={args.batch_size}: must be >= 1")
         if args.workers is not None and args.workers < 0:
             raise ValueError(f"--workers={args.workers}: must be >= 0")
-        check_cases(resolve_runner(args.runner), cases)  # fail here, not on every worker
+        # Fail here, not on every worker; cases already recorded (done, or failed: --retry-failed) are not
+        # checked again, so a folder whose grid holds a recorded failure still resumes.
+        pending = ResultStore(args.out, lock=False).pending(cases, retry_failed=args.retry_failed)
+        check_cases(resolve_runner(args.runner), pending)
     except ValueError as exc:
         print(f"warp-dem sweep: error: {exc}", file=sys.stderr)
         return 2

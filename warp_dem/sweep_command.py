@@ -91,10 +91,14 @@ def run_sweep_command(args) -> int:
               f"--fast-math; rerun {'with' if earlier == FAST_MATH_RUNNER else 'without'} it, or use another --out",
               file=sys.stderr)
         return 2
-    if args.precision != "float32":
-        args.overrides.append(f"precision={args.precision}")
-    if args.end_time is not None:
-        args.overrides.append(f"end_time={args.end_time!r}")
+    for option, name, value in (("--precision", "precision", None if args.precision == "float32" else args.precision),
+                                ("--end-time", "end_time", None if args.end_time is None else repr(args.end_time))):
+        if value is None:
+            continue
+        if any(item.partition("=")[0].strip() == name for item in args.overrides):
+            print(f"warp-dem sweep: error: {option} and --set {name} exclude each other; give one", file=sys.stderr)
+            return 2
+        args.overrides.append(f"{name}={value}")
     if args.scheduler is None and args.workers is None and _single_device(args):
         args.workers = 0  # one device: batched worlds in this process, no cluster needed
     status = sweep_main(args)
@@ -195,8 +199,8 @@ def plot_sweep_summary(path, rows):
             axes[1, c].plot(x, aor, "s--", label=name)
         for row, (k, what) in enumerate(((1, "shear angle"), (2, "angle of repose"))):
             if not any(v is not None and math.isfinite(v) for curve in curves[model].values() for v in curve[k]):
-                axes[row, c].text(0.5, 0.5, f"no {what} in any case:\nthe runs ended before the flow had\n"
-                                  "formed the slope it is measured on", ha="center", va="center",
+                axes[row, c].text(0.5, 0.5, f"no finite {what} in any case\n(e.g. the runs ended before the\n"
+                                  "flow had formed the slope it is measured on)", ha="center", va="center",
                                   transform=axes[row, c].transAxes, fontsize=9, color="0.35")
         axes[0, c].set_title(model.upper())
         axes[0, c].set_ylabel("shear angle SA [deg]")

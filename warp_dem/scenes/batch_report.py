@@ -32,7 +32,7 @@ class BatchReporter:
         self.finished = 0
         self._last = None  # wall time of the last report
         self._batch = None
-        self._run_start = None  # (wall time, step count) at gate opening
+        self._run_start = None  # (wall time, step count, simulated time) at the run's first report
 
     def _due(self):
         now = self.clock()
@@ -59,7 +59,7 @@ class BatchReporter:
         if self.report is None or self._batch is None or self._batch.gate_open_time is None:
             return
         if self._run_start is None:
-            self._run_start = (self.clock(), sim.step_count)
+            self._run_start = (self.clock(), sim.step_count, sim.time)
         if self._due():
             self.report(self.line(sim))
 
@@ -72,8 +72,8 @@ class BatchReporter:
 
     def line(self, sim) -> str:
         """The batch's state: simulated time since gate opening [s] of the longest ``end_time``, worlds
-        finished, particle-steps per second of wall time since gate opening, and the wall time left if the
-        batch runs to that end time at this pace (an upper bound: it stops once every world is at rest)."""
+        finished, particle-steps per second of wall time since the run's first report, and the wall time left if the
+        batch runs to that end time at this pace (it stops sooner once every world is at rest)."""
         batch = self._batch
         t = sim.time - batch.gate_open_time
         end = max(cfg.end_time for cfg in batch.configs)
@@ -83,8 +83,10 @@ class BatchReporter:
             steps = sim.step_count - self._run_start[1]
             if wall > 0.0 and steps > 0:
                 rate = batch.model.particle_count * steps / wall
-                left = wall * max(end - t, 0.0) / t if t > 0.0 else math.nan
-                text += f", {rate:.2e} particle-steps/s, at most ~{_minutes(left)} left"
+                done = sim.time - self._run_start[2]  # simulated in ``wall``
+                left = wall * max(end - t, 0.0) / done if done > 0.0 else math.nan
+                text += (f", {rate:.2e} particle-steps/s, ~{_minutes(left)} left at this pace (less once every "
+                         "world rests)")
         return text
 
 
