@@ -12,7 +12,9 @@ raises fails its whole batch; its cases are then run again one at a time, so onl
 fault is recorded as failed. Runners are named by import path (``"package.module:function"`` or
 ``"path/to/file.py:function"``) so that Dask workers import them themselves. A runner that also names
 a keyword parameter ``report`` gets a callable ``report(text)`` for lines on its progress within a
-batch, which the sweep's progress line shows (in this process and from Dask workers alike).
+batch, which the sweep's progress line shows (in this process and from Dask workers alike); one with an
+attribute ``check_case(case)`` (raising ``ValueError``) has ``warp-dem sweep`` check every case still to
+run before any runs (:func:`check_cases`).
 
 :class:`ResultStore` writes every finished case at once (a JSON record and an NPZ of its time
 series, each through a temporary file and ``os.replace``, then a row of ``summary.csv``), so an
