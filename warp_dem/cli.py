@@ -13,7 +13,7 @@ import pathlib
 import sys
 import time
 
-from .cli_args import nonneg_int, positive_float, quiet_warp
+from .cli_args import nonneg_float, nonneg_int, positive_float, quiet_warp
 from .errors import CapacityError, SimulationUnstable
 from .scenes.drawdown import PRESETS as SCENE_PRESETS
 
@@ -106,19 +106,6 @@ def format_duration(seconds) -> str:
     return f"{s}s"
 
 
-def _nonneg_float(name):
-    def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not (math.isfinite(v) and v >= 0):
-            raise argparse.ArgumentTypeError(f"{name} must be >= 0, got {text!r}")
-        return v
-
-    return parse
-
-
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Shows defaults, except None and False (their help text says what happens)."""
 
@@ -138,17 +125,17 @@ def build_parser() -> argparse.ArgumentParser:
                                    "run until at rest, and write metrics.csv, summary.json, figures and USD.",
                        formatter_class=_HelpFormatter)
     p.add_argument("--model", choices=MODELS, default="elb", help="contact law: Hertz-Mindlin, SJKR or Easo bridge")
-    p.add_argument("--ced", type=_nonneg_float("--ced"), default=None,
+    p.add_argument("--ced", type=nonneg_float("--ced"), default=None,
                    help=f"SJKR cohesion energy density [J/m^3] (default {DRAWDOWN_DEFAULTS['ced']:g}; --model sjkr "
                         "only)")
-    p.add_argument("--surface-tension", type=_nonneg_float("--surface-tension"), default=None,
+    p.add_argument("--surface-tension", type=nonneg_float("--surface-tension"), default=None,
                    help=f"ELB surface tension [N/m] (default {DRAWDOWN_DEFAULTS['surface_tension']:g}; --model elb "
                         "only)")
-    p.add_argument("--rolling-friction", type=_nonneg_float("--rolling-friction"), default=0.2,
+    p.add_argument("--rolling-friction", type=nonneg_float("--rolling-friction"), default=0.2,
                    help="rolling friction mu_r (EPSD2; 0 disables rolling resistance)")
     p.add_argument("--liquid-fraction", type=positive_float("--liquid-fraction"), default=0.05,
                    help="ELB liquid volume per solid volume [-]")
-    p.add_argument("--contact-angle", type=_nonneg_float("--contact-angle"), default=40.0,
+    p.add_argument("--contact-angle", type=nonneg_float("--contact-angle"), default=40.0,
                    help="ELB contact angle [deg]")
     p.add_argument("--preset", choices=PRESETS, default="paper",
                    help="paper: 27,000 particles as in the study (110 mm slot); quick: the same box with a 120 mm "
@@ -177,7 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vtk", action="store_true", help="also write a VTK series (needs meshio) to OUT/vtk")
     p.add_argument("--frame-interval", type=positive_float("--frame-interval"), default=0.02,
                    help="simulated time between USD/VTK frames [s]")
-    p.add_argument("--checkpoint-interval", type=_nonneg_float("--checkpoint-interval"), default=0.25,
+    p.add_argument("--checkpoint-interval", type=nonneg_float("--checkpoint-interval"), default=0.25,
                    help="simulated time between checkpoints OUT/checkpoint.npz [s] (0: only at the end)")
     p.add_argument("--resume", metavar="DIR", default=None,
                    help="continue the run whose checkpoint is in DIR (its options are reused; --end-time may "

@@ -4,34 +4,35 @@ import argparse
 import math
 
 
-def positive_float(name):
-    """An argparse ``type`` accepting a finite number > 0; errors name the option ``name``."""
+def _checked(name, convert, kind, ok, bound):
+    """An argparse ``type``: ``convert(text)`` (else "``name`` must be ``kind``"), then ``ok(value)`` (else
+    "``name`` must be ``bound``"); errors name the option ``name``."""
 
     def parse(text):
         try:
-            v = float(text)
+            v = convert(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
-        if not (math.isfinite(v) and v > 0):
-            raise argparse.ArgumentTypeError(f"{name} must be > 0, got {text!r}")
+            raise argparse.ArgumentTypeError(f"{name} must be {kind}, got {text!r}") from None
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"{name} must be {bound}, got {text!r}")
         return v
 
     return parse
+
+
+def positive_float(name):
+    """An argparse ``type`` accepting a finite number > 0; errors name the option ``name``."""
+    return _checked(name, float, "a number", lambda v: math.isfinite(v) and v > 0, "> 0")
+
+
+def nonneg_float(name):
+    """An argparse ``type`` accepting a finite number >= 0; errors name the option ``name``."""
+    return _checked(name, float, "a number", lambda v: math.isfinite(v) and v >= 0, ">= 0")
 
 
 def nonneg_int(name):
     """An argparse ``type`` accepting an integer >= 0; errors name the option ``name``."""
-
-    def parse(text):
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
-        if v < 0:
-            raise argparse.ArgumentTypeError(f"{name} must be >= 0, got {text!r}")
-        return v
-
-    return parse
+    return _checked(name, int, "an integer", lambda v: v >= 0, ">= 0")
 
 
 def quiet_warp():
