@@ -6,13 +6,15 @@
 
 import argparse
 import os
+import pathlib
 import sys
 
 import numpy as np
 import warp as wp
 
-import warp_dem as wd
-from benchmarks.bench_engine import LAWS, settling_box
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # run as a script: the repository's root
+import warp_dem as wd  # noqa: E402
+from benchmarks.bench_engine import LAWS, settling_box  # noqa: E402
 
 
 def bitwise(a, b) -> bool:

@@ -26,6 +26,7 @@ Under Nsight Compute (hardware counters of a few launches after warm-up, plain l
 
 import argparse
 import json
+import pathlib
 import sys
 import time
 from collections import defaultdict
@@ -33,8 +34,9 @@ from collections import defaultdict
 import numpy as np
 import warp as wp
 
-import warp_dem as wd
-from benchmarks.bench_engine import LAWS, settling_box
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # run as a script: the repository's root
+import warp_dem as wd  # noqa: E402
+from benchmarks.bench_engine import LAWS, settling_box  # noqa: E402
 
 
 def register_cap(text):
