@@ -19,7 +19,7 @@
 # their variants of those need those branches. AJ (session 11) is on git branch grouped-mode (the grouped force
 # mode, slower everywhere), AL ran in session 11 on this tree; AO and AP (session 12) ran on git branches
 # pair-pass-max-blocks (with ell-layout in .device/tree_ell) and list-layout, whose options they need, and AQ
-# (session 13) on git branch bridge-cache; AR (session 13) ran on this tree (AS not yet). They stay here to
+# (session 13) on git branch bridge-cache; AR (session 13) ran on this tree (AS and AT not yet). They stay here to
 # rerun on another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
@@ -614,6 +614,16 @@ AS)
     step 280 python -m warp_dem.cli sweep --model elb --surface-tension 0:2:0.25 --rolling-friction 0.1,0.2,0.3 \
         --preset paper --end-time 2.0 --workers 0 --device cuda:0 $F --out "$OUT/sweep_$v" > "$OUT/log_sweep_$v.txt"
     echo "== sweep $v: $(( $(date +%s) - t0 )) s wall"; tail -4 "$OUT/log_sweep_$v.txt"
+  done
+  ;;
+AT)
+  # Not run yet (session 13): where the 64-world batch's step goes beyond the engine. The batch runs at 39% of
+  # the 1M box's particle-steps/s (H100, session 10); the same flowing batch profiled without and with the
+  # run's metrics recorders (one per world, sampling every 0.01 s), kernels and graph-replay step time.
+  for r in "" "--recorders"; do
+    step 240 python benchmarks/profile_step.py --scene drawdown --preset paper --worlds 64 --warmup 2000 \
+        --steps 1000 $r --json "$OUT/prof_batch${r:+_rec}.json" > "$OUT/log_prof_batch${r:+_rec}.txt"
+    grep "drawdown\|^  [a-z_]" "$OUT/log_prof_batch${r:+_rec}.txt" | head -14
   done
   ;;
 esac

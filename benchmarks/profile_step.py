@@ -118,10 +118,11 @@ def graph_step_time(model_args, law, steps, check_interval, force_mode="particle
 
 
 def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block_dim=None, skin=None,
-                 max_registers=None, worlds=1, search_registers="auto", fast_math=False):
+                 max_registers=None, worlds=1, search_registers="auto", fast_math=False, recorders=False):
     """A flowing drawdown (gate open) of ``preset`` (``slot_width`` [m]: None keeps the preset's;
     ``force_mode`` None: the scene's; ``skin`` [m] None: the scene's, DrawdownConfig.skin_factor x mean radius;
-    ``worlds`` > 1: a :class:`~warp_dem.scenes.DrawdownBatch` of that many worlds, ELB ST 0-2 N/m): returns
+    ``worlds`` > 1: a :class:`~warp_dem.scenes.DrawdownBatch` of that many worlds, ELB ST 0-2 N/m; ``recorders``:
+    with the metrics recorders a batch run attaches, one per world, sampling every 0.01 s): returns
     (the Drawdown or batch with its gate opening, its DrawdownConfig)."""
     from warp_dem.scenes import DrawdownConfig, build_drawdown, build_drawdown_batch
     from warp_dem.scenes.batch import PRESETS
@@ -140,6 +141,10 @@ def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block
         laws = [wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=float(st)))
                 for st in np.linspace(0.0, 2.0, worlds)]
         dd = build_drawdown_batch([config] * worlds, laws, device=device, sim_options=sim_options)
+        if recorders:
+            from warp_dem.scenes.batch import RECORD_PERIOD
+
+            dd._attach_recorders(max(1, round(RECORD_PERIOD / dd.sim.dt)))
     else:
         dd = build_drawdown(config, wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)),
                             device=device, sim_options=sim_options)
@@ -165,7 +170,8 @@ def profile_drawdown(args, device):
     dd, config = drawdown_sim(device, args.preset, graphs=False, force_mode=args.force_mode,
                               slot_width=args.slot_width, block_dim=args.force_block_dim, skin=args.skin,
                               max_registers=args.force_max_registers, worlds=args.worlds,
-                              search_registers=args.search_max_registers, fast_math=args.fast_math)
+                              search_registers=args.search_max_registers, fast_math=args.fast_math,
+                              recorders=args.recorders)
     dd.step(args.warmup)
     sim = dd.sim
     gate_moving = dd.gate_moving  # the timed steps below do not stop it: report it
@@ -182,7 +188,8 @@ def profile_drawdown(args, device):
         dd, _ = drawdown_sim(device, args.preset, graphs=True, force_mode=args.force_mode,
                              slot_width=args.slot_width, block_dim=args.force_block_dim, skin=args.skin,
                              max_registers=args.force_max_registers, worlds=args.worlds,
-                             search_registers=args.search_max_registers, fast_math=args.fast_math)
+                             search_registers=args.search_max_registers, fast_math=args.fast_math,
+                             recorders=args.recorders)
         dd.step(args.warmup)
         sim = dd.sim
         wp.synchronize_device(device)
@@ -191,7 +198,8 @@ def profile_drawdown(args, device):
         wp.synchronize_device(device)
         graph_s = (time.perf_counter() - t0) / args.steps
     state = "gate moving" if gate_moving else "gate stopped"
-    cohesion = "ELB 1.8" if args.worlds == 1 else f"{args.worlds} worlds, ELB 0-2"
+    cohesion = "ELB 1.8" if args.worlds == 1 else f"{args.worlds} worlds, ELB 0-2" + (
+        ", recorders" if args.recorders else "")
     label = (f"drawdown ({args.preset}, {1000 * config.slot_width:.0f} mm slot, {cohesion}, {state}, skin "
              f"{skin['skin_over_mean_radius']:.2f} R)")
     row = report_rows(label, n,
@@ -201,6 +209,7 @@ def profile_drawdown(args, device):
     row.update(skin)
     row["gate_moving"] = gate_moving
     row["worlds"] = args.worlds
+    row["recorders"] = args.recorders
     row["force_mode"], row["force_block_dim"] = mode
     row["fast_math"] = args.fast_math
     return row
@@ -235,10 +244,15 @@ def main(argv=None):
                    help="drawdown: Verlet skin [m] (default: the scene's, DrawdownConfig.skin_factor x mean radius); "
                         "metres, not a factor, so that trees without skin_factor run the same skin")
     p.add_argument("--warmup", type=int, default=3000, help="drawdown: steps after gate opening before timing")
+    p.add_argument("--recorders", action="store_true",
+                   help="drawdown batch (--worlds > 1): with the run's metrics recorders, one per world, sampling "
+                        "every 0.01 s (their kernels and host monitors in the profile)")
     p.add_argument("--worlds", type=int, default=1,
                    help="drawdown: worlds of a batch (bench_drawdown's: one packing, ELB ST 0-2 N/m); 1: one scene")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
+    if args.recorders and (args.scene != "drawdown" or args.worlds < 2):
+        p.error("--recorders needs --scene drawdown and --worlds >= 2 (the recorders of a batch run)")
     if args.force_mode is None:
         from warp_dem.scenes.drawdown import SCENE_SIM_OPTIONS
 
