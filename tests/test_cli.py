@@ -151,8 +151,8 @@ def test_defaults_of_the_cohesion_strengths():
     assert law.cohesion.strength == 1.8
     args = cli.build_parser().parse_args(["drawdown", "--model", "sjkr"])
     assert cli._check_drawdown_options(args, ["drawdown", "--model", "sjkr"]) is None
-    assert (args.ced, args.surface_tension) == (18e5, 1.8)
     assert cli.make_law(args).cohesion.strength == 18e5
+    assert (args.ced, args.surface_tension) == (18e5, 1.8)
 
 
 def test_settling_failure_is_reported_without_a_traceback(tmp_path, capsys, monkeypatch):

@@ -264,7 +264,7 @@ def test_bad_builder_shapes_name_the_array(call, match):
 def test_unknown_device_lists_the_valid_ones():
     b = wd.ModelBuilder()
     b.add_particle((0, 0, 0.1), R, wd.Material())
-    with pytest.raises(ValueError, match=r"^device='gpu' is not available .*; valid: .*cpu"):
+    with pytest.raises(ValueError, match=r"^device 'gpu' is not available .*; valid: .*cpu"):
         b.finalize("gpu")
 
 

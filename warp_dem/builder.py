@@ -18,6 +18,15 @@ def _vec3(value, name):
     return v
 
 
+def warp_device(device, name="device"):
+    """``wp.get_device(device)``, or ``ValueError`` naming ``name``, the device and the ones available."""
+    try:
+        return wp.get_device(device)
+    except (RuntimeError, ValueError) as exc:
+        raise ValueError(f"{name} {device!r} is not available ({exc}); valid: "
+                         f"{', '.join(str(d) for d in wp.get_devices())}") from None
+
+
 class ModelBuilder:
     """Collects a scene on the host; :meth:`finalize` creates the device arrays.
 
@@ -198,11 +207,7 @@ class ModelBuilder:
         """
         require(precision in SCALAR_TYPES, "precision", precision, "'float32' or 'float64'")
         require(self.particle_count > 0, "particle_count", 0, ">= 1 particle")
-        try:
-            device = wp.get_device(device)
-        except (RuntimeError, ValueError) as exc:
-            raise ValueError(f"device={device!r} is not available ({exc}); valid: "
-                             f"{', '.join(str(d) for d in wp.get_devices())}") from None
+        device = warp_device(device)
         np_t = NUMPY_TYPES[precision]
         scalar = SCALAR_TYPES[precision]
         vec3 = vec3_type(scalar)

@@ -254,11 +254,9 @@ def _setup_device(device):
     wp.init()
     if device is None:
         device = "cuda:0" if wp.is_cuda_available() else "cpu"
-    try:
-        return wp.get_device(device)
-    except (RuntimeError, ValueError) as exc:
-        raise ValueError(f"--device {device!r} is not available ({exc}); "
-                         f"available: {', '.join(str(d) for d in wp.get_devices())}") from None
+    from .builder import warp_device
+
+    return warp_device(device, "--device")
 
 
 def run_drawdown(args) -> int:
@@ -553,8 +551,7 @@ def _given_drawdown_options(argv) -> set:
 
 def _check_drawdown_options(args, argv) -> str | None:
     """The error of options that would be ignored (a cohesion strength the model does not use; options
-    besides those of :data:`RESUME_OPTIONS` with ``--resume``), else None after filling in
-    :data:`DRAWDOWN_DEFAULTS`."""
+    besides those of :data:`RESUME_OPTIONS` with ``--resume``), else None."""
     if args.resume is not None:
         extra = sorted(_given_drawdown_options(sys.argv[1:] if argv is None else argv) - set(RESUME_OPTIONS))
         if extra:
@@ -565,11 +562,12 @@ def _check_drawdown_options(args, argv) -> str | None:
         for dest, model in MODEL_OPTIONS.items():
             if getattr(args, dest) is not None and args.model != model:
                 return f"{_option(dest)} applies to --model {model} only (got --model {args.model})"
-    _fill_drawdown_defaults(args)
     return None
 
 
 def _fill_drawdown_defaults(args):
+    """Set the cohesion strengths not given to :data:`DRAWDOWN_DEFAULTS` (run_drawdown and make_law call it, so
+    arguments straight from the parser work too)."""
     for name, value in DRAWDOWN_DEFAULTS.items():
         if getattr(args, name, None) is None:
             setattr(args, name, value)

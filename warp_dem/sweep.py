@@ -814,7 +814,8 @@ def read_summary(out_dir) -> list[dict]:
 NOTE_GAP_S = 30.0
 
 
-def _clock(seconds):
+def format_clock(seconds) -> str:
+    """'12:05' (minutes:seconds), '1:02:03' past an hour, '--:--' for None or a non-finite value."""
     if seconds is None or not math.isfinite(seconds):
         return "--:--"
     s = int(round(seconds))
@@ -890,9 +891,9 @@ class Progress:
         skipped = f" ({self.skipped} already done)" if self.skipped else ""
         with self._lock:
             details = "".join(f" | {text}" for text in self.details.values())
-        elapsed = _clock(time.monotonic() - self.start)
+        elapsed = format_clock(time.monotonic() - self.start)
         text = (f"sweep: {self.done}/{self.total} done{skipped}, {self.running} running, {self.failed} failed, "
-                f"elapsed {elapsed}, left ~{_clock(self.eta())}{details}")
+                f"elapsed {elapsed}, left ~{format_clock(self.eta())}{details}")
         if width is None or len(text) <= width:
             return text
         return f"sweep {self.done}/{self.total}, {self.failed} failed, {elapsed}{details}"[:max(1, width)]

@@ -775,13 +775,9 @@ def drawdown_runner(cases, device, sim_options=None, report=None) -> list:
 drawdown_runner.batch_size = 64  # cases per call: one GPU job for the study's sweep (66 cases: two calls)
 
 
-def check_case(case) -> None:
-    """Raise ``ValueError`` for a case :func:`drawdown_runner` cannot build (unknown preset or override, a bad
-    value), without running anything: ``warp-dem sweep`` checks every case so before it starts."""
-    case_scene(case)
-
-
-drawdown_runner.check_case = check_case
+# warp-dem sweep checks every case still to run with this before any runs: case_scene raises ValueError for a case
+# the runner cannot build (unknown preset or override, a bad value), and runs nothing.
+drawdown_runner.check_case = case_scene
 
 
 def drawdown_runner_fast_math(cases, device, report=None) -> list:
@@ -791,10 +787,9 @@ def drawdown_runner_fast_math(cases, device, report=None) -> list:
 
 
 drawdown_runner_fast_math.batch_size = drawdown_runner.batch_size
-drawdown_runner_fast_math.check_case = check_case
+drawdown_runner_fast_math.check_case = case_scene
 
 
 __all__ = ["SHARED_FIELDS", "BatchWorldResult", "DrawdownBatch", "build_drawdown_batch", "case_scene", "check_batch",
-           "check_case",
            "drawdown_runner", "drawdown_runner_fast_math", "drawdown_summary", "kinetic_energy", "law_structure",
            "run_drawdown_case", "settle_worlds"]

@@ -10,6 +10,8 @@ it runs (simulated time since gate opening against the longest ``end_time``, wor
 import math
 import time
 
+from ..sweep import format_clock
+
 #: Least wall time between two progress reports of a batch [s] (a world that finishes reports at once).
 REPORT_PERIOD_S = 2.0
 
@@ -85,17 +87,9 @@ class BatchReporter:
                 rate = batch.model.particle_count * steps / wall
                 done = sim.time - self._run_start[2]  # simulated in ``wall``
                 left = wall * max(end - t, 0.0) / done if done > 0.0 else math.nan
-                text += (f", {rate:.2e} particle-steps/s, ~{_minutes(left)} left at this pace (less once every "
+                text += (f", {rate:.2e} particle-steps/s, ~{format_clock(left)} left at this pace (less once every "
                          "world rests)")
         return text
-
-
-def _minutes(seconds) -> str:
-    """'12:05' (minutes:seconds), '1:02:03' past an hour, '--:--' if unknown."""
-    if not math.isfinite(seconds):
-        return "--:--"
-    s = int(round(seconds))
-    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60:02d}:{s % 60:02d}"
 
 
 __all__ = ["REPORT_PERIOD_S", "BatchReporter"]
