@@ -32,7 +32,8 @@ wp.config.quiet = True
 if hasattr(wp, "LOG_WARNING"):  # Warp >= 1.19: module-load messages are INFO
     wp.config.log_level = wp.LOG_WARNING
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # run as a script: the repository's root
+# Run as a script: the repository's root, after PYTHONPATH (gpu_session.sh puts an older tree first).
+sys.path.append(str(pathlib.Path(__file__).resolve().parents[1]))
 import warp_dem as wd  # noqa: E402
 from benchmarks import bench_engine  # noqa: E402
 from warp_dem.scenes import DrawdownConfig, build_drawdown, build_drawdown_batch  # noqa: E402

@@ -12,7 +12,8 @@ import sys
 import numpy as np
 import warp as wp
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # run as a script: the repository's root
+# Run as a script: the repository's root, after PYTHONPATH (gpu_session.sh puts an older tree first).
+sys.path.append(str(pathlib.Path(__file__).resolve().parents[1]))
 import warp_dem as wd  # noqa: E402
 from benchmarks.bench_engine import LAWS, settling_box  # noqa: E402
 

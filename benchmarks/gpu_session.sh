@@ -626,6 +626,17 @@ AT)
     grep "drawdown\|^  [a-z_]" "$OUT/log_prof_batch${r:+_rec}.txt" | head -14
   done
   ;;
+AU)
+  # The settled packings stored in Z-order again (this tree) against main bb99333 in .device/old_tree (the
+  # insertion's Z-order kept through settling): the 64-world batch to 0.1 s, trees alternated (each settles its
+  # own packing first: the packing format differs), then the profile of the batch on this tree.
+  BD64S="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.1 --skip-single"
+  for t in old new old new; do
+    if [ $t = old ]; then step 150 $OLD $BD64S --json "$OUT/bd64_$t.json" > "$OUT/log_bd64_$t.txt"
+    else step 150 $BD64S --json "$OUT/bd64_$t.json" > "$OUT/log_bd64_$t.txt"; fi
+    echo "== $t"; grep -i "batch\|particle-steps" "$OUT/log_bd64_$t.txt" | tail -3
+  done
+  ;;
 esac
 # One archive of everything (only files at most two folders down come back, at most 8 of them).
 (cd "$OUT" && [ -n "$(ls -A)" ] && tar czf all.tgz --remove-files --exclude all.tgz -- * && ls -la all.tgz)

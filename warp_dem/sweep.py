@@ -65,6 +65,7 @@ MAX_GRID_VALUES = 100_000  # values one option may expand to (catches typos such
 MAX_CASES = 1_000_000
 
 _CASE_FIELDS = ("model", "ced", "surface_tension", "rolling_friction", "seed", "preset")
+_RUNNER_LOAD_LOCK = threading.Lock()  # see resolve_runner
 _SCALAR_TYPES = (str, int, float, bool, type(None))
 
 
@@ -393,16 +394,19 @@ def resolve_runner(spec) -> Callable:
             if not path.is_file():
                 raise FileNotFoundError(f"no such file: {path}")
             key = "_warp_dem_runner_" + hashlib.sha1(str(path).encode()).hexdigest()[:12]
-            module = sys.modules.get(key)
-            if module is None:
-                spec_ = importlib.util.spec_from_file_location(key, path)
-                module = importlib.util.module_from_spec(spec_)
-                sys.modules[key] = module
-                try:
-                    spec_.loader.exec_module(module)
-                except BaseException:
-                    del sys.modules[key]
-                    raise
+            # Two sweeps of one process (threads, Dask's threaded workers) may resolve the same file at once:
+            # the lock keeps the second from finding the first's module registered but not yet executed.
+            with _RUNNER_LOAD_LOCK:
+                module = sys.modules.get(key)
+                if module is None:
+                    spec_ = importlib.util.spec_from_file_location(key, path)
+                    module = importlib.util.module_from_spec(spec_)
+                    sys.modules[key] = module
+                    try:
+                        spec_.loader.exec_module(module)
+                    except BaseException:
+                        del sys.modules[key]
+                        raise
         else:
             module = importlib.import_module(module_name)
     except Exception as exc:

@@ -67,6 +67,7 @@ from .drawdown import (
     scene_bounds,
     scene_sim_options,
     settle_sim_options,
+    settled_order,
     settled_packing,
     step_with_gate,
 )
@@ -585,6 +586,7 @@ def settle_worlds(items, *, device=None, precision="float32", sim_options=None, 
         for k, (key, members, _) in enumerate(group):
             positions, info = done[k]
             _, radii, height, path, _, _ = first[k][2]
+            positions, radii = settled_order(positions, radii, configs[k].diameter_range[1])
             if path is not None:
                 save_packing(path, positions=positions, radii=radii, key=key, info=info)
             for i in members:

@@ -605,6 +605,25 @@ def _settle(sim, config, *, progress=None, log=None):
     return info
 
 
+def settled_order(positions, radii, cell_size):
+    """A settled packing put back in spatial order (Z-order of cells of ``cell_size`` [m], the largest diameter).
+
+    Settling from the tall insertion column moves the particles far from the places their Z-order index was
+    given at, so the packing is sorted again before it is stored: each warp's neighbour gathers then touch fewer
+    cache sectors (a 1,728-particle settled packing: 0.107 instead of 0.125 per neighbour; random order 0.59).
+
+    Args:
+        positions: Settled centres [m], shape [N, 3].
+        radii: Their radii [m], shape [N].
+        cell_size: Z-order cell edge [m], > 0.
+
+    Returns:
+        ``(positions, radii)`` permuted alike.
+    """
+    order = spatial_order(positions, cell_size)
+    return np.asarray(positions)[order], np.asarray(radii)[order]
+
+
 def settled_packing(config: DrawdownConfig, law: ContactLaw, *, device=None, precision="float32", sim_options=None,
                     progress=None, log=None, settle=True):
     """The settled packing of ``config`` under ``law``: loaded from the cache, or filled and settled (and stored).
@@ -666,7 +685,7 @@ def settled_packing(config: DrawdownConfig, law: ContactLaw, *, device=None, pre
                               settle_sim_options(sim_options))
         settle_info = _settle(sim, config, progress=progress, log=log)
         settle_info["upper_height"] = upper_height
-        positions = sim.positions()
+        positions, radii = settled_order(sim.positions(), radii, d1)
         if path is not None:
             save_packing(path, positions=positions, radii=radii, key=key, info=settle_info)
         from_cache = False

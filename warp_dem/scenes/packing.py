@@ -16,8 +16,9 @@ import numpy as np
 
 from ..errors import require
 
-# Bump when the stored content or the settling procedure changes (3: walls summed first; 4: rectangle walls).
-PACKING_FORMAT = 4
+# Bump when the stored content or the settling procedure changes (3: walls summed first; 4: rectangle walls;
+# 5: stored in the Z-order of the settled positions).
+PACKING_FORMAT = 5
 
 
 def sample_power_law_diameters(count, d_min, d_max, exponent, rng):
