@@ -607,8 +607,8 @@ AR)
 AS)
   # Not run yet (session 13 had no device time left): AR at the 2 s a case (--end-time 2.0: the paper
   # preset's own is 3 s), with the runner's reports in the log (a line at most every 30 s), then the same
-  # with --fast-math into another folder (its packing and kernels cached by then).
-  for v in default fast; do
+  # with --fast-math into another folder (its packing and kernels cached by then). AS_VARIANTS=default: only the first.
+  for v in ${AS_VARIANTS:-default fast}; do
     F=""; [ $v = fast ] && F="--fast-math"
     t0=$(date +%s)
     step 280 python -m warp_dem.cli sweep --model elb --surface-tension 0:2:0.25 --rolling-friction 0.1,0.2,0.3 \

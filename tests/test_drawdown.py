@@ -82,6 +82,7 @@ def test_walls_one_rectangle_per_face():
     (dict(settle_law="y"), "settle_law"),
     (dict(gate_speed=-1.0), "gate_speed"),
     (dict(skin_factor=0.0), "skin_factor"),
+    (dict(end_time=0.005), "end_time=0.005 .* the metrics. sample period"),  # one sample: no record to derive
     (dict(skin_factor=float("nan")), "skin_factor"),
 ])
 def test_config_rejects_bad_values(kwargs, match):

@@ -60,6 +60,7 @@ from ..simulator import Simulator
 from .batch_report import BatchReporter
 from .drawdown import (
     PRESETS,
+    RECORD_PERIOD,
     DrawdownConfig,
     RunInfo,
     _regions,
@@ -82,10 +83,6 @@ SUMMARY_MAX_K = 16
 
 #: Porosity box of the heap's bottom layer: half extents in x and y [m] (the study's 190 x 168 mm).
 POROSITY_HALF_EXTENT = (0.095, 0.084)
-
-#: Default recorder period [s] (one sample per 0.01 s, as the CLI).
-RECORD_PERIOD = 0.01
-
 
 def default_law() -> ContactLaw:
     """The default drawdown law: Easo bridge, ST 1.8 N/m, with rolling resistance."""

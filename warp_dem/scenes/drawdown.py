@@ -55,6 +55,9 @@ from .packing import (
 #: quick: 27,000 / 2.5^3 = 1,728 particles in the same box, a few minutes on one CPU core. Its slot
 #: stays at the 120 mm of REFERENCE.md section 3: coarse grained x2.5, that width reproduces the study's
 #: behaviour (CPU sweep 80-140 mm), while full-size grains need 110 mm (GPU sweep; docs/validation_checks.md).
+#: Simulated time between the run's metric samples [s] (one falls on the gate-opening step).
+RECORD_PERIOD = 0.01
+
 PRESETS = {"paper": {}, "quick": {"coarse_graining": 2.5, "end_time": 2.5, "slot_width": 0.12}}
 
 
@@ -175,6 +178,8 @@ class DrawdownConfig:
                      "settle_min_time", "stop_min_time", "settle_ke_ratio", "stop_ke_ratio"):
             v = getattr(self, name)
             require(math.isfinite(v) and v >= 0, name, v, "a finite value >= 0")
+        require(self.end_time >= RECORD_PERIOD, "end_time", self.end_time,
+                f">= {RECORD_PERIOD} s, the metrics' sample period (a record needs a sample after gate opening)")
         require(self.diameter_max >= self.diameter_min, "diameter_max", self.diameter_max,
                 f">= diameter_min={self.diameter_min}")
         require(self.coarse_graining >= 1.0, "coarse_graining", self.coarse_graining, ">= 1")
