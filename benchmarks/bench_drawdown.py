@@ -180,12 +180,14 @@ def main(argv=None) -> int:
                         "fast_math=True (default: the scene's, auto)")
     p.add_argument("--search-max-registers", type=register_cap, default="auto", metavar="auto|none|N",
                    help="the batch's Simulator search_max_registers (default: the Simulator's auto; none: uncapped)")
+    p.add_argument("--reorder-interval", type=int, default=0, metavar="STEPS",
+                   help="the batch's Simulator reorder_interval: a spatial re-sort every STEPS steps (0: none)")
     p.add_argument("--cache-dir", default=None, help="packing cache (default: the library's)")
     p.add_argument("--skip-single", action="store_true", help="only the batch")
     p.add_argument("--json", default=None, metavar="PATH", help="write every number to PATH")
     args = p.parse_args(argv)
-    if args.cases < 1 or not (math.isfinite(args.end_time) and args.end_time > 0):
-        p.error("--cases must be >= 1 and --end-time > 0")
+    if args.cases < 1 or not (math.isfinite(args.end_time) and args.end_time > 0) or args.reorder_interval < 0:
+        p.error("--cases must be >= 1, --end-time > 0 and --reorder-interval >= 0")
     wp.init()
     device = wp.get_device(args.device or ("cuda:0" if wp.is_cuda_available() else "cpu"))
     config = make_config(args)
@@ -216,7 +218,8 @@ def main(argv=None) -> int:
     report["force_mode_asked"] = args.force_mode  # None: the scene's (auto); the batch row has the mode run
     report["batch_build"], report["batch"] = run_batch(config, args.cases, device, args.precision, on_line,
                                                        {**force_options(args.force_mode),
-                                                        "search_max_registers": args.search_max_registers})
+                                                        "search_max_registers": args.search_max_registers,
+                                                        "reorder_interval": args.reorder_interval})
     report["complete"] = True
     print_table(report)
     if args.json:

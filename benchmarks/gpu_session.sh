@@ -626,6 +626,26 @@ AT)
     grep "drawdown\|^  [a-z_]" "$OUT/log_prof_batch${r:+_rec}.txt" | head -14
   done
   ;;
+AW)
+  # One call for both of session 14's changes, when only one fits: AU's trees at 0.1 s (new first: it settles
+  # the format-5 packing), then AV's batch without and with a re-sort every 2,000 steps, to 0.5 s.
+  BD64S="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.1 --skip-single"
+  step 120 $BD64S --json "$OUT/bd64_new.json" > "$OUT/log_bd64_new.txt"; echo "== new"; grep -i "batch x" "$OUT/log_bd64_new.txt"
+  step 120 $OLD $BD64S --json "$OUT/bd64_old.json" > "$OUT/log_bd64_old.txt"; echo "== old"; grep -i "batch x" "$OUT/log_bd64_old.txt"
+  for r in 0 2000; do
+    step 175 $BD64 --reorder-interval $r --json "$OUT/bd64_reorder$r.json" > "$OUT/log_bd64_reorder$r.txt"
+    echo "== reorder $r"; grep -i "batch x" "$OUT/log_bd64_reorder$r.txt"
+  done
+  ;;
+AV)
+  # The periodic spatial re-sort (Simulator reorder_interval, this tree) in the 64-world batch to 0.5 s (the flow
+  # scatters the packing's order: 0.109 -> 0.168 sectors per neighbour over 1 s of a quick drawdown): without,
+  # every 2,000 and every 10,000 steps (about 120 s each on an H100); the packing cached by the first run.
+  for r in 0 2000 10000; do
+    step 175 $BD64 --reorder-interval $r --json "$OUT/bd64_reorder$r.json" > "$OUT/log_bd64_reorder$r.txt"
+    echo "== reorder $r"; grep -i "batch x\|particle-steps" "$OUT/log_bd64_reorder$r.txt" | tail -2
+  done
+  ;;
 AU)
   # The settled packings stored in Z-order again (this tree) against main bb99333 in .device/old_tree (the
   # insertion's Z-order kept through settling): the 64-world batch to 0.1 s, trees alternated (each settles its

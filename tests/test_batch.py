@@ -41,9 +41,9 @@ def batch(cache_dir):
     return b, x_built, b.run()
 
 
-def _single(config, law):
+def _single(config, law, sim_options=None):
     """The same world alone: build_drawdown + the drawdown procedure (recorder, gate, run) of the CLI."""
-    dd = build_drawdown(config, law, device="cpu")
+    dd = build_drawdown(config, law, device="cpu", sim_options=sim_options)
     sim = dd.sim
     x_built = sim.positions()
     info, series, summary = run_drawdown_case(dd, capacity=64)
@@ -98,6 +98,24 @@ def test_world_equals_single_run_bitwise(batch, world):
     assert bitwise_equal(r.velocities, dd.sim.velocities())
     for key, value in series.items():
         assert _same(r.series[key], value), key
+    for key, value in summary.items():
+        assert _same(r.summary[key], value), key
+
+
+def test_world_equals_single_run_with_periodic_resorts(cache_dir):
+    """With re-sorts (Simulator reorder_interval) a world re-sorts at the same steps and into the same order
+    alone and in a batch (each world keeps its index range), so the equality stays bitwise."""
+    configs, laws = _scenes(cache_dir)
+    configs = [dataclasses.replace(c, end_time=0.06) for c in configs[1:]]
+    options = {"reorder_interval": 300}
+    b = build_drawdown_batch(configs, laws[1:], device="cpu", sim_options=options)
+    res = b.run()
+    assert b.sim.reorder_cell_size == configs[0].diameter_range[1]
+    assert not np.array_equal(b.sim.particle_index, np.arange(b.model.particle_count))
+    dd, _, info, series, summary = _single(configs[1], laws[2], sim_options=options)
+    r = res[1]
+    assert (r.info.reason, r.info.steps) == (info.reason, info.steps) and info.steps > 600
+    assert bitwise_equal(r.positions, dd.sim.positions()) and bitwise_equal(r.velocities, dd.sim.velocities())
     for key, value in summary.items():
         assert _same(r.summary[key], value), key
 

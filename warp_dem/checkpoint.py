@@ -43,7 +43,7 @@ import warp as wp
 from .errors import require
 from .laws import SJKR, ContactLaw, EasoBridge
 from .materials import Material
-from .model import WallSpec
+from .model import MODEL_PARTICLE_ARRAYS, WallSpec
 
 FORMAT = "warp_dem-checkpoint"
 #: Version 2: pair bridge states may be BRIDGE_CLEARED (2), which version-1 readers would take for a bridge.
@@ -57,6 +57,8 @@ _MODEL_DEVICE = ("particle_radius", "particle_mass", "particle_inv_mass", "parti
                  "particle_material", "particle_world", "pair_table", "wall_table", "wall_kind", "wall_point",
                  "wall_normal", "wall_edges", "wall_cohesive")
 _MODEL_SINCE = {"wall_edges"}  # absent from older checkpoints (they have no rectangle walls): finalize's zeros
+#: Per-particle arrays (or one-element placeholders) among _MODEL_DEVICE and _SIM_DEVICE, stored in model order.
+_PARTICLE_ORDERED = frozenset(MODEL_PARTICLE_ARRAYS) | {"particle_liquid", "particle_theta"}
 _SIM_DEVICE = ("particle_liquid", "particle_theta", "wall_theta", "world_strength")
 
 
@@ -101,6 +103,12 @@ def _host(arr) -> np.ndarray:
     return arr.numpy() if isinstance(arr, wp.array) else np.asarray(arr)
 
 
+def _particle_host(sim, name, arr) -> np.ndarray:
+    """Host copy of a device array, in the model's particle order if it is one of the per-particle ones."""
+    a = _host(arr)
+    return sim.to_model_order(a) if name in _PARTICLE_ORDERED and a.shape[:1] == (sim.model.particle_count,) else a
+
+
 def _checksum(arrays: dict) -> str:
     h = hashlib.sha256()
     for name in sorted(arrays):
@@ -123,6 +131,7 @@ def _config(sim) -> dict:
         "impact_speed": sim.impact_speed, "force_mode": sim.force_mode,
         "force_block_dim": sim.force_block_dim, "force_max_registers": sim.force_max_registers,
         "search_max_registers": sim.search_max_registers, "fast_math": sim.fast_math,
+        "reorder_interval": sim.reorder_interval, "reorder_cell_size": sim.reorder_cell_size,
     }
 
 
@@ -148,14 +157,17 @@ def save(sim, path, *, extra=None, meta=None, arrays=None, step_count=None) -> s
     out = {}
     for name in _MODEL_HOST:
         out["model/" + name] = np.asarray(getattr(model, name))
+    # Particle data of the model and the simulator in the model's order; the state arrays in the device's,
+    # with the order (sim/particle_index) that _apply restores before loading them.
     for name in _MODEL_DEVICE:
-        out["model/" + name] = _host(getattr(model, name))
+        out["model/" + name] = _particle_host(sim, name, getattr(model, name))
     for k, spec in enumerate(model.walls):
         if spec.vertices is not None:
             out[f"wall/{k}/vertices"] = np.asarray(spec.vertices)
             out[f"wall/{k}/triangles"] = np.asarray(spec.triangles)
     for name in _SIM_DEVICE:
-        out["sim/" + name] = _host(getattr(sim, name))
+        out["sim/" + name] = _particle_host(sim, name, getattr(sim, name))
+    out["sim/particle_index"] = np.asarray(sim.particle_index, dtype=np.int64)
     if arrays is None:
         arrays = sim._checkpoint_arrays()
     for name, arr in arrays.items():
@@ -330,8 +342,17 @@ def _apply(sim, header, arrays):
     capacity = int(config["pair_capacity"])
     if sim.contacts.capacity < capacity:
         sim.contacts.grow_pairs(capacity)
+    n = sim.model.particle_count
+    target = arrays.get("sim/particle_index")  # absent from checkpoints written before the re-sort existed
+    target = np.arange(n) if target is None else np.asarray(target, dtype=np.int64)
+    if target.shape != (n,) or not np.array_equal(np.sort(target), np.arange(n)):
+        raise CheckpointError(f"checkpoint's sim/particle_index is not a permutation of {n} particles")
+    if not np.array_equal(target, sim.particle_index):
+        sim.reorder(np.argsort(sim.particle_index)[target])  # device index k takes model particle target[k]
     for name in _SIM_DEVICE:
-        _assign(getattr(sim, name), arrays["sim/" + name], "sim/" + name)
+        saved = arrays["sim/" + name]
+        ordered = name in _PARTICLE_ORDERED and saved.shape[:1] == (n,)
+        _assign(getattr(sim, name), saved[target] if ordered else saved, "sim/" + name)
     for name, dst in sim.state_arrays().items():
         key = "state/" + name
         if key not in arrays:
@@ -368,6 +389,8 @@ def load(path, *, device=None, **overrides):
     config.setdefault("force_max_registers", None)
     config.setdefault("search_max_registers", "auto")
     config.setdefault("fast_math", False)
+    config.setdefault("reorder_interval", 0)
+    config.setdefault("reorder_cell_size", None)
     saved_initial_limit = header["config"]["initial_overlap_limit"]
     unknown = set(overrides) - set(config) - {"failure_checkpoint"}
     require(not unknown, "overrides", sorted(unknown), f"constructor options among {sorted(config)}")

@@ -419,7 +419,9 @@ class HealthMonitor:
         time = step * sim.dt
         failed = [FAILURE_NAMES[b] for b in FAILURE_ORDER if code & b]
         first = next(b for b in FAILURE_ORDER if code & b)
-        ratio, partner, pcode = self.ratio.numpy(), self.partner.numpy(), self.code.numpy()
+        # Particles are named by their model index (the simulator may have re-sorted them on the device).
+        ratio, partner, pcode = (sim.to_model_order(a) for a in (self.ratio, self.partner, self.code))
+        partner = np.where(partner >= 0, sim.particle_index[np.maximum(partner, 0)], partner)
         dt_hint = time_step_hint(hint_report)
         index, value = -1, float("nan")
         if first == FAIL_NON_FINITE:
@@ -453,7 +455,7 @@ class HealthMonitor:
             hint = f"{physical} ({dt_hint})" if hint_report["status"] == "ok" else f"{dt_hint}; or {physical}"
         else:
             index = int(np.flatnonzero(pcode & FAIL_BOUNDS)[0])
-            pos = sim.x.numpy()[index].astype(np.float64)
+            pos = sim.positions()[index]
             value = float(np.max(np.maximum(self.bounds[0] - pos, pos - self.bounds[1])))
             what = (f"particle {index} at {np.array2string(pos, precision=4)} m left the scene bounds "
                     f"{self.bounds[0].tolist()}..{self.bounds[1].tolist()} by {value:.3g} m")

@@ -41,6 +41,11 @@ class WallSpec:
     name: str = ""
 
 
+#: The model's device arrays with one entry per particle.
+MODEL_PARTICLE_ARRAYS = ("particle_radius", "particle_mass", "particle_inv_mass", "particle_inv_inertia",
+                         "particle_material", "particle_world")
+
+
 @dataclass
 class Model:
     """Static arrays of a scene on one device, built by :class:`warp_dem.ModelBuilder`.

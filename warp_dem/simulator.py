@@ -9,6 +9,7 @@ health checks.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import warnings
@@ -45,7 +46,8 @@ from .kernels.detection import (
 from .kernels.forces import block_register_limit, make_force_kernels
 from .kernels.integrate import make_integrators
 from .laws import ContactLaw, EasoBridge, bridge_volume, rupture_distance
-from .model import NUMPY_TYPES, Model
+from .model import MODEL_PARTICLE_ARRAYS, NUMPY_TYPES, Model
+from .ordering import world_spatial_order
 
 EVENT_FORMED = 0
 EVENT_RUPTURED = 1
@@ -179,6 +181,15 @@ class Simulator:
             the CPU does not matter: on an H100 the paper-scale drawdown steps in 7.4 s instead of 9.0 and
             a 64-world batch in 85 s instead of 113; at 1M particles the particle mode gains nothing
             (benchmarks/RESULTS.md, session 10).
+        reorder_interval: Steps between spatial re-sorts of the particles (:meth:`reorder`), an integer >= 0;
+            0 (default): never. A flowing scene scatters the Z-order its packing was stored in (a quick-preset
+            drawdown's neighbour gathers touch 0.109 cache sectors a neighbour at gate opening, 0.168 after
+            1 s; random order 0.59), and once the state outgrows the L2 cache every sector is a DRAM read.
+            The re-sort falls on the multiples of ``reorder_interval`` (the intervals are cut there), so a
+            world re-sorts at the same steps alone and in a batch. Re-sorting changes the order in which
+            each particle's contacts are summed, so the bits differ from a run without it (not the physics).
+        reorder_cell_size: Z-order cell edge [m] of the re-sort, > 0; default the largest diameter. The order
+            is taken from the lower corner of ``bounds`` (else of the initial positions).
         health_interval: Steps between device health checks (non-finite state, overlaps,
             bounds, energy; see :mod:`warp_dem.health`), >= 1; default ``check_interval``;
             0 disables them. Checks run inside the captured interval, with no host sync; a
@@ -213,7 +224,7 @@ class Simulator:
     def __init__(self, model: Model, law: ContactLaw, dt: float, gravity=(0.0, 0.0, -9.81), *, skin=None,
                  check_interval=50, pair_capacity=None, wall_slots=6, world_strength=None, use_graphs=True,
                  force_mode="particle", force_block_dim=None, force_max_registers=None, search_max_registers="auto",
-                 fast_math=False,
+                 fast_math=False, reorder_interval=0, reorder_cell_size=None,
                  health_interval=None, overlap_limit=DEFAULT_OVERLAP_LIMIT, energy_factor=DEFAULT_ENERGY_FACTOR,
                  bounds=None, initial_overlap_limit=DEFAULT_INITIAL_OVERLAP_LIMIT, failure_checkpoint=None,
                  time_step_check="refuse", impact_speed=None):
@@ -243,11 +254,25 @@ class Simulator:
                 "'refuse', 'warn' or 'off'")
         require(impact_speed is None or (_is_real(impact_speed) and math.isfinite(impact_speed) and impact_speed > 0),
                 "impact_speed", impact_speed, "None or a finite number > 0 m/s")
+        require(_is_int(reorder_interval) and reorder_interval >= 0, "reorder_interval", reorder_interval,
+                "an integer >= 0 steps (0: never)")
+        require(reorder_cell_size is None or (_is_real(reorder_cell_size) and math.isfinite(reorder_cell_size)
+                                              and reorder_cell_size > 0), "reorder_cell_size", reorder_cell_size,
+                "None or a finite number > 0 m")
         bounds = _check_bounds(bounds)
         require(failure_checkpoint is None or (isinstance(failure_checkpoint, (str, os.PathLike)) and os.path.isdir(
             os.path.dirname(os.path.abspath(failure_checkpoint)))), "failure_checkpoint", failure_checkpoint,
             "None or a file path in an existing directory")
         self.model = model
+        self.reorder_interval = int(reorder_interval)
+        self.reorder_cell_size = float(2.0 * model.radius_host.max() if reorder_cell_size is None
+                                       else reorder_cell_size)
+        #: Original (model) index of the particle at each device index, shape [N] int64 (see :meth:`reorder`).
+        self.particle_index = np.arange(model.particle_count)
+        self._device_index = None  # inverse of particle_index (None while it is the identity)
+        self._owns_model_arrays = False
+        if self.reorder_interval > 0:
+            self._own_model_arrays()
         self.law = law
         self.dt = float(dt)
         self.gravity = g
@@ -617,12 +642,16 @@ class Simulator:
         remaining = int(steps)
         while remaining > 0:
             chunk = min(self.check_interval, remaining)
+            if self.reorder_interval:
+                chunk = min(chunk, self.reorder_interval - self.step_count % self.reorder_interval)
             if self.failure_checkpoint is not None:
                 self._keep_good()
             self._run_interval(chunk)
             self._check_status(chunk=chunk)
             self.step_count += chunk
             remaining -= chunk
+            if self.reorder_interval and self.step_count % self.reorder_interval == 0:
+                self.reorder()
             for monitor in self.monitors:
                 monitor(self)
             if progress is not None:
@@ -814,26 +843,106 @@ class Simulator:
         _checkpoint.load_state(self, path)
 
 
+    # ------------------------------------------------------------------ spatial re-sort
+    def _own_model_arrays(self):
+        """Give this simulator its own copies of the model's per-particle device arrays (a re-sort permutes
+        them; the model, which other simulators may share, keeps its order)."""
+        if self._owns_model_arrays:
+            return
+        m = self.model
+        self.model = dataclasses.replace(m, **{name: wp.clone(getattr(m, name)) for name in MODEL_PARTICLE_ARRAYS})
+        self._owns_model_arrays = True
+        getattr(self, "_graphs", {}).clear()  # graphs captured so far read the model's arrays
+
+    def _particle_arrays(self):
+        """``(array, stride)`` of every device array with ``stride`` entries per particle that a re-sort moves
+        (one-element placeholders of unused terms left out). The transient ones (slot buffers, thread maps,
+        health measures) are rewritten by the rebuild or the next check."""
+        m, c, n = self.model, self.contacts, self.model.particle_count
+        ones = [getattr(m, name) for name in MODEL_PARTICLE_ARRAYS]
+        ones += [self.x, self.v, self.w, self.force, self.torque, self.x_ref, self.x_carry, self.touch_count,
+                 self.bridge_count, self.force_sum, self.particle_liquid, self.particle_theta, c.offset, c.count]
+        walls = [c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge]
+        out = [(a, 1) for a in ones if a.shape[0] == n]
+        return out + [(a, c.wall_slots) for a in walls if a.shape[0] == n * c.wall_slots]
+
+    def reorder(self, order=None):
+        """Re-sort the particles on the device so that neighbours in space are neighbours in memory.
+
+        Every per-particle array, the contact lists (neighbours renamed, each list re-sorted by the new
+        index, its history moving along) and the wall slots are permuted, then the lists are rebuilt in the
+        new order. The host accessors (:meth:`positions`, :meth:`velocities`, :meth:`forces`,
+        :meth:`contact_pairs`, ...) and checkpoints keep the model's particle order; device arrays
+        (``sim.x``, ``sim.model.particle_radius``, ...) are in the new order, given by
+        :attr:`particle_index`. Per-world index ranges stay valid: particles never leave their world's range.
+
+        Args:
+            order: Permutation of the current device indices, shape [N] (new index k takes the particle at
+                current index ``order[k]``), keeping each world's range; default the Z-order of cells of
+                ``reorder_cell_size`` by world (:func:`warp_dem.ordering.world_spatial_order`).
+        """
+        from .kernels.permute import gather_blocks, make_list_remap
+
+        m, c, n = self.model, self.contacts, self.model.particle_count
+        world = m.world_host[self.particle_index]
+        if order is None:
+            origin = self.bounds[0] if self.bounds is not None else m.initial_positions.min(axis=0)
+            order = world_spatial_order(self.x.numpy(), world, self.reorder_cell_size, origin)
+        order = np.asarray(order)
+        require(order.shape == (n,) and np.issubdtype(order.dtype, np.integer)
+                and np.array_equal(np.sort(order), np.arange(n)), "order", f"array of shape {order.shape}",
+                f"a permutation of 0..{n - 1}")
+        require(np.array_equal(world[order], world), "order", "a permutation moving particles between worlds",
+                "one that keeps each world's index range")
+        if np.array_equal(order, np.arange(n)):
+            return
+        self._own_model_arrays()
+        new_index = np.empty(n, dtype=np.int32)
+        new_index[order] = np.arange(n, dtype=np.int32)
+        order_dev = wp.array(order.astype(np.int32), dtype=wp.int32, device=self.device)
+        new_index_dev = wp.array(new_index, dtype=wp.int32, device=self.device)
+        for arr, stride in self._particle_arrays():
+            moved = wp.empty_like(arr)
+            wp.launch(gather_blocks, arr.shape[0], inputs=[arr, order_dev, stride, moved], device=self.device)
+            wp.copy(arr, moved)  # in place: captured graphs keep their pointers
+        remap = make_list_remap(self._scalar, self.law.rolling, self.law.has_bridges)
+        wp.launch(remap, n, inputs=[c.offset, c.count, new_index_dev, c.neighbor, c.spring, c.roll, c.bridge],
+                  device=self.device)
+        self.particle_index = self.particle_index[order]
+        identity = np.array_equal(self.particle_index, np.arange(n))
+        self._device_index = None if identity else np.argsort(self.particle_index)
+        self._rebuild()
+
+    def to_model_order(self, values) -> np.ndarray:
+        """Host copy of per-particle device data (``values[k]`` for device index k, first axis N) in the
+        model's particle order."""
+        a = values.numpy() if isinstance(values, wp.array) else np.asarray(values)
+        return a if self._device_index is None else a[self._device_index]
+
+    def model_index(self, device_index) -> int:
+        """The model's index of the particle at device index ``device_index`` (diagnostics)."""
+        return int(self.particle_index[int(device_index)])
+
     # ------------------------------------------------------------------ host access
     def positions(self) -> np.ndarray:
-        """Particle centres [m], shape [N, 3]."""
-        return self.x.numpy().astype(np.float64)
+        """Particle centres [m], shape [N, 3] (the model's particle order)."""
+        return self.to_model_order(self.x).astype(np.float64)
 
     def velocities(self) -> np.ndarray:
         """Particle velocities [m/s], shape [N, 3]."""
-        return self.v.numpy().astype(np.float64)
+        return self.to_model_order(self.v).astype(np.float64)
 
     def angular_velocities(self) -> np.ndarray:
         """Particle angular velocities [rad/s], shape [N, 3]."""
-        return self.w.numpy().astype(np.float64)
+        return self.to_model_order(self.w).astype(np.float64)
 
     def forces(self) -> np.ndarray:
         """Contact forces on each particle at the current time [N], shape [N, 3] (gravity excluded)."""
-        return self.force.numpy().astype(np.float64)
+        return self.to_model_order(self.force).astype(np.float64)
 
     def torques(self) -> np.ndarray:
         """Contact torques on each particle [N m], shape [N, 3]."""
-        return self.torque.numpy().astype(np.float64)
+        return self.to_model_order(self.torque).astype(np.float64)
 
     def set_wall_velocity(self, wall, velocity):
         """Set the translation velocity [m/s] of wall index ``wall``."""
@@ -884,6 +993,10 @@ class Simulator:
         offs, cnt, nb = c.offset.numpy(), c.count.numpy(), c.neighbor.numpy()
         i = np.repeat(np.arange(self.model.particle_count), cnt)
         j = np.concatenate([nb[o:o + k] for o, k in zip(offs, cnt)]) if cnt.sum() else np.zeros(0, int)
+        if self._device_index is not None:  # in the model's indices, ordered as without a re-sort
+            i, j = self.particle_index[i], self.particle_index[j]
+            rows = np.lexsort((j, i))
+            i, j = i[rows], j[rows]
         keep = i < j
         return np.stack([i[keep], j[keep]], axis=1)
 

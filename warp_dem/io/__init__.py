@@ -29,7 +29,7 @@ def capture_frame(sim, regions=None) -> dict:
         "positions": sim.positions(),
         "radii": np.asarray(sim.model.radius_host, dtype=np.float64),
         "velocities": sim.velocities(),
-        "contact_number": sim.touch_count.numpy().astype(np.int32),
+        "contact_number": sim.to_model_order(sim.touch_count).astype(np.int32),
         "wall_offsets": sim.wall_offsets(),
     }
     if regions is not None:

@@ -551,15 +551,23 @@ def scene_sim_options(config, radii, sim_options=None, bounds=None) -> dict:
     if config.skin_factor is not None:
         opts["skin"] = float(config.skin_factor) * float(np.mean(radii))
     opts.update(sim_options or {})
+    if opts.get("reorder_interval") and opts.get("reorder_cell_size") is None:
+        # The configured largest diameter, not the packing's: a world re-sorts alike alone and in a batch.
+        opts["reorder_cell_size"] = float(config.diameter_range[1])
     return opts
 
 
+#: Simulator options a packing's settling leaves out: they change a run's bits, and a packing is cached
+#: without them (fast math: other arithmetic; the re-sort: another summation order).
+NOT_IN_SETTLING = ("fast_math", "reorder_interval", "reorder_cell_size")
+
+
 def settle_sim_options(sim_options) -> dict:
-    """The run's Simulator options for settling its packing: all but ``fast_math``. A packing is cached by
-    what shapes it (geometry, particles, settling law, precision), not by the run's options, which are
-    otherwise bitwise neutral; settled with the IEEE arithmetic, it is the same whichever arithmetic the
-    run then uses, so a fast-math run and a default one start from the same grains."""
-    return {k: v for k, v in (sim_options or {}).items() if k != "fast_math"}
+    """The run's Simulator options for settling its packing: all but :data:`NOT_IN_SETTLING`. A packing is
+    cached by what shapes it (geometry, particles, settling law, precision), not by the run's options, which
+    are otherwise bitwise neutral; settled with the IEEE arithmetic and no re-sort, it is the same whichever
+    the run then uses, so a fast-math run and a default one start from the same grains."""
+    return {k: v for k, v in (sim_options or {}).items() if k not in NOT_IN_SETTLING}
 
 
 def _make_sim(config, law, positions, radii, upper_height, device, precision, sim_options):
