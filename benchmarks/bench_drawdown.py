@@ -219,13 +219,18 @@ def main(argv=None) -> int:
     report["batch_build"], report["batch"] = run_batch(config, args.cases, device, args.precision, on_line,
                                                        {**force_options(args.force_mode),
                                                         "search_max_registers": args.search_max_registers,
-                                                        "reorder_interval": args.reorder_interval})
+                                                        **reorder_options(args.reorder_interval)})
     report["complete"] = True
     print_table(report)
     if args.json:
         write_report(report, args.json)
         print(f"wrote {args.json}")
     return 0
+
+
+def reorder_options(interval):
+    """The re-sort's Simulator option, only when asked for (an older tree, run for comparison, has none)."""
+    return {"reorder_interval": interval} if interval else {}
 
 
 def write_report(report, path):
