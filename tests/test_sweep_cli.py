@@ -115,3 +115,24 @@ def test_end_time_and_set_end_time_exclude_each_other(tmp_path, capsys):
             "--set", "end_time=1,2"]
     assert cli.main(argv) == 2
     assert "--end-time and --set end_time exclude each other" in capsys.readouterr().err
+
+
+def test_the_figure_never_averages_cases_that_differ_beyond_seed(tmp_path):
+    """Cases with the same cohesion and mu_r but another preset or --set value are curves of their own; only
+    seeds are averaged (the figure's rows come from the case records, which keep each case's options)."""
+    import json
+
+    from warp_dem.sweep_command import figure_rows, sweep_curves
+
+    (tmp_path / "cases").mkdir()
+    specs = [({"slot_width": 0.12}, 0, 50.0), ({"slot_width": 0.12}, 1, 54.0), ({"slot_width": 0.16}, 0, 70.0)]
+    for overrides, seed, sa in specs:
+        case = sweep.Case(model="elb", surface_tension=2.0, rolling_friction=0.1, seed=seed, preset="quick",
+                          overrides=overrides)
+        rec = {"case_id": case.case_id, "case": case.to_dict(), "status": "ok",
+               "summary": {"shear_angle_deg": sa, "angle_of_repose_deg": sa / 2}}
+        (tmp_path / "cases" / f"{case.case_id}.json").write_text(json.dumps(rec))
+    curves = sweep_curves(figure_rows(tmp_path))["elb"]
+    assert sorted(curves) == [("quick, slot_width=0.12", 0.1), ("quick, slot_width=0.16", 0.1)]
+    assert curves[("quick, slot_width=0.12", 0.1)][1].tolist() == [52.0]  # the two seeds' mean
+    assert curves[("quick, slot_width=0.16", 0.1)][1].tolist() == [70.0]

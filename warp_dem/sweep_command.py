@@ -105,7 +105,7 @@ def run_sweep_command(args) -> int:
     summary = pathlib.Path(args.out) / "summary.csv"
     if not args.dry_run and summary.is_file():
         try:
-            path = plot_sweep_summary(pathlib.Path(args.out) / FIGURE_NAME, read_rows(summary))
+            path = plot_sweep_summary(pathlib.Path(args.out) / FIGURE_NAME, figure_rows(args.out))
             if path is not None:
                 print(f"warp-dem sweep: figure {path}", file=sys.stderr)
         except Exception as exc:  # the results are written; a figure failure must not hide them
@@ -131,6 +131,26 @@ def read_rows(path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+def figure_rows(out_dir) -> list[dict]:
+    """The finished cases of a sweep folder as rows for :func:`sweep_curves`: the case's fields, its shear angle
+    and angle of repose, and ``variant``, what else sets the case apart (preset and ``--set`` values; seeds
+    are averaged over).
+
+    Read from the case records (``cases/*.json``), which hold each case's options as given.
+    """
+    from .sweep import ResultStore
+
+    rows = []
+    for rec in ResultStore(out_dir, lock=False).records.values():
+        case, summary = rec.get("case") or {}, rec.get("summary") or {}
+        extra = sorted((case.get("overrides") or {}).items())
+        variant = ", ".join([str(case.get("preset", ""))] + [f"{k}={v}" for k, v in extra])
+        rows.append({**{k: case.get(k) for k in ("model", "ced", "surface_tension", "rolling_friction")},
+                     "status": rec.get("status"), "variant": variant,
+                     **{k: summary.get(k) for k in ("shear_angle_deg", "angle_of_repose_deg")}})
+    return rows
+
+
 def _num(text):
     try:
         v = float(text)
@@ -140,10 +160,16 @@ def _num(text):
 
 
 def sweep_curves(rows) -> dict:
-    """Mean SA and AoR over seeds per (model, mu_r) and cohesion value, from ``summary.csv`` rows.
+    """Mean SA and AoR over seeds per (model, variant, mu_r) and cohesion value.
+
+    Args:
+        rows: Dicts with ``status``, ``model``, the cohesion column of :data:`COHESION_AXES`,
+            ``rolling_friction``, ``shear_angle_deg``, ``angle_of_repose_deg`` and optionally ``variant``
+            (cases of different variants are never averaged together; see :func:`figure_rows`).
 
     Returns:
-        ``{model: {mu_r: (cohesion [axis units], SA [deg], AoR [deg])}}``, each an array sorted by cohesion.
+        ``{model: {(variant, mu_r): (cohesion [axis units], SA [deg], AoR [deg])}}``, each an array sorted
+        by cohesion.
     """
     import numpy as np
 
@@ -155,27 +181,29 @@ def sweep_curves(rows) -> dict:
         column, _, scale = COHESION_AXES.get(model, (None, "", 1.0))
         x = _num(row.get(column)) * scale if column else 0.0
         mu_r = _num(row.get("rolling_friction"))
-        cell = acc.setdefault(model, {}).setdefault(mu_r, {}).setdefault(x, ([], []))
+        cell = acc.setdefault(model, {}).setdefault((row.get("variant", ""), mu_r), {}).setdefault(x, ([], []))
         cell[0].append(_num(row.get("shear_angle_deg")))
         cell[1].append(_num(row.get("angle_of_repose_deg")))
     out = {}
     for model, by_mu in acc.items():
         out[model] = {}
-        for mu_r, by_x in by_mu.items():
+        for key, by_x in by_mu.items():
             xs = sorted(by_x)
             with np.errstate(all="ignore"):
                 sa = [np.nanmean(by_x[x][0]) if np.any(np.isfinite(by_x[x][0])) else np.nan for x in xs]
                 aor = [np.nanmean(by_x[x][1]) if np.any(np.isfinite(by_x[x][1])) else np.nan for x in xs]
-            out[model][mu_r] = (np.array(xs), np.array(sa), np.array(aor))
+            out[model][key] = (np.array(xs), np.array(sa), np.array(aor))
     return out
 
 
 def plot_sweep_summary(path, rows):
-    """One figure: shear angle (top) and angle of repose (bottom) against cohesion, one line per mu_r.
+    """One figure: shear angle (top) and angle of repose (bottom) against cohesion, one line per mu_r (and
+    variant, where the cases of a model differ in preset or ``--set`` values).
 
     Args:
         path: PNG path.
-        rows: ``summary.csv`` rows (see :func:`read_rows`); failed cases are left out.
+        rows: Rows of :func:`figure_rows` (``summary.csv`` rows, see :func:`read_rows`, lack the variant);
+            failed cases are left out.
 
     Returns:
         The path written, or None when no case succeeded.
@@ -192,9 +220,11 @@ def plot_sweep_summary(path, rows):
     fig, axes = plt.subplots(2, len(models), figsize=(5.2 * len(models), 6.4), squeeze=False, sharex="col")
     for c, model in enumerate(models):
         label = COHESION_AXES.get(model, (None, "cohesion", 1.0))[1]
-        for mu_r in sorted(curves[model]):
-            x, sa, aor = curves[model][mu_r]
+        several = len({variant for variant, _ in curves[model]}) > 1
+        for variant, mu_r in sorted(curves[model], key=lambda k: (k[0], -math.inf if math.isnan(k[1]) else k[1])):
+            x, sa, aor = curves[model][(variant, mu_r)]
             name = f"mu_r = {mu_r:g}" if math.isfinite(mu_r) else "mu_r default"
+            name += f" ({variant})" if several else ""
             axes[0, c].plot(x, sa, "o-", label=name)
             axes[1, c].plot(x, aor, "s--", label=name)
         for row, (k, what) in enumerate(((1, "shear angle"), (2, "angle of repose"))):
