@@ -67,7 +67,7 @@ def derive_series(raw: dict, *, depth, slot_edges, t_open=0.0, floor_z=0.0) -> d
 
     Returns:
         dict of float64 arrays [T] keyed by :data:`CSV_COLUMNS`, plus ``profile`` [T, B] and
-        ``profile_x`` [B] [m], and scalars ``H0`` [m], ``V0`` [m^3], ``m0`` [kg].
+        ``profile_x`` [B] [m], and scalars ``H0`` [m], ``V0`` [m^3], ``m0`` [kg], ``t_open`` [s].
     """
     t_all = np.asarray(raw["time"], dtype=np.float64)
     keep = t_all >= t_open - 1e-9
@@ -116,6 +116,7 @@ def derive_series(raw: dict, *, depth, slot_edges, t_open=0.0, floor_z=0.0) -> d
         "H0": h0,
         "V0": v0,
         "m0": m0,
+        "t_open": float(t_open),
     }
     return out
 

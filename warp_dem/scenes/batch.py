@@ -224,6 +224,8 @@ def drawdown_summary(sim, config, *, upper, lower, series, positions, velocities
         "initial_fill_height_m": series["H0"],
         "initial_upper_mass_kg": series["m0"],
         "slot_width_m": config.slot_width,  # the records say which geometry they ran in
+        # The runners relax until the step after the next 0.01 s sample, which can be longer than relax_time.
+        "gate_open_time_s": series["t_open"],
     }
 
 

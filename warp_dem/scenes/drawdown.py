@@ -113,7 +113,11 @@ class DrawdownConfig:
             law before the gate opens lets bridges form).
         settle_ke_ratio: Settling stops when KE < ratio x peak KE of the settling phase...
         settle_min_time, settle_max_time: ...after at least / at most this long [s].
-        relax_time: Relaxation with the gate closed after loading the packing [s].
+        relax_time: Relaxation with the gate closed after loading the packing [s]. :meth:`Drawdown.run` opens
+            the gate then; ``warp-dem drawdown``, the sweep and :class:`~warp_dem.scenes.DrawdownBatch` relax on
+            to the step after the next 0.01 s metrics sample, so that a sample falls on the gate-opening step:
+            with the default 0.03 s, a whole number of sample periods, the gate opens at 0.04 s (summaries
+            record it as ``gate_open_time_s``).
         end_time: Longest run after the gate opens [s].
         stop_ke_ratio: The run stops when KE stays below ratio x its peak after gate opening...
         stop_hold_time: ...for this long [s]...
