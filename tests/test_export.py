@@ -61,6 +61,21 @@ def test_usd_round_trip_live(tmp_path):
     np.testing.assert_array_equal(region, np.where(final[:, 2] >= 0.03, 0, -1))
 
 
+def test_usd_playback_rate_follows_the_frames_taken(tmp_path):
+    """Frames come at interval ends: every=15 with check_interval=10 becomes one every 20 steps (1e-4 s), evenly
+    spaced, and the file plays them at that rate (not at 15 steps a frame, which would run 1.33x too fast)."""
+    from pxr import Usd
+
+    sim = _gate_scene()
+    with pytest.warns(UserWarning, match="every=15 steps is not a multiple .* a frame every 20 steps"):
+        writer = wd.io.usd.UsdWriter(tmp_path / "odd.usd", sim, every=15)
+    sim.step(60)
+    writer.close()
+    times = wd.io.usd.read_usd_points(tmp_path / "odd.usd")["times"]
+    np.testing.assert_allclose(np.diff(times), 1e-4, rtol=1e-9)
+    assert Usd.Stage.Open(str(tmp_path / "odd.usd")).GetTimeCodesPerSecond() == pytest.approx(1 / 1e-4)
+
+
 def test_usd_from_saved_frames(tmp_path):
     frames = [dict(time=0.1 * k, positions=np.full((5, 3), float(k)), radii=np.full(5, 0.01),
                    wall_offsets=np.zeros((0, 3))) for k in range(3)]

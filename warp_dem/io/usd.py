@@ -59,8 +59,8 @@ class UsdWriter(FrameSource):
         velocities: Also write the ``velocities`` attribute.
         regions: Regions for the ``region`` primvar (see :func:`warp_dem.io.capture_frame`).
         plane_size: Edge of the square drawn for an infinite plane wall [m].
-        frame_interval: Seconds between frames for ``timeCodesPerSecond`` (default from ``sim``:
-            ``every * dt``, else from the first two frames).
+        frame_interval: Seconds between frames for ``timeCodesPerSecond`` (default from ``sim``: the frame
+            period x dt, see :meth:`~warp_dem.io.FrameSource.attach`; else from the frames' median spacing).
     """
 
     def __init__(self, path, sim=None, *, every=None, walls=None, primvars=("speed", "contact_number"),
@@ -76,8 +76,6 @@ class UsdWriter(FrameSource):
         self.frame_count = 0
         self._times = []
         self._frame_interval = frame_interval
-        if frame_interval is None and sim is not None and every is not None:
-            self._frame_interval = float(every) * sim.dt
         layer = Sdf.Layer.CreateNew(self.path, args={"format": "usdc"})
         self.stage = Usd.Stage.Open(layer)
         UsdGeom.SetStageUpAxis(self.stage, UsdGeom.Tokens.z)
@@ -115,6 +113,8 @@ class UsdWriter(FrameSource):
             self._walls.append(translate)
         if sim is not None and every is not None:
             self.attach(sim, every, regions)
+            if frame_interval is None:
+                self._frame_interval = self._every * sim.dt  # the frame period attach settled on
 
     def add_frame(self, frame):
         """Append one frame (a dict as from :func:`warp_dem.io.capture_frame`) at the next time code."""
