@@ -118,8 +118,8 @@ def test_vtk_series_written(run_dir):
     (["drawdown", "--end-time=-1"], "--end-time must be > 0"),
     (["drawdown", "--surface-tension", "abc"], "--surface-tension must be a number"),
     (["drawdown", "--preset", "huge"], "invalid choice"),
-    (["drawdown", "--coarse-graining", "0.5"], "--coarse-graining must be >= 1"),
-    (["drawdown", "--contact-angle", "120"], "--contact-angle must be in [0, 90]"),
+    (["drawdown", "--coarse-graining", "0.5"], "warp-dem drawdown: error: --coarse-graining must be >= 1"),
+    (["drawdown", "--contact-angle", "120"], "warp-dem drawdown: error: --contact-angle must be in [0, 90]"),
     (["drawdown", "--seed", "-1"], "--seed must be >= 0"),
     ([], "required"),
 ])
@@ -138,6 +138,9 @@ def test_bad_arguments_exit_with_a_clear_message(argv, message, capsys):
                                                                "(got --model)"),
     (["--model", "hertz", "--surf", "3"], "--surface-tension applies to --model elb only"),  # an abbreviation
     (["--res", "DIR", "--prec", "float64"], "(got --precision)"),
+    (["--model", "sjkr", "--liquid-fraction", "0.1"], "--liquid-fraction applies to --model elb only (got --model sjkr)"),
+    (["--model", "hertz", "--contact-angle", "20", "--liq", "0.1"],
+     "--contact-angle, --liquid-fraction apply to --model elb only"),
 ])
 def test_options_that_would_be_ignored_are_refused(argv, message, capsys):
     """A cohesion strength the model does not use, or a setting --resume would override with the

@@ -532,17 +532,24 @@ DRAWDOWN_DEFAULTS = {"ced": 18e5, "surface_tension": 1.8}
 RESUME_OPTIONS = ("resume", "end_time", "device", "quiet")
 #: Drawdown options (argparse destinations, None unless given) that only one contact model uses.
 MODEL_OPTIONS = {"ced": "sjkr", "surface_tension": "elb"}
+#: Drawdown options with defaults that only the liquid bridge uses.
+ELB_OPTIONS = ("liquid_fraction", "contact_angle")
 
 
 def _option(dest) -> str:
     return "--" + dest.replace("_", "-")
 
 
+def _subparser(parser, name):
+    """The parser of subcommand ``name``."""
+    return next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[name]
+
+
 def _given_drawdown_options(argv) -> set:
     """The destinations of the ``drawdown`` options given in ``argv``, as argparse reads them (abbreviations
     included): the command parsed again with every default suppressed."""
     parser = build_parser()
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices["drawdown"]
+    sub = _subparser(parser, "drawdown")
     for action in sub._actions:
         action.default = argparse.SUPPRESS
     sub._defaults.clear()
@@ -562,6 +569,12 @@ def _check_drawdown_options(args, argv) -> str | None:
         for dest, model in MODEL_OPTIONS.items():
             if getattr(args, dest) is not None and args.model != model:
                 return f"{_option(dest)} applies to --model {model} only (got --model {args.model})"
+        if args.model != "elb":  # these have defaults: only an option given counts
+            given = _given_drawdown_options(sys.argv[1:] if argv is None else argv) & set(ELB_OPTIONS)
+            if given:
+                verb = "applies" if len(given) == 1 else "apply"
+                return (f"{', '.join(_option(d) for d in sorted(given))} {verb} to --model elb only "
+                        f"(got --model {args.model})")
     return None
 
 
@@ -582,12 +595,14 @@ def main(argv=None) -> int:
         if error:
             _log(f"warp-dem drawdown: error: {error}")
             return 2
+    # Range errors in the subcommand's name and usage (as argparse's own errors for it).
+    command = _subparser(parser, args.command) if args.command else parser
     if getattr(args, "particles", None) is not None and args.particles < 1:
-        parser.error(f"--particles must be >= 1, got {args.particles}")
+        command.error(f"--particles must be >= 1, got {args.particles}")
     if getattr(args, "coarse_graining", None) is not None and args.coarse_graining < 1:
-        parser.error(f"--coarse-graining must be >= 1, got {args.coarse_graining}")
+        command.error(f"--coarse-graining must be >= 1, got {args.coarse_graining}")
     if getattr(args, "contact_angle", 0.0) > 90.0:
-        parser.error(f"--contact-angle must be in [0, 90] deg, got {args.contact_angle}")
+        command.error(f"--contact-angle must be in [0, 90] deg, got {args.contact_angle}")
     return args.func(args)
 
 
