@@ -83,6 +83,8 @@ def test_walls_one_rectangle_per_face():
     (dict(gate_speed=-1.0), "gate_speed"),
     (dict(skin_factor=0.0), "skin_factor"),
     (dict(end_time=0.005), "end_time=0.005 .* the metrics. sample period"),  # one sample: no record to derive
+    (dict(particle_count=1.5), "particle_count=1.5 .* an integer >= 1"),
+    (dict(particle_count="100"), "particle_count=.100. .* an integer >= 1"),
     (dict(skin_factor=float("nan")), "skin_factor"),
 ])
 def test_config_rejects_bad_values(kwargs, match):

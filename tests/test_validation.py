@@ -27,6 +27,9 @@ def test_radius(radius):
     (dict(friction=-0.1), "friction", r"\[0, inf\)"),
     (dict(rolling_friction=-0.1), "rolling_friction", r"\[0, inf\)"),
     (dict(density=0.0), "density", "> 0"),
+    (dict(friction="0.5"), "friction", "a real number"),
+    (dict(density=None), "density", "a real number"),
+    (dict(contact_angle="40"), "contact_angle", "a real number or None"),
 ])
 def test_material(kw, name, valid):
     with pytest.raises(ValueError, match=rf"{name}=.*valid: {valid}"):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 from .errors import require
@@ -34,6 +35,12 @@ class Material:
     contact_angle: float | None = None
 
     def __post_init__(self):
+        for name in ("density", "young_modulus", "poisson_ratio", "restitution", "friction", "rolling_friction",
+                     "liquid_fraction", "contact_angle"):
+            value = getattr(self, name)
+            require(value is None and name in ("liquid_fraction", "contact_angle")
+                    or isinstance(value, numbers.Real) and not isinstance(value, bool), name, value,
+                    "a real number" + (" or None" if name in ("liquid_fraction", "contact_angle") else ""))
         require(math.isfinite(self.density) and self.density > 0, "density", self.density, "> 0 kg/m^3")
         require(self.young_modulus > 0 and not math.isnan(self.young_modulus), "young_modulus",
                 self.young_modulus, "> 0 Pa (math.inf for a rigid wall)")

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import pathlib
 import time as _time
 from dataclasses import dataclass, field
@@ -196,8 +197,10 @@ class DrawdownConfig:
                 (self.lower_width, self.lower_depth), "at least as wide and deep as the upper box")
         require(self.gate_gap < self.diameter_min * self.coarse_graining / 2, "gate_gap", self.gate_gap,
                 "< the smallest radius (particles must not slip between gate and floor)")
-        require(self.particle_count is None or int(self.particle_count) >= 1, "particle_count",
-                self.particle_count, ">= 1 or None")
+        require(self.particle_count is None or (isinstance(self.particle_count, numbers.Integral)
+                                                and not isinstance(self.particle_count, bool)
+                                                and self.particle_count >= 1), "particle_count",
+                self.particle_count, "an integer >= 1 or None")
         require(self.cohesion_scaling in ("stress", "bond"), "cohesion_scaling", self.cohesion_scaling,
                 "'stress' or 'bond'")
         require(self.settle_law in ("run", "hertz"), "settle_law", self.settle_law, "'run' or 'hertz'")
