@@ -119,6 +119,7 @@ def plot_contact_distribution(path, distributions: dict, peaks: dict | None = No
         ax.bar(k + (m - (len(names) - 1) / 2) * width, d, width=width, label=name, color=f"C{m}")
         if peaks and peaks.get(name) is not None and math.isfinite(peaks[name]):
             ax.axvline(peaks[name], color=f"C{m}", ls="--", lw=1)
+    ax.xaxis.set_major_locator(plt.MaxNLocator(integer=True))  # k is a count
     ax.set_xlabel("contacts per particle k")
     ax.set_ylabel("fraction of particles")
     ax.set_title(title or "Contact-number distribution (dashed: n$_{peak}$)")
@@ -152,6 +153,7 @@ def plot_side_views(path, snapshots, geometry: dict, *, title=""):
     cols = min(n, 2)
     rows = math.ceil(n / cols)
     plt, fig, axes = _figure("side_views", rows, cols)
+    fig.set_layout_engine("constrained")  # room for the shared depth colour bar
     hw = max(geometry["lower_width"], geometry["upper_width"]) / 2
     tops = [float(np.max(np.asarray(s["positions"])[:, 2] + np.asarray(s["radii"]))) for s in snapshots
             if len(s["positions"])]
@@ -195,7 +197,14 @@ def plot_side_views(path, snapshots, geometry: dict, *, title=""):
         ax.set_aspect("equal")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("z [m]")
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color="r", lw=2, label="shear angle SA (failure surface)"),
+               Line2D([], [], color="orange", lw=2, label="angle of repose AoR (lower heap)")]
+    axes.flat[0].legend(handles=handles, loc="lower left", fontsize=8)  # the lower box is empty at first
+    depth = plt.cm.ScalarMappable(cmap="viridis", norm=plt.Normalize(0.0, 1.0))
+    bar = fig.colorbar(depth, ax=list(axes.flat[:n]), shrink=0.8, pad=0.02)
+    bar.set_label("depth y: 0 front (drawn on top) to 1 back, of the grains' extent")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
     return _save(plt, fig, path)
