@@ -78,7 +78,8 @@ def test_batch_layout_and_per_world_parameters(batch):
     for r in res:
         s = r.summary
         assert s["stop_reason"] in ("end_time", "at_rest") and s["particle_count"] == sizes[r.world]
-        assert 0.0 <= s["mass_loss"] < 1.0 and math.isfinite(s["n_ca_all"]) and 0.0 < s["porosity_lower"] <= 1.0
+        assert 0.0 <= s["mass_loss"] < 1.0 and math.isfinite(s["n_ca_all"])
+        assert math.isnan(s["porosity_lower"]) or 0.0 < s["porosity_lower"] < 1.0  # NaN: no grain there yet
         assert s["slot_width_m"] == b.configs[r.world].slot_width  # the record names its geometry
         assert len(r.series["time"]) >= 3 and r.series["time"][0] == 0.0
 

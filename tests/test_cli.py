@@ -138,7 +138,8 @@ def test_bad_arguments_exit_with_a_clear_message(argv, message, capsys):
                                                                "(got --model)"),
     (["--model", "hertz", "--surf", "3"], "--surface-tension applies to --model elb only"),  # an abbreviation
     (["--res", "DIR", "--prec", "float64"], "(got --precision)"),
-    (["--model", "sjkr", "--liquid-fraction", "0.1"], "--liquid-fraction applies to --model elb only (got --model sjkr)"),
+    (["--model", "sjkr", "--liquid-fraction", "0.1"],
+     "--liquid-fraction applies to --model elb only (got --model sjkr)"),
     (["--model", "hertz", "--contact-angle", "20", "--liq", "0.1"],
      "--contact-angle, --liquid-fraction apply to --model elb only"),
 ])

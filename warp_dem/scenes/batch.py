@@ -220,7 +220,9 @@ def drawdown_summary(sim, config, *, upper, lower, series, positions, velocities
         "n_peak_upper": peaks["upper"],
         "n_peak_lower": peaks["lower"],
         "n_ca_all": float(series["n_ca_all"][-1]),
-        "porosity_lower": metrics.porosity(sim, por_region, world=world),
+        # NaN while the heap has not reached the bottom layer (an empty box would read 1.0).
+        "porosity_lower": (metrics.porosity(sim, por_region, world=world)
+                           if metrics.region_count(sim, por_region, world=world) > 0 else math.nan),
         "initial_fill_height_m": series["H0"],
         "initial_upper_mass_kg": series["m0"],
         "slot_width_m": config.slot_width,  # the records say which geometry they ran in
