@@ -203,6 +203,9 @@ def test_resume_continues_the_run_exactly(tmp_path):
     assert np.array_equal(resumed["mass_upper"][:n], first["mass_upper"])
     assert json.loads((split / "summary.json").read_text())["resumed"] is True
     assert (split / "drawdown_resume.usd").is_file()
+    # Resuming to a time already simulated is refused; a second resume keeps the first one's frames.
+    assert cli.main(["drawdown", "--resume", str(split), "--end-time", "0.15", "--quiet"]) == 2
+    assert cli._resume_suffix(split) == "_resume_2"
     # The same run without the break gives the same series.
     assert cli.main(base + ["--end-time", "0.2", "--out", str(straight)]) == 0
     whole = results.read_csv(straight / "metrics.csv")

@@ -259,6 +259,17 @@ def _setup_device(device):
     return warp_device(device, "--device")
 
 
+def _resume_suffix(out) -> str:
+    """``"_resume"``, or ``"_resume_2"``, ``"_resume_3"``, ... for later resumes: no resume writes over the frames
+    of an earlier one."""
+    k = 1
+    while True:
+        suffix = "_resume" if k == 1 else f"_resume_{k}"
+        if not (out / f"drawdown{suffix}.usd").exists() and not (out / f"vtk{suffix}").exists():
+            return suffix
+        k += 1
+
+
 def run_drawdown(args) -> int:
     """Run the drawdown test as configured by ``args`` (see :func:`build_parser`). Returns the exit code."""
     t_start = time.perf_counter()
@@ -279,6 +290,12 @@ def run_drawdown(args) -> int:
             _log(f"warp-dem drawdown: error: --resume {args.resume}: {exc}")
             return 2
         meta = sim.checkpoint_meta
+        t_open = (meta.get("drawdown") or {}).get("gate_open_time")
+        done = sim.time - t_open if t_open is not None else 0.0
+        if args.end_time is not None and args.end_time <= done + 1e-9:
+            _log(f"warp-dem drawdown: error: --resume {args.resume}: the run has already simulated {done:.4g} s "
+                 f"after gate opening; give an --end-time above that")
+            return 2
         saved = dict(meta["args"])
         for key in ("quiet",):
             saved[key] = getattr(args, key)
@@ -350,7 +367,7 @@ def run_drawdown(args) -> int:
                                 profile=dict(x_min=-width / 2, x_max=width / 2, bins=bins, region=dd.surface))
     sim.register_state("recorder", recorder)  # restores the recorded rows on resume
     frame_every = max(sim.check_interval, round(args.frame_interval / dt / sim.check_interval) * sim.check_interval)
-    suffix = "_resume" if resume else ""
+    suffix = _resume_suffix(out) if resume else ""
     writers = []
     try:
         from .io.usd import UsdWriter
