@@ -328,6 +328,9 @@ def run_drawdown(args) -> int:
     n = config.effective_particle_count
     _log(f"drawdown: {args.model} law, {n} particles (coarse graining {config.coarse_graining:g}), "
          f"dt {config.time_step:.3g} s, device {dev}, {args.precision}" + (f"; resuming from {ckpt}" if resume else ""))
+    if n < FEW_PARTICLES:
+        _log(f"warning: only {n} particles after coarse graining: the surface and heap metrics (SA, AoR, DI, "
+             f"n_peak) need a few hundred at least; raise --particles or lower --coarse-graining")
     if dev.is_cpu and not resume:
         s, r = estimate_cpu_seconds(config)
         _log(f"running on the CPU (no CUDA device): estimated {format_duration(s)} settling (skipped when the "
@@ -543,6 +546,8 @@ def _strength_text(args):
     return "no cohesion"
 
 
+#: Below this many particles (after coarse graining) the drawdown run warns that its metrics mean little.
+FEW_PARTICLES = 100
 #: ``warp-dem drawdown``'s cohesion strengths when not given (the study's best ELB and SJKR values).
 DRAWDOWN_DEFAULTS = {"ced": 18e5, "surface_tension": 1.8}
 #: The options (argparse destinations) ``--resume`` may take: the checkpoint supplies all others.
