@@ -1,5 +1,6 @@
 """``warp-dem drawdown`` end to end on the CPU (reduced case), and its input errors."""
 
+import csv
 import json
 import math
 
@@ -32,6 +33,9 @@ def test_metrics_csv_content(run_dir):
     for col in ("time", "mass_loss", "volume_loss", "deformation_index", "bulk_density_upper", "n_ca_all",
                 "n_ca_upper", "n_ca_lower", "mean_contact_force_all", "kinetic_energy"):
         assert col in data, col
+    with open(run_dir / "metrics_columns.csv", newline="") as f:  # every column's meaning and unit beside it
+        meanings = dict(list(csv.reader(f))[1:])
+    assert list(meanings) == list(data) and meanings["time"] == "time since gate opening [s]"
     t = data["time"]
     assert t[0] == pytest.approx(0.0, abs=1e-9)
     assert np.all(np.diff(t) > 0)

@@ -122,7 +122,8 @@ def derive_series(raw: dict, *, depth, slot_edges, t_open=0.0, floor_z=0.0) -> d
 
 
 def write_csv(path, series: dict) -> pathlib.Path:
-    """Write the :data:`CSV_COLUMNS` of ``series`` to ``path`` (one row per sample, full precision)."""
+    """Write the :data:`CSV_COLUMNS` of ``series`` to ``path`` (one row per sample, full precision: each value
+    reads back exactly), and their meanings and units beside it (``<name>_columns.csv``: column, meaning)."""
     path = pathlib.Path(path)
     cols = [c for c in CSV_COLUMNS if c in series]
     with open(path, "w", newline="") as f:
@@ -130,6 +131,10 @@ def write_csv(path, series: dict) -> pathlib.Path:
         w.writerow(cols)
         for i in range(len(series["time"])):
             w.writerow([repr(float(series[c][i])) for c in cols])
+    with open(path.with_name(path.stem + "_columns.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["column", "meaning [SI units]"])
+        w.writerows([c, CSV_COLUMNS[c]] for c in cols)
     return path
 
 
