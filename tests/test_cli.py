@@ -142,6 +142,7 @@ def test_bad_arguments_exit_with_a_clear_message(argv, message, capsys):
                                                                "(got --model)"),
     (["--model", "hertz", "--surf", "3"], "--surface-tension applies to --model elb only"),  # an abbreviation
     (["--res", "DIR", "--prec", "float64"], "(got --precision)"),
+    (["--model", "elb", "--sjkr-area", "paper"], "--sjkr-area applies to --model sjkr only (got --model elb)"),
     (["--model", "sjkr", "--liquid-fraction", "0.1"],
      "--liquid-fraction applies to --model elb only (got --model sjkr)"),
     (["--model", "hertz", "--contact-angle", "20", "--liq", "0.1"],
@@ -159,7 +160,9 @@ def test_defaults_of_the_cohesion_strengths():
     assert law.cohesion.strength == 1.8
     args = cli.build_parser().parse_args(["drawdown", "--model", "sjkr"])
     assert cli._check_drawdown_options(args, ["drawdown", "--model", "sjkr"]) is None
-    assert cli.make_law(args).cohesion.strength == 18e5
+    assert cli.make_law(args).cohesion.strength == 18e5 and cli.make_law(args).cohesion.area == "intersection"
+    paper = cli.build_parser().parse_args(["drawdown", "--model", "sjkr", "--sjkr-area", "paper"])
+    assert cli.make_law(paper).cohesion.area == "paper"
     assert (args.ced, args.surface_tension) == (18e5, 1.8)
 
 

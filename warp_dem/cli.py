@@ -128,6 +128,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ced", type=nonneg_float("--ced"), default=None,
                    help=f"SJKR cohesion energy density [J/m^3] (default {DRAWDOWN_DEFAULTS['ced']:g}; --model sjkr "
                         "only)")
+    p.add_argument("--sjkr-area", choices=("intersection", "paper"), default=None,
+                   help="SJKR contact-area rule (default intersection: the exact circle of the two spheres; paper: "
+                        "a = sqrt(R* delta), the rule that reproduces the study's SJKR row, docs/validation.md; "
+                        "--model sjkr only)")
     p.add_argument("--surface-tension", type=nonneg_float("--surface-tension"), default=None,
                    help=f"ELB surface tension [N/m] (default {DRAWDOWN_DEFAULTS['surface_tension']:g}; --model elb "
                         "only)")
@@ -184,7 +188,8 @@ def make_law(args):
     _fill_drawdown_defaults(args)
     rolling = args.rolling_friction > 0
     if args.model == "sjkr":
-        return ContactLaw(rolling=rolling, cohesion=SJKR(energy_density=args.ced))
+        return ContactLaw(rolling=rolling, cohesion=SJKR(energy_density=args.ced,
+                                                         area=getattr(args, "sjkr_area", None) or "intersection"))
     if args.model == "elb":
         return ContactLaw(rolling=rolling, cohesion=EasoBridge(surface_tension=args.surface_tension,
                                                                contact_angle=math.radians(args.contact_angle),
@@ -553,7 +558,7 @@ DRAWDOWN_DEFAULTS = {"ced": 18e5, "surface_tension": 1.8}
 #: The options (argparse destinations) ``--resume`` may take: the checkpoint supplies all others.
 RESUME_OPTIONS = ("resume", "end_time", "device", "quiet")
 #: Drawdown options (argparse destinations, None unless given) that only one contact model uses.
-MODEL_OPTIONS = {"ced": "sjkr", "surface_tension": "elb"}
+MODEL_OPTIONS = {"ced": "sjkr", "sjkr_area": "sjkr", "surface_tension": "elb"}
 #: Drawdown options with defaults that only the liquid bridge uses.
 ELB_OPTIONS = ("liquid_fraction", "contact_angle")
 
