@@ -627,15 +627,15 @@ AT)
   done
   ;;
 AW)
-  # One call for both of session 14's changes, when only one fits: AU's trees at 0.1 s (new first: it settles
-  # the format-5 packing), then AV's batch without and with a re-sort every 2,000 steps, to 0.5 s.
-  BD64S="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.1 --skip-single"
-  step 120 $BD64S --json "$OUT/bd64_new.json" > "$OUT/log_bd64_new.txt"; echo "== new"; grep -i "batch x" "$OUT/log_bd64_new.txt"
-  step 120 $OLD $BD64S --json "$OUT/bd64_old.json" > "$OUT/log_bd64_old.txt"; echo "== old"; grep -i "batch x" "$OUT/log_bd64_old.txt"
+  # One call for both of session 14's changes, when only one fits: the 64-world batch to 0.5 s on this tree
+  # without and with a re-sort every 2,000 steps (the first settles the format-5 packing), then main bb99333
+  # (.device/old_tree: packings kept in the insertion's order) for the settled packings' re-sort. A run the
+  # deadline cuts keeps its rates so far in its JSON.
   for r in 0 2000; do
-    step 175 $BD64 --reorder-interval $r --json "$OUT/bd64_reorder$r.json" > "$OUT/log_bd64_reorder$r.txt"
+    step 200 $BD64 --reorder-interval $r --json "$OUT/bd64_reorder$r.json" > "$OUT/log_bd64_reorder$r.txt"
     echo "== reorder $r"; grep -i "batch x" "$OUT/log_bd64_reorder$r.txt"
   done
+  step 200 $OLD $BD64 --json "$OUT/bd64_old.json" > "$OUT/log_bd64_old.txt"; echo "== old"; grep -i "batch x" "$OUT/log_bd64_old.txt"
   ;;
 AV)
   # The periodic spatial re-sort (Simulator reorder_interval, this tree) in the 64-world batch to 0.5 s (the flow
