@@ -18,15 +18,18 @@ FIELDS = ("positions", "velocities", "angular_velocities", "forces", "torques")
 
 
 def history_by_pair(sim):
-    """{(i, j) in model indices: (spring, rolling spring, bridge state)} over every listed directed pair."""
+    """{(i, j) in model indices: (spring, rolling spring, bridge state)} over every listed directed pair, the
+    springs turned into the direction of the model's lower index (the kernels keep them in the direction of
+    the lower device index)."""
     c = sim.contacts
     offs, cnt, nb = c.offset.numpy(), c.count.numpy(), c.neighbor.numpy()
     spring, roll, bridge = c.spring.numpy(), c.roll.numpy(), c.bridge.numpy()
     out = {}
     for d in range(sim.model.particle_count):
         for s in range(offs[d], offs[d] + cnt[d]):
-            key = (sim.model_index(d), sim.model_index(nb[s]))
-            out[key] = (spring[s].tobytes(), roll[s].tobytes(), int(bridge[s]))
+            i, j = sim.model_index(d), sim.model_index(nb[s])
+            sign = 1 if (d < nb[s]) == (i < j) else -1
+            out[(i, j)] = ((sign * spring[s]).tobytes(), (sign * roll[s]).tobytes(), int(bridge[s]))
     return out
 
 
@@ -40,11 +43,13 @@ def wall_slots_by_particle(sim):
 def assert_same_run(a, b):
     for name in FIELDS:
         assert bitwise_equal(getattr(a, name)(), getattr(b, name)()), name
+    for name in ("touch_count", "bridge_count", "force_sum"):  # per-particle sums, also right after a re-sort
+        assert bitwise_equal(a.to_model_order(getattr(a, name)), b.to_model_order(getattr(b, name))), name
     assert np.array_equal(a.contact_pairs(), b.contact_pairs())
     assert a.live_bridges == b.live_bridges
 
 
-@pytest.mark.parametrize("mode", ["particle", "contact"])
+@pytest.mark.parametrize("mode", ["particle", "contact", "pair", "balanced"])
 def test_reorder_keeps_every_contact_history_and_its_inverse_is_exact(mode):
     plain = wd.Simulator(settling_box(), LAW, dt=1.5e-5, force_mode=mode)
     moved = wd.Simulator(settling_box(), LAW, dt=1.5e-5, force_mode=mode)
@@ -61,7 +66,11 @@ def test_reorder_keeps_every_contact_history_and_its_inverse_is_exact(mode):
     plain._rebuild()
     assert np.array_equal(moved.particle_index, perm)
     assert_same_run(plain, moved)  # the host accessors keep the model's order
-    assert history_by_pair(moved) == history  # renamed, re-sorted, rebuilt: each pair keeps its springs, bridge
+    # Renamed, re-sorted, rebuilt: each pair keeps its springs (turned where its lower index changed) and bridge.
+    flipped = sum(1 for i, j in history if (i < j) != (moved.particle_index.tolist().index(i)
+                                                       < moved.particle_index.tolist().index(j)))
+    assert flipped > 50
+    assert history_by_pair(moved) == history
     assert wall_slots_by_particle(moved) == walls
     nb, offs, cnt = (getattr(moved.contacts, k).numpy() for k in ("neighbor", "offset", "count"))
     assert all(np.all(np.diff(nb[o:o + k]) > 0) for o, k in zip(offs, cnt))  # lists sorted by the new index
@@ -74,40 +83,63 @@ def test_reorder_keeps_every_contact_history_and_its_inverse_is_exact(mode):
     assert_same_run(plain, moved)
 
 
-def test_periodic_reorder_sorts_and_follows_the_plain_run():
-    """Every 100 steps the device order is the Z-order; the physics is that of a run without re-sorts.
-
-    Tolerance: velocities within 1e-6 m/s (speeds up to 0.9 m/s) and positions within 1e-8 m after 300 steps.
-    A re-sort changes only the order in which each particle's contact terms are summed (float32 rounding,
-    measured: 6e-8 m/s); a lost or misplaced contact or history would change velocities by far more. Over
-    longer runs the colliding grains amplify the rounding differences chaotically (1e-3 m/s after 900 steps,
-    as does any last-bit change), so the comparison is short.
-    """
+def two_material_box(precision):
+    """The settling box with every other grain of a second material (another contact angle and liquid
+    fraction): particle_material, particle_theta and particle_liquid all vary along the particles."""
     box = settling_box()
+    b = wd.ModelBuilder()
+    wet = wd.Material(density=2500.0, young_modulus=1e7, poisson_ratio=0.3, restitution=0.2, friction=0.5,
+                      rolling_friction=0.2)
+    damp = wd.Material(density=2500.0, young_modulus=1e7, poisson_ratio=0.3, restitution=0.2, friction=0.4,
+                       rolling_friction=0.1, liquid_fraction=0.02, contact_angle=0.3)
+    for k in range(box.particle_count):
+        b.add_particles(box.initial_positions[k:k + 1], box.radius_host[k:k + 1], (wet, damp)[k % 2],
+                        velocities=box.initial_velocities[k:k + 1])
+    for spec in box.walls:
+        b.walls.append(spec)
+    return b.finalize("cpu", precision=precision)
+
+
+def test_periodic_reorder_sorts_and_follows_the_plain_run():
+    """Re-sorted every 100 steps, a float64 run follows the plain one to rounding over 600 steps.
+
+    In float64 the re-sorts' other summation order moves velocities by ~1e-16 m/s per step, and the colliding
+    grains amplify that to ~1e-12 m/s here (measured: below 1e-11); a contact, history or per-particle
+    parameter misplaced, or a spring left pointing the wrong way, changes them by 1e-4 to 1e-1 m/s. Tolerance
+    1e-9 m/s (speeds up to 0.9 m/s) sits between. Two materials make every per-particle parameter vary.
+    """
+    box = two_material_box("float64")
     plain = wd.Simulator(box, LAW, dt=1.5e-5)
     sorted_sim = wd.Simulator(box, LAW, dt=1.5e-5, reorder_interval=100)
     assert sorted_sim.model is not box and sorted_sim.model.particle_radius is not box.particle_radius
-    plain.step(300)
-    sorted_sim.step(130)  # re-sorts at 100, 200 and 300, whatever the step() calls
-    sorted_sim.step(170)
+    plain.step(650)
+    sorted_sim.step(130)  # re-sorts at 100, ..., 600, whatever the step() calls
+    sorted_sim.step(520)
     assert not np.array_equal(sorted_sim.particle_index, np.arange(box.particle_count))
-    assert np.array_equal(box.particle_radius.numpy(), box.radius_host.astype(np.float32))  # the model untouched
-    assert np.max(np.abs(sorted_sim.velocities() - plain.velocities())) < 1e-6
-    assert np.max(np.abs(sorted_sim.positions() - plain.positions())) < 1e-8
+    assert np.array_equal(box.particle_radius.numpy(), box.radius_host)  # the model untouched
+    assert np.max(np.abs(sorted_sim.velocities() - plain.velocities())) < 1e-9
+    assert np.max(np.abs(sorted_sim.angular_velocities() - plain.angular_velocities())) < 1e-6  # w up to 1e3
+    assert np.array_equal(sorted_sim.to_model_order(sorted_sim.touch_count), plain.touch_count.numpy())
+    assert np.array_equal(sorted_sim.to_model_order(sorted_sim.bridge_count), plain.bridge_count.numpy())
     assert sorted_sim.bridges_formed == plain.bridges_formed and sorted_sim.live_bridges == plain.live_bridges
-    # The device order is the Z-order of the positions at step 300, when it was taken.
+    # After a re-sort the device order is the Z-order of the positions.
+    sorted_sim.reorder()
     keys = morton_keys(sorted_sim.x.numpy(), sorted_sim.reorder_cell_size, box.initial_positions.min(axis=0))
     assert np.all(np.diff(keys.astype(np.float64)) >= 0)
 
 
 def test_reorder_interval_cuts_the_intervals():
-    sim = wd.Simulator(settling_box(), LAW, dt=1.5e-5, check_interval=50, reorder_interval=70)
-    calls = []
+    """Re-sorts fall on the multiples of reorder_interval whatever the step() calls; monitors (frame writers)
+    then still run every check_interval steps once the steps are aligned."""
+    sim = wd.Simulator(settling_box(), LAW, dt=1.5e-5, check_interval=50, reorder_interval=100)
+    calls, ends = [], []
     real = sim.reorder
     sim.reorder = lambda order=None: (calls.append(sim.step_count), real(order))
-    sim.step(40)
-    sim.step(180)
-    assert calls == [70, 140, 210]
+    sim.monitors.append(lambda s: ends.append(s.step_count))
+    sim.step(30)
+    sim.step(270)
+    assert calls == [100, 200, 300]
+    assert ends == [30, 80, 100, 150, 200, 250, 300]
 
 
 def test_checkpoint_of_a_reordered_run_continues_bitwise(tmp_path):
@@ -142,6 +174,8 @@ def test_failure_names_the_model_index():
 def test_bad_orders_and_intervals_are_refused():
     with pytest.raises(ValueError, match="reorder_interval"):
         wd.Simulator(settling_box(), LAW, dt=1.5e-5, reorder_interval=-1)
+    with pytest.raises(ValueError, match="reorder_interval=70 .* multiple of check_interval=50"):
+        wd.Simulator(settling_box(), LAW, dt=1.5e-5, reorder_interval=70)
     with pytest.raises(ValueError, match="reorder_cell_size"):
         wd.Simulator(settling_box(), LAW, dt=1.5e-5, reorder_cell_size=0.0)
     sim = wd.Simulator(settling_box(), LAW, dt=1.5e-5)

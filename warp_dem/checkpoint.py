@@ -348,7 +348,10 @@ def _apply(sim, header, arrays):
     if target.shape != (n,) or not np.array_equal(np.sort(target), np.arange(n)):
         raise CheckpointError(f"checkpoint's sim/particle_index is not a permutation of {n} particles")
     if not np.array_equal(target, sim.particle_index):
-        sim.reorder(np.argsort(sim.particle_index)[target])  # device index k takes model particle target[k]
+        try:
+            sim.reorder(np.argsort(sim.particle_index)[target])  # device index k takes model particle target[k]
+        except ValueError as exc:
+            raise CheckpointError(f"checkpoint's sim/particle_index does not fit this model: {exc}") from None
     for name in _SIM_DEVICE:
         saved = arrays["sim/" + name]
         ordered = name in _PARTICLE_ORDERED and saved.shape[:1] == (n,)

@@ -181,13 +181,16 @@ class Simulator:
             the CPU does not matter: on an H100 the paper-scale drawdown steps in 7.4 s instead of 9.0 and
             a 64-world batch in 85 s instead of 113; at 1M particles the particle mode gains nothing
             (benchmarks/RESULTS.md, session 10).
-        reorder_interval: Steps between spatial re-sorts of the particles (:meth:`reorder`), an integer >= 0;
-            0 (default): never. A flowing scene scatters the Z-order its packing was stored in (a quick-preset
-            drawdown's neighbour gathers touch 0.109 cache sectors a neighbour at gate opening, 0.168 after
-            1 s; random order 0.59), and once the state outgrows the L2 cache every sector is a DRAM read.
-            The re-sort falls on the multiples of ``reorder_interval`` (the intervals are cut there), so a
-            world re-sorts at the same steps alone and in a batch. Re-sorting changes the order in which
-            each particle's contacts are summed, so the bits differ from a run without it (not the physics).
+        reorder_interval: Steps between spatial re-sorts of the particles (:meth:`reorder`): 0 (default, never)
+            or a multiple of ``check_interval``. A flowing scene scatters the Z-order its packing was stored
+            in (a quick-preset drawdown's neighbour gathers touch 0.109 cache sectors a neighbour at gate
+            opening, 0.168 after 1 s; random order 0.59), and once the state outgrows the L2 cache every
+            sector is a DRAM read.
+            The re-sort falls on the multiples of ``reorder_interval`` (the intervals are cut there). A world
+            re-sorts at the same steps and into the same order alone and in a batch where the origin and the
+            cell are the same in both: with ``bounds`` and ``reorder_cell_size`` given, as the drawdown scenes
+            do (by default both come from the whole model). Re-sorting changes the order in which each
+            particle's contacts are summed, so the bits differ from a run without it (not the physics).
         reorder_cell_size: Z-order cell edge [m] of the re-sort, > 0; default the largest diameter. The order
             is taken from the lower corner of ``bounds`` (else of the initial positions).
         health_interval: Steps between device health checks (non-finite state, overlaps,
@@ -254,8 +257,10 @@ class Simulator:
                 "'refuse', 'warn' or 'off'")
         require(impact_speed is None or (_is_real(impact_speed) and math.isfinite(impact_speed) and impact_speed > 0),
                 "impact_speed", impact_speed, "None or a finite number > 0 m/s")
-        require(_is_int(reorder_interval) and reorder_interval >= 0, "reorder_interval", reorder_interval,
-                "an integer >= 0 steps (0: never)")
+        require(_is_int(reorder_interval) and reorder_interval >= 0 and reorder_interval % check_interval == 0,
+                "reorder_interval", reorder_interval,
+                f"0 (never) or a multiple of check_interval={check_interval} steps (re-sorts fall on interval ends, "
+                "so monitors and frame writers keep their spacing)")
         require(reorder_cell_size is None or (_is_real(reorder_cell_size) and math.isfinite(reorder_cell_size)
                                               and reorder_cell_size > 0), "reorder_cell_size", reorder_cell_size,
                 "None or a finite number > 0 m")
@@ -869,12 +874,16 @@ class Simulator:
     def reorder(self, order=None):
         """Re-sort the particles on the device so that neighbours in space are neighbours in memory.
 
-        Every per-particle array, the contact lists (neighbours renamed, each list re-sorted by the new
-        index, its history moving along) and the wall slots are permuted, then the lists are rebuilt in the
-        new order. The host accessors (:meth:`positions`, :meth:`velocities`, :meth:`forces`,
-        :meth:`contact_pairs`, ...) and checkpoints keep the model's particle order; device arrays
-        (``sim.x``, ``sim.model.particle_radius``, ...) are in the new order, given by
-        :attr:`particle_index`. Per-world index ranges stay valid: particles never leave their world's range.
+        The order is taken on the host (a copy of the positions and a stable sort); every per-particle array,
+        the contact lists (neighbours renamed, each list re-sorted by the new index, its history moving along,
+        springs turned where a pair's lower index changes) and the wall slots are then permuted on the device,
+        in place, and the lists rebuilt in the new order. The host accessors (:meth:`positions`,
+        :meth:`velocities`, :meth:`forces`, :meth:`contact_pairs`, ...), diagnostics and exports keep the
+        model's particle order; device arrays (``sim.x``, ``sim.model.particle_radius``, ...) are in the new
+        order, given by :attr:`particle_index`. Checkpoints store the state arrays in the device order with
+        ``sim/particle_index`` beside them (the model's arrays in its own order). Per-particle arrays of
+        objects given to :meth:`register_state` are not permuted. Per-world index ranges stay valid:
+        particles never leave their world's range.
 
         Args:
             order: Permutation of the current device indices, shape [N] (new index k takes the particle at
@@ -886,8 +895,11 @@ class Simulator:
         m, c, n = self.model, self.contacts, self.model.particle_count
         world = m.world_host[self.particle_index]
         if order is None:
+            x = self.x.numpy()
+            if not np.all(np.isfinite(x)):
+                return  # no order to take: the health check reports the non-finite state
             origin = self.bounds[0] if self.bounds is not None else m.initial_positions.min(axis=0)
-            order = world_spatial_order(self.x.numpy(), world, self.reorder_cell_size, origin)
+            order = world_spatial_order(x, world, self.reorder_cell_size, origin)
         order = np.asarray(order)
         require(order.shape == (n,) and np.issubdtype(order.dtype, np.integer)
                 and np.array_equal(np.sort(order), np.arange(n)), "order", f"array of shape {order.shape}",
@@ -906,8 +918,8 @@ class Simulator:
             wp.launch(gather_blocks, arr.shape[0], inputs=[arr, order_dev, stride, moved], device=self.device)
             wp.copy(arr, moved)  # in place: captured graphs keep their pointers
         remap = make_list_remap(self._scalar, self.law.rolling, self.law.has_bridges)
-        wp.launch(remap, n, inputs=[c.offset, c.count, new_index_dev, c.neighbor, c.spring, c.roll, c.bridge],
-                  device=self.device)
+        wp.launch(remap, n, inputs=[c.offset, c.count, order_dev, new_index_dev, c.neighbor, c.spring, c.roll,
+                                    c.bridge], device=self.device)
         self.particle_index = self.particle_index[order]
         identity = np.array_equal(self.particle_index, np.arange(n))
         self._device_index = None if identity else np.argsort(self.particle_index)

@@ -880,7 +880,7 @@ def run_drawdown_variant(dd, *, end_time, sample_period=0.01, relax_time=None) -
         dd.config = cfg
     h = surface_profile(sim, -hw, hw, bins, dd.surface)
     sa = shear_angle(px, h, slot, 0.0)
-    aor = angle_of_repose(sim.x, dd.model.particle_radius, dd.lower, slot_edges=slot, velocities=sim.v)
+    aor = angle_of_repose(sim.x, sim.model.particle_radius, dd.lower, slot_edges=slot, velocities=sim.v)
     t = np.asarray(times)
     m = np.asarray(masses)
     return dict(mass_loss=float(1.0 - m[-1] / m0), shear_angle_deg=float(sa["chord_deg"]),

@@ -24,18 +24,30 @@ def make_list_remap(scalar, rolling: bool, has_bridges: bool):
     Launch over the particles with the rows already moved (``offset``, ``count`` gathered): each thread
     renames its row's neighbours through ``new_index`` (old index -> new) and insertion-sorts the row by the
     new index, its history moving along. Rows are disjoint, so threads never share a slot.
+
+    A pair's springs are kept in its canonical direction, from its lower index to its higher (the force
+    kernels' ``a = min(i, j)``): where the re-sort swaps which of the two is lower, the tangential and rolling
+    springs change sign (the bridge state has no direction).
     """
     vec3 = wp.types.vector(3, scalar)
 
     @wp.kernel(module="unique", enable_backward=False)
     def remap_lists(offset: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32),
-                    new_index: wp.array(dtype=wp.int32), neighbor: wp.array(dtype=wp.int32),
-                    spring: wp.array(dtype=vec3), roll: wp.array(dtype=vec3), bridge: wp.array(dtype=wp.int32)):
+                    old_index: wp.array(dtype=wp.int32), new_index: wp.array(dtype=wp.int32),
+                    neighbor: wp.array(dtype=wp.int32), spring: wp.array(dtype=vec3), roll: wp.array(dtype=vec3),
+                    bridge: wp.array(dtype=wp.int32)):
         i = wp.tid()
+        i_old = old_index[i]
         start = offset[i]
         end = start + count[i]
         for s in range(start, end):
-            neighbor[s] = new_index[neighbor[s]]
+            j_old = neighbor[s]
+            j = new_index[j_old]
+            neighbor[s] = j
+            if (i_old < j_old) != (i < j):
+                spring[s] = -spring[s]
+                if wp.static(rolling):
+                    roll[s] = -roll[s]
         for s in range(start + 1, end):
             key = neighbor[s]
             key_spring = spring[s]

@@ -655,7 +655,7 @@ def build_drawdown_batch(configs, laws=None, *, device=None, precision="float32"
     if first.relax_time > 0:
         sim.step(math.ceil(first.relax_time / sim.dt), progress=progress)
     upper, lower = _regions(first, upper_height)
-    return DrawdownBatch(configs=configs, laws=run_laws, model=model, sim=sim, walls=walls, gate=walls["gate"],
+    return DrawdownBatch(configs=configs, laws=run_laws, model=sim.model, sim=sim, walls=walls, gate=walls["gate"],
                          upper=upper, lower=lower, upper_height=float(upper_height), world_slices=model.world_slices(),
                          packing_paths=[w[3] for w in worlds], from_cache=[w[4] for w in worlds],
                          settle_infos=[w[5] for w in worlds], build_wall_time=_time.perf_counter() - t_build)

@@ -584,7 +584,7 @@ def _make_sim(config, law, positions, radii, upper_height, device, precision, si
     model = builder.finalize(device=device, precision=precision)
     opts = scene_sim_options(config, radii, sim_options, scene_bounds(config, upper_height))
     sim = Simulator(model, law, config.time_step, (0.0, 0.0, -9.81), **opts)
-    return model, sim, walls
+    return sim.model, sim, walls  # the simulator's (its own copy where it re-sorts the particles)
 
 
 def scene_bounds(config, upper_height, margin=0.1):
