@@ -616,7 +616,10 @@ def _fill_drawdown_defaults(args):
 def main(argv=None) -> int:
     """Entry point of the ``warp-dem`` console script."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # argparse would name the top-level command and show its usage: name the subcommand's
+        (_subparser(parser, args.command) if args.command else parser).error(
+            f"unrecognized arguments: {' '.join(unknown)}")
     if args.command == "drawdown":
         error = _check_drawdown_options(args, argv)
         if error:
