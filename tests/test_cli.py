@@ -135,6 +135,15 @@ def test_bad_arguments_exit_with_a_clear_message(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
+def test_a_negative_list_is_a_value_not_an_option(capsys):
+    """argparse reads "-1,1" after an option as another option ("expected one argument"); it reaches the range
+    check, which names it."""
+    assert cli.main(["sweep", "--model", "elb", "--surface-tension", "-1,1", "--dry-run"]) == 2
+    assert "--surface-tension='-1,1': -1 is negative; valid: >= 0" in capsys.readouterr().err
+
+
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--model", "elb", "--ced", "5e5"], "--ced applies to --model sjkr only (got --model elb)"),
     (["--model", "hertz", "--surface-tension=3"], "--surface-tension applies to --model elb only (got --model hertz)"),

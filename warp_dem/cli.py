@@ -10,6 +10,7 @@ import argparse
 import dataclasses
 import math
 import pathlib
+import re
 import sys
 import time
 
@@ -613,9 +614,23 @@ def _fill_drawdown_defaults(args):
             setattr(args, name, value)
 
 
+def _attach_negative_values(argv) -> list:
+    """``--option -1,1`` as ``--option=-1,1``: argparse takes a value that starts with "-" and is not a plain
+    number (a list, a range) for an option and fails with "expected one argument", before the range check
+    could name the bad value."""
+    out = []
+    for token in argv:
+        if out and re.match(r"-\.?\d", token) and out[-1].startswith("--") and "=" not in out[-1]:
+            out[-1] = f"{out[-1]}={token}"
+        else:
+            out.append(token)
+    return out
+
+
 def main(argv=None) -> int:
     """Entry point of the ``warp-dem`` console script."""
     parser = build_parser()
+    argv = _attach_negative_values(sys.argv[1:] if argv is None else list(argv))
     args, unknown = parser.parse_known_args(argv)
     if unknown:  # argparse would name the top-level command and show its usage: name the subcommand's
         (_subparser(parser, args.command) if args.command else parser).error(
