@@ -142,8 +142,6 @@ def test_a_negative_list_is_a_value_not_an_option(capsys):
     assert "--surface-tension='-1,1': -1 is negative; valid: >= 0" in capsys.readouterr().err
 
 
-
-
 @pytest.mark.parametrize("argv, message", [
     (["--model", "elb", "--ced", "5e5"], "--ced applies to --model sjkr only (got --model elb)"),
     (["--model", "hertz", "--surface-tension=3"], "--surface-tension applies to --model elb only (got --model hertz)"),
