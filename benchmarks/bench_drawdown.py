@@ -38,6 +38,7 @@ import warp_dem as wd  # noqa: E402
 from benchmarks import bench_engine  # noqa: E402
 from warp_dem.scenes import DrawdownConfig, build_drawdown, build_drawdown_batch  # noqa: E402
 from warp_dem.scenes.batch import PRESETS, run_drawdown_case  # noqa: E402
+from warp_dem.scenes.drawdown import SCENE_SIM_OPTIONS  # noqa: E402
 
 ST_RANGE = (0.0, 2.0)  # surface tensions of the batch [N/m], the study's range
 
@@ -181,13 +182,17 @@ def main(argv=None) -> int:
     p.add_argument("--search-max-registers", type=register_cap, default="auto", metavar="auto|none|N",
                    help="the batch's Simulator search_max_registers (default: the Simulator's auto; none: uncapped)")
     p.add_argument("--reorder-interval", type=int, default=0, metavar="STEPS",
-                   help="the batch's Simulator reorder_interval: a spatial re-sort every STEPS steps (0: none)")
+                   help="the batch's Simulator reorder_interval: a spatial re-sort every STEPS steps, a multiple of "
+                        "the scenes' check_interval (100), or 0: none")
     p.add_argument("--cache-dir", default=None, help="packing cache (default: the library's)")
     p.add_argument("--skip-single", action="store_true", help="only the batch")
     p.add_argument("--json", default=None, metavar="PATH", help="write every number to PATH")
     args = p.parse_args(argv)
-    if args.cases < 1 or not (math.isfinite(args.end_time) and args.end_time > 0) or args.reorder_interval < 0:
-        p.error("--cases must be >= 1, --end-time > 0 and --reorder-interval >= 0")
+    every = SCENE_SIM_OPTIONS["check_interval"]
+    if args.cases < 1 or not (math.isfinite(args.end_time) and args.end_time > 0) or args.reorder_interval < 0 \
+            or args.reorder_interval % every:
+        p.error(f"--cases must be >= 1, --end-time > 0 and --reorder-interval a multiple of {every} (the scenes' "
+                "check_interval) or 0")
     wp.init()
     device = wp.get_device(args.device or ("cuda:0" if wp.is_cuda_available() else "cpu"))
     config = make_config(args)

@@ -79,7 +79,16 @@ def test_batch_layout_and_per_world_parameters(batch):
         s = r.summary
         assert s["stop_reason"] in ("end_time", "at_rest") and s["particle_count"] == sizes[r.world]
         assert 0.0 <= s["mass_loss"] < 1.0 and math.isfinite(s["n_ca_all"])
-        assert math.isnan(s["porosity_lower"]) or 0.0 < s["porosity_lower"] < 1.0  # NaN: no grain there yet
+        # The heap's bottom layer (batch.POROSITY_HALF_EXTENT, one largest diameter high on the lower floor):
+        # NaN while no grain centre is in it (an empty box would read 1.0).
+        hx, hy = wd.scenes.batch.POROSITY_HALF_EXTENT
+        zf = -b.configs[r.world].lower_drop
+        x = r.positions
+        inside = (np.abs(x[:, 0]) <= hx) & (np.abs(x[:, 1]) <= hy) & (x[:, 2] >= zf)
+        start, stop = b.world_slices[r.world]
+        inside &= x[:, 2] <= zf + 2.0 * b.model.radius_host[start:stop].max()
+        assert math.isnan(s["porosity_lower"]) == (not inside.any())
+        assert math.isnan(s["porosity_lower"]) or 0.0 < s["porosity_lower"] < 1.0
         assert s["slot_width_m"] == b.configs[r.world].slot_width  # the record names its geometry
         assert len(r.series["time"]) >= 3 and r.series["time"][0] == 0.0
 

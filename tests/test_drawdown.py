@@ -92,6 +92,12 @@ def test_config_rejects_bad_values(kwargs, match):
         DrawdownConfig(**kwargs)
 
 
+def test_a_whole_float_particle_count_is_an_integer():
+    """--set particle_count=2e3 reads as 2000.0: it is taken as 2000 (a fraction is refused above)."""
+    cfg = DrawdownConfig(particle_count=2e3)
+    assert cfg.particle_count == 2000 and isinstance(cfg.particle_count, int)
+
+
 def test_coarse_graining_scales_cohesion():
     law = wd.ContactLaw(cohesion=wd.EasoBridge(surface_tension=1.8))
     assert DrawdownConfig(coarse_graining=2.0).scaled_law(law).cohesion.surface_tension == pytest.approx(3.6)

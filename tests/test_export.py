@@ -62,18 +62,20 @@ def test_usd_round_trip_live(tmp_path):
 
 
 def test_usd_playback_rate_follows_the_frames_taken(tmp_path):
-    """Frames come at interval ends: every=15 with check_interval=10 becomes one every 20 steps (1e-4 s), evenly
-    spaced, and the file plays them at that rate (not at 15 steps a frame, which would run 1.33x too fast)."""
-    from pxr import Usd
+    """Frames come at interval ends: every=15 with check_interval=10 takes them at steps 0, 20, 30, 50, 60,
+    unevenly; each sits at the time code of its own time, so the file plays them at their real times."""
+    from pxr import Usd, UsdGeom
 
     sim = _gate_scene()
-    with pytest.warns(UserWarning, match="every=15 steps is not a multiple .* a frame every 20 steps"):
-        writer = wd.io.usd.UsdWriter(tmp_path / "odd.usd", sim, every=15)
+    writer = wd.io.usd.UsdWriter(tmp_path / "odd.usd", sim, every=15)
     sim.step(60)
     writer.close()
+    stage = Usd.Stage.Open(str(tmp_path / "odd.usd"))
     times = wd.io.usd.read_usd_points(tmp_path / "odd.usd")["times"]
-    np.testing.assert_allclose(np.diff(times), 1e-4, rtol=1e-9)
-    assert Usd.Stage.Open(str(tmp_path / "odd.usd")).GetTimeCodesPerSecond() == pytest.approx(1 / 1e-4)
+    np.testing.assert_allclose(times, np.array([0, 20, 30, 50, 60]) * 5e-6, atol=1e-12)
+    codes = np.array(UsdGeom.Points(stage.GetPrimAtPath("/World/Particles")).GetPointsAttr().GetTimeSamples())
+    np.testing.assert_allclose(codes / stage.GetTimeCodesPerSecond(), times, rtol=1e-6, atol=1e-12)
+    assert stage.GetEndTimeCode() == pytest.approx(4.0)
 
 
 def test_usd_from_saved_frames(tmp_path):

@@ -50,3 +50,35 @@ def test_spatial_order_rejects_bad_cell_size(bad):
 def test_spatial_order_rejects_bad_shape():
     with pytest.raises(ValueError, match="positions"):
         wd.spatial_order(np.zeros((3, 2)), 1.0)
+
+
+def test_settled_packings_are_stored_in_z_order(tmp_path):
+    """A packing is sorted again after its settling (which moves grains far from their inserted places): the
+    stored order, which every run and batch starts from, is the Z-order of the settled centres."""
+    from warp_dem.scenes import DrawdownConfig, build_drawdown
+    from warp_dem.scenes.packing import load_packing
+
+    cfg = DrawdownConfig(coarse_graining=2.25, particle_count=1700, upper_width=0.2, upper_depth=0.08,
+                         upper_height=0.17, slot_width=0.07, lower_width=0.3, lower_depth=0.12, lower_drop=0.12,
+                         settle_max_time=0.12, settle_min_time=0.05, relax_time=0.0, cache_dir=str(tmp_path))
+    dd = build_drawdown(cfg, device="cpu")
+    stored = load_packing(dd.packing_path)
+    keys = morton_keys(stored["positions"], cfg.diameter_range[1])
+    assert np.all(np.diff(keys.astype(np.float64)) >= 0)
+    again = build_drawdown(cfg, device="cpu")  # from the cache: the same grains in the same order
+    assert again.from_cache and np.array_equal(again.sim.positions(), dd.sim.positions())
+
+
+def test_world_spatial_order_keeps_worlds_and_a_fixed_origin():
+    from warp_dem.ordering import world_spatial_order
+
+    rng = np.random.default_rng(1)
+    pos = rng.random((300, 3))
+    worlds = np.repeat([0, 1, 2], 100)
+    order = world_spatial_order(pos, worlds, 0.1, (0.0, 0.0, 0.0))
+    assert np.array_equal(worlds[order], worlds)  # each world keeps its index range
+    # A world's order is the one it takes alone (the key depends on the position, the cell and the origin).
+    alone = world_spatial_order(pos[100:200], worlds[100:200], 0.1, (0.0, 0.0, 0.0))
+    assert np.array_equal(order[100:200] - 100, alone)
+    # Points below the origin take the lowest cells instead of failing.
+    assert sorted(world_spatial_order(pos - 0.5, worlds, 0.1, (0.0, 0.0, 0.0)).tolist()) == list(range(300))

@@ -138,6 +138,27 @@ def test_resolve_runner():
         assert "--runner" in str(err.value)
 
 
+def test_runner_files_load_once_under_a_reentrant_lock(tmp_path):
+    """Sweeps of one process may resolve runner files at once (a lock keeps a half-loaded module from being
+    used), and a runner file may itself resolve another while it loads (the lock is re-entrant)."""
+    import threading
+
+    (tmp_path / "inner.py").write_text("def run(cases, device):\n    return []\n")
+    (tmp_path / "outer.py").write_text(
+        "from warp_dem import sweep\n"
+        f"inner = sweep.resolve_runner({str(tmp_path / 'inner.py')!r} + ':run')\n"
+        "def run(cases, device):\n    return inner(cases, device)\n")
+    found = []
+    threads = [threading.Thread(target=lambda: found.append(sweep.resolve_runner(f"{tmp_path / 'outer.py'}:run")),
+                                daemon=True)  # a deadlock fails the test instead of hanging the run
+               for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=20)
+    assert len(found) == 4 and len({id(f) for f in found}) == 1  # no deadlock; one module for all
+
+
 def test_execute_batch_records_failures_and_falls_back_to_single_cases():
     cases = [Case(seed=1), Case(seed=2, overrides={"fail": "case"}), Case(seed=3)]
     recs = execute_batch(fake_runner, cases, "cpu")

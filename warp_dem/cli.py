@@ -173,7 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulated time between checkpoints OUT/checkpoint.npz [s] (0: only at the end)")
     p.add_argument("--resume", metavar="DIR", default=None,
                    help="continue the run whose checkpoint is in DIR (its options are reused; --end-time may "
-                        "extend it); results are rewritten in DIR, frames go to drawdown_resume.usd")
+                        "extend it beyond the time simulated); results are rewritten in DIR, frames go to "
+                        "drawdown_resume.usd (a later resume: drawdown_resume_2.usd, ...)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_drawdown)
     from .sweep_command import add_sweep_command  # warp-dem sweep (batched drawdown worlds)
@@ -334,9 +335,9 @@ def run_drawdown(args) -> int:
     n = config.effective_particle_count
     _log(f"drawdown: {args.model} law, {n} particles (coarse graining {config.coarse_graining:g}), "
          f"dt {config.time_step:.3g} s, device {dev}, {args.precision}" + (f"; resuming from {ckpt}" if resume else ""))
-    if n < FEW_PARTICLES:
+    if n < FEW_PARTICLES and not resume:
         _log(f"warning: only {n} particles after coarse graining: the surface and heap metrics (SA, AoR, DI, "
-             f"n_peak) need a few hundred at least; raise --particles or lower --coarse-graining")
+             f"n_peak) mean little below {FEW_PARTICLES}; raise --particles or lower --coarse-graining")
     if dev.is_cpu and not resume:
         s, r = estimate_cpu_seconds(config)
         _log(f"running on the CPU (no CUDA device): estimated {format_duration(s)} settling (skipped when the "

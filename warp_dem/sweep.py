@@ -65,7 +65,7 @@ MAX_GRID_VALUES = 100_000  # values one option may expand to (catches typos such
 MAX_CASES = 1_000_000
 
 _CASE_FIELDS = ("model", "ced", "surface_tension", "rolling_friction", "seed", "preset")
-_RUNNER_LOAD_LOCK = threading.Lock()  # see resolve_runner
+_RUNNER_LOAD_LOCK = threading.RLock()  # see resolve_runner; re-entrant: a runner file may resolve another
 _SCALAR_TYPES = (str, int, float, bool, type(None))
 
 

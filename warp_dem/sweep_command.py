@@ -7,7 +7,8 @@ Example (the study's ELB sweep, 27 cases)::
 Writes in ``--out``: ``summary.csv`` (one row per case: the case fields, then the final metrics
 of :func:`warp_dem.scenes.batch.drawdown_summary`, run facts and timing), per-case JSON records and
 time series (see :class:`warp_dem.sweep.ResultStore`), and ``sweep_summary.png``: the shear angle
-and the angle of repose against cohesion (CED or ST), one line per rolling friction. Finished cases
+and the angle of repose against cohesion (CED or ST), one line per rolling friction (and per preset or
+``--set`` value where the cases differ in those; seeds are averaged). Finished cases
 are skipped, so rerunning the same command resumes a sweep.
 
 Execution: with ``--scheduler`` or ``--workers N`` the batches go to a Dask cluster
@@ -44,7 +45,8 @@ def add_sweep_command(subparsers, formatter_class=None) -> argparse.ArgumentPars
         "sweep", help="drawdown calibration sweep: cases batched as worlds of one model",
         description="Run a grid of drawdown cases (cartesian product of the grid options), each batch of cases as "
                     "independent worlds of one model on one device; write summary.csv (one row per case) and "
-                    f"{FIGURE_NAME} (SA and AoR against cohesion, one line per mu_r). Rerun to resume.", **kw)
+                    f"{FIGURE_NAME} (SA and AoR against cohesion, one line per mu_r and variant). Rerun to resume.",
+        **kw)
     from .sweep import add_sweep_arguments
 
     add_sweep_arguments(p)

@@ -6,8 +6,6 @@ steps (a host copy per frame, never per step) or from frames saved earlier. ``px
 are imported only when a writer is used, so ``import warp_dem.io`` stays light.
 """
 
-import warnings
-
 import numpy as np
 
 FRAME_KEYS = ("time", "positions", "radii", "velocities", "contact_number", "wall_offsets", "region")
@@ -52,9 +50,10 @@ def region_ids(positions, regions) -> np.ndarray:
 class FrameSource:
     """Common live-recording logic: take a frame every ``every`` steps from a simulator's monitors.
 
-    The simulator calls its monitors after each interval of ``check_interval`` steps, so frames can only
-    be taken at interval ends: ``every`` is rounded up to a multiple of ``check_interval`` (with a
-    warning), which keeps the frames evenly spaced in time.
+    The simulator calls its monitors after each interval of ``check_interval`` steps (and at the end of
+    every ``step()`` call), so a frame is taken at the first interval end at or after each multiple of
+    ``every`` steps: exact when ``every`` is a multiple of ``check_interval`` and the steps run in
+    multiples of it; otherwise the frames are unevenly spaced, and each keeps its own time.
     """
 
     def attach(self, sim, every, regions=None):
@@ -62,11 +61,7 @@ class FrameSource:
         if int(every) < 1:
             raise ValueError(f"every={every!r} is out of range; valid: >= 1 step")
         self._sim = sim
-        self._every = -(-int(every) // sim.check_interval) * sim.check_interval
-        if self._every != int(every):
-            warnings.warn(f"every={every} steps is not a multiple of the simulator's check_interval="
-                          f"{sim.check_interval}: a frame every {self._every} steps (frames fall on interval ends)",
-                          stacklevel=2)
+        self._every = int(every)
         self._regions = regions
         self._next_step = sim.step_count
         self._monitor(sim)

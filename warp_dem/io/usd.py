@@ -59,8 +59,10 @@ class UsdWriter(FrameSource):
         velocities: Also write the ``velocities`` attribute.
         regions: Regions for the ``region`` primvar (see :func:`warp_dem.io.capture_frame`).
         plane_size: Edge of the square drawn for an infinite plane wall [m].
-        frame_interval: Seconds between frames for ``timeCodesPerSecond`` (default from ``sim``: the frame
-            period x dt, see :meth:`~warp_dem.io.FrameSource.attach`; else from the frames' median spacing).
+        frame_interval: Seconds a time code stands for (``timeCodesPerSecond`` = 1 / it). Given, or from
+            ``sim`` (``every * dt``), each frame sits at the time code of its own time, (t - t_first) /
+            frame_interval, so frames that the interval ends space unevenly still play at their real rate;
+            otherwise frames take consecutive codes at the frames' median spacing.
     """
 
     def __init__(self, path, sim=None, *, every=None, walls=None, primvars=("speed", "contact_number"),
@@ -75,6 +77,7 @@ class UsdWriter(FrameSource):
         self.write_velocities = bool(velocities)
         self.frame_count = 0
         self._times = []
+        self._codes = []
         self._frame_interval = frame_interval
         layer = Sdf.Layer.CreateNew(self.path, args={"format": "usdc"})
         self.stage = Usd.Stage.Open(layer)
@@ -111,16 +114,21 @@ class UsdWriter(FrameSource):
             mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
             translate = mesh.AddTranslateOp(UsdGeom.XformOp.PrecisionDouble)
             self._walls.append(translate)
+        if frame_interval is None and sim is not None and every is not None:
+            self._frame_interval = float(every) * sim.dt
         if sim is not None and every is not None:
             self.attach(sim, every, regions)
-            if frame_interval is None:
-                self._frame_interval = self._every * sim.dt  # the frame period attach settled on
 
     def add_frame(self, frame):
-        """Append one frame (a dict as from :func:`warp_dem.io.capture_frame`) at the next time code."""
+        """Append one frame (a dict as from :func:`warp_dem.io.capture_frame`) at its time code (see
+        ``frame_interval``); returns the code."""
         from pxr import Gf, Vt
 
-        k = self.frame_count
+        t = float(frame.get("time", self.frame_count))
+        if self._frame_interval is None:
+            k = float(self.frame_count)
+        else:  # the frame's own time, on a grid of frame_interval (rounded: k * every * dt / (every * dt))
+            k = round((t - (self._times[0] if self._times else t)) / self._frame_interval, 6)
         pos = np.asarray(frame["positions"], dtype=np.float32).reshape(-1, 3)
         radii = np.broadcast_to(np.asarray(frame["radii"], dtype=np.float32), (len(pos),))
         self.points.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(pos)), k)
@@ -149,18 +157,17 @@ class UsdWriter(FrameSource):
         for w, op in enumerate(self._walls):
             off = np.zeros(3) if offsets is None or w >= len(offsets) else np.asarray(offsets[w], dtype=np.float64)
             op.Set(Gf.Vec3d(*map(float, off)), k)
-        t = float(frame.get("time", k))
         self._time_attr.Set(t, k)
         self._times.append(t)
+        self._codes.append(k)
         self.frame_count += 1
         return k
 
     def close(self):
         """Set the time range and save the file. Returns its path."""
         self.detach()
-        last = max(self.frame_count - 1, 0)
         self.stage.SetStartTimeCode(0)
-        self.stage.SetEndTimeCode(last)
+        self.stage.SetEndTimeCode(self._codes[-1] if self._codes else 0)
         interval = self._frame_interval
         if interval is None and len(self._times) >= 2:
             interval = float(np.median(np.diff(self._times)))

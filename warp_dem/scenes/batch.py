@@ -180,8 +180,9 @@ def drawdown_summary(sim, config, *, upper, lower, series, positions, velocities
         dict of floats: shear_angle_deg (chord rule, two-side mean), shear_angle_fit_deg and the two
         sides, angle_of_repose_deg and sides, heap_height_m, flow_time_s, mass_loss, volume_loss,
         deformation_index, bulk_density_upper_initial [kg/m^3], n_peak (system, upper, lower),
-        n_ca_all, porosity_lower, initial_fill_height_m, initial_upper_mass_kg, slot_width_m; NaN where
-        undefined.
+        n_ca_all, porosity_lower (NaN while no grain centre is in the heap's bottom layer),
+        initial_fill_height_m, initial_upper_mass_kg, slot_width_m, gate_open_time_s (simulator time of
+        gate opening [s]); NaN where undefined.
     """
     from ..io import results
 

@@ -52,13 +52,13 @@ from .packing import (
     save_packing,
 )
 
+#: Simulated time between the run's metric samples [s] (one falls on the gate-opening step).
+RECORD_PERIOD = 0.01
+
 #: Scene presets (``warp-dem drawdown --preset``, the sweep runner): DrawdownConfig overrides.
 #: quick: 27,000 / 2.5^3 = 1,728 particles in the same box, a few minutes on one CPU core. Its slot
 #: stays at the 120 mm of REFERENCE.md section 3: coarse grained x2.5, that width reproduces the study's
 #: behaviour (CPU sweep 80-140 mm), while full-size grains need 110 mm (GPU sweep; docs/validation_checks.md).
-#: Simulated time between the run's metric samples [s] (one falls on the gate-opening step).
-RECORD_PERIOD = 0.01
-
 PRESETS = {"paper": {}, "quick": {"coarse_graining": 2.5, "end_time": 2.5, "slot_width": 0.12}}
 
 
@@ -197,10 +197,12 @@ class DrawdownConfig:
                 (self.lower_width, self.lower_depth), "at least as wide and deep as the upper box")
         require(self.gate_gap < self.diameter_min * self.coarse_graining / 2, "gate_gap", self.gate_gap,
                 "< the smallest radius (particles must not slip between gate and floor)")
-        require(self.particle_count is None or (isinstance(self.particle_count, numbers.Integral)
-                                                and not isinstance(self.particle_count, bool)
-                                                and self.particle_count >= 1), "particle_count",
-                self.particle_count, "an integer >= 1 or None")
+        count = self.particle_count
+        whole = isinstance(count, numbers.Integral) or (isinstance(count, float) and count.is_integer())
+        require(count is None or (whole and not isinstance(count, bool) and count >= 1), "particle_count", count,
+                "an integer >= 1 or None")
+        if count is not None:
+            object.__setattr__(self, "particle_count", int(count))  # 2e3 from a --set grid is 2000
         require(self.cohesion_scaling in ("stress", "bond"), "cohesion_scaling", self.cohesion_scaling,
                 "'stress' or 'bond'")
         require(self.settle_law in ("run", "hertz"), "settle_law", self.settle_law, "'run' or 'hertz'")
@@ -712,7 +714,7 @@ def settled_packing(config: DrawdownConfig, law: ContactLaw, *, device=None, pre
         del sim
     else:
         positions = stored["positions"]
-        # The stored order is the spatial order of the insertion: the same radii, permuted.
+        # The stored order is the Z-order of the settled positions: the same radii, permuted.
         require(stored["radii"].shape == radii.shape and np.allclose(np.sort(stored["radii"]), np.sort(radii)),
                 "packing cache", str(path), "radii matching the config")
         radii = np.asarray(stored["radii"], dtype=radii.dtype)
