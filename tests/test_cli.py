@@ -135,6 +135,12 @@ def test_bad_arguments_exit_with_a_clear_message(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
+def test_version(capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--version"])
+    assert exc.value.code == 0 and capsys.readouterr().out.strip() == f"warp-dem {wd.__version__}"
+
+
 def test_a_negative_list_is_a_value_not_an_option(capsys):
     """argparse reads "-1,1" after an option as another option ("expected one argument"); it reaches the range
     check, which names it."""

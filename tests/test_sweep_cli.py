@@ -130,9 +130,10 @@ def test_the_figure_never_averages_cases_that_differ_beyond_seed(tmp_path):
         case = sweep.Case(model="elb", surface_tension=2.0, rolling_friction=0.1, seed=seed, preset="quick",
                           overrides=overrides)
         rec = {"case_id": case.case_id, "case": case.to_dict(), "status": "ok",
-               "summary": {"shear_angle_deg": sa, "angle_of_repose_deg": sa / 2}}
+               "summary": {"shear_angle_deg": sa, "angle_of_repose_deg": sa / 2, "mass_loss": sa / 100}}
         (tmp_path / "cases" / f"{case.case_id}.json").write_text(json.dumps(rec))
     curves = sweep_curves(figure_rows(tmp_path))["elb"]
     assert sorted(curves) == [("quick, slot_width=0.12", 0.1), ("quick, slot_width=0.16", 0.1)]
     assert curves[("quick, slot_width=0.12", 0.1)][1].tolist() == [52.0]  # the two seeds' mean
     assert curves[("quick, slot_width=0.16", 0.1)][1].tolist() == [70.0]
+    assert curves[("quick, slot_width=0.12", 0.1)][3].tolist() == [0.52]  # mass loss, the study's first measure

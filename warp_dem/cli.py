@@ -118,7 +118,10 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``warp-dem`` argument parser."""
+    from . import __version__
+
     parser = argparse.ArgumentParser(prog="warp-dem", description="DEM of wet cohesive granular materials on Warp.")
+    parser.add_argument("--version", action="version", version=f"warp-dem {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     p = sub.add_parser("drawdown", help="run the drawdown test (REFERENCE.md section 3)",

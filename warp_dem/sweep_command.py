@@ -6,10 +6,10 @@ Example (the study's ELB sweep, 27 cases)::
 
 Writes in ``--out``: ``summary.csv`` (one row per case: the case fields, then the final metrics
 of :func:`warp_dem.scenes.batch.drawdown_summary`, run facts and timing), per-case JSON records and
-time series (see :class:`warp_dem.sweep.ResultStore`), and ``sweep_summary.png``: the shear angle
-and the angle of repose against cohesion (CED or ST), one line per rolling friction (and per preset or
-``--set`` value where the cases differ in those; seeds are averaged). Finished cases
-are skipped, so rerunning the same command resumes a sweep.
+time series (see :class:`warp_dem.sweep.ResultStore`), and ``sweep_summary.png``: the shear angle,
+the angle of repose and the mass loss against cohesion (CED or ST), one line per rolling friction (and
+per preset or ``--set`` value where the cases differ in those; seeds are averaged). Finished cases are
+skipped, so rerunning the same command resumes a sweep.
 
 Execution: with ``--scheduler`` or ``--workers N`` the batches go to a Dask cluster
 (:func:`warp_dem.distributed.run_sweep`); without them, on a machine with at most one GPU, the
@@ -45,7 +45,8 @@ def add_sweep_command(subparsers, formatter_class=None) -> argparse.ArgumentPars
         "sweep", help="drawdown calibration sweep: cases batched as worlds of one model",
         description="Run a grid of drawdown cases (cartesian product of the grid options), each batch of cases as "
                     "independent worlds of one model on one device; write summary.csv (one row per case) and "
-                    f"{FIGURE_NAME} (SA and AoR against cohesion, one line per mu_r and variant). Rerun to resume.",
+                    f"{FIGURE_NAME} (SA, AoR and mass loss against cohesion, one line per mu_r and variant). Rerun to "
+                    "resume.",
         **kw)
     from .sweep import add_sweep_arguments
 
@@ -149,7 +150,7 @@ def figure_rows(out_dir) -> list[dict]:
         variant = ", ".join([str(case.get("preset", ""))] + [f"{k}={v}" for k, v in extra])
         rows.append({**{k: case.get(k) for k in ("model", "ced", "surface_tension", "rolling_friction")},
                      "status": rec.get("status"), "variant": variant,
-                     **{k: summary.get(k) for k in ("shear_angle_deg", "angle_of_repose_deg")}})
+                     **{k: summary.get(k) for k, _, _ in FIGURE_METRICS}})
     return rows
 
 
@@ -161,17 +162,23 @@ def _num(text):
     return v
 
 
+#: The figure's rows: summary key, axis label, what an empty panel lacks.
+FIGURE_METRICS = (("shear_angle_deg", "shear angle SA [deg]", "shear angle"),
+                  ("angle_of_repose_deg", "angle of repose AoR [deg]", "angle of repose"),
+                  ("mass_loss", "mass loss [-]", "mass loss"))
+
+
 def sweep_curves(rows) -> dict:
-    """Mean SA and AoR over seeds per (model, variant, mu_r) and cohesion value.
+    """Mean SA, AoR and mass loss over seeds per (model, variant, mu_r) and cohesion value.
 
     Args:
         rows: Dicts with ``status``, ``model``, the cohesion column of :data:`COHESION_AXES`,
-            ``rolling_friction``, ``shear_angle_deg``, ``angle_of_repose_deg`` and optionally ``variant``
+            ``rolling_friction``, the summary keys of :data:`FIGURE_METRICS` and optionally ``variant``
             (cases of different variants are never averaged together; see :func:`figure_rows`).
 
     Returns:
-        ``{model: {(variant, mu_r): (cohesion [axis units], SA [deg], AoR [deg])}}``, each an array sorted
-        by cohesion.
+        ``{model: {(variant, mu_r): (cohesion [axis units], SA [deg], AoR [deg], mass loss [-])}}``, each an
+        array sorted by cohesion.
     """
     import numpy as np
 
@@ -183,24 +190,28 @@ def sweep_curves(rows) -> dict:
         column, _, scale = COHESION_AXES.get(model, (None, "", 1.0))
         x = _num(row.get(column)) * scale if column else 0.0
         mu_r = _num(row.get("rolling_friction"))
-        cell = acc.setdefault(model, {}).setdefault((row.get("variant", ""), mu_r), {}).setdefault(x, ([], []))
-        cell[0].append(_num(row.get("shear_angle_deg")))
-        cell[1].append(_num(row.get("angle_of_repose_deg")))
+        cell = acc.setdefault(model, {}).setdefault((row.get("variant", ""), mu_r), {}).setdefault(
+            x, tuple([] for _ in FIGURE_METRICS))
+        for values, (key, _, _) in zip(cell, FIGURE_METRICS):
+            values.append(_num(row.get(key)))
     out = {}
     for model, by_mu in acc.items():
         out[model] = {}
         for key, by_x in by_mu.items():
             xs = sorted(by_x)
-            with np.errstate(all="ignore"):
-                sa = [np.nanmean(by_x[x][0]) if np.any(np.isfinite(by_x[x][0])) else np.nan for x in xs]
-                aor = [np.nanmean(by_x[x][1]) if np.any(np.isfinite(by_x[x][1])) else np.nan for x in xs]
-            out[model][key] = (np.array(xs), np.array(sa), np.array(aor))
+            means = []
+            for m in range(len(FIGURE_METRICS)):
+                with np.errstate(all="ignore"):
+                    means.append(np.array([np.nanmean(by_x[x][m]) if np.any(np.isfinite(by_x[x][m])) else np.nan
+                                           for x in xs]))
+            out[model][key] = (np.array(xs), *means)
     return out
 
 
 def plot_sweep_summary(path, rows):
-    """One figure: shear angle (top) and angle of repose (bottom) against cohesion, one line per mu_r (and
-    variant, where the cases of a model differ in preset or ``--set`` values).
+    """One figure: shear angle, angle of repose and mass loss (rows, :data:`FIGURE_METRICS`) against
+    cohesion, one column per model and one line per mu_r (and variant, where the cases of a model differ
+    in preset or ``--set`` values).
 
     Args:
         path: PNG path.
@@ -219,28 +230,30 @@ def plot_sweep_summary(path, rows):
     import matplotlib.pyplot as plt
 
     models = sorted(curves)
-    fig, axes = plt.subplots(2, len(models), figsize=(5.2 * len(models), 6.4), squeeze=False, sharex="col")
+    count = len(FIGURE_METRICS)
+    fig, axes = plt.subplots(count, len(models), figsize=(5.2 * len(models), 3.2 * count), squeeze=False,
+                             sharex="col")
     for c, model in enumerate(models):
         label = COHESION_AXES.get(model, (None, "cohesion", 1.0))[1]
         several = len({variant for variant, _ in curves[model]}) > 1
         for variant, mu_r in sorted(curves[model], key=lambda k: (k[0], -math.inf if math.isnan(k[1]) else k[1])):
-            x, sa, aor = curves[model][(variant, mu_r)]
+            x, *values = curves[model][(variant, mu_r)]
             name = f"mu_r = {mu_r:g}" if math.isfinite(mu_r) else "mu_r default"
             name += f" ({variant})" if several else ""
-            axes[0, c].plot(x, sa, "o-", label=name)
-            axes[1, c].plot(x, aor, "s--", label=name)
-        for row, (k, what) in enumerate(((1, "shear angle"), (2, "angle of repose"))):
-            if not any(v is not None and math.isfinite(v) for curve in curves[model].values() for v in curve[k]):
-                axes[row, c].text(0.5, 0.5, f"no finite {what} in any case\n(e.g. the runs ended before the\n"
-                                  "flow had formed the slope it is measured on)", ha="center", va="center",
-                                  transform=axes[row, c].transAxes, fontsize=9, color="0.35")
-        axes[0, c].set_title(model.upper())
-        axes[0, c].set_ylabel("shear angle SA [deg]")
-        axes[1, c].set_ylabel("angle of repose AoR [deg]")
-        axes[1, c].set_xlabel(label)
-        for ax in axes[:, c]:
+            for row, (y, style) in enumerate(zip(values, ("o-", "s--", "^:"))):
+                axes[row, c].plot(x, y, style, label=name)
+        for row, (_, ylabel, what) in enumerate(FIGURE_METRICS):
+            ax = axes[row, c]
+            if not any(math.isfinite(v) for curve in curves[model].values() for v in curve[row + 1]):
+                why = ("\n(e.g. the runs ended before the\nflow had formed the slope it is measured on)"
+                       if "angle" in what else "")
+                ax.text(0.5, 0.5, f"no finite {what} in any case{why}", ha="center", va="center",
+                        transform=ax.transAxes, fontsize=9, color="0.35")
+            ax.set_ylabel(ylabel)
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
+        axes[0, c].set_title(model.upper())
+        axes[-1, c].set_xlabel(label)
     fig.suptitle(f"drawdown sweep: {sum(r.get('status') == 'ok' for r in rows)} cases")
     fig.tight_layout()
     path = pathlib.Path(path)
