@@ -49,6 +49,14 @@ def test_sweep_command_writes_one_row_per_case_and_the_figure(tmp_path, capsys, 
     img = mpimg.imread(png)
     assert img.shape[0] > 400 and img.shape[1] > 400 and img[..., :3].std() > 0.05
     assert {r["fast_math"] for r in rows} == {"False"}
+    # A side view per case, drawn from the final grains on record.
+    from warp_dem.sweep_command import SIDE_VIEWS_DIR
+
+    views = sorted((out / SIDE_VIEWS_DIR).glob("*.png"))
+    assert [v.stem for v in views] == sorted(r["case_id"] for r in rows)
+    assert mpimg.imread(views[0])[..., :3].std() > 0.05
+    series = sweep.ResultStore(out, lock=False).load_series(rows[0]["case_id"])
+    assert series["final_positions"].shape == (int(rows[0]["particles"]), 3)
     # Rerunning the same command finds every case done and runs nothing.
     capsys.readouterr()
     assert cli.main(argv) == 0

@@ -113,7 +113,79 @@ def run_sweep_command(args) -> int:
                 print(f"warp-dem sweep: figure {path}", file=sys.stderr)
         except Exception as exc:  # the results are written; a figure failure must not hide them
             print(f"warp-dem sweep: warning: {FIGURE_NAME} not written: {exc}", file=sys.stderr)
+        if args.runner in (BATCH_RUNNER, FAST_MATH_RUNNER):
+            try:
+                written = plot_case_side_views(args.out)
+                if written:
+                    print(f"warp-dem sweep: {written} side view(s) in {pathlib.Path(args.out) / SIDE_VIEWS_DIR}",
+                          file=sys.stderr)
+            except Exception as exc:
+                print(f"warp-dem sweep: warning: side views not written: {exc}", file=sys.stderr)
     return status
+
+
+#: Folder of a sweep's per-case side views (``<case_id>.png``: the final grains with the fitted SA and AoR).
+SIDE_VIEWS_DIR = "side_views"
+
+
+def plot_case(out_dir, case_id, path=None):
+    """Side view of one finished drawdown case of a sweep: its final grains (x-z) with the fitted shear-angle
+    and angle-of-repose lines, to check the fits behind its summary row.
+
+    Args:
+        out_dir: The sweep folder.
+        case_id: The case (``summary.csv``'s ``case_id``).
+        path: PNG path (default ``out_dir/side_views/<case_id>.png``).
+
+    Returns:
+        The path written, or None when the case has no final grains on record (not finished, failed, or
+        run by another runner or an older version).
+    """
+    import numpy as np
+
+    from .io import plots, results
+    from .scenes.batch import case_scene
+    from .scenes.drawdown import _regions
+    from .sweep import Case, ResultStore
+
+    store = ResultStore(out_dir, lock=False)
+    rec = store.records.get(case_id)
+    if rec is None or rec.get("status") != "ok":
+        return None
+    series, summary = store.load_series(case_id), rec.get("summary") or {}
+    if "final_positions" not in series or "upper_height_m" not in summary:
+        return None
+    config, _, _ = case_scene(Case.from_dict(rec["case"]))
+    upper, lower = _regions(config, float(summary["upper_height_m"]))
+    pos, vel = series["final_positions"].astype(np.float64), series["final_velocities"].astype(np.float64)
+    radii = series["radii"].astype(np.float64)
+    width = config.upper_width
+    snap = dict(label=f"t = {_num(summary.get('simulated_time_s')):.2f} s, {summary.get('stop_reason', '')}",
+                positions=pos, radii=radii)
+    snap.update(results.snapshot_angles(
+        pos, radii, vel, upper=upper, lower=lower, slot_edges=(-config.slot_width / 2, config.slot_width / 2),
+        profile_x_range=(-width / 2, width / 2), bins=results.profile_bins(width, 2.0 * float(radii.mean())),
+        lower_floor_z=-config.lower_drop, surface=results.surface_region(upper, config.diameter_range[1])))
+    geometry = dict(upper_width=width, slot_width=config.slot_width, upper_height=float(summary["upper_height_m"]),
+                    lower_width=config.lower_width, lower_drop=config.lower_drop, fill_height=config.fill_height)
+    path = pathlib.Path(out_dir) / SIDE_VIEWS_DIR / f"{case_id}.png" if path is None else pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    title = (f"{Case.from_dict(rec['case']).label()}: mass loss {100 * _num(summary.get('mass_loss')):.1f}%, "
+             f"SA {_num(summary.get('shear_angle_deg')):.1f}, AoR {_num(summary.get('angle_of_repose_deg')):.1f} deg")
+    return plots.plot_side_views(path, [snap], geometry, title=title)
+
+
+def plot_case_side_views(out_dir) -> int:
+    """:func:`plot_case` for every finished case of a sweep folder without a side view yet; returns how many
+    were written."""
+    from .sweep import ResultStore
+
+    done = pathlib.Path(out_dir) / SIDE_VIEWS_DIR
+    written = 0
+    for case_id in sorted(ResultStore(out_dir, lock=False).records):
+        if not (done / f"{case_id}.png").is_file() and plot_case(out_dir, case_id) is not None:
+            written += 1
+    return written
 
 
 def _earlier_runner(out_dir):

@@ -137,6 +137,7 @@ class BatchWorldResult:
         summary: Final metrics (see :func:`drawdown_summary`) plus run facts.
         series: Time series from gate opening (see :func:`warp_dem.io.results.derive_series`).
         positions: Final particle centres [m], shape [n, 3]; velocities [m/s], shape [n, 3].
+        radii: Particle radii [m], shape [n] (the model's order, as ``positions``).
     """
 
     world: int
@@ -147,6 +148,7 @@ class BatchWorldResult:
     series: dict
     positions: np.ndarray
     velocities: np.ndarray
+    radii: np.ndarray | None = None
 
 
 def kinetic_energy(mass, radius, velocities, angular_velocities) -> float:
@@ -463,9 +465,10 @@ class DrawdownBatch:
             "packing_from_cache": bool(self.from_cache[k]),
             "world": k,
             "world_count": self.world_count,
+            "upper_height_m": self.upper_height,
         })
         return BatchWorldResult(world=k, config=cfg, law=self.laws[k], info=info, summary=summary, series=series,
-                                positions=positions, velocities=velocities)
+                                positions=positions, velocities=velocities, radii=self.model.radius_host[s:e])
 
 
 def _wall_table(builder, model, configs, world_of_material):
@@ -726,6 +729,10 @@ def _result_dict(res: BatchWorldResult, law, config, build_s, batch_wall_s) -> d
     out.update(cohesion=law.cohesion_kind, cohesion_strength_scaled=law.cohesion.strength if law.cohesion else 0.0,
                coarse_graining=config.coarse_graining, build_wall_time_s=build_s, batch_wall_time_s=batch_wall_s)
     out["series"] = {k: np.asarray(res.series[k]) for k in SERIES_KEYS if k in res.series}
+    # The final grains, so that a case's SA and AoR can be drawn and checked later (sweep_command.plot_case).
+    out["series"].update(final_positions=np.asarray(res.positions, dtype=np.float32),
+                         final_velocities=np.asarray(res.velocities, dtype=np.float32),
+                         radii=np.asarray(res.radii, dtype=np.float32))
     return out
 
 
