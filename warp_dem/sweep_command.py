@@ -128,7 +128,7 @@ def run_sweep_command(args) -> int:
 SIDE_VIEWS_DIR = "side_views"
 
 
-def plot_case(out_dir, case_id, path=None):
+def plot_case(out_dir, case_id, path=None, *, store=None):
     """Side view of one finished drawdown case of a sweep: its final grains (x-z) with the fitted shear-angle
     and angle-of-repose lines, to check the fits behind its summary row.
 
@@ -136,6 +136,7 @@ def plot_case(out_dir, case_id, path=None):
         out_dir: The sweep folder.
         case_id: The case (``summary.csv``'s ``case_id``).
         path: PNG path (default ``out_dir/side_views/<case_id>.png``).
+        store: The folder's :class:`~warp_dem.sweep.ResultStore` if open already (read-only is enough).
 
     Returns:
         The path written, or None when the case has no final grains on record (not finished, failed, or
@@ -148,7 +149,7 @@ def plot_case(out_dir, case_id, path=None):
     from .scenes.drawdown import _regions
     from .sweep import Case, ResultStore
 
-    store = ResultStore(out_dir, lock=False)
+    store = ResultStore(out_dir, lock=False) if store is None else store
     rec = store.records.get(case_id)
     if rec is None or rec.get("status") != "ok":
         return None
@@ -181,9 +182,10 @@ def plot_case_side_views(out_dir) -> int:
     from .sweep import ResultStore
 
     done = pathlib.Path(out_dir) / SIDE_VIEWS_DIR
+    store = ResultStore(out_dir, lock=False)
     written = 0
-    for case_id in sorted(ResultStore(out_dir, lock=False).records):
-        if not (done / f"{case_id}.png").is_file() and plot_case(out_dir, case_id) is not None:
+    for case_id in sorted(store.records):
+        if not (done / f"{case_id}.png").is_file() and plot_case(out_dir, case_id, store=store) is not None:
             written += 1
     return written
 
