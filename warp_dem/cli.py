@@ -471,7 +471,7 @@ def run_drawdown(args) -> int:
 
     def finish():
         add_snapshot(f"final, t = {dd.time:.2f} s", dd.time, sim.positions(), sim.velocities())
-        from .scenes.batch import POROSITY_HALF_EXTENT, SUMMARY_MAX_K, drawdown_summary
+        from .scenes.batch import POROSITY_HALF_EXTENT, SUMMARY_MAX_K, drawdown_summary, side_view_geometry
 
         summary = drawdown_summary(sim, config, upper=dd.upper, lower=dd.lower, series=series,
                                    positions=sim.positions(), velocities=sim.velocities())
@@ -513,9 +513,8 @@ def run_drawdown(args) -> int:
         plots.plot_contact_distribution(out / "contact_distribution.png", dist, peaks)
         if dd.law.has_bridges:
             plots.plot_bridges(out / "bridges.png", series, title=title)
-        geometry = dict(upper_width=width, slot_width=config.slot_width, upper_height=dd.upper_height,
-                        lower_width=config.lower_width, lower_drop=config.lower_drop, fill_height=config.fill_height)
-        plots.plot_side_views(out / "side_views.png", snapshots, geometry, title=title)
+        plots.plot_side_views(out / "side_views.png", snapshots, side_view_geometry(config, dd.upper_height),
+                              title=title)
         summary["wall_time_s"] = time.perf_counter() - t_start
         results.write_summary(out / "summary.json", summary)
         _log(f"mass loss {summary['mass_loss'] * 100:.1f}%, SA {_fmt(summary['shear_angle_deg'])} deg, "

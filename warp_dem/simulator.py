@@ -899,13 +899,14 @@ class Simulator:
             if not np.all(np.isfinite(x)):
                 return  # no order to take: the health check reports the non-finite state
             origin = self.bounds[0] if self.bounds is not None else m.initial_positions.min(axis=0)
-            order = world_spatial_order(x, world, self.reorder_cell_size, origin)
-        order = np.asarray(order)
-        require(order.shape == (n,) and np.issubdtype(order.dtype, np.integer)
-                and np.array_equal(np.sort(order), np.arange(n)), "order", f"array of shape {order.shape}",
-                f"a permutation of 0..{n - 1}")
-        require(np.array_equal(world[order], world), "order", "a permutation moving particles between worlds",
-                "one that keeps each world's index range")
+            order = world_spatial_order(x, world, self.reorder_cell_size, origin)  # a permutation by construction
+        else:
+            order = np.asarray(order)
+            require(order.shape == (n,) and np.issubdtype(order.dtype, np.integer)
+                    and np.array_equal(np.sort(order), np.arange(n)), "order", f"array of shape {order.shape}",
+                    f"a permutation of 0..{n - 1}")
+            require(np.array_equal(world[order], world), "order", "a permutation moving particles between worlds",
+                    "one that keeps each world's index range")
         if np.array_equal(order, np.arange(n)):
             return
         self._own_model_arrays()

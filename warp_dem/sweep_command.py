@@ -107,15 +107,18 @@ def run_sweep_command(args) -> int:
     status = sweep_main(args)
     summary = pathlib.Path(args.out) / "summary.csv"
     if not args.dry_run and summary.is_file():
+        from .sweep import ResultStore
+
+        store = ResultStore(args.out, lock=False)  # the finished records, read once for the figures
         try:
-            path = plot_sweep_summary(pathlib.Path(args.out) / FIGURE_NAME, figure_rows(args.out))
+            path = plot_sweep_summary(pathlib.Path(args.out) / FIGURE_NAME, figure_rows(args.out, store=store))
             if path is not None:
                 print(f"warp-dem sweep: figure {path}", file=sys.stderr)
         except Exception as exc:  # the results are written; a figure failure must not hide them
             print(f"warp-dem sweep: warning: {FIGURE_NAME} not written: {exc}", file=sys.stderr)
         if args.runner in (BATCH_RUNNER, FAST_MATH_RUNNER):
             try:
-                written = plot_case_side_views(args.out)
+                written = plot_case_side_views(args.out, store=store)
                 if written:
                     print(f"warp-dem sweep: {written} side view(s) in {pathlib.Path(args.out) / SIDE_VIEWS_DIR}",
                           file=sys.stderr)
@@ -144,8 +147,8 @@ def plot_case(out_dir, case_id, path=None, *, store=None):
     """
     import numpy as np
 
-    from .io import plots, results
-    from .scenes.batch import case_scene
+    from .io import plots
+    from .scenes.batch import case_scene, final_angles, side_view_geometry
     from .scenes.drawdown import _regions
     from .sweep import Case, ResultStore
 
@@ -156,33 +159,28 @@ def plot_case(out_dir, case_id, path=None, *, store=None):
     series, summary = store.load_series(case_id), rec.get("summary") or {}
     if "final_positions" not in series or "upper_height_m" not in summary:
         return None
-    config, _, _ = case_scene(Case.from_dict(rec["case"]))
-    upper, lower = _regions(config, float(summary["upper_height_m"]))
+    case = Case.from_dict(rec["case"])
+    config, _, _ = case_scene(case)
+    upper_height = float(summary["upper_height_m"])
+    upper, lower = _regions(config, upper_height)
     pos, vel = series["final_positions"].astype(np.float64), series["final_velocities"].astype(np.float64)
     radii = series["radii"].astype(np.float64)
-    width = config.upper_width
     snap = dict(label=f"t = {_num(summary.get('simulated_time_s')):.2f} s, {summary.get('stop_reason', '')}",
-                positions=pos, radii=radii)
-    snap.update(results.snapshot_angles(
-        pos, radii, vel, upper=upper, lower=lower, slot_edges=(-config.slot_width / 2, config.slot_width / 2),
-        profile_x_range=(-width / 2, width / 2), bins=results.profile_bins(width, 2.0 * float(radii.mean())),
-        lower_floor_z=-config.lower_drop, surface=results.surface_region(upper, config.diameter_range[1])))
-    geometry = dict(upper_width=width, slot_width=config.slot_width, upper_height=float(summary["upper_height_m"]),
-                    lower_width=config.lower_width, lower_drop=config.lower_drop, fill_height=config.fill_height)
+                positions=pos, radii=radii, **final_angles(config, upper, lower, pos, radii, vel))
     path = pathlib.Path(out_dir) / SIDE_VIEWS_DIR / f"{case_id}.png" if path is None else pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    title = (f"{Case.from_dict(rec['case']).label()}: mass loss {100 * _num(summary.get('mass_loss')):.1f}%, "
+    title = (f"{case.label()}: mass loss {100 * _num(summary.get('mass_loss')):.1f}%, "
              f"SA {_num(summary.get('shear_angle_deg')):.1f}, AoR {_num(summary.get('angle_of_repose_deg')):.1f} deg")
-    return plots.plot_side_views(path, [snap], geometry, title=title)
+    return plots.plot_side_views(path, [snap], side_view_geometry(config, upper_height), title=title)
 
 
-def plot_case_side_views(out_dir) -> int:
+def plot_case_side_views(out_dir, *, store=None) -> int:
     """:func:`plot_case` for every finished case of a sweep folder without a side view yet; returns how many
-    were written."""
+    were written (``store``: as for :func:`plot_case`)."""
     from .sweep import ResultStore
 
     done = pathlib.Path(out_dir) / SIDE_VIEWS_DIR
-    store = ResultStore(out_dir, lock=False)
+    store = ResultStore(out_dir, lock=False) if store is None else store
     written = 0
     for case_id in sorted(store.records):
         if not (done / f"{case_id}.png").is_file() and plot_case(out_dir, case_id, store=store) is not None:
@@ -208,17 +206,19 @@ def read_rows(path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def figure_rows(out_dir) -> list[dict]:
+def figure_rows(out_dir, *, store=None) -> list[dict]:
     """The finished cases of a sweep folder as rows for :func:`sweep_curves`: the case's fields, its shear angle
     and angle of repose, and ``variant``, what else sets the case apart (preset and ``--set`` values; seeds
     are averaged over).
 
-    Read from the case records (``cases/*.json``), which hold each case's options as given.
+    Read from the case records (``cases/*.json``), which hold each case's options as given (``store``: the
+    folder's :class:`~warp_dem.sweep.ResultStore` if open already).
     """
     from .sweep import ResultStore
 
+    store = ResultStore(out_dir, lock=False) if store is None else store
     rows = []
-    for rec in ResultStore(out_dir, lock=False).records.values():
+    for rec in store.records.values():
         case, summary = rec.get("case") or {}, rec.get("summary") or {}
         extra = sorted((case.get("overrides") or {}).items())
         variant = ", ".join([str(case.get("preset", ""))] + [f"{k}={v}" for k, v in extra])

@@ -163,6 +163,28 @@ def kinetic_energy(mass, radius, velocities, angular_velocities) -> float:
     return float(0.5 * np.sum(m * np.sum(v * v, 1)) + 0.5 * np.sum(inertia * np.sum(w * w, 1)))
 
 
+def final_angles(config, upper, lower, positions, radii, velocities, device=None) -> dict:
+    """SA and AoR of a drawdown state as the summaries measure them: :func:`warp_dem.io.results.snapshot_angles`
+    with the scene's slot, a profile of bins about one mean diameter wide, the surface region of the upper box
+    and the lower floor (``positions``, ``velocities`` [N, 3] and ``radii`` [N] of one world, SI units)."""
+    from ..io import results
+
+    width = config.upper_width
+    return results.snapshot_angles(positions, radii, velocities, upper=upper, lower=lower,
+                                   slot_edges=(-config.slot_width / 2, config.slot_width / 2),
+                                   profile_x_range=(-width / 2, width / 2),
+                                   bins=results.profile_bins(width, 2.0 * float(np.mean(radii))),
+                                   lower_floor_z=-config.lower_drop, device=device,
+                                   surface=results.surface_region(upper, config.diameter_range[1]))
+
+
+def side_view_geometry(config, upper_height) -> dict:
+    """The box dimensions [m] :func:`warp_dem.io.plots.plot_side_views` draws, of a scene with walls
+    ``upper_height`` [m] high."""
+    return dict(upper_width=config.upper_width, slot_width=config.slot_width, upper_height=float(upper_height),
+                lower_width=config.lower_width, lower_drop=config.lower_drop, fill_height=config.fill_height)
+
+
 def drawdown_summary(sim, config, *, upper, lower, series, positions, velocities, world=None) -> dict:
     """Final drawdown metrics of one world (or of a whole single-world model), as the CLI reports them.
 
@@ -186,17 +208,9 @@ def drawdown_summary(sim, config, *, upper, lower, series, positions, velocities
         initial_fill_height_m, initial_upper_mass_kg, slot_width_m, gate_open_time_s (simulator time of
         gate opening [s]); NaN where undefined.
     """
-    from ..io import results
-
     start, stop = metrics.regions.world_range(sim.model, world)
     radii = sim.model.radius_host[start:stop]
-    width = config.upper_width
-    bins = results.profile_bins(width, 2.0 * float(radii.mean()))
-    slot_edges = (-config.slot_width / 2, config.slot_width / 2)
-    final = results.snapshot_angles(positions, radii, velocities, upper=upper, lower=lower, slot_edges=slot_edges,
-                                    profile_x_range=(-width / 2, width / 2), bins=bins,
-                                    lower_floor_z=-config.lower_drop, device=sim.device,
-                                    surface=results.surface_region(upper, config.diameter_range[1]))
+    final = final_angles(config, upper, lower, positions, radii, velocities, device=sim.device)
     dist = {name: metrics.contact_number_distribution(sim, reg, max_k=SUMMARY_MAX_K, world=world)
             for name, reg in (("system", None), ("upper", upper), ("lower", lower))}
     peaks = {name: metrics.n_peak(d) for name, d in dist.items()}
