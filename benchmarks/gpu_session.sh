@@ -612,7 +612,7 @@ AS)
   for v in ${AS_VARIANTS:-default fast}; do
     F=""; [ $v = fast ] && F="--fast-math"
     t0=$(date +%s)
-    step 280 python -m warp_dem.cli sweep --model elb --surface-tension 0:2:0.25 --rolling-friction 0.1,0.2,0.3 \
+    step ${AS_LIMIT:-280} python -m warp_dem.cli sweep --model elb --surface-tension 0:2:0.25 --rolling-friction 0.1,0.2,0.3 \
         --preset paper --end-time 2.0 --workers 0 --device cuda:0 $F --out "$OUT/sweep_$v" > "$OUT/log_sweep_$v.txt"
     echo "== sweep $v: $(( $(date +%s) - t0 )) s wall"; tail -4 "$OUT/log_sweep_$v.txt"
   done

@@ -28,6 +28,7 @@ Every run (fresh or cached) then starts from the stored positions at rest and re
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import numbers
 import pathlib
@@ -646,6 +647,19 @@ def settled_order(positions, radii, cell_size):
     return np.asarray(positions)[order], np.asarray(radii)[order]
 
 
+@functools.lru_cache(maxsize=4)
+def _loose_packing(seed, count, d_min, d_max, exponent, lower, upper, gap):
+    """The inserted, not yet settled packing: ``(positions [m] [N, 3], radii [m] [N], column top [m])``, particle
+    indices in the Z-order of d_max cells (coalesced neighbour gathers). It depends on the geometry, the size
+    distribution and the seed alone, so a sweep's cases, which settle under their own laws, share one insertion
+    (a paper-scale one takes seconds on the host); kept for the last few (treat the arrays as read-only)."""
+    rng = np.random.default_rng(seed)
+    radii = 0.5 * sample_power_law_diameters(count, d_min, d_max, exponent, rng)
+    pos, top = random_sequential_insertion(radii, lower, upper, rng, gap=gap)
+    order = spatial_order(pos, d_max)
+    return pos[order], radii[order], top
+
+
 def settled_packing(config: DrawdownConfig, law: ContactLaw, *, device=None, precision="float32", sim_options=None,
                     progress=None, log=None, settle=True):
     """The settled packing of ``config`` under ``law``: loaded from the cache, or filled and settled (and stored).
@@ -693,10 +707,8 @@ def settled_packing(config: DrawdownConfig, law: ContactLaw, *, device=None, pre
     if stored is None:
         lo = (-config.upper_width / 2, -config.upper_depth / 2, config.gate_gap)
         hi = (config.upper_width / 2, config.upper_depth / 2, column)
-        pos, top = random_sequential_insertion(radii, lo, hi, rng, gap=0.02 * d0)
-        # Particle indices follow space (Z-order of d_max cells): coalesced neighbour gathers.
-        order = spatial_order(pos, d1)
-        pos, radii = pos[order], radii[order]
+        pos, radii, top = _loose_packing(config.seed, n, d0, d1, config.psd_exponent, lo, hi, 0.02 * d0)
+        pos, radii = pos.copy(), radii.copy()
         upper_height = config.upper_height or top + 2 * d1
         if not settle:
             return pos, radii, upper_height, path, False, {"pending": True, "key": key, "upper_height": upper_height}
