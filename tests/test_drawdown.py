@@ -45,6 +45,33 @@ def test_insertion_has_no_overlaps_and_stays_inside():
     assert np.all(pos[:, :2] + r[:, None] <= np.array(hi[:2]) + 1e-12)
 
 
+def test_cases_sharing_geometry_sizes_and_seed_share_one_insertion(tmp_path, monkeypatch):
+    # A sweep's cases settle under their own laws but start from the same loose packing: it is inserted once
+    # (a paper-scale insertion takes seconds on the host; 27 of them stalled a sweep's build for minutes).
+    from warp_dem.scenes import drawdown
+
+    calls = []
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return random_sequential_insertion(*args, **kwargs)
+
+    monkeypatch.setattr(drawdown, "random_sequential_insertion", counted)
+    drawdown._loose_packing.cache_clear()
+    cfg = DrawdownConfig(**SMALL, cache_dir=str(tmp_path))
+    laws = [wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=st)) for st in (0.5, 1.5)]
+    first, second = (drawdown.settled_packing(cfg, law, device="cpu", settle=False) for law in laws)
+    assert len(calls) == 1
+    assert first[5]["key"] != second[5]["key"]  # settled apart: the laws differ
+    assert np.array_equal(first[0], second[0]) and np.array_equal(first[1], second[1])
+    first[0][:] = 0.0  # each caller gets its own copy
+    third = drawdown.settled_packing(cfg, laws[0], device="cpu", settle=False)
+    assert np.array_equal(third[0], second[0]) and len(calls) == 1
+    drawdown.settled_packing(DrawdownConfig(**SMALL, cache_dir=str(tmp_path), seed=1), laws[0], device="cpu",
+                             settle=False)
+    assert len(calls) == 2  # another seed: another insertion
+
+
 def test_walls_one_rectangle_per_face():
     cfg = DrawdownConfig(slot_width=0.12)
     faces = drawdown_walls(cfg, 0.6)
