@@ -287,6 +287,10 @@ def test_batch_reporter_paces_its_reports(monkeypatch):
     now[0] += 1.0
     reporter.building(sim)  # within 2 s: held back
     assert lines == ["batch 1/1 (2 worlds): building, 0.010 s of settling/relaxation simulated"]
+    reporter.build_log("settling 2 packing(s) of 2000 particles as worlds of one model ...")  # at once
+    assert lines[-1] == "batch 1/1 (2 worlds): building: settling 2 packing(s) of 2000 particles as worlds of " \
+        "one model ..."
+    del lines[1:]
     batch = SimpleNamespace(sim=sim, gate_open_time=None, model=SimpleNamespace(particle_count=1000),
                             configs=[SimpleNamespace(end_time=2.0), SimpleNamespace(end_time=3.0)])
     reporter.start(batch)
@@ -309,6 +313,7 @@ def test_batch_reporter_paces_its_reports(monkeypatch):
     assert lines[-1].startswith("batch 1/1 (2 worlds): 0.50 of <= 3.00 s simulated, 1/2 worlds finished")
     silent = batch_report.BatchReporter(None, "x", 1)  # no report: every callback does nothing
     silent.building(sim)
+    silent.build_log("x")
     silent.start(batch)
     silent.running(sim)
     silent.world_finished("")

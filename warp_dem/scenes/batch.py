@@ -781,7 +781,8 @@ def drawdown_runner(cases, device, sim_options=None, report=None) -> list:
         reporter = BatchReporter(report, f"batch {g + 1}/{len(groups)} ({worlds})", len(members))
         t0 = _time.perf_counter()
         batch = build_drawdown_batch([m[1] for m in members], [m[2] for m in members], device=device,
-                                     precision=precision, sim_options=sim_options, progress=reporter.building)
+                                     precision=precision, sim_options=sim_options, progress=reporter.building,
+                                     log=reporter.build_log)
         build_s = _time.perf_counter() - t0
         reporter.start(batch)
         results = batch.run(progress=reporter.running, log=reporter.world_finished)

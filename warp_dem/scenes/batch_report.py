@@ -1,10 +1,10 @@
 """Progress of a sweep runner's batch, as short lines for the sweep's progress line.
 
-A batch of the paper-scale drawdown runs for minutes (27 worlds to rest took over 9 minutes on an
-H100, packing settle and kernel build included), and the sweep's own line only moves when a batch
-finishes. :class:`BatchReporter` turns the batch's ``progress(sim)`` and ``log(line)`` callbacks into
-``report(text)`` calls: while it builds (the packing's settle, the relaxation: simulated time), then while
-it runs (simulated time since gate opening against the longest ``end_time``, worlds finished, throughput).
+A batch of the paper-scale drawdown runs for minutes (27 worlds of 2 s: the packings' settle, the kernels'
+build and about 200 s of stepping on an H100), and the sweep's own line only moves when a batch finishes.
+:class:`BatchReporter` turns the batch's ``progress(sim)`` and ``log(line)`` callbacks into ``report(text)``
+calls: while it builds (its stages, and the settle's and relaxation's simulated time), then while it runs
+(simulated time since gate opening against the longest ``end_time``, worlds finished, throughput).
 """
 
 import math
@@ -47,6 +47,13 @@ class BatchReporter:
         """``progress(sim)`` while the batch builds: the settling or relaxing simulator's time [s]."""
         if self.report is not None and self._due():
             self.report(f"{self.label}: building, {sim.time:.3f} s of settling/relaxation simulated")
+
+    def build_log(self, line):
+        """``log(line)`` while the batch builds (packings inserted, settled, loaded): reported at once, as the
+        settle's simulated time alone would not say which stage a long build is in."""
+        if self.report is not None:
+            self._last = self.clock()
+            self.report(f"{self.label}: building: {line.strip()}")
 
     def start(self, batch):
         """The batch is built (a :class:`~warp_dem.scenes.batch.DrawdownBatch`); its run starts now."""
