@@ -190,3 +190,59 @@ def test_bad_orders_and_intervals_are_refused():
     two_worlds = wd.Simulator(b.finalize("cpu"), LAW, dt=1e-5)
     with pytest.raises(ValueError, match="keeps each world's index range"):
         two_worlds.reorder(np.array([2, 1, 0]))
+
+
+def test_a_reordered_model_and_state_read_in_the_model_order(tmp_path):
+    """What a re-sort leaves in device order reads back in the model's order wherever it is handed out."""
+    box = two_material_box("float32")
+    sim = wd.Simulator(box, LAW, dt=1.5e-5)
+    plain = wd.Simulator(box, LAW, dt=1.5e-5)
+    for s in (sim, plain):
+        s.step(300)
+    assert np.count_nonzero(plain.x_carry.numpy()) > 100  # float32 position remainders in use
+    perm = np.random.default_rng(3).permutation(box.particle_count)
+    sim.reorder(perm)
+    plain._rebuild()
+    # The float32 remainder of each position follows its particle (one left behind moves it by ~1e-8 m).
+    assert bitwise_equal(sim.to_model_order(sim.x_carry), plain.x_carry.numpy())
+    # The simulator's own model copy says its device order; a simulator built on it starts in the model's order.
+    assert np.array_equal(sim.model.device_order, perm) and box.device_order is None
+    again, fresh = wd.Simulator(sim.model, LAW, dt=1.5e-5), wd.Simulator(box, LAW, dt=1.5e-5)
+    assert np.array_equal(again.model.particle_radius.numpy(), box.particle_radius.numpy())
+    for s in (again, fresh):
+        s.step(100)
+    assert_same_run(again, fresh)
+    # Exports: the contact numbers of a frame are per model particle.
+    assert np.array_equal(wd.io.capture_frame(sim)["contact_number"], wd.io.capture_frame(plain)["contact_number"])
+    # A host copy is a copy, also while the order is the identity (numpy() of a CPU array is a live view).
+    snapshot = fresh.to_model_order(fresh.x)
+    before = snapshot.copy()
+    fresh.step(20)
+    assert np.array_equal(snapshot, before)
+    # A checkpoint of the re-sorted run restores each grain's own contact angle and liquid (two materials).
+    path = sim.save(tmp_path / "sorted.npz")
+    loaded = wd.Simulator.load(path, device="cpu")
+    for s in (loaded, sim):
+        assert bitwise_equal(s.to_model_order(s.particle_theta), plain.particle_theta.numpy())
+        assert bitwise_equal(s.to_model_order(s.particle_liquid), plain.particle_liquid.numpy())
+    for s in (loaded, sim, plain):
+        s.step(200)
+    assert_same_run(loaded, sim)
+
+
+def test_an_overlap_failure_names_both_grains_by_model_index():
+    box = settling_box()
+    sim = wd.Simulator(box, LAW, dt=1.5e-5, health_interval=1, check_interval=20)
+    sim.step(20)
+    sim.reorder(np.random.default_rng(4).permutation(box.particle_count))
+    x = sim.x.numpy()
+    upper, lower = 39, 38  # a column's top two grains (the lattice's z runs fastest)
+    d_upper, d_lower = (int(np.flatnonzero(sim.particle_index == k)[0]) for k in (upper, lower))
+    assert abs(d_upper - d_lower) != 1
+    x[d_upper] = x[d_lower] + (0.0, 0.0, 0.5 * box.radius_host[lower] + 0.5 * box.radius_host[upper])
+    sim.x.assign(x)
+    with pytest.raises(wd.SimulationUnstable, match=r"particle 3[89] overlaps particle 3[89] by") as err:
+        sim.step(20)
+    assert err.value.what == "overlap" and err.value.index in (upper, lower)
+    with pytest.raises(ValueError, match="device_index"):
+        sim.model_index(-2)  # a wall's code, not a particle

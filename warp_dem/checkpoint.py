@@ -47,8 +47,11 @@ from .model import MODEL_PARTICLE_ARRAYS, WallSpec
 
 FORMAT = "warp_dem-checkpoint"
 #: Version 2: pair bridge states may be BRIDGE_CLEARED (2), which version-1 readers would take for a bridge.
-VERSION = 2
-READS_VERSIONS = (1, 2)  # a version-1 file holds bridge states 0 and 1 only, which mean the same here
+#: Version 3: the state may be in a re-sorting simulator's device order, given by ``sim/particle_index``, which
+#: older readers ignore (they would load the particles' positions onto the wrong particles).
+VERSION = 3
+READS_VERSIONS = (1, 2, 3)  # a version-1 file holds bridge states 0 and 1 only, which mean the same here; files
+# before version 3 have no sim/particle_index (the identity)
 _META_KEY = "__meta__"
 _COHESION_TYPES = {"SJKR": SJKR, "EasoBridge": EasoBridge}
 _MODEL_HOST = ("radius_host", "mass_host", "material_host", "world_host", "initial_positions",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -69,6 +70,9 @@ class Model:
         wall_edges: A rectangle's edge vectors u, v [m] at [2 w] and [2 w + 1] (zero for the other
             kinds), shape [2 W].
         walls: Host descriptions of the walls.
+        device_order: None, or (a re-sorting simulator's own copy, see :meth:`warp_dem.Simulator.reorder`)
+            the model index of the particle at each device index, shape [N] int64: the per-particle device
+            arrays above are then in that order, the host arrays and initial state in the model's.
     """
 
     device: object
@@ -99,6 +103,17 @@ class Model:
     wall_edges: wp.array = None
     wall_cohesive: wp.array = None
     meshes: list = field(default_factory=list)
+    device_order: np.ndarray = None
+
+    def in_model_order(self) -> "Model":
+        """This model with every per-particle device array in the model's particle order: itself where it
+        is already (:attr:`device_order` None), else a copy (a simulator built on it starts consistent)."""
+        if self.device_order is None:
+            return self
+        back = np.argsort(self.device_order)  # device index of each model index
+        arrays = {name: getattr(self, name) for name in MODEL_PARTICLE_ARRAYS}
+        return dataclasses.replace(self, device_order=None, **{
+            name: wp.array(a.numpy()[back], dtype=a.dtype, device=a.device) for name, a in arrays.items()})
 
     @property
     def scalar(self):

@@ -268,6 +268,9 @@ class Simulator:
         require(failure_checkpoint is None or (isinstance(failure_checkpoint, (str, os.PathLike)) and os.path.isdir(
             os.path.dirname(os.path.abspath(failure_checkpoint)))), "failure_checkpoint", failure_checkpoint,
             "None or a file path in an existing directory")
+        # Another simulator's re-sorted copy (a scene's ``model`` after a re-sort) holds its per-particle device
+        # arrays in that simulator's order: back into the model's, which this simulator's state starts in.
+        model = model.in_model_order()
         self.model = model
         self.reorder_interval = int(reorder_interval)
         self.reorder_cell_size = float(2.0 * model.radius_host.max() if reorder_cell_size is None
@@ -924,17 +927,22 @@ class Simulator:
         self.particle_index = self.particle_index[order]
         identity = np.array_equal(self.particle_index, np.arange(n))
         self._device_index = None if identity else np.argsort(self.particle_index)
+        self.model.device_order = None if identity else self.particle_index.copy()
         self._rebuild()
 
     def to_model_order(self, values) -> np.ndarray:
         """Host copy of per-particle device data (``values[k]`` for device index k, first axis N) in the
         model's particle order."""
-        a = values.numpy() if isinstance(values, wp.array) else np.asarray(values)
-        return a if self._device_index is None else a[self._device_index]
+        a = values.numpy() if isinstance(values, wp.array) else values
+        # np.array copies: numpy() of a CPU array is a view that the next step overwrites.
+        return np.array(a) if self._device_index is None else np.asarray(a)[self._device_index]
 
     def model_index(self, device_index) -> int:
-        """The model's index of the particle at device index ``device_index`` (diagnostics)."""
-        return int(self.particle_index[int(device_index)])
+        """The model's index of the particle at device index ``device_index`` (diagnostics), 0 <= it < N."""
+        k = int(device_index)
+        require(0 <= k < len(self.particle_index), "device_index", device_index,
+                f"0 <= index < {len(self.particle_index)} (wall codes -2 - w are not particles)")
+        return int(self.particle_index[k])
 
     # ------------------------------------------------------------------ host access
     def positions(self) -> np.ndarray:

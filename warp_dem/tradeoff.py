@@ -804,7 +804,7 @@ def build_variant_drawdown(config, law, packing, variant: Variant, *, device="cp
     with quiet_time_step_warnings():
         sim = Simulator(model, run_law, cfg.time_step, (0.0, 0.0, -9.81), **opts)
     upper, lower = _drawdown_regions(cfg, packing["upper_height"])
-    return Drawdown(config=cfg, law=run_law, model=model, sim=sim, walls=walls, gate=walls["gate"], upper=upper,
+    return Drawdown(config=cfg, law=run_law, model=sim.model, sim=sim, walls=walls, gate=walls["gate"], upper=upper,
                     lower=lower, upper_height=packing["upper_height"], packing_path=None, from_cache=True)
 
 
