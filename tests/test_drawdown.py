@@ -45,6 +45,41 @@ def test_insertion_has_no_overlaps_and_stays_inside():
     assert np.all(pos[:, :2] + r[:, None] <= np.array(hi[:2]) + 1e-12)
 
 
+def _insertion_one_attempt_at_a_time(radii, lo, hi, rng, gap, max_tries, grow):
+    """Reference random sequential addition: three uniforms an attempt, each tested against every placed sphere."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float).copy()
+    pos, placed = np.zeros((len(radii), 3)), []
+    for i in np.argsort(-radii, kind="stable"):
+        while True:
+            for _ in range(max_tries):
+                p = lo + radii[i] + rng.random(3) * np.maximum(hi - lo - 2 * radii[i], 0.0)
+                d2 = np.sum((pos[placed] - p) ** 2, axis=1)
+                if not placed or np.all(d2 >= (radii[placed] + radii[i] + gap) ** 2):
+                    break
+            else:
+                hi[2] += grow
+                continue
+            break
+        pos[i] = p
+        placed.append(i)
+    return pos, float(hi[2])
+
+
+@pytest.mark.parametrize("bit_generator", [np.random.PCG64, np.random.MT19937])
+def test_insertion_places_the_spheres_of_one_attempt_at_a_time(bit_generator):
+    # The blocks of uniforms and the cells are an implementation: the spheres, the box top and the generator's
+    # state after must be those of drawing and testing one attempt at a time (bitwise: same arithmetic).
+    # MT19937 cannot be rewound, so it is drawn one attempt at a time; a low max_tries makes the box grow.
+    r = 0.5 * sample_power_law_diameters(400, 0.006, 0.0135, -6.0, np.random.default_rng(7))
+    lo, hi = (-0.04, -0.02, 0.0), (0.04, 0.02, 0.04)
+    ref_rng, rng = np.random.Generator(bit_generator(3)), np.random.Generator(bit_generator(3))
+    ref = _insertion_one_attempt_at_a_time(r, lo, hi, ref_rng, 1e-4, 20, 2 * r.max())  # the default growth
+    pos, top = random_sequential_insertion(r, lo, hi, rng, gap=1e-4, max_tries=20)
+    assert top == ref[1] > 0.04
+    assert np.array_equal(pos, ref[0])
+    assert rng.random() == ref_rng.random()
+
+
 def test_cases_sharing_geometry_sizes_and_seed_share_one_insertion(tmp_path, monkeypatch):
     # A sweep's cases settle under their own laws but start from the same loose packing: it is inserted once
     # (a paper-scale insertion takes seconds on the host; 27 of them stalled a sweep's build for minutes).

@@ -105,7 +105,7 @@ class Model:
     meshes: list = field(default_factory=list)
     device_order: np.ndarray = None
 
-    def in_model_order(self) -> "Model":
+    def in_model_order(self) -> Model:
         """This model with every per-particle device array in the model's particle order: itself where it
         is already (:attr:`device_order` None), else a copy (a simulator built on it starts consistent)."""
         if self.device_order is None:

@@ -51,7 +51,9 @@ def random_sequential_insertion(radii, lower, upper, rng, *, gap=0.0, max_tries=
 
     Spheres are placed largest first. A sphere that finds no free spot in ``max_tries`` attempts
     raises the box top by ``grow`` (default one largest diameter) and tries again, so the insertion
-    always succeeds; the actual top is returned.
+    always succeeds; the actual top is returned. Each attempt takes the next three uniforms of ``rng``;
+    they are drawn in blocks, and ``rng`` is left just after the last one used where its bit generator
+    can be rewound (NumPy's PCG64 can), as if they had been drawn one attempt at a time.
 
     Args:
         radii: Sphere radii [m], shape [N].
@@ -60,54 +62,88 @@ def random_sequential_insertion(radii, lower, upper, rng, *, gap=0.0, max_tries=
         upper: Upper corner [m], 3-vector.
         rng: ``numpy.random.Generator``.
         gap: Minimum surface gap between spheres [m], >= 0.
-        max_tries: Attempts per sphere before the box grows.
+        max_tries: Attempts per sphere before the box grows, >= 1.
         grow: Height [m] added to the box top when a sphere does not fit.
 
     Returns:
         (centres [m] shape [N, 3] in the order of ``radii``, final box top z [m]).
     """
     r = np.asarray(radii, dtype=np.float64)
-    lo = np.asarray(lower, dtype=np.float64)
-    hi = np.asarray(upper, dtype=np.float64).copy()
+    lo = [float(v) for v in np.asarray(lower, dtype=np.float64)]
+    hi = [float(v) for v in np.asarray(upper, dtype=np.float64)]
     n = len(r)
-    require(n == 0 or np.all(2 * r.max() <= hi[:2] - lo[:2]), "box", (lo.tolist(), hi.tolist()),
+    require(n == 0 or (2 * r.max() <= hi[0] - lo[0] and 2 * r.max() <= hi[1] - lo[1]), "box", (lo, hi),
             "wider than the largest diameter")
-    grow = 2.0 * float(r.max()) if grow is None and n else (grow or 0.0)
-    cell = 2.0 * float(r.max()) + gap if n else 1.0
-    cells: dict[tuple, list] = {}
+    require(int(max_tries) >= 1, "max_tries", max_tries, ">= 1")
     pos = np.zeros((n, 3))
-    order = np.argsort(-r, kind="stable")
-    placed_pos = np.zeros((n, 3))
-    placed_r = np.zeros(n)
-    count = 0
-    for i in order:
-        ri = r[i]
+    if n == 0:
+        return pos, hi[2]
+    grow = 2.0 * float(r.max()) if grow is None else float(grow)
+    gap = float(gap)
+    cell = 2.0 * float(r.max()) + gap  # no two spheres farther apart than this can conflict
+    # Cells keyed by one integer; a neighbour cell is the key plus a constant.
+    stride_y = 1 << 21
+    stride_x = stride_y << 21
+    neighbours = [dx * stride_x + dy * stride_y + dz for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)]
+    cells: dict[int, list] = {}
+    uniforms = _UniformStream(rng)
+    for i in np.argsort(-r, kind="stable").tolist():
+        ri = float(r[i])
+        x0, y0, z0 = lo[0] + ri, lo[1] + ri, lo[2] + ri
         while True:
-            ok = False
+            sx, sy, sz = (max(hi[k] - lo[k] - 2 * ri, 0.0) for k in range(3))
+            found = None
             for _ in range(max_tries):
-                p = lo + ri + rng.random(3) * np.maximum(hi - lo - 2 * ri, 0.0)
-                c = tuple((p // cell).astype(np.int64))
-                near = []
-                for dx in (-1, 0, 1):
-                    for dy in (-1, 0, 1):
-                        for dz in (-1, 0, 1):
-                            near.extend(cells.get((c[0] + dx, c[1] + dy, c[2] + dz), ()))
-                if near:
-                    idx = np.fromiter(near, dtype=np.int64, count=len(near))
-                    d2 = np.sum((placed_pos[idx] - p) ** 2, axis=1)
-                    if np.any(d2 < (placed_r[idx] + ri + gap) ** 2):
-                        continue
-                ok = True
-                break
-            if ok:
+                ux, uy, uz = uniforms.three()
+                px, py, pz = x0 + ux * sx, y0 + uy * sy, z0 + uz * sz
+                key = int(px // cell) * stride_x + int(py // cell) * stride_y + int(pz // cell)
+                if not _conflicts(cells, key, neighbours, px, py, pz, ri + gap):
+                    found = (px, py, pz)
+                    break
+            if found is not None:
                 break
             hi[2] += grow
-        pos[i] = p
-        placed_pos[count] = p
-        placed_r[count] = ri
-        cells.setdefault(c, []).append(count)
-        count += 1
-    return pos, float(hi[2])
+        pos[i] = found
+        cells.setdefault(key, []).append((*found, ri))
+    uniforms.rewind()
+    return pos, hi[2]
+
+
+def _conflicts(cells, key, neighbours, px, py, pz, reach):
+    """Whether a placed sphere (x, y, z, r) in the cells around ``key`` is closer than r + ``reach`` [m]."""
+    for offset in neighbours:
+        for x, y, z, rj in cells.get(key + offset, ()):
+            dx, dy, dz = x - px, y - py, z - pz
+            limit = rj + reach
+            if dx * dx + dy * dy + dz * dz < limit * limit:
+                return True
+    return False
+
+
+class _UniformStream:
+    """Uniforms of ``rng`` three at a time, drawn in blocks; :meth:`rewind` leaves ``rng`` just after the
+    last one handed out (as one draw at a time would) where the bit generator can advance, e.g. PCG64."""
+
+    BLOCK = 3 * 4096
+
+    def __init__(self, rng):
+        self.rng = rng
+        self.bitgen = rng.bit_generator
+        self.block = 3 if not hasattr(self.bitgen, "advance") else self.BLOCK
+        self.values, self.used, self.state = [], 0, None
+
+    def three(self):
+        if self.used == len(self.values):
+            self.state = self.bitgen.state
+            self.values, self.used = self.rng.random(self.block).tolist(), 0
+        k = self.used
+        self.used = k + 3
+        return self.values[k], self.values[k + 1], self.values[k + 2]
+
+    def rewind(self):
+        if self.state is not None and self.used < len(self.values):
+            self.bitgen.state = self.state
+            self.bitgen.advance(self.used)
 
 
 def packing_key(payload: dict) -> str:
