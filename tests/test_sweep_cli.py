@@ -145,3 +145,25 @@ def test_the_figure_never_averages_cases_that_differ_beyond_seed(tmp_path):
     assert curves[("quick, slot_width=0.12", 0.1)][1].tolist() == [52.0]  # the two seeds' mean
     assert curves[("quick, slot_width=0.16", 0.1)][1].tolist() == [70.0]
     assert curves[("quick, slot_width=0.12", 0.1)][3].tolist() == [0.52]  # mass loss, the study's first measure
+
+
+def test_refusals_write_nothing_and_skipped_failures_are_named(tmp_path, capsys):
+    """A device this machine lacks is refused before any case runs; a sweep refused because another one is
+    writing its folder draws nothing there; a recorded failure that a rerun skips is counted as such."""
+    from warp_dem.sweep import Case, ResultStore, failure_record
+
+    out = tmp_path / "out"
+    argv = ["sweep", "--model", "elb", "--surface-tension", "1", "--preset", "quick", "--end-time", "0.05",
+            "--workers", "0", "--no-progress", "--out", str(out)]
+    assert cli.main(argv + ["--device", "cuda:7"]) == 2
+    assert "--device 'cuda:7' is not available" in capsys.readouterr().err
+    assert not out.exists() or not any(out.rglob("*.json"))
+    case = Case(model="elb", surface_tension=1.0, preset="quick", overrides={"end_time": 0.05})
+    with ResultStore(out) as store:
+        store.write(failure_record(case, ValueError("recorded earlier")))
+        assert cli.main(argv + ["--device", "cpu"]) == 2  # the folder is this store's while it is open
+        assert "another sweep" in capsys.readouterr().err
+        assert not (out / "sweep_summary.png").exists() and not (out / "side_views").exists()
+    assert cli.main(argv + ["--device", "cpu"]) == 1  # the recorded failure stands
+    err = capsys.readouterr().err
+    assert "0 cases run (0 failed), 1 already done (1 of them failed: --retry-failed runs them again)" in err

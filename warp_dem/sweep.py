@@ -1201,7 +1201,9 @@ def sweep_main(args) -> int:
 
     Returns:
         Exit status: 0 when every case succeeded, 1 when some failed (recorded in
-        ``summary.csv``), 2 for bad options, 130 when interrupted (rerun to resume).
+        ``summary.csv``; also those of an earlier run that this one skipped, without
+        ``--retry-failed``), 2 for bad options or a folder another sweep is writing, 130 when
+        interrupted (rerun to resume).
     """
     try:
         cases = cases_from_args(args)
@@ -1211,8 +1213,15 @@ def sweep_main(args) -> int:
             raise ValueError(f"--workers={args.workers}: must be >= 0")
         # Fail here, not on every worker; cases already recorded (done, or failed: --retry-failed) are not
         # checked again, so a folder whose grid holds a recorded failure still resumes.
-        pending = ResultStore(args.out, lock=False).pending(cases, retry_failed=args.retry_failed)
+        store = ResultStore(args.out, lock=False)
+        pending = store.pending(cases, retry_failed=args.retry_failed)
         check_cases(resolve_runner(args.runner), pending)
+        if pending and not args.dry_run and args.device not in (None, "", "auto") and not args.scheduler:
+            # Workers of this machine (or this process) run on its devices: a device it lacks would fail every
+            # case, one batch at a time, and record the failures. (A --scheduler's workers may have others.)
+            from .builder import warp_device
+
+            warp_device(args.device, "--device")
     except ValueError as exc:
         print(f"warp-dem sweep: error: {exc}", file=sys.stderr)
         return 2
@@ -1252,9 +1261,11 @@ def sweep_main(args) -> int:
         print(f"  failed {case_id}: {error.splitlines()[0][:300] if error else ''}", file=sys.stderr)
     if len(result.errors) > 5:
         print(f"  ... and {len(result.errors) - 5} more (see the error column of summary.csv)", file=sys.stderr)
-    print(f"warp-dem sweep: {result.ran} cases run ({result.failed} failed), {result.skipped} already done, "
+    failed_before = 0 if args.retry_failed else sum(store.status(c.case_id) == "failed" for c in cases)
+    earlier = f" ({failed_before} of them failed: --retry-failed runs them again)" if failed_before else ""
+    print(f"warp-dem sweep: {result.ran} cases run ({result.failed} failed), {result.skipped} already done{earlier}, "
           f"in {result.elapsed_s:.1f} s -> {result.out_dir / 'summary.csv'}", file=sys.stderr)
-    return 1 if result.failed else 0
+    return 1 if result.failed or failed_before else 0
 
 
 def main(argv=None) -> int:

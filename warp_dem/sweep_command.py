@@ -106,7 +106,8 @@ def run_sweep_command(args) -> int:
         args.workers = 0  # one device: batched worlds in this process, no cluster needed
     status = sweep_main(args)
     summary = pathlib.Path(args.out) / "summary.csv"
-    if not args.dry_run and summary.is_file():
+    # Status 2: refused (bad options, or the folder is another sweep's while it runs): its folder is not ours to draw.
+    if status != 2 and not args.dry_run and summary.is_file():
         from .sweep import ResultStore
 
         store = ResultStore(args.out, lock=False)  # the finished records, read once for the figures
