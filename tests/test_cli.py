@@ -208,7 +208,15 @@ def test_inconsistent_geometry_is_reported(tmp_path, capsys):
     assert "slot_width" in capsys.readouterr().err
 
 
-def test_resume_continues_the_run_exactly(tmp_path):
+def snapshot_times(out):
+    """The side views' snapshot times [s] a drawdown run's checkpoint records (its last one)."""
+    meta = wd.Simulator.load(out / "checkpoint.npz", device="cpu").checkpoint_meta
+    return [t for _, t in meta["cli"]["snapshots"]]
+
+
+def test_resume_continues_the_run_exactly(tmp_path, monkeypatch):
+    # Side views at 0.05 s and 0.15 s: the first run (to 0.1 s) takes one, the resume (to 0.2 s) the other.
+    monkeypatch.setattr(cli, "SNAPSHOT_TIMES", (0.05, 0.15))
     cache = tmp_path / "cache"
     base = ["drawdown", "--preset", "quick", "--particles", "3000", "--device", "cpu", "--quiet",
             "--cache-dir", str(cache), "--checkpoint-interval", "0.05"]
@@ -224,6 +232,7 @@ def test_resume_continues_the_run_exactly(tmp_path):
     assert np.array_equal(resumed["mass_upper"][:n], first["mass_upper"])
     assert json.loads((split / "summary.json").read_text())["resumed"] is True
     assert (split / "drawdown_resume.usd").is_file()
+    assert snapshot_times(split) == pytest.approx([0.05, 0.15], abs=1e-3)
     # Resuming to a time already simulated is refused; a second resume keeps the first one's frames.
     assert cli.main(["drawdown", "--resume", str(split), "--end-time", "0.15", "--quiet"]) == 2
     assert cli._resume_suffix(split) == "_resume_2"

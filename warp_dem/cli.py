@@ -405,7 +405,8 @@ def run_drawdown(args) -> int:
     radii = dd.model.radius_host
     snap_geometry = dict(upper=dd.upper, lower=dd.lower, slot_edges=slot_edges, profile_x_range=(-width / 2, width / 2),
                          bins=bins, lower_floor_z=-config.lower_drop, device=dev, surface=dd.surface)
-    pending = list(cli_state.get("pending", [t for t in SNAPSHOT_TIMES if t < config.end_time]))
+    # A resume to a later end time takes the snapshot times the first run's end time left out, still ahead.
+    pending = sorted(set(cli_state.get("pending", [])) | {t for t in SNAPSHOT_TIMES if dd.time < t < config.end_time})
     snapshots = []
 
     def add_snapshot(label, t, pos, vel):
