@@ -317,3 +317,24 @@ def test_resume_keeps_the_checkpoints_geometry():
     assert cli._resumed_geometry(config, {"geometry": {"slot_width": 0.105}}).slot_width == pytest.approx(0.105)
     # A checkpoint that records no geometry predates the 110 mm default: it was built in 120 mm.
     assert cli._resumed_geometry(config, {}).slot_width == pytest.approx(0.12)
+
+
+def test_a_scene_of_a_few_grains_runs_to_its_end_with_undefined_metrics(tmp_path, capsys):
+    """--particles 10 at the quick preset's coarse graining leaves one grain: the run warns, finishes and writes
+    its results, with the deformation index undefined (no grain over the slot) rather than an error."""
+    out = tmp_path / "few"
+    assert cli.main(["drawdown", "--preset", "quick", "--particles", "10", "--device", "cpu", "--quiet",
+                     "--end-time", "0.05", "--cache-dir", str(tmp_path / "cache"), "--out", str(out)]) == 0
+    assert "only 1 particles after coarse graining" in capsys.readouterr().err
+    series = results.read_csv(out / "metrics.csv")
+    assert np.all(np.isnan(series["deformation_index"])) and np.all(series["mass_loss"] == 0.0)
+
+
+def test_folders_that_cannot_be_made_are_refused_by_option(tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    for option in ("--out", "--cache-dir"):
+        argv = ["drawdown", "--preset", "quick", "--device", "cpu", "--quiet", "--out", str(tmp_path / "out"),
+                option, str(blocker / "sub")]
+        assert cli.main(argv) == 2
+        assert f"cannot create {option} {blocker / 'sub'}" in capsys.readouterr().err

@@ -324,11 +324,13 @@ def run_drawdown(args) -> int:
         _log(f"warp-dem drawdown: error: {exc}")
         return 2
     out = pathlib.Path(args.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        _log(f"warp-dem drawdown: error: cannot create --out {out}: {exc}")
-        return 2
+    for option, folder in (("--out", out), ("--cache-dir", config.cache_dir)):
+        try:
+            if folder is not None:
+                pathlib.Path(folder).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            _log(f"warp-dem drawdown: error: cannot create {option} {folder}: {exc}")
+            return 2
 
     from . import metrics
     from .checkpoint import PeriodicCheckpoint

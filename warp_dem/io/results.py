@@ -91,7 +91,9 @@ def derive_series(raw: dict, *, depth, slot_edges, t_open=0.0, floor_z=0.0) -> d
         "volume_loss": vl,
         "loss_difference": metrics.loss_difference(ml, vl),
         "loss_ratio": metrics.loss_ratio(ml, vl),
-        "deformation_index": np.array([metrics.deformation_index(h, h0, strip, floor_z=floor_z) for h in prof]),
+        # Undefined (NaN) when no grain stood over the slot at gate opening (a scene of a few grains).
+        "deformation_index": np.array([metrics.deformation_index(h, h0, strip, floor_z=floor_z) if h0 > 0 else np.nan
+                                       for h in prof]),
         "bulk_density_upper": metrics.bulk_density_upper(m_up, vol),
         "surface_height_slot": h_slot,
         "upper_volume": vol,
