@@ -57,6 +57,16 @@ def test_time_step(dt):
     (lambda: wd.EasoBridge(contact_angle=2.0), "contact_angle"),
     (lambda: wd.EasoBridge(liquid_fraction=0.0), "liquid_fraction"),
     (lambda: wd.EasoBridge(rupture_cap=1.0), "rupture_cap"),
+    # Wrong types name the parameter too (a string compared with a bound raised a bare TypeError; a string or
+    # a mu_r value passed for rolling switched rolling resistance on).
+    (lambda: wd.SJKR(energy_density="1e5"), "energy_density"),
+    (lambda: wd.EasoBridge(surface_tension="1.8"), "surface_tension"),
+    (lambda: wd.EasoBridge(liquid_fraction="0.05"), "liquid_fraction"),
+    (lambda: wd.EasoBridge(viscous="yes"), "viscous"),
+    (lambda: wd.EasoBridge(viscosity=float("nan")), "viscosity"),
+    (lambda: wd.ContactLaw(rolling="no"), "rolling"),
+    (lambda: wd.ContactLaw(rolling=0.2), "rolling"),
+    (lambda: wd.ContactLaw(friction_includes_cohesion=1), "friction_includes_cohesion"),
 ])
 def test_cohesion_laws(make, name):
     with pytest.raises(ValueError, match=rf"{name}=.*valid:"):

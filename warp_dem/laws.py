@@ -8,9 +8,23 @@ recompiles.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
+import numpy as np
+
 from .errors import require
+
+
+def _real(value) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _require_flag(law, name):
+    """A True/False field of a frozen law (NumPy's bool taken as Python's, so that equal laws hash alike)."""
+    value = getattr(law, name)
+    require(isinstance(value, (bool, np.bool_)), name, value, "True or False")
+    object.__setattr__(law, name, bool(value))
 
 
 @dataclass(frozen=True)
@@ -27,7 +41,7 @@ class SJKR:
     area: str = "intersection"
 
     def __post_init__(self):
-        require(0.0 <= self.energy_density < math.inf, "energy_density", self.energy_density, "[0, inf) J/m^3")
+        require(_real(self.energy_density) and 0.0 <= self.energy_density < math.inf, "energy_density", self.energy_density, "[0, inf) J/m^3")
         require(self.area in ("intersection", "paper"), "area", self.area, "'intersection' or 'paper'")
 
     @property
@@ -57,12 +71,18 @@ class EasoBridge:
     rupture_cap: float | None = 1.1
 
     def __post_init__(self):
-        require(0.0 <= self.surface_tension < math.inf, "surface_tension", self.surface_tension, "[0, inf) N/m")
-        require(0.0 <= self.contact_angle <= math.pi / 2, "contact_angle", self.contact_angle, "[0, pi/2] rad")
-        require(1e-9 <= self.liquid_fraction <= 1.0, "liquid_fraction", self.liquid_fraction, "[1e-9, 1]")
-        require(self.viscosity >= 0.0, "viscosity", self.viscosity, ">= 0 Pa s")
+        require(_real(self.surface_tension) and 0.0 <= self.surface_tension < math.inf, "surface_tension",
+                self.surface_tension, "[0, inf) N/m")
+        require(_real(self.contact_angle) and 0.0 <= self.contact_angle <= math.pi / 2, "contact_angle",
+                self.contact_angle, "[0, pi/2] rad")
+        require(_real(self.liquid_fraction) and 1e-9 <= self.liquid_fraction <= 1.0, "liquid_fraction",
+                self.liquid_fraction, "[1e-9, 1]")
+        _require_flag(self, "viscous")
+        require(_real(self.viscosity) and 0.0 <= self.viscosity < math.inf, "viscosity", self.viscosity,
+                "[0, inf) Pa s")
         if self.rupture_cap is not None:
-            require(self.rupture_cap > 1.0, "rupture_cap", self.rupture_cap, "> 1 (or None)")
+            require(_real(self.rupture_cap) and 1.0 < self.rupture_cap < math.inf, "rupture_cap", self.rupture_cap,
+                    "> 1 (or None)")
 
     @property
     def strength(self) -> float:
@@ -88,6 +108,8 @@ class ContactLaw:
     friction_includes_cohesion: bool = False
 
     def __post_init__(self):
+        _require_flag(self, "rolling")
+        _require_flag(self, "friction_includes_cohesion")
         require(self.cohesion is None or isinstance(self.cohesion, (SJKR, EasoBridge)), "cohesion",
                 self.cohesion, "None, warp_dem.SJKR(...) or warp_dem.EasoBridge(...)")
 
