@@ -89,6 +89,29 @@ def test_usd_from_saved_frames(tmp_path):
     np.testing.assert_allclose(data["widths"], 0.02)
 
 
+def test_usd_file_is_readable_at_each_checkpoint_of_a_run(tmp_path):
+    """The CLI saves the USD file with each checkpoint (PeriodicCheckpoint after_save -> UsdWriter.flush), so a
+    run killed later keeps the frames up to the checkpoint that --resume starts from."""
+    sim = _gate_scene()
+    path = tmp_path / "run.usd"
+    writer = wd.io.usd.UsdWriter(path, sim, every=20)
+    sim.monitors.append(wd.checkpoint.PeriodicCheckpoint(tmp_path / "ckpt.npz", 40, after_save=[writer.flush]))
+    sim.step(60)  # a checkpoint at step 40, frames at 0, 20, 40 and 60 (the last after the checkpoint)
+    # The file on disk while the writer is still open (the run "killed" here), read from a copy (USD would hand
+    # this process the open layer for the path itself): the frames up to the checkpoint.
+    copy = tmp_path / "copy.usd"
+    copy.write_bytes(path.read_bytes())
+    data = wd.io.usd.read_usd_points(copy)
+    np.testing.assert_allclose(data["times"], [0.0, 1e-4, 2e-4], atol=1e-12)
+    writer.close()
+    assert len(wd.io.usd.read_usd_points(path)["times"]) == 4
+
+
+def test_usd_export_names_a_frame_without_positions(tmp_path):
+    with pytest.raises(ValueError, match=r"frames\[1\]=.*without positions"):
+        wd.io.usd.export_usd(tmp_path / "bad.usd", [dict(positions=np.zeros((2, 3)), radii=np.ones(2)), {"x": 1}])
+
+
 def test_vtk_series_round_trip(tmp_path):
     sim = _gate_scene()
     writer = wd.io.vtk.VtkWriter(tmp_path / "vtk", sim, every=30)

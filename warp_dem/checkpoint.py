@@ -447,15 +447,18 @@ class PeriodicCheckpoint:
         every: Steps between checkpoints, >= 1.
         meta: Optional callable ``meta(sim) -> dict`` (or a dict) stored as the checkpoint's meta.
         extra: Optional callable ``extra(sim) -> dict of arrays`` (or a dict).
+        after_save: Callables ``f()`` run after each checkpoint (e.g. a USD writer's ``flush``, so that a
+            killed run keeps its frames up to the checkpoint it resumes from).
     """
 
-    def __init__(self, path, every, *, meta=None, extra=None):
+    def __init__(self, path, every, *, meta=None, extra=None, after_save=()):
         require(isinstance(path, (str, os.PathLike)), "path", path, "a file path")
         require(isinstance(every, int) and every >= 1, "every", every, "an integer >= 1 step")
         self.path = os.fspath(path)
         self.every = every
         self.meta = meta
         self.extra = extra
+        self.after_save = list(after_save)
         self.last_step = None
         self.last_path = None
 
@@ -469,3 +472,5 @@ class PeriodicCheckpoint:
         path = self.path.format(step=sim.step_count) if "{step" in self.path else self.path
         self.last_path = sim.save(path, meta=meta, extra=extra)
         self.last_step = sim.step_count - sim.step_count % self.every
+        for f in self.after_save:
+            f()

@@ -441,7 +441,9 @@ def run_drawdown(args) -> int:
     ckpt_path = out / CHECKPOINT_NAME
     if args.checkpoint_interval > 0:
         every = max(1, round(args.checkpoint_interval / dt))
-        sim.monitors.append(PeriodicCheckpoint(ckpt_path, every, meta=ckpt_meta, extra=ckpt_extra))
+        # The USD file is saved with each checkpoint: a killed run keeps its frames up to where --resume starts.
+        flushes = [w.flush for w in writers if hasattr(w, "flush")]
+        sim.monitors.append(PeriodicCheckpoint(ckpt_path, every, meta=ckpt_meta, extra=ckpt_extra, after_save=flushes))
 
     run_bar = ProgressBar("run   ", config.end_time, enabled=not quiet)
     interrupted = False

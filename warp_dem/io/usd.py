@@ -19,6 +19,7 @@ import re
 
 import numpy as np
 
+from ..errors import require
 from . import FrameSource
 
 PRIMVARS = ("speed", "contact_number", "region")
@@ -164,8 +165,13 @@ class UsdWriter(FrameSource):
         return k
 
     def close(self):
-        """Set the time range and save the file. Returns its path."""
+        """Stop recording, set the time range and save the file. Returns its path."""
         self.detach()
+        return self.flush()
+
+    def flush(self):
+        """Save the frames so far (time range included): a readable file even if the run is then killed.
+        Each call rewrites the whole file. Returns its path."""
         self.stage.SetStartTimeCode(0)
         self.stage.SetEndTimeCode(self._codes[-1] if self._codes else 0)
         interval = self._frame_interval
@@ -196,7 +202,10 @@ def export_usd(path, frames, walls=(), **options):
         The path written.
     """
     writer = UsdWriter(path, walls=list(walls), **options)
-    for frame in frames:
+    for k, frame in enumerate(frames):
+        missing = [key for key in ("positions", "radii") if key not in frame]
+        require(not missing, f"frames[{k}]", f"a frame without {', '.join(missing)}",
+                "dicts with positions [N, 3] and radii [N] (see warp_dem.io.capture_frame)")
         writer.add_frame(frame)
     return writer.close()
 
