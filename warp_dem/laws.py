@@ -41,7 +41,8 @@ class SJKR:
     area: str = "intersection"
 
     def __post_init__(self):
-        require(_real(self.energy_density) and 0.0 <= self.energy_density < math.inf, "energy_density", self.energy_density, "[0, inf) J/m^3")
+        require(_real(self.energy_density) and 0.0 <= self.energy_density < math.inf, "energy_density",
+                self.energy_density, "[0, inf) J/m^3")
         require(self.area in ("intersection", "paper"), "area", self.area, "'intersection' or 'paper'")
 
     @property
