@@ -340,3 +340,17 @@ def test_surface_region_ignores_grains_stuck_to_front_and_back_walls():
     # A box too shallow for the margin keeps the whole region.
     shallow = M.Region((-0.1, -0.01, 0.0), (0.1, 0.01, 0.4))
     assert surface_region(shallow, 2 * r) == shallow
+
+
+def test_reported_peak_energy_is_never_below_a_recorded_one():
+    # The stop criterion's peak (host sums at its checks) and the recorder's energies (device sums) round apart:
+    # a run at rest from its peak showed a final energy 4e-10 above the peak reported.
+    from types import SimpleNamespace
+
+    from warp_dem.io.results import run_energies
+
+    out = run_energies(SimpleNamespace(peak_kinetic_energy=1.33365017602),
+                       {"kinetic_energy": np.array([0.2, 1.0, 1.33365018127])})
+    assert out == {"peak_kinetic_energy_j": 1.33365018127, "final_kinetic_energy_j": 1.33365018127}
+    assert run_energies(SimpleNamespace(peak_kinetic_energy=2.0), {"kinetic_energy": np.array([np.nan, 1.0])}) == {
+        "peak_kinetic_energy_j": 2.0, "final_kinetic_energy_j": 1.0}

@@ -489,8 +489,7 @@ def run_drawdown(args) -> int:
             "steps": sim.step_count - round(t_open / dt),
             "simulated_time_s": info.time,
             "stop_reason": info.reason,
-            "peak_kinetic_energy_j": info.peak_kinetic_energy,
-            "final_kinetic_energy_j": float(series["kinetic_energy"][-1]),
+            **results.run_energies(info, series),
             "wall_time_s": None,  # filled below
             "run_wall_time_s": info.wall_time,
             "build_wall_time_s": dd.build_wall_time,

@@ -55,6 +55,17 @@ def profile_bins(width, mean_diameter) -> int:
     return max(8, int(round(width / mean_diameter)))
 
 
+def run_energies(info, series) -> dict:
+    """``peak_kinetic_energy_j`` and ``final_kinetic_energy_j`` [J] of a finished run (``info``: its
+    :class:`~warp_dem.scenes.drawdown.RunInfo`; ``series``: :func:`derive_series`). The stop criterion's peak is
+    taken from host sums at its checks, the series from the recorder's device sums, which round otherwise: the
+    peak reported is the larger of the two, so it is never below a recorded energy, the final one included."""
+    ke = np.asarray(series["kinetic_energy"], dtype=np.float64)
+    recorded = float(np.nanmax(ke)) if np.any(np.isfinite(ke)) else -math.inf
+    return {"peak_kinetic_energy_j": max(float(info.peak_kinetic_energy), recorded),
+            "final_kinetic_energy_j": float(ke[-1])}
+
+
 def derive_series(raw: dict, *, depth, slot_edges, t_open=0.0, floor_z=0.0) -> dict:
     """Derived drawdown series from a recorder's arrays.
 
