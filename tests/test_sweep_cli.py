@@ -167,3 +167,28 @@ def test_refusals_write_nothing_and_skipped_failures_are_named(tmp_path, capsys)
     assert cli.main(argv + ["--device", "cpu"]) == 1  # the recorded failure stands
     err = capsys.readouterr().err
     assert "0 cases run (0 failed), 1 already done (1 of them failed: --retry-failed runs them again)" in err
+
+
+def test_settle_law_hertz_gives_every_cohesion_strength_one_packing(tmp_path, capsys):
+    """--settle-law hertz settles one packing per mu_r, shared by the cohesion strengths (fewer to settle, and
+    the same initial state across a calibration's cohesion axis); the default settles each case under its law."""
+    from warp_dem.scenes.batch import case_scene
+    from warp_dem.scenes.drawdown import settled_packing
+
+    import argparse
+
+    grid = ["--model", "elb", "--surface-tension", "0.5,1.5", "--rolling-friction", "0.1,0.3", "--set",
+            f"cache_dir={tmp_path}"]
+    argv = ["sweep", *grid, "--device", "cpu", "--dry-run", "--out", str(tmp_path / "dry")]
+    keys = {}
+    for law in ("hertz", None):
+        assert cli.main(argv + (["--settle-law", law] if law else [])) == 0
+        # The cases that option makes: the grid with the override it adds.
+        parsed = sweep.add_sweep_arguments(argparse.ArgumentParser()).parse_args(
+            grid + (["--set", f"settle_law={law}"] if law else []))
+        keys[law] = {settled_packing(*case_scene(c)[:2], device="cpu", settle=False)[5]["key"]
+                     for c in sweep.cases_from_args(parsed)}
+    assert "settle_law=hertz" in capsys.readouterr().out
+    assert len(keys["hertz"]) == 2 and len(keys[None]) == 4
+    assert cli.main(argv + ["--settle-law", "hertz", "--set", "settle_law=run"]) == 2
+    assert "--settle-law and --set settle_law exclude each other" in capsys.readouterr().err

@@ -55,6 +55,10 @@ def add_sweep_command(subparsers, formatter_class=None) -> argparse.ArgumentPars
                    help="floating-point precision of the runs")
     p.add_argument("--end-time", type=positive_float("--end-time"), default=None,
                    help="longest run after gate opening [s] (default: the preset's, paper 3.0, quick 2.5)")
+    p.add_argument("--settle-law", choices=("run", "hertz"), default=None,
+                   help="how each case's packing settles: run (default: under the case's own law, so each cohesion "
+                        "strength starts from its own packing) or hertz (without cohesion: one packing per mu_r, "
+                        "shared by every cohesion strength, as in the validation study; far fewer to settle)")
     p.add_argument("--fast-math", action="store_true",
                    help="CUDA's approximate division, square root and transcendentals in the step (Simulator "
                         "fast_math=True): a 64-case batch in 25%% less time on an H100, results within the runs' "
@@ -95,7 +99,8 @@ def run_sweep_command(args) -> int:
               file=sys.stderr)
         return 2
     for option, name, value in (("--precision", "precision", None if args.precision == "float32" else args.precision),
-                                ("--end-time", "end_time", None if args.end_time is None else repr(args.end_time))):
+                                ("--end-time", "end_time", None if args.end_time is None else repr(args.end_time)),
+                                ("--settle-law", "settle_law", getattr(args, "settle_law", None))):
         if value is None:
             continue
         if any(item.partition("=")[0].strip() == name for item in args.overrides):
