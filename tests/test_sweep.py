@@ -491,3 +491,22 @@ def test_summary_csv_is_plain_csv(tmp_path):
     assert header[:2] == ["case_id", "status"] and header[-4:] == ["error", "elapsed_s", "device", "finished_at"]
     assert "value" in header and "result_device" in header  # a result named like a column gets a prefix
     assert len(rows) == 3 and all(len(r) == len(header) for r in rows)
+
+
+def test_summary_keeps_the_runners_column_order_and_the_grid_order_of_rows(tmp_path):
+    """Rows are appended as cases finish; closing the store, and every later opening, puts them in grid order,
+    and the columns stay in the order the runner gave them (records reread from JSON included)."""
+    cases = [Case(model="elb", surface_tension=st, rolling_friction=mu) for mu in (0.3, 0.1) for st in (1.5, 0.5)]
+    with ResultStore(tmp_path) as store:
+        for case in cases:  # finishing order: not the grid's
+            store.write(execute_batch(lambda cs, d: [{"zeta": 1.0, "alpha": 2.0}], [case], "cpu")[0])
+
+    def read():
+        with open(tmp_path / "summary.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+        return [(float(r["surface_tension"]), float(r["rolling_friction"])) for r in rows], list(rows[0])
+    order, header = read()
+    assert order == [(0.5, 0.1), (0.5, 0.3), (1.5, 0.1), (1.5, 0.3)]  # by ST, then mu_r
+    assert header.index("zeta") < header.index("alpha")
+    ResultStore(tmp_path).close()  # a later run that runs nothing rewrites the same file
+    assert read() == (order, header)

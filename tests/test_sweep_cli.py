@@ -172,10 +172,10 @@ def test_refusals_write_nothing_and_skipped_failures_are_named(tmp_path, capsys)
 def test_settle_law_hertz_gives_every_cohesion_strength_one_packing(tmp_path, capsys):
     """--settle-law hertz settles one packing per mu_r, shared by the cohesion strengths (fewer to settle, and
     the same initial state across a calibration's cohesion axis); the default settles each case under its law."""
+    import argparse
+
     from warp_dem.scenes.batch import case_scene
     from warp_dem.scenes.drawdown import settled_packing
-
-    import argparse
 
     grid = ["--model", "elb", "--surface-tension", "0.5,1.5", "--rolling-friction", "0.1,0.3", "--set",
             f"cache_dir={tmp_path}"]

@@ -643,6 +643,7 @@ class ResultStore:
         self.records: dict[str, dict] = {}
         self._header: list[str] = []
         self._locked = False
+        self._appended = False  # rows written since the summary was last put in order
         if self.writable:
             self.cases_dir.mkdir(parents=True, exist_ok=True)
             self.series_dir.mkdir(parents=True, exist_ok=True)
@@ -688,7 +689,11 @@ class ResultStore:
         raise SweepLocked(f"cannot take the lock {self.lock_path}; delete it if no sweep is writing to {self.root}")
 
     def close(self):
-        """Release the lock (a read-only store holds none)."""
+        """Put ``summary.csv`` in grid order (rows are appended as cases finish) and release the lock (a
+        read-only store holds none)."""
+        if self._locked and self._appended:
+            self._rewrite_summary()
+            self._appended = False
         if self._locked:
             self.lock_path.unlink(missing_ok=True)
             self._locked = False
@@ -735,7 +740,9 @@ class ResultStore:
             _atomic_write(npz, buf.getvalue())
         elif npz.exists():
             npz.unlink()
-        _atomic_write(self.cases_dir / f"{case_id}.json", json.dumps(rec, indent=1, sort_keys=True, default=_to_scalar))
+        # Keys in the runner's order (not sorted): summary.csv rebuilt from these records keeps its column order.
+        _atomic_write(self.cases_dir / f"{case_id}.json", json.dumps(rec, indent=1, default=_to_scalar))
+        self._appended = True
         replaced = case_id in self.records
         self.records[case_id] = rec
         row = self._row(rec)
@@ -777,7 +784,7 @@ class ResultStore:
         return row
 
     def _rewrite_summary(self):
-        recs = sorted(self.records.values(), key=lambda r: (r.get("finished_at", ""), r["case_id"]))
+        recs = sorted(self.records.values(), key=_grid_order)
         rows = [self._row(r) for r in recs]
         middle = list(dict.fromkeys(k for row in rows for k in row if k not in _FRONT and k not in _BACK))
         self._header = _FRONT + middle + _BACK
@@ -788,6 +795,19 @@ class ResultStore:
         for row in rows:
             w.writerow({k: _csv_value(v) for k, v in row.items()})
         _atomic_write(self.summary_path, buf.getvalue())
+
+
+def _grid_order(rec):
+    """Sort key of a case record in ``summary.csv``: model, then CED, ST, mu_r, seed and preset (unset first),
+    then the overrides; the case id breaks what remains."""
+    case = rec.get("case", {})
+    key = [str(case.get("model", ""))]
+    for name in _CASE_FIELDS[1:]:
+        value = case.get(name)
+        key.append((0, 0.0, "") if value is None else (1, float(value), "") if isinstance(value, (int, float))
+                   else (2, 0.0, str(value)))
+    key.append(json.dumps(case.get("overrides") or {}, sort_keys=True, default=str))
+    return key, rec["case_id"]
 
 
 class SweepLocked(RuntimeError):
