@@ -19,8 +19,8 @@
 # their variants of those need those branches. AJ (session 11) is on git branch grouped-mode (the grouped force
 # mode, slower everywhere), AL ran in session 11 on this tree; AO and AP (session 12) ran on git branches
 # pair-pass-max-blocks (with ell-layout in .device/tree_ell) and list-layout, whose options they need, and AQ
-# (session 13) on git branch bridge-cache; AR (session 13) ran on this tree (AS and AT not yet; nor AU, AV and AW
-# of session 14, which time the settled packings' Z-order and the periodic re-sort). They stay here to
+# (session 13) on git branch bridge-cache; AR (session 13) ran on this tree; AW and AS in session 15 (f79d071: AS
+# stalled in the host's 27 identical insertions, fixed since, so AS is due again; AT, AU and AV not run). They stay here to
 # rerun on another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
