@@ -610,7 +610,7 @@ AS)
   # preset's own is 3 s), with the runner's reports in the log (a line at most every 30 s), then the same
   # with --fast-math into another folder (its packing and kernels cached by then). AS_VARIANTS=default: only the first.
   for v in ${AS_VARIANTS:-default fast}; do
-    F=""; [ $v = fast ] && F="--fast-math"
+    F=""; [ $v = fast ] && F="--fast-math"; [ $v = hertz ] && F="--settle-law hertz"  # AS_VARIANTS="default hertz"
     t0=$(date +%s)
     step ${AS_LIMIT:-280} python -m warp_dem.cli sweep --model elb --surface-tension 0:2:0.25 --rolling-friction 0.1,0.2,0.3 \
         --preset paper --end-time 2.0 --workers 0 --device cuda:0 $F --out "$OUT/sweep_$v" > "$OUT/log_sweep_$v.txt"
