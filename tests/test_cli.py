@@ -215,8 +215,9 @@ def snapshot_times(out):
 
 
 def test_resume_continues_the_run_exactly(tmp_path, monkeypatch):
-    # Side views at 0.05 s and 0.15 s: the first run (to 0.1 s) takes one, the resume (to 0.2 s) the other.
-    monkeypatch.setattr(cli, "SNAPSHOT_TIMES", (0.05, 0.15))
+    # Side views at 0.05, 0.1 and 0.15 s: the first run (to 0.1 s) takes the first, the resume (to 0.2 s) the one
+    # at its start, which the first run's end left out, and the last; the straight run takes the same three.
+    monkeypatch.setattr(cli, "SNAPSHOT_TIMES", (0.05, 0.1, 0.15))
     cache = tmp_path / "cache"
     base = ["drawdown", "--preset", "quick", "--particles", "3000", "--device", "cpu", "--quiet",
             "--cache-dir", str(cache), "--checkpoint-interval", "0.05"]
@@ -232,12 +233,13 @@ def test_resume_continues_the_run_exactly(tmp_path, monkeypatch):
     assert np.array_equal(resumed["mass_upper"][:n], first["mass_upper"])
     assert json.loads((split / "summary.json").read_text())["resumed"] is True
     assert (split / "drawdown_resume.usd").is_file()
-    assert snapshot_times(split) == pytest.approx([0.05, 0.15], abs=1e-3)
+    assert snapshot_times(split) == pytest.approx([0.05, 0.1, 0.15], abs=1e-3)
     # Resuming to a time already simulated is refused; a second resume keeps the first one's frames.
     assert cli.main(["drawdown", "--resume", str(split), "--end-time", "0.15", "--quiet"]) == 2
     assert cli._resume_suffix(split) == "_resume_2"
     # The same run without the break gives the same series.
     assert cli.main(base + ["--end-time", "0.2", "--out", str(straight)]) == 0
+    assert snapshot_times(straight) == pytest.approx(snapshot_times(split), abs=1e-9)
     whole = results.read_csv(straight / "metrics.csv")
     for col in ("time", "mass_upper", "kinetic_energy", "n_ca_all"):
         assert np.allclose(resumed[col], whole[col], rtol=1e-6, atol=1e-12), col

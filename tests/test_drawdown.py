@@ -65,18 +65,23 @@ def _insertion_one_attempt_at_a_time(radii, lo, hi, rng, gap, max_tries, grow):
     return pos, float(hi[2])
 
 
-@pytest.mark.parametrize("bit_generator", [np.random.PCG64, np.random.MT19937])
+@pytest.mark.parametrize("bit_generator", [np.random.PCG64, np.random.PCG64DXSM, np.random.Philox,
+                                           np.random.MT19937])
 def test_insertion_places_the_spheres_of_one_attempt_at_a_time(bit_generator):
     # The blocks of uniforms and the cells are an implementation: the spheres, the box top and the generator's
     # state after must be those of drawing and testing one attempt at a time (bitwise: same arithmetic).
-    # MT19937 cannot be rewound, so it is drawn one attempt at a time; a low max_tries makes the box grow.
+    # PCG64(DXSM) draw in blocks and are rewound (a 32-bit half buffered by an integer draw before kept); Philox
+    # and MT19937 draw one attempt at a time. A low max_tries makes the box grow.
     r = 0.5 * sample_power_law_diameters(400, 0.006, 0.0135, -6.0, np.random.default_rng(7))
     lo, hi = (-0.04, -0.02, 0.0), (0.04, 0.02, 0.04)
     ref_rng, rng = np.random.Generator(bit_generator(3)), np.random.Generator(bit_generator(3))
+    for g in (ref_rng, rng):
+        g.integers(0, 10, dtype=np.int32)
     ref = _insertion_one_attempt_at_a_time(r, lo, hi, ref_rng, 1e-4, 20, 2 * r.max())  # the default growth
     pos, top = random_sequential_insertion(r, lo, hi, rng, gap=1e-4, max_tries=20)
     assert top == ref[1] > 0.04
     assert np.array_equal(pos, ref[0])
+    assert np.array_equal(rng.integers(0, 2**31, 3, dtype=np.int32), ref_rng.integers(0, 2**31, 3, dtype=np.int32))
     assert rng.random() == ref_rng.random()
 
 
@@ -99,9 +104,10 @@ def test_cases_sharing_geometry_sizes_and_seed_share_one_insertion(tmp_path, mon
     assert len(calls) == 1
     assert first[5]["key"] != second[5]["key"]  # settled apart: the laws differ
     assert np.array_equal(first[0], second[0]) and np.array_equal(first[1], second[1])
+    kept = second[0].copy()
     first[0][:] = 0.0  # each caller gets its own copy
     third = drawdown.settled_packing(cfg, laws[0], device="cpu", settle=False)
-    assert np.array_equal(third[0], second[0]) and len(calls) == 1
+    assert np.array_equal(third[0], kept) and np.array_equal(second[0], kept) and len(calls) == 1
     drawdown.settled_packing(DrawdownConfig(**SMALL, cache_dir=str(tmp_path), seed=1), laws[0], device="cpu",
                              settle=False)
     assert len(calls) == 2  # another seed: another insertion
@@ -148,6 +154,8 @@ def test_walls_one_rectangle_per_face():
     (dict(particle_count=1.5), "particle_count=1.5 .* an integer >= 1"),
     (dict(particle_count="100"), "particle_count=.100. .* an integer >= 1"),
     (dict(skin_factor=float("nan")), "skin_factor"),
+    (dict(seed=[1, 2]), r"seed=\[1, 2\] .* an integer >= 0"),  # the insertion is cached by seed: hashable
+    (dict(seed=-1), "seed=-1"),
 ])
 def test_config_rejects_bad_values(kwargs, match):
     with pytest.raises(ValueError, match=match):

@@ -147,9 +147,10 @@ def test_the_figure_never_averages_cases_that_differ_beyond_seed(tmp_path):
     assert curves[("quick, slot_width=0.12", 0.1)][3].tolist() == [0.52]  # mass loss, the study's first measure
 
 
-def test_refusals_write_nothing_and_skipped_failures_are_named(tmp_path, capsys):
+def test_refusals_write_nothing_and_skipped_failures_are_named(tmp_path, capsys, monkeypatch):
     """A device this machine lacks is refused before any case runs; a sweep refused because another one is
     writing its folder draws nothing there; a recorded failure that a rerun skips is counted as such."""
+    from warp_dem import sweep_command
     from warp_dem.sweep import Case, ResultStore, failure_record
 
     out = tmp_path / "out"
@@ -159,11 +160,14 @@ def test_refusals_write_nothing_and_skipped_failures_are_named(tmp_path, capsys)
     assert "--device 'cuda:7' is not available" in capsys.readouterr().err
     assert not out.exists() or not any(out.rglob("*.json"))
     case = Case(model="elb", surface_tension=1.0, preset="quick", overrides={"end_time": 0.05})
+    drawn = []
+    monkeypatch.setattr(sweep_command, "plot_sweep_summary", lambda *a, **k: drawn.append(a))
+    monkeypatch.setattr(sweep_command, "plot_case_side_views", lambda *a, **k: drawn.append(a) or 0)
     with ResultStore(out) as store:
         store.write(failure_record(case, ValueError("recorded earlier")))
         assert cli.main(argv + ["--device", "cpu"]) == 2  # the folder is this store's while it is open
         assert "another sweep" in capsys.readouterr().err
-        assert not (out / "sweep_summary.png").exists() and not (out / "side_views").exists()
+        assert drawn == []  # another sweep's folder: nothing drawn into it
     assert cli.main(argv + ["--device", "cpu"]) == 1  # the recorded failure stands
     err = capsys.readouterr().err
     assert "0 cases run (0 failed), 1 already done (1 of them failed: --retry-failed runs them again)" in err
@@ -190,5 +194,11 @@ def test_settle_law_hertz_gives_every_cohesion_strength_one_packing(tmp_path, ca
                      for c in sweep.cases_from_args(parsed)}
     assert "settle_law=hertz" in capsys.readouterr().out
     assert len(keys["hertz"]) == 2 and len(keys[None]) == 4
+    # "run", the default, names the same cases as leaving the option out (a resume must find them done).
+    listings = []
+    for extra in ([], ["--settle-law", "run"]):
+        assert cli.main(argv + extra) == 0
+        listings.append(capsys.readouterr().out)
+    assert listings[0] == listings[1] and "settle_law=" not in listings[0]
     assert cli.main(argv + ["--settle-law", "hertz", "--set", "settle_law=run"]) == 2
     assert "--settle-law and --set settle_law exclude each other" in capsys.readouterr().err

@@ -407,8 +407,12 @@ def run_drawdown(args) -> int:
     radii = dd.model.radius_host
     snap_geometry = dict(upper=dd.upper, lower=dd.lower, slot_edges=slot_edges, profile_x_range=(-width / 2, width / 2),
                          bins=bins, lower_floor_z=-config.lower_drop, device=dev, surface=dd.surface)
-    # A resume to a later end time takes the snapshot times the first run's end time left out, still ahead.
-    pending = sorted(set(cli_state.get("pending", [])) | {t for t in SNAPSHOT_TIMES if dd.time < t < config.end_time})
+    # A resume to a later end time takes the snapshot times the first run's end time left out (one equal to it is
+    # taken at once: on_interval runs as the run starts), none that the first run took.
+    taken = [t for _, t in cli_state.get("snapshots", [])]
+    late = {t for t in SNAPSHOT_TIMES if dd.time - 0.5 * dt < t < config.end_time
+            and not any(abs(t - s) < 0.5 * dt for s in taken)}
+    pending = sorted(set(cli_state.get("pending", [])) | late)
     snapshots = []
 
     def add_snapshot(label, t, pos, vel):

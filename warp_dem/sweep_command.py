@@ -100,7 +100,9 @@ def run_sweep_command(args) -> int:
         return 2
     for option, name, value in (("--precision", "precision", None if args.precision == "float32" else args.precision),
                                 ("--end-time", "end_time", None if args.end_time is None else repr(args.end_time)),
-                                ("--settle-law", "settle_law", getattr(args, "settle_law", None))):
+                                # "run" is the config's default: no override, so the case ids stay those without it.
+                                ("--settle-law", "settle_law",
+                                 None if getattr(args, "settle_law", None) in (None, "run") else args.settle_law)):
         if value is None:
             continue
         if any(item.partition("=")[0].strip() == name for item in args.overrides):

@@ -204,6 +204,10 @@ class DrawdownConfig:
                 "an integer >= 1 or None")
         if count is not None:
             object.__setattr__(self, "particle_count", int(count))  # 2e3 from a --set grid is 2000
+        seed = self.seed
+        require(not isinstance(seed, bool) and (isinstance(seed, numbers.Integral) or (
+            isinstance(seed, float) and seed.is_integer())) and seed >= 0, "seed", seed, "an integer >= 0")
+        object.__setattr__(self, "seed", int(seed))
         require(self.cohesion_scaling in ("stress", "bond"), "cohesion_scaling", self.cohesion_scaling,
                 "'stress' or 'bond'")
         require(self.settle_law in ("run", "hertz"), "settle_law", self.settle_law, "'run' or 'hertz'")

@@ -97,7 +97,7 @@ def random_sequential_insertion(radii, lower, upper, rng, *, gap=0.0, max_tries=
                 ux, uy, uz = uniforms.three()
                 px, py, pz = x0 + ux * sx, y0 + uy * sy, z0 + uz * sz
                 key = int(px // cell) * stride_x + int(py // cell) * stride_y + int(pz // cell)
-                if not _conflicts(cells, key, neighbours, px, py, pz, ri + gap):
+                if not _conflicts(cells, key, neighbours, px, py, pz, ri, gap):
                     found = (px, py, pz)
                     break
             if found is not None:
@@ -109,27 +109,31 @@ def random_sequential_insertion(radii, lower, upper, rng, *, gap=0.0, max_tries=
     return pos, hi[2]
 
 
-def _conflicts(cells, key, neighbours, px, py, pz, reach):
-    """Whether a placed sphere (x, y, z, r) in the cells around ``key`` is closer than r + ``reach`` [m]."""
+def _conflicts(cells, key, neighbours, px, py, pz, radius, gap):
+    """Whether a placed sphere (x, y, z, r) in the cells around ``key`` is closer than r + ``radius`` + ``gap`` [m]
+    (summed in that order, as one attempt at a time with NumPy does: the same boundary cases)."""
     for offset in neighbours:
         for x, y, z, rj in cells.get(key + offset, ()):
             dx, dy, dz = x - px, y - py, z - pz
-            limit = rj + reach
+            limit = rj + radius + gap
             if dx * dx + dy * dy + dz * dz < limit * limit:
                 return True
     return False
 
 
 class _UniformStream:
-    """Uniforms of ``rng`` three at a time, drawn in blocks; :meth:`rewind` leaves ``rng`` just after the
-    last one handed out (as one draw at a time would) where the bit generator can advance, e.g. PCG64."""
+    """Uniforms of ``rng`` three at a time, drawn in blocks where the bit generator's ``advance`` counts one
+    64-bit output a double (PCG64, PCG64DXSM; Philox counts blocks of four, MT19937 and SFC64 cannot advance:
+    those draw three at a time); :meth:`rewind` then leaves ``rng`` just after the last one handed out, as one
+    draw at a time would, its buffered 32-bit half included."""
 
     BLOCK = 3 * 4096
+    REWINDABLE = (np.random.PCG64, np.random.PCG64DXSM)
 
     def __init__(self, rng):
         self.rng = rng
         self.bitgen = rng.bit_generator
-        self.block = 3 if not hasattr(self.bitgen, "advance") else self.BLOCK
+        self.block = self.BLOCK if type(self.bitgen) in self.REWINDABLE else 3
         self.values, self.used, self.state = [], 0, None
 
     def three(self):
@@ -144,6 +148,9 @@ class _UniformStream:
         if self.state is not None and self.used < len(self.values):
             self.bitgen.state = self.state
             self.bitgen.advance(self.used)
+            state = self.bitgen.state  # advance drops the buffered 32-bit half, which doubles never touch
+            state.update(has_uint32=self.state["has_uint32"], uinteger=self.state["uinteger"])
+            self.bitgen.state = state
 
 
 def packing_key(payload: dict) -> str:
