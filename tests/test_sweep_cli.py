@@ -202,3 +202,16 @@ def test_settle_law_hertz_gives_every_cohesion_strength_one_packing(tmp_path, ca
     assert listings[0] == listings[1] and "settle_law=" not in listings[0]
     assert cli.main(argv + ["--settle-law", "hertz", "--set", "settle_law=run"]) == 2
     assert "--settle-law and --set settle_law exclude each other" in capsys.readouterr().err
+
+
+def test_a_device_other_than_cuda0_with_local_workers_is_refused(tmp_path, capsys, monkeypatch):
+    # Each local Dask worker is pinned to one GPU (CUDA_VISIBLE_DEVICES), which it sees as cuda:0: cuda:1 would
+    # fail every case there. (The machine's own check is bypassed: CI has no GPU at all.)
+    from warp_dem import builder
+
+    monkeypatch.setattr(builder, "warp_device", lambda device, name="device": device)
+    argv = ["sweep", "--model", "elb", "--surface-tension", "1", "--workers", "2", "--device", "cuda:1",
+            "--no-progress", "--out", str(tmp_path / "out")]
+    assert cli.main(argv) == 2
+    assert "--device cuda:1 with --workers 2: each local worker sees one GPU" in capsys.readouterr().err
+    assert not (tmp_path / "out" / "cases").exists() or not any((tmp_path / "out" / "cases").iterdir())

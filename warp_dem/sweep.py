@@ -1242,6 +1242,10 @@ def sweep_main(args) -> int:
             from .builder import warp_device
 
             warp_device(args.device, "--device")
+            if args.workers not in (None, 0) and str(args.device).startswith("cuda:") and str(args.device) != "cuda:0":
+                raise ValueError(f"--device {args.device} with --workers {args.workers}: each local worker sees one "
+                                 "GPU, as cuda:0 (CUDA_VISIBLE_DEVICES); leave --device out to use every GPU, or "
+                                 f"run on {args.device} in this process with --workers 0")
     except ValueError as exc:
         print(f"warp-dem sweep: error: {exc}", file=sys.stderr)
         return 2
