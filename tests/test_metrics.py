@@ -244,6 +244,11 @@ def test_angle_of_repose_synthetic_heap(angle):
     assert res["aor_deg"] == pytest.approx(angle, abs=0.5)
     assert res["left"]["angle_deg"] == pytest.approx(angle, abs=0.5)
     assert res["right"]["angle_deg"] == pytest.approx(angle, abs=0.5)
+    # The fitted line the side views draw lies on the heap's surface (within a bin's rise, 4 mm x tan 45 deg).
+    for side in ("left", "right"):
+        x_fit, z_fit = np.array(res[side]["x_fit"]), np.array(res[side]["z_fit"])
+        assert x_fit[1] > x_fit[0] and (x_fit < 0.24).all() == (side == "left")
+        assert np.allclose(z_fit, floor + height - t * np.abs(x_fit - centre), atol=0.004)
     # Without the velocity filter the slot window alone also ignores the stream.
     res2 = M.angle_of_repose(pos, np.full(len(pos), r), region, bins=150, slot_edges=(0.24, 0.36))
     assert res2["aor_deg"] == pytest.approx(angle, abs=0.5)

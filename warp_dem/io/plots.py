@@ -26,9 +26,11 @@ def _pyplot():
     return plt
 
 
-def _figure(kind, rows=1, cols=1):
+def _figure(kind, rows=1, cols=1, width=None):
+    """A figure of ``SIZES[kind]`` pixels (``width``: a fraction of that width, e.g. for one panel of two)."""
     plt = _pyplot()
     w, h = SIZES[kind]
+    w = w if width is None else w * width
     fig, axes = plt.subplots(rows, cols, figsize=(w / DPI, h / DPI), dpi=DPI, squeeze=False)
     return plt, fig, axes
 
@@ -152,7 +154,7 @@ def plot_side_views(path, snapshots, geometry: dict, *, title=""):
     n = max(len(snapshots), 1)
     cols = min(n, 2)
     rows = math.ceil(n / cols)
-    plt, fig, axes = _figure("side_views", rows, cols)
+    plt, fig, axes = _figure("side_views", rows, cols, width=None if cols > 1 else 0.6)
     fig.set_layout_engine("constrained")  # room for the shared depth colour bar
     hw = max(geometry["lower_width"], geometry["upper_width"]) / 2
     tops = [float(np.max(np.asarray(s["positions"])[:, 2] + np.asarray(s["radii"]))) for s in snapshots
@@ -186,7 +188,16 @@ def plot_side_views(path, snapshots, geometry: dict, *, title=""):
             px = repose["peak_x"]
             for side, sign in (("left", -1.0), ("right", 1.0)):
                 a = repose[side].get("angle_deg", math.nan)
-                if math.isfinite(a) and a > 0:
+                fit_x, fit_z = repose[side].get("x_fit"), repose[side].get("z_fit")
+                if fit_x is not None and fit_z is not None and fit_x[1] > fit_x[0]:
+                    # The fitted line over the bins it fits (solid), continued down to the floor (dashed).
+                    slope = (fit_z[1] - fit_z[0]) / (fit_x[1] - fit_x[0])
+                    ax.plot(fit_x, fit_z, color="orange", lw=2.5)
+                    if slope != 0.0:
+                        lo = 0 if slope > 0 else 1  # the outer, lower end
+                        x_floor = fit_x[lo] + (zf - fit_z[lo]) / slope
+                        ax.plot([x_floor, fit_x[lo]], [zf, fit_z[lo]], color="orange", lw=1.5, ls="--")
+                elif math.isfinite(a) and a > 0:
                     run = height / math.tan(math.radians(a))
                     ax.plot([px, px + sign * run], [zf + height, zf], color="orange", lw=2)
             aor_text = f"AoR {repose['aor_deg']:.1f}°"
@@ -200,7 +211,7 @@ def plot_side_views(path, snapshots, geometry: dict, *, title=""):
     from matplotlib.lines import Line2D
 
     handles = [Line2D([], [], color="r", lw=2, label="shear angle SA (failure surface)"),
-               Line2D([], [], color="orange", lw=2, label="angle of repose AoR (lower heap)")]
+               Line2D([], [], color="orange", lw=2, label="angle of repose AoR (fitted flanks; dashed: to the floor)")]
     axes.flat[0].legend(handles=handles, loc="lower left", fontsize=8)  # the lower box is empty at first
     depth = plt.cm.ScalarMappable(cmap="viridis", norm=plt.Normalize(0.0, 1.0))
     bar = fig.colorbar(depth, ax=list(axes.flat[:n]), shrink=0.8, pad=0.02)

@@ -367,8 +367,10 @@ def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=No
         device: Device for host inputs.
 
     Returns:
-        dict: ``aor_deg`` (mean of the flanks), ``left`` / ``right`` (angle_deg, r2, rms, n_points),
-        ``heap_height`` [m], ``peak_x`` [m], ``profile_x``, ``profile_h``.
+        dict: ``aor_deg`` (mean of the flanks), ``left`` / ``right`` (angle_deg, r2, rms, n_points, and
+        where fitted ``x_fit`` [m] / ``z_fit`` [m]: the fitted line at the outer and inner fitted bins),
+        ``heap_height`` [m] (of the highest bin outside the excluded stream window, so below the peak
+        a heap has under the slot), ``peak_x`` [m], ``profile_x``, ``profile_h``.
     """
     reg = as_region(region)
     x_min = reg.lower[0] if x_min is None else float(x_min)
@@ -411,7 +413,12 @@ def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=No
         if not math.isnan(slope):
             angle = math.degrees(math.atan(abs(slope)))
             angles.append(angle)
-            result[name] = dict(angle_deg=angle, r2=r2, rms=rms, n_points=int(sel.sum()))
+            # The fitted line over the fitted bins (x [m], absolute z [m]), to draw what was fitted.
+            xs, hs = x[sel], h[sel]
+            ends = np.array([xs.min(), xs.max()])
+            z_ends = floor_z + float(hs.mean()) + slope * (ends - float(xs.mean()))
+            result[name] = dict(angle_deg=angle, r2=r2, rms=rms, n_points=int(sel.sum()), x_fit=tuple(ends.tolist()),
+                                z_fit=tuple(z_ends.tolist()))
     result["aor_deg"] = float(np.mean(angles)) if angles else math.nan
     return result
 
