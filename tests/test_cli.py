@@ -105,6 +105,10 @@ def test_usd_has_every_particle(run_dir):
         assert len(pts.GetPointsAttr().Get(c)) == n
     assert len(pts.GetWidthsAttr().Get()) == n
     assert stage.GetPrimAtPath("/World/Walls/gate").IsValid()
+    # Frames carry simulator time; the gate-opening time (metrics.csv's zero) is in the layer's data.
+    t_open = stage.GetRootLayer().customLayerData["warp_dem:gate_open_time"]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert t_open == pytest.approx(summary["gate_open_time_s"])
 
 
 def test_vtk_series_written(run_dir):
@@ -231,7 +235,9 @@ def test_resume_continues_the_run_exactly(tmp_path, monkeypatch):
     assert resumed["time"][-1] == pytest.approx(0.2, abs=1e-3)
     n = len(first["time"])
     assert np.array_equal(resumed["mass_upper"][:n], first["mass_upper"])
-    assert json.loads((split / "summary.json").read_text())["resumed"] is True
+    resumed_summary = json.loads((split / "summary.json").read_text())
+    assert resumed_summary["resumed"] is True
+    assert resumed_summary["wall_time_total_s"] > resumed_summary["wall_time_s"] > 0  # the first run's counted too
     assert (split / "drawdown_resume.usd").is_file()
     assert snapshot_times(split) == pytest.approx([0.05, 0.1, 0.15], abs=1e-3)
     # Resuming to a time already simulated is refused; a second resume keeps the first one's frames.

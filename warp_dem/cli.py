@@ -402,6 +402,9 @@ def run_drawdown(args) -> int:
         dd.step(1)
         dd.open_gate()
     t_open = dd.gate_open_time
+    for w in writers:  # frames carry simulator time; metrics.csv counts from gate opening
+        if hasattr(w, "metadata"):
+            w.metadata["warp_dem:gate_open_time"] = t_open
 
     slot_edges = (-config.slot_width / 2, config.slot_width / 2)
     radii = dd.model.radius_host
@@ -414,6 +417,7 @@ def run_drawdown(args) -> int:
             and not any(abs(t - s) < 0.5 * dt for s in taken)}
     pending = sorted(set(cli_state.get("pending", [])) | late)
     snapshots = []
+    wall_before = float(cli_state.get("wall_time_s", 0.0))  # the earlier runs', at the checkpoint resumed from
 
     def add_snapshot(label, t, pos, vel):
         snap = dict(label=label, time=t, positions=pos, velocities=vel, radii=radii)
@@ -433,7 +437,8 @@ def run_drawdown(args) -> int:
         return {"args": _saved_args(args), "drawdown": dd.state(),
                 "geometry": {k: getattr(config, k) for k in GEOMETRY_FIELDS},
                 "cli": {"rec_every": rec_every, "bins": bins, "pending": pending,
-                        "snapshots": [(s["label"], s["time"]) for s in snapshots]}}
+                        "snapshots": [(s["label"], s["time"]) for s in snapshots],
+                        "wall_time_s": wall_before + time.perf_counter() - t_start}}
 
     def ckpt_extra(_sim=None):
         extra = {}
@@ -524,6 +529,8 @@ def run_drawdown(args) -> int:
         plots.plot_side_views(out / "side_views.png", snapshots, side_view_geometry(config, dd.upper_height),
                               title=title)
         summary["wall_time_s"] = time.perf_counter() - t_start
+        # This run's wall time plus its earlier runs' up to the checkpoint it resumed from.
+        summary["wall_time_total_s"] = wall_before + summary["wall_time_s"]
         results.write_summary(out / "summary.json", summary)
         _log(f"mass loss {summary['mass_loss'] * 100:.1f}%, SA {_fmt(summary['shear_angle_deg'])} deg, "
              f"AoR {_fmt(summary['angle_of_repose_deg'])} deg, flow time {_fmt(summary['flow_time_s'], 2)} s, "

@@ -10,8 +10,10 @@ Layout of the stage (Z up, metres)::
                                ``xformOp:translate`` time-sampled from the wall offsets (the gate)
 
 Time code k is frame k; ``timeCodesPerSecond`` is set from the frame interval so that players show
-simulated time, and the exact simulated time of each frame is the ``warp_dem:time`` sample. The file
-is written in the binary crate format (``usdc``) whatever its extension. ``pxr`` is imported lazily.
+simulated time, and the exact simulated time of each frame is the ``warp_dem:time`` sample (simulator
+time; ``warp-dem drawdown`` also stores ``warp_dem:gate_open_time`` [s] in the layer's customLayerData, the
+zero of its ``metrics.csv`` times). The file is written in the binary crate format (``usdc``) whatever its
+extension. ``pxr`` is imported lazily.
 """
 
 import math
@@ -80,6 +82,8 @@ class UsdWriter(FrameSource):
         self._times = []
         self._codes = []
         self._frame_interval = frame_interval
+        #: Scalars stored in the layer's customLayerData on save (e.g. ``"warp_dem:gate_open_time"`` [s]).
+        self.metadata = {}
         layer = Sdf.Layer.CreateNew(self.path, args={"format": "usdc"})
         self.stage = Usd.Stage.Open(layer)
         UsdGeom.SetStageUpAxis(self.stage, UsdGeom.Tokens.z)
@@ -182,7 +186,8 @@ class UsdWriter(FrameSource):
             self.stage.SetFramesPerSecond(1.0 / interval)
         from pxr import Vt
 
-        self.stage.GetRootLayer().customLayerData = {"warp_dem:frame_times": Vt.DoubleArray(list(self._times))}
+        self.stage.GetRootLayer().customLayerData = {"warp_dem:frame_times": Vt.DoubleArray(list(self._times)),
+                                                     **{k: float(v) for k, v in self.metadata.items()}}
         self.stage.GetRootLayer().Save()
         return self.path
 
