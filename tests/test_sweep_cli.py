@@ -90,7 +90,12 @@ def test_sweep_command_writes_one_row_per_case_and_the_figure(tmp_path, capsys, 
 
 @pytest.mark.parametrize("argv, message", [
     (["--set", "nonsense=1"], "override 'nonsense' is neither a DrawdownConfig field nor a runner option"),
-    (["--preset", "paper,huge"], "1 of 2 cases cannot run: elb seed=0 huge: preset='huge'"),
+    (["--preset", "paper,huge"], "1 of 2 cases cannot run: preset='huge' is out of range; valid: one of paper, "
+                                 "quick (elb seed=0 huge)"),
+    # One error refusing several cases is given once, with the cases it refuses counted.
+    (["--surface-tension", "0,1,2", "--set", "settle_law=wet"],
+     "3 of 3 cases cannot run: settle_law='wet' is out of range; valid: 'run' or 'hertz' (elb surface_tension=0 "
+     "seed=0 quick settle_law=wet and 2 more)"),
     (["--set", "precision=float16"], "precision='float16' is out of range"),
 ])
 def test_cases_the_runner_cannot_build_are_refused_before_any_runs(argv, message, tmp_path, capsys):

@@ -1205,15 +1205,20 @@ def check_cases(runner, cases: Sequence[Case]):
     check = getattr(runner, "check_case", None)
     if check is None:
         return
-    bad = []
+    bad = {}  # error text -> labels of the cases it refuses (one error usually refuses many cases)
     for case in cases:
         try:
             check(case)
         except (ValueError, TypeError) as exc:
-            bad.append(f"{case.label()}: {exc}")
+            bad.setdefault(str(exc), []).append(case.label())
     if bad:
-        more = f"; and {len(bad) - 3} more" if len(bad) > 3 else ""
-        raise ValueError(f"{len(bad)} of {len(cases)} cases cannot run: " + "; ".join(bad[:3]) + more)
+        count = sum(len(labels) for labels in bad.values())
+        parts = []
+        for error, labels in list(bad.items())[:3]:
+            which = labels[0] if len(labels) == 1 else f"{labels[0]} and {len(labels) - 1} more"
+            parts.append(f"{error} ({which})")
+        more = f"; and {len(bad) - 3} other errors" if len(bad) > 3 else ""
+        raise ValueError(f"{count} of {len(cases)} cases cannot run: " + "; ".join(parts) + more)
 
 
 def sweep_main(args) -> int:
