@@ -606,9 +606,11 @@ AR)
   [ -f "$OUT/sweep/summary.csv" ] && wc -l "$OUT/sweep/summary.csv"
   ;;
 AS)
-  # Not run yet (session 13 had no device time left): AR at the 2 s a case (--end-time 2.0: the paper
-  # preset's own is 3 s), with the runner's reports in the log (a line at most every 30 s), then the same
-  # with --fast-math into another folder (its packing and kernels cached by then). AS_VARIANTS=default: only the first.
+  # AR at the 2 s a case (--end-time 2.0: the paper preset's own is 3 s), with the runner's reports in the
+  # log (a line at most every 30 s), then the same with --fast-math into another folder (its packing and kernels
+  # cached by then). AS_VARIANTS=default: only the first; "default hertz": the default, then --settle-law hertz.
+  # Session 15 (f79d071) ran it: both stalled in the 27 identical host insertions, since made once. A step's
+  # limit is AS_LIMIT (default 280 s); a whole 27-world sweep may take 300-500 s on an H100.
   for v in ${AS_VARIANTS:-default fast}; do
     F=""; [ $v = fast ] && F="--fast-math"; [ $v = hertz ] && F="--settle-law hertz"  # AS_VARIANTS="default hertz"
     t0=$(date +%s)
