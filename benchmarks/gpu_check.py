@@ -71,6 +71,34 @@ def fast_math_check(law, long=None, v_exact=None) -> bool:
     return ok
 
 
+def reorder_check(law_name, n=3000, steps=600, dt=1e-6) -> bool:
+    """The periodic re-sort on the GPU: gathered in place, so captured graphs must stay valid; a re-sorting run
+    with graphs bitwise the same without them, and a re-sort followed by its inverse bitwise a run without."""
+    def sim_of(**options):
+        return wd.Simulator(settling_box(n, "cuda:0", seed=1), LAWS[law_name](), dt=dt, check_interval=50, **options)
+
+    runs = []
+    for graphs in (True, False):
+        sim = sim_of(use_graphs=graphs, reorder_interval=100)
+        sim.step(steps)
+        runs.append((sim.positions(), sim.velocities(), sim.particle_index.copy()))
+    graphs_ok = all(bitwise(a, b) for a, b in zip(*runs)) and not np.array_equal(runs[0][2], np.arange(n))
+    plain, there_and_back = sim_of(), sim_of()
+    for sim in (plain, there_and_back):
+        sim.step(steps // 2)
+    perm = np.random.default_rng(5).permutation(n)
+    there_and_back.reorder(perm)
+    there_and_back.reorder(np.argsort(there_and_back.particle_index))
+    plain._rebuild()  # the re-sort ends in a rebuild: the same lists on both sides
+    for sim in (plain, there_and_back):
+        sim.step(steps - steps // 2)
+    inverse_ok = bitwise(plain.positions(), there_and_back.positions()) and bitwise(plain.velocities(),
+                                                                                    there_and_back.velocities())
+    print(f"{law_name:6s} re-sort every 100 steps: graphs == plain bitwise: {graphs_ok}; a re-sort and its inverse "
+          f"== no re-sort bitwise: {inverse_ok}", flush=True)
+    return graphs_ok and inverse_ok
+
+
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--out", default=None)
@@ -78,6 +106,7 @@ def main(argv=None):
     p.add_argument("--laws", default="hertz,sjkr,elb", help="comma-separated laws to check (default all three)")
     p.add_argument("--fast-math-only", action="store_true",
                    help="only the fast_math checks (the force modes and step boundaries bitwise among themselves)")
+    p.add_argument("--reorder-only", action="store_true", help="only the periodic re-sort's checks")
     args = p.parse_args(argv)
     wp.config.quiet = True
     wp.init()
@@ -92,6 +121,9 @@ def main(argv=None):
             print(f"{law:6s} cpu vs gpu: max|dv|/max|v| {dv:.2e}; KE cpu {ke:.4e} gpu {float(ref['ke']):.4e}; "
                   f"rebuilds cpu {rb} gpu {int(ref['rebuilds'])}; {err}")
             ok &= dv < 1e-2
+            continue
+        if args.reorder_only:
+            ok &= reorder_check(law)
             continue
         if args.fast_math_only:
             fused = fused_against_separate(law, "contact", fast_math=True)
@@ -121,6 +153,7 @@ def main(argv=None):
                   f"over {rr} rebuilds: {equal} "
                   f"(max |dv| {np.abs(vc - vr).max():.2e} m/s)", flush=True)
         modes &= fast_math_check(law, long, vr)
+        modes &= reorder_check(law)
         for mode, fast in (("particle", False), ("contact", False), ("pair", False), ("contact", True)):
             fused = fused_against_separate(law, mode, fast_math=fast)
             modes &= fused
