@@ -106,10 +106,15 @@ def _host(arr) -> np.ndarray:
     return arr.numpy() if isinstance(arr, wp.array) else np.asarray(arr)
 
 
+def _per_particle(name, a, n) -> bool:
+    """Whether stored array ``name`` holds one entry per particle (not an unused term's placeholder)."""
+    return name in _PARTICLE_ORDERED and a.shape[:1] == (n,)
+
+
 def _particle_host(sim, name, arr) -> np.ndarray:
     """Host copy of a device array, in the model's particle order if it is one of the per-particle ones."""
     a = _host(arr)
-    return sim.to_model_order(a) if name in _PARTICLE_ORDERED and a.shape[:1] == (sim.model.particle_count,) else a
+    return sim.to_model_order(a) if _per_particle(name, a, sim.model.particle_count) else a
 
 
 def _checksum(arrays: dict) -> str:
@@ -357,8 +362,7 @@ def _apply(sim, header, arrays):
             raise CheckpointError(f"checkpoint's sim/particle_index does not fit this model: {exc}") from None
     for name in _SIM_DEVICE:
         saved = arrays["sim/" + name]
-        ordered = name in _PARTICLE_ORDERED and saved.shape[:1] == (n,)
-        _assign(getattr(sim, name), saved[target] if ordered else saved, "sim/" + name)
+        _assign(getattr(sim, name), saved[target] if _per_particle(name, saved, n) else saved, "sim/" + name)
     for name, dst in sim.state_arrays().items():
         key = "state/" + name
         if key not in arrays:

@@ -1,4 +1,6 @@
-"""Exceptions raised by warp_dem."""
+"""Exceptions raised by warp_dem, and the checks that raise ValueError for bad input."""
+
+import numbers
 
 
 class SimulationUnstable(RuntimeError):
@@ -39,3 +41,14 @@ def require(condition, name, value, valid):
     """Raise ``ValueError`` naming ``name``, its ``value`` and the ``valid`` range unless ``condition``."""
     if not condition:
         raise ValueError(f"{name}={value!r} is out of range; valid: {valid}")
+
+
+def is_real(value) -> bool:
+    """A real number (Python's or NumPy's, integers included), not a bool nor a string."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def is_whole(value) -> bool:
+    """An integer (Python's or NumPy's), or a float with an integral value (``2e3`` from a grid); not a bool."""
+    return not isinstance(value, bool) and (isinstance(value, numbers.Integral)
+                                            or (isinstance(value, float) and value.is_integer()))

@@ -8,16 +8,11 @@ recompiles.
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import require
-
-
-def _real(value) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+from .errors import is_real, require
 
 
 def _require_flag(law, name):
@@ -41,7 +36,7 @@ class SJKR:
     area: str = "intersection"
 
     def __post_init__(self):
-        require(_real(self.energy_density) and 0.0 <= self.energy_density < math.inf, "energy_density",
+        require(is_real(self.energy_density) and 0.0 <= self.energy_density < math.inf, "energy_density",
                 self.energy_density, "[0, inf) J/m^3")
         require(self.area in ("intersection", "paper"), "area", self.area, "'intersection' or 'paper'")
 
@@ -72,17 +67,17 @@ class EasoBridge:
     rupture_cap: float | None = 1.1
 
     def __post_init__(self):
-        require(_real(self.surface_tension) and 0.0 <= self.surface_tension < math.inf, "surface_tension",
+        require(is_real(self.surface_tension) and 0.0 <= self.surface_tension < math.inf, "surface_tension",
                 self.surface_tension, "[0, inf) N/m")
-        require(_real(self.contact_angle) and 0.0 <= self.contact_angle <= math.pi / 2, "contact_angle",
+        require(is_real(self.contact_angle) and 0.0 <= self.contact_angle <= math.pi / 2, "contact_angle",
                 self.contact_angle, "[0, pi/2] rad")
-        require(_real(self.liquid_fraction) and 1e-9 <= self.liquid_fraction <= 1.0, "liquid_fraction",
+        require(is_real(self.liquid_fraction) and 1e-9 <= self.liquid_fraction <= 1.0, "liquid_fraction",
                 self.liquid_fraction, "[1e-9, 1]")
         _require_flag(self, "viscous")
-        require(_real(self.viscosity) and 0.0 <= self.viscosity < math.inf, "viscosity", self.viscosity,
+        require(is_real(self.viscosity) and 0.0 <= self.viscosity < math.inf, "viscosity", self.viscosity,
                 "[0, inf) Pa s")
         if self.rupture_cap is not None:
-            require(_real(self.rupture_cap) and 1.0 < self.rupture_cap < math.inf, "rupture_cap", self.rupture_cap,
+            require(is_real(self.rupture_cap) and 1.0 < self.rupture_cap < math.inf, "rupture_cap", self.rupture_cap,
                     "> 1 (or None)")
 
     @property

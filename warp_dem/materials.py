@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass
 
-from .errors import require
+from .errors import is_real, require
 
 
 @dataclass(frozen=True)
@@ -39,7 +38,7 @@ class Material:
                      "liquid_fraction", "contact_angle"):
             value = getattr(self, name)
             require(value is None and name in ("liquid_fraction", "contact_angle")
-                    or isinstance(value, numbers.Real) and not isinstance(value, bool), name, value,
+                    or is_real(value), name, value,
                     "a real number" + (" or None" if name in ("liquid_fraction", "contact_angle") else ""))
         require(math.isfinite(self.density) and self.density > 0, "density", self.density, "> 0 kg/m^3")
         require(self.young_modulus > 0 and not math.isnan(self.young_modulus), "young_modulus",

@@ -20,7 +20,7 @@ import warp as wp
 from . import checkpoint as _checkpoint
 from . import timestep as _timestep
 from .contacts import ContactBuffers
-from .errors import CapacityError, SimulationUnstable, require
+from .errors import CapacityError, SimulationUnstable, is_real, require
 from .health import (
     DEFAULT_ENERGY_FACTOR,
     DEFAULT_INITIAL_OVERLAP_LIMIT,
@@ -102,7 +102,7 @@ class Sampler:
 
     def __init__(self, callback, every):
         require(callable(callback), "callback", callback, "a callable (device launches only)")
-        require(_is_real(every) and every >= 1 and every == int(every), "every", every, "an integer >= 1 step")
+        require(is_real(every) and every >= 1 and every == int(every), "every", every, "an integer >= 1 step")
         self.callback = callback
         self.every = int(every)
 
@@ -233,7 +233,7 @@ class Simulator:
                  time_step_check="refuse", impact_speed=None):
         require(isinstance(model, Model), "model", type(model).__name__, "a warp_dem.Model")
         require(isinstance(law, ContactLaw), "law", type(law).__name__, "a warp_dem.ContactLaw")
-        require(_is_real(dt) and math.isfinite(dt) and dt > 0, "dt", dt, "a finite number > 0 s")
+        require(is_real(dt) and math.isfinite(dt) and dt > 0, "dt", dt, "a finite number > 0 s")
         try:
             g = np.asarray(gravity, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError):
@@ -244,24 +244,24 @@ class Simulator:
         require(_is_int(wall_slots) and wall_slots >= 1, "wall_slots", wall_slots, "an integer >= 1")
         require(pair_capacity is None or (_is_int(pair_capacity) and pair_capacity >= 1), "pair_capacity",
                 pair_capacity, "None or an integer >= 1")
-        require(skin is None or (_is_real(skin) and math.isfinite(skin) and skin > 0), "skin", skin, "None or > 0 m")
+        require(skin is None or (is_real(skin) and math.isfinite(skin) and skin > 0), "skin", skin, "None or > 0 m")
         require(health_interval is None or (_is_int(health_interval) and health_interval >= 0), "health_interval",
                 health_interval, "None or an integer >= 0 steps (0 disables)")
-        require(_is_real(overlap_limit) and overlap_limit > 0, "overlap_limit", overlap_limit,
+        require(is_real(overlap_limit) and overlap_limit > 0, "overlap_limit", overlap_limit,
                 "> 0 (ratio of the smaller radius)")
-        require(energy_factor is None or (_is_real(energy_factor) and energy_factor > 0), "energy_factor",
+        require(energy_factor is None or (is_real(energy_factor) and energy_factor > 0), "energy_factor",
                 energy_factor, "None or > 0")
-        require(initial_overlap_limit is None or (_is_real(initial_overlap_limit) and initial_overlap_limit >= 0),
+        require(initial_overlap_limit is None or (is_real(initial_overlap_limit) and initial_overlap_limit >= 0),
                 "initial_overlap_limit", initial_overlap_limit, "None or >= 0 (ratio of the smaller radius)")
         require(time_step_check in ("refuse", "warn", "off"), "time_step_check", time_step_check,
                 "'refuse', 'warn' or 'off'")
-        require(impact_speed is None or (_is_real(impact_speed) and math.isfinite(impact_speed) and impact_speed > 0),
+        require(impact_speed is None or (is_real(impact_speed) and math.isfinite(impact_speed) and impact_speed > 0),
                 "impact_speed", impact_speed, "None or a finite number > 0 m/s")
         require(_is_int(reorder_interval) and reorder_interval >= 0 and reorder_interval % check_interval == 0,
                 "reorder_interval", reorder_interval,
                 f"0 (never) or a multiple of check_interval={check_interval} steps (re-sorts fall on interval ends, "
                 "so monitors and frame writers keep their spacing)")
-        require(reorder_cell_size is None or (_is_real(reorder_cell_size) and math.isfinite(reorder_cell_size)
+        require(reorder_cell_size is None or (is_real(reorder_cell_size) and math.isfinite(reorder_cell_size)
                                               and reorder_cell_size > 0), "reorder_cell_size", reorder_cell_size,
                 "None or a finite number > 0 m")
         bounds = _check_bounds(bounds)
@@ -645,7 +645,7 @@ class Simulator:
                 stays failed (its device state is that at the end of the failed interval, and
                 ``step_count`` counts that interval), so further steps raise again.
         """
-        require(_is_real(steps) and math.isfinite(steps) and steps >= 0 and steps == int(steps), "steps", steps,
+        require(is_real(steps) and math.isfinite(steps) and steps >= 0 and steps == int(steps), "steps", steps,
                 "an integer >= 0")
         remaining = int(steps)
         while remaining > 0:
@@ -930,12 +930,17 @@ class Simulator:
         self.model.device_order = None if identity else self.particle_index.copy()
         self._rebuild()
 
+    def _in_model_order(self, values) -> np.ndarray:
+        """``values`` (per-particle device data, first axis N) in the model's particle order: while that is the
+        device's, ``numpy()`` itself, on the CPU a view of device memory that the next step overwrites."""
+        a = values.numpy() if isinstance(values, wp.array) else np.asarray(values)
+        return a if self._device_index is None else a[self._device_index]
+
     def to_model_order(self, values) -> np.ndarray:
         """Host copy of per-particle device data (``values[k]`` for device index k, first axis N) in the
         model's particle order."""
-        a = values.numpy() if isinstance(values, wp.array) else values
-        # np.array copies: numpy() of a CPU array is a view that the next step overwrites.
-        return np.array(a) if self._device_index is None else np.asarray(a)[self._device_index]
+        a = self._in_model_order(values)
+        return a.copy() if self._device_index is None else a  # the gather copies already
 
     def model_index(self, device_index) -> int:
         """The model's index of the particle at device index ``device_index`` (diagnostics), 0 <= it < N."""
@@ -947,23 +952,23 @@ class Simulator:
     # ------------------------------------------------------------------ host access
     def positions(self) -> np.ndarray:
         """Particle centres [m], shape [N, 3] (the model's particle order)."""
-        return self.to_model_order(self.x).astype(np.float64)
+        return self._in_model_order(self.x).astype(np.float64)  # astype copies
 
     def velocities(self) -> np.ndarray:
         """Particle velocities [m/s], shape [N, 3]."""
-        return self.to_model_order(self.v).astype(np.float64)
+        return self._in_model_order(self.v).astype(np.float64)
 
     def angular_velocities(self) -> np.ndarray:
         """Particle angular velocities [rad/s], shape [N, 3]."""
-        return self.to_model_order(self.w).astype(np.float64)
+        return self._in_model_order(self.w).astype(np.float64)
 
     def forces(self) -> np.ndarray:
         """Contact forces on each particle at the current time [N], shape [N, 3] (gravity excluded)."""
-        return self.to_model_order(self.force).astype(np.float64)
+        return self._in_model_order(self.force).astype(np.float64)
 
     def torques(self) -> np.ndarray:
         """Contact torques on each particle [N m], shape [N, 3]."""
-        return self.to_model_order(self.torque).astype(np.float64)
+        return self._in_model_order(self.torque).astype(np.float64)
 
     def set_wall_velocity(self, wall, velocity):
         """Set the translation velocity [m/s] of wall index ``wall``."""
@@ -1060,10 +1065,6 @@ class Simulator:
         w = self.angular_velocities()
         inertia = 0.4 * m * self.model.radius_host**2
         return float(0.5 * np.sum(m * np.sum(v * v, 1)) + 0.5 * np.sum(inertia * np.sum(w * w, 1)))
-
-
-def _is_real(value) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
 
 
 def _is_int(value) -> bool:

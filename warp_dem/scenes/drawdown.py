@@ -30,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import numbers
 import pathlib
 import time as _time
 from dataclasses import dataclass, field
@@ -38,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..builder import ModelBuilder
-from ..errors import SimulationUnstable, require
+from ..errors import SimulationUnstable, is_whole, require
 from ..laws import SJKR, ContactLaw, EasoBridge
 from ..materials import Material
 from ..metrics import Region
@@ -199,15 +198,11 @@ class DrawdownConfig:
         require(self.gate_gap < self.diameter_min * self.coarse_graining / 2, "gate_gap", self.gate_gap,
                 "< the smallest radius (particles must not slip between gate and floor)")
         count = self.particle_count
-        whole = isinstance(count, numbers.Integral) or (isinstance(count, float) and count.is_integer())
-        require(count is None or (whole and not isinstance(count, bool) and count >= 1), "particle_count", count,
-                "an integer >= 1 or None")
+        require(count is None or (is_whole(count) and count >= 1), "particle_count", count, "an integer >= 1 or None")
         if count is not None:
             object.__setattr__(self, "particle_count", int(count))  # 2e3 from a --set grid is 2000
-        seed = self.seed
-        require(not isinstance(seed, bool) and (isinstance(seed, numbers.Integral) or (
-            isinstance(seed, float) and seed.is_integer())) and seed >= 0, "seed", seed, "an integer >= 0")
-        object.__setattr__(self, "seed", int(seed))
+        require(is_whole(self.seed) and self.seed >= 0, "seed", self.seed, "an integer >= 0")
+        object.__setattr__(self, "seed", int(self.seed))
         require(self.cohesion_scaling in ("stress", "bond"), "cohesion_scaling", self.cohesion_scaling,
                 "'stress' or 'bond'")
         require(self.settle_law in ("run", "hertz"), "settle_law", self.settle_law, "'run' or 'hertz'")
