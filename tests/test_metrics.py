@@ -1,6 +1,7 @@
 """Metrics on analytic packings, synthetic surfaces and random packings vs NumPy (CPU device)."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -359,3 +360,60 @@ def test_reported_peak_energy_is_never_below_a_recorded_one():
     assert out == {"peak_kinetic_energy_j": 1.33365018127, "final_kinetic_energy_j": 1.33365018127}
     assert run_energies(SimpleNamespace(peak_kinetic_energy=2.0), {"kinetic_energy": np.array([np.nan, 1.0])}) == {
         "peak_kinetic_energy_j": 2.0, "final_kinetic_energy_j": 1.0}
+
+
+@pytest.mark.parametrize("call, name", [
+    (lambda: M.mass_loss(1.0, 0.0), "mass0"),
+    (lambda: M.mass_loss(np.array([1.0]), -2.0), "mass0"),
+    (lambda: M.volumetric_loss(np.array([1.0]), 0.0), "volume0"),
+    (lambda: M.profile_volume([0.1], -0.01, 0.0, 0.1), "bin_width"),
+    (lambda: M.profile_volume([0.1], 0.01, 0.0, 0.0), "depth"),
+    (lambda: M.flow_time([0.0, 1.0, 2.0], [1.0, 1.0, 1.0], 1.0, t_open=5.0), "t_open"),
+    (lambda: M.flow_time([0.0, 1.0, 2.0], [1.0, 1.0, 1.0], 1.0, window=0.0), "window"),
+    (lambda: M.flow_time([0.0, 1.0, 2.0], [1.0, 1.0, 1.0], 1.0, tol=-1e-3), "tol"),
+    (lambda: M.flow_time([0.0, 2.0, 1.0], [1.0, 1.0, 1.0], 1.0), "times"),
+    (lambda: M.shear_angle(np.arange(4.0), np.ones(4), (1.2, 1.8), 0.0, level=1.5), "level"),
+    (lambda: M.shear_angle(np.arange(4.0), np.ones(4), (1.2, 1.8), 0.0, level=0.0), "level"),
+    (lambda: M.angle_of_repose(np.zeros((1, 3)), [0.001], ((-1, -1, -1), (1, 1, 1)), low=0.9, high=0.1), "low, high"),
+    (lambda: M.n_peak([0.0, 1.0, 0.0], sigma=-1.0), "sigma"),
+    (lambda: M.n_peak([0.0, 1.0, 0.0], sigma=math.nan), "sigma"),
+    (lambda: M.binned_top_heights(np.zeros((1, 3)), [0.001], None, 0.0, 1.0, 2.7), "bins"),
+    (lambda: M.Region("abc", (1.0, 1.0, 1.0)), "lower"),
+    (lambda: M.regions.as_region((0.0, 0.0, 0.0)), "region"),
+])
+def test_metrics_reject_bad_input_by_name(call, name):
+    # Each of these used to divide by zero, index an empty array, pick bin 0 as the answer, or raise a NumPy
+    # error naming nothing.
+    with pytest.raises(ValueError, match=f"^{re.escape(name)}="):
+        call()
+
+
+def test_contact_histogram_and_recorder_profile_reject_bad_input_by_name():
+    sim = make_sim([[0.0, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="^max_k="):
+        M.contact_number_histogram(sim, max_k=2.5)
+    for profile in (dict(x_min=0.0, x_max=0.1, bins=8, region="nowhere"), dict(x_min=0.0, bins=8),
+                    dict(x_min=0.0, x_max=0.1, bins=8, regoin="system"), dict(x_min=0.0, x_max=0.1, bins=1.5)):
+        with pytest.raises(ValueError, match="^profile="):
+            M.Recorder(sim, every=5, profile=profile)
+
+
+def test_derive_series_takes_the_bin_width_from_the_profile_and_marks_an_empty_upper_box_undefined():
+    from warp_dem.io.results import derive_series
+
+    px = M.bin_centres(0.0, 0.45, 9)
+    t = np.array([0.0, 0.1, 0.2])
+    raw = {"time": t, "profile": np.full((3, 9), 0.2), "profile_x": px,
+           "mass_upper": np.array([3.0, 2.0, 1.0]), "mass_lower": np.zeros(3)}
+    for key in ("count_upper", "count_lower", "n_ca_system", "n_ca_upper", "n_ca_lower", "contact_force_system",
+                "contact_force_upper", "contact_force_lower", "bridge_number_system", "bridge_number_upper",
+                "bridge_number_lower", "kinetic_energy_system", "kinetic_energy_upper", "kinetic_energy_lower"):
+        raw[key] = np.zeros(3)
+    s = derive_series(raw, depth=0.1, slot_edges=(0.17, 0.28))
+    assert s["V0"] == pytest.approx(0.45 * 0.2 * 0.1, rel=1e-12)
+    np.testing.assert_allclose(s["mass_loss"], [0.0, 1 / 3, 2 / 3], rtol=1e-12)
+    with pytest.raises(ValueError, match="^profile_x="):
+        derive_series({**raw, "profile": raw["profile"][:, :1], "profile_x": px[:1]}, depth=0.1, slot_edges=(0, 1))
+    empty = derive_series({**raw, "mass_upper": np.zeros(3), "profile": np.full((3, 9), np.nan)}, depth=0.1,
+                          slot_edges=(0.17, 0.28))
+    assert np.isnan(empty["mass_loss"]).all() and np.isnan(empty["volume_loss"]).all()

@@ -14,6 +14,7 @@ import pathlib
 import numpy as np
 
 from .. import metrics
+from ..errors import require
 
 #: Column order of ``metrics.csv`` (name -> meaning, SI units).
 CSV_COLUMNS = {
@@ -85,7 +86,8 @@ def derive_series(raw: dict, *, depth, slot_edges, t_open=0.0, floor_z=0.0) -> d
     t = t_all[keep] - t_open
     prof = np.asarray(raw["profile"])[keep]
     px = np.asarray(raw["profile_x"])
-    bin_width = float(px[1] - px[0]) if len(px) > 1 else 1.0
+    require(len(px) >= 2, "profile_x", f"{len(px)} bins", ">= 2 bins (their spacing is the bin width)")
+    bin_width = float(px[1] - px[0])
     m_up = np.asarray(raw["mass_upper"])[keep]
     m0 = float(m_up[0])
     vol = np.array([metrics.profile_volume(h, bin_width, floor_z, depth) for h in prof])
@@ -94,8 +96,9 @@ def derive_series(raw: dict, *, depth, slot_edges, t_open=0.0, floor_z=0.0) -> d
     filled = np.where(np.isnan(prof), floor_z, np.maximum(prof, floor_z))
     h_slot = filled[:, strip].mean(axis=1) - floor_z
     h0 = float(h_slot[0])
-    ml = metrics.mass_loss(m_up, m0)
-    vl = metrics.volumetric_loss(vol, v0)
+    # Undefined (NaN) when the upper box held nothing at gate opening.
+    ml = metrics.mass_loss(m_up, m0) if m0 > 0 else np.full(len(t), np.nan)
+    vl = metrics.volumetric_loss(vol, v0) if v0 > 0 else np.full(len(t), np.nan)
     out = {
         "time": t,
         "mass_loss": ml,
@@ -251,6 +254,8 @@ def jsonable(obj):
         return finite_or_none(obj)
     if isinstance(obj, np.integer):
         return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
     if isinstance(obj, (str, int, bool)) or obj is None:
         return obj
     return repr(obj)

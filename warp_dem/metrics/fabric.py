@@ -16,7 +16,7 @@ import math
 import numpy as np
 import warp as wp
 
-from ..errors import require
+from ..errors import is_real, is_whole, require
 from ..model import vec3_type
 from .regions import Q_COUNT, Q_TOUCH, as_region, reduce_blocks, region_stats, world_range
 
@@ -180,7 +180,7 @@ def contact_number_histogram(sim, region=None, max_k=20, *, world=None) -> np.nd
 
     ``world``: only the particles of this world (batched models); None: every particle.
     """
-    require(int(max_k) >= 1, "max_k", max_k, ">= 1")
+    require(is_whole(max_k) and int(max_k) >= 1, "max_k", max_k, "a whole number >= 1")
     reg = as_region(region)
     scalar, vec3 = sim.model.scalar, sim.model.vec3
     hist = wp.zeros(int(max_k) + 1, dtype=wp.int32, device=sim.device)
@@ -225,6 +225,7 @@ def n_peak(distribution, sigma=N_PEAK_SIGMA) -> float:
     """
     from scipy.ndimage import gaussian_filter1d
 
+    require(is_real(sigma) and math.isfinite(sigma) and sigma >= 0, "sigma", sigma, ">= 0 contacts (0: no smoothing)")
     d = np.asarray(distribution, dtype=np.float64).reshape(-1)
     if d.size == 0 or not np.any(d > 0):
         return math.nan

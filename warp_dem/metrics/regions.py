@@ -34,6 +34,13 @@ Q_SIZE = 7
 _BIG = 1.0e30  # "unbounded" box extent [m] (representable in float32)
 
 
+def _corner(value, name) -> tuple:
+    try:
+        return tuple(float(v) for v in np.asarray(value, dtype=np.float64).reshape(-1))
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}={value!r} is out of range; valid: a 3-vector [m]") from None
+
+
 @dataclass(frozen=True)
 class Region:
     """Axis-aligned box; a particle belongs to it by its centre (``lower <= x < upper``).
@@ -47,8 +54,7 @@ class Region:
     upper: tuple
 
     def __post_init__(self):
-        lo = tuple(float(v) for v in np.asarray(self.lower, dtype=np.float64).reshape(-1))
-        hi = tuple(float(v) for v in np.asarray(self.upper, dtype=np.float64).reshape(-1))
+        lo, hi = _corner(self.lower, "lower"), _corner(self.upper, "upper")
         require(len(lo) == 3 and all(math.isfinite(v) for v in lo), "lower", self.lower,
                 "a 3-vector [m]")
         require(len(hi) == 3 and all(b > a for a, b in zip(lo, hi)), "upper", self.upper,
@@ -83,6 +89,8 @@ def as_region(region) -> Region:
         return Region.everything()
     if isinstance(region, Region):
         return region
+    require(isinstance(region, (tuple, list, np.ndarray)) and len(region) == 2, "region", region,
+            "None, a Region, or a (lower, upper) pair of 3-vectors [m]")
     lower, upper = region
     return Region(lower, upper)
 

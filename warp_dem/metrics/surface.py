@@ -12,7 +12,7 @@ import math
 import numpy as np
 import warp as wp
 
-from ..errors import require
+from ..errors import is_real, is_whole, require
 from ..model import vec3_type
 from .regions import as_region, world_range
 
@@ -143,7 +143,7 @@ def binned_top_heights(positions, radii, region, x_min, x_max, bins, *, device=N
     Returns:
         float64 heights [m], shape [bins]; NaN in empty bins.
     """
-    require(int(bins) >= 1, "bins", bins, ">= 1")
+    require(is_whole(bins) and int(bins) >= 1, "bins", bins, "a whole number >= 1")
     require(float(x_max) > float(x_min), "x_max", x_max, f"> x_min={x_min}")
     pos, rad, dev = _device_arrays(positions, radii, device)
     heights = wp.zeros((1, int(bins)), dtype=rad.dtype, device=dev)
@@ -207,18 +207,26 @@ def deformation_index(profile_h, H0, strip, *, profile_x=None, floor_z=0.0) -> f
 
 
 def profile_volume(profile_h, bin_width, floor_z, depth) -> float:
-    """Volume under the surface profile: sum((h - floor) * bin_width) * depth [m^3] (NaN bins = floor)."""
+    """Volume under the surface profile: sum((h - floor) * bin_width) * depth [m^3] (NaN bins = floor).
+
+    ``bin_width`` [m] and ``depth`` [m] (the box's extent across the profile) are > 0.
+    """
+    require(is_real(bin_width) and float(bin_width) > 0, "bin_width", bin_width, "> 0 m")
+    require(is_real(depth) and float(depth) > 0, "depth", depth, "> 0 m")
     h = _filled(profile_h, floor_z)
     return float(np.sum(h - float(floor_z)) * float(bin_width) * float(depth))
 
 
 def mass_loss(mass, mass0):
-    """Mass loss 1 - m(t)/m(0) [-] (float or array)."""
+    """Mass loss 1 - m(t)/m(0) [-] (float or array); ``mass0`` [kg] > 0."""
+    require(is_real(mass0) and float(mass0) > 0, "mass0", mass0, "> 0 kg (the upper box's mass at gate opening)")
     return 1.0 - np.asarray(mass, dtype=np.float64) / float(mass0) if np.ndim(mass) else 1.0 - float(mass) / mass0
 
 
 def volumetric_loss(volume, volume0):
-    """Volumetric loss 1 - V(t)/V_0 [-] (float or array)."""
+    """Volumetric loss 1 - V(t)/V_0 [-] (float or array); ``volume0`` [m^3] > 0."""
+    require(is_real(volume0) and float(volume0) > 0, "volume0", volume0,
+            "> 0 m^3 (the upper box's volume at gate opening)")
     return (1.0 - np.asarray(volume, dtype=np.float64) / float(volume0) if np.ndim(volume)
             else 1.0 - float(volume) / volume0)
 
@@ -309,6 +317,7 @@ def shear_angle(profile_x, profile_h, slot_edges, floor_z, *, level=SA_LEVEL, fi
     h = _filled(profile_h, floor_z)
     x_l, x_r = float(slot_edges[0]), float(slot_edges[1])
     require(x_r > x_l, "slot_edges", slot_edges, "(x_left, x_right) with x_right > x_left")
+    require(is_real(level) and 0 < float(level) <= 1, "level", level, "0 < level <= 1 (of the highest level)")
     left = x <= x_l
     right = x >= x_r
     order_l = np.argsort(-x[left])
@@ -372,6 +381,8 @@ def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=No
         ``heap_height`` [m] (of the highest bin outside the excluded stream window, so below the peak
         a heap has under the slot), ``peak_x`` [m], ``profile_x``, ``profile_h``.
     """
+    require(is_real(low) and is_real(high) and 0 <= float(low) < float(high) <= 1, "low, high", (low, high),
+            "0 <= low < high <= 1 (fractions of the heap's height)")
     reg = as_region(region)
     x_min = reg.lower[0] if x_min is None else float(x_min)
     x_max = reg.upper[0] if x_max is None else float(x_max)
@@ -379,7 +390,7 @@ def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=No
     r_host = radii.numpy() if isinstance(radii, wp.array) else np.asarray(radii, dtype=np.float64)
     margin = float(stream_margin) * 2.0 * float(np.max(r_host)) if np.size(r_host) else 0.0
     if bins is None:
-        bins = max(3, int(round((x_max - x_min) / (2.0 * float(np.mean(r_host))))))
+        bins = max(3, int(round((x_max - x_min) / (2.0 * float(np.mean(r_host)))))) if np.size(r_host) else 3
     if velocities is not None:
         pos = positions.numpy() if isinstance(positions, wp.array) else np.asarray(positions, dtype=np.float64)
         vel = velocities.numpy() if isinstance(velocities, wp.array) else np.asarray(velocities, dtype=np.float64)
@@ -446,7 +457,11 @@ def flow_time(times, upper_mass, m0, *, t_open=0.0, tol=1e-3, window=0.05) -> fl
     m = np.asarray(upper_mass, dtype=np.float64).reshape(-1)
     require(len(t) == len(m) and len(t) >= 2, "times", f"{len(t)} samples", ">= 2, as many as upper_mass")
     require(float(m0) > 0, "m0", m0, "> 0 kg")
+    require(is_real(tol) and float(tol) > 0, "tol", tol, "> 0 (a fraction of m0)")
+    require(is_real(window) and float(window) > 0, "window", window, "> 0 s")
+    require(bool(np.all(np.diff(t) >= 0)), "times", "decreasing somewhere", "non-decreasing sample times [s]")
     sel = t >= t_open - 1e-12
+    require(int(sel.sum()) >= 2, "t_open", t_open, f"two samples at or after it (the last at {t[-1]:.6g} s)")
     t, m = t[sel], m[sel]
     evaluable = t + window <= t[-1] + 1e-12
     if not np.any(evaluable):
