@@ -3,6 +3,7 @@
 import csv
 import json
 import math
+import signal
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ import pytest
 import warp_dem as wd
 from warp_dem import cli
 from warp_dem.io import plots, results
+from warp_dem.scenes.drawdown import Drawdown
 
 END_TIME = 0.5
 STUDY_PARTICLES = 6000
@@ -197,6 +199,11 @@ def test_settling_failure_is_reported_without_a_traceback(tmp_path, capsys, monk
     err = capsys.readouterr().err
     assert "the packing's settling failed, before the gate opened: overlap of particles 3 and 4" in err
     assert "Hint: reduce dt" in err and "Traceback" not in err
+    # Ctrl-C while settling: one line and exit 130, as the sweep's.
+    monkeypatch.setattr(warp_dem.scenes, "build_drawdown", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt))
+    assert cli.main(["drawdown", "--preset", "quick", "--device", "cpu", "--out", str(tmp_path), "--quiet"]) == 130
+    err = capsys.readouterr().err
+    assert err.strip().endswith("warp-dem drawdown: interrupted") and "Traceback" not in err
 
 
 def test_bad_device_is_reported(tmp_path, capsys):
@@ -249,6 +256,40 @@ def test_resume_continues_the_run_exactly(tmp_path, monkeypatch):
     whole = results.read_csv(straight / "metrics.csv")
     for col in ("time", "mass_upper", "kinetic_energy", "n_ca_all"):
         assert np.allclose(resumed[col], whole[col], rtol=1e-6, atol=1e-12), col
+    # Ctrl-C (a real SIGINT, between the kernel launches of the run's sixth check interval and the host's count
+    # of its steps) stops the run at the end of its recording interval and saves a checkpoint that resumes to
+    # the same series; before, the KeyboardInterrupt came right there and the checkpoint held the device's step
+    # counter ahead of the host's.
+    original_run = Drawdown.run
+
+    def run_with_ctrl_c(self, *args, **kwargs):
+        sim, calls = self.sim, []
+        launch_interval = sim._run_interval
+
+        def interval_then_ctrl_c(chunk):
+            launch_interval(chunk)
+            calls.append(chunk)
+            if len(calls) == 6:
+                signal.raise_signal(signal.SIGINT)
+        sim._run_interval = interval_then_ctrl_c
+        try:
+            return original_run(self, *args, **kwargs)
+        finally:
+            del sim._run_interval
+
+    cut = tmp_path / "cut"
+    with monkeypatch.context() as patch:
+        patch.setattr(Drawdown, "run", run_with_ctrl_c)
+        assert cli.main(base + ["--end-time", "0.2", "--out", str(cut)]) == 130
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    stopped = results.read_csv(cut / "metrics.csv")
+    assert 0.005 < stopped["time"][-1] < 0.1
+    saved = wd.Simulator.load(cut / "checkpoint.npz", device="cpu")
+    assert saved.step_count == int(saved.step_counter.numpy()[0])
+    assert cli.main(["drawdown", "--resume", str(cut), "--end-time", "0.2", "--quiet"]) == 0
+    again = results.read_csv(cut / "metrics.csv")
+    for col in ("time", "mass_upper", "kinetic_energy", "n_ca_all"):
+        assert np.allclose(again[col], whole[col], rtol=1e-6, atol=1e-12), col
 
 
 def test_resume_without_checkpoint_is_reported(tmp_path, capsys):
@@ -346,3 +387,24 @@ def test_folders_that_cannot_be_made_are_refused_by_option(tmp_path, capsys):
                 option, str(blocker / "sub")]
         assert cli.main(argv) == 2
         assert f"cannot create {option} {blocker / 'sub'}" in capsys.readouterr().err
+
+
+def test_deferred_interrupt_asks_once_then_interrupts():
+    import threading
+
+    from warp_dem.interrupt import DeferredInterrupt
+
+    told = []
+    with DeferredInterrupt(log=told.append) as stop:
+        assert not stop()
+        signal.raise_signal(signal.SIGINT)  # the first Ctrl-C only asks the run to stop
+        assert stop() and len(told) == 1
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)  # the second one interrupts at once
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    # Off the main thread (a Dask worker's, say) Python cannot install handlers: it installs none.
+    seen = []
+    worker = threading.Thread(target=lambda: seen.append(DeferredInterrupt().__enter__()._previous))
+    worker.start()
+    worker.join()
+    assert seen == [None]

@@ -16,6 +16,7 @@ import time
 
 from .cli_args import nonneg_float, nonneg_int, positive_float, quiet_warp
 from .errors import CapacityError, SimulationUnstable
+from .interrupt import DeferredInterrupt
 from .scenes.drawdown import PRESETS as SCENE_PRESETS
 
 PRESETS = tuple(SCENE_PRESETS)
@@ -455,13 +456,16 @@ def run_drawdown(args) -> int:
         sim.monitors.append(PeriodicCheckpoint(ckpt_path, every, meta=ckpt_meta, extra=ckpt_extra, after_save=flushes))
 
     run_bar = ProgressBar("run   ", config.end_time, enabled=not quiet)
-    interrupted = False
+    interrupted = aborted = False
     error = None
     try:
-        info = dd.run(interval=rec_every, on_interval=on_interval,
-                      progress=lambda s: run_bar(s, sim_time=s.time - t_open))
-    except KeyboardInterrupt:
-        interrupted = True
+        # Ctrl-C ends the run at the end of an interval, whose state the checkpoint resumes exactly.
+        with DeferredInterrupt(log=lambda msg: _log(f"\n{msg}")) as stop:
+            info = dd.run(interval=rec_every, on_interval=on_interval, stop_requested=stop,
+                          progress=lambda s: run_bar(s, sim_time=s.time - t_open))
+        interrupted = info.reason == "interrupted"
+    except KeyboardInterrupt:  # a second Ctrl-C: the state is between a step's launches, not saved
+        aborted = True
         info = None
     except Exception as exc:  # keep what was recorded, then report
         error = exc
@@ -472,16 +476,18 @@ def run_drawdown(args) -> int:
             w.close()
         except Exception as exc:  # pragma: no cover - export failures must not lose the metrics
             _log(f"warning: closing {type(w).__name__} failed: {exc}")
-    if error is None:
+    if error is None and not aborted:
         sim.save(ckpt_path, meta=ckpt_meta(), extra=ckpt_extra())  # continue later with --resume/--end-time
 
     raw = recorder.arrays()
     series = results.derive_series(raw, depth=depth, slot_edges=slot_edges, t_open=t_open)
     results.write_csv(out / "metrics.csv", series)
-    if error is not None or interrupted:
-        why = "interrupted (checkpoint saved: continue with --resume)" if interrupted else f"failed: {error}"
+    if error is not None or interrupted or aborted:
+        kept = "the last periodic checkpoint is kept" if ckpt_path.exists() else "no checkpoint saved"
+        why = ("interrupted (checkpoint saved: continue with --resume)" if interrupted else
+               f"aborted ({kept})" if aborted else f"failed: {error}")
         _log(f"warp-dem drawdown: run {why}; metrics.csv holds the series up to t = {series['time'][-1]:.3f} s")
-        return 1
+        return 1 if error is not None else 130
 
     def finish():
         add_snapshot(f"final, t = {dd.time:.2f} s", dd.time, sim.positions(), sim.velocities())
@@ -666,7 +672,11 @@ def main(argv=None) -> int:
         command.error(f"--coarse-graining must be >= 1, got {args.coarse_graining}")
     if getattr(args, "contact_angle", 0.0) > 90.0:
         command.error(f"--contact-angle must be in [0, 90] deg, got {args.contact_angle}")
-    return args.func(args)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:  # Ctrl-C while building or settling (the run itself stops at a safe point)
+        _log(f"\nwarp-dem {args.command}: interrupted")
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

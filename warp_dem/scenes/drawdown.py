@@ -342,7 +342,7 @@ class RunInfo:
     """How a drawdown run ended.
 
     Attributes:
-        reason: ``"at_rest"`` (kinetic-energy criterion) or ``"end_time"``.
+        reason: ``"at_rest"`` (kinetic-energy criterion), ``"end_time"`` or ``"interrupted"`` (``stop_requested``).
         time: Time since gate opening at the end [s].
         steps: Steps since gate opening.
         peak_kinetic_energy: Peak system kinetic energy after gate opening [J].
@@ -435,7 +435,7 @@ class Drawdown:
         """Advance ``steps`` steps, stopping the gate at the step it has cleared the slot."""
         self._gate_stop_step = step_with_gate(self.sim, self.gate, self._gate_stop_step, steps, progress)
 
-    def run(self, end_time=None, *, interval=None, on_interval=None, progress=None) -> RunInfo:
+    def run(self, end_time=None, *, interval=None, on_interval=None, progress=None, stop_requested=None) -> RunInfo:
         """Open the gate (if not yet open) and run until the system is at rest or ``end_time``.
 
         The run stops when the kinetic energy has stayed below ``stop_ke_ratio`` x its peak since
@@ -447,6 +447,9 @@ class Drawdown:
             interval: Steps between energy checks and ``on_interval`` calls (default: 0.01 s of steps).
             on_interval: Optional ``on_interval(dd)`` called at the start and after every interval.
             progress: Optional ``progress(sim)`` passed to :meth:`Simulator.step`.
+            stop_requested: Optional ``stop_requested() -> bool`` polled after every interval's checks: True
+                ends the run there with reason ``"interrupted"`` (e.g. :class:`warp_dem.interrupt.DeferredInterrupt`
+                after Ctrl-C), a state that a checkpoint resumes exactly.
         """
         cfg = self.config
         end_time = cfg.end_time if end_time is None else float(end_time)
@@ -482,6 +485,9 @@ class Drawdown:
                     break
             else:
                 self.quiet_since = None
+            if stop_requested is not None and stop_requested():
+                self.stop_reason = "interrupted"
+                break
         return RunInfo(self.stop_reason, self.time, self.sim.step_count - start_steps, self.peak_kinetic_energy,
                        _time.perf_counter() - t0)
 
