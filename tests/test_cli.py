@@ -408,3 +408,18 @@ def test_deferred_interrupt_asks_once_then_interrupts():
     worker.start()
     worker.join()
     assert seen == [None]
+
+
+def test_titles_too_wide_for_the_figure_are_wrapped():
+    plt = plots._pyplot()
+    fig, ax = plt.subplots(figsize=(4.0, 3.0), dpi=plots.DPI)
+    long = ("elb, surface_tension=1.25, rolling_friction=0.3, preset=paper, seed=0: mass loss 41.2%, SA 71.3, "
+            "AoR 44.0 deg")
+    fig.suptitle(long)
+    ax.set_title("short")
+    plots.fit_titles(fig)
+    renderer = fig.canvas.get_renderer()
+    assert "\n" in fig._suptitle.get_text() and fig._suptitle.get_text().replace("\n", " ") == long
+    assert fig._suptitle.get_window_extent(renderer).width <= fig.bbox.width
+    assert ax.title.get_text() == "short"  # one that fits is left as it is
+    plt.close(fig)

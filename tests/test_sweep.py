@@ -476,6 +476,16 @@ def test_cli_bad_options_name_the_option(argv, match, tmp_path, capsys):
     assert match in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("dry", [False, True])
+def test_an_out_that_is_a_file_is_refused_by_name(tmp_path, capsys, dry):
+    taken = tmp_path / "results.txt"
+    taken.write_text("not a folder")
+    argv = ["--runner", f"{HERE}:fake_runner", "--workers", "0", "--out", str(taken)] + (["--dry-run"] if dry else [])
+    assert sweep.sweep_main(_args(*argv)) == 2
+    err = capsys.readouterr().err
+    assert f"--out={taken}: not a folder" in err and "Traceback" not in err
+
+
 def test_import_stays_light():
     code = ("import sys, warp_dem, warp_dem.sweep, warp_dem.distributed; "
             "assert not any(m == 'dask' or m.startswith(('dask.', 'distributed')) for m in sys.modules), "

@@ -206,3 +206,15 @@ def test_rectangle_wall_resumes_bitwise_from_a_checkpoint(tmp_path):
         sim.step(30)
     assert bitwise_equal(a.velocities(), b.velocities())
     assert bitwise_equal(a.angular_velocities(), b.angular_velocities())
+
+
+def test_wall_index_out_of_range_names_the_walls_there_are():
+    b = wd.ModelBuilder()
+    b.add_particles([[0.0, 0.0, 0.01]], 0.005, wd.Material())
+    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(rolling=False), 1e-5)
+    with pytest.raises(ValueError, match="wall=99 .*none: the model has no walls"):
+        sim.set_wall_velocity(99, (0.0, 0.0, 1.0))
+    b.add_plane((0, 0, 0), (0, 0, 1), wd.Material(young_modulus=math.inf))
+    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(rolling=False), 1e-5)
+    with pytest.raises(ValueError, match=r"wall=99 .*\[0, 0\]"):
+        sim.set_wall_velocity(99, (0.0, 0.0, 1.0))

@@ -972,7 +972,8 @@ class Simulator:
 
     def set_wall_velocity(self, wall, velocity):
         """Set the translation velocity [m/s] of wall index ``wall``."""
-        require(0 <= int(wall) < self.model.wall_count, "wall", wall, f"[0, {self.model.wall_count - 1}]")
+        count = self.model.wall_count
+        require(0 <= int(wall) < count, "wall", wall, f"[0, {count - 1}]" if count else "none: the model has no walls")
         v = np.asarray(velocity, dtype=np.float64).reshape(-1)
         require(v.shape == (3,) and np.all(np.isfinite(v)), "velocity", velocity, "a finite 3-vector [m/s]")
         host = self.wall_velocity.numpy()

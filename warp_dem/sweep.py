@@ -1121,7 +1121,7 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     Grid options take a range ``start:stop:step`` (stop included) or a list ``a,b,c``; the
     sweep runs their cartesian product.
     """
-    grid = parser.add_argument_group("case grid (start:stop:step or a,b,c)")
+    grid = parser.add_argument_group("case grid (start:stop:step, stop included, or a,b,c)")
     grid.add_argument("--model", default="sjkr", metavar="LIST",
                       help="contact models: hertz, sjkr, elb (default: sjkr)")
     grid.add_argument("--ced", default=None, metavar="GRID",
@@ -1236,6 +1236,10 @@ def sweep_main(args) -> int:
             raise ValueError(f"--batch-size={args.batch_size}: must be >= 1")
         if args.workers is not None and args.workers < 0:
             raise ValueError(f"--workers={args.workers}: must be >= 0")
+        out = pathlib.Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"--out={args.out}: not a folder (a file of that name exists); give a folder for the "
+                             "sweep's results")
         # Fail here, not on every worker; cases already recorded (done, or failed: --retry-failed) are not
         # checked again, so a folder whose grid holds a recorded failure still resumes.
         store = ResultStore(args.out, lock=False)

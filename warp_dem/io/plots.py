@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import pathlib
+import textwrap
 
 import numpy as np
 
@@ -35,8 +36,24 @@ def _figure(kind, rows=1, cols=1, width=None):
     return plt, fig, axes
 
 
+def fit_titles(fig):
+    """Wrap the figure's title, and each panel's, onto more lines where one line would be wider than the
+    figure (or its panel): a sweep case's title names the case and its results, often too long for one line."""
+    renderer = fig.canvas.get_renderer()
+    titles = [(fig._suptitle, fig.bbox.width)] if fig._suptitle is not None else []
+    titles += [(ax.title, ax.get_position().width * fig.bbox.width * 1.1) for ax in fig.axes if ax.get_visible()]
+    for text, room in titles:
+        line = text.get_text()
+        if not line or "\n" in line:
+            continue
+        wide = text.get_window_extent(renderer).width
+        if wide > 0.96 * room:
+            text.set_text(textwrap.fill(line, max(16, int(len(line) * 0.96 * room / wide))))
+
+
 def _save(plt, fig, path):
     path = pathlib.Path(path)
+    fit_titles(fig)
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path
