@@ -112,10 +112,12 @@ def _warp_initialized() -> bool:
 
 
 def _configure_warp(kernel_cache):
-    """On a worker, before Warp initialises: share the kernel cache and keep Warp quiet."""
+    """On a worker, before Warp initialises: share the kernel cache and keep Warp quiet (its module loads too)."""
     import warp as wp
 
-    wp.config.quiet = True
+    from .cli_args import quiet_warp
+
+    quiet_warp()
     if kernel_cache and not _warp_initialized():
         try:
             os.makedirs(kernel_cache, exist_ok=True)
