@@ -347,7 +347,7 @@ def run_drawdown(args) -> int:
     if dev.is_cpu and not resume:
         s, r = estimate_cpu_seconds(config)
         _log(f"running on the CPU (no CUDA device): estimated {format_duration(s)} settling (skipped when the "
-             f"packing is cached) + up to {format_duration(r)} run")
+             f"packing is cached) + up to {format_duration(r)} run, plus compiling the kernels on a first run")
 
     quiet = args.quiet
     if resume:
