@@ -103,15 +103,15 @@ class Recorder:
         self.profile = None
         if profile is not None:
             p = dict(profile)
-            shape = "dict(x_min=[m], x_max=[m] > x_min, bins >= 1[, region=a name of regions or a Region])"
+            valid = "dict(x_min=[m], x_max=[m] > x_min, bins >= 1[, region=a name of regions or a Region])"
             require(all(k in p for k in ("x_min", "x_max", "bins")) and set(p) <= {"x_min", "x_max", "bins", "region"},
-                    "profile", profile, shape)
+                    "profile", profile, valid)
             reg = p.get("region")
             require(not isinstance(reg, str) or reg in self.regions, "profile", profile,
-                    f"{shape}; region names: {self.region_names}")
+                    f"{valid}; region names: {self.region_names}")
             reg = self.regions[reg] if isinstance(reg, str) else as_region(reg)
             require(is_whole(p["bins"]) and int(p["bins"]) >= 1 and is_real(p["x_min"]) and is_real(p["x_max"])
-                    and float(p["x_max"]) > float(p["x_min"]), "profile", profile, shape)
+                    and float(p["x_max"]) > float(p["x_min"]), "profile", profile, valid)
             self.profile = dict(x_min=float(p["x_min"]), x_max=float(p["x_max"]), bins=int(p["bins"]), region=reg)
         self.capacity = 0
         self._allocate(int(capacity))

@@ -206,26 +206,36 @@ def deformation_index(profile_h, H0, strip, *, profile_x=None, floor_z=0.0) -> f
     return float(np.clip((float(H0) - height) / float(H0), 0.0, 1.0))
 
 
+def _positive(value) -> bool:
+    """A finite number > 0 (a 0-d or one-element array too), not a bool or a string."""
+    if isinstance(value, (bool, str)):
+        return False
+    try:
+        return math.isfinite(float(value)) and float(value) > 0
+    except (TypeError, ValueError):
+        return False
+
+
 def profile_volume(profile_h, bin_width, floor_z, depth) -> float:
     """Volume under the surface profile: sum((h - floor) * bin_width) * depth [m^3] (NaN bins = floor).
 
     ``bin_width`` [m] and ``depth`` [m] (the box's extent across the profile) are > 0.
     """
-    require(is_real(bin_width) and float(bin_width) > 0, "bin_width", bin_width, "> 0 m")
-    require(is_real(depth) and float(depth) > 0, "depth", depth, "> 0 m")
+    require(_positive(bin_width), "bin_width", bin_width, "> 0 m")
+    require(_positive(depth), "depth", depth, "> 0 m")
     h = _filled(profile_h, floor_z)
     return float(np.sum(h - float(floor_z)) * float(bin_width) * float(depth))
 
 
 def mass_loss(mass, mass0):
     """Mass loss 1 - m(t)/m(0) [-] (float or array); ``mass0`` [kg] > 0."""
-    require(is_real(mass0) and float(mass0) > 0, "mass0", mass0, "> 0 kg (the upper box's mass at gate opening)")
+    require(_positive(mass0), "mass0", mass0, "> 0 kg (the upper box's mass at gate opening)")
     return 1.0 - np.asarray(mass, dtype=np.float64) / float(mass0) if np.ndim(mass) else 1.0 - float(mass) / mass0
 
 
 def volumetric_loss(volume, volume0):
     """Volumetric loss 1 - V(t)/V_0 [-] (float or array); ``volume0`` [m^3] > 0."""
-    require(is_real(volume0) and float(volume0) > 0, "volume0", volume0,
+    require(_positive(volume0), "volume0", volume0,
             "> 0 m^3 (the upper box's volume at gate opening)")
     return (1.0 - np.asarray(volume, dtype=np.float64) / float(volume0) if np.ndim(volume)
             else 1.0 - float(volume) / volume0)
