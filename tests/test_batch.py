@@ -144,6 +144,27 @@ def test_batched_settling_equals_settling_alone(batch, tmp_path, world):
         assert b.settle_infos[world][key] == dd.settle_info[key], key
 
 
+def test_a_batch_stopped_while_settling_keeps_the_packings_settled_so_far(batch, tmp_path):
+    """Each packing is stored when its world settles, not when the last one has: a batch stopped later (Ctrl-C,
+    a job's time limit) resumes with those loaded."""
+    from warp_dem.scenes.drawdown import settled_packing
+
+    def stop_after_the_first(message):
+        if "settled in" in message:
+            raise KeyboardInterrupt
+
+    configs, laws = _scenes(str(tmp_path))
+    with pytest.raises(KeyboardInterrupt):
+        build_drawdown_batch(configs, laws, device="cpu", log=stop_after_the_first)
+    kept = [settled_packing(c, law, device="cpu", settle=False) for c, law in zip(configs, laws)]
+    loaded = [k for k, packing in enumerate(kept) if packing[4]]
+    assert len(loaded) == 1
+    # The stored packing is the one the uninterrupted batch settled (and relaxed from).
+    b, _, _ = batch
+    start, stop = b.world_slices[loaded[0]]
+    assert bitwise_equal(kept[loaded[0]][0], b.model.initial_positions[start:stop])
+
+
 def test_batch_rejects_mixed_geometry_and_law_structure(cache_dir):
     configs, laws = _scenes(cache_dir)
     other = dataclasses.replace(configs[0], slot_width=0.08)

@@ -597,16 +597,18 @@ def settle_worlds(items, *, device=None, precision="float32", sim_options=None, 
                 info = {"time": sim.time, "steps": sim.step_count, "wall_time": _time.perf_counter() - t0,
                         "kinetic_energy": ke, "peak_kinetic_energy": peak[k], "converged": bool(ke < ratio * peak[k]),
                         "upper_height": heights[k], "batch_worlds": w_count}
-                done[k] = x_all[s:e].copy(), info
+                # Stored at once: a batch stopped later (Ctrl-C, a job's time limit) keeps what has settled.
+                positions, radii = settled_order(x_all[s:e].copy(), first[k][2][1], configs[k].diameter_range[1])
+                path = first[k][2][3]
+                if path is not None:
+                    save_packing(path, positions=positions, radii=radii, key=group[k][0], info=info)
+                done[k] = positions, radii, info
                 if log is not None:
                     log(f"  packing {k}: settled in {sim.time:.3f} s simulated, KE {ke:.3g} J (peak {peak[k]:.3g} J)"
                         f"{'' if info['converged'] else ' - max settle time reached'}")
-        for k, (key, members, _) in enumerate(group):
-            positions, info = done[k]
-            _, radii, height, path, _, _ = first[k][2]
-            positions, radii = settled_order(positions, radii, configs[k].diameter_range[1])
-            if path is not None:
-                save_packing(path, positions=positions, radii=radii, key=key, info=info)
+        for k, (_, members, _) in enumerate(group):
+            positions, radii, info = done[k]
+            height, path = first[k][2][2], first[k][2][3]
             for i in members:
                 out[i] = (positions, radii, height, path, False, info)
     return out
