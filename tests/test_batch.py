@@ -78,6 +78,7 @@ def test_batch_layout_and_per_world_parameters(batch):
     for r in res:
         s = r.summary
         assert s["stop_reason"] in ("end_time", "at_rest") and s["particle_count"] == sizes[r.world]
+        assert not np.shares_memory(r.radii, b.model.radius_host)  # editing a result leaves the model as it is
         assert 0.0 <= s["mass_loss"] < 1.0 and math.isfinite(s["n_ca_all"])
         # The heap's bottom layer (batch.POROSITY_HALF_EXTENT, one largest diameter high on the lower floor):
         # NaN while no grain centre is in it (an empty box would read 1.0).
@@ -182,3 +183,6 @@ def test_batch_rejects_mixed_geometry_and_law_structure(cache_dir):
         check_batch(configs[:2], [laws[0], viscous])
     with pytest.raises(ValueError, match="laws"):
         build_drawdown_batch(configs, laws[:2], device="cpu")
+    for bad in ([None, laws[0]], ["elb", "elb"]):
+        with pytest.raises(ValueError, match=r"^laws\[0\]="):
+            check_batch(configs[:2], bad)

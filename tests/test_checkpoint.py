@@ -2,6 +2,7 @@
 
 import math
 import os
+import pathlib
 import signal
 import subprocess
 import sys
@@ -196,6 +197,15 @@ def test_bad_files_are_refused_with_a_clear_message(tmp_path):
         wd.Simulator.load(path, colour="red")
     with pytest.raises(ValueError, match="path="):
         sim.save(tmp_path / "no_such_dir" / "x.npz")
+    with pytest.raises(ValueError, match="path=.*not a directory"):
+        sim.save(tmp_path)
+    with pytest.raises(ValueError, match="failure_checkpoint=.*not a directory"):
+        wd.Simulator(sim.model, sim.law, sim.dt, failure_checkpoint=tmp_path)
+    # An extra that NumPy would pickle (read() refuses pickles) is refused before it replaces a good file.
+    before = pathlib.Path(path).read_bytes()
+    with pytest.raises(ValueError, match=r"^extra\['note'\]=.*no Python objects"):
+        sim.save(path, extra={"note": {"a": 1}})
+    assert pathlib.Path(path).read_bytes() == before
 
 
 def _write(path, header, arrays):

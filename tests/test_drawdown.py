@@ -156,10 +156,24 @@ def test_walls_one_rectangle_per_face():
     (dict(skin_factor=float("nan")), "skin_factor"),
     (dict(seed=[1, 2]), r"seed=\[1, 2\] .* an integer >= 0"),  # the insertion is cached by seed: hashable
     (dict(seed=-1), "seed=-1"),
+    (dict(psd_exponent=float("nan")), "psd_exponent=nan"),  # was a box of NaN extent, named "box"
+    (dict(psd_exponent="steep"), "psd_exponent='steep'"),
+    (dict(upper_height=-1.0), "upper_height=-1.0"),
+    (dict(upper_height="tall"), "upper_height='tall'"),
+    (dict(wall_young_modulus=-1.0), "wall_young_modulus=-1.0"),
+    (dict(insertion_solid_fraction=5.0), "insertion_solid_fraction=5.0"),
+    (dict(friction=True), "friction=True"),
+    (dict(dt=True), "dt=True"),
+    (dict(restitution=None), "restitution=None"),
 ])
 def test_config_rejects_bad_values(kwargs, match):
     with pytest.raises(ValueError, match=match):
         DrawdownConfig(**kwargs)
+
+
+def test_config_takes_numpy_numbers_and_rigid_walls():
+    cfg = DrawdownConfig(upper_width=np.float32(0.45), seed=np.int64(1), wall_young_modulus=math.inf)
+    assert cfg.seed == 1 and cfg.wall_young_modulus == math.inf
 
 
 def test_a_whole_float_particle_count_is_an_integer():
@@ -232,8 +246,13 @@ def test_gate_opens_and_stops_after_clearing_the_slot(tmp_path):
     m = dd.model.mass_host
     up0 = m[dd.upper.contains(dd.sim.positions())].sum()
     assert up0 == pytest.approx(m.sum())  # everything starts in the upper box
-    info = dd.run()
+    for interval in (0, -5, 0.5):  # would never advance
+        with pytest.raises(ValueError, match=f"^interval={interval}"):
+            dd.run(interval=interval)
+    info = dd.run(end_time=0.05)
+    info = dd.run()  # continued: its steps, as its time, count from gate opening
     assert info.reason == "end_time" and info.time == pytest.approx(0.15, abs=dd.sim.dt)
+    assert info.steps == round(0.15 / dd.sim.dt)
     off = dd.sim.wall_offsets()[dd.gate]
     assert off[0] == pytest.approx(cfg.gate_travel, abs=cfg.gate_speed * dd.sim.dt * 1.01)
     assert np.allclose(off[1:], 0.0)

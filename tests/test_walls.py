@@ -218,3 +218,6 @@ def test_wall_index_out_of_range_names_the_walls_there_are():
     sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(rolling=False), 1e-5)
     with pytest.raises(ValueError, match=r"wall=99 .*\[0, 0\]"):
         sim.set_wall_velocity(99, (0.0, 0.0, 1.0))
+    for bad in (0.5, True, "0", math.nan, None):  # were taken as wall 0 or raised errors naming nothing
+        with pytest.raises(ValueError, match="^wall="):
+            sim.set_wall_velocity(bad, (0.0, 0.0, 1.0))

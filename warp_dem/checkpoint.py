@@ -160,7 +160,8 @@ def save(sim, path, *, extra=None, meta=None, arrays=None, step_count=None) -> s
     require(isinstance(path, (str, os.PathLike)), "path", path, "a file path")
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
-    require(os.path.isdir(folder), "path", path, "a file in an existing directory")
+    require(os.path.isdir(folder) and not os.path.isdir(path), "path", path,
+            "a file in an existing directory (not a directory)")
     model = sim.model
     out = {}
     for name in _MODEL_HOST:
@@ -189,7 +190,11 @@ def save(sim, path, *, extra=None, meta=None, arrays=None, step_count=None) -> s
         require(isinstance(extra, dict), "extra", type(extra).__name__, "a dict of NumPy arrays")
         for name, arr in extra.items():
             require(isinstance(name, str) and name, "extra key", name, "a non-empty string")
-            out["extra/" + name] = np.asarray(arr)
+            value = np.asarray(arr)
+            # An object array would be pickled, which read() refuses: the file would replace a good one unreadable.
+            require(not value.dtype.hasobject, f"extra[{name!r}]", type(arr).__name__,
+                    "an array of numbers, bools or strings (no Python objects)")
+            out["extra/" + name] = value
     require(meta is None or isinstance(meta, dict), "meta", type(meta).__name__, "None or a JSON-serialisable dict")
     from . import __version__
 

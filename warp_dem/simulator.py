@@ -20,7 +20,7 @@ import warp as wp
 from . import checkpoint as _checkpoint
 from . import timestep as _timestep
 from .contacts import ContactBuffers
-from .errors import CapacityError, SimulationUnstable, is_real, require
+from .errors import CapacityError, SimulationUnstable, is_real, is_whole, require
 from .health import (
     DEFAULT_ENERGY_FACTOR,
     DEFAULT_INITIAL_OVERLAP_LIMIT,
@@ -266,8 +266,8 @@ class Simulator:
                 "None or a finite number > 0 m")
         bounds = _check_bounds(bounds)
         require(failure_checkpoint is None or (isinstance(failure_checkpoint, (str, os.PathLike)) and os.path.isdir(
-            os.path.dirname(os.path.abspath(failure_checkpoint)))), "failure_checkpoint", failure_checkpoint,
-            "None or a file path in an existing directory")
+            os.path.dirname(os.path.abspath(failure_checkpoint))) and not os.path.isdir(failure_checkpoint)),
+            "failure_checkpoint", failure_checkpoint, "None or a file path in an existing directory (not a directory)")
         # Another simulator's re-sorted copy (a scene's ``model`` after a re-sort) holds its per-particle device
         # arrays in that simulator's order: back into the model's, which this simulator's state starts in.
         model = model.in_model_order()
@@ -944,6 +944,7 @@ class Simulator:
 
     def model_index(self, device_index) -> int:
         """The model's index of the particle at device index ``device_index`` (diagnostics), 0 <= it < N."""
+        require(is_whole(device_index), "device_index", device_index, "a whole number")
         k = int(device_index)
         require(0 <= k < len(self.particle_index), "device_index", device_index,
                 f"0 <= index < {len(self.particle_index)} (wall codes -2 - w are not particles)")
@@ -973,7 +974,8 @@ class Simulator:
     def set_wall_velocity(self, wall, velocity):
         """Set the translation velocity [m/s] of wall index ``wall``."""
         count = self.model.wall_count
-        require(0 <= int(wall) < count, "wall", wall, f"[0, {count - 1}]" if count else "none: the model has no walls")
+        require(is_whole(wall) and 0 <= int(wall) < count, "wall", wall,
+                f"a wall index in [0, {count - 1}]" if count else "none: the model has no walls")
         v = np.asarray(velocity, dtype=np.float64).reshape(-1)
         require(v.shape == (3,) and np.all(np.isfinite(v)), "velocity", velocity, "a finite 3-vector [m/s]")
         host = self.wall_velocity.numpy()

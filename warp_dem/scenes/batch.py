@@ -113,9 +113,10 @@ def check_batch(configs, laws) -> None:
                 raise ValueError(f"configs[{k}].{name}={b!r} differs from configs[0].{name}={a!r}: every world of a "
                                  f"batch shares the walls, the gate motion, the time step and the relaxation; run "
                                  f"configurations with another {name} in another batch")
-    key0 = law_structure(laws[0])
     for k, law in enumerate(laws):
         require(isinstance(law, ContactLaw), f"laws[{k}]", type(law).__name__, "a warp_dem.ContactLaw")
+    key0 = law_structure(laws[0])
+    for k, law in enumerate(laws):
         key = law_structure(law)
         if key != key0:
             names = ("rolling", "friction_includes_cohesion", "cohesion kind", "cohesion parameters")
@@ -481,7 +482,7 @@ class DrawdownBatch:
             "upper_height_m": self.upper_height,
         })
         return BatchWorldResult(world=k, config=cfg, law=self.laws[k], info=info, summary=summary, series=series,
-                                positions=positions, velocities=velocities, radii=self.model.radius_host[s:e])
+                                positions=positions, velocities=velocities, radii=self.model.radius_host[s:e].copy())
 
 
 def _wall_table(builder, model, configs, world_of_material):

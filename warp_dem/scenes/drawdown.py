@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..builder import ModelBuilder
-from ..errors import SimulationUnstable, is_whole, require
+from ..errors import SimulationUnstable, is_real, is_whole, require
 from ..laws import SJKR, ContactLaw, EasoBridge
 from ..materials import Material
 from ..metrics import Region
@@ -60,6 +60,11 @@ RECORD_PERIOD = 0.01
 #: stays at the 120 mm of REFERENCE.md section 3: coarse grained x2.5, that width reproduces the study's
 #: behaviour (CPU sweep 80-140 mm), while full-size grains need 110 mm (GPU sweep; docs/validation_checks.md).
 PRESETS = {"paper": {}, "quick": {"coarse_graining": 2.5, "end_time": 2.5, "slot_width": 0.12}}
+
+
+def _finite(value) -> bool:
+    """A finite real number (Python's or NumPy's), not a bool or a string."""
+    return is_real(value) and math.isfinite(value)
 
 
 @dataclass(frozen=True)
@@ -178,11 +183,20 @@ class DrawdownConfig:
                      "young_modulus", "coarse_graining", "insertion_solid_fraction", "fill_solid_fraction",
                      "settle_max_time", "end_time", "stop_hold_time"):
             v = getattr(self, name)
-            require(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, v, "a finite value > 0")
+            require(_finite(v) and v > 0, name, v, "a finite value > 0")
         for name in ("gate_overlap", "friction", "wall_friction", "rolling_friction", "relax_time",
                      "settle_min_time", "stop_min_time", "settle_ke_ratio", "stop_ke_ratio"):
             v = getattr(self, name)
-            require(math.isfinite(v) and v >= 0, name, v, "a finite value >= 0")
+            require(_finite(v) and v >= 0, name, v, "a finite value >= 0")
+        for name in ("psd_exponent", "liquid_fraction", "contact_angle_deg", "poisson_ratio", "restitution"):
+            require(_finite(getattr(self, name)), name, getattr(self, name), "a finite number")
+        for name in ("upper_height", "wall_young_modulus", "dt"):
+            v = getattr(self, name)
+            rigid = name == "wall_young_modulus"  # inf: rigid walls
+            require(v is None or (is_real(v) and (math.isfinite(v) or (rigid and v > 0)) and v > 0), name, v,
+                    "None or a finite value > 0" + (" (or inf: rigid walls)" if rigid else ""))
+        require(self.insertion_solid_fraction < 0.74, "insertion_solid_fraction", self.insertion_solid_fraction,
+                "(0, 0.74): below the densest sphere packing")
         require(self.end_time >= RECORD_PERIOD, "end_time", self.end_time,
                 f">= {RECORD_PERIOD} s, the metrics' sample period (a record needs a sample after gate opening)")
         require(self.diameter_max >= self.diameter_min, "diameter_max", self.diameter_max,
@@ -211,11 +225,9 @@ class DrawdownConfig:
         require(-1.0 < self.poisson_ratio < 0.5, "poisson_ratio", self.poisson_ratio, "(-1, 0.5)")
         require(0.0 <= self.restitution <= 1.0, "restitution", self.restitution, "[0, 1]")
         if self.dt is not None:
-            require(math.isfinite(self.dt) and self.dt > 0, "dt", self.dt, "> 0 s")
-        if self.skin_factor is not None:
-            require(isinstance(self.skin_factor, (int, float, np.integer, np.floating))
-                    and not isinstance(self.skin_factor, bool) and math.isfinite(self.skin_factor)
-                    and self.skin_factor > 0, "skin_factor", self.skin_factor, "None or a finite value > 0")
+            require(math.isfinite(self.dt), "dt", self.dt, "> 0 s")
+        require(self.skin_factor is None or (_finite(self.skin_factor) and self.skin_factor > 0), "skin_factor",
+                self.skin_factor, "None or a finite value > 0")
 
     # ------------------------------------------------------------------ derived quantities
     @property
@@ -457,11 +469,12 @@ class Drawdown:
         dt = self.sim.dt
         if interval is None:
             interval = max(1, round(0.01 / dt))
+        require(is_whole(interval) and interval >= 1, "interval", interval, "a whole number of steps >= 1")
         interval = int(interval)
         if not self.gate_open:
             self.open_gate()
-        end_step = round(self.gate_open_time / dt) + math.ceil(end_time / dt - 1e-9)
-        start_steps = self.sim.step_count
+        open_step = round(self.gate_open_time / dt)
+        end_step = open_step + math.ceil(end_time / dt - 1e-9)
         t0 = _time.perf_counter()
         self.stop_reason = "end_time"
         if on_interval is not None:
@@ -488,7 +501,7 @@ class Drawdown:
             if stop_requested is not None and stop_requested():
                 self.stop_reason = "interrupted"
                 break
-        return RunInfo(self.stop_reason, self.time, self.sim.step_count - start_steps, self.peak_kinetic_energy,
+        return RunInfo(self.stop_reason, self.time, self.sim.step_count - open_step, self.peak_kinetic_energy,
                        _time.perf_counter() - t0)
 
     def state(self) -> dict:
