@@ -20,7 +20,7 @@
 # mode, slower everywhere), AL ran in session 11 on this tree; AO and AP (session 12) ran on git branches
 # pair-pass-max-blocks (with ell-layout in .device/tree_ell) and list-layout, whose options they need, and AQ
 # (session 13) on git branch bridge-cache; AR (session 13) ran on this tree; AW and AS in session 15 (f79d071: AS
-# stalled in the host's 27 identical insertions, fixed since, so AS is due again; AT, AU and AV not run). They stay here to
+# stalled in the host's 27 identical insertions, fixed since, so AS is due again (session 16 could start no machine); AT, AU and AV not run). They stay here to
 # rerun on another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
@@ -610,7 +610,9 @@ AS)
   # log (a line at most every 30 s), then the same with --fast-math into another folder (its packing and kernels
   # cached by then). AS_VARIANTS=default: only the first; "default hertz": the default, then --settle-law hertz.
   # Session 15 (f79d071) ran it: both stalled in the 27 identical host insertions, since made once. A step's
-  # limit is AS_LIMIT (default 280 s); a whole 27-world sweep may take 300-500 s on an H100.
+  # limit is AS_LIMIT (default 280 s); a whole 27-world sweep may take 300-500 s on an H100. Since session 16 each
+  # packing is stored as its world settles: a call cut short keeps those settled (in /tmp/warp_dem_packings, while
+  # the machine stays warm), so the same call again (a resumed sweep) times the rest, the 2 s runs.
   for v in ${AS_VARIANTS:-default fast}; do
     F=""; [ $v = fast ] && F="--fast-math"; [ $v = hertz ] && F="--settle-law hertz"  # AS_VARIANTS="default hertz"
     t0=$(date +%s)
