@@ -193,7 +193,7 @@ class DrawdownConfig:
         for name in ("upper_height", "wall_young_modulus", "dt"):
             v = getattr(self, name)
             rigid = name == "wall_young_modulus"  # inf: rigid walls
-            require(v is None or (is_real(v) and (math.isfinite(v) or (rigid and v > 0)) and v > 0), name, v,
+            require(v is None or (is_real(v) and v > 0 and (math.isfinite(v) or rigid)), name, v,
                     "None or a finite value > 0" + (" (or inf: rigid walls)" if rigid else ""))
         require(self.insertion_solid_fraction < 0.74, "insertion_solid_fraction", self.insertion_solid_fraction,
                 "(0, 0.74): below the densest sphere packing")
@@ -224,8 +224,6 @@ class DrawdownConfig:
         require(0.0 <= self.contact_angle_deg <= 90.0, "contact_angle_deg", self.contact_angle_deg, "[0, 90] deg")
         require(-1.0 < self.poisson_ratio < 0.5, "poisson_ratio", self.poisson_ratio, "(-1, 0.5)")
         require(0.0 <= self.restitution <= 1.0, "restitution", self.restitution, "[0, 1]")
-        if self.dt is not None:
-            require(math.isfinite(self.dt), "dt", self.dt, "> 0 s")
         require(self.skin_factor is None or (_finite(self.skin_factor) and self.skin_factor > 0), "skin_factor",
                 self.skin_factor, "None or a finite value > 0")
 
