@@ -14,14 +14,17 @@ On the CPU the numbers are one thread's and only compare variants with each othe
 
 import argparse
 import json
+import pathlib
 import sys
 import time
 
 import numpy as np
 import warp as wp
 
-from warp_dem.kernels.detection import make_detection_kernels
-from warp_dem.simulator import resolve_search_registers
+# Run as a script: the repository's root, for benchmarks.profile_step.
+sys.path.append(str(pathlib.Path(__file__).resolve().parents[1]))
+from warp_dem.kernels.detection import make_detection_kernels  # noqa: E402
+from warp_dem.simulator import resolve_search_registers  # noqa: E402
 
 
 def time_rebuilds(sim, repeats):

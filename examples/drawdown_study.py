@@ -220,8 +220,8 @@ def print_table(record):
             continue
         c = e["case"]
         print(f"{c['model']:6s} {strength(c):9.3g} {c['rolling_friction']:5.2f} "
-              f"{(e.get('mass_loss') or float('nan')):9.3f} {(e.get('shear_angle_deg') or float('nan')):6.1f} "
-              f"{(e.get('angle_of_repose_deg') or float('nan')):6.1f} {(e.get('flow_time_s') or float('nan')):7.2f}")
+              f"{_num(e.get('mass_loss')):9.3f} {_num(e.get('shear_angle_deg')):6.1f} "
+              f"{_num(e.get('angle_of_repose_deg')):6.1f} {_num(e.get('flow_time_s')):7.2f}")
 
 
 def area_of(case):
@@ -523,8 +523,8 @@ def main(argv=None):
         import study_checks
 
         best = study_checks.write(study_checks.load_cases(args.dirs), args.docs, args.base, args.note)
-        print(f"wrote {pathlib.Path(args.docs) / 'validation_checks.md'}; best geometry (slot width, liquid "
-              f"fraction): {best}")
+        print(f"wrote {pathlib.Path(args.docs) / 'validation_checks.md'}; best geometry (preset, slot width [m], "
+              f"liquid fraction): {best if best is not None else 'none scored (no Hertz, ELB 1.8 and ELB 2.0 runs)'}")
         return 0
     return run(args) if args.command == "run" else report(args)
 

@@ -157,7 +157,7 @@ def write(cases, docs, base_paths=(), preset_note=""):
     geo = geometry_table(cases)
     best = None
     if geo:
-        best = next((r[:3] for r in geo if math.isfinite(r[4])), geo[0][:3])
+        best = next((r[:3] for r in geo if math.isfinite(r[4])), None)  # None: no geometry could be scored
         lines += ["## Slot width and liquid fraction", "",
                   f"Mass loss [%] at mu_r 0.2. Score = |Hertz - {TARGETS['hertz']:g}| + |ELB 1.8 - "
                   f"{TARGETS['elb1.8']:g}| + max(0, ELB 2.0 - {ARCH_MAX:g}) in percentage points (lower is "
@@ -168,8 +168,9 @@ def write(cases, docs, base_paths=(), preset_note=""):
         for preset, slot, lf, ml, score in geo:
             lines.append(f"| {preset} | {1000 * slot:.0f} | {lf:g} | {ml.get('hertz', math.nan):.1f} | "
                          f"{ml.get('elb1.8', math.nan):.1f} | {ml.get('elb2', math.nan):.1f} | {score:.1f} |")
-        lines += ["", f"Best ({best[0]} preset): slot width {1000 * best[1]:.0f} mm, liquid fraction {best[2]:g}.", "",
-                  "![Mass loss against slot width](validation_geometry.png)", ""]
+        lines += ["", f"Best ({best[0]} preset): slot width {1000 * best[1]:.0f} mm, liquid fraction {best[2]:g}."
+                  if best is not None else "Best: none (no geometry has the Hertz, ELB 1.8 and ELB 2.0 runs to score).",
+                  "", "![Mass loss against slot width](validation_geometry.png)", ""]
         presets = sorted({r[0] for r in geo}, key=lambda p: (p != "paper", p))
         fig, axes = plt.subplots(1, len(presets), figsize=(6.0 * len(presets), 4.2), sharey=True, squeeze=False)
         names = {"hertz": "Hertz", "elb1.8": "ELB 1.8", "elb2": "ELB 2.0"}

@@ -180,6 +180,17 @@ def test_checks_command_writes_report(tools, tmp_path):
     assert f"| paper | {1000 * default:.0f} | 0.05 | 75.0 | 45.0 | 5.0 | 0.0 |" in text
     assert f"| slot_width | {default:g} | 0.1 | -15.0 |" in text
     assert (docs / "validation_geometry.png").stat().st_size > 0
+    # Runs without the ELB 2.0 case score no geometry: none is named best (the first row was).
+    partial = write(tmp_path, "partial.json", [entry("elb", 0.0, 0.75), entry("elb", 1.8, 0.45)])
+    assert checks.write(checks.load_cases([partial]), tmp_path / "docs2") is None
+    assert "Best: none" in (tmp_path / "docs2" / "validation_checks.md").read_text()
+
+
+def test_the_run_table_prints_a_zero_as_zero(tools, capsys):
+    study, _ = tools
+    study.print_table({"cases": [entry("elb", 2.0, 0.0)]})  # an arched case loses no mass: 0.000, not nan
+    row = capsys.readouterr().out.splitlines()[1].split()
+    assert row[3] == "0.000" and row[4] == "80.0"
 
 
 def test_run_force_mode_changes_no_result(tools, tmp_path):
