@@ -1,5 +1,6 @@
 """Exceptions raised by warp_dem, and the checks that raise ValueError for bad input."""
 
+import math
 import numbers
 
 
@@ -46,6 +47,11 @@ def require(condition, name, value, valid):
 def is_real(value) -> bool:
     """A real number (Python's or NumPy's, integers included), not a bool nor a string."""
     return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def is_finite(value) -> bool:
+    """A finite real number (:func:`is_real`, not NaN or infinite)."""
+    return is_real(value) and math.isfinite(value)
 
 
 def is_whole(value) -> bool:

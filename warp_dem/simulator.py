@@ -20,7 +20,7 @@ import warp as wp
 from . import checkpoint as _checkpoint
 from . import timestep as _timestep
 from .contacts import ContactBuffers
-from .errors import CapacityError, SimulationUnstable, is_real, is_whole, require
+from .errors import CapacityError, SimulationUnstable, is_finite, is_real, is_whole, require
 from .health import (
     DEFAULT_ENERGY_FACTOR,
     DEFAULT_INITIAL_OVERLAP_LIMIT,
@@ -233,7 +233,7 @@ class Simulator:
                  time_step_check="refuse", impact_speed=None):
         require(isinstance(model, Model), "model", type(model).__name__, "a warp_dem.Model")
         require(isinstance(law, ContactLaw), "law", type(law).__name__, "a warp_dem.ContactLaw")
-        require(is_real(dt) and math.isfinite(dt) and dt > 0, "dt", dt, "a finite number > 0 s")
+        require(is_finite(dt) and dt > 0, "dt", dt, "a finite number > 0 s")
         try:
             g = np.asarray(gravity, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError):
@@ -244,7 +244,7 @@ class Simulator:
         require(_is_int(wall_slots) and wall_slots >= 1, "wall_slots", wall_slots, "an integer >= 1")
         require(pair_capacity is None or (_is_int(pair_capacity) and pair_capacity >= 1), "pair_capacity",
                 pair_capacity, "None or an integer >= 1")
-        require(skin is None or (is_real(skin) and math.isfinite(skin) and skin > 0), "skin", skin, "None or > 0 m")
+        require(skin is None or (is_finite(skin) and skin > 0), "skin", skin, "None or > 0 m")
         require(health_interval is None or (_is_int(health_interval) and health_interval >= 0), "health_interval",
                 health_interval, "None or an integer >= 0 steps (0 disables)")
         require(is_real(overlap_limit) and overlap_limit > 0, "overlap_limit", overlap_limit,
@@ -255,13 +255,13 @@ class Simulator:
                 "initial_overlap_limit", initial_overlap_limit, "None or >= 0 (ratio of the smaller radius)")
         require(time_step_check in ("refuse", "warn", "off"), "time_step_check", time_step_check,
                 "'refuse', 'warn' or 'off'")
-        require(impact_speed is None or (is_real(impact_speed) and math.isfinite(impact_speed) and impact_speed > 0),
+        require(impact_speed is None or (is_finite(impact_speed) and impact_speed > 0),
                 "impact_speed", impact_speed, "None or a finite number > 0 m/s")
         require(_is_int(reorder_interval) and reorder_interval >= 0 and reorder_interval % check_interval == 0,
                 "reorder_interval", reorder_interval,
                 f"0 (never) or a multiple of check_interval={check_interval} steps (re-sorts fall on interval ends, "
                 "so monitors and frame writers keep their spacing)")
-        require(reorder_cell_size is None or (is_real(reorder_cell_size) and math.isfinite(reorder_cell_size)
+        require(reorder_cell_size is None or (is_finite(reorder_cell_size)
                                               and reorder_cell_size > 0), "reorder_cell_size", reorder_cell_size,
                 "None or a finite number > 0 m")
         bounds = _check_bounds(bounds)
@@ -645,7 +645,7 @@ class Simulator:
                 stays failed (its device state is that at the end of the failed interval, and
                 ``step_count`` counts that interval), so further steps raise again.
         """
-        require(is_real(steps) and math.isfinite(steps) and steps >= 0 and steps == int(steps), "steps", steps,
+        require(is_finite(steps) and steps >= 0 and steps == int(steps), "steps", steps,
                 "an integer >= 0")
         remaining = int(steps)
         while remaining > 0:

@@ -16,7 +16,7 @@ import math
 import numpy as np
 import warp as wp
 
-from ..errors import is_real, is_whole, require
+from ..errors import is_finite, is_whole, require
 from ..model import vec3_type
 from .regions import Q_COUNT, Q_TOUCH, as_region, reduce_blocks, region_stats, world_range
 
@@ -225,7 +225,7 @@ def n_peak(distribution, sigma=N_PEAK_SIGMA) -> float:
     """
     from scipy.ndimage import gaussian_filter1d
 
-    require(is_real(sigma) and math.isfinite(sigma) and sigma >= 0, "sigma", sigma, ">= 0 contacts (0: no smoothing)")
+    require(is_finite(sigma) and sigma >= 0, "sigma", sigma, ">= 0 contacts (0: no smoothing)")
     d = np.asarray(distribution, dtype=np.float64).reshape(-1)
     if d.size == 0 or not np.any(d > 0):
         return math.nan

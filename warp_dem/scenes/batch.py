@@ -599,19 +599,18 @@ def settle_worlds(items, *, device=None, precision="float32", sim_options=None, 
                         "kinetic_energy": ke, "peak_kinetic_energy": peak[k], "converged": bool(ke < ratio * peak[k]),
                         "upper_height": heights[k], "batch_worlds": w_count}
                 # Stored at once: a batch stopped later (Ctrl-C, a job's time limit) keeps what has settled.
-                positions, radii = settled_order(x_all[s:e].copy(), first[k][2][1], configs[k].diameter_range[1])
-                path = first[k][2][3]
+                _, loose_radii, _, path, _, _ = first[k][2]
+                positions, radii = settled_order(x_all[s:e].copy(), loose_radii, configs[k].diameter_range[1])
                 if path is not None:
                     save_packing(path, positions=positions, radii=radii, key=group[k][0], info=info)
-                done[k] = positions, radii, info
+                done[k] = positions, radii, path, info
                 if log is not None:
                     log(f"  packing {k}: settled in {sim.time:.3f} s simulated, KE {ke:.3g} J (peak {peak[k]:.3g} J)"
                         f"{'' if info['converged'] else ' - max settle time reached'}")
         for k, (_, members, _) in enumerate(group):
-            positions, radii, info = done[k]
-            height, path = first[k][2][2], first[k][2][3]
+            positions, radii, path, info = done[k]
             for i in members:
-                out[i] = (positions, radii, height, path, False, info)
+                out[i] = (positions, radii, heights[k], path, False, info)
     return out
 
 

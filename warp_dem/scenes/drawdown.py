@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..builder import ModelBuilder
-from ..errors import SimulationUnstable, is_real, is_whole, require
+from ..errors import SimulationUnstable, is_finite, is_real, is_whole, require
 from ..laws import SJKR, ContactLaw, EasoBridge
 from ..materials import Material
 from ..metrics import Region
@@ -60,11 +60,6 @@ RECORD_PERIOD = 0.01
 #: stays at the 120 mm of REFERENCE.md section 3: coarse grained x2.5, that width reproduces the study's
 #: behaviour (CPU sweep 80-140 mm), while full-size grains need 110 mm (GPU sweep; docs/validation_checks.md).
 PRESETS = {"paper": {}, "quick": {"coarse_graining": 2.5, "end_time": 2.5, "slot_width": 0.12}}
-
-
-def _finite(value) -> bool:
-    """A finite real number (Python's or NumPy's), not a bool or a string."""
-    return is_real(value) and math.isfinite(value)
 
 
 @dataclass(frozen=True)
@@ -183,13 +178,13 @@ class DrawdownConfig:
                      "young_modulus", "coarse_graining", "insertion_solid_fraction", "fill_solid_fraction",
                      "settle_max_time", "end_time", "stop_hold_time"):
             v = getattr(self, name)
-            require(_finite(v) and v > 0, name, v, "a finite value > 0")
+            require(is_finite(v) and v > 0, name, v, "a finite value > 0")
         for name in ("gate_overlap", "friction", "wall_friction", "rolling_friction", "relax_time",
                      "settle_min_time", "stop_min_time", "settle_ke_ratio", "stop_ke_ratio"):
             v = getattr(self, name)
-            require(_finite(v) and v >= 0, name, v, "a finite value >= 0")
+            require(is_finite(v) and v >= 0, name, v, "a finite value >= 0")
         for name in ("psd_exponent", "liquid_fraction", "contact_angle_deg", "poisson_ratio", "restitution"):
-            require(_finite(getattr(self, name)), name, getattr(self, name), "a finite number")
+            require(is_finite(getattr(self, name)), name, getattr(self, name), "a finite number")
         for name in ("upper_height", "wall_young_modulus", "dt"):
             v = getattr(self, name)
             rigid = name == "wall_young_modulus"  # inf: rigid walls
@@ -224,7 +219,7 @@ class DrawdownConfig:
         require(0.0 <= self.contact_angle_deg <= 90.0, "contact_angle_deg", self.contact_angle_deg, "[0, 90] deg")
         require(-1.0 < self.poisson_ratio < 0.5, "poisson_ratio", self.poisson_ratio, "(-1, 0.5)")
         require(0.0 <= self.restitution <= 1.0, "restitution", self.restitution, "[0, 1]")
-        require(self.skin_factor is None or (_finite(self.skin_factor) and self.skin_factor > 0), "skin_factor",
+        require(self.skin_factor is None or (is_finite(self.skin_factor) and self.skin_factor > 0), "skin_factor",
                 self.skin_factor, "None or a finite value > 0")
 
     # ------------------------------------------------------------------ derived quantities
