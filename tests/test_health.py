@@ -74,6 +74,72 @@ def test_non_finite_is_caught_with_checkpoint_and_callbacks(tmp_path):
         sim.step(10)
 
 
+def test_failure_checkpoint_holds_a_checked_state_when_intervals_miss_the_checks(tmp_path):
+    # Checks every 30 steps, intervals of 40 + 10 + 50: the state at step 50 was never checked, and a
+    # NaN put in at step 40 is still in it. The checkpoint must go back to a state a check passed.
+    path = tmp_path / "failure.npz"
+    sim = box_scene(failure_checkpoint=path, health_interval=30, check_interval=50)
+    sim.step(40)
+    set_row(sim.v, 17, (np.nan, 0, 0))
+    sim.step(10)
+    with pytest.raises(wd.SimulationUnstable) as info:
+        sim.step(50)
+    assert info.value.what == "non_finite" and info.value.step == 60
+    back = wd.Simulator.load(path, device="cpu")
+    assert back.step_count % 30 == 0 and back.step_count < 40
+    assert np.all(np.isfinite(back.velocities())) and np.all(np.isfinite(back.positions()))
+
+
+@wp.kernel
+def _squeeze(x: wp.array(dtype=wp.vec3), centre: wp.vec3):
+    i = wp.tid()
+    x[i] = centre + (x[i] - centre) * 0.5
+
+
+def test_collapse_that_also_overflows_the_contact_list_is_reported_as_the_instability(tmp_path):
+    # Halving every distance at once latches an overlap failure and overflows the pair list in one
+    # interval: the instability (with its checkpoint and callbacks) must win over the CapacityError.
+    path = tmp_path / "failure.npz"
+    sim = box_scene(gravity=NO_GRAVITY, n=(6, 6, 6), failure_checkpoint=path, health_interval=1, check_interval=50)
+    called = []
+    sim.on_failure.append(lambda s, error: called.append(error.what))
+    sim.step(50)
+    centre = wp.vec3(*sim.positions().mean(axis=0).astype(np.float32))
+    sim.add_sampler(lambda: wp.launch(_squeeze, sim.model.particle_count, inputs=[sim.x, centre],
+                                      device=sim.device), every=60)
+    with pytest.raises(wd.SimulationUnstable) as info:
+        sim.step(50)
+    assert info.value.what == "overlap" and info.value.step == 61
+    assert called == ["overlap"] and path.exists()
+
+
+def test_contact_overflow_advice_covers_the_peak_need():
+    # The list's need is tracked as a peak over rebuilds: the advised capacity exceeds the current one.
+    sim = box_scene(gravity=NO_GRAVITY, n=(6, 6, 6), health_interval=0, check_interval=50)
+    sim.step(50)
+    centre = wp.vec3(*sim.positions().mean(axis=0).astype(np.float32))
+    sim.add_sampler(lambda: wp.launch(_squeeze, sim.model.particle_count, inputs=[sim.x, centre],
+                                      device=sim.device), every=60)
+    with pytest.raises(wd.CapacityError) as info:
+        sim.step(50)
+    advised = int(str(info.value).split("pair_capacity=")[1].split(".")[0])
+    assert advised > sim.contacts.capacity
+
+
+def test_energy_factor_given_on_load_replaces_the_saved_one(tmp_path):
+    sim = box_scene(gravity=NO_GRAVITY, velocities=np.full((100, 3), 0.01), health_interval=10)
+    sim.step(50)
+    path = sim.save(tmp_path / "run.npz")
+    off = wd.Simulator.load(path, device="cpu", energy_factor=None)
+    off.v.assign(np.full((100, 3), 5.0, dtype=np.float32))  # the energy source the user switched the check off for
+    off.step(50)
+    strict = wd.Simulator.load(path, device="cpu", energy_factor=3.0)
+    strict.v.assign(np.full((100, 3), 5.0, dtype=np.float32))
+    with pytest.raises(wd.SimulationUnstable) as info:
+        strict.step(50)
+    assert info.value.what == "energy" and "limit 3 x" in str(info.value)
+
+
 def test_deep_overlap_is_caught_with_pair_indices():
     sim = box_scene(health_interval=1, check_interval=20)
     sim.step(20)

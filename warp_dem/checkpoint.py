@@ -373,6 +373,7 @@ def _apply(sim, header, arrays):
         if key not in arrays:
             raise CheckpointError(f"checkpoint has no state array {name!r}")
         _assign(dst, arrays[key], key)
+    sim.health.apply_options()
     sim._write_thread_maps()
     sim.step_count = int(header["step_count"])
     sim._last_status = sim.status.numpy()

@@ -387,6 +387,16 @@ class HealthMonitor:
             p[P_LAST_BUDGET] = p[P_KE0] + p[P_EL0] + p[P_FLOOR]
         self.params.assign(params.reshape(-1))
 
+    def apply_options(self):
+        """Write this monitor's ``energy_factor`` into the device parameters.
+
+        A checkpoint restores the parameters of the run that saved it; the simulator loading it may
+        have been given another factor (``Simulator.load(path, energy_factor=None)``).
+        """
+        params = self._world_params().copy()
+        params[:, P_FACTOR] = self.energy_factor if self.energy_factor is not None else -1.0
+        self.params.assign(params.reshape(-1))
+
     def _world_params(self):
         return self.params.numpy().reshape(self.worlds, PARAM_SIZE)
 
@@ -441,7 +451,7 @@ class HealthMonitor:
             value = float(p[P_LAST_GAIN] / max(p[P_LAST_BUDGET], 1e-300))
             where = f"world {world}: " if self.worlds > 1 else ""
             what = (f"{where}the energy grew by {p[P_LAST_GAIN]:.3g} J, {value:.3g} x the budget "
-                    f"{p[P_LAST_BUDGET]:.3g} J (limit {self.energy_factor:g} x) with no source to explain it")
+                    f"{p[P_LAST_BUDGET]:.3g} J (limit {p[P_FACTOR]:g} x) with no source to explain it")
             hint = dt_hint + " (or pass energy_factor=None if walls do sustained work)"
         elif first == FAIL_OVERLAP:
             index = int(np.argmax(np.where(pcode & FAIL_OVERLAP, ratio, -np.inf)))

@@ -38,6 +38,7 @@ from .kernels.detection import (
     LIST_ROWS,
     STATUS_PAIR_NEEDED,
     STATUS_PAIR_OVERFLOW,
+    STATUS_PAIR_PEAK,
     STATUS_REBUILDS,
     STATUS_SIZE,
     STATUS_WALL_OVERFLOW,
@@ -207,9 +208,10 @@ class Simulator:
             radius [-], > 0 (default 0.05); deeper overlaps or coincident centres raise
             ``ValueError`` here, before they explode. None disables the check.
         failure_checkpoint: Path [str or os.PathLike] of the checkpoint written when a health
-            check fails: the state at the start of the failed interval (the last state known to be
-            healthy), loadable with :meth:`Simulator.load` (for instance with a smaller ``dt``).
-            Keeping it costs one device copy of the state per interval. None: no checkpoint.
+            check fails: the last state a health check passed (the start of the failed interval when
+            intervals end on health checks, as they do by default; else an earlier one), loadable with
+            :meth:`Simulator.load` (for instance with a smaller ``dt``). Keeping it costs one device
+            copy of the state per interval. None: no checkpoint.
         time_step_check: ``"refuse"`` (default): ``ValueError`` when dt exceeds the stability limit
             min(T_R, t_c/2) and a warning above min(0.3 T_R, t_c/10) (see
             :mod:`warp_dem.timestep`); ``"warn"``: warn in both cases; ``"off"``: no check.
@@ -652,7 +654,7 @@ class Simulator:
             chunk = min(self.check_interval, remaining)
             if self.reorder_interval:
                 chunk = min(chunk, self.reorder_interval - self.step_count % self.reorder_interval)
-            if self.failure_checkpoint is not None:
+            if self.failure_checkpoint is not None and self._state_was_checked():
                 self._keep_good()
             self._run_interval(chunk)
             self._check_status(chunk=chunk)
@@ -674,15 +676,15 @@ class Simulator:
         """
         status = self.status.numpy()
         self._last_status = status
+        if status[STATUS_HEALTH]:
+            self._fail(status, chunk)  # an instability explains any overflow that came with it
         if status[STATUS_WALL_OVERFLOW]:
             raise CapacityError(f"a particle touches more than wall_slots={self.contacts.wall_slots} walls; "
                                 f"create the Simulator with wall_slots={2 * self.contacts.wall_slots}")
         if not status[STATUS_PAIR_OVERFLOW]:
-            if status[STATUS_HEALTH]:
-                self._fail(status, chunk)
-            self._grow_ahead(int(status[STATUS_PAIR_NEEDED]))
+            self._grow_ahead(int(status[STATUS_PAIR_PEAK]))
             return True
-        needed = int(status[STATUS_PAIR_NEEDED])
+        needed = int(max(status[STATUS_PAIR_NEEDED], status[STATUS_PAIR_PEAK]))
         new_capacity = 2 * needed + 64
         if first:
             self.contacts.grow_pairs(new_capacity)
@@ -755,6 +757,10 @@ class Simulator:
             impact_speed = _timestep.estimate_impact_speed(
                 self.model, self.gravity, height=height, wall_speed=float(np.linalg.norm(wall_v, axis=1).max()))
         return _timestep.time_step_report(self.model, self.dt, float(impact_speed))
+
+    def _state_was_checked(self) -> bool:
+        """Whether the state now has passed a health check (one ran after this step, or none run at all)."""
+        return self.health_interval == 0 or self.step_count % self.health_interval == 0
 
     def _keep_good(self):
         """Device copy of the state (and registered objects) at the start of an interval."""

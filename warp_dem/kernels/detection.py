@@ -21,6 +21,7 @@ STATUS_PAIR_NEEDED = 0  # contacts needed by the last rebuild (> capacity means 
 STATUS_PAIR_OVERFLOW = 1
 STATUS_WALL_OVERFLOW = 2
 STATUS_REBUILDS = 3
+STATUS_PAIR_PEAK = 6  # the most contacts any rebuild has needed (sizes the buffers and the overflow advice)
 STATUS_SIZE = 8
 SCAN_ROWS = 9  # threads per particle scanning cells in the neighbour search: one per row of 3 of its 27 cells
 # A particle's list segments: its scan rows, then (with bridges) its bridged pairs beyond contact from the old lists.
@@ -261,6 +262,7 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         end = row_offset[last] + row_count[last]
         if i == 0:
             status[STATUS_PAIR_NEEDED] = total_in[0]
+            status[STATUS_PAIR_PEAK] = wp.max(status[STATUS_PAIR_PEAK], total_in[0])
             if total_in[0] > capacity:
                 status[STATUS_PAIR_OVERFLOW] = 1
         offset_out[i] = start
