@@ -365,3 +365,26 @@ def test_energy_budget_is_per_world():
     with pytest.raises(wd.SimulationUnstable, match="world 1") as err:
         sim.step(200)
     assert err.value.what == "energy"
+
+
+def test_one_check_latches_every_world_and_every_particle_failure_together():
+    """World 0 gets a NaN and world 1 an energy gain before the same check: both are latched at that
+    check's step (each world's verdict is written first, then one thread latches them all; before, the
+    first world to fail latched alone and hid the others' failures)."""
+    mat = wd.Material(rolling_friction=0.2)
+    b = wd.ModelBuilder()
+    b.add_particles(lattice(3, 3, 2), R, mat)
+    b.begin_world()
+    lone = b.add_particle((0.05, 0.05, R), R, mat)
+    b.add_plane((0, 0, 0), (0, 0, 1), RIGID)
+    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-5, check_interval=20, health_interval=10,
+                       bounds=((-0.2, -0.2, -0.01), (0.2, 0.2, 0.3)))
+    sim.step(20)
+    v = sim.v.numpy()
+    v[lone] = (0.05, 0.0, 0.0)
+    v[4] = (np.nan, 0.0, 0.0)
+    sim.v.assign(v)
+    with pytest.raises(wd.SimulationUnstable) as info:
+        sim.step(20)
+    assert info.value.what == "non_finite" and info.value.step == 30
+    assert "non_finite" in str(info.value) and "energy" in str(info.value)

@@ -89,7 +89,7 @@ ENERGY_FLOOR_SPEED = 1e-3  # [m/s]
 
 @functools.cache
 def make_health_kernels(scalar, wall_kinds=WALL_KINDS):
-    """Build (particle_health, finish_health) for ``scalar`` and the wall kinds to compile."""
+    """Build (particle_health, finish_health, latch_health) for ``scalar`` and the wall kinds to compile."""
     vec3 = vec3_type(scalar)
     wall_distance = make_wall_geometry(scalar, wall_kinds)
     zero = scalar(0.0)
@@ -238,9 +238,10 @@ def make_health_kernels(scalar, wall_kinds=WALL_KINDS):
         sums: wp.array(dtype=wp.float64),
         params: wp.array(dtype=wp.float64),
         status: wp.array(dtype=wp.int32),
+        world_code: wp.array(dtype=wp.int32),
     ):
         # One thread per world: each world has its own energy budget, so one exploding world of a
-        # batch is not diluted by the others. Thread 0 also reports the per-particle checks.
+        # batch is not diluted by the others. The worlds' verdicts are latched by latch_health.
         world = wp.tid()
         s = world * SUM_STRIPES * SUM_SIZE
         q = world * PARAM_SIZE
@@ -253,15 +254,8 @@ def make_health_kernels(scalar, wall_kinds=WALL_KINDS):
             pe += sums[s + k * SUM_SIZE + SUM_PE]
             el += sums[s + k * SUM_SIZE + SUM_EL]
             coh += sums[s + k * SUM_SIZE + SUM_COH]
+        code = int(0)
         if status[STATUS_HEALTH] == 0:
-            code = int(0)
-            if world == 0:
-                if kinds[0] != 0:
-                    code = code | FAIL_NON_FINITE
-                if kinds[1] != 0:
-                    code = code | FAIL_OVERLAP
-                if kinds[2] != 0:
-                    code = code | FAIL_BOUNDS
             v2 = params[q + P_WALL_V2]
             for k in range(wall_count):
                 v2 = wp.max(v2, wp.float64(wp.length_sq(wall_velocity[k])))
@@ -278,17 +272,38 @@ def make_health_kernels(scalar, wall_kinds=WALL_KINDS):
             params[q + P_LAST_GAIN] = gain
             params[q + P_LAST_BUDGET] = budget
             if params[q + P_FACTOR] > wp.float64(0.0) and gain > params[q + P_FACTOR] * budget:
-                code = code | FAIL_ENERGY
-            if code != 0:
-                wp.atomic_or(status, STATUS_HEALTH, code)
-                status[STATUS_HEALTH_STEP] = step_counter[0]
-        if world == 0:
-            for k in range(3):
-                kinds[k] = 0
+                code = FAIL_ENERGY
+        world_code[world] = code
         for k in range(SUM_STRIPES * SUM_SIZE):
             sums[s + k] = wp.float64(0.0)
 
-    return particle_health, finish_health
+    @wp.kernel(module="unique", enable_backward=False)
+    def latch_health(
+        world_count: wp.int32,
+        step_counter: wp.array(dtype=wp.int32),
+        kinds: wp.array(dtype=wp.int32),
+        world_code: wp.array(dtype=wp.int32),
+        status: wp.array(dtype=wp.int32),
+    ):
+        # One thread, after every world's verdict is written: the first failed check is latched
+        # whole (its per-particle kinds and every world's energy verdict, with its step).
+        if status[STATUS_HEALTH] == 0:
+            code = int(0)
+            if kinds[0] != 0:
+                code = code | FAIL_NON_FINITE
+            if kinds[1] != 0:
+                code = code | FAIL_OVERLAP
+            if kinds[2] != 0:
+                code = code | FAIL_BOUNDS
+            for world in range(world_count):
+                code = code | world_code[world]
+            if code != 0:
+                status[STATUS_HEALTH] = code
+                status[STATUS_HEALTH_STEP] = step_counter[0]
+        for k in range(3):
+            kinds[k] = 0
+
+    return particle_health, finish_health, latch_health
 
 
 class HealthMonitor:
@@ -311,12 +326,13 @@ class HealthMonitor:
         dev = sim.device
         n = model.particle_count
         scalar = model.scalar
-        self._particle_kernel, self._finish_kernel = make_health_kernels(scalar, model.wall_kinds)
+        self._particle_kernel, self._finish_kernel, self._latch_kernel = make_health_kernels(scalar, model.wall_kinds)
         self.ratio = wp.zeros(n, dtype=scalar, device=dev)
         self.partner = wp.zeros(n, dtype=wp.int32, device=dev)
         self.code = wp.zeros(n, dtype=wp.int32, device=dev)
         self.kinds = wp.zeros(3, dtype=wp.int32, device=dev)
         self.worlds = model.world_count
+        self.world_code = wp.zeros(self.worlds, dtype=wp.int32, device=dev)  # each world's verdict, per check
         self.sums = wp.zeros(SUM_SIZE * SUM_STRIPES * self.worlds, dtype=wp.float64, device=dev)  # [world][stripe]
         self.params = wp.zeros(PARAM_SIZE * self.worlds, dtype=wp.float64, device=dev)  # per world
         coh = sim.law.cohesion
@@ -352,8 +368,10 @@ class HealthMonitor:
         sim = self.sim
         wp.launch(self._particle_kernel, sim.model.particle_count, inputs=self._inputs(), device=sim.device)
         wp.launch(self._finish_kernel, self.worlds, inputs=[sim.model.wall_count, sim.wall_velocity, sim.bridge_events,
-                                                  sim.step_counter, self.kinds, self.sums, self.params, sim.status],
-                  device=sim.device)
+                                                  sim.step_counter, self.kinds, self.sums, self.params, sim.status,
+                                                  self.world_code], device=sim.device)
+        wp.launch(self._latch_kernel, 1, device=sim.device,
+                  inputs=[self.worlds, sim.step_counter, self.kinds, self.world_code, sim.status])
 
     def measure(self):
         """Run the per-particle check once and return host copies (ratio, partner, code, sums)."""
