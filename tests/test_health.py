@@ -157,12 +157,16 @@ def test_deep_overlap_is_caught_with_pair_indices():
 def test_escape_from_bounds_is_caught():
     # Particle 3 tops its column; shot up at 100 m/s it leaves the 0.3 m high box after ~270 steps.
     # (energy_factor=None: the kick itself is an energy source the energy check would report first.)
-    sim = box_scene(health_interval=10, energy_factor=None)
+    sim = box_scene(health_interval=10, check_interval=400, energy_factor=None)
     set_row(sim.v, 3, (0.0, 0.0, 100.0))
     with pytest.raises(wd.SimulationUnstable) as info:
         sim.step(400)
     assert info.value.what == "bounds" and info.value.index == 3
     assert 260 <= info.value.step <= 280
+    # The excess is the one at detection: at most the 10 steps since the last check at ~100 m/s
+    # (1e-2 m; gravity's 2.6 m/s loss leaves a margin), not where the interval's end left it.
+    assert 0.0 < info.value.value <= 100.0 * 10 * 1e-5
+    assert f"by {info.value.value:.3g} m" in str(info.value)
 
 
 def test_energy_gain_without_source_is_caught():

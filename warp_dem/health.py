@@ -283,6 +283,12 @@ def make_health_kernels(scalar, wall_kinds=WALL_KINDS):
         step_counter: wp.array(dtype=wp.int32),
         kinds: wp.array(dtype=wp.int32),
         world_code: wp.array(dtype=wp.int32),
+        particle_count: wp.int32,
+        x_in: wp.array(dtype=vec3),
+        bounds_lo: vec3,
+        bounds_hi: vec3,
+        code_in: wp.array(dtype=wp.int32),
+        ratio_out: wp.array(dtype=scalar),
         status: wp.array(dtype=wp.int32),
     ):
         # One thread, after every world's verdict is written: the first failed check is latched
@@ -300,6 +306,16 @@ def make_health_kernels(scalar, wall_kinds=WALL_KINDS):
             if code != 0:
                 status[STATUS_HEALTH] = code
                 status[STATUS_HEALTH_STEP] = step_counter[0]
+            if (code & FAIL_BOUNDS) != 0 and (code & (FAIL_NON_FINITE | FAIL_OVERLAP)) == 0:
+                # Reported as an escape: each escaped particle's ratio (not reported) records by how
+                # much it was out at detection [m]; by the end of the interval it has moved on.
+                for i in range(particle_count):
+                    if (code_in[i] & FAIL_BOUNDS) != 0:
+                        x = x_in[i]
+                        excess = scalar(0.0)
+                        for k in range(3):
+                            excess = wp.max(excess, wp.max(bounds_lo[k] - x[k], x[k] - bounds_hi[k]))
+                        ratio_out[i] = excess
         for k in range(3):
             kinds[k] = 0
 
@@ -370,8 +386,10 @@ class HealthMonitor:
         wp.launch(self._finish_kernel, self.worlds, inputs=[sim.model.wall_count, sim.wall_velocity, sim.bridge_events,
                                                   sim.step_counter, self.kinds, self.sums, self.params, sim.status,
                                                   self.world_code], device=sim.device)
+        lo, hi = self.bounds if self.bounds is not None else (np.zeros(3), np.zeros(3))
         wp.launch(self._latch_kernel, 1, device=sim.device,
-                  inputs=[self.worlds, sim.step_counter, self.kinds, self.world_code, sim.status])
+                  inputs=[self.worlds, sim.step_counter, self.kinds, self.world_code, sim.model.particle_count, sim.x,
+                          sim.model.vec3(*lo), sim.model.vec3(*hi), self.code, self.ratio, sim.status])
 
     def measure(self):
         """Run the per-particle check once and return host copies (ratio, partner, code, sums)."""
@@ -483,10 +501,10 @@ class HealthMonitor:
             hint = f"{physical} ({dt_hint})" if hint_report["status"] == "ok" else f"{dt_hint}; or {physical}"
         else:
             index = int(np.flatnonzero(pcode & FAIL_BOUNDS)[0])
+            value = float(ratio[index])  # the excess at detection (see latch_health)
             pos = sim.positions()[index]
-            value = float(np.max(np.maximum(self.bounds[0] - pos, pos - self.bounds[1])))
-            what = (f"particle {index} at {np.array2string(pos, precision=4)} m left the scene bounds "
-                    f"{self.bounds[0].tolist()}..{self.bounds[1].tolist()} by {value:.3g} m")
+            what = (f"particle {index} left the scene bounds {self.bounds[0].tolist()}..{self.bounds[1].tolist()} "
+                    f"by {value:.3g} m (now at {np.array2string(pos, precision=4)} m)")
             hint = ("check the walls (planes are one-sided; a particle moving more than its radius per step can "
                     f"tunnel through a mesh wall), enlarge bounds, or: {dt_hint}")
         message = f"simulation unstable at step {step} (t = {time:.6g} s): {what} [{', '.join(failed)}]."
