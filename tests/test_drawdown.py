@@ -259,3 +259,41 @@ def test_gate_opens_and_stops_after_clearing_the_slot(tmp_path):
     assert np.allclose(dd.sim.wall_velocity.numpy()[dd.gate], 0.0)  # stopped
     x = dd.sim.positions()
     assert m[dd.lower.contains(x)].sum() > 0.02 * m.sum()  # material has left through the slot
+
+
+def test_a_run_resumed_from_any_periodic_checkpoint_stops_where_the_whole_run_stops(tmp_path):
+    """A periodic checkpoint is written inside a step, before run() makes that step's energy check, and
+    may fall between two checks. Resumed from either kind, the run must check the same steps as the
+    uninterrupted one and so stop at the same step: 18 spheres fall onto a floor (the gate far away),
+    and the run stops once the kinetic energy stays below 0.2 x its peak for 4 ms."""
+    from warp_dem.checkpoint import PeriodicCheckpoint
+    from warp_dem.scenes.drawdown import Drawdown, _regions
+
+    cfg = DrawdownConfig(gate_speed=100.0, stop_ke_ratio=0.2, stop_hold_time=0.004, stop_min_time=0.0,
+                         end_time=0.05)
+    r = 0.005
+    rigid = wd.Material(young_modulus=math.inf, friction=0.35)
+
+    def make():
+        b = wd.ModelBuilder()
+        grid = np.stack(np.meshgrid(np.arange(3), np.arange(3), np.arange(2), indexing="ij"), -1).reshape(-1, 3)
+        b.add_particles(grid * 2.1 * r + r + np.array([0.0, 0.0, 0.002]), r, wd.Material())
+        b.add_plane((0, 0, 0), (0, 0, 1), rigid)
+        gate = b.add_rect_wall((0.5, 0, 0.3), (0.01, 0, 0), (0, 0.01, 0), rigid, name="gate")
+        sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-5, check_interval=100)
+        upper, lower = _regions(cfg, 0.1)
+        return Drawdown(config=cfg, law=sim.law, model=sim.model, sim=sim, walls={"gate": gate}, gate=gate,
+                        upper=upper, lower=lower, upper_height=0.1, packing_path=None, from_cache=False)
+
+    whole = make().run(interval=200)
+    assert whole.reason == "at_rest"
+    # 2,400: a check step (the one at which the quiet period starts); 2,700: between checks.
+    for every in (2400, 900):
+        path = tmp_path / f"every{every}.npz"
+        first = make()
+        first.sim.monitors.append(PeriodicCheckpoint(path, every, meta=lambda s, d=first: {"drawdown": d.state()}))
+        first.run(interval=200)
+        back = wd.Simulator.load(path, device="cpu")
+        assert back.step_count < whole.steps
+        resumed = Drawdown.restore(cfg, back, back.checkpoint_meta["drawdown"]).run(interval=200)
+        assert (resumed.reason, resumed.steps) == (whole.reason, whole.steps), every

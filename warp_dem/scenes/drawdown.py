@@ -403,6 +403,7 @@ class Drawdown:
     quiet_since: float | None = None
     stop_reason: str = ""
     _gate_stop_step: int | None = None
+    _checked_step: int | None = None  # the step of the last energy check of run()
 
     @property
     def surface(self):
@@ -472,35 +473,56 @@ class Drawdown:
         self.stop_reason = "end_time"
         if on_interval is not None:
             on_interval(self)
+
+        def info():
+            return RunInfo(self.stop_reason, self.time, self.sim.step_count - open_step, self.peak_kinetic_energy,
+                           _time.perf_counter() - t0)
+
+        # The checks fall on whole intervals from gate opening, so a run resumed from a checkpoint saved
+        # between them (a periodic one) checks the same steps; one saved at a check step before its check
+        # ran (a monitor saves inside the step) makes that check first.
+        at_check = self.sim.step_count > open_step and (self.sim.step_count - open_step) % interval == 0
+        if at_check and self._checked_step is not None and self._checked_step < self.sim.step_count:
+            if self._check_energy(stop_requested):
+                return info()
         while self.sim.step_count < end_step:
-            self.step(min(interval, end_step - self.sim.step_count), progress=progress)
+            to_check = interval - (self.sim.step_count - open_step) % interval
+            self.step(min(to_check, end_step - self.sim.step_count), progress=progress)
             if on_interval is not None:
                 on_interval(self)
-            ke = self.sim.kinetic_energy()
-            if not math.isfinite(ke):
-                raise SimulationUnstable("kinetic energy is not finite", step=self.sim.step_count,
-                                         time=self.sim.time, what="non_finite",
-                                         hint="reduce dt (--dt) or check the contact parameters")
-            self.peak_kinetic_energy = max(self.peak_kinetic_energy, ke)
-            t = self.time
-            if ke < cfg.stop_ke_ratio * self.peak_kinetic_energy and not self.gate_moving:
-                if self.quiet_since is None:
-                    self.quiet_since = t
-                if t - self.quiet_since >= cfg.stop_hold_time - 1e-12 and t >= cfg.stop_min_time:
-                    self.stop_reason = "at_rest"
-                    break
-            else:
-                self.quiet_since = None
-            if stop_requested is not None and stop_requested():
-                self.stop_reason = "interrupted"
+            if self._check_energy(stop_requested):
                 break
-        return RunInfo(self.stop_reason, self.time, self.sim.step_count - open_step, self.peak_kinetic_energy,
-                       _time.perf_counter() - t0)
+        return info()
+
+    def _check_energy(self, stop_requested) -> bool:
+        """One check of :meth:`run` at the current step; True ends the run (``stop_reason`` says why)."""
+        cfg = self.config
+        self._checked_step = self.sim.step_count
+        ke = self.sim.kinetic_energy()
+        if not math.isfinite(ke):
+            raise SimulationUnstable("kinetic energy is not finite", step=self.sim.step_count,
+                                     time=self.sim.time, what="non_finite",
+                                     hint="reduce dt (--dt) or check the contact parameters")
+        self.peak_kinetic_energy = max(self.peak_kinetic_energy, ke)
+        t = self.time
+        if ke < cfg.stop_ke_ratio * self.peak_kinetic_energy and not self.gate_moving:
+            if self.quiet_since is None:
+                self.quiet_since = t
+            if t - self.quiet_since >= cfg.stop_hold_time - 1e-12 and t >= cfg.stop_min_time:
+                self.stop_reason = "at_rest"
+                return True
+        else:
+            self.quiet_since = None
+        if stop_requested is not None and stop_requested():
+            self.stop_reason = "interrupted"
+            return True
+        return False
 
     def state(self) -> dict:
         """The scene's run state (JSON-ready), to store with a checkpoint (see :meth:`restore`)."""
         return {"gate_open_time": self.gate_open_time, "gate_stop_step": self._gate_stop_step,
                 "peak_kinetic_energy": self.peak_kinetic_energy, "quiet_since": self.quiet_since,
+                "checked_step": self._checked_step,
                 "upper_height": self.upper_height, "from_cache": self.from_cache,
                 "packing_path": str(self.packing_path) if self.packing_path else None,
                 "settle_info": self.settle_info, "build_wall_time": self.build_wall_time}
@@ -527,6 +549,7 @@ class Drawdown:
         dd._gate_stop_step = state.get("gate_stop_step")
         dd.peak_kinetic_energy = float(state.get("peak_kinetic_energy", 0.0))
         dd.quiet_since = state.get("quiet_since")
+        dd._checked_step = state.get("checked_step")  # None (older checkpoints): no check is owed
         return dd
 
 
