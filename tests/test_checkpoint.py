@@ -309,3 +309,18 @@ def test_resume_lists_the_particles_now_at_walls(tmp_path, mode):
     for sim in (run, resumed):
         sim.step(60)
     assert_same_state(run, resumed)
+
+
+def test_loading_with_another_dt_keeps_the_simulated_time(tmp_path):
+    """A state saved at t = 2e-3 s (200 steps of 1e-5 s) loaded with dt = 5e-6 s is at 400 steps of the new
+    dt: its time stays 2e-3 s, and 200 more steps reach 3e-3 s (exact: the step count is renumbered)."""
+    sim = scene()
+    sim.step(200)
+    path = sim.save(tmp_path / "run.npz")
+    half = wd.Simulator.load(path, dt=5e-6)
+    assert half.step_count == 400 and half.time == pytest.approx(2e-3, rel=1e-12)
+    assert int(half.step_counter.numpy()[0]) == 400
+    half.step(200)
+    assert half.time == pytest.approx(3e-3, rel=1e-12)
+    with pytest.raises(ValueError, match=r"dt=3e-06.*divides the saved time"):
+        wd.Simulator.load(path, dt=3e-6)  # 2e-3 / 3e-6 = 666.7 steps

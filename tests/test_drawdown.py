@@ -297,3 +297,7 @@ def test_a_run_resumed_from_any_periodic_checkpoint_stops_where_the_whole_run_st
         assert back.step_count < whole.steps
         resumed = Drawdown.restore(cfg, back, back.checkpoint_meta["drawdown"]).run(interval=200)
         assert (resumed.reason, resumed.steps) == (whole.reason, whole.steps), every
+    # The gate's stop and the checks count in the saved run's steps: another dt is refused by name.
+    other = wd.Simulator.load(path, device="cpu", dt=5e-6)
+    with pytest.raises(ValueError, match=r"sim\.dt.*saved run's dt = 1e-05"):
+        Drawdown.restore(cfg, other, other.checkpoint_meta["drawdown"])

@@ -419,7 +419,23 @@ def load(path, *, device=None, **overrides):
     if "initial_overlap_limit" not in overrides:
         sim.initial_overlap_limit = saved_initial_limit
     _apply(sim, header, arrays)
+    if sim.dt != header["config"]["dt"]:
+        _keep_time(sim, header)
     return sim
+
+
+def _keep_time(sim, header):
+    """Renumber the steps of a state loaded with another dt so that the simulated time stays the saved one."""
+    saved_dt = float(header["config"]["dt"])
+    t = sim.step_count * saved_dt
+    steps = t / sim.dt
+    require(abs(steps - round(steps)) <= 1e-6 * max(1.0, steps), "dt", sim.dt,
+            f"a time step that divides the saved time t = {t:.9g} s (saved dt {saved_dt!r} s, e.g. dt = saved dt / 2)")
+    require(not header.get("objects"), "dt", sim.dt,
+            f"the saved dt {saved_dt!r} s: the checkpoint holds the state of registered objects "
+            f"({', '.join(sorted(header['objects']))}), which count in steps")
+    sim.step_count = int(round(steps))
+    sim.step_counter.assign(np.array([sim.step_count], dtype=np.int32))
 
 
 def load_state(sim, path):

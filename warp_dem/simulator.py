@@ -839,7 +839,9 @@ class Simulator:
 
         Stepping the result gives bitwise the same trajectory as the run that saved it, on the same
         device. ``overrides`` replace constructor options (e.g. ``dt``, ``failure_checkpoint``,
-        ``check_interval``); changing ``dt`` naturally changes the trajectory.
+        ``check_interval``); changing ``dt`` naturally changes the trajectory. A new ``dt`` must
+        divide the saved time (the steps are renumbered so that :attr:`time` stays the saved one),
+        and a checkpoint with registered objects' state (a recorder) resumes only at its own dt.
 
         Args:
             path: Checkpoint path.

@@ -522,7 +522,7 @@ class Drawdown:
         """The scene's run state (JSON-ready), to store with a checkpoint (see :meth:`restore`)."""
         return {"gate_open_time": self.gate_open_time, "gate_stop_step": self._gate_stop_step,
                 "peak_kinetic_energy": self.peak_kinetic_energy, "quiet_since": self.quiet_since,
-                "checked_step": self._checked_step,
+                "checked_step": self._checked_step, "dt": self.sim.dt,
                 "upper_height": self.upper_height, "from_cache": self.from_cache,
                 "packing_path": str(self.packing_path) if self.packing_path else None,
                 "settle_info": self.settle_info, "build_wall_time": self.build_wall_time}
@@ -538,6 +538,9 @@ class Drawdown:
         """
         walls = {w.name: k for k, w in enumerate(sim.model.walls)}
         require("gate" in walls, "sim", "no wall named 'gate'", "a simulator of a drawdown scene")
+        saved_dt = state.get("dt", sim.dt)  # absent from checkpoints written before it was stored
+        require(sim.dt == saved_dt, "sim.dt", sim.dt,
+                f"the saved run's dt = {saved_dt!r} s (the gate's stop and the energy checks count in its steps)")
         upper, lower = _regions(config, float(state["upper_height"]))
         path = state.get("packing_path")
         dd = cls(config=config, law=sim.law, model=sim.model, sim=sim, walls=walls, gate=walls["gate"], upper=upper,
