@@ -24,7 +24,9 @@ wall-clock time, with device synchronisation, on CUDA. Each level writes ``resul
 ``table.md`` and ``pareto.png`` (error against run time, log-log, one marker per axis, the Pareto
 front highlighted) under ``OUT/<level>/``. Drawdown variants are stored one file each under
 ``OUT/drawdown/variants/`` as they finish, and a rerun with the same settings reuses them
-(``--fresh`` recomputes), so a long GPU study can be split over several invocations (``--only``).
+(``--fresh`` recomputes), so a long GPU study can be split over several invocations (``--only``);
+a run with other settings (another card, preset, end time...) into the same ``--out`` is refused
+rather than replacing the stored runs.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import argparse
 import dataclasses
 import hashlib
 import json
+import os
 import pathlib
 import sys
 import time
@@ -91,7 +94,19 @@ def _json_default(obj):
 
 
 def _write_json(path, data):
-    path.write_text(json.dumps(data, indent=1, default=_json_default))
+    """Write ``data`` whole or not at all (a killed run leaves the previous file, never half of one)."""
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1, default=_json_default))
+    os.replace(tmp, path)
+
+
+def _read_stored(path):
+    """A stored variant's JSON, or None (with a warning) when it cannot be read."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        _log(f"warning: ignoring unreadable {path} ({exc}); that variant is run again")
+        return None
 
 
 def _select(variants, only, skip):
@@ -102,6 +117,9 @@ def _select(variants, only, skip):
         unknown = [n for n in group if n not in names]
         if unknown:
             raise SystemExit(f"unknown variant(s) {unknown}; known: {sorted(names)}")
+    reference = [v.name for v in variants if v.axis == "reference"]
+    if any(name in skip for name in reference):
+        raise SystemExit("--skip: the reference cannot be skipped (every row's speed-up and errors are against it)")
     keep = [v for v in variants if (not only or v.name in only or v.axis == "reference") and v.name not in skip]
     return keep
 
@@ -111,10 +129,9 @@ def _stored_variants(d, variants, keys):
     rows = {}
     for v in variants:
         path = d / "variants" / f"{_slug(v.name)}.json"
-        if path.exists():
-            stored = json.loads(path.read_text())
-            if stored.get("key") == keys[v.name]:
-                rows[v.name] = stored["row"]
+        stored = _read_stored(path) if path.exists() else None
+        if stored is not None and stored.get("key") == keys[v.name]:
+            rows[v.name] = stored["row"]
     return rows
 
 
@@ -222,19 +239,22 @@ def run_drawdown(args, preset, out):
     def payload_of(v):
         return dict(config=dataclasses.asdict(base), law=wd.scenes.law_to_dict(law), variant=dataclasses.asdict(v),
                     end_time=end_time, sample_period=p["sample_period"], device=args.device_name,
-                    sim_options=sim_options)
+                    sim_options=sim_options, settle_fraction=args.settle_fraction)
 
     if args.tabulate_only:  # tabulate what another machine stored: its device name is part of the keys
         ref_path = d / "variants" / "reference.json"
         if not ref_path.exists():
             raise SystemExit(f"--tabulate-only: no stored reference run at {ref_path}")
-        stored = json.loads(ref_path.read_text())["payload"]
+        stored = (_read_stored(ref_path) or {}).get("payload")
+        if stored is None:
+            raise SystemExit(f"--tabulate-only: the stored reference run at {ref_path} cannot be read")
         args.device_name = stored["device"]
         wanted = json.loads(json.dumps(payload_of(all_variants[0]), default=_json_default))
         differ = sorted(k for k in set(stored) | set(wanted) if stored.get(k) != wanted.get(k))
         if differ:  # else every key misses and nothing would be tabulated
             raise SystemExit(f"--tabulate-only: the stored reference was run with other settings ({', '.join(differ)}"
-                             f"); give the same --preset, --end-time, --particles, --law, --strength, --no-health")
+                             "); give the same --preset, --end-time, --particles, --law, --strength, --no-health, "
+                             "--settle-fraction")
         variants = []
     keys = {v.name: _variant_key(payload_of(v)) for v in all_variants}
     packings = {}
@@ -242,16 +262,19 @@ def run_drawdown(args, preset, out):
         payload = payload_of(v)
         key = keys[v.name]
         path = d / "variants" / f"{_slug(v.name)}.json"
-        if path.exists() and not args.fresh:
-            stored = json.loads(path.read_text())
-            if stored.get("key") == key:
-                _log(f"  {v.name:<14} reused {path}")
-                continue
+        stored = _read_stored(path) if path.exists() and not args.fresh else None
+        if stored is not None and stored.get("key") == key:
+            _log(f"  {v.name:<14} reused {path}")
+            continue
+        if stored is not None:  # another card's or settings' run: results are never replaced silently
+            raise SystemExit(f"{path} holds a run of {v.name!r} with other settings (card, preset, --end-time, "
+                             "--particles, --law, --strength, --no-health or --settle-fraction); give another --out, "
+                             "or --fresh to replace the stored runs")
         cg = v.coarse_graining
         if cg not in packings:
-            settle_cfg = dataclasses.replace(base, coarse_graining=cg,
+            settle_cfg = dataclasses.replace(base, coarse_graining=base.coarse_graining * cg,
                                              dt=args.settle_fraction * to.material_rayleigh_time(
-                                                 material, base.diameter_min / 2 * cg))
+                                                 material, base.diameter_min / 2 * base.coarse_graining * cg))
             t0 = time.perf_counter()
             packings[cg] = to.settle_drawdown(settle_cfg, law, device=args.device, precision="float64",
                                               sim_options=sim_options, log=lambda m: _log("    " + m))
@@ -334,6 +357,8 @@ def plot_curves(rows, path):
 
 
 def main(argv=None):
+    from warp_dem.cli_args import fraction_float, nonneg_float, positive_float, positive_int
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--level", choices=("two-body", "drawdown", "all"), default="all")
     ap.add_argument("--device", default="cpu", help="Warp device: cpu, cuda, cuda:0, ...")
@@ -343,12 +368,17 @@ def main(argv=None):
     ap.add_argument("--skip", default="", help="comma-separated variant names to leave out")
     ap.add_argument("--fresh", action="store_true", help="recompute drawdown variants even if stored")
     ap.add_argument("--law", choices=("hertz", "elb", "sjkr"), default=None, help="drawdown law (preset default)")
-    ap.add_argument("--strength", type=float, default=None, help="ST [N/m] (elb) or CED [J/m^3] (sjkr)")
-    ap.add_argument("--end-time", type=float, default=None, help="drawdown: simulated time after gate opening [s]")
-    ap.add_argument("--particles", type=int, default=None, help="drawdown: particle count (before CG)")
-    ap.add_argument("--settle-fraction", type=float, default=0.2,
+    ap.add_argument("--strength", type=nonneg_float("--strength"), default=None,
+                    help="ST [N/m] (elb) or CED [J/m^3] (sjkr)")
+    ap.add_argument("--end-time", type=positive_float("--end-time"), default=None,
+                    help="drawdown: simulated time after gate opening [s]")
+    ap.add_argument("--particles", type=positive_int("--particles"), default=None,
+                    help="drawdown: particle count (before CG)")
+    ap.add_argument("--settle-fraction", type=fraction_float("--settle-fraction"), default=0.2,
                     help="drawdown: settling time step as a fraction of the Rayleigh time (shared packing)")
-    ap.add_argument("--restitution", type=float, default=0.2, help="two-body: coefficient of restitution")
+    ap.add_argument("--restitution", type=fraction_float("--restitution", " (at 0 the spheres never separate)"),
+                    default=0.2,
+                    help="two-body: coefficient of restitution")
     ap.add_argument("--tabulate-only", action="store_true",
                     help="drawdown: run nothing; tabulate and plot the variants stored under --out (from any device)")
     ap.add_argument("--no-health", action="store_true", help="disable the simulator's periodic health checks")

@@ -249,3 +249,55 @@ def test_tabulate_only_refuses_a_reference_of_other_settings(tmp_path):
                                                                                   "end_time": 0.6}}))
     with pytest.raises(SystemExit, match="end_time"):
         script.main(args)
+
+
+def test_impact_inputs_and_fractions_are_checked_by_name():
+    material = wd.Material(density=2750.0, young_modulus=3e8, poisson_ratio=0.3, restitution=0.2)
+    with pytest.raises(ValueError, match="speed"):
+        to.hertz_contact_time(1e-4, 1e-3, 1e8, -1.0)  # a complex number before
+    with pytest.raises(ValueError, match="radius"):
+        to.impact_theory(material, 0.0, 1.0)
+    with pytest.raises(ValueError, match="restitution"):
+        to.impact_theory(wd.Material(restitution=0.0), 3e-3, 1.0)  # no separation: an IndexError before
+    with pytest.raises(ValueError, match="fraction"):
+        to.time_to_fraction([0.0, 1.0], [0.0, 1.0], fraction=1.5)
+    not_first = [v for v in to.build_variants(level="two-body") if v.axis != "reference"][:1]
+    with pytest.raises(ValueError, match="reference"):
+        to.run_two_body_level(not_first, material)
+
+
+def test_a_variant_coarse_grains_on_top_of_the_configs_own():
+    from warp_dem.scenes import DrawdownConfig
+
+    config = DrawdownConfig(coarse_graining=1.5)
+    cg2 = next(v for v in to.build_variants(level="drawdown") if v.coarse_graining == 2.0)
+    out = to.variant_drawdown_config(config, cg2)
+    assert out.coarse_graining == 3.0
+    radius = 0.5 * config.diameter_min * 3.0
+    assert out.dt == pytest.approx(cg2.dt_fraction * to.material_rayleigh_time(config.particle_material(), radius))
+
+
+def test_stored_runs_are_not_replaced_and_the_reference_is_not_skipped(tmp_path):
+    """A run with other settings into the same --out is refused before any work (it replaced the stored
+    reference); a truncated file is reported, not a JSONDecodeError; the reference cannot be skipped."""
+    import importlib.util
+    import json
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "speed_accuracy.py"
+    spec = importlib.util.spec_from_file_location("speed_accuracy_script", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    variants = tmp_path / "drawdown" / "variants"
+    variants.mkdir(parents=True)
+    stored = json.dumps({"key": "another card's", "payload": {}, "row": {}})
+    (variants / "reference.json").write_text(stored)
+    args = ["--level", "drawdown", "--preset", "quick", "--device", "cpu", "--out", str(tmp_path)]
+    with pytest.raises(SystemExit, match="holds a run of 'reference' with other settings"):
+        script.main(args)
+    assert (variants / "reference.json").read_text() == stored
+    with pytest.raises(SystemExit, match="reference cannot be skipped"):
+        script.main(args + ["--skip", "reference"])
+    (variants / "reference.json").write_text(stored[:20])
+    with pytest.raises(SystemExit, match="cannot be read"):
+        script.main(args + ["--tabulate-only"])

@@ -30,6 +30,16 @@ def nonneg_float(name):
     return _checked(name, float, "a number", lambda v: math.isfinite(v) and v >= 0, ">= 0")
 
 
+def fraction_float(name, why=""):
+    """An argparse ``type`` accepting a number in (0, 1]; errors name the option ``name`` (and ``why``)."""
+    return _checked(name, float, "a number", lambda v: 0 < v <= 1, f"in (0, 1]{why}")
+
+
+def positive_int(name):
+    """An argparse ``type`` accepting an integer >= 1; errors name the option ``name``."""
+    return _checked(name, int, "an integer", lambda v: v >= 1, ">= 1")
+
+
 def nonneg_int(name):
     """An argparse ``type`` accepting an integer >= 0; errors name the option ``name``."""
     return _checked(name, int, "an integer", lambda v: v >= 0, ">= 0")

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import is_finite, require
 from .materials import Material, damping_beta, effective_young_modulus
 
 try:  # the robustness module's implementation, when present
@@ -81,11 +82,19 @@ def hertz_contact_time(m_eff, r_eff, e_eff, speed) -> float:
         e_eff: Effective Young's modulus E* [Pa].
         speed: Normal approach speed v [m/s], > 0.
     """
+    _require_impact(m_eff=m_eff, r_eff=r_eff, e_eff=e_eff, speed=speed)
     return 2.87 * (m_eff**2 / (r_eff * e_eff**2 * speed)) ** 0.2
+
+
+def _require_impact(**values):
+    """Each named impact quantity (mass [kg], radius [m], modulus [Pa], speed [m/s]) finite and > 0."""
+    for name, value in values.items():
+        require(is_finite(value) and value > 0, name, value, "a finite number > 0")
 
 
 def hertz_peak_overlap(m_eff, r_eff, e_eff, speed) -> float:
     """Elastic Hertz peak overlap (15 m* v^2 / (16 E* sqrt(R*)))^(2/5) [m]."""
+    _require_impact(m_eff=m_eff, r_eff=r_eff, e_eff=e_eff, speed=speed)
     return (15.0 * m_eff * speed**2 / (16.0 * e_eff * math.sqrt(r_eff))) ** 0.4
 
 
@@ -302,6 +311,9 @@ def impact_theory(material: Material, radius: float, speed: float, kind: str = "
     """
     from scipy.integrate import solve_ivp
 
+    _require_impact(radius=radius, speed=speed)
+    require(material.restitution > 0, "material.restitution", material.restitution,
+            "> 0 for an impact (at 0 the spheres never separate)")
     m, r, e_star, beta = impact_effective(material, radius, kind)
     t_hertz = hertz_contact_time(m, r, e_star, speed)
     d_hertz = hertz_peak_overlap(m, r, e_star, speed)
@@ -376,6 +388,7 @@ def simulate_impact(material: Material, radius: float, speed: float, *, kind="pa
     from .laws import ContactLaw
     from .simulator import Simulator
 
+    _require_impact(radius=radius, speed=speed)
     origin = np.asarray(origin, dtype=np.float64)
     gap = gap_factor * radius
     law = ContactLaw(rolling=False)
@@ -441,15 +454,23 @@ def simulate_impact(material: Material, radius: float, speed: float, *, kind="pa
     if timing_repeats > 0:
         with quiet_time_step_warnings():
             timed = Simulator(build(), law, dt, gravity=(0.0, 0.0, 0.0), skin=skin)
-        timed.step(min(steps, timed.check_interval))  # warm-up (kernels are compiled already)
+        # Every repeat times the same window from the start (approach, contact, rebound): the state is
+        # rewound to the initial one; a first pass over the window captures its graphs untimed.
+        start = {k: wp.clone(a) for k, a in timed.state_arrays().items()}
         clock = run_clock(timed.device)
         samples = []
-        for _ in range(int(timing_repeats)):
+        for k in range(int(timing_repeats) + 1):
+            for name, a in timed.state_arrays().items():
+                if a.shape != start[name].shape:
+                    raise RuntimeError(f"impact timing: the state array {name!r} changed shape during the window")
+                wp.copy(a, start[name])
+            timed.step_count = 0
             wp.synchronize_device(timed.device)
             t0 = clock()
             timed.step(steps)
             wp.synchronize_device(timed.device)
-            samples.append(clock() - t0)
+            if k > 0:
+                samples.append(clock() - t0)
         wall = float(np.min(samples))
     return ImpactResult(float(restitution), float(t_end - t_start), peak_f, peak_d, steps, wall)
 
@@ -658,7 +679,8 @@ def run_two_body_level(variants, material: Material, *, radius=3e-3, speed=1.0, 
     (so a softened modulus shows the contact duration and peak force it really changes), and
     ``err_ref_<q>`` against the reference variant (the first), each the larger of the pair and
     wall impacts; ``err_theory_max`` is the largest of the three quantities. Wall times are for
-    the same physical window (the reference impact's), so they compare like a bulk run would.
+    the same physical window (the unscaled material's exact impact: the gap's flight plus twice the
+    contact duration), so they compare like a bulk run would.
 
     Args:
         variants: From :func:`build_variants` (``level="two-body"``), the reference first.
@@ -672,6 +694,8 @@ def run_two_body_level(variants, material: Material, *, radius=3e-3, speed=1.0, 
     Returns:
         One dict per variant (JSON-ready).
     """
+    require(len(variants) > 0 and variants[0].axis == "reference", "variants", [v.name for v in variants][:3],
+            "a list whose first entry is the reference variant (speed-ups and errors are against it)")
     theory = {k: impact_theory(material, radius, speed, k) for k in TWO_BODY_KINDS}
     windows = {k: 0.01 * radius / speed + 2.0 * theory[k].contact_time for k in TWO_BODY_KINDS}
     rows = []
@@ -761,13 +785,15 @@ def settle_drawdown(config, law, *, device="cpu", precision="float64", sim_optio
 
 
 def variant_drawdown_config(config, variant: Variant):
-    """The drawdown config of ``variant``: scaled modulus (particles and walls), coarse graining, time step."""
+    """The drawdown config of ``variant``: scaled modulus (particles and walls), coarse graining (the variant's
+    factor times the config's own), time step."""
     material = config.particle_material()
-    radius_min = 0.5 * config.diameter_min
+    radius_min = 0.5 * config.diameter_min * config.coarse_graining
     young = config.young_modulus * variant.young_scale
     wall_young = None if config.wall_young_modulus is None else config.wall_young_modulus * variant.young_scale
     return dataclasses.replace(config, young_modulus=young, wall_young_modulus=wall_young,
-                               coarse_graining=variant.coarse_graining, dt=variant.time_step(material, radius_min))
+                               coarse_graining=config.coarse_graining * variant.coarse_graining,
+                               dt=variant.time_step(material, radius_min))
 
 
 def build_variant_drawdown(config, law, packing, variant: Variant, *, device="cpu", sim_options=None):
@@ -907,6 +933,7 @@ def time_to_fraction(times, values, fraction=0.9) -> float:
     Returns:
         The time [s], NaN if the final value is not positive.
     """
+    require(is_finite(fraction) and 0 < fraction <= 1, "fraction", fraction, "in (0, 1]")
     t = np.asarray(times, dtype=np.float64)
     y = np.asarray(values, dtype=np.float64)
     if len(y) == 0 or not y[-1] > 0:
