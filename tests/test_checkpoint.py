@@ -324,3 +324,13 @@ def test_loading_with_another_dt_keeps_the_simulated_time(tmp_path):
     assert half.time == pytest.approx(3e-3, rel=1e-12)
     with pytest.raises(ValueError, match=r"dt=3e-06.*divides the saved time"):
         wd.Simulator.load(path, dt=3e-6)  # 2e-3 / 3e-6 = 666.7 steps
+
+
+@pytest.mark.parametrize("every", [True, 0, 2.5, "100"])
+def test_periodic_checkpoint_interval_must_be_a_whole_number_of_steps(tmp_path, every):
+    with pytest.raises(ValueError, match="every"):
+        ck.PeriodicCheckpoint(tmp_path / "c.npz", every)
+
+
+def test_periodic_checkpoint_takes_numpy_step_counts(tmp_path):
+    assert ck.PeriodicCheckpoint(tmp_path / "c.npz", np.int64(200)).every == 200

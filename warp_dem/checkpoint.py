@@ -40,7 +40,7 @@ import zipfile
 import numpy as np
 import warp as wp
 
-from .errors import require
+from .errors import is_whole, require
 from .laws import SJKR, ContactLaw, EasoBridge
 from .materials import Material
 from .model import MODEL_PARTICLE_ARRAYS, WallSpec
@@ -479,9 +479,9 @@ class PeriodicCheckpoint:
 
     def __init__(self, path, every, *, meta=None, extra=None, after_save=()):
         require(isinstance(path, (str, os.PathLike)), "path", path, "a file path")
-        require(isinstance(every, int) and every >= 1, "every", every, "an integer >= 1 step")
+        require(is_whole(every) and every >= 1, "every", every, "an integer >= 1 step")
         self.path = os.fspath(path)
-        self.every = every
+        self.every = int(every)
         self.meta = meta
         self.extra = extra
         self.after_save = list(after_save)

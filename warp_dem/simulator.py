@@ -205,7 +205,7 @@ class Simulator:
             work, e.g. a piston).
         bounds: ``(lo, hi)`` corners [m] of the box the particle centres must stay in, or None.
         initial_overlap_limit: Largest overlap of the initial packing, as a ratio of the smaller
-            radius [-], > 0 (default 0.05); deeper overlaps or coincident centres raise
+            radius [-], >= 0 (default 0.05; 0 allows none); deeper overlaps or coincident centres raise
             ``ValueError`` here, before they explode. None disables the check.
         failure_checkpoint: Path [str or os.PathLike] of the checkpoint written when a health
             check fails: the last state a health check passed (the start of the failed interval when
