@@ -257,6 +257,14 @@ def run_drawdown(args, preset, out):
                              "--settle-fraction")
         variants = []
     keys = {v.name: _variant_key(payload_of(v)) for v in all_variants}
+    if not args.fresh:  # before any work: stored results of other settings are never replaced
+        for v in all_variants:
+            path = d / "variants" / f"{_slug(v.name)}.json"
+            stored = _read_stored(path) if path.exists() else None
+            if stored is not None and stored.get("key") != keys[v.name]:
+                raise SystemExit(f"{path} holds a run of {v.name!r} with other settings (card, preset, --end-time, "
+                                 "--particles, --law, --strength, --no-health or --settle-fraction) or from an older "
+                                 "version of this script; give another --out, or --fresh to replace the stored runs")
     packings = {}
     for v in variants:
         payload = payload_of(v)
@@ -266,10 +274,6 @@ def run_drawdown(args, preset, out):
         if stored is not None and stored.get("key") == key:
             _log(f"  {v.name:<14} reused {path}")
             continue
-        if stored is not None:  # another card's or settings' run: results are never replaced silently
-            raise SystemExit(f"{path} holds a run of {v.name!r} with other settings (card, preset, --end-time, "
-                             "--particles, --law, --strength, --no-health or --settle-fraction); give another --out, "
-                             "or --fresh to replace the stored runs")
         cg = v.coarse_graining
         if cg not in packings:
             settle_cfg = dataclasses.replace(base, coarse_graining=base.coarse_graining * cg,

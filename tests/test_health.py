@@ -111,6 +111,7 @@ def test_collapse_that_also_overflows_the_contact_list_is_reported_as_the_instab
         sim.step(50)
     assert info.value.what == "overlap" and info.value.step == 61
     assert called == ["overlap"] and path.exists()
+    assert any("contact list also overflowed" in note for note in info.value.__notes__)
 
 
 def test_contact_overflow_advice_covers_the_peak_need():
@@ -392,3 +393,35 @@ def test_one_check_latches_every_world_and_every_particle_failure_together():
         sim.step(20)
     assert info.value.what == "non_finite" and info.value.step == 30
     assert "non_finite" in str(info.value) and "energy" in str(info.value)
+
+
+def test_failure_checkpoint_taken_before_a_re_sort_loads_in_its_own_order(tmp_path):
+    """The snapshot is in the device order of its step; a re-sort after it must not relabel its particles
+    (it was saved with the order of the failure's step: positions 40 mm off)."""
+    rng = np.random.default_rng(1)
+    path = tmp_path / "failure.npz"
+    sim = box_scene(gravity=NO_GRAVITY, energy_factor=None, velocities=rng.uniform(-1, 1, (100, 3)),
+                    check_interval=50, health_interval=30, failure_checkpoint=path)
+    sim.step(180)
+    at_180 = sim.positions().copy()
+    sim.step(10)  # off the checks' grid: the snapshot stays the one of step 180
+    sim.reorder(np.random.default_rng(2).permutation(100))
+    set_row(sim.v, 17, (np.nan, 0, 0))
+    with pytest.raises(wd.SimulationUnstable):
+        sim.step(50)
+    back = wd.Simulator.load(path, device="cpu")
+    assert back.step_count == 180
+    np.testing.assert_array_equal(back.positions(), at_180)
+
+
+def test_a_loaded_state_off_the_checks_grid_still_gets_a_failure_checkpoint(tmp_path):
+    sim = box_scene(check_interval=50, health_interval=50)
+    sim.step(30)
+    saved = sim.save(tmp_path / "run.npz")
+    path = tmp_path / "failure.npz"
+    back = wd.Simulator.load(saved, device="cpu", failure_checkpoint=path)
+    set_row(back.v, 17, (np.nan, 0, 0))
+    with pytest.raises(wd.SimulationUnstable) as info:
+        back.step(100)
+    assert info.value.checkpoint == str(path)
+    assert wd.Simulator.load(path, device="cpu").step_count == 30

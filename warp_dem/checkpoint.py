@@ -143,7 +143,7 @@ def _config(sim) -> dict:
     }
 
 
-def save(sim, path, *, extra=None, meta=None, arrays=None, step_count=None) -> str:
+def save(sim, path, *, extra=None, meta=None, arrays=None, step_count=None, particle_index=None) -> str:
     """Write ``sim`` to ``path`` atomically (see :meth:`Simulator.save`).
 
     Args:
@@ -153,6 +153,8 @@ def save(sim, path, *, extra=None, meta=None, arrays=None, step_count=None) -> s
         meta: Optional JSON-serialisable dict.
         arrays: Device arrays to store instead of the current state (the failure snapshot).
         step_count: Step count of ``arrays`` (default the current one).
+        particle_index: The device order of ``arrays`` (model index of each device slot), shape [n]
+            (default the current one; a snapshot taken before a re-sort has its own).
 
     Returns:
         The path written, as a str.
@@ -176,7 +178,8 @@ def save(sim, path, *, extra=None, meta=None, arrays=None, step_count=None) -> s
             out[f"wall/{k}/triangles"] = np.asarray(spec.triangles)
     for name in _SIM_DEVICE:
         out["sim/" + name] = _particle_host(sim, name, getattr(sim, name))
-    out["sim/particle_index"] = np.asarray(sim.particle_index, dtype=np.int64)
+    order = sim.particle_index if particle_index is None else particle_index
+    out["sim/particle_index"] = np.asarray(order, dtype=np.int64)
     if arrays is None:
         arrays = sim._checkpoint_arrays()
     for name, arr in arrays.items():
@@ -429,7 +432,7 @@ def _keep_time(sim, header):
     saved_dt = float(header["config"]["dt"])
     t = sim.step_count * saved_dt
     steps = t / sim.dt
-    require(abs(steps - round(steps)) <= 1e-6 * max(1.0, steps), "dt", sim.dt,
+    require(abs(steps - round(steps)) <= 1e-6, "dt", sim.dt,
             f"a time step that divides the saved time t = {t:.9g} s (saved dt {saved_dt!r} s, e.g. dt = saved dt / 2)")
     require(not header.get("objects"), "dt", sim.dt,
             f"the saved dt {saved_dt!r} s: the checkpoint holds the state of registered objects "

@@ -1,6 +1,6 @@
 """On-device health checks: non-finite state, deep overlaps, escaping particles, runaway energy.
 
-Every ``health_interval`` steps a device sampler (no host synchronisation) runs two kernels:
+Every ``health_interval`` steps a device sampler (no host synchronisation) runs three kernels:
 
 1. ``particle_health`` (one thread per particle) flags non-finite positions, velocities,
    angular velocities, forces or torques; the deepest overlap over the particle's listed
@@ -8,10 +8,11 @@ Every ``health_interval`` steps a device sampler (no host synchronisation) runs 
    particles outside the optional scene bounds; and accumulates (float64) the kinetic energy,
    the gravitational potential energy, the Hertz elastic energy of touching contacts and, for
    SJKR, the cohesion energy a contact can release at its current overlap.
-2. ``finish_health`` (one thread) turns those sums into the energy check and latches the first
-   failure (bitmask and step) into two spare slots of the simulator's ``status`` array, which the
-   host reads after every interval anyway. Once latched, later checks leave the per-particle
-   record of the failure untouched.
+2. ``finish_health`` (one thread per world) turns that world's sums into its energy check.
+3. ``latch_health`` (one thread) latches the first failed check whole (bitmask of the particle
+   checks and every world's energy verdict, and its step) into two spare slots of the simulator's
+   ``status`` array, which the host reads after every interval anyway. Once latched, later checks
+   leave the per-particle record of the failure untouched.
 
 Thresholds (all configurable on the Simulator) and why:
 

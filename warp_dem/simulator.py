@@ -27,6 +27,7 @@ from .health import (
     DEFAULT_OVERLAP_LIMIT,
     FAIL_BOUNDS,
     STATUS_HEALTH,
+    STATUS_HEALTH_STEP,
     HealthMonitor,
     check_initial_overlaps,
 )
@@ -36,6 +37,7 @@ from .kernels.cells import CellList, ExclusiveScan
 from .kernels.detection import (
     CARRY_LANES,
     LIST_ROWS,
+    STATUS_OVERFLOW_STEP,
     STATUS_PAIR_NEEDED,
     STATUS_PAIR_OVERFLOW,
     STATUS_PAIR_PEAK,
@@ -208,10 +210,10 @@ class Simulator:
             radius [-], >= 0 (default 0.05; 0 allows none); deeper overlaps or coincident centres raise
             ``ValueError`` here, before they explode. None disables the check.
         failure_checkpoint: Path [str or os.PathLike] of the checkpoint written when a health
-            check fails: the last state a health check passed (the start of the failed interval when
-            intervals end on health checks, as they do by default; else an earlier one), loadable with
-            :meth:`Simulator.load` (for instance with a smaller ``dt``). Keeping it costs one device
-            copy of the state per interval. None: no checkpoint.
+            check fails: the latest interval start that a health check passed (with it set, an
+            interval that starts off the checks' grid ends on a check; the initial or loaded state
+            counts as checked), loadable with :meth:`Simulator.load` (for instance with a smaller
+            ``dt``). Keeping it costs one device copy of the state per interval. None: no checkpoint.
         time_step_check: ``"refuse"`` (default): ``ValueError`` when dt exceeds the stability limit
             min(T_R, t_c/2) and a warning above min(0.3 T_R, t_c/10) (see
             :mod:`warp_dem.timestep`); ``"warn"``: warn in both cases; ``"off"``: no check.
@@ -473,8 +475,8 @@ class Simulator:
         self.pair_scan(self._row_count, self._row_offset)
         wp.launch(self._list_kernel, n * LIST_ROWS, inputs=[*listing, 1, *rows], device=self.device)
         wp.launch(self._finish_lists, n, inputs=[self._row_offset, self._row_count, self.pair_scan.total, c.capacity,
-                                                 c.scratch_offset, c.scratch_count, c.scratch_neighbor, self.status],
-                  device=self.device)
+                                                 c.scratch_offset, c.scratch_count, c.scratch_neighbor, self.status,
+                                                 self.step_counter], device=self.device)
         wp.launch(self._carry_kernel, n * CARRY_LANES,
                   inputs=[c.offset, c.count, c.neighbor, c.spring, c.roll, c.bridge,
                           c.scratch_offset, c.scratch_count, c.scratch_neighbor, c.capacity,
@@ -483,8 +485,8 @@ class Simulator:
                   inputs=[self.x, m.particle_radius, self.particle_liquid, self.particle_theta, m.wall_count,
                           m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal, m.wall_edges, self.wall_offset,
                           m.wall_cohesive, self.wall_theta, self._scalar(self.cap_factor), self._scalar(self.skin),
-                          c.wall_slots, c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge, self.status],
-                  device=self.device)
+                          c.wall_slots, c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge, self.status,
+                          self.step_counter], device=self.device)
         c.commit_scratch()
         self._write_thread_maps()
         wp.copy(self.x_ref, self.x)
@@ -654,7 +656,11 @@ class Simulator:
             chunk = min(self.check_interval, remaining)
             if self.reorder_interval:
                 chunk = min(chunk, self.reorder_interval - self.step_count % self.reorder_interval)
-            if self.failure_checkpoint is not None and self._state_was_checked():
+            if self.failure_checkpoint is not None and not self._state_was_checked():
+                # Off the checks' grid (a step count that is no multiple of health_interval): end this
+                # interval on a check, so that the snapshot of the next start is a checked state.
+                chunk = min(chunk, self.health_interval - self.step_count % self.health_interval)
+            if self.failure_checkpoint is not None and (self._good is None or self._state_was_checked()):
                 self._keep_good()
             self._run_interval(chunk)
             self._check_status(chunk=chunk)
@@ -676,8 +682,18 @@ class Simulator:
         """
         status = self.status.numpy()
         self._last_status = status
-        if status[STATUS_HEALTH]:
-            self._fail(status, chunk)  # an instability explains any overflow that came with it
+        overflowed = status[STATUS_PAIR_OVERFLOW] or status[STATUS_WALL_OVERFLOW]
+        if status[STATUS_HEALTH] and not (overflowed and status[STATUS_OVERFLOW_STEP] < status[STATUS_HEALTH_STEP]):
+            # A collapse overflows the lists in the step it is found: the instability is reported, the
+            # overflow noted. An overflow found earlier (its lost contacts may cause the failure) is raised.
+            overflow = []
+            if status[STATUS_PAIR_OVERFLOW]:
+                overflow.append(f"the contact list also overflowed ({int(status[STATUS_PAIR_PEAK])} contacts "
+                                f"needed, capacity {self.contacts.capacity}): if the packing is sound, "
+                                f"pass pair_capacity={2 * int(status[STATUS_PAIR_PEAK]) + 64}")
+            if status[STATUS_WALL_OVERFLOW]:
+                overflow.append(f"a particle also touched more than wall_slots={self.contacts.wall_slots} walls")
+            self._fail(status, chunk, notes=overflow)
         if status[STATUS_WALL_OVERFLOW]:
             raise CapacityError(f"a particle touches more than wall_slots={self.contacts.wall_slots} walls; "
                                 f"create the Simulator with wall_slots={2 * self.contacts.wall_slots}")
@@ -708,6 +724,7 @@ class Simulator:
     def _reset_status_flags(self):
         s = self.status.numpy()
         s[STATUS_PAIR_OVERFLOW] = 0
+        s[STATUS_OVERFLOW_STEP] = 0
         self.status.assign(s)
         self._last_status = s
 
@@ -771,6 +788,7 @@ class Simulator:
             for k, a in arrays.items():
                 wp.copy(self._good[k], a)
         self._good_step = self.step_count
+        self._good_index = self.particle_index.copy()  # its device order: a re-sort may follow
 
     def _checkpoint_arrays(self) -> dict:
         arrays = dict(self.state_arrays())
@@ -780,15 +798,16 @@ class Simulator:
                     arrays[f"{name}/{key}"] = arr
         return arrays
 
-    def _fail(self, status, chunk=0):
-        """Write the failure checkpoint, run on_failure callbacks, raise SimulationUnstable."""
+    def _fail(self, status, chunk=0, notes=()):
+        """Write the failure checkpoint, run on_failure callbacks, raise SimulationUnstable (with ``notes``)."""
         self.step_count += chunk  # the device state is at the end of the failed interval
         info = self.health.failure(status, self.time_step_report())
         path = None
-        notes = []
+        notes = list(notes)
         if self.failure_checkpoint is not None and self._good is not None:
             try:
                 path = _checkpoint.save(self, self.failure_checkpoint, arrays=self._good, step_count=self._good_step,
+                                        particle_index=self._good_index,
                                         meta={"failure": info["message"], "failed_at_step": info["step"]})
             except Exception as exc:  # the report of the failure matters more than its checkpoint
                 notes.append(f"writing the failure checkpoint {self.failure_checkpoint} failed: {exc!r}")

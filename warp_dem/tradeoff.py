@@ -172,7 +172,7 @@ class Variant:
 
         Args:
             material: Unscaled particle material.
-            radius_min: Smallest particle radius before coarse graining [m].
+            radius_min: Smallest particle radius before this variant's coarse graining [m].
         """
         return self.dt_fraction * material_rayleigh_time(self.material(material), radius_min * self.coarse_graining)
 

@@ -22,6 +22,7 @@ STATUS_PAIR_OVERFLOW = 1
 STATUS_WALL_OVERFLOW = 2
 STATUS_REBUILDS = 3
 STATUS_PAIR_PEAK = 6  # the most contacts any rebuild has needed (sizes the buffers and the overflow advice)
+STATUS_OVERFLOW_STEP = 7  # the step (as the health checks count them) of the first pair or wall-slot overflow
 STATUS_SIZE = 8
 SCAN_ROWS = 9  # threads per particle scanning cells in the neighbour search: one per row of 3 of its 27 cells
 # A particle's list segments: its scan rows, then (with bridges) its bridged pairs beyond contact from the old lists.
@@ -252,6 +253,7 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         count_out: wp.array(dtype=wp.int32),
         neighbor_out: wp.array(dtype=wp.int32),
         status: wp.array(dtype=wp.int32),
+        step_counter: wp.array(dtype=wp.int32),
     ):
         """Each particle's list from its rows' segments: offset, count, sorted by neighbour index (a
         deterministic order, and binary search for history). A list that does not fit is left empty."""
@@ -264,6 +266,8 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
             status[STATUS_PAIR_NEEDED] = total_in[0]
             status[STATUS_PAIR_PEAK] = wp.max(status[STATUS_PAIR_PEAK], total_in[0])
             if total_in[0] > capacity:
+                if status[STATUS_PAIR_OVERFLOW] == 0 and status[STATUS_WALL_OVERFLOW] == 0:
+                    status[STATUS_OVERFLOW_STEP] = step_counter[0] + 1  # a rebuild precedes its step's count
                 status[STATUS_PAIR_OVERFLOW] = 1
         offset_out[i] = start
         if end > capacity:
@@ -400,6 +404,7 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         slot_roll: wp.array(dtype=vec3),
         slot_bridge: wp.array(dtype=wp.int32),
         status: wp.array(dtype=wp.int32),
+        step_counter: wp.array(dtype=wp.int32),
     ):
         """Candidate walls within reach + skin, updated in place (each thread owns its slots).
 
@@ -432,6 +437,8 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
                         free = k
                 if not present:
                     if free < 0:
+                        if status[STATUS_PAIR_OVERFLOW] == 0 and status[STATUS_WALL_OVERFLOW] == 0:
+                            status[STATUS_OVERFLOW_STEP] = step_counter[0] + 1  # as in finish_lists
                         status[STATUS_WALL_OVERFLOW] = 1
                     else:
                         clear_slot(base + free, slot_wall, slot_spring, slot_roll, slot_bridge)
