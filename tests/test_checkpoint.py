@@ -324,10 +324,10 @@ def test_loading_with_another_dt_keeps_the_simulated_time(tmp_path):
     assert half.time == pytest.approx(3e-3, rel=1e-12)
     with pytest.raises(ValueError, match=r"dt=3e-06.*divides the saved time"):
         wd.Simulator.load(path, dt=3e-6)  # 2e-3 / 3e-6 = 666.7 steps
-    # A long run's state: 600,001 steps; 1.7e-5 s would put it 0.24 of a step off (the tolerance is absolute).
+    # A long run's state: 600,001 steps; 1.3e-5 s would put it 0.23 of a step off (the tolerance is absolute).
     long_run = ck.save(sim, tmp_path / "long.npz", step_count=600_001)
     with pytest.raises(ValueError, match="divides the saved time"):
-        wd.Simulator.load(long_run, dt=1.7e-5)
+        wd.Simulator.load(long_run, dt=1.3e-5)
 
 
 @pytest.mark.parametrize("every", [True, 0, 2.5, "100"])
