@@ -166,7 +166,7 @@ def test_failure_names_the_model_index():
     assert device_index != culprit
     v[device_index] = (0.0, 0.0, 400.0)
     sim.v.assign(v)
-    with pytest.raises(wd.SimulationUnstable, match=f"particle {culprit} at .* left the scene bounds") as err:
+    with pytest.raises(wd.SimulationUnstable, match=f"particle {culprit} left the scene bounds .* by ") as err:
         sim.step(200)
     assert err.value.index == culprit
 
