@@ -96,6 +96,13 @@ def _squeeze(x: wp.array(dtype=wp.vec3), centre: wp.vec3):
     x[i] = centre + (x[i] - centre) * 0.5
 
 
+def _collapse_at_step_60(sim):
+    """Halve every distance to the centre after step 60 (a device sampler, like a real collapse)."""
+    centre = wp.vec3(*sim.positions().mean(axis=0).astype(np.float32))
+    sim.add_sampler(lambda: wp.launch(_squeeze, sim.model.particle_count, inputs=[sim.x, centre],
+                                      device=sim.device), every=60)
+
+
 def test_collapse_that_also_overflows_the_contact_list_is_reported_as_the_instability(tmp_path):
     # Halving every distance at once latches an overlap failure and overflows the pair list in one
     # interval: the instability (with its checkpoint and callbacks) must win over the CapacityError.
@@ -104,9 +111,7 @@ def test_collapse_that_also_overflows_the_contact_list_is_reported_as_the_instab
     called = []
     sim.on_failure.append(lambda s, error: called.append(error.what))
     sim.step(50)
-    centre = wp.vec3(*sim.positions().mean(axis=0).astype(np.float32))
-    sim.add_sampler(lambda: wp.launch(_squeeze, sim.model.particle_count, inputs=[sim.x, centre],
-                                      device=sim.device), every=60)
+    _collapse_at_step_60(sim)
     with pytest.raises(wd.SimulationUnstable) as info:
         sim.step(50)
     assert info.value.what == "overlap" and info.value.step == 61
@@ -118,9 +123,7 @@ def test_contact_overflow_advice_covers_the_peak_need():
     # The list's need is tracked as a peak over rebuilds: the advised capacity exceeds the current one.
     sim = box_scene(gravity=NO_GRAVITY, n=(6, 6, 6), health_interval=0, check_interval=50)
     sim.step(50)
-    centre = wp.vec3(*sim.positions().mean(axis=0).astype(np.float32))
-    sim.add_sampler(lambda: wp.launch(_squeeze, sim.model.particle_count, inputs=[sim.x, centre],
-                                      device=sim.device), every=60)
+    _collapse_at_step_60(sim)
     with pytest.raises(wd.CapacityError) as info:
         sim.step(50)
     advised = int(str(info.value).split("pair_capacity=")[1].split(".")[0])

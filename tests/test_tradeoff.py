@@ -229,17 +229,24 @@ def test_tables_and_plot(tmp_path):
     assert path.exists() and path.stat().st_size > 1000
 
 
-def test_tabulate_only_refuses_a_reference_of_other_settings(tmp_path):
-    """``speed_accuracy.py --tabulate-only`` names the settings that differ from the stored reference's
-    instead of silently tabulating nothing (the keys would all miss)."""
+def _speed_accuracy_script():
+    """benchmarks/speed_accuracy.py as a module (it is a script, not part of the package)."""
     import importlib.util
-    import json
     import pathlib
 
     path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "speed_accuracy.py"
     spec = importlib.util.spec_from_file_location("speed_accuracy_script", path)
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
+    return script
+
+
+def test_tabulate_only_refuses_a_reference_of_other_settings(tmp_path):
+    """``speed_accuracy.py --tabulate-only`` names the settings that differ from the stored reference's
+    instead of silently tabulating nothing (the keys would all miss)."""
+    import json
+
+    script = _speed_accuracy_script()
     variants = tmp_path / "drawdown" / "variants"
     variants.mkdir(parents=True)
     args = ["--preset", "quick", "--device", "cpu", "--end-time", "0.05", "--tabulate-only", "--out", str(tmp_path)]
@@ -280,14 +287,9 @@ def test_a_variant_coarse_grains_on_top_of_the_configs_own():
 def test_stored_runs_are_not_replaced_and_the_reference_is_not_skipped(tmp_path):
     """A run with other settings into the same --out is refused before any work (it replaced the stored
     reference); a truncated file is reported, not a JSONDecodeError; the reference cannot be skipped."""
-    import importlib.util
     import json
-    import pathlib
 
-    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "speed_accuracy.py"
-    spec = importlib.util.spec_from_file_location("speed_accuracy_script", path)
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    script = _speed_accuracy_script()
     variants = tmp_path / "drawdown" / "variants"
     variants.mkdir(parents=True)
     stored = json.dumps({"key": "another card's", "payload": {}, "row": {}})
