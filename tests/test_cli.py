@@ -111,6 +111,18 @@ def test_usd_has_every_particle(run_dir):
     t_open = stage.GetRootLayer().customLayerData["warp_dem:gate_open_time"]
     summary = json.loads((run_dir / "summary.json").read_text())
     assert t_open == pytest.approx(summary["gate_open_time_s"])
+    # Frames from gate opening every 0.05 s (whole time codes) and the end state, whatever the stop time.
+    times = wd.io.usd.read_usd_points(run_dir / "drawdown.usd")["times"]
+    assert times[0] == pytest.approx(t_open, abs=1e-9)
+    assert times[-1] == pytest.approx(t_open + summary["simulated_time_s"], abs=1e-9)
+    assert all(c == round(c) for c in codes[:-1])
+    vtk_times = [t for t, _ in wd.io.vtk.read_pvd(run_dir / "vtk" / "particles.pvd")]
+    assert vtk_times[-1] == pytest.approx(times[-1], abs=1e-9)
+
+
+def test_summary_records_the_command_as_given(run_dir):
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["command"][:3] == ["warp-dem", "drawdown", "--preset"]
 
 
 def test_vtk_series_written(run_dir):

@@ -15,10 +15,11 @@ meshio = pytest.importorskip("meshio")
 
 def _gate_scene():
     rng = np.random.default_rng(7)
-    g = np.arange(4) * 0.008 + 0.005
+    # Sites 5.9 mm apart, radii 2.85-3 mm: some neighbours touch (overlaps below 5% of a radius), some not.
+    g = np.arange(4) * 0.0059 + 0.005
     sites = np.stack(np.meshgrid(g, g, g[:3], indexing="ij"), -1).reshape(-1, 3)[:40]
-    pos = sites + rng.uniform(-5e-4, 5e-4, size=(40, 3)) + np.array([0.0, 0.0, 0.02])
-    rad = rng.uniform(0.0025, 0.003, size=40)
+    pos = sites + rng.uniform(-1e-5, 1e-5, size=(40, 3)) + np.array([0.0, 0.0, 0.02])
+    rad = rng.uniform(0.00285, 0.003, size=40)
     b = wd.ModelBuilder()
     b.add_particles(pos, rad, wd.Material())
     wall = wd.Material(young_modulus=math.inf)
@@ -56,7 +57,8 @@ def test_usd_round_trip_live(tmp_path):
     assert op.Get(3)[0] == pytest.approx(1.6 * 3e-4, rel=1e-9)
     assert stage.GetPrimAtPath("/World/Walls/floor").IsValid()
     cn = UsdGeom.PrimvarsAPI(pts).GetPrimvar("contact_number").Get(3)
-    np.testing.assert_array_equal(np.asarray(cn), sim.touch_count.numpy())
+    assert np.asarray(cn).max() > 0
+    np.testing.assert_array_equal(np.asarray(cn), sim.to_model_order(sim.touch_count))
     region = np.asarray(UsdGeom.PrimvarsAPI(pts).GetPrimvar("region").Get(3))
     np.testing.assert_array_equal(region, np.where(final[:, 2] >= 0.03, 0, -1))
 
@@ -123,7 +125,8 @@ def test_vtk_series_round_trip(tmp_path):
     np.testing.assert_allclose(mesh.points, sim.positions(), atol=1e-12)
     np.testing.assert_allclose(mesh.point_data["radius"], sim.model.radius_host)
     np.testing.assert_allclose(mesh.point_data["velocity"], sim.velocities(), atol=1e-12)
-    np.testing.assert_array_equal(mesh.point_data["contact_number"], sim.touch_count.numpy())
+    assert mesh.point_data["contact_number"].max() > 0
+    np.testing.assert_array_equal(mesh.point_data["contact_number"], sim.to_model_order(sim.touch_count))
     walls = wd.io.vtk.read_pvd(writer.walls_pvd_path)
     wmesh = meshio.read(walls[-1][1])
     gate = wmesh.cell_data["wall_id"][0] == 1
@@ -131,3 +134,39 @@ def test_vtk_series_round_trip(tmp_path):
     assert wmesh.points[tri.reshape(-1), 0].min() == pytest.approx(1.6 * 3e-4, abs=1e-12)
     root = ET.parse(pvd).getroot()
     assert root.get("type") == "Collection"
+
+
+def test_closing_a_live_writer_records_the_end_state_once(tmp_path):
+    """Frames every 20 steps and a run of 50: the state at step 50 is the last frame (it was lost); a run
+    that ends on a frame step does not get it twice."""
+    sim = _gate_scene()
+    writer = wd.io.usd.UsdWriter(tmp_path / "end.usd", sim, every=20)
+    sim.step(50)
+    writer.close()
+    back = wd.io.usd.read_usd_points(tmp_path / "end.usd")
+    np.testing.assert_allclose(back["times"], [0.0, 1e-4, 2e-4, 2.5e-4], atol=1e-12)
+    np.testing.assert_allclose(back["positions"][-1], sim.positions(), atol=1e-7)
+    sim = _gate_scene()
+    vtk = wd.io.vtk.VtkWriter(tmp_path / "vtk", sim, every=20)
+    sim.step(40)
+    entries = wd.io.vtk.read_pvd(vtk.close())
+    assert [t for t, _ in entries] == pytest.approx([0.0, 1e-4, 2e-4])
+
+
+def test_usd_frames_must_be_later_and_of_the_same_spheres(tmp_path):
+    from pxr import Usd, UsdGeom
+
+    frame = dict(time=0.0, positions=np.zeros((3, 3)), radii=np.full(3, 0.01))
+    writer = wd.io.usd.UsdWriter(tmp_path / "f.usd", walls=[])
+    writer.add_frame(frame)
+    for bad, match in ((dict(frame), "later than"), (dict(frame, time=float("nan")), "finite"),
+                       (dict(frame, time=1.0, positions=np.zeros((2, 3)), radii=np.full(2, 0.01)), "2 spheres"),
+                       (dict(frame, time=1.0, radii=np.full(3, 0.02)), "first frame")):
+        with pytest.raises(ValueError, match=match):
+            writer.add_frame(bad)
+    writer.close()
+    sim = _gate_scene()
+    path = wd.io.usd.UsdWriter(tmp_path / "w.usd", sim, every=10).close()
+    stage = Usd.Stage.Open(str(path))
+    gate = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Walls/gate"))
+    np.testing.assert_allclose(np.asarray(gate.GetExtentAttr().Get()), [[0, 0, 0.01], [0.05, 0.05, 0.01]], atol=1e-7)

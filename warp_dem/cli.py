@@ -255,7 +255,7 @@ def _log(msg):
 
 
 def _saved_args(args) -> dict:
-    return {k: v for k, v in vars(args).items() if k not in ("func",)}
+    return {k: v for k, v in vars(args).items() if k not in ("func", "command_line")}
 
 
 def _setup_device(device):
@@ -313,7 +313,7 @@ def run_drawdown(args) -> int:
         if args.end_time is not None:
             saved["end_time"] = args.end_time
         saved.update(out=str(args.resume), resume=None, device=str(dev))
-        args = argparse.Namespace(**saved, func=run_drawdown)
+        args = argparse.Namespace(**saved, func=run_drawdown, command_line=getattr(args, "command_line", sys.argv))
     try:
         config = make_config(args)
         if resume:
@@ -382,7 +382,13 @@ def run_drawdown(args) -> int:
     recorder = metrics.Recorder(sim, every=rec_every, capacity=capacity, regions=dict(upper=dd.upper, lower=dd.lower),
                                 profile=dict(x_min=-width / 2, x_max=width / 2, bins=bins, region=dd.surface))
     sim.register_state("recorder", recorder)  # restores the recorded rows on resume
+    if not resume:  # the frames then fall on gate opening + whole frame intervals (integral USD time codes)
+        dd.step(1)
+        dd.open_gate()
     frame_every = max(sim.check_interval, round(args.frame_interval / dt / sim.check_interval) * sim.check_interval)
+    if not math.isclose(frame_every * dt, args.frame_interval, rel_tol=1e-6):
+        _log(f"note: frames every {frame_every * dt:g} s, the nearest whole number of {sim.check_interval}-step "
+             f"intervals to --frame-interval {args.frame_interval:g} s")
     suffix = _resume_suffix(out) if resume else ""
     writers = []
     try:
@@ -399,9 +405,6 @@ def run_drawdown(args) -> int:
             writers.append(VtkWriter(out / f"vtk{suffix}", sim, every=frame_every, regions=[dd.upper, dd.lower]))
         except ImportError as exc:
             _log(f"warning: VTK export skipped ({exc}); install meshio (pip install 'warp_dem[vtk]')")
-    if not resume:
-        dd.step(1)
-        dd.open_gate()
     t_open = dd.gate_open_time
     for w in writers:  # frames carry simulator time; metrics.csv counts from gate opening
         if hasattr(w, "metadata"):
@@ -473,7 +476,7 @@ def run_drawdown(args) -> int:
     run_bar.close("" if info is None else f"{info.reason} at {info.time:.3f} s")
     for w in writers:
         try:
-            w.close()
+            w.close(final_frame=error is None and not aborted)  # the end state, when it is a whole step
         except Exception as exc:  # pragma: no cover - export failures must not lose the metrics
             _log(f"warning: closing {type(w).__name__} failed: {exc}")
     if error is None and not aborted:
@@ -518,7 +521,7 @@ def run_drawdown(args) -> int:
             "model": args.model,
             "law": law_to_dict(dd.law),
             "config": config.to_dict(),
-            "command": sys.argv,
+            "command": getattr(args, "command_line", sys.argv),
             "arguments": _given_arguments(args),  # study-scale strengths, contact angle in degrees
         })
         dist = {name: metrics.contact_number_distribution(sim, reg, max_k=SUMMARY_MAX_K)
@@ -656,6 +659,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     argv = _attach_negative_values(sys.argv[1:] if argv is None else list(argv))
     args, unknown = parser.parse_known_args(argv)
+    args.command_line = ["warp-dem", *argv]  # as given, also when called from Python (sys.argv is the caller's)
     if unknown:  # argparse would name the top-level command and show its usage: name the subcommand's
         (_subparser(parser, args.command) if args.command else parser).error(
             f"unrecognized arguments: {' '.join(unknown)}")

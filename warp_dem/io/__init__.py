@@ -68,18 +68,25 @@ class FrameSource:
         sim.monitors.append(self._monitor)
         return self
 
-    def detach(self):
-        """Stop recording from the simulator."""
+    def detach(self, final_frame=False):
+        """Stop recording from the simulator; with ``final_frame``, first record its state now unless the
+        last frame already is of this step (a run rarely ends on a multiple of ``every``)."""
         sim = getattr(self, "_sim", None)
+        if sim is not None and final_frame and sim.step_count != self._last_step:
+            self._take(sim)
         if sim is not None and self._monitor in sim.monitors:
             sim.monitors.remove(self._monitor)
         self._sim = None
 
     def _monitor(self, sim):
         if sim.step_count >= self._next_step:
-            self.add_frame(capture_frame(sim, self._regions))
+            self._take(sim)
             while self._next_step <= sim.step_count:
                 self._next_step += self._every
+
+    def _take(self, sim):
+        self.add_frame(capture_frame(sim, self._regions))
+        self._last_step = sim.step_count
 
     def add_frame(self, frame):  # pragma: no cover - implemented by writers
         raise NotImplementedError
@@ -87,11 +94,11 @@ class FrameSource:
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        self.close()
+    def __exit__(self, exc_type, *exc):
+        self.close(final_frame=exc_type is None)  # after an exception the state may be between launches
         return False
 
-    def close(self):  # pragma: no cover - implemented by writers
+    def close(self, final_frame=True):  # pragma: no cover - implemented by writers
         raise NotImplementedError
 
 

@@ -70,7 +70,7 @@ class UsdWriter(FrameSource):
 
     def __init__(self, path, sim=None, *, every=None, walls=None, primvars=("speed", "contact_number"),
                  velocities=True, regions=None, plane_size=1.0, frame_interval=None):
-        from pxr import Sdf, Usd, UsdGeom
+        from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
         unknown = [p for p in primvars if p not in PRIMVARS]
         if unknown:
@@ -101,7 +101,7 @@ class UsdWriter(FrameSource):
                                                            UsdGeom.Tokens.vertex)
         if "region" in self.primvars:
             self._pv["region"] = api.CreatePrimvar("region", Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.vertex)
-        self._widths_set = False
+        self._widths = None
         self._walls = []
         walls = walls if walls is not None else (sim.model.walls if sim is not None else [])
         UsdGeom.Scope.Define(self.stage, "/World/Walls")
@@ -114,6 +114,8 @@ class UsdWriter(FrameSource):
             verts, tris = wall_geometry(wall, plane_size)
             mesh = UsdGeom.Mesh.Define(self.stage, f"/World/Walls/{name}")
             mesh.CreatePointsAttr(verts.astype(np.float32))
+            lo, hi = verts.min(axis=0), verts.max(axis=0)  # the rest pose; the translate op moves it
+            mesh.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]))
             mesh.CreateFaceVertexCountsAttr(np.full(len(tris), 3, dtype=np.int32))
             mesh.CreateFaceVertexIndicesAttr(tris.reshape(-1).astype(np.int32))
             mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
@@ -130,17 +132,23 @@ class UsdWriter(FrameSource):
         from pxr import Gf, Vt
 
         t = float(frame.get("time", self.frame_count))
+        if not math.isfinite(t) or (self._times and t <= self._times[-1]):
+            raise ValueError(f"frame time={t!r} is out of range; valid: finite and later than the previous "
+                             f"frame's {self._times[-1] if self._times else None!r} s (frames would share a time code)")
         if self._frame_interval is None:
             k = float(self.frame_count)
         else:  # the frame's own time, on a grid of frame_interval (rounded: k * every * dt / (every * dt))
             k = round((t - (self._times[0] if self._times else t)) / self._frame_interval, 6)
         pos = np.asarray(frame["positions"], dtype=np.float32).reshape(-1, 3)
         radii = np.broadcast_to(np.asarray(frame["radii"], dtype=np.float32), (len(pos),))
-        self.points.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(pos)), k)
-        if not self._widths_set:
-            self.points.CreateWidthsAttr(Vt.FloatArray.FromNumpy(np.ascontiguousarray(2.0 * radii)))
+        if self._widths is None:  # widths are written once: every frame must have the first frame's spheres
+            self._widths = np.ascontiguousarray(2.0 * radii)
+            self.points.CreateWidthsAttr(Vt.FloatArray.FromNumpy(self._widths))
             self.points.SetWidthsInterpolation("vertex")
-            self._widths_set = True
+        elif len(pos) != len(self._widths) or not np.array_equal(2.0 * radii, self._widths):
+            raise ValueError(f"frame positions/radii ({len(pos)} spheres) differ from the first frame's "
+                             f"({len(self._widths)} spheres): one file holds one set of spheres")
+        self.points.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(pos)), k)
         lo = (pos - radii[:, None]).min(axis=0) if len(pos) else np.zeros(3)
         hi = (pos + radii[:, None]).max(axis=0) if len(pos) else np.zeros(3)
         self.points.GetExtentAttr().Set(Vt.Vec3fArray([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))]), k)
@@ -168,9 +176,14 @@ class UsdWriter(FrameSource):
         self.frame_count += 1
         return k
 
-    def close(self):
-        """Stop recording, set the time range and save the file. Returns its path."""
-        self.detach()
+    def close(self, final_frame=True):
+        """Stop recording, set the time range and save the file. Returns its path.
+
+        Args:
+            final_frame: Record the simulator's state now as the last frame, unless it already is one
+                (live recording only; pass False when the state is not a whole step, e.g. after an abort).
+        """
+        self.detach(final_frame=final_frame)
         return self.flush()
 
     def flush(self):

@@ -114,9 +114,13 @@ class VtkWriter(FrameSource):
         self.frame_count += 1
         return k
 
-    def close(self):
-        """Stop recording; the files are complete after every frame. Returns the particle ``.pvd`` path."""
-        self.detach()
+    def close(self, final_frame=True):
+        """Stop recording; the files are complete after every frame. Returns the particle ``.pvd`` path.
+
+        Args:
+            final_frame: As for :meth:`warp_dem.io.usd.UsdWriter.close`: the state now as the last frame.
+        """
+        self.detach(final_frame=final_frame)
         if not self._entries:
             write_pvd(self.pvd_path, [])
         return self.pvd_path
