@@ -44,7 +44,7 @@ def test_lists_single_values_and_kinds():
 @pytest.mark.parametrize("text, match", [
     ("", "empty"), ("abc", "not a number"), ("0:1", "three parts"), ("0:1:0", "must not be 0"),
     ("1:0:0.1", "cannot be reached"), ("0:1e6:1e-3", "expands to"), ("0.1,,0.2", "empty item"),
-    ("nan", "not finite"), ("0:inf:1", "not finite"),
+    ("nan", "not finite"), ("0:inf:1", "not finite"), ("0:1e308:1e-308", "expands to"), ("0:1:5e-324", "expands to"),
 ])
 def test_bad_values_name_the_option(text, match):
     with pytest.raises(ValueError, match=match) as err:
@@ -69,6 +69,28 @@ def test_case_id_is_stable_and_canonical():
     assert Case.from_dict(json.loads(json.dumps(b.to_dict()))) == b
     assert hash(b) == hash(Case.from_dict(b.to_dict()))
     assert b.get("a") == "x" and b.get("ced", 7.0) == 7.0 and b.get("seed") == 0
+    # An override spelled 3 by one grid and 3.0 by another (--set gate_speed=3 vs 3,4.5) is one case.
+    assert Case(model="elb", overrides={"gate_speed": 3}).case_id == Case(model="elb",
+                                                                          overrides={"gate_speed": 3.0}).case_id
+
+
+def test_yes_no_overrides_are_read_strictly():
+    from warp_dem.scenes.batch import case_scene
+
+    _, law, _ = case_scene(Case(model="elb", overrides={"viscous": "false", "friction_includes_cohesion": 1}))
+    assert law.cohesion.viscous is False and law.friction_includes_cohesion is True
+    for word in ("no", "off", "n", 2):
+        with pytest.raises(ValueError, match="viscous"):  # bool("no") read True before
+            case_scene(Case(model="elb", overrides={"viscous": word}))
+
+
+def test_drawdown_rows_say_which_defaults_ran():
+    from warp_dem.scenes.batch import CASE_DEFAULTS, case_values_used
+
+    assert case_values_used(Case(model="elb")) == {"rolling_friction_used": CASE_DEFAULTS["rolling_friction"],
+                                                   "surface_tension_used": CASE_DEFAULTS["surface_tension"]}
+    assert case_values_used(Case(model="sjkr", ced=1e5, rolling_friction=0.1)) == {"rolling_friction_used": 0.1,
+                                                                                  "ced_used": 1e5}
 
 
 @pytest.mark.parametrize("kwargs, match", [
@@ -520,3 +542,17 @@ def test_summary_keeps_the_runners_column_order_and_the_grid_order_of_rows(tmp_p
     assert header.index("zeta") < header.index("alpha")
     ResultStore(tmp_path).close()  # a later run that runs nothing rewrites the same file
     assert read() == (order, header)
+
+
+def test_figure_draws_a_case_left_at_the_runners_default_at_the_value_used():
+    from types import SimpleNamespace
+
+    from warp_dem.sweep_command import figure_rows, sweep_curves
+
+    record = {"status": "ok", "case": Case(model="elb").to_dict(),
+              "summary": {"surface_tension_used": 1.8, "rolling_friction_used": 0.2, "shear_angle_deg": 60.0,
+                          "angle_of_repose_deg": 30.0, "mass_loss": 0.4}}
+    rows = figure_rows(None, store=SimpleNamespace(records={"elb-x": record}))
+    assert rows[0]["surface_tension"] == 1.8 and rows[0]["rolling_friction"] == 0.2
+    (key, curve), = sweep_curves(rows)["elb"].items()
+    assert key[1] == 0.2 and np.all(np.isfinite(curve[0]))  # drawn at ST 1.8 (it was at x = NaN)

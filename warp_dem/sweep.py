@@ -94,6 +94,8 @@ def _clean_override(key, value):
         if not math.isfinite(value):
             raise ValueError(f"override {key}={value!r} must be finite")
         value += 0.0
+        if value.is_integer() and abs(value) < 2**53:
+            value = int(value)  # 3.0 and 3 are one case (one id), however a grid spells it
     return key, value
 
 
@@ -258,6 +260,8 @@ def parse_values(text, name, *, kind=float) -> list:
         if step == 0.0:
             raise ValueError(f"{opt}={text!r}: step must not be 0")
         span = (stop - start) / step
+        if not math.isfinite(span) or span > MAX_GRID_VALUES:
+            raise ValueError(f"{opt}={text!r}: expands to more than {MAX_GRID_VALUES} values")
         if span < -1e-9:
             raise ValueError(f"{opt}={text!r}: stop cannot be reached from start with step {parts[2].strip()}")
         count = int(math.floor(span + 1e-9)) + 1
@@ -1144,7 +1148,8 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                      help="Dask scheduler address (e.g. tcp://host:8786); default: start a local cluster "
                           "with one worker per GPU (one CPU worker without GPUs)")
     run.add_argument("--workers", type=int, default=None, metavar="N",
-                     help="local cluster size (default: GPU count, or 1); 0 runs in this process without Dask")
+                     help="local cluster size (default: GPU count, or 1; `warp-dem sweep` runs in this process "
+                          "when at most one GPU is visible or --device is given); 0 runs in this process without Dask")
     run.add_argument("--batch-size", type=int, default=None, metavar="N",
                      help="cases per runner call, e.g. batched worlds on one GPU (default: the runner's, or 1)")
     run.add_argument("--device", default=None, metavar="DEVICE",

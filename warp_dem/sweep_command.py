@@ -230,7 +230,9 @@ def figure_rows(out_dir, *, store=None) -> list[dict]:
         case, summary = rec.get("case") or {}, rec.get("summary") or {}
         extra = sorted((case.get("overrides") or {}).items())
         variant = ", ".join([str(case.get("preset", ""))] + [f"{k}={v}" for k, v in extra])
-        rows.append({**{k: case.get(k) for k in ("model", "ced", "surface_tension", "rolling_friction")},
+        # A parameter the case left to the runner is drawn at the value the runner used (if it says).
+        used = {k: summary.get(f"{k}_used", case.get(k)) for k in ("ced", "surface_tension", "rolling_friction")}
+        rows.append({"model": case.get("model"), **used,
                      "status": rec.get("status"), "variant": variant,
                      **{k: summary.get(k) for k, _, _ in FIGURE_METRICS}})
     return rows

@@ -717,7 +717,7 @@ def case_scene(case):
     kw.update({k: v for k, v in params.items() if k in _CONFIG_FIELDS})
     config = DrawdownConfig(**kw)
     rolling = mu_r > 0
-    fic = bool(params.get("friction_includes_cohesion", False))
+    fic = _flag(params, "friction_includes_cohesion")
     if case.model == "sjkr":
         coh = SJKR(energy_density=float(case.get("ced", CASE_DEFAULTS["ced"])),
                    area=str(params.get("area", "intersection")))
@@ -725,12 +725,29 @@ def case_scene(case):
         cap = params.get("rupture_cap", 1.1)
         coh = EasoBridge(surface_tension=float(case.get("surface_tension", CASE_DEFAULTS["surface_tension"])),
                          contact_angle=math.radians(config.contact_angle_deg), liquid_fraction=config.liquid_fraction,
-                         viscous=bool(params.get("viscous", False)), rupture_cap=None if cap is None else float(cap))
+                         viscous=_flag(params, "viscous"), rupture_cap=None if cap is None else float(cap))
     else:
         coh = None
     precision = str(params.get("precision", "float32"))
     require(precision in ("float32", "float64"), "precision", precision, "'float32' or 'float64'")
     return config, ContactLaw(rolling=rolling, cohesion=coh, friction_includes_cohesion=fic), precision
+
+
+def case_values_used(case) -> dict:
+    """The study parameters a case ran with, defaults filled in: ``rolling_friction_used`` [-] and, for
+    its model, ``ced_used`` [J/m^3] or ``surface_tension_used`` [N/m] (before coarse-graining scaling)."""
+    names = ["rolling_friction"] + {"sjkr": ["ced"], "elb": ["surface_tension"]}.get(case.model, [])
+    return {f"{name}_used": float(case.get(name, CASE_DEFAULTS[name])) for name in names}
+
+
+def _flag(params, name) -> bool:
+    """A yes/no override: a bool, 0/1 or "true"/"false"/"1"/"0" (``bool("no")`` would read True)."""
+    value = params.get(name, False)
+    words = {"true": True, "false": False, "1": True, "0": False}
+    if isinstance(value, str) and value.strip().lower() in words:
+        return words[value.strip().lower()]
+    require(isinstance(value, (bool, int)) and value in (0, 1), name, value, "true or false (or 1 or 0)")
+    return bool(value)
 
 
 def _group_key(config, law, precision):
@@ -790,6 +807,7 @@ def drawdown_runner(cases, device, sim_options=None, report=None) -> list:
         batch_s = _time.perf_counter() - t0
         for (i, config, _), res in zip(members, results):
             out[i] = _result_dict(res, batch.laws[res.world], config, build_s, batch_s)
+            out[i].update(case_values_used(cases[i]))
             out[i]["precision"] = precision
             # Rebuilds of the batch's model (shared by its worlds, so not a per-world result), and the force
             # mode it ran ("auto" picks by the batch's size; every mode gives the same bits).
