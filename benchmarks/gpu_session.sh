@@ -621,6 +621,18 @@ AS)
     echo "== sweep $v: $(( $(date +%s) - t0 )) s wall"; tail -4 "$OUT/log_sweep_$v.txt"
   done
   ;;
+AX)
+  # Session 17, when only ~5 minutes of device time are left: this session's changes to the stepping loop
+  # (a third health kernel per check, the overflow step recorded in the list rebuilds) on the paper-scale
+  # case end to end (settling its packing on a fresh machine) against session 13's 9.1 s of stepping, the
+  # 27k ELB step, then the bitwise checks (a world in a batch equals the world alone, on the GPU).
+  step 170 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/case" > "$OUT/log_case.txt"
+  tr '\r' '\n' < "$OUT/log_case.txt" | grep -v '^$' | tail -5
+  step 70 python benchmarks/bench_engine.py --sizes 27000 --laws elb --steps 200 --no-reference \
+      --json "$OUT/bench_engine.json" > "$OUT/log_engine.txt"; tail -6 "$OUT/log_engine.txt"
+  step 90 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
+  grep "False\|FAIL\|PASS\|rror" "$OUT/log_check.txt" | head -8
+  ;;
 AT)
   # Not run yet (session 13): where the 64-world batch's step goes beyond the engine. The batch runs at 39% of
   # the 1M box's particle-steps/s (H100, session 10); the same flowing batch profiled without and with the
