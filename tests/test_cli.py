@@ -237,7 +237,16 @@ def snapshot_times(out):
     return [t for _, t in meta["cli"]["snapshots"]]
 
 
-def test_resume_continues_the_run_exactly(tmp_path, monkeypatch):
+@pytest.fixture
+def ctrl_c():
+    """Python's own SIGINT handler for the test: a job started in the background (``cmd &``) inherits SIGINT
+    ignored, and DeferredInterrupt then rightly leaves it ignored; these tests need a Ctrl-C to arrive."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_resume_continues_the_run_exactly(tmp_path, monkeypatch, ctrl_c):
     # Side views at 0.05, 0.1 and 0.15 s: the first run (to 0.1 s) takes the first, the resume (to 0.2 s) the one
     # at its start, which the first run's end left out, and the last; the straight run takes the same three.
     monkeypatch.setattr(cli, "SNAPSHOT_TIMES", (0.05, 0.1, 0.15))
@@ -401,7 +410,7 @@ def test_folders_that_cannot_be_made_are_refused_by_option(tmp_path, capsys):
         assert f"cannot create {option} {blocker / 'sub'}" in capsys.readouterr().err
 
 
-def test_deferred_interrupt_asks_once_then_interrupts():
+def test_deferred_interrupt_asks_once_then_interrupts(ctrl_c):
     import threading
 
     from warp_dem.interrupt import DeferredInterrupt
