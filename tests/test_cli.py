@@ -277,6 +277,10 @@ def test_resume_continues_the_run_exactly(tmp_path, monkeypatch, ctrl_c):
     whole = results.read_csv(straight / "metrics.csv")
     for col in ("time", "mass_upper", "kinetic_energy", "n_ca_all"):
         assert np.allclose(resumed[col], whole[col], rtol=1e-6, atol=1e-12), col
+    # The resumed frames continue the first run's 0.02 s grid from gate opening, without repeating its last.
+    frames = [wd.io.usd.read_usd_points(p)["times"] for p in
+              (split / "drawdown.usd", split / "drawdown_resume.usd", straight / "drawdown.usd")]
+    np.testing.assert_allclose(np.concatenate(frames[:2]), frames[2], atol=1e-9)
     # Ctrl-C (a real SIGINT, between the kernel launches of the run's sixth check interval and the host's count
     # of its steps) stops the run at the end of its recording interval and saves a checkpoint that resumes to
     # the same series; before, the KeyboardInterrupt came right there and the checkpoint held the device's step

@@ -301,3 +301,13 @@ def test_a_run_resumed_from_any_periodic_checkpoint_stops_where_the_whole_run_st
     other = wd.Simulator.load(path, device="cpu", dt=5e-6)
     with pytest.raises(ValueError, match=r"sim\.dt.*saved run's dt = 1e-05"):
         Drawdown.restore(cfg, other, other.checkpoint_meta["drawdown"])
+
+
+def test_whole_numbers_given_for_real_fields_make_one_configuration():
+    """A sweep's --set coarse_graining=2 and the CLI's 2.0 are one configuration and one packing-cache key."""
+    import json
+
+    as_int, as_float = DrawdownConfig(coarse_graining=2, gate_speed=3), DrawdownConfig(coarse_graining=2.0,
+                                                                                         gate_speed=3.0)
+    assert json.dumps(as_int.to_dict(), sort_keys=True) == json.dumps(as_float.to_dict(), sort_keys=True)
+    assert isinstance(DrawdownConfig(particle_count=3000.0).particle_count, int)

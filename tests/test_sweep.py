@@ -556,3 +556,22 @@ def test_figure_draws_a_case_left_at_the_runners_default_at_the_value_used():
     assert rows[0]["surface_tension"] == 1.8 and rows[0]["rolling_friction"] == 0.2
     (key, curve), = sweep_curves(rows)["elb"].items()
     assert key[1] == 0.2 and np.all(np.isfinite(curve[0]))  # drawn at ST 1.8 (it was at x = NaN)
+
+
+def test_a_store_written_before_the_ids_changed_resumes_without_rerunning(tmp_path):
+    """Before whole-number overrides were stored as integers, gate_speed=3.0 had an id of its own: a store
+    holding such a record finds it under today's id (it ran the case again and listed it twice)."""
+    import hashlib
+
+    case = Case(seed=0, overrides={"gate_speed": 3.0})
+    old = {k: v for k, v in case.to_dict().items() if v is not None} | {"overrides": {"gate_speed": 3.0}}
+    old_id = "sjkr-" + hashlib.sha256(json.dumps(old, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:16]
+    assert old_id != case.case_id
+    with ResultStore(tmp_path) as store:
+        store.write({**_record(case, 1.0), "case_id": old_id, "case": old})
+    with ResultStore(tmp_path) as store:
+        assert store.pending([case]) == [] and store.status(case.case_id) == "ok"
+        assert np.array_equal(store.load_series(case.case_id)["t"], [0.0, 1.0])
+        store.write(_record(case, 2.0))  # rerun (e.g. --retry): replaces the old record, one row
+    assert [p.stem for p in (tmp_path / "cases").glob("*.json")] == [case.case_id]
+    assert [r["value"] for r in sweep.read_summary(tmp_path)] == ["2.0"]

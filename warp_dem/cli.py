@@ -390,19 +390,21 @@ def run_drawdown(args) -> int:
         _log(f"note: frames every {frame_every * dt:g} s, the nearest whole number of {sim.check_interval}-step "
              f"intervals to --frame-interval {args.frame_interval:g} s")
     suffix = _resume_suffix(out) if resume else ""
+    open_step = round(dd.gate_open_time / dt)  # a resumed run's frames continue the first run's grid
     writers = []
     try:
         from .io.usd import UsdWriter
 
         writers.append(UsdWriter(out / f"drawdown{suffix}.usd", sim, every=frame_every, regions=[dd.upper, dd.lower],
-                                 primvars=("speed", "contact_number", "region")))
+                                 primvars=("speed", "contact_number", "region"), grid_origin=open_step))
     except ImportError as exc:
         _log(f"warning: USD export skipped ({exc})")
     if args.vtk:
         try:
             from .io.vtk import VtkWriter
 
-            writers.append(VtkWriter(out / f"vtk{suffix}", sim, every=frame_every, regions=[dd.upper, dd.lower]))
+            writers.append(VtkWriter(out / f"vtk{suffix}", sim, every=frame_every, regions=[dd.upper, dd.lower],
+                                     grid_origin=open_step))
         except ImportError as exc:
             _log(f"warning: VTK export skipped ({exc}); install meshio (pip install 'warp_dem[vtk]')")
     t_open = dd.gate_open_time
@@ -659,7 +661,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     argv = _attach_negative_values(sys.argv[1:] if argv is None else list(argv))
     args, unknown = parser.parse_known_args(argv)
-    args.command_line = ["warp-dem", *argv]  # as given, also when called from Python (sys.argv is the caller's)
+    args.command_line = ["warp-dem", *argv]  # as parsed, also when called from Python (sys.argv is the caller's)
     if unknown:  # argparse would name the top-level command and show its usage: name the subcommand's
         (_subparser(parser, args.command) if args.command else parser).error(
             f"unrecognized arguments: {' '.join(unknown)}")

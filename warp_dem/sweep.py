@@ -576,6 +576,14 @@ def execute_batch(runner, cases: Sequence[Case], device=None, report=None) -> li
 
 
 # ---------------------------------------------------------------------------------------------- store
+def _current_case_id(record) -> str | None:
+    """The id its case has today (None if the stored case cannot be read back)."""
+    try:
+        return Case.from_dict(record["case"]).case_id
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
 def _atomic_write(path: pathlib.Path, data):
     """Write ``data`` (str or bytes) to ``path`` through a temporary file in the same directory and ``os.replace``.
 
@@ -645,6 +653,7 @@ class ResultStore:
         self.lock_path = self.root / ".lock"
         self.writable = bool(lock)
         self.records: dict[str, dict] = {}
+        self._aliases: dict[str, str] = {}  # today's id of a case -> the id its record was stored under
         self._header: list[str] = []
         self._locked = False
         self._appended = False  # rows written since the summary was last put in order
@@ -662,6 +671,9 @@ class ResultStore:
                 continue  # unreadable: the case runs again
             if isinstance(rec, dict) and rec.get("case_id") == path.stem:
                 self.records[path.stem] = rec
+                now = _current_case_id(rec)
+                if now is not None and now != path.stem:  # stored before a change of the ids' canonical form
+                    self._aliases[now] = path.stem
         if self.writable:
             self._rewrite_summary()
 
@@ -711,7 +723,7 @@ class ResultStore:
     # -- queries
     def status(self, case_id) -> str | None:
         """``"ok"``, ``"failed"`` or None (not run yet)."""
-        rec = self.records.get(case_id)
+        rec = self.records.get(self._aliases.get(case_id, case_id))
         return None if rec is None else rec.get("status")
 
     def pending(self, cases: Iterable[Case], *, retry_failed=False) -> list[Case]:
@@ -721,7 +733,7 @@ class ResultStore:
 
     def load_series(self, case_id) -> dict[str, np.ndarray]:
         """The time series of a case (empty if it has none)."""
-        path = self.series_dir / f"{case_id}.npz"
+        path = self.series_dir / f"{self._aliases.get(case_id, case_id)}.npz"
         if not path.exists():
             return {}
         with np.load(path) as data:
@@ -734,6 +746,11 @@ class ResultStore:
             raise RuntimeError(f"this ResultStore of {self.root} is read-only or closed")
         rec = dict(record)
         case_id = rec["case_id"]
+        stale = self._aliases.pop(case_id, None)  # the same case's record under its former id: replaced
+        if stale is not None:
+            self.records.pop(stale, None)
+            for old in (self.cases_dir / f"{stale}.json", self.series_dir / f"{stale}.npz"):
+                old.unlink(missing_ok=True)
         series = rec.pop("series", None) or {}
         rec["series"] = sorted(series)
         rec.setdefault("finished_at", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
@@ -747,7 +764,7 @@ class ResultStore:
         # Keys in the runner's order (not sorted): summary.csv rebuilt from these records keeps its column order.
         _atomic_write(self.cases_dir / f"{case_id}.json", json.dumps(rec, indent=1, default=_to_scalar))
         self._appended = True
-        replaced = case_id in self.records
+        replaced = case_id in self.records or stale is not None
         self.records[case_id] = rec
         row = self._row(rec)
         if replaced or not set(row) <= set(self._header):

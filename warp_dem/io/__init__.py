@@ -56,14 +56,23 @@ class FrameSource:
     multiples of it; otherwise the frames are unevenly spaced, and each keeps its own time.
     """
 
-    def attach(self, sim, every, regions=None):
-        """Record a frame now and then every ``every`` steps of ``sim`` (host copy per frame)."""
+    def attach(self, sim, every, regions=None, grid_origin=None):
+        """Record a frame now and then every ``every`` steps of ``sim`` (host copy per frame).
+
+        Args:
+            grid_origin: Step count [steps] the frames count from: frames at ``grid_origin + k * every``.
+                Past it (a resumed run, counting from its gate opening), the first frame is the next grid
+                step after now: the run being continued has the state now as its last frame. Default: now.
+        """
         if int(every) < 1:
             raise ValueError(f"every={every!r} is out of range; valid: >= 1 step")
         self._sim = sim
         self._every = int(every)
         self._regions = regions
-        self._next_step = sim.step_count
+        self._last_step = None
+        origin = sim.step_count if grid_origin is None else int(grid_origin)
+        behind = sim.step_count - origin
+        self._next_step = origin + (behind // self._every + 1) * self._every if behind > 0 else origin
         self._monitor(sim)
         sim.monitors.append(self._monitor)
         return self
@@ -72,11 +81,13 @@ class FrameSource:
         """Stop recording from the simulator; with ``final_frame``, first record its state now unless the
         last frame already is of this step (a run rarely ends on a multiple of ``every``)."""
         sim = getattr(self, "_sim", None)
-        if sim is not None and final_frame and sim.step_count != self._last_step:
-            self._take(sim)
-        if sim is not None and self._monitor in sim.monitors:
-            sim.monitors.remove(self._monitor)
-        self._sim = None
+        try:
+            if sim is not None and final_frame and sim.step_count != self._last_step:
+                self._take(sim)
+        finally:  # a failed capture still stops the recording
+            if sim is not None and self._monitor in sim.monitors:
+                sim.monitors.remove(self._monitor)
+            self._sim = None
 
     def _monitor(self, sim):
         if sim.step_count >= self._next_step:

@@ -57,6 +57,7 @@ class UsdWriter(FrameSource):
         sim: Optional :class:`warp_dem.Simulator` to record from (with ``every``); its walls are
             written. Without it pass ``walls`` and call :meth:`add_frame`.
         every: Frame interval [steps] when recording from ``sim``.
+        grid_origin: Step count the frames count from (see :meth:`warp_dem.io.FrameSource.attach`).
         walls: Wall descriptions (``Model.walls``), default ``sim.model.walls``.
         primvars: Per-particle primvars to write, from ``PRIMVARS``.
         velocities: Also write the ``velocities`` attribute.
@@ -69,7 +70,7 @@ class UsdWriter(FrameSource):
     """
 
     def __init__(self, path, sim=None, *, every=None, walls=None, primvars=("speed", "contact_number"),
-                 velocities=True, regions=None, plane_size=1.0, frame_interval=None):
+                 velocities=True, regions=None, plane_size=1.0, frame_interval=None, grid_origin=None):
         from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
         unknown = [p for p in primvars if p not in PRIMVARS]
@@ -124,7 +125,7 @@ class UsdWriter(FrameSource):
         if frame_interval is None and sim is not None and every is not None:
             self._frame_interval = float(every) * sim.dt
         if sim is not None and every is not None:
-            self.attach(sim, every, regions)
+            self.attach(sim, every, regions, grid_origin)
 
     def add_frame(self, frame):
         """Append one frame (a dict as from :func:`warp_dem.io.capture_frame`) at its time code (see
@@ -183,8 +184,11 @@ class UsdWriter(FrameSource):
             final_frame: Record the simulator's state now as the last frame, unless it already is one
                 (live recording only; pass False when the state is not a whole step, e.g. after an abort).
         """
-        self.detach(final_frame=final_frame)
-        return self.flush()
+        try:
+            self.detach(final_frame=final_frame)
+        finally:  # the frames so far are saved even if the last one could not be taken
+            path = self.flush()
+        return path
 
     def flush(self):
         """Save the frames so far (time range included): a readable file even if the run is then killed.

@@ -43,6 +43,7 @@ class VtkWriter(FrameSource):
         directory: Output folder (created).
         sim: Optional :class:`warp_dem.Simulator` to record from every ``every`` steps.
         every: Frame interval [steps] when recording from ``sim``.
+        grid_origin: Step count the frames count from (see :meth:`warp_dem.io.FrameSource.attach`).
         walls: Wall descriptions (``Model.walls``), default ``sim.model.walls``; empty: no wall series.
         name: File name prefix.
         regions: Regions for the ``region`` point data (see :func:`warp_dem.io.capture_frame`).
@@ -50,7 +51,7 @@ class VtkWriter(FrameSource):
     """
 
     def __init__(self, directory, sim=None, *, every=None, walls=None, name="particles", regions=None,
-                 plane_size=1.0):
+                 plane_size=1.0, grid_origin=None):
         import meshio  # noqa: F401  (fail early if the vtk extra is missing)
 
         self.directory = str(directory)
@@ -62,7 +63,7 @@ class VtkWriter(FrameSource):
         walls = walls if walls is not None else (sim.model.walls if sim is not None else [])
         self._walls = [wall_geometry(w, plane_size) for w in walls]
         if sim is not None and every is not None:
-            self.attach(sim, every, regions)
+            self.attach(sim, every, regions, grid_origin)
 
     @property
     def pvd_path(self):

@@ -741,8 +741,11 @@ def case_values_used(case) -> dict:
 
 
 def _flag(params, name) -> bool:
-    """A yes/no override: a bool, 0/1 or "true"/"false"/"1"/"0" (``bool("no")`` would read True)."""
-    value = params.get(name, False)
+    """A true/false override: a bool, 0/1, "true"/"false"/"1"/"0", or None for the default False
+    (``bool("no")`` would read True)."""
+    value = params.get(name)
+    if value is None:
+        return False
     words = {"true": True, "false": False, "1": True, "0": False}
     if isinstance(value, str) and value.strip().lower() in words:
         return words[value.strip().lower()]

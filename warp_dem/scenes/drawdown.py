@@ -185,6 +185,10 @@ class DrawdownConfig:
             require(is_finite(v) and v >= 0, name, v, "a finite value >= 0")
         for name in ("psd_exponent", "liquid_fraction", "contact_angle_deg", "poisson_ratio", "restitution"):
             require(is_finite(getattr(self, name)), name, getattr(self, name), "a finite number")
+        for f in dataclasses.fields(self):  # 2 and 2.0 are one configuration (and one packing-cache key)
+            v = getattr(self, f.name)
+            if f.type in ("float", "float | None") and is_real(v):
+                object.__setattr__(self, f.name, float(v))
         for name in ("upper_height", "wall_young_modulus", "dt"):
             v = getattr(self, name)
             rigid = name == "wall_young_modulus"  # inf: rigid walls
