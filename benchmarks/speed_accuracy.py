@@ -35,7 +35,6 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import os
 import pathlib
 import sys
 import time
@@ -95,9 +94,9 @@ def _json_default(obj):
 
 def _write_json(path, data):
     """Write ``data`` whole or not at all (a killed run leaves the previous file, never half of one)."""
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1, default=_json_default))
-    os.replace(tmp, path)
+    from warp_dem.io import atomic_write
+
+    atomic_write(path, json.dumps(data, indent=1, default=_json_default))
 
 
 def _read_stored(path):

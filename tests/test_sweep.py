@@ -575,3 +575,9 @@ def test_a_store_written_before_the_ids_changed_resumes_without_rerunning(tmp_pa
         store.write(_record(case, 2.0))  # rerun (e.g. --retry): replaces the old record, one row
     assert [p.stem for p in (tmp_path / "cases").glob("*.json")] == [case.case_id]
     assert [r["value"] for r in sweep.read_summary(tmp_path)] == ["2.0"]
+    # Killed between writing the rerun's record and removing the old one: the rerun's is the case's.
+    with ResultStore(tmp_path) as store:
+        store.write({**_record(case, 1.0), "case_id": old_id, "case": old})
+    with ResultStore(tmp_path) as store:
+        assert store.pending([case]) == [] and store.load_series(case.case_id)["t"][1] == 2.0
+    assert [r["value"] for r in sweep.read_summary(tmp_path)] == ["2.0"]

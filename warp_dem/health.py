@@ -48,16 +48,11 @@ import math
 import numpy as np
 import warp as wp
 
-from .kernels.detection import STATUS_SIZE
+from .kernels.detection import STATUS_HEALTH, STATUS_HEALTH_STEP  # the status array's slots: one table there
 from .kernels.walls import make_wall_geometry
 from .laws import SJKR, EasoBridge, bridge_volume, easo_force
 from .model import PAIR_COLUMNS, PAIR_E, WALL_KINDS, vec3_type
 from .timestep import time_step_hint
-
-# Spare slots of Simulator.status used by the health check (kernels/detection.py uses 0-3).
-STATUS_HEALTH = 4  # bitmask of failed checks, 0 while healthy
-STATUS_HEALTH_STEP = 5  # step counter at the first failed check
-assert STATUS_SIZE > STATUS_HEALTH_STEP
 
 FAIL_NON_FINITE = 1
 FAIL_OVERLAP = 2
@@ -234,8 +229,6 @@ def make_health_kernels(scalar, wall_kinds=WALL_KINDS):
         wall_count: wp.int32,
         wall_velocity: wp.array(dtype=vec3),
         bridge_events: wp.array(dtype=wp.int32),
-        step_counter: wp.array(dtype=wp.int32),
-        kinds: wp.array(dtype=wp.int32),
         sums: wp.array(dtype=wp.float64),
         params: wp.array(dtype=wp.float64),
         status: wp.array(dtype=wp.int32),
@@ -385,8 +378,8 @@ class HealthMonitor:
         sim = self.sim
         wp.launch(self._particle_kernel, sim.model.particle_count, inputs=self._inputs(), device=sim.device)
         wp.launch(self._finish_kernel, self.worlds, inputs=[sim.model.wall_count, sim.wall_velocity, sim.bridge_events,
-                                                  sim.step_counter, self.kinds, self.sums, self.params, sim.status,
-                                                  self.world_code], device=sim.device)
+                                                  self.sums, self.params, sim.status, self.world_code],
+                  device=sim.device)
         lo, hi = self.bounds if self.bounds is not None else (np.zeros(3), np.zeros(3))
         wp.launch(self._latch_kernel, 1, device=sim.device,
                   inputs=[self.worlds, sim.step_counter, self.kinds, self.world_code, sim.model.particle_count, sim.x,

@@ -26,8 +26,6 @@ from .health import (
     DEFAULT_INITIAL_OVERLAP_LIMIT,
     DEFAULT_OVERLAP_LIMIT,
     FAIL_BOUNDS,
-    STATUS_HEALTH,
-    STATUS_HEALTH_STEP,
     HealthMonitor,
     check_initial_overlaps,
 )
@@ -37,6 +35,8 @@ from .kernels.cells import CellList, ExclusiveScan
 from .kernels.detection import (
     CARRY_LANES,
     LIST_ROWS,
+    STATUS_HEALTH,
+    STATUS_HEALTH_STEP,
     STATUS_OVERFLOW_STEP,
     STATUS_PAIR_NEEDED,
     STATUS_PAIR_OVERFLOW,

@@ -46,11 +46,12 @@ import sys
 import threading
 import time
 import traceback
-import uuid
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from .io import atomic_write
 
 MODELS = ("hertz", "sjkr", "elb")
 """Contact models a case can name: Hertz-Mindlin + EPSD2 rolling, plus SJKR or Easo-bridge cohesion."""
@@ -584,28 +585,6 @@ def _current_case_id(record) -> str | None:
         return None
 
 
-def _atomic_write(path: pathlib.Path, data):
-    """Write ``data`` (str or bytes) to ``path`` through a temporary file in the same directory and ``os.replace``.
-
-    Readers see either the old file or the complete new one, never a partial write.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    payload = data.encode("utf-8") if isinstance(data, str) else bytes(data)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
-    try:
-        with open(tmp, "xb") as f:  # permissions from the umask, unlike tempfile.mkstemp's 0600
-            f.write(payload)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
 _FRONT = ["case_id", "status", *_CASE_FIELDS]
 _BACK = ["error", "elapsed_s", "device", "finished_at"]
 
@@ -674,6 +653,9 @@ class ResultStore:
                 now = _current_case_id(rec)
                 if now is not None and now != path.stem:  # stored before a change of the ids' canonical form
                     self._aliases[now] = path.stem
+        for now, stale in list(self._aliases.items()):
+            if now in self.records:  # rerun under today's id, killed before the old record went: it is stale
+                del self._aliases[now], self.records[stale]
         if self.writable:
             self._rewrite_summary()
 
@@ -746,11 +728,7 @@ class ResultStore:
             raise RuntimeError(f"this ResultStore of {self.root} is read-only or closed")
         rec = dict(record)
         case_id = rec["case_id"]
-        stale = self._aliases.pop(case_id, None)  # the same case's record under its former id: replaced
-        if stale is not None:
-            self.records.pop(stale, None)
-            for old in (self.cases_dir / f"{stale}.json", self.series_dir / f"{stale}.npz"):
-                old.unlink(missing_ok=True)
+        stale = self._aliases.pop(case_id, None)  # the same case's record under its former id: replaced below
         series = rec.pop("series", None) or {}
         rec["series"] = sorted(series)
         rec.setdefault("finished_at", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
@@ -758,12 +736,16 @@ class ResultStore:
         if series:
             buf = io.BytesIO()
             np.savez(buf, **series)
-            _atomic_write(npz, buf.getvalue())
+            atomic_write(npz, buf.getvalue())
         elif npz.exists():
             npz.unlink()
         # Keys in the runner's order (not sorted): summary.csv rebuilt from these records keeps its column order.
-        _atomic_write(self.cases_dir / f"{case_id}.json", json.dumps(rec, indent=1, default=_to_scalar))
+        atomic_write(self.cases_dir / f"{case_id}.json", json.dumps(rec, indent=1, default=_to_scalar))
         self._appended = True
+        if stale is not None:  # only now that the new record is whole: a kill in between keeps one of them
+            self.records.pop(stale, None)
+            for old in (self.cases_dir / f"{stale}.json", self.series_dir / f"{stale}.npz"):
+                old.unlink(missing_ok=True)
         replaced = case_id in self.records or stale is not None
         self.records[case_id] = rec
         row = self._row(rec)
@@ -790,7 +772,7 @@ class ResultStore:
             known[c.case_id] = {"case_id": c.case_id, **c.to_dict()}
         name = runner if isinstance(runner, str) else f"{runner.__module__}:{runner.__qualname__}"
         data = {"runner": name, "cases": list(known.values())}
-        _atomic_write(path, json.dumps(data, indent=1))
+        atomic_write(path, json.dumps(data, indent=1))
 
     @staticmethod
     def _row(rec) -> dict:
@@ -815,7 +797,7 @@ class ResultStore:
         w.writeheader()
         for row in rows:
             w.writerow({k: _csv_value(v) for k, v in row.items()})
-        _atomic_write(self.summary_path, buf.getvalue())
+        atomic_write(self.summary_path, buf.getvalue())
 
 
 def _grid_order(rec):

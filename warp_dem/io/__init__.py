@@ -3,10 +3,40 @@
 Both writers take frames: host snapshots of a run made by :func:`capture_frame` (positions,
 radii, velocities, contact numbers, wall offsets), either live from a simulator every given number of
 steps (a host copy per frame, never per step) or from frames saved earlier. ``pxr`` and ``meshio``
-are imported only when a writer is used, so ``import warp_dem.io`` stays light.
+are imported only when a writer is used, so ``import warp_dem.io`` stays light. :func:`atomic_write`
+writes a result file whole or not at all (sweep records, benchmark tables).
 """
 
+import os
+import pathlib
+import uuid
+
 import numpy as np
+
+
+def atomic_write(path, data):
+    """Write ``data`` (str or bytes) to ``path`` [str or pathlib.Path] through a temporary file in the same
+    directory and ``os.replace``.
+
+    Readers see either the old file or the complete new one, never a partial write.
+    """
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = data.encode("utf-8") if isinstance(data, str) else bytes(data)
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
+    try:
+        with open(tmp, "xb") as f:  # permissions from the umask, unlike tempfile.mkstemp's 0600
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
 
 FRAME_KEYS = ("time", "positions", "radii", "velocities", "contact_number", "wall_offsets", "region")
 
@@ -127,5 +157,5 @@ def __getattr__(name):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["FRAME_KEYS", "FrameSource", "UsdWriter", "VtkWriter", "capture_frame", "export_usd", "export_vtk",
-           "read_pvd", "read_usd_points", "region_ids", "write_pvd"]
+__all__ = ["FRAME_KEYS", "FrameSource", "UsdWriter", "VtkWriter", "atomic_write", "capture_frame", "export_usd",
+           "export_vtk", "read_pvd", "read_usd_points", "region_ids", "write_pvd"]

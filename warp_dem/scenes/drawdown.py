@@ -186,7 +186,7 @@ class DrawdownConfig:
         for name in ("psd_exponent", "liquid_fraction", "contact_angle_deg", "poisson_ratio", "restitution"):
             require(is_finite(getattr(self, name)), name, getattr(self, name), "a finite number")
         for f in dataclasses.fields(self):  # 2 and 2.0 are one configuration (and one packing-cache key)
-            v = getattr(self, f.name)
+            v = getattr(self, f.name)  # f.type is the annotation's text (from __future__ import annotations)
             if f.type in ("float", "float | None") and is_real(v):
                 object.__setattr__(self, f.name, float(v))
         for name in ("upper_height", "wall_young_modulus", "dt"):
