@@ -214,6 +214,37 @@ def test_wall_cohesion(cohesion):
             assert sim.bridges_ruptured == (1 if cohesive else 0)
 
 
+def test_elb_dry_grains():
+    """A material without liquid (liquid_fraction 0, a valid input) forms no bridge: two dry grains and a dry
+    grain on a wall feel Hertz alone, finite (Easo's ln V* is -inf at V = 0); a dry grain beside a wet one
+    shares the wet one's liquid only. Same float64 tolerance as the pathways above."""
+    st = 1.8
+    law = wd.ContactLaw(cohesion=wd.EasoBridge(surface_tension=st, liquid_fraction=0.05, contact_angle=THETA))
+    dry, wet = material(liquid_fraction=0.0), material(liquid_fraction=0.05)
+    gaps = [1e-4, -1e-5, 0.0, 1e-5, 4e-5]
+    sim = wd.Simulator(pair_scene(dry, gap=gaps[0], precision="float64"), law, dt=1e-6, gravity=NO_GRAVITY)
+    for gap in gaps:
+        f, _ = evaluate(sim, pair_positions(gap))
+        assert_force(f[0, 0], expected_pair_force(gap, RADIUS, RADIUS, 0.0))
+    assert sim.bridges_formed == 0
+    sim = wd.Simulator(plane_scene(dry, material(contact_angle=THETA), gap=gaps[0], precision="float64"), law,
+                       dt=1e-6, gravity=NO_GRAVITY)
+    for gap in gaps:
+        f, _ = evaluate(sim, [[0.0, 0.0, RADIUS + gap]])
+        assert f[0, 2] == pytest.approx(float(ref.hertz_force(-gap, RADIUS, ES)), rel=1e-9, abs=1e-15)
+    assert sim.bridges_formed == 0
+    sim = wd.Simulator(pair_scene(dry, mat_b=wet, gap=gaps[0], precision="float64"), law, dt=1e-6,
+                       gravity=NO_GRAVITY)
+    volume = ref.bridge_volume(RADIUS, RADIUS, 0.0, 0.05)
+    assert volume > 0.0
+    for gap in gaps:
+        f, _ = evaluate(sim, pair_positions(gap))
+        bridged = gap <= 0.0 or sim.bridges_formed > 0
+        pull = ref.easo_force(st, volume, THETA, RADIUS, RADIUS, gap) if bridged else 0.0
+        assert_force(f[0, 0], expected_pair_force(gap, RADIUS, RADIUS, pull))
+    assert sim.bridges_formed == 1
+
+
 # ----------------------------------------------------------------------------- equilibrium
 
 

@@ -100,6 +100,8 @@ def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bo
             return zero, 0
         if wp.static(is_elb):
             volume = pair_bridge_volume(r_a, r_b, liquid_a, liquid_b)
+            if volume <= zero:  # two dry grains: no bridge (Easo's ln V* is -inf at V = 0)
+                return zero, BRIDGE_NONE
             theta = half * (theta_a + theta_b)
             rupture = t.rupture_distance(volume, theta, cap_distance(cap_factor, r_a + r_b))
             bridge = bridge_update(bridge_old, delta, rupture)
@@ -123,6 +125,8 @@ def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bo
             return zero, 0
         if wp.static(is_elb):
             volume = half * liquid_a
+            if volume <= zero:
+                return zero, BRIDGE_NONE
             theta = half * (theta_a + theta_w)
             rupture = t.rupture_distance(volume, theta, cap_distance(cap_factor, scalar(2.0) * r_a))
             bridge = bridge_update(bridge_old, delta, rupture)
