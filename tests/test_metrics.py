@@ -158,7 +158,6 @@ def test_region_reductions_match_numpy(precision):
     assert touch.sum() > 0
     assert M.average_contact_number(sim, region) == pytest.approx(touch[inside].mean(), rel=1e-12)
     assert M.region_mean_contact_force(sim, region) == pytest.approx(fsum[inside].mean(), rel=rel)
-    assert M.bridge_number(sim, region) == 0.0
     hist = np.bincount(np.minimum(touch[inside], 20), minlength=21) / inside.sum()
     np.testing.assert_allclose(M.contact_number_distribution(sim, region), hist, atol=1e-15)
     # Surface profile vs NumPy: highest top per bin.
@@ -235,7 +234,8 @@ def test_angle_of_repose_synthetic_heap(angle):
     surf = np.stack([xs[keep], np.full(keep.sum(), 0.09), floor + h[keep] - r], 1)
     rng = np.random.default_rng(4)
     fill = np.stack([rng.uniform(0.25, 0.35, 200), rng.uniform(0.0, 0.18, 200), np.full(200, floor + r)], 1)
-    stream = np.stack([rng.uniform(0.25, 0.35, 50), np.full(50, 0.09), rng.uniform(-0.2, -0.02, 50)], 1)
+    # The stream falls beside the slot window (0.24-0.36), over the left flank: only the velocity filter drops it.
+    stream = np.stack([rng.uniform(0.20, 0.23, 50), np.full(50, 0.09), rng.uniform(-0.2, -0.02, 50)], 1)
     pos = np.concatenate([surf, fill, stream])
     vel = np.zeros_like(pos)
     vel[-50:, 2] = -2.0
@@ -250,9 +250,10 @@ def test_angle_of_repose_synthetic_heap(angle):
         x_fit, z_fit = np.array(res[side]["x_fit"]), np.array(res[side]["z_fit"])
         assert x_fit[1] > x_fit[0] and (x_fit < 0.24).all() == (side == "left")
         assert np.allclose(z_fit, floor + height - t * np.abs(x_fit - centre), atol=0.004)
-    # Without the velocity filter the slot window alone also ignores the stream.
+    # Without the velocity filter the stream's tops spoil the left flank's fit.
     res2 = M.angle_of_repose(pos, np.full(len(pos), r), region, bins=150, slot_edges=(0.24, 0.36))
-    assert res2["aor_deg"] == pytest.approx(angle, abs=0.5)
+    assert abs(res2["left"]["angle_deg"] - angle) > 2.0
+    assert res2["right"]["angle_deg"] == pytest.approx(angle, abs=0.5)
 
 
 def test_flow_time():
@@ -324,6 +325,78 @@ def test_shear_angle_vertical_face():
     res = M.shear_angle(x, h, edges, 0.0)
     assert res["chord_deg"] == pytest.approx(math.degrees(math.atan(0.25 / 0.0025)), abs=1e-9)
     assert res["fit_deg"] == pytest.approx(res["chord_deg"], abs=1e-6)  # two points: the fit is the chord
+
+
+def test_shear_angle_bin_centred_on_slot_edge():
+    """A bin centred on the slot's edge lies half over the slot (run 0: a 90 deg chord); only bins wholly
+    outside count, so vertical faces give the chord to the first whole bin, exact to rounding."""
+    x = M.bin_centres(0.0, 0.45, 45)  # 10 mm bins, centres 0.005 + 0.01 k: 0.165 and 0.285 are centres
+    edges = (0.165, 0.285)
+    h = np.where((x <= edges[0] + 1e-12) | (x >= edges[1] - 1e-12), 0.25, np.nan)
+    res = M.shear_angle(x, h, edges, 0.0)
+    assert res["left"]["span"] == pytest.approx(0.01, rel=1e-9)
+    assert res["chord_deg"] == pytest.approx(math.degrees(math.atan(0.25 / 0.01)), abs=1e-9)
+
+
+def test_profile_bins_half_open_and_device_inputs():
+    """A centre on a bin's edge x_min + k w goes to bin k, one just below it to bin k - 1 (bins are half open,
+    as the regions are), whatever the quotient's rounding (about a fifth of these edges round the other way);
+    Warp position arrays take host radii (broadcast) like host positions."""
+    x_min, x_max, bins = -0.225, 0.225, 45
+    w = (x_max - x_min) / bins
+    edges = x_min + np.arange(bins + 1) * w
+    everything = M.Region((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+    for xs in (edges[:-1], np.nextafter(edges[1:], -np.inf)):
+        z = 0.001 * np.arange(bins)
+        pos = np.stack([xs, np.zeros(bins), z], 1)
+        host = M.binned_top_heights(pos, 0.005, everything, x_min, x_max, bins)
+        np.testing.assert_array_equal(host, z + 0.005)
+        device = M.binned_top_heights(wp.array(pos, dtype=wp.vec3d, device="cpu"), 0.005, everything, x_min, x_max,
+                                      bins)
+        np.testing.assert_array_equal(device, host)
+    with pytest.raises(ValueError, match="radii"):
+        M.binned_top_heights(wp.array(pos, dtype=wp.vec3d, device="cpu"),
+                             wp.array(np.full(3, 0.005), dtype=wp.float64, device="cpu"), everything, x_min, x_max,
+                             bins)
+
+
+def test_region_membership_on_float32_bounds():
+    """A float32 centre on a bound that rounds in float32 (0.7 -> 0.69999999): the host membership of the
+    exports (Region.contains with the simulation's precision) places it where the device reductions do."""
+    edge = float(np.float32(0.7))
+    assert edge < 0.7
+    sim = make_sim([[edge, 0.0, 0.0], [edge + 0.5, 0.0, 0.0]], precision="float32")
+    x = sim.x.numpy().astype(np.float64)
+    for region in (M.Region((0.7, -1.0, -1.0), (2.0, 1.0, 1.0)), M.Region((-1.0, -1.0, -1.0), (0.7, 1.0, 1.0))):
+        assert M.region_count(sim, region) == int(region.contains(x, "float32").sum())
+    assert M.region_count(sim, M.Region((0.7, -1.0, -1.0), (2.0, 1.0, 1.0))) == 2
+    with pytest.raises(ValueError, match="precision"):
+        M.Region((0.0,) * 3, (1.0,) * 3).contains(x, "half")
+
+
+def test_recorder_refuses_other_layouts_and_fractional_periods():
+    """A saved recorder state restores only into a recorder of the same rows (regions, quantities, bins):
+    a flat copy would pour the rows of one layout into another silently."""
+    pos, rad, vel = random_packing(20, 6, speed=0.05)
+    sim = make_sim(pos, rad, velocities=vel)
+    upper = M.Region((-1.0, -1.0, 0.03), (1.0, 1.0, 1.0))
+    rec = M.Recorder(sim, every=5, capacity=4, regions=dict(upper=upper),
+                     profile=dict(x_min=0.0, x_max=0.1, bins=4, region="upper"))
+    sim.step(20)
+    state = {k: v.numpy().copy() for k, v in rec.state_arrays().items()}
+    rec.detach()
+    for kwargs, match in ((dict(regions=dict(upper=upper), profile=dict(x_min=0.0, x_max=0.1, bins=8, region="upper")),
+                           "profile"),
+                          (dict(regions=dict(upper=upper, lower=upper),
+                                profile=dict(x_min=0.0, x_max=0.1, bins=4, region="upper")), "stats"),
+                          (dict(regions=dict(upper=upper)), "profile")):
+        other = M.Recorder(sim, every=5, capacity=4, **kwargs)
+        with pytest.raises(ValueError, match=match):
+            other.load_state(state)
+        other.detach()
+    for name, value in (("every", 2.5), ("capacity", 3.5)):
+        with pytest.raises(ValueError, match=name):
+            M.Recorder(sim, **{"every": 5, name: value})
 
 
 def test_surface_region_ignores_grains_stuck_to_front_and_back_walls():

@@ -63,17 +63,18 @@ def capture_frame(sim, regions=None) -> dict:
         "wall_offsets": sim.wall_offsets(),
     }
     if regions is not None:
-        frame["region"] = region_ids(frame["positions"], regions)
+        frame["region"] = region_ids(frame["positions"], regions, sim.model.precision)
     return frame
 
 
-def region_ids(positions, regions) -> np.ndarray:
-    """Index of the first region holding each centre (-1 if none), int32 [N]."""
+def region_ids(positions, regions, precision="float64") -> np.ndarray:
+    """Index of the first region holding each centre (-1 if none), int32 [N]; ``precision``: the simulation's
+    (see :meth:`warp_dem.metrics.Region.contains`)."""
     from ..metrics.regions import as_region
 
     ids = np.full(len(positions), -1, dtype=np.int32)
     for k, reg in reversed(list(enumerate(regions))):
-        ids[as_region(reg).contains(positions)] = k
+        ids[as_region(reg).contains(positions, precision)] = k
     return ids
 
 

@@ -76,8 +76,8 @@ class Recorder:
 
     def __init__(self, sim, every, capacity=1024, quantities=None, regions=None, *, profile=None, grow=True,
                  world=None, attach=True):
-        require(int(every) >= 1, "every", every, ">= 1 step")
-        require(int(capacity) >= 1, "capacity", capacity, ">= 1 row")
+        require(is_whole(every) and int(every) >= 1, "every", every, "a whole number >= 1 step")
+        require(is_whole(capacity) and int(capacity) >= 1, "capacity", capacity, "a whole number >= 1 row")
         quantities = list(QUANTITIES) if quantities is None else list(quantities)
         if profile is None and any(q in ("profile", "surface_profile") for q in quantities):
             raise ValueError("quantities: 'profile' needs profile=dict(x_min=..., x_max=..., bins=..., region=...)")
@@ -205,6 +205,13 @@ class Recorder:
 
         meta = host(arrays["meta"]).astype(np.int32)
         require(int(meta[1]) == self.every, "every", self.every, f"{int(meta[1])} (the saved recorder's period)")
+        # A flat copy would pour another layout's rows (other regions, quantities or bins) into these silently.
+        require(("profile" in arrays) == (self.heights is not None), "profile", self.profile,
+                "a profile exactly when the saved recorder had one")
+        for name, dst in self.state_arrays().items():
+            saved = tuple(host(arrays[name]).shape[1:]) if name in arrays else None
+            require(saved == tuple(dst.shape[1:]), f"recorder state {name!r}", saved,
+                    f"rows of shape {tuple(dst.shape[1:])} (the saved recorder's regions, quantities and bins)")
         self.row_base = int(meta[0])
         rows = int(host(arrays["time"]).shape[0])
         if rows > self.capacity:

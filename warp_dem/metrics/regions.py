@@ -77,10 +77,15 @@ class Region:
         """Box volume [m^3]."""
         return float(np.prod(self.size))
 
-    def contains(self, points) -> np.ndarray:
-        """Host membership test of centres ``points`` [m], shape [n, 3] -> bool [n]."""
+    def contains(self, points, precision="float64") -> np.ndarray:
+        """Host membership test of centres ``points`` [m], shape [n, 3] -> bool [n].
+
+        ``precision``: the simulation's ("float32" or "float64"). The device kernels compare against the
+        bounds rounded to it, so a centre on a rounded bound is placed as the device places it."""
+        require(precision in ("float32", "float64"), "precision", precision, "'float32' or 'float64'")
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        return np.all((p >= np.asarray(self.lower)) & (p < np.asarray(self.upper)), axis=1)
+        lower, upper = (np.asarray(b, dtype=precision).astype(np.float64) for b in (self.lower, self.upper))
+        return np.all((p >= lower) & (p < upper), axis=1)
 
 
 def as_region(region) -> Region:

@@ -77,6 +77,12 @@ def make_profile_kernels(scalar):
         if (p[0] >= region_lower[0] and p[1] >= region_lower[1] and p[2] >= region_lower[2]
                 and p[0] < region_upper[0] and p[1] < region_upper[1] and p[2] < region_upper[2]):
             k = int(wp.floor((p[0] - x_min) / bin_width))
+            # The quotient's rounding can move a centre on an edge into the bin below (or above): the bins
+            # are half open, [x_min + k w, x_min + (k + 1) w), as the regions are.
+            if x_min + scalar(k + 1) * bin_width <= p[0]:
+                k = k + 1
+            elif x_min + scalar(k) * bin_width > p[0]:
+                k = k - 1
             if k >= 0 and k < bins:
                 wp.atomic_max(heights_out, row, k, p[2] + particle_radius[i])
 
@@ -117,7 +123,11 @@ def _device_arrays(positions, radii, device):
         device = positions.device
         scalar = positions.dtype._wp_scalar_type_
         if not isinstance(radii, wp.array):
-            radii = wp.array(np.asarray(radii, dtype=np.float64).reshape(-1), dtype=scalar, device=device)
+            host = np.broadcast_to(np.asarray(radii, dtype=np.float64), (positions.shape[0],))
+            radii = wp.array(np.ascontiguousarray(host), dtype=scalar, device=device)
+        elif radii.shape[0] != positions.shape[0]:
+            raise ValueError(f"radii: a Warp array of {positions.shape[0]} radii (one per position) is needed, "
+                             f"got {radii.shape[0]}")
         return positions, radii, device
     pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
     rad = np.broadcast_to(np.asarray(radii, dtype=np.float64), (len(pos),))
@@ -305,10 +315,11 @@ def shear_angle(profile_x, profile_h, slot_edges, floor_z, *, level=SA_LEVEL, fi
     """Shear angle of the slopes left in the upper box, per side of the slot (REFERENCE section 4).
 
     Chord rule: on each side, the chord from the slot edge at floor level to the first bin (going
-    outward from the slot) where the remaining surface reaches ``level`` (95%) of its highest level on
-    that side. A least-squares line over the same span is reported too: the bins from the slot edge
-    to that point plus (``fit_includes_edge``, default) the chord's start, the slot edge at floor
-    level, where the remaining surface meets the floor.
+    outward from the slot, over the bins that lie wholly outside it; ``profile_x`` are equal bins'
+    centres) where the remaining surface reaches ``level`` (95%) of its highest level on that side.
+    A least-squares line over the same span is reported too: the bins from the slot edge to that point
+    plus (``fit_includes_edge``, default) the chord's start, the slot edge at floor level, where the
+    remaining surface meets the floor.
 
     Args:
         profile_x: Bin centres [m], shape [B].
@@ -328,8 +339,12 @@ def shear_angle(profile_x, profile_h, slot_edges, floor_z, *, level=SA_LEVEL, fi
     x_l, x_r = float(slot_edges[0]), float(slot_edges[1])
     require(x_r > x_l, "slot_edges", slot_edges, "(x_left, x_right) with x_right > x_left")
     require(is_real(level) and 0 < float(level) <= 1, "level", level, "0 < level <= 1 (of the highest level)")
-    left = x <= x_l
-    right = x >= x_r
+    # A side's bins lie wholly outside the slot: a bin over the slot's edge has a run of less than half a bin
+    # (0 when its centre is on the edge, a vertical chord) and part of its top over the emptied slot.
+    half_bin = 0.5 * (x[-1] - x[0]) / (len(x) - 1) if len(x) > 1 else 0.0
+    slack = 1e-9 * max(half_bin, abs(x_l), abs(x_r))
+    left = x + half_bin <= x_l + slack
+    right = x - half_bin >= x_r - slack
     order_l = np.argsort(-x[left])
     order_r = np.argsort(x[right])
     sides = {"left": _shear_side(x[left][order_l], h[left][order_l], x_l, floor_z, level, fit_includes_edge),
