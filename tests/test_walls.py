@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 import reference as ref
-from simtools import RADIUS, bitwise_equal, contact_duration, material, plane_scene, run_impact
+from simtools import RADIUS, bitwise_equal, contact_duration, evaluate, material, plane_scene, run_impact
 
 import warp_dem as wd
 
@@ -25,6 +25,39 @@ def sphere_run(mesh, *, velocity, omega=(0, 0, 0), mat=None, wall_mat=None, dt=1
     sim = wd.Simulator(model, wd.ContactLaw(rolling=True), dt=dt, gravity=(0, 0, -G) if gravity else NO_GRAVITY)
     sim.step(steps)
     return sim
+
+
+@pytest.mark.parametrize("mesh", [False, True])
+@pytest.mark.parametrize("wall_modulus", [2e8, math.inf])
+def test_wall_evaluations_match_reference(wall_modulus, mesh):
+    """Forces and torques of six successive particle-wall evaluations equal reference.contact_step with the
+    wall as body b of infinite radius and mass: Hertz and damping with the wall's E*, the tangential spring
+    with G* (a rigid wall's included), its damping and Coulomb cut, the EPSD2 rolling spring and limit, the
+    wall material's e, mu and mu_r, history carried. float64: the 1e-9 tolerance of the pair version
+    (reordered arithmetic only), far below any wrong factor, sign or lost history."""
+    rng = np.random.default_rng(11)
+    mat = material(restitution=0.3, friction=0.4, rolling_friction=0.2)
+    wall_mat = material(young_modulus=wall_modulus, poisson_ratio=0.25, restitution=0.5, friction=0.35,
+                        rolling_friction=0.1)
+    es, gs = ref.e_star(E, NU, wall_modulus, 0.25), ref.g_star(E, NU, wall_modulus, 0.25)
+    sim = wd.Simulator(plane_scene(mat, wall_mat, gap=-1e-5, mesh=mesh, precision="float64"),
+                       wd.ContactLaw(rolling=True), dt=1e-5, gravity=NO_GRAVITY)
+    m = ref.sphere_mass(RADIUS, RHO)
+    spring = roll = None
+    sliding = []
+    for _ in range(6):
+        delta = 10 ** rng.uniform(-6.0, -4.5)
+        x = np.array([[0.01 * rng.uniform(-1, 1), 0.01 * rng.uniform(-1, 1), RADIUS - delta]])
+        v = rng.normal(scale=rng.choice([1e-3, 0.3]), size=(1, 3))
+        w = rng.normal(scale=30.0, size=(1, 3))
+        f, tq = evaluate(sim, x, v, w)
+        f_a, t_a, _, spring, roll, slid = ref.contact_step(
+            x[0], [x[0, 0], x[0, 1], 0.0], v[0], np.zeros(3), w[0], np.zeros(3), RADIUS, math.inf, m, math.inf,
+            es, gs, 0.5, 0.35, 0.1, sim.dt, spring=spring, roll=roll)
+        sliding.append(slid)
+        np.testing.assert_allclose(f[0], f_a, rtol=0, atol=1e-9 * np.linalg.norm(f_a))
+        np.testing.assert_allclose(tq[0], t_a, rtol=0, atol=1e-9 * np.linalg.norm(t_a))
+    assert any(sliding) and not all(sliding)  # both branches of the tangential law
 
 
 @pytest.mark.parametrize("wall", ["mesh", "rect"])
