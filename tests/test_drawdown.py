@@ -1,5 +1,7 @@
 """Drawdown scene: size distribution, insertion, walls, settling cache, gate motion (CPU)."""
 
+import dataclasses
+import json
 import math
 import time
 
@@ -15,6 +17,7 @@ from warp_dem.scenes import (
     random_sequential_insertion,
     sample_power_law_diameters,
 )
+from warp_dem.scenes.drawdown import law_to_dict, settled_packing
 
 # A reduced scene: the study's box and sizes coarse-grained x2.25, a few hundred particles.
 SMALL = dict(coarse_graining=2.25, particle_count=4000, settle_max_time=0.6, relax_time=0.01)
@@ -165,6 +168,16 @@ def test_walls_one_rectangle_per_face():
     (dict(friction=True), "friction=True"),
     (dict(dt=True), "dt=True"),
     (dict(restitution=None), "restitution=None"),
+    # Ratios >= 1 hold at once (a run "at rest" mid-flow), 0 never.
+    (dict(stop_ke_ratio=5.0), r"stop_ke_ratio=5.0 .* \(0, 1\)"),
+    (dict(settle_ke_ratio=1.0), "settle_ke_ratio=1.0"),
+    (dict(stop_ke_ratio=0.0), "stop_ke_ratio=0.0"),
+    (dict(lower_drop=1e-4), "lower_drop=0.0001 .* gate_gap"),
+    (dict(fill_solid_fraction=3.0), "fill_solid_fraction=3.0"),
+    (dict(gate_overlap=5.0), "gate_overlap=5.0 .* the floor plate"),
+    (dict(use_cache="no"), "use_cache='no' .* True or False"),
+    (dict(wall_cohesion="false"), "wall_cohesion='false'"),
+    (dict(psd_exponent=400.0), r"psd_exponent=400.0 .* \[-30, 30\]"),  # was all-zero diameters
 ])
 def test_config_rejects_bad_values(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -303,10 +316,32 @@ def test_a_run_resumed_from_any_periodic_checkpoint_stops_where_the_whole_run_st
         Drawdown.restore(cfg, other, other.checkpoint_meta["drawdown"])
 
 
+def test_scene_refuses_what_it_would_ignore_or_spill(tmp_path):
+    """The scene's materials carry the config's liquid fraction and contact angle: an Easo law asking for others is
+    refused (it ran at the config's 0.05 silently); walls lower than the insertion column are refused by name."""
+    cfg = DrawdownConfig(**SMALL, cache_dir=str(tmp_path))
+    with pytest.raises(ValueError, match=r"EasoBridge.liquid_fraction=0.3 .* DrawdownConfig.liquid_fraction=0.05"):
+        settled_packing(cfg, wd.ContactLaw(cohesion=wd.EasoBridge(liquid_fraction=0.3)), device="cpu", settle=False)
+    with pytest.raises(ValueError, match="EasoBridge.contact_angle"):
+        settled_packing(cfg, wd.ContactLaw(cohesion=wd.EasoBridge(contact_angle=0.1)), device="cpu", settle=False)
+    law = wd.ContactLaw(cohesion=wd.EasoBridge(liquid_fraction=0.1, contact_angle=math.radians(30.0)))
+    matching = dataclasses.replace(cfg, liquid_fraction=0.1, contact_angle_deg=30.0)
+    settled_packing(matching, law, device="cpu", settle=False)
+    with pytest.raises(ValueError, match=r"upper_height=0.05 .* the loose insertion column"):
+        settled_packing(dataclasses.replace(cfg, upper_height=0.05), wd.ContactLaw(), device="cpu", settle=False)
+
+
+def test_whole_number_law_parameters_are_one_law():
+    """SJKR(energy_density=1800000) and 1.8e6 are one law: one packing-cache key, one hash."""
+    def text(ced):
+        return json.dumps(law_to_dict(wd.ContactLaw(cohesion=wd.SJKR(energy_density=ced))), sort_keys=True)
+
+    assert text(1800000) == text(1.8e6)  # the key hashes this text: "1800000" was another key
+    assert isinstance(wd.EasoBridge(surface_tension=2).surface_tension, float)
+
+
 def test_whole_numbers_given_for_real_fields_make_one_configuration():
     """A sweep's --set coarse_graining=2 and the CLI's 2.0 are one configuration and one packing-cache key."""
-    import json
-
     as_int, as_float = DrawdownConfig(coarse_graining=2, gate_speed=3), DrawdownConfig(coarse_graining=2.0,
                                                                                          gate_speed=3.0)
     assert json.dumps(as_int.to_dict(), sort_keys=True) == json.dumps(as_float.to_dict(), sort_keys=True)

@@ -170,3 +170,4 @@ def test_usd_frames_must_be_later_and_of_the_same_spheres(tmp_path):
     stage = Usd.Stage.Open(str(path))
     gate = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Walls/gate"))
     np.testing.assert_allclose(np.asarray(gate.GetExtentAttr().Get()), [[0, 0, 0.01], [0.05, 0.05, 0.01]], atol=1e-7)
+    assert gate.GetDoubleSidedAttr().Get()  # walls act on both sides; a viewer culling back faces hides none

@@ -15,6 +15,14 @@ import numpy as np
 from .errors import is_real, require
 
 
+def _as_floats(law, *names):
+    """Real fields stored as floats, so that 1800000 and 1.8e6 make equal (and equally hashed) laws."""
+    for name in names:
+        value = getattr(law, name)
+        if is_real(value):
+            object.__setattr__(law, name, float(value))
+
+
 def _require_flag(law, name):
     """A True/False field of a frozen law (NumPy's bool taken as Python's, so that equal laws hash alike)."""
     value = getattr(law, name)
@@ -39,6 +47,7 @@ class SJKR:
         require(is_real(self.energy_density) and 0.0 <= self.energy_density < math.inf, "energy_density",
                 self.energy_density, "[0, inf) J/m^3")
         require(self.area in ("intersection", "paper"), "area", self.area, "'intersection' or 'paper'")
+        _as_floats(self, "energy_density")
 
     @property
     def strength(self) -> float:
@@ -79,6 +88,7 @@ class EasoBridge:
         if self.rupture_cap is not None:
             require(is_real(self.rupture_cap) and 1.0 < self.rupture_cap < math.inf, "rupture_cap", self.rupture_cap,
                     "> 1 (or None)")
+        _as_floats(self, "surface_tension", "contact_angle", "liquid_fraction", "viscosity", "rupture_cap")
 
     @property
     def strength(self) -> float:

@@ -120,6 +120,7 @@ class UsdWriter(FrameSource):
             mesh.CreateFaceVertexCountsAttr(np.full(len(tris), 3, dtype=np.int32))
             mesh.CreateFaceVertexIndicesAttr(tris.reshape(-1).astype(np.int32))
             mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+            mesh.CreateDoubleSidedAttr(True)  # contacts act on both sides; some faces' winding looks outward
             translate = mesh.AddTranslateOp(UsdGeom.XformOp.PrecisionDouble)
             self._walls.append(translate)
         if frame_interval is None and sim is not None and every is not None:

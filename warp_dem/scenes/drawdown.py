@@ -113,7 +113,8 @@ class DrawdownConfig:
             same packing then serves every cohesion strength of a sweep; the relaxation with the run
             law before the gate opens lets bridges form).
         settle_ke_ratio: Settling stops when KE < ratio x peak KE of the settling phase...
-        settle_min_time, settle_max_time: ...after at least / at most this long [s].
+        settle_min_time, settle_max_time: ...after at least / at most this long [s] (a minimum
+            above the maximum settles for the maximum).
         relax_time: Relaxation with the gate closed after loading the packing [s]. :meth:`Drawdown.run` opens
             the gate then; ``warp-dem drawdown``, the sweep and :class:`~warp_dem.scenes.DrawdownBatch` relax on
             to the step after the next 0.01 s metrics sample, so that a sample falls on the gate-opening step:
@@ -122,7 +123,8 @@ class DrawdownConfig:
         end_time: Longest run after the gate opens [s].
         stop_ke_ratio: The run stops when KE stays below ratio x its peak after gate opening...
         stop_hold_time: ...for this long [s]...
-        stop_min_time: ...and at least this long after gate opening [s].
+        stop_min_time: ...and at least this long after gate opening [s] (above ``end_time``: the run ends at
+            ``end_time``, reported so).
         cache_dir: Packing cache directory (None: :func:`default_cache_dir`); ``use_cache=False``
             always settles and does not write.
     """
@@ -180,11 +182,17 @@ class DrawdownConfig:
             v = getattr(self, name)
             require(is_finite(v) and v > 0, name, v, "a finite value > 0")
         for name in ("gate_overlap", "friction", "wall_friction", "rolling_friction", "relax_time",
-                     "settle_min_time", "stop_min_time", "settle_ke_ratio", "stop_ke_ratio"):
+                     "settle_min_time", "stop_min_time"):
             v = getattr(self, name)
             require(is_finite(v) and v >= 0, name, v, "a finite value >= 0")
+        for name in ("settle_ke_ratio", "stop_ke_ratio"):  # >= 1 holds at once (at rest mid-flow); 0 never
+            v = getattr(self, name)
+            require(is_finite(v) and 0 < v < 1, name, v, "(0, 1): a fraction of the phase's peak kinetic energy")
         for name in ("psd_exponent", "liquid_fraction", "contact_angle_deg", "poisson_ratio", "restitution"):
             require(is_finite(getattr(self, name)), name, getattr(self, name), "a finite number")
+        for name in ("wall_cohesion", "use_cache"):  # the string 'no' would count as true
+            require(isinstance(getattr(self, name), (bool, np.bool_)), name, getattr(self, name), "True or False")
+            object.__setattr__(self, name, bool(getattr(self, name)))
         for f in dataclasses.fields(self):  # 2 and 2.0 are one configuration (and one packing-cache key)
             v = getattr(self, f.name)  # f.type is the annotation's text (from __future__ import annotations)
             if f.type in ("float", "float | None") and is_real(v):
@@ -194,8 +202,11 @@ class DrawdownConfig:
             rigid = name == "wall_young_modulus"  # inf: rigid walls
             require(v is None or (is_real(v) and v > 0 and (math.isfinite(v) or rigid)), name, v,
                     "None or a finite value > 0" + (" (or inf: rigid walls)" if rigid else ""))
-        require(self.insertion_solid_fraction < 0.74, "insertion_solid_fraction", self.insertion_solid_fraction,
-                "(0, 0.74): below the densest sphere packing")
+        for name in ("insertion_solid_fraction", "fill_solid_fraction"):
+            v = getattr(self, name)
+            require(v < 0.74, name, v, "(0, 0.74): below the densest sphere packing")
+        require(abs(self.psd_exponent) <= 30, "psd_exponent", self.psd_exponent,
+                "[-30, 30] (d**(exponent + 1) of the size draw leaves float64's range beyond)")
         require(self.end_time >= RECORD_PERIOD, "end_time", self.end_time,
                 f">= {RECORD_PERIOD} s, the metrics' sample period (a record needs a sample after gate opening)")
         require(self.diameter_max >= self.diameter_min, "diameter_max", self.diameter_max,
@@ -210,6 +221,11 @@ class DrawdownConfig:
                 (self.lower_width, self.lower_depth), "at least as wide and deep as the upper box")
         require(self.gate_gap < self.diameter_min * self.coarse_graining / 2, "gate_gap", self.gate_gap,
                 "< the smallest radius (particles must not slip between gate and floor)")
+        require(self.gate_overlap <= (self.upper_width - self.slot_width) / 2, "gate_overlap", self.gate_overlap,
+                f"<= {(self.upper_width - self.slot_width) / 2:g} m, the floor plate beside the slot")
+        require(self.lower_drop > self.gate_gap + self.diameter_max * self.coarse_graining, "lower_drop",
+                self.lower_drop, f"> gate_gap + the largest diameter = "
+                f"{self.gate_gap + self.diameter_max * self.coarse_graining:g} m (the lower floor below the gate)")
         count = self.particle_count
         require(count is None or (is_whole(count) and count >= 1), "particle_count", count, "an integer >= 1 or None")
         if count is not None:
@@ -701,6 +717,19 @@ def _loose_packing(seed, count, d_min, d_max, exponent, lower, upper, gap):
     return pos[order], radii[order], top
 
 
+def _check_liquid(config, law):
+    """The scene's particles and walls carry the config's liquid fraction and contact angle (materials override a
+    law's defaults): an Easo law asking for others would be ignored, so it is refused."""
+    coh = law.cohesion
+    if not isinstance(coh, EasoBridge):
+        return
+    require(math.isclose(coh.liquid_fraction, config.liquid_fraction, rel_tol=1e-12), "EasoBridge.liquid_fraction",
+            coh.liquid_fraction, f"the scene's DrawdownConfig.liquid_fraction={config.liquid_fraction} (set it there)")
+    require(math.isclose(coh.contact_angle, math.radians(config.contact_angle_deg), rel_tol=1e-12, abs_tol=1e-15),
+            "EasoBridge.contact_angle", coh.contact_angle,
+            f"the scene's DrawdownConfig.contact_angle_deg={config.contact_angle_deg} in radians (set it there)")
+
+
 def settled_packing(config: DrawdownConfig, law: ContactLaw, *, device=None, precision="float32", sim_options=None,
                     progress=None, log=None, settle=True):
     """The settled packing of ``config`` under ``law``: loaded from the cache, or filled and settled (and stored).
@@ -719,6 +748,7 @@ def settled_packing(config: DrawdownConfig, law: ContactLaw, *, device=None, pre
         ``(positions [m] shape [N, 3], radii [m] shape [N], upper_height [m], cache path or None,
         from_cache, settle_info)``.
     """
+    _check_liquid(config, law)
     run_law = config.scaled_law(law)
     settle_law = run_law if config.settle_law == "run" else _cohesionless(run_law)
     rng = np.random.default_rng(config.seed)
@@ -745,6 +775,8 @@ def settled_packing(config: DrawdownConfig, law: ContactLaw, *, device=None, pre
     path = cache_dir / f"drawdown_{key}.npz" if config.use_cache else None
     stored = load_packing(path, key) if path is not None else None
 
+    require(config.upper_height is None or config.upper_height >= column, "upper_height", config.upper_height,
+            f"None or >= {column:.4g} m, the loose insertion column the box is filled from")
     if stored is None:
         lo = (-config.upper_width / 2, -config.upper_depth / 2, config.gate_gap)
         hi = (config.upper_width / 2, config.upper_depth / 2, column)

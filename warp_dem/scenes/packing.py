@@ -14,7 +14,7 @@ import pathlib
 
 import numpy as np
 
-from ..errors import require
+from ..errors import is_real, require
 
 # Bump when the stored content or the settling procedure changes (3: walls summed first; 4: rectangle walls;
 # 5: stored in the Z-order of the settled positions).
@@ -36,6 +36,8 @@ def sample_power_law_diameters(count, d_min, d_max, exponent, rng):
     """
     require(int(count) >= 0, "count", count, ">= 0")
     require(d_min > 0 and d_max >= d_min, "diameter range", (d_min, d_max), "0 < d_min <= d_max [m]")
+    require(is_real(exponent) and abs(exponent) <= 30, "exponent", exponent,
+            "[-30, 30] (d**(exponent + 1) leaves float64's range beyond)")
     u = rng.random(int(count))
     if d_max == d_min:
         return np.full(int(count), float(d_min))
