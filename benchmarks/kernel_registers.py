@@ -10,11 +10,15 @@ showed to bound the force kernels at 1M particles (benchmarks/RESULTS.md, sessio
 """
 
 import argparse
+import pathlib
 import struct
 import sys
 import tempfile
 
 import warp as wp
+
+# Also run as a script (python benchmarks/kernel_registers.py): the repository's root on the path.
+sys.path.append(str(pathlib.Path(__file__).resolve().parents[1]))
 
 EIATTR_REGCOUNT = 0x2F
 EIFMT_SVAL = 0x04

@@ -263,6 +263,9 @@ def main(argv=None):
         wp.config.log_level = wp.LOG_WARNING
     wp.init()
     device = wp.get_device(args.device or ("cuda:0" if wp.is_cuda_available() else "cpu"))
+    if device.is_cpu:
+        print("note: on the CPU there is no kernel timing nor graph replay (CUDA only): the GPU columns read 0 and "
+              "nan; this run only checks the script", file=sys.stderr)
     report = {"device": device.name, "warp": wp.config.version, "rows": []}
     if args.scene == "drawdown":
         report["rows"].append(profile_drawdown(args, device))

@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 
+from warp_dem.cli_args import positive_float, positive_int
 from warp_dem.io.results import jsonable
 from warp_dem.simulator import FORCE_MODE_CHOICES
 
@@ -466,8 +467,9 @@ def make_parser():
     r = sub.add_parser("run", help="run every case (batched) and write DIR/study.json")
     r.add_argument("--device", default=None, help="Warp device, e.g. cpu, cuda:0 (default: CUDA when available)")
     r.add_argument("--out", required=True)
-    r.add_argument("--end-time", type=float, default=2.0, help="longest run after gate opening [s]")
-    r.add_argument("--particles", type=int, default=None, help="particle count override")
+    r.add_argument("--end-time", type=positive_float("--end-time"), default=2.0,
+                   help="longest run after gate opening [s] (default 2.0)")
+    r.add_argument("--particles", type=positive_int("--particles"), default=None, help="particle count override")
     r.add_argument("--cache-dir", default=None)
     r.add_argument("--rolling", default="0.1,0.2,0.3", help="rolling friction values, comma-separated")
     r.add_argument("--preset", default="paper", choices=("paper", "quick"), help="scene preset (quick: coarse-grained)")

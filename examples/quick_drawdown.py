@@ -13,6 +13,7 @@ import numpy as np
 import warp as wp
 
 import warp_dem as wd
+from warp_dem.cli_args import nonneg_float, positive_float
 
 wp.config.log_level = wp.LOG_WARNING  # no per-module load messages
 
@@ -20,8 +21,10 @@ wp.config.log_level = wp.LOG_WARNING  # no per-module load messages
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default=None)
-    parser.add_argument("--surface-tension", type=float, default=1.8, help="ST at the study's scale [N/m]")
-    parser.add_argument("--end-time", type=float, default=2.5, help="longest run after gate opening [s]")
+    parser.add_argument("--surface-tension", type=nonneg_float("--surface-tension"), default=1.8,
+                        help="ST at the study's scale [N/m] (default 1.8)")
+    parser.add_argument("--end-time", type=positive_float("--end-time"), default=2.5,
+                        help="longest run after gate opening [s] (default 2.5)")
     args = parser.parse_args()
 
     config = wd.scenes.DrawdownConfig(**dict(wd.scenes.drawdown.PRESETS["quick"], end_time=args.end_time))

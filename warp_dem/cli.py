@@ -27,10 +27,13 @@ CHECKPOINT_NAME = "checkpoint.npz"
 QUICK_COARSE_GRAINING = SCENE_PRESETS["quick"]["coarse_graining"]
 
 #: CPU cost model for the printed estimate (Warp CPU backend, one thread): per step and per
-#: particle-step [s], measured on the 2-core development machine with the ELB law (0.5-0.9 us per
-#: particle-step depending on load; the upper value is used).
+#: particle-step [s], measured on the 2-core development machine with the ELB law (the quick preset,
+#: 1,728 particles: 427 steps/s, 1.3 us per particle-step, in session 18; the engine's health checks
+#: and bookkeeping have grown since the 0.85 us of the first sessions).
 CPU_STEP_OVERHEAD = 6e-5
-CPU_PARTICLE_STEP = 8.5e-7
+CPU_PARTICLE_STEP = 1.35e-6
+#: Flow time the estimate assumes before the stop rule ends a run [s] (the quick preset stops near 2.4 s).
+CPU_ESTIMATE_FLOW_TIME = 2.5
 
 
 class ProgressBar:
@@ -245,7 +248,7 @@ def estimate_cpu_seconds(config, cached=False) -> tuple[float, float]:
     n = config.effective_particle_count
     per_step = CPU_STEP_OVERHEAD + CPU_PARTICLE_STEP * n
     settle_steps = 0 if cached else min(config.settle_max_time, 0.4) / config.time_step
-    run_steps = (config.relax_time + min(config.end_time, 2.2)) / config.time_step
+    run_steps = (config.relax_time + min(config.end_time, CPU_ESTIMATE_FLOW_TIME)) / config.time_step
     return settle_steps * per_step, run_steps * per_step
 
 

@@ -1121,10 +1121,11 @@ def toy_runner(cases: Sequence[Case], device: str) -> list:
 def add_sweep_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the options of ``warp-dem sweep`` to ``parser`` (a subcommand parser); returns it.
 
-    Grid options take a range ``start:stop:step`` (stop included) or a list ``a,b,c``; the
+    Grid options take a range ``start:stop:step`` (stop included when a step lands on it) or a list ``a,b,c``; the
     sweep runs their cartesian product.
     """
-    grid = parser.add_argument_group("case grid (start:stop:step, stop included, or a,b,c)")
+    grid = parser.add_argument_group("case grid (start:stop:step, stop included when a step lands on it "
+                                     "(0:2:0.3 ends at 1.8), or a,b,c)")
     grid.add_argument("--model", default="sjkr", metavar="LIST",
                       help="contact models: hertz, sjkr, elb (default: sjkr)")
     grid.add_argument("--ced", default=None, metavar="GRID",

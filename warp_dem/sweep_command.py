@@ -52,7 +52,7 @@ def add_sweep_command(subparsers, formatter_class=None) -> argparse.ArgumentPars
 
     add_sweep_arguments(p)
     p.add_argument("--precision", choices=("float32", "float64"), default="float32",
-                   help="floating-point precision of the runs")
+                   help="floating-point precision of the runs (default: float32)")
     p.add_argument("--end-time", type=positive_float("--end-time"), default=None,
                    help="longest run after gate opening [s] (default: the preset's, paper 3.0, quick 2.5)")
     p.add_argument("--settle-law", choices=("run", "hertz"), default=None,
