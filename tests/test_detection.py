@@ -1,6 +1,7 @@
 """Neighbour lists: brute-force agreement, history across rebuilds, capacity growth, worlds."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ from simtools import RADIUS, bitwise_equal, evaluate, material, pair_scene
 
 import warp_dem as wd
 from warp_dem.kernels.cohesion import BRIDGE_ALIVE, BRIDGE_CLEARED, BRIDGE_NONE
+from warp_dem.kernels.detection import STATUS_OVERFLOW_STEP
 
 NO_GRAVITY = (0.0, 0.0, 0.0)
 
@@ -310,14 +312,23 @@ def test_capacity_overflow_mid_run():
     assert bitwise_equal(grown.velocities(), large.velocities())
 
 
-def test_capacity_overflow_is_never_silent():
+def test_capacity_overflow_is_never_silent(tmp_path):
     """A sudden overflow that cannot be repeated raises CapacityError naming pair_capacity."""
     # Spacing 12 mm: nothing listed at first, so the simulator keeps no snapshot and does not grow
     # ahead; the pairs formed in the collapse overflow a capacity of 8 within one (long) interval.
+    # The contacts left out then let particles pass into each other: that later health failure, the overflow's
+    # own step and the last checked state (the failure checkpoint) come with the error.
+    path = tmp_path / "failure.npz"
     sim = wd.Simulator(converging_column(0.012), wd.ContactLaw(), dt=1e-5, skin=1e-3, pair_capacity=8,
-                       check_interval=1500)
-    with pytest.raises(wd.CapacityError, match="pair_capacity"):
+                       check_interval=1500, failure_checkpoint=path)
+    with pytest.raises(wd.CapacityError, match="pair_capacity") as info:
         sim.step(1500)
+    step = int(re.search(r"overflow at step (\d+)", str(info.value)).group(1))
+    assert 0 < step < 1500 and step == int(sim.status.numpy()[STATUS_OVERFLOW_STEP])
+    notes = "\n".join(info.value.__notes__)
+    assert "a health check failed later" in notes and str(path) in notes
+    saved = wd.Simulator.load(path, device="cpu")
+    assert saved.step_count == 0 and saved.checkpoint_meta["failed_at_step"] == step
 
 
 def test_worlds_do_not_interact():

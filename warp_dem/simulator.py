@@ -683,9 +683,11 @@ class Simulator:
         status = self.status.numpy()
         self._last_status = status
         overflowed = status[STATUS_PAIR_OVERFLOW] or status[STATUS_WALL_OVERFLOW]
-        if status[STATUS_HEALTH] and not (overflowed and status[STATUS_OVERFLOW_STEP] < status[STATUS_HEALTH_STEP]):
+        overflow_first = overflowed and status[STATUS_OVERFLOW_STEP] < status[STATUS_HEALTH_STEP]
+        if status[STATUS_HEALTH] and not overflow_first:
             # A collapse overflows the lists in the step it is found: the instability is reported, the
-            # overflow noted. An overflow found earlier (its lost contacts may cause the failure) is raised.
+            # overflow noted. An overflow found earlier (its lost contacts may cause the failure) is raised
+            # below, with the failure as a note.
             overflow = []
             if status[STATUS_PAIR_OVERFLOW]:
                 overflow.append(f"the contact list also overflowed ({int(status[STATUS_PAIR_PEAK])} contacts "
@@ -694,9 +696,15 @@ class Simulator:
             if status[STATUS_WALL_OVERFLOW]:
                 overflow.append(f"a particle also touched more than wall_slots={self.contacts.wall_slots} walls")
             self._fail(status, chunk, notes=overflow)
+        notes = []
+        if status[STATUS_HEALTH]:
+            detail = self.health.failure(status, self.time_step_report())["message"]
+            notes.append(f"a health check failed later in the interval (possibly from the contacts left out): "
+                         f"{detail}")
         if status[STATUS_WALL_OVERFLOW]:
-            raise CapacityError(f"a particle touches more than wall_slots={self.contacts.wall_slots} walls; "
-                                f"create the Simulator with wall_slots={2 * self.contacts.wall_slots}")
+            self._raise_capacity(f"a particle touches more than wall_slots={self.contacts.wall_slots} walls at step "
+                                 f"{int(status[STATUS_OVERFLOW_STEP])}; create the Simulator with "
+                                 f"wall_slots={2 * self.contacts.wall_slots}", status, notes)
         if not status[STATUS_PAIR_OVERFLOW]:
             self._grow_ahead(int(status[STATUS_PAIR_PEAK]))
             return True
@@ -708,11 +716,22 @@ class Simulator:
             self.rebuild_flag.fill_(1)
             self._rebuild()
             return self._check_status(first=True)
-        raise CapacityError(f"contact list overflow at step {self.step_count}: {needed} contacts needed, capacity "
-                            f"{self.contacts.capacity} (a jump past 4/3 of the capacity within one interval "
-                            "cannot be repeated with grown buffers); pass "
-                            f"pair_capacity={new_capacity}. A sudden jump usually means particles collapsed "
-                            "onto each other: check dt (sim.time_step_report()) and the initial packing")
+        self._raise_capacity(f"contact list overflow at step {int(status[STATUS_OVERFLOW_STEP])}: {needed} contacts "
+                             f"needed, capacity {self.contacts.capacity} (a jump past 4/3 of the capacity within one "
+                             f"interval cannot be repeated with grown buffers); pass pair_capacity={new_capacity}. A "
+                             "sudden jump usually means particles collapsed onto each other: check dt "
+                             "(sim.time_step_report()) and the initial packing", status, notes)
+
+    def _raise_capacity(self, message, status, notes):
+        """Raise CapacityError(``message``) with ``notes``, after saving the last checked state as the failure
+        checkpoint (if set)."""
+        path = self._save_failure(message, int(status[STATUS_OVERFLOW_STEP]), notes)
+        if path is not None:
+            notes.append(f"the last checked state before the overflow is saved in {path}")
+        error = CapacityError(message)
+        for note in notes:
+            error.add_note(note)
+        raise error
 
     def _grow_ahead(self, needed):
         """Grow the pair buffers between intervals once they are 3/4 full (the list is kept)."""
@@ -802,15 +821,8 @@ class Simulator:
         """Write the failure checkpoint, run on_failure callbacks, raise SimulationUnstable (with ``notes``)."""
         self.step_count += chunk  # the device state is at the end of the failed interval
         info = self.health.failure(status, self.time_step_report())
-        path = None
         notes = list(notes)
-        if self.failure_checkpoint is not None and self._good is not None:
-            try:
-                path = _checkpoint.save(self, self.failure_checkpoint, arrays=self._good, step_count=self._good_step,
-                                        particle_index=self._good_index,
-                                        meta={"failure": info["message"], "failed_at_step": info["step"]})
-            except Exception as exc:  # the report of the failure matters more than its checkpoint
-                notes.append(f"writing the failure checkpoint {self.failure_checkpoint} failed: {exc!r}")
+        path = self._save_failure(info["message"], info["step"], notes)
         error = SimulationUnstable(info.pop("message"), checkpoint=path, **info)
         for callback in self.on_failure:
             try:
@@ -820,6 +832,19 @@ class Simulator:
         for note in notes:
             error.add_note(note)
         raise error
+
+    def _save_failure(self, message, step, notes):
+        """Write the last checked state to ``failure_checkpoint`` (if set); its path or None (a failed write is
+        added to ``notes``: the report of the failure matters more than its checkpoint)."""
+        if self.failure_checkpoint is None or self._good is None:
+            return None
+        try:
+            return _checkpoint.save(self, self.failure_checkpoint, arrays=self._good, step_count=self._good_step,
+                                    particle_index=self._good_index,
+                                    meta={"failure": message, "failed_at_step": int(step)})
+        except Exception as exc:
+            notes.append(f"writing the failure checkpoint {self.failure_checkpoint} failed: {exc!r}")
+            return None
 
     def register_state(self, name, obj):
         """Include ``obj.state_arrays()`` (a dict of device arrays) in checkpoints under ``name``.
