@@ -133,6 +133,64 @@ def test_dt_above_the_stable_limit_is_refused_and_caught_if_forced(tmp_path):
     assert np.all(np.isfinite(saved.positions())) and np.all(np.isfinite(saved.velocities()))
 
 
+def test_damping_factor_closed_form():
+    """D = sqrt(1 + zeta^2) - zeta with zeta = sqrt(5/6) |beta(e)|: 1 without damping, sqrt(11/6) - sqrt(5/6) at
+    e = 0 (beta = -1); the lowest restitution of a model's contacts (walls included) sets it."""
+    assert timestep.damping_factor(1.0) == pytest.approx(1.0, abs=1e-15)
+    assert timestep.damping_factor(0.0) == pytest.approx(math.sqrt(11 / 6) - math.sqrt(5 / 6), rel=1e-12)
+    beta = math.log(0.2) / math.sqrt(math.log(0.2) ** 2 + math.pi**2)
+    zeta = math.sqrt(5 / 6) * abs(beta)
+    assert timestep.damping_factor(0.2) == pytest.approx(math.sqrt(1 + zeta**2) - zeta, rel=1e-12)
+    b = wd.ModelBuilder()
+    b.add_particles(lattice((2, 1, 1)), 0.005, wd.Material(restitution=0.6))
+    b.add_plane((0, 0, 0), (0, 0, 1), wd.Material(restitution=0.1))
+    assert timestep.model_min_restitution(b.finalize("cpu")) == 0.1
+
+
+@pytest.mark.parametrize("e", [0.0, 0.2, 1.0])
+def test_stable_limit_follows_the_damping(e):
+    """Head-on pairs (float64, 10 m/s): just below the refusal limit D min(T_R, 0.4 t_c) the rebound is right;
+    at 1.4x it the pair gains energy (rebound > 1). The former limit min(T_R, t_c/2) let e = 0 run at 1.4x:
+    this is the evidence for the dashpot's factor D (0.44 at e = 0). Tolerances: 10% of the rebound below
+    the limit (0.4 t_c leaves Verlet's error of a few per cent, measured 6% at e = 1), any gain above it."""
+    v = 10.0
+    for factor, check in ((0.95, lambda r: r == pytest.approx(e, abs=0.1)), (1.4, lambda r: r > 1.0)):
+        b = wd.ModelBuilder()
+        mat = wd.Material(restitution=e)
+        b.add_particle((-0.005 - 5e-6, 0, 0), 0.005, mat, velocity=(v / 2, 0, 0))
+        b.add_particle((0.005 + 5e-6, 0, 0), 0.005, mat, velocity=(-v / 2, 0, 0))
+        model = b.finalize("cpu", precision="float64")
+        report = timestep.time_step_report(model, 1e-9, v)
+        dt = factor * report["max_dt"]
+        if factor > 1:
+            with pytest.raises(ValueError, match="above the stability limit"):
+                wd.Simulator(model, wd.ContactLaw(rolling=False), dt, gravity=NO_GRAVITY, impact_speed=v)
+        sim = wd.Simulator(model, wd.ContactLaw(rolling=False), dt, gravity=NO_GRAVITY, impact_speed=v,
+                           time_step_check="off", health_interval=0, check_interval=5)
+        sim.step(int(3 * report["contact_time"] / dt) + 20)
+        vel = sim.velocities()
+        assert check((vel[1, 0] - vel[0, 0]) / v), (e, factor)
+
+
+def test_viscous_bridge_bounds_the_time_step():
+    """The viscous bridge's dashpot c = 600 pi eta R* at touch: dt above half of 2 m*/c is refused by name (eta
+    100 Pa s at dt = 1e-5 s threw grains out of the scene), and the limit is the hand value."""
+    b = wd.ModelBuilder()
+    b.add_particles(lattice((3, 3, 1)), 0.005, wd.Material())
+    b.add_plane((0, 0, 0), (0, 0, 1), RIGID)
+    model = b.finalize("cpu")
+    m = model.mass_host[0]
+    for eta in (10.0, 100.0):
+        law = wd.ContactLaw(cohesion=wd.EasoBridge(viscous=True, viscosity=eta))
+        expected = 0.5 * 2 * (m / 0.005) / (600 * math.pi * eta)
+        if eta == 100.0:
+            with pytest.raises(ValueError, match="viscous bridge"):
+                wd.Simulator(model, law, 1e-5)
+        sim = wd.Simulator(model, law, 1e-7)
+        assert sim.time_step_report()["limits"]["viscous bridge"] == pytest.approx(expected, rel=1e-12)
+    assert math.isinf(wd.Simulator(model, wd.ContactLaw(), 1e-7).time_step_report()["viscous_time"])
+
+
 # ---------------------------------------------------------------------- sizes
 @pytest.mark.parametrize("diameter", [1e-4, 0.1])
 def test_particle_size_extremes(diameter):

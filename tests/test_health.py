@@ -62,7 +62,8 @@ def test_non_finite_is_caught_with_checkpoint_and_callbacks(tmp_path):
     assert err.what == "non_finite" and err.index == 17
     # Checked every step: caught at the next one, before the NaN spreads past the listed neighbours.
     assert err.step == 121 and err.time == pytest.approx(121 * 1e-5)
-    assert "velocity" in str(err) and "Rayleigh" in err.hint
+    limits = sim.time_step_report()["limits"]
+    assert "velocity" in str(err) and min(limits, key=limits.get) in err.hint  # the governing limit, named
     assert seen == [("non_finite", True)]
     assert err.checkpoint == str(path) and str(path) in str(err)
     # The failure checkpoint holds the last healthy state (start of the failed interval).

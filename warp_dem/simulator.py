@@ -215,7 +215,8 @@ class Simulator:
             counts as checked), loadable with :meth:`Simulator.load` (for instance with a smaller
             ``dt``). Keeping it costs one device copy of the state per interval. None: no checkpoint.
         time_step_check: ``"refuse"`` (default): ``ValueError`` when dt exceeds the stability limit
-            min(T_R, t_c/2) and a warning above min(0.3 T_R, t_c/10) (see
+            D min(T_R, 0.4 t_c) (D: the dashpot's factor at the lowest restitution; with the viscous bridge
+            also half its dashpot's 2 m*/c) and a warning above min(0.3 T_R, t_c/10) (see
             :mod:`warp_dem.timestep`); ``"warn"``: warn in both cases; ``"off"``: no check.
         impact_speed: Relative impact speed [m/s] for the Hertz contact-time criterion, > 0;
             default: :func:`warp_dem.timestep.estimate_impact_speed` (twice the fastest of the
@@ -767,8 +768,8 @@ class Simulator:
         report = self.time_step_report()
         if report["status"] == "unstable" and self.time_step_check == "refuse":
             raise ValueError(f"dt={self.dt!r} s is above the stability limit {report['max_dt']:.3g} s "
-                             f"(min(T_R, t_c/2)): {report['line']}. Use dt <= {report['recommended_dt']:.2g} s, "
-                             "or time_step_check='warn' to run anyway")
+                             f"(the least of {', '.join(report['limits'])}): {report['line']}. "
+                             f"Use dt <= {report['recommended_dt']:.2g} s, or time_step_check='warn' to run anyway")
         if report["status"] != "ok":
             warnings.warn(f"time step: {report['line']}", stacklevel=3)
 
@@ -792,7 +793,9 @@ class Simulator:
                 height = float(abs(np.dot(self.bounds[1] - self.bounds[0], g)))
             impact_speed = _timestep.estimate_impact_speed(
                 self.model, self.gravity, height=height, wall_speed=float(np.linalg.norm(wall_v, axis=1).max()))
-        return _timestep.time_step_report(self.model, self.dt, float(impact_speed))
+        coh = self.law.cohesion
+        viscosity = coh.viscosity if isinstance(coh, EasoBridge) and coh.viscous else 0.0
+        return _timestep.time_step_report(self.model, self.dt, float(impact_speed), viscosity)
 
     def _state_was_checked(self) -> bool:
         """Whether the state now has passed a health check (one ran after this step, or none run at all)."""

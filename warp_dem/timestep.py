@@ -15,16 +15,21 @@ Thresholds (fractions of each time) and why:
 * ``dt > 0.3 T_R`` or ``dt > t_c / 10`` warns: the common practice range for dense granular
   flows is 0.1-0.3 T_R (the study used about 0.2 T_R), and fewer than ten steps per contact
   makes the restitution and the peak force inaccurate by more than a few per cent.
-* ``dt > T_R`` or ``dt > t_c / 2`` is refused. Velocity Verlet is stable on a linear spring only
-  for ``dt < 2 / omega``; the Hertz contact is stiffest at its peak overlap, where
-  ``omega_max t_c`` is about 3.6, so an impact is integrated stably only for ``dt < ~0.55 t_c``.
-  At the particle level, a step longer than the Rayleigh time lets elastic waves skip a whole
-  particle, and in a packing of many contacts the stiffest mode is faster than a single contact.
-  Measured (tests/test_extremes.py::test_dt_above_the_stable_limit_is_refused_and_caught_if_forced):
-  a 200-sphere column resting on a floor (E = 3e8 Pa, R = 5 mm) runs stably at dt = 1.0 T_R and
-  explodes within 50 steps at 1.2 T_R. Head-on pairs (e = 0.5; dt as a multiple of
-  min(T_R, t_c/2)): at 0.5x the rebound is within 15% of e at 1, 10 and 100 m/s; at 0.9x the
-  10 m/s pair already gains energy (rebound 1.13), and at 1.2x the 10 and 100 m/s pairs blow up.
+* ``dt > D T_R`` or ``dt > 0.4 D t_c`` is refused, with ``D = sqrt(1 + zeta^2) - zeta`` the damping
+  factor of the lowest restitution e of the model's contacts (``zeta = sqrt(5/6) |beta(e)|``, the damping
+  ratio of the contact's dashpot: D = 1 at e = 1, 0.82 at 0.5, 0.67 at 0.2, 0.44 at 0). Velocity Verlet
+  with the damping on the half-step velocity is stable on a damped linear spring only for
+  ``dt omega < 2 D``; the Hertz contact is stiffest at its peak overlap. At the particle level, a step
+  longer than the Rayleigh time lets elastic waves skip a whole particle, and in a packing of many contacts
+  the stiffest mode is faster than a single contact. Measured (session 18, float64, head-on pairs of
+  R = 5 mm, E = 3e8 Pa at 1 and 10 m/s; dt in units of t_c): the rebound is right up to 0.4 t_c at e = 1,
+  0.35 at e = 0.5, 0.25 at e = 0.2 and 0.2 at e = 0, and the pair gains energy (rebound > 1) from 0.45,
+  0.4, 0.35 and 0.25 t_c; tests/test_extremes.py::test_dt_above_the_stable_limit_is_refused_and_caught_if_forced:
+  a 200-sphere column resting on a floor (E = 3e8 Pa, R = 5 mm, e = 0.5) runs stably at dt = 1.0 T_R and
+  explodes within 50 steps at 1.2 T_R; with e = 0 it fails at 0.45 T_R.
+* With the viscous liquid bridge (``EasoBridge(viscous=True)``) its dashpot 6 pi eta R*^2 / (0.01 R*) at
+  touch is stable only for ``dt < 2 m* / c``; ``dt`` above half that is refused (eta of 100 Pa s at
+  dt = 1e-5 s, R = 5 mm, threw grains out of the scene otherwise).
 
 The impact speed used for t_c is the caller's, or an estimate (:func:`estimate_impact_speed`).
 """
@@ -36,13 +41,38 @@ import math
 import numpy as np
 
 from .errors import require
-from .materials import effective_young_modulus
+from .materials import damping_beta, effective_young_modulus
 
 RAYLEIGH_WARN = 0.3
 RAYLEIGH_LIMIT = 1.0
 CONTACT_WARN = 0.1
-CONTACT_LIMIT = 0.5
+CONTACT_LIMIT = 0.4
+VISCOUS_LIMIT = 0.5  # of 2 m*/c, the explicit bound of the bridge's dashpot alone
 MIN_IMPACT_SPEED = 1.0  # [m/s] floor of the estimated impact speed
+
+
+def damping_factor(restitution) -> float:
+    """D = sqrt(1 + zeta^2) - zeta, zeta = sqrt(5/6) |beta(e)|: the factor by which the contact's dashpot lowers
+    the stable step of an explicit integrator (1 at e = 1, 0.44 at e = 0)."""
+    zeta = math.sqrt(5.0 / 6.0) * abs(damping_beta(float(restitution)))
+    return math.sqrt(1.0 + zeta * zeta) - zeta
+
+
+def model_min_restitution(model) -> float:
+    """The lowest restitution of the model's contacts: a pair takes the mean of its materials', a particle-wall
+    contact its wall's (the lowest particle material's and the walls' bound both)."""
+    values = [model.materials[int(k)].restitution for k in np.unique(model.material_host)]
+    values += [model.materials[spec.material].restitution for spec in model.walls]
+    return float(min(values))
+
+
+def viscous_time(model, viscosity) -> float:
+    """2 m*/c [s] of the viscous bridge's dashpot c = 600 pi eta R* at touch, for the particle of the lowest m/R
+    (two of them, or it against a wall, give the same ratio); inf when eta is 0."""
+    if viscosity <= 0:
+        return math.inf
+    ratio = float(np.min(model.mass_host / model.radius_host))
+    return 2.0 * ratio / (600.0 * math.pi * float(viscosity))
 
 
 def rayleigh_time(radius, density, young_modulus, poisson_ratio):
@@ -130,42 +160,51 @@ def estimate_impact_speed(model, gravity, *, height=None, wall_speed=0.0):
     return 2.0 * max(speed0 + math.sqrt(2.0 * g * height), float(wall_speed), MIN_IMPACT_SPEED)
 
 
-def time_step_report(model, dt, impact_speed):
-    """Compare ``dt`` [s] with the Rayleigh time and the Hertz contact duration at ``impact_speed``.
+def time_step_report(model, dt, impact_speed, viscosity=0.0):
+    """Compare ``dt`` [s] with the Rayleigh time and the Hertz contact duration at ``impact_speed`` [m/s], both
+    scaled by the damping factor of the lowest restitution, and with the viscous bridge's dashpot (``viscosity``
+    [Pa s]: the law's, when its viscous term is on; 0 without).
 
     Returns:
         dict with ``dt``, ``rayleigh_time``, ``rayleigh_particle``, ``rayleigh_fraction`` (dt/T_R),
         ``impact_speed``, ``contact_time``, ``contact_pair``, ``contact_fraction`` (dt/t_c),
+        ``min_restitution``, ``damping_factor`` (D), ``viscous_time`` (2 m*/c, inf without),
         ``recommended_dt`` (the largest dt without a warning), ``max_dt`` (the refusal limit),
-        ``status`` ("ok", "warn" or "unstable") and ``line`` (one printable sentence).
+        ``limits`` ({name: refusal limit [s]}), ``status`` ("ok", "warn" or "unstable") and ``line``
+        (one printable sentence).
     """
     t_r, i_r = model_rayleigh_time(model)
     t_c, pair = model_contact_time(model, float(impact_speed))
+    e_min = model_min_restitution(model)
+    damping = damping_factor(e_min)
+    t_v = viscous_time(model, viscosity)
     f_r, f_c = dt / t_r, dt / t_c
-    recommended = min(RAYLEIGH_WARN * t_r, CONTACT_WARN * t_c)
-    limit = min(RAYLEIGH_LIMIT * t_r, CONTACT_LIMIT * t_c)
+    limits = {"Rayleigh": RAYLEIGH_LIMIT * damping * t_r,
+              f"Hertz 0.4 D t_c at {impact_speed:.3g} m/s": CONTACT_LIMIT * damping * t_c,
+              "viscous bridge": VISCOUS_LIMIT * t_v}
+    limit = min(limits.values())
+    recommended = min(RAYLEIGH_WARN * t_r, CONTACT_WARN * t_c, limit)
     if dt > limit:
         status = "unstable"
     elif dt > recommended:
         status = "warn"
     else:
         status = "ok"
+    viscous = f"; the viscous bridge's dashpot allows {VISCOUS_LIMIT * t_v:.2g} s" if math.isfinite(t_v) else ""
     line = (f"dt = {dt:.3g} s is {100 * f_r:.0f}% of the Rayleigh time {t_r:.3g} s (particle {i_r}) and "
-            f"{100 * f_c:.0f}% of the Hertz contact time {t_c:.3g} s at {impact_speed:.3g} m/s ({pair}); "
-            f"recommended <= {recommended:.2g} s, stable limit {limit:.2g} s [{status}]")
+            f"{100 * f_c:.0f}% of the Hertz contact time {t_c:.3g} s at {impact_speed:.3g} m/s ({pair}); damping "
+            f"at e = {e_min:.2g} scales the limits by D = {damping:.2f}{viscous}; recommended <= {recommended:.2g} s, "
+            f"stable limit {limit:.2g} s [{status}]")
     return {"dt": float(dt), "rayleigh_time": t_r, "rayleigh_particle": i_r, "rayleigh_fraction": f_r,
             "impact_speed": float(impact_speed), "contact_time": t_c, "contact_pair": pair, "contact_fraction": f_c,
+            "min_restitution": e_min, "damping_factor": damping, "viscous_time": t_v, "limits": limits,
             "recommended_dt": recommended, "max_dt": limit, "status": status, "line": line}
 
 
 def time_step_hint(report) -> str:
     """A one-sentence hint naming dt as a fraction of the tighter limit and a safe value."""
-    frac_r = report["rayleigh_fraction"] / RAYLEIGH_LIMIT
-    frac_c = report["contact_fraction"] / CONTACT_LIMIT
-    if frac_r >= frac_c:
-        what, frac = "the Rayleigh limit", frac_r
-    else:
-        what, frac = f"the Hertz limit t_c/2 at {report['impact_speed']:.3g} m/s", frac_c
+    name, bound = min(report["limits"].items(), key=lambda item: item[1])
+    what, frac = f"the {name} limit", report["dt"] / bound
     if report["status"] == "ok":
         return f"dt is {100 * frac:.0f}% of {what}, within the recommended range"
     return f"dt is {100 * frac:.0f}% of {what}; use <= {report['recommended_dt']:.2g} s"
