@@ -36,7 +36,7 @@ def main():
 
     def record(d):
         times.append(d.time)
-        upper_mass.append(float(mass[d.upper.contains(sim.positions())].sum()))
+        upper_mass.append(float(mass[d.upper.contains(sim.positions(), sim.model.precision)].sum()))
 
     info = dd.run(on_interval=record)
     m0 = upper_mass[0]

@@ -168,10 +168,10 @@ def test_walls_one_rectangle_per_face():
     (dict(friction=True), "friction=True"),
     (dict(dt=True), "dt=True"),
     (dict(restitution=None), "restitution=None"),
-    # Ratios >= 1 hold at once (a run "at rest" mid-flow), 0 never.
-    (dict(stop_ke_ratio=5.0), r"stop_ke_ratio=5.0 .* \(0, 1\)"),
+    # Ratios >= 1 hold at once (a run "at rest" mid-flow); 0 turns the early stop off (benchmarks use it).
+    (dict(stop_ke_ratio=5.0), r"stop_ke_ratio=5.0 .* \[0, 1\)"),
     (dict(settle_ke_ratio=1.0), "settle_ke_ratio=1.0"),
-    (dict(stop_ke_ratio=0.0), "stop_ke_ratio=0.0"),
+    (dict(stop_ke_ratio=-0.1), "stop_ke_ratio=-0.1"),
     (dict(lower_drop=1e-4), "lower_drop=0.0001 .* gate_gap"),
     (dict(fill_solid_fraction=3.0), "fill_solid_fraction=3.0"),
     (dict(gate_overlap=5.0), "gate_overlap=5.0 .* the floor plate"),

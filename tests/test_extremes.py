@@ -147,21 +147,23 @@ def test_damping_factor_closed_form():
     assert timestep.model_min_restitution(b.finalize("cpu")) == 0.1
 
 
-@pytest.mark.parametrize("e", [0.0, 0.2, 1.0])
+@pytest.mark.parametrize("e", [0.0, 0.2, 0.5, 1.0])
 def test_stable_limit_follows_the_damping(e):
-    """Head-on pairs (float64, 10 m/s): just below the refusal limit D min(T_R, 0.4 t_c) the rebound is right;
-    at 1.4x it the pair gains energy (rebound > 1). The former limit min(T_R, t_c/2) let e = 0 run at 1.4x:
-    this is the evidence for the dashpot's factor D (0.44 at e = 0). Tolerances: 10% of the rebound below
-    the limit (0.4 t_c leaves Verlet's error of a few per cent, measured 6% at e = 1), any gain above it."""
+    """Head-on pairs (float64, 10 m/s): just below the refusal limit D min(0.65 T_R, 0.36 t_c) the rebound stays
+    bounded; at 1.8x its Hertz term the pair gains energy (rebound > 1). The former limit min(T_R, t_c/2) let
+    e = 0 run there: this is the evidence for the dashpot's factor D (0.44 at e = 0). Tolerances: below the limit the
+    rebound within 0.2 of e and at most 1.1 (a stable but coarse step: 0.65 for e = 0.5 at 0.31 t_c, 1.05 for
+    e = 1 at 0.35 t_c; accuracy is the warning's business, from t_c / 10), any gain above it."""
     v = 10.0
-    for factor, check in ((0.95, lambda r: r == pytest.approx(e, abs=0.1)), (1.4, lambda r: r > 1.0)):
+    for factor, check in ((0.95, lambda r: abs(r - e) <= 0.2 and r <= 1.1), (1.8, lambda r: r > 1.0)):
         b = wd.ModelBuilder()
         mat = wd.Material(restitution=e)
         b.add_particle((-0.005 - 5e-6, 0, 0), 0.005, mat, velocity=(v / 2, 0, 0))
         b.add_particle((0.005 + 5e-6, 0, 0), 0.005, mat, velocity=(-v / 2, 0, 0))
         model = b.finalize("cpu", precision="float64")
         report = timestep.time_step_report(model, 1e-9, v)
-        dt = factor * report["max_dt"]
+        hertz = next(bound for name, bound in report["limits"].items() if name.startswith("Hertz"))
+        dt = factor * (report["max_dt"] if factor < 1 else hertz)
         if factor > 1:
             with pytest.raises(ValueError, match="above the stability limit"):
                 wd.Simulator(model, wd.ContactLaw(rolling=False), dt, gravity=NO_GRAVITY, impact_speed=v)
@@ -170,6 +172,17 @@ def test_stable_limit_follows_the_damping(e):
         sim.step(int(3 * report["contact_time"] / dt) + 20)
         vel = sim.velocities()
         assert check((vel[1, 0] - vel[0, 0]) / v), (e, factor)
+
+
+def test_fully_damped_column_runs_at_its_refusal_limit():
+    """The resting 200-sphere column with e = 0 (D = 0.44): accepted at its refusal limit 0.65 D T_R (0.29 T_R),
+    it runs 1500 steps healthy; it fails from 0.32-0.33 T_R, inside the former limit's T_R (session 18)."""
+    mat = wd.Material(restitution=0.0)
+    kw = dict(n=(5, 5, 8), gap=0.995, speed=0.0, impact_speed=1.0)
+    limit = packing(mat, dt=1e-7, **kw).time_step_report()["max_dt"]
+    sim = packing(mat, dt=limit, time_step_check="warn", **kw)
+    sim.step(1500)
+    assert_healthy(sim)
 
 
 def test_viscous_bridge_bounds_the_time_step():

@@ -285,7 +285,7 @@ def test_time_step_warns_and_refuses_with_named_limit():
     model = b.finalize("cpu")
     t_r = timestep.model_rayleigh_time(model)[0]
     with pytest.warns(UserWarning, match="Rayleigh"):
-        wd.Simulator(model, wd.ContactLaw(), 0.5 * t_r, impact_speed=1.0)
+        wd.Simulator(model, wd.ContactLaw(), 0.35 * t_r, impact_speed=1.0)  # above 0.3 T_R, below 0.65 D T_R
     with pytest.raises(ValueError, match=r"dt=.* is above the stability limit .*Use dt <="):
         wd.Simulator(model, wd.ContactLaw(), 1.5 * t_r, impact_speed=1.0)
     with warnings.catch_warnings():

@@ -215,7 +215,7 @@ class Simulator:
             counts as checked), loadable with :meth:`Simulator.load` (for instance with a smaller
             ``dt``). Keeping it costs one device copy of the state per interval. None: no checkpoint.
         time_step_check: ``"refuse"`` (default): ``ValueError`` when dt exceeds the stability limit
-            D min(T_R, 0.4 t_c) (D: the dashpot's factor at the lowest restitution; with the viscous bridge
+            D min(0.65 T_R, 0.36 t_c) (D: the dashpot's factor at the lowest restitution; with the viscous bridge
             also half its dashpot's 2 m*/c) and a warning above min(0.3 T_R, t_c/10) (see
             :mod:`warp_dem.timestep`); ``"warn"``: warn in both cases; ``"off"``: no check.
         impact_speed: Relative impact speed [m/s] for the Hertz contact-time criterion, > 0;

@@ -15,18 +15,21 @@ Thresholds (fractions of each time) and why:
 * ``dt > 0.3 T_R`` or ``dt > t_c / 10`` warns: the common practice range for dense granular
   flows is 0.1-0.3 T_R (the study used about 0.2 T_R), and fewer than ten steps per contact
   makes the restitution and the peak force inaccurate by more than a few per cent.
-* ``dt > D T_R`` or ``dt > 0.4 D t_c`` is refused, with ``D = sqrt(1 + zeta^2) - zeta`` the damping
+* ``dt > 0.65 D T_R`` or ``dt > 0.36 D t_c`` is refused, with ``D = sqrt(1 + zeta^2) - zeta`` the damping
   factor of the lowest restitution e of the model's contacts (``zeta = sqrt(5/6) |beta(e)|``, the damping
   ratio of the contact's dashpot: D = 1 at e = 1, 0.82 at 0.5, 0.67 at 0.2, 0.44 at 0). Velocity Verlet
   with the damping on the half-step velocity is stable on a damped linear spring only for
   ``dt omega < 2 D``; the Hertz contact is stiffest at its peak overlap. At the particle level, a step
   longer than the Rayleigh time lets elastic waves skip a whole particle, and in a packing of many contacts
   the stiffest mode is faster than a single contact. Measured (session 18, float64, head-on pairs of
-  R = 5 mm, E = 3e8 Pa at 1 and 10 m/s; dt in units of t_c): the rebound is right up to 0.4 t_c at e = 1,
-  0.35 at e = 0.5, 0.25 at e = 0.2 and 0.2 at e = 0, and the pair gains energy (rebound > 1) from 0.45,
-  0.4, 0.35 and 0.25 t_c; tests/test_extremes.py::test_dt_above_the_stable_limit_is_refused_and_caught_if_forced:
-  a 200-sphere column resting on a floor (E = 3e8 Pa, R = 5 mm, e = 0.5) runs stably at dt = 1.0 T_R and
-  explodes within 50 steps at 1.2 T_R; with e = 0 it fails at 0.45 T_R.
+  R = 5 mm, E = 3e8 Pa at 10 and 100 m/s; dt in units of t_c): the pair gains energy (rebound > 1) from
+  about 0.425 t_c at e = 1, 0.375 at e = 0.5, 0.325 at e = 0.2 and 0.25 at e = 0, against refusal limits
+  of 0.36, 0.30, 0.24 and 0.16 t_c; below them the rebound is bounded but not exact (0.65 for e = 0.5 at
+  0.31 t_c: the warning starts at t_c / 10).
+  tests/test_extremes.py::test_dt_above_the_stable_limit_is_refused_and_caught_if_forced: a 200-sphere
+  column resting on a floor (E = 3e8 Pa, R = 5 mm, e = 0.5) runs stably at dt = 1.0 T_R and explodes
+  within 50 steps at 1.2 T_R; with e = 0 it fails from 0.32-0.33 T_R (the limit: 0.29 T_R), and with
+  e = 0.2 it runs at 0.7 T_R (limit 0.43 T_R): the Rayleigh term keeps a margin for packings of many contacts.
 * With the viscous liquid bridge (``EasoBridge(viscous=True)``) its dashpot 6 pi eta R*^2 / (0.01 R*) at
   touch is stable only for ``dt < 2 m* / c``; ``dt`` above half that is refused (eta of 100 Pa s at
   dt = 1e-5 s, R = 5 mm, threw grains out of the scene otherwise).
@@ -44,9 +47,9 @@ from .errors import require
 from .materials import damping_beta, effective_young_modulus
 
 RAYLEIGH_WARN = 0.3
-RAYLEIGH_LIMIT = 1.0
+RAYLEIGH_LIMIT = 0.65
 CONTACT_WARN = 0.1
-CONTACT_LIMIT = 0.4
+CONTACT_LIMIT = 0.36
 VISCOUS_LIMIT = 0.5  # of 2 m*/c, the explicit bound of the bridge's dashpot alone
 MIN_IMPACT_SPEED = 1.0  # [m/s] floor of the estimated impact speed
 
@@ -170,8 +173,8 @@ def time_step_report(model, dt, impact_speed, viscosity=0.0):
         ``impact_speed``, ``contact_time``, ``contact_pair``, ``contact_fraction`` (dt/t_c),
         ``min_restitution``, ``damping_factor`` (D), ``viscous_time`` (2 m*/c, inf without),
         ``recommended_dt`` (the largest dt without a warning), ``max_dt`` (the refusal limit),
-        ``limits`` ({name: refusal limit [s]}), ``status`` ("ok", "warn" or "unstable") and ``line``
-        (one printable sentence).
+        ``limits`` ({name: refusal limit [s]}; "viscous bridge" only with a viscous law),
+        ``status`` ("ok", "warn" or "unstable") and ``line`` (one printable sentence).
     """
     t_r, i_r = model_rayleigh_time(model)
     t_c, pair = model_contact_time(model, float(impact_speed))
@@ -179,9 +182,10 @@ def time_step_report(model, dt, impact_speed, viscosity=0.0):
     damping = damping_factor(e_min)
     t_v = viscous_time(model, viscosity)
     f_r, f_c = dt / t_r, dt / t_c
-    limits = {"Rayleigh": RAYLEIGH_LIMIT * damping * t_r,
-              f"Hertz 0.4 D t_c at {impact_speed:.3g} m/s": CONTACT_LIMIT * damping * t_c,
-              "viscous bridge": VISCOUS_LIMIT * t_v}
+    limits = {f"Rayleigh {RAYLEIGH_LIMIT:g} D T_R": RAYLEIGH_LIMIT * damping * t_r,
+              f"Hertz {CONTACT_LIMIT:g} D t_c at {impact_speed:.3g} m/s": CONTACT_LIMIT * damping * t_c}
+    if math.isfinite(t_v):
+        limits["viscous bridge"] = VISCOUS_LIMIT * t_v
     limit = min(limits.values())
     recommended = min(RAYLEIGH_WARN * t_r, CONTACT_WARN * t_c, limit)
     if dt > limit:

@@ -112,7 +112,8 @@ class DrawdownConfig:
         settle_law: ``"run"``: settle with the run's law; ``"hertz"``: settle without cohesion (the
             same packing then serves every cohesion strength of a sweep; the relaxation with the run
             law before the gate opens lets bridges form).
-        settle_ke_ratio: Settling stops when KE < ratio x peak KE of the settling phase...
+        settle_ke_ratio: Settling stops when KE < ratio x peak KE of the settling phase (in [0, 1); 0: only
+            at ``settle_max_time``)...
         settle_min_time, settle_max_time: ...after at least / at most this long [s] (a minimum
             above the maximum settles for the maximum).
         relax_time: Relaxation with the gate closed after loading the packing [s]. :meth:`Drawdown.run` opens
@@ -121,7 +122,8 @@ class DrawdownConfig:
             with the default 0.03 s, a whole number of sample periods, the gate opens at 0.04 s (summaries
             record it as ``gate_open_time_s``).
         end_time: Longest run after the gate opens [s].
-        stop_ke_ratio: The run stops when KE stays below ratio x its peak after gate opening...
+        stop_ke_ratio: The run stops when KE stays below ratio x its peak after gate opening (in [0, 1); 0: only
+            at ``end_time``)...
         stop_hold_time: ...for this long [s]...
         stop_min_time: ...and at least this long after gate opening [s] (above ``end_time``: the run ends at
             ``end_time``, reported so).
@@ -185,9 +187,10 @@ class DrawdownConfig:
                      "settle_min_time", "stop_min_time"):
             v = getattr(self, name)
             require(is_finite(v) and v >= 0, name, v, "a finite value >= 0")
-        for name in ("settle_ke_ratio", "stop_ke_ratio"):  # >= 1 holds at once (at rest mid-flow); 0 never
+        for name in ("settle_ke_ratio", "stop_ke_ratio"):  # >= 1 holds at once: "at rest" mid-flow
             v = getattr(self, name)
-            require(is_finite(v) and 0 < v < 1, name, v, "(0, 1): a fraction of the phase's peak kinetic energy")
+            require(is_finite(v) and 0 <= v < 1, name, v,
+                    "[0, 1): a fraction of the phase's peak kinetic energy (0: never stop early)")
         for name in ("psd_exponent", "liquid_fraction", "contact_angle_deg", "poisson_ratio", "restitution"):
             require(is_finite(getattr(self, name)), name, getattr(self, name), "a finite number")
         for name in ("wall_cohesion", "use_cache"):  # the string 'no' would count as true
