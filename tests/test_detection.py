@@ -123,20 +123,25 @@ def test_exclusive_scan_matches_numpy(length, monkeypatch):
         assert int(scan.total.numpy()[0]) == int(values.sum())
 
 
-@pytest.mark.parametrize("precision, shift, worlds", [("float32", 0.0, 1), ("float64", 0.0, 1),
-                                                      ("float32", -1000.0, 1), ("float32", 0.0, 2),
-                                                      ("float64", 2e4, 1)])
-def test_pairs_across_cell_corners_are_listed(precision, shift, worlds):
+@pytest.mark.parametrize("precision, shift, worlds, law", [("float32", 0.0, 1, "hertz"), ("float64", 0.0, 1, "hertz"),
+                                                           ("float32", -1000.0, 1, "hertz"),
+                                                           ("float32", 0.0, 2, "hertz"), ("float64", 2e4, 1, "hertz"),
+                                                           ("float32", 0.0, 1, "elb"), ("float64", 0.0, 1, "elb")])
+def test_pairs_across_cell_corners_are_listed(precision, shift, worlds, law):
     """The search skips neighbouring cells beyond a particle's largest cutoff: pairs placed across the faces,
     edges and corners of cells, at distances just inside and just outside contact + skin, are listed exactly
     when they are within it (no cell that holds a neighbour is skipped). The largest radius sets the cells;
     a third of the pairs have it (their cutoff is the search's bound, without slack), the others less. Also
     in float64, 1 km from the origin (the culling's margin grows with the coordinates), with a second
     world in the same place (its copies pair only among themselves), and 20 km out in float64, past the
-    cell coordinates' clamp (CELL_LIMIT cells), where every particle shares one clamped cell."""
+    cell coordinates' clamp (CELL_LIMIT cells), where every particle shares one clamped cell.
+    With ELB the cells are 2 r_max + 1.01 skin (the scan's reach for pairs without a bridge; bridged ones
+    beyond come from the old lists), not 2 r_max + the bridges' reach + skin, and the lists hold the pairs
+    within contact + 1.01 skin."""
     rng = np.random.default_rng(8)
     r_max, skin = 0.004, 4e-4
-    cell = 2 * r_max + skin  # the simulator's cell edge without bridges
+    reach = 1.01 * skin if law == "elb" else skin
+    cell = 2 * r_max + reach  # the simulator's cell edge
     placed = [((-0.5, -0.5, -0.5), r_max)]  # sets the largest radius, far from the pairs
     for k in range(150):
         # Each pair across a random corner (or edge, or face) of a cell, ten cells from any other: the one
@@ -154,21 +159,24 @@ def test_pairs_across_cell_corners_are_listed(precision, shift, worlds):
         b.begin_world()
         for position, radius in placed:
             b.add_particle(position, radius, material())
-    sim = wd.Simulator(b.finalize("cpu", precision=precision), wd.ContactLaw(), dt=1e-7, gravity=NO_GRAVITY,
+    contact_law = wd.ContactLaw(cohesion=wd.EasoBridge() if law == "elb" else None)
+    sim = wd.Simulator(b.finalize("cpu", precision=precision), contact_law, dt=1e-7, gravity=NO_GRAVITY,
                        skin=skin, initial_overlap_limit=None, time_step_check="off")
     assert sim.cells.cell_size == pytest.approx(cell)
+    assert law == "hertz" or sim.max_reach > skin  # the bridges reach farther than the cells
     x, r = sim.positions(), sim.model.particle_radius.numpy().astype(np.float64)
     listed = {tuple(p) for p in sim.contact_pairs().tolist()}
-    near = 0
+    near, either = 0, set()
     for world in range(worlds):
         for k in range(150):
             a = world * len(placed) + 1 + 2 * k
-            margin = np.linalg.norm(x[a] - x[a + 1]) - (r[a] + r[a + 1] + skin)
+            margin = np.linalg.norm(x[a] - x[a + 1]) - (r[a] + r[a + 1] + reach)
             if abs(margin) < 1e-7:
-                continue  # float32 may decide either way
+                either.add((a, a + 1))  # rounding may decide either way
+                continue
             assert ((a, a + 1) in listed) == (margin < 0), (a, margin)
             near += margin < 0
-    assert 50 * worlds < near < 100 * worlds and len(listed) == near
+    assert 50 * worlds < near < 110 * worlds and len(listed - either) == near  # about half of the 150 pairs
 
 
 def test_cell_list_copies_follow_the_bucket_order():

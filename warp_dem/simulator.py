@@ -383,7 +383,10 @@ class Simulator:
         # per-pair reach in the kernel's precision.
         self.max_reach_bound = self.max_reach * (1.0 + 1e-4)
         self.max_radius = float(r.max())
-        self.query_radius = 2.0 * self.max_radius + self.max_reach + self.skin
+        # The cell edge: the widest pair the cell scan lists (kernels/detection.py scan_reach); bridged pairs
+        # beyond it come from the old lists, not the cells (ELB: cells 2 r + 1.01 skin, not 2 r + reach + skin).
+        scan_reach = min(1.01 * self.skin, self.max_reach_bound + self.skin) if law.has_bridges else self.skin
+        self.query_radius = 2.0 * self.max_radius + scan_reach
         self.particle_liquid = wp.array(liquid.astype(np_t), dtype=scalar, device=dev)
         self.particle_theta = wp.array(theta.astype(np_t), dtype=scalar, device=dev)
         self.wall_theta = wp.array(wall_theta.astype(np_t), dtype=scalar, device=dev)
