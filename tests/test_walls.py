@@ -2,6 +2,7 @@
 restitution of the wall material."""
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -239,6 +240,25 @@ def test_rectangle_wall_resumes_bitwise_from_a_checkpoint(tmp_path):
         sim.step(30)
     assert bitwise_equal(a.velocities(), b.velocities())
     assert bitwise_equal(a.angular_velocities(), b.angular_velocities())
+
+
+def test_a_wall_speed_that_makes_dt_unstable_is_refused():
+    """set_wall_velocity checks dt again with the wall's speed in the impact estimate (t_c ~ v^-1/5): 1000 m/s
+    at the recommended dt of a scene at rest is refused by name and the old speed kept; 'warn' warns; a usual
+    speed passes silently."""
+    model = plane_scene(material(), gap=1e-3)
+    probe = wd.Simulator(model, wd.ContactLaw(), dt=1e-9)
+    dt = probe.time_step_report()["recommended_dt"]
+    sim = wd.Simulator(model, wd.ContactLaw(), dt=dt)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sim.set_wall_velocity(0, (0.0, 0.0, 0.5))
+    with pytest.raises(ValueError, match=r"velocity=.* of wall 0 makes dt=.* unstable"):
+        sim.set_wall_velocity(0, (0.0, 0.0, 1000.0))
+    np.testing.assert_array_equal(sim.wall_velocity.numpy()[0], [0.0, 0.0, 0.5])
+    loose = wd.Simulator(model, wd.ContactLaw(), dt=dt, time_step_check="warn")
+    with pytest.warns(UserWarning, match="new velocity"):
+        loose.set_wall_velocity(0, (0.0, 0.0, 1000.0))
 
 
 def test_wall_index_out_of_range_names_the_walls_there_are():

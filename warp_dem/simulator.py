@@ -789,7 +789,10 @@ class Simulator:
         if impact_speed is None:
             impact_speed = self.impact_speed
         if impact_speed is None:
-            wall_v = np.array([w.velocity for w in self.model.walls] or [np.zeros(3)])
+            # The walls' speeds now (set_wall_velocity may have changed them), else the model's.
+            wall_v = (self.wall_velocity.numpy()[: self.model.wall_count].astype(np.float64)
+                      if getattr(self, "wall_velocity", None) is not None and self.model.wall_count else
+                      np.array([w.velocity for w in self.model.walls] or [np.zeros(3)]))
             height = None
             if self.bounds is not None:
                 g = self.gravity / max(np.linalg.norm(self.gravity), 1e-300)
@@ -1030,15 +1033,30 @@ class Simulator:
         return self._in_model_order(self.torque).astype(np.float64)
 
     def set_wall_velocity(self, wall, velocity):
-        """Set the translation velocity [m/s] of wall index ``wall``."""
+        """Set the translation velocity [m/s] of wall index ``wall``.
+
+        Unless ``impact_speed`` was given, the time step is checked again with the wall's speed in the impact
+        estimate: a speed that makes dt unstable is refused (``time_step_check="refuse"``) or warned about.
+        """
         count = self.model.wall_count
         require(is_whole(wall) and 0 <= int(wall) < count, "wall", wall,
                 f"a wall index in [0, {count - 1}]" if count else "none: the model has no walls")
         v = np.asarray(velocity, dtype=np.float64).reshape(-1)
         require(v.shape == (3,) and np.all(np.isfinite(v)), "velocity", velocity, "a finite 3-vector [m/s]")
         host = self.wall_velocity.numpy()
+        before = host.copy()
         host[int(wall)] = v
         self.wall_velocity.assign(host)
+        if self.time_step_check != "off" and self.impact_speed is None:
+            # A faster wall raises the estimated impact speed: dt is checked again against its contact time.
+            report = self.time_step_report()
+            if report["status"] == "unstable":
+                if self.time_step_check == "refuse":
+                    self.wall_velocity.assign(before)
+                    raise ValueError(f"velocity={velocity!r} m/s of wall {int(wall)} makes dt={self.dt!r} s unstable: "
+                                     f"{report['line']}. Use a slower wall, dt <= {report['recommended_dt']:.2g} s, "
+                                     "or time_step_check='warn'")
+                warnings.warn(f"time step after wall {int(wall)}'s new velocity: {report['line']}", stacklevel=2)
 
     def wall_offsets(self) -> np.ndarray:
         """Rigid translation of each wall since the start [m], shape [W, 3]."""
