@@ -253,11 +253,11 @@ def test_a_wall_speed_that_makes_dt_unstable_is_refused():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         sim.set_wall_velocity(0, (0.0, 0.0, 0.5))
-    with pytest.raises(ValueError, match=r"velocity=.* of wall 0 makes dt=.* unstable"):
+    with pytest.raises(ValueError, match=r"above the stability limit .* with wall 0 at velocity=\(0.0, 0.0, 1000.0\)"):
         sim.set_wall_velocity(0, (0.0, 0.0, 1000.0))
     np.testing.assert_array_equal(sim.wall_velocity.numpy()[0], [0.0, 0.0, 0.5])
     loose = wd.Simulator(model, wd.ContactLaw(), dt=dt, time_step_check="warn")
-    with pytest.warns(UserWarning, match="new velocity"):
+    with pytest.warns(UserWarning, match="with wall 0 at velocity"):
         loose.set_wall_velocity(0, (0.0, 0.0, 1000.0))
 
 

@@ -383,8 +383,9 @@ class Simulator:
         # per-pair reach in the kernel's precision.
         self.max_reach_bound = self.max_reach * (1.0 + 1e-4)
         self.max_radius = float(r.max())
-        # The cell edge: the widest pair the cell scan lists (kernels/detection.py scan_reach); bridged pairs
-        # beyond it come from the old lists, not the cells (ELB: cells 2 r + 1.01 skin, not 2 r + reach + skin).
+        # The cell edge: the widest pair the cell scan lists (kernels/detection.py touch_cutoff; the scan reads its
+        # cutoff from this edge); bridged pairs beyond come from the old lists (ELB: 2 r + 1.01 skin, not 2 r +
+        # reach + skin).
         scan_reach = min(1.01 * self.skin, self.max_reach_bound + self.skin) if law.has_bridges else self.skin
         self.query_radius = 2.0 * self.max_radius + scan_reach
         self.particle_liquid = wp.array(liquid.astype(np_t), dtype=scalar, device=dev)
@@ -765,16 +766,19 @@ class Simulator:
         return arrays
 
     # ------------------------------------------------------------------ health, time step, checkpoints
-    def _check_time_step(self):
+    def _check_time_step(self, cause="", worse_than="ok"):
+        """Refuse (``time_step_check="refuse"``) or warn about an unstable dt; warn about a dt above the
+        recommended one. ``cause``: what changed, for the message; ``worse_than="warn"``: stay silent on a
+        dt that only warns (a re-check after a change need not repeat the construction's warning)."""
         if self.time_step_check == "off":
             return
         report = self.time_step_report()
         if report["status"] == "unstable" and self.time_step_check == "refuse":
-            raise ValueError(f"dt={self.dt!r} s is above the stability limit {report['max_dt']:.3g} s "
+            raise ValueError(f"dt={self.dt!r} s is above the stability limit {report['max_dt']:.3g} s{cause} "
                              f"(the least of {', '.join(report['limits'])}): {report['line']}. "
                              f"Use dt <= {report['recommended_dt']:.2g} s, or time_step_check='warn' to run anyway")
-        if report["status"] != "ok":
-            warnings.warn(f"time step: {report['line']}", stacklevel=3)
+        if report["status"] not in ("ok", worse_than):
+            warnings.warn(f"time step{cause}: {report['line']}", stacklevel=3)
 
     def time_step_report(self, impact_speed=None) -> dict:
         """dt against the Rayleigh time and the Hertz contact duration (see :mod:`warp_dem.timestep`).
@@ -1047,16 +1051,12 @@ class Simulator:
         before = host.copy()
         host[int(wall)] = v
         self.wall_velocity.assign(host)
-        if self.time_step_check != "off" and self.impact_speed is None:
-            # A faster wall raises the estimated impact speed: dt is checked again against its contact time.
-            report = self.time_step_report()
-            if report["status"] == "unstable":
-                if self.time_step_check == "refuse":
-                    self.wall_velocity.assign(before)
-                    raise ValueError(f"velocity={velocity!r} m/s of wall {int(wall)} makes dt={self.dt!r} s unstable: "
-                                     f"{report['line']}. Use a slower wall, dt <= {report['recommended_dt']:.2g} s, "
-                                     "or time_step_check='warn'")
-                warnings.warn(f"time step after wall {int(wall)}'s new velocity: {report['line']}", stacklevel=2)
+        if self.impact_speed is None:  # a faster wall raises the estimated impact speed
+            try:
+                self._check_time_step(f" with wall {int(wall)} at velocity={velocity!r} m/s", worse_than="warn")
+            except ValueError:
+                self.wall_velocity.assign(before)
+                raise
 
     def wall_offsets(self) -> np.ndarray:
         """Rigid translation of each wall since the start [m], shape [W, 3]."""

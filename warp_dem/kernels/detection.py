@@ -91,13 +91,6 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         return d < r_a + r_b + scalar(1.01) * skin
 
     @wp.func
-    def scan_reach(skin: scalar, max_reach: scalar) -> scalar:
-        """Largest surface gap [m] at which the cell scan lists a pair: the widest :func:`touch_cutoff` passes."""
-        if wp.static(has_bridges):
-            return wp.min(scalar(1.01) * skin, max_reach + skin)
-        return skin
-
-    @wp.func
     def neighbor_bucket(coord: wp.vec3i, k: int, world: wp.int32, mask: wp.int32) -> wp.int32:
         """Bucket of the k-th of the 27 cells around ``coord`` (k in [0, 27))."""
         return cell_hash(coord[0] + k % 3 - 1, coord[1] + (k // 3) % 3 - 1, coord[2] + k // 9 - 1, world, mask)
@@ -168,13 +161,14 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         contiguous; :func:`finish_lists` sorts it.
 
         A neighbouring cell farther from the particle than its largest cutoff (its radius + ``max_radius`` +
-        the scan's reach: ``skin``, with bridges min(1.01 ``skin``, ``max_reach`` + ``skin``), the bridged pairs
-        beyond coming from the old lists) is not scanned: the cell edge is that cutoff for the largest
-        particle (2 ``max_radius`` + the reach), so for a smaller one, or one away from the cell's
-        faces, most corner and edge cells hold no neighbour (a drawdown's packing: 106 candidates scanned
-        a particle instead of 184). The margin of the test (1e-3 of a cell and 1e-6 of the coordinates)
-        covers the rounding of the cell assignment, so no pair is lost and the lists are those of a full
-        scan.
+        the scan's reach: ``skin``, with bridges min(1.01 ``skin``, ``max_reach`` + ``skin``), the widest gap
+        :func:`touch_cutoff` passes; the bridged pairs beyond come from the old lists) is not scanned: the cell
+        edge ``cell_size`` is that cutoff for the largest particle (2 ``max_radius`` + the reach, the
+        simulator's ``query_radius``), so the cutoff is read from it. For a smaller particle, or one away
+        from the cell's faces, most corner and edge cells hold no neighbour (a drawdown's packing: 106
+        candidates scanned a particle instead of 184). The margin of the test (1e-3 of a cell and 1e-6 of
+        the coordinates) covers the rounding of the cell assignment, so no pair is lost and the lists are
+        those of a full scan.
         """
         t = wp.tid()
         scan_threads = sorted_index.shape[0] * SCAN_ROWS
@@ -225,7 +219,9 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         # cell, and the gaps still bound the distances: the cells beyond the clamp are empty.
         inside = x_i - vec3(scalar(coord[0]), scalar(coord[1]), scalar(coord[2])) * cell_size
         scale = wp.max(wp.abs(x_i[0]), wp.max(wp.abs(x_i[1]), wp.abs(x_i[2])))
-        cutoff = r_i + max_radius + scan_reach(skin, max_reach) + scalar(1e-3) * cell_size + scalar(1e-6) * scale
+        # The cell edge is 2 max_radius + the scan's reach (the simulator's query_radius), so this is r_i + max_radius
+        # + that reach: the widest gap touch_cutoff passes.
+        cutoff = r_i - max_radius + cell_size + scalar(1e-3) * cell_size + scalar(1e-6) * scale
         gap_y = cell_gap(row % 3 - 1, inside[1], cell_size)
         gap_z = cell_gap(row // 3 - 1, inside[2], cell_size)
         found = int(0)

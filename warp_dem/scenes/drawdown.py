@@ -44,6 +44,7 @@ from ..metrics import Region
 from ..ordering import spatial_order
 from ..simulator import Simulator
 from .packing import (
+    PSD_EXPONENT_LIMIT,
     default_cache_dir,
     load_packing,
     packing_key,
@@ -208,8 +209,9 @@ class DrawdownConfig:
         for name in ("insertion_solid_fraction", "fill_solid_fraction"):
             v = getattr(self, name)
             require(v < 0.74, name, v, "(0, 0.74): below the densest sphere packing")
-        require(abs(self.psd_exponent) <= 30, "psd_exponent", self.psd_exponent,
-                "[-30, 30] (d**(exponent + 1) of the size draw leaves float64's range beyond)")
+        require(abs(self.psd_exponent) <= PSD_EXPONENT_LIMIT, "psd_exponent", self.psd_exponent,
+                f"[-{PSD_EXPONENT_LIMIT:g}, {PSD_EXPONENT_LIMIT:g}] (d**(exponent + 1) of the size draw leaves "
+                "float64's range beyond)")
         require(self.end_time >= RECORD_PERIOD, "end_time", self.end_time,
                 f">= {RECORD_PERIOD} s, the metrics' sample period (a record needs a sample after gate opening)")
         require(self.diameter_max >= self.diameter_min, "diameter_max", self.diameter_max,

@@ -21,6 +21,10 @@ from ..errors import is_real, require
 PACKING_FORMAT = 5
 
 
+#: Largest |exponent| of the size draw: beyond it d**(exponent + 1) leaves float64's range for grain sizes.
+PSD_EXPONENT_LIMIT = 30.0
+
+
 def sample_power_law_diameters(count, d_min, d_max, exponent, rng):
     """Draw diameters with number density proportional to d**exponent on [d_min, d_max].
 
@@ -36,8 +40,8 @@ def sample_power_law_diameters(count, d_min, d_max, exponent, rng):
     """
     require(int(count) >= 0, "count", count, ">= 0")
     require(d_min > 0 and d_max >= d_min, "diameter range", (d_min, d_max), "0 < d_min <= d_max [m]")
-    require(is_real(exponent) and abs(exponent) <= 30, "exponent", exponent,
-            "[-30, 30] (d**(exponent + 1) leaves float64's range beyond)")
+    require(is_real(exponent) and abs(exponent) <= PSD_EXPONENT_LIMIT, "exponent", exponent,
+            f"[-{PSD_EXPONENT_LIMIT:g}, {PSD_EXPONENT_LIMIT:g}] (d**(exponent + 1) leaves float64's range beyond)")
     u = rng.random(int(count))
     if d_max == d_min:
         return np.full(int(count), float(d_min))
