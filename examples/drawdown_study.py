@@ -14,7 +14,8 @@ batch; SJKR with CED = 0 is a second, independent cohesionless run. All worlds s
 packing, settled without cohesion (``settle_law="hertz"``).
 
 ``run`` also times the paper-scale case (ELB, ST 1.8 N/m, mu_r 0.2) alone, end to end.
-``--smoke`` shrinks everything (particles, times, case list) for a CPU check of the pipeline.
+``--smoke`` shrinks everything (particles, times, case list) for a CPU check of the pipeline; an option
+given with it (``--st``, ``--ced``, ``--rolling``, ``--preset``, ``--particles``, ``--end-time``) wins.
 """
 
 import argparse
@@ -51,6 +52,12 @@ def _scale(result) -> str:
     """ "paper-scale" for the study's 27,000 particles, else the case's particle count (a --smoke or --set run)."""
     n = result.get("particles")
     return "paper-scale" if n in (None, 27000) else f"{int(n):,}-particle"
+
+
+# What --smoke runs where the command line gives nothing else.
+SMOKE = {"strengths": ((0.0, 1.8), (0.0, 18e5)), "rolling": "0.2", "preset": "quick", "particles": 300,
+         "end_time": 0.2, "settle_max_time": 0.3, "settle_min_time": 0.1, "stop_min_time": 0.05}
+RUN_DEFAULTS = {"rolling": ",".join(f"{m:g}" for m in ROLLING), "preset": "paper", "end_time": 2.0}
 
 
 def study_cases(smoke=False, overrides=None, rolling=ROLLING, preset="paper", strengths=None, sjkr_area=SJKR_AREA):
@@ -108,12 +115,17 @@ def build_cases(args):
     """(overrides, ELB cases, SJKR cases) of a parsed ``run`` command line."""
     from warp_dem.sweep import parse_values
 
-    over = {"settle_law": "hertz", "end_time": args.end_time}
+    defaults = dict(RUN_DEFAULTS, **(SMOKE if args.smoke else {}))
+
+    def given(name):
+        value = getattr(args, name)
+        return defaults.get(name) if value is None else value
+
+    over = {"settle_law": "hertz", "end_time": given("end_time")}
     if args.smoke:
-        over.update(particle_count=args.particles or 300, settle_max_time=0.3, settle_min_time=0.1,
-                    stop_min_time=0.05)
-    elif args.particles:
-        over["particle_count"] = args.particles
+        over.update({k: SMOKE[k] for k in ("settle_max_time", "settle_min_time", "stop_min_time")})
+    if given("particles"):
+        over["particle_count"] = given("particles")
     if args.cache_dir:
         over["cache_dir"] = args.cache_dir
     settings = parse_settings(args.set) if args.set else {}
@@ -121,7 +133,7 @@ def build_cases(args):
     # multiply the study's cases (below).
     over.update({name: values[0] for name, values in settings.items() if len(values) == 1})
     settings = {name: values for name, values in settings.items() if len(values) > 1}
-    strengths = None
+    strengths = SMOKE["strengths"] if args.smoke else None
     if args.subset:
         strengths = ((0.0, 1.8, 2.0), (18e5,))
     if args.st is not None or args.ced is not None:  # one given: the other model keeps its list
@@ -129,17 +141,31 @@ def build_cases(args):
         def values(text, flag, default):  # None: not given; "": no case of that model
             if text is None:
                 return default
-            return tuple(parse_values(text, flag)) if text else ()
+            return tuple(_parsed(parse_values, text, flag)) if text else ()
 
         default_st, default_ced = strengths or (ELB_ST, SJKR_CED)
         strengths = (values(args.st, "--st", default_st), values(args.ced, "--ced", default_ced))
-    elb, sjkr = study_cases(args.smoke, over, parse_values(args.rolling, "--rolling"), args.preset, strengths,
-                            args.sjkr_area)
+    rolling = _parsed(parse_values, given("rolling"), "--rolling")
+    try:
+        elb, sjkr = study_cases(False, over, rolling, given("preset"), strengths, args.sjkr_area)
+    except ValueError as exc:  # a strength or friction out of range: the Case names it
+        raise SystemExit(f"run: {exc}") from None
     if settings:
         elb, sjkr = expand_overrides(elb, settings), expand_overrides(sjkr, settings)
     if not elb and not sjkr:
         raise SystemExit("no cases to run: --st and --ced are both empty")
     return over, elb, sjkr
+
+
+def _parsed(parse_values, text, flag):
+    """``parse_values(text, flag)``, a bad value ending the command with its message (no traceback)."""
+    try:
+        values = parse_values(text, flag)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from None
+    if not values:
+        raise SystemExit(f"{flag}: expected at least one value")
+    return values
 
 
 def run(args):
@@ -230,9 +256,16 @@ def area_of(case):
     return (case.get("overrides") or {}).get("area", "intersection") if case["model"] == "sjkr" else ""
 
 
-def usable(entry, model):
-    """True unless an SJKR case uses the other area rule (figures show the study's rule only)."""
-    return model != "sjkr" or area_of(entry["case"]) == SJKR_AREA
+def report_area(record):
+    """The SJKR area rule the report shows: the study's (``SJKR_AREA``) where any SJKR case ran it, else the
+    rule the SJKR cases ran (``run --sjkr-area intersection``)."""
+    areas = {area_of(e["case"]) for e in record["cases"] if e["case"]["model"] == "sjkr"}
+    return SJKR_AREA if SJKR_AREA in areas or not areas else sorted(areas)[0]
+
+
+def usable(entry, model, area=SJKR_AREA):
+    """True unless an SJKR case uses another area rule than ``area`` (figures show one rule)."""
+    return model != "sjkr" or area_of(entry["case"]) == area
 
 
 def find(record, model, value, mu_r=0.2, area=SJKR_AREA):
@@ -278,22 +311,26 @@ def study_cases_only(record):
     cohesion strengths in one scene. Returns (record, dropped).
 
     The study geometry is the set of scene inputs, other than mu_r, that most cases change from the
-    defaults (none for a study in the default scene; slot_width 0.12 for the 120 mm runs); cases that
-    change anything else (``run --set`` sweeps merged in) are dropped.
+    defaults (none for a study in the default scene; slot_width 0.12 for the 120 mm runs), with the
+    procedure most of them ran (preset, end time, particle count, settling and stopping times:
+    ``study_checks.procedure``); cases that change anything else (``run --set`` sweeps merged in, runs of
+    another length or size) are dropped.
     """
     import collections
 
     import study_checks
 
-    def inputs(e):
-        return frozenset((k, v) for k, v in study_checks.perturbation(e).items() if k != "rolling_friction")
+    def inputs(e):  # the scene's changes and the procedure (preset, end time, particles, ...): one experiment
+        return (frozenset((k, v) for k, v in study_checks.perturbation(e).items() if k != "rolling_friction"),
+                study_checks.procedure(e))
 
     counts = collections.Counter(inputs(e) for e in record["cases"])
     if not counts:
         return record, 0
-    geometry = max(counts, key=lambda g: (counts[g], -len(g)))  # ties: the fewer changes
+    geometry = max(counts, key=lambda g: (counts[g], -len(g[0])))  # ties: the fewer changes
     keep = [e for e in record["cases"] if inputs(e) == geometry]
-    return dict(record, cases=keep, study_inputs=dict(geometry)), len(record["cases"]) - len(keep)
+    return (dict(record, cases=keep, study_inputs=dict(geometry[0]),
+                 study_procedure=study_checks.describe_procedure(geometry[1])), len(record["cases"]) - len(keep))
 
 
 def report(args):
@@ -307,10 +344,14 @@ def report(args):
     if record.get("study_inputs"):
         print(f"study scene: the defaults with {record['study_inputs']}")
     if dropped:
-        print(f"left out {dropped} case(s) that change another scene input (--set runs): see the checks command")
+        print(f"left out {dropped} case(s) that change another scene input (--set runs: see the checks command) "
+              f"or ran another procedure than the study's ({record['study_procedure']})")
     docs = pathlib.Path(args.docs)
     docs.mkdir(parents=True, exist_ok=True)
     ok = [e for e in record["cases"] if "error" not in e]
+    area = report_area(record)
+    if area != SJKR_AREA:
+        print(f"the SJKR cases ran the {area!r} area rule, not the study's {SJKR_AREA!r}: the report shows theirs")
 
     # One record per case: model, CED, ST, mu_r, the summary fields and the time series.
     per_case = []
@@ -328,7 +369,7 @@ def report(args):
     for col, model, xlabel, scale in ((0, "elb", "ST [N/m]", 1.0), (1, "sjkr", "CED [1e5 J/m$^3$]", 1e-5)):
         for mu in mus:
             members = [e for e in ok if e["case"]["model"] == model and e["case"]["rolling_friction"] == mu
-                       and usable(e, model)]
+                       and usable(e, model, area)]
             if model == "sjkr" and members and not any(strength(e["case"]) == 0 for e in members):
                 members += [e for e in ok if case_label(e)[0] == "hertz" and e["case"]["rolling_friction"] == mu]
             rows = sorted((strength(e["case"]) * scale if e["case"]["model"] == model else 0.0,
@@ -377,7 +418,7 @@ def report(args):
     for model, scale, name in (("elb", 1.0, "ELB: ST [N/m]"), ("sjkr", 1e-5, "SJKR: CED [1e5 J/m$^3$]")):
         rows = sorted((strength(e["case"]) * scale, _num(e.get("porosity_lower")), _num(e.get("n_peak")))
                       for e in ok if e["case"]["model"] == model and e["case"]["rolling_friction"] == 0.2
-                      and usable(e, model))
+                      and usable(e, model, area))
         if rows:
             x, por, npk = np.array(rows).T
             axes[0].plot(x, por, "o-", label=name)
@@ -408,10 +449,12 @@ def _ours_value(entry, key):
 
 
 def write_markdown(record, docs):
-    ours = {label: find(record, *BEST[label]) for label in ("elb", "sjkr", "hertz")}
+    area = report_area(record)
+    ours = {label: find(record, *BEST[label], area=area) for label in ("elb", "sjkr", "hertz")}
     lines = ["# Validation: the drawdown study", "",
              f"Run on {record['device']} (Warp {record['warp']}), started {record['started']}; overrides "
-             f"`{json.dumps(record['overrides'])}`.", ""]
+             f"`{json.dumps(record['overrides'])}`."
+             + (f" Cases compared: {record['study_procedure']}." if record.get("study_procedure") else ""), ""]
     for b in record["batches"]:
         lines.append(f"- {b['model'].upper()} batch: {b['cases']} cases in {b['wall_time_s']:.1f} s "
                      f"({3600 * b['cases'] / b['wall_time_s']:.0f} cases per hour).")
@@ -427,8 +470,8 @@ def write_markdown(record, docs):
         lines.append(f"- The {_scale(single)} case alone (ELB ST 1.8, mu_r 0.2): {single['wall_time_s']:.1f} s "
                      "end to end.")
     lines += ["", "## Table 2, side by side (final stage, mu_r = 0.2)", "",
-              "| metric | experiment | study ELB (ST 1.8) | ours ELB | dev. | study SJKR (CED 18e5) | ours SJKR "
-             "| dev. |",
+              f"| metric | experiment | study ELB (ST 1.8) | ours ELB | dev. | study SJKR (CED 18e5) | ours SJKR "
+              f"({area} area rule) | dev. |",
               "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for key, ref in TABLE2.items():
         oe, osj = _ours_value(ours["elb"], key), _ours_value(ours["sjkr"], key)
@@ -467,12 +510,15 @@ def make_parser():
     r = sub.add_parser("run", help="run every case (batched) and write DIR/study.json")
     r.add_argument("--device", default=None, help="Warp device, e.g. cpu, cuda:0 (default: CUDA when available)")
     r.add_argument("--out", required=True)
-    r.add_argument("--end-time", type=positive_float("--end-time"), default=2.0,
-                   help="longest run after gate opening [s] (default 2.0)")
-    r.add_argument("--particles", type=positive_int("--particles"), default=None, help="particle count override")
+    r.add_argument("--end-time", type=positive_float("--end-time"), default=None,
+                   help="longest run after gate opening [s] (default 2.0; --smoke 0.2)")
+    r.add_argument("--particles", type=positive_int("--particles"), default=None,
+                   help="particle count override (default: the preset's; --smoke 300)")
     r.add_argument("--cache-dir", default=None)
-    r.add_argument("--rolling", default="0.1,0.2,0.3", help="rolling friction values, comma-separated")
-    r.add_argument("--preset", default="paper", choices=("paper", "quick"), help="scene preset (quick: coarse-grained)")
+    r.add_argument("--rolling", default=None, help="rolling friction values, comma-separated (default 0.1,0.2,0.3; "
+                                                   "--smoke 0.2)")
+    r.add_argument("--preset", default=None, choices=("paper", "quick"),
+                   help="scene preset (quick: coarse-grained; default paper, --smoke quick)")
     r.add_argument("--subset", action="store_true",
                    help="only the best-fit cases: ELB ST 0, 1.8, 2.0 and SJKR CED 18e5 (a CPU-sized study)")
     r.add_argument("--st", default=None,
@@ -488,7 +534,9 @@ def make_parser():
     r.add_argument("--fast-math", action="store_true",
                    help="Simulator fast_math=True: approximate division, square root and transcendentals on CUDA "
                         "(not bitwise the CPU's results)")
-    r.add_argument("--smoke", action="store_true", help="tiny CPU check of the pipeline")
+    r.add_argument("--smoke", action="store_true",
+                   help="tiny CPU check of the pipeline: ELB ST 0, 1.8 and SJKR CED 0, 18e5 at mu_r 0.2, quick "
+                        "preset, 300 particles, 0.2 s (the options given with it win)")
     r.add_argument("--set", action="append", default=[], metavar="NAME=V1[,V2...]",
                    help="DrawdownConfig override for every case, the single case too (repeatable; several values, "
                         "a,b or start:stop:step: every case once per value, cross product over repeated --set), "

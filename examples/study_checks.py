@@ -4,13 +4,17 @@ Used by ``python examples/drawdown_study.py checks``; reads the ``study.json`` o
 ``drawdown_study.py run --set NAME=V1,V2,...`` and writes ``validation_checks.md``,
 ``validation_checks.json`` and ``validation_geometry.png``.
 
-Geometry rule (issue 9, REFERENCE.md section 3): the study reports that cohesionless material loses
-about 75% of its mass, ELB ST 1.8 N/m drains to about 45% and ELB ST 2.0 N/m arches over the slot.
-Each (slot width, liquid fraction) is scored by
+Geometry rule (issue 9, REFERENCE.md sections 3 and 5): the study reports that cohesionless material
+loses up to about 75% of its mass, ELB ST 1.8 N/m loses 46.5% (Table 2) and ELB ST 2.0 N/m arches over
+the slot. Each (slot width, liquid fraction) is scored by
 
-    score = |ML_hertz - 75| + |ML_elb1.8 - 45| + max(0, ML_elb2.0 - ARCH_MAX)      [percentage points]
+    score = |ML_hertz - 75| + |ML_elb1.8 - 46.5| + max(0, ML_elb2.0 - ARCH_MAX)      [percentage points]
 
 and the lowest score is the geometry that reproduces the reported behaviour best.
+
+Only runs of one procedure are compared: a case whose end time, particle count, settling or stopping
+times or settle law differ from the others' is a different experiment, not a change of the scene
+(:func:`procedure`); each table uses the procedure most of its cases share and says what it left out.
 """
 
 import dataclasses
@@ -25,15 +29,18 @@ from warp_dem.scenes import DrawdownConfig
 from warp_dem.scenes.batch import CASE_DEFAULTS
 from warp_dem.scenes.drawdown import PRESETS
 
-TARGETS = {"hertz": 75.0, "elb1.8": 45.0}  # mass loss [%] reported by the study
+TARGETS = {"hertz": 75.0, "elb1.8": 46.5}  # mass loss [%] reported by the study (section 3; Table 2 for ELB)
 ARCH_MAX = 15.0  # ELB ST 2.0 "arches": at most this mass loss [%] (a few grains fall before the arch holds)
 SWEPT = ("slot_width", "liquid_fraction")
 #: The scene's defaults (the paper preset's inputs), against which a case's overrides count as changes.
 DEFAULTS = {f.name: f.default for f in dataclasses.fields(DrawdownConfig)}
 BASE_ROLLING = CASE_DEFAULTS["rolling_friction"]
-#: Overrides of the procedure, not of the scene: they never make a case a perturbation.
-IGNORED = {"end_time", "settle_law", "cache_dir", "particle_count", "settle_max_time", "settle_min_time",
-           "stop_min_time", "area", "skin_factor"}
+#: Inputs of the procedure, not of the scene: they never make a case a perturbation, but cases compared
+#: with each other must share them (they change the results).
+PROCEDURE = ("end_time", "particle_count", "settle_law", "settle_max_time", "settle_min_time", "stop_min_time")
+#: Overrides that change neither the scene nor the procedure's results (the cache's folder, the lists' skin),
+#: or that the report handles itself (the SJKR area rule).
+IGNORED = {"cache_dir", "area", "skin_factor", *PROCEDURE}
 
 
 def preset_defaults(preset):
@@ -60,6 +67,36 @@ def label(entry):
     return f"sjkr{float(c.get('ced') or 0.0):g}"
 
 
+def procedure(entry):
+    """(preset, (name, value), ...) of the procedure a case ran: two cases compare only when these are equal."""
+    preset = entry["case"].get("preset") or "paper"
+    over = entry["case"].get("overrides") or {}
+    defaults = preset_defaults(preset)
+    return (preset, *((k, _canonical(over.get(k, defaults.get(k)))) for k in PROCEDURE))
+
+
+def _canonical(value):
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else value
+
+
+def common_procedure(cases):
+    """``cases`` of the procedure most of them share, per preset: (kept, left out)."""
+    import collections
+
+    counts = collections.Counter(procedure(e) for e in cases)
+    best = {}
+    for proc, _count in counts.most_common():  # most common first: ties go to the first seen
+        best.setdefault(proc[0], proc)
+    kept = [e for e in cases if best[procedure(e)[0]] == procedure(e)]
+    return kept, [e for e in cases if best[procedure(e)[0]] != procedure(e)]
+
+
+def describe_procedure(proc):
+    """A short text of a :func:`procedure` tuple, e.g. "paper preset, end_time 2, particle_count 27000"."""
+    return ", ".join([f"{proc[0]} preset"] + [f"{k} {v:g}" if isinstance(v, float) else f"{k} {v}"
+                                              for k, v in proc[1:] if v is not None])
+
+
 def perturbation(entry):
     """{name: value} of the scene inputs a case sets away from the defaults (rolling friction included)."""
     over = {k: v for k, v in (entry["case"].get("overrides") or {}).items() if k not in IGNORED}
@@ -78,15 +115,26 @@ def _is_default(name, value, defaults):
     return value == default
 
 
+def _num(value):
+    """``value`` as a float, NaN for a missing one (None); a zero stays zero."""
+    return float("nan") if value is None else float(value)
+
+
 def _pct(entry):
-    v = entry.get("mass_loss")
-    return float("nan") if v is None else 100.0 * float(v)
+    return 100.0 * _num(entry.get("mass_loss"))
+
+
+def _value_text(value):
+    return f"{value:g}" if isinstance(value, (int, float)) and not isinstance(value, bool) else str(value)
 
 
 def geometry_table(cases):
-    """Rows (preset, slot_width, liquid_fraction, {law: mass loss %}, score): the paper preset first, by score."""
+    """Rows (preset, slot_width, liquid_fraction, {law: mass loss %}, score): the paper preset first, by score.
+
+    Only the cases of each preset's common procedure (:func:`common_procedure`) fill the cells.
+    """
     cells = {}
-    for e in cases:
+    for e in common_procedure(cases)[0]:
         over = e["case"].get("overrides") or {}
         preset = e["case"].get("preset", "paper")
         key = (preset, *(float(over.get(k, preset_defaults(preset)[k])) for k in SWEPT))
@@ -119,12 +167,15 @@ def best_geometry(cases, preset="paper"):
 
 
 def sensitivity_table(cases, base):
-    """Rows for each one-factor perturbation of ``base`` (a case entry): the change of each result."""
+    """Rows for each one-factor perturbation of ``base`` (a case entry): the change of each result.
+
+    Only cases of the base's procedure (:func:`procedure`: preset, end time, particle count, ...) count.
+    """
     keys = (("mass_loss", 100.0, "mass loss [pp]"), ("shear_angle_deg", 1.0, "SA [deg]"),
             ("angle_of_repose_deg", 1.0, "AoR [deg]"), ("flow_time_s", 1.0, "flow time [s]"))
     rows = []
     for e in cases:
-        if label(e) != label(base) or e["case"].get("preset") != base["case"].get("preset"):
+        if label(e) != label(base) or procedure(e) != procedure(base):
             continue
         pert = perturbation(e)
         if len(pert) != 1:
@@ -134,10 +185,22 @@ def sensitivity_table(cases, base):
         deltas = {}
         for key, scale, _ in keys:
             a, b = e.get(key), base.get(key)
-            deltas[key] = float("nan") if a is None or b is None else scale * (float(a) - float(b))
+            deltas[key] = scale * (_num(a) - _num(b))
         rows.append({"parameter": name, "value": value, "default": ref, **deltas, "source": e["source"]})
     rows.sort(key=lambda r: (r["parameter"], str(type(r["value"])), r["value"]))
     return rows, keys
+
+
+def _procedure_lines(cases):
+    """Markdown lines naming each preset's common procedure and the runs of other procedures left out."""
+    kept, left = common_procedure(cases)
+    lines = [f"Procedure compared: {describe_procedure(proc)}."
+             for proc in sorted({procedure(e) for e in kept}, key=lambda p: (p[0] != "paper", p[0]))]
+    if left:
+        lines.append(f"Left out: {len(left)} case(s) of another procedure ("
+                     + "; ".join(sorted({f"{describe_procedure(procedure(e))} in {e['source']}" for e in left}))
+                     + ").")
+    return [" ".join(lines)]
 
 
 def write(cases, docs, base_paths=(), preset_note=""):
@@ -162,7 +225,7 @@ def write(cases, docs, base_paths=(), preset_note=""):
                   f"Mass loss [%] at mu_r 0.2. Score = |Hertz - {TARGETS['hertz']:g}| + |ELB 1.8 - "
                   f"{TARGETS['elb1.8']:g}| + max(0, ELB 2.0 - {ARCH_MAX:g}) in percentage points (lower is "
                   "closer to the study's reported behaviour: cohesionless ~75%, ELB 1.8 ~45%, ELB 2.0 arches). "
-                  "Preset quick = coarse-grained x2.5 (1,728 particles).", "",
+                  "Preset quick = coarse-grained x2.5 (1,728 particles).", "", *_procedure_lines(cases), "",
                   "| preset | slot width [mm] | liquid fraction | Hertz | ELB 1.8 | ELB 2.0 | score |",
                   "|---|---:|---:|---:|---:|---:|---:|"]
         for preset, slot, lf, ml, score in geo:
@@ -219,13 +282,14 @@ def write(cases, docs, base_paths=(), preset_note=""):
             r["preset"], r["case"] = preset, lab
         sens += rows
         lines += [f"## Sensitivity of ELB ST {st:g} N/m (mu_r 0.2) to one input at a time ({preset} preset)", "",
-                  f"Base: mass loss {_pct(base):.1f}%, SA {base.get('shear_angle_deg') or math.nan:.1f} deg, "
-                  f"AoR {base.get('angle_of_repose_deg') or math.nan:.1f} deg, flow time "
-                  f"{base.get('flow_time_s') or math.nan:.2f} s.", "",
+                  f"Base: mass loss {_pct(base):.1f}%, SA {_num(base.get('shear_angle_deg')):.1f} deg, "
+                  f"AoR {_num(base.get('angle_of_repose_deg')):.1f} deg, flow time "
+                  f"{_num(base.get('flow_time_s')):.2f} s ({describe_procedure(procedure(base))}; other "
+                  "procedures' runs left out).", "",
                   "| input | default | value | " + " | ".join(f"change of {k[2]}" for k in keys) + " |",
                   "|---|---:|---:|" + "---:|" * len(keys)]
         for r in rows:
-            lines.append(f"| {r['parameter']} | {r['default']} | {r['value']:g} | "
+            lines.append(f"| {r['parameter']} | {_value_text(r['default'])} | {_value_text(r['value'])} | "
                          + " | ".join(f"{r[k[0]]:+.1f}" if k[0] != "flow_time_s" else f"{r[k[0]]:+.2f}"
                                       for k in keys) + " |")
         spread = {}

@@ -86,13 +86,13 @@ def test_load_record_merges_runs_and_report_drops_set_cases(tools, tmp_path):
 
 def test_geometry_score_and_filtering(tools):
     _, checks = tools
-    cases = [entry("elb", 0.0, 0.75), entry("elb", 1.8, 0.45), entry("elb", 2.0, 0.05),  # a perfect geometry
+    cases = [entry("elb", 0.0, 0.75), entry("elb", 1.8, 0.465), entry("elb", 2.0, 0.05),  # a perfect geometry
              entry("elb", 0.0, 0.70, slot_width=0.10), entry("elb", 1.8, 0.10, slot_width=0.10),
              entry("elb", 2.0, 0.30, slot_width=0.10),
              entry("elb", 1.8, 0.99, gate_speed=0.8)]  # another input changed: not a geometry cell
     rows = checks.geometry_table(cases)
     default = checks.DEFAULTS["slot_width"]
-    assert [(r[1], r[4]) for r in rows] == [(default, 0.0), (0.10, pytest.approx(5 + 35 + 15))]
+    assert [(r[1], r[4]) for r in rows] == [(default, pytest.approx(0.0)), (0.10, pytest.approx(5 + 36.5 + 15))]
     # A missing law makes the score NaN (not 0) and it sorts last.
     rows = checks.geometry_table(cases[:2])
     assert math.isnan(rows[0][4])
@@ -145,15 +145,15 @@ def test_single_valued_set_reaches_the_single_case(tools):
 def test_best_geometry_command_prints_the_lowest_finite_score(tools, tmp_path, capsys):
     study, checks = tools
     cases = [entry("elb", 0.0, 0.70, slot_width=0.10), entry("elb", 1.8, 0.10, slot_width=0.10),
-             entry("elb", 2.0, 0.30, slot_width=0.10),  # score 5 + 35 + 15 = 55
+             entry("elb", 2.0, 0.30, slot_width=0.10),  # score 5 + 36.5 + 15 = 56.5
              entry("elb", 0.0, 0.78, slot_width=0.11), entry("elb", 1.8, 0.40, slot_width=0.11),
-             entry("elb", 2.0, 0.10, slot_width=0.11),  # score 3 + 5 + 0 = 8
+             entry("elb", 2.0, 0.10, slot_width=0.11),  # score 3 + 6.5 + 0 = 9.5
              entry("elb", 1.8, 0.45, slot_width=0.13)]  # no Hertz or ELB 2.0 at 130 mm: NaN, never chosen
     path = write(tmp_path, "s.json", cases)
-    assert checks.best_geometry(checks.load_cases([path])) == (0.11, 0.05, pytest.approx(8.0))
+    assert checks.best_geometry(checks.load_cases([path])) == (0.11, 0.05, pytest.approx(9.5))
     assert checks.best_geometry(checks.load_cases([path]), preset="quick") is None
     assert study.main(["best-geometry", str(path)]) == 0
-    assert capsys.readouterr().out.split() == ["0.11", "0.05", "8.0"]
+    assert capsys.readouterr().out.split() == ["0.11", "0.05", "9.5"]
     assert study.main(["best-geometry", str(write(tmp_path, "e.json", cases[-1:]))]) == 1
 
 
@@ -171,14 +171,14 @@ def test_sensitivity_rows_are_one_factor_changes_of_the_base(tools):
 
 def test_checks_command_writes_report(tools, tmp_path):
     study, checks = tools
-    run = write(tmp_path, "run.json", [entry("elb", 0.0, 0.75), entry("elb", 1.8, 0.45), entry("elb", 2.0, 0.05),
+    run = write(tmp_path, "run.json", [entry("elb", 0.0, 0.75), entry("elb", 1.8, 0.465), entry("elb", 2.0, 0.05),
                                        entry("elb", 1.8, 0.30, slot_width=0.10)])
     docs = tmp_path / "docs"
     assert study.main(["checks", str(run), "--docs", str(docs)]) == 0
     text = (docs / "validation_checks.md").read_text()
     default = checks.DEFAULTS["slot_width"]
-    assert f"| paper | {1000 * default:.0f} | 0.05 | 75.0 | 45.0 | 5.0 | 0.0 |" in text
-    assert f"| slot_width | {default:g} | 0.1 | -15.0 |" in text
+    assert f"| paper | {1000 * default:.0f} | 0.05 | 75.0 | 46.5 | 5.0 | 0.0 |" in text
+    assert f"| slot_width | {default:g} | 0.1 | -16.5 |" in text
     assert (docs / "validation_geometry.png").stat().st_size > 0
     # Runs without the ELB 2.0 case score no geometry: none is named best (the first row was).
     partial = write(tmp_path, "partial.json", [entry("elb", 0.0, 0.75), entry("elb", 1.8, 0.45)])
@@ -220,3 +220,84 @@ def test_run_force_mode_changes_no_result(tools, tmp_path):
         for (k, a), (k2, b) in zip(reference, numbers(record), strict=True):
             assert k == k2
             assert json.dumps(a) == json.dumps(b), k
+
+
+def test_runs_of_another_procedure_are_not_compared(tools):
+    """A case of another end time or particle count is another experiment: it fills no geometry cell of the
+    common procedure, is no perturbation of a base of another procedure, and the report leaves it out (it used
+    to overwrite cells and credit the difference to the scene input it changed)."""
+    study, checks = tools
+    base = dict(entry("elb", 1.8, 0.40, particle_count=8000), source="s")
+    other = dict(entry("elb", 1.8, 0.10, slot_width=0.10), source="s")  # the preset's 27,000 particles
+    same = dict(entry("elb", 1.8, 0.30, slot_width=0.10, particle_count=8000), source="s")
+    rows, _ = checks.sensitivity_table([base, other, same], base)
+    assert [(r["parameter"], round(r["mass_loss"], 9)) for r in rows] == [("slot_width", -10.0)]
+    assert checks.procedure(base) != checks.procedure(other)
+    assert checks.procedure(entry("elb", 1.8, 0.4, particle_count=27000)) == checks.procedure(entry("elb", 1.8, 0.1))
+    # The geometry's ELB 1.8 cell takes the runs of the common procedure (2 s), not the 0.5 s one.
+    cells = [entry("elb", 0.0, 0.75), entry("elb", 1.8, 0.465), entry("elb", 2.0, 0.05),
+             entry("elb", 1.8, 0.90, end_time=0.5)]
+    rows = checks.geometry_table([dict(e, source="s") for e in cells])
+    assert [(r[3]["elb1.8"], r[4]) for r in rows] == [(pytest.approx(46.5), pytest.approx(0.0))]
+    kept, left = checks.common_procedure([dict(e, source="s") for e in cells])
+    assert len(kept) == 3 and left[0]["mass_loss"] == 0.90
+    assert "end_time 0.5" in checks._procedure_lines([dict(e, source="s") for e in cells])[0]
+    # The report: a quick-preset run merged into a paper study is left out, not mixed into its Table 2.
+    rec = {"cases": cells[:3] + [entry("elb", 1.8, 0.2, preset="quick")]}
+    kept, dropped = study.study_cases_only(rec)
+    assert dropped == 1 and all(e["case"]["preset"] == "paper" for e in kept["cases"])
+    assert "paper preset" in kept["study_procedure"] and "end_time 2" in kept["study_procedure"]
+
+
+def test_checks_report_zeros_and_text_values(tools, tmp_path):
+    """The sensitivity section prints an arched base's zero flow time as 0.00 (it printed nan), and a --set of a
+    text value (cohesion_scaling) as text (it raised on the number format), a default of None as None."""
+    _, checks = tools
+    base = dict(entry("elb", 2.0, 0.0), flow_time_s=0.0, source="s")
+    text_case = dict(entry("elb", 2.0, 0.02, cohesion_scaling="none"), source="s")
+    height_case = dict(entry("elb", 2.0, 0.03, upper_height=0.3), source="s")
+    assert checks.preset_defaults("paper")["upper_height"] is None  # the row's default below
+    checks.write([base, text_case, height_case], tmp_path)
+    text = (tmp_path / "validation_checks.md").read_text()
+    assert "flow time 0.00 s" in text
+    assert "| cohesion_scaling | stress | none | +2.0 |" in text and "| upper_height | None | 0.3 | +3.0 |" in text
+
+
+def test_report_falls_back_to_the_sjkr_area_rule_that_ran(tools, tmp_path):
+    """`run --sjkr-area intersection`: the report's Table 2 shows those SJKR cases (it showed nan) and names the
+    rule in its header."""
+    study, _ = tools
+    cases = [entry("elb", 1.8, 0.4), entry("sjkr", 18e5, 0.3, area="intersection")]
+    assert study.report_area({"cases": cases}) == "intersection"
+    assert study.report_area({"cases": cases + [entry("sjkr", 18e5, 0.6, area="paper")]}) == "paper"
+    run = write(tmp_path, "run.json", cases)
+    assert study.main(["report", str(run), "--docs", str(tmp_path / "docs")]) == 0
+    text = (tmp_path / "docs" / "validation.md").read_text()
+    assert "ours SJKR (intersection area rule)" in text
+    assert "| mass_loss_pct | 41.2 | 46.5 | 40 | -6.5 | 62.3 | 30 | -32.3 |" in text
+
+
+def test_smoke_keeps_the_options_given_with_it(tools):
+    """--smoke fills in only what the command line leaves out (it overrode --st, --rolling and --preset)."""
+    study, _ = tools
+
+    def cases(*argv):
+        over, elb, sjkr = study.build_cases(study.make_parser().parse_args(["run", "--out", "x", "--smoke", *argv]))
+        return over, elb, sjkr
+
+    over, elb, sjkr = cases()
+    assert sorted({c.surface_tension for c in elb}) == [0.0, 1.8] and sorted({c.ced for c in sjkr}) == [0.0, 18e5]
+    assert {c.rolling_friction for c in elb + sjkr} == {0.2} and {c.preset for c in elb} == {"quick"}
+    assert over["end_time"] == 0.2 and over["particle_count"] == 300
+    over, elb, sjkr = cases("--st", "", "--rolling", "0.1", "--preset", "paper", "--end-time", "0.1",
+                            "--particles", "500")
+    assert not elb and {c.rolling_friction for c in sjkr} == {0.1} and {c.preset for c in sjkr} == {"paper"}
+    assert over["end_time"] == 0.1 and over["particle_count"] == 500
+
+
+@pytest.mark.parametrize("argv, message", [(["--rolling", ""], "--rolling"), (["--st", "abc"], "--st"),
+                                           (["--rolling", "-0.1"], "rolling")])
+def test_bad_run_values_end_with_a_message(tools, argv, message):
+    study, _ = tools
+    with pytest.raises(SystemExit, match=message):
+        study.build_cases(study.make_parser().parse_args(["run", "--out", "x", *argv]))
