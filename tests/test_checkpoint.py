@@ -338,3 +338,88 @@ def test_periodic_checkpoint_interval_must_be_a_whole_number_of_steps(tmp_path, 
 
 def test_periodic_checkpoint_takes_numpy_step_counts(tmp_path):
     assert ck.PeriodicCheckpoint(tmp_path / "c.npz", np.int64(200)).every == 200
+
+
+def test_loading_with_more_wall_slots_keeps_each_particles_wall_history(tmp_path):
+    """``Simulator.load(path, wall_slots=W)`` lays the saved wall slots out W a particle (each particle keeps its
+    slots, padded with free ones): the run goes on as the uninterrupted one, bitwise (free slots add nothing). It
+    used to copy the N x 6 array into the front of the N x W one, moving slots onto other particles. Fewer slots
+    than a particle holds are refused, naming wall_slots and the least that fits."""
+    reference = scene()
+    reference.step(2400)
+    run = scene()
+    run.step(1800)  # five particles at walls by then
+    path = run.save(tmp_path / "w.npz")
+    saved = run.contacts.wall_slots
+    wider = wd.Simulator.load(path, wall_slots=saved + 2)
+    assert wider.contacts.wall_slots == saved + 2
+    walls = wider.contacts.wall_wall.numpy().reshape(-1, saved + 2)
+    assert np.array_equal(walls[:, :saved], run.contacts.wall_wall.numpy().reshape(-1, saved))
+    assert (walls[:, saved:] == -1).all() and (walls >= 0).any()  # the scene has wall contacts to move
+    wider.step(600)
+    assert bitwise_equal(wider.positions(), reference.positions())
+    assert bitwise_equal(wider.angular_velocities(), reference.angular_velocities())
+    header, arrays = ck.read(path)  # a particle at both walls (floor 0 and gate 1) cannot fit one slot
+    arrays["state/contact_wall_wall"].reshape(-1, saved)[0, :2] = [0, 1]
+    header["checksum"] = ck._checksum(arrays)
+    _write(tmp_path / "two.npz", header, arrays)
+    with pytest.raises(wd.CheckpointError, match="wall_slots=1 is out of range.*wall_slots >= 2"):
+        wd.Simulator.load(tmp_path / "two.npz", wall_slots=1)
+    # load_state into a simulator of other slot counts lays them out as well.
+    other = scene(wall_slots=saved + 1)
+    other.load_state(path)
+    other.step(600)
+    assert bitwise_equal(other.positions(), reference.positions())
+
+
+def test_load_state_refuses_other_worlds_and_materials(tmp_path):
+    """Same particle count, radii, law and dt but another world count or other materials is another scene (the
+    per-world arrays were half copied, the materials never compared)."""
+    run = scene()
+    run.step(40)
+    path = run.save(tmp_path / "a.npz")
+    header, arrays = ck.read(path)
+    one_world = scene()
+    one_world.model.world_count = 1  # what a model of the same particles in one world reports
+    with pytest.raises(wd.CheckpointError, match="2 worlds, this simulator has 1"):
+        one_world.load_state(path)
+    header["materials"][0]["friction"] = 0.1
+    header["checksum"] = ck._checksum(arrays)
+    _write(tmp_path / "mat.npz", header, arrays)
+    with pytest.raises(wd.CheckpointError, match="materials"):
+        scene().load_state(tmp_path / "mat.npz")
+
+
+def test_a_world_strength_override_of_load_is_kept(tmp_path):
+    """``Simulator.load(path, world_strength=...)`` runs with the given strengths (the saved ones overwrote them)."""
+    run = scene()
+    run.step(40)
+    path = run.save(tmp_path / "s.npz")
+    loaded = wd.Simulator.load(path, world_strength=[2e6, 2e6])
+    assert np.array_equal(loaded.world_strength.numpy(), [2e6, 2e6])
+    assert np.array_equal(wd.Simulator.load(path).world_strength.numpy(), run.world_strength.numpy())
+
+
+class HostCounter(Counter):
+    def __init__(self, host):
+        super().__init__()
+        self.host = host
+
+    def host_state(self):
+        return self.host
+
+
+def test_header_values_name_their_source(tmp_path):
+    """NumPy scalars in a registered object's host_state (or in meta) are stored as numbers; a value JSON cannot
+    hold names the object (it was blamed on meta=None); a plain .npy file is no checkpoint."""
+    sim = scene()
+    sim.register_state("counter", HostCounter({"count": np.int64(5), "rate": np.float32(0.5)}))
+    path = sim.save(tmp_path / "h.npz", meta={"n": np.int32(3)})
+    header, _ = ck.read(path)
+    assert header["objects"]["counter"]["host"] == {"count": 5, "rate": 0.5} and header["user"] == {"n": 3}
+    sim.register_state("bad", HostCounter({"when": object()}))
+    with pytest.raises(ValueError, match="host_state\\(\\) of registered object 'bad'"):
+        sim.save(tmp_path / "bad.npz")
+    np.save(tmp_path / "plain.npy", np.zeros(3))
+    with pytest.raises(wd.CheckpointError, match="not a warp_dem checkpoint"):
+        wd.Simulator.load(tmp_path / "plain.npy")

@@ -106,6 +106,12 @@ def test_kernel_cache_is_the_test_cache():
     assert kernel_cache_dir() == str(pathlib.Path(expected).resolve())
 
 
+def test_a_zero_batch_size_is_refused_before_any_cluster_starts(tmp_path):
+    """batch_size=0 names the option (it was taken for the runner's default)."""
+    with pytest.raises(ValueError, match="batch_size=0"):
+        run_sweep([Case(seed=1)], tmp_path / "out", COUNTING, batch_size=0, progress=False)
+
+
 def test_local_cluster_pins_one_gpu_per_worker(monkeypatch):
     """With GPUs (faked here), each worker gets one of this process's visible GPUs and the resource GPU=1."""
     import warp_dem.distributed as wdd

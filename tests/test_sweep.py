@@ -422,6 +422,25 @@ def test_serial_sweep_resumes_and_retries_failed(tmp_path, capsys):
     assert len(manifest["cases"]) == 5
 
 
+class CallableRunner:
+    def __call__(self, cases, device):
+        return fake_runner(cases, device)
+
+
+def test_serial_sweep_takes_any_callable_runner_and_refuses_a_zero_batch(tmp_path):
+    """A functools.partial or an instance with __call__ runs (the manifest names its function or class; both had
+    no __qualname__ and crashed the sweep); batch_size=0 is refused by name, not taken for the runner's default."""
+    import functools
+
+    cases = [Case(seed=s) for s in range(2)]
+    for k, runner in enumerate((functools.partial(fake_runner), CallableRunner())):
+        assert run_serial(cases, tmp_path / str(k), runner, progress=False).ran == 2
+        name = json.loads((tmp_path / str(k) / "sweep.json").read_text())["runner"]
+        assert name.endswith(":fake_runner" if k == 0 else ":CallableRunner")
+    with pytest.raises(ValueError, match="batch_size=0"):
+        run_serial(cases, tmp_path / "zero", fake_runner, batch_size=0, progress=False)
+
+
 def interrupting_runner(cases, device):
     if any(c.get("interrupt") for c in cases):
         raise KeyboardInterrupt  # Ctrl-C in the middle of a sweep

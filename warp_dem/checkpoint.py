@@ -40,6 +40,7 @@ import zipfile
 import numpy as np
 import warp as wp
 
+from .contacts import PAIR_ARRAYS
 from .errors import is_whole, require
 from .laws import SJKR, ContactLaw, EasoBridge
 from .materials import Material
@@ -63,6 +64,8 @@ _MODEL_SINCE = {"wall_edges"}  # absent from older checkpoints (they have no rec
 #: Per-particle arrays (or one-element placeholders) among _MODEL_DEVICE and _SIM_DEVICE, stored in model order.
 _PARTICLE_ORDERED = frozenset(MODEL_PARTICLE_ARRAYS) | {"particle_liquid", "particle_theta"}
 _SIM_DEVICE = ("particle_liquid", "particle_theta", "wall_theta", "world_strength")
+#: What makes two walls the same wall for load_state (their position and speed are state: they move).
+_WALL_IDENTITY = ("kind", "material", "cohesive", "name", "mesh")
 
 
 class CheckpointError(ValueError):
@@ -92,6 +95,13 @@ def law_from_dict(data: dict) -> ContactLaw:
             raise CheckpointError(f"unknown cohesion model {kind!r} in checkpoint")
         data["cohesion"] = _COHESION_TYPES[kind](**coh)
     return ContactLaw(**data)
+
+
+def _json_number(value):
+    """NumPy scalars and arrays in a checkpoint's header (meta, host_state) as JSON numbers and lists."""
+    if isinstance(value, (np.generic, np.ndarray)):
+        return value.tolist()
+    raise TypeError(f"Object of type {type(value).__name__} is not JSON serializable")
 
 
 def _wall_to_dict(spec: WallSpec) -> dict:
@@ -210,10 +220,13 @@ def save(sim, path, *, extra=None, meta=None, arrays=None, step_count=None, part
         "user": meta or {}, "manifest": {k: [str(v.dtype), list(v.shape)] for k, v in out.items()},
         "checksum": _checksum(out),
     }
-    try:
-        encoded = json.dumps(header).encode()
-    except TypeError as exc:
-        raise ValueError(f"meta={meta!r} is out of range; valid: a JSON-serialisable dict ({exc})") from None
+    for what, value in [("meta", meta), *((f"host_state() of registered object {name!r}", info["host"])
+                                          for name, info in objects.items())]:
+        try:
+            json.dumps(value, default=_json_number)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{what} = {value!r} is out of range; valid: a JSON-serialisable dict ({exc})") from None
+    encoded = json.dumps(header, default=_json_number).encode()
     out[_META_KEY] = np.frombuffer(encoded, dtype=np.uint8)
     tmp = f"{path}.tmp{os.getpid()}"
     try:
@@ -236,7 +249,13 @@ def read(path):
     if not os.path.isfile(path):
         raise FileNotFoundError(f"checkpoint {path!r} does not exist")
     try:
-        with np.load(path, allow_pickle=False) as f:
+        loaded = np.load(path, allow_pickle=False)
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
+        raise CheckpointError(f"checkpoint {path!r} is truncated or corrupt (not a readable .npz: {exc})") from None
+    if not isinstance(loaded, np.lib.npyio.NpzFile):  # a plain .npy array
+        raise CheckpointError(f"{path!r} is not a warp_dem checkpoint (a single NumPy array, not an .npz archive)")
+    try:
+        with loaded as f:
             arrays = {k: f[k] for k in f.files}
     except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
         raise CheckpointError(f"checkpoint {path!r} is truncated or corrupt (not a readable .npz: {exc})") from None
@@ -317,10 +336,11 @@ def _build_model(header, arrays, device):
     return model
 
 
-def _assign(dst: wp.array, src: np.ndarray, name: str):
-    """Copy host ``src`` into device ``dst``; ``dst`` may be longer (a grown contact buffer)."""
+def _assign(dst: wp.array, src: np.ndarray, name: str, grows=False):
+    """Copy host ``src`` into device ``dst`` of the same shape; ``grows``: ``dst`` may be longer (a pair buffer
+    grown past the saved capacity)."""
     expected = tuple(dst.shape) + tuple(getattr(dst.dtype, "_shape_", ()))
-    if src.shape[1:] != expected[1:] or src.shape[0] > expected[0]:
+    if src.shape[1:] != expected[1:] or src.shape[0] > expected[0] or (not grows and src.shape[0] != expected[0]):
         raise CheckpointError(f"checkpoint array {name!r} has shape {src.shape}; this simulator needs {expected}")
     staged = wp.array(np.ascontiguousarray(src), dtype=dst.dtype, device=dst.device)
     wp.copy(dst, staged, count=src.shape[0])
@@ -353,7 +373,31 @@ def restore_object(name, obj, arrays, host_state):
         obj.load_host_state(host_state)
 
 
-def _apply(sim, header, arrays):
+def _restride_wall_slots(arrays, n, saved, slots):
+    """The saved wall-slot arrays (``state/contact_wall_*``, ``saved`` slots a particle) laid out for ``slots``
+    slots a particle: each particle keeps its slots (sorted, free ones last), padded with free slots or cut
+    where only free ones are cut. Placeholders (one element: a term the law does not use) stay as they are."""
+    walls = arrays["state/contact_wall_wall"].reshape(n, saved)
+    used = int((walls >= 0).sum(axis=1).max(initial=0))
+    if used > slots:
+        raise CheckpointError(f"wall_slots={slots} is out of range for this checkpoint: a particle holds {used} "
+                              f"wall contacts; valid: wall_slots >= {used}")
+    out = dict(arrays)
+    for key in [k for k in arrays if k.startswith("state/contact_wall_")]:
+        old = arrays[key]
+        if old.shape[0] != n * saved:
+            continue
+        rows = old.reshape(n, saved, *old.shape[1:])
+        fill = -1 if key == "state/contact_wall_wall" else 0
+        new = np.full((n, slots, *old.shape[1:]), fill, dtype=old.dtype)
+        keep = min(saved, slots)
+        new[:, :keep] = rows[:, :keep]
+        out[key] = new.reshape(n * slots, *old.shape[1:])
+    return out
+
+
+def _apply(sim, header, arrays, keep=()):
+    """Copy the checkpoint's state into ``sim``; ``keep``: names of _SIM_DEVICE arrays the caller set instead."""
     config = header["config"]
     capacity = int(config["pair_capacity"])
     if sim.contacts.capacity < capacity:
@@ -368,14 +412,20 @@ def _apply(sim, header, arrays):
             sim.reorder(np.argsort(sim.particle_index)[target])  # device index k takes model particle target[k]
         except ValueError as exc:
             raise CheckpointError(f"checkpoint's sim/particle_index does not fit this model: {exc}") from None
+    saved_slots = int(config["wall_slots"])
+    if saved_slots != sim.contacts.wall_slots:
+        arrays = _restride_wall_slots(arrays, n, saved_slots, sim.contacts.wall_slots)
     for name in _SIM_DEVICE:
+        if name in keep:
+            continue
         saved = arrays["sim/" + name]
         _assign(getattr(sim, name), saved[target] if _per_particle(name, saved, n) else saved, "sim/" + name)
+    pair_buffers = {"contact_" + k for k in PAIR_ARRAYS}
     for name, dst in sim.state_arrays().items():
         key = "state/" + name
         if key not in arrays:
             raise CheckpointError(f"checkpoint has no state array {name!r}")
-        _assign(dst, arrays[key], key)
+        _assign(dst, arrays[key], key, grows=name in pair_buffers)
     sim.health.apply_options()
     sim._write_thread_maps()
     sim.step_count = int(header["step_count"])
@@ -402,7 +452,7 @@ def load(path, *, device=None, **overrides):
     config = dict(header["config"])
     config["bounds"] = None if config["bounds"] is None else tuple(np.array(b) for b in config["bounds"])
     config["initial_overlap_limit"] = None  # the saved state continues a run; its start was checked
-    config["world_strength"] = arrays["sim/world_strength"].astype(np.float64)
+    config["world_strength"] = arrays["sim/world_strength"].astype(np.float64)  # unless overridden (below)
     config.setdefault("force_mode", "particle")  # checkpoints written before the option existed
     config.setdefault("force_block_dim", None)
     config.setdefault("force_max_registers", None)
@@ -421,7 +471,7 @@ def load(path, *, device=None, **overrides):
     sim = Simulator(model, law, dt, gravity, **config)
     if "initial_overlap_limit" not in overrides:
         sim.initial_overlap_limit = saved_initial_limit
-    _apply(sim, header, arrays)
+    _apply(sim, header, arrays, keep=("world_strength",) if "world_strength" in overrides else ())
     if sim.dt != header["config"]["dt"]:
         _keep_time(sim, header)
     return sim
@@ -454,12 +504,22 @@ def load_state(sim, path):
         problems.append(f"{len(header['walls'])} walls, this simulator has {model.wall_count}")
     if header["law"] != json.loads(json.dumps(law_to_dict(sim.law))):
         problems.append(f"law {header['law']}, this simulator's is {law_to_dict(sim.law)}")
-    if header["config"]["wall_slots"] != sim.contacts.wall_slots:
-        problems.append(f"wall_slots={header['config']['wall_slots']}, this simulator has {sim.contacts.wall_slots}")
+    if header.get("world_count", 1) != model.world_count:
+        problems.append(f"{header.get('world_count', 1)} worlds, this simulator has {model.world_count}")
+    if header["materials"] != json.loads(json.dumps([dataclasses.asdict(m) for m in model.materials])):
+        problems.append(f"materials {header['materials']}, this simulator's are "
+                        f"{[dataclasses.asdict(m) for m in model.materials]}")
+    walls = [{k: w[k] for k in _WALL_IDENTITY} for w in header["walls"]]
+    if len(walls) == model.wall_count and walls != [{k: _wall_to_dict(w)[k] for k in _WALL_IDENTITY}
+                                                    for w in model.walls]:
+        problems.append(f"walls {walls}, this simulator's differ in {'/'.join(_WALL_IDENTITY)}")
     if not math.isclose(header["config"]["dt"], sim.dt, rel_tol=0, abs_tol=0):
         problems.append(f"dt={header['config']['dt']!r} s, this simulator's is {sim.dt!r} s")
-    if not problems and not np.array_equal(arrays["model/radius_host"], model.radius_host):
-        problems.append("other particle radii")
+    if not problems:
+        problems += [f"other {what}" for what, key in (("particle radii", "radius_host"),
+                                                       ("particle materials", "material_host"),
+                                                       ("particle worlds", "world_host"))
+                     if not np.array_equal(arrays["model/" + key], getattr(model, key))]
     if problems:
         raise CheckpointError(f"checkpoint {os.fspath(path)!r} is of another scene: " + "; ".join(problems))
     _apply(sim, header, arrays)

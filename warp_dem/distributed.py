@@ -289,7 +289,8 @@ def run_sweep(cases: Sequence[Case], out_dir, runner=DEFAULT_RUNNER, *, schedule
         if not todo:
             Progress(0, skipped=result.skipped, enabled=progress).close()
             return result
-        batches = plan_batches(cases, todo, batch_size or getattr(resolve_runner(runner), "batch_size", 1))
+        size = batch_size if batch_size is not None else getattr(resolve_runner(runner), "batch_size", 1)
+        batches = plan_batches(cases, todo, size)
         # A local cluster shares this process's kernel cache; remote workers keep their own unless told.
         cache = kernel_cache_dir(kernel_cache) if scheduler is None else kernel_cache and str(kernel_cache)
         try:

@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import hashlib
 import importlib
 import importlib.util
@@ -379,6 +380,15 @@ def unique_cases(cases: Iterable[Case]) -> list[Case]:
 
 
 # ---------------------------------------------------------------------------------------------- runners
+def runner_name(runner) -> str:
+    """``"module:qualified name"`` of a runner callable: a function, a ``functools.partial`` of one (its
+    function's name) or an instance with ``__call__`` (its class's name)."""
+    target = runner.func if isinstance(runner, functools.partial) else runner
+    if not hasattr(target, "__qualname__"):
+        target = type(target)
+    return f"{getattr(target, '__module__', '?')}:{target.__qualname__}"
+
+
 def resolve_runner(spec) -> Callable:
     """Import a case runner from ``"package.module:function"`` or ``"path/to/file.py:function"``.
 
@@ -770,7 +780,7 @@ class ResultStore:
             pass
         for c in cases:
             known[c.case_id] = {"case_id": c.case_id, **c.to_dict()}
-        name = runner if isinstance(runner, str) else f"{runner.__module__}:{runner.__qualname__}"
+        name = runner if isinstance(runner, str) else runner_name(runner)
         data = {"runner": name, "cases": list(known.values())}
         atomic_write(path, json.dumps(data, indent=1))
 
@@ -1019,7 +1029,8 @@ def run_serial(cases: Sequence[Case], out_dir, runner=DEFAULT_RUNNER, *, batch_s
         result = SweepResult(store.root, total=len(cases), skipped=len(cases) - len(todo))
         bar = Progress(len(todo), skipped=result.skipped, workers=1, enabled=progress)
         try:
-            for batch in plan_batches(cases, todo, batch_size or getattr(fn, "batch_size", 1)):
+            size = batch_size if batch_size is not None else getattr(fn, "batch_size", 1)  # 0 is refused, not a default
+            for batch in plan_batches(cases, todo, size):
                 bar.running = len(batch)
                 bar.show()
                 records = execute_batch(fn, batch, device, bar.note if progress else None)
