@@ -91,10 +91,23 @@ def common_procedure(cases):
     return kept, [e for e in cases if best[procedure(e)[0]] != procedure(e)]
 
 
-def describe_procedure(proc):
-    """A short text of a :func:`procedure` tuple, e.g. "paper preset, end_time 2, particle_count 27000"."""
-    return ", ".join([f"{proc[0]} preset"] + [f"{k} {v:g}" if isinstance(v, float) else f"{k} {v}"
-                                              for k, v in proc[1:] if v is not None])
+def _common_by_preset(cases):
+    return {procedure(e)[0]: procedure(e) for e in common_procedure(cases)[0]}
+
+
+def describe_procedure(proc, preset_word=" preset"):
+    """A short text of a :func:`procedure` tuple: the preset and what differs from its defaults, e.g.
+    "paper preset, end_time 2"."""
+    defaults = preset_defaults(proc[0])
+    changed = [f"{k} {_value_text(v)}" for k, v in proc[1:] if v != _canonical(defaults.get(k))]
+    return ", ".join([f"{proc[0]}{preset_word}", *changed])
+
+
+def geometry_group(entry, common):
+    """The geometry table's group of a case: its preset, or for a run of another procedure than ``common``'s
+    (:func:`common_procedure`) the preset and what that run changed, e.g. "quick, end_time 2"."""
+    proc = procedure(entry)
+    return proc[0] if common.get(proc[0]) == proc else describe_procedure(proc, preset_word="")
 
 
 def perturbation(entry):
@@ -129,15 +142,18 @@ def _value_text(value):
 
 
 def geometry_table(cases):
-    """Rows (preset, slot_width, liquid_fraction, {law: mass loss %}, score): the paper preset first, by score.
+    """Rows (group, slot_width, liquid_fraction, {law: mass loss %}, score): the paper preset first, by score.
 
-    Only the cases of each preset's common procedure (:func:`common_procedure`) fill the cells.
+    The group is the preset for the runs of its common procedure (:func:`common_procedure`); runs of another
+    procedure (another end time, particle count, ...) form groups of their own (:func:`geometry_group`), so no
+    cell mixes two procedures.
     """
     cells = {}
-    for e in common_procedure(cases)[0]:
+    common = _common_by_preset(cases)
+    for e in cases:
         over = e["case"].get("overrides") or {}
         preset = e["case"].get("preset", "paper")
-        key = (preset, *(float(over.get(k, preset_defaults(preset)[k])) for k in SWEPT))
+        key = (geometry_group(e, common), *(float(over.get(k, preset_defaults(preset)[k])) for k in SWEPT))
         lab = label(e)
         if set(perturbation(e)) - set(SWEPT):  # another input changed too (gate speed, ...): not a geometry cell
             continue
@@ -192,14 +208,14 @@ def sensitivity_table(cases, base):
 
 
 def _procedure_lines(cases):
-    """Markdown lines naming each preset's common procedure and the runs of other procedures left out."""
+    """A markdown line naming each preset's common procedure and the groups of runs of other procedures."""
     kept, left = common_procedure(cases)
-    lines = [f"Procedure compared: {describe_procedure(proc)}."
+    lines = [f"Procedure of the preset's rows: {describe_procedure(proc)}."
              for proc in sorted({procedure(e) for e in kept}, key=lambda p: (p[0] != "paper", p[0]))]
     if left:
-        lines.append(f"Left out: {len(left)} case(s) of another procedure ("
-                     + "; ".join(sorted({f"{describe_procedure(procedure(e))} in {e['source']}" for e in left}))
-                     + ").")
+        lines.append("Runs of another procedure are rows of their own group, never mixed into a preset's cells: "
+                     + "; ".join(sorted({f"{describe_procedure(procedure(e), preset_word='')} "
+                                         f"({pathlib.Path(e['source']).name})" for e in left})) + ".")
     return [" ".join(lines)]
 
 
@@ -224,9 +240,9 @@ def write(cases, docs, base_paths=(), preset_note=""):
         lines += ["## Slot width and liquid fraction", "",
                   f"Mass loss [%] at mu_r 0.2. Score = |Hertz - {TARGETS['hertz']:g}| + |ELB 1.8 - "
                   f"{TARGETS['elb1.8']:g}| + max(0, ELB 2.0 - {ARCH_MAX:g}) in percentage points (lower is "
-                  "closer to the study's reported behaviour: cohesionless ~75%, ELB 1.8 ~45%, ELB 2.0 arches). "
+                  "closer to the study's reported behaviour: cohesionless up to ~75%, ELB 1.8 46.5%, ELB 2.0 arches). "
                   "Preset quick = coarse-grained x2.5 (1,728 particles).", "", *_procedure_lines(cases), "",
-                  "| preset | slot width [mm] | liquid fraction | Hertz | ELB 1.8 | ELB 2.0 | score |",
+                  "| preset (procedure) | slot width [mm] | liquid fraction | Hertz | ELB 1.8 | ELB 2.0 | score |",
                   "|---|---:|---:|---:|---:|---:|---:|"]
         for preset, slot, lf, ml, score in geo:
             lines.append(f"| {preset} | {1000 * slot:.0f} | {lf:g} | {ml.get('hertz', math.nan):.1f} | "
@@ -238,7 +254,7 @@ def write(cases, docs, base_paths=(), preset_note=""):
         fig, axes = plt.subplots(1, len(presets), figsize=(6.0 * len(presets), 4.2), sharey=True, squeeze=False)
         names = {"hertz": "Hertz", "elb1.8": "ELB 1.8", "elb2": "ELB 2.0"}
         for ax, preset in zip(axes[0], presets):
-            base_lf = preset_defaults(preset)["liquid_fraction"]
+            base_lf = preset_defaults(preset.split(",")[0])["liquid_fraction"]  # a group is "preset[, changes]"
             # The default liquid fraction as lines over the slot width; the others as open markers.
             lfs = sorted({r[2] for r in geo if r[0] == preset}, key=lambda v: (v != base_lf, v))
             for j, lf in enumerate(lfs):

@@ -234,11 +234,12 @@ def test_runs_of_another_procedure_are_not_compared(tools):
     assert [(r["parameter"], round(r["mass_loss"], 9)) for r in rows] == [("slot_width", -10.0)]
     assert checks.procedure(base) != checks.procedure(other)
     assert checks.procedure(entry("elb", 1.8, 0.4, particle_count=27000)) == checks.procedure(entry("elb", 1.8, 0.1))
-    # The geometry's ELB 1.8 cell takes the runs of the common procedure (2 s), not the 0.5 s one.
+    # The geometry's ELB 1.8 cell takes the runs of the common procedure (2 s); the 0.5 s run is a row of its own.
     cells = [entry("elb", 0.0, 0.75), entry("elb", 1.8, 0.465), entry("elb", 2.0, 0.05),
              entry("elb", 1.8, 0.90, end_time=0.5)]
     rows = checks.geometry_table([dict(e, source="s") for e in cells])
-    assert [(r[3]["elb1.8"], r[4]) for r in rows] == [(pytest.approx(46.5), pytest.approx(0.0))]
+    assert [(r[0], r[3]["elb1.8"]) for r in rows] == [("paper", pytest.approx(46.5)), ("paper, end_time 0.5, settle_law hertz", 90.0)]
+    assert rows[0][4] == pytest.approx(0.0) and math.isnan(rows[1][4])  # the lone run has no Hertz to score
     kept, left = checks.common_procedure([dict(e, source="s") for e in cells])
     assert len(kept) == 3 and left[0]["mass_loss"] == 0.90
     assert "end_time 0.5" in checks._procedure_lines([dict(e, source="s") for e in cells])[0]
