@@ -238,7 +238,8 @@ def test_runs_of_another_procedure_are_not_compared(tools):
     cells = [entry("elb", 0.0, 0.75), entry("elb", 1.8, 0.465), entry("elb", 2.0, 0.05),
              entry("elb", 1.8, 0.90, end_time=0.5)]
     rows = checks.geometry_table([dict(e, source="s") for e in cells])
-    assert [(r[0], r[3]["elb1.8"]) for r in rows] == [("paper", pytest.approx(46.5)), ("paper, end_time 0.5, settle_law hertz", 90.0)]
+    assert [(r[0], r[3]["elb1.8"]) for r in rows] == [("paper", pytest.approx(46.5)),
+                                                      ("paper, end_time 0.5, settle_law hertz", 90.0)]
     assert rows[0][4] == pytest.approx(0.0) and math.isnan(rows[1][4])  # the lone run has no Hertz to score
     kept, left = checks.common_procedure([dict(e, source="s") for e in cells])
     assert len(kept) == 3 and left[0]["mass_loss"] == 0.90

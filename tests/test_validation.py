@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 from simtools import material, pair_scene
 
@@ -71,3 +72,69 @@ def test_time_step(dt):
 def test_cohesion_laws(make, name):
     with pytest.raises(ValueError, match=rf"{name}=.*valid:"):
         make()
+
+
+def test_rigid_particle_material_is_refused():
+    """Young's modulus inf is for walls: two rigid particles would mix to E* = 0 and exert no force."""
+    b = wd.ModelBuilder()
+    with pytest.raises(ValueError, match=r"material.young_modulus=inf .*finite \[Pa\] for particles"):
+        b.add_particles([(0, 0, 0)], 0.001, wd.Material(young_modulus=math.inf))
+
+
+@pytest.mark.parametrize("vertices, triangles, name", [
+    ([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [], "triangles='shape"),  # an empty list (was NumPy's min() error)
+    ([[0, 0], [1, 0], [0, 1], [1, 1], [0, 0.5], [0.5, 0]], [[0, 1, 2]], r"vertices='shape \(6, 2\)'"),  # not 4 x 3
+    ([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1.9, 2.9]], "triangles='dtype float64'"),  # was truncated to [0, 1, 2]
+    ([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 0, 1]], r"triangles\[0\]=\[0, 0, 1\]"),  # repeated vertex
+    ([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0]], [[0, 1, 3], [0, 1, 2]], r"triangles\[1\].*non-collinear"),
+    ([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 3]], r"triangles='indices in \[0, 3\]'"),
+])
+def test_bad_mesh_walls_are_refused(vertices, triangles, name):
+    with pytest.raises(ValueError, match=name):
+        wd.ModelBuilder().add_mesh_wall(vertices, triangles, wd.Material(young_modulus=math.inf))
+
+
+def test_every_begun_world_needs_particles():
+    """begin_world() after an empty world starts a new one (it returned the same index, merging the next world
+    into the empty one and shifting every per-world list); finalize names the empty world."""
+    b = wd.ModelBuilder()
+    mat = wd.Material()
+    assert b.begin_world() == 0
+    b.add_particles([(0, 0, 0)], 0.001, mat)
+    assert b.begin_world() == 1
+    b.add_particles(np.zeros((0, 3)), [], mat)
+    assert b.begin_world() == 2
+    b.add_particles([(0, 0, 0)], 0.001, mat)
+    with pytest.raises(ValueError, match="world='1 has no particles'"):
+        b.finalize("cpu")
+    # Particles before any begin_world() are world 0; the first begin_world() after them starts world 1.
+    b = wd.ModelBuilder()
+    b.add_particles([(0, 0, 0)], 0.001, mat)
+    assert b.begin_world() == 1
+
+
+@pytest.mark.parametrize("make, what", [
+    (lambda b, m: b.add_particles([(1e39, 0, 0)], 0.001, m), "positions"),
+    (lambda b, m: b.add_particles([(0, 0, 0)], 1e-20, m), "mass"),
+])
+def test_values_beyond_float32_are_refused(make, what):
+    """Finite in float64 but inf or 0 in float32 (a position of 1e39 m, a mass below float32's range)."""
+    b = wd.ModelBuilder()
+    make(b, wd.Material())
+    with pytest.raises(ValueError, match=f"particle {what}.*float32.*precision='float64'"):
+        b.finalize("cpu")
+    assert b.finalize("cpu", precision="float64").particle_count == 1
+
+
+def test_spatial_order_refuses_non_finite_positions():
+    with pytest.raises(ValueError, match="positions=.*non-finite"):
+        wd.spatial_order([[0, 0, 0], [math.nan, 0, 0]], 0.01)
+
+
+def test_a_reused_interrupt_guard_starts_unrequested():
+    from warp_dem.interrupt import DeferredInterrupt
+
+    guard = DeferredInterrupt()
+    guard.requested = True  # the last run's Ctrl-C
+    with guard:
+        assert guard() is False

@@ -60,10 +60,15 @@ class ModelBuilder:
         return len(self.materials) - 1
 
     def begin_world(self) -> int:
-        """Start a new independent world; particles added next belong to it. Returns its index."""
+        """Start a new independent world; particles added next belong to it. Returns its index.
+
+        The first call before any particle starts world 0 (particles added without it are in world 0
+        too); every later call starts the next world, so the k-th call returns k - 1. A world left
+        without particles is refused by :meth:`finalize`.
+        """
         if self._world_used:
             self.world += 1
-        self._world_used = False
+        self._world_used = True
         return self.world
 
     def add_particle(self, position, radius, material, velocity=(0.0, 0.0, 0.0),
@@ -115,6 +120,9 @@ class ModelBuilder:
         om = self._per_particle(angular_velocities, n, "angular_velocities", "[rad/s]")
         require(np.all(np.isfinite(vel)), "velocity", "non-finite values", "finite [m/s]")
         require(np.all(np.isfinite(om)), "angular_velocity", "non-finite values", "finite [rad/s]")
+        require(not isinstance(material, Material) or math.isfinite(material.young_modulus),
+                "material.young_modulus", getattr(material, "young_modulus", None),
+                "finite [Pa] for particles (inf, rigid, is for walls: two rigid particles would exert no force)")
         mat = self.material_index(material)
         start = self.particle_count
         self._positions.append(pos)
@@ -123,7 +131,7 @@ class ModelBuilder:
         self._radii.append(rad)
         self._materials_of.append(np.full(n, mat, dtype=np.int32))
         self._worlds.append(np.full(n, self.world, dtype=np.int32))
-        self._world_used = self._world_used or n > 0
+        self._world_used = True
         return np.arange(start, start + n)
 
     def add_plane(self, point, normal, material, velocity=(0.0, 0.0, 0.0), cohesive=True, name="") -> int:
@@ -188,11 +196,22 @@ class ModelBuilder:
             velocity: Prescribed translation velocity [m/s].
             cohesive: Whether the law's cohesion acts on this wall.
         """
-        v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-        t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
-        require(len(v) >= 3 and np.all(np.isfinite(v)), "vertices", f"shape {v.shape}", "[V >= 3, 3] finite")
-        require(len(t) >= 1 and t.min() >= 0 and t.max() < len(v), "triangles", f"indices in [{t.min()}, {t.max()}]",
+        v = np.asarray(vertices, dtype=np.float64)
+        require(v.ndim == 2 and v.shape[1] == 3 and len(v) >= 3 and np.all(np.isfinite(v)), "vertices",
+                f"shape {v.shape}" if np.all(np.isfinite(v)) else "non-finite values", "[V >= 3, 3] finite [m]")
+        t = np.asarray(triangles)
+        require(t.ndim == 2 and t.shape[1] == 3 and len(t) >= 1, "triangles", f"shape {t.shape}", "[T >= 1, 3]")
+        require(t.dtype.kind in "iu" or (t.dtype.kind == "f" and np.all(t == np.round(t))), "triangles",
+                f"dtype {t.dtype}", "integer vertex indices")
+        t = t.astype(np.int64)
+        require(t.min() >= 0 and t.max() < len(v), "triangles", f"indices in [{t.min()}, {t.max()}]",
                 f"[0, {len(v) - 1}]")
+        # A zero-area face has no normal: the contact on it would push with no force.
+        area = 0.5 * np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1)
+        extent = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+        flat = np.flatnonzero(area <= 1e-12 * extent**2)
+        require(not len(flat), f"triangles[{flat[0] if len(flat) else 0}]", t[flat[0]].tolist() if len(flat) else None,
+                "three distinct, non-collinear vertices (area > 1e-12 of the mesh's squared extent)")
         self.walls.append(WallSpec(WALL_MESH, self.material_index(material), np.zeros(3), np.array([0.0, 0, 1]),
                                    _vec3(velocity, "velocity"), vertices=v, triangles=t.astype(np.int32),
                                    cohesive=cohesive, name=name))
@@ -218,10 +237,20 @@ class ModelBuilder:
         mat = np.concatenate(self._materials_of)
         world = np.concatenate(self._worlds)
         require(np.all(np.diff(world) >= 0), "world", "interleaved", "particles of a world added together")
+        empty = sorted(set(range(self.world + 1)) - set(np.unique(world).tolist()))
+        require(not empty, "world", f"{empty[0]} has no particles" if empty else None,
+                "every world begun with begin_world() holds particles")
         density = np.array([self.materials[k].density for k in mat])
         mass = density * (4.0 / 3.0) * math.pi * rad**3
         inertia = 0.4 * mass * rad**2
-
+        with np.errstate(over="ignore", divide="ignore", under="ignore"):
+            cast = {"positions [m]": pos, "velocities [m/s]": vel, "mass [kg]": mass, "1/mass [1/kg]": 1.0 / mass,
+                    "1/inertia [1/(kg m^2)]": 1.0 / inertia}
+            for what, values in cast.items():  # finite in float64 (checked) but maybe not in float32
+                as_t = values.astype(np_t)
+                require(np.all(np.isfinite(as_t)) and (what[0] != "m" or np.all(as_t > 0)), "particle " + what,
+                        "values outside the precision's range", f"finite (and masses > 0) in {precision}: "
+                        "use precision='float64' or SI values of a sensible size")
         m_count = len(self.materials)
         w_count = len(self.walls)
         pair = np.zeros((m_count, m_count, PAIR_COLUMNS))

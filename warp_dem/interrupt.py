@@ -38,6 +38,7 @@ class DeferredInterrupt:
                      "saving)")
 
     def __enter__(self):
+        self.requested = False  # a reused instance: the last run's Ctrl-C does not stop this one
         if threading.current_thread() is threading.main_thread() and \
                 signal.getsignal(signal.SIGINT) is signal.default_int_handler:
             self._previous = signal.signal(signal.SIGINT, self._handle)

@@ -40,6 +40,7 @@ def morton_keys(positions, cell_size, origin=None) -> np.ndarray:
     require(np.isfinite(cell_size) and cell_size > 0, "cell_size", cell_size, "a finite value > 0 m")
     if len(p) == 0:
         return np.zeros(0, dtype=np.uint64)
+    require(np.all(np.isfinite(p)), "positions", "non-finite values", "finite coordinates [m]")
     if origin is None:
         c = np.floor((p - p.min(axis=0)) / cell_size).astype(np.int64)
         require(int(c.max()) < (1 << _BITS), "cell_size", cell_size,
@@ -47,7 +48,6 @@ def morton_keys(positions, cell_size, origin=None) -> np.ndarray:
     else:
         o = np.asarray(origin, dtype=np.float64).reshape(-1)
         require(o.shape == (3,) and np.all(np.isfinite(o)), "origin", origin, "a finite 3-vector [m]")
-        require(np.all(np.isfinite(p)), "positions", "non-finite values", "finite coordinates [m]")
         c = np.clip(np.floor((p - o) / cell_size), 0, (1 << _BITS) - 1).astype(np.int64)
     return _spread_bits(c[:, 0]) | (_spread_bits(c[:, 1]) << np.uint64(1)) | (_spread_bits(c[:, 2]) << np.uint64(2))
 
