@@ -65,15 +65,24 @@ def study_cases(smoke=False, overrides=None, rolling=ROLLING, preset="paper", st
     from warp_dem.sweep import Case
 
     over = dict(overrides or {})
+    elb_over, sjkr_over = _for_model(over, "elb"), _for_model(over, "sjkr")
     st, ced = strengths if strengths is not None else (ELB_ST, SJKR_CED)
     mu = tuple(rolling)
     if smoke:
         st, ced, mu, preset = (0.0, 1.8), (0.0, 18e5), (0.2,), "quick"
-    elb = [Case(model="elb", surface_tension=s, rolling_friction=m, preset=preset, overrides=over)
+    elb = [Case(model="elb", surface_tension=s, rolling_friction=m, preset=preset, overrides=elb_over)
            for s in st for m in mu]
-    sjkr_over = {"area": sjkr_area, **over}  # a --set area=... wins over --sjkr-area
+    sjkr_over = {"area": sjkr_area, **sjkr_over}  # a --set area=... wins over --sjkr-area
     sjkr = [Case(model="sjkr", ced=c, rolling_friction=m, preset=preset, overrides=sjkr_over) for c in ced for m in mu]
     return elb, sjkr
+
+
+def _for_model(overrides, model):
+    """``overrides`` without those ``model`` does not use (``--set liquid_fraction=...`` leaves the SJKR cases
+    alone: the runner refuses an override that would change nothing but a case's id)."""
+    from warp_dem.scenes.batch import MODEL_ONLY_OVERRIDES
+
+    return {k: v for k, v in overrides.items() if model in MODEL_ONLY_OVERRIDES.get(k, (model,))}
 
 
 def parse_settings(items):
@@ -101,9 +110,9 @@ def expand_overrides(cases, settings):
     import dataclasses
     import itertools
 
-    names = list(settings)
     out = []
     for case in cases:
+        names = list(_for_model(settings, case.model))  # a setting the model does not use multiplies nothing
         for combo in itertools.product(*(settings[n] for n in names)):
             over = dict(case.overrides)
             over.update(zip(names, combo))
@@ -195,7 +204,7 @@ def run(args):
         from warp_dem.sweep import Case
 
         single = Case(model="elb", surface_tension=1.8, rolling_friction=0.2, preset=(elb or sjkr)[0].preset,
-                      overrides=over)
+                      overrides=_for_model(over, "elb"))
         t0 = time.perf_counter()
         res = drawdown_runner([single], args.device, sim_options)[0]
         wall = time.perf_counter() - t0

@@ -179,6 +179,9 @@ def test_a_negative_list_is_a_value_not_an_option(capsys):
      "--liquid-fraction applies to --model elb only (got --model sjkr)"),
     (["--model", "hertz", "--contact-angle", "20", "--liq", "0.1"],
      "--contact-angle, --liquid-fraction apply to --model elb only"),
+    (["--model", "hertz", "--cohesion-scaling", "bond"],
+     "--cohesion-scaling applies to --model sjkr or elb only (got --model hertz)"),
+    (["--particles", str(2**31)], "particle_count=2147483648 is out of range"),
 ])
 def test_options_that_would_be_ignored_are_refused(argv, message, capsys):
     """A cohesion strength the model does not use, or a setting --resume would override with the
@@ -448,3 +451,47 @@ def test_titles_too_wide_for_the_figure_are_wrapped():
     assert fig._suptitle.get_window_extent(renderer).width <= fig.bbox.width
     assert ax.title.get_text() == "short"  # one that fits is left as it is
     plt.close(fig)
+
+
+def test_a_reused_out_is_refused_unless_overwritten(tmp_path, capsys):
+    """A fresh run into an --out of an earlier run is refused (its bridges.png, resume frames or checkpoint would
+    pass for this run's); --overwrite removes them first. A finished run resumed without a later --end-time is
+    refused, not rerun for zero steps."""
+    out = tmp_path / "out"
+    argv = ["drawdown", "--preset", "quick", "--particles", "10", "--device", "cpu", "--quiet", "--end-time", "0.02",
+            "--cache-dir", str(tmp_path / "cache"), "--out", str(out)]
+    assert cli.main(argv) == 0
+    capsys.readouterr()
+    (out / "bridges.png").write_bytes(b"an ELB run's figure")
+    (out / "drawdown_resume.usd").write_text("an earlier resume")
+    assert cli.main(argv + ["--model", "hertz"]) == 2
+    err = capsys.readouterr().err
+    assert f"--out {out} holds the outputs of an earlier run" in err and "bridges.png" in err and "--overwrite" in err
+    assert cli.main(argv + ["--model", "hertz", "--overwrite"]) == 0
+    assert not (out / "bridges.png").exists() and not (out / "drawdown_resume.usd").exists()
+    assert (out / "checkpoint.npz").is_file() and (out / "summary.json").is_file()
+    capsys.readouterr()
+    assert cli.main(["drawdown", "--resume", str(out), "--quiet"]) == 2
+    assert "its --end-time 0.02 s; give a later --end-time" in capsys.readouterr().err
+
+
+def test_resume_of_a_checkpoint_of_another_script_is_refused(tmp_path, capsys):
+    """A checkpoint written by Simulator.save (no warp-dem drawdown meta) ends with a message, not a KeyError."""
+    import warp_dem as wd
+
+    b = wd.ModelBuilder()
+    b.add_particles([(0, 0, 0.1)], 0.005, wd.Material())
+    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-5)
+    sim.save(tmp_path / "checkpoint.npz", meta={"note": "library run"})
+    assert cli.main(["drawdown", "--resume", str(tmp_path), "--quiet", "--device", "cpu"]) == 2
+    assert "is not a warp-dem drawdown checkpoint (its meta has no args, drawdown, cli" in capsys.readouterr().err
+
+
+def test_summary_arguments_are_those_the_model_used(tmp_path):
+    """An SJKR run records no liquid fraction or contact angle (ELB's defaults) and the area rule it ran."""
+    out = tmp_path / "sjkr"
+    assert cli.main(["drawdown", "--model", "sjkr", "--preset", "quick", "--particles", "10", "--device", "cpu",
+                     "--quiet", "--end-time", "0.02", "--cache-dir", str(tmp_path / "cache"), "--out", str(out)]) == 0
+    arguments = json.loads((out / "summary.json").read_text())["arguments"]
+    assert "liquid_fraction" not in arguments and "contact_angle" not in arguments
+    assert arguments["sjkr_area"] == "intersection" and arguments["model"] == "sjkr"

@@ -97,6 +97,10 @@ def test_sweep_command_writes_one_row_per_case_and_the_figure(tmp_path, capsys, 
      "3 of 3 cases cannot run: settle_law='wet' is out of range; valid: 'run' or 'hertz' (elb surface_tension=0 "
      "seed=0 quick settle_law=wet and 2 more)"),
     (["--set", "precision=float16"], "precision='float16' is out of range"),
+    # An override another model uses would change nothing but the case id (and add a variant to the figure).
+    (["--set", "area=paper"], "override 'area' applies to model sjkr only (got model 'elb')"),
+    (["--set", "cohesion_scaling=bond", "--model", "hertz"], "override 'cohesion_scaling' applies to model sjkr or "
+                                                             "elb only (got model 'hertz')"),
 ])
 def test_cases_the_runner_cannot_build_are_refused_before_any_runs(argv, message, tmp_path, capsys):
     """The drawdown runner checks every case first (its check_case), so a typo fails at once, in --dry-run
@@ -220,3 +224,19 @@ def test_a_device_other_than_cuda0_with_local_workers_is_refused(tmp_path, capsy
     assert cli.main(argv) == 2
     assert "--device cuda:1 with --workers 2: each local worker sees one GPU" in capsys.readouterr().err
     assert not (tmp_path / "out" / "cases").exists() or not any((tmp_path / "out" / "cases").iterdir())
+
+
+def test_an_out_of_another_runner_or_that_cannot_be_made_is_refused(tmp_path, capsys):
+    """An --out whose cases another runner recorded is refused (its results would count as this runner's, and the
+    --fast-math guard compared against the last runner only); an --out that cannot be created is an error naming
+    it, not a traceback."""
+    out = tmp_path / "out"
+    base = ["sweep", "--model", "elb", "--device", "cpu", "--no-progress", "--runner", "warp_dem.sweep:toy_runner"]
+    assert cli.main(base + ["--out", str(out)]) == 0
+    capsys.readouterr()
+    assert cli.main(["sweep", "--model", "elb", "--device", "cpu", "--out", str(out), "--dry-run"]) == 2
+    assert "holds the cases of runner 'warp_dem.sweep:toy_runner'" in capsys.readouterr().err
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    assert cli.main(base + ["--out", str(blocker / "sub")]) == 2
+    assert f"--out={blocker / 'sub'}: cannot create it" in capsys.readouterr().err

@@ -11,6 +11,7 @@ import dataclasses
 import math
 import pathlib
 import re
+import shutil
 import sys
 import time
 
@@ -182,6 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue the run whose checkpoint is in DIR (its options are reused; --end-time may "
                         "extend it beyond the time simulated); results are rewritten in DIR, frames go to "
                         "drawdown_resume.usd (a later resume: drawdown_resume_2.usd, ...)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the outputs of an earlier run in --out (without it such an --out is refused: "
+                        "its checkpoint, figures or frames would pass for this run's)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_drawdown)
     from .sweep_command import add_sweep_command  # warp-dem sweep (batched drawdown worlds)
@@ -284,6 +288,19 @@ def _resume_suffix(out) -> str:
         k += 1
 
 
+#: Files and folders a drawdown writes in --out (the figures, exports, checkpoint and results).
+DRAWDOWN_OUTPUTS = ("checkpoint.npz", "metrics.csv", "summary.json", "losses.png", "density_contacts.png",
+                    "contact_distribution.png", "bridges.png", "side_views.png", "drawdown*.usd", "vtk", "vtk_resume*")
+
+
+def earlier_outputs(out) -> list:
+    """The paths in ``out`` that an earlier drawdown run wrote (:data:`DRAWDOWN_OUTPUTS`), sorted."""
+    out = pathlib.Path(out)
+    if not out.is_dir():
+        return []
+    return sorted({p for pattern in DRAWDOWN_OUTPUTS for p in out.glob(pattern)})
+
+
 def run_drawdown(args) -> int:
     """Run the drawdown test as configured by ``args`` (see :func:`build_parser`). Returns the exit code."""
     t_start = time.perf_counter()
@@ -304,6 +321,12 @@ def run_drawdown(args) -> int:
             _log(f"warp-dem drawdown: error: --resume {args.resume}: {exc}")
             return 2
         meta = sim.checkpoint_meta
+        missing = [key for key in ("args", "drawdown", "cli") if not isinstance(meta.get(key), dict)]
+        if missing:
+            _log(f"warp-dem drawdown: error: --resume {args.resume}: {CHECKPOINT_NAME} is not a warp-dem drawdown "
+                 f"checkpoint (its meta has no {', '.join(missing)}: written by Simulator.save or another script); "
+                 "load it with warp_dem.Simulator.load")
+            return 2
         t_open = (meta.get("drawdown") or {}).get("gate_open_time")
         done = sim.time - t_open if t_open is not None else 0.0
         if args.end_time is not None and args.end_time <= done + 1e-9:
@@ -327,7 +350,20 @@ def run_drawdown(args) -> int:
     except ValueError as exc:
         _log(f"warp-dem drawdown: error: {exc}")
         return 2
+    if resume and config.end_time <= done + 1e-9:
+        _log(f"warp-dem drawdown: error: --resume {args.resume}: the run has already simulated {done:.4g} s after "
+             f"gate opening, its --end-time {config.end_time:g} s; give a later --end-time to extend it")
+        return 2
     out = pathlib.Path(args.out)
+    if not resume:
+        stale = earlier_outputs(out)
+        if stale and not args.overwrite:
+            _log(f"warp-dem drawdown: error: --out {out} holds the outputs of an earlier run "
+                 f"({', '.join(p.name for p in stale[:6])}{', ...' if len(stale) > 6 else ''}): continue it with "
+                 f"--resume {out}, choose another --out, or pass --overwrite to replace them")
+            return 2
+        for path in stale:  # --overwrite: none of the earlier run's files may pass for this run's
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
     for option, folder in (("--out", out), ("--cache-dir", config.cache_dir)):
         try:
             if folder is not None:
@@ -561,8 +597,13 @@ def run_drawdown(args) -> int:
 
 
 def _given_arguments(args) -> dict:
-    """The command's arguments without the cohesion strength its model does not use (a filled default)."""
-    return {k: v for k, v in _saved_args(args).items() if MODEL_OPTIONS.get(k, args.model) == args.model}
+    """The command's arguments without those its model does not use (filled defaults), the SJKR area rule
+    resolved (None given: the law's "intersection")."""
+    out = {k: v for k, v in _saved_args(args).items() if MODEL_OPTIONS.get(k, args.model) == args.model
+           and args.model in DEFAULTED_OPTIONS.get(k, (args.model,))}
+    if args.model == "sjkr":
+        out["sjkr_area"] = out.get("sjkr_area") or "intersection"
+    return out
 
 
 def law_to_dict(law):
@@ -594,6 +635,8 @@ RESUME_OPTIONS = ("resume", "end_time", "device", "quiet")
 MODEL_OPTIONS = {"ced": "sjkr", "sjkr_area": "sjkr", "surface_tension": "elb"}
 #: Drawdown options with defaults that only the liquid bridge uses.
 ELB_OPTIONS = ("liquid_fraction", "contact_angle")
+#: Drawdown options with defaults and the models that use them (given for another model, they are refused).
+DEFAULTED_OPTIONS = {**{name: ("elb",) for name in ELB_OPTIONS}, "cohesion_scaling": ("sjkr", "elb")}
 
 
 def _option(dest) -> str:
@@ -629,12 +672,14 @@ def _check_drawdown_options(args, argv) -> str | None:
         for dest, model in MODEL_OPTIONS.items():
             if getattr(args, dest) is not None and args.model != model:
                 return f"{_option(dest)} applies to --model {model} only (got --model {args.model})"
-        if args.model != "elb":  # these have defaults: only an option given counts
-            given = _given_drawdown_options(sys.argv[1:] if argv is None else argv) & set(ELB_OPTIONS)
-            if given:
-                verb = "applies" if len(given) == 1 else "apply"
-                return (f"{', '.join(_option(d) for d in sorted(given))} {verb} to --model elb only "
-                        f"(got --model {args.model})")
+        given = _given_drawdown_options(sys.argv[1:] if argv is None else argv)  # these have defaults: only
+        unused = {}  # an option given counts
+        for dest in sorted(given & set(DEFAULTED_OPTIONS)):
+            if args.model not in DEFAULTED_OPTIONS[dest]:
+                unused.setdefault(DEFAULTED_OPTIONS[dest], []).append(_option(dest))
+        for models, options in unused.items():
+            verb = "applies" if len(options) == 1 else "apply"
+            return f"{', '.join(options)} {verb} to --model {' or '.join(models)} only (got --model {args.model})"
     return None
 
 

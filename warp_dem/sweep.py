@@ -382,11 +382,27 @@ def unique_cases(cases: Iterable[Case]) -> list[Case]:
 # ---------------------------------------------------------------------------------------------- runners
 def runner_name(runner) -> str:
     """``"module:qualified name"`` of a runner callable: a function, a ``functools.partial`` of one (its
-    function's name) or an instance with ``__call__`` (its class's name)."""
+    function's name) or an instance with ``__call__`` (its class's name); a spec string as it is."""
+    if isinstance(runner, str):
+        return runner
     target = runner.func if isinstance(runner, functools.partial) else runner
     if not hasattr(target, "__qualname__"):
         target = type(target)
     return f"{getattr(target, '__module__', '?')}:{target.__qualname__}"
+
+
+def same_runner(a: str, b: str) -> bool:
+    """Whether two runner names (:func:`runner_name`) name the same function: the same qualified name after
+    the ":" (a module path and a file path of one function differ before it)."""
+    return a.rpartition(":")[2] == b.rpartition(":")[2]
+
+
+def recorded_runner(out_dir):
+    """The runner name an earlier sweep into ``out_dir`` recorded in its ``sweep.json`` (None if none)."""
+    try:
+        return json.loads((pathlib.Path(out_dir) / "sweep.json").read_text(encoding="utf-8")).get("runner")
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def resolve_runner(spec) -> Callable:
@@ -772,15 +788,19 @@ class ResultStore:
         if not self._locked:
             raise RuntimeError(f"this ResultStore of {self.root} is read-only or closed")
         path = self.root / "sweep.json"
-        known = {}
+        known, old_runner = {}, None
         try:
             old = json.loads(path.read_text(encoding="utf-8"))
             known = {c["case_id"]: c for c in old.get("cases", [])}
-        except (OSError, ValueError, KeyError, TypeError):
+            old_runner = old.get("runner") if known else None  # a manifest of no case binds no runner
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
             pass
         for c in cases:
             known[c.case_id] = {"case_id": c.case_id, **c.to_dict()}
-        name = runner if isinstance(runner, str) else runner_name(runner)
+        name = runner_name(runner)
+        if old_runner is not None and not same_runner(old_runner, name):
+            raise ValueError(f"{self.root} holds the cases of runner {old_runner!r}, not {name!r}: their results "
+                             "would count as this runner's; use another out_dir")
         data = {"runner": name, "cases": list(known.values())}
         atomic_write(path, json.dumps(data, indent=1))
 
@@ -1271,6 +1291,15 @@ def sweep_main(args) -> int:
                 raise ValueError(f"--device {args.device} with --workers {args.workers}: each local worker sees one "
                                  "GPU, as cuda:0 (CUDA_VISIBLE_DEVICES); leave --device out to use every GPU, or "
                                  f"run on {args.device} in this process with --workers 0")
+        earlier = recorded_runner(out)
+        if earlier is not None and not same_runner(earlier, runner_name(args.runner)):
+            raise ValueError(f"--out={args.out} holds the cases of runner {earlier!r}, not {args.runner!r}: their "
+                             "results would count as this runner's; use another --out")
+        if not args.dry_run:
+            try:
+                out.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise ValueError(f"--out={args.out}: cannot create it ({exc})") from None
     except ValueError as exc:
         print(f"warp-dem sweep: error: {exc}", file=sys.stderr)
         return 2

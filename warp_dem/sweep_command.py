@@ -91,7 +91,9 @@ def run_sweep_command(args) -> int:
                   file=sys.stderr)
             return 2
         args.runner = FAST_MATH_RUNNER
-    earlier = _earlier_runner(args.out)
+    from .sweep import recorded_runner
+
+    earlier = recorded_runner(args.out)
     if {earlier, args.runner} == {BATCH_RUNNER, FAST_MATH_RUNNER}:
         # A resumed sweep skips finished cases: it would mix the two arithmetics in one summary.
         print(f"warp-dem sweep: {args.out} holds cases run {'with' if earlier == FAST_MATH_RUNNER else 'without'} "
@@ -194,16 +196,6 @@ def plot_case_side_views(out_dir, *, store=None) -> int:
         if not (done / f"{case_id}.png").is_file() and plot_case(out_dir, case_id, store=store) is not None:
             written += 1
     return written
-
-
-def _earlier_runner(out_dir):
-    """The runner an earlier sweep into ``out_dir`` recorded in its ``sweep.json`` (None if none)."""
-    import json
-
-    try:
-        return json.loads((pathlib.Path(out_dir) / "sweep.json").read_text(encoding="utf-8")).get("runner")
-    except (OSError, ValueError, AttributeError):
-        return None
 
 
 def read_rows(path) -> list[dict]:

@@ -687,6 +687,10 @@ CASE_DEFAULTS = {"ced": 18e5, "surface_tension": 1.8, "rolling_friction": 0.2}
 
 _CONFIG_FIELDS = {f.name for f in dataclasses.fields(DrawdownConfig)}
 _RUNNER_OPTIONS = ("precision", "area", "friction_includes_cohesion", "viscous", "rupture_cap")
+#: Overrides only some contact models use: set for another model they would change nothing but the case id.
+MODEL_ONLY_OVERRIDES = {"area": ("sjkr",), "viscous": ("elb",), "rupture_cap": ("elb",),
+                        "liquid_fraction": ("elb",), "contact_angle_deg": ("elb",),
+                        "friction_includes_cohesion": ("sjkr", "elb"), "cohesion_scaling": ("sjkr", "elb")}
 
 #: Time series a runner result carries (the rest of derive_series stays out of the sweep store).
 SERIES_KEYS = ("time", "mass_loss", "volume_loss", "deformation_index", "bulk_density_upper", "mass_upper",
@@ -704,13 +708,18 @@ def case_scene(case):
     ``friction_includes_cohesion``, ``viscous`` and ``rupture_cap`` (ELB).
 
     Raises:
-        ValueError: An unknown preset or override.
+        ValueError: An unknown preset or override, or one the case's model does not use
+            (:data:`MODEL_ONLY_OVERRIDES`).
     """
     params = case.params
     unknown = [k for k in params if k not in _CONFIG_FIELDS and k not in _RUNNER_OPTIONS]
     if unknown:
         raise ValueError(f"override {unknown[0]!r} is neither a DrawdownConfig field nor a runner option; valid: "
                          f"{', '.join(sorted(_CONFIG_FIELDS))}, {', '.join(_RUNNER_OPTIONS)}")
+    for name, models in MODEL_ONLY_OVERRIDES.items():
+        if name in params and case.model not in models:
+            raise ValueError(f"override {name!r} applies to model {' or '.join(models)} only (got model "
+                             f"{case.model!r}): it would change nothing but the case id")
     require(case.preset in PRESETS, "preset", case.preset, f"one of {', '.join(PRESETS)}")
     mu_r = float(case.get("rolling_friction", CASE_DEFAULTS["rolling_friction"]))
     kw = dict(PRESETS[case.preset], seed=case.seed, rolling_friction=mu_r)

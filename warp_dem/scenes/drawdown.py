@@ -61,6 +61,8 @@ RECORD_PERIOD = 0.01
 #: stays at the 120 mm of REFERENCE.md section 3: coarse grained x2.5, that width reproduces the study's
 #: behaviour (CPU sweep 80-140 mm), while full-size grains need 110 mm (GPU sweep; docs/validation_checks.md).
 PRESETS = {"paper": {}, "quick": {"coarse_graining": 2.5, "end_time": 2.5, "slot_width": 0.12}}
+#: The most particles a drawdown may hold: the kernels index particles and their contacts with 32-bit integers.
+MAX_PARTICLES = 2**31 - 1
 
 
 @dataclass(frozen=True)
@@ -232,7 +234,8 @@ class DrawdownConfig:
                 self.lower_drop, f"> gate_gap + the largest diameter = "
                 f"{self.gate_gap + self.diameter_max * self.coarse_graining:g} m (the lower floor below the gate)")
         count = self.particle_count
-        require(count is None or (is_whole(count) and count >= 1), "particle_count", count, "an integer >= 1 or None")
+        require(count is None or (is_whole(count) and 1 <= count <= MAX_PARTICLES), "particle_count", count,
+                f"an integer in [1, {MAX_PARTICLES:,}] (32-bit particle indices) or None")
         if count is not None:
             object.__setattr__(self, "particle_count", int(count))  # 2e3 from a --set grid is 2000
         require(is_whole(self.seed) and self.seed >= 0, "seed", self.seed, "an integer >= 0")
