@@ -154,8 +154,8 @@ def test_walls_one_rectangle_per_face():
     (dict(gate_speed=-1.0), "gate_speed"),
     (dict(skin_factor=0.0), "skin_factor"),
     (dict(end_time=0.005), "end_time=0.005 .* the metrics. sample period"),  # one sample: no record to derive
-    (dict(particle_count=1.5), "particle_count=1.5 .* an integer >= 1"),
-    (dict(particle_count="100"), "particle_count=.100. .* an integer >= 1"),
+    (dict(particle_count=1.5), "particle_count=1.5 .* an integer in \\[1, "),
+    (dict(particle_count="100"), "particle_count=.100. .* an integer in \\[1, "),
     (dict(skin_factor=float("nan")), "skin_factor"),
     (dict(seed=[1, 2]), r"seed=\[1, 2\] .* an integer >= 0"),  # the insertion is cached by seed: hashable
     (dict(seed=-1), "seed=-1"),

@@ -80,6 +80,20 @@ def test_usd_playback_rate_follows_the_frames_taken(tmp_path):
     assert stage.GetEndTimeCode() == pytest.approx(4.0)
 
 
+def test_a_second_writer_of_one_path_starts_the_file_afresh(tmp_path):
+    """A writer of a path whose layer this process still holds open (an earlier writer, a second CLI run into the
+    same --out) replaces its content; USD's CreateNew refused it ("A layer already exists")."""
+    sim = _gate_scene()
+    first = wd.io.usd.UsdWriter(tmp_path / "again.usd", sim, every=15)
+    sim.step(60)
+    first.close()
+    second = wd.io.usd.UsdWriter(tmp_path / "again.usd", sim, every=30)  # `first` still holds the layer
+    sim.step(60)
+    second.close()
+    times = wd.io.usd.read_usd_points(tmp_path / "again.usd")["times"]
+    np.testing.assert_allclose(times, np.array([60, 90, 120]) * 5e-6, atol=1e-12)  # the second run's frames only
+
+
 def test_usd_from_saved_frames(tmp_path):
     frames = [dict(time=0.1 * k, positions=np.full((5, 3), float(k)), radii=np.full(5, 0.01),
                    wall_offsets=np.zeros((0, 3))) for k in range(3)]

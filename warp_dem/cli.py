@@ -289,8 +289,9 @@ def _resume_suffix(out) -> str:
 
 
 #: Files and folders a drawdown writes in --out (the figures, exports, checkpoint and results).
-DRAWDOWN_OUTPUTS = ("checkpoint.npz", "metrics.csv", "metrics_columns.csv", "summary.json", "losses.png", "density_contacts.png",
-                    "contact_distribution.png", "bridges.png", "side_views.png", "drawdown*.usd", "vtk", "vtk_resume*")
+DRAWDOWN_OUTPUTS = ("checkpoint.npz", "metrics.csv", "metrics_columns.csv", "summary.json", "losses.png",
+                    "density_contacts.png", "contact_distribution.png", "bridges.png", "side_views.png",
+                    "drawdown*.usd", "vtk", "vtk_resume*")
 
 
 def earlier_outputs(out) -> list:

@@ -17,6 +17,7 @@ extension. ``pxr`` is imported lazily.
 """
 
 import math
+import os
 import re
 
 import numpy as np
@@ -85,7 +86,11 @@ class UsdWriter(FrameSource):
         self._frame_interval = frame_interval
         #: Scalars stored in the layer's customLayerData on save (e.g. ``"warp_dem:gate_open_time"`` [s]).
         self.metadata = {}
-        layer = Sdf.Layer.CreateNew(self.path, args={"format": "usdc"})
+        layer = Sdf.Layer.Find(os.path.abspath(self.path))
+        if layer is not None:  # still open in this process (an earlier writer of this path): start it afresh
+            layer.Clear()
+        else:
+            layer = Sdf.Layer.CreateNew(os.path.abspath(self.path), args={"format": "usdc"})
         self.stage = Usd.Stage.Open(layer)
         UsdGeom.SetStageUpAxis(self.stage, UsdGeom.Tokens.z)
         UsdGeom.SetStageMetersPerUnit(self.stage, 1.0)
