@@ -95,19 +95,23 @@ def _common_by_preset(cases):
     return {procedure(e)[0]: procedure(e) for e in common_procedure(cases)[0]}
 
 
-def describe_procedure(proc, preset_word=" preset"):
-    """A short text of a :func:`procedure` tuple: the preset and what differs from its defaults, e.g.
-    "paper preset, end_time 2"."""
-    defaults = preset_defaults(proc[0])
-    changed = [f"{k} {_value_text(v)}" for k, v in proc[1:] if v != _canonical(defaults.get(k))]
+def describe_procedure(proc, preset_word=" preset", relative_to=None):
+    """A short text of a :func:`procedure` tuple: the preset and what differs from its defaults (or from the
+    procedure ``relative_to``), e.g. "paper preset, end_time 2"."""
+    reference = dict(relative_to[1:]) if relative_to is not None else {
+        k: _canonical(v) for k, v in preset_defaults(proc[0]).items()}
+    changed = [f"{k} {_value_text(v)}" for k, v in proc[1:] if v != reference.get(k)]
     return ", ".join([f"{proc[0]}{preset_word}", *changed])
 
 
 def geometry_group(entry, common):
-    """The geometry table's group of a case: its preset, or for a run of another procedure than ``common``'s
-    (:func:`common_procedure`) the preset and what that run changed, e.g. "quick, end_time 2"."""
+    """The geometry table's group of a case: its preset, or for a run of another procedure than the preset's
+    ``common`` one (:func:`common_procedure`) the preset and what that run changed from it, e.g. "quick,
+    end_time 2" (never the bare preset: that names the common procedure)."""
     proc = procedure(entry)
-    return proc[0] if common.get(proc[0]) == proc else describe_procedure(proc, preset_word="")
+    if common.get(proc[0]) == proc:
+        return proc[0]
+    return describe_procedure(proc, preset_word="", relative_to=common.get(proc[0]))
 
 
 def perturbation(entry):
@@ -213,9 +217,10 @@ def _procedure_lines(cases):
     lines = [f"Procedure of the preset's rows: {describe_procedure(proc)}."
              for proc in sorted({procedure(e) for e in kept}, key=lambda p: (p[0] != "paper", p[0]))]
     if left:
+        common = _common_by_preset(cases)
         lines.append("Runs of another procedure are rows of their own group, never mixed into a preset's cells: "
-                     + "; ".join(sorted({f"{describe_procedure(procedure(e), preset_word='')} "
-                                         f"({pathlib.Path(e['source']).name})" for e in left})) + ".")
+                     + "; ".join(sorted({f"{geometry_group(e, common)} ({pathlib.Path(e['source']).name})"
+                                         for e in left})) + ".")
     return [" ".join(lines)]
 
 
@@ -286,8 +291,9 @@ def write(cases, docs, base_paths=(), preset_note=""):
     sens = []
     # ST 1.8 (drains) and ST 2.0 (arches): how far each input moves the case, and how close the arch is
     # to its threshold.
+    common_bases = common_procedure(base_cases)[0]  # a base of a rare procedure (a longer run) is no base
     for preset, (lab, st) in ((p, b) for p in presets for b in (("elb1.8", 1.8), ("elb2", 2.0))):
-        base = next((e for e in base_cases if label(e) == lab and not perturbation(e)
+        base = next((e for e in common_bases if label(e) == lab and not perturbation(e)
                      and e["case"].get("preset", "paper") == preset), None)
         if base is None:
             continue

@@ -423,3 +423,21 @@ def test_header_values_name_their_source(tmp_path):
     np.save(tmp_path / "plain.npy", np.zeros(3))
     with pytest.raises(wd.CheckpointError, match="not a warp_dem checkpoint"):
         wd.Simulator.load(tmp_path / "plain.npy")
+
+
+@pytest.mark.parametrize("law", [wd.ContactLaw(), wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(1.8))],
+                         ids=["no_rolling_no_bridges", "rolling_bridges"])
+def test_one_particle_one_wall_slot_reloads_with_more_slots(tmp_path, law):
+    """With N * wall_slots = 1 a real wall array has the length of a placeholder (a term the law does not use):
+    the re-layout tells them apart by the simulator's arrays, not by the saved length."""
+    b = wd.ModelBuilder()
+    b.add_particles([(0, 0, 0.0049)], 0.005, wd.Material())
+    b.add_plane((0, 0, 0), (0, 0, 1), RIGID)
+    sim = wd.Simulator(b.finalize("cpu"), law, 1e-6, wall_slots=1)
+    sim.step(20)
+    path = sim.save(tmp_path / "one.npz")
+    wider = wd.Simulator.load(path, wall_slots=3)
+    assert wider.contacts.wall_wall.numpy().tolist() == [0, -1, -1]
+    other = wd.Simulator(sim.model, law, 1e-6, wall_slots=2)
+    other.load_state(path)
+    assert other.contacts.wall_wall.numpy().tolist() == [0, -1]

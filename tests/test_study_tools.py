@@ -239,7 +239,7 @@ def test_runs_of_another_procedure_are_not_compared(tools):
              entry("elb", 1.8, 0.90, end_time=0.5)]
     rows = checks.geometry_table([dict(e, source="s") for e in cells])
     assert [(r[0], r[3]["elb1.8"]) for r in rows] == [("paper", pytest.approx(46.5)),
-                                                      ("paper, end_time 0.5, settle_law hertz", 90.0)]
+                                                      ("paper, end_time 0.5", 90.0)]
     assert rows[0][4] == pytest.approx(0.0) and math.isnan(rows[1][4])  # the lone run has no Hertz to score
     kept, left = checks.common_procedure([dict(e, source="s") for e in cells])
     assert len(kept) == 3 and left[0]["mass_loss"] == 0.90
@@ -303,3 +303,24 @@ def test_bad_run_values_end_with_a_message(tools, argv, message):
     study, _ = tools
     with pytest.raises(SystemExit, match=message):
         study.build_cases(study.make_parser().parse_args(["run", "--out", "x", *argv]))
+
+
+def test_the_sensitivity_base_and_geometry_groups_follow_the_common_procedure(tools, tmp_path):
+    """A base of a rare procedure (a longer run) read first is not the base (its table vanished); a run of the
+    preset's defaults beside a common procedure that is not the defaults gets a group of its own name (both were
+    named "quick" and their cells merged)."""
+    _, checks = tools
+    long_base = dict(entry("elb", 1.8, 0.50, end_time=4.0), source="long")
+    study = [dict(entry("elb", 1.8, 0.40), source="study"),
+             dict(entry("elb", 1.8, 0.35, gate_speed=0.8), source="study"),
+             dict(entry("elb", 1.8, 0.45, gate_speed=3.2), source="study")]
+    for order in ([long_base] + study, study + [long_base]):
+        checks.write(order, tmp_path / "b")
+        text = (tmp_path / "b" / "validation_checks.md").read_text()
+        assert "Base: mass loss 40.0%" in text and "| gate_speed |" in text
+    common = [dict(entry("elb", s, m, preset="quick"), source="s") for s, m in ((0.0, 0.75), (1.8, 0.465))]
+    plain = [dict(entry("elb", 0.0, 0.10, preset="quick"), source="p")]
+    plain[0]["case"]["overrides"] = {}  # the preset's own procedure: settle_law "run", end_time 2.5
+    groups = {r[0] for r in checks.geometry_table(common + plain)}
+    assert len(groups) == 2 and "quick" in groups
+    assert [g for g in groups if g != "quick"][0].startswith("quick, ")

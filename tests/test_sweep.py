@@ -600,3 +600,10 @@ def test_a_store_written_before_the_ids_changed_resumes_without_rerunning(tmp_pa
     with ResultStore(tmp_path) as store:
         assert store.pending([case]) == [] and store.load_series(case.case_id)["t"][1] == 2.0
     assert [r["value"] for r in sweep.read_summary(tmp_path)] == ["2.0"]
+
+
+def test_a_zero_batch_is_refused_before_the_manifest(tmp_path):
+    with pytest.raises(ValueError, match="batch_size=0"):
+        run_serial([Case(seed=1)], tmp_path, fake_runner, batch_size=0, progress=False)
+    assert not (tmp_path / "sweep.json").exists()
+    assert sweep.recorded_runner(tmp_path) is None

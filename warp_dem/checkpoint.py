@@ -373,10 +373,11 @@ def restore_object(name, obj, arrays, host_state):
         obj.load_host_state(host_state)
 
 
-def _restride_wall_slots(arrays, n, saved, slots):
+def _restride_wall_slots(arrays, n, saved, slots, sizes):
     """The saved wall-slot arrays (``state/contact_wall_*``, ``saved`` slots a particle) laid out for ``slots``
     slots a particle: each particle keeps its slots (sorted, free ones last), padded with free slots or cut
-    where only free ones are cut. Placeholders (one element: a term the law does not use) stay as they are."""
+    where only free ones are cut. ``sizes``: key -> length of the simulator's array; its placeholders (one
+    element: a term the law does not use) stay as they are."""
     walls = arrays["state/contact_wall_wall"].reshape(n, saved)
     used = int((walls >= 0).sum(axis=1).max(initial=0))
     if used > slots:
@@ -385,7 +386,7 @@ def _restride_wall_slots(arrays, n, saved, slots):
     out = dict(arrays)
     for key in [k for k in arrays if k.startswith("state/contact_wall_")]:
         old = arrays[key]
-        if old.shape[0] != n * saved:
+        if sizes.get(key) != n * slots or old.shape[0] != n * saved:  # a placeholder (also where n * slots is 1)
             continue
         rows = old.reshape(n, saved, *old.shape[1:])
         fill = -1 if key == "state/contact_wall_wall" else 0
@@ -414,7 +415,8 @@ def _apply(sim, header, arrays, keep=()):
             raise CheckpointError(f"checkpoint's sim/particle_index does not fit this model: {exc}") from None
     saved_slots = int(config["wall_slots"])
     if saved_slots != sim.contacts.wall_slots:
-        arrays = _restride_wall_slots(arrays, n, saved_slots, sim.contacts.wall_slots)
+        sizes = {"state/" + k: a.shape[0] for k, a in sim.state_arrays().items() if k.startswith("contact_wall_")}
+        arrays = _restride_wall_slots(arrays, n, saved_slots, sim.contacts.wall_slots, sizes)
     for name in _SIM_DEVICE:
         if name in keep:
             continue

@@ -47,6 +47,7 @@ from .sweep import (
     Progress,
     ResultStore,
     SweepResult,
+    check_batch_size,
     execute_batch,
     failure_record,
     plan_batches,
@@ -279,6 +280,7 @@ def run_sweep(cases: Sequence[Case], out_dir, runner=DEFAULT_RUNNER, *, schedule
     """
     start = time.monotonic()
     resolve_runner(runner)  # fail now, not once per worker
+    check_batch_size(batch_size)
     if int(max_attempts) < 1:
         raise ValueError(f"max_attempts={max_attempts!r} is out of range; valid: >= 1")
     cases = unique_cases(cases)

@@ -52,6 +52,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import is_whole
 from .io import atomic_write
 
 MODELS = ("hertz", "sjkr", "elb")
@@ -398,11 +399,19 @@ def same_runner(a: str, b: str) -> bool:
 
 
 def recorded_runner(out_dir):
-    """The runner name an earlier sweep into ``out_dir`` recorded in its ``sweep.json`` (None if none)."""
+    """The runner name an earlier sweep into ``out_dir`` recorded in its ``sweep.json`` (None if none, or if it
+    lists no case: such a manifest binds no runner, as in :meth:`ResultStore.write_manifest`)."""
     try:
-        return json.loads((pathlib.Path(out_dir) / "sweep.json").read_text(encoding="utf-8")).get("runner")
+        manifest = json.loads((pathlib.Path(out_dir) / "sweep.json").read_text(encoding="utf-8"))
+        return manifest.get("runner") if manifest.get("cases") else None
     except (OSError, ValueError, AttributeError):
         return None
+
+
+def check_batch_size(batch_size):
+    """Refuse a ``batch_size`` other than None (the runner's own) or an integer >= 1, before any work."""
+    if batch_size is not None and not (is_whole(batch_size) and int(batch_size) >= 1):
+        raise ValueError(f"batch_size={batch_size!r} is out of range; valid: None or an integer >= 1")
 
 
 def resolve_runner(spec) -> Callable:
@@ -1041,6 +1050,7 @@ def run_serial(cases: Sequence[Case], out_dir, runner=DEFAULT_RUNNER, *, batch_s
     """
     start = time.monotonic()
     fn = resolve_runner(runner)
+    check_batch_size(batch_size)
     device = resolve_device(device)
     cases = unique_cases(cases)
     with ResultStore(out_dir) as store:
