@@ -67,6 +67,19 @@ def add_sweep_command(subparsers, formatter_class=None) -> argparse.ArgumentPars
     return p
 
 
+def _figure_device(device):
+    """The device of the side views' angle fits: the sweep's (``--device``, else Warp's preferred one), or the
+    CPU where this machine lacks it (a --scheduler's workers may have devices this client has not)."""
+    import warp as wp
+
+    if device in (None, "", "auto"):
+        return str(wp.get_preferred_device())
+    try:
+        return str(wp.get_device(device))
+    except (RuntimeError, ValueError):
+        return "cpu"
+
+
 def _single_device(args) -> bool:
     if args.device not in (None, "auto"):
         return True
@@ -128,7 +141,7 @@ def run_sweep_command(args) -> int:
             print(f"warp-dem sweep: warning: {FIGURE_NAME} not written: {exc}", file=sys.stderr)
         if args.runner in (BATCH_RUNNER, FAST_MATH_RUNNER):
             try:
-                written = plot_case_side_views(args.out, store=store)
+                written = plot_case_side_views(args.out, store=store, device=_figure_device(args.device))
                 if written:
                     print(f"warp-dem sweep: {written} side view(s) in {pathlib.Path(args.out) / SIDE_VIEWS_DIR}",
                           file=sys.stderr)
@@ -141,7 +154,7 @@ def run_sweep_command(args) -> int:
 SIDE_VIEWS_DIR = "side_views"
 
 
-def plot_case(out_dir, case_id, path=None, *, store=None):
+def plot_case(out_dir, case_id, path=None, *, store=None, device=None):
     """Side view of one finished drawdown case of a sweep: its final grains (x-z) with the fitted shear-angle
     and angle-of-repose lines, to check the fits behind its summary row.
 
@@ -150,6 +163,8 @@ def plot_case(out_dir, case_id, path=None, *, store=None):
         case_id: The case (``summary.csv``'s ``case_id``).
         path: PNG path (default ``out_dir/side_views/<case_id>.png``).
         store: The folder's :class:`~warp_dem.sweep.ResultStore` if open already (read-only is enough).
+        device: Warp device of the angle fits (default "cpu"; the sweep passes the device it ran on, which
+            then needs no CPU kernels compiled).
 
     Returns:
         The path written, or None when the case has no final grains on record (not finished, failed, or
@@ -176,7 +191,7 @@ def plot_case(out_dir, case_id, path=None, *, store=None):
     pos, vel = series["final_positions"].astype(np.float64), series["final_velocities"].astype(np.float64)
     radii = series["radii"].astype(np.float64)
     snap = dict(label=f"t = {_num(summary.get('simulated_time_s')):.2f} s, {summary.get('stop_reason', '')}",
-                positions=pos, radii=radii, **final_angles(config, upper, lower, pos, radii, vel))
+                positions=pos, radii=radii, **final_angles(config, upper, lower, pos, radii, vel, device=device))
     path = pathlib.Path(out_dir) / SIDE_VIEWS_DIR / f"{case_id}.png" if path is None else pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     title = (f"{case.label()}: mass loss {100 * _num(summary.get('mass_loss')):.1f}%, "
@@ -184,16 +199,17 @@ def plot_case(out_dir, case_id, path=None, *, store=None):
     return plots.plot_side_views(path, [snap], side_view_geometry(config, upper_height), title=title)
 
 
-def plot_case_side_views(out_dir, *, store=None) -> int:
+def plot_case_side_views(out_dir, *, store=None, device=None) -> int:
     """:func:`plot_case` for every finished case of a sweep folder without a side view yet; returns how many
-    were written (``store``: as for :func:`plot_case`)."""
+    were written (``store``, ``device``: as for :func:`plot_case`)."""
     from .sweep import ResultStore
 
     done = pathlib.Path(out_dir) / SIDE_VIEWS_DIR
     store = ResultStore(out_dir, lock=False) if store is None else store
     written = 0
     for case_id in sorted(store.records):
-        if not (done / f"{case_id}.png").is_file() and plot_case(out_dir, case_id, store=store) is not None:
+        if not (done / f"{case_id}.png").is_file() and plot_case(out_dir, case_id, store=store,
+                                                                 device=device) is not None:
             written += 1
     return written
 
