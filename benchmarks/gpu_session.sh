@@ -613,12 +613,15 @@ AS)
   # limit is AS_LIMIT (default 280 s); a whole 27-world sweep may take 300-500 s on an H100. Since session 16 each
   # packing is stored as its world settles: a call cut short keeps those settled (in /tmp/warp_dem_packings, while
   # the machine stays warm), so the same call again (a resumed sweep) times the rest, the 2 s runs.
+  # Session 19 (6269d09, H200) ran AS_VARIANTS=hertz: 195.6 s. A sweep folder's series (21 MB) cannot come back
+  # (16 MiB a file): the sweep writes under /tmp and only its summary, manifest and figure are copied to $OUT.
   for v in ${AS_VARIANTS:-default fast}; do
     F=""; [ $v = fast ] && F="--fast-math"; [ $v = hertz ] && F="--settle-law hertz"  # AS_VARIANTS="default hertz"
     t0=$(date +%s)
     step ${AS_LIMIT:-280} python -m warp_dem.cli sweep --model elb --surface-tension 0:2:0.25 --rolling-friction 0.1,0.2,0.3 \
-        --preset paper --end-time 2.0 --workers 0 --device cuda:0 $F --out "$OUT/sweep_$v" > "$OUT/log_sweep_$v.txt"
+        --preset paper --end-time 2.0 --workers 0 --device cuda:0 $F --out "/tmp/sweep_$v" > "$OUT/log_sweep_$v.txt"
     echo "== sweep $v: $(( $(date +%s) - t0 )) s wall"; tail -4 "$OUT/log_sweep_$v.txt"
+    for f in summary.csv sweep.json sweep_summary.png; do [ -f "/tmp/sweep_$v/$f" ] && cp "/tmp/sweep_$v/$f" "$OUT/${v}_$f"; done
   done
   ;;
 AX)
