@@ -244,11 +244,11 @@ class ModelBuilder:
         mass = density * (4.0 / 3.0) * math.pi * rad**3
         inertia = 0.4 * mass * rad**2
         with np.errstate(over="ignore", divide="ignore", under="ignore"):
-            cast = {"positions [m]": pos, "velocities [m/s]": vel, "mass [kg]": mass, "1/mass [1/kg]": 1.0 / mass,
-                    "1/inertia [1/(kg m^2)]": 1.0 / inertia}
-            for what, values in cast.items():  # finite in float64 (checked) but maybe not in float32
+            cast = (("positions [m]", pos, False), ("velocities [m/s]", vel, False), ("mass [kg]", mass, True),
+                    ("1/mass [1/kg]", 1.0 / mass, False), ("1/inertia [1/(kg m^2)]", 1.0 / inertia, False))
+            for what, values, positive in cast:  # finite in float64 (checked) but maybe not in float32
                 as_t = values.astype(np_t)
-                require(np.all(np.isfinite(as_t)) and (what[0] != "m" or np.all(as_t > 0)), "particle " + what,
+                require(np.all(np.isfinite(as_t)) and (not positive or np.all(as_t > 0)), "particle " + what,
                         "values outside the precision's range", f"finite (and masses > 0) in {precision}: "
                         "use precision='float64' or SI values of a sensible size")
         m_count = len(self.materials)
