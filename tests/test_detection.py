@@ -337,6 +337,9 @@ def test_capacity_overflow_is_never_silent(tmp_path):
     assert "a health check failed later" in notes and str(path) in notes
     saved = wd.Simulator.load(path, device="cpu")
     assert saved.step_count == 0 and saved.checkpoint_meta["failed_at_step"] == step
+    # The simulator's count and time are those of its device state, the end of the interval that overflowed
+    # (they stayed one interval behind).
+    assert sim.step_count == 1500 == int(sim.step_counter.numpy()[0]) and sim.time == pytest.approx(1500e-5)
 
 
 def test_worlds_do_not_interact():

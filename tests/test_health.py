@@ -353,6 +353,22 @@ def test_bad_step_counts_name_the_parameter(steps):
         sim.add_sampler(lambda: None, every=0)
 
 
+def test_bad_step_callbacks_and_switches_are_refused_before_any_step():
+    """A progress or monitor that is not callable fails before the state moves (it failed after an interval);
+    use_graphs must be a bool; inf is no way to turn a health check off (None is, where it may be off)."""
+    sim = box_scene(n=(2, 2, 1))
+    with pytest.raises(ValueError, match=r"^progress=5 is out of range"):
+        sim.step(100, progress=5)
+    sim.monitors.append("not callable")
+    with pytest.raises(ValueError, match=r"^monitors\[0\]='not callable'"):
+        sim.step(100)
+    assert sim.step_count == 0
+    for name, value in (("use_graphs", "no"), ("overlap_limit", math.inf), ("energy_factor", math.inf),
+                        ("initial_overlap_limit", math.inf)):
+        with pytest.raises(ValueError, match=f"^{name}="):
+            wd.Simulator(sim.model, sim.law, sim.dt, **{name: value})
+
+
 def test_energy_budget_is_per_world():
     """A world that gains energy with no source fails even when another world of the batch is losing far
     more potential energy: budgets are not pooled across worlds. World 0 is a falling lattice (its

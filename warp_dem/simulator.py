@@ -252,12 +252,14 @@ class Simulator:
         require(skin is None or (is_finite(skin) and skin > 0), "skin", skin, "None or > 0 m")
         require(health_interval is None or (_is_int(health_interval) and health_interval >= 0), "health_interval",
                 health_interval, "None or an integer >= 0 steps (0 disables)")
-        require(is_real(overlap_limit) and overlap_limit > 0, "overlap_limit", overlap_limit,
-                "> 0 (ratio of the smaller radius)")
-        require(energy_factor is None or (is_real(energy_factor) and energy_factor > 0), "energy_factor",
-                energy_factor, "None or > 0")
-        require(initial_overlap_limit is None or (is_real(initial_overlap_limit) and initial_overlap_limit >= 0),
-                "initial_overlap_limit", initial_overlap_limit, "None or >= 0 (ratio of the smaller radius)")
+        # inf would turn a check off silently: None does that where it may be off
+        require(is_finite(overlap_limit) and overlap_limit > 0, "overlap_limit", overlap_limit,
+                "finite and > 0 (ratio of the smaller radius)")
+        require(energy_factor is None or (is_finite(energy_factor) and energy_factor > 0), "energy_factor",
+                energy_factor, "None (no energy check) or finite and > 0")
+        require(initial_overlap_limit is None or (is_finite(initial_overlap_limit) and initial_overlap_limit >= 0),
+                "initial_overlap_limit", initial_overlap_limit,
+                "None (no check) or finite and >= 0 (ratio of the smaller radius)")
         require(time_step_check in ("refuse", "warn", "off"), "time_step_check", time_step_check,
                 "'refuse', 'warn' or 'off'")
         require(impact_speed is None or (is_finite(impact_speed) and impact_speed > 0),
@@ -305,6 +307,7 @@ class Simulator:
         self._good = None  # device copy of the last healthy state (with failure_checkpoint)
         self._good_step = 0
         self._check_time_step()
+        require(isinstance(use_graphs, (bool, np.bool_)), "use_graphs", use_graphs, "True or False")
         self.use_graphs = bool(use_graphs) and self.device.is_cuda
         require(force_mode in FORCE_MODE_CHOICES, "force_mode", force_mode,
                 " or ".join(map(repr, FORCE_MODE_CHOICES)))
@@ -653,9 +656,16 @@ class Simulator:
                 checkpoint is written and the ``on_failure`` callbacks have run; the simulator
                 stays failed (its device state is that at the end of the failed interval, and
                 ``step_count`` counts that interval), so further steps raise again.
+            CapacityError: The contact lists or wall slots overflowed within one interval (their contacts
+                would be lost); ``step_count`` counts that interval, as above, and the failure checkpoint
+                holds the last checked state.
+            ValueError: ``steps``, ``progress`` or a monitor out of range (before any step).
         """
         require(is_finite(steps) and steps >= 0 and steps == int(steps), "steps", steps,
                 "an integer >= 0")
+        require(progress is None or callable(progress), "progress", progress, "None or a callable progress(sim)")
+        for k, monitor in enumerate(self.monitors):  # checked before any step: not after an interval has run
+            require(callable(monitor), f"monitors[{k}]", monitor, "a callable monitor(sim)")
         remaining = int(steps)
         while remaining > 0:
             chunk = min(self.check_interval, remaining)
@@ -709,7 +719,7 @@ class Simulator:
         if status[STATUS_WALL_OVERFLOW]:
             self._raise_capacity(f"a particle touches more than wall_slots={self.contacts.wall_slots} walls at step "
                                  f"{int(status[STATUS_OVERFLOW_STEP])}; create the Simulator with "
-                                 f"wall_slots={2 * self.contacts.wall_slots}", status, notes)
+                                 f"wall_slots={2 * self.contacts.wall_slots}", status, notes, chunk)
         if not status[STATUS_PAIR_OVERFLOW]:
             self._grow_ahead(int(status[STATUS_PAIR_PEAK]))
             return True
@@ -725,11 +735,13 @@ class Simulator:
                              f"needed, capacity {self.contacts.capacity} (a jump past 4/3 of the capacity within one "
                              f"interval cannot be repeated with grown buffers); pass pair_capacity={new_capacity}. A "
                              "sudden jump usually means particles collapsed onto each other: check dt "
-                             "(sim.time_step_report()) and the initial packing", status, notes)
+                             "(sim.time_step_report()) and the initial packing", status, notes, chunk)
 
-    def _raise_capacity(self, message, status, notes):
+    def _raise_capacity(self, message, status, notes, chunk=0):
         """Raise CapacityError(``message``) with ``notes``, after saving the last checked state as the failure
-        checkpoint (if set)."""
+        checkpoint (if set); ``step_count`` then counts the ``chunk`` steps of the interval that overflowed (the
+        device state is at its end, as after a health failure)."""
+        self.step_count += chunk
         path = self._save_failure(message, int(status[STATUS_OVERFLOW_STEP]), notes)
         if path is not None:
             notes.append(f"the last checked state before the overflow is saved in {path}")
