@@ -453,6 +453,24 @@ def test_titles_too_wide_for_the_figure_are_wrapped():
     plt.close(fig)
 
 
+def test_wrapped_panel_titles_stay_inside_the_saved_figure(tmp_path, monkeypatch):
+    """A panel title wrapped by fit_titles gets room from a second layout pass and is wrapped to the room about
+    its centre (it ran past the top and the right edge of the PNG)."""
+    plt = plots._pyplot()
+    closed = []
+    monkeypatch.setattr(plt, "close", closed.append)
+    t = np.linspace(0.0, 1.0, 5)
+    series = {k: t for k in ("time", "deformation_index", "mass_loss", "volume_loss", "loss_difference")}
+    long = "elb, surface_tension=1.25, rolling_friction=0.3, preset=paper, seed=0: mass loss 41.2%, SA 71.3 " * 2
+    plots.plot_losses(tmp_path / "l.png", series, title=long.strip())
+    fig = closed[0]
+    box = fig.axes[0].title.get_window_extent(fig.canvas.get_renderer())
+    assert fig.axes[0].title.get_text().count("\n") >= 1
+    assert box.y1 <= fig.bbox.height and box.x0 >= 0 and box.x1 <= fig.bbox.width
+    monkeypatch.undo()
+    plt.close(fig)
+
+
 def test_a_reused_out_is_refused_unless_overwritten(tmp_path, capsys):
     """A fresh run into an --out of an earlier run is refused (its bridges.png, resume frames or checkpoint would
     pass for this run's); --overwrite removes them first. A finished run resumed without a later --end-time is

@@ -490,3 +490,17 @@ def test_derive_series_takes_the_bin_width_from_the_profile_and_marks_an_empty_u
     empty = derive_series({**raw, "mass_upper": np.zeros(3), "profile": np.full((3, 9), np.nan)}, depth=0.1,
                           slot_edges=(0.17, 0.28))
     assert np.isnan(empty["mass_loss"]).all() and np.isnan(empty["volume_loss"]).all()
+    # A slot narrower than a bin and between two centres (0.20-0.21; centres 0.175, 0.225): the bin nearest its
+    # centre is the strip (an empty strip made DI NaN for the whole run). Its height falls from 0.2 to 0.1 m.
+    assert not ((px >= 0.20) & (px <= 0.21)).any()
+    falling = raw["profile"].copy()
+    falling[1:, 4] = 0.1
+    narrow = derive_series({**raw, "profile": falling}, depth=0.1, slot_edges=(0.20, 0.21))
+    np.testing.assert_allclose(narrow["deformation_index"], [0.0, 0.5, 0.5], rtol=1e-12)
+
+
+def test_jsonable_takes_zero_dimensional_arrays():
+    from warp_dem.io.results import jsonable
+
+    assert jsonable({"a": np.asarray(2.5), "b": np.asarray(np.nan), "c": np.arange(2)}) == {"a": 2.5, "b": None,
+                                                                                          "c": [0, 1]}

@@ -41,7 +41,10 @@ def fit_titles(fig):
     figure (or its panel): a sweep case's title names the case and its results, often too long for one line."""
     renderer = fig.canvas.get_renderer()
     titles = [(fig._suptitle, fig.bbox.width)] if fig._suptitle is not None else []
-    titles += [(ax.title, ax.get_position().width * fig.bbox.width * 1.1) for ax in fig.axes if ax.get_visible()]
+    # A panel's title is centred on the panel: its room is twice the distance to the nearer figure edge.
+    titles += [(ax.title, 2.0 * fig.bbox.width * min(ax.get_position().x0 + ax.get_position().width / 2,
+                                                     1.0 - ax.get_position().x0 - ax.get_position().width / 2))
+               for ax in fig.axes if ax.get_visible()]
     for text, room in titles:
         line = text.get_text()
         if not line or "\n" in line:
@@ -52,8 +55,12 @@ def fit_titles(fig):
 
 
 def _save(plt, fig, path):
+    from matplotlib.layout_engine import ConstrainedLayoutEngine
+
     path = pathlib.Path(path)
     fit_titles(fig)
+    if not isinstance(fig.get_layout_engine(), ConstrainedLayoutEngine):  # constrained lays out when saving
+        fig.tight_layout()  # again: the wrapped titles' extra lines need room
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path

@@ -45,12 +45,6 @@ CSV_COLUMNS = {
     "kinetic_energy_lower": "kinetic energy, lower box [J]",
 }
 
-#: Summary fields and their meaning.
-SUMMARY_FIELDS = ("shear_angle_deg", "shear_angle_fit_deg", "angle_of_repose_deg", "flow_time_s", "mass_loss",
-                  "volume_loss", "deformation_index", "n_peak", "porosity_lower", "particle_count", "steps",
-                  "wall_time_s", "device")
-
-
 def profile_bins(width, mean_diameter) -> int:
     """Surface-profile bins across the upper box: about one mean diameter wide (at least 8)."""
     return max(8, int(round(width / mean_diameter)))
@@ -93,6 +87,8 @@ def derive_series(raw: dict, *, depth, slot_edges, t_open=0.0, floor_z=0.0) -> d
     vol = np.array([metrics.profile_volume(h, bin_width, floor_z, depth) for h in prof])
     v0 = float(vol[0])
     strip = (px >= slot_edges[0]) & (px <= slot_edges[1])
+    if not strip.any():  # a slot narrower than a bin: the bin over its centre (an empty strip made DI NaN)
+        strip[np.argmin(np.abs(px - 0.5 * (slot_edges[0] + slot_edges[1])))] = True
     filled = np.where(np.isnan(prof), floor_z, np.maximum(prof, floor_z))
     h_slot = filled[:, strip].mean(axis=1) - floor_z
     h0 = float(h_slot[0])
@@ -249,7 +245,7 @@ def jsonable(obj):
     if isinstance(obj, (list, tuple)):
         return [jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return [jsonable(v) for v in obj.tolist()]
+        return jsonable(obj.tolist()) if obj.ndim else jsonable(obj.item())  # a 0-d array's tolist() is a scalar
     if isinstance(obj, (np.floating, float)):
         return finite_or_none(obj)
     if isinstance(obj, np.integer):
