@@ -143,6 +143,43 @@ def test_elb_pathway(liquid_fraction, rupture_cap, governs):
     assert sim.live_bridges == 1
 
 
+@pytest.mark.parametrize("cohesion", ["sjkr_intersection", "sjkr_paper", "elb"])
+def test_cohesive_contacts_damp_with_the_elastic_stiffness_only(cohesion):
+    """REFERENCE.md section 1: the dashpots use the Hertz stiffness alone, never one that includes the cohesive
+    pull. A moving cohesive contact (approach 0.1 m/s, e = 0.3, a tangential stick and a spin) against
+    reference.contact_step with the law's attraction: force and torque to 1e-9 (float64; see assert_force). The
+    static cohesion tests hold the pair still or use e = 1, where any damping rule passes."""
+    r_a, r_b, delta = RADIUS, 0.7 * RADIUS, 3e-6
+    mat = material(restitution=0.3, friction=0.5)
+    if cohesion == "elb":
+        law = wd.ContactLaw(cohesion=wd.EasoBridge(surface_tension=1.8, liquid_fraction=0.05, contact_angle=THETA),
+                            rolling=False)
+        attraction = ref.easo_force(1.8, ref.bridge_volume(r_a, r_b, 0.05, 0.05), THETA, r_a, r_b, 0.0)
+    else:
+        area = cohesion.split("_")[1]
+        law = wd.ContactLaw(cohesion=wd.SJKR(energy_density=18e5, area=area), rolling=False)
+        d = r_a + r_b - delta
+        attraction = 18e5 * (ref.sjkr_area_paper(delta, ref.r_star(r_a, r_b)) if area == "paper"
+                             else ref.sjkr_area_intersection(d, r_a, r_b))
+    sim = wd.Simulator(pair_scene(mat, r_a=r_a, r_b=r_b, gap=-delta, precision="float64"), law, dt=1e-6,
+                       gravity=NO_GRAVITY)
+    x = pair_positions(-delta, r_a, r_b)
+    v = np.array([[0.05, 1e-3, 0.0], [-0.05, -1e-3, 0.0]])  # v_n = 0.1 m/s closing, a small slip (stick)
+    w = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, -1.0]])
+    f, t = evaluate(sim, x, v, w)
+    if cohesion == "elb":
+        assert sim.live_bridges == 1  # formed at this first touch: its pull is F_max
+    gs = ref.g_star(E, NU, E, NU)
+    m_a, m_b = ref.sphere_mass(r_a, RHO), ref.sphere_mass(r_b, RHO)
+    f_ref, t_ref = ref.contact_step(x[0], x[1], v[0], v[1], w[0], w[1], r_a, r_b, m_a, m_b, ES, gs, 0.3, 0.5, 0.0,
+                                    sim.dt, attraction=attraction, rolling=False)[:2]
+    undamped = ref.contact_step(x[0], x[1], np.zeros(3), np.zeros(3), w[0], w[1], r_a, r_b, m_a, m_b, ES, gs, 0.3,
+                                0.5, 0.0, sim.dt, attraction=attraction, rolling=False)[0]
+    assert abs(f_ref[0] - undamped[0]) > 0.1 * abs(f_ref[0])  # the dashpot matters here: the check has teeth
+    np.testing.assert_allclose(f[0], f_ref, rtol=0, atol=1e-9 * np.linalg.norm(f_ref))
+    np.testing.assert_allclose(t[0], t_ref, rtol=0, atol=1e-9 * np.linalg.norm(t_ref) + 1e-18)
+
+
 def test_elb_friction_includes_cohesion_option():
     """friction_includes_cohesion: the Coulomb limit uses |F_hertz + damping - F_L| instead of |F_hertz + damping|."""
     st, f_liq = 1.8, 0.05
@@ -237,11 +274,12 @@ def test_elb_dry_grains():
                        gravity=NO_GRAVITY)
     volume = ref.bridge_volume(RADIUS, RADIUS, 0.0, 0.05)
     assert volume > 0.0
-    for gap in gaps:
+    bridged = [False, True, True, True, True]  # none before the first touch (gaps[1]), then held to rupture
+    for gap, held in zip(gaps, bridged, strict=True):
         f, _ = evaluate(sim, pair_positions(gap))
-        bridged = gap <= 0.0 or sim.bridges_formed > 0
-        pull = ref.easo_force(st, volume, THETA, RADIUS, RADIUS, gap) if bridged else 0.0
+        pull = ref.easo_force(st, volume, THETA, RADIUS, RADIUS, gap) if held else 0.0
         assert_force(f[0, 0], expected_pair_force(gap, RADIUS, RADIUS, pull))
+        assert sim.live_bridges == int(held)
     assert sim.bridges_formed == 1
 
 

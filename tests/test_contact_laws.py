@@ -187,7 +187,7 @@ def random_pair_states(rng, count):
         x_a = rng.uniform(-0.01, 0.01, 3)
         x_b = x_a + (r_a + r_b - delta) * n
         v = rng.normal(scale=rng.choice([1e-4, 1e-2, 0.5]), size=(2, 3))
-        w = rng.normal(scale=rng.choice([0.1, 10.0, 100.0]), size=(2, 3))
+        w = rng.normal(scale=rng.choice([0.1, 10.0, 100.0, 3000.0]), size=(2, 3))  # 3000: the rolling limit
         yield r_a, r_b, np.array([x_a, x_b]), v, w
 
 
@@ -205,18 +205,24 @@ def test_evaluations_match_reference(rolling):
     mat_b = material(young_modulus=2e8, poisson_ratio=0.25, restitution=0.5, friction=0.6, rolling_friction=0.1)
     es, gs = ref.e_star(3e8, 0.3, 2e8, 0.25), ref.g_star(3e8, 0.3, 2e8, 0.25)
     e, mu, mu_r = 0.4, 0.5, 0.15  # arithmetic means of the two materials (REFERENCE mixing rule)
-    sliding = []
+    sliding, rolled_to_limit = [], []
     for r_a, r_b, x, v, w in random_pair_states(rng, 10):
         model = pair_scene(mat_a, r_a=r_a, r_b=r_b, mat_b=mat_b, precision="float64")
         sim = wd.Simulator(model, wd.ContactLaw(rolling=rolling), dt=1e-5, gravity=NO_GRAVITY)
         m_a, m_b = ref.sphere_mass(r_a, RHO), ref.sphere_mass(r_b, RHO)
         spring = roll = None
         for _ in range(3):
+            previous_spring, previous_roll = spring, roll
             f, tq = evaluate(sim, x, v, w)
             f_a, t_a, t_b, spring, roll, slid = ref.contact_step(
                 x[0], x[1], v[0], v[1], w[0], w[1], r_a, r_b, m_a, m_b, es, gs, e, mu, mu_r, sim.dt,
                 spring=spring, roll=roll, rolling=rolling)
             sliding.append(slid)
+            assert np.linalg.norm(f_a) > 0  # still in contact (the tilt below keeps the overlap)
+            if rolling:  # the same step without a rolling limit: a different torque means the limit cut it
+                free_roll = ref.contact_step(x[0], x[1], v[0], v[1], w[0], w[1], r_a, r_b, m_a, m_b, es, gs, e, mu,
+                                             1e12, sim.dt, spring=previous_spring, roll=previous_roll)[4]
+                rolled_to_limit.append(not np.allclose(free_roll, roll, rtol=1e-12, atol=0))
             # float64 kernel vs float64 reference, same formulas in another order: 1e-9 of the
             # magnitude is ~1e6 ulp of slack, yet any wrong factor, sign or lost history fails.
             scale = np.linalg.norm(f_a)
@@ -225,11 +231,17 @@ def test_evaluations_match_reference(rolling):
             tscale = np.linalg.norm(t_a) + np.linalg.norm(t_b)
             np.testing.assert_allclose(tq[0], t_a, rtol=0, atol=1e-9 * tscale)
             np.testing.assert_allclose(tq[1], t_b, rtol=0, atol=1e-9 * tscale)
-            # Tilt the pair by ~0.01 rad for the next evaluation: the history must be rotated.
+            # Tilt the pair by ~0.01 rad for the next evaluation, keeping the overlap: the history must be rotated.
+            d = x[1] - x[0]
+            kick = rng.normal(scale=1e-4, size=3)
+            tilted = d + kick - (kick @ d) / (d @ d) * d
             x = x.copy()
-            x[1] = x[0] + (x[1] - x[0]) + rng.normal(scale=1e-4, size=3)
-    # The random states exercise both branches of the tangential law (stick and Coulomb slip).
+            x[1] = x[0] + tilted * (np.linalg.norm(d) / np.linalg.norm(tilted))
+    # The random states exercise both branches of the tangential law (stick and Coulomb slip) and, with
+    # rolling, of the rolling spring (below and at its limit).
     assert 3 <= sum(sliding) <= len(sliding) - 3
+    if rolling:
+        assert 3 <= sum(rolled_to_limit) <= len(rolled_to_limit) - 3
 
 
 def rolling_run(rolling, mu_r, v0, t_end):

@@ -148,25 +148,26 @@ def test_every_wall_moves_when_walls_outnumber_particles(force_mode):
 
 
 def test_wall_friction_and_restitution_from_wall_material():
-    """Particle-wall contacts use the wall material's friction and restitution."""
-    particle = material(friction=0.5, restitution=0.9)
-    wall = material(friction=0.35, restitution=0.3)
+    """Particle-wall contacts use the wall material's friction and restitution. The wall's friction is the
+    larger, so a min() rule fails the slide; a mean of the two fails both parts."""
+    particle = material(friction=0.3, restitution=0.9)
+    wall = material(friction=0.5, restitution=0.3)
     m, rs = ref.sphere_mass(RADIUS, RHO), RADIUS
     es = ref.e_star(E, NU, E, NU)
     delta0 = (3.0 * m * G / (4.0 * es * math.sqrt(rs))) ** (2.0 / 3.0)
     v0 = 0.2
     model = plane_scene(particle, wall, gap=-delta0, velocity=(v0, 0, 0))
     sim = wd.Simulator(model, wd.ContactLaw(rolling=False), dt=2e-5)
-    t_slide = 2 * v0 / (7 * 0.35 * G)
+    t_slide = 2 * v0 / (7 * 0.5 * G)
     ts, vs = [], []
     while sim.time < 0.9 * t_slide:
         sim.step(10)
         ts.append(sim.time)
         vs.append(sim.velocities()[0, 0])
     slope = np.polyfit(np.array(ts)[5:], np.array(vs)[5:], 1)[0]
-    # Deceleration mu_wall g = 0.35 g (particle friction 0.5 would give 0.5 g); 2e-3 as in the
+    # Deceleration mu_wall g = 0.5 g (the particle's 0.3 would give 0.3 g, the mean 0.4 g); 2e-3 as in the
     # Coulomb test of test_contact_laws.
-    assert slope == pytest.approx(-0.35 * G, rel=2e-3)
+    assert slope == pytest.approx(-0.5 * G, rel=2e-3)
     # Restitution: a vertical bounce on the same wall rebounds with e_wall = 0.3, not 0.9.
     t_c = ref.hertz_contact_time(m, rs, es, 1.0)
     model = plane_scene(particle, wall, gap=2 * t_c / 400, velocity=(0.0, 0.0, -1.0))
