@@ -1,8 +1,9 @@
 """Robust at the extremes: every case stays finite with bounded energy or raises the documented error.
 
 "Bounded energy" is the health check's own criterion (warp_dem.health): the energy gained since the
-start stays below twice everything the run had available; the tests also check it explicitly at
-the end. Particle counts <= 200 and a few thousand steps keep the suite fast on the CPU.
+start stays below twice everything the run had available. Without cohesion the tests also check,
+independently, that the mechanical energy summed on the host does not grow (assert_healthy).
+Particle counts <= 200 and a few thousand steps keep the suite fast on the CPU.
 """
 
 import math
@@ -12,6 +13,7 @@ import pytest
 
 import warp_dem as wd
 from warp_dem import timestep
+from warp_dem.model import WALL_PLANE
 
 RIGID = wd.Material(young_modulus=math.inf, friction=0.35)
 NO_GRAVITY = (0.0, 0.0, 0.0)
@@ -50,12 +52,60 @@ def _recommended(model, law, **sim_kw):
     return probe.time_step_report()["recommended_dt"]
 
 
+def mechanical_energy(sim, x, v, w):
+    """Kinetic (translation + rotation) plus gravitational energy [J] of a state, summed on the host from the
+    model's masses and radii: independent of the health monitor's device sums."""
+    m, r = sim.model.mass_host, sim.model.radius_host
+    g = np.asarray(sim.gravity, dtype=np.float64)
+    return float(0.5 * np.sum(m * np.sum(v**2, axis=1)) + 0.5 * np.sum(0.4 * m * r**2 * np.sum(w**2, axis=1))
+                 - np.sum(m * (x @ g)))
+
+
+def initial_elastic_energy(model):
+    """Hertz energy (8/15) E* sqrt(R*) delta^(5/2) [J] stored in the start's overlaps, particle pairs (brute force)
+    and planes, from the materials on the host (a packing built overlapping releases it as motion)."""
+    x, r = model.initial_positions, model.radius_host
+    mats = [model.materials[k] for k in model.material_host]
+
+    def e_star(a, b):
+        return 1.0 / sum((1 - m.poisson_ratio**2) / m.young_modulus for m in (a, b))  # 1/inf = 0: a rigid wall
+
+    total = 0.0
+    for i in range(len(x)):
+        d = np.linalg.norm(x[i + 1:] - x[i], axis=1)
+        for k in np.flatnonzero(d < r[i] + r[i + 1:]):
+            j = i + 1 + k
+            delta, rs = r[i] + r[j] - d[k], r[i] * r[j] / (r[i] + r[j])
+            total += 8.0 / 15.0 * e_star(mats[i], mats[j]) * math.sqrt(rs) * delta**2.5
+        for wall in model.walls:
+            delta = r[i] - float((x[i] - wall.point) @ wall.normal) if wall.kind == WALL_PLANE else 0.0
+            if delta > 0:
+                total += 8.0 / 15.0 * e_star(mats[i], model.materials[wall.material]) * math.sqrt(r[i]) * delta**2.5
+    return total
+
+
 def assert_healthy(sim):
-    """Finite everywhere, and the energy gain within the health check's budget."""
+    """Finite everywhere; the run passed the health monitor's energy criterion; and, where nothing adds energy
+    (no cohesion), the mechanical energy summed on the host from the state is no more than at the start (its
+    kinetic, gravitational and overlap energy).
+
+    The last check is the independent one: the contacts only dissipate (or store, e = 1) energy, so kinetic +
+    gravitational energy cannot grow beyond the integrator's error; 1% of the start's kinetic energy plus its
+    gravitational span covers Verlet's error at the step sizes used here (about 0.1% per contact at 50 steps)."""
     for name in ("positions", "velocities", "angular_velocities", "forces", "torques"):
         assert np.all(np.isfinite(getattr(sim, name)())), name
     e = sim.health.energy()
-    assert e["gain"] <= 2.0 * e["budget"]
+    assert e["gain"] <= 2.0 * e["budget"]  # the monitor's own criterion (it would have raised): a restatement
+    if sim.law.cohesion is None:
+        model = sim.model
+        start = mechanical_energy(sim, model.initial_positions, model.initial_velocities,
+                                  model.initial_angular_velocities) + initial_elastic_energy(model)
+        end = mechanical_energy(sim, sim.positions(), sim.velocities(), sim.angular_velocities())
+        kinetic0 = mechanical_energy(sim, 0.0 * model.initial_positions, model.initial_velocities,
+                                     model.initial_angular_velocities)
+        span = float(np.sum(model.mass_host) * np.linalg.norm(sim.gravity)
+                     * (np.ptp(model.initial_positions, axis=0).max() + 2 * model.radius_host.max()))
+        assert end <= start + 0.01 * (kinetic0 + span) + 1e-15, (end, start)
 
 
 def pair(mat, v, *, r_a=0.005, r_b=0.005, gap=1e-5, dt_per_contact=50, **sim_kw):
