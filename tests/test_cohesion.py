@@ -371,18 +371,23 @@ def test_extremes_stay_finite(kind, law_kw, mat_kw, ratio):
     dt = 0.1 * math.pi * r_min * math.sqrt(mat.density / mat.shear_modulus) / (0.1631 * NU + 0.8766)
     sim = wd.Simulator(model, wd.ContactLaw(cohesion=cohesion), dt=dt)
     m = model.mass_host
-    # Budget: initial kinetic energy + all potential energy + the work cohesion can do, bounded by
-    # its largest force times a range (rupture distance or 0.1 R_small) for every pair and wall.
-    if kind == "sjkr":
-        f_coh = cohesion.energy_density * math.pi * (RADIUS * 0.2) ** 2  # area at a 20% overlap
-        reach = 0.1 * RADIUS
-    else:
-        v_lb = ref.bridge_volume(RADIUS, RADIUS, cohesion.liquid_fraction, cohesion.liquid_fraction)
-        f_coh = ref.easo_force(cohesion.surface_tension, max(v_lb, 1e-30), cohesion.contact_angle, RADIUS, RADIUS, 0)
-        reach = ref.rupture_distance(v_lb, cohesion.contact_angle, 2 * RADIUS) + 0.1 * RADIUS
-    n = len(m)
-    budget = sim.kinetic_energy() + float(np.sum(m * 9.81 * model.initial_positions[:, 2])) + \
-        (n * (n - 1) / 2 + n) * f_coh * reach
+    # Budget: initial kinetic energy + all potential energy + the work cohesion can do, bounded per pair by its
+    # largest force (SJKR: the area at a 20% overlap of the smaller radius; ELB: F at touch) times its range
+    # (0.1 of the smaller radius, plus the rupture distance for ELB), from the pair's own radii; each wall contact
+    # as a pair with a sphere of the particle's size, doubled (a plane's bridge is the stronger).
+    r = model.radius_host
+
+    def pair_work(r_i, r_j):
+        r_min = min(r_i, r_j)
+        if kind == "sjkr":
+            return cohesion.energy_density * math.pi * (0.2 * r_min) ** 2 * 0.1 * r_min
+        v_lb = max(ref.bridge_volume(r_i, r_j, cohesion.liquid_fraction, cohesion.liquid_fraction), 1e-30)
+        f_max = ref.easo_force(cohesion.surface_tension, v_lb, cohesion.contact_angle, r_i, r_j, 0.0)
+        return f_max * (ref.rupture_distance(v_lb, cohesion.contact_angle, r_i + r_j) + 0.1 * r_min)
+
+    work = sum(pair_work(r[i], r[j]) for i in range(len(r)) for j in range(i + 1, len(r)))
+    work += sum(2.0 * pair_work(r_i, r_i) for r_i in r)
+    budget = sim.kinetic_energy() + float(np.sum(m * 9.81 * model.initial_positions[:, 2])) + work
     for _ in range(8):
         sim.step(100)
         x, v = sim.positions(), sim.velocities()
