@@ -180,6 +180,24 @@ def test_cohesive_contacts_damp_with_the_elastic_stiffness_only(cohesion):
     np.testing.assert_allclose(t[0], t_ref, rtol=0, atol=1e-9 * np.linalg.norm(t_ref) + 1e-18)
 
 
+def test_a_bridge_across_a_gap_pulls_along_the_normal_only():
+    """REFERENCE.md section 1: at negative overlap only the attractive normal force acts. A bridged pair pulled
+    apart to a gap, moving tangentially and spinning: the force is F_L along the line of centres (no tangential,
+    damping or rolling part) and there is no torque; float64, 1e-9 as in assert_force."""
+    r_a, r_b = RADIUS, 0.6 * RADIUS
+    sim, volume, d_rup = elb_setup(0.05, r_a=r_a, r_b=r_b)
+    evaluate(sim, pair_positions(-1e-6, r_a, r_b))  # the first touch forms the bridge
+    gap = 0.4 * d_rup
+    v = np.array([[0.02, 0.3, -0.1], [-0.01, -0.2, 0.4]])
+    w = np.array([[5.0, -3.0, 8.0], [-2.0, 6.0, 1.0]])
+    f, t = evaluate(sim, pair_positions(gap, r_a, r_b), v, w)
+    pull = ref.easo_force(1.8, volume, THETA, r_a, r_b, gap)
+    assert sim.live_bridges == 1 and pull > 0
+    np.testing.assert_allclose(f[0], [pull, 0.0, 0.0], rtol=0, atol=1e-9 * pull)
+    np.testing.assert_allclose(f[1], [-pull, 0.0, 0.0], rtol=0, atol=1e-9 * pull)
+    assert np.all(t == 0.0)
+
+
 def test_elb_friction_includes_cohesion_option():
     """friction_includes_cohesion: the Coulomb limit uses |F_hertz + damping - F_L| instead of |F_hertz + damping|."""
     st, f_liq = 1.8, 0.05
