@@ -398,6 +398,14 @@ def same_runner(a: str, b: str) -> bool:
     return a.rpartition(":")[2] == b.rpartition(":")[2]
 
 
+def check_runner(recorded, name, where, option):
+    """Refuse to add cases of runner ``name`` to a folder (``where``) whose cases runner ``recorded`` ran (None:
+    none recorded): their results would count as this runner's."""
+    if recorded is not None and not same_runner(recorded, name):
+        raise ValueError(f"{where} holds the cases of runner {recorded!r}, not {name!r}: their results would count "
+                         f"as this runner's; use another {option}")
+
+
 def recorded_runner(out_dir):
     """The runner name an earlier sweep into ``out_dir`` recorded in its ``sweep.json`` (None if none, or if it
     lists no case: such a manifest binds no runner, as in :meth:`ResultStore.write_manifest`)."""
@@ -807,9 +815,7 @@ class ResultStore:
         for c in cases:
             known[c.case_id] = {"case_id": c.case_id, **c.to_dict()}
         name = runner_name(runner)
-        if old_runner is not None and not same_runner(old_runner, name):
-            raise ValueError(f"{self.root} holds the cases of runner {old_runner!r}, not {name!r}: their results "
-                             "would count as this runner's; use another out_dir")
+        check_runner(old_runner, name, str(self.root), "out_dir")
         data = {"runner": name, "cases": list(known.values())}
         atomic_write(path, json.dumps(data, indent=1))
 
@@ -1301,10 +1307,7 @@ def sweep_main(args) -> int:
                 raise ValueError(f"--device {args.device} with --workers {args.workers}: each local worker sees one "
                                  "GPU, as cuda:0 (CUDA_VISIBLE_DEVICES); leave --device out to use every GPU, or "
                                  f"run on {args.device} in this process with --workers 0")
-        earlier = recorded_runner(out)
-        if earlier is not None and not same_runner(earlier, runner_name(args.runner)):
-            raise ValueError(f"--out={args.out} holds the cases of runner {earlier!r}, not {args.runner!r}: their "
-                             "results would count as this runner's; use another --out")
+        check_runner(recorded_runner(out), runner_name(args.runner), f"--out={args.out}", "--out")
         if not args.dry_run:
             try:
                 out.mkdir(parents=True, exist_ok=True)
