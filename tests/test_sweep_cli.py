@@ -99,6 +99,8 @@ def test_sweep_command_writes_one_row_per_case_and_the_figure(tmp_path, capsys, 
     (["--set", "precision=float16"], "precision='float16' is out of range"),
     # An override another model uses would change nothing but the case id (and add a variant to the figure).
     (["--set", "area=paper"], "override 'area' applies to model sjkr only (got model 'elb')"),
+    # A gross time step is refused up front (it used to fail every case as it built).
+    (["--set", "dt=1"], "dt=1.0 is out of range; valid: <= "),
     (["--set", "cohesion_scaling=bond", "--model", "hertz"], "override 'cohesion_scaling' applies to model sjkr or "
                                                              "elb only (got model 'hertz')"),
 ])

@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from .. import metrics
+from .. import metrics, timestep
 from ..builder import ModelBuilder
 from ..errors import SimulationUnstable, require
 from ..laws import SJKR, ContactLaw, EasoBridge
@@ -725,6 +725,7 @@ def case_scene(case):
     kw = dict(PRESETS[case.preset], seed=case.seed, rolling_friction=mu_r)
     kw.update({k: v for k, v in params.items() if k in _CONFIG_FIELDS})
     config = DrawdownConfig(**kw)
+    _check_gross_time_step(config)
     rolling = mu_r > 0
     fic = _flag(params, "friction_includes_cohesion")
     if case.model == "sjkr":
@@ -740,6 +741,19 @@ def case_scene(case):
     precision = str(params.get("precision", "float32"))
     require(precision in ("float32", "float64"), "precision", precision, "'float32' or 'float64'")
     return config, ContactLaw(rolling=rolling, cohesion=coh, friction_includes_cohesion=fic), precision
+
+
+def _check_gross_time_step(config):
+    """Refuse a ``dt`` override above D T_R of the smallest grain, before any case runs (the sweep's up-front
+    check); the simulator's own limit, D min(0.65 T_R, 0.36 t_c) of the drawn grains, is lower still and refuses
+    the rest when a case builds."""
+    if config.dt is None:
+        return
+    radius = 0.5 * config.diameter_range[0]
+    limit = timestep.damping_factor(config.restitution) * float(timestep.rayleigh_time(
+        radius, config.density, config.young_modulus, config.poisson_ratio))
+    require(config.dt <= limit, "dt", config.dt,
+            f"<= {limit:.3g} s, D T_R of the smallest grain (the simulator refuses from 0.65 D T_R)")
 
 
 def case_values_used(case) -> dict:
