@@ -298,22 +298,49 @@ def test_a_run_resumed_from_any_periodic_checkpoint_stops_where_the_whole_run_st
         return Drawdown(config=cfg, law=sim.law, model=sim.model, sim=sim, walls={"gate": gate}, gate=gate,
                         upper=upper, lower=lower, upper_height=0.1, packing_path=None, from_cache=False)
 
-    whole = make().run(interval=200)
+    def checked(dd):  # the steps of dd's energy checks, recorded as run() makes them
+        steps, check = [], dd._check_energy
+        dd._check_energy = lambda stop: (steps.append(dd.sim.step_count), check(stop))[1]
+        return dd, steps
+
+    scene, whole_checks = checked(make())
+    whole = scene.run(interval=200)
     assert whole.reason == "at_rest"
-    # 2,400: a check step (the one at which the quiet period starts); 2,700: between checks.
-    for every in (2400, 900):
-        path = tmp_path / f"every{every}.npz"
+    # 200: the first check step (no check ran before it); 2,400: a check step (the one at which the quiet period
+    # starts); 2,700: between checks.
+    for every, start in ((200, 200), (2400, 2400), (900, 2700)):
+        pattern = str(tmp_path / f"every{every}_{{step}}.npz")
         first = make()
-        first.sim.monitors.append(PeriodicCheckpoint(path, every, meta=lambda s, d=first: {"drawdown": d.state()}))
+        first.sim.monitors.append(PeriodicCheckpoint(pattern, every, meta=lambda s, d=first: {"drawdown": d.state()}))
         first.run(interval=200)
+        path = pattern.format(step=start)
         back = wd.Simulator.load(path, device="cpu")
-        assert back.step_count < whole.steps
-        resumed = Drawdown.restore(cfg, back, back.checkpoint_meta["drawdown"]).run(interval=200)
+        assert back.step_count == start < whole.steps
+        scene, checks = checked(Drawdown.restore(cfg, back, back.checkpoint_meta["drawdown"]))
+        resumed = scene.run(interval=200)
         assert (resumed.reason, resumed.steps) == (whole.reason, whole.steps), every
+        assert checks == [c for c in whole_checks if c >= start], every  # the first check was lost from step 200
     # The gate's stop and the checks count in the saved run's steps: another dt is refused by name.
     other = wd.Simulator.load(path, device="cpu", dt=5e-6)
     with pytest.raises(ValueError, match=r"sim\.dt.*saved run's dt = 1e-05"):
         Drawdown.restore(cfg, other, other.checkpoint_meta["drawdown"])
+
+
+def test_a_state_saved_at_the_gate_stop_step_stops_the_gate_before_stepping():
+    """A periodic checkpoint written inside sim.step at the gate's stop step holds the gate still moving; resumed,
+    step_with_gate stops it before the next step (it moved on for a whole request: 2 mm too far)."""
+    from warp_dem.scenes.drawdown import step_with_gate
+
+    rigid = wd.Material(young_modulus=math.inf)
+    b = wd.ModelBuilder()
+    b.add_particle((0.0, 0.0, 0.05), 0.005, wd.Material())
+    gate = b.add_rect_wall((0.1, 0, 0), (0.01, 0, 0), (0, 0.01, 0), rigid, name="gate")
+    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-5, check_interval=10)
+    sim.set_wall_velocity(gate, (1.6, 0.0, 0.0))
+    sim.step(20)  # the saved state: at its stop step, the gate still moving
+    moved = sim.wall_offsets()[gate].copy()
+    assert step_with_gate(sim, gate, sim.step_count, 50) is None
+    assert np.array_equal(sim.wall_offsets()[gate], moved) and np.all(sim.wall_velocity.numpy()[gate] == 0.0)
 
 
 def test_scene_refuses_what_it_would_ignore_or_spill(tmp_path):

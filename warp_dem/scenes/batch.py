@@ -442,7 +442,7 @@ class DrawdownBatch:
                 if ke < cfg.stop_ke_ratio * peak[k] and not self.gate_moving:
                     if quiet[k] is None:
                         quiet[k] = t
-                    if t - quiet[k] >= cfg.stop_hold_time - 1e-12 and t >= cfg.stop_min_time:
+                    if t - quiet[k] >= cfg.stop_hold_time - 1e-12 and t >= cfg.stop_min_time - 1e-12:
                         reason = "at_rest"
                 else:
                     quiet[k] = None

@@ -459,6 +459,7 @@ class Drawdown:
         self.gate_open_time = self.sim.time
         steps = math.ceil(self.config.gate_travel / (self.config.gate_speed * self.sim.dt))
         self._gate_stop_step = self.sim.step_count + steps
+        self._checked_step = self.sim.step_count  # no check is owed before the first interval (None: an older run)
 
     @property
     def gate_moving(self) -> bool:
@@ -536,7 +537,7 @@ class Drawdown:
         if ke < cfg.stop_ke_ratio * self.peak_kinetic_energy and not self.gate_moving:
             if self.quiet_since is None:
                 self.quiet_since = t
-            if t - self.quiet_since >= cfg.stop_hold_time - 1e-12 and t >= cfg.stop_min_time:
+            if t - self.quiet_since >= cfg.stop_hold_time - 1e-12 and t >= cfg.stop_min_time - 1e-12:
                 self.stop_reason = "at_rest"
                 return True
         else:
@@ -589,16 +590,23 @@ def step_with_gate(sim, gate, stop_step, steps, progress=None):
 
     Returns the stop step still pending (None once the gate has stopped).
     """
+    def stop_if_due(stop_step):
+        if stop_step is not None and sim.step_count >= stop_step:
+            sim.set_wall_velocity(gate, (0.0, 0.0, 0.0))
+            return None
+        return stop_step
+
+    # Also before stepping: a state saved at the stop step by a monitor (a periodic checkpoint, inside
+    # sim.step) still has the gate moving, and a run resumed from it must stop the gate first.
+    stop_step = stop_if_due(stop_step)
     remaining = int(steps)
     while remaining > 0:
         n = remaining
-        if stop_step is not None and sim.step_count < stop_step:
+        if stop_step is not None:
             n = min(n, stop_step - sim.step_count)
         sim.step(n, progress=progress)
         remaining -= n
-        if stop_step is not None and sim.step_count >= stop_step:
-            sim.set_wall_velocity(gate, (0.0, 0.0, 0.0))
-            stop_step = None
+        stop_step = stop_if_due(stop_step)
     return stop_step
 
 
