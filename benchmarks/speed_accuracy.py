@@ -5,7 +5,8 @@ default skin 0.2 x mean radius) and one-factor-at-a-time variants along each axi
 (5, 10, 20, 40% of the Rayleigh time), precision (float32), Young's modulus x0.1 and x0.01 (with the
 time step the softer material allows, dt ~ 1/sqrt(E)), coarse graining 1.5 and 2.0 (drawdown level
 only, same fill), neighbour skin 0.05, 0.1, 0.4 x mean radius, plus float32 at 10% and 20% (what
-production runs combine) and, at the drawdown level, the reference with its initial positions
+production runs combine; at the drawdown level also float32 at 20% with fast math, which the CPU
+ignores: there it repeats float32 at 20%) and, at the drawdown level, the reference with its initial positions
 jittered by 1e-6 R_min (the chaotic noise floor of the flow).
 
 Levels:
@@ -22,7 +23,7 @@ Run time is the process CPU time on the CPU device (Warp's CPU kernels run singl
 the calling thread, so this is unaffected by other load; relative comparisons only) and the
 wall-clock time, with device synchronisation, on CUDA. Each level writes ``results.json``,
 ``table.md`` and ``pareto.png`` (error against run time, log-log, one marker per axis, the Pareto
-front highlighted) under ``OUT/<level>/``. Drawdown variants are stored one file each under
+front highlighted) under ``OUT/two_body/`` and ``OUT/drawdown/``. Drawdown variants are stored one file each under
 ``OUT/drawdown/variants/`` as they finish, and a rerun with the same settings reuses them
 (``--fresh`` recomputes), so a long GPU study can be split over several invocations (``--only``);
 a run with other settings (another card, preset, end time...) into the same ``--out`` is refused
@@ -68,6 +69,8 @@ def make_law(name, strength=None):
     import warp_dem as wd
 
     if name == "hertz":
+        if strength is not None:
+            raise SystemExit("--strength applies to --law elb (ST [N/m]) or sjkr (CED [J/m^3]), not hertz")
         return wd.ContactLaw(rolling=True)
     if name == "elb":
         return wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8 if strength is None
@@ -236,7 +239,9 @@ def run_drawdown(args, preset, out):
          f"{end_time} s after gate opening, T_R = {to.material_rayleigh_time(material, base.diameter_min / 2):.4g} s")
 
     def payload_of(v):
-        return dict(config=dataclasses.asdict(base), law=wd.scenes.law_to_dict(law), variant=dataclasses.asdict(v),
+        # The study sets each variant's skin itself (Variant.skin_factor): the config's skin field changes no run.
+        config = {k: val for k, val in dataclasses.asdict(base).items() if k != "skin_factor"}
+        return dict(config=config, law=wd.scenes.law_to_dict(law), variant=dataclasses.asdict(v),
                     end_time=end_time, sample_period=p["sample_period"], device=args.device_name,
                     sim_options=sim_options, settle_fraction=args.settle_fraction)
 
@@ -384,7 +389,9 @@ def main(argv=None):
                     help="two-body: coefficient of restitution")
     ap.add_argument("--tabulate-only", action="store_true",
                     help="drawdown: run nothing; tabulate and plot the variants stored under --out (from any device)")
-    ap.add_argument("--no-health", action="store_true", help="disable the simulator's periodic health checks")
+    ap.add_argument("--no-health", action="store_true",
+                    help="drawdown level: disable the simulator's periodic health checks (the two-body impacts "
+                         "keep theirs)")
     args = ap.parse_args(argv)
     args.only = [s.strip() for s in args.only.split(",") if s.strip()]
     args.skip = [s.strip() for s in args.skip.split(",") if s.strip()]

@@ -813,7 +813,8 @@ def build_variant_drawdown(config, law, packing, variant: Variant, *, device="cp
     positions = np.asarray(packing["positions"], dtype=np.float64)
     if variant.jitter:
         rng = np.random.default_rng(12345)
-        positions = positions + rng.uniform(-1.0, 1.0, positions.shape) * variant.jitter * 0.5 * config.diameter_min
+        r_min = 0.5 * config.diameter_range[0]  # the coarse-grained smallest radius, as the label's R_min
+        positions = positions + rng.uniform(-1.0, 1.0, positions.shape) * variant.jitter * r_min
     b.add_particles(positions, packing["radii"], cfg.particle_material())
     walls = add_drawdown_walls(b, cfg, packing["upper_height"])
     model = b.finalize(device=device, precision=variant.precision)
