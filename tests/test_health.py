@@ -445,3 +445,18 @@ def test_a_loaded_state_off_the_checks_grid_still_gets_a_failure_checkpoint(tmp_
         back.step(100)
     assert info.value.checkpoint == str(path)
     assert wd.Simulator.load(path, device="cpu").step_count == 30
+
+
+def test_energy_sums_are_float64_to_rounding():
+    """The health monitor's elastic energy of two float64 spheres overlapping by 1e-5 m equals (8/15) E* sqrt(R*)
+    delta^2.5 to 1e-12 (a factor 8/15 folded in float32 inside the kernel left 5.2e-8)."""
+    r, delta = 0.005, 1e-5
+    mat = wd.Material()
+    b = wd.ModelBuilder()
+    b.add_particles([(0.0, 0.0, 0.0), (2 * r - delta, 0.0, 0.0)], r, mat)
+    sim = wd.Simulator(b.finalize("cpu", precision="float64"), wd.ContactLaw(), 1e-7, gravity=(0.0, 0.0, 0.0),
+                       initial_overlap_limit=None)
+    sums = sim.health.measure()[3]
+    e_star = mat.young_modulus / (2 * (1 - mat.poisson_ratio**2))
+    expected = 8 / 15 * e_star * math.sqrt(r / 2) * delta**2.5
+    assert sums[2] == pytest.approx(expected, rel=1e-12, abs=0)  # SUM_EL of the one world (no abs: it is ~1e-9 J)

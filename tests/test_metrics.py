@@ -88,6 +88,9 @@ def test_sphere_box_volume_special_cases():
              ((0.0, -big, -big), (big, big, big), v / 2)]
     for lo, hi, expected in cases:
         assert M.solid_volume(sim, M.Region(lo, hi)) == pytest.approx(expected, rel=1e-7)
+    # The closed-form paths (whole sphere, segment between two planes) are float64 to rounding: 1e-13, where a
+    # 1/3 folded in float32 inside the kernel left 1.5e-8.
+    assert M.solid_volume(sim, M.Region(*cases[0][:2])) == pytest.approx(v, rel=1e-13, abs=0)
     h = 0.004  # spherical cap of height h: pi h^2 (3R - h) / 3
     cap = math.pi * h**2 * (3 * 0.01 - h) / 3
     assert M.solid_volume(sim, M.Region((-big, -big, 0.01 - h), (big, big, big))) == pytest.approx(cap, rel=1e-9)

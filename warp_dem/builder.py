@@ -187,7 +187,9 @@ class ModelBuilder:
         """Add a triangle-mesh wall. Returns its index.
 
         A particle makes at most one contact with one mesh wall (at the closest point), so build
-        concave shapes (a box) from several mesh walls, one per face.
+        concave shapes (a box) from several mesh walls, one per face. The mesh is float32 in every
+        precision (Warp's meshes hold float32 vertices): in a float64 model the contact distance carries
+        their float32 rounding; :meth:`add_plane` and :meth:`add_rect_wall` are exact in the working precision.
 
         Args:
             vertices: Vertex positions [m], shape [V, 3].

@@ -89,6 +89,11 @@ def make_health_kernels(scalar, wall_kinds=WALL_KINDS):
     vec3 = vec3_type(scalar)
     wall_distance = make_wall_geometry(scalar, wall_kinds)
     zero = scalar(0.0)
+    # Folded in Python (float64): literal arithmetic inside a kernel is evaluated in float32 first.
+    hertz_energy = wp.float64(8.0 / 15.0)
+    half_hertz_energy = wp.float64(4.0 / 15.0)
+    pi64 = wp.float64(math.pi)
+    half_pi64 = wp.float64(0.5 * math.pi)
 
     @wp.kernel(module="unique", enable_backward=False)
     def particle_health(
@@ -179,8 +184,8 @@ def make_health_kernels(scalar, wall_kinds=WALL_KINDS):
                                               + PAIR_E])
                 d64 = wp.float64(delta)
                 # Half of each pair's energy: the pair is listed by both particles.
-                elastic += wp.float64(0.5 * 8.0 / 15.0) * e_eff * wp.sqrt(r_eff) * wp.pow(d64, wp.float64(2.5))
-                cohesion += wp.float64(0.5 * math.pi) * sjkr_area_factor * strength * r_eff * d64 * d64
+                elastic += half_hertz_energy * e_eff * wp.sqrt(r_eff) * wp.pow(d64, wp.float64(2.5))
+                cohesion += half_pi64 * sjkr_area_factor * strength * r_eff * d64 * d64
         if finite:
             for k in range(wall_slots):
                 w = wall_slot_wall[i * wall_slots + k]
@@ -197,11 +202,10 @@ def make_health_kernels(scalar, wall_kinds=WALL_KINDS):
                         if delta > zero:
                             e_eff = wp.float64(wall_table[(mat_i * wall_count + w) * PAIR_COLUMNS + PAIR_E])
                             d64 = wp.float64(delta)
-                            elastic += wp.float64(8.0 / 15.0) * e_eff * wp.sqrt(wp.float64(r_i)) * wp.pow(
+                            elastic += hertz_energy * e_eff * wp.sqrt(wp.float64(r_i)) * wp.pow(
                                 d64, wp.float64(2.5))
                             if wall_cohesive[w] != 0:
-                                cohesion += (wp.float64(math.pi) * sjkr_area_factor * strength * wp.float64(r_i)
-                                             * d64 * d64)
+                                cohesion += pi64 * sjkr_area_factor * strength * wp.float64(r_i) * d64 * d64
         if worst > overlap_limit:
             code = code | FAIL_OVERLAP
         ratio_out[i] = worst

@@ -60,6 +60,10 @@ def disc_quadrant_area(a: wp.float64, b: wp.float64, r: wp.float64):
     return total
 
 
+#: 1/3 folded in Python: literal arithmetic inside a Warp function is evaluated in float32 first.
+ONE_THIRD = wp.constant(wp.float64(1.0 / 3.0))
+
+
 @wp.func
 def disc_rectangle_area(x0: wp.float64, x1: wp.float64, y0: wp.float64, y1: wp.float64, r: wp.float64):
     """Area of the disc |p| <= r inside the rectangle [x0, x1] x [y0, y1] (origin-centred coordinates)."""
@@ -80,7 +84,7 @@ def sphere_box_volume(cx: wp.float64, cy: wp.float64, cz: wp.float64, radius: wp
     if cx + radius <= lo_x or cx - radius >= hi_x or cy + radius <= lo_y or cy - radius >= hi_y:
         return zero
     rr = radius * radius
-    third = wp.float64(1.0 / 3.0)
+    third = ONE_THIRD
     if cx - radius >= lo_x and cx + radius <= hi_x and cy - radius >= lo_y and cy + radius <= hi_y:
         # Spherical segment between two planes: pi * int (R^2 - z^2) dz.
         return wp.float64(wp.pi) * (rr * (z_hi - z_lo) - third * (z_hi * z_hi * z_hi - z_lo * z_lo * z_lo))

@@ -781,16 +781,18 @@ def _group_key(config, law, precision):
     return shared, law_structure(law), precision
 
 
-def _result_dict(res: BatchWorldResult, law, config, build_s, batch_wall_s) -> dict:
+def _result_dict(res: BatchWorldResult, law, config, build_s, batch_wall_s, precision="float32") -> dict:
     out = {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in res.summary.items()}
     out["particles"] = out.pop("particle_count")  # "particle_count" is a DrawdownConfig override column
     out.update(cohesion=law.cohesion_kind, cohesion_strength_scaled=law.cohesion.strength if law.cohesion else 0.0,
                coarse_graining=config.coarse_graining, build_wall_time_s=build_s, batch_wall_time_s=batch_wall_s)
     out["series"] = {k: np.asarray(res.series[k]) for k in SERIES_KEYS if k in res.series}
     # The final grains, so that a case's SA and AoR can be drawn and checked later (sweep_command.plot_case).
-    out["series"].update(final_positions=np.asarray(res.positions, dtype=np.float32),
-                         final_velocities=np.asarray(res.velocities, dtype=np.float32),
-                         radii=np.asarray(res.radii, dtype=np.float32))
+    # In the run's precision (float32 halves the store; a float64 case keeps its bits).
+    dtype = NUMPY_TYPES[precision]
+    out["series"].update(final_positions=np.asarray(res.positions, dtype=dtype),
+                         final_velocities=np.asarray(res.velocities, dtype=dtype),
+                         radii=np.asarray(res.radii, dtype=dtype))
     return out
 
 
@@ -832,7 +834,7 @@ def drawdown_runner(cases, device, sim_options=None, report=None) -> list:
         results = batch.run(progress=reporter.running, log=reporter.world_finished)
         batch_s = _time.perf_counter() - t0
         for (i, config, _), res in zip(members, results):
-            out[i] = _result_dict(res, batch.laws[res.world], config, build_s, batch_s)
+            out[i] = _result_dict(res, batch.laws[res.world], config, build_s, batch_s, precision)
             out[i].update(case_values_used(cases[i]))
             out[i]["precision"] = precision
             # Rebuilds of the batch's model (shared by its worlds, so not a per-world result), and the force
