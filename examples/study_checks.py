@@ -79,20 +79,22 @@ def _canonical(value):
     return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else value
 
 
-def common_procedure(cases):
-    """``cases`` of the procedure most of them share, per preset: (kept, left out)."""
+def common_procedures(cases):
+    """{preset: the procedure most of its ``cases`` share} (ties: the first seen)."""
     import collections
 
-    counts = collections.Counter(procedure(e) for e in cases)
     best = {}
-    for proc, _count in counts.most_common():  # most common first: ties go to the first seen
+    for proc, _count in collections.Counter(procedure(e) for e in cases).most_common():
         best.setdefault(proc[0], proc)
-    kept = [e for e in cases if best[procedure(e)[0]] == procedure(e)]
-    return kept, [e for e in cases if best[procedure(e)[0]] != procedure(e)]
+    return best
 
 
-def _common_by_preset(cases):
-    return {procedure(e)[0]: procedure(e) for e in common_procedure(cases)[0]}
+def common_procedure(cases):
+    """``cases`` of the procedure most of them share, per preset: (kept, left out)."""
+    best = common_procedures(cases)
+    procs = [procedure(e) for e in cases]
+    return ([e for e, p in zip(cases, procs) if best[p[0]] == p],
+            [e for e, p in zip(cases, procs) if best[p[0]] != p])
 
 
 def describe_procedure(proc, preset_word=" preset", relative_to=None):
@@ -153,7 +155,7 @@ def geometry_table(cases):
     cell mixes two procedures.
     """
     cells = {}
-    common = _common_by_preset(cases)
+    common = common_procedures(cases)
     for e in cases:
         over = e["case"].get("overrides") or {}
         preset = e["case"].get("preset", "paper")
@@ -217,7 +219,7 @@ def _procedure_lines(cases):
     lines = [f"Procedure of the preset's rows: {describe_procedure(proc)}."
              for proc in sorted({procedure(e) for e in kept}, key=lambda p: (p[0] != "paper", p[0]))]
     if left:
-        common = _common_by_preset(cases)
+        common = common_procedures(cases)
         lines.append("Runs of another procedure are rows of their own group, never mixed into a preset's cells: "
                      + "; ".join(sorted({f"{geometry_group(e, common)} ({pathlib.Path(e['source']).name})"
                                          for e in left})) + ".")

@@ -220,13 +220,17 @@ def save(sim, path, *, extra=None, meta=None, arrays=None, step_count=None, part
         "user": meta or {}, "manifest": {k: [str(v.dtype), list(v.shape)] for k, v in out.items()},
         "checksum": _checksum(out),
     }
-    for what, value in [("meta", meta), *((f"host_state() of registered object {name!r}", info["host"])
-                                          for name, info in objects.items())]:
-        try:
-            json.dumps(value, default=_json_number)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{what} = {value!r} is out of range; valid: a JSON-serialisable dict ({exc})") from None
-    encoded = json.dumps(header, default=_json_number).encode()
+    try:
+        encoded = json.dumps(header, default=_json_number).encode()
+    except (TypeError, ValueError):  # name the value at fault: the user's meta or an object's host_state
+        for what, value in [("meta", meta), *((f"host_state() of registered object {name!r}", info["host"])
+                                              for name, info in objects.items())]:
+            try:
+                json.dumps(value, default=_json_number)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"{what} = {value!r} is out of range; valid: a JSON-serialisable dict ({exc})"
+                                 ) from None
+        raise
     out[_META_KEY] = np.frombuffer(encoded, dtype=np.uint8)
     tmp = f"{path}.tmp{os.getpid()}"
     try:

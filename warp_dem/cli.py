@@ -330,10 +330,6 @@ def run_drawdown(args) -> int:
             return 2
         t_open = (meta.get("drawdown") or {}).get("gate_open_time")
         done = sim.time - t_open if t_open is not None else 0.0
-        if args.end_time is not None and args.end_time <= done + 1e-9:
-            _log(f"warp-dem drawdown: error: --resume {args.resume}: the run has already simulated {done:.4g} s "
-                 f"after gate opening; give an --end-time above that")
-            return 2
         saved = dict(meta["args"])
         for key in ("quiet",):
             saved[key] = getattr(args, key)
@@ -600,8 +596,7 @@ def run_drawdown(args) -> int:
 def _given_arguments(args) -> dict:
     """The command's arguments without those its model does not use (filled defaults), the SJKR area rule
     resolved (None given: the law's "intersection")."""
-    out = {k: v for k, v in _saved_args(args).items() if MODEL_OPTIONS.get(k, args.model) == args.model
-           and args.model in DEFAULTED_OPTIONS.get(k, (args.model,))}
+    out = {k: v for k, v in _saved_args(args).items() if args.model in MODEL_OPTIONS.get(k, (args.model,))}
     if args.model == "sjkr":
         out["sjkr_area"] = out.get("sjkr_area") or "intersection"
     return out
@@ -632,12 +627,10 @@ FEW_PARTICLES = 100
 DRAWDOWN_DEFAULTS = {"ced": 18e5, "surface_tension": 1.8}
 #: The options (argparse destinations) ``--resume`` may take: the checkpoint supplies all others.
 RESUME_OPTIONS = ("resume", "end_time", "device", "quiet")
-#: Drawdown options (argparse destinations, None unless given) that only one contact model uses.
-MODEL_OPTIONS = {"ced": "sjkr", "sjkr_area": "sjkr", "surface_tension": "elb"}
-#: Drawdown options with defaults that only the liquid bridge uses.
-ELB_OPTIONS = ("liquid_fraction", "contact_angle")
-#: Drawdown options with defaults and the models that use them (given for another model, they are refused).
-DEFAULTED_OPTIONS = {**{name: ("elb",) for name in ELB_OPTIONS}, "cohesion_scaling": ("sjkr", "elb")}
+#: Drawdown options (argparse destinations) and the contact models that use them: given for another model
+#: they are refused, and a run's summary leaves them out.
+MODEL_OPTIONS = {"ced": ("sjkr",), "sjkr_area": ("sjkr",), "surface_tension": ("elb",), "liquid_fraction": ("elb",),
+                 "contact_angle": ("elb",), "cohesion_scaling": ("sjkr", "elb")}
 
 
 def _option(dest) -> str:
@@ -670,14 +663,11 @@ def _check_drawdown_options(args, argv) -> str | None:
                     f"{', '.join(_option(d) for d in RESUME_OPTIONS[1:])} may go with it (got "
                     f"{', '.join(_option(d) for d in extra)})")
     else:
-        for dest, model in MODEL_OPTIONS.items():
-            if getattr(args, dest) is not None and args.model != model:
-                return f"{_option(dest)} applies to --model {model} only (got --model {args.model})"
-        given = _given_drawdown_options(sys.argv[1:] if argv is None else argv)  # these have defaults: only
-        unused = {}  # an option given counts
-        for dest in sorted(given & set(DEFAULTED_OPTIONS)):
-            if args.model not in DEFAULTED_OPTIONS[dest]:
-                unused.setdefault(DEFAULTED_OPTIONS[dest], []).append(_option(dest))
+        given = _given_drawdown_options(sys.argv[1:] if argv is None else argv)  # as given (some have defaults)
+        unused = {}
+        for dest in sorted(given & set(MODEL_OPTIONS)):
+            if args.model not in MODEL_OPTIONS[dest]:
+                unused.setdefault(MODEL_OPTIONS[dest], []).append(_option(dest))
         for models, options in unused.items():
             verb = "applies" if len(options) == 1 else "apply"
             return f"{', '.join(options)} {verb} to --model {' or '.join(models)} only (got --model {args.model})"
