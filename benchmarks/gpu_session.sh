@@ -636,6 +636,18 @@ AX)
   step 90 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
   grep "False\|FAIL\|PASS\|rror" "$OUT/log_check.txt" | head -8
   ;;
+AY)
+  # Session 20: the study's 66 cases as one sweep, end to end: SJKR CED 0-20e5 step 2e5 and ELB ST 0-2 step 0.2
+  # (11 each) at mu_r 0.1, 0.2, 0.3, the paper preset to 2 s, one packing per mu_r (--settle-law hertz, as in the
+  # validation study), so two batches of 33 worlds (a batch holds one model). Rerunning the same command resumes
+  # (finished cases skipped, packings cached while the machine stays warm). Summary, manifest and figure come back.
+  t0=$(date +%s)
+  step ${AY_LIMIT:-560} python -m warp_dem.cli sweep --model sjkr,elb --ced 0:20e5:2e5 --surface-tension 0:2:0.2 \
+      --rolling-friction 0.1,0.2,0.3 --preset paper --end-time 2.0 --workers 0 --device cuda:0 --settle-law hertz \
+      --out /tmp/sweep66 > "$OUT/log_sweep66.txt"
+  echo "== sweep66: $(( $(date +%s) - t0 )) s wall"; tr '\r' '\n' < "$OUT/log_sweep66.txt" | grep -v '^$' | tail -6
+  for f in summary.csv sweep.json sweep_summary.png; do [ -f "/tmp/sweep66/$f" ] && cp "/tmp/sweep66/$f" "$OUT/sweep66_$f"; done
+  ;;
 AT)
   # Not run yet (session 13): where the 64-world batch's step goes beyond the engine. The batch runs at 39% of
   # the 1M box's particle-steps/s (H100, session 10); the same flowing batch profiled without and with the
