@@ -641,12 +641,29 @@ AY)
   # (11 each) at mu_r 0.1, 0.2, 0.3, the paper preset to 2 s, one packing per mu_r (--settle-law hertz, as in the
   # validation study), so two batches of 33 worlds (a batch holds one model). Rerunning the same command resumes
   # (finished cases skipped, packings cached while the machine stays warm). Summary, manifest and figure come back.
-  t0=$(date +%s)
-  step ${AY_LIMIT:-560} python -m warp_dem.cli sweep --model sjkr,elb --ced 0:20e5:2e5 --surface-tension 0:2:0.2 \
+  t0=$(date +%s); P=""; [ "${AY_OLD:-0}" = 1 ] && P=$OLD  # AY_OLD=1: the tree in .device/old_tree
+  step ${AY_LIMIT:-560} $P python -m warp_dem.cli sweep --model sjkr,elb --ced 0:20e5:2e5 --surface-tension 0:2:0.2 \
       --rolling-friction 0.1,0.2,0.3 --preset paper --end-time 2.0 --workers 0 --device cuda:0 --settle-law hertz \
       --out /tmp/sweep66 > "$OUT/log_sweep66.txt"
   echo "== sweep66: $(( $(date +%s) - t0 )) s wall"; tr '\r' '\n' < "$OUT/log_sweep66.txt" | grep -v '^$' | tail -6
   for f in summary.csv sweep.json sweep_summary.png; do [ -f "/tmp/sweep66/$f" ] && cp "/tmp/sweep66/$f" "$OUT/sweep66_$f"; done
+  ;;
+AZ)
+  # Session 20: the particle mode's while-while gather (this tree) against main 6a35ad9 (.device/old_tree): the
+  # settled 1M ELB box (every listed pair touches, so the inner loop's gap test is pure cost there), then the
+  # flowing 64-world batch to 0.1 s (half its listed pairs apart: the case for it), trees alternated after the
+  # first batch run has settled the packing (the same packing format in both trees).
+  BE="python benchmarks/bench_engine.py --sizes 1000000 --laws elb --steps 100 --force-modes particle:64 --no-reference"
+  BD64S="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.1 --skip-single"
+  for t in old new; do
+    P=""; [ $t = old ] && P=$OLD
+    step 75 $P $BE --json "$OUT/be_$t.json" > "$OUT/log_be_$t.txt"; echo "== box $t"; grep -i "elb" "$OUT/log_be_$t.txt" | tail -2
+  done
+  for t in new old new old; do
+    P=""; [ $t = old ] && P=$OLD
+    step 150 $P $BD64S --json "$OUT/bd64_$t.json" > "$OUT/log_bd64_$t.txt"
+    echo "== batch $t"; grep -i "batch\|particle-steps" "$OUT/log_bd64_$t.txt" | tail -2
+  done
   ;;
 AT)
   # Not run yet (session 13): where the 64-world batch's step goes beyond the engine. The batch runs at 39% of

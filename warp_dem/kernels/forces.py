@@ -116,6 +116,50 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         return m
 
     @wp.func
+    def slot_gap(i: int, c: int, particle_radius: wp.array(dtype=scalar), x_in: wp.array(dtype=vec3),
+                 contact_neighbor: wp.array(dtype=wp.int32), contact_bridge: wp.array(dtype=wp.int32)):
+        """Contact ``c`` of particle ``i`` in the canonical order: (j, a = min, b = max, r_a, r_b [m], x_b - x_a
+        [m], centre distance [m], overlap [m] (< 0: a gap), bridge state before this step)."""
+        j = contact_neighbor[c]
+        a = wp.min(i, j)
+        b = wp.max(i, j)
+        r_a = particle_radius[a]
+        r_b = particle_radius[b]
+        d_vec = x_in[b] - x_in[a]
+        d = wp.length(d_vec)
+        delta = r_a + r_b - d
+        bridge_old = int(0)
+        if wp.static(has_bridges):
+            bridge_old = contact_bridge[c]
+        return j, a, b, r_a, r_b, d_vec, d, delta, bridge_old
+
+    @wp.func
+    def apart_unbridged(delta: scalar, bridge_old: int) -> bool:
+        """Listed but apart and without a bridge (half a flowing drawdown's list: the skin and the bridges'
+        reach): no force, the springs restart from zero."""
+        return delta < zero and bridge_old != BRIDGE_ALIVE
+
+    @wp.func
+    def clear_apart(c: int, mirror: int, bridge_old: int, contact_spring: wp.array(dtype=vec3),
+                    contact_roll: wp.array(dtype=vec3), contact_bridge: wp.array(dtype=wp.int32)):
+        """The history of an apart slot without a bridge (and of its ``mirror``, if >= 0): springs zeroed. With
+        bridge state they are zeroed at the first evaluation apart without a bridge (state BRIDGE_CLEARED after
+        it) and not rewritten while the pair stays apart: the particle mode's apart slot costs no stores then
+        (a 64-world batch 4% faster on an H200, benchmarks/RESULTS.md, session 8)."""
+        if bridge_old != BRIDGE_CLEARED:
+            contact_spring[c] = zero3
+            if wp.static(rolling):
+                contact_roll[c] = zero3
+            if wp.static(has_bridges):
+                contact_bridge[c] = BRIDGE_CLEARED
+            if mirror >= 0:
+                contact_spring[mirror] = zero3
+                if wp.static(rolling):
+                    contact_roll[mirror] = zero3
+                if wp.static(has_bridges):
+                    contact_bridge[mirror] = BRIDGE_CLEARED
+
+    @wp.func
     def pair_term(i: int, c: int, mirror: int, strength: scalar, cap_factor: scalar, viscosity: scalar, dt: scalar,
                   particle_radius: wp.array(dtype=scalar), particle_mass: wp.array(dtype=scalar),
                   particle_material: wp.array(dtype=wp.int32), particle_liquid: wp.array(dtype=scalar),
@@ -130,39 +174,13 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         Returns (force on i, torque on i, torque on the neighbour, touching 0/1, bridged across a gap 0/1);
         the force on the neighbour is minus the force on i.
         """
-        j = contact_neighbor[c]
-        a = wp.min(i, j)
-        b = wp.max(i, j)
-        r_a = particle_radius[a]
-        r_b = particle_radius[b]
-        d_vec = x_in[b] - x_in[a]
-        d = wp.length(d_vec)
-        delta = r_a + r_b - d
+        j, a, b, r_a, r_b, d_vec, d, delta, bridge_old = slot_gap(i, c, particle_radius, x_in, contact_neighbor,
+                                                                   contact_bridge)
         n = d_vec / wp.max(d, scalar(1.0e-30))
         l_a = r_a - scalar(0.5) * delta
         l_b = r_b - scalar(0.5) * delta
-        bridge_old = int(0)
-        if wp.static(has_bridges):
-            bridge_old = contact_bridge[c]
-        if delta < zero and bridge_old != BRIDGE_ALIVE:
-            # Listed but apart and without a bridge (half the list: the skin and the bridges' reach): no
-            # force, the springs restart from zero. The values below are those of the full evaluation with
-            # these inputs, signed zeros included, without its loads and arithmetic. With bridge state the
-            # springs are zeroed at the first evaluation apart without a bridge (state BRIDGE_CLEARED after
-            # it) and not rewritten while the pair stays apart: the particle mode's apart slot costs no
-            # stores then (a 64-world batch 4% faster on an H200, benchmarks/RESULTS.md, session 8).
-            if bridge_old != BRIDGE_CLEARED:
-                contact_spring[c] = zero3
-                if wp.static(rolling):
-                    contact_roll[c] = zero3
-                if wp.static(has_bridges):
-                    contact_bridge[c] = BRIDGE_CLEARED
-                if mirror >= 0:
-                    contact_spring[mirror] = zero3
-                    if wp.static(rolling):
-                        contact_roll[mirror] = zero3
-                    if wp.static(has_bridges):
-                        contact_bridge[mirror] = BRIDGE_CLEARED
+        if apart_unbridged(delta, bridge_old):
+            clear_apart(c, mirror, bridge_old, contact_spring, contact_roll, contact_bridge)
             f_apart = zero * n
             torque_a_apart = wp.cross(l_a * n, zero3) + zero3
             torque_b_apart = wp.cross(l_b * n, zero3) - zero3
@@ -409,6 +427,13 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
             wall_particles, bridge_events, force_out, torque_out)
 
     @wp.func
+    def canonical_zero(sum: vec3) -> vec3:
+        """``sum`` + (+0): -0 becomes +0, every other value stays bit for bit (IEEE addition), so that a sum with
+        the apart slots' signed zeros (the slot modes) and one without them (the particle mode) are the same
+        bytes."""
+        return sum + zero3
+
+    @wp.func
     def store_particle(i: int, force: vec3, torque: vec3, touching: int, bridged: int, force_sum: scalar,
                        force_out: wp.array(dtype=vec3), torque_out: wp.array(dtype=vec3),
                        touch_count_out: wp.array(dtype=wp.int32), bridge_count_out: wp.array(dtype=wp.int32),
@@ -470,18 +495,36 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         bridged = int(0)
         force_sum = zero
 
-        start = contact_offset[i]
-        for c in range(start, start + contact_count[i]):
-            f_i, t_i, _t_j, touched, across = pair_term(
-                i, c, -1, strength, cap_factor, viscosity, dt, particle_radius, particle_mass, particle_material,
-                particle_liquid, particle_theta, pair_table, material_count, x_in, v_in, w_in, contact_neighbor,
-                contact_spring, contact_roll, contact_bridge, bridge_events)
-            force += f_i
-            torque += t_i
-            bridged += across
-            if touched != 0:
-                touching += 1
-                force_sum += wp.length(f_i)
+        # The list in two nested loops ("while-while"): the inner one passes over the apart, unbridged slots (a
+        # gap test and at most a history clear each), the outer one evaluates the next slot with a force. A
+        # warp's threads then run the full contact law together, as many times as the most such slots any of
+        # them has, instead of at every listed slot where any thread of the warp has a force to evaluate (half
+        # a flowing drawdown's slots are apart). The apart slots' terms (signed zeros) are not added: the sums
+        # are those of the full list to the sign of an all-zero sum, which canonical_zero settles.
+        c = contact_offset[i]
+        end = c + contact_count[i]
+        while c < end:
+            while c < end:
+                _j, _a, _b, _ra, _rb, _dv, _d, delta, bridge_old = slot_gap(i, c, particle_radius, x_in,
+                                                                            contact_neighbor, contact_bridge)
+                if not apart_unbridged(delta, bridge_old):
+                    break
+                clear_apart(c, -1, bridge_old, contact_spring, contact_roll, contact_bridge)
+                c += 1
+            if c < end:
+                f_i, t_i, _t_j, touched, across = pair_term(
+                    i, c, -1, strength, cap_factor, viscosity, dt, particle_radius, particle_mass, particle_material,
+                    particle_liquid, particle_theta, pair_table, material_count, x_in, v_in, w_in, contact_neighbor,
+                    contact_spring, contact_roll, contact_bridge, bridge_events)
+                force += f_i
+                torque += t_i
+                bridged += across
+                if touched != 0:
+                    touching += 1
+                    force_sum += wp.length(f_i)
+                c += 1
+        force = canonical_zero(force)
+        torque = canonical_zero(torque)
         store_particle(i, force, torque, touching, bridged, force_sum, force_out, torque_out, touch_count_out,
                        bridge_count_out, force_sum_out)
 
@@ -656,6 +699,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
             if (flags & 1) != 0:
                 touching += 1
                 force_sum += wp.length(f_i)
+        force = canonical_zero(force)
+        torque = canonical_zero(torque)
         store_particle(i, force, torque, touching, bridged, force_sum, force_out, torque_out, touch_count_out,
                        bridge_count_out, force_sum_out)
         if kick != 0:
