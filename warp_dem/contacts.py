@@ -88,6 +88,9 @@ class ContactBuffers:
         pairs = cap if self.pair_slots_enabled else 0
         self.mirror = wp.full(pairs, -1, dtype=wp.int32, device=self.device)
         self.pair_slots = wp.full(pairs, -1, dtype=wp.int32, device=self.device)
+        # Contact mode: the pair pass's slot for each thread (the slots with a force at the last rebuild first).
+        ordered = cap if self.slot_buffers and not self.pair_slots_enabled else 0
+        self.slot_order = wp.full(ordered, -1, dtype=wp.int32, device=self.device)
         self.slot_force = wp.zeros(size, dtype=self.vec3, device=self.device)
         self.slot_torque = wp.zeros(size, dtype=self.vec3, device=self.device)
         self.slot_flags = wp.zeros(size, dtype=wp.int32, device=self.device)
