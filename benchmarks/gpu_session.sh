@@ -649,21 +649,28 @@ AY)
   for f in summary.csv sweep.json sweep_summary.png; do [ -f "/tmp/sweep66/$f" ] && cp "/tmp/sweep66/$f" "$OUT/sweep66_$f"; done
   ;;
 AZ)
-  # Session 20: the particle mode's while-while gather (this tree) against main 6a35ad9 (.device/old_tree): the
-  # settled 1M ELB box (every listed pair touches, so the inner loop's gap test is pure cost there), then the
-  # flowing 64-world batch to 0.1 s (half its listed pairs apart: the case for it), trees alternated after the
-  # first batch run has settled the packing (the same packing format in both trees).
+  # Session 20: this tree's apart slots out of the full law's way against main 6a35ad9 (.device/old_tree): the
+  # particle mode's while-while gather on the flowing 64-world batch to 0.1 s (half its listed pairs apart; the
+  # first run settles the packing, the same format in both trees), the contact mode's slot order on the
+  # paper-scale case end to end, then the settled 1M ELB box in the particle mode (every listed pair touches:
+  # the inner loop's gap test is pure cost there), then the batch once more.
   BE="python benchmarks/bench_engine.py --sizes 1000000 --laws elb --steps 100 --force-modes particle:64 --no-reference"
   BD64S="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.1 --skip-single"
-  for t in old new; do
-    P=""; [ $t = old ] && P=$OLD
-    step 75 $P $BE --json "$OUT/be_$t.json" > "$OUT/log_be_$t.txt"; echo "== box $t"; grep -i "elb" "$OUT/log_be_$t.txt" | tail -2
-  done
-  for t in new old new old; do
+  for t in new old; do
     P=""; [ $t = old ] && P=$OLD
     step 150 $P $BD64S --json "$OUT/bd64_$t.json" > "$OUT/log_bd64_$t.txt"
-    echo "== batch $t"; grep -i "batch\|particle-steps" "$OUT/log_bd64_$t.txt" | tail -2
+    echo "== batch $t"; grep -i "batch x" "$OUT/log_bd64_$t.txt" | tail -2
   done
+  for t in new old; do
+    P=""; [ $t = old ] && P=$OLD
+    step 90 $P $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/case_$t" > "$OUT/log_case_$t.txt"
+    echo "== case $t"; tr '\r' '\n' < "$OUT/log_case_$t.txt" | grep -i "end to end\|^elb " | tail -2
+  done
+  for t in old new; do
+    P=""; [ $t = old ] && P=$OLD
+    step 75 $P $BE --json "$OUT/be_$t.json" > "$OUT/log_be_$t.txt"; echo "== box $t"; grep -i "elb" "$OUT/log_be_$t.txt" | tail -1
+  done
+  step 100 $BD64S --json "$OUT/bd64_new2.json" > "$OUT/log_bd64_new2.txt"; echo "== batch new2"; grep -i "batch x" "$OUT/log_bd64_new2.txt" | tail -2
   ;;
 AT)
   # Not run yet (session 13): where the 64-world batch's step goes beyond the engine. The batch runs at 39% of
