@@ -174,8 +174,23 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         Returns (force on i, torque on i, torque on the neighbour, touching 0/1, bridged across a gap 0/1);
         the force on the neighbour is minus the force on i.
         """
-        j, a, b, r_a, r_b, d_vec, d, delta, bridge_old = slot_gap(i, c, particle_radius, x_in, contact_neighbor,
-                                                                   contact_bridge)
+        _j, a, b, r_a, r_b, d_vec, d, delta, bridge_old = slot_gap(i, c, particle_radius, x_in, contact_neighbor,
+                                                                    contact_bridge)
+        return pair_term_at(i, c, mirror, a, b, r_a, r_b, d_vec, d, delta, bridge_old, strength, cap_factor,
+                            viscosity, dt, particle_mass, particle_material, particle_liquid, particle_theta,
+                            pair_table, material_count, v_in, w_in, contact_spring, contact_roll, contact_bridge,
+                            bridge_events)
+
+    @wp.func
+    def pair_term_at(i: int, c: int, mirror: int, a: int, b: int, r_a: scalar, r_b: scalar, d_vec: vec3, d: scalar,
+                     delta: scalar, bridge_old: int, strength: scalar, cap_factor: scalar, viscosity: scalar,
+                     dt: scalar, particle_mass: wp.array(dtype=scalar), particle_material: wp.array(dtype=wp.int32),
+                     particle_liquid: wp.array(dtype=scalar), particle_theta: wp.array(dtype=scalar),
+                     pair_table: wp.array(dtype=scalar), material_count: wp.int32, v_in: wp.array(dtype=vec3),
+                     w_in: wp.array(dtype=vec3), contact_spring: wp.array(dtype=vec3),
+                     contact_roll: wp.array(dtype=vec3), contact_bridge: wp.array(dtype=wp.int32),
+                     bridge_events: wp.array(dtype=wp.int32)):
+        """:func:`pair_term` from the slot's :func:`slot_gap` values."""
         n = d_vec / wp.max(d, scalar(1.0e-30))
         l_a = r_a - scalar(0.5) * delta
         l_b = r_b - scalar(0.5) * delta
@@ -503,19 +518,28 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         # are those of the full list to the sign of an all-zero sum, which canonical_zero settles.
         c = contact_offset[i]
         end = c + contact_count[i]
+        # The gap of the slot the inner loop stops at, carried out of it to the full law.
+        a = int(0)
+        b = int(0)
+        r_a = zero
+        r_b = zero
+        d_vec = zero3
+        d = zero
+        delta = zero
+        bridge_old = int(0)
         while c < end:
             while c < end:
-                _j, _a, _b, _ra, _rb, _dv, _d, delta, bridge_old = slot_gap(i, c, particle_radius, x_in,
-                                                                            contact_neighbor, contact_bridge)
+                _j, a, b, r_a, r_b, d_vec, d, delta, bridge_old = slot_gap(i, c, particle_radius, x_in,
+                                                                           contact_neighbor, contact_bridge)
                 if not apart_unbridged(delta, bridge_old):
                     break
                 clear_apart(c, -1, bridge_old, contact_spring, contact_roll, contact_bridge)
                 c += 1
             if c < end:
-                f_i, t_i, _t_j, touched, across = pair_term(
-                    i, c, -1, strength, cap_factor, viscosity, dt, particle_radius, particle_mass, particle_material,
-                    particle_liquid, particle_theta, pair_table, material_count, x_in, v_in, w_in, contact_neighbor,
-                    contact_spring, contact_roll, contact_bridge, bridge_events)
+                f_i, t_i, _t_j, touched, across = pair_term_at(
+                    i, c, -1, a, b, r_a, r_b, d_vec, d, delta, bridge_old, strength, cap_factor, viscosity, dt,
+                    particle_mass, particle_material, particle_liquid, particle_theta, pair_table, material_count,
+                    v_in, w_in, contact_spring, contact_roll, contact_bridge, bridge_events)
                 force += f_i
                 torque += t_i
                 bridged += across
