@@ -249,7 +249,7 @@ def ctrl_c():
     signal.signal(signal.SIGINT, previous)
 
 
-def test_resume_continues_the_run_exactly(tmp_path, monkeypatch, ctrl_c):
+def test_resume_continues_the_run_exactly(tmp_path, monkeypatch, ctrl_c, capsys):
     # Side views at 0.05, 0.1 and 0.15 s: the first run (to 0.1 s) takes the first, the resume (to 0.2 s) the one
     # at its start, which the first run's end left out, and the last; the straight run takes the same three.
     monkeypatch.setattr(cli, "SNAPSHOT_TIMES", (0.05, 0.1, 0.15))
@@ -272,7 +272,12 @@ def test_resume_continues_the_run_exactly(tmp_path, monkeypatch, ctrl_c):
     assert (split / "drawdown_resume.usd").is_file()
     assert snapshot_times(split) == pytest.approx([0.05, 0.1, 0.15], abs=1e-3)
     # Resuming to a time already simulated is refused; a second resume keeps the first one's frames.
+    capsys.readouterr()
     assert cli.main(["drawdown", "--resume", str(split), "--end-time", "0.15", "--quiet"]) == 2
+    assert f"--resume {split}: the run has already simulated" in capsys.readouterr().err  # the folder, not None
+    # The checkpoint file itself names its run's folder.
+    assert cli.main(["drawdown", "--resume", str(split / "checkpoint.npz"), "--end-time", "0.15", "--quiet"]) == 2
+    assert f"--resume {split}: the run has already simulated" in capsys.readouterr().err
     assert cli._resume_suffix(split) == "_resume_2"
     # The same run without the break gives the same series.
     assert cli.main(base + ["--end-time", "0.2", "--out", str(straight)]) == 0

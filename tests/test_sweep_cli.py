@@ -101,6 +101,8 @@ def test_sweep_command_writes_one_row_per_case_and_the_figure(tmp_path, capsys, 
     (["--set", "area=paper"], "override 'area' applies to model sjkr only (got model 'elb')"),
     # A gross time step is refused up front (it used to fail every case as it built).
     (["--set", "dt=1"], "dt=1.0 is out of range; valid: <= "),
+    # At the simulator's own Rayleigh limit (0.65 D T_R), not above D T_R only (7e-5 s failed every case as it built).
+    (["--set", "dt=7e-5"], "dt=7e-05 is out of range; valid: <= 5.39e-05 s, 0.65 D T_R of the smallest grain"),
     (["--set", "cohesion_scaling=bond", "--model", "hertz"], "override 'cohesion_scaling' applies to model sjkr or "
                                                              "elb only (got model 'hertz')"),
 ])

@@ -308,11 +308,15 @@ def run_drawdown(args) -> int:
     _fill_drawdown_defaults(args)
     resume = args.resume is not None
     if resume:
-        ckpt = pathlib.Path(args.resume) / CHECKPOINT_NAME
+        folder = pathlib.Path(args.resume)
+        if folder.is_file() and folder.name == CHECKPOINT_NAME:
+            folder = folder.parent  # the checkpoint itself given: its run's folder
+        ckpt = folder / CHECKPOINT_NAME
         if not ckpt.is_file():
-            _log(f"warp-dem drawdown: error: --resume {args.resume}: no {CHECKPOINT_NAME} there (a run writes it "
-                 f"every --checkpoint-interval s and at its end)")
+            _log(f"warp-dem drawdown: error: --resume {args.resume}: no {CHECKPOINT_NAME} there (give the run's "
+                 f"--out folder; a run writes it every --checkpoint-interval s and at its end)")
             return 2
+        args.resume = str(folder)
         try:
             dev = _setup_device(args.device)
             from .simulator import Simulator
@@ -348,7 +352,7 @@ def run_drawdown(args) -> int:
         _log(f"warp-dem drawdown: error: {exc}")
         return 2
     if resume and config.end_time <= done + 1e-9:
-        _log(f"warp-dem drawdown: error: --resume {args.resume}: the run has already simulated {done:.4g} s after "
+        _log(f"warp-dem drawdown: error: --resume {args.out}: the run has already simulated {done:.4g} s after "
              f"gate opening, its --end-time {config.end_time:g} s; give a later --end-time to extend it")
         return 2
     out = pathlib.Path(args.out)

@@ -744,16 +744,17 @@ def case_scene(case):
 
 
 def _check_gross_time_step(config):
-    """Refuse a ``dt`` override above D T_R of the smallest grain, before any case runs (the sweep's up-front
-    check); the simulator's own limit, D min(0.65 T_R, 0.36 t_c) of the drawn grains, is lower still and refuses
-    the rest when a case builds."""
+    """Refuse a ``dt`` override above the simulator's Rayleigh limit, 0.65 D T_R of the smallest grain, before any
+    case runs (the sweep's up-front check); its Hertz-contact limit, 0.36 D t_c at the scene's impact speed, can
+    be lower still and refuses the rest when a case builds."""
     if config.dt is None:
         return
     radius = 0.5 * config.diameter_range[0]
-    limit = timestep.damping_factor(config.restitution) * float(timestep.rayleigh_time(
+    limit = timestep.RAYLEIGH_LIMIT * timestep.damping_factor(config.restitution) * float(timestep.rayleigh_time(
         radius, config.density, config.young_modulus, config.poisson_ratio))
     require(config.dt <= limit, "dt", config.dt,
-            f"<= {limit:.3g} s, D T_R of the smallest grain (the simulator refuses from 0.65 D T_R)")
+            f"<= {limit:.3g} s, {timestep.RAYLEIGH_LIMIT:g} D T_R of the smallest grain (the simulator's Rayleigh "
+            f"limit; its contact-time limit, {timestep.CONTACT_LIMIT:g} D t_c, is checked as each case builds)")
 
 
 def case_values_used(case) -> dict:
