@@ -362,6 +362,30 @@ def test_progress_bar_continues_across_simulators():
     assert shown == pytest.approx([0.0, 0.3, 0.3, 0.4])
 
 
+@pytest.mark.parametrize("settled", [True, False])
+def test_progress_bar_stage_resizes_the_bar(settled):
+    """The relaxation's stage (build_drawdown calls it): after a settling that ended at rest (0.3 s of at most 1 s)
+    the bar's total is 0.3 s + the relaxation's, and with a cached packing the relaxation alone, labelled so."""
+    import io
+    from types import SimpleNamespace
+
+    stream = io.StringIO()
+    bar = cli.ProgressBar("settle", 1.04, stream=stream, min_interval=0.0)
+    if settled:
+        settle = SimpleNamespace(time=0.0, step_count=0)
+        bar(settle)
+        settle.time, settle.step_count = 0.3, 300
+        bar(settle)
+    bar.stage("relax", 0.04)
+    relax = SimpleNamespace(time=0.0, step_count=0)
+    bar(relax)
+    relax.time, relax.step_count = 0.04, 40
+    bar(relax)
+    last = stream.getvalue().split("\r")[-1]
+    assert last.startswith("relax [") and last.count("#") == bar.width  # full at the end
+    assert bar.total == pytest.approx(0.34 if settled else 0.04)
+
+
 def test_progress_bar_time_left_counts_from_a_resume(monkeypatch):
     """A run resumed at 2.5 s of 3 s that took 10 s of wall for 0.1 s has about 40 s left (the pace since the
     resume, not since gate opening)."""

@@ -80,6 +80,14 @@ class ProgressBar:
         t = (self.offset + sim.time - self.start_time) if sim_time is None else sim_time
         self.draw(t, sim.step_count - self.start_steps, now - self.t0, t_from=self.t_from)
 
+    def stage(self, label, duration):
+        """A new stage of ``duration`` [s] of simulated time from now on (the relaxation after the settling, or
+        the only one when the packing came from the cache): the label changes and the total becomes the time
+        shown so far + ``duration``."""
+        self.label = label
+        shown = self.offset + (self._sim.time - self.start_time) if self._sim is not None else 0.0
+        self.total = shown + float(duration)
+
     def draw(self, t, steps, elapsed, t_from=0.0):
         """Draw the bar for simulated time ``t`` [s] after ``steps`` steps in ``elapsed`` wall seconds, those of
         the simulated time since ``t_from`` [s] (the time left extrapolates their pace)."""
@@ -153,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=PRESETS, default="paper",
                    help="paper: 27,000 particles as in the study (110 mm slot); quick: the same box with a 120 mm "
                         "slot and physics coarse-grained x2.5 (1,728 particles, cohesion scaled to keep the bulk "
-                        "cohesive stress), about 3 min on one CPU core")
+                        "cohesive stress), about 5 min on one CPU core")
     p.add_argument("--coarse-graining", type=positive_float("--coarse-graining"), default=None,
                    help="override the preset's coarse-graining factor (>= 1)")
     p.add_argument("--cohesion-scaling", choices=("stress", "bond"), default="stress",
@@ -394,6 +402,8 @@ def run_drawdown(args) -> int:
         dd = Drawdown.restore(config, sim, meta["drawdown"])
         cli_state = meta["cli"]
     else:
+        # At most the settling's time limit (it ends once the packing rests) and the relaxation; a cached packing
+        # only relaxes (the bar's stage, from build_drawdown).
         settle_bar = ProgressBar("settle", config.settle_max_time + config.relax_time, enabled=not quiet)
         try:
             dd = build_drawdown(config, law, device=dev, precision=args.precision, progress=settle_bar)

@@ -839,7 +839,9 @@ def build_drawdown(config: DrawdownConfig | None = None, law: ContactLaw | None 
         device: Warp device ("cpu", "cuda:0"); None: Warp's default.
         precision: "float32" or "float64".
         sim_options: Extra keyword arguments for :class:`~warp_dem.Simulator` (skin, check_interval, ...).
-        progress: Optional ``progress(sim)`` during settling and relaxation.
+        progress: Optional ``progress(sim)`` during settling and relaxation; if it has a ``stage(label,
+            duration)`` method (the CLI's progress bar), that is called with ("relax", ``relax_time`` [s]) as
+            the relaxation starts.
         log: Optional ``log(str)`` for one-line status messages.
 
     Returns:
@@ -856,6 +858,8 @@ def build_drawdown(config: DrawdownConfig | None = None, law: ContactLaw | None 
 
     model, sim, walls = _make_sim(config, run_law, positions, radii, upper_height, device, precision, sim_options)
     if config.relax_time > 0:
+        if callable(getattr(progress, "stage", None)):
+            progress.stage("relax", config.relax_time)
         sim.step(math.ceil(config.relax_time / sim.dt), progress=progress)
     upper, lower = _regions(config, upper_height)
     return Drawdown(config=config, law=run_law, model=model, sim=sim, walls=walls, gate=walls["gate"],
