@@ -301,7 +301,11 @@ def load_record(paths):
     merged = None
     for p in paths:
         p = pathlib.Path(p)
-        rec = json.loads((p if p.is_file() else p / "study.json").read_text())
+        path = p if p.is_file() else p / "study.json"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: not found (give folders written by `drawdown_study.py run`, or their "
+                                    "study.json)")
+        rec = json.loads(path.read_text())
         rec.setdefault("batches", [])
         if merged is None:
             merged = dict(rec, sources=[str(p)])
@@ -545,7 +549,8 @@ def make_parser():
                         "(not bitwise the CPU's results)")
     r.add_argument("--smoke", action="store_true",
                    help="tiny CPU check of the pipeline: ELB ST 0, 1.8 and SJKR CED 0, 18e5 at mu_r 0.2, quick "
-                        "preset, 300 particles, 0.2 s (the options given with it win)")
+                        "preset, 300 particles before its 2.5x coarse graining (19 grains), 0.2 s: a check that the "
+                        "pipeline runs, its metrics meaningless (the options given with it win)")
     r.add_argument("--set", action="append", default=[], metavar="NAME=V1[,V2...]",
                    help="DrawdownConfig override for every case, the single case too (repeatable; several values, "
                         "a,b or start:stop:step: every case once per value, cross product over repeated --set), "
@@ -568,6 +573,14 @@ def make_parser():
 
 def main(argv=None):
     args = make_parser().parse_args(argv)
+    try:
+        return _command(args)
+    except (FileNotFoundError, ValueError) as exc:  # a missing run folder, a bad --set: one line, not a traceback
+        print(f"drawdown_study.py {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _command(args):
     if args.command == "best-geometry":
         import study_checks
 

@@ -329,3 +329,9 @@ def write(cases, docs, base_paths=(), preset_note=""):
         {"geometry": [{"preset": p, "slot_width": s, "liquid_fraction": lf, "mass_loss_pct": ml, "score": sc}
                       for p, s, lf, ml, sc in geo], "best": best, "sensitivity": sens}), indent=1))
     return best
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit("study_checks.py is a module: run `python examples/drawdown_study.py checks DIR ...` (see its --help)")
