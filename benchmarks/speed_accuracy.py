@@ -402,7 +402,7 @@ def main(argv=None):
     wp.init()
     dev = wp.get_device(args.device)
     args.device = str(dev)
-    args.device_name = f"{dev} ({dev.name})"
+    args.device_name = f"{dev} ({dev.name})" if dev.name.lower() != str(dev).lower() else str(dev)  # not "cpu (CPU)"
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     preset = PRESETS[args.preset]

@@ -342,6 +342,7 @@ def plot_sweep_summary(path, rows):
                 ax.text(0.5, 0.5, f"no finite {what} in any case{why}", ha="center", va="center",
                         transform=ax.transAxes, fontsize=9, color="0.35")
             ax.set_ylabel(ylabel)
+            ax.ticklabel_format(axis="y", useOffset=False)  # values close together: no "+8.5e1" offset
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
         axes[0, c].set_title(model.upper())

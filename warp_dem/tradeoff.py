@@ -603,6 +603,7 @@ def plot_pareto(rows, panels, path, *, cost_key="run_time", title="", floor=None
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     def errors(key):
         err = np.array([float(r.get(key, np.nan)) if r.get(key) is not None else np.nan for r in rows])
@@ -632,6 +633,7 @@ def plot_pareto(rows, panels, path, *, cost_key="run_time", title="", floor=None
         choice = np.array([r["axis"] != "noise" for r in rows])  # the noise floor is no setting to pick
         front = pareto_front(np.where(choice, cost, np.nan), err)
         seen = set()
+        crowd = {}  # labels already at about this place (a tenth of a decade on both axes): stacked below
         for i, r in enumerate(rows):
             if not (np.isfinite(shown[i]) and np.isfinite(cost[i])):
                 continue
@@ -642,7 +644,10 @@ def plot_pareto(rows, panels, path, *, cost_key="run_time", title="", floor=None
             ax.scatter(cost[i], shown[i], marker=marker, s=70 if marker == "*" else 40, facecolors=face,
                        edgecolors=color, label=lab, zorder=3)
             text = r["name"] + (" (= ref)" if err[i] < low else "")
-            ax.annotate(text, (cost[i], shown[i]), fontsize=6, xytext=(3, 3), textcoords="offset points")
+            place = (round(math.log10(cost[i]), 1), round(math.log10(shown[i]), 1)) if cost[i] > 0 else None
+            stacked = crowd.get(place, 0)
+            crowd[place] = stacked + 1
+            ax.annotate(text, (cost[i], shown[i]), fontsize=6, xytext=(3, 3 - 7 * stacked), textcoords="offset points")
         idx = np.flatnonzero(front)
         if len(idx):
             idx = idx[np.argsort(cost[idx])]
@@ -651,6 +656,7 @@ def plot_pareto(rows, panels, path, *, cost_key="run_time", title="", floor=None
             ax.scatter(cost[idx], shown[idx], s=160, facecolors="none", edgecolors="crimson", lw=1.2, zorder=2)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # the minor labels ran together
         ax.set_xlabel(cost_label)
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
