@@ -487,6 +487,11 @@ def test_derive_series_takes_the_bin_width_from_the_profile_and_marks_an_empty_u
         raw[key] = np.zeros(3)
     s = derive_series(raw, depth=0.1, slot_edges=(0.17, 0.28))
     assert s["V0"] == pytest.approx(0.45 * 0.2 * 0.1, rel=1e-12)
+    # Times since opening read as the sample grid: step 15000 of 1e-5 s after an opening at step 4000 is 0.11 s,
+    # not 0.11000000000000001 (a filter on time == 0.11 found no row).
+    opened = derive_series({**raw, "time": np.array([4000, 12000, 15000]) * 1e-5}, depth=0.1, slot_edges=(0.17, 0.28),
+                           t_open=4000 * 1e-5)
+    assert 15000 * 1e-5 - 4000 * 1e-5 != 0.11 and opened["time"].tolist() == [0.0, 0.08, 0.11]
     np.testing.assert_allclose(s["mass_loss"], [0.0, 1 / 3, 2 / 3], rtol=1e-12)
     with pytest.raises(ValueError, match="^profile_x="):
         derive_series({**raw, "profile": raw["profile"][:, :1], "profile_x": px[:1]}, depth=0.1, slot_edges=(0, 1))

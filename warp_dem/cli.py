@@ -557,7 +557,7 @@ def run_drawdown(args) -> int:
             "porosity_region": {"lower": (-hx, -hy, zf), "upper": (hx, hy, zf + d_max)},
             "particle_count": dd.model.particle_count,
             "steps": sim.step_count - round(t_open / dt),
-            "simulated_time_s": info.time,
+            "simulated_time_s": round(info.time, results.TIME_DECIMALS),
             "stop_reason": info.reason,
             **results.run_energies(info, series),
             "wall_time_s": None,  # filled below

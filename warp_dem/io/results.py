@@ -16,6 +16,10 @@ import numpy as np
 from .. import metrics
 from ..errors import require
 
+#: Times since gate opening are rounded to 1e-12 s (far below any time step), so that a sample at 0.11 s reads
+#: 0.11, not 0.10999999999999999 (step count x dt - the opening's time).
+TIME_DECIMALS = 12
+
 #: Column order of ``metrics.csv`` (name -> meaning, SI units).
 CSV_COLUMNS = {
     "time": "time since gate opening [s]",
@@ -77,7 +81,7 @@ def derive_series(raw: dict, *, depth, slot_edges, t_open=0.0, floor_z=0.0) -> d
     """
     t_all = np.asarray(raw["time"], dtype=np.float64)
     keep = t_all >= t_open - 1e-9
-    t = t_all[keep] - t_open
+    t = np.round(t_all[keep] - t_open, TIME_DECIMALS)
     prof = np.asarray(raw["profile"])[keep]
     px = np.asarray(raw["profile_x"])
     require(len(px) >= 2, "profile_x", f"{len(px)} bins", ">= 2 bins (their spacing is the bin width)")

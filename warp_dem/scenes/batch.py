@@ -472,7 +472,7 @@ class DrawdownBatch:
         summary.update({
             "particle_count": e - s,
             "steps": info.steps,
-            "simulated_time_s": info.time,
+            "simulated_time_s": round(info.time, results.TIME_DECIMALS),
             "stop_reason": info.reason,
             **results.run_energies(info, series),
             "run_wall_time_s": info.wall_time,
