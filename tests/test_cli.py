@@ -143,6 +143,7 @@ def test_vtk_series_written(run_dir):
     (["drawdown", "--coarse-graining", "0.5"], "warp-dem drawdown: error: --coarse-graining must be >= 1"),
     (["drawdown", "--contact-angle", "120"], "warp-dem drawdown: error: --contact-angle must be in [0, 90]"),
     (["drawdown", "--seed", "-1"], "--seed must be >= 0"),
+    (["drawdown", "--liquid-fraction", "2"], "--liquid-fraction must be in (0, 1], got '2'"),
     (["drawdown", "--modle", "elb"], "warp-dem drawdown: error: unrecognized arguments: --modle elb"),
     ([], "required"),
 ])
