@@ -653,7 +653,7 @@ AZ)
   # particle mode's while-while gather on the flowing 64-world batch to 0.1 s (half its listed pairs apart; the
   # first run settles the packing, the same format in both trees), the contact mode's slot order on the
   # paper-scale case end to end, then the settled 1M ELB box in the particle mode (every listed pair touches:
-  # the inner loop's gap test is pure cost there), then the batch once more.
+  # the inner loop's gap test is pure cost there).
   BE="python benchmarks/bench_engine.py --sizes 1000000 --laws elb --steps 100 --force-modes particle:64 --no-reference"
   BD64S="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.1 --skip-single"
   for t in new old; do
@@ -670,7 +670,6 @@ AZ)
     P=""; [ $t = old ] && P=$OLD
     step 75 $P $BE --json "$OUT/be_$t.json" > "$OUT/log_be_$t.txt"; echo "== box $t"; grep -i "elb" "$OUT/log_be_$t.txt" | tail -1
   done
-  step 100 $BD64S --json "$OUT/bd64_new2.json" > "$OUT/log_bd64_new2.txt"; echo "== batch new2"; grep -i "batch x" "$OUT/log_bd64_new2.txt" | tail -2
   ;;
 AT)
   # Not run yet (session 13): where the 64-world batch's step goes beyond the engine. The batch runs at 39% of
