@@ -33,11 +33,24 @@ def assert_order_is_current(sim):
         assert np.all(np.diff(counts[tile]) <= 0), start
 
 
+def used_history(sim):
+    """The used slots' (neighbour, spring, rolling spring, bridge state), in list order (with the lists' counts)."""
+    c, n = sim.contacts, sim.model.particle_count
+    offset, count = c.offset.numpy()[:n], c.count.numpy()[:n]
+    used = np.concatenate([np.arange(o, o + k) for o, k in zip(offset, count)] + [np.zeros(0, dtype=int)])
+    rows = [count, c.neighbor.numpy()[used], c.spring.numpy()[used]]
+    rows += [a.numpy()[used] for a, on in ((c.roll, c.rolling), (c.bridge, c.bridges)) if on]
+    return rows
+
+
 def assert_same(a, b):
     for name in FIELDS:
         assert bitwise_equal(getattr(a, name)(), getattr(b, name)()), name
     for name in ("touch_count", "bridge_count", "force_sum"):
         assert bitwise_equal(getattr(a, name).numpy(), getattr(b, name).numpy()), name
+    # The history too: a bridge state left NONE instead of CLEARED, say, changes no force until much later.
+    for k, (x, y) in enumerate(zip(used_history(a), used_history(b))):
+        assert bitwise_equal(x, y), f"history field {k}"
     assert a.rebuild_count == b.rebuild_count and a.bridges_formed == b.bridges_formed
     assert a.bridges_ruptured == b.bridges_ruptured
 
@@ -85,7 +98,7 @@ def assert_mirrors_are_current(sim):
 def test_contact_mode_orders_the_slots_with_a_force_first():
     """Contact mode: after a rebuild the pair pass's thread order (slot_order) is the used slots, each once: first
     every slot touching at the rebuild's positions (x_ref), then every apart one, each group in list order, -1
-    past them. Pairs within 1e-9 m of touching are left out of the comparison (the host's float64 gap against
+    past them. Pairs within 1e-8 m of touching are left out of the comparison (the host's float64 gap against
     the device's float32 one). The forces do not depend on the order: the particle mode's bytes (assert_same)."""
     law = wd.ContactLaw(rolling=True)
     sim = wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode="contact")
@@ -109,8 +122,32 @@ def test_contact_mode_orders_the_slots_with_a_force_first():
     assert np.array_equal(np.sort(order[:used.size]), np.sort(used)) and np.all(order[used.size:] == -1)
     first, then = order[:k], order[k:used.size]
     assert np.all(np.diff(first) > 0) and np.all(np.diff(then) > 0)  # list order within each group
-    clear = np.abs(gap) > 1e-9
+    clear = np.abs(gap) > 1e-8  # the device's float32 gap is within 1.5e-9 m of this float64 one here
     assert np.array_equal(np.isin(used[clear], first), gap[clear] < 0)
+
+
+@pytest.mark.parametrize("far", [1e30, np.inf])
+def test_modes_agree_on_a_neighbour_blown_far_away(far):
+    """A listed neighbour at 1e30 m or inf (a blown-up state; the health checks stop such a run): the centre
+    distance overflows and the apart branch's torques are NaN (inf x 0) in every mode; the particle mode's inner
+    loop passes over apart slots only at a finite distance, so it does not skip the slot to a finite result."""
+    from simtools import evaluate
+
+    results = []
+    for mode in ("particle", "contact", "pair"):
+        b = wd.ModelBuilder()
+        mat = wd.Material(density=2500.0, young_modulus=1e8, poisson_ratio=0.3, restitution=0.5, friction=0.5,
+                          rolling_friction=0.2)
+        for x in ((0, 0, 0), (0.0105, 0, 0), (-0.0099, 0, 0)):
+            b.add_particle(x, 0.005, mat)
+        sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(rolling=True), dt=1e-6, force_mode=mode, gravity=(0, 0, 0),
+                           health_interval=0)
+        x = sim.x.numpy().copy()
+        x[1] = (far, 0, 0)
+        results.append(evaluate(sim, x, rebuild=False))
+    assert np.isnan(results[0][1][0]).all()  # particle 0's torque, from its slot to the far neighbour
+    for f, t in results[1:]:
+        assert bitwise_equal(f, results[0][0]) and bitwise_equal(t, results[0][1])
 
 
 def test_pair_mode_without_mirrors_evaluates_both_directions():

@@ -445,7 +445,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
     def canonical_zero(sum: vec3) -> vec3:
         """``sum`` + (+0): -0 becomes +0, every other value stays bit for bit (IEEE addition), so that a sum with
         the apart slots' signed zeros (the slot modes) and one without them (the particle mode) are the same
-        bytes."""
+        bytes. Round to nearest, a sum from +0 never reaches -0; with flush-to-zero (``fast_math`` on CUDA) a
+        partial sum can, and the apart slots' +0 would then turn it to +0 in one mode only."""
         return sum + zero3
 
     @wp.func
@@ -531,7 +532,9 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
             while c < end:
                 _j, a, b, r_a, r_b, d_vec, d, delta, bridge_old = slot_gap(i, c, particle_radius, x_in,
                                                                            contact_neighbor, contact_bridge)
-                if not apart_unbridged(delta, bridge_old):
+                # An infinite distance (a blown-up neighbour) goes to the full law's apart branch, whose torque
+                # terms are NaN there (inf x 0), as in the slot modes.
+                if not (apart_unbridged(delta, bridge_old) and wp.isfinite(d)):
                     break
                 clear_apart(c, -1, bridge_old, contact_spring, contact_roll, contact_bridge)
                 c += 1
