@@ -667,6 +667,7 @@ AZ)
     echo "== case $t"; tr '\r' '\n' < "$OUT/log_case_$t.txt" | grep -i "end to end\|^elb " | tail -2
   done
   for t in old new; do
+    [ "${AZ_BOX:-1}" = 0 ] && break  # AZ_BOX=0: without the box
     P=""; [ $t = old ] && P=$OLD
     step 75 $P $BE --json "$OUT/be_$t.json" > "$OUT/log_be_$t.txt"; echo "== box $t"; grep -i "elb" "$OUT/log_be_$t.txt" | tail -1
   done
