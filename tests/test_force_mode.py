@@ -1,7 +1,8 @@
 """force_mode="contact" (one thread per contact, then a per-particle sum), "balanced" (the per-particle
 gather with threads regrouped by work) and "pair" (each pair once) against the default per-particle gather.
 
-Both add the same per-contact values in the same order for each particle, so every result must be
+Each adds the same per-contact values in the same order for each particle (the particle mode leaves out the
+apart slots' signed zeros, and every mode turns an all-zero sum's -0 into +0), so every result must be
 bitwise equal (exact comparison, no tolerance): across rebuilds, buffer growth, moving mesh walls,
 bridges, and a checkpoint round trip.
 """

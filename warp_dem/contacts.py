@@ -34,6 +34,9 @@ class ContactBuffers:
             (``slot_buffers=True``; shape [capacity], else one-element placeholders).
         mirror, pair_slots: Pair mode (``pair_slots=True``): the slot of the same pair in the other
             particle's list, and the slots evaluated, packed (-1 past the end); shape [capacity], else empty.
+        slot_order: Contact mode (``slot_buffers=True``, ``pair_slots=False``): the slot each thread of the pair
+            pass evaluates, those with a force at the last rebuild first (-1 past the used slots); shape
+            [capacity], else empty.
         wall_*: The same per wall slot, shape [N * wall_slots].
         wall_particles, wall_particle_count, wall_mark: The particles with a wall slot in use (packed, in no
             particular order, shape [N] int32; their number, shape [1]) and a per-particle flag of the same
