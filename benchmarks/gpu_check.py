@@ -24,7 +24,9 @@ def bitwise(a, b) -> bool:
 
 
 def run(device, law_name, graphs, n=3000, steps=600, force_mode="particle", dt=1e-6, block_dim=None, skin=None,
-        registers=None, check_interval=50, fast_math=False):
+        registers=None, check_interval=50, fast_math=False, with_forces=False):
+    """(positions, velocities, rebuilds, kinetic energy, error text) after ``steps``; ``with_forces``: the last
+    forces and torques too."""
     model = settling_box(n, device, seed=1)
     sim = wd.Simulator(model, LAWS[law_name](), dt=dt, check_interval=check_interval, use_graphs=graphs,
                        force_mode=force_mode, force_block_dim=block_dim, skin=skin, force_max_registers=registers,
@@ -37,7 +39,8 @@ def run(device, law_name, graphs, n=3000, steps=600, force_mode="particle", dt=1
     health = getattr(sim, "health", None)
     if health is not None:
         err += f" energy={health.energy()}"
-    return sim.positions(), sim.velocities(), sim.rebuild_count, sim.kinetic_energy(), err
+    out = sim.positions(), sim.velocities(), sim.rebuild_count, sim.kinetic_energy(), err
+    return out + (sim.forces(), sim.torques()) if with_forces else out
 
 
 def fused_against_separate(law_name, force_mode, steps=400, fast_math=False):
@@ -59,11 +62,14 @@ def fast_math_check(law, long=None, v_exact=None) -> bool:
     themselves over many in-graph rebuilds; ``v_exact``: the IEEE build's velocities, for the size of the
     difference. (The fused step boundaries under fast math: ``fused_against_separate``.)"""
     long = long or dict(steps=6000, dt=3e-6, skin=2e-5)
-    xq, vq, rq, _, errq = run("cuda:0", law, True, fast_math=True, **long)
+    # The forces and torques too: flush-to-zero can leave an all-zero sum at -0, which the kick's gravity term
+    # hides from the velocities (canonical_zero in kernels/forces.py).
+    xq, vq, rq, _, errq, fq, tq = run("cuda:0", law, True, fast_math=True, with_forces=True, **long)
     ok = "unstable" not in errq
     for mode in ("contact", "pair", "balanced"):
-        xc, vc, rc, _, err = run("cuda:0", law, True, force_mode=mode, fast_math=True, **long)
-        equal = bitwise(xq, xc) and bitwise(vq, vc) and rc == rq
+        xc, vc, rc, _, err, fc, tc = run("cuda:0", law, True, force_mode=mode, fast_math=True, with_forces=True,
+                                         **long)
+        equal = bitwise(xq, xc) and bitwise(vq, vc) and rc == rq and bitwise(fq, fc) and bitwise(tq, tc)
         ok &= equal
         against = "" if v_exact is None else f"; IEEE build's max |dv| {np.abs(vq - v_exact).max():.2e} m/s"
         print(f"{law:6s} fast_math force_mode {mode} == fast_math particle bitwise over {rq} rebuilds: "
