@@ -319,7 +319,9 @@ def shear_angle(profile_x, profile_h, slot_edges, floor_z, *, level=SA_LEVEL, fi
     centres) where the remaining surface reaches ``level`` (95%) of its highest level on that side.
     A least-squares line over the same span is reported too: the bins from the slot edge to that point
     plus (``fit_includes_edge``, default) the chord's start, the slot edge at floor level, where the
-    remaining surface meets the floor.
+    remaining surface meets the floor. A surface that has not dropped by the slot (a run stopped before the
+    flow formed its slopes, or an arch) gives the chord to the first bin outside the slot, near 90 deg: the
+    value the study reports for arching cases, not an undefined one.
 
     Args:
         profile_x: Bin centres [m], shape [B].
