@@ -655,7 +655,7 @@ AZ)
   # paper-scale case end to end, then the settled 1M ELB box in the particle mode (every listed pair touches:
   # the inner loop's gap test is pure cost there).
   BE="python benchmarks/bench_engine.py --sizes 1000000 --laws elb --steps 100 --force-modes particle:64 --no-reference"
-  BD64S="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.1 --skip-single"
+  BD64S="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time ${AZ_END:-0.1} --skip-single"
   for t in new old; do
     P=""; [ $t = old ] && P=$OLD
     step 150 $P $BD64S --json "$OUT/bd64_$t.json" > "$OUT/log_bd64_$t.txt"
