@@ -15,7 +15,7 @@ import shutil
 import sys
 import time
 
-from .cli_args import fraction, nonneg_float, nonneg_int, positive_float, quiet_warp
+from .cli_args import fraction_float, nonneg_float, nonneg_int, positive_float, quiet_warp
 from .errors import CapacityError, SimulationUnstable
 from .interrupt import DeferredInterrupt
 from .scenes.drawdown import PRESETS as SCENE_PRESETS
@@ -154,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "only)")
     p.add_argument("--rolling-friction", type=nonneg_float("--rolling-friction"), default=0.2,
                    help="rolling friction mu_r (EPSD2; 0 disables rolling resistance)")
-    p.add_argument("--liquid-fraction", type=fraction("--liquid-fraction"), default=0.05,
+    p.add_argument("--liquid-fraction", type=fraction_float("--liquid-fraction"), default=0.05,
                    help="ELB liquid volume per solid volume [-], in (0, 1]")
     p.add_argument("--contact-angle", type=nonneg_float("--contact-angle"), default=40.0,
                    help="ELB contact angle [deg]")

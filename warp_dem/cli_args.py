@@ -35,11 +35,6 @@ def fraction_float(name, why=""):
     return _checked(name, float, "a number", lambda v: 0 < v <= 1, f"in (0, 1]{why}")
 
 
-def fraction(name):
-    """An argparse ``type`` accepting a number in (0, 1] (a volume fraction); errors name the option ``name``."""
-    return _checked(name, float, "a number", lambda v: 0 < v <= 1, "in (0, 1]")
-
-
 def positive_int(name):
     """An argparse ``type`` accepting an integer >= 1; errors name the option ``name``."""
     return _checked(name, int, "an integer", lambda v: v >= 1, ">= 1")
