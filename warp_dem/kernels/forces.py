@@ -195,6 +195,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         l_a = r_a - scalar(0.5) * delta
         l_b = r_b - scalar(0.5) * delta
         if apart_unbridged(delta, bridge_old):
+            # No force: the values below are those of the full evaluation with these inputs, signed zeros
+            # included, without its loads and arithmetic.
             clear_apart(c, mirror, bridge_old, contact_spring, contact_roll, contact_bridge)
             f_apart = zero * n
             torque_a_apart = wp.cross(l_a * n, zero3) + zero3
