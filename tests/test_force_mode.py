@@ -132,13 +132,12 @@ def test_modes_agree_on_a_neighbour_blown_far_away(far):
     """A listed neighbour at 1e30 m or inf (a blown-up state; the health checks stop such a run): the centre
     distance overflows and the apart branch's torques are NaN (inf x 0) in every mode; the particle mode's inner
     loop passes over apart slots only at a finite distance, so it does not skip the slot to a finite result."""
-    from simtools import evaluate
+    from simtools import evaluate, material
 
     results = []
     for mode in ("particle", "contact", "pair"):
         b = wd.ModelBuilder()
-        mat = wd.Material(density=2500.0, young_modulus=1e8, poisson_ratio=0.3, restitution=0.5, friction=0.5,
-                          rolling_friction=0.2)
+        mat = material(rolling_friction=0.2)
         for x in ((0, 0, 0), (0.0105, 0, 0), (-0.0099, 0, 0)):
             b.add_particle(x, 0.005, mat)
         sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(rolling=True), dt=1e-6, force_mode=mode, gravity=(0, 0, 0),

@@ -61,6 +61,12 @@ def damping_factor(restitution) -> float:
     return math.sqrt(1.0 + zeta * zeta) - zeta
 
 
+def rayleigh_limit(rayleigh, restitution) -> float:
+    """The refusal limit of the Rayleigh criterion [s]: ``RAYLEIGH_LIMIT`` D T_R for a Rayleigh time ``rayleigh``
+    [s] and the damping factor D of ``restitution`` [-]."""
+    return RAYLEIGH_LIMIT * damping_factor(restitution) * float(rayleigh)
+
+
 def model_min_restitution(model) -> float:
     """The lowest restitution of the model's contacts: a pair takes the mean of its materials', a particle-wall
     contact its wall's (the lowest particle material's and the walls' bound both)."""
@@ -182,7 +188,7 @@ def time_step_report(model, dt, impact_speed, viscosity=0.0):
     damping = damping_factor(e_min)
     t_v = viscous_time(model, viscosity)
     f_r, f_c = dt / t_r, dt / t_c
-    limits = {f"Rayleigh {RAYLEIGH_LIMIT:g} D T_R": RAYLEIGH_LIMIT * damping * t_r,
+    limits = {f"Rayleigh {RAYLEIGH_LIMIT:g} D T_R": rayleigh_limit(t_r, e_min),
               f"Hertz {CONTACT_LIMIT:g} D t_c at {impact_speed:.3g} m/s": CONTACT_LIMIT * damping * t_c}
     if math.isfinite(t_v):
         limits["viscous bridge"] = VISCOUS_LIMIT * t_v

@@ -750,8 +750,8 @@ def _check_gross_time_step(config):
     if config.dt is None:
         return
     radius = 0.5 * config.diameter_range[0]
-    limit = timestep.RAYLEIGH_LIMIT * timestep.damping_factor(config.restitution) * float(timestep.rayleigh_time(
-        radius, config.density, config.young_modulus, config.poisson_ratio))
+    limit = timestep.rayleigh_limit(timestep.rayleigh_time(radius, config.density, config.young_modulus,
+                                                          config.poisson_ratio), config.restitution)
     require(config.dt <= limit, "dt", config.dt,
             f"<= {limit:.3g} s, {timestep.RAYLEIGH_LIMIT:g} D T_R of the smallest grain (the simulator's Rayleigh "
             f"limit; its contact-time limit, {timestep.CONTACT_LIMIT:g} D t_c, is checked as each case builds)")
