@@ -46,7 +46,7 @@ def main():
     h = wd.metrics.surface_profile(sim, -width / 2, width / 2, bins, dd.surface)
     slot = (-config.slot_width / 2, config.slot_width / 2)
     sa = wd.metrics.shear_angle(x, h, slot, 0.0)["chord_deg"]
-    aor = wd.metrics.angle_of_repose(sim.x, dd.model.particle_radius, dd.lower, slot_edges=slot,
+    aor = wd.metrics.angle_of_repose(sim.x, sim.model.particle_radius, dd.lower, slot_edges=slot,
                                      velocities=sim.v, floor_z=-config.lower_drop)["aor_deg"]
     flow = wd.metrics.flow_time(np.array(times), np.array(upper_mass), m0)
     print(f"{info.reason} after {info.time:.2f} s ({info.wall_time:.0f} s wall): mass loss "

@@ -6,9 +6,11 @@ import warnings
 import numpy as np
 import pytest
 import warp as wp
+from simtools import material, plane_scene
 
 import warp_dem as wd
 from warp_dem import timestep
+from warp_dem.health import sjkr_strength_limit
 
 R = 0.005  # [m]
 RIGID = wd.Material(young_modulus=math.inf, friction=0.35)
@@ -238,6 +240,69 @@ def test_coincident_centres_and_wall_overlap_are_refused():
         wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-6)
 
 
+def _plane_law_limit(mat, area):
+    """Closed form for one sphere of radius R on a wall of its material at delta = 0.5 R (the default limit):
+    Hertz push (4/3) E* sqrt(R) delta^1.5 over the plane-cut circle pi (2 R delta - delta^2) or pi R delta."""
+    e_eff = mat.young_modulus / (2.0 * (1.0 - mat.poisson_ratio**2))
+    delta = 0.5 * R
+    push = 4.0 / 3.0 * e_eff * math.sqrt(R) * delta**1.5
+    return push, push / (math.pi * (2 * R * delta - delta**2) if area == "intersection" else math.pi * R * delta)
+
+
+@pytest.mark.parametrize("area", ["intersection", "paper"])
+def test_sjkr_cohesion_with_no_equilibrium_is_refused(area):
+    mat = wd.Material(young_modulus=5e7, poisson_ratio=0.3, restitution=0.5, friction=0.0)
+    model = plane_scene(mat, radius=R, gap=-0.5 * R)
+    push, expected = _plane_law_limit(mat, area)
+    limit, pair = sjkr_strength_limit(model, area, 0.5)
+    assert pair == "particle 0 and wall 0"  # the plane cuts a larger circle than a sphere of the same size
+    assert limit == pytest.approx(expected, rel=1e-12)  # the same closed form in float64
+    # The kernel agrees: just below the limit the sphere held at 0.5 R is still pushed out, by the 1e-3 of the
+    # Hertz force that the pull leaves (float32 rounding of the two terms is ~1e-7 of push: 1e-3 relative).
+    sim = wd.Simulator(model, wd.ContactLaw(cohesion=wd.SJKR((1 - 1e-3) * limit, area=area), rolling=False), 1e-7,
+                       gravity=NO_GRAVITY, initial_overlap_limit=None)
+    assert sim.forces()[0, 2] == pytest.approx(1e-3 * push, rel=1e-3)
+    with pytest.raises(ValueError, match=r"energy_density=.* valid: < .* J/m\^3 .*particle 0 and wall 0"):
+        wd.Simulator(model, wd.ContactLaw(cohesion=wd.SJKR(1.001 * limit, area=area)), 1e-7, gravity=NO_GRAVITY,
+                     initial_overlap_limit=None)
+
+
+def test_sjkr_strength_limit_names_the_pair_world_and_spares_the_study():
+    soft = wd.Material(young_modulus=5e7, poisson_ratio=0.3)
+    limit_pair, pair = sjkr_strength_limit(plane_scene(soft, radius=R, cohesive=False), "intersection", 0.5)
+    assert pair == "two particles the size of particle 0"  # a non-cohesive wall does not count
+    # Two equal spheres at delta = 0.5 R: R* = R/2, centre distance 1.5 R, a^2 = 0.5*1.5*1.5*3.5 R^2 / 9.
+    push = 4 / 3 * 5e7 / (2 * (1 - 0.09)) * math.sqrt(0.5 * R) * (0.5 * R) ** 1.5
+    assert limit_pair == pytest.approx(push / (math.pi * 3.9375 / 9 * R * R), rel=1e-12)
+    # The study's material and largest CED (20e5 J/m^3) are more than ten times inside the bound.
+    assert sjkr_strength_limit(plane_scene(material(), radius=R), "intersection", 0.5)[0] > 10 * 20e5
+    # A batch's per-world CED is checked world by world, and the refusal names the world.
+    b = wd.ModelBuilder()
+    for k in range(3):
+        b.begin_world()
+        b.add_particle((0.1 * k, 0, 0.02), R, soft)
+    model = b.finalize("cpu")
+    law = wd.ContactLaw(cohesion=wd.SJKR(1e5))
+    wd.Simulator(model, law, 1e-6, world_strength=[1e5, 2e5, 3e5])
+    with pytest.raises(ValueError, match=r"world_strength\[1\]="):
+        wd.Simulator(model, law, 1e-6, world_strength=[1e5, 2 * limit_pair, 3e5])
+
+
+def test_sjkr_collapse_below_the_static_bound_names_the_cohesion():
+    # At 0.9 of the bound the static equilibrium is inside the limit (about 0.4 R), but a sphere pulled in from
+    # rest with little damping (e = 0.9) overshoots it (undamped about 1.6 x) past 0.5 R: the overlap check
+    # fires, and its hint names the cohesion and the bound.
+    mat = wd.Material(young_modulus=5e7, poisson_ratio=0.3, restitution=0.9, friction=0.0)
+    model = plane_scene(mat, radius=R, gap=-1e-3 * R)
+    limit, _ = sjkr_strength_limit(model, "intersection", 0.5)
+    sim = wd.Simulator(model, wd.ContactLaw(cohesion=wd.SJKR(0.9 * limit), rolling=False), 1e-6, gravity=NO_GRAVITY,
+                       health_interval=1)
+    with pytest.raises(wd.SimulationUnstable, match="overlaps wall 0") as info:
+        sim.step(3000)
+    assert info.value.what == "overlap"
+    assert f"contacts settle within overlap_limit only below CED {limit:.3g}" in info.value.hint
+
+
 # ---------------------------------------------------------------------- time step
 def test_rayleigh_and_hertz_times_match_hand_values():
     mat = wd.Material(density=2750, young_modulus=3e8, poisson_ratio=0.3)
@@ -460,3 +525,33 @@ def test_energy_sums_are_float64_to_rounding():
     e_star = mat.young_modulus / (2 * (1 - mat.poisson_ratio**2))
     expected = 8 / 15 * e_star * math.sqrt(r / 2) * delta**2.5
     assert sums[2] == pytest.approx(expected, rel=1e-12, abs=0)  # SUM_EL of the one world (no abs: it is ~1e-9 J)
+
+
+def test_input_arrays_are_copied_when_taken_in():
+    # A float64 array passed to the builder or the Simulator and changed afterwards must not move the scene.
+    b = wd.ModelBuilder()
+    pos = np.array([[0.0, 0.0, 0.02]])
+    vel = np.array([[0.0, 0.0, -1.0]])
+    b.add_particles(pos, R, wd.Material(), velocities=vel)
+    pos[:, 2] += 0.05
+    vel[:] = 0.0
+    point = np.zeros(3)
+    b.add_plane(point, (0, 0, 1), RIGID)
+    point[2] = 0.5
+    origin = np.array([-0.1, -0.1, 0.1])
+    b.add_rect_wall(origin, (0.2, 0, 0), (0, 0.2, 0), RIGID)
+    origin[2] = 0.0
+    verts = np.array([[-0.1, -0.1, 0.2], [0.1, -0.1, 0.2], [0.0, 0.1, 0.2]])
+    b.add_mesh_wall(verts, [[0, 1, 2]], RIGID)
+    verts[:, 2] = 0.01
+    model = b.finalize("cpu")
+    assert model.initial_positions[0, 2] == pytest.approx(0.02, abs=1e-9)
+    assert model.initial_velocities[0, 2] == pytest.approx(-1.0, abs=1e-9)
+    assert [w.point[2] for w in model.walls[:2]] == [0.0, 0.1]
+    assert np.all(model.walls[2].vertices[:, 2] == 0.2)
+    gravity = np.array([0.0, 0.0, -9.81])
+    sim = wd.Simulator(model, wd.ContactLaw(), 1e-5, gravity=gravity)
+    gravity[:] = 0.0
+    sim.step(10)
+    # 10 float32 kicks round to ~1e-6; the gravity the changed array would give (none) is 1e-3 away.
+    assert sim.velocities()[0, 2] == pytest.approx(-1.0 - 9.81 * 1e-4, abs=1e-5)

@@ -13,7 +13,7 @@ from .model import NUMPY_TYPES, PAIR_COLUMNS, SCALAR_TYPES, WALL_MESH, WALL_PLAN
 
 
 def _vec3(value, name):
-    v = np.asarray(value, dtype=np.float64).reshape(-1)
+    v = np.array(value, dtype=np.float64).reshape(-1)  # a copy: the caller's array may change after
     require(v.shape == (3,) and np.all(np.isfinite(v)), name, value, "a finite 3-vector")
     return v
 
@@ -91,7 +91,7 @@ class ModelBuilder:
         """``values`` as an [n, 3] array (None: zeros), or ``ValueError`` naming ``name`` and the shape."""
         if values is None:
             return np.zeros((n, 3))
-        arr = np.asarray(values, dtype=np.float64)
+        arr = np.array(values, dtype=np.float64)
         require(arr.shape == (n, 3) or (n == 1 and arr.shape == (3,)), f"{name}.shape", arr.shape,
                 f"({n}, 3), one vector per position {unit}")
         return arr.reshape(n, 3)
@@ -106,7 +106,7 @@ class ModelBuilder:
             velocities: Initial velocities [m/s], shape [n, 3], or None for rest.
             angular_velocities: Initial angular velocities [rad/s], shape [n, 3], or None.
         """
-        pos = np.asarray(positions, dtype=np.float64)
+        pos = np.array(positions, dtype=np.float64)  # copies, as every input taken in: the caller may reuse them
         pos = pos.reshape(1, 3) if pos.shape == (3,) else pos
         require(pos.ndim == 2 and pos.shape[1] == 3, "positions.shape", pos.shape, "(n, 3) [m]")
         n = len(pos)
@@ -198,10 +198,10 @@ class ModelBuilder:
             velocity: Prescribed translation velocity [m/s].
             cohesive: Whether the law's cohesion acts on this wall.
         """
-        v = np.asarray(vertices, dtype=np.float64)
+        v = np.array(vertices, dtype=np.float64)
         require(v.ndim == 2 and v.shape[1] == 3 and len(v) >= 3 and np.all(np.isfinite(v)), "vertices",
                 f"shape {v.shape}" if np.all(np.isfinite(v)) else "non-finite values", "[V >= 3, 3] finite [m]")
-        t = np.asarray(triangles)
+        t = np.array(triangles)
         require(t.ndim == 2 and t.shape[1] == 3 and len(t) >= 1, "triangles", f"shape {t.shape}", "[T >= 1, 3]")
         require(t.dtype.kind in "iu" or (t.dtype.kind == "f" and np.all(t == np.round(t))), "triangles",
                 f"dtype {t.dtype}", "integer vertex indices")

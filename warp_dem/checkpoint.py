@@ -467,8 +467,9 @@ def load(path, *, device=None, **overrides):
     config.setdefault("reorder_interval", 0)
     config.setdefault("reorder_cell_size", None)
     saved_initial_limit = header["config"]["initial_overlap_limit"]
-    unknown = set(overrides) - set(config) - {"failure_checkpoint"}
-    require(not unknown, "overrides", sorted(unknown), f"constructor options among {sorted(config)}")
+    valid = set(config) | {"failure_checkpoint"}
+    unknown = set(overrides) - valid
+    require(not unknown, "overrides", sorted(unknown), f"constructor options among {sorted(valid)}")
     config.update(overrides)
     model = _build_model(header, arrays, device)
     law = law_from_dict(header["law"])

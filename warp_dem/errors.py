@@ -35,7 +35,7 @@ class SimulationUnstable(RuntimeError):
 
 
 class CapacityError(RuntimeError):
-    """A fixed-size contact buffer is too small and growing was disabled."""
+    """A fixed-size contact buffer is too small: growing was disabled, or one check interval overflowed it."""
 
 
 def require(condition, name, value, valid):

@@ -48,11 +48,13 @@ import math
 import numpy as np
 import warp as wp
 
+from .errors import require
 from .kernels.detection import STATUS_HEALTH, STATUS_HEALTH_STEP  # the status array's slots: one table there
 from .kernels.walls import make_wall_geometry
-from .laws import SJKR, EasoBridge, bridge_volume, easo_force
+from .laws import SJKR, EasoBridge, bridge_volume, easo_force, sjkr_area
+from .materials import effective_young_modulus
 from .model import PAIR_COLUMNS, PAIR_E, WALL_KINDS, vec3_type
-from .timestep import time_step_hint
+from .timestep import particle_candidates, time_step_hint
 
 FAIL_NON_FINITE = 1
 FAIL_OVERLAP = 2
@@ -496,6 +498,10 @@ class HealthMonitor:
                     f"(limit overlap_limit={self.overlap_limit:g})")
             physical = ("the contact is harder than Hertz can represent: raise young_modulus, lower the impact "
                         "speed, or raise overlap_limit")
+            if isinstance(sim.law.cohesion, SJKR) and float(sim.world_strength.numpy().max()) > 0.0:
+                limit, _ = sjkr_strength_limit(sim.model, sim.law.cohesion.area, self.overlap_limit)
+                physical += (f"; or lower the SJKR cohesion: contacts settle within overlap_limit only below "
+                             f"CED {limit:.3g} J/m^3, and a contact pulled in from rest overshoots its equilibrium")
             hint = f"{physical} ({dt_hint})" if hint_report["status"] == "ok" else f"{dt_hint}; or {physical}"
         else:
             index = int(np.flatnonzero(pcode & FAIL_BOUNDS)[0])
@@ -540,3 +546,48 @@ def check_initial_overlaps(sim, ratio, partner, limit):
         f"(initial_overlap_limit={limit:g}; {bad} particle(s) above it). Such overlaps store elastic energy that "
         "explodes at the first step. Hint: generate the packing with a gap (or shrink the radii and let it "
         "settle), or pass initial_overlap_limit=None to accept it")
+
+
+def sjkr_strength_limit(model, area, overlap_limit):
+    """Largest SJKR CED [J/m^3] at which every contact still has a static equilibrium within ``overlap_limit``.
+
+    The SJKR pull CED * A grows about linearly with the overlap delta and the Hertz push
+    (4/3) E* sqrt(R*) delta^1.5 faster, so a contact at rest settles where they balance, near
+    delta = R* (3 pi CED / (2 E*))^2 (intersection area). At a CED for which the pull still wins at
+    ``overlap_limit`` of the smaller radius, every touching contact is drawn in past the health check's
+    limit; a contact pulled in from rest overshoots its equilibrium (undamped, by about 1.6 x), so runs
+    below this bound can still fail, and runs above it always do. Candidates: the smallest and largest
+    particle of each material against each other and against every cohesive wall.
+
+    Returns:
+        (CED_max [J/m^3], description of the limiting contact).
+    """
+    best = (math.inf, "")
+    cands = particle_candidates(model)
+    for a, (r_a, _, k_a, i_a) in enumerate(cands):
+        others = [(r_b, model.materials[k_b], f"particles {i_a} and {i_b}" if i_b != i_a else
+                   f"two particles the size of particle {i_a}") for r_b, _, k_b, i_b in cands[a:]]
+        others += [(math.inf, model.materials[w.material], f"particle {i_a} and wall {n}")
+                   for n, w in enumerate(model.walls) if w.cohesive]
+        for r_b, mat_b, name in others:
+            r_eff = r_a if math.isinf(r_b) else r_a * r_b / (r_a + r_b)
+            delta = overlap_limit * min(r_a, r_b)
+            push = 4.0 / 3.0 * effective_young_modulus(model.materials[k_a], mat_b) * math.sqrt(r_eff) * delta**1.5
+            best = min(best, (push / sjkr_area(r_a, r_b, delta, area), name))
+    return best
+
+
+def check_sjkr_strength(model, law, strength, overlap_limit):
+    """Raise ``ValueError`` if an SJKR CED in ``strength`` [J/m^3] (per world) leaves no equilibrium overlap.
+
+    See :func:`sjkr_strength_limit`; laws other than SJKR pass unchecked.
+    """
+    if not isinstance(law.cohesion, SJKR) or not len(strength) or float(np.max(strength)) <= 0.0:
+        return
+    limit, pair = sjkr_strength_limit(model, law.cohesion.area, overlap_limit)
+    worst = int(np.argmax(strength))
+    name = "energy_density" if np.all(strength == strength[0]) else f"world_strength[{worst}]"
+    require(float(strength[worst]) < limit, name, float(strength[worst]),
+            f"< {limit:.4g} J/m^3 for this model: above it the SJKR pull on {pair} exceeds the Hertz push at "
+            f"every overlap up to overlap_limit={overlap_limit:g} of the smaller radius, so touching contacts "
+            "collapse (raise young_modulus or lower the cohesion)")

@@ -174,3 +174,18 @@ def easo_force(surface_tension, volume, theta, r_i, r_j, gap):
     c = 0.0018 * ln_v + 0.078
     d = max(gap, 0.0)
     return math.pi * surface_tension * math.sqrt(r1 * r2) * (c + math.exp(a * d / r2 + b))
+
+
+def sjkr_area(r_i, r_j, overlap, area="intersection"):
+    """SJKR contact area A [m^2] of particle radius r_i [m] at ``overlap`` [m] against r_j [m] (inf: a wall).
+
+    ``"intersection"``: the circle in which the two spheres (or the sphere and the wall plane) intersect;
+    ``"paper"``: pi R* delta. Host reference of the force kernels' area (kernels/terms.py).
+    """
+    r_eff = r_i if math.isinf(r_j) else r_i * r_j / (r_i + r_j)
+    if area == "paper":
+        return math.pi * r_eff * overlap
+    if math.isinf(r_j):
+        return math.pi * max(2.0 * r_i * overlap - overlap * overlap, 0.0)
+    d = r_i + r_j - overlap
+    return math.pi * abs((d - r_i - r_j) * (d + r_i - r_j) * (d - r_i + r_j) * (d + r_i + r_j) / (4.0 * d * d))

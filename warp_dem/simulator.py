@@ -28,6 +28,7 @@ from .health import (
     FAIL_BOUNDS,
     HealthMonitor,
     check_initial_overlaps,
+    check_sjkr_strength,
 )
 from .kernels.balance import BUCKETS as ORDER_BUCKETS
 from .kernels.balance import tile_count, write_particle_order
@@ -240,7 +241,7 @@ class Simulator:
         require(isinstance(law, ContactLaw), "law", type(law).__name__, "a warp_dem.ContactLaw")
         require(is_finite(dt) and dt > 0, "dt", dt, "a finite number > 0 s")
         try:
-            g = np.asarray(gravity, dtype=np.float64).reshape(-1)
+            g = np.array(gravity, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError):
             g = np.full(1, np.nan)
         require(g.shape == (3,) and np.all(np.isfinite(g)), "gravity", gravity, "a finite 3-vector [m/s^2]")
@@ -381,6 +382,7 @@ class Simulator:
             require(ws.shape == (model.world_count,) and np.all(np.isfinite(ws)) and np.all(ws >= 0),
                     "world_strength", world_strength, f"{model.world_count} finite values >= 0")
             strength = ws
+        check_sjkr_strength(model, law, strength, overlap_limit)
         self.max_reach = float(max_reach)
         # Bound for the list kernel's cheap reject: a relative margin covers the rounding of the
         # per-pair reach in the kernel's precision.
@@ -737,8 +739,9 @@ class Simulator:
             notes.append(f"a health check failed later in the interval (possibly from the contacts left out): "
                          f"{detail}")
         if status[STATUS_WALL_OVERFLOW]:
-            self._raise_capacity(f"a particle touches more than wall_slots={self.contacts.wall_slots} walls at step "
-                                 f"{int(status[STATUS_OVERFLOW_STEP])}; create the Simulator with "
+            when = "in the initial contact detection" if first else f"at step {int(status[STATUS_OVERFLOW_STEP])}"
+            self._raise_capacity(f"a particle touches more than wall_slots={self.contacts.wall_slots} walls {when}; "
+                                 "create the Simulator with "
                                  f"wall_slots={2 * self.contacts.wall_slots}", status, notes, chunk)
         if not status[STATUS_PAIR_OVERFLOW]:
             self._grow_ahead(int(status[STATUS_PAIR_PEAK]))

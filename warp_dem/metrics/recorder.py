@@ -44,7 +44,7 @@ QUANTITIES = {
     "kinetic_energy_translational": "translational kinetic energy [J]",
     "n_ca": "average contact number 2 N_c / N [-]",
     "contacts": "sum of touching contacts over the region's particles [-]",
-    "contact_force": "mean over particles of the sum of |contact force| [N]",
+    "contact_force": "mean over particles of the sum of |contact force| over touching particle-particle contacts [N]",
     "bridge_number": "liquid bridges at a positive gap per particle [-]",
 }
 

@@ -331,7 +331,11 @@ def region_contacts(sim, region=None, *, world=None) -> int:
 
 
 def region_mean_contact_force(sim, region=None, *, world=None) -> float:
-    """Mean over the particles in ``region`` of the sum of |contact force| on each [N] (NaN if empty)."""
+    """Mean over the particles in ``region`` of the sum of |contact force| on each [N] (NaN if empty).
+
+    The sum is over the particle's touching particle-particle contacts (Hertz, damping, friction and the
+    cohesion acting there); wall contacts and liquid bridges at a gap are not in it, as in the contact number.
+    """
     s = region_stats(sim, [region], world=world)[0]
     return float(s[Q_FORCE] / s[Q_COUNT]) if s[Q_COUNT] > 0 else math.nan
 

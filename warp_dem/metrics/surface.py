@@ -142,7 +142,7 @@ def binned_top_heights(positions, radii, region, x_min, x_max, bins, *, device=N
 
     Args:
         positions: Centres [m], shape [N, 3]: a Warp vec3 array, or host values (copied to ``device``).
-        radii: Radii [m], shape [N] (Warp array of the same scalar type, or host values).
+        radii: Radii [m], shape [N], in the order of ``positions`` (Warp array of the same scalar type, or host values).
         region: :class:`Region` (membership by centre) or None.
         x_min: Left edge of the first bin [m].
         x_max: Right edge of the last bin [m], > x_min.
@@ -389,13 +389,16 @@ def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=No
 
     Args:
         positions: Centres [m], shape [N, 3] (Warp array or host values).
-        radii: Radii [m], shape [N].
+        radii: Radii [m], shape [N], in the order of ``positions``: from a simulator, pass ``sim.x`` with
+            ``sim.model.particle_radius`` (a simulator that re-sorts its particles keeps both in its own order;
+            the scene's model keeps the original one).
         region: The lower box, a :class:`Region`.
         x_min, x_max: Profile range [m]; default the region's x extent.
         bins: Number of bins; default about one mean diameter wide.
         slot_edges: (x_left, x_right) of the slot [m] (the stream window), or None.
         floor_z: Lower-box floor height [m]; default the region's lower z.
-        velocities: Velocities [m/s], shape [N], to drop the stream, or None.
+        velocities: Velocities [m/s], shape [N, 3], in the order of ``positions`` (``sim.v``), to drop the
+            stream, or None.
         stream_speed: Speed above which a particle is part of the stream [m/s].
         stream_margin: Widening of the excluded slot window on each side [largest particle diameters].
         exclude_slot: Exclude the bins over the slot (default True when ``slot_edges`` is given).

@@ -1,0 +1,105 @@
+"""A scene of your own: a column of wet grains collapses onto a floor when its sleeve is lifted.
+
+The Python API without the drawdown scene: a random loose packing inside a square sleeve of four
+rectangle walls on a floor plane, settled under gravity; the sleeve is then lifted and the grains spread
+into a heap. Reported: the heap's angle of repose (both flanks along x), the average contact number and
+the contact-number distribution of the heap, its porosity in a core box, and the live liquid bridges
+(ELB). Cohesion raises the angle and keeps a taller heap; ``--law hertz`` is the dry reference.
+
+    python examples/column_collapse.py                        # ELB, ST 1.8 N/m, mu_r 0.2, on the CPU (~1 min)
+    python examples/column_collapse.py --law sjkr --ced 18e5 --device cuda:0 --usd collapse.usd
+"""
+
+import argparse
+import math
+
+import numpy as np
+
+import warp_dem as wd
+from warp_dem.cli import ProgressBar
+
+SIDE = 0.03  # sleeve's inner width [m]
+SETTLE_TIME = 0.15  # [s] under gravity inside the sleeve
+LIFT_SPEED = 0.3  # [m/s] of the sleeve's walls
+SPREAD_TIME = 0.35  # [s] after the lift starts
+
+
+def make_law(name, *, surface_tension, ced):
+    cohesion = {"hertz": None, "sjkr": wd.SJKR(ced), "elb": wd.EasoBridge(surface_tension=surface_tension)}[name]
+    return wd.ContactLaw(cohesion=cohesion, rolling=True)
+
+
+def build(count, device, precision, seed):
+    """The settled-to-be packing, the floor (wall 0) and the sleeve (walls 1-4). Returns (model, sleeve walls)."""
+    rng = np.random.default_rng(seed)
+    radii = rng.uniform(1.6e-3, 2.4e-3, count)  # [m]
+    centres, _ = wd.scenes.packing.random_sequential_insertion(
+        radii, (-SIDE / 2, -SIDE / 2, 0.0), (SIDE / 2, SIDE / 2, 0.08), rng, gap=1e-4, grow=0.01)
+    grain = wd.Material(density=2650.0, young_modulus=5e7, poisson_ratio=0.3, restitution=0.3, friction=0.5,
+                        rolling_friction=0.2, liquid_fraction=0.05)
+    rigid = wd.Material(young_modulus=math.inf, friction=0.5, rolling_friction=0.2)
+    b = wd.ModelBuilder()
+    b.add_particles(centres, radii, grain)
+    b.add_plane((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), rigid, name="floor")
+    h, s = 0.2, SIDE / 2  # sleeve height [m], half width [m] (rectangle walls are two-sided)
+    sleeve = [
+        b.add_rect_wall((-s, -s, 0.0), (0.0, 2 * s, 0.0), (0.0, 0.0, h), rigid, name="sleeve_x-"),
+        b.add_rect_wall((s, s, 0.0), (0.0, -2 * s, 0.0), (0.0, 0.0, h), rigid, name="sleeve_x+"),
+        b.add_rect_wall((s, -s, 0.0), (-2 * s, 0.0, 0.0), (0.0, 0.0, h), rigid, name="sleeve_y-"),
+        b.add_rect_wall((-s, s, 0.0), (2 * s, 0.0, 0.0), (0.0, 0.0, h), rigid, name="sleeve_y+"),
+    ]
+    return b.finalize(device=device, precision=precision), sleeve
+
+
+def run(sim, duration, label, quiet):
+    bar = ProgressBar(label, duration, enabled=not quiet)
+    sim.step(round(duration / sim.dt), progress=bar)
+    bar.close()
+
+
+def main(argv=None) -> dict:
+    """Run the example; returns the heap's height [m], angle of repose [deg], contact-number distribution
+    [fraction per k] and live bridges."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--law", choices=("hertz", "sjkr", "elb"), default="elb")
+    p.add_argument("--surface-tension", type=float, default=1.8, help="ELB surface tension [N/m] (default 1.8)")
+    p.add_argument("--ced", type=float, default=18e5, help="SJKR cohesion energy density [J/m^3] (default 18e5)")
+    p.add_argument("--count", type=int, default=400, help="grains (default 400)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--precision", choices=("float32", "float64"), default="float32")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--settle-time", type=float, default=SETTLE_TIME, help="settling in the sleeve [s]")
+    p.add_argument("--collapse-time", type=float, default=SPREAD_TIME, help="time after the lift starts [s]")
+    p.add_argument("--usd", help="write the collapse to this USD file (frames every 5 ms)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    args = p.parse_args(argv)
+
+    model, sleeve = build(args.count, args.device, args.precision, args.seed)
+    law = make_law(args.law, surface_tension=args.surface_tension, ced=args.ced)
+    sim = wd.Simulator(model, law, dt=1e-5, bounds=((-0.3, -0.3, -0.01), (0.3, 0.3, 0.3)))
+    print(sim.time_step_report()["line"])
+    run(sim, args.settle_time, "settle", args.quiet)
+    writer = None
+    if args.usd:
+        writer = wd.io.UsdWriter(args.usd, sim, every=round(5e-3 / sim.dt))
+    for wall in sleeve:
+        sim.set_wall_velocity(wall, (0.0, 0.0, LIFT_SPEED))
+    run(sim, args.collapse_time, "collapse", args.quiet)
+    if writer is not None:
+        print(f"wrote {writer.close()}")
+
+    heap = wd.metrics.Region((-0.15, -SIDE / 2, 0.0), (0.15, SIDE / 2, 0.2))  # the band the x flanks are read in
+    core = wd.metrics.Region((-0.006, -0.006, 0.002), (0.006, 0.006, 0.008))
+    aor = wd.metrics.angle_of_repose(sim.x, sim.model.particle_radius, heap, velocities=sim.v, floor_z=0.0)
+    dist = wd.metrics.contact_number_distribution(sim, heap, max_k=12)
+    top = float(np.max(sim.positions()[:, 2] + model.radius_host))  # both in the model's order
+    print(f"{args.law}: heap {1e3 * top:.1f} mm tall, angle of repose {aor['aor_deg']:.1f} deg, "
+          f"n_ca {wd.metrics.average_contact_number(sim, heap):.2f}, "
+          f"porosity (core) {wd.metrics.porosity(sim, core):.3f}, live bridges {sim.live_bridges}")
+    print("contact-number distribution (k: fraction): " +
+          ", ".join(f"{k}: {f:.2f}" for k, f in enumerate(dist) if f >= 0.005))
+    return {"height": top, "aor_deg": aor["aor_deg"], "distribution": dist, "live_bridges": sim.live_bridges}
+
+
+if __name__ == "__main__":
+    main()
