@@ -648,6 +648,22 @@ AY)
   echo "== sweep66: $(( $(date +%s) - t0 )) s wall"; tr '\r' '\n' < "$OUT/log_sweep66.txt" | grep -v '^$' | tail -6
   for f in summary.csv sweep.json sweep_summary.png; do [ -f "/tmp/sweep66/$f" ] && cp "/tmp/sweep66/$f" "$OUT/sweep66_$f"; done
   ;;
+BA)
+  # Session 21: AZ cut for a short window (device time nearly spent): the settled 1M ELB box in the particle mode
+  # first (old tree, then this one: where the while-while loop can only cost), then the flowing 64-world batch
+  # to ${AZ_END:-0.05} s (this tree, then the old), as far as the deadline lets them.
+  BE="python benchmarks/bench_engine.py --sizes 1000000 --laws elb --steps 100 --force-modes particle:64 --no-reference"
+  for t in old new; do
+    P=""; [ $t = old ] && P=$OLD
+    step 75 $P $BE --json "$OUT/be_$t.json" > "$OUT/log_be_$t.txt"; echo "== box $t"; grep -i "elb" "$OUT/log_be_$t.txt" | tail -1
+  done
+  BD64S="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time ${AZ_END:-0.05} --skip-single"
+  for t in new old; do
+    P=""; [ $t = old ] && P=$OLD
+    step 150 $P $BD64S --json "$OUT/bd64_$t.json" > "$OUT/log_bd64_$t.txt"
+    echo "== batch $t"; grep -i "batch x" "$OUT/log_bd64_$t.txt" | tail -2
+  done
+  ;;
 AZ)
   # Session 20: this tree's apart slots out of the full law's way against main 6a35ad9 (.device/old_tree): the
   # particle mode's while-while gather on the flowing 64-world batch to 0.1 s (half its listed pairs apart; the

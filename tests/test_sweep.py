@@ -461,10 +461,12 @@ def test_interrupted_serial_sweep_keeps_finished_cases(tmp_path):
 def test_toy_runner_is_real_deterministic_physics(tmp_path):
     cases = [Case(model="hertz", preset="tiny"), Case(model="sjkr", ced=1e5, preset="tiny"),
              Case(model="elb", surface_tension=0.1, preset="tiny"),
-             Case(model="sjkr", ced=2e6, preset="tiny")]  # cohesion this strong pulls spheres too deep
+             # within the up-front bound (6.7e5 J/m^3 here), but pulled past 0.5 R at step 500
+             Case(model="sjkr", ced=6.6e5, preset="tiny", overrides={"steps": 600}),
+             Case(model="sjkr", ced=2e6, preset="tiny")]  # refused up front: no equilibrium within 0.5 R
     out = sweep.toy_runner(cases, "cpu")
     again = sweep.toy_runner(cases[:1], "cpu")[0]
-    hertz, sjkr, elb, deep = out
+    hertz, sjkr, elb, deep, refused = out
     assert again["kinetic_energy"] == hertz["kinetic_energy"] and np.array_equal(
         again["series"]["mean_height"], hertz["series"]["mean_height"])
     for r in (hertz, sjkr, elb):
@@ -474,10 +476,12 @@ def test_toy_runner_is_real_deterministic_physics(tmp_path):
     assert elb["live_bridges"] > 0 and hertz["live_bridges"] == 0
     assert sjkr["mean_height"] != hertz["mean_height"]
     assert isinstance(deep, wd.SimulationUnstable)
+    assert isinstance(refused, ValueError) and "energy_density=2000000.0 is out of range" in str(refused)
     result = run_serial(cases, tmp_path, sweep.TOY_RUNNER, device="cpu", progress=False)
-    assert (result.ran, result.failed) == (4, 1)
+    assert (result.ran, result.failed) == (5, 2)
     rows = {r["case_id"]: r for r in sweep.read_summary(tmp_path)}
     assert rows[cases[3].case_id]["status"] == "failed" and "SimulationUnstable" in rows[cases[3].case_id]["error"]
+    assert rows[cases[4].case_id]["status"] == "failed" and "energy_density" in rows[cases[4].case_id]["error"]
     assert float(rows[cases[0].case_id]["kinetic_energy"]) == hertz["kinetic_energy"]
 
 
