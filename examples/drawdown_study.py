@@ -410,10 +410,12 @@ def report(args):
                    ("volume_loss", "volumetric loss [-]"), ("bulk_density_upper", "bulk density upper [kg/m$^3$]"),
                    ("n_ca_all", "n$_{ca}$ system"), ("n_ca_upper", "n$_{ca}$ upper"))
     fig, axes = plt.subplots(2, 3, figsize=(13, 7))
+    plotted = 0
     for label, (model, value) in BEST.items():
         e = find(record, model, value)
         if e is None or "series" not in e:
             continue
+        plotted += 1
         s = e["series"]
         t = np.asarray(s["time"], dtype=float)
         for ax, (key, ylabel) in zip(axes.flat, series_keys):
@@ -421,7 +423,12 @@ def report(args):
                 ax.plot(t, np.asarray(s[key], dtype=float), label=label.upper())
             ax.set_ylabel(ylabel)
             ax.set_xlabel("time after gate opening [s]")
-    axes.flat[0].legend()
+    if plotted:
+        axes.flat[0].legend()
+    else:  # an empty figure would look like a plotting fault
+        for ax in axes.flat:
+            ax.text(0.5, 0.5, "no best-fit case with a series in this record", ha="center", va="center",
+                    transform=ax.transAxes, color="0.4")
     fig.tight_layout()
     fig.savefig(docs / "validation_series.png", dpi=110)
     plt.close(fig)
