@@ -42,12 +42,10 @@ def build(count, device, precision, seed):
     b.add_particles(centres, radii, grain)
     b.add_plane((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), rigid, name="floor")
     h, s = 0.2, SIDE / 2  # sleeve height [m], half width [m] (rectangle walls are two-sided)
-    sleeve = [
-        b.add_rect_wall((-s, -s, 0.0), (0.0, 2 * s, 0.0), (0.0, 0.0, h), rigid, name="sleeve_x-"),
-        b.add_rect_wall((s, s, 0.0), (0.0, -2 * s, 0.0), (0.0, 0.0, h), rigid, name="sleeve_x+"),
-        b.add_rect_wall((s, -s, 0.0), (-2 * s, 0.0, 0.0), (0.0, 0.0, h), rigid, name="sleeve_y-"),
-        b.add_rect_wall((-s, s, 0.0), (2 * s, 0.0, 0.0), (0.0, 0.0, h), rigid, name="sleeve_y+"),
-    ]
+    # A dry sleeve (no cohesion on it): wet grains bridged to it would ride up with it when it is lifted.
+    sleeve = [b.add_rect_wall(o, u, (0.0, 0.0, h), rigid, cohesive=False, name=name) for o, u, name in (
+        ((-s, -s, 0.0), (0.0, 2 * s, 0.0), "sleeve_x-"), ((s, s, 0.0), (0.0, -2 * s, 0.0), "sleeve_x+"),
+        ((s, -s, 0.0), (-2 * s, 0.0, 0.0), "sleeve_y-"), ((-s, s, 0.0), (2 * s, 0.0, 0.0), "sleeve_y+"))]
     return b.finalize(device=device, precision=precision), sleeve
 
 

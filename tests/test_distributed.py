@@ -133,8 +133,8 @@ def test_cluster_results_equal_one_process(tmp_path, capsys):
     cases = [Case(model="hertz", preset="tiny"), Case(model="hertz", preset="tiny", seed=1),
              Case(model="sjkr", ced=1e5, preset="tiny"), Case(model="sjkr", ced=0.0, preset="tiny"),
              Case(model="elb", surface_tension=0.1, preset="tiny"),
-             # fails at step 500: within the up-front bound (6.7e5 J/m^3 here), but pulled past 0.5 R
-             Case(model="sjkr", ced=6.6e5, preset="tiny", overrides={"steps": 600})]
+             # fails at step 650: 5% inside the up-front bound (6.66e5 J/m^3 here), but pulled past 0.5 R
+             Case(model="sjkr", ced=6.3e5, preset="tiny", overrides={"steps": 800})]
     serial = run_serial(cases, tmp_path / "serial", sweep.TOY_RUNNER, device="cpu", progress=False)
     result = run_sweep(cases, tmp_path / "dask", sweep.TOY_RUNNER, workers=2, batch_size=2, device="cpu")
     assert (serial.ran, serial.failed) == (result.ran, result.failed) == (6, 1)

@@ -24,7 +24,7 @@ def test_column_collapse_wet_heap_stands_taller_than_dry(capsys):
     out = capsys.readouterr().out
     assert "hertz: heap" in out and "elb: heap" in out and "contact-number distribution" in out
     # Liquid bridges hold the collapsing column together: with 150 grains (a column of about 25 mm) the wet
-    # heap keeps 2.0-6.5 x the dry one's height (measured, seeds 1-3); 1.3 x leaves room for the chaos.
+    # heap keeps 1.8-2.1 x the dry one's height (measured, seeds 1-3); 1.3 x leaves room for the chaos.
     assert wet["height"] > 1.3 * dry["height"]
     assert wet["live_bridges"] > 150 and dry["live_bridges"] == 0
     for run in (dry, wet):

@@ -6,7 +6,7 @@ import warnings
 import numpy as np
 import pytest
 import warp as wp
-from simtools import material, plane_scene
+from simtools import material, pair_scene, plane_scene
 
 import warp_dem as wd
 from warp_dem import timestep
@@ -256,15 +256,18 @@ def test_sjkr_cohesion_with_no_equilibrium_is_refused(area):
     push, expected = _plane_law_limit(mat, area)
     limit, pair = sjkr_strength_limit(model, area, 0.5)
     assert pair == "particle 0 and wall 0"  # the plane cuts a larger circle than a sphere of the same size
-    assert limit == pytest.approx(expected, rel=1e-12)  # the same closed form in float64
+    assert limit == pytest.approx(expected, rel=1e-6)  # E* comes from the kernels' float32 table (6e-8)
     # The kernel agrees: just below the limit the sphere held at 0.5 R is still pushed out, by the 1e-3 of the
-    # Hertz force that the pull leaves (float32 rounding of the two terms is ~1e-7 of push: 1e-3 relative).
+    # Hertz force that the pull leaves (float32 rounding of the two terms is ~1e-7 of push: 1e-4 of the net).
     sim = wd.Simulator(model, wd.ContactLaw(cohesion=wd.SJKR((1 - 1e-3) * limit, area=area), rolling=False), 1e-7,
                        gravity=NO_GRAVITY, initial_overlap_limit=None)
     assert sim.forces()[0, 2] == pytest.approx(1e-3 * push, rel=1e-3)
     with pytest.raises(ValueError, match=r"energy_density=.* valid: < .* J/m\^3 .*particle 0 and wall 0"):
         wd.Simulator(model, wd.ContactLaw(cohesion=wd.SJKR(1.001 * limit, area=area)), 1e-7, gravity=NO_GRAVITY,
                      initial_overlap_limit=None)
+    with pytest.raises(ValueError, match=r"world_strength\[0\]="):  # named as the user passed it
+        wd.Simulator(model, wd.ContactLaw(cohesion=wd.SJKR(1e3, area=area)), 1e-7, gravity=NO_GRAVITY,
+                     initial_overlap_limit=None, world_strength=[1.001 * limit])
 
 
 def test_sjkr_strength_limit_names_the_pair_world_and_spares_the_study():
@@ -273,7 +276,7 @@ def test_sjkr_strength_limit_names_the_pair_world_and_spares_the_study():
     assert pair == "two particles the size of particle 0"  # a non-cohesive wall does not count
     # Two equal spheres at delta = 0.5 R: R* = R/2, centre distance 1.5 R, a^2 = 0.5*1.5*1.5*3.5 R^2 / 9.
     push = 4 / 3 * 5e7 / (2 * (1 - 0.09)) * math.sqrt(0.5 * R) * (0.5 * R) ** 1.5
-    assert limit_pair == pytest.approx(push / (math.pi * 3.9375 / 9 * R * R), rel=1e-12)
+    assert limit_pair == pytest.approx(push / (math.pi * 3.9375 / 9 * R * R), rel=1e-6)  # float32 E*, as above
     # The study's material and largest CED (20e5 J/m^3) are more than ten times inside the bound.
     assert sjkr_strength_limit(plane_scene(material(), radius=R), "intersection", 0.5)[0] > 10 * 20e5
     # A batch's per-world CED is checked world by world, and the refusal names the world.
@@ -286,6 +289,56 @@ def test_sjkr_strength_limit_names_the_pair_world_and_spares_the_study():
     wd.Simulator(model, law, 1e-6, world_strength=[1e5, 2e5, 3e5])
     with pytest.raises(ValueError, match=r"world_strength\[1\]="):
         wd.Simulator(model, law, 1e-6, world_strength=[1e5, 2 * limit_pair, 3e5])
+
+
+def test_sjkr_bound_matches_the_kernel_for_unequal_spheres():
+    # A sphere of radius R against one of 3 R, held at 0.5 R: the limiting pair (R* = 0.75 R), and the kernel's
+    # exact intersection circle leaves 1e-3 of the Hertz push at 0.999 of the bound, as for the plane.
+    mat = wd.Material(young_modulus=5e7, poisson_ratio=0.3, restitution=0.5, friction=0.0)
+    model = pair_scene(mat, r_a=R, r_b=3 * R, gap=-0.5 * R)
+    limit, pair = sjkr_strength_limit(model, "intersection")
+    assert pair == "particles 0 and 1"
+    r_eff, delta = 0.75 * R, 0.5 * R
+    push = 4 / 3 * 5e7 / (2 * (1 - 0.09)) * math.sqrt(r_eff) * delta**1.5
+    sim = wd.Simulator(model, wd.ContactLaw(cohesion=wd.SJKR((1 - 1e-3) * limit), rolling=False), 1e-7,
+                       gravity=NO_GRAVITY, initial_overlap_limit=None)
+    assert -sim.forces()[0, 0] == pytest.approx(1e-3 * push, rel=1e-3)  # particle 0 is pushed towards -x
+
+
+def test_sjkr_bound_per_world_reads_each_worlds_materials_and_walls():
+    soft, stiff = wd.Material(young_modulus=1e7), wd.Material(young_modulus=3e8)
+    b = wd.ModelBuilder()
+    for k, mat in enumerate((soft, stiff)):
+        b.begin_world()
+        b.add_particle((0.1 * k, 0, 0.02), R, mat)
+    b.add_plane((0, 0, 0), (0, 0, 1), RIGID)
+    model = b.finalize("cpu")
+    law = wd.ContactLaw(cohesion=wd.SJKR(1e5))
+    soft_limit = sjkr_strength_limit(model, "intersection", world=0)[0]
+    stiff_limit = sjkr_strength_limit(model, "intersection", world=1)[0]
+    assert stiff_limit == pytest.approx(30 * soft_limit, rel=1e-6)  # the bound is proportional to E*
+    wd.Simulator(model, law, 1e-6, world_strength=[0.9 * soft_limit, 0.9 * stiff_limit])  # each within its own
+    with pytest.raises(ValueError, match=r"world_strength\[0\]=.*two particles the size of particle 0"):
+        wd.Simulator(model, law, 1e-6, world_strength=[1.1 * soft_limit, 1e5])
+    with pytest.raises(ValueError, match=r"world_strength\[1\]="):
+        wd.Simulator(model, law, 1e-6, world_strength=[0.5 * soft_limit, 1.1 * stiff_limit])
+    # A batch gives each world its own wall material in the kernels' wall table; the bound reads it there.
+    table = model.wall_table.numpy().reshape(len(model.materials), 1, -1)  # [material, wall, column]
+    table[1, 0, 0] = table[0, 0, 0]  # world 1's grains meet the wall with the soft grain's E* on a rigid wall
+    model.wall_table.assign(table.reshape(-1))
+    e_wall, delta = 1e7 / (1 - 0.09), 0.5 * R  # the plane cuts pi (2 R delta - delta^2) = 0.75 pi R^2
+    expected = 4 / 3 * e_wall * math.sqrt(R) * delta**1.5 / (0.75 * math.pi * R * R)
+    assert sjkr_strength_limit(model, "intersection", world=1) == (pytest.approx(expected, rel=1e-6),
+                                                                    "particle 1 and wall 0")
+
+
+def test_sjkr_bound_stops_at_half_the_radius():
+    mat = wd.Material(young_modulus=5e7, poisson_ratio=0.3)
+    model = plane_scene(mat, radius=R)
+    at_half = sjkr_strength_limit(model, "intersection", 0.5)[0]
+    assert sjkr_strength_limit(model, "intersection", 2.0)[0] == at_half  # Hertz means nothing deeper
+    assert sjkr_strength_limit(model, "intersection", 0.25)[0] < at_half
+    wd.Simulator(model, wd.ContactLaw(cohesion=wd.SJKR(1e5)), 1e-6, overlap_limit=2.0)  # no division by zero
 
 
 def test_sjkr_collapse_below_the_static_bound_names_the_cohesion():
@@ -550,8 +603,10 @@ def test_input_arrays_are_copied_when_taken_in():
     assert [w.point[2] for w in model.walls[:2]] == [0.0, 0.1]
     assert np.all(model.walls[2].vertices[:, 2] == 0.2)
     gravity = np.array([0.0, 0.0, -9.81])
-    sim = wd.Simulator(model, wd.ContactLaw(), 1e-5, gravity=gravity)
+    lo, hi = np.array([-1.0, -1.0, -1.0]), np.ones(3)
+    sim = wd.Simulator(model, wd.ContactLaw(), 1e-5, gravity=gravity, bounds=(lo, hi), health_interval=1)
     gravity[:] = 0.0
+    lo[2] = 0.5  # would put the particle outside at the next health check
     sim.step(10)
     # 10 float32 kicks round to ~1e-6; the gravity the changed array would give (none) is 1e-3 away.
     assert sim.velocities()[0, 2] == pytest.approx(-1.0 - 9.81 * 1e-4, abs=1e-5)

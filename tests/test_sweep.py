@@ -5,6 +5,7 @@ import csv
 import json
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -82,6 +83,23 @@ def test_yes_no_overrides_are_read_strictly():
     for word in ("no", "off", "n", 2):
         with pytest.raises(ValueError, match="viscous"):  # bool("no") read True before
             case_scene(Case(model="elb", overrides={"viscous": word}))
+
+
+def test_sjkr_case_above_the_bound_is_refused_before_it_runs():
+    from warp_dem.health import sjkr_strength_limit
+    from warp_dem.scenes.batch import case_scene
+
+    # The study's grains (3e8 Pa) allow 3.3e7 J/m^3 against the walls of their own modulus; the probe of the
+    # case check gives the simulator's bound for the scene: its smallest grain on a wall of the wall material.
+    config, law, _ = case_scene(Case(model="sjkr", ced=20e5, preset="quick"))  # the study's largest: accepted
+    b = wd.ModelBuilder()
+    b.add_particle((0, 0, 0.01), 0.5 * config.diameter_range[0], config.particle_material())
+    b.add_plane((0, 0, 0), (0, 0, 1), config.wall_material())
+    limit = sjkr_strength_limit(b.finalize("cpu"), "intersection")[0]
+    with pytest.raises(ValueError, match=re.escape(f"ced=50000000.0 is out of range; valid: < {limit:.4g} J/m^3")):
+        case_scene(Case(model="sjkr", ced=5e7, preset="quick"))
+    case_scene(Case(model="sjkr", ced=5e7, preset="quick", overrides={"wall_cohesion": False,
+                                                                      "young_modulus": 1e9}))
 
 
 def test_drawdown_rows_say_which_defaults_ran():
@@ -461,8 +479,8 @@ def test_interrupted_serial_sweep_keeps_finished_cases(tmp_path):
 def test_toy_runner_is_real_deterministic_physics(tmp_path):
     cases = [Case(model="hertz", preset="tiny"), Case(model="sjkr", ced=1e5, preset="tiny"),
              Case(model="elb", surface_tension=0.1, preset="tiny"),
-             # within the up-front bound (6.7e5 J/m^3 here), but pulled past 0.5 R at step 500
-             Case(model="sjkr", ced=6.6e5, preset="tiny", overrides={"steps": 600}),
+             # 5% inside the up-front bound (6.66e5 J/m^3 here), but pulled past 0.5 R at step 650
+             Case(model="sjkr", ced=6.3e5, preset="tiny", overrides={"steps": 800}),
              Case(model="sjkr", ced=2e6, preset="tiny")]  # refused up front: no equilibrium within 0.5 R
     out = sweep.toy_runner(cases, "cpu")
     again = sweep.toy_runner(cases[:1], "cpu")[0]

@@ -35,7 +35,8 @@ class SimulationUnstable(RuntimeError):
 
 
 class CapacityError(RuntimeError):
-    """A fixed-size contact buffer is too small: growing was disabled, or one check interval overflowed it."""
+    """A contact buffer is too small for the run: the wall slots (they never grow), the contact list past the
+    kernels' 32-bit index range, or a list overflowed within one check interval (its contacts would be lost)."""
 
 
 def require(condition, name, value, valid):

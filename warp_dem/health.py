@@ -52,9 +52,8 @@ from .errors import require
 from .kernels.detection import STATUS_HEALTH, STATUS_HEALTH_STEP  # the status array's slots: one table there
 from .kernels.walls import make_wall_geometry
 from .laws import SJKR, EasoBridge, bridge_volume, easo_force, sjkr_area
-from .materials import effective_young_modulus
 from .model import PAIR_COLUMNS, PAIR_E, WALL_KINDS, vec3_type
-from .timestep import particle_candidates, time_step_hint
+from .timestep import time_step_hint
 
 FAIL_NON_FINITE = 1
 FAIL_OVERLAP = 2
@@ -453,6 +452,22 @@ class HealthMonitor:
                 "gain": p[P_LAST_GAIN], "budget": p[P_LAST_BUDGET]}
 
     # ------------------------------------------------------------------ reporting
+    def _sjkr_hint(self, index, partner) -> str:
+        """The SJKR bound, where cohesion acts on the failed contact and its world's CED is within 2 x of it
+        (an overshoot past the limit needs about 0.8 x; below half the bound the cohesion is not the cause)."""
+        sim = self.sim
+        wall = -2 - partner
+        if not isinstance(sim.law.cohesion, SJKR) or (partner < 0 and not sim.model.walls[wall].cohesive):
+            return ""
+        world = int(sim.model.world_host[index])
+        strength = float(sim.world_strength.numpy()[world])
+        limit, _ = sjkr_strength_limit(sim.model, sim.law.cohesion.area, self.overlap_limit,
+                                       None if sim.model.world_count == 1 else world)
+        if strength < 0.5 * limit:
+            return ""
+        return (f"; or lower the SJKR cohesion (CED {strength:.3g} J/m^3): contacts settle within overlap_limit only "
+                f"below CED {limit:.3g} J/m^3, and a contact pulled in from rest overshoots its equilibrium")
+
     def failure(self, status, hint_report) -> dict:
         """Describe a latched failure (``status``: host copy of the status array).
 
@@ -498,10 +513,7 @@ class HealthMonitor:
                     f"(limit overlap_limit={self.overlap_limit:g})")
             physical = ("the contact is harder than Hertz can represent: raise young_modulus, lower the impact "
                         "speed, or raise overlap_limit")
-            if isinstance(sim.law.cohesion, SJKR) and float(sim.world_strength.numpy().max()) > 0.0:
-                limit, _ = sjkr_strength_limit(sim.model, sim.law.cohesion.area, self.overlap_limit)
-                physical += (f"; or lower the SJKR cohesion: contacts settle within overlap_limit only below "
-                             f"CED {limit:.3g} J/m^3, and a contact pulled in from rest overshoots its equilibrium")
+            physical += self._sjkr_hint(index, j)
             hint = f"{physical} ({dt_hint})" if hint_report["status"] == "ok" else f"{dt_hint}; or {physical}"
         else:
             index = int(np.flatnonzero(pcode & FAIL_BOUNDS)[0])
@@ -548,46 +560,79 @@ def check_initial_overlaps(sim, ratio, partner, limit):
         "settle), or pass initial_overlap_limit=None to accept it")
 
 
-def sjkr_strength_limit(model, area, overlap_limit):
-    """Largest SJKR CED [J/m^3] at which every contact still has a static equilibrium within ``overlap_limit``.
+SJKR_BOUND_OVERLAP = 0.5  # [smaller radius] the deepest overlap the SJKR bound looks for an equilibrium at
+
+
+def _world_candidates(model, start, stop):
+    """(radius, material, index) of the smallest and largest particle of each material in [start, stop)."""
+    radius, material = model.radius_host[start:stop], model.material_host[start:stop]
+    out = []
+    for k in np.unique(material):
+        idx = np.flatnonzero(material == k)
+        for i in {int(idx[np.argmin(radius[idx])]), int(idx[np.argmax(radius[idx])])}:
+            out.append((float(radius[i]), int(k), start + i))
+    return out
+
+
+def sjkr_strength_limit(model, area, overlap_limit=SJKR_BOUND_OVERLAP, world=None):
+    """Largest SJKR CED [J/m^3] at which every contact still has a static equilibrium within the overlap
+    ``min(overlap_limit, 0.5)`` of the smaller radius.
 
     The SJKR pull CED * A grows about linearly with the overlap delta and the Hertz push
     (4/3) E* sqrt(R*) delta^1.5 faster, so a contact at rest settles where they balance, near
-    delta = R* (3 pi CED / (2 E*))^2 (intersection area). At a CED for which the pull still wins at
-    ``overlap_limit`` of the smaller radius, every touching contact is drawn in past the health check's
-    limit; a contact pulled in from rest overshoots its equilibrium (undamped, by about 1.6 x), so runs
-    below this bound can still fail, and runs above it always do. Candidates: the smallest and largest
-    particle of each material against each other and against every cohesive wall.
+    delta = R* (3 pi CED / (2 E*))^2 (intersection area). At a CED for which the pull still wins at that
+    overlap, every touching contact is drawn in past it; a contact pulled in from rest overshoots its
+    equilibrium (undamped, by about 1.6 x), so runs below this bound can still fail, and runs above it
+    always do. Beyond half the smaller radius Hertz has lost its meaning (see the module docstring), so a
+    larger ``overlap_limit`` does not widen the bound. Up to 0.5 the pull/push ratio falls with the overlap
+    and is worst for the smallest against the largest sphere, so the candidates suffice: the smallest and
+    largest particle of each material of the world against each other and against every cohesive wall,
+    with E* from the tables the force kernels read (a batch's per-world wall materials included).
+
+    Args:
+        model: :class:`warp_dem.Model`.
+        area: SJKR area rule, ``"intersection"`` or ``"paper"``.
+        overlap_limit: The health check's overlap limit [smaller radius], > 0.
+        world: Only this world's particles (None: every particle).
 
     Returns:
         (CED_max [J/m^3], description of the limiting contact).
     """
+    ratio = min(float(overlap_limit), SJKR_BOUND_OVERLAP)
+    m_count, w_count = len(model.materials), max(model.wall_count, 1)
+    pair_e = model.pair_table.numpy().reshape(m_count, m_count, PAIR_COLUMNS)[:, :, PAIR_E].astype(np.float64)
+    wall_e = model.wall_table.numpy().reshape(m_count, w_count, PAIR_COLUMNS)[:, :, PAIR_E].astype(np.float64)
+    start, stop = (0, model.particle_count) if world is None else model.world_slices()[world]
+    cands = _world_candidates(model, start, stop)
     best = (math.inf, "")
-    cands = particle_candidates(model)
-    for a, (r_a, _, k_a, i_a) in enumerate(cands):
-        others = [(r_b, model.materials[k_b], f"particles {i_a} and {i_b}" if i_b != i_a else
-                   f"two particles the size of particle {i_a}") for r_b, _, k_b, i_b in cands[a:]]
-        others += [(math.inf, model.materials[w.material], f"particle {i_a} and wall {n}")
+    for a, (r_a, k_a, i_a) in enumerate(cands):
+        others = [(r_b, pair_e[k_a, k_b], f"particles {i_a} and {i_b}" if i_b != i_a else
+                   f"two particles the size of particle {i_a}") for r_b, k_b, i_b in cands[a:]]
+        others += [(math.inf, wall_e[k_a, n], f"particle {i_a} and wall {n}")
                    for n, w in enumerate(model.walls) if w.cohesive]
-        for r_b, mat_b, name in others:
+        for r_b, e_eff, name in others:
             r_eff = r_a if math.isinf(r_b) else r_a * r_b / (r_a + r_b)
-            delta = overlap_limit * min(r_a, r_b)
-            push = 4.0 / 3.0 * effective_young_modulus(model.materials[k_a], mat_b) * math.sqrt(r_eff) * delta**1.5
+            delta = ratio * min(r_a, r_b)
+            push = 4.0 / 3.0 * float(e_eff) * math.sqrt(r_eff) * delta**1.5
             best = min(best, (push / sjkr_area(r_a, r_b, delta, area), name))
     return best
 
 
-def check_sjkr_strength(model, law, strength, overlap_limit):
-    """Raise ``ValueError`` if an SJKR CED in ``strength`` [J/m^3] (per world) leaves no equilibrium overlap.
+def check_sjkr_strength(model, law, strength, overlap_limit, *, per_world=False):
+    """Raise ``ValueError`` if a world's SJKR CED (``strength`` [J/m^3], one per world) leaves its contacts no
+    equilibrium overlap (:func:`sjkr_strength_limit`, world by world). Laws other than SJKR pass unchecked.
 
-    See :func:`sjkr_strength_limit`; laws other than SJKR pass unchecked.
+    Args:
+        per_world: The strengths came from ``world_strength`` (the refusal names it), not the law.
     """
-    if not isinstance(law.cohesion, SJKR) or not len(strength) or float(np.max(strength)) <= 0.0:
+    if not isinstance(law.cohesion, SJKR):
         return
-    limit, pair = sjkr_strength_limit(model, law.cohesion.area, overlap_limit)
-    worst = int(np.argmax(strength))
-    name = "energy_density" if np.all(strength == strength[0]) else f"world_strength[{worst}]"
-    require(float(strength[worst]) < limit, name, float(strength[worst]),
-            f"< {limit:.4g} J/m^3 for this model: above it the SJKR pull on {pair} exceeds the Hertz push at "
-            f"every overlap up to overlap_limit={overlap_limit:g} of the smaller radius, so touching contacts "
-            "collapse (raise young_modulus or lower the cohesion)")
+    for world in np.flatnonzero(np.asarray(strength) > 0.0):
+        limit, pair = sjkr_strength_limit(model, law.cohesion.area, overlap_limit,
+                                          None if model.world_count == 1 else int(world))
+        value = float(strength[world])
+        name = f"world_strength[{world}]" if per_world else "energy_density"
+        require(value < limit, name, value,
+                f"< {limit:.4g} J/m^3 for this model: above it the SJKR pull on {pair} exceeds the Hertz push at "
+                f"every overlap up to {min(overlap_limit, SJKR_BOUND_OVERLAP):g} of the smaller radius, so touching "
+                "contacts collapse (raise young_modulus or lower the cohesion)")

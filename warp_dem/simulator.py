@@ -127,7 +127,9 @@ class Simulator:
             the need at construction and whenever they are 3/4 full between intervals.
         wall_slots: Wall contacts per particle (default 6).
         world_strength: Per-world cohesion strength, shape [world_count]: CED [J/m^3] for SJKR,
-            ST [N/m] for ELB. Default: the law's value in every world.
+            ST [N/m] for ELB. Default: the law's value in every world. An SJKR CED that leaves a world's
+            contacts no equilibrium within min(overlap_limit, 0.5) of the smaller radius is refused
+            (``ValueError``; :func:`warp_dem.health.sjkr_strength_limit`), the law's own value too.
         use_graphs: Capture intervals as CUDA graphs on CUDA devices (default True).
         force_mode: ``"particle"`` (default): one thread per particle gathers all its pair contacts,
             after a launch over the particles at a wall sums their wall contacts (the gather without the
@@ -378,11 +380,11 @@ class Simulator:
             max_reach = rupture_distance(v_max, float(theta.max()), r[k], r[k], coh.rupture_cap)
         strength = np.full(model.world_count, coh.strength if coh is not None else 0.0)
         if world_strength is not None:
-            ws = np.asarray(world_strength, dtype=np.float64).reshape(-1)
+            ws = np.array(world_strength, dtype=np.float64).reshape(-1)
             require(ws.shape == (model.world_count,) and np.all(np.isfinite(ws)) and np.all(ws >= 0),
                     "world_strength", world_strength, f"{model.world_count} finite values >= 0")
             strength = ws
-        check_sjkr_strength(model, law, strength, overlap_limit)
+        check_sjkr_strength(model, law, strength, overlap_limit, per_world=world_strength is not None)
         self.max_reach = float(max_reach)
         # Bound for the list kernel's cheap reject: a relative margin covers the rounding of the
         # per-pair reach in the kernel's precision.
@@ -1190,7 +1192,7 @@ def _check_bounds(bounds):
     if bounds is None:
         return None
     try:
-        lo, hi = (np.asarray(b, dtype=np.float64).reshape(-1) for b in bounds)
+        lo, hi = (np.array(b, dtype=np.float64).reshape(-1) for b in bounds)
     except (TypeError, ValueError):
         lo = hi = np.full(1, np.nan)
     ok = lo.shape == (3,) and hi.shape == (3,) and np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))

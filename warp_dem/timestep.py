@@ -109,7 +109,7 @@ def hertz_contact_time(m_eff, r_eff, e_eff, impact_speed):
     return 2.87 * (m_eff * m_eff / (r_eff * e_eff * e_eff * impact_speed)) ** 0.2
 
 
-def particle_candidates(model):
+def _particle_candidates(model):
     """(radius, mass, material) of the smallest and largest particle of every particle material."""
     out = []
     for k in np.unique(model.material_host):
@@ -138,7 +138,7 @@ def model_contact_time(model, impact_speed):
     """
     require(isinstance(impact_speed, (int, float)) and math.isfinite(impact_speed) and impact_speed > 0,
             "impact_speed", impact_speed, "> 0 m/s")
-    cands = particle_candidates(model)
+    cands = _particle_candidates(model)
     best = (math.inf, "")
     for a, (r_a, m_a, k_a, i_a) in enumerate(cands):
         for r_b, m_b, k_b, i_b in cands[a:]:

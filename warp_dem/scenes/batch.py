@@ -53,6 +53,7 @@ import warp as wp
 from .. import metrics, timestep
 from ..builder import ModelBuilder
 from ..errors import SimulationUnstable, require
+from ..health import SJKR_BOUND_OVERLAP, sjkr_strength_limit
 from ..laws import SJKR, ContactLaw, EasoBridge
 from ..materials import mix_wall
 from ..model import NUMPY_TYPES, PAIR_COLUMNS
@@ -740,7 +741,23 @@ def case_scene(case):
         coh = None
     precision = str(params.get("precision", "float32"))
     require(precision in ("float32", "float64"), "precision", precision, "'float32' or 'float64'")
+    if isinstance(coh, SJKR):
+        _check_sjkr_bound(config, coh)
     return config, ContactLaw(rolling=rolling, cohesion=coh, friction_includes_cohesion=fic), precision
+
+
+def _check_sjkr_bound(config, sjkr):
+    """Refuse a CED above the simulator's SJKR bound (:func:`warp_dem.health.sjkr_strength_limit`) before any case
+    runs: a probe of the scene's smallest and largest grain and one wall of its material (cohesive as the scene's)."""
+    d_min, d_max = config.diameter_range
+    probe = ModelBuilder()
+    probe.add_particles([(0.0, 0.0, 0.0), (4.0 * d_max, 0.0, 0.0)], [0.5 * d_min, 0.5 * d_max],
+                        config.particle_material())
+    probe.add_plane((0.0, 0.0, -d_max), (0.0, 0.0, 1.0), config.wall_material(), cohesive=config.wall_cohesion)
+    limit, _ = sjkr_strength_limit(probe.finalize(device="cpu", precision="float64"), sjkr.area)
+    require(sjkr.energy_density < limit, "ced", sjkr.energy_density,
+            f"< {limit:.4g} J/m^3 for this scene's grains and walls: above it the SJKR pull exceeds the Hertz push at "
+            f"every overlap up to {SJKR_BOUND_OVERLAP:g} of the smaller radius, so touching contacts collapse")
 
 
 def _check_gross_time_step(config):
