@@ -72,6 +72,23 @@ mps_on() {
 mps_off() { [ "$MPS" = 1 ] && echo quit | nvidia-cuda-mps-control && sleep 1; MPS=0; }
 # side LIMIT CMD...: in the background under MPS (collect with `wait`), else in the foreground.
 side() { if [ "$MPS" = 1 ]; then step "$@" > "$OUT/log_$RANDOM.txt" & else step "$@"; fi; }
+# Shared by AZ and BA, each tree in turn (this one, and .device/old_tree): the settled 1M ELB box in the particle
+# mode, and the flowing 64-world batch to END s (the first run settles the packing, the same format in both).
+box_trees() {
+  local t P BE="python benchmarks/bench_engine.py --sizes 1000000 --laws elb --steps 100 --force-modes particle:64 --no-reference"
+  for t in old new; do
+    P=""; [ $t = old ] && P=$OLD
+    step 75 $P $BE --json "$OUT/be_$t.json" > "$OUT/log_be_$t.txt"; echo "== box $t"; grep -i "elb" "$OUT/log_be_$t.txt" | tail -1
+  done
+}
+batch_trees() {
+  local t P BD64S="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time $1 --skip-single"
+  for t in new old; do
+    P=""; [ $t = old ] && P=$OLD
+    step 150 $P $BD64S --json "$OUT/bd64_$t.json" > "$OUT/log_bd64_$t.txt"
+    echo "== batch $t"; grep -i "batch x" "$OUT/log_bd64_$t.txt" | tail -2
+  done
+}
 case "${1:-A}" in
 A)
   # Timed first, alone on the card; then the untimed runs side by side.
@@ -652,17 +669,8 @@ BA)
   # Session 21: AZ cut for a short window (device time nearly spent): the settled 1M ELB box in the particle mode
   # first (old tree, then this one: where the while-while loop can only cost), then the flowing 64-world batch
   # to ${AZ_END:-0.05} s (this tree, then the old), as far as the deadline lets them.
-  BE="python benchmarks/bench_engine.py --sizes 1000000 --laws elb --steps 100 --force-modes particle:64 --no-reference"
-  for t in old new; do
-    P=""; [ $t = old ] && P=$OLD
-    step 75 $P $BE --json "$OUT/be_$t.json" > "$OUT/log_be_$t.txt"; echo "== box $t"; grep -i "elb" "$OUT/log_be_$t.txt" | tail -1
-  done
-  BD64S="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time ${AZ_END:-0.05} --skip-single"
-  for t in new old; do
-    P=""; [ $t = old ] && P=$OLD
-    step 150 $P $BD64S --json "$OUT/bd64_$t.json" > "$OUT/log_bd64_$t.txt"
-    echo "== batch $t"; grep -i "batch x" "$OUT/log_bd64_$t.txt" | tail -2
-  done
+  box_trees
+  batch_trees "${AZ_END:-0.05}"
   ;;
 AZ)
   # Session 20: this tree's apart slots out of the full law's way against main 6a35ad9 (.device/old_tree): the
@@ -670,23 +678,13 @@ AZ)
   # first run settles the packing, the same format in both trees), the contact mode's slot order on the
   # paper-scale case end to end, then the settled 1M ELB box in the particle mode (every listed pair touches:
   # the inner loop's gap test is pure cost there).
-  BE="python benchmarks/bench_engine.py --sizes 1000000 --laws elb --steps 100 --force-modes particle:64 --no-reference"
-  BD64S="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time ${AZ_END:-0.1} --skip-single"
-  for t in new old; do
-    P=""; [ $t = old ] && P=$OLD
-    step 150 $P $BD64S --json "$OUT/bd64_$t.json" > "$OUT/log_bd64_$t.txt"
-    echo "== batch $t"; grep -i "batch x" "$OUT/log_bd64_$t.txt" | tail -2
-  done
+  batch_trees "${AZ_END:-0.1}"
   for t in new old; do
     P=""; [ $t = old ] && P=$OLD
     step 90 $P $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/case_$t" > "$OUT/log_case_$t.txt"
     echo "== case $t"; tr '\r' '\n' < "$OUT/log_case_$t.txt" | grep -i "end to end\|^elb " | tail -2
   done
-  for t in old new; do
-    [ "${AZ_BOX:-1}" = 0 ] && break  # AZ_BOX=0: without the box
-    P=""; [ $t = old ] && P=$OLD
-    step 75 $P $BE --json "$OUT/be_$t.json" > "$OUT/log_be_$t.txt"; echo "== box $t"; grep -i "elb" "$OUT/log_be_$t.txt" | tail -1
-  done
+  [ "${AZ_BOX:-1}" = 0 ] || box_trees  # AZ_BOX=0: without the box
   ;;
 AT)
   # Not run yet (session 13): where the 64-world batch's step goes beyond the engine. The batch runs at 39% of
