@@ -53,7 +53,7 @@ from .kernels.detection import STATUS_HEALTH, STATUS_HEALTH_STEP  # the status a
 from .kernels.walls import make_wall_geometry
 from .laws import SJKR, EasoBridge, bridge_volume, easo_force, sjkr_area
 from .model import PAIR_COLUMNS, PAIR_E, WALL_KINDS, vec3_type
-from .timestep import time_step_hint
+from .timestep import particle_candidates, time_step_hint
 
 FAIL_NON_FINITE = 1
 FAIL_OVERLAP = 2
@@ -563,17 +563,6 @@ def check_initial_overlaps(sim, ratio, partner, limit):
 SJKR_BOUND_OVERLAP = 0.5  # [smaller radius] the deepest overlap the SJKR bound looks for an equilibrium at
 
 
-def _world_candidates(model, start, stop):
-    """(radius, material, index) of the smallest and largest particle of each material in [start, stop)."""
-    radius, material = model.radius_host[start:stop], model.material_host[start:stop]
-    out = []
-    for k in np.unique(material):
-        idx = np.flatnonzero(material == k)
-        for i in {int(idx[np.argmin(radius[idx])]), int(idx[np.argmax(radius[idx])])}:
-            out.append((float(radius[i]), int(k), start + i))
-    return out
-
-
 def sjkr_strength_limit(model, area, overlap_limit=SJKR_BOUND_OVERLAP, world=None):
     """Largest SJKR CED [J/m^3] at which every contact still has a static equilibrium within the overlap
     ``min(overlap_limit, 0.5)`` of the smaller radius.
@@ -603,7 +592,7 @@ def sjkr_strength_limit(model, area, overlap_limit=SJKR_BOUND_OVERLAP, world=Non
     pair_e = model.pair_table.numpy().reshape(m_count, m_count, PAIR_COLUMNS)[:, :, PAIR_E].astype(np.float64)
     wall_e = model.wall_table.numpy().reshape(m_count, w_count, PAIR_COLUMNS)[:, :, PAIR_E].astype(np.float64)
     start, stop = (0, model.particle_count) if world is None else model.world_slices()[world]
-    cands = _world_candidates(model, start, stop)
+    cands = [(r, k, i) for r, _, k, i in particle_candidates(model, start, stop)]
     best = (math.inf, "")
     for a, (r_a, k_a, i_a) in enumerate(cands):
         others = [(r_b, pair_e[k_a, k_b], f"particles {i_a} and {i_b}" if i_b != i_a else

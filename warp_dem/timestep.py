@@ -109,13 +109,16 @@ def hertz_contact_time(m_eff, r_eff, e_eff, impact_speed):
     return 2.87 * (m_eff * m_eff / (r_eff * e_eff * e_eff * impact_speed)) ** 0.2
 
 
-def _particle_candidates(model):
-    """(radius, mass, material) of the smallest and largest particle of every particle material."""
+def particle_candidates(model, start=0, stop=None):
+    """(radius [m], mass [kg], material, index) of the smallest and largest particle of every particle material
+    among the particles [start, stop) (default all): the contacts that bound a limit over the model."""
+    stop = model.particle_count if stop is None else stop
+    radius, material = model.radius_host[start:stop], model.material_host[start:stop]
     out = []
-    for k in np.unique(model.material_host):
-        idx = np.flatnonzero(model.material_host == k)
-        for i in {int(idx[np.argmin(model.radius_host[idx])]), int(idx[np.argmax(model.radius_host[idx])])}:
-            out.append((float(model.radius_host[i]), float(model.mass_host[i]), int(k), i))
+    for k in np.unique(material):
+        idx = np.flatnonzero(material == k)
+        for i in {int(idx[np.argmin(radius[idx])]), int(idx[np.argmax(radius[idx])])}:
+            out.append((float(radius[i]), float(model.mass_host[start + i]), int(k), start + i))
     return out
 
 
@@ -138,7 +141,7 @@ def model_contact_time(model, impact_speed):
     """
     require(isinstance(impact_speed, (int, float)) and math.isfinite(impact_speed) and impact_speed > 0,
             "impact_speed", impact_speed, "> 0 m/s")
-    cands = _particle_candidates(model)
+    cands = particle_candidates(model)
     best = (math.inf, "")
     for a, (r_a, m_a, k_a, i_a) in enumerate(cands):
         for r_b, m_b, k_b, i_b in cands[a:]:
