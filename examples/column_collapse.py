@@ -6,7 +6,7 @@ into a heap. Reported: the heap's angle of repose (both flanks along x), the ave
 the contact-number distribution of the heap, its porosity in a core box, and the live liquid bridges
 (ELB). Cohesion raises the angle and keeps a taller heap; ``--law hertz`` is the dry reference.
 
-    python examples/column_collapse.py                        # ELB, ST 1.8 N/m, mu_r 0.2, on the CPU (~1 min)
+    python examples/column_collapse.py                        # ELB, ST 1.8 N/m, mu_r 0.2, on the CPU (~30 s)
     python examples/column_collapse.py --law sjkr --ced 18e5 --device cuda:0 --usd collapse.usd
 """
 

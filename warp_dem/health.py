@@ -587,24 +587,33 @@ def sjkr_strength_limit(model, area, overlap_limit=SJKR_BOUND_OVERLAP, world=Non
     Returns:
         (CED_max [J/m^3], description of the limiting contact).
     """
+    return _strength_limits(model, area, overlap_limit, [world])[0]
+
+
+def _strength_limits(model, area, overlap_limit, worlds):
+    """:func:`sjkr_strength_limit` for each of ``worlds`` (None: every particle), the tables read once."""
     ratio = min(float(overlap_limit), SJKR_BOUND_OVERLAP)
     m_count, w_count = len(model.materials), max(model.wall_count, 1)
     pair_e = model.pair_table.numpy().reshape(m_count, m_count, PAIR_COLUMNS)[:, :, PAIR_E].astype(np.float64)
     wall_e = model.wall_table.numpy().reshape(m_count, w_count, PAIR_COLUMNS)[:, :, PAIR_E].astype(np.float64)
-    start, stop = (0, model.particle_count) if world is None else model.world_slices()[world]
-    cands = [(r, k, i) for r, _, k, i in particle_candidates(model, start, stop)]
-    best = (math.inf, "")
-    for a, (r_a, k_a, i_a) in enumerate(cands):
-        others = [(r_b, pair_e[k_a, k_b], f"particles {i_a} and {i_b}" if i_b != i_a else
-                   f"two particles the size of particle {i_a}") for r_b, k_b, i_b in cands[a:]]
-        others += [(math.inf, wall_e[k_a, n], f"particle {i_a} and wall {n}")
-                   for n, w in enumerate(model.walls) if w.cohesive]
-        for r_b, e_eff, name in others:
-            r_eff = r_a if math.isinf(r_b) else r_a * r_b / (r_a + r_b)
-            delta = ratio * min(r_a, r_b)
-            push = 4.0 / 3.0 * float(e_eff) * math.sqrt(r_eff) * delta**1.5
-            best = min(best, (push / sjkr_area(r_a, r_b, delta, area), name))
-    return best
+    cohesive_walls = [n for n, w in enumerate(model.walls) if w.cohesive]
+    slices = model.world_slices()
+    out = []
+    for world in worlds:
+        start, stop = (0, model.particle_count) if world is None else slices[world]
+        cands = [(r, k, i) for r, _, k, i in particle_candidates(model, start, stop)]
+        best = (math.inf, "")
+        for a, (r_a, k_a, i_a) in enumerate(cands):
+            others = [(r_b, pair_e[k_a, k_b], f"particles {i_a} and {i_b}" if i_b != i_a else
+                       f"two particles the size of particle {i_a}") for r_b, k_b, i_b in cands[a:]]
+            others += [(math.inf, wall_e[k_a, n], f"particle {i_a} and wall {n}") for n in cohesive_walls]
+            for r_b, e_eff, name in others:
+                r_eff = r_a if math.isinf(r_b) else r_a * r_b / (r_a + r_b)
+                delta = ratio * min(r_a, r_b)
+                push = 4.0 / 3.0 * float(e_eff) * math.sqrt(r_eff) * delta**1.5
+                best = min(best, (push / sjkr_area(r_a, r_b, delta, area), name))
+        out.append(best)
+    return out
 
 
 def check_sjkr_strength(model, law, strength, overlap_limit, *, per_world=False):
@@ -616,9 +625,10 @@ def check_sjkr_strength(model, law, strength, overlap_limit, *, per_world=False)
     """
     if not isinstance(law.cohesion, SJKR):
         return
-    for world in np.flatnonzero(np.asarray(strength) > 0.0):
-        limit, pair = sjkr_strength_limit(model, law.cohesion.area, overlap_limit,
-                                          None if model.world_count == 1 else int(world))
+    cohesive = [int(w) for w in np.flatnonzero(np.asarray(strength) > 0.0)]
+    limits = _strength_limits(model, law.cohesion.area, overlap_limit,
+                              [None if model.world_count == 1 else w for w in cohesive])
+    for world, (limit, pair) in zip(cohesive, limits):
         value = float(strength[world])
         name = f"world_strength[{world}]" if per_world else "energy_density"
         require(value < limit, name, value,
