@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from warp_dem.cli_args import positive_float, positive_int
+from warp_dem.cli_args import positive_float, positive_int, quiet_warp
 from warp_dem.io.results import jsonable
 from warp_dem.simulator import FORCE_MODE_CHOICES
 
@@ -180,7 +180,7 @@ def _parsed(parse_values, text, flag):
 def run(args):
     import warp as wp
 
-    wp.config.quiet = True
+    quiet_warp()
     from warp_dem.scenes.batch import drawdown_runner
     from warp_dem.scenes.drawdown import SCENE_SIM_OPTIONS
 
@@ -359,9 +359,13 @@ def report(args):
     if dropped:
         print(f"left out {dropped} case(s) that change another scene input (--set runs: see the checks command) "
               f"or ran another procedure than the study's ({record['study_procedure']})")
-    docs = pathlib.Path(args.docs)
-    docs.mkdir(parents=True, exist_ok=True)
     ok = [e for e in record["cases"] if "error" not in e]
+    docs = pathlib.Path(args.docs or "docs")
+    small = sorted({_scale(e) for e in ok} - {"paper-scale"})
+    if args.docs is None and small and (docs / "validation.md").exists():
+        raise ValueError(f"{docs / 'validation.md'} exists and this record holds {', '.join(small)} cases (a --smoke "
+                         "or --particles run): name the folder with --docs to write its report (there or elsewhere)")
+    docs.mkdir(parents=True, exist_ok=True)
     area = report_area(record)
     if area != SJKR_AREA:
         print(f"the SJKR cases ran the {area!r} area rule, not the study's {SJKR_AREA!r}: the report shows theirs")
@@ -564,7 +568,8 @@ def make_parser():
                         "e.g. --set slot_width=0.10,0.14")
     rep = sub.add_parser("report", help="write docs/validation.md, validation.json and figures from DIR")
     rep.add_argument("dir", nargs="+", help="the run's output directory (or its study.json); several are merged")
-    rep.add_argument("--docs", default="docs", help="folder for validation.md and its figures")
+    rep.add_argument("--docs", default=None, help="folder for validation.md and its figures (default docs; a smaller "
+                     "run than paper scale must name it where docs/validation.md exists)")
     rep.add_argument("--notes", default=None, help="markdown file appended to validation.md (the discussion)")
     chk = sub.add_parser("checks", help="slot-width / liquid-fraction sweep and sensitivity table from run DIRs")
     chk.add_argument("dirs", nargs="+", help="run output directories (or study.json files) made with --set")

@@ -10,12 +10,9 @@ on one CPU core; seconds on a GPU. The settled packing is cached, so a second ru
 import argparse
 
 import numpy as np
-import warp as wp
 
 import warp_dem as wd
-from warp_dem.cli_args import nonneg_float, positive_float
-
-wp.config.log_level = wp.LOG_WARNING  # no per-module load messages
+from warp_dem.cli_args import nonneg_float, positive_float, quiet_warp
 
 
 def main():
@@ -26,8 +23,12 @@ def main():
     parser.add_argument("--end-time", type=positive_float("--end-time"), default=2.5,
                         help="longest run after gate opening [s] (default 2.5)")
     args = parser.parse_args()
+    quiet_warp()  # no per-module load messages
 
-    config = wd.scenes.DrawdownConfig(**dict(wd.scenes.drawdown.PRESETS["quick"], end_time=args.end_time))
+    try:
+        config = wd.scenes.DrawdownConfig(**dict(wd.scenes.drawdown.PRESETS["quick"], end_time=args.end_time))
+    except ValueError as exc:  # an end time shorter than one sample
+        parser.error(str(exc).replace("end_time=", "--end-time ", 1))
     law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=args.surface_tension))
     dd = wd.scenes.build_drawdown(config, law, device=args.device, log=print)
     sim = dd.sim

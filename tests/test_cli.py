@@ -222,6 +222,28 @@ def test_settling_failure_is_reported_without_a_traceback(tmp_path, capsys, monk
     assert err.strip().endswith("warp-dem drawdown: interrupted") and "Traceback" not in err
 
 
+def test_library_errors_and_warnings_name_the_option(tmp_path, capsys, monkeypatch):
+    """A range error of a library parameter leads with the option that set it; the library's warnings are one
+    line each (they came with the library's file, line and source line)."""
+    code = cli.main(["drawdown", "--preset", "quick", "--particles", "300", "--model", "sjkr", "--ced", "1e9",
+                     "--device", "cpu", "--out", str(tmp_path / "ced"), "--quiet"])
+    assert code == 2
+    assert "error: --ced: energy_density=1000000000.0 is out of range" in capsys.readouterr().err
+    import warp_dem.scenes
+
+    def warns(*args, **kwargs):
+        import warnings
+
+        warnings.warn("time step: dt = 4e-05 s is 32% of the Rayleigh time", stacklevel=2)
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(warp_dem.scenes, "build_drawdown", warns)
+    cli.main(["drawdown", "--preset", "quick", "--device", "cpu", "--out", str(tmp_path / "dt"), "--quiet"])
+    err = capsys.readouterr().err
+    assert "warning: time step: dt = 4e-05 s is 32% of the Rayleigh time\n" in err
+    assert "UserWarning" not in err and "warnings.warn" not in err
+
+
 def test_bad_device_is_reported(tmp_path, capsys):
     code = cli.main(["drawdown", "--device", "cuda:7", "--out", str(tmp_path), "--quiet"])
     assert code == 2
@@ -371,12 +393,14 @@ def test_progress_bar_stage_resizes_the_bar(settled):
     from types import SimpleNamespace
 
     stream = io.StringIO()
-    bar = cli.ProgressBar("settle", 1.04, stream=stream, min_interval=0.0)
+    bar = cli.ProgressBar("settle", 1.04, stream=stream, min_interval=0.0, at_most=True)
     if settled:
         settle = SimpleNamespace(time=0.0, step_count=0)
         bar(settle)
         settle.time, settle.step_count = 0.3, 300
         bar(settle)
+        assert "0.300/<=1.040 s" in stream.getvalue().split("\r")[-1]  # a bound: the settling may end sooner
+        assert "left <=" in stream.getvalue().split("\r")[-1]
     bar.stage("relax", 0.04)
     relax = SimpleNamespace(time=0.0, step_count=0)
     bar(relax)
@@ -384,6 +408,7 @@ def test_progress_bar_stage_resizes_the_bar(settled):
     bar(relax)
     last = stream.getvalue().split("\r")[-1]
     assert last.startswith("relax [") and last.count("#") == bar.width  # full at the end
+    assert "<=" not in last  # the relaxation's duration is exact
     assert bar.total == pytest.approx(0.34 if settled else 0.04)
 
 
@@ -432,7 +457,9 @@ def test_a_scene_of_a_few_grains_runs_to_its_end_with_undefined_metrics(tmp_path
     out = tmp_path / "few"
     assert cli.main(["drawdown", "--preset", "quick", "--particles", "10", "--device", "cpu", "--quiet",
                      "--end-time", "0.05", "--cache-dir", str(tmp_path / "cache"), "--out", str(out)]) == 0
-    assert "only 1 particles after coarse graining" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "only 1 particles after coarse graining" in err
+    assert "flow time -- (nothing left the upper box)" in err  # not a flow time of 0.00 s
     series = results.read_csv(out / "metrics.csv")
     assert np.all(np.isnan(series["deformation_index"])) and np.all(series["mass_loss"] == 0.0)
 

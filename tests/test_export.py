@@ -185,3 +185,22 @@ def test_usd_frames_must_be_later_and_of_the_same_spheres(tmp_path):
     gate = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Walls/gate"))
     np.testing.assert_allclose(np.asarray(gate.GetExtentAttr().Get()), [[0, 0, 0.01], [0.05, 0.05, 0.01]], atol=1e-7)
     assert gate.GetDoubleSidedAttr().Get()  # walls act on both sides; a viewer culling back faces hides none
+
+
+def test_usd_wall_names_keep_their_signs(tmp_path):
+    """Walls named "x-" and "x+" stay two readable prims (they became "x_" and "x__1"); a repeated name gets the
+    wall's index, and every wall's prim records its index and name as given."""
+    from pxr import Usd
+
+    b = wd.ModelBuilder()
+    b.add_particles([[0.0, 0.0, 0.01]], 0.002, wd.Material())
+    rigid = wd.Material(young_modulus=math.inf)
+    for name, normal in (("x-", (1.0, 0.0, 0.0)), ("x+", (-1.0, 0.0, 0.0)), ("x-", (0.0, 0.0, 1.0))):
+        b.add_plane((0.0, 0.0, 0.0), normal, rigid, name=name)
+    writer = wd.io.UsdWriter(tmp_path / "walls.usd", walls=b.finalize(device="cpu").walls)
+    writer.close()
+    stage = Usd.Stage.Open(str(tmp_path / "walls.usd"))
+    prims = {p.GetName(): p for p in stage.GetPrimAtPath("/World/Walls").GetChildren()}
+    assert sorted(prims) == ["x_minus", "x_minus_2", "x_plus"]
+    assert prims["x_plus"].GetCustomDataByKey("warp_dem:wall") == {"index": 1, "name": "x+"}
+    assert prims["x_minus_2"].GetCustomDataByKey("warp_dem:wall") == {"index": 2, "name": "x-"}

@@ -324,3 +324,18 @@ def test_the_sensitivity_base_and_geometry_groups_follow_the_common_procedure(to
     groups = {r[0] for r in checks.geometry_table(common + plain)}
     assert len(groups) == 2 and "quick" in groups
     assert [g for g in groups if g != "quick"][0].startswith("quick, ")
+
+
+def test_report_of_a_small_run_does_not_replace_the_docs_unasked(tools, tmp_path, monkeypatch):
+    """`report` of a --smoke record, run where docs/validation.md exists, refuses to replace it unless --docs
+    names the folder (it silently replaced the paper-scale report before)."""
+    study, _ = tools
+    small = [dict(entry("elb", 1.8, 0.4), particles=300), dict(entry("sjkr", 18e5, 0.6), particles=300)]
+    run = write(tmp_path, "run.json", small)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs" / "validation.md").write_text("paper-scale report")
+    assert study.main(["report", str(run)]) == 2
+    assert (tmp_path / "docs" / "validation.md").read_text() == "paper-scale report"
+    assert study.main(["report", str(run), "--docs", "docs"]) == 0  # named: replaced
+    assert (tmp_path / "docs" / "validation.md").read_text().startswith("# Validation")

@@ -138,6 +138,16 @@ def test_end_time_and_set_end_time_exclude_each_other(tmp_path, capsys):
     assert "--end-time and --set end_time exclude each other" in capsys.readouterr().err
 
 
+def test_particles_is_the_set_particle_count_shorthand(tmp_path, capsys):
+    """``--particles N`` (as ``warp-dem drawdown`` spells it) sets each case's particle_count, as --set does."""
+    argv = ["sweep", "--model", "elb", "--surface-tension", "1", "--preset", "quick", "--device", "cpu", "--out",
+            str(tmp_path), "--dry-run"]
+    assert cli.main(argv + ["--particles", "300"]) == 0
+    assert "quick particle_count=300" in capsys.readouterr().out
+    assert cli.main(argv + ["--particles", "300", "--set", "particle_count=200"]) == 2
+    assert "--particles and --set particle_count exclude each other" in capsys.readouterr().err
+
+
 def test_the_figure_never_averages_cases_that_differ_beyond_seed(tmp_path):
     """Cases with the same cohesion and mu_r but another preset or --set value are curves of their own; only
     seeds are averaged (the figure's rows come from the case records, which keep each case's options)."""

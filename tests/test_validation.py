@@ -44,6 +44,33 @@ def test_valid_boundaries_accepted():
         material(**kw)
 
 
+@pytest.mark.parametrize("make, name, unit", [
+    (lambda: wd.Material(density=2.65), "density", "kg/m\\^3"),  # g/cm^3
+    (lambda: wd.Material(young_modulus=0.3), "young_modulus", "in Pa"),  # GPa
+    (lambda: wd.Material(rolling_friction=5.0), "rolling_friction", "dimensionless"),
+    (lambda: wd.EasoBridge(surface_tension=72.8), "surface_tension", "in N/m"),  # mN/m
+    (lambda: wd.ModelBuilder().add_particles([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]], [2.0, 1.5], material()), "radius",
+     "in m"),  # mm
+])
+def test_unit_slips_warn(make, name, unit):
+    """Valid values no grain has (the usual unit slips) warn, naming the parameter and the unit."""
+    with pytest.warns(wd.PlausibilityWarning, match=rf"{name}=.*usual range.*{unit}"):
+        make()
+
+
+def test_usual_values_do_not_warn():
+    """The study's values and the ranges' edges raise no PlausibilityWarning (warnings are errors here)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", wd.PlausibilityWarning)
+        for kw in (dict(), dict(density=100.0), dict(density=25000.0), dict(young_modulus=1e4),
+                   dict(young_modulus=math.inf), dict(rolling_friction=1.0)):
+            wd.Material(**kw)
+        wd.EasoBridge(surface_tension=50.0)
+        wd.ModelBuilder().add_particles([[0.0, 0.0, 0.0]], 0.5, material())
+
+
 @pytest.mark.parametrize("dt", [0.0, -1e-5, math.nan, math.inf])
 def test_time_step(dt):
     model = pair_scene(material(), gap=1e-3)

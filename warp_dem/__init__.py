@@ -2,7 +2,7 @@
 
 from .builder import ModelBuilder
 from .checkpoint import CheckpointError
-from .errors import CapacityError, SimulationUnstable
+from .errors import CapacityError, PlausibilityWarning, SimulationUnstable
 from .laws import SJKR, ContactLaw, EasoBridge
 from .materials import Material
 from .model import Model
@@ -10,7 +10,7 @@ from .ordering import spatial_order
 from .simulator import Simulator
 
 __all__ = ["SJKR", "CapacityError", "CheckpointError", "ContactLaw", "EasoBridge", "Material", "Model",
-           "ModelBuilder", "SimulationUnstable", "Simulator", "spatial_order"]
+           "ModelBuilder", "PlausibilityWarning", "SimulationUnstable", "Simulator", "spatial_order"]
 __version__ = "0.1.0"
 
 _SUBMODULES = ("io", "metrics", "scenes")

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import warp as wp
 
-from .errors import require
+from .errors import require, warn_unless
 from .materials import Material, mix_particles, mix_wall
 from .model import NUMPY_TYPES, PAIR_COLUMNS, SCALAR_TYPES, WALL_MESH, WALL_PLANE, WALL_RECT, Model, WallSpec, vec3_type
 
@@ -116,6 +116,9 @@ class ModelBuilder:
         require(np.all(np.isfinite(pos)), "positions", "non-finite values", "finite coordinates [m]")
         bad = ~(np.isfinite(rad) & (rad > 0))
         require(not bad.any(), "radius", rad[bad][:1].tolist() if bad.any() else None, "> 0 m")
+        if n:
+            warn_unless(float(rad.max()) <= 0.5, "radius", float(rad.max()), "<= 0.5 m",
+                        "radii and positions are in m (2 mm = 0.002 m)", stacklevel=3)
         vel = self._per_particle(velocities, n, "velocities", "[m/s]")
         om = self._per_particle(angular_velocities, n, "angular_velocities", "[rad/s]")
         require(np.all(np.isfinite(vel)), "velocity", "non-finite values", "finite [m/s]")

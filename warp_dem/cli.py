@@ -14,6 +14,7 @@ import re
 import shutil
 import sys
 import time
+import warnings
 
 from .cli_args import fraction_float, nonneg_float, nonneg_int, positive_float, quiet_warp
 from .errors import CapacityError, SimulationUnstable
@@ -46,11 +47,14 @@ class ProgressBar:
         stream: Output stream (default stderr).
         min_interval: Least wall time between redraws [s].
         enabled: False draws nothing.
+        at_most: ``total`` is a bound the run may stop short of (a settling that ends once the packing rests):
+            the total and the time left are shown as "<=". A :meth:`stage` has its exact duration.
     """
 
-    def __init__(self, label, total, *, stream=None, min_interval=0.2, width=28, enabled=True):
+    def __init__(self, label, total, *, stream=None, min_interval=0.2, width=28, enabled=True, at_most=False):
         self.label = label
         self.total = float(total)
+        self.at_most = bool(at_most)
         self.stream = stream if stream is not None else sys.stderr
         self.min_interval = min_interval
         self.width = width
@@ -85,6 +89,7 @@ class ProgressBar:
         the only one when the packing came from the cache): the label changes and the total becomes the time
         shown so far + ``duration``."""
         self.label = label
+        self.at_most = False
         shown = self.offset + (self._sim.time - self.start_time) if self._sim is not None else 0.0
         self.total = shown + float(duration)
 
@@ -96,8 +101,9 @@ class ProgressBar:
         rate = steps / elapsed if elapsed > 0 else 0.0
         done = min(t, self.total) - t_from
         left = elapsed * (self.total - min(t, self.total)) / done if done > 0 else math.nan
-        text = (f"\r{self.label} [{'#' * fill}{'.' * (self.width - fill)}] {t:6.3f}/{self.total:.3f} s "
-                f"{rate:8.0f} steps/s  left {format_duration(left)} ")
+        bound = "<=" if self.at_most else ""
+        text = (f"\r{self.label} [{'#' * fill}{'.' * (self.width - fill)}] {t:6.3f}/{bound}{self.total:.3f} s "
+                f"{rate:8.0f} steps/s  left {bound}{format_duration(left)} ")
         self.stream.write(text)
         self.stream.flush()
 
@@ -357,7 +363,7 @@ def run_drawdown(args) -> int:
         if not resume:
             dev = _setup_device(args.device)
     except ValueError as exc:
-        _log(f"warp-dem drawdown: error: {exc}")
+        _log(f"warp-dem drawdown: error: {_with_option(exc)}")
         return 2
     if resume and config.end_time <= done + 1e-9:
         _log(f"warp-dem drawdown: error: --resume {args.out}: the run has already simulated {done:.4g} s after "
@@ -404,13 +410,14 @@ def run_drawdown(args) -> int:
     else:
         # At most the settling's time limit (it ends once the packing rests) and the relaxation; a cached packing
         # only relaxes (the bar's stage, from build_drawdown).
-        settle_bar = ProgressBar("settle", config.settle_max_time + config.relax_time, enabled=not quiet)
+        settle_bar = ProgressBar("settle", config.settle_max_time + config.relax_time, enabled=not quiet,
+                                 at_most=True)
         try:
             dd = build_drawdown(config, law, device=dev, precision=args.precision, progress=settle_bar)
         except ValueError as exc:
             settle_bar.close()
             hint = " (on the command line: a smaller --dt)" if "time_step_check" in str(exc) else ""
-            _log(f"warp-dem drawdown: error: {exc}{hint}")
+            _log(f"warp-dem drawdown: error: {_with_option(exc)}{hint}")
             return 2
         except (SimulationUnstable, CapacityError) as exc:  # nothing is run yet: no results to keep
             settle_bar.close()
@@ -594,7 +601,7 @@ def run_drawdown(args) -> int:
         summary["wall_time_total_s"] = wall_before + summary["wall_time_s"]
         results.write_summary(out / "summary.json", summary)
         _log(f"mass loss {summary['mass_loss'] * 100:.1f}%, SA {_fmt(summary['shear_angle_deg'])} deg, "
-             f"AoR {_fmt(summary['angle_of_repose_deg'])} deg, flow time {_fmt(summary['flow_time_s'], 2)} s, "
+             f"AoR {_fmt(summary['angle_of_repose_deg'])} deg, {_flow_text(summary)}, "
              f"n_peak {_fmt(summary['n_peak'], 2)}, porosity {_fmt(summary['porosity_lower'], 3)}; "
              f"{summary['wall_time_s']:.0f} s wall; results in {out}")
 
@@ -621,6 +628,17 @@ def law_to_dict(law):
     from .scenes import law_to_dict as _law_to_dict
 
     return _law_to_dict(law)
+
+
+def _flow_text(summary) -> str:
+    """The flow time for the run's last line, saying why where it has no value: nothing left the upper box
+    (``flow_time`` returns 0) or the mass still changed in the record's last window (NaN)."""
+    flow = summary["flow_time_s"]
+    if flow is None or not math.isfinite(flow):
+        return "flow time nan (the upper box's mass had not come to rest within the record: a later --end-time)"
+    if flow == 0 and summary["mass_loss"] == 0:
+        return "flow time -- (nothing left the upper box)"
+    return f"flow time {flow:.2f} s"
 
 
 def _fmt(v, digits=1):
@@ -667,6 +685,22 @@ def _given_drawdown_options(argv) -> set:
     return set(vars(parser.parse_args(argv))) - {"command"}
 
 
+# The library's parameter names in range errors, and the drawdown options that set them.
+PARAMETER_OPTIONS = {"energy_density": "--ced", "surface_tension": "--surface-tension",
+                     "liquid_fraction": "--liquid-fraction", "contact_angle": "--contact-angle",
+                     "rolling_friction": "--rolling-friction", "dt": "--dt", "time_step": "--dt",
+                     "particle_count": "--particles", "end_time": "--end-time", "coarse_graining": "--coarse-graining",
+                     "seed": "--seed"}
+
+
+def _with_option(exc) -> str:
+    """A library range error ("name=value is out of range; ...") led by the option that set ``name``."""
+    text = str(exc)
+    match = re.match(r"(\w+)=", text)
+    option = PARAMETER_OPTIONS.get(match.group(1)) if match else None
+    return f"{option}: {text}" if option else text
+
+
 def _check_drawdown_options(args, argv) -> str | None:
     """The error of options that would be ignored (a cohesion strength the model does not use; options
     besides those of :data:`RESUME_OPTIONS` with ``--resume``), else None."""
@@ -709,6 +743,10 @@ def _attach_negative_values(argv) -> list:
     return out
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    _log(f"warning: {message}")
+
+
 def main(argv=None) -> int:
     """Entry point of the ``warp-dem`` console script."""
     parser = build_parser()
@@ -732,7 +770,9 @@ def main(argv=None) -> int:
     if getattr(args, "contact_angle", 0.0) > 90.0:
         command.error(f"--contact-angle must be in [0, 90] deg, got {args.contact_angle}")
     try:
-        return args.func(args)
+        with warnings.catch_warnings():  # the library's warnings as one line each, without its source lines
+            warnings.showwarning = _show_warning
+            return args.func(args)
     except KeyboardInterrupt:  # Ctrl-C while building or settling (the run itself stops at a safe point)
         _log(f"\nwarp-dem {args.command}: interrupted")
         return 130

@@ -2,6 +2,7 @@
 
 import math
 import numbers
+import warnings
 
 
 class SimulationUnstable(RuntimeError):
@@ -37,6 +38,20 @@ class SimulationUnstable(RuntimeError):
 class CapacityError(RuntimeError):
     """A contact buffer is too small for the run: the wall slots (they never grow), the contact list past the
     kernels' 32-bit index range, or a list overflowed within one check interval (its contacts would be lost)."""
+
+
+class PlausibilityWarning(UserWarning):
+    """A value inside the valid range but far outside what granular materials have, most often a unit slip
+    (g/cm^3 for kg/m^3, GPa for Pa, mN/m for N/m, mm for m). Silence it where the value is meant:
+    ``warnings.simplefilter("ignore", warp_dem.PlausibilityWarning)``."""
+
+
+def warn_unless(condition, name, value, usual, hint, *, stacklevel=4):
+    """Warn (:class:`PlausibilityWarning`) naming ``name``, its ``value``, the ``usual`` range and a unit ``hint``
+    unless ``condition``. The default ``stacklevel`` points at the caller of a dataclass's constructor."""
+    if not condition:
+        warnings.warn(f"{name}={value!r} is outside the usual range {usual}: {hint}", PlausibilityWarning,
+                      stacklevel=stacklevel)
 
 
 def require(condition, name, value, valid):

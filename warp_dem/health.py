@@ -553,11 +553,14 @@ def check_initial_overlaps(sim, ratio, partner, limit):
         other = f"wall {-2 - j}"
         overlap = worst * r[k]
     bad = int(np.sum(ratio > limit))
+    # Overlaps past the radius everywhere are the mark of radii given in another unit than the positions.
+    units = (" If most grains overlap this deeply, check that positions and radii are both in m." if worst >= 1
+             and bad >= 0.5 * ratio.size else "")
     raise ValueError(
         f"initial packing: particle {k} overlaps {other} by {overlap:.3g} m = {worst:.3g} of the smaller radius "
         f"(initial_overlap_limit={limit:g}; {bad} particle(s) above it). Such overlaps store elastic energy that "
         "explodes at the first step. Hint: generate the packing with a gap (or shrink the radii and let it "
-        "settle), or pass initial_overlap_limit=None to accept it")
+        "settle), or pass initial_overlap_limit=None to accept it." + units)
 
 
 SJKR_BOUND_OVERLAP = 0.5  # [smaller radius] the deepest overlap the SJKR bound looks for an equilibrium at

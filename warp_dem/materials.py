@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .errors import is_real, require
+from .errors import is_real, require, warn_unless
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,17 @@ class Material:
         if self.contact_angle is not None:
             require(0.0 <= self.contact_angle <= math.pi / 2, "contact_angle", self.contact_angle,
                     "[0, pi/2] rad")
+        self._warn_implausible()
+
+    def _warn_implausible(self):
+        """Valid values no granular material has: most often a unit slip (see PlausibilityWarning)."""
+        warn_unless(100.0 <= self.density <= 25000.0, "density", self.density, "100-25000 kg/m^3",
+                    "density is in kg/m^3 (2.65 g/cm^3 = 2650 kg/m^3)", stacklevel=5)
+        warn_unless(self.young_modulus >= 1e4, "young_modulus", self.young_modulus, ">= 1e4 Pa",
+                    "young_modulus is in Pa (0.3 GPa = 3e8 Pa)", stacklevel=5)
+        warn_unless(self.rolling_friction <= 1.0, "rolling_friction", self.rolling_friction, "[0, 1]",
+                    "mu_r is EPSD2's dimensionless coefficient (limit torque mu_r R* F_n; grains about 0.01-0.5)",
+                    stacklevel=5)
 
     @property
     def shear_modulus(self) -> float:

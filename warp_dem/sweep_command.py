@@ -24,7 +24,7 @@ import math
 import pathlib
 import sys
 
-from .cli_args import positive_float, quiet_warp
+from .cli_args import positive_float, positive_int, quiet_warp
 
 BATCH_RUNNER = "warp_dem.scenes.batch:drawdown_runner"
 """The batched drawdown runner (:func:`warp_dem.scenes.batch.drawdown_runner`)."""
@@ -55,6 +55,8 @@ def add_sweep_command(subparsers, formatter_class=None) -> argparse.ArgumentPars
                    help="floating-point precision of the runs (default: float32)")
     p.add_argument("--end-time", type=positive_float("--end-time"), default=None,
                    help="longest run after gate opening [s] (default: the preset's, paper 3.0, quick 2.5)")
+    p.add_argument("--particles", type=positive_int("--particles"), default=None,
+                   help="particle count before coarse graining (default: the preset's; as --set particle_count=N)")
     p.add_argument("--settle-law", choices=("run", "hertz"), default=None,
                    help="how each case's packing settles: run (default: under the case's own law, so each cohesion "
                         "strength starts from its own packing) or hertz (without cohesion: one packing per mu_r, "
@@ -115,6 +117,7 @@ def run_sweep_command(args) -> int:
         return 2
     for option, name, value in (("--precision", "precision", None if args.precision == "float32" else args.precision),
                                 ("--end-time", "end_time", None if args.end_time is None else repr(args.end_time)),
+                                ("--particles", "particle_count", getattr(args, "particles", None)),
                                 # "run" is the config's default: no override, so the case ids stay those without it.
                                 ("--settle-law", "settle_law",
                                  None if getattr(args, "settle_law", None) in (None, "run") else args.settle_law)):

@@ -29,7 +29,10 @@ PRIMVARS = ("speed", "contact_number", "region")
 
 
 def _prim_name(name, k):
-    clean = re.sub(r"[^A-Za-z0-9_]", "_", name or "")
+    """A USD prim name for wall ``k`` called ``name``: signs spelled out (``sleeve_x-`` and ``sleeve_x+`` stay two
+    names), other characters a prim name cannot hold as "_"."""
+    spelled = (name or "").replace("-", "_minus").replace("+", "_plus")
+    clean = re.sub(r"[^A-Za-z0-9_]", "_", spelled)
     if not clean or clean[0].isdigit():
         clean = f"wall_{k}" if not clean else f"wall_{clean}"
     return clean
@@ -126,6 +129,7 @@ class UsdWriter(FrameSource):
             mesh.CreateFaceVertexIndicesAttr(tris.reshape(-1).astype(np.int32))
             mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
             mesh.CreateDoubleSidedAttr(True)  # contacts act on both sides; some faces' winding looks outward
+            mesh.GetPrim().SetCustomDataByKey("warp_dem:wall", {"index": k, "name": getattr(wall, "name", "") or ""})
             translate = mesh.AddTranslateOp(UsdGeom.XformOp.PrecisionDouble)
             self._walls.append(translate)
         if frame_interval is None and sim is not None and every is not None:
