@@ -456,6 +456,33 @@ def test_reported_peak_energy_is_never_below_a_recorded_one():
     (lambda: M.binned_top_heights(np.zeros((1, 3)), [0.001], None, 0.0, 1.0, 2.7), "bins"),
     (lambda: M.Region("abc", (1.0, 1.0, 1.0)), "lower"),
     (lambda: M.regions.as_region((0.0, 0.0, 0.0)), "region"),
+    # These returned a number (reading past the array, reinterpreting a shape, counting NaN as still) or raised a
+    # NumPy, Warp or TypeError naming nothing.
+    (lambda: M.binned_top_heights(np.zeros((4, 3)), 0.001, None, 0.0, 1.0, 3, particle_range=(0, 10)),
+     "particle_range"),
+    (lambda: M.binned_top_heights(np.zeros((4, 3)), 0.001, None, 0.0, 1.0, 3, particle_range=(-1, 4)),
+     "particle_range"),
+    (lambda: M.binned_top_heights(np.zeros((4, 2)), 0.001, None, 0.0, 1.0, 3), "positions.shape"),
+    (lambda: M.binned_top_heights(np.zeros((3, 4)), 0.001, None, 0.0, 1.0, 3), "positions.shape"),
+    (lambda: M.binned_top_heights(np.zeros((4, 3)), [0.001] * 3, None, 0.0, 1.0, 3), "radii.shape"),
+    (lambda: M.binned_top_heights(wp.zeros(4, dtype=wp.vec3d), wp.zeros(4, dtype=wp.float32), None, 0.0, 1.0, 3),
+     "radii"),
+    (lambda: M.binned_top_heights(wp.zeros((4, 3), dtype=wp.float32), 0.001, None, 0.0, 1.0, 3), "positions"),
+    (lambda: M.binned_top_heights(np.zeros((4, 3)), 0.001, None, 0.0, math.inf, 3), "x_max"),
+    (lambda: M.angle_of_repose(np.zeros((4, 3)), 0.001, None, velocities=np.zeros((3, 3))), "velocities.shape"),
+    (lambda: M.angle_of_repose(np.zeros((4, 3)), 0.001, None, stream_speed=math.nan), "stream_speed"),
+    (lambda: M.angle_of_repose(np.zeros((4, 3)), 0.001, None, stream_margin=-5.0), "stream_margin"),
+    (lambda: M.angle_of_repose(np.zeros((4, 3)), 0.001, None, slot_edges=(0.01, -0.01)), "slot_edges"),
+    (lambda: M.shear_angle(np.arange(4.0), np.ones(5), (1.2, 1.8), 0.0), "profile_x.shape"),
+    (lambda: M.deformation_index(np.ones(4), "x", (0.0, 1.0), profile_x=np.arange(4.0)), "H0"),
+    (lambda: M.deformation_index(np.ones(4), math.inf, (0.0, 1.0), profile_x=np.arange(4.0)), "H0"),
+    (lambda: M.deformation_index(np.ones(4), 1.0, (0.0, 1.0), profile_x=np.arange(5.0)), "profile_x.shape"),
+    (lambda: M.flow_time([0.0, 1.0, 2.0], [1.0, math.nan, 1.0], 1.0), "upper_mass"),
+    (lambda: M.flow_time([0.0, math.nan, 2.0], [1.0, 1.0, 1.0], 1.0), "times"),
+    (lambda: M.flow_time([0.0, 1.0, 2.0], [1.0, 1.0, 1.0], "x"), "m0"),
+    (lambda: M.n_peak([0.1, math.nan, 0.5]), "distribution"),
+    (lambda: M.n_peak([0.5, -10.0, 0.1]), "distribution"),
+    (lambda: M.n_peak([[0.0, 1.0], [3.0, 0.0]]), "distribution.shape"),
 ])
 def test_metrics_reject_bad_input_by_name(call, name):
     # Each of these used to divide by zero, index an empty array, pick bin 0 as the answer, or raise a NumPy
@@ -468,6 +495,10 @@ def test_contact_histogram_and_recorder_profile_reject_bad_input_by_name():
     sim = make_sim([[0.0, 0.0, 0.0]])
     with pytest.raises(ValueError, match="^max_k="):
         M.contact_number_histogram(sim, max_k=2.5)
+    with pytest.raises(ValueError, match="^max_k=.*1000"):
+        M.contact_number_histogram(sim, max_k=10**10)
+    with pytest.raises(ValueError, match="^regions="):
+        M.Recorder(sim, every=5, regions=[M.Region.everything()])  # a list, not names -> regions
     for profile in (dict(x_min=0.0, x_max=0.1, bins=8, region="nowhere"), dict(x_min=0.0, bins=8),
                     dict(x_min=0.0, x_max=0.1, bins=8, regoin="system"), dict(x_min=0.0, x_max=0.1, bins=1.5)):
         with pytest.raises(ValueError, match="^profile="):
@@ -512,3 +543,44 @@ def test_jsonable_takes_zero_dimensional_arrays():
 
     assert jsonable({"a": np.asarray(2.5), "b": np.asarray(np.nan), "c": np.arange(2)}) == {"a": 2.5, "b": None,
                                                                                           "c": [0, 1]}
+
+
+def test_recorder_refuses_region_names_whose_columns_collide():
+    """Region "up" with kinetic_energy_translational and region "translational_up" with kinetic_energy make the
+    same column: one overwrote the other in arrays() and the CSV."""
+    sim = make_sim([[0.0, 0.0, 0.0]])
+    box = M.Region((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+    with pytest.raises(ValueError, match="^regions=.*kinetic_energy_translational_up"):
+        M.Recorder(sim, every=5, quantities=["kinetic_energy", "kinetic_energy_translational"],
+                   regions={"up": box, "translational_up": box})
+    M.Recorder(sim, every=5, quantities=["kinetic_energy"], regions={"up": box, "translational_up": box}).detach()
+
+
+def test_spatial_measures_of_a_batch_need_a_world():
+    """Two worlds filling the same box: their porosity together is no porosity (0.09 where each world's is 0.47 and
+    0.62), nor the highest grain of either a surface; counts and sums over every world stay totals."""
+    rng = np.random.default_rng(3)
+    b = wd.ModelBuilder()
+    for count in (20, 12):
+        b.begin_world()
+        b.add_particles(rng.uniform(0.0, 0.03, (count, 3)), R, wd.Material())
+    sim = wd.Simulator(b.finalize("cpu", precision="float64"), wd.ContactLaw(rolling=False), 1e-5,
+                       gravity=(0.0, 0.0, 0.0), initial_overlap_limit=None)
+    box = M.Region((0.0, 0.0, 0.0), (0.03, 0.03, 0.03))
+    for call in (lambda w: M.porosity(sim, box, world=w), lambda w: M.solid_volume(sim, box, world=w),
+                 lambda w: M.surface_profile(sim, 0.0, 0.03, 4, box, world=w)):
+        with pytest.raises(ValueError, match=r"^world=None .*2 worlds"):
+            call(None)
+        call(1)
+    with pytest.raises(ValueError, match=r"^world=None"):
+        M.Recorder(sim, every=5, profile=dict(x_min=0.0, x_max=0.03, bins=4))
+    total = M.solid_volume(sim, box, world=0) + M.solid_volume(sim, box, world=1)
+    assert M.region_count(sim) == 32 and total > 0
+    assert M.region_stats(sim, box)[0, M.regions.Q_COUNT] == M.region_count(sim, box)  # one Region: a list of one
+
+
+def test_loss_difference_takes_a_scalar_with_a_series():
+    """As loss_ratio does (a scalar mass loss with a series of volumetric losses raised a TypeError)."""
+    np.testing.assert_allclose(M.loss_difference(0.5, [0.1, 0.2]), [0.4, 0.3], rtol=1e-15)
+    np.testing.assert_allclose(M.loss_difference([0.5, 0.6], 0.1), [0.4, 0.5], rtol=1e-15)
+    assert M.loss_difference(0.5, 0.25) == 0.25

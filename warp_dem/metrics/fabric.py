@@ -18,13 +18,15 @@ import warp as wp
 
 from ..errors import is_finite, is_whole, require
 from ..model import vec3_type
-from .regions import Q_COUNT, Q_TOUCH, as_region, reduce_blocks, region_stats, world_range
+from .regions import Q_COUNT, Q_TOUCH, as_region, reduce_blocks, region_stats, spatial_world_range, world_range
 
 #: Simpson intervals (even) over phi for spheres cut by a side face of a porosity box.
 POROSITY_SIMPSON_INTERVALS = 256
 
 #: Standard deviation of the Gaussian kernel over k used by :func:`n_peak` [contacts].
 N_PEAK_SIGMA = 1.0
+#: Largest ``max_k`` of the contact-number histogram (a sphere among equal ones touches at most 12).
+MAX_K = 1000
 
 
 @wp.func
@@ -184,7 +186,7 @@ def contact_number_histogram(sim, region=None, max_k=20, *, world=None) -> np.nd
 
     ``world``: only the particles of this world (batched models); None: every particle.
     """
-    require(is_whole(max_k) and int(max_k) >= 1, "max_k", max_k, "a whole number >= 1")
+    require(is_whole(max_k) and 1 <= int(max_k) <= MAX_K, "max_k", max_k, f"a whole number in [1, {MAX_K}]")
     reg = as_region(region)
     scalar, vec3 = sim.model.scalar, sim.model.vec3
     hist = wp.zeros(int(max_k) + 1, dtype=wp.int32, device=sim.device)
@@ -230,7 +232,9 @@ def n_peak(distribution, sigma=N_PEAK_SIGMA) -> float:
     from scipy.ndimage import gaussian_filter1d
 
     require(is_finite(sigma) and sigma >= 0, "sigma", sigma, ">= 0 contacts (0: no smoothing)")
-    d = np.asarray(distribution, dtype=np.float64).reshape(-1)
+    d = np.asarray(distribution, dtype=np.float64)
+    require(d.ndim == 1, "distribution.shape", d.shape, "[K], one fraction (or count) per k")
+    require(bool(np.all(np.isfinite(d) & (d >= 0))), "distribution", d.tolist(), "finite values >= 0 per k")
     if d.size == 0 or not np.any(d > 0):
         return math.nan
     s = gaussian_filter1d(d, float(sigma), mode="constant", cval=0.0) if sigma > 0 else d
@@ -246,10 +250,10 @@ def n_peak(distribution, sigma=N_PEAK_SIGMA) -> float:
 def solid_volume(sim, region, *, world=None) -> float:
     """Volume of the particles inside the box ``region`` (exact sphere-box intersections) [m^3].
 
-    ``world``: only the particles of this world (batched models); None: every particle.
+    ``world``: only the particles of this world (batched models); None (one world only): every particle.
     """
     reg = as_region(region)
-    start, stop = world_range(sim.model, world)
+    start, stop = spatial_world_range(sim.model, world, "a solid volume")
     n = stop - start
     blocks, chunk = reduce_blocks(n)
     partial = wp.zeros(blocks, dtype=wp.float64, device=sim.device)
@@ -269,7 +273,7 @@ def porosity(sim, region, *, world=None) -> float:
     Args:
         sim: :class:`warp_dem.Simulator`.
         region: Finite :class:`Region` (e.g. the heap's bottom layer, one largest diameter thick).
-        world: Only the particles of this world (batched models); None: every particle.
+        world: Only the particles of this world (batched models: required there); None: every particle.
 
     Returns:
         Porosity [-].

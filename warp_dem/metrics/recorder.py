@@ -16,6 +16,7 @@ device sync), whether the next interval could pass the capacity; if so it double
 
 import csv
 import math
+from collections.abc import Mapping
 
 import numpy as np
 import warp as wp
@@ -32,6 +33,7 @@ from .regions import (
     Q_TOUCH,
     RegionReducer,
     as_region,
+    spatial_world_range,
     world_range,
 )
 from .surface import _EMPTY, bin_centres, launch_profile, make_profile_kernels
@@ -89,13 +91,21 @@ class Recorder:
         self.every = int(every)
         self.quantities = quantities
         self.grow = bool(grow)
+        require(regions is None or isinstance(regions, Mapping), "regions", type(regions).__name__,
+                "a mapping name -> Region (None = every particle), or None")
         regions = dict(regions or {})
+        require(all(isinstance(n, str) and n for n in regions), "regions", list(regions), "non-empty string names")
         if "system" not in regions:
             regions = {"system": None, **regions}
+        columns = [f"{q}_{n}" for n in regions for q in quantities]
+        clash = sorted({c for c in columns if columns.count(c) > 1} | (set(columns) & {"profile", "profile_x"}))
+        require(not clash, "regions", list(regions), f"names whose columns <quantity>_<region> differ (these would "
+                f"overwrite each other: {clash})")
         self.region_names = list(regions)
         self.regions = {name: as_region(r) for name, r in regions.items()}
         self.world = world
-        self.particle_range = world_range(sim.model, world)
+        self.particle_range = (world_range(sim.model, world) if profile is None else
+                               spatial_world_range(sim.model, world, "a Recorder's profile"))
         self.reducer = RegionReducer(sim, [self.regions[n] for n in self.region_names], world=world)
         self.device = sim.device
         # First row: the first sample after the current step (samples fire when step % every == 0).

@@ -80,8 +80,9 @@ class Region:
     def contains(self, points, precision="float64") -> np.ndarray:
         """Host membership test of centres ``points`` [m], shape [n, 3] -> bool [n].
 
-        ``precision``: the simulation's ("float32" or "float64"). The device kernels compare against the
-        bounds rounded to it, so a centre on a rounded bound is placed as the device places it."""
+        ``precision``: the simulation's ("float32" or "float64"; ``sim.model.precision``). The device kernels
+        compare against the bounds rounded to it, so a centre on a rounded bound is placed as the device places
+        it; a float32 simulation checked with the default float64 can disagree with the device at the bounds."""
         require(precision in ("float32", "float64"), "precision", precision, "'float32' or 'float64'")
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         lower, upper = (np.asarray(b, dtype=precision).astype(np.float64) for b in (self.lower, self.upper))
@@ -235,6 +236,16 @@ def world_range(model, world=None) -> tuple[int, int]:
     return tuple(int(v) for v in model.world_slices()[int(world)])
 
 
+def spatial_world_range(model, world, what) -> tuple[int, int]:
+    """:func:`world_range` for a measure of space (a porosity, a profile): ``world=None`` on a model of several
+    worlds is refused, since worlds may share space (a batch's do) and their grains would fill one box together."""
+    model = getattr(model, "model", model)
+    require(world is not None or model.world_count == 1, "world", world,
+            f"an integer in [0, {model.world_count}) for {what} of a model of {model.world_count} worlds (they may "
+            "share space, as a batch's do: their grains together would make one wrong number)")
+    return world_range(model, world)
+
+
 class RegionReducer:
     """Preallocated two-stage reduction of one simulator over a fixed list of regions.
 
@@ -290,14 +301,19 @@ def region_stats(sim, regions, *, world=None) -> np.ndarray:
 
     Args:
         sim: :class:`warp_dem.Simulator`.
-        regions: Sequence of :class:`Region` (None = every particle), length R.
-        world: Only the particles of this world (batched models); None: every particle.
+        regions: Sequence of :class:`Region` (None = every particle), length R; one Region is a sequence of one.
+        world: Only the particles of this world (batched models); None: every particle of every world (the totals
+            over the worlds).
 
     Returns:
         float64 array [R, 7]; columns ``Q_COUNT`` (particles), ``Q_MASS`` [kg], ``Q_KE_TRANS`` and
         ``Q_KE_ROT`` [J], ``Q_TOUCH`` (sum of touching contacts per particle), ``Q_BRIDGE`` (sum of
         bridges at a positive gap per particle), ``Q_FORCE`` (sum of ``force_sum`` [N]).
     """
+    if regions is None or isinstance(regions, Region):
+        regions = [regions]
+    require(isinstance(regions, (list, tuple)), "regions", type(regions).__name__,
+            "a list of Region (or None for every particle), or one Region")
     return RegionReducer(sim, regions, world=world).compute()
 
 

@@ -12,9 +12,9 @@ import math
 import numpy as np
 import warp as wp
 
-from ..errors import is_real, is_whole, require
+from ..errors import is_finite, is_real, is_whole, require
 from ..model import vec3_type
-from .regions import as_region, world_range
+from .regions import as_region, spatial_world_range
 
 #: Shear angle: the chord ends where the surface first reaches this fraction of its highest level.
 SA_LEVEL = 0.95
@@ -111,26 +111,40 @@ def launch_profile(positions, radii, region, x_min, x_max, bins, heights, *, ste
     width = (float(x_max) - float(x_min)) / int(bins)
     wp.launch(fill_row, int(bins), inputs=[step_counter, int(every), int(row_base), scalar(_EMPTY), heights],
               device=device)
-    start, stop = (0, positions.shape[0]) if particle_range is None else (int(v) for v in particle_range)
+    n = positions.shape[0]
+    start, stop = (0, n) if particle_range is None else (int(v) for v in particle_range)
+    require(0 <= start <= stop <= n, "particle_range", particle_range, f"(start, stop) with 0 <= start <= stop <= {n}")
     wp.launch(profile_max, max(stop - start, 0),
               inputs=[vec3(*reg.lower), vec3(*reg.upper), scalar(x_min), scalar(width), int(bins), start, radii,
                       positions,
                       step_counter, int(every), int(row_base), heights], device=device)
 
 
+def _host_radii(radii, n) -> np.ndarray:
+    """Host radii [m] of ``n`` particles (a scalar is every particle's), float64 [n]; the shape is checked."""
+    rad = radii.numpy() if isinstance(radii, wp.array) else np.asarray(radii, dtype=np.float64)
+    require(rad.shape in ((), (n,)), "radii.shape", rad.shape, f"() or ({n},), one radius per position [m]")
+    return np.broadcast_to(rad.astype(np.float64), (n,))
+
+
 def _device_arrays(positions, radii, device):
     if isinstance(positions, wp.array):
+        scalar = getattr(positions.dtype, "_wp_scalar_type_", None)
+        require(positions.ndim == 1 and getattr(positions.dtype, "_length_", 0) == 3 and scalar in (wp.float32,
+                wp.float64), "positions", f"a Warp array of {positions.dtype.__name__}, shape {positions.shape}",
+                "a 1-d Warp array of vec3f or vec3d (sim.x), or host values of shape [N, 3] [m]")
         device = positions.device
-        scalar = positions.dtype._wp_scalar_type_
         if not isinstance(radii, wp.array):
-            host = np.broadcast_to(np.asarray(radii, dtype=np.float64), (positions.shape[0],))
-            radii = wp.array(np.ascontiguousarray(host), dtype=scalar, device=device)
-        elif radii.shape[0] != positions.shape[0]:
-            raise ValueError(f"radii: a Warp array of {positions.shape[0]} radii (one per position) is needed, "
-                             f"got {radii.shape[0]}")
+            radii = wp.array(np.ascontiguousarray(_host_radii(radii, positions.shape[0])), dtype=scalar, device=device)
+        else:
+            require(radii.shape == (positions.shape[0],), "radii.shape", radii.shape,
+                    f"({positions.shape[0]},), one radius per position (a Warp array)")
+            require(radii.dtype == scalar, "radii", f"a Warp array of {radii.dtype.__name__}",
+                    f"{scalar.__name__}, the positions' precision")
         return positions, radii, device
-    pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-    rad = np.broadcast_to(np.asarray(radii, dtype=np.float64), (len(pos),))
+    pos = np.asarray(positions, dtype=np.float64)
+    require(pos.ndim == 2 and pos.shape[1] == 3, "positions.shape", pos.shape, "[N, 3] [m]")
+    rad = _host_radii(radii, len(pos))
     device = wp.get_device(device if device is not None else "cpu")
     return (wp.array(pos, dtype=wp.vec3d, device=device), wp.array(np.ascontiguousarray(rad), dtype=wp.float64,
                                                                    device=device), device)
@@ -154,7 +168,8 @@ def binned_top_heights(positions, radii, region, x_min, x_max, bins, *, device=N
         float64 heights [m], shape [bins]; NaN in empty bins.
     """
     require(is_whole(bins) and int(bins) >= 1, "bins", bins, "a whole number >= 1")
-    require(float(x_max) > float(x_min), "x_max", x_max, f"> x_min={x_min}")
+    require(is_finite(x_min), "x_min", x_min, "a finite number [m]")
+    require(is_finite(x_max) and float(x_max) > float(x_min), "x_max", x_max, f"finite and > x_min={x_min} [m]")
     pos, rad, dev = _device_arrays(positions, radii, device)
     heights = wp.zeros((1, int(bins)), dtype=rad.dtype, device=dev)
     launch_profile(pos, rad, region, x_min, x_max, bins, heights, device=dev, particle_range=particle_range)
@@ -172,14 +187,14 @@ def surface_profile(sim, x_min, x_max, bins, region=None, *, world=None) -> np.n
         x_max: Right edge of the last bin [m].
         bins: Number of bins (about one mean diameter wide is the study's choice).
         region: :class:`Region` whose particles (by centre) make the surface, or None.
-        world: Only the particles of this world (batched models); None: every particle.
+        world: Only the particles of this world (batched models: required there); None: every particle.
 
     Returns:
         float64 heights of the highest particle top per bin [m], shape [bins]; NaN where empty.
         Bin centres: :func:`bin_centres` (x_min, x_max, bins).
     """
     return binned_top_heights(sim.x, sim.model.particle_radius, region, x_min, x_max, bins,
-                              particle_range=world_range(sim.model, world))
+                              particle_range=spatial_world_range(sim.model, world, "a surface profile"))
 
 
 # ---------------------------------------------------------------------- profile scalars (host)
@@ -202,10 +217,11 @@ def deformation_index(profile_h, H0, strip, *, profile_x=None, floor_z=0.0) -> f
     Returns:
         DI in [0, 1] (0: no settlement, 1: the strip is empty down to the floor).
     """
-    require(float(H0) > 0, "H0", H0, "> 0 m")
+    require(_positive(H0), "H0", H0, "finite and > 0 m")
     h = _filled(profile_h, floor_z)
     if profile_x is not None:
         x = np.asarray(profile_x, dtype=np.float64)
+        require(x.shape == h.shape, "profile_x.shape", x.shape, f"{h.shape}, one centre per bin of profile_h")
         lo, hi = strip
         sel = (x >= lo) & (x <= hi)
     else:
@@ -252,9 +268,11 @@ def volumetric_loss(volume, volume0):
 
 
 def loss_difference(mass_loss_value, volumetric_loss_value):
-    """Mass loss minus volumetric loss [-]."""
-    return np.subtract(mass_loss_value, volumetric_loss_value) if np.ndim(mass_loss_value) else \
-        float(mass_loss_value) - float(volumetric_loss_value)
+    """Mass loss minus volumetric loss [-] (float, or an array where either is one)."""
+    if np.ndim(mass_loss_value) or np.ndim(volumetric_loss_value):
+        return np.subtract(np.asarray(mass_loss_value, dtype=np.float64),
+                           np.asarray(volumetric_loss_value, dtype=np.float64))
+    return float(mass_loss_value) - float(volumetric_loss_value)
 
 
 def loss_ratio(mass_loss_value, volumetric_loss_value):
@@ -338,6 +356,8 @@ def shear_angle(profile_x, profile_h, slot_edges, floor_z, *, level=SA_LEVEL, fi
     """
     x = np.asarray(profile_x, dtype=np.float64)
     h = _filled(profile_h, floor_z)
+    require(x.ndim == 1 and x.shape == h.shape, "profile_x.shape", x.shape,
+            f"{h.shape}, one centre per bin of profile_h")
     x_l, x_r = float(slot_edges[0]), float(slot_edges[1])
     require(x_r > x_l, "slot_edges", slot_edges, "(x_left, x_right) with x_right > x_left")
     require(is_real(level) and 0 < float(level) <= 1, "level", level, "0 < level <= 1 (of the highest level)")
@@ -413,6 +433,12 @@ def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=No
     """
     require(is_real(low) and is_real(high) and 0 <= float(low) < float(high) <= 1, "low, high", (low, high),
             "0 <= low < high <= 1 (fractions of the heap's height)")
+    require(is_finite(stream_speed) and stream_speed > 0, "stream_speed", stream_speed, "finite and > 0 m/s")
+    require(is_finite(stream_margin) and stream_margin >= 0, "stream_margin", stream_margin,
+            "finite and >= 0 (largest particle diameters)")
+    if slot_edges is not None:
+        require(len(slot_edges) == 2 and float(slot_edges[1]) > float(slot_edges[0]), "slot_edges", slot_edges,
+                "(x_left, x_right) with x_right > x_left [m], or None")
     reg = as_region(region)
     x_min = reg.lower[0] if x_min is None else float(x_min)
     x_max = reg.upper[0] if x_max is None else float(x_max)
@@ -424,6 +450,8 @@ def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=No
     if velocities is not None:
         pos = positions.numpy() if isinstance(positions, wp.array) else np.asarray(positions, dtype=np.float64)
         vel = velocities.numpy() if isinstance(velocities, wp.array) else np.asarray(velocities, dtype=np.float64)
+        require(pos.ndim == 2 and pos.shape[1] == 3, "positions.shape", pos.shape, "[N, 3] [m]")
+        require(vel.shape == pos.shape, "velocities.shape", vel.shape, f"{pos.shape}, one velocity per position [m/s]")
         keep = np.linalg.norm(vel.reshape(-1, 3), axis=1) <= stream_speed
         dev = positions.device if isinstance(positions, wp.array) else device
         positions = pos.reshape(-1, 3)[keep].astype(np.float64)
@@ -486,9 +514,11 @@ def flow_time(times, upper_mass, m0, *, t_open=0.0, tol=1e-3, window=0.05) -> fl
     t = np.asarray(times, dtype=np.float64).reshape(-1)
     m = np.asarray(upper_mass, dtype=np.float64).reshape(-1)
     require(len(t) == len(m) and len(t) >= 2, "times", f"{len(t)} samples", ">= 2, as many as upper_mass")
-    require(float(m0) > 0, "m0", m0, "> 0 kg")
-    require(is_real(tol) and float(tol) > 0, "tol", tol, "> 0 (a fraction of m0)")
-    require(is_real(window) and float(window) > 0, "window", window, "> 0 s")
+    require(_positive(m0), "m0", m0, "finite and > 0 kg")
+    require(is_finite(tol) and float(tol) > 0, "tol", tol, "finite and > 0 (a fraction of m0)")
+    require(is_finite(window) and float(window) > 0, "window", window, "finite and > 0 s")
+    require(bool(np.all(np.isfinite(t))), "times", "non-finite values", "finite sample times [s]")
+    require(bool(np.all(np.isfinite(m))), "upper_mass", "non-finite values", "finite masses [kg]")
     require(bool(np.all(np.diff(t) >= 0)), "times", "decreasing somewhere", "non-decreasing sample times [s]")
     sel = t >= t_open - 1e-12
     require(int(sel.sum()) >= 2, "t_open", t_open, f"two samples at or after it (the last at {t[-1]:.6g} s)")
