@@ -93,6 +93,34 @@ def test_failure_checkpoint_holds_a_checked_state_when_intervals_miss_the_checks
     assert np.all(np.isfinite(back.velocities())) and np.all(np.isfinite(back.positions()))
 
 
+def test_a_retried_step_after_a_failure_keeps_the_good_checkpoint(tmp_path):
+    """Stepping again after a failure raises again and leaves the failure checkpoint at the last good state (the
+    retry snapshot the failed state, on the checks' grid after the failed interval, over it)."""
+    path = tmp_path / "failure.npz"
+    sim = box_scene(failure_checkpoint=path, health_interval=50, check_interval=50)
+    sim.step(100)
+    sim.add_sampler(lambda: wp.launch(_poison, 1, inputs=[sim.v, 17], device=sim.device), every=120)
+    for _ in range(2):
+        with pytest.raises(wd.SimulationUnstable):
+            sim.step(100)
+        back = wd.Simulator.load(path, device="cpu")
+        assert back.step_count == 100 and np.all(np.isfinite(back.velocities()))
+
+
+def test_a_state_broken_between_steps_on_the_grid_writes_no_checkpoint(tmp_path):
+    """A NaN written into sim.v between step() calls, at a step on the checks' grid: the next interval's start is no
+    checked state, so no checkpoint holds it (it was written, NaN and all, as the last good state); the error says
+    why none was written."""
+    path = tmp_path / "failure.npz"
+    sim = box_scene(failure_checkpoint=path, health_interval=50, check_interval=50)
+    sim.step(150)
+    set_row(sim.v, 17, (np.nan, 0, 0))
+    with pytest.raises(wd.SimulationUnstable) as info:
+        sim.step(50)
+    assert info.value.checkpoint is None and not path.exists()
+    assert any("last snapshot (step 150) is not finite" in note for note in info.value.__notes__)
+
+
 @wp.kernel
 def _squeeze(x: wp.array(dtype=wp.vec3), centre: wp.vec3):
     i = wp.tid()
@@ -428,6 +456,7 @@ def test_time_step_warns_and_refuses_with_named_limit():
     (dict(failure_checkpoint=3), "failure_checkpoint"), (dict(failure_checkpoint="/no/such/dir/f.npz"),
                                                          "failure_checkpoint"),
     (dict(bounds=((0.1, 0.1, 0.1), (1, 1, 1))), "bounds"),  # the particle starts outside
+    (dict(world_strength=[1.0]), "world_strength"),  # a law without cohesion: it was stored and ignored
 ])
 def test_bad_simulator_arguments_name_the_parameter(kw, name):
     b = wd.ModelBuilder()
@@ -558,7 +587,7 @@ def test_a_loaded_state_off_the_checks_grid_still_gets_a_failure_checkpoint(tmp_
     saved = sim.save(tmp_path / "run.npz")
     path = tmp_path / "failure.npz"
     back = wd.Simulator.load(saved, device="cpu", failure_checkpoint=path)
-    set_row(back.v, 17, (np.nan, 0, 0))
+    back.add_sampler(lambda: wp.launch(_poison, 1, inputs=[back.v, 17], device=back.device), every=40)  # after 40
     with pytest.raises(wd.SimulationUnstable) as info:
         back.step(100)
     assert info.value.checkpoint == str(path)

@@ -8,6 +8,8 @@ from simtools import material, pair_scene
 
 import warp_dem as wd
 
+RIGID_WALL = wd.Material(young_modulus=math.inf)
+
 
 @pytest.mark.parametrize("radius", [0.0, -0.001, math.nan, math.inf])
 def test_radius(radius):
@@ -115,10 +117,30 @@ def test_rigid_particle_material_is_refused():
     ([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 0, 1]], r"triangles\[0\]=\[0, 0, 1\]"),  # repeated vertex
     ([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0]], [[0, 1, 3], [0, 1, 2]], r"triangles\[1\].*non-collinear"),
     ([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 3]], r"triangles='indices in \[0, 3\]'"),
+    # A sliver (altitude 1e-6 of its edge) Warp's closest-point query does not see: particles fell through it.
+    ([[0, 0, 0], [1, 0, 0], [0.5, 1e-6, 0]], [[0, 1, 2]], r"triangles\[0\]=.*smallest altitude"),
+    ([[0, 0, 0], [1e300, 0, 0], [0, 1e300, 0]], [[0, 1, 2]], "vertices=.*within"),  # was "non-collinear"
 ])
 def test_bad_mesh_walls_are_refused(vertices, triangles, name):
     with pytest.raises(ValueError, match=name):
         wd.ModelBuilder().add_mesh_wall(vertices, triangles, wd.Material(young_modulus=math.inf))
+
+
+def test_a_thin_but_visible_triangle_is_accepted():
+    wd.ModelBuilder().add_mesh_wall([[0, 0, 0], [1, 0, 0], [0.5, 2e-5, 0]], [[0, 1, 2]], RIGID_WALL)
+
+
+@pytest.mark.parametrize("add, name", [
+    (lambda b: b.add_plane((0, 0, 0), (0, 0, 1), RIGID_WALL, cohesive="no"), "cohesive"),  # finalize's int() error
+    (lambda b: b.add_plane((0, 0, 0), (0, 0, 1), RIGID_WALL, name=5), "name"),  # the USD writer's AttributeError
+    (lambda b: b.add_rect_wall((0, 0, 0), (1e200, 0, 0), (0, 1e200, 0), RIGID_WALL), "edge_u"),  # a NaN normal
+    (lambda b: b.add_plane((0, 0, -1e300), (0, 0, 1), RIGID_WALL), "point"),  # -inf in float32
+    (lambda b: b.add_mesh_wall([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], RIGID_WALL, cohesive=None),
+     "cohesive"),
+])
+def test_bad_wall_options_are_refused(add, name):
+    with pytest.raises(ValueError, match=f"^{name}="):
+        add(wd.ModelBuilder())
 
 
 def test_every_begun_world_needs_particles():

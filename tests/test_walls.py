@@ -275,3 +275,11 @@ def test_wall_index_out_of_range_names_the_walls_there_are():
     for bad in (0.5, True, "0", math.nan, None):  # were taken as wall 0 or raised errors naming nothing
         with pytest.raises(ValueError, match="^wall="):
             sim.set_wall_velocity(bad, (0.0, 0.0, 1.0))
+
+
+def test_a_wall_speed_beyond_the_precision_is_refused_by_name():
+    """1e40 m/s in float32 is inf on the device: it was refused as impact_speed=inf, an option never passed."""
+    sim = wd.Simulator(plane_scene(material(), gap=1e-3), wd.ContactLaw(), dt=1e-9)
+    with pytest.raises(ValueError, match=r"^velocity=.*float32: \|components\| < 3.4e\+38"):
+        sim.set_wall_velocity(0, (1e40, 0.0, 0.0))
+    np.testing.assert_array_equal(sim.wall_velocity.numpy()[0], [0.0, 0.0, 0.0])

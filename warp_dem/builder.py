@@ -11,11 +11,30 @@ from .errors import require, warn_unless
 from .materials import Material, mix_particles, mix_wall
 from .model import NUMPY_TYPES, PAIR_COLUMNS, SCALAR_TYPES, WALL_MESH, WALL_PLANE, WALL_RECT, Model, WallSpec, vec3_type
 
+#: Smallest altitude / longest edge of a mesh wall's triangle [-] (see :meth:`ModelBuilder.add_mesh_wall`).
+MIN_TRIANGLE_ASPECT = 1e-5
+#: Largest |coordinate| of a wall's geometry [m]: products of lengths stay finite, and float32 holds it.
+MAX_WALL_COORDINATE = 1e15
+
 
 def _vec3(value, name):
     v = np.array(value, dtype=np.float64).reshape(-1)  # a copy: the caller's array may change after
     require(v.shape == (3,) and np.all(np.isfinite(v)), name, value, "a finite 3-vector")
     return v
+
+
+def _wall_vec3(value, name):
+    """:func:`_vec3` of a wall's geometry, within +-MAX_WALL_COORDINATE [m]."""
+    v = _vec3(value, name)
+    require(np.all(np.abs(v) <= MAX_WALL_COORDINATE), name, value, f"a 3-vector within +-{MAX_WALL_COORDINATE:g} m")
+    return v
+
+
+def _wall_flags(cohesive, name):
+    """The ``cohesive`` and ``name`` of a wall, checked (a bool, a string)."""
+    require(isinstance(cohesive, (bool, np.bool_)), "cohesive", cohesive, "True or False")
+    require(isinstance(name, str), "name", name, "a string")
+    return bool(cohesive), name
 
 
 def warp_device(device, name="device"):
@@ -148,10 +167,11 @@ class ModelBuilder:
             velocity: Prescribed translation velocity [m/s].
             cohesive: Whether the law's cohesion acts on this wall.
         """
-        n = _vec3(normal, "normal")
+        cohesive, name = _wall_flags(cohesive, name)
+        n = _wall_vec3(normal, "normal")
         length = np.linalg.norm(n)
         require(length > 0, "normal", normal, "a non-zero 3-vector")
-        self.walls.append(WallSpec(WALL_PLANE, self.material_index(material), _vec3(point, "point"),
+        self.walls.append(WallSpec(WALL_PLANE, self.material_index(material), _wall_vec3(point, "point"),
                                    n / length, _vec3(velocity, "velocity"), cohesive=cohesive, name=name))
         return len(self.walls) - 1
 
@@ -172,7 +192,8 @@ class ModelBuilder:
             velocity: Prescribed translation velocity [m/s].
             cohesive: Whether the law's cohesion acts on this wall.
         """
-        o, u, v = (_vec3(a, name_) for a, name_ in ((origin, "origin"), (edge_u, "edge_u"), (edge_v, "edge_v")))
+        cohesive, name = _wall_flags(cohesive, name)
+        o, u, v = (_wall_vec3(a, name_) for a, name_ in ((origin, "origin"), (edge_u, "edge_u"), (edge_v, "edge_v")))
         lu, lv = float(np.linalg.norm(u)), float(np.linalg.norm(v))
         require(lu > 0, "edge_u", edge_u, "a non-zero 3-vector")
         require(lv > 0, "edge_v", edge_v, "a non-zero 3-vector")
@@ -201,9 +222,12 @@ class ModelBuilder:
             velocity: Prescribed translation velocity [m/s].
             cohesive: Whether the law's cohesion acts on this wall.
         """
+        cohesive, name = _wall_flags(cohesive, name)
         v = np.array(vertices, dtype=np.float64)
         require(v.ndim == 2 and v.shape[1] == 3 and len(v) >= 3 and np.all(np.isfinite(v)), "vertices",
                 f"shape {v.shape}" if np.all(np.isfinite(v)) else "non-finite values", "[V >= 3, 3] finite [m]")
+        require(np.all(np.abs(v) <= MAX_WALL_COORDINATE), "vertices", f"|coordinate| up to {np.abs(v).max():g}",
+                f"within +-{MAX_WALL_COORDINATE:g} m")
         t = np.array(triangles)
         require(t.ndim == 2 and t.shape[1] == 3 and len(t) >= 1, "triangles", f"shape {t.shape}", "[T >= 1, 3]")
         require(t.dtype.kind in "iu" or (t.dtype.kind == "f" and np.all(t == np.round(t))), "triangles",
@@ -217,6 +241,15 @@ class ModelBuilder:
         flat = np.flatnonzero(area <= 1e-12 * extent**2)
         require(not len(flat), f"triangles[{flat[0] if len(flat) else 0}]", t[flat[0]].tolist() if len(flat) else None,
                 "three distinct, non-collinear vertices (area > 1e-12 of the mesh's squared extent)")
+        # Warp's closest-point query misses a sliver whose altitude is below about 1e-6 of its longest edge (the
+        # particles then pass through it): refused with a margin of 10.
+        edges = np.stack([np.linalg.norm(v[t[:, (k + 1) % 3]] - v[t[:, k]], axis=1) for k in range(3)], axis=1)
+        longest = edges.max(axis=1)
+        sliver = np.flatnonzero(2.0 * area < MIN_TRIANGLE_ASPECT * longest**2)
+        require(not len(sliver), f"triangles[{sliver[0] if len(sliver) else 0}]",
+                t[sliver[0]].tolist() if len(sliver) else None,
+                f"a triangle whose smallest altitude is >= {MIN_TRIANGLE_ASPECT:g} of its longest edge (a thinner "
+                "sliver is invisible to the contact search: remesh it or drop it)")
         self.walls.append(WallSpec(WALL_MESH, self.material_index(material), np.zeros(3), np.array([0.0, 0, 1]),
                                    _vec3(velocity, "velocity"), vertices=v, triangles=t.astype(np.int32),
                                    cohesive=cohesive, name=name))

@@ -383,6 +383,8 @@ class Simulator:
             ws = np.array(world_strength, dtype=np.float64).reshape(-1)
             require(ws.shape == (model.world_count,) and np.all(np.isfinite(ws)) and np.all(ws >= 0),
                     "world_strength", world_strength, f"{model.world_count} finite values >= 0")
+            require(coh is not None or not np.any(ws), "world_strength", world_strength,
+                    "None (or zeros) for a law without cohesion: there is no CED or ST to set per world")
             strength = ws
         check_sjkr_strength(model, law, strength, overlap_limit, per_world=world_strength is not None)
         self.max_reach = float(max_reach)
@@ -699,7 +701,8 @@ class Simulator:
                 # Off the checks' grid (a step count that is no multiple of health_interval): end this
                 # interval on a check, so that the snapshot of the next start is a checked state.
                 chunk = min(chunk, self.health_interval - self.step_count % self.health_interval)
-            if self.failure_checkpoint is not None and (self._good is None or self._state_was_checked()):
+            if self.failure_checkpoint is not None and not self._failed() and (
+                    self._good is None or self._state_was_checked()):
                 self._keep_good()
             self._run_interval(chunk)
             self._check_status(chunk=chunk)
@@ -743,8 +746,8 @@ class Simulator:
         if status[STATUS_WALL_OVERFLOW]:
             when = "in the initial contact detection" if first else f"at step {int(status[STATUS_OVERFLOW_STEP])}"
             self._raise_capacity(f"a particle touches more than wall_slots={self.contacts.wall_slots} walls {when}; "
-                                 "create the Simulator with "
-                                 f"wall_slots={2 * self.contacts.wall_slots}", status, notes, chunk)
+                                 "create the Simulator with more wall_slots (one per wall a particle can be within "
+                                 f"the skin of; try wall_slots={2 * self.contacts.wall_slots})", status, notes, chunk)
         if not status[STATUS_PAIR_OVERFLOW]:
             self._grow_ahead(int(status[STATUS_PAIR_PEAK]))
             return True
@@ -844,6 +847,12 @@ class Simulator:
         viscosity = coh.viscosity if isinstance(coh, EasoBridge) and coh.viscous else 0.0
         return _timestep.time_step_report(self.model, self.dt, float(impact_speed), viscosity)
 
+    def _failed(self) -> bool:
+        """Whether a health check or an overflow has failed and stays latched (the state is not a good one to keep:
+        a retried step() would otherwise snapshot the failed state over the last good one)."""
+        s = self._last_status
+        return bool(s[STATUS_HEALTH] or s[STATUS_PAIR_OVERFLOW] or s[STATUS_WALL_OVERFLOW])
+
     def _state_was_checked(self) -> bool:
         """Whether the state now has passed a health check (one ran after this step, or none run at all)."""
         return self.health_interval == 0 or self.step_count % self.health_interval == 0
@@ -887,6 +896,11 @@ class Simulator:
         """Write the last checked state to ``failure_checkpoint`` (if set); its path or None (a failed write is
         added to ``notes``: the report of the failure matters more than its checkpoint)."""
         if self.failure_checkpoint is None or self._good is None:
+            return None
+        if not all(np.all(np.isfinite(self._good[k].numpy())) for k in ("x", "v", "w")):
+            # Changed between step() calls after its check (e.g. a NaN written into sim.v): no good state to keep.
+            notes.append(f"no failure checkpoint written: the last snapshot (step {self._good_step}) is not finite "
+                         "either (the state was changed between step() calls after it was last checked)")
             return None
         try:
             return _checkpoint.save(self, self.failure_checkpoint, arrays=self._good, step_count=self._good_step,
@@ -1083,7 +1097,9 @@ class Simulator:
         require(is_whole(wall) and 0 <= int(wall) < count, "wall", wall,
                 f"a wall index in [0, {count - 1}]" if count else "none: the model has no walls")
         v = np.asarray(velocity, dtype=np.float64).reshape(-1)
-        require(v.shape == (3,) and np.all(np.isfinite(v)), "velocity", velocity, "a finite 3-vector [m/s]")
+        top = float(np.finfo(self.model.precision).max)
+        require(v.shape == (3,) and np.all(np.isfinite(v)) and np.all(np.abs(v) < top), "velocity", velocity,
+                f"a finite 3-vector [m/s] ({self.model.precision}: |components| < {top:.3g})")
         host = self.wall_velocity.numpy()
         before = host.copy()
         host[int(wall)] = v
