@@ -120,9 +120,13 @@ def main(argv=None) -> dict:
     runout = float(np.percentile(np.abs(x[:, 0]) + model.radius_host, 99))
     # A column that kept its sleeve's footprint (within two diameters) has vertical sides, not flanks.
     stood = runout < SIDE / 2 + 4 * float(model.radius_host.max())
-    if stood or math.isnan(aor["aor_deg"]):
-        angle = (f"none (the column stood: run-out within two diameters of the sleeve's {1e3 * SIDE / 2:g} mm)"
-                 if stood else f"none (no flank of two bins between {wd.metrics.surface.AOR_LOW:.0%} and "
+    lifted = LIFT_SPEED * args.collapse_time  # [m] the sleeve's bottom above the floor
+    if lifted < top:
+        angle = f"none (the sleeve, lifted {1e3 * lifted:.0f} mm, has not cleared the column: a longer --collapse-time)"
+    elif stood:
+        angle = f"none (the column stood: run-out within two diameters of the sleeve's {1e3 * SIDE / 2:g} mm)"
+    elif math.isnan(aor["aor_deg"]):
+        angle = (f"none (no flank of two bins between {wd.metrics.surface.AOR_LOW:.0%} and "
                  f"{wd.metrics.surface.AOR_HIGH:.0%} of the height)")
     else:
         angle = f"{aor['aor_deg']:.1f} deg"
@@ -131,7 +135,9 @@ def main(argv=None) -> dict:
           f"porosity (core) {wd.metrics.porosity(sim, core):.3f}, live bridges {sim.live_bridges}")
     print("contact-number distribution (k: fraction): " +
           ", ".join(f"{k}: {f:.2f}" for k, f in enumerate(dist) if f >= 0.005))
-    return {"height": top, "runout": runout, "stood": stood, "aor_deg": math.nan if stood else aor["aor_deg"],
+    cleared = lifted >= top
+    aor_deg = aor["aor_deg"] if cleared and not stood else math.nan
+    return {"height": top, "runout": runout, "stood": cleared and stood, "aor_deg": aor_deg,
             "distribution": dist, "live_bridges": sim.live_bridges}
 
 

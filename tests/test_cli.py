@@ -459,7 +459,7 @@ def test_a_scene_of_a_few_grains_runs_to_its_end_with_undefined_metrics(tmp_path
                      "--end-time", "0.05", "--cache-dir", str(tmp_path / "cache"), "--out", str(out)]) == 0
     err = capsys.readouterr().err
     assert "only 1 particles after coarse graining" in err
-    assert "flow time -- (nothing left the upper box)" in err  # not a flow time of 0.00 s
+    assert "flow time -- (the upper box's mass never changed by 0.1% of it" in err  # not a flow time of 0.00 s
     series = results.read_csv(out / "metrics.csv")
     assert np.all(np.isnan(series["deformation_index"])) and np.all(series["mass_loss"] == 0.0)
 

@@ -73,6 +73,27 @@ def test_usual_values_do_not_warn():
         wd.ModelBuilder().add_particles([[0.0, 0.0, 0.0]], 0.5, material())
 
 
+@pytest.mark.parametrize("preset", ["paper", "quick"])
+def test_the_scenes_own_values_do_not_warn(preset):
+    """The presets' materials and coarse-grained strengths raise no PlausibilityWarning: a scaled ST (55 N/m: 4.5 N/m
+    at coarse graining 3.5 with the bond scaling) is not the user's value, nor the walls' copy of the grains' mu_r."""
+    import warnings
+
+    from warp_dem.scenes.drawdown import PRESETS, DrawdownConfig
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", wd.PlausibilityWarning)
+        for kw in (dict(), dict(coarse_graining=3.5, cohesion_scaling="bond")):
+            config = DrawdownConfig(**dict(PRESETS[preset], **kw))
+            config.particle_material(), config.wall_material()
+            for cohesion in (wd.EasoBridge(surface_tension=4.5), wd.SJKR(20e5)):
+                config.scaled_law(wd.ContactLaw(cohesion=cohesion, rolling=True))
+    with pytest.warns(wd.PlausibilityWarning) as seen:  # once, from the grains' material
+        config = DrawdownConfig(**dict(PRESETS[preset], rolling_friction=3.0))
+        config.particle_material(), config.wall_material()
+    assert len(seen) == 1
+
+
 @pytest.mark.parametrize("dt", [0.0, -1e-5, math.nan, math.inf])
 def test_time_step(dt):
     model = pair_scene(material(), gap=1e-3)
@@ -126,8 +147,12 @@ def test_bad_mesh_walls_are_refused(vertices, triangles, name):
         wd.ModelBuilder().add_mesh_wall(vertices, triangles, wd.Material(young_modulus=math.inf))
 
 
-def test_a_thin_but_visible_triangle_is_accepted():
+def test_a_thin_but_visible_triangle_and_a_bordered_sliver_are_accepted():
     wd.ModelBuilder().add_mesh_wall([[0, 0, 0], [1, 0, 0], [0.5, 2e-5, 0]], [[0, 1, 2]], RIGID_WALL)
+    # A CAD mesh's T-junction sliver (altitude 1e-7 of its edge) beside a proper triangle: the query finds that one.
+    # Listed as an STL does, each triangle with its own vertices.
+    wd.ModelBuilder().add_mesh_wall([[0, 0, 0], [1, 0, 0], [0.5, 1e-7, 0], [0, 0, 0], [0.5, -1.0, 0], [1, 0, 0]],
+                                    [[0, 1, 2], [3, 4, 5]], RIGID_WALL)
 
 
 @pytest.mark.parametrize("add, name", [

@@ -23,11 +23,34 @@ def _vec3(value, name):
     return v
 
 
-def _wall_vec3(value, name):
-    """:func:`_vec3` of a wall's geometry, within +-MAX_WALL_COORDINATE [m]."""
+def _wall_vec3(value, name, unit="m"):
+    """:func:`_vec3` of a wall's geometry or velocity, within +-MAX_WALL_COORDINATE (in ``unit``)."""
     v = _vec3(value, name)
-    require(np.all(np.abs(v) <= MAX_WALL_COORDINATE), name, value, f"a 3-vector within +-{MAX_WALL_COORDINATE:g} m")
+    require(np.all(np.abs(v) <= MAX_WALL_COORDINATE), name, value,
+            f"a 3-vector within +-{MAX_WALL_COORDINATE:g}" + (f" {unit}" if unit else ""))
     return v
+
+
+def _lone_slivers(vertices, triangles, area) -> np.ndarray:
+    """Indices of the mesh's slivers (smallest altitude below MIN_TRIANGLE_ASPECT of the longest edge) that share no
+    edge with a triangle that is not one.
+
+    Warp's closest-point query misses a sliver whose altitude is below about 1e-6 of its longest edge (the limit has
+    a margin of 10). Where the sliver borders a proper triangle, the query finds that one, a sliver's width away (a
+    CAD mesh's T-junction slivers); a sliver on its own lets the particles through. Vertices at the same position
+    count as one (an STL lists each triangle's own).
+    """
+    edge_len = np.stack([np.linalg.norm(vertices[triangles[:, (k + 1) % 3]] - vertices[triangles[:, k]], axis=1)
+                         for k in range(3)], axis=1)
+    thin = 2.0 * area < MIN_TRIANGLE_ASPECT * edge_len.max(axis=1) ** 2
+    if not thin.any():
+        return np.zeros(0, dtype=np.int64)
+    _, same = np.unique(vertices, axis=0, return_inverse=True)
+    tri = same.reshape(-1)[triangles]
+    edges = np.sort(np.stack([tri, np.roll(tri, -1, axis=1)], axis=2), axis=2)  # [T, 3, 2]
+    proper = {tuple(e) for e in edges[~thin].reshape(-1, 2).tolist()}
+    return np.array([k for k in np.flatnonzero(thin) if not any(tuple(e) in proper for e in edges[k].tolist())],
+                    dtype=np.int64)
 
 
 def _wall_flags(cohesive, name):
@@ -168,11 +191,11 @@ class ModelBuilder:
             cohesive: Whether the law's cohesion acts on this wall.
         """
         cohesive, name = _wall_flags(cohesive, name)
-        n = _wall_vec3(normal, "normal")
+        n = _wall_vec3(normal, "normal", unit="")
         length = np.linalg.norm(n)
         require(length > 0, "normal", normal, "a non-zero 3-vector")
         self.walls.append(WallSpec(WALL_PLANE, self.material_index(material), _wall_vec3(point, "point"),
-                                   n / length, _vec3(velocity, "velocity"), cohesive=cohesive, name=name))
+                                   n / length, _wall_vec3(velocity, "velocity", "m/s"), cohesive=cohesive, name=name))
         return len(self.walls) - 1
 
     def add_rect_wall(self, origin, edge_u, edge_v, material, velocity=(0.0, 0.0, 0.0), cohesive=True,
@@ -201,7 +224,8 @@ class ModelBuilder:
                 f"perpendicular to edge_u={u.tolist()} (|u.v| <= 1e-9 |u||v|)")
         normal = np.cross(u, v) / (lu * lv)
         corners = np.array([o, o + u, o + u + v, o + v])
-        self.walls.append(WallSpec(WALL_RECT, self.material_index(material), o, normal, _vec3(velocity, "velocity"),
+        self.walls.append(WallSpec(WALL_RECT, self.material_index(material), o, normal,
+                                   _wall_vec3(velocity, "velocity", "m/s"),
                                    vertices=corners, triangles=np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32),
                                    edges=np.array([u, v]), cohesive=cohesive, name=name))
         return len(self.walls) - 1
@@ -241,17 +265,14 @@ class ModelBuilder:
         flat = np.flatnonzero(area <= 1e-12 * extent**2)
         require(not len(flat), f"triangles[{flat[0] if len(flat) else 0}]", t[flat[0]].tolist() if len(flat) else None,
                 "three distinct, non-collinear vertices (area > 1e-12 of the mesh's squared extent)")
-        # Warp's closest-point query misses a sliver whose altitude is below about 1e-6 of its longest edge (the
-        # particles then pass through it): refused with a margin of 10.
-        edges = np.stack([np.linalg.norm(v[t[:, (k + 1) % 3]] - v[t[:, k]], axis=1) for k in range(3)], axis=1)
-        longest = edges.max(axis=1)
-        sliver = np.flatnonzero(2.0 * area < MIN_TRIANGLE_ASPECT * longest**2)
+        sliver = _lone_slivers(v, t, area)
         require(not len(sliver), f"triangles[{sliver[0] if len(sliver) else 0}]",
                 t[sliver[0]].tolist() if len(sliver) else None,
-                f"a triangle whose smallest altitude is >= {MIN_TRIANGLE_ASPECT:g} of its longest edge (a thinner "
-                "sliver is invisible to the contact search: remesh it or drop it)")
+                f"a triangle whose smallest altitude is >= {MIN_TRIANGLE_ASPECT:g} of its longest edge, or one that "
+                "shares an edge with such a triangle (a thinner one on its own is invisible to the contact search: "
+                "particles pass through it; remesh it or drop it)")
         self.walls.append(WallSpec(WALL_MESH, self.material_index(material), np.zeros(3), np.array([0.0, 0, 1]),
-                                   _vec3(velocity, "velocity"), vertices=v, triangles=t.astype(np.int32),
+                                   _wall_vec3(velocity, "velocity", "m/s"), vertices=v, triangles=t.astype(np.int32),
                                    cohesive=cohesive, name=name))
         return len(self.walls) - 1
 

@@ -41,7 +41,7 @@ import numpy as np
 import warp as wp
 
 from .contacts import PAIR_ARRAYS
-from .errors import is_whole, require
+from .errors import is_whole, require, values_checked_already
 from .laws import SJKR, ContactLaw, EasoBridge
 from .materials import Material
 from .model import MODEL_PARTICLE_ARRAYS, WallSpec
@@ -471,8 +471,9 @@ def load(path, *, device=None, **overrides):
     unknown = set(overrides) - valid
     require(not unknown, "overrides", sorted(unknown), f"constructor options among {sorted(valid)}")
     config.update(overrides)
-    model = _build_model(header, arrays, device)
-    law = law_from_dict(header["law"])
+    with values_checked_already():  # warned about when the run was built
+        model = _build_model(header, arrays, device)
+        law = law_from_dict(header["law"])
     dt = config.pop("dt")
     gravity = config.pop("gravity")
     sim = Simulator(model, law, dt, gravity, **config)

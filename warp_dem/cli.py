@@ -103,7 +103,7 @@ class ProgressBar:
         left = elapsed * (self.total - min(t, self.total)) / done if done > 0 else math.nan
         bound = "<=" if self.at_most else ""
         text = (f"\r{self.label} [{'#' * fill}{'.' * (self.width - fill)}] {t:6.3f}/{bound}{self.total:.3f} s "
-                f"{rate:8.0f} steps/s  left {bound}{format_duration(left)} ")
+                f"{rate:8.0f} steps/s  left {bound if math.isfinite(left) else ''}{format_duration(left)} ")
         self.stream.write(text)
         self.stream.flush()
 
@@ -631,13 +631,13 @@ def law_to_dict(law):
 
 
 def _flow_text(summary) -> str:
-    """The flow time for the run's last line, saying why where it has no value: nothing left the upper box
-    (``flow_time`` returns 0) or the mass still changed in the record's last window (NaN)."""
+    """The flow time for the run's last line, saying why where it has no value: nothing flowed (``flow_time``
+    returns 0) or the mass still changed in the record's last window (NaN)."""
     flow = summary["flow_time_s"]
     if flow is None or not math.isfinite(flow):
         return "flow time nan (the upper box's mass had not come to rest within the record: a later --end-time)"
-    if flow == 0 and summary["mass_loss"] == 0:
-        return "flow time -- (nothing left the upper box)"
+    if flow == 0:
+        return "flow time -- (the upper box's mass never changed by 0.1% of it: nothing flowed)"
     return f"flow time {flow:.2f} s"
 
 
@@ -744,7 +744,7 @@ def _attach_negative_values(argv) -> list:
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
-    _log(f"warning: {message}")
+    _log(f"warning: {_with_option(message)}")
 
 
 def main(argv=None) -> int:

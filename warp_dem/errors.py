@@ -1,5 +1,6 @@
 """Exceptions raised by warp_dem, and the checks that raise ValueError for bad input."""
 
+import contextlib
 import math
 import numbers
 import warnings
@@ -52,6 +53,15 @@ def warn_unless(condition, name, value, usual, hint, *, stacklevel=4):
     if not condition:
         warnings.warn(f"{name}={value!r} is outside the usual range {usual}: {hint}", PlausibilityWarning,
                       stacklevel=stacklevel)
+
+
+@contextlib.contextmanager
+def values_checked_already():
+    """Silence :class:`PlausibilityWarning` within: for values derived from ones already warned about (a
+    coarse-grained surface tension, the walls' copy of the grains' mu_r, a checkpoint's materials)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PlausibilityWarning)
+        yield
 
 
 def require(condition, name, value, valid):

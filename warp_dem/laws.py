@@ -89,8 +89,8 @@ class EasoBridge:
             require(is_real(self.rupture_cap) and 1.0 < self.rupture_cap < math.inf, "rupture_cap", self.rupture_cap,
                     "> 1 (or None)")
         _as_floats(self, "surface_tension", "contact_angle", "liquid_fraction", "viscosity", "rupture_cap")
-        warn_unless(self.surface_tension <= 50.0, "surface_tension", self.surface_tension, "<= 50 N/m (coarse-grained "
-                    "values included)", "surface_tension is in N/m (water: 72.8 mN/m = 0.0728 N/m)")
+        warn_unless(self.surface_tension <= 50.0, "surface_tension", self.surface_tension, "<= 50 N/m",
+                    "surface_tension is in N/m (water: 72.8 mN/m = 0.0728 N/m)")
 
     @property
     def strength(self) -> float:

@@ -7,7 +7,10 @@ Layout of the stage (Z up, metres)::
                                velocities [m/s] and primvars ``speed`` [m/s], ``contact_number``,
                                ``region`` (vertex interpolation, time-sampled)
     /World/Walls/<name>        Mesh per wall (planes as a square of ``plane_size``), with an
-                               ``xformOp:translate`` time-sampled from the wall offsets (the gate)
+                               ``xformOp:translate`` time-sampled from the wall offsets (the gate); <name>
+                               is the wall's name with "-" and "+" as "_minus" and "_plus" and other
+                               characters a prim name cannot hold as "_" (a repeated one gets "_<index>"),
+                               and the prim's customData ``warp_dem:wall`` holds its index and name as given
 
 Time code k is frame k; ``timeCodesPerSecond`` is set from the frame interval so that players show
 simulated time, and the exact simulated time of each frame is the ``warp_dem:time`` sample (simulator

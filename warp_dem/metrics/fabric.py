@@ -247,13 +247,13 @@ def n_peak(distribution, sigma=N_PEAK_SIGMA) -> float:
     return float(k)
 
 
-def solid_volume(sim, region, *, world=None) -> float:
+def solid_volume(sim, region, *, world=None, _what="a solid volume") -> float:
     """Volume of the particles inside the box ``region`` (exact sphere-box intersections) [m^3].
 
     ``world``: only the particles of this world (batched models); None (one world only): every particle.
     """
     reg = as_region(region)
-    start, stop = spatial_world_range(sim.model, world, "a solid volume")
+    start, stop = spatial_world_range(sim.model, world, _what)
     n = stop - start
     blocks, chunk = reduce_blocks(n)
     partial = wp.zeros(blocks, dtype=wp.float64, device=sim.device)
@@ -280,4 +280,4 @@ def porosity(sim, region, *, world=None) -> float:
     """
     reg = as_region(region)
     require(reg.volume < 1e30, "region", region, "a finite box")
-    return 1.0 - solid_volume(sim, reg, world=world) / reg.volume
+    return 1.0 - solid_volume(sim, reg, world=world, _what="a porosity") / reg.volume

@@ -69,8 +69,9 @@ class Recorder:
         profile: Optional surface profile per sample: dict(x_min=, x_max=, bins=, region=name or
             Region) [m].
         grow: Double the buffers when the next interval could overflow (default); False raises.
-        world: Record only the particles of this world of a batched model (None: every particle);
-            the series are bitwise those of the same world simulated alone.
+        world: Record only the particles of this world of a batched model (None: every particle, of every
+            world; with ``profile`` a model of several worlds needs one, as they may share space); the series are
+            bitwise those of the same world simulated alone.
         attach: Register the sampler and the capacity monitor with ``sim`` (default). With False
             the owner calls :meth:`sample` from its own sampler and :meth:`after_interval` from
             its own monitor, e.g. one sampler for the recorders of every world of a batch.
@@ -98,7 +99,7 @@ class Recorder:
         if "system" not in regions:
             regions = {"system": None, **regions}
         columns = [f"{q}_{n}" for n in regions for q in quantities]
-        clash = sorted({c for c in columns if columns.count(c) > 1} | (set(columns) & {"profile", "profile_x"}))
+        clash = sorted({c for c in columns if columns.count(c) > 1})
         require(not clash, "regions", list(regions), f"names whose columns <quantity>_<region> differ (these would "
                 f"overwrite each other: {clash})")
         self.region_names = list(regions)

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..builder import ModelBuilder
-from ..errors import SimulationUnstable, is_finite, is_real, is_whole, require
+from ..errors import SimulationUnstable, is_finite, is_real, is_whole, require, values_checked_already
 from ..laws import SJKR, ContactLaw, EasoBridge
 from ..materials import Material
 from ..metrics import Region
@@ -291,10 +291,11 @@ class DrawdownConfig:
     def wall_material(self) -> Material:
         """Wall :class:`Material` (friction and rolling friction of particle-wall contacts)."""
         e = self.wall_young_modulus if self.wall_young_modulus is not None else self.young_modulus
-        return Material(density=self.density, young_modulus=e, poisson_ratio=self.poisson_ratio,
-                        restitution=self.restitution, friction=self.wall_friction,
-                        rolling_friction=self.rolling_friction, liquid_fraction=self.liquid_fraction,
-                        contact_angle=math.radians(self.contact_angle_deg))
+        with values_checked_already():  # the grains' values: particle_material warns about them
+            return Material(density=self.density, young_modulus=e, poisson_ratio=self.poisson_ratio,
+                            restitution=self.restitution, friction=self.wall_friction,
+                            rolling_friction=self.rolling_friction, liquid_fraction=self.liquid_fraction,
+                            contact_angle=math.radians(self.contact_angle_deg))
 
     def scaled_law(self, law: ContactLaw) -> ContactLaw:
         """``law`` with its cohesion strength scaled for coarse graining (see ``cohesion_scaling``)."""
@@ -302,6 +303,10 @@ class DrawdownConfig:
         coh = law.cohesion
         if c == 1.0 or coh is None:
             return law
+        with values_checked_already():  # the scaled strength is not the user's: theirs was checked
+            return self._scaled(law, coh, c)
+
+    def _scaled(self, law, coh, c):
         if isinstance(coh, EasoBridge):
             p = 1.0 if self.cohesion_scaling == "stress" else 2.0
             coh = dataclasses.replace(coh, surface_tension=coh.surface_tension * c**p)
