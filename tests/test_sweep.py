@@ -85,6 +85,16 @@ def test_yes_no_overrides_are_read_strictly():
             case_scene(Case(model="elb", overrides={"viscous": word}))
 
 
+def test_a_strength_for_another_model_is_refused():
+    """Case(model="sjkr", surface_tension=2.0) ran SJKR at its default CED and listed ST 2.0 in summary.csv."""
+    from warp_dem.scenes.batch import case_scene
+
+    for case, name in ((Case(model="sjkr", surface_tension=2.0), "surface_tension"), (Case(model="hertz", ced=5e5),
+                       "ced"), (Case(model="elb", ced=5e5), "ced")):
+        with pytest.raises(ValueError, match=f"^{name}=.* applies to model"):
+            case_scene(case)
+
+
 def test_sjkr_case_above_the_bound_is_refused_before_it_runs():
     from warp_dem.health import sjkr_strength_limit
     from warp_dem.scenes.batch import case_scene
@@ -214,6 +224,47 @@ def test_execute_batch_records_failures_and_falls_back_to_single_cases():
     assert all(r["batch_size"] == 1 for r in recs)
     recs = execute_batch(wrong_count_runner, cases[:1], "cpu")
     assert recs[0]["status"] == "failed" and "2 results for 1 cases" in recs[0]["error"]
+
+
+def world_failing_runner(cases, device, calls=[]):  # noqa: B006 - the calls made, for the test to read
+    """As a batched runner whose batch stops when one world goes unstable: it names that case (``failed_cases``)."""
+    calls.append([c.seed for c in cases])
+    bad = [i for i, c in enumerate(cases) if c.get("fail") == "world"]
+    if bad and len(cases) > 1:
+        exc = wd.SimulationUnstable("world blew up", step=9, what="overlap", world=bad[0])
+        exc.failed_cases = bad
+        raise exc
+    return fake_runner(cases, device)
+
+
+def test_a_world_that_fails_is_recorded_and_the_others_rerun_as_one_batch():
+    """One unstable world no longer sends every case of its batch to run alone (a 64-world batch became 64 jobs)."""
+    calls = world_failing_runner.__defaults__[0]
+    calls.clear()
+    cases = [Case(seed=1), Case(seed=2, overrides={"fail": "world"}), Case(seed=3), Case(seed=4)]
+    recs = execute_batch(world_failing_runner, cases, "cpu")
+    assert [r["status"] for r in recs] == ["ok", "failed", "ok", "ok"]
+    assert calls == [[1, 2, 3, 4], [1, 3, 4]]  # the others together, the culprit not again
+    assert [r["batch_size"] for r in recs] == [3, 4, 3, 3]
+    assert recs[1]["error"].startswith("SimulationUnstable: world blew up")
+
+
+def test_the_drawdown_runner_names_the_world_that_fails(monkeypatch):
+    """ST 1e6 collapses its packing while the batch settles (a cohesive settling): its case is recorded as failed
+    and the two others finish together as a batch of two."""
+    import warnings
+
+    from warp_dem.scenes.batch import drawdown_runner
+
+    cases = [Case(model="elb", surface_tension=st, preset="quick", overrides={"particle_count": 300,
+                                                                           "end_time": 0.05})
+             for st in (0.5, 1.0, 1e6)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", wd.PlausibilityWarning)
+        recs = execute_batch(drawdown_runner, cases, "cpu")
+    assert [r["status"] for r in recs] == ["ok", "ok", "failed"]
+    assert [r["summary"].get("world_count") for r in recs[:2]] == [2, 2]
+    assert "SimulationUnstable" in recs[2]["error"]
 
 
 def reporting_runner(cases, device, report=None):

@@ -17,10 +17,12 @@ class SimulationUnstable(RuntimeError):
         value: The offending value (e.g. the overlap ratio), or NaN.
         hint: What to change to avoid it.
         checkpoint: Path of the checkpoint written before raising, or None.
+        world: World of the failure in a batched model (its particle's, or the world checked), or -1 (one world,
+            or not known).
     """
 
     def __init__(self, message, *, step=-1, time=float("nan"), what="", index=-1,
-                 value=float("nan"), hint="", checkpoint=None):
+                 value=float("nan"), hint="", checkpoint=None, world=-1):
         full = message
         if hint:
             full += f" Hint: {hint}"
@@ -34,6 +36,7 @@ class SimulationUnstable(RuntimeError):
         self.value = value
         self.hint = hint
         self.checkpoint = checkpoint
+        self.world = world
 
 
 class CapacityError(RuntimeError):

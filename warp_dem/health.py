@@ -484,7 +484,7 @@ class HealthMonitor:
         ratio, partner, pcode = (sim.to_model_order(a) for a in (self.ratio, self.partner, self.code))
         partner = np.where(partner >= 0, sim.particle_index[np.maximum(partner, 0)], partner)
         dt_hint = time_step_hint(hint_report)
-        index, value = -1, float("nan")
+        index, value, world = -1, float("nan"), -1
         if first == FAIL_NON_FINITE:
             # A NaN reaches the neighbours' forces and velocities one step before their positions:
             # name a particle with a non-finite position first (the origin, when checks are frequent).
@@ -524,8 +524,10 @@ class HealthMonitor:
             hint = ("check the walls (planes are one-sided; a particle moving more than its radius per step can "
                     f"tunnel through a mesh wall), enlarge bounds, or: {dt_hint}")
         message = f"simulation unstable at step {step} (t = {time:.6g} s): {what} [{', '.join(failed)}]."
+        if self.worlds > 1 and index >= 0:
+            world = int(sim.model.world_host[index])
         return {"message": message, "step": step, "time": time, "what": FAILURE_NAMES[first], "index": index,
-                "value": value, "hint": hint}
+                "value": value, "hint": hint, "world": world if self.worlds > 1 else -1}
 
 
 def check_initial_overlaps(sim, ratio, partner, limit):

@@ -589,7 +589,9 @@ def execute_batch(runner, cases: Sequence[Case], device=None, report=None) -> li
 
     This is the function a Dask worker runs. When the runner raises for the batch as a whole, or
     returns the wrong number of results, the cases are run again one at a time so only the case
-    at fault is recorded as failed.
+    at fault is recorded as failed. A runner that knows the case at fault says so with the exception's
+    ``failed_cases`` (indices into ``cases``; :func:`warp_dem.scenes.batch.drawdown_runner` sets it for a world
+    that goes unstable): those are recorded as failed with it, and the others run again as one batch.
 
     Args:
         runner: A case runner or its import path (see :func:`resolve_runner`).
@@ -611,12 +613,28 @@ def execute_batch(runner, cases: Sequence[Case], device=None, report=None) -> li
         if len(outputs) != len(cases):
             raise RuntimeError(f"the runner returned {len(outputs)} results for {len(cases)} cases")
     except Exception as exc:
+        failed = _failed_cases(exc, len(cases))
+        if failed:
+            elapsed = time.perf_counter() - start
+            rest = iter(execute_batch(fn, [c for i, c in enumerate(cases) if i not in failed], device, report))
+            return [_record(case, exc, elapsed=elapsed / len(cases), batch_elapsed=elapsed, batch_size=len(cases),
+                            device=device) if i in failed else next(rest) for i, case in enumerate(cases)]
         if len(cases) > 1:
             return [rec for case in cases for rec in execute_batch(fn, [case], device, report)]
         outputs = [exc]
     elapsed = time.perf_counter() - start
     return [_record(case, out, elapsed=elapsed / len(cases), batch_elapsed=elapsed, batch_size=len(cases),
                     device=device) for case, out in zip(cases, outputs)]
+
+
+def _failed_cases(exc, count) -> set:
+    """The batch's cases an exception names as at fault (its ``failed_cases``), if some but not all of ``count``."""
+    named = getattr(exc, "failed_cases", None)
+    try:
+        failed = {int(i) for i in named} if named is not None else set()
+    except (TypeError, ValueError):
+        return set()
+    return failed if failed and failed <= set(range(count)) and len(failed) < count else set()
 
 
 # ---------------------------------------------------------------------------------------------- store

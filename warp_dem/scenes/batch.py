@@ -435,7 +435,7 @@ class DrawdownBatch:
                 ke = kinetic_energy(mass[s:e], radius[s:e], v_all[s:e], w_all[s:e])
                 if not math.isfinite(ke):
                     raise SimulationUnstable(f"kinetic energy of world {k} is not finite", step=sim.step_count,
-                                             time=sim.time, what="non_finite",
+                                             time=sim.time, what="non_finite", world=k,
                                              hint="reduce dt or check the contact parameters")
                 peak[k] = max(peak[k], ke)
                 t = sim.time - t_open
@@ -585,7 +585,11 @@ def settle_worlds(items, *, device=None, precision="float32", sim_options=None, 
         t0 = _time.perf_counter()
         while len(done) < w_count:
             target = min(next_check[k] for k in range(w_count) if k not in done)
-            sim.step(target - sim.step_count, progress=progress)
+            try:
+                sim.step(target - sim.step_count, progress=progress)
+            except SimulationUnstable as exc:  # the items of the packing that failed (its world here is the settling's)
+                exc.failed_items = list(group[exc.world][1]) if 0 <= exc.world < w_count else []
+                raise
             v_all, w_all, x_all = sim.velocities(), sim.angular_velocities(), None
             for k in [k for k in range(w_count) if k not in done and next_check[k] == sim.step_count]:
                 s, e = slices[k]
@@ -661,8 +665,13 @@ def build_drawdown_batch(configs, laws=None, *, device=None, precision="float32"
                                                    sim_options=sim_options, progress=progress, log=log, settle=False)
     pending = [key for key, w in packings.items() if w[5].get("pending")]
     if pending:
-        settled = settle_worlds([(cfg, law, packings[(cfg, law)]) for cfg, law in pending], device=device,
-                                precision=precision, sim_options=sim_options, progress=progress, log=log)
+        try:
+            settled = settle_worlds([(cfg, law, packings[(cfg, law)]) for cfg, law in pending], device=device,
+                                    precision=precision, sim_options=sim_options, progress=progress, log=log)
+        except SimulationUnstable as exc:  # name the batch's worlds whose packing failed
+            failed = {pending[i] for i in getattr(exc, "failed_items", [])}
+            exc.failed_worlds = [w for w, key in enumerate(zip(configs, laws)) if key in failed]
+            raise
         packings.update(zip(pending, settled))
     worlds = [packings[(cfg, law)] for cfg, law in zip(configs, laws)]
     first = configs[0]
@@ -710,7 +719,8 @@ def case_scene(case):
 
     Raises:
         ValueError: An unknown preset or override, or one the case's model does not use
-            (:data:`MODEL_ONLY_OVERRIDES`).
+            (:data:`MODEL_ONLY_OVERRIDES`, or a ``ced`` for another model than sjkr, a ``surface_tension`` for
+            another than elb).
     """
     params = case.params
     unknown = [k for k in params if k not in _CONFIG_FIELDS and k not in _RUNNER_OPTIONS]
@@ -721,6 +731,10 @@ def case_scene(case):
         if name in params and case.model not in models:
             raise ValueError(f"override {name!r} applies to model {' or '.join(models)} only (got model "
                              f"{case.model!r}): it would change nothing but the case id")
+    for name, model in (("ced", "sjkr"), ("surface_tension", "elb")):
+        if getattr(case, name, None) is not None and case.model != model:
+            raise ValueError(f"{name}={getattr(case, name)!r} applies to model {model!r} only (got model "
+                             f"{case.model!r}): the case would run without it and list it as run")
     require(case.preset in PRESETS, "preset", case.preset, f"one of {', '.join(PRESETS)}")
     mu_r = float(case.get("rolling_friction", CASE_DEFAULTS["rolling_friction"]))
     kw = dict(PRESETS[case.preset], seed=case.seed, rolling_friction=mu_r)
@@ -829,7 +843,8 @@ def drawdown_runner(cases, device, sim_options=None, report=None) -> list:
         (particles, stop_reason, simulated_time_s, steps, wall times [s], the batch's rebuilds and force
         mode, ...) and ``series`` (time [s] from
         gate opening, mass_loss, volume_loss, ... as arrays); or the exception of a case whose
-        configuration is invalid. A failing batch raises (the sweep then reruns its cases one by one).
+        configuration is invalid. A failing batch raises (the sweep then reruns its cases one by one); a world that
+    goes unstable in the run raises with ``failed_cases`` naming its case (the sweep reruns the others together).
     """
     out: list = [None] * len(cases)
     groups: dict = {}
@@ -844,12 +859,17 @@ def drawdown_runner(cases, device, sim_options=None, report=None) -> list:
         worlds = f"{len(members)} world" + ("s" if len(members) != 1 else "")
         reporter = BatchReporter(report, f"batch {g + 1}/{len(groups)} ({worlds})", len(members))
         t0 = _time.perf_counter()
-        batch = build_drawdown_batch([m[1] for m in members], [m[2] for m in members], device=device,
-                                     precision=precision, sim_options=sim_options, progress=reporter.building,
-                                     log=reporter.build_log)
-        build_s = _time.perf_counter() - t0
-        reporter.start(batch)
-        results = batch.run(progress=reporter.running, log=reporter.world_finished)
+        try:
+            batch = build_drawdown_batch([m[1] for m in members], [m[2] for m in members], device=device,
+                                         precision=precision, sim_options=sim_options, progress=reporter.building,
+                                         log=reporter.build_log)
+            build_s = _time.perf_counter() - t0
+            reporter.start(batch)
+            results = batch.run(progress=reporter.running, log=reporter.world_finished)
+        except SimulationUnstable as exc:  # some worlds' instability: the sweep reruns the others as one batch
+            worlds = getattr(exc, "failed_worlds", [exc.world])  # the batch's worlds (settling sets its own)
+            exc.failed_cases = [members[w][0] for w in worlds if 0 <= w < len(members)]
+            raise
         batch_s = _time.perf_counter() - t0
         for (i, config, _), res in zip(members, results):
             out[i] = _result_dict(res, batch.laws[res.world], config, build_s, batch_s, precision)
