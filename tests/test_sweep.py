@@ -267,6 +267,21 @@ def test_the_drawdown_runner_names_the_world_that_fails(monkeypatch):
     assert "SimulationUnstable" in recs[2]["error"]
 
 
+def test_a_packing_its_own_cohesion_collapsed_names_the_settling():
+    """ST 1e4 settled under itself overlaps its walls past the initial-overlap limit: the refusal's hint (a packing
+    with a gap) cannot help a packing the library settled, so the error names the settling law."""
+    import warnings
+
+    from warp_dem.scenes.batch import drawdown_runner
+
+    case = Case(model="elb", surface_tension=1e4, preset="quick", overrides={"particle_count": 300, "end_time": 0.05})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", wd.PlausibilityWarning)
+        rec = execute_batch(drawdown_runner, [case], "cpu")[0]
+    assert rec["status"] == "failed" and "initial packing" in rec["error"]
+    assert "settle_law='hertz'" in rec["error"]
+
+
 def reporting_runner(cases, device, report=None):
     """Reports two lines on its batch (None: it was not given a report)."""
     if report is not None:

@@ -254,3 +254,36 @@ def test_an_out_of_another_runner_or_that_cannot_be_made_is_refused(tmp_path, ca
     blocker.write_text("not a folder")
     assert cli.main(base + ["--out", str(blocker / "sub")]) == 2
     assert f"--out={blocker / 'sub'}: cannot create it" in capsys.readouterr().err
+
+
+def test_an_interrupted_sweep_exits_without_drawing(tmp_path, monkeypatch):
+    """Ctrl-C (status 130) ends the command at once: it drew the summary figure and every side view first, at paper
+    scale long enough for a second Ctrl-C to land in the plotting."""
+    from warp_dem import sweep_command
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.csv").write_text("case_id,status\n")
+    drawn = []
+    monkeypatch.setattr(sweep, "sweep_main", lambda args: 130)
+    monkeypatch.setattr(sweep_command, "plot_sweep_summary", lambda *a, **k: drawn.append(a))
+    monkeypatch.setattr(sweep_command, "plot_case_side_views", lambda *a, **k: drawn.append(a) or 0)
+    assert cli.main(["sweep", "--model", "elb", "--device", "cpu", "--workers", "0", "--out", str(out)]) == 130
+    assert drawn == []
+    monkeypatch.setattr(sweep, "sweep_main", lambda args: 0)
+    cli.main(["sweep", "--model", "elb", "--device", "cpu", "--workers", "0", "--out", str(out)])
+    assert drawn  # a finished one draws
+
+
+def test_a_sweep_into_another_grids_folder_says_so(tmp_path, capsys):
+    """The folder's earlier cases stay in its summary and figure: the second grid is told so (it merged silently)."""
+    import pathlib
+
+    runner = f"{pathlib.Path(__file__).with_name('test_sweep.py')}:fake_runner"
+    base = ["sweep", "--model", "elb", "--runner", runner, "--workers", "0", "--no-progress", "--out", str(tmp_path)]
+    assert cli.main(base + ["--surface-tension", "1,2"]) == 0
+    assert "another grid" not in capsys.readouterr().err
+    assert cli.main(base + ["--surface-tension", "1,2"]) == 0  # the same grid again: resumed, nothing else there
+    assert "another grid" not in capsys.readouterr().err
+    assert cli.main(base + ["--surface-tension", "3"]) == 0
+    assert "also holds 2 case(s) of another grid" in capsys.readouterr().err

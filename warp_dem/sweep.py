@@ -1374,6 +1374,11 @@ def sweep_main(args) -> int:
     earlier = f" ({failed_before} of them failed: --retry-failed runs them again)" if failed_before else ""
     print(f"warp-dem sweep: {result.ran} cases run ({result.failed} failed), {result.skipped} already done{earlier}, "
           f"in {result.elapsed_s:.1f} s -> {result.out_dir / 'summary.csv'}", file=sys.stderr)
+    grid = {store._aliases.get(c.case_id, c.case_id) for c in cases}
+    others = len(set(store.records) - grid)  # read before this run: the folder's earlier grids
+    if others:
+        print(f"warp-dem sweep: note: {args.out} also holds {others} case(s) of another grid; summary.csv and the "
+              "figure show them too (use another --out for a sweep of its own)", file=sys.stderr)
     return 1 if result.failed or failed_before else 0
 
 

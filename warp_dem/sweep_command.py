@@ -132,7 +132,8 @@ def run_sweep_command(args) -> int:
     status = sweep_main(args)
     summary = pathlib.Path(args.out) / "summary.csv"
     # Status 2: refused (bad options, or the folder is another sweep's while it runs): its folder is not ours to draw.
-    if status != 2 and not args.dry_run and summary.is_file():
+    # Status 130: interrupted (Ctrl-C): exit at once; the figures come with the run that finishes the sweep.
+    if status not in (2, 130) and not args.dry_run and summary.is_file():
         from .sweep import ResultStore
 
         store = ResultStore(args.out, lock=False)  # the finished records, read once for the figures

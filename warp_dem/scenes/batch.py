@@ -71,6 +71,7 @@ from .drawdown import (
     settle_sim_options,
     settled_order,
     settled_packing,
+    settled_packing_checked,
     step_with_gate,
 )
 
@@ -588,7 +589,8 @@ def settle_worlds(items, *, device=None, precision="float32", sim_options=None, 
             try:
                 sim.step(target - sim.step_count, progress=progress)
             except SimulationUnstable as exc:  # the items of the packing that failed (its world here is the settling's)
-                exc.failed_items = list(group[exc.world][1]) if 0 <= exc.world < w_count else []
+                world = 0 if w_count == 1 else exc.world  # a model of one world names none
+                exc.failed_items = list(group[world][1]) if 0 <= world < w_count else []
                 raise
             v_all, w_all, x_all = sim.velocities(), sim.angular_velocities(), None
             for k in [k for k in range(w_count) if k not in done and next_check[k] == sim.step_count]:
@@ -680,7 +682,8 @@ def build_drawdown_batch(configs, laws=None, *, device=None, precision="float32"
                                 precision)
 
     run_laws = [cfg.scaled_law(law) for cfg, law in zip(configs, laws)]
-    sim = _batch_sim(model, run_laws, first, sim_options, scene_bounds(first, upper_height))
+    with settled_packing_checked(configs):
+        sim = _batch_sim(model, run_laws, first, sim_options, scene_bounds(first, upper_height))
     if first.relax_time > 0:
         sim.step(math.ceil(first.relax_time / sim.dt), progress=progress)
     upper, lower = _regions(first, upper_height)

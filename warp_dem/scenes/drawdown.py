@@ -27,6 +27,7 @@ Every run (fresh or cached) then starts from the stored positions at rest and re
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
@@ -658,6 +659,20 @@ def settle_sim_options(sim_options) -> dict:
     return {k: v for k, v in (sim_options or {}).items() if k not in NOT_IN_SETTLING}
 
 
+@contextlib.contextmanager
+def settled_packing_checked(configs):
+    """Name the cause of an initial-overlap refusal of a settled packing: settled under a cohesion too strong for
+    it (the library's own settling made the overlaps, so the refusal's hint, a packing with a gap, cannot help)."""
+    try:
+        yield
+    except ValueError as exc:
+        if str(exc).startswith("initial packing") and any(c.settle_law == "run" for c in configs):
+            raise ValueError(f"{exc} Here the packing was settled under the run's own cohesion (settle_law='run'), "
+                             "which pulled its grains this deep: settle it without cohesion (settle_law='hertz', "
+                             "the sweep's --settle-law hertz) or lower the cohesion") from exc
+        raise
+
+
 def _make_sim(config, law, positions, radii, upper_height, device, precision, sim_options):
     builder = ModelBuilder()
     builder.add_particles(positions, radii, config.particle_material())
@@ -861,7 +876,9 @@ def build_drawdown(config: DrawdownConfig | None = None, law: ContactLaw | None 
     positions, radii, upper_height, path, from_cache, settle_info = settled_packing(
         config, law, device=device, precision=precision, sim_options=sim_options, progress=progress, log=log)
 
-    model, sim, walls = _make_sim(config, run_law, positions, radii, upper_height, device, precision, sim_options)
+    with settled_packing_checked([config]):
+        model, sim, walls = _make_sim(config, run_law, positions, radii, upper_height, device, precision,
+                                      sim_options)
     if config.relax_time > 0:
         if callable(getattr(progress, "stage", None)):
             progress.stage("relax", config.relax_time)
