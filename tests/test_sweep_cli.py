@@ -287,3 +287,17 @@ def test_a_sweep_into_another_grids_folder_says_so(tmp_path, capsys):
     assert "another grid" not in capsys.readouterr().err
     assert cli.main(base + ["--surface-tension", "3"]) == 0
     assert "also holds 2 case(s) of another grid" in capsys.readouterr().err
+
+
+def test_the_figure_shows_the_seeds_range(tmp_path):
+    """Seeds averaged into one point (30.4, 52.0 and 22.2 deg plotted as 34.9) come with their range and count."""
+    from warp_dem.sweep_command import plot_sweep_summary, seed_statistics
+
+    rows = [{"status": "ok", "model": "elb", "surface_tension": 0.0, "rolling_friction": 0.2, "shear_angle_deg": sa,
+             "angle_of_repose_deg": 30.0, "mass_loss": 0.5} for sa in (30.4, 52.0, 22.2)]
+    rows.append(dict(rows[0], surface_tension=1.0, shear_angle_deg=60.0))
+    x, means, lows, highs, seeds = seed_statistics(rows)["elb"][("", 0.2)]
+    assert x.tolist() == [0.0, 1.0] and seeds.tolist() == [3, 1]
+    assert means[0][0] == pytest.approx(34.8667, abs=1e-4) and (lows[0][0], highs[0][0]) == (22.2, 52.0)
+    assert (lows[0][1], highs[0][1]) == (60.0, 60.0)
+    assert plot_sweep_summary(tmp_path / "f.png", rows).is_file()

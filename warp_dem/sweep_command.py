@@ -276,6 +276,17 @@ def sweep_curves(rows) -> dict:
         ``{model: {(variant, mu_r): (cohesion [axis units], SA [deg], AoR [deg], mass loss [-])}}``, each an
         array sorted by cohesion.
     """
+    return {model: {key: (x, *means) for key, (x, means, _, _, _) in by_key.items()}
+            for model, by_key in seed_statistics(rows).items()}
+
+
+def seed_statistics(rows) -> dict:
+    """Per (model, variant, mu_r) and cohesion value, the seeds' mean, least and greatest of each figure metric.
+
+    Returns:
+        ``{model: {(variant, mu_r): (cohesion [axis units], means, lows, highs, seeds)}}``: means, lows and highs
+        one array per :data:`FIGURE_METRICS` entry, seeds the number of finished cases per cohesion value.
+    """
     import numpy as np
 
     acc: dict = {}
@@ -290,17 +301,19 @@ def sweep_curves(rows) -> dict:
             x, tuple([] for _ in FIGURE_METRICS))
         for values, (key, _, _) in zip(cell, FIGURE_METRICS):
             values.append(_num(row.get(key)))
+
+    def reduce(fn, values):
+        finite = [v for v in values if math.isfinite(v)]
+        return fn(finite) if finite else np.nan
+
     out = {}
     for model, by_mu in acc.items():
         out[model] = {}
         for key, by_x in by_mu.items():
             xs = sorted(by_x)
-            means = []
-            for m in range(len(FIGURE_METRICS)):
-                with np.errstate(all="ignore"):
-                    means.append(np.array([np.nanmean(by_x[x][m]) if np.any(np.isfinite(by_x[x][m])) else np.nan
-                                           for x in xs]))
-            out[model][key] = (np.array(xs), *means)
+            stats = [[np.array([reduce(fn, by_x[x][m]) for x in xs]) for m in range(len(FIGURE_METRICS))]
+                     for fn in (np.mean, min, max)]
+            out[model][key] = (np.array(xs), *stats, np.array([len(by_x[x][0]) for x in xs]))
     return out
 
 
@@ -317,7 +330,7 @@ def plot_sweep_summary(path, rows):
     Returns:
         The path written, or None when no case succeeded.
     """
-    curves = sweep_curves(rows)
+    curves = seed_statistics(rows)
     if not curves:
         return None
     import matplotlib
@@ -333,14 +346,17 @@ def plot_sweep_summary(path, rows):
         label = COHESION_AXES.get(model, (None, "cohesion", 1.0))[1]
         several = len({variant for variant, _ in curves[model]}) > 1
         for variant, mu_r in sorted(curves[model], key=lambda k: (k[0], -math.inf if math.isnan(k[1]) else k[1])):
-            x, *values = curves[model][(variant, mu_r)]
+            x, means, lows, highs, seeds = curves[model][(variant, mu_r)]
             name = f"mu_r = {mu_r:g}" if math.isfinite(mu_r) else "mu_r default"
             name += f" ({variant})" if several else ""
-            for row, (y, style) in enumerate(zip(values, ("o-", "s--", "^:"))):
-                axes[row, c].plot(x, y, style, label=name)
+            for row, (y, style) in enumerate(zip(means, ("o-", "s--", "^:"))):
+                line = axes[row, c].plot(x, y, style, label=name)[0]
+                if seeds.max() > 1:  # the seeds' range about their mean
+                    axes[row, c].errorbar(x, y, yerr=[y - lows[row], highs[row] - y], fmt="none",
+                                          ecolor=line.get_color(), capsize=3, alpha=0.7)
         for row, (_, ylabel, what) in enumerate(FIGURE_METRICS):
             ax = axes[row, c]
-            if not any(math.isfinite(v) for curve in curves[model].values() for v in curve[row + 1]):
+            if not any(math.isfinite(v) for curve in curves[model].values() for v in curve[1][row]):
                 why = ("\n(e.g. the runs ended before the\nflow had formed the slope it is measured on)"
                        if "angle" in what else "")
                 ax.text(0.5, 0.5, f"no finite {what} in any case{why}", ha="center", va="center",
@@ -351,7 +367,9 @@ def plot_sweep_summary(path, rows):
             ax.legend(fontsize=8)
         axes[0, c].set_title(model.upper())
         axes[-1, c].set_xlabel(label)
-    fig.suptitle(f"drawdown sweep: {sum(r.get('status') == 'ok' for r in rows)} cases")
+    most = max(int(stat[4].max()) for by_key in curves.values() for stat in by_key.values())
+    seeds = f"; each point the mean of up to {most} seeds, bars their range" if most > 1 else ""
+    fig.suptitle(f"drawdown sweep: {sum(r.get('status') == 'ok' for r in rows)} cases{seeds}")
     fig.tight_layout()
     path = pathlib.Path(path)
     fig.savefig(path, dpi=110)
