@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 import zipfile
 
 import numpy as np
@@ -324,6 +325,10 @@ def test_loading_with_another_dt_keeps_the_simulated_time(tmp_path):
     assert half.time == pytest.approx(3e-3, rel=1e-12)
     with pytest.raises(ValueError, match=r"dt=3e-06.*divides the saved time"):
         wd.Simulator.load(path, dt=3e-6)  # 2e-3 / 3e-6 = 666.7 steps
+    with warnings.catch_warnings():  # refused before the simulator is built: it warned about the time step first
+        warnings.simplefilter("error")  # (2.3e-5 s is above this scene's recommended 1.4e-5 s)
+        with pytest.raises(ValueError, match=r"dt=2.3e-05.*divides the saved time"):
+            wd.Simulator.load(path, dt=2.3e-5)
     # A long run's state: 600,001 steps; 1.3e-5 s would put it 0.23 of a step off (the tolerance is absolute).
     long_run = ck.save(sim, tmp_path / "long.npz", step_count=600_001)
     with pytest.raises(ValueError, match="divides the saved time"):

@@ -41,7 +41,7 @@ import numpy as np
 import warp as wp
 
 from .contacts import PAIR_ARRAYS
-from .errors import is_whole, require, values_checked_already
+from .errors import is_real, is_whole, require, values_checked_already
 from .laws import SJKR, ContactLaw, EasoBridge
 from .materials import Material
 from .model import MODEL_PARTICLE_ARRAYS, WallSpec
@@ -476,27 +476,31 @@ def load(path, *, device=None, **overrides):
         law = law_from_dict(header["law"])
     dt = config.pop("dt")
     gravity = config.pop("gravity")
+    steps = _steps_at_new_dt(header, dt)  # before the build: a dt refused here neither builds nor warns
     sim = Simulator(model, law, dt, gravity, **config)
     if "initial_overlap_limit" not in overrides:
         sim.initial_overlap_limit = saved_initial_limit
     _apply(sim, header, arrays, keep=("world_strength",) if "world_strength" in overrides else ())
-    if sim.dt != header["config"]["dt"]:
-        _keep_time(sim, header)
+    if steps is not None:  # renumbered so that the simulated time stays the saved one
+        sim.step_count = steps
+        sim.step_counter.assign(np.array([steps], dtype=np.int32))
     return sim
 
 
-def _keep_time(sim, header):
-    """Renumber the steps of a state loaded with another dt so that the simulated time stays the saved one."""
+def _steps_at_new_dt(header, dt):
+    """The saved state's step count at a ``dt`` other than the saved one (None: the same dt, or one the Simulator
+    refuses by itself); ``ValueError`` unless ``dt`` divides the saved time and no registered object counts steps."""
     saved_dt = float(header["config"]["dt"])
-    t = sim.step_count * saved_dt
-    steps = t / sim.dt
-    require(abs(steps - round(steps)) <= 1e-6, "dt", sim.dt,
+    if not (is_real(dt) and math.isfinite(dt) and dt > 0) or dt == saved_dt:
+        return None
+    t = int(header["step_count"]) * saved_dt
+    steps = t / dt
+    require(abs(steps - round(steps)) <= 1e-6, "dt", dt,
             f"a time step that divides the saved time t = {t:.9g} s (saved dt {saved_dt!r} s, e.g. dt = saved dt / 2)")
-    require(not header.get("objects"), "dt", sim.dt,
+    require(not header.get("objects"), "dt", dt,
             f"the saved dt {saved_dt!r} s: the checkpoint holds the state of registered objects "
             f"({', '.join(sorted(header['objects']))}), which count in steps")
-    sim.step_count = int(round(steps))
-    sim.step_counter.assign(np.array([sim.step_count], dtype=np.int32))
+    return int(round(steps))
 
 
 def load_state(sim, path):
