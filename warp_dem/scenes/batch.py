@@ -846,8 +846,9 @@ def drawdown_runner(cases, device, sim_options=None, report=None) -> list:
         (particles, stop_reason, simulated_time_s, steps, wall times [s], the batch's rebuilds and force
         mode, ...) and ``series`` (time [s] from
         gate opening, mass_loss, volume_loss, ... as arrays); or the exception of a case whose
-        configuration is invalid. A failing batch raises (the sweep then reruns its cases one by one); a world that
-    goes unstable in the run raises with ``failed_cases`` naming its case (the sweep reruns the others together).
+        configuration is invalid. A failing batch raises (the sweep then reruns its cases one by one); a world
+        that goes unstable while settling or running raises with ``failed_cases`` naming its case (the sweep
+        reruns the others together).
     """
     out: list = [None] * len(cases)
     groups: dict = {}
