@@ -204,3 +204,47 @@ def test_usd_wall_names_keep_their_signs(tmp_path):
     assert sorted(prims) == ["x_minus", "x_minus_2", "x_plus"]
     assert prims["x_plus"].GetCustomDataByKey("warp_dem:wall") == {"index": 1, "name": "x+"}
     assert prims["x_minus_2"].GetCustomDataByKey("warp_dem:wall") == {"index": 2, "name": "x-"}
+
+
+def test_metrics_csv_refuses_uneven_columns_and_never_leaves_half_a_file(tmp_path):
+    """A column longer than 'time' lost its extra values silently, a shorter one raised IndexError halfway with a
+    partial metrics.csv already over the old one; an empty file read back raised IndexError."""
+    from warp_dem.io.results import CSV_COLUMNS, read_csv, write_csv
+
+    path = tmp_path / "metrics.csv"
+    good = {c: np.arange(3.0) for c in CSV_COLUMNS}
+    write_csv(path, good)
+    before = path.read_bytes()
+    for column, length in (("mass_loss", 4), ("mass_loss", 2)):
+        with pytest.raises(ValueError, match=rf"^series='{column} \({length}\)'.*as long as 'time' \(3 samples\)"):
+            write_csv(path, dict(good, **{column: np.ones(length)}))
+        assert path.read_bytes() == before
+    with pytest.raises(ValueError, match="^series=.*'time' column"):
+        write_csv(path, {"mass_loss": np.ones(3)})
+    back = read_csv(path)
+    assert all(np.array_equal(back[c], good[c]) for c in good)
+    (tmp_path / "empty.csv").write_text("")
+    with pytest.raises(ValueError, match="^path=.*empty"):
+        read_csv(tmp_path / "empty.csv")
+
+
+def test_usd_reader_and_writer_refuse_bad_input_by_name(tmp_path):
+    """A missing or foreign file raised pxr's errors; frame_interval 0 divided by zero and a negative one was taken;
+    a file without frames read back a 0-d widths array."""
+    from warp_dem.io.usd import UsdWriter, export_usd, read_usd_points
+
+    with pytest.raises(ValueError, match="^path=.*existing USD file"):
+        read_usd_points(tmp_path / "none.usd")
+    (tmp_path / "junk.usd").write_text("not usd")
+    with pytest.raises(ValueError, match="^path=.*a USD file"):
+        read_usd_points(tmp_path / "junk.usd")
+    from pxr import Usd
+
+    Usd.Stage.CreateNew(str(tmp_path / "other.usda")).Save()
+    with pytest.raises(ValueError, match="^path=.*/World/Particles"):
+        read_usd_points(tmp_path / "other.usda")
+    for bad in (0.0, -0.1, math.nan):
+        with pytest.raises(ValueError, match="^frame_interval="):
+            UsdWriter(tmp_path / "bad.usd", frame_interval=bad)
+    export_usd(tmp_path / "empty.usd", [])
+    assert read_usd_points(tmp_path / "empty.usd")["widths"].shape == (0,)

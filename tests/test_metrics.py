@@ -536,6 +536,12 @@ def test_derive_series_takes_the_bin_width_from_the_profile_and_marks_an_empty_u
     falling[1:, 4] = 0.1
     narrow = derive_series({**raw, "profile": falling}, depth=0.1, slot_edges=(0.20, 0.21))
     np.testing.assert_allclose(narrow["deformation_index"], [0.0, 0.5, 0.5], rtol=1e-12)
+    # An opening after the last sample, reversed slot edges and a short series raised IndexError or fell back to the
+    # centre bin.
+    for kw, name in ((dict(t_open=1.0), "t_open"), (dict(slot_edges=(0.28, 0.17)), "slot_edges"),
+                     (dict(raw={**raw, "mass_upper": np.ones(2)}), "raw")):
+        with pytest.raises(ValueError, match=f"^{name}="):
+            derive_series(**{"raw": raw, "depth": 0.1, "slot_edges": (0.17, 0.28), **kw})
 
 
 def test_jsonable_takes_zero_dimensional_arrays():

@@ -7,6 +7,7 @@ upper-box surface profile sampled on the device); everything here post-processes
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import pathlib
@@ -15,6 +16,7 @@ import numpy as np
 
 from .. import metrics
 from ..errors import require
+from . import atomic_write
 
 #: Times since gate opening are rounded to 1e-12 s (far below any time step), so that a sample at 0.11 s reads
 #: 0.11, not 0.10999999999999999 (step count x dt - the opening's time).
@@ -80,6 +82,12 @@ def derive_series(raw: dict, *, depth, slot_edges, t_open=0.0, floor_z=0.0) -> d
         ``profile_x`` [B] [m], and scalars ``H0`` [m], ``V0`` [m^3], ``m0`` [kg], ``t_open`` [s].
     """
     t_all = np.asarray(raw["time"], dtype=np.float64)
+    require(len(t_all) and float(t_all[-1]) >= t_open - 1e-9, "t_open", t_open,
+            f"at or before the last sample ({float(t_all[-1]) if len(t_all) else 'none'} s)")
+    uneven = [k for k in ("profile", "mass_upper") if len(np.asarray(raw[k])) != len(t_all)]
+    require(not uneven, "raw", f"{', '.join(uneven)} not as long as time", f"{len(t_all)} samples each")
+    require(len(slot_edges) == 2 and float(slot_edges[1]) > float(slot_edges[0]), "slot_edges", slot_edges,
+            "(x_left, x_right) with x_right > x_left [m]")
     keep = t_all >= t_open - 1e-9
     t = np.round(t_all[keep] - t_open, TIME_DECIMALS)
     prof = np.asarray(raw["profile"])[keep]
@@ -141,16 +149,22 @@ def write_csv(path, series: dict) -> pathlib.Path:
     """Write the :data:`CSV_COLUMNS` of ``series`` to ``path`` (one row per sample, full precision: each value
     reads back exactly), and their meanings and units beside it (``<name>_columns.csv``: column, meaning)."""
     path = pathlib.Path(path)
+    require("time" in series, "series", sorted(series), "a dict with a 'time' column [s]")
     cols = [c for c in CSV_COLUMNS if c in series]
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(cols)
-        for i in range(len(series["time"])):
-            w.writerow([repr(float(series[c][i])) for c in cols])
-    with open(path.with_name(path.stem + "_columns.csv"), "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["column", "meaning [SI units]"])
-        w.writerows([c, CSV_COLUMNS[c]] for c in cols)
+    values = {c: np.asarray(series[c], dtype=np.float64).reshape(-1) for c in cols}
+    rows = len(values["time"])
+    uneven = [f"{c} ({len(v)})" for c, v in values.items() if len(v) != rows]
+    require(not uneven, "series", ", ".join(uneven), f"columns as long as 'time' ({rows} samples)")
+    text = io.StringIO(newline="")
+    w = csv.writer(text)
+    w.writerow(cols)
+    w.writerows([repr(float(values[c][i])) for c in cols] for i in range(rows))
+    meanings = io.StringIO(newline="")
+    w = csv.writer(meanings)
+    w.writerow(["column", "meaning [SI units]"])
+    w.writerows([c, CSV_COLUMNS[c]] for c in cols)
+    atomic_write(path, text.getvalue())  # a reader never sees a half-written series
+    atomic_write(path.with_name(path.stem + "_columns.csv"), meanings.getvalue())
     return path
 
 
@@ -158,6 +172,8 @@ def read_csv(path) -> dict:
     """Read a ``metrics.csv`` back as float64 arrays by column."""
     with open(path, newline="") as f:
         rows = list(csv.reader(f))
+    require(len(rows) >= 1 and len(rows[0]) >= 1, "path", str(path),
+            "a metrics CSV with a header row (the file is empty)")
     header, body = rows[0], np.array(rows[1:], dtype=np.float64).reshape(-1, len(rows[0]))
     return {name: body[:, k] for k, name in enumerate(header)}
 

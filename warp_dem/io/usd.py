@@ -83,6 +83,9 @@ class UsdWriter(FrameSource):
         unknown = [p for p in primvars if p not in PRIMVARS]
         if unknown:
             raise ValueError(f"primvars={unknown!r} is out of range; valid: {PRIMVARS}")
+        require(frame_interval is None or (isinstance(frame_interval, (int, float)) and math.isfinite(frame_interval)
+                                           and frame_interval > 0), "frame_interval", frame_interval,
+                "None or a finite time > 0 s")
         self.path = str(path)
         self.primvars = tuple(primvars)
         self.write_velocities = bool(velocities)
@@ -246,16 +249,24 @@ def export_usd(path, frames, walls=(), **options):
 
 
 def read_usd_points(path) -> dict:
-    """Read back a file written here: dict(times [T], positions list of [N, 3], widths [N], time_codes [T])."""
-    from pxr import Usd, UsdGeom
+    """Read back a file written here: dict(times [T] s, positions list of [N, 3] m, widths [N] m (empty without
+    frames), time_codes [T]). The points are stored in float32: a float64 run reads back to float32 rounding."""
+    from pxr import Tf, Usd, UsdGeom
 
-    stage = Usd.Stage.Open(str(path))
-    pts = UsdGeom.Points(stage.GetPrimAtPath("/World/Particles"))
+    require(os.path.isfile(str(path)), "path", str(path), "an existing USD file")
+    try:
+        stage = Usd.Stage.Open(str(path))
+    except Tf.ErrorException as exc:
+        raise ValueError(f"path={str(path)!r} is out of range; valid: a USD file ({exc})") from None
+    prim = stage.GetPrimAtPath("/World/Particles")
+    require(prim.IsValid(), "path", str(path), "a USD file written by warp_dem (it has no /World/Particles)")
+    pts = UsdGeom.Points(prim)
     codes = pts.GetPointsAttr().GetTimeSamples()
     time_attr = stage.GetPrimAtPath("/World").GetAttribute("warp_dem:time")
+    widths = pts.GetWidthsAttr().Get()
     return {
         "time_codes": np.asarray(codes, dtype=np.float64),
         "times": np.array([time_attr.Get(c) for c in codes], dtype=np.float64),
         "positions": [np.asarray(pts.GetPointsAttr().Get(c), dtype=np.float64) for c in codes],
-        "widths": np.asarray(pts.GetWidthsAttr().Get(), dtype=np.float64),
+        "widths": np.asarray(widths if widths is not None else [], dtype=np.float64).reshape(-1),
     }
