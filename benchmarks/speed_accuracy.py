@@ -111,7 +111,9 @@ def _read_stored(path):
         return None
 
 
-def _select(variants, only, skip):
+def _select(variants, only, skip, level=None):
+    """The variants to run of one level; ``level``: its name where --level names only it (then an --only name of
+    the other level is refused: it would run the reference alone), None under --level all."""
     from warp_dem import tradeoff as to
 
     names = {v.name for v in to.build_variants(level="drawdown")} | {v.name for v in variants}  # either level
@@ -119,6 +121,10 @@ def _select(variants, only, skip):
         unknown = [n for n in group if n not in names]
         if unknown:
             raise SystemExit(f"unknown variant(s) {unknown}; known: {sorted(names)}")
+    here = {v.name for v in variants}
+    elsewhere = [n for n in only if n not in here]
+    if level is not None and elsewhere:
+        raise SystemExit(f"--only {elsewhere}: not variants of --level {level} (its: {sorted(here)})")
     reference = [v.name for v in variants if v.axis == "reference"]
     if any(name in skip for name in reference):
         raise SystemExit("--skip: the reference cannot be skipped (every row's speed-up and errors are against it)")
@@ -188,7 +194,8 @@ def run_two_body(args, preset, out):
     p = preset["two_body"]
     material = wd.Material(density=2750.0, young_modulus=3e8, poisson_ratio=0.3, restitution=args.restitution,
                            friction=0.5)
-    variants = _select(to.build_variants(level="two-body"), args.only, args.skip)
+    variants = _select(to.build_variants(level="two-body"), args.only, args.skip,
+                       None if args.level == "all" else "two-body")
     _log(f"two-body level: {len(variants)} variants, R = {p['radius']} m, v = {p['speed']} m/s, "
          f"e = {args.restitution}, T_R = {to.material_rayleigh_time(material, p['radius']):.4g} s")
     rows = to.run_two_body_level(variants, material, radius=p["radius"], speed=p["speed"], device=args.device,
@@ -231,7 +238,7 @@ def run_drawdown(args, preset, out):
     base = wd.scenes.DrawdownConfig(**overrides)
     material = base.particle_material()
     all_variants = to.build_variants(level="drawdown")
-    variants = _select(all_variants, args.only, args.skip)
+    variants = _select(all_variants, args.only, args.skip, None if args.level == "all" else "drawdown")
     sim_options = _sim_options(args)
     d = out / "drawdown"
     (d / "variants").mkdir(parents=True, exist_ok=True)

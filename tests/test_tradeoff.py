@@ -303,3 +303,16 @@ def test_stored_runs_are_not_replaced_and_the_reference_is_not_skipped(tmp_path)
     (variants / "reference.json").write_text(stored[:20])
     with pytest.raises(SystemExit, match="cannot be read"):
         script.main(args + ["--tabulate-only"])
+
+
+def test_only_names_of_the_other_level_are_refused():
+    """``--level two-body --only "CG 1.5"`` ran the reference alone, silently (CG is a drawdown variant); under
+    --level all a name of either level is taken."""
+    from warp_dem import tradeoff as to
+
+    script = _speed_accuracy_script()
+    two_body = to.build_variants(level="two-body")
+    with pytest.raises(SystemExit, match=r"not variants of --level two-body"):
+        script._select(two_body, ["CG 1.5"], [], "two-body")
+    kept = script._select(two_body, ["CG 1.5", "dt 10%"], [], None)
+    assert sorted(v.name for v in kept) == ["dt 10%", "reference"]

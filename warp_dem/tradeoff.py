@@ -139,7 +139,8 @@ class Variant:
         dt_fraction: Time step as a fraction of the variant's own Rayleigh time [-] (the
             Rayleigh time of the scaled modulus and coarse-grained smallest radius).
         precision: "float32" or "float64".
-        young_scale: Factor on every particle's Young's modulus [-] (walls stay rigid).
+        young_scale: Factor on the Young's modulus of the particles and of the walls [-] (a rigid wall stays
+            rigid).
         coarse_graining: Particle size factor with the same fill [-] (drawdown level only).
         skin_factor: Neighbour skin as a multiple of the mean radius [-].
         jitter: Random displacement of every initial position [x smallest radius] (0: none). The
