@@ -248,3 +248,27 @@ def test_usd_reader_and_writer_refuse_bad_input_by_name(tmp_path):
             UsdWriter(tmp_path / "bad.usd", frame_interval=bad)
     export_usd(tmp_path / "empty.usd", [])
     assert read_usd_points(tmp_path / "empty.usd")["widths"].shape == (0,)
+
+
+@pytest.mark.parametrize("writer", ["usd", "vtk"])
+def test_both_writers_check_frames_alike(tmp_path, writer):
+    """VTK took NaN and repeated frame times (a .pvd of timestep="nan") and raised KeyError or NumPy's broadcast
+    error for a frame without radii or with too few; USD named frames[k] for some of these only."""
+    from warp_dem.io.usd import UsdWriter
+    from warp_dem.io.vtk import VtkWriter
+
+    def fresh():
+        return UsdWriter(tmp_path / "f.usd") if writer == "usd" else VtkWriter(tmp_path / "vtk")
+
+    pos = np.zeros((3, 3))
+    for frames, name in (([dict(time=math.nan, positions=pos, radii=0.001)], r"frames\[0\].time"),
+                         ([dict(time=0.0, positions=pos, radii=0.001)] * 2, r"frames\[1\].time"),
+                         ([dict(time=0.0, positions=pos)], r"frames\[0\]"),
+                         ([dict(time=0.0, positions=pos, radii=[0.001, 0.002])], r"frames\[0\].radii.shape"),
+                         ([dict(time=0.0, positions=np.zeros((3, 2)), radii=0.001)], r"frames\[0\].positions.shape")):
+        w = fresh()
+        with pytest.raises(ValueError, match=f"^{name}="):
+            for frame in frames:
+                w.add_frame(frame)
+    with pytest.raises(ValueError, match="^every="):
+        fresh().attach(_gate_scene(), 2.5)  # was taken as 2

@@ -316,3 +316,13 @@ def test_only_names_of_the_other_level_are_refused():
         script._select(two_body, ["CG 1.5"], [], "two-body")
     kept = script._select(two_body, ["CG 1.5", "dt 10%"], [], None)
     assert sorted(v.name for v in kept) == ["dt 10%", "reference"]
+
+
+def test_markdown_table_takes_nan_counts_and_pipes():
+    """The "d" format raised on NaN (int(nan)); a "|" in a name split its row into one column too many."""
+    from warp_dem.tradeoff import markdown_table
+
+    text = markdown_table([{"name": "CG 1.5 | f32", "steps": math.nan}, {"name": "ref", "steps": 12.0}],
+                          [("name", "variant", ".3g"), ("steps", "steps", "d")])
+    rows = text.splitlines()
+    assert rows[2] == "| CG 1.5 \\| f32 | - |" and rows[3] == "| ref | 12 |"

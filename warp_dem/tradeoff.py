@@ -554,10 +554,10 @@ def _fmt(x, spec=".3g"):
         return "-"
     if isinstance(x, str):
         return x
-    if spec == "d":
-        return str(int(x))
     if not math.isfinite(float(x)):
         return "-"
+    if spec == "d":
+        return str(int(x))
     return format(float(x), spec)
 
 
@@ -575,7 +575,7 @@ def markdown_table(rows, columns) -> str:
         cells = []
         for key, _, spec in columns:
             val = r.get(key)
-            cells.append(spec(val) if callable(spec) else _fmt(val, spec))
+            cells.append((spec(val) if callable(spec) else _fmt(val, spec)).replace("|", "\\|"))  # a cell, not a column
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

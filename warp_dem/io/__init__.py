@@ -7,6 +7,7 @@ are imported only when a writer is used, so ``import warp_dem.io`` stays light. 
 writes a result file whole or not at all (sweep records, benchmark tables).
 """
 
+import math
 import os
 import pathlib
 import uuid
@@ -39,6 +40,26 @@ def atomic_write(path, data):
 
 
 FRAME_KEYS = ("time", "positions", "radii", "velocities", "contact_number", "wall_offsets", "region")
+
+
+def frame_spheres(frame, k, previous_time=None):
+    """The time [s], positions [N, 3] [m] and radii [N] [m] (float64) of frame ``k``, checked for the writers: the
+    keys there, the shapes, and a finite time later than ``previous_time`` (frames at one time would share a time
+    code, or a ParaView time step). ``ValueError`` naming ``frames[k]`` otherwise."""
+    from ..errors import require
+
+    missing = [key for key in ("positions", "radii") if key not in frame]
+    require(not missing, f"frames[{k}]", f"a frame without {', '.join(missing)}",
+            "dicts with positions [N, 3] and radii [N] (see warp_dem.io.capture_frame)")
+    t = float(frame.get("time", k))
+    require(math.isfinite(t) and (previous_time is None or t > previous_time), f"frames[{k}].time", t,
+            f"finite and later than the previous frame's {previous_time!r} s")
+    pos = np.asarray(frame["positions"], dtype=np.float64)
+    require(pos.ndim == 2 and pos.shape[1] == 3, f"frames[{k}].positions.shape", pos.shape, "[N, 3] [m]")
+    radii = np.asarray(frame["radii"], dtype=np.float64)
+    require(radii.shape in ((), (len(pos),)), f"frames[{k}].radii.shape", radii.shape,
+            f"() or ({len(pos)},), one radius per position [m]")
+    return t, pos, np.broadcast_to(radii, (len(pos),))
 
 
 def capture_frame(sim, regions=None) -> dict:
@@ -95,8 +116,9 @@ class FrameSource:
                 Past it (a resumed run, counting from its gate opening), the first frame is the next grid
                 step after now: the run being continued has the state now as its last frame. Default: now.
         """
-        if int(every) < 1:
-            raise ValueError(f"every={every!r} is out of range; valid: >= 1 step")
+        from ..errors import is_whole, require
+
+        require(is_whole(every) and int(every) >= 1, "every", every, "a whole number >= 1 step")
         self._sim = sim
         self._every = int(every)
         self._regions = regions

@@ -26,7 +26,7 @@ import re
 import numpy as np
 
 from ..errors import require
-from . import FrameSource
+from . import FrameSource, frame_spheres
 
 PRIMVARS = ("speed", "contact_number", "region")
 
@@ -148,16 +148,12 @@ class UsdWriter(FrameSource):
         ``frame_interval``); returns the code."""
         from pxr import Gf, Vt
 
-        t = float(frame.get("time", self.frame_count))
-        if not math.isfinite(t) or (self._times and t <= self._times[-1]):
-            raise ValueError(f"frame time={t!r} is out of range; valid: finite and later than the previous "
-                             f"frame's {self._times[-1] if self._times else None!r} s (frames would share a time code)")
+        t, pos, radii = frame_spheres(frame, self.frame_count, self._times[-1] if self._times else None)
         if self._frame_interval is None:
             k = float(self.frame_count)
         else:  # the frame's own time, on a grid of frame_interval (rounded: k * every * dt / (every * dt))
             k = round((t - (self._times[0] if self._times else t)) / self._frame_interval, 6)
-        pos = np.asarray(frame["positions"], dtype=np.float32).reshape(-1, 3)
-        radii = np.broadcast_to(np.asarray(frame["radii"], dtype=np.float32), (len(pos),))
+        pos, radii = pos.astype(np.float32), radii.astype(np.float32)
         if self._widths is None:  # widths are written once: every frame must have the first frame's spheres
             self._widths = np.ascontiguousarray(2.0 * radii)
             self.points.CreateWidthsAttr(Vt.FloatArray.FromNumpy(self._widths))
@@ -240,10 +236,7 @@ def export_usd(path, frames, walls=(), **options):
         The path written.
     """
     writer = UsdWriter(path, walls=list(walls), **options)
-    for k, frame in enumerate(frames):
-        missing = [key for key in ("positions", "radii") if key not in frame]
-        require(not missing, f"frames[{k}]", f"a frame without {', '.join(missing)}",
-                "dicts with positions [N, 3] and radii [N] (see warp_dem.io.capture_frame)")
+    for frame in frames:
         writer.add_frame(frame)
     return writer.close()
 

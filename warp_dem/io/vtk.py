@@ -15,7 +15,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 
-from . import FrameSource
+from . import FrameSource, frame_spheres
 from .usd import wall_geometry
 
 
@@ -80,10 +80,9 @@ class VtkWriter(FrameSource):
         import meshio
 
         k = self.frame_count
-        t = float(frame.get("time", k))
-        pos = np.asarray(frame["positions"], dtype=np.float64).reshape(-1, 3)
+        t, pos, radii = frame_spheres(frame, k, self._entries[-1][0] if self._entries else None)
         n = len(pos)
-        data = {"radius": np.broadcast_to(np.asarray(frame["radii"], dtype=np.float64), (n,)).copy()}
+        data = {"radius": radii.copy()}
         if frame.get("velocities") is not None:
             vel = np.asarray(frame["velocities"], dtype=np.float64).reshape(-1, 3)
             data["velocity"] = vel
