@@ -326,3 +326,16 @@ def test_markdown_table_takes_nan_counts_and_pipes():
                           [("name", "variant", ".3g"), ("steps", "steps", "d")])
     rows = text.splitlines()
     assert rows[2] == "| CG 1.5 \\| f32 | - |" and rows[3] == "| ref | 12 |"
+
+
+@pytest.mark.parametrize("kw, name", [
+    (dict(precisions=("float16",)), "precision"), (dict(dt_fractions=(-0.1,)), "dt_fraction"),
+    (dict(dt_fractions=(0.0,)), "dt_fraction"), (dict(young_scales=(-1.0,)), "young_scale"),
+    (dict(level="drawdown", coarse_grainings=(0.5,)), "coarse_graining"), (dict(skin_factors=(-1.0,)), "skin_factor"),
+])
+def test_bad_variant_settings_are_refused_when_built(kw, name):
+    """They surfaced later, inside the Simulator or as a bogus speed-up (a negative skin named `skin`)."""
+    from warp_dem.tradeoff import build_variants
+
+    with pytest.raises(ValueError, match=f"^{name}="):
+        build_variants(**kw)

@@ -162,6 +162,17 @@ class Variant:
     jitter: float = 0.0
     fast_math: bool = False
 
+    def __post_init__(self):
+        require(is_finite(self.dt_fraction) and self.dt_fraction > 0, "dt_fraction", self.dt_fraction,
+                "finite and > 0 (a fraction of the Rayleigh time)")
+        require(self.precision in ("float32", "float64"), "precision", self.precision, "'float32' or 'float64'")
+        require(is_finite(self.young_scale) and self.young_scale > 0, "young_scale", self.young_scale, "finite and > 0")
+        require(is_finite(self.coarse_graining) and self.coarse_graining >= 1, "coarse_graining", self.coarse_graining,
+                "finite and >= 1")
+        require(is_finite(self.skin_factor) and self.skin_factor > 0, "skin_factor", self.skin_factor,
+                "finite and > 0 (mean radii)")
+        require(is_finite(self.jitter) and self.jitter >= 0, "jitter", self.jitter, "finite and >= 0 (smallest radii)")
+
     def material(self, material: Material) -> Material:
         """``material`` with its Young's modulus scaled by :attr:`young_scale` (rigid stays rigid)."""
         if math.isinf(material.young_modulus) or self.young_scale == 1.0:
