@@ -549,6 +549,8 @@ def test_jsonable_takes_zero_dimensional_arrays():
 
     assert jsonable({"a": np.asarray(2.5), "b": np.asarray(np.nan), "c": np.arange(2)}) == {"a": 2.5, "b": None,
                                                                                           "c": [0, 1]}
+    with pytest.raises(ValueError, match=r"keys \['1'\] more than once"):  # one of the two was lost
+        jsonable({1: "a", "1": "b"})
 
 
 def test_recorder_refuses_region_names_whose_columns_collide():

@@ -261,6 +261,10 @@ def finite_or_none(value):
 def jsonable(obj):
     """``obj`` with NumPy scalars/arrays as Python values and NaN/inf as None (strict JSON)."""
     if isinstance(obj, dict):
+        keys = [str(k) for k in obj]
+        if len(set(keys)) != len(keys):  # {1: "a", "1": "b"} would keep one of them
+            clash = sorted({k for k in keys if keys.count(k) > 1})
+            raise ValueError(f"obj has keys {clash} more than once as strings; valid: keys distinct as JSON strings")
         return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [jsonable(v) for v in obj]
