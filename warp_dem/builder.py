@@ -7,7 +7,7 @@ import math
 import numpy as np
 import warp as wp
 
-from .errors import require, warn_unless
+from .errors import checked_points, checked_radii, require, warn_unless
 from .materials import Material, mix_particles, mix_wall
 from .model import NUMPY_TYPES, PAIR_COLUMNS, SCALAR_TYPES, WALL_MESH, WALL_PLANE, WALL_RECT, Model, WallSpec, vec3_type
 
@@ -149,12 +149,9 @@ class ModelBuilder:
             angular_velocities: Initial angular velocities [rad/s], shape [n, 3], or None.
         """
         pos = np.array(positions, dtype=np.float64)  # copies, as every input taken in: the caller may reuse them
-        pos = pos.reshape(1, 3) if pos.shape == (3,) else pos
-        require(pos.ndim == 2 and pos.shape[1] == 3, "positions.shape", pos.shape, "(n, 3) [m]")
+        pos = checked_points(pos.reshape(1, 3) if pos.shape == (3,) else pos, "positions")
         n = len(pos)
-        rad = np.asarray(radii, dtype=np.float64)
-        require(rad.shape in ((), (n,)), "radii.shape", rad.shape, f"() or ({n},), one radius per position [m]")
-        rad = np.broadcast_to(rad, (n,)).copy()
+        rad = checked_radii(radii, n).copy()
         require(np.all(np.isfinite(pos)), "positions", "non-finite values", "finite coordinates [m]")
         bad = ~(np.isfinite(rad) & (rad > 0))
         require(not bad.any(), "radius", rad[bad][:1].tolist() if bad.any() else None, "> 0 m")

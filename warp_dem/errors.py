@@ -5,6 +5,8 @@ import math
 import numbers
 import warnings
 
+import numpy as np
+
 
 class SimulationUnstable(RuntimeError):
     """A run became unstable (NaN, runaway energy, particles leaving the scene, deep overlaps).
@@ -71,6 +73,29 @@ def require(condition, name, value, valid):
     """Raise ``ValueError`` naming ``name``, its ``value`` and the ``valid`` range unless ``condition``."""
     if not condition:
         raise ValueError(f"{name}={value!r} is out of range; valid: {valid}")
+
+
+def checked_points(value, name) -> np.ndarray:
+    """``value`` as float64 points [m], shape [N, 3]; ``ValueError`` naming ``name.shape`` for another shape."""
+    points = np.asarray(value, dtype=np.float64)
+    require(points.ndim == 2 and points.shape[1] == 3, f"{name}.shape", points.shape, "[N, 3] [m]")
+    return points
+
+
+def checked_radii(value, n, name="radii") -> np.ndarray:
+    """``value`` as float64 radii [m] of ``n`` particles, shape [n] (a scalar is every particle's, broadcast:
+    read-only); ``ValueError`` naming ``name.shape`` for another shape."""
+    radii = np.asarray(value, dtype=np.float64)
+    require(radii.shape in ((), (n,)), f"{name}.shape", radii.shape, f"() or ({n},), one radius per position [m]")
+    return np.broadcast_to(radii, (n,))
+
+
+def checked_slot_edges(value, name="slot_edges") -> tuple:
+    """``value`` as the slot's (x_left, x_right) [m] with x_right > x_left; ``ValueError`` naming ``name``."""
+    ok = isinstance(value, (tuple, list)) or getattr(value, "shape", None) == (2,)
+    require(ok and len(value) == 2 and is_real(value[0]) and is_real(value[1]) and float(value[1]) > float(value[0]),
+            name, value, "(x_left, x_right) with x_right > x_left [m]")
+    return float(value[0]), float(value[1])
 
 
 def is_real(value) -> bool:

@@ -46,7 +46,7 @@ def frame_spheres(frame, k, previous_time=None):
     """The time [s], positions [N, 3] [m] and radii [N] [m] (float64) of frame ``k``, checked for the writers: the
     keys there, the shapes, and a finite time later than ``previous_time`` (frames at one time would share a time
     code, or a ParaView time step). ``ValueError`` naming ``frames[k]`` otherwise."""
-    from ..errors import require
+    from ..errors import checked_points, checked_radii, require
 
     missing = [key for key in ("positions", "radii") if key not in frame]
     require(not missing, f"frames[{k}]", f"a frame without {', '.join(missing)}",
@@ -54,12 +54,8 @@ def frame_spheres(frame, k, previous_time=None):
     t = float(frame.get("time", k))
     require(math.isfinite(t) and (previous_time is None or t > previous_time), f"frames[{k}].time", t,
             f"finite and later than the previous frame's {previous_time!r} s")
-    pos = np.asarray(frame["positions"], dtype=np.float64)
-    require(pos.ndim == 2 and pos.shape[1] == 3, f"frames[{k}].positions.shape", pos.shape, "[N, 3] [m]")
-    radii = np.asarray(frame["radii"], dtype=np.float64)
-    require(radii.shape in ((), (len(pos),)), f"frames[{k}].radii.shape", radii.shape,
-            f"() or ({len(pos)},), one radius per position [m]")
-    return t, pos, np.broadcast_to(radii, (len(pos),))
+    pos = checked_points(frame["positions"], f"frames[{k}].positions")
+    return t, pos, checked_radii(frame["radii"], len(pos), f"frames[{k}].radii")
 
 
 def capture_frame(sim, regions=None) -> dict:

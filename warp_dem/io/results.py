@@ -15,7 +15,7 @@ import pathlib
 import numpy as np
 
 from .. import metrics
-from ..errors import require
+from ..errors import checked_slot_edges, require
 from . import atomic_write
 
 #: Times since gate opening are rounded to 1e-12 s (far below any time step), so that a sample at 0.11 s reads
@@ -86,8 +86,7 @@ def derive_series(raw: dict, *, depth, slot_edges, t_open=0.0, floor_z=0.0) -> d
             f"at or before the last sample ({float(t_all[-1]) if len(t_all) else 'none'} s)")
     uneven = [k for k in ("profile", "mass_upper") if len(np.asarray(raw[k])) != len(t_all)]
     require(not uneven, "raw", f"{', '.join(uneven)} not as long as time", f"{len(t_all)} samples each")
-    require(len(slot_edges) == 2 and float(slot_edges[1]) > float(slot_edges[0]), "slot_edges", slot_edges,
-            "(x_left, x_right) with x_right > x_left [m]")
+    slot_edges = checked_slot_edges(slot_edges)
     keep = t_all >= t_open - 1e-9
     t = np.round(t_all[keep] - t_open, TIME_DECIMALS)
     prof = np.asarray(raw["profile"])[keep]

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import warp as wp
 
-from ..errors import is_finite, is_real, is_whole, require
+from ..errors import checked_points, checked_radii, checked_slot_edges, is_finite, is_real, is_whole, require
 from ..model import vec3_type
 from .regions import as_region, spatial_world_range
 
@@ -120,13 +120,6 @@ def launch_profile(positions, radii, region, x_min, x_max, bins, heights, *, ste
                       step_counter, int(every), int(row_base), heights], device=device)
 
 
-def _host_radii(radii, n) -> np.ndarray:
-    """Host radii [m] of ``n`` particles (a scalar is every particle's), float64 [n]; the shape is checked."""
-    rad = radii.numpy() if isinstance(radii, wp.array) else np.asarray(radii, dtype=np.float64)
-    require(rad.shape in ((), (n,)), "radii.shape", rad.shape, f"() or ({n},), one radius per position [m]")
-    return np.broadcast_to(rad.astype(np.float64), (n,))
-
-
 def _device_arrays(positions, radii, device):
     if isinstance(positions, wp.array):
         scalar = getattr(positions.dtype, "_wp_scalar_type_", None)
@@ -135,16 +128,16 @@ def _device_arrays(positions, radii, device):
                 "a 1-d Warp array of vec3f or vec3d (sim.x), or host values of shape [N, 3] [m]")
         device = positions.device
         if not isinstance(radii, wp.array):
-            radii = wp.array(np.ascontiguousarray(_host_radii(radii, positions.shape[0])), dtype=scalar, device=device)
+            radii = wp.array(np.ascontiguousarray(checked_radii(radii, positions.shape[0])), dtype=scalar,
+                             device=device)
         else:
             require(radii.shape == (positions.shape[0],), "radii.shape", radii.shape,
                     f"({positions.shape[0]},), one radius per position (a Warp array)")
             require(radii.dtype == scalar, "radii", f"a Warp array of {radii.dtype.__name__}",
                     f"{scalar.__name__}, the positions' precision")
         return positions, radii, device
-    pos = np.asarray(positions, dtype=np.float64)
-    require(pos.ndim == 2 and pos.shape[1] == 3, "positions.shape", pos.shape, "[N, 3] [m]")
-    rad = _host_radii(radii, len(pos))
+    pos = checked_points(positions, "positions")
+    rad = checked_radii(radii.numpy() if isinstance(radii, wp.array) else radii, len(pos))
     device = wp.get_device(device if device is not None else "cpu")
     return (wp.array(pos, dtype=wp.vec3d, device=device), wp.array(np.ascontiguousarray(rad), dtype=wp.float64,
                                                                    device=device), device)
@@ -358,8 +351,7 @@ def shear_angle(profile_x, profile_h, slot_edges, floor_z, *, level=SA_LEVEL, fi
     h = _filled(profile_h, floor_z)
     require(x.ndim == 1 and x.shape == h.shape, "profile_x.shape", x.shape,
             f"{h.shape}, one centre per bin of profile_h")
-    x_l, x_r = float(slot_edges[0]), float(slot_edges[1])
-    require(x_r > x_l, "slot_edges", slot_edges, "(x_left, x_right) with x_right > x_left")
+    x_l, x_r = checked_slot_edges(slot_edges)
     require(is_real(level) and 0 < float(level) <= 1, "level", level, "0 < level <= 1 (of the highest level)")
     # A side's bins lie wholly outside the slot: a bin over the slot's edge has a run of less than half a bin
     # (0 when its centre is on the edge, a vertical chord) and part of its top over the emptied slot.
@@ -436,9 +428,7 @@ def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=No
     require(is_finite(stream_speed) and stream_speed > 0, "stream_speed", stream_speed, "finite and > 0 m/s")
     require(is_finite(stream_margin) and stream_margin >= 0, "stream_margin", stream_margin,
             "finite and >= 0 (largest particle diameters)")
-    if slot_edges is not None:
-        require(len(slot_edges) == 2 and float(slot_edges[1]) > float(slot_edges[0]), "slot_edges", slot_edges,
-                "(x_left, x_right) with x_right > x_left [m], or None")
+    slot_edges = None if slot_edges is None else checked_slot_edges(slot_edges)
     reg = as_region(region)
     x_min = reg.lower[0] if x_min is None else float(x_min)
     x_max = reg.upper[0] if x_max is None else float(x_max)
@@ -448,9 +438,8 @@ def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=No
     if bins is None:
         bins = max(3, int(round((x_max - x_min) / (2.0 * float(np.mean(r_host)))))) if np.size(r_host) else 3
     if velocities is not None:
-        pos = positions.numpy() if isinstance(positions, wp.array) else np.asarray(positions, dtype=np.float64)
+        pos = checked_points(positions.numpy() if isinstance(positions, wp.array) else positions, "positions")
         vel = velocities.numpy() if isinstance(velocities, wp.array) else np.asarray(velocities, dtype=np.float64)
-        require(pos.ndim == 2 and pos.shape[1] == 3, "positions.shape", pos.shape, "[N, 3] [m]")
         require(vel.shape == pos.shape, "velocities.shape", vel.shape, f"{pos.shape}, one velocity per position [m/s]")
         keep = np.linalg.norm(vel.reshape(-1, 3), axis=1) <= stream_speed
         dev = positions.device if isinstance(positions, wp.array) else device
