@@ -472,7 +472,7 @@ def test_bad_simulator_arguments_name_the_parameter(kw, name):
 @pytest.mark.parametrize("call, match", [
     (lambda b: b.add_particles(np.zeros((3, 3)), np.full(2, R), wd.Material()),
      r"^radii.shape=\(2,\) .* \(\) or \(3,\)"),
-    (lambda b: b.add_particles(np.zeros((3, 2)), R, wd.Material()), r"^positions.shape=\(3, 2\) .* \(n, 3\)"),
+    (lambda b: b.add_particles(np.zeros((3, 2)), R, wd.Material()), r"^positions.shape=\(3, 2\) .* \[N, 3\] \[m\]"),
     (lambda b: b.add_particles(np.zeros((3, 3)), R, wd.Material(), velocities=np.zeros((2, 3))),
      r"^velocities.shape=\(2, 3\) .* \(3, 3\)"),
     (lambda b: b.add_particles(np.zeros((3, 3)), R, wd.Material(), angular_velocities=np.zeros(9)),
