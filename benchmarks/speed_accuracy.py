@@ -95,11 +95,19 @@ def _json_default(obj):
     return str(obj)
 
 
-def _write_json(path, data):
-    """Write ``data`` whole or not at all (a killed run leaves the previous file, never half of one)."""
-    from warp_dem.io import atomic_write
+def _write_json(path, data, strict=False):
+    """Write ``data`` whole or not at all (a killed run leaves the previous file, never half of one).
 
-    atomic_write(path, json.dumps(data, indent=1, default=_json_default))
+    ``strict``: NaN and inf become null, so that any JSON reader takes the file (the results users read); the
+    stored variants keep NaN, which this script reads back as the float it wrote.
+    """
+    from warp_dem.io import atomic_write
+    from warp_dem.io.results import jsonable
+
+    text = json.dumps(data, default=_json_default)
+    if strict:
+        data = jsonable(json.loads(text))
+    atomic_write(path, json.dumps(data, indent=1, default=_json_default, allow_nan=not strict))
 
 
 def _read_stored(path):
@@ -205,7 +213,7 @@ def run_two_body(args, preset, out):
     meta = dict(level="two-body", preset=args.preset, device=args.device_name, code=code_version(),
                 radius=p["radius"], speed=p["speed"],
                 material=dataclasses.asdict(material), variants=[dataclasses.asdict(v) for v in variants])
-    _write_json(d / "results.json", dict(meta=meta, rows=rows))
+    _write_json(d / "results.json", dict(meta=meta, rows=rows), strict=True)
     table = to.markdown_table(rows, to.TWO_BODY_COLUMNS)
     (d / "table.md").write_text(table + "\n")
     to.plot_pareto(rows, to.TWO_BODY_PANELS, d / "pareto.png",
@@ -326,7 +334,7 @@ def run_drawdown(args, preset, out):
     meta = dict(level="drawdown", preset=args.preset, device=args.device_name, code=code_version(), law=law_name,
                 law_params=wd.scenes.law_to_dict(law), end_time=end_time, config=base.to_dict(),
                 sim_options=sim_options, settle_fraction=args.settle_fraction)
-    _write_json(d / "results.json", dict(meta=meta, rows=rows))
+    _write_json(d / "results.json", dict(meta=meta, rows=rows), strict=True)
     table = to.markdown_table(rows, to.DRAWDOWN_COLUMNS)
     (d / "table.md").write_text(table + "\n")
     to.plot_pareto(rows, to.DRAWDOWN_PANELS, d / "pareto.png",

@@ -339,3 +339,20 @@ def test_bad_variant_settings_are_refused_when_built(kw, name):
 
     with pytest.raises(ValueError, match=f"^{name}="):
         build_variants(**kw)
+
+
+def test_results_json_is_strict_json_and_variants_keep_nan(tmp_path):
+    """A flow time that never came (NaN) was written as a bare ``NaN`` into results.json, which strict JSON
+    readers (jq, JavaScript, json.loads(parse_constant=...)) refuse; it is null there, and the stored variants
+    read back as the floats written."""
+    import json
+
+    script = _speed_accuracy_script()
+    rows = [dict(name="reference", flow_time_s=float("nan"), mass_loss=np.float32(0.25))]
+    script._write_json(tmp_path / "results.json", dict(rows=rows), strict=True)
+    text = (tmp_path / "results.json").read_text()
+    strict = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
+    assert strict["rows"][0]["flow_time_s"] is None
+    assert strict["rows"][0]["mass_loss"] == 0.25
+    script._write_json(tmp_path / "variant.json", dict(row=rows[0]))
+    assert math.isnan(json.loads((tmp_path / "variant.json").read_text())["row"]["flow_time_s"])
