@@ -150,6 +150,25 @@ def test_vtk_series_round_trip(tmp_path):
     assert root.get("type") == "Collection"
 
 
+def test_a_new_vtk_series_replaces_the_earlier_one_whole(tmp_path):
+    """A second, shorter export into the same folder left the first one's later frames beside its own (ParaView
+    opens particles_*.vtu as one series); they are removed, with a warning, and other files are kept."""
+    frames = [dict(time=0.1 * k, positions=np.full((2, 3), float(k)), radii=np.full(2, 0.01)) for k in range(3)]
+    b = wd.ModelBuilder()
+    b.add_particles([[0.0, 0.0, 0.01]], 0.002, wd.Material())
+    b.add_plane((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), wd.Material(young_modulus=math.inf))
+    walls = b.finalize(device="cpu").walls
+    wd.io.vtk.export_vtk(tmp_path, frames, walls=walls)
+    (tmp_path / "other_00000.vtu").write_text("kept")
+    (tmp_path / "particles_notes.txt").write_text("kept")
+    with pytest.warns(UserWarning, match=r"replaced the earlier series 'particles'.*6 frame files"):
+        pvd = wd.io.vtk.export_vtk(tmp_path, frames[:1], walls=walls)
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == ["other_00000.vtu", "particles.pvd", "particles_00000.vtu", "particles_notes.txt",
+                    "particles_walls.pvd", "particles_walls_00000.vtu"]
+    assert [t for t, _ in wd.io.vtk.read_pvd(pvd)] == [0.0]
+
+
 def test_closing_a_live_writer_records_the_end_state_once(tmp_path):
     """Frames every 20 steps and a run of 50: the state at step 50 is the last frame (it was lost); a run
     that ends on a frame step does not get it twice."""
@@ -250,6 +269,7 @@ def test_usd_reader_and_writer_refuse_bad_input_by_name(tmp_path):
     assert read_usd_points(tmp_path / "empty.usd")["widths"].shape == (0,)
 
 
+@pytest.mark.filterwarnings("ignore:VtkWriter. replaced the earlier series")  # each case writes afresh
 @pytest.mark.parametrize("writer", ["usd", "vtk"])
 def test_both_writers_check_frames_alike(tmp_path, writer):
     """VTK took NaN and repeated frame times (a .pvd of timestep="nan") and raised KeyError or NumPy's broadcast

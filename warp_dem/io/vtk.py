@@ -11,6 +11,8 @@ frame, so an interrupted run stays readable. ``meshio`` is imported lazily.
 """
 
 import os
+import re
+import warnings
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -40,7 +42,9 @@ class VtkWriter(FrameSource):
     """Write a run as a VTK time series readable by ParaView, live from a simulator or frame by frame.
 
     Args:
-        directory: Output folder (created).
+        directory: Output folder (created). Frame files of an earlier series of the same ``name`` there are
+            removed (with a warning): a shorter run would otherwise leave the longer one's last frames beside its
+            own, which ParaView opens as one numbered series.
         sim: Optional :class:`warp_dem.Simulator` to record from every ``every`` steps.
         every: Frame interval [steps] when recording from ``sim``.
         grid_origin: Step count the frames count from (see :meth:`warp_dem.io.FrameSource.attach`).
@@ -57,6 +61,7 @@ class VtkWriter(FrameSource):
         self.directory = str(directory)
         os.makedirs(self.directory, exist_ok=True)
         self.name = name
+        self._remove_earlier_series()
         self.frame_count = 0
         self._entries = []
         self._wall_entries = []
@@ -64,6 +69,15 @@ class VtkWriter(FrameSource):
         self._walls = [wall_geometry(w, plane_size) for w in walls]
         if sim is not None and every is not None:
             self.attach(sim, every, regions, grid_origin)
+
+    def _remove_earlier_series(self):
+        frame_file = re.compile(rf"{re.escape(self.name)}(_walls)?_\d{{5}}\.vtu")
+        stale = sorted(f for f in os.listdir(self.directory) if frame_file.fullmatch(f))
+        for f in stale:
+            os.remove(os.path.join(self.directory, f))
+        if stale:
+            warnings.warn(f"VtkWriter: replaced the earlier series {self.name!r} in {self.directory} ({len(stale)} "
+                          f"frame files, {stale[0]} to {stale[-1]})", stacklevel=3)
 
     @property
     def pvd_path(self):
