@@ -128,16 +128,19 @@ def test_contact_mode_orders_the_slots_with_a_force_first():
 
 
 @pytest.mark.parametrize("far", [1e30, np.inf])
-def test_modes_agree_on_a_neighbour_blown_far_away(far):
-    """A listed neighbour at 1e30 m or inf (a blown-up state; the health checks stop such a run): the centre
-    distance overflows and the apart branch's torques are NaN (inf x 0) in every mode; the particle mode's inner
-    loop passes over apart slots only at a finite distance, so it does not skip the slot to a finite result."""
-    from simtools import evaluate, material
+def test_a_neighbour_blown_far_away(far):
+    """A listed neighbour at 1e30 m or inf (a blown-up state): the centre distance overflows to inf. The slot
+    modes' apart branch gives NaN torques there (inf x 0), bitwise alike; the particle mode's inner loop passes over
+    the slot as apart, so particle 0's force and torque stay finite. The modes are not made to agree here: testing
+    the distance for inf in that loop cost 45 % of the flowing 64-world batch's run on an H100 (RESULTS.md, session
+    23), and the health checks stop such a run (the non-finite position, or the scene's bounds)."""
+    from simtools import evaluate
 
     results = []
     for mode in ("particle", "contact", "pair"):
         b = wd.ModelBuilder()
-        mat = material(rolling_friction=0.2)
+        mat = wd.Material(density=2500.0, young_modulus=1e8, poisson_ratio=0.3, restitution=0.5, friction=0.5,
+                          rolling_friction=0.2)
         for x in ((0, 0, 0), (0.0105, 0, 0), (-0.0099, 0, 0)):
             b.add_particle(x, 0.005, mat)
         sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(rolling=True), dt=1e-6, force_mode=mode, gravity=(0, 0, 0),
@@ -145,9 +148,27 @@ def test_modes_agree_on_a_neighbour_blown_far_away(far):
         x = sim.x.numpy().copy()
         x[1] = (far, 0, 0)
         results.append(evaluate(sim, x, rebuild=False))
-    assert np.isnan(results[0][1][0]).all()  # particle 0's torque, from its slot to the far neighbour
-    for f, t in results[1:]:
-        assert bitwise_equal(f, results[0][0]) and bitwise_equal(t, results[0][1])
+    assert np.isfinite(results[0][0][0]).all() and np.isfinite(results[0][1][0]).all()
+    assert np.isnan(results[1][1][0]).all()  # particle 0's torque, from its slot to the far neighbour
+    f, t = results[1]
+    assert bitwise_equal(results[2][0], f) and bitwise_equal(results[2][1], t)
+
+
+def test_a_neighbour_at_infinity_stops_a_particle_mode_run():
+    """The particle mode's finite forces beside a neighbour at inf do not let the run go on: the position is
+    caught as non-finite at the next check."""
+    b = wd.ModelBuilder()
+    for x in ((0, 0, 0), (0.0105, 0, 0)):
+        b.add_particle(x, 0.005, wd.Material(density=2500.0, young_modulus=1e8))
+    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(rolling=True), dt=1e-6, force_mode="particle",
+                       gravity=(0, 0, 0), health_interval=1)
+    sim.step(1)
+    x = sim.x.numpy().copy()
+    x[1] = (np.inf, 0, 0)
+    sim.x.assign(x)
+    with pytest.raises(wd.SimulationUnstable) as info:
+        sim.step(1)
+    assert info.value.what == "non_finite" and info.value.index == 1
 
 
 def test_pair_mode_without_mirrors_evaluates_both_directions():

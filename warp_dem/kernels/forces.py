@@ -534,9 +534,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
             while c < end:
                 _j, a, b, r_a, r_b, d_vec, d, delta, bridge_old = slot_gap(i, c, particle_radius, x_in,
                                                                            contact_neighbor, contact_bridge)
-                # An infinite distance (a blown-up neighbour) goes to the full law's apart branch, whose torque
-                # terms are NaN there (inf x 0), as in the slot modes.
-                if not (apart_unbridged(delta, bridge_old) and wp.isfinite(d)):
+                if not apart_unbridged(delta, bridge_old):
                     break
                 clear_apart(c, -1, bridge_old, contact_spring, contact_roll, contact_bridge)
                 c += 1
