@@ -96,37 +96,6 @@ def assert_mirrors_are_current(sim):
     assert np.array_equal(packed, used[owner[used] < neighbor[used]])
 
 
-def test_contact_mode_orders_the_slots_with_a_force_first():
-    """Contact mode: after a rebuild the pair pass's thread order (slot_order) is the used slots, each once: first
-    every slot touching at the rebuild's positions (x_ref), then every apart one, each group in list order, -1
-    past them. Pairs within 1e-8 m of touching are left out of the comparison (the host's float64 gap against
-    the device's float32 one). The forces do not depend on the order: the particle mode's bytes (assert_same)."""
-    law = wd.ContactLaw(rolling=True)
-    sim = wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode="contact")
-    ref = wd.Simulator(settling_box(), law, dt=1.5e-5, force_mode="particle")
-    sim.step(300)
-    ref.step(300)
-    assert sim.rebuild_count > 1
-    assert_same(ref, sim)
-    c = sim.contacts
-    n = sim.model.particle_count
-    offset, count = c.offset.numpy()[:n], c.count.numpy()[:n]
-    used = np.concatenate([np.arange(o, o + k) for o, k in zip(offset, count)])
-    owner = np.repeat(np.arange(n), count)
-    x = sim.x_ref.numpy().astype(np.float64)
-    r = sim.model.particle_radius.numpy().astype(np.float64)
-    j = c.neighbor.numpy()[used]
-    gap = np.linalg.norm(x[j] - x[owner], axis=1) - r[j] - r[owner]
-    order = c.slot_order.numpy()
-    k = int(sim._active_offset.numpy()[n])  # the scan's total of the slots with a force
-    assert 0 < k < used.size  # both groups present
-    assert np.array_equal(np.sort(order[:used.size]), np.sort(used)) and np.all(order[used.size:] == -1)
-    first, then = order[:k], order[k:used.size]
-    assert np.all(np.diff(first) > 0) and np.all(np.diff(then) > 0)  # list order within each group
-    clear = np.abs(gap) > 1e-8  # the device's float32 gap is within 1.5e-9 m of this float64 one here
-    assert np.array_equal(np.isin(used[clear], first), gap[clear] < 0)
-
-
 @pytest.mark.parametrize("far", [1e30, np.inf])
 def test_a_neighbour_blown_far_away(far):
     """A listed neighbour at 1e30 m or inf (a blown-up state): the centre distance overflows to inf. The slot

@@ -34,9 +34,6 @@ class ContactBuffers:
             (``slot_buffers=True``; shape [capacity], else one-element placeholders).
         mirror, pair_slots: Pair mode (``pair_slots=True``): the slot of the same pair in the other
             particle's list, and the slots evaluated, packed (-1 past the end); shape [capacity], else empty.
-        slot_order: Contact mode (``slot_buffers=True``, ``pair_slots=False``): the slot each thread of the pair
-            pass evaluates, those with a force at the last rebuild first (-1 past the used slots); shape
-            [capacity], else empty.
         wall_*: The same per wall slot, shape [N * wall_slots].
         wall_particles, wall_particle_count, wall_mark: The particles with a wall slot in use (packed, in no
             particular order, shape [N] int32; their number, shape [1]) and a per-particle flag of the same
@@ -91,9 +88,6 @@ class ContactBuffers:
         pairs = cap if self.pair_slots_enabled else 0
         self.mirror = wp.full(pairs, -1, dtype=wp.int32, device=self.device)
         self.pair_slots = wp.full(pairs, -1, dtype=wp.int32, device=self.device)
-        # Contact mode: the pair pass's slot for each thread (the slots with a force at the last rebuild first).
-        ordered = cap if self.slot_buffers and not self.pair_slots_enabled else 0
-        self.slot_order = wp.full(ordered, -1, dtype=wp.int32, device=self.device)
         self.slot_force = wp.zeros(size, dtype=self.vec3, device=self.device)
         self.slot_torque = wp.zeros(size, dtype=self.vec3, device=self.device)
         self.slot_flags = wp.zeros(size, dtype=wp.int32, device=self.device)

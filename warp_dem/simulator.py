@@ -429,11 +429,6 @@ class Simulator:
         self._pair_count = wp.zeros(n if force_mode == "pair" else 0, dtype=wp.int32, device=dev)
         self._pair_offset = wp.zeros(n if force_mode == "pair" else 0, dtype=wp.int32, device=dev)
         self._pair_scan = ExclusiveScan(n, dev) if force_mode == "pair" else None
-        # Contact mode: each particle's slots with and without a force at the last rebuild (counts, offsets).
-        ordered = force_mode == "contact"
-        self._active_count = wp.zeros(2 * n if ordered else 0, dtype=wp.int32, device=dev)
-        self._active_offset = wp.zeros(2 * n if ordered else 0, dtype=wp.int32, device=dev)
-        self._active_scan = ExclusiveScan(2 * n, dev) if ordered else None
         balanced = force_mode == "balanced"
         self.particle_order = wp.zeros(n if balanced else 0, dtype=wp.int32, device=dev)  # empty: thread = particle
         self._order_histogram = wp.zeros(tile_count(n) * ORDER_BUCKETS if balanced else 1, dtype=wp.int32, device=dev)
@@ -532,21 +527,6 @@ class Simulator:
                   device=self.device)
         if self.force_mode == "pair":
             self._pack_pair_slots()
-        if self.force_mode == "contact":
-            self._order_slots()
-
-    def _order_slots(self):
-        """Contact mode: the pair pass's threads take the slots with a force now (touching or bridged) first,
-        then the apart ones (count, scan, write), each group in list order. A pair's state rarely changes
-        between rebuilds, so most warps then run one path of the contact law; the results do not depend on
-        the order (each slot is evaluated on its own; the sum pass adds them in list order)."""
-        c, n, k = self.contacts, self.model.particle_count, self._force_kernels
-        wp.launch(k["count_active"], n, inputs=[self.model.particle_radius, self.x, c.offset, c.count, c.neighbor,
-                                                c.bridge, c.slot_flags, self._active_count], device=self.device)
-        self._active_scan(self._active_count, self._active_offset)
-        c.slot_order.fill_(-1)
-        wp.launch(k["slot_order"], n, inputs=[c.offset, c.count, c.slot_flags, self._active_offset, c.slot_order],
-                  device=self.device)
 
     def _pack_pair_slots(self):
         """Pair mode: the slots to evaluate, from the current mirrors, packed (count, scan, write)."""
@@ -581,9 +561,9 @@ class Simulator:
             slots = [c.slot_force, c.slot_torque, c.slot_flags]
             # Wall-list threads first, then one per slot (see the kernel).
             wp.launch(self._force_kernels["contact"], c.wall_particles.shape[0] + c.capacity, inputs=[
-                *particles, m.pair_table, m.material_count, *laws, *state, c.owner, c.pair_slots, c.slot_order,
-                c.mirror, c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots, *wall_geometry,
-                *wall_state, c.wall_particle_count, c.wall_particles, self.force, self.torque],
+                *particles, m.pair_table, m.material_count, *laws, *state, c.owner, c.pair_slots, c.mirror,
+                c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots, *wall_geometry, *wall_state,
+                c.wall_particle_count, c.wall_particles, self.force, self.torque],
                 device=self.device, block_dim=self.force_block_dim)
             wp.launch(self._force_kernels["sum"], max(m.particle_count, m.wall_count), inputs=[
                 c.offset, c.count, *slots, c.wall_mark, *sums, int(kick), dt, m.particle_inv_mass,
@@ -1183,7 +1163,7 @@ class Simulator:
         rows = self._row_count.capacity + self._row_offset.capacity
         groups = {"model": size(self.model), "contacts": size(self.contacts),
                   "cells": rows + size(self.cells) + size(self.cells._scan) + size(self.pair_scan)
-                  + sum(size(scan) for scan in (self._pair_scan, self._active_scan) if scan is not None)}
+                  + (size(self._pair_scan) if self._pair_scan is not None else 0)}
         groups["state"] = size(self)
         groups["other"] = size(self.health) if getattr(self, "health", None) is not None else 0
         groups["total"] = sum(groups.values())

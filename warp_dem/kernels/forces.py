@@ -574,7 +574,6 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         w_in: wp.array(dtype=vec3),
         contact_owner: wp.array(dtype=wp.int32),
         pair_slots: wp.array(dtype=wp.int32),
-        slot_order: wp.array(dtype=wp.int32),
         contact_mirror: wp.array(dtype=wp.int32),
         contact_neighbor: wp.array(dtype=wp.int32),
         contact_spring: wp.array(dtype=vec3),
@@ -612,13 +611,10 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         threads come first, so that their longer chains (mesh queries) start first and overlap the pairs.
 
         The other threads, k = t - N: contact mode (``pair_slots`` empty): one thread per directed contact
-        slot evaluates it for its owner, slot ``slot_order[k]`` (-1: none) if ``slot_order`` is not empty: the
-        slots with a force at the last rebuild first, the apart ones after them (:func:`count_active_slots`),
-        so that most warps run either the full contact law on every thread or the gap test alone, instead of
-        the full law wherever one of their threads needs it. Pair mode: thread k evaluates slot
-        ``pair_slots[k]`` (-1: none), the slot of a pair in its lower-index particle's list, and also fills the
-        pair's slot in the other list (its ``mirror``): half the contact arithmetic and gathers, the same
-        values. A slot without a mirror (-1) is listed too and evaluates its own direction only.
+        slot evaluates it for its owner. Pair mode: thread k evaluates slot ``pair_slots[k]`` (-1: none), the
+        slot of a pair in its lower-index particle's list, and also fills the pair's slot in the other list
+        (its ``mirror``): half the contact arithmetic and gathers, the same values. A slot without a mirror
+        (-1) is listed too and evaluates its own direction only.
         """
         t = wp.tid()
         walls_listed = wall_particles.shape[0]
@@ -639,10 +635,6 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
             if c < 0:
                 return
             mirror = matched_mirror(c, contact_mirror)
-        elif slot_order.shape[0] > 0:
-            c = slot_order[c]
-            if c < 0:
-                return
         i = contact_owner[c]
         if i < 0:
             return
@@ -763,48 +755,6 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
             contact_mirror[c] = list_slot(contact_neighbor, contact_offset[j], contact_offset[j] + contact_count[j], i)
 
     @wp.kernel(**step_kernel)
-    def count_active_slots(particle_radius: wp.array(dtype=scalar), x_in: wp.array(dtype=vec3),
-                           contact_offset: wp.array(dtype=wp.int32), contact_count: wp.array(dtype=wp.int32),
-                           contact_neighbor: wp.array(dtype=wp.int32), contact_bridge: wp.array(dtype=wp.int32),
-                           slot_active: wp.array(dtype=wp.int32), active_count: wp.array(dtype=wp.int32)):
-        """Contact mode, after each rebuild: whether each slot of particle ``i`` has a force now (touching or
-        bridged: 1, else 0) into ``slot_active``, and the counts of its slots with and without one into
-        ``active_count[i]`` and ``active_count[N + i]``."""
-        i = wp.tid()
-        active = int(0)
-        start = contact_offset[i]
-        count = contact_count[i]
-        for c in range(start, start + count):
-            _j, _a, _b, _ra, _rb, _dv, _d, delta, bridge_old = slot_gap(i, c, particle_radius, x_in,
-                                                                        contact_neighbor, contact_bridge)
-            flag = int(1)
-            if apart_unbridged(delta, bridge_old):
-                flag = 0
-            slot_active[c] = flag
-            active += flag
-        active_count[i] = active
-        active_count[contact_offset.shape[0] + i] = count - active
-
-    @wp.kernel(**step_kernel)
-    def write_slot_order(contact_offset: wp.array(dtype=wp.int32), contact_count: wp.array(dtype=wp.int32),
-                         slot_active: wp.array(dtype=wp.int32), active_offset: wp.array(dtype=wp.int32),
-                         slot_order: wp.array(dtype=wp.int32)):
-        """Contact mode: particle ``i``'s slots into the pair pass's thread order, those with a force at
-        ``active_offset[i]`` and the others at ``active_offset[N + i]`` (the exclusive scan of
-        :func:`count_active_slots`' counts: every active slot before every apart one), each in list order."""
-        i = wp.tid()
-        a = active_offset[i]
-        p = active_offset[contact_offset.shape[0] + i]
-        start = contact_offset[i]
-        for c in range(start, start + contact_count[i]):
-            if slot_active[c] != 0:
-                slot_order[a] = c
-                a += 1
-            else:
-                slot_order[p] = c
-                p += 1
-
-    @wp.kernel(**step_kernel)
     def write_pair_slots(contact_offset: wp.array(dtype=wp.int32), contact_count: wp.array(dtype=wp.int32),
                          contact_neighbor: wp.array(dtype=wp.int32), contact_mirror: wp.array(dtype=wp.int32),
                          fill: wp.int32, pair_count: wp.array(dtype=wp.int32), pair_offset: wp.array(dtype=wp.int32),
@@ -828,4 +778,4 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
 
     return {"walls": wall_forces, "wall_list": list_wall_particles, "particle": compute_forces,
             "contact": contact_forces, "sum": sum_forces, "owners": write_owners,
-            "pair_slots": write_pair_slots, "count_active": count_active_slots, "slot_order": write_slot_order}
+            "pair_slots": write_pair_slots}
