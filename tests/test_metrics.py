@@ -255,8 +255,34 @@ def test_angle_of_repose_synthetic_heap(angle):
         assert np.allclose(z_fit, floor + height - t * np.abs(x_fit - centre), atol=0.004)
     # Without the velocity filter the stream's tops spoil the left flank's fit.
     res2 = M.angle_of_repose(pos, np.full(len(pos), r), region, bins=150, slot_edges=(0.24, 0.36))
-    assert abs(res2["left"]["angle_deg"] - angle) > 2.0
+    left = res2["left"]["angle_deg"]
+    assert ("rejected" in res2["left"] and math.isnan(left)) or abs(left - angle) > 2.0
     assert res2["right"]["angle_deg"] == pytest.approx(angle, abs=0.5)
+
+
+def test_a_bumpy_toe_beside_the_stream_window_is_no_flank():
+    """A young heap whose slopes are all inside the stream window leaves three bumpy bins of its toe outside it
+    (a quick-preset side view at 1.2 s): their fit (6 deg beside a 35 deg heap) was reported as the AoR. Their
+    r^2 (0.06 here) is below AOR_MIN_R2, so the side gives NaN and says why; min_r2=0 takes any fit, and a flank
+    that rises away from the peak is refused at any min_r2."""
+    r, floor = 0.004, -0.3
+    region = M.Region((0.0, 0.0, floor), (0.6, 0.18, 0.0))
+    bins = M.bin_centres(0.0, 0.6, 60)  # 1 cm bins; the window (slot 0.25-0.35 plus a diameter) ends at 0.358
+    # Tops above the floor [m]: right of the window the toe; left of it one bin that sets the heap height.
+    toe = {23: 0.092, 36: 0.052, 37: 0.064, 38: 0.048}
+    pos = np.array([[bins[k], 0.09, floor + h - r] for k, h in toe.items()])
+    radii = np.full(len(pos), r)
+    res = M.angle_of_repose(pos, radii, region, bins=60, slot_edges=(0.25, 0.35))
+    assert math.isnan(res["aor_deg"]) and math.isnan(res["right"]["angle_deg"]) and res["right"]["n_points"] == 3
+    assert res["right"]["r2"] < M.AOR_MIN_R2 and "r2" in res["right"]["rejected"]
+    loose = M.angle_of_repose(pos, radii, region, bins=60, slot_edges=(0.25, 0.35), min_r2=0.0)
+    assert 0.0 < loose["aor_deg"] < 15.0
+    rising = {36: 0.03, 37: 0.05, 38: 0.07}  # higher away from the slot: no heap flank
+    pos = np.array([[bins[k], 0.09, floor + h - r] for k, h in rising.items()])
+    res = M.angle_of_repose(pos, r, region, bins=60, slot_edges=(0.25, 0.35), min_r2=0.0)
+    assert math.isnan(res["aor_deg"]) and res["right"]["rejected"] == "rises away from the peak"
+    with pytest.raises(ValueError, match="min_r2"):
+        M.angle_of_repose(pos, r, region, min_r2=1.5)
 
 
 def test_flow_time():

@@ -225,6 +225,8 @@ def plot_side_views(path, snapshots, geometry: dict, *, title=""):
                     run = height / math.tan(math.radians(a))
                     ax.plot([px, px + sign * run], [zf + height, zf], color="orange", lw=2)
             aor_text = f"AoR {repose['aor_deg']:.1f}°"
+        elif repose and any("rejected" in repose.get(side, {}) for side in ("left", "right")):
+            aor_text = "AoR n/a"  # a fit that is no flank yet (metrics.AOR_MIN_R2)
         sa_text = f"SA {shear['chord_deg']:.1f}°" if shear and math.isfinite(shear.get("chord_deg", math.nan)) else ""
         ax.set_title(f"{snap.get('label', '')}   {sa_text}   {aor_text}".strip())
         ax.set_xlim(-hw * 1.05, hw * 1.05)

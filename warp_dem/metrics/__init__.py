@@ -28,6 +28,7 @@ from .regions import (
 from .surface import (
     AOR_HIGH,
     AOR_LOW,
+    AOR_MIN_R2,
     AOR_STREAM_MARGIN,
     AOR_STREAM_SPEED,
     SA_LEVEL,
@@ -47,8 +48,9 @@ from .surface import (
 )
 
 __all__ = [
-    "AOR_HIGH", "AOR_LOW", "AOR_STREAM_MARGIN", "AOR_STREAM_SPEED", "N_PEAK_SIGMA", "POROSITY_SIMPSON_INTERVALS",
-    "QUANTITIES", "SA_LEVEL", "Recorder", "Region", "angle_of_repose", "average_contact_number", "bin_centres",
+    "AOR_HIGH", "AOR_LOW", "AOR_MIN_R2", "AOR_STREAM_MARGIN", "AOR_STREAM_SPEED", "N_PEAK_SIGMA",
+    "POROSITY_SIMPSON_INTERVALS", "QUANTITIES", "SA_LEVEL", "Recorder", "Region", "angle_of_repose",
+    "average_contact_number", "bin_centres",
     "binned_top_heights", "bridge_number", "bulk_density_upper", "contact_number_distribution",
     "contact_number_histogram", "deformation_index", "flow_time", "loss_difference", "loss_ratio", "mass_loss",
     "n_peak", "porosity", "profile_volume", "region_contacts", "region_count", "region_kinetic_energy",

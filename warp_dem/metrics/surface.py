@@ -23,6 +23,11 @@ SA_LEVEL = 0.95
 AOR_LOW = 0.10
 AOR_HIGH = 0.90
 
+#: Angle of repose: a flank whose straight line explains less of its bins' height variance than this (r^2)
+#: is no flank, and gives NaN: e.g. the toe of a young heap, whose slopes are still inside the stream window
+#: (three bumpy bins of coarse grains fitted at 6 deg beside a 35 deg heap).
+AOR_MIN_R2 = 0.5
+
 #: Angle of repose: particles faster than this are treated as the falling stream and ignored
 #: (only when velocities are given) [m/s].
 AOR_STREAM_SPEED = 0.5
@@ -386,7 +391,7 @@ def _flank(h, use, h_low, h_high, outward):
 
 def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=None, slot_edges=None,
                     floor_z=None, velocities=None, stream_speed=AOR_STREAM_SPEED, stream_margin=AOR_STREAM_MARGIN,
-                    exclude_slot=None, low=AOR_LOW, high=AOR_HIGH, device=None) -> dict:
+                    exclude_slot=None, low=AOR_LOW, high=AOR_HIGH, min_r2=AOR_MIN_R2, device=None) -> dict:
     """Angle of repose of the heap in the lower box: straight-line fits of both flanks.
 
     The heap profile (highest particle top per bin, on the device) is taken over the particles whose
@@ -396,8 +401,9 @@ def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=No
     remaining bin above the floor; the peak is the slot centre (or the highest bin without a slot). On
     each side of the peak the bins with height between ``low`` H and ``high`` H, from the peak out to the
     heap's foot (the first bin below ``low`` H), are fitted by least squares, and the angle is
-    atan(|slope|). Both flanks are averaged; a side without two such bins
-    gives NaN (e.g. early in the discharge, before a heap wider than the slot has formed).
+    atan(|slope|). Both flanks are averaged; a side without two such bins, or whose fit is no flank
+    (r^2 below ``min_r2``, or rising away from the peak), gives NaN (e.g. early in the discharge, before a
+    heap wider than the stream window has formed).
 
     Args:
         positions: Centres [m], shape [N, 3] (Warp array or host values).
@@ -415,16 +421,19 @@ def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=No
         stream_margin: Widening of the excluded slot window on each side [largest particle diameters].
         exclude_slot: Exclude the bins over the slot (default True when ``slot_edges`` is given).
         low, high: Fitting window as fractions of the heap height.
+        min_r2: Least r^2 of a flank's fit, in [0, 1] (0: every fit is taken).
         device: Device for host inputs.
 
     Returns:
         dict: ``aor_deg`` (mean of the flanks), ``left`` / ``right`` (angle_deg, r2, rms, n_points, and
-        where fitted ``x_fit`` [m] / ``z_fit`` [m]: the fitted line at the outer and inner fitted bins),
+        where fitted ``x_fit`` [m] / ``z_fit`` [m]: the fitted line at the outer and inner fitted bins;
+        ``rejected``: why a fit of two or more bins gave NaN),
         ``heap_height`` [m] (of the highest bin outside the excluded stream window, so below the peak
         a heap has under the slot), ``peak_x`` [m], ``profile_x``, ``profile_h``.
     """
     require(is_real(low) and is_real(high) and 0 <= float(low) < float(high) <= 1, "low, high", (low, high),
             "0 <= low < high <= 1 (fractions of the heap's height)")
+    require(is_real(min_r2) and 0 <= float(min_r2) <= 1, "min_r2", min_r2, "0 <= min_r2 <= 1")
     require(is_finite(stream_speed) and stream_speed > 0, "stream_speed", stream_speed, "finite and > 0 m/s")
     require(is_finite(stream_margin) and stream_margin >= 0, "stream_margin", stream_margin,
             "finite and >= 0 (largest particle diameters)")
@@ -468,7 +477,11 @@ def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=No
     for name, side in (("left", x < peak_x), ("right", x > peak_x)):
         sel = _flank(h, use & side, low * height, high * height, outward=-1 if name == "left" else 1)
         slope, r2, rms = _line_fit(x[sel], h[sel])
-        if not math.isnan(slope):
+        rising = not math.isnan(slope) and slope * (1 if name == "left" else -1) < 0
+        if rising or r2 < float(min_r2):
+            why = "rises away from the peak" if rising else f"r2 {r2:.2f} < min_r2 {float(min_r2):g}"
+            result[name] = dict(angle_deg=math.nan, r2=r2, rms=rms, n_points=int(sel.sum()), rejected=why)
+        elif not math.isnan(slope):
             angle = math.degrees(math.atan(abs(slope)))
             angles.append(angle)
             # The fitted line over the fitted bins (x [m], absolute z [m]), to draw what was fitted.
