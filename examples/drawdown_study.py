@@ -48,6 +48,18 @@ TABLE2 = {
 }
 
 
+def _docs_folder(named, cases, report):
+    """The folder a report is written to (made): ``named``, or docs/ unless it holds ``report`` and ``cases`` are
+    smaller than paper scale (a --smoke or --particles run would replace the committed paper-scale report)."""
+    docs = pathlib.Path(named or "docs")
+    small = sorted({_scale(e) for e in cases} - {"paper-scale"})
+    if named is None and small and (docs / report).exists():
+        raise ValueError(f"{docs / report} exists and this record holds {', '.join(small)} cases (a --smoke "
+                         "or --particles run): name the folder with --docs to write its report (there or elsewhere)")
+    docs.mkdir(parents=True, exist_ok=True)
+    return docs
+
+
 def _scale(result) -> str:
     """ "paper-scale" for the study's 27,000 particles, else the case's particle count (a --smoke or --set run)."""
     n = result.get("particles")
@@ -360,12 +372,7 @@ def report(args):
         print(f"left out {dropped} case(s) that change another scene input (--set runs: see the checks command) "
               f"or ran another procedure than the study's ({record['study_procedure']})")
     ok = [e for e in record["cases"] if "error" not in e]
-    docs = pathlib.Path(args.docs or "docs")
-    small = sorted({_scale(e) for e in ok} - {"paper-scale"})
-    if args.docs is None and small and (docs / "validation.md").exists():
-        raise ValueError(f"{docs / 'validation.md'} exists and this record holds {', '.join(small)} cases (a --smoke "
-                         "or --particles run): name the folder with --docs to write its report (there or elsewhere)")
-    docs.mkdir(parents=True, exist_ok=True)
+    docs = _docs_folder(args.docs, ok, "validation.md")
     area = report_area(record)
     if area != SJKR_AREA:
         print(f"the SJKR cases ran the {area!r} area rule, not the study's {SJKR_AREA!r}: the report shows theirs")
@@ -574,7 +581,8 @@ def make_parser():
     chk = sub.add_parser("checks", help="slot-width / liquid-fraction sweep and sensitivity table from run DIRs")
     chk.add_argument("dirs", nargs="+", help="run output directories (or study.json files) made with --set")
     chk.add_argument("--base", action="append", default=[], help="run holding the unperturbed ELB 1.8 case")
-    chk.add_argument("--docs", default="docs", help="folder for validation_checks.md")
+    chk.add_argument("--docs", default=None, help="folder for validation_checks.md and its figure (default docs; a "
+                     "smaller run than paper scale must name it where docs/validation_checks.md exists)")
     chk.add_argument("--note", default="", help="a sentence placed under the title (scale, device)")
     bst = sub.add_parser("best-geometry", help="print 'SLOT_WIDTH LIQUID_FRACTION SCORE' of the best-scoring "
                                                "paper-preset geometry of run DIRs (exit 1 if none is scored)")
@@ -606,8 +614,10 @@ def _command(args):
     if args.command == "checks":
         import study_checks
 
-        best = study_checks.write(study_checks.load_cases(args.dirs), args.docs, args.base, args.note)
-        print(f"wrote {pathlib.Path(args.docs) / 'validation_checks.md'}; best geometry (preset, slot width [m], "
+        cases = study_checks.load_cases(args.dirs)
+        docs = _docs_folder(args.docs, cases + study_checks.load_cases(args.base), "validation_checks.md")
+        best = study_checks.write(cases, docs, args.base, args.note)
+        print(f"wrote {docs / 'validation_checks.md'}; best geometry (preset, slot width [m], "
               f"liquid fraction): {best if best is not None else 'none scored (no Hertz, ELB 1.8 and ELB 2.0 runs)'}")
         return 0
     return run(args) if args.command == "run" else report(args)

@@ -339,3 +339,9 @@ def test_report_of_a_small_run_does_not_replace_the_docs_unasked(tools, tmp_path
     assert (tmp_path / "docs" / "validation.md").read_text() == "paper-scale report"
     assert study.main(["report", str(run), "--docs", "docs"]) == 0  # named: replaced
     assert (tmp_path / "docs" / "validation.md").read_text().startswith("# Validation")
+    # `checks` alike (it replaced docs/validation_checks.md, .json and the geometry figure unasked).
+    (tmp_path / "docs" / "validation_checks.md").write_text("paper-scale checks")
+    assert study.main(["checks", str(run)]) == 2
+    assert (tmp_path / "docs" / "validation_checks.md").read_text() == "paper-scale checks"
+    assert study.main(["checks", str(run), "--docs", "docs"]) == 0
+    assert (tmp_path / "docs" / "validation_checks.md").read_text().startswith("#")
