@@ -1,6 +1,7 @@
 """USD and VTK export round trips (CPU device)."""
 
 import math
+import warnings
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -270,6 +271,7 @@ def test_usd_reader_and_writer_refuse_bad_input_by_name(tmp_path):
 
 
 @pytest.mark.filterwarnings("ignore:VtkWriter. replaced the earlier series")  # each case writes afresh
+@pytest.mark.filterwarnings("ignore:UsdWriter.*was not closed")  # each case's writer is dropped after its error
 @pytest.mark.parametrize("writer", ["usd", "vtk"])
 def test_both_writers_check_frames_alike(tmp_path, writer):
     """VTK took NaN and repeated frame times (a .pvd of timestep="nan") and raised KeyError or NumPy's broadcast
@@ -292,3 +294,33 @@ def test_both_writers_check_frames_alike(tmp_path, writer):
                 w.add_frame(frame)
     with pytest.raises(ValueError, match="^every="):
         fresh().attach(_gate_scene(), 2.5)  # was taken as 2
+
+
+def test_a_writer_never_closed_still_saves_its_frames(tmp_path):
+    """``UsdWriter(...)`` recording a run that the script never closed left a file without particles (only
+    flush/close write it): the frames are saved, with a warning, when the writer is dropped or at exit."""
+    import gc
+
+    from warp_dem.io import usd
+
+    frames = [dict(time=0.1 * k, positions=np.full((2, 3), float(k)), radii=np.full(2, 0.01)) for k in range(3)]
+    writer = usd.UsdWriter(tmp_path / "dropped.usd", walls=[])
+    for frame in frames:
+        writer.add_frame(frame)
+    with pytest.warns(RuntimeWarning, match=r"dropped.usd'\) was not closed: its 3 frames were saved when the writer"):
+        del writer
+        gc.collect()
+    assert len(usd.read_usd_points(tmp_path / "dropped.usd")["times"]) == 3
+    kept = usd.UsdWriter(tmp_path / "exit.usd", walls=[])
+    kept.add_frame(frames[0])
+    with pytest.warns(RuntimeWarning, match="saved at exit"):
+        usd._save_unclosed_writers()  # what atexit runs
+    assert len(usd.read_usd_points(tmp_path / "exit.usd")["times"]) == 1
+    closed = usd.UsdWriter(tmp_path / "closed.usd", walls=[])
+    closed.add_frame(frames[0])
+    closed.close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        usd._save_unclosed_writers()
+        del closed
+        gc.collect()

@@ -19,9 +19,12 @@ zero of its ``metrics.csv`` times). The file is written in the binary crate form
 extension. ``pxr`` is imported lazily.
 """
 
+import atexit
 import math
 import os
 import re
+import warnings
+import weakref
 
 import numpy as np
 
@@ -29,6 +32,16 @@ from ..errors import require
 from . import FrameSource, frame_spheres
 
 PRIMVARS = ("speed", "contact_number", "region")
+
+#: Writers with frames not yet saved: saved, with a warning, when the writer is dropped or at exit (a script that
+#: never calls close() lost every frame: the file on disk is written only by flush/close).
+_UNSAVED = weakref.WeakSet()
+
+
+@atexit.register
+def _save_unclosed_writers():
+    for writer in list(_UNSAVED):
+        writer._save_unclosed("at exit")
 
 
 def _prim_name(name, k):
@@ -187,7 +200,26 @@ class UsdWriter(FrameSource):
         self._times.append(t)
         self._codes.append(k)
         self.frame_count += 1
+        self._unsaved = True
+        _UNSAVED.add(self)
         return k
+
+    def _save_unclosed(self, when):
+        self._unsaved = False
+        _UNSAVED.discard(self)
+        try:
+            self.flush()
+        except Exception as exc:  # noqa: BLE001 (at exit or in __del__ there is no caller to raise to)
+            warnings.warn(f"UsdWriter({self.path!r}) was not closed and its {self.frame_count} frames could not be "
+                          f"saved {when}: {exc}", RuntimeWarning, stacklevel=2)
+            return
+        warnings.warn(f"UsdWriter({self.path!r}) was not closed: its {self.frame_count} frames were saved {when}; "
+                      "call close() (or use the writer in a with block) to record the end state too",
+                      RuntimeWarning, stacklevel=2)
+
+    def __del__(self):
+        if getattr(self, "_unsaved", False):  # a flag: in a collected cycle the WeakSet has already let go
+            self._save_unclosed("when the writer was dropped")
 
     def close(self, final_frame=True):
         """Stop recording, set the time range and save the file. Returns its path.
@@ -218,6 +250,8 @@ class UsdWriter(FrameSource):
         self.stage.GetRootLayer().customLayerData = {"warp_dem:frame_times": Vt.DoubleArray(list(self._times)),
                                                      **{k: float(v) for k, v in self.metadata.items()}}
         self.stage.GetRootLayer().Save()
+        self._unsaved = False
+        _UNSAVED.discard(self)
         return self.path
 
     save = close
@@ -233,12 +267,15 @@ def export_usd(path, frames, walls=(), **options):
         **options: Passed to :class:`UsdWriter` (primvars, velocities, plane_size, frame_interval).
 
     Returns:
-        The path written.
+        The path written (the frames before a bad one too, when one raises).
     """
     writer = UsdWriter(path, walls=list(walls), **options)
-    for frame in frames:
-        writer.add_frame(frame)
-    return writer.close()
+    try:
+        for frame in frames:
+            writer.add_frame(frame)
+    finally:
+        writer.flush()
+    return writer.path
 
 
 def read_usd_points(path) -> dict:
