@@ -53,6 +53,8 @@ def test_valid_boundaries_accepted():
     (lambda: wd.EasoBridge(surface_tension=72.8), "surface_tension", "in N/m"),  # mN/m
     (lambda: wd.ModelBuilder().add_particles([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]], [2.0, 1.5], material()), "radius",
      "in m"),  # mm
+    (lambda: wd.scenes.DrawdownConfig(contact_angle_deg=0.7), "contact_angle_deg",
+     r"in degrees \(0.7 rad would be 40.1"),  # radians
 ])
 def test_unit_slips_warn(make, name, unit):
     """Valid values no grain has (the usual unit slips) warn, naming the parameter and the unit."""
@@ -71,6 +73,8 @@ def test_usual_values_do_not_warn():
             wd.Material(**kw)
         wd.EasoBridge(surface_tension=50.0)
         wd.ModelBuilder().add_particles([[0.0, 0.0, 0.0]], 0.5, material())
+        for angle in (0.0, 2.0, 90.0):  # perfect wetting, and degrees past pi/2
+            wd.scenes.DrawdownConfig(contact_angle_deg=angle)
 
 
 @pytest.mark.parametrize("preset", ["paper", "quick"])

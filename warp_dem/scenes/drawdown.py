@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..builder import ModelBuilder
-from ..errors import SimulationUnstable, is_finite, is_real, is_whole, require, values_checked_already
+from ..errors import SimulationUnstable, is_finite, is_real, is_whole, require, values_checked_already, warn_unless
 from ..laws import SJKR, ContactLaw, EasoBridge
 from ..materials import Material
 from ..metrics import Region
@@ -246,6 +246,9 @@ class DrawdownConfig:
         require(self.settle_law in ("run", "hertz"), "settle_law", self.settle_law, "'run' or 'hertz'")
         require(0.0 <= self.liquid_fraction <= 1.0, "liquid_fraction", self.liquid_fraction, "[0, 1]")
         require(0.0 <= self.contact_angle_deg <= 90.0, "contact_angle_deg", self.contact_angle_deg, "[0, 90] deg")
+        warn_unless(not 0.0 < self.contact_angle_deg <= math.pi / 2, "contact_angle_deg", self.contact_angle_deg,
+                    "0 or above pi/2 deg", f"contact_angle_deg is in degrees ({self.contact_angle_deg:g} rad would be "
+                    f"{math.degrees(self.contact_angle_deg):.1f} deg)")
         require(-1.0 < self.poisson_ratio < 0.5, "poisson_ratio", self.poisson_ratio, "(-1, 0.5)")
         require(0.0 <= self.restitution <= 1.0, "restitution", self.restitution, "[0, 1]")
         require(self.skin_factor is None or (is_finite(self.skin_factor) and self.skin_factor > 0), "skin_factor",
