@@ -97,9 +97,9 @@ def main(argv=None) -> dict:
     try:
         model, sleeve = build(args.count, args.device, args.precision, args.seed)
         law = make_law(args.law, **strengths)
-    except ValueError as exc:  # a count that does not fit the sleeve, a strength out of range
+        sim = wd.Simulator(model, law, dt=DT, bounds=((-0.3, -0.3, -0.01), (0.3, 0.3, 0.3)))
+    except ValueError as exc:  # a count that does not fit the sleeve, a strength out of range or past its bound
         p.error(str(exc))
-    sim = wd.Simulator(model, law, dt=DT, bounds=((-0.3, -0.3, -0.01), (0.3, 0.3, 0.3)))
     print(sim.time_step_report()["line"])
     run(sim, args.settle_time, "settle", args.quiet)
     writer = None

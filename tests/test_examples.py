@@ -43,6 +43,7 @@ def test_column_collapse_wet_heap_stands_taller_than_dry(capsys):
     (["--settle-time", "0"], "--settle-time must be at least one step"),
     (["--count", "0"], "--count must be >= 1"),
     (["--count", "5000"], "above the sleeve's 0.2 m"),
+    (["--law", "sjkr", "--ced", "1e9", "--count", "50"], "energy_density=1000000000.0 is out of range"),  # a traceback
 ])
 def test_column_collapse_refuses_options_it_would_ignore_or_cannot_run(argv, message, capsys):
     with pytest.raises(SystemExit) as exc:
