@@ -360,10 +360,33 @@ def test_progress_bar_text():
     import io
 
     stream = io.StringIO()
-    bar = cli.ProgressBar("run", 2.0, stream=stream, min_interval=0.0)
+    bar = cli.ProgressBar("run", 2.0, stream=stream, min_interval=0.0, terminal=True)
     bar.draw(0.5, 1000, 2.0)
     text = stream.getvalue()
     assert text.startswith("\rrun [") and "0.500/2.000 s" in text and "500 steps/s" in text and "left 6s" in text
+
+
+def test_progress_bar_off_a_terminal_writes_lines_at_most_every_30_s(monkeypatch):
+    """Redirected to a file, the bar wrote a \\r redraw every 0.2 s into it; off a terminal it writes whole lines,
+    at most one per log_interval, and its close note on a line of its own."""
+    import io
+    from types import SimpleNamespace
+
+    clock = [0.0]
+    monkeypatch.setattr(cli.time, "perf_counter", lambda: clock[0])
+    stream = io.StringIO()  # not a terminal
+    bar = cli.ProgressBar("run   ", 2.0, stream=stream)
+    sim = SimpleNamespace(time=0.0, step_count=0)
+    for k in range(1, 601):  # 60 s of wall, a call every 0.1 s
+        clock[0] = 0.1 * k
+        sim.time, sim.step_count = 0.002 * k, 20 * k
+        bar(sim)
+    bar.close("end_time at 1.200 s")
+    lines = stream.getvalue().splitlines()
+    assert "\r" not in stream.getvalue() and len(lines) == 3
+    # The times shown count from the first call (0.002 s).
+    assert lines[0].startswith("run    [") and "0.598/2.000 s" in lines[0] and "1.198/2.000 s" in lines[1]
+    assert lines[2] == "run: end_time at 1.200 s"
 
 
 def test_progress_bar_continues_across_simulators():
@@ -372,7 +395,7 @@ def test_progress_bar_continues_across_simulators():
     from types import SimpleNamespace
 
     stream = io.StringIO()
-    bar = cli.ProgressBar("settle", 1.0, stream=stream, min_interval=0.0)
+    bar = cli.ProgressBar("settle", 1.0, stream=stream, min_interval=0.0, terminal=True)
     settle = SimpleNamespace(time=0.0, step_count=0)
     bar(settle)
     settle.time, settle.step_count = 0.3, 300
@@ -393,7 +416,7 @@ def test_progress_bar_stage_resizes_the_bar(settled):
     from types import SimpleNamespace
 
     stream = io.StringIO()
-    bar = cli.ProgressBar("settle", 1.04, stream=stream, min_interval=0.0, at_most=True)
+    bar = cli.ProgressBar("settle", 1.04, stream=stream, min_interval=0.0, at_most=True, terminal=True)
     if settled:
         settle = SimpleNamespace(time=0.0, step_count=0)
         bar(settle)
@@ -421,7 +444,7 @@ def test_progress_bar_time_left_counts_from_a_resume(monkeypatch):
     clock = [100.0]
     monkeypatch.setattr(cli.time, "perf_counter", lambda: clock[0])
     stream = io.StringIO()
-    bar = cli.ProgressBar("run", 3.0, stream=stream, min_interval=0.0)
+    bar = cli.ProgressBar("run", 3.0, stream=stream, min_interval=0.0, terminal=True)
     sim = SimpleNamespace(time=2.5, step_count=250_000)
     bar(sim, sim_time=2.5)
     clock[0] += 10.0
@@ -492,7 +515,22 @@ def test_deferred_interrupt_asks_once_then_interrupts(ctrl_c):
     worker = threading.Thread(target=lambda: seen.append(DeferredInterrupt().__enter__()._previous))
     worker.start()
     worker.join()
-    assert seen == [None]
+    assert seen == [{}]
+
+
+def test_sigterm_is_taken_as_a_first_ctrl_c(ctrl_c):
+    """``timeout`` or a scheduler's SIGTERM killed a run at once (no metrics.csv, up to a checkpoint interval
+    lost): it now asks the run to stop at the next whole state, as a first Ctrl-C does; a second one interrupts."""
+    from warp_dem.interrupt import DeferredInterrupt
+
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    told = []
+    with DeferredInterrupt(log=told.append) as stop:
+        signal.raise_signal(signal.SIGTERM)
+        assert stop() and told and told[0].startswith("SIGTERM received: stopping")
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGTERM)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
 
 
 def test_titles_too_wide_for_the_figure_are_wrapped():

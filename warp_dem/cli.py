@@ -49,14 +49,19 @@ class ProgressBar:
         enabled: False draws nothing.
         at_most: ``total`` is a bound the run may stop short of (a settling that ends once the packing rests):
             the total and the time left are shown as "<=". A :meth:`stage` has its exact duration.
+        terminal: Redraw one line in place (``\r``); False writes a line per update, at most every
+            ``log_interval`` [s] (a log file got a redraw every 0.2 s, 8.8 KB for a 30 s run). Default: whether
+            the stream is a terminal.
     """
 
-    def __init__(self, label, total, *, stream=None, min_interval=0.2, width=28, enabled=True, at_most=False):
+    def __init__(self, label, total, *, stream=None, min_interval=0.2, width=28, enabled=True, at_most=False,
+                 terminal=None, log_interval=30.0):
         self.label = label
         self.total = float(total)
         self.at_most = bool(at_most)
         self.stream = stream if stream is not None else sys.stderr
-        self.min_interval = min_interval
+        self.terminal = bool(getattr(self.stream, "isatty", lambda: False)()) if terminal is None else bool(terminal)
+        self.min_interval = min_interval if self.terminal else max(min_interval, log_interval)
         self.width = width
         self.enabled = enabled
         self.t0 = time.perf_counter()
@@ -102,15 +107,15 @@ class ProgressBar:
         done = min(t, self.total) - t_from
         left = elapsed * (self.total - min(t, self.total)) / done if done > 0 else math.nan
         bound = "<=" if self.at_most else ""
-        text = (f"\r{self.label} [{'#' * fill}{'.' * (self.width - fill)}] {t:6.3f}/{bound}{self.total:.3f} s "
+        text = (f"{self.label} [{'#' * fill}{'.' * (self.width - fill)}] {t:6.3f}/{bound}{self.total:.3f} s "
                 f"{rate:8.0f} steps/s  left {bound if math.isfinite(left) else ''}{format_duration(left)} ")
-        self.stream.write(text)
+        self.stream.write(f"\r{text}" if self.terminal else f"{text.rstrip()}\n")
         self.stream.flush()
 
     def close(self, note=""):
-        """Finish the line."""
-        if self.enabled:
-            self.stream.write(f"  {note}\n" if note else "\n")
+        """Finish the line (off a terminal: a line with the note, if any)."""
+        if self.enabled and (self.terminal or note):
+            self.stream.write((f"  {note}\n" if note else "\n") if self.terminal else f"{self.label.strip()}: {note}\n")
             self.stream.flush()
 
 

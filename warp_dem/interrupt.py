@@ -4,6 +4,8 @@ A ``KeyboardInterrupt`` raised inside a kernel launch leaves the simulator betwe
 step (the device's step counter ahead of the host's, forces half summed): a checkpoint saved then does
 not resume to the uninterrupted run. :class:`DeferredInterrupt` turns the first SIGINT into a request
 that the run loop polls where its state is whole; a second SIGINT interrupts at once, as usual.
+SIGTERM (``kill``, ``timeout``, a batch scheduler's end of job: Slurm sends it some 30 s before SIGKILL) is
+taken the same way, so such a run also stops at a whole state and saves; it killed the process at once.
 """
 
 import signal
@@ -11,11 +13,13 @@ import threading
 
 
 class DeferredInterrupt:
-    """Context manager: the first Ctrl-C (SIGINT) sets :attr:`requested`; a second raises KeyboardInterrupt.
+    """Context manager: the first Ctrl-C (SIGINT) or SIGTERM sets :attr:`requested`; a second raises
+    KeyboardInterrupt.
 
     Calling the object returns :attr:`requested` (pass it as a run's ``stop_requested``). Outside the main
-    thread, or where SIGINT already has a handler other than Python's default, it installs nothing and
-    Ctrl-C behaves as usual.
+    thread it installs nothing; on the main thread it takes SIGINT where Python's default handler has it and
+    SIGTERM where the default action (termination) has it, and leaves a signal with any other handler (or
+    ignored) as it is.
 
     Args:
         log: Optional ``log(message)`` told of the first Ctrl-C.
@@ -24,7 +28,7 @@ class DeferredInterrupt:
     def __init__(self, log=None):
         self.log = log
         self.requested = False
-        self._previous = None
+        self._previous = {}
 
     def __call__(self) -> bool:
         return self.requested
@@ -34,18 +38,20 @@ class DeferredInterrupt:
             raise KeyboardInterrupt
         self.requested = True
         if self.log is not None:
-            self.log("interrupt: stopping at the end of this interval (Ctrl-C again to abort at once, without "
+            what = "interrupt" if signum == signal.SIGINT else f"{signal.Signals(signum).name} received"
+            self.log(f"{what}: stopping at the end of this interval (Ctrl-C again to abort at once, without "
                      "saving)")
 
     def __enter__(self):
         self.requested = False  # a reused instance: the last run's Ctrl-C does not stop this one
-        if threading.current_thread() is threading.main_thread() and \
-                signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+        if threading.current_thread() is threading.main_thread():
+            for signum, default in ((signal.SIGINT, signal.default_int_handler), (signal.SIGTERM, signal.SIG_DFL)):
+                if signal.getsignal(signum) is default:
+                    self._previous[signum] = signal.signal(signum, self._handle)
         return self
 
     def __exit__(self, *exc):
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-            self._previous = None
+        for signum, previous in self._previous.items():
+            signal.signal(signum, previous)
+        self._previous = {}
         return False
