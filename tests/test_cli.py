@@ -577,11 +577,18 @@ def test_a_reused_out_is_refused_unless_overwritten(tmp_path, capsys):
     capsys.readouterr()
     (out / "bridges.png").write_bytes(b"an ELB run's figure")
     (out / "drawdown_resume.usd").write_text("an earlier resume")
+    for folder in ("vtk", "vtk_resume"):  # an earlier --vtk run's series, and a file of the user's in one of them
+        (out / folder).mkdir()
+        (out / folder / "particles_00007.vtu").write_text("a frame")
+        (out / folder / "particles.pvd").write_text("its index")
+    (out / "vtk" / "mine.vtu").write_text("the user's")
     assert cli.main(argv + ["--model", "hertz"]) == 2
     err = capsys.readouterr().err
     assert f"--out {out} holds the outputs of an earlier run" in err and "bridges.png" in err and "--overwrite" in err
     assert cli.main(argv + ["--model", "hertz", "--overwrite"]) == 0
     assert not (out / "bridges.png").exists() and not (out / "drawdown_resume.usd").exists()
+    assert sorted(p.name for p in (out / "vtk").iterdir()) == ["mine.vtu"] and not (out / "vtk_resume").exists()
+    assert "--overwrite kept 1 file(s) in" in capsys.readouterr().err
     assert (out / "checkpoint.npz").is_file() and (out / "summary.json").is_file()
     capsys.readouterr()
     assert cli.main(["drawdown", "--resume", str(out), "--quiet"]) == 2

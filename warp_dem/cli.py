@@ -11,7 +11,6 @@ import dataclasses
 import math
 import pathlib
 import re
-import shutil
 import sys
 import time
 import warnings
@@ -321,6 +320,27 @@ def earlier_outputs(out) -> list:
     return sorted({p for pattern in DRAWDOWN_OUTPUTS for p in out.glob(pattern)})
 
 
+#: What a run writes in its VTK folders (io.vtk.VtkWriter's name "particles").
+VTK_SERIES_FILES = ("particles.pvd", "particles_walls.pvd", "particles_[0-9][0-9][0-9][0-9][0-9].vtu",
+                    "particles_walls_[0-9][0-9][0-9][0-9][0-9].vtu")
+
+
+def _remove_earlier_output(path):
+    """Remove one of an earlier run's outputs; of a VTK folder only the series files, so that a file of the user's
+    there is kept (and said so)."""
+    if not path.is_dir():
+        path.unlink()
+        return
+    for f in {f for pattern in VTK_SERIES_FILES for f in path.glob(pattern)}:
+        f.unlink()
+    kept = sorted(f.name for f in path.iterdir())
+    if kept:
+        _log(f"note: --overwrite kept {len(kept)} file(s) in {path} that no run writes: {', '.join(kept[:4])}"
+             f"{', ...' if len(kept) > 4 else ''}")
+    else:
+        path.rmdir()
+
+
 def run_drawdown(args) -> int:
     """Run the drawdown test as configured by ``args`` (see :func:`build_parser`). Returns the exit code."""
     t_start = time.perf_counter()
@@ -383,7 +403,7 @@ def run_drawdown(args) -> int:
                  f"--resume {out}, choose another --out, or pass --overwrite to replace them")
             return 2
         for path in stale:  # --overwrite: none of the earlier run's files may pass for this run's
-            shutil.rmtree(path) if path.is_dir() else path.unlink()
+            _remove_earlier_output(path)
     for option, folder in (("--out", out), ("--cache-dir", config.cache_dir)):
         try:
             if folder is not None:
