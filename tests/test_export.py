@@ -248,6 +248,26 @@ def test_metrics_csv_refuses_uneven_columns_and_never_leaves_half_a_file(tmp_pat
         read_csv(tmp_path / "empty.csv")
 
 
+def test_readers_name_a_file_of_another_kind(tmp_path):
+    """read_csv raised UnicodeDecodeError on a PNG and NumPy's reshape error on a JSON file; read_pvd raised
+    ElementTree's ParseError on a USD file (and read any XML as an empty series)."""
+    from warp_dem.io.results import read_csv
+    from warp_dem.io.vtk import read_pvd
+
+    (tmp_path / "figure.png").write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff\xfe")
+    (tmp_path / "summary.json").write_text('{\n "mass_loss": 0.4,\n "flow": 1\n}\n')
+    (tmp_path / "words.csv").write_text("time,mass_loss\n0.0,abc\n")
+    (tmp_path / "run.usd").write_bytes(b"PXR-USDC\x00\x01")
+    (tmp_path / "other.xml").write_text("<VTKFile type='UnstructuredGrid'/>")
+    for name, why in (("figure.png", "not text"), ("summary.json", "line 2 has 2 values for 1 columns"),
+                      ("words.csv", "could not convert")):
+        with pytest.raises(ValueError, match=rf"^path=.*{name}.*metrics CSV.*{why}"):
+            read_csv(tmp_path / name)
+    for name in ("run.usd", "other.xml"):
+        with pytest.raises(ValueError, match=rf"^path=.*{name}.*ParaView collection"):
+            read_pvd(tmp_path / name)
+
+
 def test_usd_reader_and_writer_refuse_bad_input_by_name(tmp_path):
     """A missing or foreign file raised pxr's errors; frame_interval 0 divided by zero and a negative one was taken;
     a file without frames read back a 0-d widths array."""

@@ -168,12 +168,27 @@ def write_csv(path, series: dict) -> pathlib.Path:
 
 
 def read_csv(path) -> dict:
-    """Read a ``metrics.csv`` back as float64 arrays by column."""
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    require(len(rows) >= 1 and len(rows[0]) >= 1, "path", str(path),
-            "a metrics CSV with a header row (the file is empty)")
-    header, body = rows[0], np.array(rows[1:], dtype=np.float64).reshape(-1, len(rows[0]))
+    """Read a ``metrics.csv`` back as float64 arrays by column.
+
+    Raises:
+        ValueError: naming the file, where it is not such a CSV (empty, not text, a row of another length or
+            a value that is not a number).
+    """
+    valid = "a metrics CSV (a header row, then rows of numbers as many as its columns)"
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"path={str(path)!r} is out of range; valid: {valid} (it is not text: {exc.reason})") from None
+    require(len(rows) >= 1 and len(rows[0]) >= 1, "path", str(path), f"{valid} (the file is empty)")
+    header = rows[0]
+    for line, row in enumerate(rows[1:], start=2):
+        require(len(row) == len(header), "path", str(path), f"{valid} (line {line} has {len(row)} values for "
+                f"{len(header)} columns)")
+    try:
+        body = np.array(rows[1:], dtype=np.float64).reshape(-1, len(header))
+    except ValueError as exc:
+        raise ValueError(f"path={str(path)!r} is out of range; valid: {valid} ({exc})") from None
     return {name: body[:, k] for k, name in enumerate(header)}
 
 

@@ -32,10 +32,17 @@ def write_pvd(path, entries):
 
 
 def read_pvd(path):
-    """Read a collection: list of (time [s], absolute file path)."""
+    """Read a collection: list of (time [s], absolute file path). A file that is not a ParaView collection raises
+    ValueError naming it."""
     base = os.path.dirname(os.path.abspath(path))
-    root = ET.parse(path).getroot()
-    return [(float(ds.get("timestep")), os.path.join(base, ds.get("file"))) for ds in root.iter("DataSet")]
+    valid = "a ParaView collection (.pvd: VTKFile type=\"Collection\" of DataSet timestep/file entries)"
+    try:
+        root = ET.parse(path).getroot()
+        if root.tag != "VTKFile" or root.get("type") != "Collection":
+            raise ValueError(f"its root is <{root.tag} type={root.get('type')!r}>")
+        return [(float(ds.get("timestep")), os.path.join(base, ds.get("file"))) for ds in root.iter("DataSet")]
+    except (ET.ParseError, UnicodeDecodeError, TypeError, ValueError) as exc:
+        raise ValueError(f"path={str(path)!r} is out of range; valid: {valid} ({exc})") from None
 
 
 class VtkWriter(FrameSource):
