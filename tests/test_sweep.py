@@ -506,6 +506,21 @@ def test_serial_sweep_resumes_and_retries_failed(tmp_path, capsys):
     assert len(manifest["cases"]) == 5
 
 
+def test_a_case_whose_series_file_is_gone_runs_again(tmp_path):
+    """A finished case whose series/<id>.npz was deleted counted as done, and its series (and side view) were
+    never written again; it is "incomplete" and reruns, the others are kept."""
+    cases = [Case(seed=s) for s in range(3)]
+    assert run_serial(cases, tmp_path, fake_runner, progress=False).ran == 3
+    gone = cases[1].case_id
+    (tmp_path / "series" / f"{gone}.npz").unlink()
+    with sweep.ResultStore(tmp_path, lock=False) as store:
+        assert [store.status(c.case_id) for c in cases] == ["ok", "incomplete", "ok"]
+    again = run_serial(cases, tmp_path, fake_runner, progress=False)
+    assert (again.ran, again.skipped) == (1, 2) and list(again.case_ids) == [gone]
+    with sweep.ResultStore(tmp_path, lock=False) as store:
+        assert np.array_equal(store.load_series(gone)["t"], np.arange(3.0))
+
+
 class CallableRunner:
     def __call__(self, cases, device):
         return fake_runner(cases, device)

@@ -765,9 +765,15 @@ class ResultStore:
 
     # -- queries
     def status(self, case_id) -> str | None:
-        """``"ok"``, ``"failed"`` or None (not run yet)."""
-        rec = self.records.get(self._aliases.get(case_id, case_id))
-        return None if rec is None else rec.get("status")
+        """``"ok"``, ``"failed"``, ``"incomplete"`` (its record names time series whose ``series/<id>.npz`` is
+        gone: the case is run again) or None (not run yet)."""
+        stored = self._aliases.get(case_id, case_id)
+        rec = self.records.get(stored)
+        if rec is None:
+            return None
+        if rec.get("series") and not (self.series_dir / f"{stored}.npz").exists():
+            return "incomplete"
+        return rec.get("status")
 
     def pending(self, cases: Iterable[Case], *, retry_failed=False) -> list[Case]:
         """The cases that have no record yet (and the failed ones when ``retry_failed``)."""
