@@ -527,7 +527,8 @@ def test_sigterm_is_taken_as_a_first_ctrl_c(ctrl_c):
     told = []
     with DeferredInterrupt(log=told.append) as stop:
         signal.raise_signal(signal.SIGTERM)
-        assert stop() and told and told[0].startswith("SIGTERM received: stopping")
+        assert stop() and told and told[0].startswith("SIGTERM received: stopping") and "Ctrl-C again" not in told[0]
+        assert stop.signal == signal.SIGTERM  # warp-dem drawdown then exits 128 + 15
         with pytest.raises(KeyboardInterrupt):
             signal.raise_signal(signal.SIGTERM)
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL

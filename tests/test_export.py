@@ -168,6 +168,12 @@ def test_a_new_vtk_series_replaces_the_earlier_one_whole(tmp_path):
     assert left == ["other_00000.vtu", "particles.pvd", "particles_00000.vtu", "particles_notes.txt",
                     "particles_walls.pvd", "particles_walls_00000.vtu"]
     assert [t for t, _ in wd.io.vtk.read_pvd(pvd)] == [0.0]
+    # A rerun without walls leaves no walls index listing deleted frames; a frame past 99,999 is the series' too.
+    (tmp_path / "particles_123456.vtu").write_text("frame 123456")
+    with pytest.warns(UserWarning, match=r"3 frame files"):
+        wd.io.vtk.export_vtk(tmp_path, frames[:1])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["other_00000.vtu", "particles.pvd", "particles_00000.vtu",
+                                                         "particles_notes.txt"]
 
 
 def test_closing_a_live_writer_records_the_end_state_once(tmp_path):
@@ -339,8 +345,50 @@ def test_a_writer_never_closed_still_saves_its_frames(tmp_path):
     closed = usd.UsdWriter(tmp_path / "closed.usd", walls=[])
     closed.add_frame(frames[0])
     closed.close()
+    # A writer of the same path opened later takes the layer over: the earlier one, never closed, is not saved
+    # over it (at exit it wrote its own time range and frame times into the later writer's closed file).
+    abandoned = usd.UsdWriter(tmp_path / "closed.usd", walls=[])
+    abandoned.add_frame(frames[0])
+    later = usd.UsdWriter(tmp_path / "closed.usd", walls=[])
+    for frame in frames:
+        later.add_frame(frame)
+    later.close()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         usd._save_unclosed_writers()
-        del closed
+        del closed, abandoned
         gc.collect()
+    assert len(usd.read_usd_points(tmp_path / "closed.usd")["times"]) == 3
+    from pxr import Usd
+
+    assert Usd.Stage.Open(str(tmp_path / "closed.usd")).GetEndTimeCode() == 2
+
+
+def test_exit_saves_every_unclosed_writer_even_when_warnings_are_errors(tmp_path):
+    """Under -W error the first writer's warning ended the exit loop: the others were left without particles."""
+    from warp_dem.io import usd
+
+    frame = dict(time=0.0, positions=np.zeros((2, 3)), radii=np.full(2, 0.01))
+    writers = [usd.UsdWriter(tmp_path / f"w{k}.usd", walls=[]) for k in range(3)]
+    for w in writers:
+        w.add_frame(frame)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        usd._save_unclosed_writers()
+    for k in range(3):
+        assert len(usd.read_usd_points(tmp_path / f"w{k}.usd")["times"]) == 1
+
+
+def test_a_forked_child_saves_none_of_its_parents_writers(tmp_path):
+    """A raw os.fork() child that exits normally ran the exit hook and wrote its parent's unsaved file: a writer
+    is saved only by the process that made it (its pid stands in for the child's here)."""
+    from warp_dem.io import usd
+
+    writer = usd.UsdWriter(tmp_path / "parent.usd", walls=[])
+    writer.add_frame(dict(time=0.0, positions=np.zeros((2, 3)), radii=np.full(2, 0.01)))
+    writer._pid = -1  # as the child sees it: made by another process
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        usd._save_unclosed_writers()
+    assert not (tmp_path / "parent.usd").exists() or "Particles" not in (tmp_path / "parent.usd").read_bytes().decode(
+        "latin-1")

@@ -11,6 +11,7 @@ import dataclasses
 import math
 import pathlib
 import re
+import signal
 import sys
 import time
 import warnings
@@ -320,25 +321,22 @@ def earlier_outputs(out) -> list:
     return sorted({p for pattern in DRAWDOWN_OUTPUTS for p in out.glob(pattern)})
 
 
-#: What a run writes in its VTK folders (io.vtk.VtkWriter's name "particles").
-VTK_SERIES_FILES = ("particles.pvd", "particles_walls.pvd", "particles_[0-9][0-9][0-9][0-9][0-9].vtu",
-                    "particles_walls_[0-9][0-9][0-9][0-9][0-9].vtu")
-
-
 def _remove_earlier_output(path):
-    """Remove one of an earlier run's outputs; of a VTK folder only the series files, so that a file of the user's
-    there is kept (and said so)."""
+    """Remove one of an earlier run's outputs; of a VTK folder only the series files (io.vtk.series_files), so
+    that a file of the user's there is kept (and said so)."""
     if not path.is_dir():
         path.unlink()
         return
-    for f in {f for pattern in VTK_SERIES_FILES for f in path.glob(pattern)}:
-        f.unlink()
+    from .io.vtk import series_files
+
+    for f in series_files(path):
+        (path / f).unlink()
     kept = sorted(f.name for f in path.iterdir())
     if kept:
         _log(f"note: --overwrite kept {len(kept)} file(s) in {path} that no run writes: {', '.join(kept[:4])}"
              f"{', ...' if len(kept) > 4 else ''}")
     else:
-        path.rmdir()
+        path.unlink() if path.is_symlink() else path.rmdir()
 
 
 def run_drawdown(args) -> int:
@@ -574,7 +572,7 @@ def run_drawdown(args) -> int:
         why = ("interrupted (checkpoint saved: continue with --resume)" if interrupted else
                f"aborted ({kept})" if aborted else f"failed: {error}")
         _log(f"warp-dem drawdown: run {why}; metrics.csv holds the series up to t = {series['time'][-1]:.3f} s")
-        return 1 if error is not None else 130
+        return 1 if error is not None else 128 + int(stop.signal or signal.SIGINT)  # 130 Ctrl-C, 143 SIGTERM
 
     def finish():
         add_snapshot(f"final, t = {dd.time:.2f} s", dd.time, sim.positions(), sim.velocities())

@@ -28,6 +28,9 @@ class DeferredInterrupt:
     def __init__(self, log=None):
         self.log = log
         self.requested = False
+        #: The signal that asked (``signal.SIGINT`` or ``signal.SIGTERM``), or None: a command's exit status is
+        #: 128 + it by convention (130, 143).
+        self.signal = None
         self._previous = {}
 
     def __call__(self) -> bool:
@@ -37,13 +40,17 @@ class DeferredInterrupt:
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
+        self.signal = signum
         if self.log is not None:
-            what = "interrupt" if signum == signal.SIGINT else f"{signal.Signals(signum).name} received"
-            self.log(f"{what}: stopping at the end of this interval (Ctrl-C again to abort at once, without "
-                     "saving)")
+            if signum == signal.SIGINT:
+                self.log("interrupt: stopping at the end of this interval (Ctrl-C again to abort at once, without "
+                         "saving)")
+            else:
+                self.log(f"{signal.Signals(signum).name} received: stopping at the end of this interval (a second "
+                         "one, or Ctrl-C, aborts at once, without saving)")
 
     def __enter__(self):
-        self.requested = False  # a reused instance: the last run's Ctrl-C does not stop this one
+        self.requested, self.signal = False, None  # a reused instance: the last run's Ctrl-C does not stop this one
         if threading.current_thread() is threading.main_thread():
             for signum, default in ((signal.SIGINT, signal.default_int_handler), (signal.SIGTERM, signal.SIG_DFL)):
                 if signal.getsignal(signum) is default:

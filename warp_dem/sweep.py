@@ -765,13 +765,13 @@ class ResultStore:
 
     # -- queries
     def status(self, case_id) -> str | None:
-        """``"ok"``, ``"failed"``, ``"incomplete"`` (its record names time series whose ``series/<id>.npz`` is
-        gone: the case is run again) or None (not run yet)."""
+        """``"ok"``, ``"failed"``, ``"incomplete"`` (finished, but its record names time series whose
+        ``series/<id>.npz`` is gone: the case is run again) or None (not run yet)."""
         stored = self._aliases.get(case_id, case_id)
         rec = self.records.get(stored)
         if rec is None:
             return None
-        if rec.get("series") and not (self.series_dir / f"{stored}.npz").exists():
+        if rec.get("status") == "ok" and rec.get("series") and not (self.series_dir / f"{stored}.npz").exists():
             return "incomplete"
         return rec.get("status")
 
@@ -1343,7 +1343,7 @@ def sweep_main(args) -> int:
     if args.dry_run:
         store = ResultStore(args.out, lock=False)
         for case in cases:
-            print(f"{case.case_id}  {store.status(case.case_id) or 'pending':8s}  {case.label()}")
+            print(f"{case.case_id}  {store.status(case.case_id) or 'pending':10s}  {case.label()}")
         todo = store.pending(cases, retry_failed=args.retry_failed)
         print(f"{len(cases)} cases, {len(todo)} to run -> {store.root}", file=sys.stderr)
         return 0

@@ -41,7 +41,10 @@ _UNSAVED = weakref.WeakSet()
 @atexit.register
 def _save_unclosed_writers():
     for writer in list(_UNSAVED):
-        writer._save_unclosed("at exit")
+        try:
+            writer._save_unclosed("at exit")
+        except Exception:  # noqa: BLE001 (its warning raised, as under -W error: the other writers are still saved)
+            continue
 
 
 def _prim_name(name, k):
@@ -108,8 +111,13 @@ class UsdWriter(FrameSource):
         self._frame_interval = frame_interval
         #: Scalars stored in the layer's customLayerData on save (e.g. ``"warp_dem:gate_open_time"`` [s]).
         self.metadata = {}
+        self._Vt = Vt  # imported here: a save from __del__ at interpreter shutdown can import nothing
+        self._pid = os.getpid()  # a forked child saves none of its parent's writers
         layer = Sdf.Layer.Find(os.path.abspath(self.path))
         if layer is not None:  # still open in this process (an earlier writer of this path): start it afresh
+            for earlier in [w for w in _UNSAVED if os.path.abspath(w.path) == os.path.abspath(self.path)]:
+                earlier._unsaved = False  # its frames are cleared with the layer; saving it would overwrite ours
+                _UNSAVED.discard(earlier)
             layer.Clear()
         else:
             layer = Sdf.Layer.CreateNew(os.path.abspath(self.path), args={"format": "usdc"})
@@ -207,6 +215,8 @@ class UsdWriter(FrameSource):
     def _save_unclosed(self, when):
         self._unsaved = False
         _UNSAVED.discard(self)
+        if os.getpid() != self._pid:
+            return
         try:
             self.flush()
         except Exception as exc:  # noqa: BLE001 (at exit or in __del__ there is no caller to raise to)
@@ -245,9 +255,8 @@ class UsdWriter(FrameSource):
         if interval is not None and interval > 0 and math.isfinite(interval):
             self.stage.SetTimeCodesPerSecond(1.0 / interval)
             self.stage.SetFramesPerSecond(1.0 / interval)
-        from pxr import Vt
-
-        self.stage.GetRootLayer().customLayerData = {"warp_dem:frame_times": Vt.DoubleArray(list(self._times)),
+        times = self._Vt.DoubleArray(list(self._times))
+        self.stage.GetRootLayer().customLayerData = {"warp_dem:frame_times": times,
                                                      **{k: float(v) for k, v in self.metadata.items()}}
         self.stage.GetRootLayer().Save()
         self._unsaved = False

@@ -45,6 +45,13 @@ def read_pvd(path):
         raise ValueError(f"path={str(path)!r} is out of range; valid: {valid} ({exc})") from None
 
 
+def series_files(directory, name="particles") -> list:
+    """The files of a :class:`VtkWriter` series ``name`` in ``directory`` (its two ``.pvd`` indexes and every
+    particle and wall frame), sorted."""
+    own = re.compile(rf"{re.escape(name)}(_walls)?(_\d{{5,}}\.vtu|\.pvd)")
+    return sorted(f for f in os.listdir(directory) if own.fullmatch(f))
+
+
 class VtkWriter(FrameSource):
     """Write a run as a VTK time series readable by ParaView, live from a simulator or frame by frame.
 
@@ -78,13 +85,13 @@ class VtkWriter(FrameSource):
             self.attach(sim, every, regions, grid_origin)
 
     def _remove_earlier_series(self):
-        frame_file = re.compile(rf"{re.escape(self.name)}(_walls)?_\d{{5}}\.vtu")
-        stale = sorted(f for f in os.listdir(self.directory) if frame_file.fullmatch(f))
+        stale = series_files(self.directory, self.name)
         for f in stale:
             os.remove(os.path.join(self.directory, f))
-        if stale:
-            warnings.warn(f"VtkWriter: replaced the earlier series {self.name!r} in {self.directory} ({len(stale)} "
-                          f"frame files, {stale[0]} to {stale[-1]})", stacklevel=3)
+        frames = [f for f in stale if f.endswith(".vtu")]
+        if frames:
+            warnings.warn(f"VtkWriter: replaced the earlier series {self.name!r} in {self.directory} ({len(frames)} "
+                          f"frame files, {frames[0]} to {frames[-1]})", stacklevel=3)
 
     @property
     def pvd_path(self):
