@@ -90,6 +90,10 @@ class UsdWriter(FrameSource):
             ``sim`` (``every * dt``), each frame sits at the time code of its own time, (t - t_first) /
             frame_interval, so frames that the interval ends space unevenly still play at their real rate;
             otherwise frames take consecutive codes at the frames' median spacing.
+
+    The file is written by :meth:`flush` and :meth:`close` (a context manager closes it). Frames of a writer
+    never closed are saved, with a ``RuntimeWarning``, when it is dropped or at exit, unless a later writer of
+    the same path has taken its layer over.
     """
 
     def __init__(self, path, sim=None, *, every=None, walls=None, primvars=("speed", "contact_number"),
