@@ -20,7 +20,8 @@
 # mode, slower everywhere), AL ran in session 11 on this tree; AO and AP (session 12) ran on git branches
 # pair-pass-max-blocks (with ell-layout in .device/tree_ell) and list-layout, whose options they need, and AQ
 # (session 13) on git branch bridge-cache; AR (session 13) ran on this tree; AW and AS in session 15 (f79d071: AS
-# stalled in the host's 27 identical insertions, fixed since, so AS is due again (session 16 could start no machine); AT, AU and AV not run). They stay here to
+# stalled in the host's 27 identical insertions, fixed since, so AS is due again (session 16 could start no machine); AT, AU and AV not run);
+# AZ and AY in session 23 (H100; RESULTS.md, "Session 23"), BB written then for the next session (.device/old_tree = 02c3f92). They stay here to
 # rerun on another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
@@ -664,6 +665,28 @@ AY)
       --out /tmp/sweep66 > "$OUT/log_sweep66.txt"
   echo "== sweep66: $(( $(date +%s) - t0 )) s wall"; tr '\r' '\n' < "$OUT/log_sweep66.txt" | grep -v '^$' | tail -6
   for f in summary.csv sweep.json sweep_summary.png; do [ -f "/tmp/sweep66/$f" ] && cp "/tmp/sweep66/$f" "$OUT/sweep66_$f"; done
+  ;;
+BB)
+  # Session 23, for the next session: main against 02c3f92 (.device/old_tree: the contact mode's slot order still
+  # in, the isfinite test already out), so the slot order's revert (a9ec738) is timed on one card: the 27k box in
+  # both force modes twice per tree, the paper-scale case end to end per tree, then the 66-case sweep with
+  # fast_math (AY's grid, --fast-math: the default's time is session 23's 404 s).
+  BE27="python benchmarks/bench_engine.py --sizes 27000 --laws elb --steps 500 --force-modes contact,particle --no-reference"
+  for t in new old new old; do
+    P=""; [ $t = old ] && P=$OLD
+    step 60 $P $BE27 > "$OUT/log_be27_$t.txt"; echo "== box27k $t"; grep -i "elb" "$OUT/log_be27_$t.txt"
+  done
+  for t in new old; do
+    P=""; [ $t = old ] && P=$OLD
+    step 90 $P $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/case_$t" > "$OUT/log_case_$t.txt"
+    echo "== case $t"; tr '\r' '\n' < "$OUT/log_case_$t.txt" | grep -i "end to end\|^elb " | tail -2
+  done
+  t0=$(date +%s)
+  step ${BB_LIMIT:-420} python -m warp_dem.cli sweep --model sjkr,elb --ced 0:20e5:2e5 --surface-tension 0:2:0.2 \
+      --rolling-friction 0.1,0.2,0.3 --preset paper --end-time 2.0 --workers 0 --device cuda:0 --settle-law hertz \
+      --fast-math --out /tmp/sweep66_fast > "$OUT/log_sweep66_fast.txt"
+  echo "== sweep66 fast: $(( $(date +%s) - t0 )) s wall"; tr '\r' '\n' < "$OUT/log_sweep66_fast.txt" | grep -v '^$' | tail -4
+  for f in summary.csv sweep_summary.png; do [ -f "/tmp/sweep66_fast/$f" ] && cp "/tmp/sweep66_fast/$f" "$OUT/sweep66_fast_$f"; done
   ;;
 BA)
   # Session 21: AZ cut for a short window (device time nearly spent): the settled 1M ELB box in the particle mode
