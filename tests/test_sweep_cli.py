@@ -55,6 +55,14 @@ def test_sweep_command_writes_one_row_per_case_and_the_figure(tmp_path, capsys, 
     views = sorted((out / SIDE_VIEWS_DIR).glob("*.png"))
     assert [v.stem for v in views] == sorted(r["case_id"] for r in rows)
     assert mpimg.imread(views[0])[..., :3].std() > 0.05
+    # Drawn in worker processes (as from 8 cases on): the same PNGs, byte for byte.
+    from warp_dem.sweep_command import plot_case_side_views
+
+    drawn_here = {v.name: v.read_bytes() for v in views}
+    for v in views:
+        v.unlink()
+    assert plot_case_side_views(out, device="cpu", processes=2) == len(views)
+    assert {v.name: v.read_bytes() for v in (out / SIDE_VIEWS_DIR).glob("*.png")} == drawn_here
     series = sweep.ResultStore(out, lock=False).load_series(rows[0]["case_id"])
     assert series["final_positions"].shape == (int(rows[0]["particles"]), 3)
     # Rerunning the same command finds every case done and runs nothing.

@@ -174,9 +174,16 @@ def plot_case(out_dir, case_id, path=None, *, store=None, device=None):
         The path written, or None when the case has no final grains on record (not finished, failed, or
         run by another runner or an older version).
     """
+    from .io import plots
+
+    view = _case_side_view(out_dir, case_id, path, store=store, device=device)
+    return None if view is None else plots.plot_side_views(*view[:3], title=view[3])
+
+
+def _case_side_view(out_dir, case_id, path=None, *, store=None, device=None):
+    """What :func:`plot_case` draws: (path, [snapshot], geometry, title), or None (no final grains on record)."""
     import numpy as np
 
-    from .io import plots
     from .scenes.batch import case_scene, final_angles, side_view_geometry
     from .scenes.drawdown import _regions
     from .sweep import Case, ResultStore
@@ -200,22 +207,45 @@ def plot_case(out_dir, case_id, path=None, *, store=None, device=None):
     path.parent.mkdir(parents=True, exist_ok=True)
     title = (f"{case.label()}: mass loss {100 * _num(summary.get('mass_loss')):.1f}%, "
              f"SA {_num(summary.get('shear_angle_deg')):.1f}, AoR {_num(summary.get('angle_of_repose_deg')):.1f} deg")
-    return plots.plot_side_views(path, [snap], side_view_geometry(config, upper_height), title=title)
+    return path, [snap], side_view_geometry(config, upper_height), title
 
 
-def plot_case_side_views(out_dir, *, store=None, device=None) -> int:
+#: Side views drawn in this many processes at most (the angle fits stay in this one, on the sweep's device);
+#: fewer than PARALLEL_SIDE_VIEWS_FROM are drawn here (a process costs about 1.5 s to start).
+SIDE_VIEW_PROCESSES = 8
+PARALLEL_SIDE_VIEWS_FROM = 8
+
+
+def _draw_side_view(view):
+    from .io import plots
+
+    return plots.plot_side_views(*view[:3], title=view[3])
+
+
+def plot_case_side_views(out_dir, *, store=None, device=None, processes=None) -> int:
     """:func:`plot_case` for every finished case of a sweep folder without a side view yet; returns how many
-    were written (``store``, ``device``: as for :func:`plot_case`)."""
+    were written (``store``, ``device``: as for :func:`plot_case`). The PNGs are drawn in up to ``processes``
+    processes (default: :data:`SIDE_VIEW_PROCESSES`, at most the CPUs; 1: here): at 27,000 grains a figure takes
+    about 0.4-0.8 s, so 66 cases drawn in turn added half a minute to the study's sweep."""
+    import os
+
     from .sweep import ResultStore
 
     done = pathlib.Path(out_dir) / SIDE_VIEWS_DIR
     store = ResultStore(out_dir, lock=False) if store is None else store
-    written = 0
-    for case_id in sorted(store.records):
-        if not (done / f"{case_id}.png").is_file() and plot_case(out_dir, case_id, store=store,
-                                                                 device=device) is not None:
-            written += 1
-    return written
+    todo = [c for c in sorted(store.records) if not (done / f"{c}.png").is_file()]
+    if processes is None:
+        processes = min(SIDE_VIEW_PROCESSES, os.cpu_count() or 1) if len(todo) >= PARALLEL_SIDE_VIEWS_FROM else 1
+    views = (_case_side_view(out_dir, case_id, store=store, device=device) for case_id in todo)
+    if processes <= 1:
+        return sum(_draw_side_view(view) is not None for view in views if view is not None)
+    import concurrent.futures
+    import multiprocessing
+
+    # spawn: the workers draw only; a forked copy of this process would carry its CUDA context.
+    with concurrent.futures.ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(_draw_side_view, view) for view in views if view is not None]
+        return sum(f.result() is not None for f in futures)
 
 
 def read_rows(path) -> list[dict]:
