@@ -63,6 +63,19 @@ def test_sweep_command_writes_one_row_per_case_and_the_figure(tmp_path, capsys, 
         v.unlink()
     assert plot_case_side_views(out, device="cpu", processes=2) == len(views)
     assert {v.name: v.read_bytes() for v in (out / SIDE_VIEWS_DIR).glob("*.png")} == drawn_here
+    # Where no process can be started, they are drawn here instead (with a note).
+    import concurrent.futures
+
+    def no_processes(*args, **kwargs):
+        raise OSError("processes are not allowed here")
+
+    for v in views:
+        v.unlink()
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", no_processes)
+    assert plot_case_side_views(out, device="cpu", processes=2) == len(views)
+    assert {v.name: v.read_bytes() for v in (out / SIDE_VIEWS_DIR).glob("*.png")} == drawn_here
+    assert "side views drawn in this process (OSError" in capsys.readouterr().err
+    monkeypatch.undo()
     series = sweep.ResultStore(out, lock=False).load_series(rows[0]["case_id"])
     assert series["final_positions"].shape == (int(rows[0]["particles"]), 3)
     # Rerunning the same command finds every case done and runs nothing.

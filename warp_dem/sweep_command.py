@@ -243,9 +243,14 @@ def plot_case_side_views(out_dir, *, store=None, device=None, processes=None) ->
     import multiprocessing
 
     # spawn: the workers draw only; a forked copy of this process would carry its CUDA context.
-    with concurrent.futures.ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [pool.submit(_draw_side_view, view) for view in views if view is not None]
-        return sum(f.result() is not None for f in futures)
+    try:
+        with concurrent.futures.ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(_draw_side_view, view) for view in views if view is not None]
+            return sum(f.result() is not None for f in futures)
+    except (OSError, concurrent.futures.process.BrokenProcessPool) as exc:  # no processes here: draw the rest here
+        print(f"warp-dem sweep: note: side views drawn in this process ({type(exc).__name__}: {exc})", file=sys.stderr)
+        drawn = len(todo) - sum(not (done / f"{c}.png").is_file() for c in todo)
+        return drawn + plot_case_side_views(out_dir, store=store, device=device, processes=1)
 
 
 def read_rows(path) -> list[dict]:
