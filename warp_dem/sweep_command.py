@@ -226,7 +226,8 @@ def plot_case_side_views(out_dir, *, store=None, device=None, processes=None) ->
     """:func:`plot_case` for every finished case of a sweep folder without a side view yet; returns how many
     were written (``store``, ``device``: as for :func:`plot_case`). The PNGs are drawn in up to ``processes``
     processes (default: :data:`SIDE_VIEW_PROCESSES`, at most the CPUs; 1: here): at 27,000 grains a figure takes
-    about 0.4-0.8 s, so 66 cases drawn in turn added half a minute to the study's sweep."""
+    about 0.4-0.8 s, and the 66 cases of the study's sweep, drawn in turn, were most of the 26 s of its 430 s
+    (H100, session 23) spent outside the batches."""
     import os
 
     from .sweep import ResultStore
@@ -241,13 +242,14 @@ def plot_case_side_views(out_dir, *, store=None, device=None, processes=None) ->
         return sum(_draw_side_view(view) is not None for view in views if view is not None)
     import concurrent.futures
     import multiprocessing
+    from concurrent.futures.process import BrokenProcessPool
 
     # spawn: the workers draw only; a forked copy of this process would carry its CUDA context.
     try:
         with concurrent.futures.ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = [pool.submit(_draw_side_view, view) for view in views if view is not None]
             return sum(f.result() is not None for f in futures)
-    except (OSError, concurrent.futures.process.BrokenProcessPool) as exc:  # no processes here: draw the rest here
+    except (OSError, BrokenProcessPool) as exc:  # no processes here: draw the rest here
         print(f"warp-dem sweep: note: side views drawn in this process ({type(exc).__name__}: {exc})", file=sys.stderr)
         drawn = len(todo) - sum(not (done / f"{c}.png").is_file() for c in todo)
         return drawn + plot_case_side_views(out_dir, store=store, device=device, processes=1)
