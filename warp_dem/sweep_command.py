@@ -226,8 +226,8 @@ def plot_case_side_views(out_dir, *, store=None, device=None, processes=None) ->
     """:func:`plot_case` for every finished case of a sweep folder without a side view yet; returns how many
     were written (``store``, ``device``: as for :func:`plot_case`). The PNGs are drawn in up to ``processes``
     processes (default: :data:`SIDE_VIEW_PROCESSES`, at most the CPUs; 1: here): at 27,000 grains a figure takes
-    about 0.4-0.8 s, and the 66 cases of the study's sweep, drawn in turn, were most of the 26 s of its 430 s
-    (H100, session 23) spent outside the batches."""
+    about 0.4-0.8 s (this CPU: 0.6-0.8 s), and the study's 66-case sweep spent 26 s of its 430 s outside its
+    batches (H100 host, session 23), the 66 side views drawn in turn among them."""
     import os
 
     from .sweep import ResultStore
