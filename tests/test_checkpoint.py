@@ -153,6 +153,29 @@ def test_registered_recorder_and_objects_resume_bitwise(tmp_path):
         assert bitwise_equal(a[k], b[k]), k
 
 
+def test_recorder_rows_left_out_of_a_checkpoint_are_said(tmp_path):
+    """An attached Recorder not given to register_state is not saved (a restart lost its rows, silently): save
+    warns; a loaded simulator whose saved recorder state nothing claims warns at its first step, once."""
+    run = scene()
+    M.Recorder(run, every=20, capacity=4)
+    run.step(40)
+    with pytest.warns(UserWarning, match=r"1 attached Recorder\(s\) not given to register_state"):
+        run.save(tmp_path / "loose.npz")
+    kept = scene()
+    kept.register_state("recorder", M.Recorder(kept, every=20, capacity=4))
+    kept.step(40)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        path = kept.save(tmp_path / "kept.npz")
+        wd.Simulator.load(path).step(0)  # nothing stepped yet: no word
+    resumed = wd.Simulator.load(path)
+    with pytest.warns(UserWarning, match=r"holds the state of \['recorder'\].*nothing has claimed"):
+        resumed.step(20)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        resumed.step(20)  # said once
+
+
 def test_bad_files_are_refused_with_a_clear_message(tmp_path):
     sim = scene()
     sim.step(40)

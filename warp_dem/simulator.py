@@ -305,6 +305,7 @@ class Simulator:
         self.on_failure = []  # callback(sim, error) before SimulationUnstable is raised
         self._registered = {}  # name -> object with state_arrays() (see register_state)
         self._pending_state = {}  # registered-object state read from a checkpoint, waiting for register_state
+        self._pending_warned = False  # step() has said that some of it is unclaimed
         self.checkpoint_meta = {}  # user metadata of the checkpoint this simulator was loaded from
         self.checkpoint_extra = {}  # extra arrays of that checkpoint
         self._good = None  # device copy of the last healthy state (with failure_checkpoint)
@@ -672,6 +673,11 @@ class Simulator:
         require(progress is None or callable(progress), "progress", progress, "None or a callable progress(sim)")
         for k, monitor in enumerate(self.monitors):  # checked before any step: not after an interval has run
             require(callable(monitor), f"monitors[{k}]", monitor, "a callable monitor(sim)")
+        if self._pending_state and not self._pending_warned and int(steps) > 0:
+            self._pending_warned = True
+            warnings.warn(f"Simulator.step: the checkpoint this simulator was loaded from holds the state of "
+                          f"{sorted(self._pending_state)} (register_state), which nothing has claimed; "
+                          "register_state(name, obj) before stepping restores it (a recorder's rows)", stacklevel=2)
         remaining = int(steps)
         while remaining > 0:
             chunk = min(self.check_interval, remaining)
@@ -918,7 +924,18 @@ class Simulator:
 
         Returns:
             The path written.
+
+        A :class:`warp_dem.metrics.Recorder` attached to this simulator but not given to :meth:`register_state`
+        is not in the file (its rows would be lost on a restart): a warning says so.
         """
+        registered = [id(obj) for obj in self._registered.values()]
+        loose = {id(m.__self__) for m in self.monitors
+                 if getattr(m, "__name__", "") == "_after_interval" and hasattr(getattr(m, "__self__", None),
+                                                                                  "state_arrays")} - set(registered)
+        if loose:
+            warnings.warn(f"Simulator.save: {len(loose)} attached Recorder(s) not given to register_state: their rows "
+                          "are not in the checkpoint; sim.register_state('recorder', rec) before saving (and again on "
+                          "the loaded simulator) keeps and restores them", stacklevel=2)
         return _checkpoint.save(self, path, extra=extra, meta=meta)
 
     @classmethod
