@@ -92,6 +92,8 @@ def main(argv=None) -> dict:
         value = getattr(args, option)
         if not (math.isfinite(value) and value >= DT):
             p.error(f"--{option.replace('_', '-')} must be at least one step ({DT:g} s), got {value:g}")
+    if args.usd and not args.usd.lower().endswith((".usd", ".usdc")):  # known before the settling, not after it
+        p.error(f"--usd must name a .usd or .usdc file, got {args.usd}")
     quiet_warp()  # no module-load lines between the results
     strengths = {name: DEFAULTS[name] if getattr(args, name) is None else getattr(args, name) for name in DEFAULTS}
     try:

@@ -44,6 +44,7 @@ def test_column_collapse_wet_heap_stands_taller_than_dry(capsys):
     (["--count", "0"], "--count must be >= 1"),
     (["--count", "5000"], "above the sleeve's 0.2 m"),
     (["--law", "sjkr", "--ced", "1e9", "--count", "50"], "energy_density=1000000000.0 is out of range"),  # a traceback
+    (["--usd", "collapse.txt"], "--usd must name a .usd or .usdc file"),  # pxr's error after the settling
 ])
 def test_column_collapse_refuses_options_it_would_ignore_or_cannot_run(argv, message, capsys):
     with pytest.raises(SystemExit) as exc:

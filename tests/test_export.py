@@ -392,3 +392,9 @@ def test_a_forked_child_saves_none_of_its_parents_writers(tmp_path):
         usd._save_unclosed_writers()
     assert not (tmp_path / "parent.usd").exists() or "Particles" not in (tmp_path / "parent.usd").read_bytes().decode(
         "latin-1")
+
+
+def test_usd_writer_names_a_path_of_another_format():
+    """``export_usd("a.txt", ...)`` raised pxr's ErrorException from SdfLayer::_CreateNew."""
+    with pytest.raises(ValueError, match=r"^path='a.txt'.*\.usd or \.usdc"):
+        wd.io.usd.UsdWriter("a.txt", walls=[])

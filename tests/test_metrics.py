@@ -590,6 +590,13 @@ def test_recorder_refuses_region_names_whose_columns_collide():
     M.Recorder(sim, every=5, quantities=["kinetic_energy"], regions={"up": box, "translational_up": box}).detach()
 
 
+def test_recorder_takes_one_quantity_by_name():
+    """quantities="kinetic_energy" was split into its letters and refused as ['k', 'i', 'n', ...]."""
+    rec = M.Recorder(make_sim([[0.0, 0.0, 0.0]]), every=5, quantities="kinetic_energy")
+    assert rec.quantities == ["kinetic_energy"]
+    rec.detach()
+
+
 def test_spatial_measures_of_a_batch_need_a_world():
     """Two worlds filling the same box: their porosity together is no porosity (0.09 where each world's is 0.47 and
     0.62), nor the highest grain of either a surface; counts and sums over every world stay totals."""

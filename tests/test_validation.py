@@ -46,6 +46,12 @@ def test_valid_boundaries_accepted():
         material(**kw)
 
 
+def _one_grain():
+    b = wd.ModelBuilder()
+    b.add_particles([[0.0, 0.0, 0.0]], 0.005, material())
+    return b.finalize("cpu")
+
+
 @pytest.mark.parametrize("make, name, unit", [
     (lambda: wd.Material(density=2.65), "density", "kg/m\\^3"),  # g/cm^3
     (lambda: wd.Material(young_modulus=0.3), "young_modulus", "in Pa"),  # GPa
@@ -53,6 +59,8 @@ def test_valid_boundaries_accepted():
     (lambda: wd.EasoBridge(surface_tension=72.8), "surface_tension", "in N/m"),  # mN/m
     (lambda: wd.ModelBuilder().add_particles([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]], [2.0, 1.5], material()), "radius",
      "in m"),  # mm
+    (lambda: wd.Simulator(_one_grain(), wd.ContactLaw(), 1e-6, gravity=(0.0, 0.0, -9810.0)), "gravity",
+     r"in m/s\^2"),  # mm/s^2
     (lambda: wd.scenes.DrawdownConfig(contact_angle_deg=0.7), "contact_angle_deg",
      r"in degrees \(0.7 rad would be 40.1"),  # radians
 ])

@@ -20,7 +20,7 @@ import warp as wp
 from . import checkpoint as _checkpoint
 from . import timestep as _timestep
 from .contacts import ContactBuffers
-from .errors import CapacityError, SimulationUnstable, is_finite, is_real, is_whole, require
+from .errors import CapacityError, SimulationUnstable, is_finite, is_real, is_whole, require, warn_unless
 from .health import (
     DEFAULT_ENERGY_FACTOR,
     DEFAULT_INITIAL_OVERLAP_LIMIT,
@@ -247,6 +247,8 @@ class Simulator:
         except (TypeError, ValueError):
             g = np.full(1, np.nan)
         require(g.shape == (3,) and np.all(np.isfinite(g)), "gravity", gravity, "a finite 3-vector [m/s^2]")
+        warn_unless(float(np.linalg.norm(g)) <= 1000.0, "gravity", gravity, "|g| <= 1000 m/s^2",
+                    "gravity is in m/s^2 (Earth: 9.81; 9810 is mm/s^2)", stacklevel=3)
         require(_is_int(check_interval) and check_interval >= 1, "check_interval", check_interval,
                 "an integer >= 1 step")
         require(_is_int(wall_slots) and wall_slots >= 1, "wall_slots", wall_slots, "an integer >= 1")

@@ -106,6 +106,8 @@ class UsdWriter(FrameSource):
         require(frame_interval is None or (isinstance(frame_interval, (int, float)) and math.isfinite(frame_interval)
                                            and frame_interval > 0), "frame_interval", frame_interval,
                 "None or a finite time > 0 s")
+        require(os.path.splitext(str(path))[1].lower() in (".usd", ".usdc"), "path", str(path),
+                "a .usd or .usdc file (written in the binary crate format)")
         self.path = str(path)
         self.primvars = tuple(primvars)
         self.write_velocities = bool(velocities)

@@ -63,7 +63,7 @@ class Recorder:
         sim: :class:`warp_dem.Simulator`.
         every: Sampling period [steps], >= 1.
         capacity: Initial number of rows (samples) in the device buffers.
-        quantities: Names from :data:`QUANTITIES` to report (default all).
+        quantities: Names from :data:`QUANTITIES` to report (default all), or one name.
         regions: Mapping name -> :class:`Region` (None = every particle). A ``"system"`` region
             (every particle) is added if absent.
         profile: Optional surface profile per sample: dict(x_min=, x_max=, bins=, region=name or
@@ -81,6 +81,8 @@ class Recorder:
                  world=None, attach=True):
         require(is_whole(every) and int(every) >= 1, "every", every, "a whole number >= 1 step")
         require(is_whole(capacity) and int(capacity) >= 1, "capacity", capacity, "a whole number >= 1 row")
+        if isinstance(quantities, str):  # one name (list("kinetic_energy") would be its letters)
+            quantities = [quantities]
         quantities = list(QUANTITIES) if quantities is None else list(quantities)
         if profile is None and any(q in ("profile", "surface_profile") for q in quantities):
             raise ValueError("quantities: 'profile' needs profile=dict(x_min=..., x_max=..., bins=..., region=...)")
