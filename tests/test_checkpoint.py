@@ -157,10 +157,14 @@ def test_recorder_rows_left_out_of_a_checkpoint_are_said(tmp_path):
     """An attached Recorder not given to register_state is not saved (a restart lost its rows, silently): save
     warns; a loaded simulator whose saved recorder state nothing claims warns at its first step, once."""
     run = scene()
-    M.Recorder(run, every=20, capacity=4)
+    loose = M.Recorder(run, every=20, capacity=4)
     run.step(40)
-    with pytest.warns(UserWarning, match=r"1 attached Recorder\(s\) not given to register_state"):
+    with pytest.warns(UserWarning, match=r"1 object\(s\) \(Recorder\) whose state belongs in checkpoints not given"):
         run.save(tmp_path / "loose.npz")
+    loose.detach()  # no longer recording: nothing is expected of it
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        run.save(tmp_path / "detached.npz")
     kept = scene()
     kept.register_state("recorder", M.Recorder(kept, every=20, capacity=4))
     kept.step(40)

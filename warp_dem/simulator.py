@@ -13,6 +13,7 @@ import dataclasses
 import math
 import os
 import warnings
+import weakref
 
 import numpy as np
 import warp as wp
@@ -308,6 +309,7 @@ class Simulator:
         self._registered = {}  # name -> object with state_arrays() (see register_state)
         self._pending_state = {}  # registered-object state read from a checkpoint, waiting for register_state
         self._pending_warned = False  # step() has said that some of it is unclaimed
+        self._expected_state = weakref.WeakSet()  # objects whose state belongs in checkpoints (expect_state)
         self.checkpoint_meta = {}  # user metadata of the checkpoint this simulator was loaded from
         self.checkpoint_extra = {}  # extra arrays of that checkpoint
         self._good = None  # device copy of the last healthy state (with failure_checkpoint)
@@ -915,6 +917,15 @@ class Simulator:
             _checkpoint.restore_object(name, obj, *pending)
         self._good = None
 
+    def expect_state(self, obj, expected=True):
+        """Note that ``obj`` holds run state a checkpoint should carry (an attached
+        :class:`warp_dem.metrics.Recorder` does this itself): :meth:`save` warns while it is not given to
+        :meth:`register_state`. ``expected=False`` withdraws the note (a detached recorder)."""
+        if expected:
+            self._expected_state.add(obj)
+        else:
+            self._expected_state.discard(obj)
+
     def save(self, path, *, extra=None, meta=None) -> str:
         """Write a checkpoint of the whole run to one ``.npz`` file (atomically: temp file + rename).
 
@@ -927,17 +938,17 @@ class Simulator:
         Returns:
             The path written.
 
-        A :class:`warp_dem.metrics.Recorder` attached to this simulator but not given to :meth:`register_state`
-        is not in the file (its rows would be lost on a restart): a warning says so.
+        An object of :meth:`expect_state` (an attached :class:`warp_dem.metrics.Recorder`) not given to
+        :meth:`register_state` is not in the file (its rows would be lost on a restart): a warning says so.
         """
-        registered = [id(obj) for obj in self._registered.values()]
-        loose = {id(m.__self__) for m in self.monitors
-                 if getattr(m, "__name__", "") == "_after_interval" and hasattr(getattr(m, "__self__", None),
-                                                                                  "state_arrays")} - set(registered)
+        registered = {id(obj) for obj in self._registered.values()}
+        loose = [obj for obj in self._expected_state if id(obj) not in registered]
         if loose:
-            warnings.warn(f"Simulator.save: {len(loose)} attached Recorder(s) not given to register_state: their rows "
-                          "are not in the checkpoint; sim.register_state('recorder', rec) before saving (and again on "
-                          "the loaded simulator) keeps and restores them", stacklevel=2)
+            names = ", ".join(sorted({type(obj).__name__ for obj in loose}))
+            warnings.warn(f"Simulator.save: {len(loose)} object(s) ({names}) whose state belongs in checkpoints not "
+                          "given to register_state: their state (a recorder's rows) is not in the checkpoint; "
+                          "sim.register_state('recorder', rec) before saving (and again on the loaded simulator) "
+                          "keeps and restores it", stacklevel=2)
         return _checkpoint.save(self, path, extra=extra, meta=meta)
 
     @classmethod

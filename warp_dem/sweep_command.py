@@ -174,10 +174,8 @@ def plot_case(out_dir, case_id, path=None, *, store=None, device=None):
         The path written, or None when the case has no final grains on record (not finished, failed, or
         run by another runner or an older version).
     """
-    from .io import plots
-
     view = _case_side_view(out_dir, case_id, path, store=store, device=device)
-    return None if view is None else plots.plot_side_views(*view[:3], title=view[3])
+    return None if view is None else _draw_side_view(view)
 
 
 def _case_side_view(out_dir, case_id, path=None, *, store=None, device=None):

@@ -139,6 +139,7 @@ class Recorder:
         if attach:
             self.sampler = sim.add_sampler(self._sample, self.every)
             sim.monitors.append(self._after_interval)
+            sim.expect_state(self)  # save() warns unless it is registered: its rows would not survive a restart
 
     # ------------------------------------------------------------------ device buffers
     def _allocate(self, capacity, old=None):
@@ -312,3 +313,5 @@ class Recorder:
                 self.sim._graphs.clear()
         if self._after_interval in self.sim.monitors:
             self.sim.monitors.remove(self._after_interval)
+        if hasattr(self.sim, "expect_state"):
+            self.sim.expect_state(self, False)
