@@ -181,6 +181,8 @@ def main(argv=None) -> int:
                         "fast_math=True (default: the scene's, auto)")
     p.add_argument("--search-max-registers", type=register_cap, default="auto", metavar="auto|none|N",
                    help="the batch's Simulator search_max_registers (default: the Simulator's auto; none: uncapped)")
+    p.add_argument("--search-stage-width", type=int, default=None, metavar="N",
+                   help="the batch's Simulator search_stage_width (default: the Simulator's; 0: two scans)")
     p.add_argument("--reorder-interval", type=int, default=0, metavar="STEPS",
                    help="the batch's Simulator reorder_interval: a spatial re-sort every STEPS steps, a multiple of "
                         "the scenes' check_interval (100), or 0: none")
@@ -224,13 +226,19 @@ def main(argv=None) -> int:
     report["batch_build"], report["batch"] = run_batch(config, args.cases, device, args.precision, on_line,
                                                        {**force_options(args.force_mode),
                                                         "search_max_registers": args.search_max_registers,
-                                                        **reorder_options(args.reorder_interval)})
+                                                        **reorder_options(args.reorder_interval),
+                                                        **stage_options(args.search_stage_width)})
     report["complete"] = True
     print_table(report)
     if args.json:
         write_report(report, args.json)
         print(f"wrote {args.json}")
     return 0
+
+
+def stage_options(width):
+    """The search's stage width, only when asked for (an older tree has no such option)."""
+    return {} if width is None else {"search_stage_width": width}
 
 
 def reorder_options(interval):

@@ -1,13 +1,14 @@
-"""The neighbour search of a flowing drawdown, in variants of its register cap.
+"""The neighbour search of a flowing drawdown, in variants of its register cap and stage width.
 
 The paper-scale drawdown (27,000 particles, ELB ST 1.8 N/m; with ``--worlds`` a batch of it) flows
 for ``--warmup`` steps with the gate opening; then, on that state, the rebuild runs ``--repeats``
-times per variant of ``Simulator(search_max_registers=...)`` (the search kernel is swapped in place:
-the lists it writes are the same for every variant, and the benchmark checks it: exit status 1 if
-not). Reported per variant: GPU time of one rebuild and of its two search launches (count, fill)
+times per variant of ``Simulator(search_max_registers=..., search_stage_width=...)`` (the search kernel is
+swapped in place: the lists it writes are the same for every variant, and the benchmark checks it: exit
+status 1 if not). Reported per variant: GPU time of one rebuild and of its two search launches (count, fill)
 [µs], from CUDA events around each.
 
     python benchmarks/bench_search.py --device cuda:0 --caps none,40,48,56,64 --json results/search.json
+    python benchmarks/bench_search.py --device cuda:0 --caps auto --stage-widths 0,16,24,32
 
 On the CPU the numbers are one thread's and only compare variants with each other.
 """
@@ -63,6 +64,8 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=50)
     p.add_argument("--caps", default="none,40,48,56,64",
                    help="search_max_registers variants (none: no cap; auto: the Simulator's default for the scene)")
+    p.add_argument("--stage-widths", default=None,
+                   help="search_stage_width variants, each with every cap (default: the Simulator's; 0: two scans)")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     wp.config.quiet = True
@@ -78,24 +81,34 @@ def main(argv=None):
     rows = []
     print(f"search of the flowing drawdown ({args.preset}, {sim.model.particle_count:,} particles, after "
           f"{args.warmup} steps) on {device.name}: {args.repeats} rebuilds a variant")
-    for cap in args.caps.split(","):
-        registers = None if cap == "none" else int(cap) if cap != "auto" else resolve_search_registers(
-            "auto", sim.model.particle_count, sim.model.precision)
-        sim._list_kernel = make_detection_kernels(sim.model.scalar, key, sim.model.wall_kinds, registers)[0]
-        sim._rebuild()  # compile and load outside the timing
-        now = lists(sim)
-        if reference is None:
-            reference = now
-        same = all(np.array_equal(a, b) for a, b in zip(reference, now))
-        rebuild_s, search_s = time_rebuilds(sim, args.repeats)
-        rows.append({"search_max_registers": registers, "rebuild_us": 1e6 * rebuild_s, "search_us": 1e6 * search_s,
-                     "lists_equal": same})
-        print(f"  cap {cap:>5s}: rebuild {1e6 * rebuild_s:8.1f} us, search (2 launches) {1e6 * search_s:8.1f} us, "
-              f"lists equal {same}", flush=True)
+    count = sim.contacts.count.numpy()
+    print(f"  listed a particle: mean {count.mean():.2f}, max {count.max()}; particles above 16, 24, 32: "
+          + ", ".join(f"{(count > w).mean():.2%}" for w in (16, 24, 32)))
+    widths = [sim.search_stage_width] if args.stage_widths is None else [int(w) for w in args.stage_widths.split(",")]
+    if max(widths) > sim.search_stage_width:  # the stage is sized at construction
+        sim._stage = wp.zeros(max(sim.model.particle_count * max(widths), 1), dtype=wp.int32, device=device)
+        sim._stage_count = wp.zeros(sim.model.particle_count, dtype=wp.int32, device=device)
+    for width in widths:
+        for cap in args.caps.split(","):
+            registers = None if cap == "none" else int(cap) if cap != "auto" else resolve_search_registers(
+                "auto", sim.model.particle_count, sim.model.precision)
+            sim.search_stage_width = width
+            sim._list_kernel = make_detection_kernels(sim.model.scalar, key, sim.model.wall_kinds, registers,
+                                                      width > 0)[0]
+            sim._rebuild()  # compile and load outside the timing
+            now = lists(sim)
+            if reference is None:
+                reference = now
+            same = all(np.array_equal(a, b) for a, b in zip(reference, now))
+            rebuild_s, search_s = time_rebuilds(sim, args.repeats)
+            rows.append({"search_max_registers": registers, "search_stage_width": width, "rebuild_us": 1e6 * rebuild_s,
+                         "search_us": 1e6 * search_s, "lists_equal": same})
+            print(f"  stage {width:3d}, cap {cap:>5s}: rebuild {1e6 * rebuild_s:8.1f} us, search (2 launches) "
+                  f"{1e6 * search_s:8.1f} us, lists equal {same}", flush=True)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"device": device.name, "preset": args.preset, "worlds": args.worlds, "warmup": args.warmup,
-                       "repeats": args.repeats,
+            json.dump({"device": device.name, "listed_mean": float(count.mean()), "listed_max": int(count.max()),
+                       "preset": args.preset, "worlds": args.worlds, "warmup": args.warmup, "repeats": args.repeats,
                        "particles": sim.model.particle_count, "command": sys.argv, "rows": rows}, f, indent=1)
     return 0 if all(r["lists_equal"] for r in rows) else 1
 

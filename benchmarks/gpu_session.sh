@@ -21,7 +21,8 @@
 # pair-pass-max-blocks (with ell-layout in .device/tree_ell) and list-layout, whose options they need, and AQ
 # (session 13) on git branch bridge-cache; AR (session 13) ran on this tree; AW and AS in session 15 (f79d071: AS
 # stalled in the host's 27 identical insertions, fixed since, so AS is due again (session 16 could start no machine); AT, AU and AV not run);
-# AZ and AY in session 23 (H100; RESULTS.md, "Session 23"), BB written then for the next session (.device/old_tree = 02c3f92). They stay here to
+# AZ and AY in session 23 (H100; RESULTS.md, "Session 23"), BB written then for the next session (.device/old_tree = 02c3f92);
+# BC in session 24 (the search's stage; RESULTS.md, "Session 24"). They stay here to
 # rerun on another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
@@ -665,6 +666,29 @@ AY)
       --out /tmp/sweep66 > "$OUT/log_sweep66.txt"
   echo "== sweep66: $(( $(date +%s) - t0 )) s wall"; tr '\r' '\n' < "$OUT/log_sweep66.txt" | grep -v '^$' | tail -6
   for f in summary.csv sweep.json sweep_summary.png; do [ -f "/tmp/sweep66/$f" ] && cp "/tmp/sweep66/$f" "$OUT/sweep66_$f"; done
+  ;;
+BC)
+  # Session 24: the search's stage (Simulator search_stage_width: the counting pass keeps each particle's
+  # neighbours, the fill pass copies them instead of scanning the cells again), 24 (the default) against 0 (two
+  # scans) on this tree: the bitwise checks (in-graph rebuilds), the rebuild alone at 27k and in the 64-world batch
+  # (lists compared), the 64-world batch to 0.05 s in alternation; then BB's 27k box on this tree and the old one
+  # (.device/old_tree = 02c3f92: the contact mode's slot order, reverted since) while the deadline lets it.
+  step 110 python benchmarks/gpu_check.py --out /tmp/gpucheck > /tmp/log_check.txt
+  echo "== check"; grep -i "pass\|fail\|false" /tmp/log_check.txt | tail -6
+  step 80 python benchmarks/bench_search.py --device cuda:0 --caps auto --stage-widths 0,24,16,32,0,24 \
+      --json "$OUT/search27k.json" | grep -v '^Module'
+  step 120 python benchmarks/bench_search.py --device cuda:0 --worlds 64 --warmup 2000 --repeats 10 --caps auto \
+      --stage-widths 0,24,0,24 --json "$OUT/search64.json" | grep -v '^Module'
+  for w in 0 24 0 24; do
+    step 60 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.05 --skip-single \
+        --search-stage-width $w > /tmp/log_bd64_$w.txt
+    echo "== batch stage $w"; grep -i "batch x" /tmp/log_bd64_$w.txt | tail -2
+  done
+  BE27="python benchmarks/bench_engine.py --sizes 27000 --laws elb --steps 500 --force-modes contact,particle --no-reference"
+  for t in new old new old; do
+    P=""; [ $t = old ] && P=$OLD
+    step 60 $P $BE27 > /tmp/log_be27_$t.txt; echo "== box27k $t"; grep -i "elb" /tmp/log_be27_$t.txt
+  done
   ;;
 BB)
   # Session 23, for the next session: main against 02c3f92 (.device/old_tree: the contact mode's slot order still

@@ -119,11 +119,13 @@ def graph_step_time(model_args, law, steps, check_interval, force_mode="particle
 
 
 def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block_dim=None, skin=None,
-                 max_registers=None, worlds=1, search_registers="auto", fast_math=False, recorders=False):
+                 max_registers=None, worlds=1, search_registers="auto", fast_math=False, recorders=False,
+                 stage_width=None):
     """A flowing drawdown (gate open) of ``preset`` (``slot_width`` [m]: None keeps the preset's;
     ``force_mode`` None: the scene's; ``skin`` [m] None: the scene's, DrawdownConfig.skin_factor x mean radius;
     ``worlds`` > 1: a :class:`~warp_dem.scenes.DrawdownBatch` of that many worlds, ELB ST 0-2 N/m; ``recorders``:
-    with the metrics recorders a batch run attaches, one per world, sampling every 0.01 s): returns
+    with the metrics recorders a batch run attaches, one per world, sampling every 0.01 s; ``stage_width``:
+    Simulator search_stage_width, None the Simulator's): returns
     (the Drawdown or batch with its gate opening, its DrawdownConfig)."""
     from warp_dem.scenes import DrawdownConfig, build_drawdown, build_drawdown_batch
     from warp_dem.scenes.batch import PRESETS
@@ -137,6 +139,7 @@ def drawdown_sim(device, preset, graphs, force_mode=None, slot_width=None, block
                        **({"skin": skin} if skin else {}),
                        **({"force_max_registers": max_registers} if max_registers else {}),
                        **({"fast_math": True} if fast_math else {}),
+                       **({"search_stage_width": stage_width} if stage_width is not None else {}),
                        search_max_registers=search_registers)
     if worlds > 1:  # the batch benchmark's worlds: one packing, surface tensions over the study's 0-2 N/m
         laws = [wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=float(st)))
@@ -172,7 +175,7 @@ def profile_drawdown(args, device):
                               slot_width=args.slot_width, block_dim=args.force_block_dim, skin=args.skin,
                               max_registers=args.force_max_registers, worlds=args.worlds,
                               search_registers=args.search_max_registers, fast_math=args.fast_math,
-                              recorders=args.recorders)
+                              recorders=args.recorders, stage_width=args.search_stage_width)
     dd.step(args.warmup)
     sim = dd.sim
     gate_moving = dd.gate_moving  # the timed steps below do not stop it: report it
@@ -190,7 +193,7 @@ def profile_drawdown(args, device):
                              slot_width=args.slot_width, block_dim=args.force_block_dim, skin=args.skin,
                              max_registers=args.force_max_registers, worlds=args.worlds,
                              search_registers=args.search_max_registers, fast_math=args.fast_math,
-                             recorders=args.recorders)
+                             recorders=args.recorders, stage_width=args.search_stage_width)
         dd.step(args.warmup)
         sim = dd.sim
         wp.synchronize_device(device)
@@ -241,6 +244,8 @@ def main(argv=None):
                    help="drawdown: Simulator force_max_registers (default: the compiler's choice)")
     p.add_argument("--search-max-registers", type=register_cap, default="auto", metavar="auto|none|N",
                    help="drawdown: Simulator search_max_registers (default: the Simulator's auto; none: uncapped)")
+    p.add_argument("--search-stage-width", type=int, default=None, metavar="N",
+                   help="drawdown: Simulator search_stage_width (default: the Simulator's; 0: the search scans twice)")
     p.add_argument("--skin", type=float, default=None,
                    help="drawdown: Verlet skin [m] (default: the scene's, DrawdownConfig.skin_factor x mean radius); "
                         "metres, not a factor, so that trees without skin_factor run the same skin")

@@ -10,7 +10,7 @@ from simtools import RADIUS, bitwise_equal, evaluate, material, pair_scene
 
 import warp_dem as wd
 from warp_dem.kernels.cohesion import BRIDGE_ALIVE, BRIDGE_CLEARED, BRIDGE_NONE
-from warp_dem.kernels.detection import STATUS_OVERFLOW_STEP
+from warp_dem.kernels.detection import STATUS_OVERFLOW_STEP, STATUS_REBUILDS
 
 NO_GRAVITY = (0.0, 0.0, 0.0)
 
@@ -33,11 +33,14 @@ def directed_pairs(c, n):
     return {(i, int(j)) for i in range(n) for j in nb[offs[i]:offs[i] + cnt[i]]}
 
 
+@pytest.mark.parametrize("stage_width", [wd.simulator.SEARCH_STAGE_WIDTH, 3, 0])
 @pytest.mark.parametrize("kind", ["none", "elb"])
-def test_neighbour_list_matches_brute_force(kind):
+def test_neighbour_list_matches_brute_force(kind, stage_width):
     """Every pair that can interact before the next rebuild is listed, and nothing beyond: pairs within
     contact + skin, and with ELB the pairs that had a bridge in the lists being replaced within rupture
-    distance + skin (a bridge forms only on touch, so an unbridged pair beyond contact + skin adds nothing)."""
+    distance + skin (a bridge forms only on touch, so an unbridged pair beyond contact + skin adds nothing).
+    The same whether the fill pass copies the counting pass's neighbours (``search_stage_width``: 3 copies
+    some particles' and scans the others again) or scans the cells twice (0)."""
     rng = np.random.default_rng(21)
     x, r = random_packing(rng)
     b = wd.ModelBuilder()
@@ -47,7 +50,7 @@ def test_neighbour_list_matches_brute_force(kind):
     law = wd.ContactLaw(cohesion=wd.EasoBridge(liquid_fraction=f_liq, contact_angle=theta) if kind == "elb" else None)
     # Random centres overlap deeply: accept them (no steps are taken).
     sim = wd.Simulator(b.finalize("cpu"), law, dt=1e-7, gravity=NO_GRAVITY, skin=skin, initial_overlap_limit=None,
-                       time_step_check="off", pair_capacity=40_000)
+                       time_step_check="off", pair_capacity=40_000, search_stage_width=stage_width)
     x32 = sim.positions()  # the float32 positions the kernels saw
     n = len(r)
     reach = np.zeros((n, n))
@@ -101,6 +104,8 @@ def test_neighbour_list_matches_brute_force(kind):
     offs, cnt, nb = c.offset.numpy(), c.count.numpy(), c.neighbor.numpy()
     assert np.array_equal(offs[1:n], offs[:n - 1] + cnt[:n - 1])
     assert all(np.all(np.diff(nb[offs[i]:offs[i] + cnt[i]]) > 0) for i in range(n))
+    if stage_width == 3:  # both of the fill pass's paths ran
+        assert np.any(cnt <= 3) and np.any(cnt > 3)
 
 
 @pytest.mark.parametrize("length", [1, 31, 1024, 1025, 2048, 8193, 1024 * 1024, 1024 * 1024 + 3, 1200001])
@@ -286,6 +291,37 @@ def test_capacity_overflow_grows():
     assert bitwise_equal(small.positions(), large.positions())
     assert bitwise_equal(small.velocities(), large.velocities())
     assert small.bridges_formed == large.bridges_formed > 0
+
+
+@pytest.mark.parametrize("stage_width", [2, 0])
+def test_search_stage_width_changes_no_bit(stage_width):
+    """Keeping the counting pass's neighbours (the default width, most particles copied; 2, most scanned again)
+    or not (0) gives the same run bit for bit: the lists are the same, only the work to fill them differs."""
+    law = wd.ContactLaw(cohesion=wd.EasoBridge(surface_tension=1.8))
+    runs = []
+    for width in (wd.simulator.SEARCH_STAGE_WIDTH, stage_width):
+        sim = wd.Simulator(dense_packing(), law, dt=1e-5, initial_overlap_limit=None, search_stage_width=width)
+        sim.step(400)
+        runs.append(sim)
+    staged, other = runs
+    assert int(staged.status.numpy()[STATUS_REBUILDS]) > 3  # rebuilt during the run
+    for name in ("offset", "count", "neighbor", "spring", "roll", "bridge"):
+        assert bitwise_equal(getattr(staged.contacts, name).numpy(), getattr(other.contacts, name).numpy()), name
+    assert bitwise_equal(staged.positions(), other.positions())
+    assert bitwise_equal(staged.angular_velocities(), other.angular_velocities())
+    count = staged.contacts.count.numpy()
+    assert count.max() > stage_width  # with width 2 some particles took the second scan
+
+
+def test_search_stage_width_is_checked_and_counted():
+    with pytest.raises(ValueError, match="search_stage_width"):
+        wd.Simulator(dense_packing(), wd.ContactLaw(), dt=1e-5, initial_overlap_limit=None, search_stage_width=-1)
+    with pytest.raises(ValueError, match="search_stage_width"):
+        wd.Simulator(dense_packing(), wd.ContactLaw(), dt=1e-5, initial_overlap_limit=None, search_stage_width=2.5)
+    sizes = [wd.Simulator(dense_packing(), wd.ContactLaw(), dt=1e-5, initial_overlap_limit=None,
+                          search_stage_width=w).memory_report()["cells"] for w in (0, 24)]
+    n = dense_packing().particle_count
+    assert sizes[1] - sizes[0] == 4 * (24 * n + n) - 8  # the stage and its counts (at 0 one entry of each)
 
 
 def converging_column(spacing_xy):

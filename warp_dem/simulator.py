@@ -73,6 +73,12 @@ AUTO_PARTICLE_MODE_FROM = 262_144
 #: uncapped, 16,461 at 40, 17,177 at 48, 18,185 at 56.
 SEARCH_REGISTERS_AUTO = (56, 40)
 
+#: Simulator(search_stage_width=...)'s default: neighbours per particle the search's counting pass keeps, so
+#: that its fill pass copies them instead of scanning the cells a second time (4 B each). A paper-scale
+#: drawdown lists 8-11 a particle, at most about 20 (a quick-preset one: 0.5% of the particles above 16, none
+#: above 18); a particle with more is scanned twice, as every particle is with 0.
+SEARCH_STAGE_WIDTH = 24
+
 
 def resolve_search_registers(search_max_registers, particle_count, precision="float32"):
     """The search's register cap that ``search_max_registers`` names for ``particle_count`` particles:
@@ -179,6 +185,11 @@ class Simulator:
             :data:`SEARCH_REGISTERS_AUTO`: a rebuild's search 30% faster at 27,000 particles and 46% in a
             64-world batch on an H200; in float64 no cap).
             The lists, and so every bit of the results, are unchanged.
+        search_stage_width: Neighbours per particle that a rebuild's counting pass keeps, an integer in
+            [0, 1024] (default :data:`SEARCH_STAGE_WIDTH`, 24): its fill pass then copies them instead of
+            scanning the cells again, for every particle with at most that many (4 B a neighbour: 96 B a
+            particle at 24). 0 scans twice and keeps nothing. The lists, and so every bit of the results,
+            are unchanged.
         fast_math: Compile the step's force and integration kernels on CUDA with approximate division,
             square root, exp, log and pow, and subnormals flushed to zero (``True``), instead of IEEE-rounded
             ones (``False``, the default). Still no floating-point contraction, so the force modes and the
@@ -236,7 +247,7 @@ class Simulator:
     def __init__(self, model: Model, law: ContactLaw, dt: float, gravity=(0.0, 0.0, -9.81), *, skin=None,
                  check_interval=50, pair_capacity=None, wall_slots=6, world_strength=None, use_graphs=True,
                  force_mode="particle", force_block_dim=None, force_max_registers=None, search_max_registers="auto",
-                 fast_math=False, reorder_interval=0, reorder_cell_size=None,
+                 search_stage_width=SEARCH_STAGE_WIDTH, fast_math=False, reorder_interval=0, reorder_cell_size=None,
                  health_interval=None, overlap_limit=DEFAULT_OVERLAP_LIMIT, energy_factor=DEFAULT_ENERGY_FACTOR,
                  bounds=None, initial_overlap_limit=DEFAULT_INITIAL_OVERLAP_LIMIT, failure_checkpoint=None,
                  time_step_check="refuse", impact_speed=None):
@@ -333,6 +344,9 @@ class Simulator:
                 "search_max_registers", search_max_registers, "'auto', None or an integer in [32, 255]")
         search_max_registers = resolve_search_registers(search_max_registers, model.particle_count, model.precision)
         self.search_max_registers = None if search_max_registers is None else int(search_max_registers)
+        require(_is_int(search_stage_width) and 0 <= search_stage_width <= 1024, "search_stage_width",
+                search_stage_width, "an integer in [0, 1024] neighbours per particle (0: the search scans twice)")
+        self.search_stage_width = int(search_stage_width)
         require(isinstance(fast_math, (bool, np.bool_)), "fast_math", fast_math, "True or False")
         self.fast_math = bool(fast_math)
         threads = 256 if self.force_block_dim is None else self.force_block_dim
@@ -442,6 +456,9 @@ class Simulator:
         self._row_count = wp.zeros(n * LIST_ROWS, dtype=wp.int32, device=dev)
         self._row_offset = wp.zeros(n * LIST_ROWS, dtype=wp.int32, device=dev)
         self.pair_scan = ExclusiveScan(n * LIST_ROWS, dev)
+        # The counting pass's copy of each particle's neighbours, which the fill pass then copies (search_stage_width).
+        self._stage_count = wp.zeros(n if self.search_stage_width else 1, dtype=wp.int32, device=dev)
+        self._stage = wp.zeros(max(n * self.search_stage_width, 1), dtype=wp.int32, device=dev)
 
         key = law.kernel_key()
         # The block size shapes the kernels only where it limits their registers (above 256 threads).
@@ -449,7 +466,7 @@ class Simulator:
         self._force_kernels = make_force_kernels(scalar, key, self.force_max_registers, model.wall_kinds, block,
                                                  self.fast_math)
         self._list_kernel, self._finish_lists, self._carry_kernel, self._wall_kernel = make_detection_kernels(
-            scalar, key, model.wall_kinds, self.search_max_registers)
+            scalar, key, model.wall_kinds, self.search_max_registers, self.search_stage_width > 0)
         self._kick_drift, self._kick = make_integrators(scalar, self.fast_math)
         self._last_status = np.zeros(STATUS_SIZE, dtype=np.int32)
 
@@ -489,7 +506,10 @@ class Simulator:
                    self._scalar(self.cap_factor), self._scalar(self.skin), self._scalar(self.max_reach_bound),
                    self._scalar(cells.cell_size), self._scalar(self.max_radius),
                    c.offset, c.count, c.neighbor, c.bridge]
-        rows = [self._row_offset, c.capacity, self._row_count, c.scratch_neighbor]
+        rows = [self._row_offset, c.capacity, self.search_stage_width, self._stage_count, self._stage,
+                self._row_count, c.scratch_neighbor]
+        if self.search_stage_width:
+            self._stage_count.zero_()
         wp.launch(self._list_kernel, n * LIST_ROWS, inputs=[*listing, 0, *rows], device=self.device)
         self.pair_scan(self._row_count, self._row_offset)
         wp.launch(self._list_kernel, n * LIST_ROWS, inputs=[*listing, 1, *rows], device=self.device)
@@ -1189,8 +1209,9 @@ class Simulator:
                     total += value.capacity
             return total
 
-        seen.update((id(self._row_count), id(self._row_offset)))  # the search's rows belong with the cells
-        rows = self._row_count.capacity + self._row_offset.capacity
+        search = (self._row_count, self._row_offset, self._stage_count, self._stage)  # they belong with the cells
+        seen.update(id(a) for a in search)
+        rows = sum(a.capacity for a in search)
         groups = {"model": size(self.model), "contacts": size(self.contacts),
                   "cells": rows + size(self.cells) + size(self.cells._scan) + size(self.pair_scan)
                   + (size(self._pair_scan) if self._pair_scan is not None else 0)}

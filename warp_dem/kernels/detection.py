@@ -1,7 +1,8 @@
 """Neighbour-list construction on a hashed cell list (see cells.py), with history carried across rebuilds.
 
 A rebuild writes a fresh list into scratch arrays (count -> scan -> fill -> sort, the search split over
-nine threads per particle that scan cells and a tenth that takes the bridged pairs from the old lists),
+nine threads per particle that scan cells and a tenth that takes the bridged pairs from the old lists; the
+fill copies what the count kept instead of scanning again, for every particle whose neighbours fit its stage),
 then copies each contact's history from the old list by binary search on the neighbour index (four
 threads a particle), so springs
 and bridge states survive. Overflow never loses contacts silently: the needed size is
@@ -51,10 +52,11 @@ def list_slot(neighbor: wp.array(dtype=wp.int32), start: wp.int32, end: wp.int32
 
 
 @functools.cache
-def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search_max_registers=None):
+def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search_max_registers=None, staged=False):
     """Build the detection kernels for a scalar type, a law's kernel key and the wall kinds to compile;
     ``search_max_registers`` caps the neighbour search's registers per thread on CUDA (None: the
-    compiler's choice)."""
+    compiler's choice); ``staged``: the search keeps its counting pass's neighbours (a ``stage_width`` > 0
+    then takes effect; without it the kernel is compiled without that code and ignores the stage)."""
     rolling, kind, area, viscous, capped, _ = law_key
     vec3 = vec3_type(scalar)
     pair_range, wall_range, _pa, _wa = make_cohesion(scalar, kind, area, viscous, capped)
@@ -105,6 +107,15 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
             return cell_size - inside
         return zero
 
+    @wp.func
+    def keep_staged(i: int, j: int, stage_width: wp.int32, stage_count: wp.array(dtype=wp.int32),
+                    stage: wp.array(dtype=wp.int32)):
+        """The counting pass found neighbour ``j`` of particle ``i``: keep it in the particle's stage if it fits."""
+        if wp.static(staged) and stage_width > 0:
+            k = wp.atomic_add(stage_count, i, 1)
+            if k < stage_width:
+                stage[i * stage_width + k] = j
+
     # Without contraction: the scan and the bridged row split the cutoff test between them, so the two call
     # sites of pair_distance and touch_cutoff must round alike (a pair at the edge would be listed twice or
     # not at all otherwise), whatever the compiler would fuse at each.
@@ -139,6 +150,10 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         fill: int,
         row_offset: wp.array(dtype=wp.int32),
         capacity: wp.int32,
+        # The counting pass's copy of each particle's first stage_width neighbours (0: none kept):
+        stage_width: wp.int32,
+        stage_count: wp.array(dtype=wp.int32),
+        stage: wp.array(dtype=wp.int32),
         # Out:
         row_count: wp.array(dtype=wp.int32),
         neighbor_out: wp.array(dtype=wp.int32),
@@ -159,6 +174,13 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         old list and the rupture distance for the 2% of candidates in that shell, which held whole warps).
         The segments follow each other in particle order, so after the scan a particle's list is
         contiguous; :func:`finish_lists` sorts it.
+
+        With ``stage_width`` > 0 the counting pass also keeps the neighbours it finds, each particle's first
+        ``stage_width`` of them in ``stage`` (in the order of ``stage_count``'s atomics, zeroed before it), and the
+        fill pass copies those into the particle's segment instead of scanning again: ten threads a particle,
+        each every tenth entry. Only a particle with more neighbours than that is scanned twice. The order
+        within a particle's segment then depends on the atomics; the list after :func:`finish_lists`'s sort does
+        not (it is the same list either way: a neighbour appears once).
 
         A neighbouring cell farther from the particle than its largest cutoff (its radius + ``max_radius`` +
         the scan's reach: ``skin``, with bridges min(1.01 ``skin``, ``max_reach`` + ``skin``), the widest gap
@@ -183,6 +205,15 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
             row = SCAN_ROWS
         entry = i * LIST_ROWS + row
         slot = int(0)
+        if wp.static(staged) and fill != 0 and stage_width > 0:
+            first = i * LIST_ROWS
+            start = row_offset[first]
+            total = stage_count[i]
+            if total <= stage_width:
+                if start + total <= capacity:  # else finish_lists lists no contacts for the particle
+                    for k in range(row, total, LIST_ROWS):
+                        neighbor_out[start + k] = stage[i * stage_width + k]
+                return
         if fill != 0:
             slot = row_offset[entry]
             if slot + row_count[entry] > capacity:
@@ -207,6 +238,8 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
                                 if fill != 0:
                                     neighbor_out[slot] = j
                                     slot += 1
+                                else:
+                                    keep_staged(i, j, stage_width, stage_count, stage)
                                 found_bridged += 1
             if fill == 0:
                 row_count[entry] = found_bridged
@@ -245,6 +278,8 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
                             if fill != 0:
                                 neighbor_out[slot] = j
                                 slot += 1
+                            else:
+                                keep_staged(i, j, stage_width, stage_count, stage)
                             found += 1
         if fill == 0:
             row_count[entry] = found
