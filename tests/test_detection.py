@@ -305,23 +305,30 @@ def test_search_stage_width_changes_no_bit(stage_width):
         runs.append(sim)
     staged, other = runs
     assert int(staged.status.numpy()[STATUS_REBUILDS]) > 3  # rebuilt during the run
-    for name in ("offset", "count", "neighbor", "spring", "roll", "bridge"):
+    used = int(staged.contacts.count.numpy().sum())
+    for name in ("offset", "count"):
         assert bitwise_equal(getattr(staged.contacts, name).numpy(), getattr(other.contacts, name).numpy()), name
+    for name in ("neighbor", "spring", "roll", "bridge"):  # past the lists' end the stage's memory is zeroed
+        assert bitwise_equal(getattr(staged.contacts, name).numpy()[:used],
+                             getattr(other.contacts, name).numpy()[:used]), name
     assert bitwise_equal(staged.positions(), other.positions())
     assert bitwise_equal(staged.angular_velocities(), other.angular_velocities())
     count = staged.contacts.count.numpy()
     assert count.max() > stage_width  # with width 2 some particles took the second scan
 
 
-def test_search_stage_width_is_checked_and_counted():
+def test_search_stage_width_is_checked_and_takes_no_memory():
     with pytest.raises(ValueError, match="search_stage_width"):
         wd.Simulator(dense_packing(), wd.ContactLaw(), dt=1e-5, initial_overlap_limit=None, search_stage_width=-1)
     with pytest.raises(ValueError, match="search_stage_width"):
         wd.Simulator(dense_packing(), wd.ContactLaw(), dt=1e-5, initial_overlap_limit=None, search_stage_width=2.5)
-    sizes = [wd.Simulator(dense_packing(), wd.ContactLaw(), dt=1e-5, initial_overlap_limit=None,
-                          search_stage_width=w).memory_report()["cells"] for w in (0, 24)]
-    n = dense_packing().particle_count
-    assert sizes[1] - sizes[0] == 4 * (24 * n + n) - 8  # the stage and its counts (at 0 one entry of each)
+    sims = [wd.Simulator(dense_packing(), wd.ContactLaw(), dt=1e-5, initial_overlap_limit=None, search_stage_width=w)
+            for w in (0, 24, 1000)]
+    assert sims[0].memory_report() == sims[1].memory_report() == sims[2].memory_report()
+    # The stage is the scratch spring array (12 B a slot in float32): the width is what it holds a particle.
+    n, capacity = sims[1].model.particle_count, sims[1].contacts.capacity
+    assert capacity >= 8 * n and sims[1]._search_stage()[0] == 24  # the default capacity holds the default width
+    assert sims[2]._search_stage()[0] == 3 * capacity // n < 1000 and sims[0]._search_stage()[0] == 0
 
 
 def converging_column(spacing_xy):

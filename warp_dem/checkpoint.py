@@ -148,8 +148,9 @@ def _config(sim) -> dict:
         "initial_overlap_limit": sim.initial_overlap_limit, "time_step_check": sim.time_step_check,
         "impact_speed": sim.impact_speed, "force_mode": sim.force_mode,
         "force_block_dim": sim.force_block_dim, "force_max_registers": sim.force_max_registers,
-        "search_max_registers": sim.search_max_registers, "fast_math": sim.fast_math,
-        "reorder_interval": sim.reorder_interval, "reorder_cell_size": sim.reorder_cell_size,
+        "search_max_registers": sim.search_max_registers, "search_stage_width": sim.search_stage_width,
+        "fast_math": sim.fast_math, "reorder_interval": sim.reorder_interval,
+        "reorder_cell_size": sim.reorder_cell_size,
     }
 
 

@@ -74,9 +74,9 @@ AUTO_PARTICLE_MODE_FROM = 262_144
 SEARCH_REGISTERS_AUTO = (56, 40)
 
 #: Simulator(search_stage_width=...)'s default: neighbours per particle the search's counting pass keeps, so
-#: that its fill pass copies them instead of scanning the cells a second time (4 B each). A paper-scale
-#: drawdown lists 8-11 a particle, at most about 20 (a quick-preset one: 0.5% of the particles above 16, none
-#: above 18); a particle with more is scanned twice, as every particle is with 0.
+#: that its fill pass copies them instead of scanning the cells a second time. A flowing quick-preset drawdown
+#: lists 7.9 a particle, 0.5% of them above 16, none above 18; a particle with more is scanned twice, as every
+#: particle is with 0.
 SEARCH_STAGE_WIDTH = 24
 
 
@@ -187,9 +187,10 @@ class Simulator:
             The lists, and so every bit of the results, are unchanged.
         search_stage_width: Neighbours per particle that a rebuild's counting pass keeps, an integer in
             [0, 1024] (default :data:`SEARCH_STAGE_WIDTH`, 24): its fill pass then copies them instead of
-            scanning the cells again, for every particle with at most that many (4 B a neighbour: 96 B a
-            particle at 24). 0 scans twice and keeps nothing. The lists, and so every bit of the results,
-            are unchanged.
+            scanning the cells again, for every particle with at most that many. They are kept in the scratch
+            half of the contact history (no memory of its own), so the width is at most what that holds a
+            particle: 24 at the default capacity of 8 contacts a particle in float32. 0 scans twice. The lists,
+            and so every bit of the results, are unchanged.
         fast_math: Compile the step's force and integration kernels on CUDA with approximate division,
             square root, exp, log and pow, and subnormals flushed to zero (``True``), instead of IEEE-rounded
             ones (``False``, the default). Still no floating-point contraction, so the force modes and the
@@ -456,9 +457,7 @@ class Simulator:
         self._row_count = wp.zeros(n * LIST_ROWS, dtype=wp.int32, device=dev)
         self._row_offset = wp.zeros(n * LIST_ROWS, dtype=wp.int32, device=dev)
         self.pair_scan = ExclusiveScan(n * LIST_ROWS, dev)
-        # The counting pass's copy of each particle's neighbours, which the fill pass then copies (search_stage_width).
-        self._stage_count = wp.zeros(n if self.search_stage_width else 1, dtype=wp.int32, device=dev)
-        self._stage = wp.zeros(max(n * self.search_stage_width, 1), dtype=wp.int32, device=dev)
+        self._stage = (None, None)  # (the scratch spring array it views, the view): see _search_stage
 
         key = law.kernel_key()
         # The block size shapes the kernels only where it limits their registers (above 256 threads).
@@ -506,10 +505,10 @@ class Simulator:
                    self._scalar(self.cap_factor), self._scalar(self.skin), self._scalar(self.max_reach_bound),
                    self._scalar(cells.cell_size), self._scalar(self.max_radius),
                    c.offset, c.count, c.neighbor, c.bridge]
-        rows = [self._row_offset, c.capacity, self.search_stage_width, self._stage_count, self._stage,
-                self._row_count, c.scratch_neighbor]
-        if self.search_stage_width:
-            self._stage_count.zero_()
+        stage_width, stage = self._search_stage()
+        rows = [self._row_offset, c.capacity, stage_width, c.scratch_count, stage, self._row_count, c.scratch_neighbor]
+        if stage_width:
+            c.scratch_count.zero_()
         wp.launch(self._list_kernel, n * LIST_ROWS, inputs=[*listing, 0, *rows], device=self.device)
         self.pair_scan(self._row_count, self._row_offset)
         wp.launch(self._list_kernel, n * LIST_ROWS, inputs=[*listing, 1, *rows], device=self.device)
@@ -532,6 +531,20 @@ class Simulator:
         wp.copy(self.wall_offset_ref, self.wall_offset)
         self.rebuild_flag.zero_()
         wp.launch(_increment, 1, inputs=[self.status, STATUS_REBUILDS], device=self.device)
+
+    def _search_stage(self):
+        """(stage width, stage) of the next rebuild: the counting pass keeps each particle's first neighbours in
+        the scratch half of the spring history, viewed as int32, which the rebuild writes only after the fill pass
+        has copied them out (its counter is the scratch list count, written by finish_lists after that too), so
+        the stage takes no memory of its own; the width is ``search_stage_width``, or what that array holds a
+        particle (24 at the default capacity of 8 slots a particle in float32, 12 B each)."""
+        spring = self.contacts.scratch_spring
+        if self._stage[0] is not spring:
+            words = spring.capacity // 4
+            self._stage = (spring, wp.array(ptr=spring.ptr, dtype=wp.int32, shape=(words,), capacity=4 * words,
+                                            device=self.device))
+        width = min(self.search_stage_width, self._stage[1].shape[0] // self.model.particle_count)
+        return width, self._stage[1]
 
     def _write_thread_maps(self):
         """After the lists changed (rebuild, growth, checkpoint load): which thread handles what. Walls: the
@@ -1209,9 +1222,8 @@ class Simulator:
                     total += value.capacity
             return total
 
-        search = (self._row_count, self._row_offset, self._stage_count, self._stage)  # they belong with the cells
-        seen.update(id(a) for a in search)
-        rows = sum(a.capacity for a in search)
+        seen.update((id(self._row_count), id(self._row_offset)))  # the search's rows belong with the cells
+        rows = self._row_count.capacity + self._row_offset.capacity
         groups = {"model": size(self.model), "contacts": size(self.contacts),
                   "cells": rows + size(self.cells) + size(self.cells._scan) + size(self.pair_scan)
                   + (size(self._pair_scan) if self._pair_scan is not None else 0)}

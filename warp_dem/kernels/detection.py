@@ -206,13 +206,16 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         entry = i * LIST_ROWS + row
         slot = int(0)
         if wp.static(staged) and fill != 0 and stage_width > 0:
-            first = i * LIST_ROWS
-            start = row_offset[first]
+            start = row_offset[i * LIST_ROWS]
             total = stage_count[i]
+            copy = total <= stage_width and start + total <= capacity  # else finish_lists lists none for it
+            for k in range(row, wp.min(total, stage_width), LIST_ROWS):
+                if copy:
+                    neighbor_out[start + k] = stage[i * stage_width + k]
+                # The stage borrows memory that is copied whole after the rebuild (the history's scratch half):
+                # zeroed after use, or the slots past the list's end would hold the order of the atomics.
+                stage[i * stage_width + k] = 0
             if total <= stage_width:
-                if start + total <= capacity:  # else finish_lists lists no contacts for the particle
-                    for k in range(row, total, LIST_ROWS):
-                        neighbor_out[start + k] = stage[i * stage_width + k]
                 return
         if fill != 0:
             slot = row_offset[entry]
