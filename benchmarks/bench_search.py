@@ -85,14 +85,12 @@ def main(argv=None):
     print(f"  listed a particle: mean {count.mean():.2f}, max {count.max()}; particles above 16, 24, 32: "
           + ", ".join(f"{(count > w).mean():.2%}" for w in (16, 24, 32)))
     widths = [sim.search_stage_width] if args.stage_widths is None else [int(w) for w in args.stage_widths.split(",")]
-    if max(widths) > sim.search_stage_width:  # the stage is sized at construction
-        sim._stage = wp.zeros(max(sim.model.particle_count * max(widths), 1), dtype=wp.int32, device=device)
-        sim._stage_count = wp.zeros(sim.model.particle_count, dtype=wp.int32, device=device)
     for width in widths:
         for cap in args.caps.split(","):
             registers = None if cap == "none" else int(cap) if cap != "auto" else resolve_search_registers(
                 "auto", sim.model.particle_count, sim.model.precision)
             sim.search_stage_width = width
+            width = sim._search_stage()[0]  # at most what the borrowed memory holds a particle
             sim._list_kernel = make_detection_kernels(sim.model.scalar, key, sim.model.wall_kinds, registers,
                                                       width > 0)[0]
             sim._rebuild()  # compile and load outside the timing
