@@ -670,11 +670,10 @@ AY)
 BC)
   # Session 24: the search's stage (Simulator search_stage_width: the counting pass keeps each particle's
   # neighbours, the fill pass copies them instead of scanning the cells again), 24 (the default) against 0 (two
-  # scans) on this tree: the bitwise checks (in-graph rebuilds), the rebuild alone at 27k and in the 64-world batch
-  # (lists compared), the 64-world batch to 0.05 s in alternation; then BB's 27k box on this tree and the old one
-  # (.device/old_tree = 02c3f92: the contact mode's slot order, reverted since) while the deadline lets it.
-  step 110 python benchmarks/gpu_check.py --out /tmp/gpucheck > /tmp/log_check.txt
-  echo "== check"; grep -i "pass\|fail\|false" /tmp/log_check.txt | tail -6
+  # scans) on this tree: the rebuild alone at 27k and in the 64-world batch (lists compared), the 64-world batch to
+  # 0.05 s in alternation, the bitwise checks (in-graph rebuilds); then BB's 27k box and paper-scale case on this
+  # tree and the old one (.device/old_tree = 02c3f92: the contact mode's slot order, reverted since, and no stage)
+  # while the deadline lets them.
   step 80 python benchmarks/bench_search.py --device cuda:0 --caps auto --stage-widths 0,24,16,32,0,24 \
       --json "$OUT/search27k.json" | grep -v '^Module'
   step 120 python benchmarks/bench_search.py --device cuda:0 --worlds 64 --warmup 2000 --repeats 10 --caps auto \
@@ -684,10 +683,17 @@ BC)
         --search-stage-width $w > /tmp/log_bd64_$w.txt
     echo "== batch stage $w"; grep -i "batch x" /tmp/log_bd64_$w.txt | tail -2
   done
+  step 110 python benchmarks/gpu_check.py --out /tmp/gpucheck > /tmp/log_check.txt
+  echo "== check"; grep -i "pass\|fail\|false" /tmp/log_check.txt | tail -6
   BE27="python benchmarks/bench_engine.py --sizes 27000 --laws elb --steps 500 --force-modes contact,particle --no-reference"
   for t in new old new old; do
     P=""; [ $t = old ] && P=$OLD
     step 60 $P $BE27 > /tmp/log_be27_$t.txt; echo "== box27k $t"; grep -i "elb" /tmp/log_be27_$t.txt
+  done
+  for t in new old; do
+    P=""; [ $t = old ] && P=$OLD
+    step 60 $P $STUDY --st 1.8 --ced '' --rolling 0.2 --out /tmp/case_$t > /tmp/log_case_$t.txt
+    echo "== case $t"; tr '\r' '\n' < /tmp/log_case_$t.txt | grep -i "end to end\|^elb " | tail -2
   done
   ;;
 BB)
