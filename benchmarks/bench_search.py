@@ -5,7 +5,8 @@ for ``--warmup`` steps with the gate opening; then, on that state, the rebuild r
 times per variant of ``Simulator(search_max_registers=..., search_stage_width=...)`` (the search kernel is
 swapped in place: the lists it writes are the same for every variant, and the benchmark checks it: exit
 status 1 if not). Reported per variant: GPU time of one rebuild and of its two search launches (count, fill)
-[µs], from CUDA events around each.
+[µs], from CUDA events around each kernel (the rebuild's memsets, such as the stage counter's, are not in
+the sum).
 
     python benchmarks/bench_search.py --device cuda:0 --caps none,40,48,56,64 --json results/search.json
     python benchmarks/bench_search.py --device cuda:0 --caps auto --stage-widths 0,16,24,32
@@ -85,6 +86,8 @@ def main(argv=None):
     print(f"  listed a particle: mean {count.mean():.2f}, max {count.max()}; particles above 16, 24, 32: "
           + ", ".join(f"{(count > w).mean():.2%}" for w in (16, 24, 32)))
     widths = [sim.search_stage_width] if args.stage_widths is None else [int(w) for w in args.stage_widths.split(",")]
+    if min(widths) < 0:
+        p.error(f"--stage-widths: integers >= 0, not {args.stage_widths}")
     for width in widths:
         for cap in args.caps.split(","):
             registers = None if cap == "none" else int(cap) if cap != "auto" else resolve_search_registers(

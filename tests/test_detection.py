@@ -262,13 +262,20 @@ def test_bridge_survives_rebuild():
     assert bitwise_equal(f1, f2)
 
 
-def dense_packing(seed=4, n=150):
+def dense_packing(seed=4, n=150, isolated=0):
+    """``n`` moving spheres on a jittered lattice on a floor; ``isolated``: that many more at rest on the floor
+    beside it, 30 mm apart (no neighbours), indexed before the lattice's."""
     rng = np.random.default_rng(seed)
     side = int(math.ceil(n ** (1 / 3)))
     grid = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)[:n] * 0.0098
     pos = grid + rng.uniform(-2e-4, 2e-4, grid.shape)
     b = wd.ModelBuilder()
     mat = material(restitution=0.3, friction=0.5, rolling_friction=0.2)
+    if isolated:
+        row = int(math.ceil(math.sqrt(isolated)))
+        k = np.arange(isolated)
+        b.add_particles(np.stack([0.1 + 0.03 * (k % row), 0.03 * (k // row), np.full(isolated, -0.001)], 1), 0.005,
+                        mat)
     b.add_particles(pos, rng.uniform(0.0049, 0.00505, n), mat, velocities=rng.normal(scale=0.3, size=(n, 3)))
     b.add_plane((0, 0, -0.006), (0, 0, 1), mat)
     return b.finalize("cpu")
@@ -281,11 +288,13 @@ def run_dense(pair_capacity, steps=400):
     return sim
 
 
-def test_capacity_overflow_grows():
-    """A tiny pair capacity grows at construction and gives the large-capacity result bit for bit."""
-    small = run_dense(4)
+@pytest.mark.parametrize("capacity", [4, 150])
+def test_capacity_overflow_grows(capacity):
+    """A tiny pair capacity grows at construction and gives the large-capacity result bit for bit (150: one slot
+    a particle, a stage of 3 that the first rebuild overflows)."""
+    small = run_dense(capacity)
     large = run_dense(100_000)
-    assert small.contacts.capacity > 4
+    assert small.contacts.capacity > capacity
     assert small.contacts.capacity >= int(small.contacts.count.numpy().sum())
     assert int(large.contacts.count.numpy().sum()) > 150  # a dense packing: far above the capacity of 4
     assert bitwise_equal(small.positions(), large.positions())
@@ -324,11 +333,37 @@ def test_search_stage_width_is_checked_and_takes_no_memory():
         wd.Simulator(dense_packing(), wd.ContactLaw(), dt=1e-5, initial_overlap_limit=None, search_stage_width=2.5)
     sims = [wd.Simulator(dense_packing(), wd.ContactLaw(), dt=1e-5, initial_overlap_limit=None, search_stage_width=w)
             for w in (0, 24, 1000)]
-    assert sims[0].memory_report() == sims[1].memory_report() == sims[2].memory_report()
     # The stage is the scratch spring array (12 B a slot in float32): the width is what it holds a particle.
     n, capacity = sims[1].model.particle_count, sims[1].contacts.capacity
     assert capacity >= 8 * n and sims[1]._search_stage()[0] == 24  # the default capacity holds the default width
     assert sims[2]._search_stage()[0] == 3 * capacity // n < 1000 and sims[0]._search_stage()[0] == 0
+    for sim in sims[1:]:
+        width, stage = sim._search_stage()
+        assert stage.ptr == sim.contacts.scratch_spring.ptr and stage.shape[0] == n * width
+
+
+def test_the_stage_is_zeroed_after_use():
+    """The stage's words are zeroed once copied: after a rebuild the history's slots past the lists' end hold zeros
+    where the stage was (each particle's first min(its neighbours, width) words) and what they held elsewhere, so
+    the arrays a checkpoint saves whole do not hold the order of the atomics."""
+    law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
+    # Width 4: the cluster's particles with 5 or 6 neighbours are scanned again, the others copied; the isolated
+    # particles (no neighbours), indexed first, put the cluster's stage words past the lists' end.
+    sim = wd.Simulator(dense_packing(isolated=900), law, dt=1e-5, initial_overlap_limit=None, search_stage_width=4)
+    sim.step(50)
+    spring = sim.contacts.scratch_spring
+    marker = np.full((spring.shape[0], 3), 7.0, dtype=np.float32)
+    spring.assign(marker)
+    sim._rebuild()
+    count = sim.contacts.count.numpy()
+    used, n = int(count.sum()), len(count)
+    assert sim._search_stage()[0] == 4 and np.any((count > 0) & (count <= 4)) and np.any(count > 4)
+    words = sim.contacts.spring.numpy().view(np.int32).reshape(-1)  # the committed copy of the scratch half
+    expect = marker.view(np.int32).reshape(-1).copy()
+    for i in range(n):
+        expect[4 * i:4 * i + min(int(count[i]), 4)] = 0
+    assert 3 * used < 4 * 900  # the cluster's stage lies past the lists' end, where nothing else writes
+    assert np.array_equal(words[3 * used:], expect[3 * used:])
 
 
 def converging_column(spacing_xy):

@@ -190,7 +190,8 @@ class Simulator:
             scanning the cells again, for every particle with at most that many. They are kept in the scratch
             half of the contact history (no memory of its own), so the width is at most what that holds a
             particle: 24 at the default capacity of 8 contacts a particle in float32. 0 scans twice. The lists,
-            and so every bit of the results, are unchanged.
+            and so every bit of a run's state, are unchanged; only the history arrays past the lists' end
+            (unused, but saved whole in checkpoints) hold zeros where the stage was instead of older values.
         fast_math: Compile the step's force and integration kernels on CUDA with approximate division,
             square root, exp, log and pow, and subnormals flushed to zero (``True``), instead of IEEE-rounded
             ones (``False``, the default). Still no floating-point contraction, so the force modes and the
@@ -457,7 +458,7 @@ class Simulator:
         self._row_count = wp.zeros(n * LIST_ROWS, dtype=wp.int32, device=dev)
         self._row_offset = wp.zeros(n * LIST_ROWS, dtype=wp.int32, device=dev)
         self.pair_scan = ExclusiveScan(n * LIST_ROWS, dev)
-        self._stage = (None, None)  # (the scratch spring array it views, the view): see _search_stage
+        self._stage = (None, None)  # ((address, length) of the scratch spring memory it views, the view): _search_stage
 
         key = law.kernel_key()
         # The block size shapes the kernels only where it limits their registers (above 256 threads).
@@ -539,11 +540,15 @@ class Simulator:
         the stage takes no memory of its own; the width is ``search_stage_width``, or what that array holds a
         particle (24 at the default capacity of 8 slots a particle in float32, 12 B each)."""
         spring = self.contacts.scratch_spring
-        if self._stage[0] is not spring:
-            words = spring.capacity // 4
-            self._stage = (spring, wp.array(ptr=spring.ptr, dtype=wp.int32, shape=(words,), capacity=4 * words,
-                                            device=self.device))
-        width = min(self.search_stage_width, self._stage[1].shape[0] // self.model.particle_count)
+        n = self.model.particle_count
+        # int32 indices (i * width + k in the kernel) and Warp's largest shape bound the view.
+        width = min(self.search_stage_width, spring.capacity // 4 // n, (2**31 - 1) // n)
+        if width == 0:
+            return 0, self._row_count  # a placeholder the kernel never touches at width 0
+        key = (spring.ptr, n * width)
+        if self._stage[0] != key:
+            self._stage = (key, wp.array(ptr=spring.ptr, dtype=wp.int32, shape=(n * width,), capacity=4 * n * width,
+                                         device=self.device))
         return width, self._stage[1]
 
     def _write_thread_maps(self):
