@@ -33,7 +33,7 @@ def directed_pairs(c, n):
     return {(i, int(j)) for i in range(n) for j in nb[offs[i]:offs[i] + cnt[i]]}
 
 
-@pytest.mark.parametrize("stage_width", [wd.simulator.SEARCH_STAGE_WIDTH, 3, 0])
+@pytest.mark.parametrize("stage_width", [24, 3, 0])
 @pytest.mark.parametrize("kind", ["none", "elb"])
 def test_neighbour_list_matches_brute_force(kind, stage_width):
     """Every pair that can interact before the next rebuild is listed, and nothing beyond: pairs within
@@ -304,11 +304,11 @@ def test_capacity_overflow_grows(capacity):
 
 @pytest.mark.parametrize("stage_width", [2, 0])
 def test_search_stage_width_changes_no_bit(stage_width):
-    """Keeping the counting pass's neighbours (the default width, most particles copied; 2, most scanned again)
+    """Keeping the counting pass's neighbours (width 24, every particle copied; 2, most scanned again)
     or not (0) gives the same run bit for bit: the lists are the same, only the work to fill them differs."""
     law = wd.ContactLaw(cohesion=wd.EasoBridge(surface_tension=1.8))
     runs = []
-    for width in (wd.simulator.SEARCH_STAGE_WIDTH, stage_width):
+    for width in (24, stage_width):
         sim = wd.Simulator(dense_packing(), law, dt=1e-5, initial_overlap_limit=None, search_stage_width=width)
         sim.step(400)
         runs.append(sim)
