@@ -674,7 +674,7 @@ BC)
   # 0.05 s in alternation, the bitwise checks (in-graph rebuilds); then BB's 27k box and paper-scale case on this
   # tree and the old one (.device/old_tree = 02c3f92: the contact mode's slot order, reverted since, and no stage)
   # while the deadline lets them.
-  step 80 python benchmarks/bench_search.py --device cuda:0 --caps auto --stage-widths 0,24,16,32,0,24 \
+  step 150 python benchmarks/bench_search.py --device cuda:0 --caps auto --stage-widths 0,24,0,24,16,32 \
       --json "$OUT/search27k.json" | grep -v '^Module'
   step 120 python benchmarks/bench_search.py --device cuda:0 --worlds 64 --warmup 2000 --repeats 10 --caps auto \
       --stage-widths 0,24,0,24 --json "$OUT/search64.json" | grep -v '^Module'
