@@ -476,11 +476,10 @@ def test_one_particle_one_wall_slot_reloads_with_more_slots(tmp_path, law):
 
 
 def test_the_search_stage_width_is_kept(tmp_path):
-    """A checkpoint reloads with the run's search_stage_width (0 here: the two-scan search), which changes no bit
-    of the lists but the memory and the work a rebuild takes."""
-    run = scene(search_stage_width=0)
-    run.step(200)
-    resumed = wd.Simulator.load(run.save(tmp_path / "run.npz"), device="cpu")
-    assert resumed.search_stage_width == 0 and resumed._search_stage()[0] == 0
-    default = wd.Simulator.load(scene().save(tmp_path / "default.npz"), device="cpu")
-    assert default.search_stage_width == wd.simulator.SEARCH_STAGE_WIDTH
+    """A checkpoint reloads with the run's search_stage_width, which changes no bit of the lists, only the work a
+    rebuild takes."""
+    for width in (24, 0):
+        run = scene(search_stage_width=width)
+        run.step(200)
+        resumed = wd.Simulator.load(run.save(tmp_path / f"run{width}.npz"), device="cpu")
+        assert resumed.search_stage_width == width and resumed._search_stage()[0] == width

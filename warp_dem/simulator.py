@@ -74,10 +74,12 @@ AUTO_PARTICLE_MODE_FROM = 262_144
 SEARCH_REGISTERS_AUTO = (56, 40)
 
 #: Simulator(search_stage_width=...)'s default: neighbours per particle the search's counting pass keeps, so
-#: that its fill pass copies them instead of scanning the cells a second time. A flowing quick-preset drawdown
-#: lists 7.9 a particle, 0.5% of them above 16, none above 18; a particle with more is scanned twice, as every
-#: particle is with 0.
-SEARCH_STAGE_WIDTH = 24
+#: that its fill pass copies them instead of scanning the cells a second time; 0 (two scans) until the stage is
+#: timed on a GPU, where its atomics in the counting pass may cost what the second scan saves (on this machine's
+#: CPU, one thread a kernel, a quick drawdown's rebuild takes 5.7 ms at 24 against 8.0 ms at 0). 24 is the width
+#: to try: a flowing quick-preset drawdown lists 7.9 a particle, 0.5% of them above 16, none above 18; a particle
+#: with more than the width is scanned twice.
+SEARCH_STAGE_WIDTH = 0
 
 
 def resolve_search_registers(search_max_registers, particle_count, precision="float32"):
@@ -186,10 +188,11 @@ class Simulator:
             64-world batch on an H200; in float64 no cap).
             The lists, and so every bit of the results, are unchanged.
         search_stage_width: Neighbours per particle that a rebuild's counting pass keeps, an integer in
-            [0, 1024] (default :data:`SEARCH_STAGE_WIDTH`, 24): its fill pass then copies them instead of
-            scanning the cells again, for every particle with at most that many. They are kept in the scratch
-            half of the contact history (no memory of its own), so the width is at most what that holds a
-            particle: 24 at the default capacity of 8 contacts a particle in float32. 0 scans twice. The lists,
+            [0, 1024] (default :data:`SEARCH_STAGE_WIDTH`, 0: the cells are scanned twice, count and fill;
+            the stage is not yet timed on a GPU): its fill pass then copies them instead of scanning the cells
+            again, for every particle with at most that many (24 covers a drawdown's). They are kept in the
+            scratch half of the contact history (no memory of its own), so the width is at most what that holds
+            a particle: 24 at the default capacity of 8 contacts a particle in float32. The lists,
             and so every bit of a run's state, are unchanged; only the history arrays past the lists' end
             (unused, but saved whole in checkpoints) hold zeros where the stage was instead of older values.
         fast_math: Compile the step's force and integration kernels on CUDA with approximate division,
