@@ -192,9 +192,9 @@ class Simulator:
             the stage is not yet timed on a GPU): its fill pass then copies them instead of scanning the cells
             again, for every particle with at most that many (24 covers a drawdown's). They are kept in the
             scratch half of the contact history (no memory of its own), so the width is at most what that holds
-            a particle: 24 at the default capacity of 8 contacts a particle in float32. The lists,
-            and so every bit of a run's state, are unchanged; only the history arrays past the lists' end
-            (unused, but saved whole in checkpoints) hold zeros where the stage was instead of older values.
+            a particle: 24 at the default capacity of 8 contacts a particle in float32. The lists and the
+            trajectories are bitwise unchanged; only the history arrays past the lists' end (unused, but saved
+            whole in checkpoints) hold zeros where the stage was instead of older values.
         fast_math: Compile the step's force and integration kernels on CUDA with approximate division,
             square root, exp, log and pow, and subnormals flushed to zero (``True``), instead of IEEE-rounded
             ones (``False``, the default). Still no floating-point contraction, so the force modes and the
