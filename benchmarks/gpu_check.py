@@ -24,13 +24,14 @@ def bitwise(a, b) -> bool:
 
 
 def run(device, law_name, graphs, n=3000, steps=600, force_mode="particle", dt=1e-6, block_dim=None, skin=None,
-        registers=None, check_interval=50, fast_math=False, with_forces=False):
+        registers=None, check_interval=50, fast_math=False, with_forces=False, stage_width=None):
     """(positions, velocities, rebuilds, kinetic energy, error text) after ``steps``; ``with_forces``: the last
-    forces and torques too."""
+    forces and torques too; ``stage_width``: Simulator search_stage_width (None: the default)."""
     model = settling_box(n, device, seed=1)
     sim = wd.Simulator(model, LAWS[law_name](), dt=dt, check_interval=check_interval, use_graphs=graphs,
                        force_mode=force_mode, force_block_dim=block_dim, skin=skin, force_max_registers=registers,
-                       **({"fast_math": True} if fast_math else {}))
+                       **({"fast_math": True} if fast_math else {}),
+                       **({"search_stage_width": stage_width} if stage_width is not None else {}))
     try:
         sim.step(steps)
         err = ""
@@ -158,6 +159,13 @@ def main(argv=None):
                   f"== particle bitwise "
                   f"over {rr} rebuilds: {equal} "
                   f"(max |dv| {np.abs(vc - vr).max():.2e} m/s)", flush=True)
+        for mode in ("particle", "contact"):  # the search's stage in the graph's rebuilds: the same lists
+            xs, vs, rs, _, err = run("cuda:0", law, True, force_mode=mode, stage_width=24, **long)
+            equal = bitwise(xr, xs) and bitwise(vr, vs) and rs == rr
+            modes &= equal
+            errc += err
+            print(f"{law:6s} force_mode {mode} with search_stage_width 24 == particle (two scans) bitwise over {rr} "
+                  f"rebuilds: {equal}", flush=True)
         modes &= fast_math_check(law, long, vr)
         modes &= reorder_check(law)
         for mode, fast in (("particle", False), ("contact", False), ("pair", False), ("contact", True)):

@@ -670,13 +670,15 @@ AY)
 BC)
   # Session 24: the search's stage (Simulator search_stage_width: the counting pass keeps each particle's
   # neighbours, the fill pass copies them instead of scanning the cells again), 24 against 0 (two scans, the
-  # default until this part has run: make 24 the default if it wins) on this tree: the rebuild alone at 27k and in the 64-world batch (lists compared), the 64-world batch to
-  # 0.05 s in alternation, the bitwise checks (in-graph rebuilds); then BB's 27k box and paper-scale case on this
-  # tree and the old one (.device/old_tree = 02c3f92: the contact mode's slot order, reverted since, and no stage)
-  # while the deadline lets them.
-  step 150 python benchmarks/bench_search.py --device cuda:0 --caps auto --stage-widths 0,24,0,24,16,32 \
+  # default until this part has run: make 24 the default if it wins) on this tree: the rebuild alone at 27k and
+  # in the 64-world batch (lists compared), the 64-world batch to 0.05 s in alternation, the bitwise checks
+  # (in-graph rebuilds); then BB's 27k box and paper-scale case on this tree and the old one (.device/old_tree =
+  # 02c3f92: the contact mode's slot order, reverted since, and no stage) while the deadline lets them.
+  # The caps too: the stage adds 16 B of spills at the search's caps (local frame 40 -> 56 B at 56 registers,
+  # 104 -> 120 B at 40; uncapped 70 -> 72 registers; sm_90, read without a GPU).
+  step 150 python benchmarks/bench_search.py --device cuda:0 --caps 56,64 --stage-widths 0,24,0,24,16,32 \
       --json "$OUT/search27k.json" | grep -v '^Module'
-  step 120 python benchmarks/bench_search.py --device cuda:0 --worlds 64 --warmup 2000 --repeats 10 --caps auto \
+  step 120 python benchmarks/bench_search.py --device cuda:0 --worlds 64 --warmup 2000 --repeats 10 --caps 40,48 \
       --stage-widths 0,24,0,24 --json "$OUT/search64.json" | grep -v '^Module'
   for w in 0 24 0 24; do
     step 60 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.05 --skip-single \
