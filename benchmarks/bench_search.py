@@ -93,18 +93,18 @@ def main(argv=None):
             registers = None if cap == "none" else int(cap) if cap != "auto" else resolve_search_registers(
                 "auto", sim.model.particle_count, sim.model.precision)
             sim.search_stage_width = width
-            width = sim._search_stage()[0]  # at most what the borrowed memory holds a particle
+            kept = sim._search_stage()[0]  # at most what the borrowed memory holds a particle
             sim._list_kernel = make_detection_kernels(sim.model.scalar, key, sim.model.wall_kinds, registers,
-                                                      width > 0)[0]
+                                                      kept > 0)[0]
             sim._rebuild()  # compile and load outside the timing
             now = lists(sim)
             if reference is None:
                 reference = now
             same = all(np.array_equal(a, b) for a, b in zip(reference, now))
             rebuild_s, search_s = time_rebuilds(sim, args.repeats)
-            rows.append({"search_max_registers": registers, "search_stage_width": width, "rebuild_us": 1e6 * rebuild_s,
+            rows.append({"search_max_registers": registers, "search_stage_width": kept, "rebuild_us": 1e6 * rebuild_s,
                          "search_us": 1e6 * search_s, "lists_equal": same})
-            print(f"  stage {width:3d}, cap {cap:>5s}: rebuild {1e6 * rebuild_s:8.1f} us, search (2 launches) "
+            print(f"  stage {kept:3d}, cap {cap:>5s}: rebuild {1e6 * rebuild_s:8.1f} us, search (2 launches) "
                   f"{1e6 * search_s:8.1f} us, lists equal {same}", flush=True)
     if args.json:
         with open(args.json, "w") as f:

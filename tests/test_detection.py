@@ -281,18 +281,22 @@ def dense_packing(seed=4, n=150, isolated=0):
     return b.finalize("cpu")
 
 
-def run_dense(pair_capacity, steps=400):
+def run_dense(pair_capacity, steps=400, stage_width=0):
     law = wd.ContactLaw(cohesion=wd.EasoBridge(surface_tension=1.8))
-    sim = wd.Simulator(dense_packing(), law, dt=1e-5, pair_capacity=pair_capacity, initial_overlap_limit=None)
+    sim = wd.Simulator(dense_packing(), law, dt=1e-5, pair_capacity=pair_capacity, initial_overlap_limit=None,
+                       search_stage_width=stage_width)
     sim.step(steps)
     return sim
 
 
-@pytest.mark.parametrize("capacity", [4, 150])
-def test_capacity_overflow_grows(capacity):
-    """A tiny pair capacity grows at construction and gives the large-capacity result bit for bit (150: one slot
-    a particle, a stage of 3 that the first rebuild overflows)."""
-    small = run_dense(capacity)
+@pytest.mark.parametrize("capacity, stage_width", [(4, 0), (150, 24)])
+def test_capacity_overflow_grows(capacity, stage_width):
+    """A tiny pair capacity grows at construction and gives the large-capacity result bit for bit (150 with the
+    stage: one slot a particle holds a stage of 3, which the first rebuild overflows; 24 after the growth)."""
+    assert wd.Simulator(dense_packing(), wd.ContactLaw(), dt=1e-5, pair_capacity=1_000_000, initial_overlap_limit=None,
+                        search_stage_width=stage_width)._search_stage()[0] == stage_width
+    small = run_dense(capacity, stage_width=stage_width)
+    assert small._search_stage()[0] == stage_width
     large = run_dense(100_000)
     assert small.contacts.capacity > capacity
     assert small.contacts.capacity >= int(small.contacts.count.numpy().sum())
