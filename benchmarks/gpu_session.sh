@@ -685,6 +685,11 @@ BC)
         --search-stage-width $w > /tmp/log_bd64_$w.txt
     echo "== batch stage $w"; grep -i "batch x" /tmp/log_bd64_$w.txt | tail -2
   done
+  # Session 25's frozen worlds add a load and a branch a thread to a batch's kernels (none here: every world
+  # ends at 0.05 s): this tree at stage 0 against the old one, which has neither.
+  step 60 $OLD python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.05 --skip-single \
+      > /tmp/log_bd64_old.txt
+  echo "== batch old tree"; grep -i "batch x" /tmp/log_bd64_old.txt | tail -2
   step 110 python benchmarks/gpu_check.py --out /tmp/gpucheck > /tmp/log_check.txt
   echo "== check"; grep -i "pass\|fail\|false" /tmp/log_check.txt | tail -6
   BE27="python benchmarks/bench_engine.py --sizes 27000 --laws elb --steps 500 --force-modes contact,particle --no-reference"

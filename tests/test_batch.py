@@ -131,6 +131,33 @@ def test_world_equals_single_run_with_periodic_resorts(cache_dir):
         assert _same(r.summary[key], value), key
 
 
+def test_a_finished_world_is_frozen_and_leaves_the_others_as_they_were(cache_dir):
+    """World 0 ends first (end_time): frozen from then on, the device keeps the state its results were taken
+    from, and every world's results are bitwise those of the same batch that kept stepping world 0."""
+    configs, laws = _scenes(cache_dir)
+    configs = [dataclasses.replace(configs[0], end_time=0.03), dataclasses.replace(configs[1], end_time=0.07)]
+    runs = {}
+    for freeze in (True, False):
+        b = build_drawdown_batch(configs, laws[:2], device="cpu")
+        runs[freeze] = (b, b.run(freeze_finished=freeze))
+    (frozen, res), (stepping, res_stepping) = runs[True], runs[False]
+    assert res[0].info.steps < res[1].info.steps
+    assert frozen.sim.frozen_worlds == (0,) and stepping.sim.frozen_worlds == ()
+    start, stop = frozen.world_slices[0]
+    assert bitwise_equal(frozen.sim.positions()[start:stop], res[0].positions)
+    assert not bitwise_equal(stepping.sim.positions()[start:stop], res[0].positions)  # it would have moved
+    for r, other in zip(res, res_stepping):
+        assert (r.info.reason, r.info.steps) == (other.info.reason, other.info.steps)
+        assert bitwise_equal(r.positions, other.positions) and bitwise_equal(r.velocities, other.velocities)
+        for key, value in other.summary.items():
+            if isinstance(value, str):
+                assert r.summary[key] == value, key
+            elif key not in ("run_wall_time_s", "packing_from_cache"):  # the second build loads the packings
+                assert _same(r.summary[key], value), key
+    with pytest.raises(ValueError, match="freeze_finished=1 "):
+        build_drawdown_batch(configs, laws[:2], device="cpu").run(freeze_finished=1)
+
+
 @pytest.mark.parametrize("world", [2])
 def test_batched_settling_equals_settling_alone(batch, tmp_path, world):
     """The batch settles its packings together; each is bitwise the packing a single build settles alone."""

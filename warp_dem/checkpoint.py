@@ -64,6 +64,8 @@ _MODEL_SINCE = {"wall_edges"}  # absent from older checkpoints (they have no rec
 #: Per-particle arrays (or one-element placeholders) among _MODEL_DEVICE and _SIM_DEVICE, stored in model order.
 _PARTICLE_ORDERED = frozenset(MODEL_PARTICLE_ARRAYS) | {"particle_liquid", "particle_theta"}
 _SIM_DEVICE = ("particle_liquid", "particle_theta", "wall_theta", "world_strength")
+#: State arrays that checkpoints written before them lack, with the value every entry then had.
+_STATE_SINCE = {"world_frozen": 0}
 #: What makes two walls the same wall for load_state (their position and speed are state: they move).
 _WALL_IDENTITY = ("kind", "material", "cohesive", "name", "mesh")
 
@@ -430,6 +432,9 @@ def _apply(sim, header, arrays, keep=()):
     pair_buffers = {"contact_" + k for k in PAIR_ARRAYS}
     for name, dst in sim.state_arrays().items():
         key = "state/" + name
+        if key not in arrays and name in _STATE_SINCE:
+            dst.fill_(_STATE_SINCE[name])
+            continue
         if key not in arrays:
             raise CheckpointError(f"checkpoint has no state array {name!r}")
         _assign(dst, arrays[key], key, grows=name in pair_buffers)

@@ -447,6 +447,9 @@ class Simulator:
         self.status = wp.zeros(STATUS_SIZE, dtype=wp.int32, device=dev)
         self.rebuild_flag = wp.ones(1, dtype=wp.int32, device=dev)
         self.step_counter = wp.zeros(1, dtype=wp.int32, device=dev)
+        # A flag a world (freeze_world); empty for a model of one world, whose kernels never test it.
+        freezable = model.world_count > 1
+        self.world_frozen = wp.zeros(model.world_count if freezable else 0, dtype=wp.int32, device=dev)
         self.contacts = ContactBuffers(n, pair_capacity or 8 * n, wall_slots, vec3, rolling=law.rolling,
                                        bridges=law.has_bridges, device=dev, slot_buffers=force_mode in SLOT_MODES,
                                        pair_slots=force_mode == "pair", walls=model.wall_count > 0)
@@ -467,10 +470,10 @@ class Simulator:
         # The block size shapes the kernels only where it limits their registers (above 256 threads).
         block = self.force_block_dim if block_register_limit(self.force_block_dim) is not None else None
         self._force_kernels = make_force_kernels(scalar, key, self.force_max_registers, model.wall_kinds, block,
-                                                 self.fast_math)
+                                                 self.fast_math, freezable)
         self._list_kernel, self._finish_lists, self._carry_kernel, self._wall_kernel = make_detection_kernels(
-            scalar, key, model.wall_kinds, self.search_max_registers, self.search_stage_width > 0)
-        self._kick_drift, self._kick = make_integrators(scalar, self.fast_math)
+            scalar, key, model.wall_kinds, self.search_max_registers, self.search_stage_width > 0, freezable)
+        self._kick_drift, self._kick = make_integrators(scalar, self.fast_math, freezable)
         self._last_status = np.zeros(STATUS_SIZE, dtype=np.int32)
 
         self._rebuild()
@@ -528,7 +531,7 @@ class Simulator:
                           m.wall_kind, m.wall_mesh, m.wall_point, m.wall_normal, m.wall_edges, self.wall_offset,
                           m.wall_cohesive, self.wall_theta, self._scalar(self.cap_factor), self._scalar(self.skin),
                           c.wall_slots, c.wall_wall, c.wall_spring, c.wall_roll, c.wall_bridge, self.status,
-                          self.step_counter], device=self.device)
+                          self.step_counter, m.particle_world, self.world_frozen], device=self.device)
         c.commit_scratch()
         self._write_thread_maps()
         wp.copy(self.x_ref, self.x)
@@ -609,23 +612,23 @@ class Simulator:
             wp.launch(self._force_kernels["contact"], c.wall_particles.shape[0] + c.capacity, inputs=[
                 *particles, m.pair_table, m.material_count, *laws, *state, c.owner, c.pair_slots, c.mirror,
                 c.neighbor, c.spring, c.roll, c.bridge, self.bridge_events, *slots, *wall_geometry, *wall_state,
-                c.wall_particle_count, c.wall_particles, self.force, self.torque],
+                c.wall_particle_count, c.wall_particles, self.force, self.torque, self.world_frozen],
                 device=self.device, block_dim=self.force_block_dim)
             wp.launch(self._force_kernels["sum"], max(m.particle_count, m.wall_count), inputs=[
                 c.offset, c.count, *slots, c.wall_mark, *sums, int(kick), dt, m.particle_inv_mass,
                 m.particle_inv_inertia, self._vec3(*self.gravity), *state, self.step_counter, int(kick and drift),
                 self._scalar(0.5 * self.skin), self.x_ref, self.x_carry, m.wall_count, self.wall_velocity,
-                self.wall_offset, self.wall_offset_ref, self.rebuild_flag],
+                self.wall_offset, self.wall_offset_ref, self.rebuild_flag, m.particle_world, self.world_frozen],
                 device=self.device, block_dim=self.force_block_dim)
             return
         if c.walls:
             wp.launch(self._force_kernels["walls"], m.particle_count, inputs=[
                 *particles, *wall_geometry, *laws, *state, *wall_state, c.wall_particle_count, c.wall_particles,
-                self.bridge_events, self.force, self.torque],
+                self.bridge_events, self.force, self.torque, self.world_frozen],
                 device=self.device, block_dim=self.force_block_dim)
         wp.launch(self._force_kernels["particle"], m.particle_count, inputs=[
             *particles, m.pair_table, m.material_count, *laws, *state, c.offset, c.count, c.neighbor, c.spring,
-            c.roll, c.bridge, c.wall_mark, *sums, self.bridge_events, self.particle_order],
+            c.roll, c.bridge, c.wall_mark, *sums, self.bridge_events, self.particle_order, self.world_frozen],
             device=self.device, block_dim=self.force_block_dim)
 
     def _run_steps(self, schedule):
@@ -652,14 +655,16 @@ class Simulator:
                           inputs=[m.particle_inv_mass, m.particle_inv_inertia, g, dt, half_skin, self.x, self.v,
                                   self.w, self.force, self.torque, self.x_ref, self.x_carry, m.wall_count,
                                   self.wall_velocity, self.wall_offset, self.wall_offset_ref, self.rebuild_flag,
-                                  int(kick_pending), self.step_counter], device=self.device)
+                                  int(kick_pending), self.step_counter, m.particle_world, self.world_frozen],
+                          device=self.device)
             wp.capture_if(self.rebuild_flag, on_true=self._rebuild)
             fuse = k + 1 < len(schedule) and not due
             self._compute_forces(kick=True, drift=fuse)
             if not slot and not fuse:
                 wp.launch(self._kick, m.particle_count,
                           inputs=[m.particle_inv_mass, m.particle_inv_inertia, g, dt, self.v, self.w, self.force,
-                                  self.torque, self.step_counter], device=self.device)
+                                  self.torque, self.step_counter, m.particle_world, self.world_frozen],
+                          device=self.device)
             drifted = slot and fuse
             kick_pending = not slot and fuse
             for sampler in due:
@@ -830,7 +835,8 @@ class Simulator:
                   "wall_offset": self.wall_offset,
                   "wall_offset_ref": self.wall_offset_ref, "bridge_events": self.bridge_events,
                   "status": self.status, "rebuild_flag": self.rebuild_flag, "step_counter": self.step_counter,
-                  "touch_count": self.touch_count, "bridge_count": self.bridge_count, "force_sum": self.force_sum}
+                  "touch_count": self.touch_count, "bridge_count": self.bridge_count, "force_sum": self.force_sum,
+                  "world_frozen": self.world_frozen}
         arrays.update({"contact_" + k: v for k, v in self.contacts.arrays().items()})
         if getattr(self, "health", None) is not None:
             arrays.update(self.health.arrays())
@@ -1161,6 +1167,41 @@ class Simulator:
             except ValueError:
                 self.wall_velocity.assign(before)
                 raise
+
+    def freeze_world(self, world, frozen=True):
+        """Freeze (or, with ``frozen=False``, thaw) world ``world`` of a model of several worlds.
+
+        From the next step the step's force and integration kernels pass over a frozen world's particles:
+        their positions, velocities, forces and contact histories stay as they are, and whole warps of
+        frozen particles end at once, so a batch whose worlds finish at different times runs on at about
+        the cost of the worlds still running. No contact crosses worlds, so the other worlds' results are
+        those they would have had, bit for bit. The walls still move, and a frozen particle feels no wall;
+        the neighbour search still lists frozen particles; the samplers (recorders, health checks) still see
+        them. A thawed world goes on from the state it was frozen in, as if no time had passed for it
+        (bitwise so where no wall moved meanwhile: apart pairs add nothing, whenever the lists were rebuilt).
+        The flags are part of the state (checkpoints, :meth:`state_arrays`).
+
+        Args:
+            world: World index, 0 <= world < ``model.world_count``.
+            frozen: True to freeze, False to thaw.
+
+        Raises:
+            ValueError: ``world`` out of range, ``frozen`` not a bool, or a model of one world (to stop it,
+                stop stepping).
+        """
+        count = self.model.world_count
+        require(count > 1, "world", world, "a world of a model of several worlds (this model has one: stop "
+                                           "stepping instead)")
+        require(is_whole(world) and 0 <= int(world) < count, "world", world, f"a world index in [0, {count - 1}]")
+        require(isinstance(frozen, (bool, np.bool_)), "frozen", frozen, "True or False")
+        flags = self.world_frozen.numpy()
+        flags[int(world)] = int(bool(frozen))
+        self.world_frozen.assign(flags)
+
+    @property
+    def frozen_worlds(self) -> tuple:
+        """The indices of the frozen worlds (:meth:`freeze_world`), ascending."""
+        return tuple(int(k) for k in np.flatnonzero(self.world_frozen.numpy()))
 
     def wall_offsets(self) -> np.ndarray:
         """Rigid translation of each wall since the start [m], shape [W, 3]."""

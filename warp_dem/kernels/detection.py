@@ -16,6 +16,7 @@ import warp as wp
 from ..model import WALL_KINDS, vec3_type
 from .cells import cell_hash
 from .cohesion import BRIDGE_ALIVE, make_cohesion
+from .integrate import world_frozen_at
 from .walls import make_wall_geometry
 
 STATUS_PAIR_NEEDED = 0  # contacts needed by the last rebuild (> capacity means overflow)
@@ -52,11 +53,14 @@ def list_slot(neighbor: wp.array(dtype=wp.int32), start: wp.int32, end: wp.int32
 
 
 @functools.cache
-def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search_max_registers=None, staged=False):
+def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search_max_registers=None, staged=False,
+                           freezable=False):
     """Build the detection kernels for a scalar type, a law's kernel key and the wall kinds to compile;
     ``search_max_registers`` caps the neighbour search's registers per thread on CUDA (None: the
     compiler's choice); ``staged``: the search keeps its counting pass's neighbours (a ``stage_width`` > 0
-    then takes effect; without it the kernel is compiled without that code and ignores the stage)."""
+    then takes effect; without it the kernel is compiled without that code and ignores the stage);
+    ``freezable``: the wall slots of a frozen world's particles stay as they are
+    (:meth:`Simulator.freeze_world`)."""
     rolling, kind, area, viscous, capped, _ = law_key
     vec3 = vec3_type(scalar)
     pair_range, wall_range, _pa, _wa = make_cohesion(scalar, kind, area, viscous, capped)
@@ -449,8 +453,11 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         slot_bridge: wp.array(dtype=wp.int32),
         status: wp.array(dtype=wp.int32),
         step_counter: wp.array(dtype=wp.int32),
+        particle_world: wp.array(dtype=wp.int32),
+        world_frozen: wp.array(dtype=wp.int32),
     ):
-        """Candidate walls within reach + skin, updated in place (each thread owns its slots).
+        """Candidate walls within reach + skin, updated in place (each thread owns its slots; a frozen world's
+        particle keeps its slots and their history, as its wall contacts are not evaluated while it is frozen).
 
         A wall that stays a candidate keeps its history; a wall that is no longer one frees its slot; a
         new candidate takes a free slot with zero history. The slots are then sorted by wall index (free
@@ -459,6 +466,9 @@ def make_detection_kernels(scalar, law_key: tuple, wall_kinds=WALL_KINDS, search
         and so on the skin.
         """
         i = wp.tid()
+        if wp.static(freezable):
+            if world_frozen_at(i, particle_world, world_frozen):
+                return
         x_i = x_in[i]
         r_i = particle_radius[i]
         base = i * wall_slots

@@ -16,7 +16,7 @@ import warp as wp
 from ..model import PAIR_BETA, PAIR_COLUMNS, PAIR_E, PAIR_G, PAIR_MU, PAIR_MU_R, WALL_KINDS, vec3_type
 from .cohesion import BRIDGE_ALIVE, BRIDGE_CLEARED, BRIDGE_NONE, make_cohesion
 from .detection import list_slot
-from .integrate import make_drift, make_kick, step_kernel_options
+from .integrate import make_drift, make_kick, skip_frozen_kick, step_kernel_options, world_frozen_at
 from .terms import make_terms
 from .walls import make_wall_geometry
 
@@ -50,12 +50,14 @@ def default_pair_pass_registers(block_dim=None) -> int:
 
 @functools.cache
 def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WALL_KINDS, block_dim=None,
-                       fast_math=False):
+                       fast_math=False, freezable=False):
     """Build the force kernels for a scalar type and a :meth:`ContactLaw.kernel_key`; ``max_registers``
     caps the registers per thread of the four force kernels on CUDA (None: the compiler's choice up to
     what a block of ``block_dim`` threads holds, :func:`block_register_limit`, and for the slot modes' pair
     pass in float32 :func:`default_pair_pass_registers`); ``wall_kinds``: the wall kinds to compile
-    (:attr:`Model.wall_kinds`); ``fast_math``: :func:`~warp_dem.kernels.integrate.step_kernel_options`.
+    (:attr:`Model.wall_kinds`); ``fast_math``: :func:`~warp_dem.kernels.integrate.step_kernel_options`;
+    ``freezable``: the kernels pass over the particles of a frozen world (``world_frozen``, a flag a world:
+    :meth:`Simulator.freeze_world`), leaving their forces, histories and state as they are.
 
     Returns a dict: ``walls`` (the particle and balanced modes' wall pass over the particles at a wall);
     ``wall_list`` (lists and flags those particles after each rebuild, in every mode); ``particle`` (one
@@ -377,12 +379,15 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
                              wall_roll: wp.array(dtype=vec3), wall_bridge: wp.array(dtype=wp.int32),
                              wall_particle_count: wp.array(dtype=wp.int32), wall_particles: wp.array(dtype=wp.int32),
                              bridge_events: wp.array(dtype=wp.int32), force_out: wp.array(dtype=vec3),
-                             torque_out: wp.array(dtype=vec3)):
+                             torque_out: wp.array(dtype=vec3), world_frozen: wp.array(dtype=wp.int32)):
         """Entry ``t`` of the wall list (nothing past its count): that particle's wall contacts, summed into
-        ``force_out`` / ``torque_out`` [N, N m]."""
+        ``force_out`` / ``torque_out`` [N, N m] (none for a particle of a frozen world)."""
         if t >= wall_particle_count[0]:
             return
         i = wall_particles[t]
+        if wp.static(freezable):
+            if world_frozen_at(i, particle_world, world_frozen):
+                return
         force, torque = wall_contacts(
             i, particle_radius, particle_mass, particle_material, particle_world, particle_liquid, particle_theta,
             wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal, wall_edges, wall_cohesive,
@@ -427,6 +432,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         bridge_events: wp.array(dtype=wp.int32),
         force_out: wp.array(dtype=vec3),
         torque_out: wp.array(dtype=vec3),
+        world_frozen: wp.array(dtype=wp.int32),
     ):
         """Particle and balanced modes: thread t < ``wall_particle_count`` sums the wall contacts of particle
         ``wall_particles[t]`` into ``force_out`` / ``torque_out`` [N, N m], which the gather then adds to (for
@@ -441,7 +447,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
             particle_theta, wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal, wall_edges,
             wall_cohesive, wall_theta, world_strength, cap_factor, viscosity, dt, x_in, v_in, w_in, wall_offset,
             wall_velocity, wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge, wall_particle_count,
-            wall_particles, bridge_events, force_out, torque_out)
+            wall_particles, bridge_events, force_out, torque_out, world_frozen)
 
     @wp.func
     def canonical_zero(sum: vec3) -> vec3:
@@ -498,10 +504,14 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         force_sum_out: wp.array(dtype=scalar),
         bridge_events: wp.array(dtype=wp.int32),
         particle_order: wp.array(dtype=wp.int32),
+        world_frozen: wp.array(dtype=wp.int32),
     ):
         i = wp.tid()
         if particle_order.shape[0] > 0:  # force_mode="balanced": thread -> particle (kernels/balance.py)
             i = particle_order[i]
+        if wp.static(freezable):
+            if world_frozen_at(i, particle_world, world_frozen):
+                return
         strength = world_strength[particle_world[i]]
         force = zero3
         torque = zero3
@@ -604,6 +614,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         wall_particles: wp.array(dtype=wp.int32),
         force_out: wp.array(dtype=vec3),
         torque_out: wp.array(dtype=vec3),
+        world_frozen: wp.array(dtype=wp.int32),
     ):
         """Contact and pair modes, pass 1. Launch N + slots threads (N: the length of ``wall_particles``, 0
         without walls). Thread t < N sums the wall contacts of the wall list's entry t into ``force_out`` /
@@ -624,7 +635,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
                 particle_theta, wall_table, wall_count, wall_kind, wall_mesh, wall_point, wall_normal, wall_edges,
                 wall_cohesive, wall_theta, world_strength, cap_factor, viscosity, dt, x_in, v_in, w_in, wall_offset,
                 wall_velocity, wall_slots, wall_slot_wall, wall_spring, wall_roll, wall_bridge, wall_particle_count,
-                wall_particles, bridge_events, force_out, torque_out)
+                wall_particles, bridge_events, force_out, torque_out, world_frozen)
             return
         c = t - walls_listed
         if c >= contact_owner.shape[0]:
@@ -638,6 +649,9 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         i = contact_owner[c]
         if i < 0:
             return
+        if wp.static(freezable):
+            if world_frozen_at(i, particle_world, world_frozen):  # and its mirror's particle: the same world
+                return
         strength = world_strength[particle_world[i]]
         # Apart slots store their signed zeros too: leaving them out (a flag the sum pass tested first) made
         # the sum pass slower, its loads waiting on the flag (H200, session 8: 16.0 against 14.3 us).
@@ -691,6 +705,8 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
         wall_offset: wp.array(dtype=vec3),
         wall_offset_ref: wp.array(dtype=vec3),
         rebuild_flag: wp.array(dtype=wp.int32),
+        particle_world: wp.array(dtype=wp.int32),
+        world_frozen: wp.array(dtype=wp.int32),
     ):
         """Contact and pair modes, pass 2: one thread per particle starts from its wall sums (if ``wall_mark``
         flags it) and adds its slots in list order (as :func:`compute_forces`: the results are bitwise
@@ -707,6 +723,10 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
             advance_wall(i, dt, half_skin, wall_velocity, wall_offset, wall_offset_ref, rebuild_flag)
         if i >= contact_offset.shape[0]:
             return
+        if wp.static(freezable):
+            if world_frozen_at(i, particle_world, world_frozen):
+                skip_frozen_kick(i, kick, step_counter)
+                return
         force = zero3
         torque = zero3
         if wall_mark.shape[0] > 0:

@@ -96,9 +96,26 @@ def make_drift(scalar):
     return kick_drift_particle, advance_wall
 
 
+@wp.func
+def world_frozen_at(i: int, particle_world: wp.array(dtype=wp.int32), world_frozen: wp.array(dtype=wp.int32)):
+    """Whether particle ``i``'s world is frozen (``world_frozen[world] != 0``: :meth:`Simulator.freeze_world`):
+    the step's kernels then leave the particle as it is. They test it only where built ``freezable`` (a model of
+    several worlds), so that a model of one world runs the code it ran before, without the loads."""
+    return world_frozen[particle_world[i]] != 0
+
+
+@wp.func
+def skip_frozen_kick(i: int, counts: int, step_counter: wp.array(dtype=wp.int32)):
+    """A kick passed over for a frozen particle ``i``: where the kick counts the step (``counts`` != 0) and
+    ``i`` is 0, the count still goes on."""
+    if counts != 0 and i == 0:
+        step_counter[0] = step_counter[0] + 1
+
+
 @functools.cache
-def make_integrators(scalar, fast_math=False):
-    """Build (kick_drift, kick) kernels for ``scalar`` (``fast_math``: :func:`step_kernel_options`)."""
+def make_integrators(scalar, fast_math=False, freezable=False):
+    """Build (kick_drift, kick) kernels for ``scalar`` (``fast_math``: :func:`step_kernel_options`;
+    ``freezable``: a frozen world's particles are left as they are, :func:`world_frozen_at`)."""
     vec3 = vec3_type(scalar)
     kick_particle = make_kick(scalar)
     kick_drift_particle, advance_wall = make_drift(scalar)
@@ -130,6 +147,9 @@ def make_integrators(scalar, fast_math=False):
         # the step): both kicks use the same force, so one pass does them in turn, bit for bit.
         prior_kick: wp.int32,
         step_counter: wp.array(dtype=wp.int32),
+        # Frozen worlds (empty unless freezable):
+        particle_world: wp.array(dtype=wp.int32),
+        world_frozen: wp.array(dtype=wp.int32),
     ):
         """v(t+dt/2) = v + dt/2 a(t); x(t+dt) = x + dt v(t+dt/2); flag a rebuild past half the skin.
         Thread k < ``wall_count`` also moves wall k by its prescribed velocity (one launch instead of two:
@@ -140,6 +160,10 @@ def make_integrators(scalar, fast_math=False):
             advance_wall(i, dt, half_skin, wall_velocity, wall_offset, wall_offset_ref, rebuild_flag)
         if i >= x.shape[0]:
             return
+        if wp.static(freezable):
+            if world_frozen_at(i, particle_world, world_frozen):
+                skip_frozen_kick(i, prior_kick, step_counter)
+                return
         inv_mass = particle_inv_mass[i]
         inv_inertia = particle_inv_inertia[i]
         force = force_in[i]
@@ -160,9 +184,15 @@ def make_integrators(scalar, fast_math=False):
         force_in: wp.array(dtype=vec3),
         torque_in: wp.array(dtype=vec3),
         step_counter: wp.array(dtype=wp.int32),
+        particle_world: wp.array(dtype=wp.int32),
+        world_frozen: wp.array(dtype=wp.int32),
     ):
         """v(t+dt) = v(t+dt/2) + dt/2 a(t+dt); thread 0 also counts the step on the device."""
         i = wp.tid()
+        if wp.static(freezable):
+            if world_frozen_at(i, particle_world, world_frozen):
+                skip_frozen_kick(i, 1, step_counter)
+                return
         kick_particle(i, particle_inv_mass[i], particle_inv_inertia[i], gravity, dt, force_in[i], torque_in[i], v, w,
                       step_counter)
 

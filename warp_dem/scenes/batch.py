@@ -383,7 +383,7 @@ class DrawdownBatch:
         sim.add_sampler(sample, every)
         sim.monitors.append(after_interval)
 
-    def run(self, *, interval=None, progress=None, log=None) -> list[BatchWorldResult]:
+    def run(self, *, interval=None, progress=None, log=None, freeze_finished=True) -> list[BatchWorldResult]:
         """Open the gate for every world at once and run until every world is at rest or at its ``end_time``.
 
         The procedure of ``warp-dem drawdown`` per world: a recorder sample every 0.01 s with one on
@@ -391,12 +391,16 @@ class DrawdownBatch:
         checked, and a world stops (its final metrics are taken at that step) once its energy has
         stayed below ``stop_ke_ratio`` x its peak since gate opening for ``stop_hold_time``, no
         earlier than ``stop_min_time`` and not while the gate moves, or at its ``end_time``. The
-        simulation goes on while any world runs (a finished world keeps resting).
+        simulation goes on while any world runs; a finished world is frozen there
+        (:meth:`Simulator.freeze_world`: its particles keep the state its results were taken from and cost
+        almost nothing), which leaves the running worlds' results as they were, bit for bit.
 
         Args:
             interval: Steps between energy checks (default: the recorder period, 0.01 s of steps).
             progress: Optional ``progress(sim)`` passed to :meth:`Simulator.step`.
             log: Optional ``log(str)``: one line per world that finishes.
+            freeze_finished: Freeze each world that finishes while others run (default True); False keeps
+                it stepping (at rest), as before the option existed.
 
         Returns:
             One :class:`BatchWorldResult` per world, in world order.
@@ -409,6 +413,7 @@ class DrawdownBatch:
         every = max(1, round(RECORD_PERIOD / dt))
         interval = every if interval is None else int(interval)
         require(interval >= 1, "interval", interval, ">= 1 step")
+        require(isinstance(freeze_finished, (bool, np.bool_)), "freeze_finished", freeze_finished, "True or False")
         pad = (-(sim.step_count + 1)) % every  # a sample falls exactly on the gate-opening step
         if pad:
             self.step(pad)
@@ -455,6 +460,8 @@ class DrawdownBatch:
                     continue
                 info = RunInfo(reason, t, sim.step_count - open_step, peak[k], _time.perf_counter() - t0)
                 done[k] = self._finish_world(k, info, results, t_open, v_all)
+                if freeze_finished and len(done) < w_count:
+                    sim.freeze_world(k)
                 if log is not None:
                     sm = done[k].summary
                     log(f"world {k}: {reason} at {t:.3f} s, mass loss {100 * sm['mass_loss']:.1f}%, "
