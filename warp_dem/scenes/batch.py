@@ -544,7 +544,8 @@ def settle_worlds(items, *, device=None, precision="float32", sim_options=None, 
 
     Each world follows the settling of :func:`~warp_dem.scenes.build_drawdown` (its config's settle
     law and criteria, checked every 0.005 s): its packing is taken at the step its own criterion is
-    met, so it is bitwise the packing a single build would settle. Settled packings are stored in the
+    met, so it is bitwise the packing a single build would settle; the world is then frozen
+    (:meth:`Simulator.freeze_world`) while the others settle on. Settled packings are stored in the
     cache under the single build's key. Packings with the same cache key are settled once. Worlds
     are grouped by settle-law structure (``settle_law="hertz"`` settles cohesionless).
 
@@ -618,6 +619,8 @@ def settle_worlds(items, *, device=None, precision="float32", sim_options=None, 
                 if path is not None:
                     save_packing(path, positions=positions, radii=radii, key=group[k][0], info=info)
                 done[k] = positions, radii, path, info
+                if len(done) < w_count:
+                    sim.freeze_world(k)  # taken: its further steps would change nothing returned
                 if log is not None:
                     log(f"  packing {k}: settled in {sim.time:.3f} s simulated, KE {ke:.3g} J (peak {peak[k]:.3g} J)"
                         f"{'' if info['converged'] else ' - max settle time reached'}")
