@@ -4,66 +4,135 @@ as if nothing were frozen, and a thawed world goes on as if no time had passed f
 import numpy as np
 import pytest
 from simtools import bitwise_equal
-from test_checkpoint import _write, scene
+from test_checkpoint import RIGID, _write, scene
 
 import warp_dem as wd
 from warp_dem import checkpoint as ck
+from warp_dem.kernels.cohesion import BRIDGE_ALIVE
 
 MODES = ("particle", "contact", "pair", "balanced")
 PER_PARTICLE = ("x", "v", "w", "force", "torque", "x_carry", "touch_count", "bridge_count", "force_sum")
 
 
+def grains_on_the_gate(law, precision="float32", force_mode="particle"):
+    """Two worlds of 48 grains in the same space, dropped onto a mesh gate that slides under them (the
+    checkpoint tests' scene, lowered so that grains of both worlds press on the gate when frozen)."""
+    rng = np.random.default_rng(3)
+    b = wd.ModelBuilder()
+    mat = wd.Material(restitution=0.4, friction=0.5, rolling_friction=0.2)
+    g = np.arange(4) * 0.0105 + 0.006
+    sites = np.stack(np.meshgrid(g, g, g[:3], indexing="ij"), -1).reshape(-1, 3) + np.array([0, 0, 0.001])
+    for _ in range(2):
+        b.begin_world()
+        pos = sites + rng.uniform(-2e-4, 2e-4, sites.shape)
+        b.add_particles(pos, rng.uniform(0.0044, 0.005, len(pos)), mat, velocities=rng.normal(0, 0.3, pos.shape))
+    b.add_plane((0, 0, 0), (0, 0, 1), RIGID, name="floor")
+    verts = np.array([[0.0, 0.0, 0.0018], [0.05, 0.0, 0.0018], [0.05, 0.05, 0.0018], [0.0, 0.05, 0.0018]])
+    b.add_mesh_wall(verts, [[0, 1, 2], [0, 2, 3]], RIGID, velocity=(0.5, 0.0, 0.0), name="gate")
+    strength = [law.cohesion.strength, 0.5 * law.cohesion.strength]
+    return wd.Simulator(b.finalize("cpu", precision), law, 1e-5, check_interval=40, force_mode=force_mode,
+                        world_strength=strength, bounds=((-0.1, -0.1, -0.05), (0.2, 0.2, 0.2)))
+
+
 def world_state(sim, world):
-    """The per-particle state and wall-slot history of ``world``'s particles (device order: no re-sort here)."""
-    rows = np.flatnonzero(sim.model.world_host == world)
-    c, slots = sim.contacts, sim.contacts.wall_slots
-    out = {name: getattr(sim, name).numpy()[rows].copy() for name in PER_PARTICLE}
-    for name in ("wall_wall", "wall_spring", "wall_roll"):
-        out[name] = getattr(c, name).numpy().reshape(sim.model.particle_count, slots, -1)[rows].copy()
-    # Each particle's list with its history (the lists' places in the buffers move as other worlds' change).
-    offset, count = c.offset.numpy(), c.count.numpy()
-    for name in ("neighbor", "spring", "roll", "bridge"):
+    """The state of ``world``'s particles in the model's order: per-particle arrays, wall slots with their
+    history, and each particle's pairs with a history (touching or bridged: the lists also hold apart pairs,
+    which add nothing and come and go with the rebuilds' timing)."""
+    n, c = sim.model.particle_count, sim.contacts
+    rows = np.flatnonzero(sim.model.world_host[sim.particle_index] == world)  # device rows, in model order
+    rows = rows[np.argsort(sim.particle_index[rows])]
+    out = {name: getattr(sim, name).numpy()[rows] for name in PER_PARTICLE if getattr(sim, name).shape[0] == n}
+    for name in ("wall_wall", "wall_spring", "wall_roll", "wall_bridge"):
         a = getattr(c, name).numpy()
-        if a.shape[0] > 1:  # a one-element placeholder: the law has no such term
-            out["contact_" + name] = np.concatenate([a[offset[i]:offset[i] + count[i]] for i in rows])
+        if a.shape[0] == n * c.wall_slots:
+            out[name] = a.reshape(n, c.wall_slots, -1)[rows]
+    offset, count = c.offset.numpy(), c.count.numpy()
+    history = {name: getattr(c, name).numpy() for name in ("spring", "roll", "bridge")
+               if getattr(c, name).shape[0] > 1}  # a one-element placeholder: the law has no such term
+    neighbor = sim.particle_index[c.neighbor.numpy()]  # model indices: a re-sort renames the device ones
+    pairs = []
+    for i in rows:
+        seg = slice(offset[i], offset[i] + count[i])
+        kept = np.zeros(count[i], dtype=bool)
+        for name, a in history.items():
+            if name == "bridge":  # BRIDGE_CLEARED marks an apart pair whose history is zero: no history
+                kept |= a[seg] == BRIDGE_ALIVE
+            else:
+                kept |= np.any(a[seg] != 0, axis=1)
+        # A pair's springs are kept for its lower index (turned by a re-sort that swaps which is lower): read
+        # them for the lower model index.
+        j = c.neighbor.numpy()[seg][kept]
+        turn = np.where((i < j) == (sim.particle_index[i] < sim.particle_index[j]), 1, -1)
+        values = [a[seg][kept] * (turn[:, None] if name != "bridge" else 1) for name, a in history.items()]
+        order = np.argsort(neighbor[seg][kept])  # the lists' order is the device's
+        pairs.append((sim.particle_index[i], neighbor[seg][kept][order], *(v[order] for v in values)))
+    out["pairs"] = pairs
     return out
 
 
 def assert_same(a, b):
     assert a.keys() == b.keys()
     for name in a:
-        assert bitwise_equal(a[name], b[name]), name
+        if name == "pairs":
+            assert len(a[name]) == len(b[name])
+            for pa, pb in zip(a[name], b[name]):
+                assert all(bitwise_equal(u, v) for u, v in zip(pa, pb)), f"pairs of particle {pa[0]}"
+        else:
+            assert bitwise_equal(a[name], b[name]), name
+
+
+LAWS = {"elb-float32": (wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8)), "float32"),
+        "sjkr-float64": (wd.ContactLaw(rolling=True, cohesion=wd.SJKR(5e5)), "float64")}
 
 
 @pytest.mark.parametrize("mode", MODES)
-def test_a_frozen_world_stays_and_the_other_runs_on_bitwise(tmp_path, mode):
-    """Freeze world 0 of two (same space, the gate moving through both, per-world cohesion): over 600 steps
-    with rebuilds its particles and wall histories keep every bit, and world 1 equals a run with none frozen."""
-    ref = scene(force_mode=mode)
-    ref.step(1500)  # particles of both worlds at walls by then
+@pytest.mark.parametrize("case", LAWS)
+def test_a_frozen_world_stays_and_the_other_runs_on_bitwise(tmp_path, mode, case):
+    """Freeze world 0 of two (same space, per-world cohesion, the gate sliding under grains of both): over 600
+    steps with rebuilds its particles, wall contacts and pair histories keep every bit, and world 1 equals a
+    run with none frozen."""
+    law, precision = LAWS[case]
+    ref = grains_on_the_gate(law, precision, mode)
+    ref.step(1500)
     sim = wd.Simulator.load(ref.save(tmp_path / "at1500.npz"))
     sim.freeze_world(0)
     assert sim.frozen_worlds == (0,)
     before = world_state(sim, 0)
+    assert np.any(before["wall_spring"] != 0) and any(p[1].size for p in before["pairs"])  # things to keep
     rebuilds = sim.rebuild_count
     for s in (ref, sim):
         s.step(600)
     assert sim.rebuild_count > rebuilds  # world 1 and the gate moved on through rebuilds
     assert_same(world_state(sim, 0), before)
     moved = world_state(ref, 0)
-    # The test would see a world that kept moving, and one whose wall slots changed (the gate moved on).
+    # The test would see a world that kept moving, and one whose wall contacts went on (the gate slid on).
     assert not bitwise_equal(moved["x"], before["x"])
-    assert not bitwise_equal(moved["wall_wall"], before["wall_wall"])
+    assert not bitwise_equal(moved["wall_spring"], before["wall_spring"])
     assert_same(world_state(sim, 1), world_state(ref, 1))
     # Particle 0 is in the frozen world: the device's step count still counts every step.
     assert int(sim.step_counter.numpy()[0]) == int(ref.step_counter.numpy()[0])
 
 
+def test_a_frozen_world_stays_through_resorts(tmp_path):
+    law, _ = LAWS["elb-float32"]
+    ref = grains_on_the_gate(law, force_mode="contact")
+    ref.step(1500)
+    sim = wd.Simulator.load(ref.save(tmp_path / "at1500.npz"))
+    sim.freeze_world(0)
+    before = world_state(sim, 0)
+    for _ in range(3):
+        for s in (ref, sim):
+            s.step(150)
+            s.reorder()
+    assert not np.array_equal(sim.particle_index, np.arange(sim.model.particle_count))
+    assert_same(world_state(sim, 0), before)
+    assert_same(world_state(sim, 1), world_state(ref, 1))
+
+
 @pytest.mark.parametrize("mode", ["particle", "contact"])
 def test_a_thawed_world_goes_on_as_if_no_time_had_passed(mode):
     """With no wall moving, world 1 frozen for 300 steps and thawed is, 400 steps later, world 1 of a run that
-    took only those 400 (apart pairs add nothing, so the other lists the frozen spell's rebuilds gave do not
-    show), and world 0 is that run's after 700 steps."""
+    took only those 400, and world 0 is that run's after 700 steps."""
     def still_scene():
         s = scene(force_mode=mode)
         s.set_wall_velocity(1, (0.0, 0.0, 0.0))
@@ -81,6 +150,47 @@ def test_a_thawed_world_goes_on_as_if_no_time_had_passed(mode):
     assert_same(world_state(sim, 1), world_state(ref, 1))
     ref.step(300)
     assert_same(world_state(sim, 0), world_state(ref, 0))
+
+
+def test_a_thawed_world_meets_a_wall_that_came_near_while_it_was_frozen():
+    """A floor rises to 0.1 mm below two spheres (one a world) while world 1 is frozen, then both drift down
+    onto it: the thaw's rebuild gives world 1 the floor's slot at once, so both land alike (without it, world 1
+    sank half the skin into the floor before the next rebuild and was thrown off at 1.8 m/s)."""
+    b = wd.ModelBuilder()
+    for _ in range(2):
+        b.begin_world()
+        b.add_particles(np.array([[0.0, 0.0, 0.02]]), np.array([0.005]), wd.Material())
+    b.add_plane((0, 0, 0.0), (0, 0, 1), wd.Material(), velocity=(0, 0, 1.0), name="floor")
+    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-5, gravity=(0, 0, 0), skin=0.001,
+                       time_step_check="off", energy_factor=None)
+    sim.freeze_world(1)
+    sim.step(1490)  # the floor at 14.9 mm, the spheres' undersides at 15 mm
+    sim.set_wall_velocity(0, (0.0, 0.0, 0.0))
+    sim.freeze_world(1, frozen=False)
+    sim.v.assign(np.array([[0.0, 0.0, -0.02]] * 2, dtype=np.float32))
+    lowest = np.full(2, np.inf)
+    for _ in range(100):
+        sim.step(10)
+        lowest = np.minimum(lowest, sim.positions()[:, 2])
+    assert bitwise_equal(sim.positions()[0], sim.positions()[1])
+    assert bitwise_equal(sim.velocities()[0], sim.velocities()[1])
+    assert lowest[1] > 0.0149 + 0.005 - 1e-5  # an overlap of microns, not the skin's 0.5 mm
+
+
+def test_health_checks_pass_over_a_wall_moving_into_a_frozen_world():
+    """A frozen particle feels no wall, so a wall moving into it is no overlap or energy of its state: the
+    run goes on (with the walls counted, the energy check stopped it within 150 steps)."""
+    b = wd.ModelBuilder()
+    for _ in range(2):
+        b.begin_world()
+        b.add_particles(np.array([[0.0, 0.0, 0.02]]), np.array([0.005]), wd.Material())
+    b.add_plane((0, 0, 0.0145), (0, 0, 1), wd.Material(), velocity=(0, 0, 0.5), name="floor")
+    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-5, gravity=(0, 0, 0), skin=0.001,
+                       time_step_check="off", health_interval=10)
+    sim.freeze_world(1)
+    sim.step(2000)  # the floor 9.5 mm into the frozen sphere; world 0's sphere is pushed ahead of it
+    z = sim.positions()[:, 2]
+    assert z[1] == float(np.float32(0.02)) and z[0] > 0.025
 
 
 def test_freezing_is_checked_and_kept_by_checkpoints(tmp_path):

@@ -132,6 +132,7 @@ def make_health_kernels(scalar, wall_kinds=WALL_KINDS):
         contact_neighbor: wp.array(dtype=wp.int32),
         wall_slots: wp.int32,
         wall_slot_wall: wp.array(dtype=wp.int32),
+        world_frozen: wp.array(dtype=wp.int32),
         status: wp.array(dtype=wp.int32),
         # Out:
         ratio_out: wp.array(dtype=scalar),
@@ -187,7 +188,12 @@ def make_health_kernels(scalar, wall_kinds=WALL_KINDS):
                 # Half of each pair's energy: the pair is listed by both particles.
                 elastic += half_hertz_energy * e_eff * wp.sqrt(r_eff) * wp.pow(d64, wp.float64(2.5))
                 cohesion += half_pi64 * sjkr_area_factor * strength * r_eff * d64 * d64
-        if finite:
+        # A frozen world's particle feels no wall (Simulator.freeze_world): a wall moving into it is no overlap
+        # or energy of its state.
+        frozen = False
+        if world_frozen.shape[0] > 0:
+            frozen = world_frozen[particle_world[i]] != 0
+        if finite and not frozen:
             for k in range(wall_slots):
                 w = wall_slot_wall[i * wall_slots + k]
                 if w >= 0:
@@ -374,7 +380,7 @@ class HealthMonitor:
             m.wall_edges, m.wall_cohesive, sim.world_strength, wp.float64(self._sjkr_factor), wp.vec3d(*sim.gravity),
             vec3(*lo), vec3(*hi), int(self.bounds is not None), m.scalar(self.overlap_limit),
             sim.x, sim.v, sim.w, sim.force, sim.torque, sim.wall_offset, c.offset, c.count, c.neighbor,
-            c.wall_slots, c.wall_wall, sim.status,
+            c.wall_slots, c.wall_wall, sim.world_frozen, sim.status,
             self.ratio, self.partner, self.code, self.kinds, self.sums,
         ]
 

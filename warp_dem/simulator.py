@@ -1171,14 +1171,17 @@ class Simulator:
     def freeze_world(self, world, frozen=True):
         """Freeze (or, with ``frozen=False``, thaw) world ``world`` of a model of several worlds.
 
-        From the next step the step's force and integration kernels pass over a frozen world's particles:
-        their positions, velocities, forces and contact histories stay as they are, and whole warps of
-        frozen particles end at once, so a batch whose worlds finish at different times runs on at about
-        the cost of the worlds still running. No contact crosses worlds, so the other worlds' results are
-        those they would have had, bit for bit. The walls still move, and a frozen particle feels no wall;
-        the neighbour search still lists frozen particles; the samplers (recorders, health checks) still see
-        them. A thawed world goes on from the state it was frozen in, as if no time had passed for it
-        (bitwise so where no wall moved meanwhile: apart pairs add nothing, whenever the lists were rebuilt).
+        From the next step the step's force and integration kernels and the rebuild's wall slots pass over a
+        frozen world's particles: their positions, velocities, forces, wall slots and the history of their
+        touching and bridged pairs stay as they are (the neighbour search still lists them, so apart pairs
+        may come and go in their lists, which adds nothing), and whole warps of frozen particles end at
+        once. A batch whose worlds finish at different times thus spends its force and integration work on
+        the worlds still running; the search, the history carry and the samplers (recorders, health checks)
+        still cover every particle. No contact crosses worlds, so the other worlds' results are those they
+        would have had, bit for bit. The walls still move, and a frozen particle feels none (nor do the
+        health checks count a wall's overlap with it). A thawed world goes on from the state it was frozen
+        in, as if no time had passed for it, bitwise so where no wall moved meanwhile; thawing asks for a
+        rebuild before the next step, so that a wall that has come near meanwhile takes a slot at once.
         The flags are part of the state (checkpoints, :meth:`state_arrays`).
 
         Args:
@@ -1195,8 +1198,11 @@ class Simulator:
         require(is_whole(world) and 0 <= int(world) < count, "world", world, f"a world index in [0, {count - 1}]")
         require(isinstance(frozen, (bool, np.bool_)), "frozen", frozen, "True or False")
         flags = self.world_frozen.numpy()
+        thaw = flags[int(world)] != 0 and not frozen
         flags[int(world)] = int(bool(frozen))
         self.world_frozen.assign(flags)
+        if thaw:
+            self.rebuild_flag.fill_(1)  # the wall slots were kept while the walls moved on
 
     @property
     def frozen_worlds(self) -> tuple:

@@ -392,8 +392,9 @@ class DrawdownBatch:
         stayed below ``stop_ke_ratio`` x its peak since gate opening for ``stop_hold_time``, no
         earlier than ``stop_min_time`` and not while the gate moves, or at its ``end_time``. The
         simulation goes on while any world runs; a finished world is frozen there
-        (:meth:`Simulator.freeze_world`: its particles keep the state its results were taken from and cost
-        almost nothing), which leaves the running worlds' results as they were, bit for bit.
+        (:meth:`Simulator.freeze_world`: its particles keep the state its results were taken from, and the
+        force and integration kernels pass over them; the neighbour search and the recorders still cover
+        them), which leaves the running worlds' results as they were, bit for bit.
 
         Args:
             interval: Steps between energy checks (default: the recorder period, 0.01 s of steps).
