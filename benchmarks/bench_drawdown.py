@@ -18,6 +18,7 @@ Prints a compact table; with --json PATH writes every number.
 """
 
 import argparse
+import dataclasses
 import json
 import math
 import pathlib
@@ -114,19 +115,25 @@ def force_options(spec):
     return bench_engine.force_options(spec) if spec else {}
 
 
-def run_batch(config, cases, device, precision, on_line=None, sim_options=None):
+def run_batch(config, cases, device, precision, on_line=None, sim_options=None, staggered=False, freeze=None):
     """``cases`` worlds (surface tensions over ST_RANGE) in one model: build and run rows (``on_line``: as
-    for :func:`_progress_printer`; ``sim_options``: extra Simulator options)."""
+    for :func:`_progress_printer`; ``sim_options``: extra Simulator options; ``staggered``: world k ends at
+    (k + 1) / cases of the end time, as worlds of a sweep that come to rest one after the other; ``freeze``:
+    ``DrawdownBatch.run``'s freeze_finished, None: its default)."""
     sts = np.linspace(*ST_RANGE, cases) if cases > 1 else np.array([1.8])
+    configs = [config] * cases
+    if staggered:
+        configs = [dataclasses.replace(config, end_time=config.end_time * (k + 1) / cases) for k in range(cases)]
     t0 = time.perf_counter()
-    batch = build_drawdown_batch([config] * cases, [law(st) for st in sts], device=device, precision=precision,
+    batch = build_drawdown_batch(configs, [law(st) for st in sts], device=device, precision=precision,
                                  sim_options=sim_options)
     wp.synchronize_device(device)
     build_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     res = batch.run(progress=_progress_printer(batch.sim, t0, n_particles=batch.model.particle_count,
                                                on_line=on_line),
-                    log=lambda line: print(f"  {line}", flush=True))
+                    log=lambda line: print(f"  {line}", flush=True),
+                    **({} if freeze is None else {"freeze_finished": freeze}))
     run_s = time.perf_counter() - t0
     n = batch.model.particle_count
     steps = max(r.info.steps for r in res)
@@ -136,6 +143,7 @@ def run_batch(config, cases, device, precision, on_line=None, sim_options=None):
              "particle_steps_per_s": n * steps / run_s, "cases_per_hour": 3600.0 * cases / total,
              "build_plus_run_s": total, "rebuilds": batch.sim.rebuild_count,
              "force_mode": batch.sim.force_mode, "force_block_dim": batch.sim.force_block_dim,
+             "end_times": [c.end_time for c in configs], "freeze_finished": freeze,
              "mass_loss": [r.summary["mass_loss"] for r in res], "surface_tension": sts.tolist(),
              "shear_angle_deg": [r.summary["shear_angle_deg"] for r in res]})
 
@@ -186,6 +194,11 @@ def main(argv=None) -> int:
     p.add_argument("--reorder-interval", type=int, default=0, metavar="STEPS",
                    help="the batch's Simulator reorder_interval: a spatial re-sort every STEPS steps, a multiple of "
                         "the scenes' check_interval (100), or 0: none")
+    p.add_argument("--staggered", action="store_true",
+                   help="world k of the batch ends at (k + 1) / cases of --end-time (worlds of a sweep coming to rest "
+                        "one after the other: what frozen worlds save)")
+    p.add_argument("--no-freeze", action="store_true",
+                   help="keep stepping the batch's finished worlds (DrawdownBatch.run freeze_finished=False)")
     p.add_argument("--cache-dir", default=None, help="packing cache (default: the library's)")
     p.add_argument("--skip-single", action="store_true", help="only the batch")
     p.add_argument("--json", default=None, metavar="PATH", help="write every number to PATH")
@@ -227,7 +240,9 @@ def main(argv=None) -> int:
                                                        {**force_options(args.force_mode),
                                                         "search_max_registers": args.search_max_registers,
                                                         **reorder_options(args.reorder_interval),
-                                                        **stage_options(args.search_stage_width)})
+                                                        **stage_options(args.search_stage_width)},
+                                                       staggered=args.staggered,
+                                                       freeze=False if args.no_freeze else None)
     report["complete"] = True
     print_table(report)
     if args.json:
