@@ -690,6 +690,12 @@ BC)
   step 60 $OLD python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.05 --skip-single \
       > /tmp/log_bd64_old.txt
   echo "== batch old tree"; grep -i "batch x" /tmp/log_bd64_old.txt | tail -2
+  # What the freezing saves: world k ends at (k + 1) / 64 of 0.1 s, its finished worlds frozen or stepping on.
+  for f in "" --no-freeze; do
+    step 60 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.1 --skip-single --staggered \
+        $f > /tmp/log_bd64_stagger$f.txt
+    echo "== batch staggered $f"; grep -i "batch x" /tmp/log_bd64_stagger$f.txt | tail -2
+  done
   step 110 python benchmarks/gpu_check.py --out /tmp/gpucheck > /tmp/log_check.txt
   echo "== check"; grep -i "pass\|fail\|false" /tmp/log_check.txt | tail -6
   BE27="python benchmarks/bench_engine.py --sizes 27000 --laws elb --steps 500 --force-modes contact,particle --no-reference"
