@@ -22,28 +22,29 @@ RIGID = wd.Material(young_modulus=math.inf, friction=0.35, rolling_friction=0.1)
 TESTS = os.path.dirname(os.path.abspath(__file__))
 
 
-def scene(law=None, *, seed=3, device="cpu", **sim_kw):
+def scene(law=None, *, seed=3, device="cpu", precision="float32", lift=0.012, gate_height=0.006, **sim_kw):
     """Two worlds of 48 jittered, moving spheres on a floor, with a sliding mesh gate: every kind of state.
 
     World strengths differ (per-world cohesion), the gate moves (wall offsets, wall-slot history),
-    particles collide and roll (springs, rolling springs, bridges, list rebuilds).
+    particles collide and roll (springs, rolling springs, bridges, list rebuilds). ``lift`` [m]: the lowest
+    layer's height above 6 mm; ``gate_height`` [m]: the gate's.
     """
     rng = np.random.default_rng(seed)
     law = law or wd.ContactLaw(rolling=True, cohesion=wd.SJKR(10e5))
     b = wd.ModelBuilder()
     mat = wd.Material(restitution=0.4, friction=0.5, rolling_friction=0.2)
     g = np.arange(4) * 0.0105 + 0.006
-    sites = np.stack(np.meshgrid(g, g, g[:3], indexing="ij"), -1).reshape(-1, 3) + np.array([0, 0, 0.012])
+    sites = np.stack(np.meshgrid(g, g, g[:3], indexing="ij"), -1).reshape(-1, 3) + np.array([0, 0, lift])
     for _ in range(2):
         b.begin_world()
         pos = sites + rng.uniform(-2e-4, 2e-4, sites.shape)
         b.add_particles(pos, rng.uniform(0.0044, 0.005, len(pos)), mat, velocities=rng.normal(0, 0.3, pos.shape))
     b.add_plane((0, 0, 0), (0, 0, 1), RIGID, name="floor")
-    verts = np.array([[0.0, 0.0, 0.006], [0.05, 0.0, 0.006], [0.05, 0.05, 0.006], [0.0, 0.05, 0.006]])
+    verts = np.array([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [0.05, 0.05, 0.0], [0.0, 0.05, 0.0]]) + [0, 0, gate_height]
     b.add_mesh_wall(verts, [[0, 1, 2], [0, 2, 3]], RIGID, velocity=(0.5, 0.0, 0.0), name="gate")
     sim_kw.setdefault("check_interval", 40)
     strength = [law.cohesion.strength, 0.5 * law.cohesion.strength] if law.cohesion is not None else None
-    return wd.Simulator(b.finalize(device), law, 1e-5, world_strength=strength,
+    return wd.Simulator(b.finalize(device, precision), law, 1e-5, world_strength=strength,
                         bounds=((-0.1, -0.1, -0.05), (0.2, 0.2, 0.2)), **sim_kw)
 
 

@@ -4,7 +4,7 @@ as if nothing were frozen, and a thawed world goes on as if no time had passed f
 import numpy as np
 import pytest
 from simtools import bitwise_equal
-from test_checkpoint import RIGID, _write, scene
+from test_checkpoint import _write, scene
 
 import warp_dem as wd
 from warp_dem import checkpoint as ck
@@ -15,23 +15,8 @@ PER_PARTICLE = ("x", "v", "w", "force", "torque", "x_carry", "touch_count", "bri
 
 
 def grains_on_the_gate(law, precision="float32", force_mode="particle"):
-    """Two worlds of 48 grains in the same space, dropped onto a mesh gate that slides under them (the
-    checkpoint tests' scene, lowered so that grains of both worlds press on the gate when frozen)."""
-    rng = np.random.default_rng(3)
-    b = wd.ModelBuilder()
-    mat = wd.Material(restitution=0.4, friction=0.5, rolling_friction=0.2)
-    g = np.arange(4) * 0.0105 + 0.006
-    sites = np.stack(np.meshgrid(g, g, g[:3], indexing="ij"), -1).reshape(-1, 3) + np.array([0, 0, 0.001])
-    for _ in range(2):
-        b.begin_world()
-        pos = sites + rng.uniform(-2e-4, 2e-4, sites.shape)
-        b.add_particles(pos, rng.uniform(0.0044, 0.005, len(pos)), mat, velocities=rng.normal(0, 0.3, pos.shape))
-    b.add_plane((0, 0, 0), (0, 0, 1), RIGID, name="floor")
-    verts = np.array([[0.0, 0.0, 0.0018], [0.05, 0.0, 0.0018], [0.05, 0.05, 0.0018], [0.0, 0.05, 0.0018]])
-    b.add_mesh_wall(verts, [[0, 1, 2], [0, 2, 3]], RIGID, velocity=(0.5, 0.0, 0.0), name="gate")
-    strength = [law.cohesion.strength, 0.5 * law.cohesion.strength]
-    return wd.Simulator(b.finalize("cpu", precision), law, 1e-5, check_interval=40, force_mode=force_mode,
-                        world_strength=strength, bounds=((-0.1, -0.1, -0.05), (0.2, 0.2, 0.2)))
+    """The checkpoint tests' two worlds, lowered so that grains of both press on the sliding gate when frozen."""
+    return scene(law, precision=precision, lift=0.001, gate_height=0.0018, force_mode=force_mode)
 
 
 def world_state(sim, world):
@@ -129,6 +114,18 @@ def test_a_frozen_world_stays_through_resorts(tmp_path):
     assert_same(world_state(sim, 1), world_state(ref, 1))
 
 
+def sphere_a_world_over_a_rising_floor(floor_height, speed, **sim_kw):
+    """Two worlds of one 5 mm sphere each at z = 20 mm, without gravity, over a plane floor at ``floor_height``
+    [m] rising at ``speed`` [m/s]."""
+    b = wd.ModelBuilder()
+    for _ in range(2):
+        b.begin_world()
+        b.add_particles(np.array([[0.0, 0.0, 0.02]]), np.array([0.005]), wd.Material())
+    b.add_plane((0, 0, floor_height), (0, 0, 1), wd.Material(), velocity=(0, 0, speed), name="floor")
+    return wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-5, gravity=(0, 0, 0), skin=0.001,
+                        time_step_check="off", **sim_kw)
+
+
 @pytest.mark.parametrize("mode", ["particle", "contact"])
 def test_a_thawed_world_goes_on_as_if_no_time_had_passed(mode):
     """With no wall moving, world 1 frozen for 300 steps and thawed is, 400 steps later, world 1 of a run that
@@ -156,13 +153,7 @@ def test_a_thawed_world_meets_a_wall_that_came_near_while_it_was_frozen():
     """A floor rises to 0.1 mm below two spheres (one a world) while world 1 is frozen, then both drift down
     onto it: the thaw's rebuild gives world 1 the floor's slot at once, so both land alike (without it, world 1
     sank half the skin into the floor before the next rebuild and was thrown off at 1.8 m/s)."""
-    b = wd.ModelBuilder()
-    for _ in range(2):
-        b.begin_world()
-        b.add_particles(np.array([[0.0, 0.0, 0.02]]), np.array([0.005]), wd.Material())
-    b.add_plane((0, 0, 0.0), (0, 0, 1), wd.Material(), velocity=(0, 0, 1.0), name="floor")
-    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-5, gravity=(0, 0, 0), skin=0.001,
-                       time_step_check="off", energy_factor=None)
+    sim = sphere_a_world_over_a_rising_floor(0.0, 1.0, energy_factor=None)
     sim.freeze_world(1)
     sim.step(1490)  # the floor at 14.9 mm, the spheres' undersides at 15 mm
     sim.set_wall_velocity(0, (0.0, 0.0, 0.0))
@@ -180,13 +171,7 @@ def test_a_thawed_world_meets_a_wall_that_came_near_while_it_was_frozen():
 def test_health_checks_pass_over_a_wall_moving_into_a_frozen_world():
     """A frozen particle feels no wall, so a wall moving into it is no overlap or energy of its state: the
     run goes on (with the walls counted, the energy check stopped it within 150 steps)."""
-    b = wd.ModelBuilder()
-    for _ in range(2):
-        b.begin_world()
-        b.add_particles(np.array([[0.0, 0.0, 0.02]]), np.array([0.005]), wd.Material())
-    b.add_plane((0, 0, 0.0145), (0, 0, 1), wd.Material(), velocity=(0, 0, 0.5), name="floor")
-    sim = wd.Simulator(b.finalize("cpu"), wd.ContactLaw(), 1e-5, gravity=(0, 0, 0), skin=0.001,
-                       time_step_check="off", health_interval=10)
+    sim = sphere_a_world_over_a_rising_floor(0.0145, 0.5, health_interval=10)
     sim.freeze_world(1)
     sim.step(2000)  # the floor 9.5 mm into the frozen sphere; world 0's sphere is pushed ahead of it
     z = sim.positions()[:, 2]
