@@ -22,7 +22,7 @@
 # (session 13) on git branch bridge-cache; AR (session 13) ran on this tree; AW and AS in session 15 (f79d071: AS
 # stalled in the host's 27 identical insertions, fixed since, so AS is due again (session 16 could start no machine); AT, AU and AV not run);
 # AZ and AY in session 23 (H100; RESULTS.md, "Session 23"), BB written then for the next session (.device/old_tree = 02c3f92);
-# BC in session 24 (the search's stage; RESULTS.md, "Session 24"). They stay here to
+# BC in session 24 (the search's stage; RESULTS.md, "Session 24"; session 25 added the frozen worlds' batches). They stay here to
 # rerun on another card or tree; F, G, L, O, P and Q time this tree against the one in .device/old_tree
 # (`git archive COMMIT warp_dem | tar -x -C .device/old_tree; echo COMMIT > .device/old_tree/COMMIT`, carried
 # with the second staging call).
