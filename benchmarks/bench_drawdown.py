@@ -39,7 +39,7 @@ import warp_dem as wd  # noqa: E402
 from benchmarks import bench_engine  # noqa: E402
 from warp_dem.scenes import DrawdownConfig, build_drawdown, build_drawdown_batch  # noqa: E402
 from warp_dem.scenes.batch import PRESETS, run_drawdown_case  # noqa: E402
-from warp_dem.scenes.drawdown import SCENE_SIM_OPTIONS  # noqa: E402
+from warp_dem.scenes.drawdown import RECORD_PERIOD, SCENE_SIM_OPTIONS  # noqa: E402
 
 ST_RANGE = (0.0, 2.0)  # surface tensions of the batch [N/m], the study's range
 
@@ -208,6 +208,9 @@ def main(argv=None) -> int:
             or args.reorder_interval % every:
         p.error(f"--cases must be >= 1, --end-time > 0 and --reorder-interval a multiple of {every} (the scenes' "
                 "check_interval) or 0")
+    if args.staggered and args.end_time / args.cases < RECORD_PERIOD:
+        p.error(f"--staggered needs --end-time / --cases >= {RECORD_PERIOD} s (the first world's end time: a record "
+                "needs a sample after gate opening)")
     wp.init()
     device = wp.get_device(args.device or ("cuda:0" if wp.is_cuda_available() else "cpu"))
     config = make_config(args)

@@ -690,9 +690,10 @@ BC)
   step 60 $OLD python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.05 --skip-single \
       > /tmp/log_bd64_old.txt
   echo "== batch old tree"; grep -i "batch x" /tmp/log_bd64_old.txt | tail -2
-  # What the freezing saves: world k ends at (k + 1) / 64 of 0.1 s, its finished worlds frozen or stepping on.
+  # What the freezing saves: world k ends at (k + 1) / 32 of 0.32 s, its finished worlds frozen or stepping on
+  # (session 25 ran it on the warm machine after BC: the first world's end time must be 0.01 s at least).
   for f in "" --no-freeze; do
-    step 60 python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.1 --skip-single --staggered \
+    step 90 python benchmarks/bench_drawdown.py --device cuda:0 --cases 32 --end-time 0.32 --skip-single --staggered \
         $f > /tmp/log_bd64_stagger$f.txt
     echo "== batch staggered $f"; grep -i "batch x" /tmp/log_bd64_stagger$f.txt | tail -2
   done

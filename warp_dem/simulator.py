@@ -74,12 +74,12 @@ AUTO_PARTICLE_MODE_FROM = 262_144
 SEARCH_REGISTERS_AUTO = (56, 40)
 
 #: Simulator(search_stage_width=...)'s default: neighbours per particle the search's counting pass keeps, so
-#: that its fill pass copies them instead of scanning the cells a second time; 0 (two scans) until the stage is
-#: timed on a GPU, where its atomics in the counting pass may cost what the second scan saves (on this machine's
-#: CPU, one thread a kernel, a quick drawdown's rebuild takes 5.7 ms at 24 against 8.0 ms at 0). 24 is the width
-#: to try: a flowing quick-preset drawdown lists 7.9 a particle, 0.5% of them above 16, none above 18; a particle
-#: with more than the width is scanned twice.
-SEARCH_STAGE_WIDTH = 0
+#: that its fill pass copies them instead of scanning the cells a second time. A flowing paper-scale drawdown
+#: lists 9.0 a particle, at most 22 (1.3% above 16); a particle with more than the width is scanned twice. On an
+#: H100 (benchmarks/RESULTS.md, session 25) 24 made its search 8% faster (227 -> 209 us a rebuild at 27,000
+#: particles, the lists equal; 16 was slower, 290 us, 32 the same as 24) and changed nothing measurable in the
+#: 64-world batch (its search at the cap of 40 registers 12.28 -> 12.20 ms, the batch to 0.05 s 15.0 s both).
+SEARCH_STAGE_WIDTH = 24
 
 
 def resolve_search_registers(search_max_registers, particle_count, precision="float32"):
@@ -188,8 +188,8 @@ class Simulator:
             64-world batch on an H200; in float64 no cap).
             The lists, and so every bit of the results, are unchanged.
         search_stage_width: Neighbours per particle that a rebuild's counting pass keeps, an integer in
-            [0, 1024] (default :data:`SEARCH_STAGE_WIDTH`, 0: the cells are scanned twice, count and fill;
-            the stage is not yet timed on a GPU): its fill pass then copies them instead of scanning the cells
+            [0, 1024] (default :data:`SEARCH_STAGE_WIDTH`, 24; 0: the cells are scanned twice, count and
+            fill): its fill pass then copies them instead of scanning the cells
             again, for every particle with at most that many (24 covers a drawdown's). They are kept in the
             scratch half of the contact history (no memory of its own), so the width is at most what that holds
             a particle: 24 at the default capacity of 8 contacts a particle in float32. The lists and the
