@@ -25,11 +25,12 @@ def rows_of(sim, world):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--device", default="cuda:0")
+    p.add_argument("--modes", default="particle,contact,pair,balanced", help="force modes, comma-separated")
     args = p.parse_args(argv)
     wp.init()
     law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
     ok = True
-    for mode in ("particle", "contact", "pair", "balanced"):
+    for mode in args.modes.split(","):
         ref, sim = (scene(law, device=args.device, lift=0.001, gate_height=0.0018, force_mode=mode) for _ in range(2))
         for s in (ref, sim):
             s.step(1500)
