@@ -118,8 +118,9 @@ def force_options(spec):
 def run_batch(config, cases, device, precision, on_line=None, sim_options=None, staggered=False, freeze=None):
     """``cases`` worlds (surface tensions over ST_RANGE) in one model: build and run rows (``on_line``: as
     for :func:`_progress_printer`; ``sim_options``: extra Simulator options; ``staggered``: world k ends at
-    (k + 1) / cases of the end time, as worlds of a sweep that come to rest one after the other; ``freeze``:
-    ``DrawdownBatch.run``'s freeze_finished, None: its default)."""
+    (k + 1) / cases of the end time, as worlds of a sweep that come to rest one after the other, and the
+    particle-steps per second count every world to the last one's end, the rate of a batch that ran them all;
+    ``freeze``: ``DrawdownBatch.run``'s freeze_finished, None: its default)."""
     sts = np.linspace(*ST_RANGE, cases) if cases > 1 else np.array([1.8])
     configs = [config] * cases
     if staggered:

@@ -1,5 +1,6 @@
 """Frozen worlds on a device with CUDA graphs: world 0 frozen between graph launches stays bit for bit, world 1
-runs on bitwise as with none frozen (every force mode), and a thaw resumes it.
+runs on bitwise as with none frozen (every force mode), and a thaw resumes it. The scene is the checkpoint tests'
+(tests/test_checkpoint.py ``scene``, grains lowered onto the sliding gate), as tests/test_freeze.py runs it on the CPU.
 
     python benchmarks/freeze_check.py --device cuda:0
 """

@@ -670,7 +670,7 @@ AY)
 BC)
   # Session 24: the search's stage (Simulator search_stage_width: the counting pass keeps each particle's
   # neighbours, the fill pass copies them instead of scanning the cells again), 24 against 0 (two scans, the
-  # default until this part has run: make 24 the default if it wins) on this tree: the rebuild alone at 27k and
+  # default until this part ran in session 25 on an H100; 24 is the default since) on this tree: the rebuild alone at 27k and
   # in the 64-world batch (lists compared), the 64-world batch to 0.05 s in alternation, the bitwise checks
   # (in-graph rebuilds); then BB's 27k box and paper-scale case on this tree and the old one (.device/old_tree =
   # 02c3f92: the contact mode's slot order, reverted since, and no stage) while the deadline lets them.

@@ -484,3 +484,5 @@ def test_the_search_stage_width_is_kept(tmp_path):
         run.step(200)
         resumed = wd.Simulator.load(run.save(tmp_path / f"run{width}.npz"), device="cpu")
         assert resumed.search_stage_width == width and resumed._search_stage()[0] == width
+    default = wd.Simulator.load(scene().save(tmp_path / "default.npz"), device="cpu")
+    assert default.search_stage_width == wd.simulator.SEARCH_STAGE_WIDTH == 24
