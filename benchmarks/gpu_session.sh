@@ -660,12 +660,14 @@ AY)
   # (11 each) at mu_r 0.1, 0.2, 0.3, the paper preset to 2 s, one packing per mu_r (--settle-law hertz, as in the
   # validation study), so two batches of 33 worlds (a batch holds one model). Rerunning the same command resumes
   # (finished cases skipped, packings cached while the machine stays warm). Summary, manifest and figure come back.
+  # AY_FAST=1 (session 26): the same sweep with --fast-math, into its own directory.
   t0=$(date +%s); P=""; [ "${AY_OLD:-0}" = 1 ] && P=$OLD  # AY_OLD=1: the tree in .device/old_tree
+  F=""; D=sweep66; [ "${AY_FAST:-0}" = 1 ] && F=--fast-math && D=sweep66_fast
   step ${AY_LIMIT:-560} $P python -m warp_dem.cli sweep --model sjkr,elb --ced 0:20e5:2e5 --surface-tension 0:2:0.2 \
       --rolling-friction 0.1,0.2,0.3 --preset paper --end-time 2.0 --workers 0 --device cuda:0 --settle-law hertz \
-      --out /tmp/sweep66 > "$OUT/log_sweep66.txt"
-  echo "== sweep66: $(( $(date +%s) - t0 )) s wall"; tr '\r' '\n' < "$OUT/log_sweep66.txt" | grep -v '^$' | tail -6
-  for f in summary.csv sweep.json sweep_summary.png; do [ -f "/tmp/sweep66/$f" ] && cp "/tmp/sweep66/$f" "$OUT/sweep66_$f"; done
+      $F --out /tmp/$D > "$OUT/log_$D.txt"
+  echo "== $D: $(( $(date +%s) - t0 )) s wall"; tr '\r' '\n' < "$OUT/log_$D.txt" | grep -v '^$' | tail -6
+  for f in summary.csv sweep.json sweep_summary.png; do [ -f "/tmp/$D/$f" ] && cp "/tmp/$D/$f" "$OUT/${D}_$f"; done
   ;;
 BC)
   # Session 24: the search's stage (Simulator search_stage_width: the counting pass keeps each particle's
@@ -709,6 +711,25 @@ BC)
     step 60 $P $STUDY --st 1.8 --ced '' --rolling 0.2 --out /tmp/case_$t > /tmp/log_case_$t.txt
     echo "== case $t"; tr '\r' '\n' < /tmp/log_case_$t.txt | grep -i "end to end\|^elb " | tail -2
   done
+  ;;
+BD)
+  # Session 26: Easo's force and rupture distance from one logarithm (an exp in place of each of the two pow of a
+  # bridged pair's evaluation) against .device/old_tree (c4fede9, the tree before it): the 27k ELB box in both
+  # force modes, alternating trees twice; the settled 1M ELB box (particle mode) per tree; the paper-scale case
+  # end to end per tree; then gpu_check (elb).
+  BE27="python benchmarks/bench_engine.py --sizes 27000 --laws elb --steps 500 --force-modes contact,particle --no-reference"
+  for t in new old new old; do
+    P=""; [ $t = old ] && P=$OLD
+    step 60 $P $BE27 > "$OUT/log_be27_$t.txt"; echo "== box27k $t"; grep -i "elb" "$OUT/log_be27_$t.txt"
+  done
+  box_trees
+  for t in new old; do
+    P=""; [ $t = old ] && P=$OLD
+    step 90 $P $STUDY --st 1.8 --ced '' --rolling 0.2 --out /tmp/case_$t > /tmp/log_case_$t.txt
+    echo "== case $t"; tr '\r' '\n' < /tmp/log_case_$t.txt | grep -i "end to end\|^elb " | tail -2
+  done
+  step 90 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
+  grep "False\|FAIL\|PASS\|rror" "$OUT/log_check.txt" | head -8
   ;;
 BB)
   # Session 23, for the next session: main against 02c3f92 (.device/old_tree: the contact mode's slot order still

@@ -78,9 +78,9 @@ def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bo
         return BRIDGE_NONE
 
     @wp.func
-    def bridge_force(strength: scalar, volume: scalar, theta: scalar, r_1: scalar, r_2: scalar, delta: scalar,
+    def bridge_force(strength: scalar, ln_v_star: scalar, theta: scalar, r_1: scalar, r_2: scalar, delta: scalar,
                      v_n: scalar, r_eff: scalar, viscosity: scalar) -> scalar:
-        f = t.easo_force(strength, volume, theta, r_1, r_2, -delta)
+        f = t.easo_force(strength, ln_v_star, theta, r_1, r_2, -delta)
         if wp.static(viscous):
             gap = wp.max(-delta, scalar(0.01) * r_eff)
             f = f - six_pi * viscosity * r_eff * r_eff * v_n / gap
@@ -103,11 +103,13 @@ def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bo
             if volume <= zero:  # two dry grains: no bridge (Easo's ln V* is -inf at V = 0)
                 return zero, BRIDGE_NONE
             theta = half * (theta_a + theta_b)
-            rupture = t.rupture_distance(volume, theta, cap_distance(cap_factor, r_a + r_b))
+            r_2 = wp.max(r_a, r_b)
+            ln_v_star = t.log_volume_star(volume, r_2)
+            rupture = t.bridge_rupture_distance(ln_v_star, r_2, theta, cap_distance(cap_factor, r_a + r_b))
             bridge = bridge_update(bridge_old, delta, rupture)
             if bridge == BRIDGE_ALIVE:
-                return bridge_force(strength, volume, theta, wp.min(r_a, r_b), wp.max(r_a, r_b), delta, v_n,
-                                    r_eff, viscosity), bridge
+                return bridge_force(strength, ln_v_star, theta, wp.min(r_a, r_b), r_2, delta, v_n, r_eff,
+                                    viscosity), bridge
             return zero, bridge
         return zero, 0
 
@@ -128,10 +130,11 @@ def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bo
             if volume <= zero:
                 return zero, BRIDGE_NONE
             theta = half * (theta_a + theta_w)
-            rupture = t.rupture_distance(volume, theta, cap_distance(cap_factor, scalar(2.0) * r_a))
+            ln_v_star = t.log_volume_star(volume, r_a)
+            rupture = t.bridge_rupture_distance(ln_v_star, r_a, theta, cap_distance(cap_factor, scalar(2.0) * r_a))
             bridge = bridge_update(bridge_old, delta, rupture)
             if bridge == BRIDGE_ALIVE:
-                return bridge_force(strength, volume, theta, r_a, r_a, delta, v_n, r_a, viscosity), bridge
+                return bridge_force(strength, ln_v_star, theta, r_a, r_a, delta, v_n, r_a, viscosity), bridge
             return zero, bridge
         return zero, 0
 

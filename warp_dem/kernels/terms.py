@@ -110,14 +110,26 @@ def make_terms(scalar):
         return wp.min(d, cap)
 
     @wp.func
-    def easo_force(surface_tension: scalar, volume: scalar, theta: scalar, r_1: scalar, r_2: scalar,
+    def log_volume_star(volume: scalar, r_2: scalar) -> scalar:
+        """ln V* with V* = V / R_2^3 [-] (volume [m^3], r_2 the larger radius [m]), Easo's variable."""
+        return wp.log(volume / (r_2 * r_2 * r_2))
+
+    @wp.func
+    def bridge_rupture_distance(ln_v_star: scalar, r_2: scalar, theta: scalar, cap: scalar) -> scalar:
+        """:func:`rupture_distance` from ln V* [m]: V^(1/3) = R_2 exp(ln V* / 3), so that the force law's one
+        logarithm serves both (one exp in place of a pow in the step's hot path)."""
+        d = (scalar(1.0) + scalar(0.5) * theta) * r_2 * wp.exp(ln_v_star * one_third)
+        return wp.min(d, cap)
+
+    @wp.func
+    def easo_force(surface_tension: scalar, ln_v_star: scalar, theta: scalar, r_1: scalar, r_2: scalar,
                    gap: scalar) -> scalar:
-        """Easo bridge attraction F_L [N] (Eqs. 10-13); r_2 the larger radius; gap floored at 0."""
-        v_star = volume / (r_2 * r_2 * r_2)
-        ln_v = wp.log(v_star)
-        coef_a = scalar(-1.1) * wp.pow(v_star, scalar(-0.53))
-        coef_b = (scalar(-0.148) * ln_v - scalar(0.96)) * theta * theta - scalar(0.0082) * ln_v + scalar(0.48)
-        coef_c = scalar(0.0018) * ln_v + scalar(0.078)
+        """Easo bridge attraction F_L [N] (Eqs. 10-13) from ln V* (:func:`log_volume_star`); r_2 the larger
+        radius [m]; gap [m] floored at 0. V*^-0.53 is exp(-0.53 ln V*): no pow."""
+        coef_a = scalar(-1.1) * wp.exp(scalar(-0.53) * ln_v_star)
+        coef_b = ((scalar(-0.148) * ln_v_star - scalar(0.96)) * theta * theta - scalar(0.0082) * ln_v_star
+                  + scalar(0.48))
+        coef_c = scalar(0.0018) * ln_v_star + scalar(0.078)
         d = wp.max(gap, scalar(0.0))
         return scalar(math.pi) * surface_tension * wp.sqrt(r_1 * r_2) * (coef_c + wp.exp(coef_a * d / r_2 + coef_b))
 
