@@ -356,3 +356,31 @@ def test_results_json_is_strict_json_and_variants_keep_nan(tmp_path):
     assert strict["rows"][0]["mass_loss"] == 0.25
     script._write_json(tmp_path / "variant.json", dict(row=rows[0]))
     assert math.isnan(json.loads((tmp_path / "variant.json").read_text())["row"]["flow_time_s"])
+
+
+def test_a_drawdown_variant_measures_as_the_summaries_do():
+    """``run_drawdown_variant`` takes H0 over the slot's strip (as ``derive_series``) and SA / AoR with the
+    summaries' ``final_angles``. The columns over the slot stand two grains taller than the rest, so H0 is their
+    top (z + r of the top grain, to float32 rounding: 1e-6 relative), not the width's mean, which is lower."""
+    from warp_dem.scenes import DrawdownConfig
+    from warp_dem.scenes.batch import final_angles
+
+    config = DrawdownConfig(coarse_graining=2.5, particle_count=600)
+    r = 0.5 * config.diameter_max * config.coarse_graining
+    xs = (np.arange(13) - 6) * 2.0 * r
+    tall = np.abs(xs) < 0.5 * config.slot_width + 2.0 * r
+    layers = [(x, 0.0, 0.02 + k * 2.0 * r) for x, t in zip(xs, tall) for k in range(4 if t else 2)]
+    positions = np.array(layers)
+    packing = dict(positions=positions, radii=np.full(len(positions), r), upper_height=0.3)
+    law = wd.ContactLaw(rolling=True, cohesion=wd.EasoBridge(surface_tension=1.8))
+    variant = {v.name: v for v in to.build_variants(level="drawdown")}["f32 dt 20%"]
+    dd = to.build_variant_drawdown(config, law, packing, variant)
+    res = to.run_drawdown_variant(dd, end_time=0.01, sample_period=0.005, relax_time=0.0)
+    assert res["fill_height"] == pytest.approx(0.02 + 6.0 * r + r, rel=1e-6)
+    final = res["final_state"]
+    angles = final_angles(config, dd.upper, dd.lower, final["positions"], final["radii"], final["velocities"])
+    assert res["shear_angle_deg"] == angles["shear"]["chord_deg"] or (
+        np.isnan(res["shear_angle_deg"]) and np.isnan(angles["shear"]["chord_deg"]))
+    assert res["angle_of_repose_deg"] == angles["repose"]["aor_deg"] or (
+        np.isnan(res["angle_of_repose_deg"]) and np.isnan(angles["repose"]["aor_deg"]))
+    assert 0.0 <= res["di_series"][0] < 0.01

@@ -876,15 +876,17 @@ def run_drawdown_variant(dd, *, end_time, sample_period=0.01, relax_time=None) -
     """
     import warp as wp
 
+    from .io.results import profile_bins
     from .metrics import (
-        angle_of_repose,
         bin_centres,
         deformation_index,
         flow_time,
         region_mass,
-        shear_angle,
+        slot_strip,
+        strip_height,
         surface_profile,
     )
+    from .scenes.batch import final_angles
 
     cfg, sim = dd.config, dd.sim
     relax = cfg.relax_time if relax_time is None else float(relax_time)
@@ -893,12 +895,14 @@ def run_drawdown_variant(dd, *, end_time, sample_period=0.01, relax_time=None) -
     wp.synchronize_device(sim.device)
     hw = cfg.upper_width / 2
     mean_d = 2.0 * float(np.mean(dd.model.radius_host))
-    bins = max(3, int(round(cfg.upper_width / mean_d)))
+    bins = profile_bins(cfg.upper_width, mean_d)  # the summaries' bins (scenes.batch.final_angles)
     px = bin_centres(-hw, hw, bins)
     slot = (-cfg.slot_width / 2, cfg.slot_width / 2)
+    strip = slot_strip(px, slot)
     m0 = region_mass(sim, dd.upper)
-    h0_profile = surface_profile(sim, -hw, hw, bins, dd.surface)
-    h0 = float(np.nanmean(h0_profile))
+    # H0 as the drawdown summaries take it (io.results.derive_series): the strip over the slot at gate opening.
+    h0 = float(strip_height(surface_profile(sim, -hw, hw, bins, dd.surface), strip))
+    require(h0 > 0, "dd", f"an upper-box surface at {h0} m over the slot at gate opening", "grains over the slot")
     times, masses, dis = [], [], []
     clock = run_clock(sim.device)
     spent = [0.0, 0.0]
@@ -908,7 +912,7 @@ def run_drawdown_variant(dd, *, end_time, sample_period=0.01, relax_time=None) -
         times.append(d.time)
         masses.append(region_mass(d.sim, d.upper))
         h = surface_profile(d.sim, -hw, hw, bins, d.surface)
-        dis.append(deformation_index(h, h0, slot, profile_x=px))
+        dis.append(deformation_index(h, h0, strip))
         spent[0] += time.perf_counter() - t0
         spent[1] += clock() - c0
 
@@ -923,9 +927,11 @@ def run_drawdown_variant(dd, *, end_time, sample_period=0.01, relax_time=None) -
         cost = clock() - c0 - spent[1]
     finally:
         dd.config = cfg
-    h = surface_profile(sim, -hw, hw, bins, dd.surface)
-    sa = shear_angle(px, h, slot, 0.0)
-    aor = angle_of_repose(sim.x, sim.model.particle_radius, dd.lower, slot_edges=slot, velocities=sim.v)
+    # SA and AoR as the drawdown summaries measure them (the heap's floor and the cut under the upper floor).
+    radii = dd.model.radius_host
+    positions, velocities = sim.positions(), sim.velocities()
+    angles = final_angles(cfg, dd.upper, dd.lower, positions, radii, velocities, device=sim.device)
+    sa, aor = angles["shear"], angles["repose"]
     t = np.asarray(times)
     m = np.asarray(masses)
     return dict(mass_loss=float(1.0 - m[-1] / m0), shear_angle_deg=float(sa["chord_deg"]),
@@ -934,8 +940,7 @@ def run_drawdown_variant(dd, *, end_time, sample_period=0.01, relax_time=None) -
                 steps=int(info.steps),
                 particles=int(dd.model.particle_count), fill_height=h0, dt=float(sim.dt),
                 times=t.tolist(), mass_loss_series=(1.0 - m / m0).tolist(), di_series=list(map(float, dis)),
-                final_state=dict(positions=sim.positions(), velocities=sim.velocities(),
-                                 radii=dd.model.radius_host.copy()))
+                final_state=dict(positions=positions, velocities=velocities, radii=radii.copy()))
 
 
 def time_to_fraction(times, values, fraction=0.9) -> float:

@@ -97,11 +97,8 @@ def derive_series(raw: dict, *, depth, slot_edges, t_open=0.0, floor_z=0.0) -> d
     m0 = float(m_up[0])
     vol = np.array([metrics.profile_volume(h, bin_width, floor_z, depth) for h in prof])
     v0 = float(vol[0])
-    strip = (px >= slot_edges[0]) & (px <= slot_edges[1])
-    if not strip.any():  # a slot narrower than a bin: the bin over its centre (an empty strip made DI NaN)
-        strip[np.argmin(np.abs(px - 0.5 * (slot_edges[0] + slot_edges[1])))] = True
-    filled = np.where(np.isnan(prof), floor_z, np.maximum(prof, floor_z))
-    h_slot = filled[:, strip].mean(axis=1) - floor_z
+    strip = metrics.slot_strip(px, slot_edges)
+    h_slot = metrics.strip_height(prof, strip, floor_z)
     h0 = float(h_slot[0])
     # Undefined (NaN) when the upper box held nothing at gate opening.
     ml = metrics.mass_loss(m_up, m0) if m0 > 0 else np.full(len(t), np.nan)

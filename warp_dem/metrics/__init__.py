@@ -43,6 +43,8 @@ from .surface import (
     mass_loss,
     profile_volume,
     shear_angle,
+    slot_strip,
+    strip_height,
     surface_profile,
     volumetric_loss,
 )
@@ -54,6 +56,7 @@ __all__ = [
     "binned_top_heights", "bridge_number", "bulk_density_upper", "contact_number_distribution",
     "contact_number_histogram", "deformation_index", "flow_time", "loss_difference", "loss_ratio", "mass_loss",
     "n_peak", "porosity", "profile_volume", "region_contacts", "region_count", "region_kinetic_energy",
-    "region_mass", "region_mean_contact_force", "region_stats", "shear_angle", "solid_volume", "surface_profile",
+    "region_mass", "region_mean_contact_force", "region_stats", "shear_angle", "slot_strip", "solid_volume",
+    "strip_height", "surface_profile",
     "volumetric_loss",
 ]

@@ -201,6 +201,26 @@ def _filled(profile_h, floor_z):
     return np.maximum(np.where(np.isnan(h), floor_z, h), floor_z)
 
 
+def slot_strip(profile_x, slot_edges):
+    """Boolean mask [B] of the bins whose centres ``profile_x`` [m] lie in ``slot_edges`` (x_lo, x_hi) [m]: the
+    strip over the slot that :func:`deformation_index` and its H0 use. A slot narrower than a bin gets the bin over
+    its centre (an empty strip would make DI undefined)."""
+    px = np.asarray(profile_x, dtype=np.float64)
+    lo, hi = slot_edges
+    strip = (px >= lo) & (px <= hi)
+    if not strip.any() and len(px):
+        strip[np.argmin(np.abs(px - 0.5 * (lo + hi)))] = True
+    return strip
+
+
+def strip_height(profile_h, strip, floor_z=0.0):
+    """Mean surface height above the floor over ``strip`` (a :func:`slot_strip` mask) [m]: empty bins (NaN) and
+    heights below the floor count as the floor. ``profile_h`` [m] has shape [B] or [T, B]; the result is a float
+    or shape [T]; H0 of :func:`deformation_index` is its value at gate opening."""
+    h = _filled(profile_h, floor_z)
+    return h[..., strip].mean(axis=-1) - float(floor_z)
+
+
 def deformation_index(profile_h, H0, strip, *, profile_x=None, floor_z=0.0) -> float:
     """Deformation index DI = H_L / H_0: settlement of the surface above the slot over the fill height.
 
