@@ -27,6 +27,11 @@ def test_range_includes_stop_within_tolerance():
     assert parse_values("0:0.95:0.1", "ced")[-1] == 0.9
     assert parse_values("1e5:2e6:5e5", "ced") == [1e5, 6e5, 1.1e6, 1.6e6]
     assert parse_values("2:0:-1", "x") == [2.0, 1.0, 0.0]
+    # Ranges that land on zero in floating point: 0.3 - 3 x 0.1 is -5.6e-17, which was refused as negative
+    # (and 1.1e-16 turned rolling resistance on for mu_r "0").
+    assert parse_values("0.3:0:-0.1", "x") == [0.3, 0.2, 0.1, 0.0]
+    assert parse_values("0.9:0:-0.3", "x") == [0.9, 0.6, 0.3, 0.0]
+    assert parse_values("-0.3:0.3:0.1", "x")[3] == 0.0
 
 
 def test_lists_single_values_and_kinds():
@@ -265,6 +270,49 @@ def test_the_drawdown_runner_names_the_world_that_fails(monkeypatch):
     assert [r["status"] for r in recs] == ["ok", "ok", "failed"]
     assert [r["summary"].get("world_count") for r in recs[:2]] == [2, 2]
     assert "SimulationUnstable" in recs[2]["error"]
+
+
+def test_a_failing_group_keeps_the_results_of_the_groups_before_it(monkeypatch):
+    """The drawdown runner runs each group of cases (mu_r = 0 turns rolling off: a law structure of its own) as
+    one batch. A group's unstable world gets its exception and that group's other cases run again together, a
+    lone world's instability (world -1) is its own, and a group that fails otherwise runs its cases one at a
+    time; the groups already finished are not run again. (Batches faked: seed 1 marks the failing runs.)"""
+    import types
+
+    import warp_dem.scenes.batch as sb
+
+    runs = []
+
+    def fake_build(configs, laws, **_):
+        key = [(c.rolling_friction, c.seed) for c in configs]
+
+        def run(**_):
+            runs.append(key)
+            if key == [(0.0, 0), (0.0, 1)]:  # world 1 blows up
+                raise wd.SimulationUnstable("world blew up", what="overlap", world=1)
+            if key == [(0.0, 1)]:  # alone: the simulator names no world
+                raise wd.SimulationUnstable("lone world blew up", what="overlap")
+            if (0.6, 1) in key:
+                raise RuntimeError("out of memory")
+            return [types.SimpleNamespace(world=k) for k in range(len(configs))]
+
+        sim = types.SimpleNamespace(rebuild_count=0, force_mode="particle", fast_math=False)
+        return types.SimpleNamespace(run=run, laws=laws, sim=sim, model=None)
+
+    monkeypatch.setattr(sb, "build_drawdown_batch", fake_build)
+    monkeypatch.setattr(sb, "_result_dict", lambda res, law, config, *_: {"mu_r": config.rolling_friction})
+    fields = dict(model="elb", surface_tension=0.5, preset="quick")
+    grid = ((0.1, 0), (0.3, 0), (0.0, 0), (0.0, 1))
+    out = sb.drawdown_runner([Case(rolling_friction=mu, seed=k, **fields) for mu, k in grid], "cpu")
+    assert runs == [[(0.1, 0), (0.3, 0)], [(0.0, 0), (0.0, 1)], [(0.0, 0)]]  # world 1's partner again, alone
+    assert [o["mu_r"] for o in out[:3]] == [0.1, 0.3, 0.0]
+    assert isinstance(out[3], wd.SimulationUnstable) and "world blew up" in str(out[3])
+    runs.clear()
+    grid = ((0.0, 1), (0.5, 0), (0.6, 1))
+    out = sb.drawdown_runner([Case(rolling_friction=mu, seed=k, **fields) for mu, k in grid], "cpu")
+    assert runs == [[(0.0, 1)], [(0.5, 0), (0.6, 1)], [(0.5, 0)], [(0.6, 1)]]  # groups in the order first met
+    assert isinstance(out[0], wd.SimulationUnstable) and "lone world" in str(out[0])
+    assert out[1]["mu_r"] == 0.5 and isinstance(out[2], RuntimeError)
 
 
 def test_a_packing_its_own_cohesion_collapsed_names_the_settling():
@@ -664,6 +712,16 @@ def test_summary_keeps_the_runners_column_order_and_the_grid_order_of_rows(tmp_p
     assert header.index("zeta") < header.index("alpha")
     ResultStore(tmp_path).close()  # a later run that runs nothing rewrites the same file
     assert read() == (order, header)
+
+
+def test_summary_orders_numeric_overrides_by_value(tmp_path):
+    """steps=50 comes before steps=1000 (the overrides were sorted as text: 1000, 100, 200, 50)."""
+    with ResultStore(tmp_path) as store:
+        for steps in (1000, 100, 200, 50):
+            case = Case(model="hertz", overrides={"steps": steps})
+            store.write(execute_batch(lambda cs, d: [{"value": 1.0}], [case], "cpu")[0])
+    with open(tmp_path / "summary.csv", newline="") as f:
+        assert [int(r["steps"]) for r in csv.DictReader(f)] == [50, 100, 200, 1000]
 
 
 def test_figure_draws_a_case_left_at_the_runners_default_at_the_value_used():

@@ -270,7 +270,9 @@ def parse_values(text, name, *, kind=float) -> list:
         count = int(math.floor(span + 1e-9)) + 1
         if count > MAX_GRID_VALUES:
             raise ValueError(f"{opt}={text!r}: expands to {count} values (more than {MAX_GRID_VALUES})")
-        values = [start + i * step for i in range(count)]
+        # A value that lands on zero by rounding (0.3:0:-0.1 gives -5.6e-17 in floating point) is zero: the
+        # per-value rounding below is relative to the value, so it would keep such a leftover.
+        values = [0.0 if abs(v) < 1e-9 * abs(step) else v for v in (start + i * step for i in range(count))]
         integral = kind is int or (kind == "auto" and all(_is_int_literal(p) for p in parts))
     else:
         tokens = [t.strip() for t in text.split(",")]
@@ -590,8 +592,9 @@ def execute_batch(runner, cases: Sequence[Case], device=None, report=None) -> li
     This is the function a Dask worker runs. When the runner raises for the batch as a whole, or
     returns the wrong number of results, the cases are run again one at a time so only the case
     at fault is recorded as failed. A runner that knows the case at fault says so with the exception's
-    ``failed_cases`` (indices into ``cases``; :func:`warp_dem.scenes.batch.drawdown_runner` sets it for a world
-    that goes unstable): those are recorded as failed with it, and the others run again as one batch.
+    ``failed_cases`` (indices into ``cases``): those are recorded as failed with it, and the others run again as
+    one batch. (:func:`warp_dem.scenes.batch.drawdown_runner` does this itself, group by group, and returns the
+    failed cases' exceptions among its results.)
 
     Args:
         runner: A case runner or its import path (see :func:`resolve_runner`).
@@ -878,7 +881,10 @@ def _grid_order(rec):
         value = case.get(name)
         key.append((0, 0.0, "") if value is None else (1, float(value), "") if isinstance(value, (int, float))
                    else (2, 0.0, str(value)))
-    key.append(json.dumps(case.get("overrides") or {}, sort_keys=True, default=str))
+    overrides = case.get("overrides") or {}
+    # Numbers by value (steps=50 before 1000), everything else by its text after them.
+    key.append([(name, (0, float(v), "") if isinstance(v, (int, float)) and not isinstance(v, bool)
+                 else (1, 0.0, json.dumps(v, sort_keys=True, default=str))) for name, v in sorted(overrides.items())])
     return key, rec["case_id"]
 
 

@@ -857,9 +857,10 @@ def drawdown_runner(cases, device, sim_options=None, report=None) -> list:
         (particles, stop_reason, simulated_time_s, steps, wall times [s], the batch's rebuilds and force
         mode, ...) and ``series`` (time [s] from
         gate opening, mass_loss, volume_loss, ... as arrays); or the exception of a case whose
-        configuration is invalid. A failing batch raises (the sweep then reruns its cases one by one); a world
-        that goes unstable while settling or running raises with ``failed_cases`` naming its case (the sweep
-        reruns the others together).
+        configuration is invalid or whose run failed. A group whose batch fails does not touch the other
+        groups' results: a world that goes unstable while settling or running gets its exception and the
+        group's other cases run again as one batch; any other failure of a group runs its cases again one at a
+        time, so that only the case at fault gets an exception.
     """
     out: list = [None] * len(cases)
     groups: dict = {}
@@ -881,10 +882,9 @@ def drawdown_runner(cases, device, sim_options=None, report=None) -> list:
             build_s = _time.perf_counter() - t0
             reporter.start(batch)
             results = batch.run(progress=reporter.running, log=reporter.world_finished)
-        except SimulationUnstable as exc:  # some worlds' instability: the sweep reruns the others as one batch
-            worlds = getattr(exc, "failed_worlds", [exc.world])  # the batch's worlds (settling sets its own)
-            exc.failed_cases = [members[w][0] for w in worlds if 0 <= w < len(members)]
-            raise
+        except Exception as exc:  # this group only: the groups already run keep their results
+            _recover_group(exc, cases, [m[0] for m in members], out, device, sim_options, report)
+            continue
         batch_s = _time.perf_counter() - t0
         for (i, config, _), res in zip(members, results):
             out[i] = _result_dict(res, batch.laws[res.world], config, build_s, batch_s, precision)
@@ -896,6 +896,30 @@ def drawdown_runner(cases, device, sim_options=None, report=None) -> list:
             out[i]["force_mode"] = batch.sim.force_mode
             out[i]["fast_math"] = batch.sim.fast_math
     return out
+
+
+def _recover_group(exc, cases, indices, out, device, sim_options, report):
+    """A group's batch raised ``exc``: fill ``out[i]`` for its cases ``indices``. A lone case gets ``exc``; worlds
+    that went unstable (``exc.failed_worlds`` or ``exc.world``) get ``exc`` and the group's others run again as
+    one batch; any other failure runs the group's cases again one at a time, so that only the case at fault is
+    recorded as failed."""
+    if len(indices) == 1:
+        out[indices[0]] = exc
+        return
+    failed = set()
+    if isinstance(exc, SimulationUnstable):
+        worlds = getattr(exc, "failed_worlds", [exc.world])  # the batch's worlds (settling sets its own)
+        failed = {w for w in worlds if 0 <= w < len(indices)}
+    if failed and len(failed) < len(indices):
+        for w in failed:
+            out[indices[w]] = exc
+        rest = [i for w, i in enumerate(indices) if w not in failed]
+        again = drawdown_runner([cases[i] for i in rest], device, sim_options, report)
+    else:
+        rest = indices
+        again = [res for i in rest for res in drawdown_runner([cases[i]], device, sim_options, report)]
+    for i, res in zip(rest, again):
+        out[i] = res
 
 
 drawdown_runner.batch_size = 64  # cases per call: one GPU job for the study's sweep (66 cases: two calls)
