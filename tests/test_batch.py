@@ -213,3 +213,30 @@ def test_batch_rejects_mixed_geometry_and_law_structure(cache_dir):
     for bad in ([None, laws[0]], ["elb", "elb"]):
         with pytest.raises(ValueError, match=r"^laws\[0\]="):
             check_batch(configs[:2], bad)
+
+
+def test_worlds_of_equal_grains_meet_their_own_walls():
+    """A wall_friction sweep at one mu_r batches: equal particle materials that meet different walls get table
+    rows of their own (the particle-wall table has a row per particle material; such worlds were refused and
+    the sweep ran each alone). Grain-grain pairs mix alike in every row, and each world's particles find their
+    own wall friction. Exact: the table holds the configs' values."""
+    from warp_dem.materials import mix_particles
+    from warp_dem.model import PAIR_COLUMNS, PAIR_MU
+    from warp_dem.scenes.batch import _batch_model
+
+    base = DrawdownConfig(**TINY)
+    frictions = (0.3, 0.45, 0.3)
+    configs = [dataclasses.replace(base, wall_friction=f) for f in frictions]
+    grains = np.array([[0.0, 0.0, 0.02], [0.03, 0.0, 0.02]])
+    model, _ = _batch_model(configs, [grains] * 3, [np.full(2, 0.01)] * 3, 0.17, "cpu", "float32")
+    material = model.particle_material.numpy()
+    rows = [int(material[2 * k]) for k in range(3)]
+    assert rows[0] == rows[2] != rows[1]  # equal walls share a row
+    walls = model.wall_table.numpy().reshape(model.material_count, -1, PAIR_COLUMNS)
+    mu = PAIR_MU
+    for k, f in enumerate(frictions):
+        assert np.all(walls[rows[k], :, mu] == np.float32(f))
+    pairs = model.pair_table.numpy().reshape(model.material_count, model.material_count, PAIR_COLUMNS)
+    mixed = mix_particles(configs[0].particle_material(), configs[1].particle_material())
+    assert np.all(pairs[rows[0], rows[0]] == pairs[rows[1], rows[1]])
+    assert pairs[rows[1], rows[1], mu] == np.float32(mixed.friction)

@@ -101,6 +101,14 @@ class ModelBuilder:
         self.materials.append(material)
         return len(self.materials) - 1
 
+    def add_material_row(self, material: Material) -> int:
+        """Add ``material`` as a row of its own, even where an equal one is in the table, and return its index (pass
+        it to :meth:`add_particles`). The particle-wall table has a row per particle material: grains of equal
+        materials in worlds that meet different walls need rows of their own."""
+        require(isinstance(material, Material), "material", material, "a warp_dem.Material")
+        self.materials.append(material)
+        return len(self.materials) - 1
+
     def begin_world(self) -> int:
         """Start a new independent world; particles added next belong to it. Returns its index.
 
@@ -144,10 +152,15 @@ class ModelBuilder:
         Args:
             positions: Centres [m], shape [n, 3].
             radii: Radii [m], shape [n] or a scalar, all > 0.
-            material: :class:`Material`.
+            material: :class:`Material`, or a row index of the material table (from :meth:`add_material_row`).
             velocities: Initial velocities [m/s], shape [n, 3], or None for rest.
             angular_velocities: Initial angular velocities [rad/s], shape [n, 3], or None.
         """
+        row = None
+        if isinstance(material, (int, np.integer)) and not isinstance(material, bool):
+            require(0 <= material < len(self.materials), "material", material,
+                    f"a Material or a row index in [0, {len(self.materials)})")
+            row, material = int(material), self.materials[int(material)]
         pos = np.array(positions, dtype=np.float64)  # copies, as every input taken in: the caller may reuse them
         pos = checked_points(pos.reshape(1, 3) if pos.shape == (3,) else pos, "positions")
         n = len(pos)
@@ -165,7 +178,7 @@ class ModelBuilder:
         require(not isinstance(material, Material) or math.isfinite(material.young_modulus),
                 "material.young_modulus", getattr(material, "young_modulus", None),
                 "finite [Pa] for particles (inf, rigid, is for walls: two rigid particles would exert no force)")
-        mat = self.material_index(material)
+        mat = self.material_index(material) if row is None else row
         start = self.particle_count
         self._positions.append(pos)
         self._velocities.append(vel)

@@ -446,7 +446,7 @@ def angle_of_repose(positions, radii, region, *, x_min=None, x_max=None, bins=No
 
     Returns:
         dict: ``aor_deg`` (mean of the flanks), ``left`` / ``right`` (angle_deg, r2, rms, n_points, and
-        where fitted ``x_fit`` [m] / ``z_fit`` [m]: the fitted line at the outer and inner fitted bins;
+        where fitted ``x_fit`` [m] / ``z_fit`` [m]: the fitted line at the fitted bins of least and greatest x;
         ``rejected``: why a fit of two or more bins gave NaN),
         ``heap_height`` [m] (of the highest bin outside the excluded stream window, so below the peak
         a heap has under the slot), ``peak_x`` [m], ``profile_x``, ``profile_h``.

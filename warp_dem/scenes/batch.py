@@ -496,7 +496,8 @@ class DrawdownBatch:
 
 
 def _wall_table(builder, model, configs, world_of_material):
-    """Particle-wall table with each particle material mixed with its own world's wall material."""
+    """Particle-wall table with each particle material row mixed with its world's wall material (``world_of_material``:
+    row -> a world whose grains use it)."""
     m_count, w_count = len(builder.materials), len(builder.walls)
     table = model.wall_table.numpy().astype(np.float64).reshape(m_count, max(w_count, 1), PAIR_COLUMNS)
     for a, k in world_of_material.items():
@@ -511,21 +512,22 @@ def _batch_model(configs, positions, radii, upper_height, device, precision):
     """One model: world k holds ``positions[k]``/``radii[k]`` with ``configs[k]``'s particle material; shared walls."""
     first = configs[0]
     builder = ModelBuilder()
+    rows = []  # (particle material, its particle-wall properties, table row)
     world_of_material = {}
     for k, cfg in enumerate(configs):
         builder.begin_world()
         mat = cfg.particle_material()
-        builder.add_particles(positions[k], radii[k], mat)
-        world_of_material.setdefault(builder.material_index(mat), k)
+        key = (mat, mix_wall(mat, cfg.wall_material()))
+        row = next((r for m, w, r in rows if (m, w) == key), None)
+        if row is None:
+            # Equal grains that meet other walls (a wall_friction sweep) need a row of their own: the
+            # particle-wall table has one row per particle material.
+            row = builder.add_material_row(mat) if any(m == mat for m, _, _ in rows) else builder.material_index(mat)
+            rows.append((*key, row))
+        builder.add_particles(positions[k], radii[k], row)
+        world_of_material.setdefault(row, k)
     walls = add_drawdown_walls(builder, first, upper_height)
     model = builder.finalize(device=device, precision=precision)
-    # Worlds with equal particle materials share one table row, so they must meet the walls alike.
-    for k, cfg in enumerate(configs):
-        a = builder.material_index(cfg.particle_material())
-        ref = configs[world_of_material[a]].wall_material()
-        require(mix_wall(builder.materials[a], ref) == mix_wall(builder.materials[a], cfg.wall_material()),
-                f"configs[{k}]", "a wall material that differs from another world with the same particle material",
-                "worlds with equal particle materials to have equal wall friction/restitution/modulus")
     model.wall_table = _wall_table(builder, model, configs, world_of_material)
     return model, walls
 
