@@ -731,6 +731,24 @@ BD)
   step 90 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
   grep "False\|FAIL\|PASS\|rror" "$OUT/log_check.txt" | head -8
   ;;
+BE)
+  # Session 26, after BD: one division where there were several (a contact's unit normal: 1/d times the
+  # vector, not a division a component; both bridge shares from one 1/(R_a+R_b)^2; the sliding spring's cut)
+  # against .device/old_tree (f2c63c7, with BD's change): the same runs as BD.
+  BE27="python benchmarks/bench_engine.py --sizes 27000 --laws elb --steps 500 --force-modes contact,particle --no-reference"
+  for t in new old new old; do
+    P=""; [ $t = old ] && P=$OLD
+    step 60 $P $BE27 > "$OUT/log_be27_$t.txt"; echo "== box27k $t"; grep -i "elb" "$OUT/log_be27_$t.txt"
+  done
+  box_trees
+  for t in new old; do
+    P=""; [ $t = old ] && P=$OLD
+    step 90 $P $STUDY --st 1.8 --ced '' --rolling 0.2 --out /tmp/case_$t > /tmp/log_case_$t.txt
+    echo "== case $t"; tr '\r' '\n' < /tmp/log_case_$t.txt | grep -i "end to end\|^elb " | tail -2
+  done
+  step 90 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
+  grep "False\|FAIL\|PASS\|rror" "$OUT/log_check.txt" | head -8
+  ;;
 BB)
   # Session 23, for the next session: main against 02c3f92 (.device/old_tree: the contact mode's slot order still
   # in, the isfinite test already out), so the slot order's revert (a9ec738) is timed on one card: the 27k box in
