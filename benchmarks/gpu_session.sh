@@ -91,6 +91,25 @@ batch_trees() {
     echo "== batch $t"; grep -i "batch x" "$OUT/log_bd64_$t.txt" | tail -2
   done
 }
+# Shared by BD and BE (session 26): a kernel change against .device/old_tree on one card: the 27k ELB box in both
+# force modes, alternating trees twice; the settled 1M ELB box (particle mode) per tree; the paper-scale case end to
+# end per tree; then gpu_check (elb).
+kernel_trees() {
+  local t P
+  local BE27="python benchmarks/bench_engine.py --sizes 27000 --laws elb --steps 500 --force-modes contact,particle --no-reference"
+  for t in new old new old; do
+    P=""; [ $t = old ] && P=$OLD
+    step 60 $P $BE27 > "$OUT/log_be27_$t.txt"; echo "== box27k $t"; grep -i "elb" "$OUT/log_be27_$t.txt"
+  done
+  box_trees
+  for t in new old; do
+    P=""; [ $t = old ] && P=$OLD
+    step 90 $P $STUDY --st 1.8 --ced '' --rolling 0.2 --out /tmp/case_$t > /tmp/log_case_$t.txt
+    echo "== case $t"; tr '\r' '\n' < /tmp/log_case_$t.txt | grep -i "end to end\|^elb " | tail -2
+  done
+  step 90 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
+  grep "False\|FAIL\|PASS\|rror" "$OUT/log_check.txt" | head -8
+}
 case "${1:-A}" in
 A)
   # Timed first, alone on the card; then the untimed runs side by side.
@@ -714,40 +733,14 @@ BC)
   ;;
 BD)
   # Session 26: Easo's force and rupture distance from one logarithm (an exp in place of each of the two pow of a
-  # bridged pair's evaluation) against .device/old_tree (c4fede9, the tree before it): the 27k ELB box in both
-  # force modes, alternating trees twice; the settled 1M ELB box (particle mode) per tree; the paper-scale case
-  # end to end per tree; then gpu_check (elb).
-  BE27="python benchmarks/bench_engine.py --sizes 27000 --laws elb --steps 500 --force-modes contact,particle --no-reference"
-  for t in new old new old; do
-    P=""; [ $t = old ] && P=$OLD
-    step 60 $P $BE27 > "$OUT/log_be27_$t.txt"; echo "== box27k $t"; grep -i "elb" "$OUT/log_be27_$t.txt"
-  done
-  box_trees
-  for t in new old; do
-    P=""; [ $t = old ] && P=$OLD
-    step 90 $P $STUDY --st 1.8 --ced '' --rolling 0.2 --out /tmp/case_$t > /tmp/log_case_$t.txt
-    echo "== case $t"; tr '\r' '\n' < /tmp/log_case_$t.txt | grep -i "end to end\|^elb " | tail -2
-  done
-  step 90 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
-  grep "False\|FAIL\|PASS\|rror" "$OUT/log_check.txt" | head -8
+  # bridged pair's evaluation) against .device/old_tree (c4fede9, the tree before it), kernel_trees.
+  kernel_trees
   ;;
 BE)
   # Session 26, after BD: one division where there were several (a contact's unit normal: 1/d times the
   # vector, not a division a component; both bridge shares from one 1/(R_a+R_b)^2; the sliding spring's cut)
-  # against .device/old_tree (f2c63c7, with BD's change): the same runs as BD.
-  BE27="python benchmarks/bench_engine.py --sizes 27000 --laws elb --steps 500 --force-modes contact,particle --no-reference"
-  for t in new old new old; do
-    P=""; [ $t = old ] && P=$OLD
-    step 60 $P $BE27 > "$OUT/log_be27_$t.txt"; echo "== box27k $t"; grep -i "elb" "$OUT/log_be27_$t.txt"
-  done
-  box_trees
-  for t in new old; do
-    P=""; [ $t = old ] && P=$OLD
-    step 90 $P $STUDY --st 1.8 --ced '' --rolling 0.2 --out /tmp/case_$t > /tmp/log_case_$t.txt
-    echo "== case $t"; tr '\r' '\n' < /tmp/log_case_$t.txt | grep -i "end to end\|^elb " | tail -2
-  done
-  step 90 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
-  grep "False\|FAIL\|PASS\|rror" "$OUT/log_check.txt" | head -8
+  # against .device/old_tree (f2c63c7, with BD's change), kernel_trees.
+  kernel_trees
   ;;
 BB)
   # Session 23, for the next session: main against 02c3f92 (.device/old_tree: the contact mode's slot order still
