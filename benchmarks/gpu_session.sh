@@ -679,10 +679,11 @@ AY)
   # (11 each) at mu_r 0.1, 0.2, 0.3, the paper preset to 2 s, one packing per mu_r (--settle-law hertz, as in the
   # validation study), so two batches of 33 worlds (a batch holds one model). Rerunning the same command resumes
   # (finished cases skipped, packings cached while the machine stays warm). Summary, manifest and figure come back.
-  # AY_FAST=1 (session 26): the same sweep with --fast-math, into its own directory.
+  # AY_FAST=1 (session 26): the same sweep with --fast-math, into its own directory; AY_MODELS=elb,sjkr: the ELB
+  # batch first (the default runs SJKR's first), so that a deadline that cuts the sweep leaves the ELB batch.
   t0=$(date +%s); P=""; [ "${AY_OLD:-0}" = 1 ] && P=$OLD  # AY_OLD=1: the tree in .device/old_tree
   F=""; D=sweep66; [ "${AY_FAST:-0}" = 1 ] && F=--fast-math && D=sweep66_fast
-  step ${AY_LIMIT:-560} $P python -m warp_dem.cli sweep --model sjkr,elb --ced 0:20e5:2e5 --surface-tension 0:2:0.2 \
+  step ${AY_LIMIT:-560} $P python -m warp_dem.cli sweep --model ${AY_MODELS:-sjkr,elb} --ced 0:20e5:2e5 --surface-tension 0:2:0.2 \
       --rolling-friction 0.1,0.2,0.3 --preset paper --end-time 2.0 --workers 0 --device cuda:0 --settle-law hertz \
       $F --out /tmp/$D > "$OUT/log_$D.txt"
   echo "== $D: $(( $(date +%s) - t0 )) s wall"; tr '\r' '\n' < "$OUT/log_$D.txt" | grep -v '^$' | tail -6
