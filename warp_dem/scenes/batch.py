@@ -209,7 +209,9 @@ def drawdown_summary(sim, config, *, upper, lower, series, positions, velocities
         deformation_index, bulk_density_upper_initial [kg/m^3], n_peak (system, upper, lower),
         n_ca_all, porosity_lower (NaN while no grain centre is in the heap's bottom layer),
         initial_fill_height_m, initial_upper_mass_kg, slot_width_m, gate_open_time_s (simulator time of
-        gate opening [s]); NaN where undefined.
+        gate opening [s]); NaN where undefined. mass_loss, volume_loss, deformation_index and n_ca_all are the
+        series' last sample (taken every 0.01 s); the angles, n_peak and porosity are of the final state, up to
+        one sample period later when a run ends at its end time (a world that stops at rest has stopped moving).
     """
     start, stop = metrics.regions.world_range(sim.model, world)
     radii = sim.model.radius_host[start:stop]
