@@ -740,7 +740,8 @@ BD)
 BE)
   # Session 26, after BD: one division where there were several (a contact's unit normal: 1/d times the
   # vector, not a division a component; both bridge shares from one 1/(R_a+R_b)^2; the sliding spring's cut)
-  # against .device/old_tree (f2c63c7, with BD's change), kernel_trees.
+  # against .device/old_tree (main, with BD's change), kernel_trees. Not timed in session 26 (no machine came): the
+  # change is on git branch one-division, reverted on main; run it from a checkout of that branch.
   kernel_trees
   ;;
 BB)

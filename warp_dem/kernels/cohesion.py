@@ -49,8 +49,7 @@ def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bo
 
     @wp.func
     def pair_bridge_volume(r_a: scalar, r_b: scalar, liquid_a: scalar, liquid_b: scalar) -> scalar:
-        phi_a, phi_b = t.bridge_shares(r_a, r_b)
-        return liquid_a * phi_a + liquid_b * phi_b
+        return liquid_a * t.bridge_share(r_a, r_b) + liquid_b * t.bridge_share(r_b, r_a)
 
     @wp.func
     def pair_range(r_a: scalar, r_b: scalar, liquid_a: scalar, liquid_b: scalar, theta_a: scalar,

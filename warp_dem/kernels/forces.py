@@ -193,7 +193,7 @@ def make_force_kernels(scalar, law_key: tuple, max_registers=None, wall_kinds=WA
                      contact_roll: wp.array(dtype=vec3), contact_bridge: wp.array(dtype=wp.int32),
                      bridge_events: wp.array(dtype=wp.int32)):
         """:func:`pair_term` from the slot's :func:`slot_gap` values."""
-        n = d_vec * (scalar(1.0) / wp.max(d, scalar(1.0e-30)))  # one division, not one a component
+        n = d_vec / wp.max(d, scalar(1.0e-30))
         l_a = r_a - scalar(0.5) * delta
         l_b = r_b - scalar(0.5) * delta
         if apart_unbridged(delta, bridge_old):

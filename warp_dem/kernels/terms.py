@@ -68,7 +68,7 @@ def make_terms(scalar):
         if f_spring_len > limit:
             # Sliding: spring force at the limit, displacement cut to match, no damping.
             f_t = f_spring * (limit / f_spring_len)
-            return f_t, -f_t * (scalar(1.0) / wp.max(k_t, tiny)), k_t
+            return f_t, -f_t / wp.max(k_t, tiny), k_t
         f_t = f_spring - damping_coefficient(k_t, m_eff, beta) * v_t
         return f_t, spring, k_t
 
@@ -98,14 +98,10 @@ def make_terms(scalar):
         return scalar(math.pi) * wp.max(scalar(2.0) * r * delta - delta * delta, scalar(0.0))
 
     @wp.func
-    def bridge_shares(r_a: scalar, r_b: scalar):
-        """(phi_a, phi_b), phi_i = 0.5 (1 - sqrt(1 - R_j^2/(R_a+R_b)^2)): the share of each grain's liquid in
-        one bridge (radii [m]; one division for both)."""
-        s = r_a + r_b
-        inv_s2 = scalar(1.0) / (s * s)
-        phi_a = scalar(0.5) * (scalar(1.0) - wp.sqrt(scalar(1.0) - r_b * r_b * inv_s2))
-        phi_b = scalar(0.5) * (scalar(1.0) - wp.sqrt(scalar(1.0) - r_a * r_a * inv_s2))
-        return phi_a, phi_b
+    def bridge_share(r_i: scalar, r_j: scalar) -> scalar:
+        """phi_i = 0.5 (1 - sqrt(1 - R_j^2/(R_i+R_j)^2)): share of i's liquid in one bridge."""
+        s = r_i + r_j
+        return scalar(0.5) * (scalar(1.0) - wp.sqrt(scalar(1.0) - r_j * r_j / (s * s)))
 
     @wp.func
     def rupture_distance(volume: scalar, theta: scalar, cap: scalar) -> scalar:
