@@ -256,9 +256,11 @@ def run_drawdown(args, preset, out):
     def payload_of(v):
         # The study sets each variant's skin itself (Variant.skin_factor): the config's skin field changes no run.
         config = {k: val for k, val in dataclasses.asdict(base).items() if k != "skin_factor"}
+        # measure: how run_drawdown_variant measures (2: H0 over the slot's strip, SA and AoR as the summaries,
+        # session 26), so that rows measured otherwise are not reused beside new ones.
         return dict(config=config, law=wd.scenes.law_to_dict(law), variant=dataclasses.asdict(v),
                     end_time=end_time, sample_period=p["sample_period"], device=args.device_name,
-                    sim_options=sim_options, settle_fraction=args.settle_fraction)
+                    sim_options=sim_options, settle_fraction=args.settle_fraction, measure=2)
 
     if args.tabulate_only:  # tabulate what another machine stored: its device name is part of the keys
         ref_path = d / "variants" / "reference.json"

@@ -215,7 +215,7 @@ def test_batch_rejects_mixed_geometry_and_law_structure(cache_dir):
             check_batch(configs[:2], bad)
 
 
-def test_worlds_of_equal_grains_meet_their_own_walls():
+def test_worlds_of_equal_grains_meet_their_own_walls(tmp_path):
     """A wall_friction sweep at one mu_r batches: equal particle materials that meet different walls get table
     rows of their own (the particle-wall table has a row per particle material; such worlds were refused and
     the sweep ran each alone). Grain-grain pairs mix alike in every row, and each world's particles find their
@@ -240,3 +240,8 @@ def test_worlds_of_equal_grains_meet_their_own_walls():
     mixed = mix_particles(configs[0].particle_material(), configs[1].particle_material())
     assert np.all(pairs[rows[0], rows[0]] == pairs[rows[1], rows[1]])
     assert pairs[rows[1], rows[1], mu] == np.float32(mixed.friction)
+    # A checkpoint keeps the rows as they were (equal materials were merged on loading, which refused them).
+    sim = wd.Simulator(model, wd.ContactLaw(rolling=True), 1e-5)
+    back = wd.Simulator.load(sim.save(tmp_path / "rows.npz"), device="cpu")
+    assert np.array_equal(back.model.particle_material.numpy(), material)
+    assert np.array_equal(back.model.wall_table.numpy(), model.wall_table.numpy())

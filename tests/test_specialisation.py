@@ -24,7 +24,8 @@ def generated_source(law, scalar=wp.float32):
     (wd.ContactLaw(rolling=True), ["rolling_torque"], ["easo_force", "sphere_intersection_area"]),
     (wd.ContactLaw(cohesion=wd.SJKR()), ["sphere_intersection_area"], ["easo_force"]),
     (wd.ContactLaw(cohesion=wd.SJKR(area="paper")), [], ["sphere_intersection_area", "easo_force"]),
-    (wd.ContactLaw(cohesion=wd.EasoBridge()), ["easo_force", "rupture_distance"], ["sphere_intersection_area"]),
+    (wd.ContactLaw(cohesion=wd.EasoBridge()), ["easo_force", "bridge_rupture_distance", "log_volume_star"],
+     ["sphere_intersection_area"]),
 ])
 def test_force_kernel_contains_only_the_terms_of_the_law(law, present, absent):
     src = generated_source(law)

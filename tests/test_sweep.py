@@ -3,6 +3,7 @@
 import argparse
 import csv
 import json
+import math
 import os
 import pathlib
 import re
@@ -32,6 +33,7 @@ def test_range_includes_stop_within_tolerance():
     assert parse_values("0.3:0:-0.1", "x") == [0.3, 0.2, 0.1, 0.0]
     assert parse_values("0.9:0:-0.3", "x") == [0.9, 0.6, 0.3, 0.0]
     assert parse_values("-0.3:0.3:0.1", "x")[3] == 0.0
+    assert parse_values("1e-12:2:1", "x") == [1e-12, 1.0, 2.0]  # a start given is kept, however small
 
 
 def test_lists_single_values_and_kinds():
@@ -290,6 +292,10 @@ def test_a_failing_group_keeps_the_results_of_the_groups_before_it(monkeypatch):
             runs.append(key)
             if key == [(0.0, 0), (0.0, 1)]:  # world 1 blows up
                 raise wd.SimulationUnstable("world blew up", what="overlap", world=1)
+            if key == [(0.2, 2), (0.3, 2)]:  # both worlds named (a shared packing that failed to settle)
+                exc = wd.SimulationUnstable("settling blew up", what="overlap")
+                exc.failed_worlds = [0, 1]
+                raise exc
             if key == [(0.0, 1)]:  # alone: the simulator names no world
                 raise wd.SimulationUnstable("lone world blew up", what="overlap")
             if (0.6, 1) in key:
@@ -313,6 +319,10 @@ def test_a_failing_group_keeps_the_results_of_the_groups_before_it(monkeypatch):
     assert runs == [[(0.0, 1)], [(0.5, 0), (0.6, 1)], [(0.5, 0)], [(0.6, 1)]]  # groups in the order first met
     assert isinstance(out[0], wd.SimulationUnstable) and "lone world" in str(out[0])
     assert out[1]["mu_r"] == 0.5 and isinstance(out[2], RuntimeError)
+    runs.clear()
+    out = sb.drawdown_runner([Case(rolling_friction=mu, seed=2, **fields) for mu in (0.2, 0.3)], "cpu")
+    assert runs == [[(0.2, 2), (0.3, 2)]]  # every world named: none runs again
+    assert all(isinstance(o, wd.SimulationUnstable) for o in out)
 
 
 def test_a_packing_its_own_cohesion_collapsed_names_the_settling():
@@ -722,6 +732,9 @@ def test_summary_orders_numeric_overrides_by_value(tmp_path):
             store.write(execute_batch(lambda cs, d: [{"value": 1.0}], [case], "cpu")[0])
     with open(tmp_path / "summary.csv", newline="") as f:
         assert [int(r["steps"]) for r in csv.DictReader(f)] == [50, 100, 200, 1000]
+    values = [50, math.nan, -3, 1000, 10**400, "fast", None, True]  # NaN once broke the order; 10**400 raised
+    ordered = sorted(values, key=sweep._override_order)
+    assert ordered[:3] == [-3, 50, 1000] and all(v in ordered[3:] for v in ("fast", None, True, 10**400))
 
 
 def test_figure_draws_a_case_left_at_the_runners_default_at_the_value_used():

@@ -303,10 +303,8 @@ def _build_model(header, arrays, device):
 
     builder = ModelBuilder()
     materials = [Material(**m) for m in header["materials"]]
-    for m in materials:
-        builder.material_index(m)
-    if len(builder.materials) != len(materials):
-        raise CheckpointError("checkpoint materials are not distinct")
+    # The rows as saved: a batch gives equal grains that meet other walls rows of their own (scenes.batch).
+    rows = [builder.add_material_row(m) for m in materials]
     mat = arrays["model/material_host"]
     world = arrays["model/world_host"]
     pos, vel, om = (arrays["model/" + k] for k in ("initial_positions", "initial_velocities",
@@ -322,7 +320,7 @@ def _build_model(header, arrays, device):
         while current_world < world[start]:
             builder.begin_world()
             current_world += 1
-        builder.add_particles(pos[start:stop], rad[start:stop], materials[int(mat[start])],
+        builder.add_particles(pos[start:stop], rad[start:stop], rows[int(mat[start])],
                               velocities=vel[start:stop], angular_velocities=om[start:stop])
         start = stop
     for k, w in enumerate(header["walls"]):

@@ -272,7 +272,8 @@ def parse_values(text, name, *, kind=float) -> list:
             raise ValueError(f"{opt}={text!r}: expands to {count} values (more than {MAX_GRID_VALUES})")
         # A value that lands on zero by rounding (0.3:0:-0.1 gives -5.6e-17 in floating point) is zero: the
         # per-value rounding below is relative to the value, so it would keep such a leftover.
-        values = [0.0 if abs(v) < 1e-9 * abs(step) else v for v in (start + i * step for i in range(count))]
+        values = [start] + [0.0 if abs(v) < 1e-9 * abs(step) else v for v in (start + i * step
+                                                                           for i in range(1, count))]
         integral = kind is int or (kind == "auto" and all(_is_int_literal(p) for p in parts))
     else:
         tokens = [t.strip() for t in text.split(",")]
@@ -882,10 +883,21 @@ def _grid_order(rec):
         key.append((0, 0.0, "") if value is None else (1, float(value), "") if isinstance(value, (int, float))
                    else (2, 0.0, str(value)))
     overrides = case.get("overrides") or {}
-    # Numbers by value (steps=50 before 1000), everything else by its text after them.
-    key.append([(name, (0, float(v), "") if isinstance(v, (int, float)) and not isinstance(v, bool)
-                 else (1, 0.0, json.dumps(v, sort_keys=True, default=str))) for name, v in sorted(overrides.items())])
+    key.append([(name, _override_order(v)) for name, v in sorted(overrides.items())])
     return key, rec["case_id"]
+
+
+def _override_order(value):
+    """Sort key of one override value: finite numbers by value (steps=50 before 1000), everything else (text,
+    None, NaN, an int beyond float range) by its JSON text after them."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        try:
+            number = float(value)
+        except OverflowError:
+            number = math.nan
+        if math.isfinite(number):
+            return 0, number, ""
+    return 1, 0.0, json.dumps(value, sort_keys=True, default=str)
 
 
 class SweepLocked(RuntimeError):

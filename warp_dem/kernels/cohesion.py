@@ -57,15 +57,23 @@ def make_cohesion(scalar, kind: str, area: str | None, viscous: bool, capped: bo
         """Largest surface gap [m] at which the pair still interacts (0 without bridges)."""
         if wp.static(is_elb):
             volume = pair_bridge_volume(r_a, r_b, liquid_a, liquid_b)
-            return t.rupture_distance(volume, half * (theta_a + theta_b), cap_distance(cap_factor, r_a + r_b))
+            if volume <= zero:
+                return zero
+            # The force's own rupture distance, bit for bit: a bridge lives to exactly the reach listed.
+            r_2 = wp.max(r_a, r_b)
+            return t.bridge_rupture_distance(t.log_volume_star(volume, r_2), r_2, half * (theta_a + theta_b),
+                                             cap_distance(cap_factor, r_a + r_b))
         return zero
 
     @wp.func
     def wall_range(r_a: scalar, liquid_a: scalar, theta_a: scalar, theta_w: scalar, cap_factor: scalar) -> scalar:
         """Largest particle-wall gap [m] at which a bridge acts (0 without bridges)."""
         if wp.static(is_elb):
-            return t.rupture_distance(half * liquid_a, half * (theta_a + theta_w),
-                                      cap_distance(cap_factor, scalar(2.0) * r_a))
+            volume = half * liquid_a
+            if volume <= zero:
+                return zero
+            return t.bridge_rupture_distance(t.log_volume_star(volume, r_a), r_a, half * (theta_a + theta_w),
+                                             cap_distance(cap_factor, scalar(2.0) * r_a))
         return zero
 
     @wp.func

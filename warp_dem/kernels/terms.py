@@ -104,20 +104,15 @@ def make_terms(scalar):
         return scalar(0.5) * (scalar(1.0) - wp.sqrt(scalar(1.0) - r_j * r_j / (s * s)))
 
     @wp.func
-    def rupture_distance(volume: scalar, theta: scalar, cap: scalar) -> scalar:
-        """(1 + 0.5 theta) V^(1/3) (Eq. 9), limited to ``cap`` [m] (pass a huge cap for none)."""
-        d = (scalar(1.0) + scalar(0.5) * theta) * wp.pow(volume, one_third)
-        return wp.min(d, cap)
-
-    @wp.func
     def log_volume_star(volume: scalar, r_2: scalar) -> scalar:
         """ln V* with V* = V / R_2^3 [-] (volume [m^3], r_2 the larger radius [m]), Easo's variable."""
         return wp.log(volume / (r_2 * r_2 * r_2))
 
     @wp.func
     def bridge_rupture_distance(ln_v_star: scalar, r_2: scalar, theta: scalar, cap: scalar) -> scalar:
-        """:func:`rupture_distance` from ln V* [m]: V^(1/3) = R_2 exp(ln V* / 3), so that the force law's one
-        logarithm serves both (one exp in place of a pow in the step's hot path)."""
+        """(1 + 0.5 theta) V^(1/3) (Eq. 9) from ln V* [m], limited to ``cap`` [m] (pass a huge cap for none):
+        V^(1/3) = R_2 exp(ln V* / 3), so that the force law's one logarithm serves both (an exp in place of a
+        pow in the step's hot path)."""
         d = (scalar(1.0) + scalar(0.5) * theta) * r_2 * wp.exp(ln_v_star * one_third)
         return wp.min(d, cap)
 

@@ -914,11 +914,11 @@ def _recover_group(exc, cases, indices, out, device, sim_options, report):
     if isinstance(exc, SimulationUnstable):
         worlds = getattr(exc, "failed_worlds", [exc.world])  # the batch's worlds (settling sets its own)
         failed = {w for w in worlds if 0 <= w < len(indices)}
-    if failed and len(failed) < len(indices):
+    if failed:
         for w in failed:
             out[indices[w]] = exc
         rest = [i for w, i in enumerate(indices) if w not in failed]
-        again = drawdown_runner([cases[i] for i in rest], device, sim_options, report)
+        again = drawdown_runner([cases[i] for i in rest], device, sim_options, report) if rest else []
     else:
         rest = indices
         again = [res for i in rest for res in drawdown_runner([cases[i]], device, sim_options, report)]
