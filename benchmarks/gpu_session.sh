@@ -59,6 +59,9 @@ STUDY="python examples/drawdown_study.py run --device cuda:0"
 # step with the gate stopped (the skin pinned at 0.2 R so that every tree runs the same lists; the scene's
 # force mode); the 64-world batch to 0.5 s.
 OLD="env PYTHONPATH=/tmp/site:$PWD/.device/old_tree:$PWD"
+# The "new" side of box_trees and kernel_trees: this checkout, or .device/new_tree where it is carried (session 26:
+# `git archive one-division warp_dem | tar -x -C .device/new_tree; echo one-division > .device/new_tree/COMMIT`).
+NEW=""; [ -f .device/new_tree/COMMIT ] && NEW="env PYTHONPATH=/tmp/site:$PWD/.device/new_tree:$PWD"
 PROF_STOPPED="python benchmarks/profile_step.py --scene drawdown --preset paper --slot-width 0.12 --warmup 15000 --steps 1000 --skin 7.5e-4"
 BD64="python benchmarks/bench_drawdown.py --device cuda:0 --cases 64 --end-time 0.5 --skip-single"
 # Untimed runs of a part go side by side under CUDA MPS when the machine has it (a 27,000-particle
@@ -79,7 +82,7 @@ side() { if [ "$MPS" = 1 ]; then step "$@" > "$OUT/log_$RANDOM.txt" & else step 
 box_trees() {
   local t P BE="python benchmarks/bench_engine.py --sizes 1000000 --laws elb --steps 100 --force-modes particle:64 --no-reference"
   for t in old new; do
-    P=""; [ $t = old ] && P=$OLD
+    P=$NEW; [ $t = old ] && P=$OLD
     step 75 $P $BE --json "$OUT/be_$t.json" > "$OUT/log_be_$t.txt"; echo "== box $t"; grep -i "elb" "$OUT/log_be_$t.txt" | tail -1
   done
 }
@@ -98,16 +101,16 @@ kernel_trees() {
   local t P
   local BE27="python benchmarks/bench_engine.py --sizes 27000 --laws elb --steps 500 --force-modes contact,particle --no-reference"
   for t in new old new old; do
-    P=""; [ $t = old ] && P=$OLD
+    P=$NEW; [ $t = old ] && P=$OLD
     step 60 $P $BE27 > "$OUT/log_be27_$t.txt"; echo "== box27k $t"; grep -i "elb" "$OUT/log_be27_$t.txt"
   done
   box_trees
   for t in new old; do
-    P=""; [ $t = old ] && P=$OLD
+    P=$NEW; [ $t = old ] && P=$OLD
     step 90 $P $STUDY --st 1.8 --ced '' --rolling 0.2 --out /tmp/case_$t > /tmp/log_case_$t.txt
     echo "== case $t"; tr '\r' '\n' < /tmp/log_case_$t.txt | grep -i "end to end\|^elb " | tail -2
   done
-  step 90 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
+  step 90 $NEW python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
   grep "False\|FAIL\|PASS\|rror" "$OUT/log_check.txt" | head -8
 }
 case "${1:-A}" in
@@ -555,7 +558,7 @@ AL)
   # .device/old_tree (4ecd029). The GPU check for ELB, the flowing drawdown's step with the gate stopped (this
   # tree, this tree with the sum pass at 256, the old tree), the rebuild and the search's register caps, then
   # the paper-scale case of both trees.
-  step 90 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
+  step 90 $NEW python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
   grep "False\|FAIL\|PASS\|rror" "$OUT/log_check.txt" | head -8
   step 35 $PROF_STOPPED --json "$OUT/prof_stopped_new.json" > "$OUT/log_prof_new.txt"
   step 35 $PROF_STOPPED --force-block-dim 256 --json "$OUT/prof_stopped_new256.json" > "$OUT/log_prof_new256.txt"
@@ -631,7 +634,7 @@ AQ)
   done
   step 30 $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper" > "$OUT/log_paper.txt"; tail -3 "$OUT/log_paper.txt"
   step 30 $OLD $STUDY --st 1.8 --ced '' --rolling 0.2 --out "$OUT/paper_old" > "$OUT/log_paper_old.txt"; tail -3 "$OUT/log_paper_old.txt"
-  step 90 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
+  step 90 $NEW python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
   grep "False\|FAIL\|PASS\|rror" "$OUT/log_check.txt" | head -8
   ;;
 AR)
@@ -671,7 +674,7 @@ AX)
   tr '\r' '\n' < "$OUT/log_case.txt" | grep -v '^$' | tail -5
   step 70 python benchmarks/bench_engine.py --sizes 27000 --laws elb --steps 200 --no-reference \
       --json "$OUT/bench_engine.json" > "$OUT/log_engine.txt"; tail -6 "$OUT/log_engine.txt"
-  step 90 python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
+  step 90 $NEW python benchmarks/gpu_check.py --laws elb > "$OUT/log_check.txt"; grep -c "bitwise.*True" "$OUT/log_check.txt"
   grep "False\|FAIL\|PASS\|rror" "$OUT/log_check.txt" | head -8
   ;;
 AY)
@@ -741,7 +744,8 @@ BE)
   # Session 26, after BD: one division where there were several (a contact's unit normal: 1/d times the
   # vector, not a division a component; both bridge shares from one 1/(R_a+R_b)^2; the sliding spring's cut)
   # against .device/old_tree (main, with BD's change), kernel_trees. Not timed in session 26 (no machine came): the
-  # change is on git branch one-division, reverted on main; run it from a checkout of that branch.
+  # change is on git branch one-division, reverted on main; carry it as .device/new_tree (see NEW above) beside
+  # .device/old_tree = main (`git archive main warp_dem`).
   kernel_trees
   ;;
 BB)
