@@ -733,7 +733,7 @@ def test_summary_orders_numeric_overrides_by_value(tmp_path):
     with open(tmp_path / "summary.csv", newline="") as f:
         assert [int(r["steps"]) for r in csv.DictReader(f)] == [50, 100, 200, 1000]
     values = [50, math.nan, -3, 1000, 10**400, "fast", None, True]  # NaN once broke the order; 10**400 raised
-    ordered = sorted(values, key=sweep._override_order)
+    ordered = sorted(values, key=sweep._value_order)
     assert ordered[:3] == [-3, 50, 1000] and all(v in ordered[3:] for v in ("fast", None, True, 10**400))
 
 

@@ -880,16 +880,15 @@ def _grid_order(rec):
     key = [str(case.get("model", ""))]
     for name in _CASE_FIELDS[1:]:
         value = case.get(name)
-        key.append((0, 0.0, "") if value is None else (1, float(value), "") if isinstance(value, (int, float))
-                   else (2, 0.0, str(value)))
+        key.append((0, 0, 0.0, "") if value is None else (1, *_value_order(value)))
     overrides = case.get("overrides") or {}
-    key.append([(name, _override_order(v)) for name, v in sorted(overrides.items())])
+    key.append([(name, _value_order(v)) for name, v in sorted(overrides.items())])
     return key, rec["case_id"]
 
 
-def _override_order(value):
-    """Sort key of one override value: finite numbers by value (steps=50 before 1000), everything else (text,
-    None, NaN, an int beyond float range) by its JSON text after them."""
+def _value_order(value):
+    """Sort key of one case value or override: finite numbers by value (steps=50 before 1000), everything else
+    (text, None, NaN, an int beyond float range) by its JSON text after them."""
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         try:
             number = float(value)

@@ -526,8 +526,8 @@ def _batch_model(configs, positions, radii, upper_height, device, precision):
             # particle-wall table has one row per particle material.
             row = builder.add_material_row(mat) if any(m == mat for m, _, _ in rows) else builder.material_index(mat)
             rows.append((*key, row))
+            world_of_material[row] = k  # the first world of the row: its walls are the row's
         builder.add_particles(positions[k], radii[k], row)
-        world_of_material.setdefault(row, k)
     walls = add_drawdown_walls(builder, first, upper_height)
     model = builder.finalize(device=device, precision=precision)
     model.wall_table = _wall_table(builder, model, configs, world_of_material)
